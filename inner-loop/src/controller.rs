@@ -1,0 +1,269 @@
+//! [`InnerController`]: the configured attitude law behind one `step`, with the NaN/Inf guard.
+
+use nalgebra::Vector3;
+
+use crate::attitude::{
+    AxisErrors, attitude_error, level_with_heading, usable_quaternion, yaw_rate_feedforward,
+};
+use crate::config::{ControllerKind, InnerConfig};
+use crate::lqr::LqrLaw;
+use crate::mpc::MpcLaw;
+use crate::pd::PdLaw;
+use crate::{
+    AttitudeModel, Error, InnerInput, InnerOutput, InnerStatus, InnerVariant, Result, Wrench,
+};
+
+#[derive(Debug)]
+enum Law {
+    Pd(PdLaw),
+    Lqr(LqrLaw),
+    Mpc(Box<MpcLaw>),
+}
+
+/// The inner loop: attitude error → body torque, thrust passed through.
+///
+/// Gains are designed at construction for the `dt_s` given to [`InnerController::new`]; `step`
+/// does no Riccati solve and no allocation of the heap beyond the MPC solver's own work.
+///
+/// # NaN/Inf guard
+///
+/// If any input is non-finite (or an attitude quaternion is far from unit norm, or `dt_s` is
+/// not positive), the step returns [`InnerStatus::NonFinite`] and a safe output instead:
+/// thrust is the commanded thrust if that is finite, else `hover_thrust_n`; the attitude
+/// setpoint is level at the measured heading with zero rate setpoint; an unusable measured
+/// attitude contributes zero angle error and unusable rates zero rate error (so with both bad
+/// the torque is zero). The MPC variant uses its fallback law on this path.
+#[derive(Debug)]
+pub struct InnerController {
+    variant: InnerVariant,
+    law: Law,
+    hover_thrust_n: f64,
+    design_dt_s: f64,
+}
+
+impl InnerController {
+    /// Builds the controller from a configuration (validated here), the vehicle model and the
+    /// inner-loop period `dt_s` [s] the gains are designed for.
+    pub fn new(cfg: &InnerConfig, model: &AttitudeModel, dt_s: f64) -> Result<Self> {
+        cfg.validate()?;
+        model.validate()?;
+        if !(dt_s.is_finite() && dt_s > 0.0 && dt_s <= 1.0) {
+            return Err(Error::InvalidArgument {
+                what: "dt_s",
+                value: format!("{dt_s}"),
+                allowed: "finite, in (0, 1] s",
+            });
+        }
+        let missing = |key: &str| crate::config::ConfigError {
+            key: key.to_string(),
+            value: "<missing>".to_string(),
+            allowed: "required for the selected controller".to_string(),
+        };
+        let law = match cfg.controller {
+            ControllerKind::Pd => {
+                Law::Pd(PdLaw::new(cfg.pd.as_ref().ok_or_else(|| missing("pd"))?))
+            }
+            ControllerKind::Lqr => Law::Lqr(LqrLaw::new(
+                cfg.lqr.as_ref().ok_or_else(|| missing("lqr"))?,
+                model,
+                dt_s,
+            )?),
+            ControllerKind::Mpc => Law::Mpc(Box::new(MpcLaw::new(
+                cfg.mpc.as_ref().ok_or_else(|| missing("mpc"))?,
+                model,
+                dt_s,
+            )?)),
+        };
+        Ok(Self {
+            variant: cfg.variant(),
+            law,
+            hover_thrust_n: cfg.hover_thrust_n,
+            design_dt_s: dt_s,
+        })
+    }
+
+    /// The variant this controller runs.
+    pub fn variant(&self) -> InnerVariant {
+        self.variant
+    }
+
+    /// The period [s] the gains were designed for.
+    pub fn design_dt_s(&self) -> f64 {
+        self.design_dt_s
+    }
+
+    /// One control step. `dt_s` is the time since the previous step [s]; the gains are those
+    /// designed for the construction `dt_s` (a non-positive or non-finite `dt_s` trips the guard).
+    pub fn step(&mut self, input: &InnerInput, dt_s: f64) -> InnerOutput {
+        let q = usable_quaternion(&input.attitude);
+        let q_sp = usable_quaternion(&input.attitude_sp);
+        let rates_ok = input.body_rates_rad_s.iter().all(|v| v.is_finite());
+        let thrust_ok = input.thrust_sp_n.is_finite();
+        let all_ok = q.is_some()
+            && q_sp.is_some()
+            && rates_ok
+            && thrust_ok
+            && input.yaw_rate_sp_rad_s.is_finite()
+            && input.reference_speed_m_s.is_finite()
+            && dt_s.is_finite()
+            && dt_s > 0.0;
+        let thrust_n = if thrust_ok {
+            input.thrust_sp_n
+        } else {
+            self.hover_thrust_n
+        };
+
+        let (torque, status) = match (all_ok, q, q_sp) {
+            (true, Some(q), Some(q_sp)) => {
+                let err = AxisErrors {
+                    angle_rad: attitude_error(&q, &q_sp),
+                    rate_rad_s: input.body_rates_rad_s
+                        - yaw_rate_feedforward(&q, input.yaw_rate_sp_rad_s),
+                };
+                self.torque(&err, input.reference_speed_m_s, false)
+            }
+            _ => {
+                let err = AxisErrors {
+                    angle_rad: q
+                        .map(|q| attitude_error(&q, &level_with_heading(&q)))
+                        .unwrap_or_else(Vector3::zeros),
+                    rate_rad_s: if rates_ok {
+                        input.body_rates_rad_s
+                    } else {
+                        Vector3::zeros()
+                    },
+                };
+                (self.torque(&err, 0.0, true).0, InnerStatus::NonFinite)
+            }
+        };
+        let (torque, status) = if torque.iter().all(|v| v.is_finite()) {
+            (torque, status)
+        } else {
+            (Vector3::zeros(), InnerStatus::NonFinite)
+        };
+        InnerOutput {
+            wrench: Wrench {
+                thrust_n,
+                torque_nm: torque,
+            },
+            status,
+        }
+    }
+
+    fn torque(
+        &mut self,
+        err: &AxisErrors,
+        speed_m_s: f64,
+        safe: bool,
+    ) -> (Vector3<f64>, InnerStatus) {
+        match &mut self.law {
+            Law::Pd(l) => (l.torque(err), InnerStatus::Ok),
+            Law::Lqr(l) => (l.torque(err, speed_m_s), InnerStatus::Ok),
+            Law::Mpc(l) => {
+                if safe {
+                    (l.fallback_torque(err), InnerStatus::Ok)
+                } else {
+                    l.torque(err)
+                }
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
+mod tests {
+    use super::*;
+    use nalgebra::{Quaternion, UnitQuaternion};
+    use proptest::prelude::*;
+
+    fn pd_cfg() -> InnerConfig {
+        toml::from_str(
+            r#"
+            controller = "pd"
+            hover_thrust_n = 9.8
+            [pd]
+            kp_nm_per_rad = [1.6, 1.6, 1.0]
+            kd_nm_s_per_rad = [0.11, 0.11, 0.1]
+            "#,
+        )
+        .unwrap()
+    }
+
+    fn input() -> InnerInput {
+        InnerInput {
+            attitude: UnitQuaternion::identity(),
+            body_rates_rad_s: Vector3::zeros(),
+            attitude_sp: UnitQuaternion::from_euler_angles(0.1, 0.0, 0.0),
+            thrust_sp_n: 9.0,
+            yaw_rate_sp_rad_s: 0.0,
+            reference_speed_m_s: 0.0,
+        }
+    }
+
+    #[test]
+    fn pd_variant_and_torque() {
+        let mut c = InnerController::new(&pd_cfg(), &AttitudeModel::paper(), 0.002).unwrap();
+        assert_eq!(c.variant(), InnerVariant::Pd);
+        let out = c.step(&input(), 0.002);
+        assert_eq!(out.status, InnerStatus::Ok);
+        assert_eq!(out.wrench.thrust_n, 9.0);
+        assert!(out.wrench.torque_nm.x > 0.15 && out.wrench.torque_nm.y.abs() < 1e-12);
+    }
+
+    #[test]
+    fn rejects_bad_dt_and_model() {
+        assert!(InnerController::new(&pd_cfg(), &AttitudeModel::paper(), 0.0).is_err());
+        let m = AttitudeModel {
+            inertia_kg_m2: Vector3::new(1e-3, -1.0, 1e-3),
+        };
+        assert!(InnerController::new(&pd_cfg(), &m, 0.002).is_err());
+    }
+
+    #[test]
+    fn nan_thrust_gives_hover_and_level() {
+        // GIVEN a tilted vehicle and a NaN thrust and setpoint
+        let mut c = InnerController::new(&pd_cfg(), &AttitudeModel::paper(), 0.002).unwrap();
+        let mut i = input();
+        i.attitude = UnitQuaternion::from_euler_angles(0.2, 0.0, 0.7);
+        i.thrust_sp_n = f64::NAN;
+        let out = c.step(&i, 0.002);
+        // THEN hover thrust and a torque that levels the vehicle (negative roll torque)
+        assert_eq!(out.status, InnerStatus::NonFinite);
+        assert_eq!(out.wrench.thrust_n, 9.8);
+        assert!(out.wrench.torque_nm.x < -0.1 && out.wrench.torque_nm.z.abs() < 1e-9);
+    }
+
+    #[test]
+    fn nan_setpoint_keeps_commanded_thrust() {
+        let mut c = InnerController::new(&pd_cfg(), &AttitudeModel::paper(), 0.002).unwrap();
+        let mut i = input();
+        i.attitude_sp = UnitQuaternion::new_unchecked(Quaternion::new(f64::NAN, 0.0, 0.0, 0.0));
+        let out = c.step(&i, 0.002);
+        assert_eq!(out.status, InnerStatus::NonFinite);
+        assert_eq!(out.wrench.thrust_n, 9.0);
+        assert!(out.wrench.torque_nm.norm() < 1e-12);
+        assert_eq!(c.step(&input(), f64::NAN).status, InnerStatus::NonFinite);
+    }
+
+    proptest! {
+        #[test]
+        fn output_is_finite_for_any_input(w in prop_oneof![Just(f64::NAN), Just(f64::INFINITY), -1e3f64..1e3],
+                                          x in prop_oneof![Just(f64::NAN), -1e3f64..1e3],
+                                          r in prop_oneof![Just(f64::NEG_INFINITY), -1e3f64..1e3],
+                                          t in prop_oneof![Just(f64::NAN), -1e3f64..1e3]) {
+            let mut c = InnerController::new(&pd_cfg(), &AttitudeModel::paper(), 0.002).unwrap();
+            let i = InnerInput {
+                attitude: UnitQuaternion::new_unchecked(Quaternion::new(w, x, 0.1, 0.0)),
+                body_rates_rad_s: Vector3::new(r, 0.0, 1.0),
+                attitude_sp: UnitQuaternion::from_euler_angles(0.3, -0.2, 0.1),
+                thrust_sp_n: t,
+                yaw_rate_sp_rad_s: 0.0,
+                reference_speed_m_s: 1.0,
+            };
+            let out = c.step(&i, 0.002);
+            prop_assert!(out.wrench.thrust_n.is_finite());
+            prop_assert!(out.wrench.torque_nm.iter().all(|v| v.is_finite()));
+        }
+    }
+}

@@ -1,0 +1,215 @@
+//! Inner (attitude) loop of the quadrig rig: attitude controllers and control allocation.
+//!
+//! This is a pure library: no clock, no IPC. The process that owns I/O builds an
+//! [`InnerController`] from the `[inner]` table of a scenario ([`config::InnerConfig`]) and an
+//! [`AttitudeModel`], calls [`InnerController::step`] once per cycle with the measured state and
+//! the outer loop's setpoint, then turns the returned [`Wrench`] into rotor speeds with
+//! [`allocation::Allocator`].
+//!
+//! Controllers (the variants of [`InnerVariant`]):
+//!
+//! * [`InnerVariant::Pd`]: the paper's "PD Control" baseline ([`pd`]).
+//! * [`InnerVariant::Lqr`], [`InnerVariant::LqrScheduled`], [`InnerVariant::LqrRelaxed`],
+//!   [`InnerVariant::LqrFull`]: the paper's LQR inner loop, section 3.3, eq. (42)–(51)
+//!   ([`lqr`]), with the Riccati solvers in [`riccati`].
+//! * [`InnerVariant::Mpc`]: the inner MPC of the paper's MPC–MPC baseline ([`mpc`]).
+//!
+//! Conventions: body frame FLU, world frame z up, attitude a unit quaternion rotating
+//! body → world, body rates in rad/s in the body frame, torques in N m about body axes.
+#![warn(missing_docs)]
+
+pub mod allocation;
+pub mod attitude;
+pub mod config;
+mod controller;
+pub mod lqr;
+pub mod mpc;
+pub mod pd;
+pub mod riccati;
+
+pub use controller::InnerController;
+
+use nalgebra::{UnitQuaternion, Vector3};
+
+/// Errors of this crate: bad configuration or a model the designs cannot handle.
+///
+/// Numerical outcomes of a control step (a QP not solved, a non-finite input) are not errors:
+/// they are reported as an [`InnerStatus`] in [`InnerOutput`].
+#[derive(Debug, thiserror::Error)]
+pub enum Error {
+    /// A configuration value is missing or out of range.
+    #[error(transparent)]
+    Config(#[from] config::ConfigError),
+    /// A constructor argument outside the configuration (model, dt, geometry) is invalid.
+    #[error("invalid {what}: {value} (allowed: {allowed})")]
+    InvalidArgument {
+        /// Which argument.
+        what: &'static str,
+        /// The offending value.
+        value: String,
+        /// The allowed range.
+        allowed: &'static str,
+    },
+    /// A Riccati equation could not be solved to the required accuracy.
+    #[error("Riccati solver ({solver}) did not converge: {reason}")]
+    Riccati {
+        /// "care" or "dare".
+        solver: &'static str,
+        /// What went wrong (iterations, residual, singular matrix, ...).
+        reason: String,
+    },
+    /// The inner MPC could not be set up (bad problem data rejected by Clarabel).
+    #[error("inner MPC setup failed: {0}")]
+    MpcSetup(String),
+}
+
+/// Result alias for this crate.
+pub type Result<T> = std::result::Result<T, Error>;
+
+/// The rigid-body model the attitude designs use: diagonal inertia.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct AttitudeModel {
+    /// Principal moments of inertia `[Ixx, Iyy, Izz]` [kg m²] (paper Table 1: 4e-3, 4e-3, 8.4e-3).
+    pub inertia_kg_m2: Vector3<f64>,
+}
+
+impl AttitudeModel {
+    /// The paper's vehicle (Table 1): `Ixx = Iyy = 4e-3`, `Izz = 8.4e-3` kg m².
+    pub fn paper() -> Self {
+        Self {
+            inertia_kg_m2: Vector3::new(4.0e-3, 4.0e-3, 8.4e-3),
+        }
+    }
+
+    pub(crate) fn validate(&self) -> Result<()> {
+        if self.inertia_kg_m2.iter().all(|i| i.is_finite() && *i > 0.0) {
+            Ok(())
+        } else {
+            Err(Error::InvalidArgument {
+                what: "AttitudeModel.inertia_kg_m2",
+                value: format!("{:?}", self.inertia_kg_m2.as_slice()),
+                allowed: "finite and > 0 on every axis",
+            })
+        }
+    }
+}
+
+/// One cycle's input to the inner loop.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct InnerInput {
+    /// Measured attitude, body → world.
+    pub attitude: UnitQuaternion<f64>,
+    /// Measured body rates [rad/s], body frame.
+    pub body_rates_rad_s: Vector3<f64>,
+    /// Desired attitude, body → world.
+    pub attitude_sp: UnitQuaternion<f64>,
+    /// Collective thrust `U1` [N] from the outer loop; passed through to the output.
+    pub thrust_sp_n: f64,
+    /// Feed-forward yaw rate about world z [rad/s] (0 in the paper).
+    pub yaw_rate_sp_rad_s: f64,
+    /// Reference speed `|v_ref|` [m/s], used by speed gain scheduling (section 3.3).
+    pub reference_speed_m_s: f64,
+}
+
+/// Collective thrust and body torque: `[U1, τx, τy, τz]` of eq. (2).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Wrench {
+    /// Collective thrust `U1` [N] along body +z.
+    pub thrust_n: f64,
+    /// Body torque `[τx, τy, τz]` [N m] (roll, pitch, yaw), FLU body frame.
+    pub torque_nm: Vector3<f64>,
+}
+
+/// How a step's output was produced.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum InnerStatus {
+    /// The configured law produced the output.
+    Ok,
+    /// The inner MPC QP was not solved; the fallback law (unconstrained LQR gain of the MPC's
+    /// own weights, clipped to the torque limits) produced the output.
+    SolverFallback,
+    /// An input was NaN/Inf (or `dt_s` was not positive): the safe output was used
+    /// (level attitude at the commanded thrust, or at hover thrust if that too was bad).
+    NonFinite,
+}
+
+/// One cycle's output of the inner loop.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct InnerOutput {
+    /// The commanded wrench (always finite).
+    pub wrench: Wrench,
+    /// How it was produced.
+    pub status: InnerStatus,
+}
+
+/// The inner-loop variant, derived from the configuration (see [`config::InnerConfig::variant`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum InnerVariant {
+    /// PD attitude control (the paper's "PD Control" baseline).
+    Pd,
+    /// Fixed-gain LQR, eq. (42)–(45), (50) with ε = 0.
+    Lqr,
+    /// LQR with gain scheduling (by reference speed, section 3.3, or state energy, eq. (51)).
+    LqrScheduled,
+    /// LQR with control-rate relaxation, eq. (46)–(50).
+    LqrRelaxed,
+    /// LQR with both scheduling and relaxation (the paper's inner loop).
+    LqrFull,
+    /// Inner MPC (the paper's MPC–MPC baseline).
+    Mpc,
+}
+
+impl InnerVariant {
+    /// All variants, in `as_u32` order.
+    pub const ALL: [InnerVariant; 6] = [
+        InnerVariant::Pd,
+        InnerVariant::Lqr,
+        InnerVariant::LqrScheduled,
+        InnerVariant::LqrRelaxed,
+        InnerVariant::LqrFull,
+        InnerVariant::Mpc,
+    ];
+
+    /// Stable numeric code for wire messages and reports (0..=5).
+    pub fn as_u32(self) -> u32 {
+        match self {
+            InnerVariant::Pd => 0,
+            InnerVariant::Lqr => 1,
+            InnerVariant::LqrScheduled => 2,
+            InnerVariant::LqrRelaxed => 3,
+            InnerVariant::LqrFull => 4,
+            InnerVariant::Mpc => 5,
+        }
+    }
+
+    /// Inverse of [`InnerVariant::as_u32`]; `None` for an unknown code.
+    pub fn from_u32(code: u32) -> Option<Self> {
+        Self::ALL.iter().copied().find(|v| v.as_u32() == code)
+    }
+
+    /// Short lowercase name for logs and reports.
+    pub fn name(self) -> &'static str {
+        match self {
+            InnerVariant::Pd => "pd",
+            InnerVariant::Lqr => "lqr",
+            InnerVariant::LqrScheduled => "lqr_scheduled",
+            InnerVariant::LqrRelaxed => "lqr_relaxed",
+            InnerVariant::LqrFull => "lqr_full",
+            InnerVariant::Mpc => "mpc",
+        }
+    }
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn variant_codes_round_trip() {
+        for v in InnerVariant::ALL {
+            assert_eq!(InnerVariant::from_u32(v.as_u32()), Some(v));
+        }
+        assert_eq!(InnerVariant::from_u32(6), None);
+    }
+}

@@ -1,0 +1,471 @@
+//! LQR attitude law of section 3.3: eq. (42)–(50), gain scheduling by reference speed
+//! (section 3.3, last paragraph) or by state energy (eq. 51), and control-rate relaxation.
+//!
+//! # Model and cost
+//!
+//! Each body axis `i` is the double integrator of eq. (42), `x = [angle error, rate error]`,
+//! `A = [0 1; 0 0]`, `B = [0; 1/I_i]` (eq. 45), with `Q0_i = diag(q_angle_i, q_rate_i)` and
+//! `R_i` from the config (see [`crate::config::LqrConfig`] for the mapping of the paper's
+//! 4-entry `Q`). The control law is `u = −K x` (eq. 50), applied as
+//! `τ_i = k_angle_i e_i − k_rate_i (ω_i − ω_sp,i)` with `e` the quaternion error of
+//! [`crate::attitude`].
+//!
+//! # Relaxation (eq. 46–50)
+//!
+//! Penalising `ε ẋ'ẋ` with `ẋ = A x + B u` gives eq. (48): `Q + εA'A`, `R + εB'B` and a cross
+//! term `2ε x'A'B u`. `"paper"` drops the cross term (eq. 49–50); `"exact"` keeps it as
+//! `N = εA'B` in the Riccati equation and gain `K = R⁻¹(B'P + N')`. For the attitude double
+//! integrator `A'B = [0 1; 0 0]' [0; b] = 0`, so the two coincide exactly (tested); they differ
+//! only for models with `A'B ≠ 0`, e.g. if rate damping or gyroscopic coupling were modelled.
+//! With `B'B = 1/I²` (62 500 for `Ixx = 4e-3`), `ε = 1e-4` already raises `R` from 1 to 7.25.
+//!
+//! # Scheduling
+//!
+//! The scheduled weight is `Q = f Q0 (+ εA'A)`, a scalar factor `f` on the nominal weight:
+//! `"speed"`: `f = 1` below `speed_low_m_s`, `speed_q_factor` above `speed_high_m_s`, linear in
+//! between; `"energy"`: `f = min(1 + ρ‖x_r‖², energy_q_factor_max)` (eq. 51) with
+//! `‖x_r‖² = ‖e‖² + ‖ω − ω_sp‖²` over all three axes. Gains are solved at construction on
+//! `schedule_grid_points` factors evenly spaced over the factor range, and `step` interpolates
+//! them linearly in `f`: no Riccati solve at run time.
+//!
+//! # Discretisation
+//!
+//! `design = "discrete"` (recommended): DARE on the exact zero-order-hold model at the
+//! controller's `dt` (`A_d = [1 dt; 0 1]`, `B_d = [dt²/(2I); dt/I]`) with the continuous cost
+//! sampled as `Q dt`, `R dt`, `N dt`; the gain tends to the continuous one as `dt → 0` and
+//! accounts for the sample-and-hold delay at 500 Hz. `design = "continuous"`: CARE of eq. (49)
+//! (or with `N`), gains applied unchanged.
+
+use nalgebra::{DMatrix, Matrix2, Vector2, Vector3};
+
+use crate::attitude::AxisErrors;
+use crate::config::{LqrConfig, LqrDesign, Relaxation, Scheduling};
+use crate::riccati::{RiccatiOptions, solve_care, solve_dare, stability_margins};
+use crate::{AttitudeModel, Error, Result};
+
+/// Gains of one axis: `[k_angle (N m/rad), k_rate (N m s/rad)]`.
+pub type AxisGain = [f64; 2];
+
+#[derive(Debug, Clone, PartialEq)]
+enum Schedule {
+    None,
+    Speed {
+        low_m_s: f64,
+        high_m_s: f64,
+        factor: f64,
+    },
+    Energy {
+        rho: f64,
+        factor_max: f64,
+    },
+}
+
+/// The LQR law with its precomputed gain table.
+#[derive(Debug, Clone, PartialEq)]
+pub struct LqrLaw {
+    schedule: Schedule,
+    /// Schedule factors `f` of the grid, increasing.
+    factors: Vec<f64>,
+    /// `gains[j][axis]` at `factors[j]`.
+    gains: Vec<[AxisGain; 3]>,
+    inertia_kg_m2: Vector3<f64>,
+    dt_s: f64,
+}
+
+/// Exact zero-order-hold model of `θ'' = τ / I` at period `dt`.
+pub fn zoh_double_integrator(inertia_kg_m2: f64, dt_s: f64) -> (Matrix2<f64>, Vector2<f64>) {
+    (
+        Matrix2::new(1.0, dt_s, 0.0, 1.0),
+        Vector2::new(dt_s * dt_s / (2.0 * inertia_kg_m2), dt_s / inertia_kg_m2),
+    )
+}
+
+/// Solves one axis: nominal weights `q0 = [q_angle, q_rate]`, `r`, schedule factor `f`,
+/// relaxation `ε` (and whether the cross term is kept).
+#[allow(clippy::too_many_arguments)]
+pub fn axis_gain(
+    design: LqrDesign,
+    inertia_kg_m2: f64,
+    dt_s: f64,
+    q0: [f64; 2],
+    r: f64,
+    factor: f64,
+    epsilon: f64,
+    keep_cross_term: bool,
+) -> Result<AxisGain> {
+    let a = DMatrix::from_row_slice(2, 2, &[0.0, 1.0, 0.0, 0.0]);
+    let b = DMatrix::from_row_slice(2, 1, &[0.0, 1.0 / inertia_kg_m2]);
+    let q = DMatrix::from_row_slice(2, 2, &[factor * q0[0], 0.0, 0.0, factor * q0[1]])
+        + a.transpose() * &a * epsilon;
+    let r = DMatrix::from_element(1, 1, r) + b.transpose() * &b * epsilon;
+    let n = a.transpose() * &b * epsilon;
+    let n = keep_cross_term.then_some(n);
+    let opts = RiccatiOptions::default();
+    let sol = match design {
+        LqrDesign::Continuous => solve_care(&a, &b, &q, &r, n.as_ref(), &opts)?,
+        LqrDesign::Discrete => {
+            let (ad, bd) = zoh_double_integrator(inertia_kg_m2, dt_s);
+            let ad = DMatrix::from_column_slice(2, 2, ad.as_slice());
+            let bd = DMatrix::from_column_slice(2, 1, bd.as_slice());
+            let nd = n.map(|n| n * dt_s);
+            solve_dare(&ad, &bd, &(q * dt_s), &(r * dt_s), nd.as_ref(), &opts)?
+        }
+    };
+    Ok([sol.k[(0, 0)], sol.k[(0, 1)]])
+}
+
+impl LqrLaw {
+    /// Designs the gain table for a validated `[inner.lqr]`, the model and the period `dt_s`.
+    pub fn new(cfg: &LqrConfig, model: &AttitudeModel, dt_s: f64) -> Result<Self> {
+        cfg.validate("lqr")?;
+        let eps = cfg.epsilon();
+        let keep_cross = cfg.relaxation == Relaxation::Exact;
+        let missing = |key: &'static str| Error::InvalidArgument {
+            what: key,
+            value: "<missing>".into(),
+            allowed: "set",
+        };
+        let (schedule, lo, hi) = match cfg.scheduling {
+            Scheduling::None => (Schedule::None, 1.0, 1.0),
+            Scheduling::Speed => {
+                let factor = cfg
+                    .speed_q_factor
+                    .ok_or_else(|| missing("lqr.speed_q_factor"))?;
+                let s = Schedule::Speed {
+                    low_m_s: cfg
+                        .speed_low_m_s
+                        .ok_or_else(|| missing("lqr.speed_low_m_s"))?,
+                    high_m_s: cfg
+                        .speed_high_m_s
+                        .ok_or_else(|| missing("lqr.speed_high_m_s"))?,
+                    factor,
+                };
+                (s, factor.min(1.0), factor.max(1.0))
+            }
+            Scheduling::Energy => {
+                let factor_max = cfg
+                    .energy_q_factor_max
+                    .ok_or_else(|| missing("lqr.energy_q_factor_max"))?;
+                let s = Schedule::Energy {
+                    rho: cfg.energy_rho.ok_or_else(|| missing("lqr.energy_rho"))?,
+                    factor_max,
+                };
+                (s, 1.0, factor_max)
+            }
+        };
+        let points = if matches!(schedule, Schedule::None) || hi <= lo {
+            1
+        } else {
+            cfg.schedule_grid_points.unwrap_or(2).max(2)
+        };
+        let factors: Vec<f64> = (0..points)
+            .map(|j| {
+                if points == 1 {
+                    lo
+                } else {
+                    lo + (hi - lo) * j as f64 / (points - 1) as f64
+                }
+            })
+            .collect();
+        let q0 = [
+            [cfg.q_diag[0], cfg.q_diag[2]],
+            [cfg.q_diag[1], cfg.q_diag[3]],
+            cfg.q_yaw_diag,
+        ];
+        let mut gains = Vec::with_capacity(points);
+        for &f in &factors {
+            let mut g = [[0.0; 2]; 3];
+            for (axis, gi) in g.iter_mut().enumerate() {
+                *gi = axis_gain(
+                    cfg.design,
+                    model.inertia_kg_m2[axis],
+                    dt_s,
+                    q0[axis],
+                    cfg.r_diag[axis],
+                    f,
+                    eps,
+                    keep_cross,
+                )?;
+            }
+            gains.push(g);
+        }
+        let law = Self {
+            schedule,
+            factors,
+            gains,
+            inertia_kg_m2: model.inertia_kg_m2,
+            dt_s,
+        };
+        // The sampled loop must be stable at every grid factor and between them (continuous
+        // gains can fail this at long periods: their fast pole ignores the hold).
+        let mut probes = law.factors.clone();
+        probes.extend(law.factors.windows(2).map(|w| 0.5 * (w[0] + w[1])));
+        for f in probes {
+            match law.sampled_spectral_radius(f) {
+                Some(rho) if rho < 1.0 => {}
+                other => {
+                    return Err(Error::InvalidArgument {
+                        what: "LQR gain sampled at dt_s (closed-loop spectral radius)",
+                        value: format!("{other:?} at schedule factor {f}, dt_s = {dt_s}"),
+                        allowed: "< 1; use design = \"discrete\" or a shorter dt_s",
+                    });
+                }
+            }
+        }
+        Ok(law)
+    }
+
+    /// The grid of schedule factors the gains were solved at.
+    pub fn grid_factors(&self) -> &[f64] {
+        &self.factors
+    }
+
+    /// The schedule factor `f` for the current errors and reference speed.
+    pub fn schedule_factor(&self, err: &AxisErrors, speed_m_s: f64) -> f64 {
+        match self.schedule {
+            Schedule::None => 1.0,
+            Schedule::Speed {
+                low_m_s,
+                high_m_s,
+                factor,
+            } => {
+                let t = ((speed_m_s - low_m_s) / (high_m_s - low_m_s)).clamp(0.0, 1.0);
+                1.0 + (factor - 1.0) * t
+            }
+            Schedule::Energy { rho, factor_max } => (1.0 + rho * err.energy()).min(factor_max),
+        }
+    }
+
+    /// Gains at schedule factor `f`, linearly interpolated on the grid (clamped to its ends).
+    pub fn gains_at(&self, factor: f64) -> [AxisGain; 3] {
+        let n = self.factors.len();
+        let (first, last) = (self.factors[0], self.factors[n - 1]);
+        if n == 1 || !factor.is_finite() || factor <= first {
+            return self.gains[0];
+        }
+        if factor >= last {
+            return self.gains[n - 1];
+        }
+        let pos = (factor - first) / (last - first) * (n - 1) as f64;
+        let j = (pos.floor() as usize).min(n - 2);
+        let t = pos - j as f64;
+        let mut g = [[0.0; 2]; 3];
+        for (axis, ga) in g.iter_mut().enumerate() {
+            for (c, v) in ga.iter_mut().enumerate() {
+                *v = (1.0 - t) * self.gains[j][axis][c] + t * self.gains[j + 1][axis][c];
+            }
+        }
+        g
+    }
+
+    /// Body torque [N m]: `τ_i = k_angle_i e_i − k_rate_i (ω_i − ω_sp,i)` at the scheduled gains.
+    pub fn torque(&self, err: &AxisErrors, speed_m_s: f64) -> Vector3<f64> {
+        let g = self.gains_at(self.schedule_factor(err, speed_m_s));
+        Vector3::from_fn(|i, _| g[i][0] * err.angle_rad[i] - g[i][1] * err.rate_rad_s[i])
+    }
+
+    /// Largest closed-loop eigenvalue modulus over the three axes of the sampled loop
+    /// (ZOH model at the design `dt`, gain at factor `f`); `< 1` means stable. Works for both
+    /// designs, since continuous gains are also applied at `dt`.
+    pub fn sampled_spectral_radius(&self, factor: f64) -> Option<f64> {
+        let g = self.gains_at(factor);
+        let mut worst: f64 = 0.0;
+        for (axis, ga) in g.iter().enumerate() {
+            let (ad, bd) = zoh_double_integrator(self.inertia_kg_m2[axis], self.dt_s);
+            let k = nalgebra::RowVector2::new(ga[0], ga[1]);
+            let cl = ad - bd * k;
+            let cl = DMatrix::from_column_slice(2, 2, cl.as_slice());
+            let m = stability_margins(&cl, false)?;
+            worst = m.iter().copied().fold(worst, f64::max);
+        }
+        Some(worst)
+    }
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
+mod tests {
+    use super::*;
+
+    fn cfg(scheduling: &str, relaxation: &str, design: &str) -> LqrConfig {
+        toml::from_str(&format!(
+            r#"
+            design = "{design}"
+            q_diag = [200.0, 200.0, 2.0, 2.0]
+            q_yaw_diag = [20.0, 2.0]
+            r_diag = [1.0, 1.0, 1.0]
+            scheduling = "{scheduling}"
+            relaxation = "{relaxation}"
+            relaxation_epsilon = 1e-4
+            speed_low_m_s = 1.0
+            speed_high_m_s = 3.0
+            speed_q_factor = 1.4
+            energy_rho = 5.0
+            energy_q_factor_max = 3.0
+            schedule_grid_points = 9
+            "#
+        ))
+        .unwrap()
+    }
+
+    #[test]
+    fn discrete_gain_matches_scipy_value() {
+        // scipy solve_discrete_are on the ZOH roll model, Q dt, R dt (riccati_reference.json).
+        let law = LqrLaw::new(
+            &cfg("none", "off", "discrete"),
+            &AttitudeModel::paper(),
+            0.002,
+        )
+        .unwrap();
+        let g = law.gains_at(1.0);
+        assert!((g[0][0] - 9.901942113767463).abs() < 1e-8);
+        assert!((g[0][1] - 1.0294173658697312).abs() < 1e-8);
+    }
+
+    #[test]
+    fn continuous_design_matches_closed_form() {
+        let law = LqrLaw::new(
+            &cfg("none", "off", "continuous"),
+            &AttitudeModel::paper(),
+            0.002,
+        )
+        .unwrap();
+        let g = law.gains_at(1.0);
+        assert!((g[0][0] - 200.0f64.sqrt()).abs() < 1e-9);
+        assert!((g[2][0] - 20.0f64.sqrt()).abs() < 1e-9);
+    }
+
+    #[test]
+    fn paper_and_exact_relaxation_coincide() {
+        for design in ["discrete", "continuous"] {
+            let p = LqrLaw::new(
+                &cfg("speed", "paper", design),
+                &AttitudeModel::paper(),
+                0.002,
+            )
+            .unwrap();
+            let e = LqrLaw::new(
+                &cfg("speed", "exact", design),
+                &AttitudeModel::paper(),
+                0.002,
+            )
+            .unwrap();
+            assert_eq!(p.gains, e.gains, "{design}");
+        }
+    }
+
+    #[test]
+    fn speed_schedule_is_piecewise_linear() {
+        let law = LqrLaw::new(
+            &cfg("speed", "off", "discrete"),
+            &AttitudeModel::paper(),
+            0.002,
+        )
+        .unwrap();
+        let z = AxisErrors {
+            angle_rad: Vector3::zeros(),
+            rate_rad_s: Vector3::zeros(),
+        };
+        assert_eq!(law.schedule_factor(&z, 0.5), 1.0);
+        assert!((law.schedule_factor(&z, 2.0) - 1.2).abs() < 1e-12);
+        assert!((law.schedule_factor(&z, 5.0) - 1.4).abs() < 1e-12);
+        // stiffer at high speed
+        assert!(law.gains_at(1.4)[0][0] > law.gains_at(1.0)[0][0]);
+    }
+
+    #[test]
+    fn energy_schedule_follows_eq_51_with_cap() {
+        let law = LqrLaw::new(
+            &cfg("energy", "paper", "discrete"),
+            &AttitudeModel::paper(),
+            0.002,
+        )
+        .unwrap();
+        let e = AxisErrors {
+            angle_rad: Vector3::new(0.1, 0.0, 0.0),
+            rate_rad_s: Vector3::new(0.0, 0.2, 0.0),
+        };
+        assert!((law.schedule_factor(&e, 0.0) - (1.0 + 5.0 * 0.05)).abs() < 1e-12);
+        let big = AxisErrors {
+            angle_rad: Vector3::new(1.0, 0.0, 0.0),
+            rate_rad_s: Vector3::zeros(),
+        };
+        assert_eq!(law.schedule_factor(&big, 0.0), 3.0);
+    }
+
+    #[test]
+    fn interpolated_gain_is_close_to_exact_solve() {
+        let c = cfg("energy", "off", "discrete");
+        let law = LqrLaw::new(&c, &AttitudeModel::paper(), 0.002).unwrap();
+        let f = 1.37;
+        let exact = axis_gain(
+            LqrDesign::Discrete,
+            4e-3,
+            0.002,
+            [200.0, 2.0],
+            1.0,
+            f,
+            0.0,
+            false,
+        )
+        .unwrap();
+        let interp = law.gains_at(f)[0];
+        assert!(
+            (interp[0] - exact[0]).abs() < 1e-2 * exact[0],
+            "{interp:?} vs {exact:?}"
+        );
+        assert!((interp[1] - exact[1]).abs() < 1e-2 * exact[1]);
+    }
+
+    #[test]
+    fn continuous_gains_unstable_when_sampled_are_rejected() {
+        // At 250 Hz the continuous design's fast pole (about −500 rad/s at f = 2) is beyond
+        // what a zero-order hold tolerates; construction refuses it.
+        let r = LqrLaw::new(
+            &cfg("energy", "off", "continuous"),
+            &AttitudeModel::paper(),
+            0.004,
+        );
+        assert!(matches!(r, Err(Error::InvalidArgument { .. })), "{r:?}");
+        assert!(
+            LqrLaw::new(
+                &cfg("energy", "off", "discrete"),
+                &AttitudeModel::paper(),
+                0.004
+            )
+            .is_ok()
+        );
+    }
+
+    #[test]
+    fn every_scheduled_gain_is_stable() {
+        // GIVEN every variant and both designs WHEN the sampled closed loop is formed at every
+        // grid factor and halfway between THEN all eigenvalues lie inside the unit circle.
+        for design in ["discrete", "continuous"] {
+            for sched in ["none", "speed", "energy"] {
+                for relax in ["off", "paper", "exact"] {
+                    let dts: &[f64] = if design == "discrete" {
+                        &[0.001, 0.002, 0.004, 0.01]
+                    } else {
+                        &[0.001, 0.002]
+                    };
+                    for &dt in dts {
+                        let law =
+                            LqrLaw::new(&cfg(sched, relax, design), &AttitudeModel::paper(), dt)
+                                .unwrap();
+                        let f = law.grid_factors().to_vec();
+                        let mut probes = f.clone();
+                        probes.extend(f.windows(2).map(|w| 0.5 * (w[0] + w[1])));
+                        for p in probes {
+                            let rho = law.sampled_spectral_radius(p).unwrap();
+                            assert!(
+                                rho < 1.0,
+                                "{design} {sched} {relax} dt {dt} f {p}: |eig| {rho}"
+                            );
+                        }
+                    }
+                }
+            }
+        }
+    }
+}

@@ -1,0 +1,283 @@
+//! Typed configuration of the `[outer]` table of a scenario file, with range checks.
+//!
+//! Every gain and weight is required (no serde defaults). [`OuterConfig::validate`] names
+//! the offending key as a dotted path relative to `[outer]` (e.g. `mpc.q_xy_diag`).
+
+use serde::Deserialize;
+
+use crate::types::OuterVariant;
+
+/// A configuration value outside its allowed range (or a missing required table).
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("`{key}` = {value}: allowed {allowed}")]
+pub struct ConfigError {
+    /// Dotted key relative to `[outer]`, e.g. `mpc.q_xy_diag`.
+    pub key: String,
+    /// The offending value as written.
+    pub value: String,
+    /// The allowed range or condition.
+    pub allowed: String,
+}
+
+impl ConfigError {
+    /// Builds an error from a key, any debug-printable value and the allowed range.
+    pub fn new(key: &str, value: impl std::fmt::Debug, allowed: &str) -> Self {
+        Self {
+            key: key.to_owned(),
+            value: format!("{value:?}"),
+            allowed: allowed.to_owned(),
+        }
+    }
+}
+
+/// The `[outer]` table.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct OuterConfig {
+    /// Which controller runs: `"pd"`, `"mpc"` or `"psmc"`.
+    pub controller: OuterVariant,
+    /// Largest tilt of the body z axis from world z, degrees, (0, 80].
+    pub tilt_limit_deg: f64,
+    /// `[outer.pd]`, required for `"pd"`.
+    pub pd: Option<PdConfig>,
+    /// `[outer.mpc]`, required for `"mpc"` and `"psmc"`.
+    pub mpc: Option<MpcConfig>,
+    /// `[outer.pso]`, required for `"psmc"`.
+    pub pso: Option<PsoConfig>,
+}
+
+/// `[outer.pd]`: `a_cmd = a_ref + kp∘(p_ref − p) + kd∘(v_ref − v)` per world axis x, y, z.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PdConfig {
+    /// Position gains, 1/s², per axis [x, y, z], each in [0, 1000].
+    pub kp_per_s2: [f64; 3],
+    /// Velocity gains, 1/s, per axis [x, y, z], each in [0, 1000].
+    pub kd_per_s: [f64; 3],
+}
+
+/// `[outer.mpc]`: the linear MPC of eq. (23)–(34).
+///
+/// Per axis the state of eq. (23) is `[p̃, ṽ, ∫p̃ dt]` (position error m, velocity error m/s,
+/// integral of the position error m·s). The paper's `Qz = diag(40, 1)` has two entries for
+/// three states and `Qxy = diag(40, 40, 1, 1)` four for six; we read them as weights on
+/// (position, velocity) error — `q_z_diag = [z̃, ż̃]`, `q_xy_diag = [x̃, ỹ, ẋ̃, ẏ̃]` — and give
+/// the integral states their own weights `q_z_integral`, `q_xy_integral` (0 disables
+/// integral action: the integral state then has no influence on the optimum).
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct MpcConfig {
+    /// Prediction horizon N_p in steps of the outer-loop dt, 1 ..= 100.
+    pub prediction_horizon: usize,
+    /// Control horizon N_u (free input moves; the last is held to N_p), 1 ..= N_p.
+    pub control_horizon: usize,
+    /// z-subsystem state weights [z̃ (1/m²), ż̃ (s²/m²)], each >= 0, position > 0.
+    pub q_z_diag: [f64; 2],
+    /// Weight of the z integral state ∫z̃ dt (1/(m s)²), >= 0.
+    pub q_z_integral: f64,
+    /// z input weight on Ũ1 = U1 − U1r (1/N²), > 0.
+    pub r_z: f64,
+    /// xy state weights [x̃, ỹ (1/m²), ẋ̃, ẏ̃ (s²/m²)], each >= 0, positions > 0.
+    pub q_xy_diag: [f64; 4],
+    /// Weight of the x and y integral states (1/(m s)²), >= 0.
+    pub q_xy_integral: f64,
+    /// xy input weights on ũx, ũy (dimensionless inputs of eq. 18–19), each > 0.
+    pub r_xy_diag: [f64; 2],
+    /// Anti-windup bound on each integral state |∫p̃ dt|, m·s, >= 0.
+    pub integral_limit_m_s: f64,
+    /// Optional per-axis speed limit |v_i| <= max_speed_m_s over the prediction horizon,
+    /// m/s, > 0. Imposed as an exact-penalty soft constraint (the QP stays feasible).
+    pub max_speed_m_s: Option<f64>,
+}
+
+/// `[outer.pso]`: the PSO compensator of Algorithm 1 / eq. (13)–(16), (35)–(38).
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PsoConfig {
+    /// Swarm size N, 1 ..= 1000 (paper: 10).
+    pub particles: usize,
+    /// Iterations n_max, 1 ..= 1000 (paper: 8).
+    pub iterations: usize,
+    /// Inertia weight at the first iteration ω_max, [0, 2] (paper: 0.9).
+    pub inertia_start: f64,
+    /// Inertia weight at the last iteration ω_min, [0, inertia_start] (paper: 0.4).
+    pub inertia_end: f64,
+    /// Cognitive factor c1, [0, 4] (paper: 0.8).
+    pub c1: f64,
+    /// Social factor c2, [0, 4] (paper: 0.8).
+    pub c2: f64,
+    /// λ0 of the compensation weight λ = λ0 (1 + |ė|), >= 0 (paper: 0.7).
+    pub lambda0: f64,
+    /// Symmetric bound on the compensation |Δu| per input [Δux (-), Δuy (-), ΔU1 (N)];
+    /// ux, uy in [0, 1], U1 in [0, 100].
+    pub delta_u_bound: [f64; 3],
+    /// Seed of the swarm's random generator (Pcg64), any u64.
+    pub seed: u64,
+}
+
+fn check(key: &str, v: f64, lo: f64, hi: f64, lo_open: bool) -> Result<(), ConfigError> {
+    let lo_ok = if lo_open { v > lo } else { v >= lo };
+    if v.is_finite() && lo_ok && v <= hi {
+        Ok(())
+    } else {
+        let allowed = format!("{}{lo}, {hi}]", if lo_open { "(" } else { "[" });
+        Err(ConfigError::new(key, v, &allowed))
+    }
+}
+
+fn check_arr(key: &str, v: &[f64], lo: f64, hi: f64, lo_open: bool) -> Result<(), ConfigError> {
+    for &x in v {
+        if check(key, x, lo, hi, lo_open).is_err() {
+            let allowed = format!(
+                "every entry in {}{lo}, {hi}]",
+                if lo_open { "(" } else { "[" }
+            );
+            return Err(ConfigError::new(key, v, &allowed));
+        }
+    }
+    Ok(())
+}
+
+impl PdConfig {
+    fn validate(&self) -> Result<(), ConfigError> {
+        check_arr("pd.kp_per_s2", &self.kp_per_s2, 0.0, 1000.0, false)?;
+        check_arr("pd.kd_per_s", &self.kd_per_s, 0.0, 1000.0, false)
+    }
+}
+
+impl MpcConfig {
+    fn validate(&self) -> Result<(), ConfigError> {
+        if !(1..=100).contains(&self.prediction_horizon) {
+            return Err(ConfigError::new(
+                "mpc.prediction_horizon",
+                self.prediction_horizon,
+                "1 ..= 100",
+            ));
+        }
+        if !(1..=self.prediction_horizon).contains(&self.control_horizon) {
+            return Err(ConfigError::new(
+                "mpc.control_horizon",
+                self.control_horizon,
+                "1 ..= prediction_horizon",
+            ));
+        }
+        check_arr("mpc.q_z_diag", &self.q_z_diag, 0.0, 1e6, false)?;
+        check("mpc.q_z_diag", self.q_z_diag[0], 0.0, 1e6, true).map_err(|_| {
+            ConfigError::new(
+                "mpc.q_z_diag",
+                self.q_z_diag,
+                "position weight (first) in (0, 1e6], velocity in [0, 1e6]",
+            )
+        })?;
+        check("mpc.q_z_integral", self.q_z_integral, 0.0, 1e6, false)?;
+        check("mpc.r_z", self.r_z, 0.0, 1e6, true)?;
+        check_arr("mpc.q_xy_diag", &self.q_xy_diag, 0.0, 1e6, false)?;
+        if !(self.q_xy_diag[0] > 0.0 && self.q_xy_diag[1] > 0.0) {
+            return Err(ConfigError::new(
+                "mpc.q_xy_diag",
+                self.q_xy_diag,
+                "position weights (first two) in (0, 1e6], velocity in [0, 1e6]",
+            ));
+        }
+        check("mpc.q_xy_integral", self.q_xy_integral, 0.0, 1e6, false)?;
+        check_arr("mpc.r_xy_diag", &self.r_xy_diag, 0.0, 1e6, true)?;
+        check(
+            "mpc.integral_limit_m_s",
+            self.integral_limit_m_s,
+            0.0,
+            1e3,
+            false,
+        )?;
+        if let Some(v) = self.max_speed_m_s {
+            check("mpc.max_speed_m_s", v, 0.0, 100.0, true)?;
+        }
+        Ok(())
+    }
+}
+
+impl PsoConfig {
+    fn validate(&self) -> Result<(), ConfigError> {
+        if !(1..=1000).contains(&self.particles) {
+            return Err(ConfigError::new(
+                "pso.particles",
+                self.particles,
+                "1 ..= 1000",
+            ));
+        }
+        if !(1..=1000).contains(&self.iterations) {
+            return Err(ConfigError::new(
+                "pso.iterations",
+                self.iterations,
+                "1 ..= 1000",
+            ));
+        }
+        check("pso.inertia_start", self.inertia_start, 0.0, 2.0, false)?;
+        check(
+            "pso.inertia_end",
+            self.inertia_end,
+            0.0,
+            self.inertia_start,
+            false,
+        )?;
+        check("pso.c1", self.c1, 0.0, 4.0, false)?;
+        check("pso.c2", self.c2, 0.0, 4.0, false)?;
+        check("pso.lambda0", self.lambda0, 0.0, 1e6, false)?;
+        let b = self.delta_u_bound;
+        if check("pso.delta_u_bound", b[0].min(b[1]), 0.0, 1.0, false).is_err()
+            || b[0] > 1.0
+            || b[1] > 1.0
+            || check("pso.delta_u_bound", b[2], 0.0, 100.0, false).is_err()
+        {
+            return Err(ConfigError::new(
+                "pso.delta_u_bound",
+                b,
+                "[ux in [0, 1], uy in [0, 1], U1 in [0, 100] N]",
+            ));
+        }
+        Ok(())
+    }
+}
+
+impl OuterConfig {
+    /// Tilt limit in radians.
+    pub fn tilt_limit_rad(&self) -> f64 {
+        self.tilt_limit_deg.to_radians()
+    }
+
+    /// Checks every range and that the tables the chosen controller needs are present.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        check("tilt_limit_deg", self.tilt_limit_deg, 0.0, 80.0, true)?;
+        let need = |name: &str, present: bool| {
+            if present {
+                Ok(())
+            } else {
+                Err(ConfigError::new(
+                    name,
+                    "missing",
+                    &format!(
+                        "a [outer.{name}] table, required for controller = {:?}",
+                        self.controller.name()
+                    ),
+                ))
+            }
+        };
+        match self.controller {
+            OuterVariant::Pd => need("pd", self.pd.is_some())?,
+            OuterVariant::Mpc => need("mpc", self.mpc.is_some())?,
+            OuterVariant::Psmc => {
+                need("mpc", self.mpc.is_some())?;
+                need("pso", self.pso.is_some())?;
+            }
+        }
+        if let Some(pd) = &self.pd {
+            pd.validate()?;
+        }
+        if let Some(mpc) = &self.mpc {
+            mpc.validate()?;
+        }
+        if let Some(pso) = &self.pso {
+            pso.validate()?;
+        }
+        Ok(())
+    }
+}

@@ -1,0 +1,197 @@
+//! `OuterController`: the variant-dispatching outer loop the process calls once per period.
+
+use nalgebra::Vector3;
+
+use crate::config::OuterConfig;
+use crate::error::{Error, Result};
+use crate::kinematics::{ThrustLimits, hover_target};
+use crate::pd::PdController;
+use crate::psmc::PsmcController;
+use crate::types::{
+    OuterInput, OuterOutput, OuterStatus, OuterVariant, ReferenceSample, StepStats, VehicleModel,
+};
+
+#[derive(Debug)]
+enum Inner {
+    Pd(PdController),
+    Mpc(Box<PsmcController>),
+}
+
+/// The outer-loop position controller (PD, MPC or PSMC, chosen by config).
+///
+/// `step` never fails: numerical outcomes are reported in [`OuterOutput::status`].
+#[derive(Debug)]
+pub struct OuterController {
+    variant: OuterVariant,
+    model: VehicleModel,
+    limits: ThrustLimits,
+    dt_nominal_s: f64,
+    inner: Inner,
+    fallback_count: u64,
+    non_finite_count: u64,
+}
+
+fn wrap_pi(a: f64) -> f64 {
+    let two_pi = std::f64::consts::TAU;
+    let r = (a + std::f64::consts::PI).rem_euclid(two_pi) - std::f64::consts::PI;
+    if r.is_finite() { r } else { 0.0 }
+}
+
+fn finite_v(v: &Vector3<f64>) -> bool {
+    v.iter().all(|x| x.is_finite())
+}
+
+impl OuterController {
+    /// Builds the controller. `dt_s` is the nominal outer-loop period (the spacing of the
+    /// reference preview and of the MPC's prediction model), 1e-4 ..= 1 s.
+    pub fn new(cfg: &OuterConfig, model: &VehicleModel, dt_s: f64) -> Result<Self> {
+        cfg.validate()?;
+        model.validate().map_err(Error::Model)?;
+        if !(dt_s.is_finite() && (1e-4..=1.0).contains(&dt_s)) {
+            return Err(Error::InvalidDt(dt_s));
+        }
+        let limits = ThrustLimits {
+            min_thrust_n: model.min_thrust_n,
+            max_thrust_n: model.max_thrust_n,
+            tilt_limit_rad: cfg.tilt_limit_rad(),
+        };
+        let missing =
+            |k: &str| Error::Config(crate::config::ConfigError::new(k, "missing", "required"));
+        let inner = match cfg.controller {
+            OuterVariant::Pd => {
+                let pd = cfg.pd.as_ref().ok_or_else(|| missing("pd"))?;
+                Inner::Pd(PdController::new(pd, model, limits))
+            }
+            OuterVariant::Mpc | OuterVariant::Psmc => {
+                let mpc = cfg.mpc.as_ref().ok_or_else(|| missing("mpc"))?;
+                let pso = if cfg.controller == OuterVariant::Psmc {
+                    Some(cfg.pso.as_ref().ok_or_else(|| missing("pso"))?)
+                } else {
+                    None
+                };
+                Inner::Mpc(Box::new(PsmcController::new(mpc, pso, model, limits, dt_s)))
+            }
+        };
+        Ok(Self {
+            variant: cfg.controller,
+            model: *model,
+            limits,
+            dt_nominal_s: dt_s,
+            inner,
+            fallback_count: 0,
+            non_finite_count: 0,
+        })
+    }
+
+    /// Number of reference samples `step` needs: 1 for PD, N_p + 1 for MPC/PSMC.
+    pub fn preview_len(&self) -> usize {
+        match &self.inner {
+            Inner::Pd(_) => 1,
+            Inner::Mpc(m) => m.preview_len(),
+        }
+    }
+
+    /// Which variant runs.
+    pub fn variant(&self) -> OuterVariant {
+        self.variant
+    }
+
+    /// Nominal period given at construction, s.
+    pub fn dt_nominal_s(&self) -> f64 {
+        self.dt_nominal_s
+    }
+
+    /// Steps that returned [`OuterStatus::SolverFallback`] so far.
+    pub fn fallback_count(&self) -> u64 {
+        self.fallback_count
+    }
+
+    /// Steps that returned [`OuterStatus::NonFinite`] so far.
+    pub fn non_finite_count(&self) -> u64 {
+        self.non_finite_count
+    }
+
+    /// Thrust and tilt limits every target respects.
+    pub fn limits(&self) -> ThrustLimits {
+        self.limits
+    }
+
+    /// One outer-loop step. `dt_s` is the time since the previous step (used for the
+    /// integral states and the PSO's mismatch measurement); a non-finite or non-positive
+    /// `dt_s` is replaced by the nominal period.
+    pub fn step(&mut self, input: &OuterInput, dt_s: f64) -> OuterOutput {
+        let dt_s = if dt_s.is_finite() && dt_s > 0.0 {
+            dt_s
+        } else {
+            self.dt_nominal_s
+        };
+        let need = self.preview_len();
+        let reference = input.reference;
+        let ok = !reference.is_empty()
+            && finite_v(&input.position_m)
+            && finite_v(&input.velocity_m_s)
+            && input.attitude.coords.iter().all(|c| c.is_finite())
+            && reference.iter().take(need).all(ReferenceSample::is_finite);
+        if !ok {
+            self.non_finite_count += 1;
+            return self.non_finite_output(input);
+        }
+        let yaw_rate = if reference.len() >= 2 {
+            wrap_pi(reference[1].yaw_rad - reference[0].yaw_rad) / self.dt_nominal_s
+        } else {
+            0.0
+        };
+        let (mut target, status, stats) = match &mut self.inner {
+            Inner::Pd(pd) => (
+                pd.step(&reference[0], &input.position_m, &input.velocity_m_s),
+                OuterStatus::Ok,
+                StepStats {
+                    pso_best_fitness: f64::NAN,
+                    ..StepStats::default()
+                },
+            ),
+            Inner::Mpc(m) => {
+                let body_z = input.attitude * Vector3::z();
+                m.step(
+                    &input.position_m,
+                    &input.velocity_m_s,
+                    &body_z,
+                    reference,
+                    dt_s,
+                )
+            }
+        };
+        if status == OuterStatus::SolverFallback {
+            self.fallback_count += 1;
+        }
+        target.yaw_rate_rad_s = yaw_rate;
+        OuterOutput {
+            target,
+            status,
+            stats,
+        }
+    }
+
+    fn non_finite_output(&self, input: &OuterInput) -> OuterOutput {
+        let yaw = match input.reference.first() {
+            Some(r) if r.yaw_rad.is_finite() => r.yaw_rad,
+            _ => {
+                let q = input.attitude;
+                if q.coords.iter().all(|c| c.is_finite()) {
+                    let y = q.euler_angles().2;
+                    if y.is_finite() { y } else { 0.0 }
+                } else {
+                    0.0
+                }
+            }
+        };
+        OuterOutput {
+            target: hover_target(self.model.hover_thrust_n(), yaw, &self.limits),
+            status: OuterStatus::NonFinite,
+            stats: StepStats {
+                pso_best_fitness: f64::NAN,
+                ..StepStats::default()
+            },
+        }
+    }
+}

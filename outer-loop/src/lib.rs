@@ -1,0 +1,36 @@
+//! `outer_loop`: the position (outer-loop) controllers of quadrig — PD baseline, MPC and
+//! PSMC (MPC + PSO compensation) after section 3.2 of the paper
+//! (`/work/shared/paper/psmc-lqr-sensors-2025.txt`).
+//!
+//! Pure library: no clock, no I/O. A process calls [`OuterController::step`] once per
+//! outer-loop period with the measured state, a reference preview and the elapsed `dt`,
+//! and receives an [`AttitudeTarget`] (collective thrust + attitude) for the inner loop.
+//!
+//! Conventions: world frame z up (gravity along −z), body FLU, attitudes are
+//! `UnitQuaternion<f64>` body→world, roll/pitch/yaw are ZYX Euler angles
+//! (`R = Rz(ψ) Ry(θ) Rx(φ)`), as in eq. (1), (18), (19) of the paper.
+//!
+//! Stages that a benchmark may time apart: [`mpc::Mpc::solve`] and [`pso::Pso::optimise`].
+#![warn(missing_docs)]
+
+pub mod config;
+mod controller;
+mod error;
+pub mod kinematics;
+pub mod mpc;
+pub mod pd;
+pub mod pso;
+pub mod psmc;
+mod types;
+
+pub use config::{ConfigError, OuterConfig};
+pub use controller::OuterController;
+pub use error::{Error, Result};
+pub use kinematics::{
+    ThrustLimits, attitude_from_inputs, attitude_from_thrust_vector, euler_from_inputs,
+    inputs_from_euler,
+};
+pub use types::{
+    AttitudeTarget, OuterInput, OuterOutput, OuterStatus, OuterVariant, ReferenceSample, StepStats,
+    VehicleModel,
+};

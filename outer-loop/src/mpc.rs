@@ -1,0 +1,407 @@
+//! Linear MPC of the paper's section 3.2.2 (eq. 23–34), decoupled into an altitude (z)
+//! and a horizontal (xy) subsystem, re-linearised every step and solved with Clarabel.
+//!
+//! # Model (our reading of eq. 23–29)
+//! Per axis a ∈ {x, y, z} the state of eq. (23) is `e = [p̃, ṽ, ∫p̃ dt]` with
+//! `p̃ = p − p_r`, `ṽ = v − v_r`. Euler discretisation with period Δt (eq. 24, 27, 28):
+//! ```text
+//!   A = [[1, Δt, 0], [0, 1, 0], [Δt, 0, 1]],   B_a = [0, Δt b_a, 0]ᵀ
+//!   b_x = b_y = U1_k / m   (eq. 29, input ũx = ux − uxr, ũy = uy − uyr, dimensionless)
+//!   b_z = cos φ_k cos θ_k / m   (eq. 27, input ũz = U1 − U1r, N)
+//! ```
+//! `U1_k` is the thrust commanded at the previous step and `φ_k, θ_k` the measured attitude.
+//! Reference inputs follow eq. (21): `uxr = m ẍr / U1_k`, `uyr = m ÿr / U1_k`,
+//! `U1r = m (z̈r + g) / (cos θ_k cos φ_k)`, evaluated at every preview sample.
+//! The reference preview is in general not an exact Euler trajectory; its one-step residual
+//! `δ_i = [p_r,i+1 − p_r,i − Δt v_r,i,  v_r,i+1 − v_r,i − Δt a_r,i, 0]` enters as the known
+//! affine term `e_{i+1} = A e_i + B ũ_i − δ_i`, so the predicted error is exactly the
+//! error with respect to the preview samples. Subtracting the reference like this is the
+//! same as the paper's deviation vectors of eq. (32)–(33) (x̂ − x̂_r, û − û_r).
+//!
+//! # Cost (eq. 30, 34)
+//! `J = Σ_{i=1..Np} e_iᵀ Q e_i + Σ_{c=0..Nu−1} R ũ_c²` per axis, with `Q = diag(q_pos,
+//! q_vel, q_int)`; inputs after the control horizon are held (`ũ_i = ũ_{Nu−1}`, i >= Nu).
+//!
+//! # QP (condensed: states eliminated)
+//! Decision vector `[ũx_0..Nu−1, ũy_0..Nu−1, ũz_0..Nu−1, (s_x, s_y, s_z)]`: `3 Nu`
+//! variables, plus 3 slacks when a speed limit is set. Constraints, all as `G x <= h`:
+//! - thrust `min <= U1r_c + ũz_c <= max` (2 Nu rows),
+//! - tilt: (ux, uy) inside the octagon inscribed in the disc of radius `sin(tilt_limit)`
+//!   (8 Nu rows; guarantees `ux² + uy² <= sin² limit`, loses at most 7.6 % of the radius),
+//! - optional speed `|v_r,i + ṽ_i| <= v_max + s_a`, i = 1..Np, with `s_a >= 0` penalised by
+//!   `1e4 s + 1e3 s²` (exact penalty: equals the hard constraint whenever that is
+//!   feasible, and keeps the QP feasible when it is not) (6 Np + 3 rows).
+//!
+//! The unconstrained optimum is eq. (34); the constrained one comes from Clarabel.
+
+use clarabel::algebra::CscMatrix;
+use clarabel::solver::{
+    DefaultSettings, DefaultSettingsBuilder, DefaultSolver, IPSolver, SolverStatus,
+    SupportedConeT,
+};
+use nalgebra::{DMatrix, Matrix3, Vector3};
+
+use crate::config::MpcConfig;
+use crate::types::{ReferenceSample, VehicleModel};
+
+/// Linear penalty on the speed-limit slack (exact-penalty weight).
+pub const SPEED_SLACK_LINEAR: f64 = 1.0e4;
+/// Quadratic penalty on the speed-limit slack.
+pub const SPEED_SLACK_QUADRATIC: f64 = 1.0e3;
+
+/// Operating point of the re-linearisation (eq. 27, 29).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Linearisation {
+    /// Thrust U1_k the xy input gain is evaluated at, N (> 0).
+    pub thrust_n: f64,
+    /// cos φ_k cos θ_k of the measured attitude (> 0).
+    pub cos_tilt: f64,
+}
+
+/// One MPC problem: the current error state and the reference preview.
+#[derive(Debug, Clone, Copy)]
+pub struct MpcProblem<'a> {
+    /// Error state per axis [x, y, z], each `[p̃ (m), ṽ (m/s), ∫p̃ dt (m s)]` (eq. 23).
+    pub error0: [Vector3<f64>; 3],
+    /// Reference samples `[0] = t_k` .. `[Np] = t_k + Np Δt` (at least Np + 1).
+    pub reference: &'a [ReferenceSample],
+    /// Operating point.
+    pub lin: Linearisation,
+}
+
+/// Result of one MPC solve.
+#[derive(Debug, Clone, PartialEq)]
+pub struct MpcSolution {
+    /// Clarabel's status; only `Solved` counts as a solution.
+    pub status: SolverStatus,
+    /// Interior-point iterations.
+    pub iterations: u32,
+    /// Optimal input deviations ũ_c, c = 0..Nu−1, as [ũx, ũy, ũz] (−, −, N).
+    pub delta_inputs: Vec<[f64; 3]>,
+    /// Absolute inputs [ux, uy, U1] over the prediction horizon i = 0..Np−1 (eq. 37–38
+    /// with Δu = 0): `u_i = u_r,i + ũ_{min(i, Nu−1)}`.
+    pub plan: Vec<[f64; 3]>,
+    /// Reference inputs [uxr, uyr, U1r] of eq. (21) at i = 0..Np−1.
+    pub reference_inputs: Vec<[f64; 3]>,
+    /// Predicted error states per axis at i = 1..Np.
+    pub predicted_errors: Vec<[Vector3<f64>; 3]>,
+    /// QP objective `½ xᵀ P x + qᵀ x` (without the constant term).
+    pub objective: f64,
+}
+
+/// The condensed MPC (see the module docs). Construct once, call [`Mpc::solve`] each step.
+#[derive(Debug, Clone)]
+pub struct Mpc {
+    np: usize,
+    nu: usize,
+    dt_s: f64,
+    mass_kg: f64,
+    gravity_m_s2: f64,
+    min_thrust_n: f64,
+    max_thrust_n: f64,
+    tilt_limit_rad: f64,
+    q: [[f64; 3]; 3],
+    r: [f64; 3],
+    max_speed_m_s: Option<f64>,
+    settings: DefaultSettings<f64>,
+}
+
+/// Per-axis condensed prediction: `e_i = M_i U + c_i`, i = 1..Np.
+struct Prediction {
+    m: Vec<nalgebra::OMatrix<f64, nalgebra::U3, nalgebra::Dyn>>,
+    c: Vec<Vector3<f64>>,
+}
+
+impl Mpc {
+    /// Builds the MPC. `tilt_limit_rad` in (0, π/2), `dt_s` the prediction period.
+    pub fn new(cfg: &MpcConfig, model: &VehicleModel, tilt_limit_rad: f64, dt_s: f64) -> Self {
+        let settings = DefaultSettingsBuilder::default()
+            .verbose(false)
+            .build()
+            .unwrap_or_else(|_| DefaultSettings {
+                verbose: false,
+                ..DefaultSettings::default()
+            });
+        Self {
+            np: cfg.prediction_horizon,
+            nu: cfg.control_horizon,
+            dt_s,
+            mass_kg: model.mass_kg,
+            gravity_m_s2: model.gravity_m_s2,
+            min_thrust_n: model.min_thrust_n,
+            max_thrust_n: model.max_thrust_n,
+            tilt_limit_rad,
+            q: [
+                [cfg.q_xy_diag[0], cfg.q_xy_diag[2], cfg.q_xy_integral],
+                [cfg.q_xy_diag[1], cfg.q_xy_diag[3], cfg.q_xy_integral],
+                [cfg.q_z_diag[0], cfg.q_z_diag[1], cfg.q_z_integral],
+            ],
+            r: [cfg.r_xy_diag[0], cfg.r_xy_diag[1], cfg.r_z],
+            max_speed_m_s: cfg.max_speed_m_s,
+            settings,
+        }
+    }
+
+    /// Prediction horizon N_p.
+    pub fn prediction_horizon(&self) -> usize {
+        self.np
+    }
+
+    /// Control horizon N_u.
+    pub fn control_horizon(&self) -> usize {
+        self.nu
+    }
+
+    /// Optional per-axis speed limit, m/s.
+    pub fn max_speed(&self) -> Option<f64> {
+        self.max_speed_m_s
+    }
+
+    /// Number of QP variables: 3 N_u (+3 slacks with a speed limit).
+    pub fn num_variables(&self) -> usize {
+        3 * self.nu + if self.max_speed_m_s.is_some() { 3 } else { 0 }
+    }
+
+    /// Number of QP inequality rows: 10 N_u (+6 N_p + 3 with a speed limit).
+    pub fn num_constraints(&self) -> usize {
+        10 * self.nu
+            + if self.max_speed_m_s.is_some() {
+                6 * self.np + 3
+            } else {
+                0
+            }
+    }
+
+    /// State-transition matrix A of eq. (27)/(28) for one axis.
+    pub fn a_matrix(&self) -> Matrix3<f64> {
+        let dt = self.dt_s;
+        Matrix3::new(1.0, dt, 0.0, 0.0, 1.0, 0.0, dt, 0.0, 1.0)
+    }
+
+    /// Input gains b_a per axis [x, y, z] (acceleration per unit input) at `lin`.
+    pub fn input_gains(&self, lin: &Linearisation) -> [f64; 3] {
+        let bxy = lin.thrust_n / self.mass_kg;
+        [bxy, bxy, lin.cos_tilt / self.mass_kg]
+    }
+
+    /// State weights diag(Q) per axis [x, y, z] as [pos, vel, int].
+    pub fn state_weights(&self) -> [[f64; 3]; 3] {
+        self.q
+    }
+
+    /// Input weights R per axis [x, y, z].
+    pub fn input_weights(&self) -> [f64; 3] {
+        self.r
+    }
+
+    /// Reference inputs of eq. (21) for one reference sample.
+    pub fn reference_input(&self, r: &ReferenceSample, lin: &Linearisation) -> [f64; 3] {
+        let m = self.mass_kg;
+        [
+            m * r.acceleration_m_s2.x / lin.thrust_n,
+            m * r.acceleration_m_s2.y / lin.thrust_n,
+            m * (r.acceleration_m_s2.z + self.gravity_m_s2) / lin.cos_tilt,
+        ]
+    }
+
+    /// Affine term `d_i = −δ_i` for axis `a` between preview samples `r0` → `r1`.
+    pub fn reference_residual(
+        &self,
+        r0: &ReferenceSample,
+        r1: &ReferenceSample,
+        a: usize,
+    ) -> Vector3<f64> {
+        let dt = self.dt_s;
+        let dp = r1.position_m[a] - r0.position_m[a] - dt * r0.velocity_m_s[a];
+        let dv = r1.velocity_m_s[a] - r0.velocity_m_s[a] - dt * r0.acceleration_m_s2[a];
+        Vector3::new(-dp, -dv, 0.0)
+    }
+
+    fn predict(&self, e0: &Vector3<f64>, b: f64, reference: &[ReferenceSample], a: usize) -> Prediction {
+        let (np, nu) = (self.np, self.nu);
+        let am = self.a_matrix();
+        let mut m = nalgebra::OMatrix::<f64, nalgebra::U3, nalgebra::Dyn>::zeros(nu);
+        let mut c = *e0;
+        let mut out = Prediction {
+            m: Vec::with_capacity(np),
+            c: Vec::with_capacity(np),
+        };
+        for i in 0..np {
+            let mut next = am * &m;
+            next[(1, i.min(nu - 1))] += self.dt_s * b;
+            m = next;
+            c = am * c + self.reference_residual(&reference[i], &reference[i + 1], a);
+            out.m.push(m.clone());
+            out.c.push(c);
+        }
+        out
+    }
+
+    /// Solves the MPC QP once. Needs `problem.reference.len() >= Np + 1` (the controller
+    /// pads a short preview); with fewer samples the status is `Unsolved` and the plan
+    /// empty.
+    pub fn solve(&mut self, problem: &MpcProblem) -> MpcSolution {
+        let (np, nu) = (self.np, self.nu);
+        let reference = problem.reference;
+        let lin = problem.lin;
+        let unsolved = |status| MpcSolution {
+            status,
+            iterations: 0,
+            delta_inputs: Vec::new(),
+            plan: Vec::new(),
+            reference_inputs: Vec::new(),
+            predicted_errors: Vec::new(),
+            objective: f64::NAN,
+        };
+        if reference.len() < np + 1 || !(lin.thrust_n > 0.0 && lin.cos_tilt > 0.0) {
+            return unsolved(SolverStatus::Unsolved);
+        }
+        let b = self.input_gains(&lin);
+        let preds: Vec<Prediction> = (0..3)
+            .map(|a| self.predict(&problem.error0[a], b[a], reference, a))
+            .collect();
+        let u_ref: Vec<[f64; 3]> = reference[..np]
+            .iter()
+            .map(|r| self.reference_input(r, &lin))
+            .collect();
+
+        // ---- cost: P = 2 (Σ Mᵀ Q M + R I), q = 2 Σ Mᵀ Q c per axis block
+        let speed = self.max_speed_m_s;
+        let n = self.num_variables();
+        let mut p = DMatrix::<f64>::zeros(n, n);
+        let mut q = vec![0.0; n];
+        for (a, pred) in preds.iter().enumerate() {
+            let qd = Matrix3::from_diagonal(&Vector3::from(self.q[a]));
+            let off = a * nu;
+            let mut h = DMatrix::<f64>::zeros(nu, nu);
+            let mut f = nalgebra::DVector::<f64>::zeros(nu);
+            for (mi, ci) in pred.m.iter().zip(&pred.c) {
+                let qm = qd * mi;
+                h += mi.transpose() * &qm;
+                f += qm.transpose() * ci;
+            }
+            for i in 0..nu {
+                h[(i, i)] += self.r[a];
+            }
+            p.view_mut((off, off), (nu, nu)).copy_from(&(2.0 * h));
+            for i in 0..nu {
+                q[off + i] = 2.0 * f[i];
+            }
+        }
+        if speed.is_some() {
+            for a in 0..3 {
+                p[(3 * nu + a, 3 * nu + a)] = 2.0 * SPEED_SLACK_QUADRATIC;
+                q[3 * nu + a] = SPEED_SLACK_LINEAR;
+            }
+        }
+
+        // ---- constraints G x <= h as triplets
+        let mut gi = Vec::new();
+        let mut gj = Vec::new();
+        let mut gv = Vec::new();
+        let mut h = Vec::new();
+        let mut row = 0usize;
+        let mut push_row = |coefs: &[(usize, f64)], rhs: f64, h: &mut Vec<f64>| {
+            for &(j, v) in coefs {
+                gi.push(row);
+                gj.push(j);
+                gv.push(v);
+            }
+            h.push(rhs);
+            row += 1;
+        };
+        let r_oct = self.tilt_limit_rad.sin() * (std::f64::consts::PI / 8.0).cos();
+        let r_diag = std::f64::consts::SQRT_2 * r_oct;
+        for (c, ur) in u_ref.iter().enumerate().take(nu) {
+            let (jx, jy, jz) = (c, nu + c, 2 * nu + c);
+            push_row(&[(jz, 1.0)], self.max_thrust_n - ur[2], &mut h);
+            push_row(&[(jz, -1.0)], ur[2] - self.min_thrust_n, &mut h);
+            push_row(&[(jx, 1.0)], r_oct - ur[0], &mut h);
+            push_row(&[(jx, -1.0)], r_oct + ur[0], &mut h);
+            push_row(&[(jy, 1.0)], r_oct - ur[1], &mut h);
+            push_row(&[(jy, -1.0)], r_oct + ur[1], &mut h);
+            push_row(&[(jx, 1.0), (jy, 1.0)], r_diag - ur[0] - ur[1], &mut h);
+            push_row(&[(jx, -1.0), (jy, -1.0)], r_diag + ur[0] + ur[1], &mut h);
+            push_row(&[(jx, 1.0), (jy, -1.0)], r_diag - ur[0] + ur[1], &mut h);
+            push_row(&[(jx, -1.0), (jy, 1.0)], r_diag + ur[0] - ur[1], &mut h);
+        }
+        if let Some(vmax) = speed {
+            let mut coefs = Vec::with_capacity(nu + 1);
+            for (a, pred) in preds.iter().enumerate() {
+                let js = 3 * nu + a;
+                for (i, (mi, ci)) in pred.m.iter().zip(&pred.c).enumerate() {
+                    let vr = reference[i + 1].velocity_m_s[a];
+                    coefs.clear();
+                    coefs.extend((0..nu).map(|k| (a * nu + k, mi[(1, k)])));
+                    coefs.push((js, -1.0));
+                    push_row(&coefs, vmax - vr - ci[1], &mut h);
+                    for cf in coefs.iter_mut().take(nu) {
+                        cf.1 = -cf.1;
+                    }
+                    push_row(&coefs, vmax + vr + ci[1], &mut h);
+                }
+                push_row(&[(js, -1.0)], 0.0, &mut h);
+            }
+        }
+        let m_rows = h.len();
+        let g = CscMatrix::new_from_triplets(m_rows, n, gi, gj, gv);
+        let mut pi = Vec::new();
+        let mut pj = Vec::new();
+        let mut pv = Vec::new();
+        for j in 0..n {
+            for i in 0..=j {
+                let v = p[(i, j)];
+                if v != 0.0 {
+                    pi.push(i);
+                    pj.push(j);
+                    pv.push(v);
+                }
+            }
+        }
+        let pm = CscMatrix::new_from_triplets(n, n, pi, pj, pv);
+        let cones = [SupportedConeT::NonnegativeConeT(m_rows)];
+        let mut solver =
+            match DefaultSolver::new(&pm, &q, &g, &h, &cones, self.settings.clone()) {
+                Ok(s) => s,
+                Err(_) => return unsolved(SolverStatus::NumericalError),
+            };
+        solver.solve();
+        let sol = &solver.solution;
+        if sol.status != SolverStatus::Solved || sol.x.iter().any(|v| !v.is_finite()) {
+            let mut out = unsolved(sol.status);
+            out.iterations = sol.iterations;
+            return out;
+        }
+        let x = &sol.x;
+        let delta_inputs: Vec<[f64; 3]> =
+            (0..nu).map(|c| [x[c], x[nu + c], x[2 * nu + c]]).collect();
+        let plan = (0..np)
+            .map(|i| {
+                let d = delta_inputs[i.min(nu - 1)];
+                [u_ref[i][0] + d[0], u_ref[i][1] + d[1], u_ref[i][2] + d[2]]
+            })
+            .collect();
+        let predicted_errors = (0..np)
+            .map(|i| {
+                let mut e = [Vector3::zeros(); 3];
+                for (a, pred) in preds.iter().enumerate() {
+                    let ua = nalgebra::DVector::from_iterator(
+                        nu,
+                        (0..nu).map(|k| x[a * nu + k]),
+                    );
+                    e[a] = &pred.m[i] * ua + pred.c[i];
+                }
+                e
+            })
+            .collect();
+        MpcSolution {
+            status: sol.status,
+            iterations: sol.iterations,
+            delta_inputs,
+            plan,
+            reference_inputs: u_ref,
+            predicted_errors,
+            objective: sol.obj_val,
+        }
+    }
+}

@@ -1,0 +1,316 @@
+//! The stateful MPC / PSMC position controller (Algorithm 2): error state with integral
+//! action, re-linearisation, the MPC solve, the fallback plan, and the PSO compensation
+//! whose fitness (eq. 35) uses the model mismatch measured at this step.
+//!
+//! # PSO fitness (our reading of eq. 35 and Algorithm 2)
+//! Decision: Δu = (Δux, Δuy, ΔU1) within `±delta_u_bound` around the MPC's first input.
+//! The one-step prediction is eq. (24) from the current error state with input
+//! `ũ_MPC,0 + Δu`, plus the model mismatch measured now,
+//! `m_k = ξ_k − ξ̂_{k|k−1}` (position and velocity), where `ξ̂_{k|k−1}` is the Euler step
+//! from the previous state with the previous commanded thrust along the mean of the body z
+//! axes measured at k−1 and k (so the inner loop's attitude lag is not mistaken for a
+//! disturbance). The velocity mismatch is rescaled by `Δt_nominal / Δt_measured`. Then
+//! ```text
+//!   ê_{k+1} = A e_k + B (ũ_MPC,0 + Δu) − δ_0 + m_k
+//!   f(Δu)  = Σ_a (q_pos,a ê_p,a² + q_vel,a ê_v,a²) / Δt² + λ |Δu|² + ρ Penalty
+//!   λ      = λ0 (1 + |ė_k|),  ė_k = velocity error (m/s)
+//!   Penalty = Σ_a max(0, |v̂_a| − v_max)² + max(0, U1 − U1max)² + max(0, U1min − U1)²
+//!             + max(0, √(ux² + uy²) − sin(tilt_limit))²,   ρ = 1e6
+//! ```
+//! The division by Δt² (an error *rate*) is ours: the paper's `e_k² + λ ΔU1²` with
+//! λ0 = 0.7 would outweigh the one-step effect of Δu (∝ Δt) by two to three orders of
+//! magnitude and the compensation would vanish. With it, a constant disturbance
+//! acceleration `d` gives Δux ≈ −d b/(b² + λ) (≈ 99 % compensation for b = g) and
+//! ΔU1 ≈ −m d /(1 + λ m²) (≈ 59 % for λ = 0.7). Note the paper's text says λ should
+//! *decrease* with |ė|, while its formula λ0 (1 + |ė|) increases; we follow the formula.
+//! With Euler's position row the position terms do not depend on Δu (they are reported in
+//! the fitness value only).
+
+use nalgebra::Vector3;
+
+use crate::config::{MpcConfig, PsoConfig};
+use crate::kinematics::{ThrustLimits, attitude_from_inputs, clamp_tilt_inputs};
+use crate::mpc::{Linearisation, Mpc, MpcProblem};
+use crate::pso::{Pso, PsoParams};
+use crate::types::{AttitudeTarget, OuterStatus, ReferenceSample, StepStats, VehicleModel};
+
+/// Weight of the constraint penalty in the PSO fitness.
+pub const PSO_PENALTY_WEIGHT: f64 = 1.0e6;
+
+/// Measurements and previous command that the mismatch of the next step needs.
+#[derive(Debug, Clone, Copy)]
+struct Previous {
+    position_m: Vector3<f64>,
+    velocity_m_s: Vector3<f64>,
+    body_z: Vector3<f64>,
+    thrust_n: f64,
+}
+
+/// PSO compensator stage: swarm, bounds and λ0.
+#[derive(Debug, Clone)]
+pub struct Compensator {
+    pso: Pso<3>,
+    bound: [f64; 3],
+    lambda0: f64,
+    last_best: [f64; 3],
+}
+
+impl Compensator {
+    /// From a validated `[outer.pso]` table.
+    pub fn new(cfg: &PsoConfig) -> Self {
+        let params = PsoParams {
+            particles: cfg.particles,
+            iterations: cfg.iterations,
+            inertia_start: cfg.inertia_start,
+            inertia_end: cfg.inertia_end,
+            c1: cfg.c1,
+            c2: cfg.c2,
+        };
+        Self {
+            pso: Pso::new(params, cfg.seed),
+            bound: cfg.delta_u_bound,
+            lambda0: cfg.lambda0,
+            last_best: [0.0; 3],
+        }
+    }
+}
+
+/// Everything the PSO fitness of eq. (35) needs at one step.
+#[derive(Debug, Clone, Copy)]
+pub struct CompensationProblem {
+    /// MPC's one-step predicted error per axis, [p̃, ṽ] at k+1 (without Δu, without m_k).
+    pub predicted_error: [[f64; 2]; 3],
+    /// Measured mismatch per axis: position (m) and velocity (m/s, rescaled to Δt_nominal).
+    pub mismatch: [[f64; 2]; 3],
+    /// One-step velocity change per unit input, Δt b_a (eq. 27, 29).
+    pub velocity_gain: [f64; 3],
+    /// (pos, vel) weights per axis.
+    pub weights: [[f64; 2]; 3],
+    /// Reference velocity at k+1 per axis, m/s.
+    pub reference_velocity_m_s: [f64; 3],
+    /// MPC input [ux, uy, U1] the compensation is added to.
+    pub u_mpc: [f64; 3],
+    /// λ = λ0 (1 + |ė|).
+    pub lambda: f64,
+    /// Nominal Δt, s.
+    pub dt_s: f64,
+    /// Per-axis speed limit, m/s.
+    pub max_speed_m_s: Option<f64>,
+    /// Thrust/tilt limits.
+    pub limits: ThrustLimits,
+}
+
+impl CompensationProblem {
+    /// The fitness f(Δu) of eq. (35) as read in the module docs.
+    pub fn fitness(&self, du: &[f64; 3]) -> f64 {
+        let mut err = 0.0;
+        let mut pen = 0.0;
+        for a in 0..3 {
+            let ep = self.predicted_error[a][0] + self.mismatch[a][0];
+            let ev = self.predicted_error[a][1] + self.mismatch[a][1] + self.velocity_gain[a] * du[a];
+            err += self.weights[a][0] * ep * ep + self.weights[a][1] * ev * ev;
+            if let Some(vmax) = self.max_speed_m_s {
+                let v = self.reference_velocity_m_s[a] + ev;
+                pen += (v.abs() - vmax).max(0.0).powi(2);
+            }
+        }
+        let u1 = self.u_mpc[2] + du[2];
+        pen += (u1 - self.limits.max_thrust_n).max(0.0).powi(2);
+        pen += (self.limits.min_thrust_n - u1).max(0.0).powi(2);
+        let tilt = (self.u_mpc[0] + du[0]).hypot(self.u_mpc[1] + du[1]);
+        pen += (tilt - self.limits.tilt_limit_rad.sin()).max(0.0).powi(2);
+        let du2 = du[0] * du[0] + du[1] * du[1] + du[2] * du[2];
+        err / (self.dt_s * self.dt_s) + self.lambda * du2 + PSO_PENALTY_WEIGHT * pen
+    }
+}
+
+/// MPC (and optionally PSO) controller state.
+#[derive(Debug, Clone)]
+pub struct PsmcController {
+    mpc: Mpc,
+    compensator: Option<Compensator>,
+    model: VehicleModel,
+    limits: ThrustLimits,
+    dt_s: f64,
+    integral_limit_m_s: f64,
+    integral: Vector3<f64>,
+    last_thrust_n: f64,
+    plan: Vec<[f64; 3]>,
+    plan_age: usize,
+    previous: Option<Previous>,
+    scratch_ref: Vec<ReferenceSample>,
+}
+
+impl PsmcController {
+    /// MPC-only when `pso` is `None`, PSMC otherwise.
+    pub fn new(
+        mpc_cfg: &MpcConfig,
+        pso: Option<&PsoConfig>,
+        model: &VehicleModel,
+        limits: ThrustLimits,
+        dt_s: f64,
+    ) -> Self {
+        Self {
+            mpc: Mpc::new(mpc_cfg, model, limits.tilt_limit_rad, dt_s),
+            compensator: pso.map(Compensator::new),
+            model: *model,
+            limits,
+            dt_s,
+            integral_limit_m_s: mpc_cfg.integral_limit_m_s,
+            integral: Vector3::zeros(),
+            last_thrust_n: model.hover_thrust_n(),
+            plan: Vec::new(),
+            plan_age: 0,
+            previous: None,
+            scratch_ref: Vec::new(),
+        }
+    }
+
+    /// Reference samples needed: N_p + 1.
+    pub fn preview_len(&self) -> usize {
+        self.mpc.prediction_horizon() + 1
+    }
+
+    /// The MPC stage.
+    pub fn mpc(&self) -> &Mpc {
+        &self.mpc
+    }
+
+    /// One step (inputs already checked finite; `reference` non-empty).
+    pub fn step(
+        &mut self,
+        position_m: &Vector3<f64>,
+        velocity_m_s: &Vector3<f64>,
+        body_z: &Vector3<f64>,
+        reference: &[ReferenceSample],
+        dt_s: f64,
+    ) -> (AttitudeTarget, OuterStatus, StepStats) {
+        let need = self.preview_len();
+        let mut scratch = std::mem::take(&mut self.scratch_ref);
+        let refs: &[ReferenceSample] = if reference.len() >= need {
+            &reference[..need]
+        } else {
+            scratch.clear();
+            scratch.extend_from_slice(reference);
+            let last = reference[reference.len() - 1];
+            scratch.resize(need, last);
+            &scratch
+        };
+        let r0 = refs[0];
+        let m = self.model.mass_kg;
+        let g = self.model.gravity_m_s2;
+        let lin = Linearisation {
+            thrust_n: self
+                .last_thrust_n
+                .clamp((0.5 * m * g).max(self.limits.min_thrust_n), self.limits.max_thrust_n),
+            cos_tilt: body_z.z.max(0.2),
+        };
+        let p_err = position_m - r0.position_m;
+        let v_err = velocity_m_s - r0.velocity_m_s;
+        let error0 = [0, 1, 2].map(|a| Vector3::new(p_err[a], v_err[a], self.integral[a]));
+        let sol = self.mpc.solve(&MpcProblem {
+            error0,
+            reference: refs,
+            lin,
+        });
+        let mut stats = StepStats {
+            qp_iterations: sol.iterations,
+            pso_best_fitness: f64::NAN,
+            delta_u: [0.0; 3],
+        };
+        let ur0 = self.mpc.reference_input(&r0, &lin);
+        let (u_mpc, status) = if sol.status == clarabel::solver::SolverStatus::Solved
+            && !sol.plan.is_empty()
+        {
+            self.plan = sol.plan;
+            self.plan_age = 0;
+            (self.plan[0], OuterStatus::Ok)
+        } else {
+            self.plan_age += 1;
+            let u = if self.plan.is_empty() {
+                ur0
+            } else {
+                self.plan[self.plan_age.min(self.plan.len() - 1)]
+            };
+            (u, OuterStatus::SolverFallback)
+        };
+        let mut u = u_mpc;
+
+        if let Some(comp) = self.compensator.as_mut() {
+            let b = self.mpc.input_gains(&lin);
+            let dt = self.dt_s;
+            let mut predicted_error = [[0.0; 2]; 3];
+            let mut weights = [[0.0; 2]; 3];
+            let qw = self.mpc.state_weights();
+            for a in 0..3 {
+                let d = self.mpc.reference_residual(&refs[0], &refs[1], a);
+                let du = u_mpc[a] - ur0[a];
+                predicted_error[a] = [
+                    p_err[a] + dt * v_err[a] + d[0],
+                    v_err[a] + dt * b[a] * du + d[1],
+                ];
+                weights[a] = [qw[a][0], qw[a][1]];
+            }
+            let mut mismatch = [[0.0; 2]; 3];
+            if let Some(prev) = self.previous {
+                let zbar = (prev.body_z + body_z).normalize();
+                let acc = prev.thrust_n / m * zbar - Vector3::new(0.0, 0.0, g);
+                let p_hat = prev.position_m + dt_s * prev.velocity_m_s;
+                let v_hat = prev.velocity_m_s + dt_s * acc;
+                let mp = position_m - p_hat;
+                let mv = (velocity_m_s - v_hat) * (dt / dt_s);
+                for a in 0..3 {
+                    if mp[a].is_finite() && mv[a].is_finite() {
+                        mismatch[a] = [mp[a], mv[a]];
+                    }
+                }
+            }
+            let problem = CompensationProblem {
+                predicted_error,
+                mismatch,
+                velocity_gain: [dt * b[0], dt * b[1], dt * b[2]],
+                weights,
+                reference_velocity_m_s: [
+                    refs[1].velocity_m_s.x,
+                    refs[1].velocity_m_s.y,
+                    refs[1].velocity_m_s.z,
+                ],
+                u_mpc,
+                lambda: comp.lambda0 * (1.0 + v_err.norm()),
+                dt_s: dt,
+                max_speed_m_s: self.mpc.max_speed(),
+                limits: self.limits,
+            };
+            let hi = comp.bound;
+            let lo = hi.map(|x| -x);
+            let warm = comp.last_best;
+            let res = comp
+                .pso
+                .optimise(&lo, &hi, Some(&warm), |du| problem.fitness(du));
+            comp.last_best = res.best;
+            stats.pso_best_fitness = res.fitness;
+            stats.delta_u = res.best;
+            for a in 0..3 {
+                u[a] += res.best[a];
+            }
+        }
+
+        let (ux, uy) = clamp_tilt_inputs(u[0], u[1], self.limits.tilt_limit_rad);
+        let target = attitude_from_inputs(ux, uy, u[2], r0.yaw_rad, &self.limits);
+
+        // integral states (eq. 23), anti-windup clamp
+        let lim = self.integral_limit_m_s;
+        for a in 0..3 {
+            self.integral[a] = (self.integral[a] + dt_s * p_err[a]).clamp(-lim, lim);
+        }
+        self.last_thrust_n = target.thrust_n;
+        self.previous = Some(Previous {
+            position_m: *position_m,
+            velocity_m_s: *velocity_m_s,
+            body_z: *body_z,
+            thrust_n: target.thrust_n,
+        });
+        self.scratch_ref = scratch;
+        (target, status, stats)
+    }
+}

@@ -1,0 +1,205 @@
+//! Plain data types exchanged with the outer loop: vehicle model, reference samples,
+//! inputs, attitude targets, step status and statistics.
+
+use nalgebra::{UnitQuaternion, Vector3};
+use serde::Deserialize;
+
+use crate::config::ConfigError;
+
+/// Translational model parameters used by every outer-loop variant (eq. 17).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct VehicleModel {
+    /// Vehicle mass `m` in kg (paper: 1.0).
+    pub mass_kg: f64,
+    /// Gravitational acceleration `g` in m/s² (paper: 9.8), acting along world −z.
+    pub gravity_m_s2: f64,
+    /// Smallest collective thrust the outer loop may command, N (>= 0).
+    pub min_thrust_n: f64,
+    /// Largest collective thrust the outer loop may command, N (> m g).
+    pub max_thrust_n: f64,
+}
+
+impl VehicleModel {
+    /// Hover thrust `m g` in N.
+    pub fn hover_thrust_n(&self) -> f64 {
+        self.mass_kg * self.gravity_m_s2
+    }
+
+    /// Checks that the model is physically usable; the error names the field.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        let fin = |k: &str, v: f64, lo: f64, hi: f64, allowed: &str| {
+            if v.is_finite() && v > lo && v <= hi {
+                Ok(())
+            } else {
+                Err(ConfigError::new(k, v, allowed))
+            }
+        };
+        fin("mass_kg", self.mass_kg, 0.0, 1.0e3, "0 < mass_kg <= 1000")?;
+        fin(
+            "gravity_m_s2",
+            self.gravity_m_s2,
+            0.0,
+            100.0,
+            "0 < gravity_m_s2 <= 100",
+        )?;
+        if !(self.min_thrust_n.is_finite() && self.min_thrust_n >= 0.0) {
+            return Err(ConfigError::new(
+                "min_thrust_n",
+                self.min_thrust_n,
+                "finite, >= 0",
+            ));
+        }
+        let hover = self.hover_thrust_n();
+        if !(self.max_thrust_n.is_finite() && self.max_thrust_n > hover.max(self.min_thrust_n)) {
+            return Err(ConfigError::new(
+                "max_thrust_n",
+                self.max_thrust_n,
+                &format!("finite, > max(min_thrust_n, m g = {hover})"),
+            ));
+        }
+        if self.min_thrust_n >= hover {
+            return Err(ConfigError::new(
+                "min_thrust_n",
+                self.min_thrust_n,
+                &format!("< m g = {hover}"),
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// One sample of the reference trajectory (the paper's ξ̄_r of eq. 20 plus yaw).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ReferenceSample {
+    /// Reference position, world frame, m.
+    pub position_m: Vector3<f64>,
+    /// Reference velocity, world frame, m/s.
+    pub velocity_m_s: Vector3<f64>,
+    /// Reference acceleration, world frame, m/s² (feed-forward of eq. 21).
+    pub acceleration_m_s2: Vector3<f64>,
+    /// Reference yaw ψ_r, rad.
+    pub yaw_rad: f64,
+}
+
+impl ReferenceSample {
+    /// A sample holding position `p` at rest with yaw `yaw_rad`.
+    pub fn hold(p: Vector3<f64>, yaw_rad: f64) -> Self {
+        Self {
+            position_m: p,
+            velocity_m_s: Vector3::zeros(),
+            acceleration_m_s2: Vector3::zeros(),
+            yaw_rad,
+        }
+    }
+
+    pub(crate) fn is_finite(&self) -> bool {
+        self.position_m.iter().all(|v| v.is_finite())
+            && self.velocity_m_s.iter().all(|v| v.is_finite())
+            && self.acceleration_m_s2.iter().all(|v| v.is_finite())
+            && self.yaw_rad.is_finite()
+    }
+}
+
+/// Input of one outer-loop step.
+#[derive(Debug, Clone, Copy)]
+pub struct OuterInput<'a> {
+    /// Measured position, world frame, m.
+    pub position_m: Vector3<f64>,
+    /// Measured velocity, world frame, m/s.
+    pub velocity_m_s: Vector3<f64>,
+    /// Measured attitude, body→world.
+    pub attitude: UnitQuaternion<f64>,
+    /// Reference preview: `[0]` is now (t_k), `[i]` is t_k + i·dt with the controller's
+    /// nominal dt. Its length should be [`crate::OuterController::preview_len`]; a shorter
+    /// preview is padded by holding its last sample, an empty one gives a hover target with
+    /// status [`OuterStatus::NonFinite`].
+    pub reference: &'a [ReferenceSample],
+}
+
+/// Setpoint for the inner (attitude) loop.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct AttitudeTarget {
+    /// Collective thrust U1 along body +z, N, within the model's thrust limits.
+    pub thrust_n: f64,
+    /// Desired attitude, body→world (ZYX: yaw ψ_r, roll/pitch from eq. 39).
+    pub attitude: UnitQuaternion<f64>,
+    /// Yaw-rate feed-forward, rad/s (finite difference of the reference yaw preview).
+    pub yaw_rate_rad_s: f64,
+}
+
+/// Numerical outcome of a step. Not an error: the controller always returns a target.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum OuterStatus {
+    /// Normal step.
+    Ok,
+    /// The MPC's QP was not `Solved`; the previous plan shifted one step was applied.
+    SolverFallback,
+    /// NaN/Inf (or an empty reference) in the input: a level hover-thrust target was
+    /// returned and the controller's internal state was left untouched.
+    NonFinite,
+}
+
+/// Per-step diagnostics (no timing: the library never reads a clock).
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct StepStats {
+    /// Interior-point iterations of the QP this step (0 for PD or when not solved).
+    pub qp_iterations: u32,
+    /// Best PSO fitness this step (eq. 35); NaN when PSO did not run.
+    pub pso_best_fitness: f64,
+    /// PSO compensation Δu = (Δux, Δuy, ΔU1) applied this step (eq. 36–38); zero without PSO.
+    /// Units: ux, uy dimensionless (components of the body z axis), U1 in N.
+    pub delta_u: [f64; 3],
+}
+
+/// Output of one outer-loop step.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct OuterOutput {
+    /// Setpoint for the inner loop.
+    pub target: AttitudeTarget,
+    /// Numerical outcome of the step.
+    pub status: OuterStatus,
+    /// Diagnostics.
+    pub stats: StepStats,
+}
+
+/// Which position controller runs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum OuterVariant {
+    /// PD on position/velocity error with acceleration feed-forward (baseline).
+    Pd,
+    /// MPC only (eq. 23–34, 37–38 with Δu = 0).
+    Mpc,
+    /// MPC + PSO compensation (PSMC, Algorithm 2).
+    Psmc,
+}
+
+impl OuterVariant {
+    /// Stable numeric code for wire messages: Pd = 0, Mpc = 1, Psmc = 2.
+    pub fn as_u32(self) -> u32 {
+        match self {
+            Self::Pd => 0,
+            Self::Mpc => 1,
+            Self::Psmc => 2,
+        }
+    }
+
+    /// Inverse of [`Self::as_u32`]; `None` for an unknown code.
+    pub fn from_u32(code: u32) -> Option<Self> {
+        match code {
+            0 => Some(Self::Pd),
+            1 => Some(Self::Mpc),
+            2 => Some(Self::Psmc),
+            _ => None,
+        }
+    }
+
+    /// The name used in config files: "pd", "mpc", "psmc".
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Pd => "pd",
+            Self::Mpc => "mpc",
+            Self::Psmc => "psmc",
+        }
+    }
+}

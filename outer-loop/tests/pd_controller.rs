@@ -1,0 +1,85 @@
+//! Integration tests of the PD variant through the public `OuterController` API and the
+//! TOML config.
+#![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
+
+use nalgebra::{UnitQuaternion, Vector3};
+use outer_loop::{
+    OuterConfig, OuterController, OuterInput, OuterStatus, OuterVariant, ReferenceSample,
+    VehicleModel,
+};
+
+const MODEL: VehicleModel = VehicleModel {
+    mass_kg: 1.0,
+    gravity_m_s2: 9.8,
+    min_thrust_n: 0.5,
+    max_thrust_n: 27.0,
+};
+
+fn pd_cfg() -> OuterConfig {
+    let s = r#"
+controller = "pd"
+tilt_limit_deg = 40.0
+[pd]
+kp_per_s2 = [4.0, 4.0, 6.0]
+kd_per_s = [3.0, 3.0, 4.0]
+"#;
+    toml::from_str(s).unwrap()
+}
+
+#[test]
+fn pd_config_parses_and_validates() {
+    let cfg = pd_cfg();
+    cfg.validate().unwrap();
+    let c = OuterController::new(&cfg, &MODEL, 0.02).unwrap();
+    assert_eq!(c.variant(), OuterVariant::Pd);
+    assert_eq!(c.preview_len(), 1);
+    assert_eq!(
+        OuterVariant::from_u32(OuterVariant::Psmc.as_u32()),
+        Some(OuterVariant::Psmc)
+    );
+    assert_eq!(OuterVariant::Mpc.name(), "mpc");
+}
+
+#[test]
+fn unknown_key_is_rejected_and_ranges_name_the_key() {
+    let bad = r#"
+controller = "pd"
+tilt_limit_deg = 40.0
+tilt_limt_deg = 3.0
+"#;
+    assert!(toml::from_str::<OuterConfig>(bad).is_err());
+    let mut cfg = pd_cfg();
+    cfg.tilt_limit_deg = 95.0;
+    let e = cfg.validate().unwrap_err();
+    assert_eq!(e.key, "tilt_limit_deg");
+    assert!(e.value.contains("95"));
+    let mut cfg = pd_cfg();
+    cfg.pd.as_mut().unwrap().kd_per_s[1] = -1.0;
+    assert_eq!(cfg.validate().unwrap_err().key, "pd.kd_per_s");
+    let mut cfg = pd_cfg();
+    cfg.pd = None;
+    assert_eq!(cfg.validate().unwrap_err().key, "pd");
+}
+
+#[test]
+fn non_finite_input_gives_level_hover_target() {
+    let mut c = OuterController::new(&pd_cfg(), &MODEL, 0.02).unwrap();
+    let r = [ReferenceSample::hold(Vector3::new(0.0, 5.0, 0.0), 0.4)];
+    let input = OuterInput {
+        position_m: Vector3::new(f64::NAN, 0.0, 0.0),
+        velocity_m_s: Vector3::zeros(),
+        attitude: UnitQuaternion::identity(),
+        reference: &r,
+    };
+    let out = c.step(&input, 0.02);
+    assert_eq!(out.status, OuterStatus::NonFinite);
+    assert!((out.target.thrust_n - 9.8).abs() < 1e-12);
+    let (roll, pitch, yaw) = out.target.attitude.euler_angles();
+    assert!(roll.abs() < 1e-12 && pitch.abs() < 1e-12 && (yaw - 0.4).abs() < 1e-12);
+    assert_eq!(c.non_finite_count(), 1);
+    let empty = OuterInput {
+        reference: &[],
+        ..input
+    };
+    assert_eq!(c.step(&empty, 0.02).status, OuterStatus::NonFinite);
+}

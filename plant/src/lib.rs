@@ -1,0 +1,33 @@
+//! Quadrotor plant: rigid-body dynamics of eq. (1), the mixer of eq. (2), motors and wind.
+//!
+//! Pure library: no clock, no IPC. The `plant` binary owns the I/O.
+#![warn(missing_docs)]
+
+pub mod dynamics;
+pub mod mixer;
+
+pub use dynamics::{Plant, PlantParams, PlantState, StepInfo, Wind};
+
+/// Errors of the plant library.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum PlantError {
+    /// A physical parameter is out of range.
+    #[error("plant parameter {name} = {value} is not physical")]
+    Parameter {
+        /// Parameter name.
+        name: &'static str,
+        /// Its value.
+        value: f64,
+    },
+    /// The rotors at full speed cannot carry the weight.
+    #[error("maximum thrust {max_thrust_n:.2} N does not exceed the weight {weight_n:.2} N")]
+    CannotHover {
+        /// Maximum collective thrust [N].
+        max_thrust_n: f64,
+        /// Weight [N].
+        weight_n: f64,
+    },
+}
+
+/// Result alias of the plant library.
+pub type Result<T> = std::result::Result<T, PlantError>;

@@ -1,0 +1,217 @@
+//! The `plant` process: owns the simulation clock, publishes the vehicle state at the plant
+//! rate and applies the newest motor command. All physics is in the `plant` library.
+
+use std::process::ExitCode;
+use std::time::Duration;
+
+use anyhow::{Context, Result};
+use clap::Parser;
+use nalgebra::{UnitQuaternion, Vector3};
+
+use plant::mixer::RotorGeometry;
+use plant::{Plant, PlantParams, PlantState, Wind};
+use rig::config::{Mode, Scenario};
+use rig::exec::{CycleTimer, now_ns, pin_to_core};
+use rig::ipc::{Inbox, LOOP_BUFFER, Outbox, Wake, names, open_notifier, wait_for};
+use rig::msg::{MotorCommand, NO_SEQ, ProcessKind, Stamp, VehicleState, phase, state_flags};
+use rig::process::{Process, ProcessArgs};
+use rig::stats::CycleStats;
+
+type PlantScenario = Scenario<toml::Value, toml::Value>;
+
+fn main() -> ExitCode {
+    let args = ProcessArgs::parse();
+    match run(args) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("plant: error: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+/// Physical parameters from the scenario's `[vehicle]`.
+fn params(s: &PlantScenario) -> PlantParams {
+    let v = &s.vehicle;
+    PlantParams {
+        mass_kg: v.mass_kg,
+        gravity_m_s2: v.gravity_m_s2,
+        inertia_kg_m2: Vector3::from(v.inertia_kg_m2),
+        geometry: RotorGeometry {
+            arm_length_m: v.arm_length_m,
+            thrust_coeff_n_s2: v.thrust_coeff_n_s2,
+            drag_coeff_nm_s2: v.drag_coeff_nm_s2,
+        },
+        rotor_inertia_kg_m2: v.rotor_inertia_kg_m2,
+        motor_time_constant_s: v.motor_time_constant_s,
+        min_rotor_speed_rad_s: v.min_rotor_speed_rad_s,
+        max_rotor_speed_rad_s: v.max_rotor_speed_rad_s,
+    }
+}
+
+fn initial(s: &PlantScenario) -> PlantState {
+    let i = &s.initial;
+    let [r, p, y] = i.attitude_rpy_deg.map(f64::to_radians);
+    PlantState {
+        position_m: Vector3::from(i.position_m),
+        velocity_m_s: Vector3::from(i.velocity_m_s),
+        attitude: UnitQuaternion::from_euler_angles(r, p, y),
+        body_rates_rad_s: Vector3::zeros(),
+        rotor_speed_rad_s: [i.rotor_speed_rad_s; 4],
+    }
+}
+
+fn wind(s: &PlantScenario) -> Wind {
+    let w = &s.wind;
+    if w.enabled {
+        Wind {
+            amplitude_n: Vector3::from(w.amplitude_n),
+            frequency_hz: Vector3::from(w.frequency_hz),
+            phase_rad: Vector3::from(w.phase_rad),
+        }
+    } else {
+        Wind::calm()
+    }
+}
+
+fn run(args: ProcessArgs) -> Result<()> {
+    let scenario: PlantScenario =
+        rig::config::load(&args.config).with_context(|| format!("loading {}", args.config.display()))?;
+    let mode = args.mode;
+    let core = match mode {
+        Mode::Lockstep => scenario.lockstep.core,
+        Mode::Realtime => scenario.realtime.plant_core,
+    };
+    pin_to_core(core).context("pinning the plant")?;
+    let proc = Process::connect(ProcessKind::Plant, args).context("connecting to the rig")?;
+    let lockstep = mode == Mode::Lockstep;
+    let state_out = Outbox::<VehicleState>::open(&proc.node, names::STATE, None, lockstep)?;
+    let wake_inner = open_notifier(&proc.node, names::WAKE_INNER_STATE)?;
+    let wake_outer = open_notifier(&proc.node, names::WAKE_OUTER_STATE)?;
+    let commands = Inbox::<MotorCommand>::open(&proc.node, names::MOTOR, Some(names::WAKE_PLANT_COMMAND), LOOP_BUFFER)?;
+    let mut plant = Plant::new(params(&scenario), wind(&scenario), initial(&scenario)).context("building the plant")?;
+
+    let start = proc.ready_and_wait_start(0, Duration::from_secs(60)).context("waiting for the start command")?;
+    let mut stats = CycleStats::default();
+    let mut non_finite = 0u64;
+    let result = cycle(&proc, &scenario, &mut plant, &state_out, &wake_inner, &wake_outer, &commands, start.epoch_ns, &mut stats, &mut non_finite);
+    let (phase, sim_ns) = match &result {
+        Ok(sim) => (phase::FINISHED, *sim),
+        Err(_) => (phase::FAILED, 0),
+    };
+    proc.publish_status(phase, 0, &stats, 0, non_finite, sim_ns)?;
+    proc.write_misses(&stats)?;
+    proc.linger(Duration::from_secs(10))?;
+    result.map(|_| ())
+}
+
+/// The motor command in force.
+struct Held {
+    command: [f64; 4],
+    seq: u64,
+}
+
+impl Held {
+    /// Takes a received command and records its hop and state-to-actuation latency.
+    fn take(&mut self, c: &MotorCommand, received_ns: u64, stats: &mut CycleStats) {
+        stats.hop.record(received_ns.saturating_sub(c.stamp.publish_ns));
+        stats.e2e.record(received_ns.saturating_sub(c.stamp.source_publish_ns));
+        self.command = c.rotor_speed_rad_s;
+        self.seq = c.stamp.seq;
+    }
+}
+
+/// Runs the plant's cycles; returns the simulated time reached [ns].
+#[allow(clippy::too_many_arguments)]
+fn cycle(
+    proc: &Process,
+    s: &PlantScenario,
+    plant: &mut Plant,
+    state_out: &Outbox<VehicleState>,
+    wake_inner: &Wake,
+    wake_outer: &Wake,
+    commands: &Inbox<MotorCommand>,
+    epoch_ns: u64,
+    stats: &mut CycleStats,
+    non_finite: &mut u64,
+) -> Result<u64> {
+    let lockstep = proc.args.mode == Mode::Lockstep;
+    let steps = s.plant_steps();
+    let dt_ns = s.rates.plant_period_ns();
+    let dt_s = dt_ns as f64 * 1e-9;
+    let (inner_ratio, outer_ratio) = (s.rates.inner_ratio(), s.rates.outer_ratio());
+    let timeout_ms = s.lockstep.answer_timeout_ms;
+    let tolerance_ns = s.realtime.start_tolerance_us * 1000;
+    let mut timer = CycleTimer::new(epoch_ns, dt_ns);
+
+    // The command in force: the initial rotor speed until the first command arrives.
+    let mut held = Held { command: [s.initial.rotor_speed_rad_s; 4], seq: NO_SEQ };
+    let mut applied = held.command;
+    let mut applied_seq = NO_SEQ;
+
+    for k in 0..=steps {
+        let tick = if lockstep { None } else { Some(timer.wait()) };
+        let started = tick.map_or_else(now_ns, |t| t.woke_ns);
+        let sim_ns = k * dt_ns;
+        let st = plant.state();
+        let mut flags = if plant.on_ground() { state_flags::ON_GROUND } else { 0 };
+        if k == steps {
+            flags |= state_flags::END_OF_RUN;
+        }
+        let q = st.attitude.quaternion();
+        let publish_ns = now_ns();
+        state_out.publish(VehicleState {
+            stamp: Stamp { seq: k, publish_ns, source_seq: k, source_publish_ns: publish_ns },
+            sim_time_ns: sim_ns,
+            position_m: st.position_m.into(),
+            velocity_m_s: st.velocity_m_s.into(),
+            attitude_wxyz: [q.w, q.i, q.j, q.k],
+            body_rates_rad_s: st.body_rates_rad_s.into(),
+            rotor_speed_rad_s: st.rotor_speed_rad_s,
+            applied_command_rad_s: applied,
+            applied_command_seq: applied_seq,
+            wind_force_n: plant.wind_force_n(sim_ns as f64 * 1e-9).into(),
+            flags,
+            reserved: 0,
+        })?;
+        let inner_due = k % inner_ratio == 0;
+        if inner_due || k == steps {
+            wake_inner.notify()?;
+        }
+        if k % outer_ratio == 0 || k == steps {
+            wake_outer.notify()?;
+        }
+        if k == steps {
+            return Ok(sim_ns);
+        }
+        if lockstep && inner_due {
+            // Lockstep: time advances only once the inner loop answered this state.
+            wait_for(commands, timeout_ms, "inner-loop", &format!("the motor command for state {k}"), || proc.stop_requested(), |inbox| {
+                let mut answered = false;
+                inbox.drain(|c, t| {
+                    held.take(c, t, stats);
+                    answered |= c.stamp.source_seq == k;
+                })?;
+                Ok(answered.then_some(()))
+            })?;
+        } else {
+            commands.drain(|c, t| held.take(c, t, stats))?;
+        }
+        if proc.stop_requested()? {
+            return Err(rig::RigError::Stopped.into());
+        }
+        let info = plant.step(&held.command, sim_ns as f64 * 1e-9, dt_s);
+        *non_finite += u64::from(info.non_finite_entries > 0);
+        applied = info.applied_command_rad_s;
+        applied_seq = held.seq;
+        let ended = now_ns();
+        match tick {
+            None => stats.record_lockstep(ended - started),
+            Some(t) => {
+                stats.record_realtime(t.index, t.scheduled_ns, t.woke_ns, ended, dt_ns, tolerance_ns);
+            }
+        }
+        proc.maybe_report(0, stats, 0, *non_finite, sim_ns)?;
+    }
+    Ok(steps * dt_ns)
+}

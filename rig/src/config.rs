@@ -1,0 +1,374 @@
+//! Typed scenario configuration: the sections every process shares, loading and validation.
+//!
+//! A scenario is one self-contained TOML file (see `configs/`). The controller sections
+//! `[outer]` and `[inner]` are typed by the controller libraries; [`Scenario`] is generic over
+//! them so that each process parses the whole file strictly (`deny_unknown_fields` at every
+//! level) while only the supervisor needs to know every section's type. A process that does not
+//! care about a section instantiates it as [`toml::Value`].
+
+use std::path::{Path, PathBuf};
+
+use serde::de::DeserializeOwned;
+use serde::{Deserialize, Serialize};
+
+use crate::error::{ConfigError, Result, RigError};
+
+/// Timing mode of a run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Mode {
+    /// The plant is the clock: deterministic, as fast as the processes go.
+    Lockstep,
+    /// Every process on its own absolute-deadline timer on CLOCK_MONOTONIC.
+    Realtime,
+}
+
+impl Mode {
+    /// Lower-case name, as in the config and on the command line.
+    pub fn name(self) -> &'static str {
+        match self {
+            Mode::Lockstep => "lockstep",
+            Mode::Realtime => "realtime",
+        }
+    }
+}
+
+/// A whole scenario file. `O` and `I` are the `[outer]` and `[inner]` section types.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Scenario<O, I> {
+    /// What to run and for how long.
+    pub run: RunConfig,
+    /// Loop rates.
+    pub rates: Rates,
+    /// Realtime-mode scheduling.
+    pub realtime: RealtimeConfig,
+    /// Lockstep-mode scheduling.
+    pub lockstep: LockstepConfig,
+    /// Airframe, motors and inertia.
+    pub vehicle: Vehicle,
+    /// State at t = 0.
+    pub initial: InitialState,
+    /// The trajectory to track.
+    pub reference: ReferenceConfig,
+    /// Harmonic wind forces (paper Table 3).
+    pub wind: WindConfig,
+    /// Outer (position) loop, typed by `outer_loop::config::OuterConfig`.
+    pub outer: O,
+    /// Inner (attitude) loop, typed by `inner_loop::config::InnerConfig`.
+    pub inner: I,
+}
+
+/// `[run]`
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RunConfig {
+    /// Scenario name, used in run directory names.
+    pub name: String,
+    /// Simulated duration [s], (0, 3600].
+    pub duration_s: f64,
+    /// Default timing mode; `rig run --mode` overrides it.
+    pub mode: Mode,
+}
+
+/// `[rates]`: every rate must divide the plant rate.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Rates {
+    /// Plant integration rate [Hz], [100, 10000].
+    pub plant_hz: u32,
+    /// Inner (attitude) loop rate [Hz]; divides `plant_hz`.
+    pub inner_hz: u32,
+    /// Outer (position) loop rate [Hz]; divides `plant_hz` and is at most `inner_hz`.
+    pub outer_hz: u32,
+}
+
+impl Rates {
+    /// Plant steps per inner-loop cycle.
+    pub fn inner_ratio(&self) -> u64 {
+        u64::from(self.plant_hz / self.inner_hz)
+    }
+    /// Plant steps per outer-loop cycle.
+    pub fn outer_ratio(&self) -> u64 {
+        u64::from(self.plant_hz / self.outer_hz)
+    }
+    /// Plant step [ns].
+    pub fn plant_period_ns(&self) -> u64 {
+        1_000_000_000 / u64::from(self.plant_hz)
+    }
+}
+
+/// `[realtime]`: cores, phases and the miss tolerance for realtime runs.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RealtimeConfig {
+    /// Core the plant is pinned to (index into the cores core_affinity reports).
+    pub plant_core: usize,
+    /// Core the inner loop is pinned to.
+    pub inner_core: usize,
+    /// Core the outer loop is pinned to.
+    pub outer_core: usize,
+    /// Core the supervisor (recorder) is pinned to.
+    pub supervisor_core: usize,
+    /// Offset of the inner loop's cycle grid after the plant's [µs], below the inner period.
+    pub inner_phase_us: u64,
+    /// Offset of the outer loop's cycle grid after the plant's [µs], below the outer period.
+    pub outer_phase_us: u64,
+    /// A cycle that starts later than this after its scheduled time is a deadline miss [µs].
+    pub start_tolerance_us: u64,
+    /// Delay from the start command to the first cycle of every process [ms], [1, 5000].
+    pub start_delay_ms: u64,
+}
+
+/// `[lockstep]`
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LockstepConfig {
+    /// Core every process is pinned to in lockstep mode: the processes take turns, and a
+    /// wake-up on the same core costs ~10 µs here against ~90 µs across cores (DESIGN.md).
+    pub core: usize,
+    /// A loop that has not answered within this time aborts the run [ms], [10, 600000].
+    pub answer_timeout_ms: u64,
+}
+
+/// `[vehicle]`: paper Table 1 plus the parameters the paper leaves open (see README).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Vehicle {
+    /// Mass [kg], (0, 100].
+    pub mass_kg: f64,
+    /// Gravitational acceleration [m/s²], (0, 20].
+    pub gravity_m_s2: f64,
+    /// Principal moments of inertia `[Ixx, Iyy, Izz]` [kg m²], each > 0.
+    pub inertia_kg_m2: [f64; 3],
+    /// Rotor axis to centre of mass, `l` of eq. (2) [m], (0, 5].
+    pub arm_length_m: f64,
+    /// Thrust coefficient `b` of eq. (2) [N s²], > 0.
+    pub thrust_coeff_n_s2: f64,
+    /// Yaw drag coefficient `d` of eq. (2) [N m s²], > 0.
+    pub drag_coeff_nm_s2: f64,
+    /// Rotor inertia `I_r` of eq. (1) [kg m²], ≥ 0.
+    pub rotor_inertia_kg_m2: f64,
+    /// First-order motor time constant [s], [0, 1]; 0 means an ideal motor.
+    pub motor_time_constant_s: f64,
+    /// Lowest rotor speed [rad/s], ≥ 0.
+    pub min_rotor_speed_rad_s: f64,
+    /// Highest rotor speed [rad/s], above the hover speed.
+    pub max_rotor_speed_rad_s: f64,
+}
+
+impl Vehicle {
+    /// Rotor speed at which the four rotors carry the weight [rad/s].
+    pub fn hover_rotor_speed_rad_s(&self) -> f64 {
+        (self.mass_kg * self.gravity_m_s2 / (4.0 * self.thrust_coeff_n_s2)).sqrt()
+    }
+    /// Largest collective thrust [N].
+    pub fn max_thrust_n(&self) -> f64 {
+        4.0 * self.thrust_coeff_n_s2 * self.max_rotor_speed_rad_s.powi(2)
+    }
+    /// Smallest collective thrust [N].
+    pub fn min_thrust_n(&self) -> f64 {
+        4.0 * self.thrust_coeff_n_s2 * self.min_rotor_speed_rad_s.powi(2)
+    }
+}
+
+/// `[initial]`
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct InitialState {
+    /// Position [m]; z ≥ 0 (the ground is z = 0).
+    pub position_m: [f64; 3],
+    /// Velocity [m/s].
+    pub velocity_m_s: [f64; 3],
+    /// Roll, pitch, yaw (ZYX) [deg].
+    pub attitude_rpy_deg: [f64; 3],
+    /// Rotor speed of all four rotors at t = 0 [rad/s], within the rotor speed limits.
+    pub rotor_speed_rad_s: f64,
+}
+
+/// `[reference]`: the trajectory to track.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "lowercase", deny_unknown_fields)]
+pub enum ReferenceConfig {
+    /// The paper's helix: `x = r sin(ωt)`, `y = r cos(ωt)`, `z = z0 + c t`, constant yaw.
+    Helix {
+        /// Radius `r` [m], > 0.
+        radius_m: f64,
+        /// Angular rate `ω` [rad/s] (the paper: π/5).
+        angular_rate_rad_s: f64,
+        /// Climb rate `c` [m/s].
+        climb_rate_m_s: f64,
+        /// Height at t = 0 [m].
+        start_height_m: f64,
+        /// Yaw [rad].
+        yaw_rad: f64,
+    },
+    /// Hold a fixed point.
+    Hover {
+        /// Position [m].
+        position_m: [f64; 3],
+        /// Yaw [rad].
+        yaw_rad: f64,
+    },
+}
+
+/// `[wind]`: `F_i(t) = A_i sin(2π f_i t + φ_i)` in the world frame (paper Table 3).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct WindConfig {
+    /// Apply the wind forces.
+    pub enabled: bool,
+    /// Amplitudes `A` per world axis [N], each ≥ 0.
+    pub amplitude_n: [f64; 3],
+    /// Frequencies `f` [Hz], each ≥ 0.
+    pub frequency_hz: [f64; 3],
+    /// Phases `φ` [rad].
+    pub phase_rad: [f64; 3],
+}
+
+fn bad(key: &str, value: impl std::fmt::Display, allowed: &str) -> ConfigError {
+    ConfigError { key: key.to_owned(), value: value.to_string(), allowed: allowed.to_owned() }
+}
+
+fn finite_in(key: &str, v: f64, lo: f64, hi: f64, allowed: &str) -> std::result::Result<(), ConfigError> {
+    if v.is_finite() && v >= lo && v <= hi { Ok(()) } else { Err(bad(key, v, allowed)) }
+}
+
+fn positive(key: &str, v: f64) -> std::result::Result<(), ConfigError> {
+    if v.is_finite() && v > 0.0 { Ok(()) } else { Err(bad(key, v, "a finite value > 0")) }
+}
+
+impl<O, I> Scenario<O, I> {
+    /// Checks the shared sections: ranges, rate divisibility and physical consistency.
+    pub fn validate(&self) -> std::result::Result<(), ConfigError> {
+        let r = &self.run;
+        if !(r.duration_s.is_finite() && r.duration_s > 0.0 && r.duration_s <= 3600.0) {
+            return Err(bad("run.duration_s", r.duration_s, "(0, 3600] s"));
+        }
+        let rt = &self.rates;
+        if !(100..=10_000).contains(&rt.plant_hz) {
+            return Err(bad("rates.plant_hz", rt.plant_hz, "[100, 10000] Hz"));
+        }
+        if 1_000_000_000 % rt.plant_hz != 0 {
+            return Err(bad("rates.plant_hz", rt.plant_hz, "a rate whose period is a whole number of ns"));
+        }
+        if rt.inner_hz == 0 || rt.plant_hz % rt.inner_hz != 0 {
+            return Err(bad("rates.inner_hz", rt.inner_hz, "a rate > 0 that divides rates.plant_hz"));
+        }
+        if rt.outer_hz == 0 || rt.plant_hz % rt.outer_hz != 0 || rt.outer_hz > rt.inner_hz {
+            return Err(bad(
+                "rates.outer_hz",
+                rt.outer_hz,
+                "a rate > 0 that divides rates.plant_hz and is at most rates.inner_hz",
+            ));
+        }
+        let steps = r.duration_s * f64::from(rt.plant_hz);
+        if (steps - steps.round()).abs() > 1e-6 {
+            return Err(bad("run.duration_s", r.duration_s, "a whole number of plant steps"));
+        }
+        let re = &self.realtime;
+        let inner_period_us = 1_000_000 / u64::from(rt.inner_hz);
+        let outer_period_us = 1_000_000 / u64::from(rt.outer_hz);
+        if re.inner_phase_us >= inner_period_us {
+            return Err(bad("realtime.inner_phase_us", re.inner_phase_us, "below the inner period"));
+        }
+        if re.outer_phase_us >= outer_period_us {
+            return Err(bad("realtime.outer_phase_us", re.outer_phase_us, "below the outer period"));
+        }
+        if !(1..=5000).contains(&re.start_delay_ms) {
+            return Err(bad("realtime.start_delay_ms", re.start_delay_ms, "[1, 5000] ms"));
+        }
+        if !(10..=600_000).contains(&self.lockstep.answer_timeout_ms) {
+            return Err(bad("lockstep.answer_timeout_ms", self.lockstep.answer_timeout_ms, "[10, 600000] ms"));
+        }
+        let v = &self.vehicle;
+        finite_in("vehicle.mass_kg", v.mass_kg, f64::MIN_POSITIVE, 100.0, "(0, 100] kg")?;
+        finite_in("vehicle.gravity_m_s2", v.gravity_m_s2, f64::MIN_POSITIVE, 20.0, "(0, 20] m/s²")?;
+        for (i, axis) in ["x", "y", "z"].iter().enumerate() {
+            positive(&format!("vehicle.inertia_kg_m2[{i}] (I{axis}{axis})"), v.inertia_kg_m2[i])?;
+        }
+        finite_in("vehicle.arm_length_m", v.arm_length_m, f64::MIN_POSITIVE, 5.0, "(0, 5] m")?;
+        positive("vehicle.thrust_coeff_n_s2", v.thrust_coeff_n_s2)?;
+        positive("vehicle.drag_coeff_nm_s2", v.drag_coeff_nm_s2)?;
+        finite_in("vehicle.rotor_inertia_kg_m2", v.rotor_inertia_kg_m2, 0.0, 1.0, "[0, 1] kg m²")?;
+        finite_in("vehicle.motor_time_constant_s", v.motor_time_constant_s, 0.0, 1.0, "[0, 1] s")?;
+        finite_in("vehicle.min_rotor_speed_rad_s", v.min_rotor_speed_rad_s, 0.0, f64::MAX, "≥ 0 rad/s")?;
+        let hover = v.hover_rotor_speed_rad_s();
+        if !(v.max_rotor_speed_rad_s.is_finite() && v.max_rotor_speed_rad_s > hover) {
+            return Err(bad(
+                "vehicle.max_rotor_speed_rad_s",
+                v.max_rotor_speed_rad_s,
+                &format!("above the hover speed {hover:.1} rad/s (maximum thrust must exceed the weight)"),
+            ));
+        }
+        if v.min_rotor_speed_rad_s >= hover {
+            return Err(bad(
+                "vehicle.min_rotor_speed_rad_s",
+                v.min_rotor_speed_rad_s,
+                &format!("below the hover speed {hover:.1} rad/s"),
+            ));
+        }
+        let i = &self.initial;
+        if !i.position_m.iter().chain(&i.velocity_m_s).chain(&i.attitude_rpy_deg).all(|x| x.is_finite()) {
+            return Err(bad("initial", "non-finite value", "finite numbers"));
+        }
+        if i.position_m[2] < 0.0 {
+            return Err(bad("initial.position_m[2]", i.position_m[2], "≥ 0 m (the ground is z = 0)"));
+        }
+        finite_in(
+            "initial.rotor_speed_rad_s",
+            i.rotor_speed_rad_s,
+            v.min_rotor_speed_rad_s,
+            v.max_rotor_speed_rad_s,
+            "within [vehicle.min_rotor_speed_rad_s, vehicle.max_rotor_speed_rad_s]",
+        )?;
+        match &self.reference {
+            ReferenceConfig::Helix { radius_m, angular_rate_rad_s, climb_rate_m_s, start_height_m, yaw_rad } => {
+                positive("reference.radius_m", *radius_m)?;
+                finite_in("reference.angular_rate_rad_s", *angular_rate_rad_s, -100.0, 100.0, "[-100, 100] rad/s")?;
+                finite_in("reference.climb_rate_m_s", *climb_rate_m_s, -100.0, 100.0, "[-100, 100] m/s")?;
+                finite_in("reference.start_height_m", *start_height_m, 0.0, 1e4, "[0, 10000] m")?;
+                finite_in("reference.yaw_rad", *yaw_rad, -10.0, 10.0, "[-10, 10] rad")?;
+            }
+            ReferenceConfig::Hover { position_m, yaw_rad } => {
+                if !position_m.iter().all(|x| x.is_finite()) || position_m[2] < 0.0 {
+                    return Err(bad("reference.position_m", format!("{position_m:?}"), "finite, z ≥ 0"));
+                }
+                finite_in("reference.yaw_rad", *yaw_rad, -10.0, 10.0, "[-10, 10] rad")?;
+            }
+        }
+        let w = &self.wind;
+        for i in 0..3 {
+            finite_in(&format!("wind.amplitude_n[{i}]"), w.amplitude_n[i], 0.0, 1e3, "[0, 1000] N")?;
+            finite_in(&format!("wind.frequency_hz[{i}]"), w.frequency_hz[i], 0.0, 1e3, "[0, 1000] Hz")?;
+            finite_in(&format!("wind.phase_rad[{i}]"), w.phase_rad[i], -1e3, 1e3, "a finite phase in rad")?;
+        }
+        Ok(())
+    }
+
+    /// Number of plant steps in the run.
+    pub fn plant_steps(&self) -> u64 {
+        (self.run.duration_s * f64::from(self.rates.plant_hz)).round() as u64
+    }
+}
+
+/// Parses a scenario from TOML text. `origin` names the file in errors.
+pub fn parse<O: DeserializeOwned, I: DeserializeOwned>(text: &str, origin: &Path) -> Result<Scenario<O, I>> {
+    toml::from_str(text).map_err(|e| RigError::ConfigParse { file: origin.to_path_buf(), message: e.to_string() })
+}
+
+/// Reads, parses and validates the shared sections of a scenario file.
+pub fn load<O: DeserializeOwned, I: DeserializeOwned>(path: &Path) -> Result<Scenario<O, I>> {
+    let text = std::fs::read_to_string(path)
+        .map_err(|e| RigError::Io { what: format!("reading {}", path.display()), source: e })?;
+    let s: Scenario<O, I> = parse(&text, path)?;
+    s.validate().map_err(|e| e.in_file(path))?;
+    Ok(s)
+}
+
+impl ConfigError {
+    /// Attaches the file name.
+    pub fn in_file(self, file: &Path) -> RigError {
+        RigError::ConfigInvalid { file: PathBuf::from(file), error: self }
+    }
+}

@@ -1,0 +1,164 @@
+//! The executor's building blocks for both timing modes: the monotonic clock, the
+//! absolute-deadline cycle timer, core pinning and realtime scheduling setup.
+//!
+//! Realtime processes sleep on `clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME)` until the next
+//! point of a fixed grid `epoch + phase + k·period`, so wake-ups never drift the way a relative
+//! sleep does, and nothing busy-polls: four processes share two cores here, and a spinning
+//! process would starve its neighbour. Lockstep processes block on iceoryx2 events instead
+//! (see [`crate::ipc`]).
+
+use crate::error::{Result, RigError};
+
+/// Now on CLOCK_MONOTONIC [ns], the clock every stamp uses.
+pub fn now_ns() -> u64 {
+    let mut ts = libc::timespec { tv_sec: 0, tv_nsec: 0 };
+    // SAFETY: `ts` is a valid, writable timespec; CLOCK_MONOTONIC always exists on Linux.
+    unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts) };
+    (ts.tv_sec as u64) * 1_000_000_000 + ts.tv_nsec as u64
+}
+
+/// Sleeps until the absolute CLOCK_MONOTONIC time `deadline_ns` (returns at once if it passed).
+pub fn sleep_until_ns(deadline_ns: u64) {
+    let ts = libc::timespec {
+        tv_sec: (deadline_ns / 1_000_000_000) as libc::time_t,
+        tv_nsec: (deadline_ns % 1_000_000_000) as libc::c_long,
+    };
+    loop {
+        // SAFETY: `ts` is a valid timespec; a null remainder is allowed with TIMER_ABSTIME.
+        let rc = unsafe {
+            libc::clock_nanosleep(libc::CLOCK_MONOTONIC, libc::TIMER_ABSTIME, &ts, std::ptr::null_mut())
+        };
+        if rc != libc::EINTR {
+            return;
+        }
+    }
+}
+
+/// One cycle of a [`CycleTimer`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Tick {
+    /// Cycle index from 0.
+    pub index: u64,
+    /// When the cycle was due [ns].
+    pub scheduled_ns: u64,
+    /// When the process actually woke [ns].
+    pub woke_ns: u64,
+}
+
+impl Tick {
+    /// Start lateness against the schedule [ns].
+    pub fn lateness_ns(&self) -> u64 {
+        self.woke_ns.saturating_sub(self.scheduled_ns)
+    }
+}
+
+/// Absolute-deadline periodic timer on the grid `start + k · period`.
+///
+/// A cycle that overruns does not shift the grid: the next wake-up is the next grid point, and
+/// the skipped points are reported by [`Tick::index`] jumping (and counted as misses by the
+/// caller through [`crate::stats::CycleStats`]).
+#[derive(Debug, Clone)]
+pub struct CycleTimer {
+    start_ns: u64,
+    period_ns: u64,
+    next: u64,
+}
+
+impl CycleTimer {
+    /// A timer whose first cycle is due at `start_ns`.
+    pub fn new(start_ns: u64, period_ns: u64) -> Self {
+        Self { start_ns, period_ns: period_ns.max(1), next: 0 }
+    }
+
+    /// Period [ns].
+    pub fn period_ns(&self) -> u64 {
+        self.period_ns
+    }
+
+    /// Sleeps until the next due cycle and returns it. If the process is more than one whole
+    /// period late, the cycles in between are skipped rather than run back to back.
+    pub fn wait(&mut self) -> Tick {
+        let now = now_ns();
+        if now > self.start_ns {
+            let behind = (now - self.start_ns) / self.period_ns;
+            if behind > self.next {
+                self.next = behind;
+            }
+        }
+        let scheduled_ns = self.start_ns + self.next * self.period_ns;
+        sleep_until_ns(scheduled_ns);
+        let tick = Tick { index: self.next, scheduled_ns, woke_ns: now_ns() };
+        self.next += 1;
+        tick
+    }
+}
+
+/// Pins the calling thread to the given core index (as core_affinity lists them).
+pub fn pin_to_core(core: usize) -> Result<()> {
+    let cores = core_affinity::get_core_ids().ok_or_else(|| RigError::System {
+        what: "listing cores".into(),
+        detail: "core_affinity could not read the CPU set".into(),
+    })?;
+    let id = cores.get(core).copied().ok_or_else(|| RigError::System {
+        what: format!("pinning to core {core}"),
+        detail: format!("this machine has {} usable cores", cores.len()),
+    })?;
+    if core_affinity::set_for_current(id) {
+        Ok(())
+    } else {
+        Err(RigError::System { what: format!("pinning to core {core}"), detail: "sched_setaffinity failed".into() })
+    }
+}
+
+/// What [`setup_realtime`] achieved; each refusal is reported, never silently dropped.
+#[derive(Debug, Clone, Default)]
+pub struct RealtimeSetup {
+    /// Lines describing what was set and what the system refused.
+    pub notes: Vec<String>,
+}
+
+/// Best-effort realtime setup of the calling process: `mlockall` and SCHED_FIFO at `priority`
+/// (1–99). Refusals (no CAP_SYS_NICE, a container limit) are recorded in the notes so that the
+/// run log says so.
+pub fn setup_realtime(priority: i32) -> RealtimeSetup {
+    let mut notes = Vec::new();
+    // SAFETY: plain syscalls with valid arguments.
+    let rc = unsafe { libc::mlockall(libc::MCL_CURRENT | libc::MCL_FUTURE) };
+    if rc == 0 {
+        notes.push("mlockall: ok".to_owned());
+    } else {
+        notes.push(format!("mlockall refused: {}", std::io::Error::last_os_error()));
+    }
+    let param = libc::sched_param { sched_priority: priority };
+    // SAFETY: `param` is valid for the call; pid 0 is the calling thread's process.
+    let rc = unsafe { libc::sched_setscheduler(0, libc::SCHED_FIFO, &param) };
+    if rc == 0 {
+        notes.push(format!("SCHED_FIFO priority {priority}: ok"));
+    } else {
+        notes.push(format!(
+            "SCHED_FIFO priority {priority} refused ({}): running SCHED_OTHER",
+            std::io::Error::last_os_error()
+        ));
+    }
+    RealtimeSetup { notes }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn timer_grid_is_absolute_and_skips_when_late() {
+        let start = now_ns() + 1_000_000;
+        let mut t = CycleTimer::new(start, 1_000_000);
+        let a = t.wait();
+        assert_eq!(a.index, 0);
+        assert_eq!(a.scheduled_ns, start);
+        assert!(a.woke_ns >= start);
+        // Fall 5 periods behind: the next tick is on the grid, not immediately after `a`.
+        sleep_until_ns(start + 5_500_000);
+        let b = t.wait();
+        assert!(b.index >= 5);
+        assert_eq!(b.scheduled_ns, start + b.index * 1_000_000);
+    }
+}

@@ -1,0 +1,297 @@
+//! iceoryx2 wiring: service names, per-run isolation, and typed in/out ports.
+//!
+//! The supervisor owns the topology: [`create_services`] creates every service of a run with
+//! its buffer and overflow settings; the processes only open them ([`Outbox::open`],
+//! [`Inbox::open`]). Each run gets its own iceoryx2 `global.prefix`, so parallel runs and tests
+//! never see each other's services.
+//!
+//! Wake-ups: pub/sub wakes nobody, so every topic a lockstep process blocks on has an event
+//! service next to it. The plant notifies the inner loop only on inner ticks and the outer loop
+//! only on outer ticks, so no process wakes for a state it does not need.
+
+use std::time::Duration;
+
+use iceoryx2::port::listener::Listener;
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::prelude::*;
+
+use crate::config::Mode;
+use crate::error::{Result, RigError, ipc};
+use crate::exec::now_ns;
+use crate::msg::{AttitudeSetpoint, MotorCommand, ProcessStatus, RunControl, VehicleState};
+
+/// Service names, in one place.
+pub mod names {
+    /// Plant → everyone: [`crate::msg::VehicleState`] at the plant rate.
+    pub const STATE: &str = "quadrig/state";
+    /// Outer → inner: [`crate::msg::AttitudeSetpoint`].
+    pub const SETPOINT: &str = "quadrig/attitude_setpoint";
+    /// Inner → plant: [`crate::msg::MotorCommand`].
+    pub const MOTOR: &str = "quadrig/motor_command";
+    /// Processes → supervisor: [`crate::msg::ProcessStatus`].
+    pub const STATUS: &str = "quadrig/status";
+    /// Supervisor → processes: [`crate::msg::RunControl`].
+    pub const CONTROL: &str = "quadrig/control";
+    /// Event: a state the inner loop must answer (lockstep).
+    pub const WAKE_INNER_STATE: &str = "quadrig/wake/inner/state";
+    /// Event: a state the outer loop must answer (lockstep).
+    pub const WAKE_OUTER_STATE: &str = "quadrig/wake/outer/state";
+    /// Event: a new attitude setpoint (lockstep).
+    pub const WAKE_INNER_SETPOINT: &str = "quadrig/wake/inner/setpoint";
+    /// Event: a new motor command (lockstep).
+    pub const WAKE_PLANT_COMMAND: &str = "quadrig/wake/plant/command";
+}
+
+/// Subscriber queue depth of a controller process; must exceed the plant steps per outer cycle.
+pub const LOOP_BUFFER: usize = 256;
+/// Subscriber queue depth of the supervisor's recorder.
+pub const RECORDER_BUFFER: usize = 8192;
+
+/// A fresh, valid iceoryx2 prefix for one run: `qr<pid>_<ns>_`.
+pub fn unique_prefix() -> String {
+    format!("qr{}_{}_", std::process::id(), now_ns())
+}
+
+/// Creates a node whose services live under `prefix`.
+pub fn node(prefix: &str, name: &str) -> Result<Node<ipc::Service>> {
+    let mut config = Config::default();
+    config.global.prefix = FileName::new(prefix.as_bytes()).map_err(ipc(format!("prefix `{prefix}`")))?;
+    let node_name = NodeName::new(name).map_err(ipc(format!("node name `{name}`")))?;
+    NodeBuilder::new()
+        .name(&node_name)
+        .config(&config)
+        .signal_handling_mode(SignalHandlingMode::Disabled)
+        .create::<ipc::Service>()
+        .map_err(ipc("creating node"))
+}
+
+fn service_name(name: &str) -> Result<ServiceName> {
+    ServiceName::new(name).map_err(ipc(format!("service name `{name}`")))
+}
+
+/// Creates every service of a run (supervisor only). Lockstep runs disable overflow so that no
+/// sample is ever lost (a full queue makes the publisher wait); realtime runs overwrite the
+/// oldest sample so that a slow reader never stalls a loop, and the recorder counts the gaps.
+pub fn create_services(node: &Node<ipc::Service>, mode: Mode) -> Result<Vec<Box<dyn std::any::Any>>> {
+    let overflow = mode == Mode::Realtime;
+    let mut keep: Vec<Box<dyn std::any::Any>> = Vec::new();
+    macro_rules! pubsub {
+        ($name:expr, $t:ty) => {{
+            let s = node
+                .service_builder(&service_name($name)?)
+                .publish_subscribe::<$t>()
+                .max_publishers(4)
+                .max_subscribers(8)
+                .subscriber_max_buffer_size(RECORDER_BUFFER)
+                .history_size(0)
+                .enable_safe_overflow(overflow)
+                .create()
+                .map_err(ipc(format!("creating service {}", $name)))?;
+            keep.push(Box::new(s));
+        }};
+    }
+    pubsub!(names::STATE, VehicleState);
+    pubsub!(names::SETPOINT, AttitudeSetpoint);
+    pubsub!(names::MOTOR, MotorCommand);
+    pubsub!(names::STATUS, ProcessStatus);
+    pubsub!(names::CONTROL, RunControl);
+    for name in [
+        names::WAKE_INNER_STATE,
+        names::WAKE_OUTER_STATE,
+        names::WAKE_INNER_SETPOINT,
+        names::WAKE_PLANT_COMMAND,
+    ] {
+        let s = node
+            .service_builder(&service_name(name)?)
+            .event()
+            .max_notifiers(4)
+            .max_listeners(4)
+            .create()
+            .map_err(ipc(format!("creating event {name}")))?;
+        keep.push(Box::new(s));
+    }
+    Ok(keep)
+}
+
+/// Payload types that travel over the rig's services.
+pub trait Payload: std::fmt::Debug + Copy + ZeroCopySend + 'static {}
+impl<T: std::fmt::Debug + Copy + ZeroCopySend + 'static> Payload for T {}
+
+/// A publisher, optionally with the event that wakes its lockstep reader.
+#[derive(Debug)]
+pub struct Outbox<T: Payload> {
+    publisher: Publisher<ipc::Service, T, ()>,
+    wake: Option<Wake>,
+    topic: &'static str,
+}
+
+impl<T: Payload> Outbox<T> {
+    /// Opens the topic `topic` and, if given, the event `wake`. Lockstep publishers wait for a
+    /// full reader instead of dropping (`block_when_full`).
+    pub fn open(
+        node: &Node<ipc::Service>,
+        topic: &'static str,
+        wake: Option<&'static str>,
+        block_when_full: bool,
+    ) -> Result<Self> {
+        let service = node
+            .service_builder(&service_name(topic)?)
+            .publish_subscribe::<T>()
+            .open()
+            .map_err(ipc(format!("opening {topic}")))?;
+        let strategy =
+            if block_when_full { BackpressureStrategy::RetryUntilDelivered } else { BackpressureStrategy::DiscardData };
+        let publisher = service
+            .publisher_builder()
+            .backpressure_strategy(strategy)
+            .create()
+            .map_err(ipc(format!("publisher on {topic}")))?;
+        let wake = match wake {
+            Some(name) => Some(open_notifier(node, name)?),
+            None => None,
+        };
+        Ok(Self { publisher, wake, topic })
+    }
+
+    /// Publishes `msg` (written straight into shared memory) without waking anyone.
+    pub fn publish(&self, msg: T) -> Result<()> {
+        let sample = self.publisher.loan_uninit().map_err(ipc(format!("loan on {}", self.topic)))?;
+        sample.write_payload(msg).send().map_err(ipc(format!("send on {}", self.topic)))?;
+        Ok(())
+    }
+
+    /// Wakes the lockstep reader of this topic.
+    pub fn wake(&self) -> Result<()> {
+        match &self.wake {
+            Some(w) => w.notify(),
+            None => Ok(()),
+        }
+    }
+}
+
+/// A notifier on one of the rig's wake-up events.
+#[derive(Debug)]
+pub struct Wake {
+    notifier: Notifier<ipc::Service>,
+    name: &'static str,
+}
+
+impl Wake {
+    /// Wakes the listeners of this event.
+    pub fn notify(&self) -> Result<()> {
+        self.notifier.notify().map_err(ipc(format!("notify on {}", self.name)))?;
+        Ok(())
+    }
+}
+
+/// Opens a notifier on an event service.
+pub fn open_notifier(node: &Node<ipc::Service>, name: &'static str) -> Result<Wake> {
+    let notifier = node
+        .service_builder(&service_name(name)?)
+        .event()
+        .open()
+        .map_err(ipc(format!("opening event {name}")))?
+        .notifier_builder()
+        .create()
+        .map_err(ipc(format!("notifier on {name}")))?;
+    Ok(Wake { notifier, name })
+}
+
+/// A subscriber, optionally with the event that wakes it in lockstep mode.
+#[derive(Debug)]
+pub struct Inbox<T: Payload> {
+    subscriber: Subscriber<ipc::Service, T, ()>,
+    wake: Option<Listener<ipc::Service>>,
+    topic: &'static str,
+}
+
+impl<T: Payload> Inbox<T> {
+    /// Opens the topic `topic` with queue depth `buffer` and, if given, the event `wake`.
+    pub fn open(
+        node: &Node<ipc::Service>,
+        topic: &'static str,
+        wake: Option<&'static str>,
+        buffer: usize,
+    ) -> Result<Self> {
+        let service = node
+            .service_builder(&service_name(topic)?)
+            .publish_subscribe::<T>()
+            .open()
+            .map_err(ipc(format!("opening {topic}")))?;
+        let subscriber = service
+            .subscriber_builder()
+            .buffer_size(buffer)
+            .create()
+            .map_err(ipc(format!("subscriber on {topic}")))?;
+        let wake = match wake {
+            Some(name) => Some(
+                node.service_builder(&service_name(name)?)
+                    .event()
+                    .open()
+                    .map_err(ipc(format!("opening event {name}")))?
+                    .listener_builder()
+                    .create()
+                    .map_err(ipc(format!("listener on {name}")))?,
+            ),
+            None => None,
+        };
+        Ok(Self { subscriber, wake, topic })
+    }
+
+    /// Takes every queued sample, oldest first, calling `f(sample, receive_ns)`.
+    pub fn drain(&self, mut f: impl FnMut(&T, u64)) -> Result<usize> {
+        let mut n = 0;
+        while let Some(sample) = self.subscriber.receive().map_err(ipc(format!("receive on {}", self.topic)))? {
+            f(&sample, now_ns());
+            n += 1;
+        }
+        Ok(n)
+    }
+
+    /// Takes every queued sample and returns the newest with its receive time.
+    pub fn latest(&self) -> Result<Option<(T, u64)>> {
+        let mut last = None;
+        self.drain(|s, t| last = Some((*s, t)))?;
+        Ok(last)
+    }
+
+    /// Blocks until the wake event fires or `timeout` passes; drains the event's notifications.
+    /// Returns at once for an inbox without an event.
+    pub fn wait(&self, timeout: Duration) -> Result<()> {
+        if let Some(l) = &self.wake {
+            l.timed_wait(|_| {}, timeout).map_err(ipc(format!("wait for {}", self.topic)))?;
+        }
+        Ok(())
+    }
+}
+
+/// Slice of a lockstep wait between checks of the supervisor's stop command.
+pub const WAIT_SLICE: Duration = Duration::from_millis(20);
+
+/// Lockstep: waits on `inbox` until `take` (which drains it) yields a value, checking `stop`
+/// between slices; fails with [`RigError::Timeout`] naming `peer` after `timeout_ms`.
+pub fn wait_for<T: Payload, R>(
+    inbox: &Inbox<T>,
+    timeout_ms: u64,
+    peer: &str,
+    what: &str,
+    mut stop: impl FnMut() -> Result<bool>,
+    mut take: impl FnMut(&Inbox<T>) -> Result<Option<R>>,
+) -> Result<R> {
+    let deadline = now_ns() + timeout_ms * 1_000_000;
+    loop {
+        if let Some(r) = take(inbox)? {
+            return Ok(r);
+        }
+        if stop()? {
+            return Err(RigError::Stopped);
+        }
+        let now = now_ns();
+        if now >= deadline {
+            return Err(RigError::Timeout { peer: peer.to_owned(), what: what.to_owned(), timeout_ms });
+        }
+        inbox.wait(WAIT_SLICE.min(Duration::from_nanos(deadline - now)))?;
+    }
+}

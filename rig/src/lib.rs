@@ -1,0 +1,15 @@
+//! The library every quadrig process links: wire types and service names, typed configuration,
+//! the executor for lockstep and realtime timing, timing statistics and tracking metrics.
+#![warn(missing_docs)]
+
+pub mod config;
+pub mod error;
+pub mod exec;
+pub mod ipc;
+pub mod metrics;
+pub mod msg;
+pub mod process;
+pub mod reference;
+pub mod stats;
+
+pub use error::{ConfigError, Result, RigError};

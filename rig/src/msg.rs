@@ -1,0 +1,241 @@
+//! Wire types every process shares: `#[repr(C)]`, `Copy`, `ZeroCopySend`, with explicit type names.
+//!
+//! Every message carries a [`Stamp`]: its own sequence number and publish time, and the sequence
+//! number and publish time of the plant state it was computed from. All times are
+//! `CLOCK_MONOTONIC` nanoseconds, a clock every process on the machine shares, so hop latency is
+//! `receive − publish` and state-to-actuation latency is `receive − source_publish`.
+//!
+//! Units are in the field names. Quaternions are `[w, x, y, z]`, rotating body (FLU) to world
+//! (z up).
+
+use iceoryx2::prelude::*;
+
+/// Sequence number used when a message has no source (for example before the first command).
+pub const NO_SEQ: u64 = u64::MAX;
+
+/// Identity and timing of one message.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ZeroCopySend)]
+#[type_name("quadrig::Stamp")]
+pub struct Stamp {
+    /// Sequence number of this message on its topic, from 0.
+    pub seq: u64,
+    /// When this message was published [ns, CLOCK_MONOTONIC].
+    pub publish_ns: u64,
+    /// Sequence number of the plant state this message was computed from ([`NO_SEQ`] if none).
+    pub source_seq: u64,
+    /// Publish time of that plant state [ns, CLOCK_MONOTONIC].
+    pub source_publish_ns: u64,
+}
+
+impl Stamp {
+    /// A stamp for a message computed from nothing yet.
+    pub const fn unsourced(seq: u64, publish_ns: u64) -> Self {
+        Self { seq, publish_ns, source_seq: NO_SEQ, source_publish_ns: 0 }
+    }
+}
+
+/// Flag bits of [`VehicleState::flags`].
+pub mod state_flags {
+    /// The last state of the run: consumers finish after seeing it.
+    pub const END_OF_RUN: u32 = 1 << 0;
+    /// The vehicle rests on the ground (contact constraint active).
+    pub const ON_GROUND: u32 = 1 << 1;
+}
+
+/// The plant's truth state, published once per plant step.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[type_name("quadrig::VehicleState")]
+pub struct VehicleState {
+    /// `seq` is the plant step `k`; the source of a state is the state itself.
+    pub stamp: Stamp,
+    /// Simulated time `k · dt` [ns].
+    pub sim_time_ns: u64,
+    /// Position in the world frame [m].
+    pub position_m: [f64; 3],
+    /// Velocity in the world frame [m/s].
+    pub velocity_m_s: [f64; 3],
+    /// Attitude quaternion `[w, x, y, z]`, body → world.
+    pub attitude_wxyz: [f64; 4],
+    /// Body angular rates `[p, q, r]` [rad/s].
+    pub body_rates_rad_s: [f64; 3],
+    /// Rotor speeds, rotors 1–4 (numbering in `plant::mixer`) [rad/s].
+    pub rotor_speed_rad_s: [f64; 4],
+    /// Rotor speed command the plant applied over the step that ended at this state [rad/s].
+    pub applied_command_rad_s: [f64; 4],
+    /// Sequence number of the motor command applied over that step ([`NO_SEQ`] if none yet).
+    pub applied_command_seq: u64,
+    /// Wind force acting on the vehicle at this time, world frame [N].
+    pub wind_force_n: [f64; 3],
+    /// Bit set of [`state_flags`].
+    pub flags: u32,
+    /// Explicit padding so the layout has no implicit holes.
+    pub reserved: u32,
+}
+
+/// The outer loop's output: collective thrust and attitude for the inner loop.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[type_name("quadrig::AttitudeSetpoint")]
+pub struct AttitudeSetpoint {
+    /// Identity and source state.
+    pub stamp: Stamp,
+    /// Collective thrust `U1` [N].
+    pub thrust_n: f64,
+    /// Desired attitude `[w, x, y, z]`, body → world.
+    pub attitude_wxyz: [f64; 4],
+    /// Feed-forward yaw rate [rad/s].
+    pub yaw_rate_rad_s: f64,
+    /// Norm of the reference velocity at this time [m/s] (inner-loop gain scheduling).
+    pub reference_speed_m_s: f64,
+    /// Which outer controller ran (`outer_loop::OuterVariant::as_u32`).
+    pub controller: u32,
+    /// Outcome of this step (`outer_loop::OuterStatus` as u32: 0 ok, 1 solver fallback, 2 non-finite).
+    pub status: u32,
+    /// Compute time of this step [ns].
+    pub compute_ns: u64,
+}
+
+/// The inner loop's output: rotor speed commands for the plant.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[type_name("quadrig::MotorCommand")]
+pub struct MotorCommand {
+    /// Identity and source state.
+    pub stamp: Stamp,
+    /// Commanded rotor speeds, rotors 1–4 [rad/s].
+    pub rotor_speed_rad_s: [f64; 4],
+    /// Wrench the controller asked for before allocation: `[U1 N, τx N m, τy N m, τz N m]`.
+    pub wrench: [f64; 4],
+    /// Sequence number of the attitude setpoint used ([`NO_SEQ`] if none).
+    pub setpoint_seq: u64,
+    /// Which inner controller ran (`inner_loop::InnerVariant::as_u32`).
+    pub controller: u32,
+    /// Outcome of this step (0 ok, 1 solver fallback, 2 non-finite, 3 stale setpoint).
+    pub status: u32,
+    /// Compute time of this step [ns].
+    pub compute_ns: u64,
+}
+
+/// Which process a [`ProcessStatus`] describes.
+#[repr(u32)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
+pub enum ProcessKind {
+    /// The quadrotor simulation.
+    Plant = 0,
+    /// The attitude loop.
+    Inner = 1,
+    /// The position loop.
+    Outer = 2,
+}
+
+impl ProcessKind {
+    /// All kinds, in start order.
+    pub const ALL: [ProcessKind; 3] = [ProcessKind::Plant, ProcessKind::Inner, ProcessKind::Outer];
+
+    /// Name of the process and of its binary.
+    pub fn name(self) -> &'static str {
+        match self {
+            ProcessKind::Plant => "plant",
+            ProcessKind::Inner => "inner-loop",
+            ProcessKind::Outer => "outer-loop",
+        }
+    }
+
+    /// Decode from the wire value.
+    pub fn from_u32(v: u32) -> Option<Self> {
+        Self::ALL.into_iter().find(|k| *k as u32 == v)
+    }
+}
+
+/// Lifecycle phases of a process, as reported in [`ProcessStatus::phase`].
+pub mod phase {
+    /// All ports are open; waiting for the supervisor's start.
+    pub const READY: u32 = 1;
+    /// Cycling.
+    pub const RUNNING: u32 = 2;
+    /// Finished normally; the statistics are final.
+    pub const FINISHED: u32 = 3;
+    /// Stopped on an error; the statistics are final up to the error.
+    pub const FAILED: u32 = 4;
+}
+
+/// Summary of a latency/duration distribution [ns].
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, ZeroCopySend)]
+#[type_name("quadrig::Percentiles")]
+pub struct Percentiles {
+    /// Number of recorded values.
+    pub count: u64,
+    /// Median [ns].
+    pub p50_ns: u64,
+    /// 90th percentile [ns].
+    pub p90_ns: u64,
+    /// 99th percentile [ns].
+    pub p99_ns: u64,
+    /// 99.9th percentile [ns].
+    pub p999_ns: u64,
+    /// Maximum [ns].
+    pub max_ns: u64,
+}
+
+/// Periodic and final report of one process to the supervisor.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[type_name("quadrig::ProcessStatus")]
+pub struct ProcessStatus {
+    /// [`ProcessKind`] as u32.
+    pub process: u32,
+    /// One of [`phase`].
+    pub phase: u32,
+    /// OS process id.
+    pub pid: u32,
+    /// Controller variant the process runs (0 for the plant).
+    pub variant: u32,
+    /// When this report was published [ns, CLOCK_MONOTONIC].
+    pub publish_ns: u64,
+    /// Cycles run so far.
+    pub cycles: u64,
+    /// Cycles that missed their deadline (work ended after the period, or started too late).
+    pub deadline_misses: u64,
+    /// Of those, cycles that started later than the start tolerance.
+    pub late_starts: u64,
+    /// Numerical fallbacks taken (QP not solved, non-finite input, stale input).
+    pub fallbacks: u64,
+    /// Steps with a non-finite input or output.
+    pub non_finite: u64,
+    /// Simulated time of the newest state this process handled [ns].
+    pub sim_time_ns: u64,
+    /// Compute time per cycle.
+    pub compute: Percentiles,
+    /// Start lateness against the schedule (realtime mode).
+    pub lateness: Percentiles,
+    /// Age of the newest input at the start of the cycle.
+    pub input_age: Percentiles,
+    /// Hop latency of the main input topic (publish → receive).
+    pub hop: Percentiles,
+    /// Plant only: state publish → motor command received (state-to-actuation).
+    pub e2e: Percentiles,
+}
+
+/// Commands of the supervisor to every process.
+pub mod command {
+    /// Start cycling; realtime timers start at `RunControl::epoch_ns`.
+    pub const START: u32 = 1;
+    /// Stop now and report.
+    pub const STOP: u32 = 2;
+}
+
+/// Supervisor → processes: start and stop.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ZeroCopySend)]
+#[type_name("quadrig::RunControl")]
+pub struct RunControl {
+    /// One of [`command`].
+    pub command: u32,
+    /// Explicit padding.
+    pub reserved: u32,
+    /// Realtime mode: the common epoch of every process's cycle grid [ns, CLOCK_MONOTONIC].
+    pub epoch_ns: u64,
+}

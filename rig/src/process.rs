@@ -1,0 +1,194 @@
+//! What every controller/plant process shares: its command line, its node, the start/stop
+//! handshake with the supervisor and its status reports.
+
+use std::cell::Cell;
+use std::path::PathBuf;
+use std::time::Duration;
+
+use iceoryx2::prelude::*;
+
+use crate::config::Mode;
+use crate::error::{Result, RigError};
+use crate::exec::{now_ns, sleep_until_ns};
+use crate::ipc::{Inbox, Outbox, names};
+use crate::msg::{ProcessKind, ProcessStatus, RunControl, command, phase};
+use crate::stats::CycleStats;
+
+/// Command line of the plant and loop processes; the supervisor fills it in.
+#[derive(Debug, Clone, clap::Parser)]
+pub struct ProcessArgs {
+    /// The run's resolved scenario file.
+    #[arg(long)]
+    pub config: PathBuf,
+    /// The run directory (for files this process writes).
+    #[arg(long)]
+    pub run_dir: PathBuf,
+    /// iceoryx2 prefix of the run.
+    #[arg(long)]
+    pub iox_prefix: String,
+    /// Timing mode.
+    #[arg(long, value_parser = parse_mode)]
+    pub mode: Mode,
+}
+
+/// Parses `lockstep` / `realtime`.
+pub fn parse_mode(s: &str) -> std::result::Result<Mode, String> {
+    match s {
+        "lockstep" => Ok(Mode::Lockstep),
+        "realtime" => Ok(Mode::Realtime),
+        other => Err(format!("unknown mode `{other}`: allowed are lockstep, realtime")),
+    }
+}
+
+/// A running process's link to the supervisor.
+#[derive(Debug)]
+pub struct Process {
+    /// The process's iceoryx2 node.
+    pub node: Node<ipc::Service>,
+    /// Which process this is.
+    pub kind: ProcessKind,
+    /// The arguments it was started with.
+    pub args: ProcessArgs,
+    control: Inbox<RunControl>,
+    status: Outbox<ProcessStatus>,
+    stop: Cell<bool>,
+    last_report_ns: Cell<u64>,
+}
+
+/// Interval of the periodic status reports [ns].
+pub const REPORT_INTERVAL_NS: u64 = 500_000_000;
+
+impl Process {
+    /// Creates the node and opens the control and status services.
+    pub fn connect(kind: ProcessKind, args: ProcessArgs) -> Result<Self> {
+        let node = crate::ipc::node(&args.iox_prefix, kind.name())?;
+        let control = Inbox::open(&node, names::CONTROL, None, 16)?;
+        let status = Outbox::open(&node, names::STATUS, None, false)?;
+        Ok(Self { node, kind, args, control, status, stop: Cell::new(false), last_report_ns: Cell::new(0) })
+    }
+
+    /// True once the supervisor has sent STOP (sticky).
+    pub fn stop_requested(&self) -> Result<bool> {
+        if !self.stop.get() {
+            self.control.drain(|c, _| {
+                if c.command == command::STOP {
+                    self.stop.set(true);
+                }
+            })?;
+        }
+        Ok(self.stop.get())
+    }
+
+    /// Announces that all ports are open and waits for START; returns it (with the epoch).
+    pub fn ready_and_wait_start(&self, variant: u32, timeout: Duration) -> Result<RunControl> {
+        self.publish_status(phase::READY, variant, &CycleStats::default(), 0, 0, 0)?;
+        let deadline = now_ns() + timeout.as_nanos() as u64;
+        let mut last_ready = now_ns();
+        loop {
+            let mut start = None;
+            self.control.drain(|c, _| match c.command {
+                command::START => start = Some(*c),
+                command::STOP => self.stop.set(true),
+                _ => {}
+            })?;
+            if let Some(s) = start {
+                return Ok(s);
+            }
+            if self.stop.get() {
+                return Err(RigError::Stopped);
+            }
+            let now = now_ns();
+            if now > deadline {
+                return Err(RigError::Timeout {
+                    peer: "supervisor".into(),
+                    what: "the start command".into(),
+                    timeout_ms: timeout.as_millis() as u64,
+                });
+            }
+            // Repeat READY now and then: the supervisor may have subscribed after the first one.
+            if now - last_ready > 50_000_000 {
+                self.publish_status(phase::READY, variant, &CycleStats::default(), 0, 0, 0)?;
+                last_ready = now;
+            }
+            sleep_until_ns(now + 1_000_000);
+        }
+    }
+
+    /// Publishes a status report now.
+    pub fn publish_status(
+        &self,
+        phase: u32,
+        variant: u32,
+        stats: &CycleStats,
+        fallbacks: u64,
+        non_finite: u64,
+        sim_time_ns: u64,
+    ) -> Result<()> {
+        let now = now_ns();
+        self.last_report_ns.set(now);
+        self.status.publish(ProcessStatus {
+            process: self.kind as u32,
+            phase,
+            pid: std::process::id(),
+            variant,
+            publish_ns: now,
+            cycles: stats.cycles,
+            deadline_misses: stats.deadline_misses,
+            late_starts: stats.late_starts,
+            fallbacks,
+            non_finite,
+            sim_time_ns,
+            compute: stats.compute.percentiles(),
+            lateness: stats.lateness.percentiles(),
+            input_age: stats.input_age.percentiles(),
+            hop: stats.hop.percentiles(),
+            e2e: stats.e2e.percentiles(),
+        })
+    }
+
+    /// Publishes a RUNNING report if the last one is older than [`REPORT_INTERVAL_NS`].
+    pub fn maybe_report(
+        &self,
+        variant: u32,
+        stats: &CycleStats,
+        fallbacks: u64,
+        non_finite: u64,
+        sim_time_ns: u64,
+    ) -> Result<()> {
+        if now_ns() - self.last_report_ns.get() >= REPORT_INTERVAL_NS {
+            self.publish_status(phase::RUNNING, variant, stats, fallbacks, non_finite, sim_time_ns)?;
+        }
+        Ok(())
+    }
+
+    /// After the final report: waits until the supervisor says STOP (it has read everything this
+    /// process published) or `timeout` passes, so that no sample is lost with the process.
+    pub fn linger(&self, timeout: Duration) -> Result<()> {
+        let deadline = now_ns() + timeout.as_nanos() as u64;
+        while !self.stop_requested()? && now_ns() < deadline {
+            sleep_until_ns(now_ns() + 1_000_000);
+        }
+        Ok(())
+    }
+
+    /// Writes this process's deadline misses to `<run_dir>/misses-<process>.csv`.
+    pub fn write_misses(&self, stats: &CycleStats) -> Result<()> {
+        use std::fmt::Write as _;
+        let mut text = String::from("process,cycle,scheduled_ns,started_ns,ended_ns,late_ns,overrun_ns\n");
+        for m in &stats.misses {
+            let _ = writeln!(
+                text,
+                "{},{},{},{},{},{},{}",
+                self.kind.name(),
+                m.cycle,
+                m.scheduled_ns,
+                m.started_ns,
+                m.ended_ns,
+                m.started_ns.saturating_sub(m.scheduled_ns),
+                m.ended_ns.saturating_sub(m.scheduled_ns),
+            );
+        }
+        let path = self.args.run_dir.join(format!("misses-{}.csv", self.kind.name()));
+        std::fs::write(&path, text).map_err(|e| RigError::Io { what: format!("writing {}", path.display()), source: e })
+    }
+}

@@ -1,0 +1,187 @@
+//! Per-cycle timing statistics: compute time, start lateness, input age, hop and end-to-end
+//! latency, kept in HDR histograms and summarised as [`Percentiles`].
+
+use hdrhistogram::Histogram;
+
+use crate::msg::Percentiles;
+
+/// Highest value a histogram tracks [ns] (60 s); larger values saturate.
+const MAX_NS: u64 = 60_000_000_000;
+
+/// One HDR histogram of nanosecond values (3 significant digits).
+///
+/// `None` only if hdrhistogram rejected the constant bounds, which its documented preconditions
+/// (low ≥ 1, high ≥ 2·low, sigfig ≤ 5) rule out; recording is then a no-op instead of a panic.
+#[derive(Debug, Clone)]
+pub struct NsHistogram(Option<Histogram<u64>>);
+
+impl Default for NsHistogram {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+impl NsHistogram {
+    /// An empty histogram.
+    pub fn new() -> Self {
+        Self(Histogram::new_with_bounds(1, MAX_NS, 3).ok())
+    }
+
+    /// Records one value [ns], saturating at 60 s.
+    pub fn record(&mut self, ns: u64) {
+        if let Some(h) = &mut self.0 {
+            h.saturating_record(ns.min(MAX_NS));
+        }
+    }
+
+    /// Number of values recorded.
+    pub fn len(&self) -> u64 {
+        self.0.as_ref().map_or(0, Histogram::len)
+    }
+
+    /// True if nothing was recorded.
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// p50 / p90 / p99 / p99.9 / max.
+    pub fn percentiles(&self) -> Percentiles {
+        match &self.0 {
+            Some(h) if !h.is_empty() => Percentiles {
+                count: h.len(),
+                p50_ns: h.value_at_quantile(0.50),
+                p90_ns: h.value_at_quantile(0.90),
+                p99_ns: h.value_at_quantile(0.99),
+                p999_ns: h.value_at_quantile(0.999),
+                max_ns: h.max(),
+            },
+            _ => Percentiles::default(),
+        }
+    }
+
+    /// Non-empty buckets as `(value_ns, count)`, for plots and JSON.
+    pub fn buckets(&self) -> Vec<(u64, u64)> {
+        self.0
+            .as_ref()
+            .map(|h| h.iter_recorded().map(|v| (v.value_iterated_to(), v.count_at_value())).collect())
+            .unwrap_or_default()
+    }
+}
+
+/// One deadline miss, for `misses.csv`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Miss {
+    /// Cycle index.
+    pub cycle: u64,
+    /// When the cycle was due [ns].
+    pub scheduled_ns: u64,
+    /// When it started [ns].
+    pub started_ns: u64,
+    /// When its work ended [ns].
+    pub ended_ns: u64,
+}
+
+/// Statistics of one process's cycles.
+#[derive(Debug, Clone, Default)]
+pub struct CycleStats {
+    /// Cycles run.
+    pub cycles: u64,
+    /// Cycles whose work ended after the period, or that started later than the tolerance.
+    pub deadline_misses: u64,
+    /// Of those, late starts.
+    pub late_starts: u64,
+    /// Compute time per cycle.
+    pub compute: NsHistogram,
+    /// Start lateness (realtime only).
+    pub lateness: NsHistogram,
+    /// Age of the newest input when the cycle started.
+    pub input_age: NsHistogram,
+    /// Hop latency (publish → receive) of the main input.
+    pub hop: NsHistogram,
+    /// State-to-actuation latency (plant only).
+    pub e2e: NsHistogram,
+    /// The first misses, kept for the report (bounded).
+    pub misses: Vec<Miss>,
+}
+
+/// At most this many individual misses are kept per process.
+pub const MAX_KEPT_MISSES: usize = 10_000;
+
+impl CycleStats {
+    /// Records a lockstep cycle: compute time only (there are no deadlines).
+    pub fn record_lockstep(&mut self, compute_ns: u64) {
+        self.cycles += 1;
+        self.compute.record(compute_ns);
+    }
+
+    /// Records a realtime cycle due at `scheduled_ns` with period `period_ns`, started at
+    /// `started_ns` and finished at `ended_ns`; returns true if it is a deadline miss.
+    pub fn record_realtime(
+        &mut self,
+        cycle: u64,
+        scheduled_ns: u64,
+        started_ns: u64,
+        ended_ns: u64,
+        period_ns: u64,
+        start_tolerance_ns: u64,
+    ) -> bool {
+        self.cycles += 1;
+        let late = started_ns.saturating_sub(scheduled_ns);
+        self.lateness.record(late);
+        self.compute.record(ended_ns.saturating_sub(started_ns));
+        let late_start = late > start_tolerance_ns;
+        let overrun = ended_ns > scheduled_ns + period_ns;
+        if late_start {
+            self.late_starts += 1;
+        }
+        let miss = late_start || overrun;
+        if miss {
+            self.deadline_misses += 1;
+            if self.misses.len() < MAX_KEPT_MISSES {
+                self.misses.push(Miss { cycle, scheduled_ns, started_ns, ended_ns });
+            }
+        }
+        miss
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn percentiles_of_a_known_series() {
+        let mut h = NsHistogram::new();
+        for v in 1..=1000u64 {
+            h.record(v * 1000);
+        }
+        let p = h.percentiles();
+        assert_eq!(p.count, 1000);
+        // 3 significant digits: values are exact to within 0.1 %.
+        let near = |a: u64, b: u64| (a as f64 - b as f64).abs() <= b as f64 * 1e-3;
+        assert!(near(p.p50_ns, 500_000), "{p:?}");
+        assert!(near(p.p90_ns, 900_000), "{p:?}");
+        assert!(near(p.p99_ns, 990_000), "{p:?}");
+        assert!(near(p.p999_ns, 999_000), "{p:?}");
+        assert!(near(p.max_ns, 1_000_000), "{p:?}");
+    }
+
+    #[test]
+    fn overruns_and_late_starts_are_counted_exactly() {
+        let mut s = CycleStats::default();
+        let period = 1_000_000;
+        for k in 0..100u64 {
+            let sched = k * period;
+            let (start, end) = match k {
+                10 | 20 => (sched + 10, sched + 1_500_000), // overrun
+                30 => (sched + 300_000, sched + 310_000),   // late start past 200 µs
+                _ => (sched + 10, sched + 50_000),
+            };
+            s.record_realtime(k, sched, start, end, period, 200_000);
+        }
+        assert_eq!(s.cycles, 100);
+        assert_eq!(s.deadline_misses, 3);
+        assert_eq!(s.late_starts, 1);
+        assert_eq!(s.misses.iter().map(|m| m.cycle).collect::<Vec<_>>(), vec![10, 20, 30]);
+    }
+}

@@ -1,0 +1,66 @@
+//! `rig`: the quadrig supervisor. Starts the plant and the control loops as separate processes
+//! over iceoryx2, runs scenarios, and writes run directories.
+
+mod recorder;
+mod run;
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use clap::{Parser, Subcommand};
+
+use rig::config::Mode;
+
+#[derive(Debug, Parser)]
+#[command(name = "rig", version, about = "quadrig hardware-in-the-loop rig supervisor")]
+struct Cli {
+    #[command(subcommand)]
+    command: Cmd,
+}
+
+#[derive(Debug, Subcommand)]
+enum Cmd {
+    /// Run a scenario (default: the embedded paper helix, calm air).
+    Run {
+        /// Scenario TOML (see configs/).
+        scenario: Option<PathBuf>,
+        /// Timing mode; overrides `run.mode` of the scenario.
+        #[arg(long, value_parser = rig::process::parse_mode)]
+        mode: Option<Mode>,
+        /// Run directory to write (default: runs/<scenario>-<mode>-<unix time>).
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// iceoryx2 prefix (default: unique per run).
+        #[arg(long)]
+        iox_prefix: Option<String>,
+        /// No progress line and no summary on stdout.
+        #[arg(long)]
+        quiet: bool,
+    },
+    /// Check a scenario file without running it.
+    Check {
+        /// Scenario TOML.
+        scenario: PathBuf,
+    },
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    let result = match cli.command {
+        Cmd::Run { scenario, mode, out, iox_prefix, quiet } => {
+            run::run(&run::RunOptions { scenario, mode, out, iox_prefix, quiet }).map(|(_, ok)| ok)
+        }
+        Cmd::Check { scenario } => run::load_scenario(Some(&scenario)).map(|_| {
+            println!("{}: ok", scenario.display());
+            true
+        }),
+    };
+    match result {
+        Ok(true) => ExitCode::SUCCESS,
+        Ok(false) => ExitCode::FAILURE,
+        Err(e) => {
+            eprintln!("rig: error: {e:#}");
+            ExitCode::from(2)
+        }
+    }
+}

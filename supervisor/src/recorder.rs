@@ -1,0 +1,142 @@
+//! The run recorder: joins the plant's states with the setpoints in force, streams
+//! `trajectory.csv` at the plant rate, and keeps the samples the tracking metrics need.
+//!
+//! Row `k` holds state `k`, the reference at `t_k`, the setpoint in force at `t_k` (the newest
+//! one computed from a state at or before `k`), and the rotor command the plant applied over
+//! `[t_k, t_{k+1})`, which arrives with state `k + 1`. A row is therefore written once the next
+//! state is in; the last row repeats the last applied command. In lockstep mode every field is
+//! exact and the file is byte-identical across runs (no wall-clock value is written).
+
+use std::collections::VecDeque;
+use std::fs::File;
+use std::io::{BufWriter, Write};
+use std::path::Path;
+
+use anyhow::{Context, Result};
+
+use rig::config::ReferenceConfig;
+use rig::metrics::TrackingSample;
+use rig::msg::{AttitudeSetpoint, NO_SEQ, VehicleState};
+
+/// CSV header of `trajectory.csv`.
+pub const HEADER: &str = "t_s,ref_x_m,ref_y_m,ref_z_m,ref_vx_m_s,ref_vy_m_s,ref_vz_m_s,\
+x_m,y_m,z_m,vx_m_s,vy_m_s,vz_m_s,qw,qx,qy,qz,roll_rad,pitch_rad,yaw_rad,p_rad_s,q_rad_s,r_rad_s,\
+rotor1_rad_s,rotor2_rad_s,rotor3_rad_s,rotor4_rad_s,cmd1_rad_s,cmd2_rad_s,cmd3_rad_s,cmd4_rad_s,\
+sp_thrust_n,sp_qw,sp_qx,sp_qy,sp_qz,sp_roll_rad,sp_pitch_rad,sp_yaw_rad,\
+wind_x_n,wind_y_n,wind_z_n,state_seq,setpoint_source_seq";
+
+/// Streams the trajectory and collects the tracking samples.
+#[derive(Debug)]
+pub struct Recorder {
+    out: BufWriter<File>,
+    reference: ReferenceConfig,
+    pending: Option<VehicleState>,
+    setpoints: VecDeque<AttitudeSetpoint>,
+    in_force: Option<AttitudeSetpoint>,
+    /// Samples for the metrics, one per row.
+    pub samples: Vec<TrackingSample>,
+    /// States lost between received ones (realtime overflow), from sequence gaps.
+    pub dropped_states: u64,
+    /// Newest state seen.
+    pub last_state: Option<VehicleState>,
+    line: String,
+}
+
+/// ZYX roll, pitch, yaw of a `[w, x, y, z]` quaternion [rad].
+fn rpy(q: &[f64; 4]) -> (f64, f64, f64) {
+    let [w, x, y, z] = *q;
+    let roll = (2.0 * (w * x + y * z)).atan2(1.0 - 2.0 * (x * x + y * y));
+    let pitch = (2.0 * (w * y - z * x)).clamp(-1.0, 1.0).asin();
+    let yaw = (2.0 * (w * z + x * y)).atan2(1.0 - 2.0 * (y * y + z * z));
+    (roll, pitch, yaw)
+}
+
+impl Recorder {
+    /// Creates `path` and writes the header.
+    pub fn create(path: &Path, reference: ReferenceConfig) -> Result<Self> {
+        let file = File::create(path).with_context(|| format!("creating {}", path.display()))?;
+        let mut out = BufWriter::new(file);
+        writeln!(out, "{HEADER}")?;
+        Ok(Self {
+            out,
+            reference,
+            pending: None,
+            setpoints: VecDeque::new(),
+            in_force: None,
+            samples: Vec::new(),
+            dropped_states: 0,
+            last_state: None,
+            line: String::with_capacity(1024),
+        })
+    }
+
+    /// Queues a received setpoint (they arrive in order).
+    pub fn on_setpoint(&mut self, sp: AttitudeSetpoint) {
+        self.setpoints.push_back(sp);
+    }
+
+    /// Takes the next state; writes the row of the previous one.
+    pub fn on_state(&mut self, st: VehicleState) -> Result<()> {
+        if let Some(prev) = self.pending.take() {
+            self.dropped_states += st.stamp.seq.saturating_sub(prev.stamp.seq + 1);
+            self.write_row(&prev, &st.applied_command_rad_s)?;
+        }
+        self.last_state = Some(st);
+        self.pending = Some(st);
+        Ok(())
+    }
+
+    /// Writes the last row and flushes.
+    pub fn finish(&mut self) -> Result<()> {
+        if let Some(last) = self.pending.take() {
+            self.write_row(&last, &last.applied_command_rad_s)?;
+        }
+        self.out.flush()?;
+        Ok(())
+    }
+
+    /// Flushes what is written so far (so a crash of the supervisor loses little).
+    pub fn flush(&mut self) -> Result<()> {
+        self.out.flush()?;
+        Ok(())
+    }
+
+    fn write_row(&mut self, st: &VehicleState, cmd: &[f64; 4]) -> Result<()> {
+        use std::fmt::Write as _;
+        while let Some(front) = self.setpoints.front() {
+            if front.stamp.source_seq != NO_SEQ && front.stamp.source_seq > st.stamp.seq {
+                break;
+            }
+            self.in_force = self.setpoints.pop_front();
+        }
+        let t = st.sim_time_ns as f64 * 1e-9;
+        let r = self.reference.at(t);
+        let (roll, pitch, yaw) = rpy(&st.attitude_wxyz);
+        let l = &mut self.line;
+        l.clear();
+        let mut put = |v: f64| {
+            let _ = write!(l, "{v},");
+        };
+        put(t);
+        r.position_m.iter().chain(&r.velocity_m_s).for_each(|v| put(*v));
+        st.position_m.iter().chain(&st.velocity_m_s).chain(&st.attitude_wxyz).for_each(|v| put(*v));
+        [roll, pitch, yaw].iter().chain(&st.body_rates_rad_s).chain(&st.rotor_speed_rad_s).for_each(|v| put(*v));
+        cmd.iter().for_each(|v| put(*v));
+        match &self.in_force {
+            Some(sp) => {
+                put(sp.thrust_n);
+                sp.attitude_wxyz.iter().for_each(|v| put(*v));
+                let (a, b, c) = rpy(&sp.attitude_wxyz);
+                [a, b, c].iter().for_each(|v| put(*v));
+            }
+            None => (0..8).for_each(|_| put(f64::NAN)),
+        }
+        st.wind_force_n.iter().for_each(|v| put(*v));
+        let sp_src = self.in_force.map_or(-1, |sp| sp.stamp.source_seq as i64);
+        let _ = write!(l, "{},{}", st.stamp.seq, sp_src);
+        writeln!(self.out, "{l}")?;
+        let e = [0, 1, 2].map(|i| st.position_m[i] - r.position_m[i]);
+        self.samples.push(TrackingSample { t_s: t, error_m: e, command_rad_s: *cmd });
+        Ok(())
+    }
+}

@@ -1,0 +1,498 @@
+//! `rig run`: starts the plant and both loops as separate processes on a per-run iceoryx2
+//! prefix, waits until every one is connected, runs the scenario, records it, stops and reaps
+//! the processes, and writes the run directory. A failure of any process stops the rest, keeps
+//! what was recorded, and is written to `summary.json` under `failure`.
+
+use std::collections::BTreeMap;
+use std::fs::File;
+use std::io::{IsTerminal, Write};
+use std::os::unix::process::CommandExt;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, ExitStatus, Stdio};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, Result, anyhow, bail};
+use serde_json::{Value, json};
+
+use inner_loop::config::InnerConfig;
+use outer_loop::OuterConfig;
+use rig::config::{Mode, Scenario};
+use rig::exec::{now_ns, pin_to_core, sleep_until_ns};
+use rig::ipc::{Inbox, Outbox, RECORDER_BUFFER, create_services, names, node, unique_prefix};
+use rig::metrics::tracking;
+use rig::msg::{
+    AttitudeSetpoint, Percentiles, ProcessKind, ProcessStatus, RunControl, VehicleState, command, phase, state_flags,
+};
+
+use crate::recorder::Recorder;
+
+/// The scenario type with every section typed.
+pub type FullScenario = Scenario<OuterConfig, InnerConfig>;
+
+/// The default scenario, embedded so that `rig run` works from anywhere.
+pub const DEFAULT_SCENARIO: &str = include_str!("../../configs/helix-calm.toml");
+
+/// Options of one run.
+#[derive(Debug, Clone)]
+pub struct RunOptions {
+    /// Scenario file; `None` runs the embedded default.
+    pub scenario: Option<PathBuf>,
+    /// Timing mode override.
+    pub mode: Option<Mode>,
+    /// Run directory; default `runs/<name>-<mode>-<unix time>`.
+    pub out: Option<PathBuf>,
+    /// iceoryx2 prefix; default unique per run.
+    pub iox_prefix: Option<String>,
+    /// Suppress the progress line and the human summary.
+    pub quiet: bool,
+}
+
+static INTERRUPTED: AtomicBool = AtomicBool::new(false);
+
+extern "C" fn on_sigint(_: libc::c_int) {
+    INTERRUPTED.store(true, Ordering::SeqCst);
+}
+
+/// Loads and fully validates a scenario: shared sections and both controller sections.
+pub fn load_scenario(path: Option<&Path>) -> Result<(FullScenario, String, PathBuf)> {
+    let (text, origin) = match path {
+        Some(p) => {
+            (std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?, p.to_path_buf())
+        }
+        None => (DEFAULT_SCENARIO.to_owned(), PathBuf::from("<embedded configs/helix-calm.toml>")),
+    };
+    let s: FullScenario = rig::config::parse(&text, &origin)?;
+    s.validate().map_err(|e| e.in_file(&origin))?;
+    s.outer.validate().map_err(|e| {
+        anyhow!("{}: key `outer.{}` = {}: allowed is {}", origin.display(), e.key, e.value, e.allowed)
+    })?;
+    s.inner.validate().map_err(|e| {
+        anyhow!("{}: key `inner.{}` = {}: allowed is {}", origin.display(), e.key, e.value, e.allowed)
+    })?;
+    let hover = s.vehicle.mass_kg * s.vehicle.gravity_m_s2;
+    if (s.inner.hover_thrust_n - hover).abs() > 1e-6 * hover {
+        bail!(
+            "{}: key `inner.hover_thrust_n` = {}: allowed is the vehicle's weight m g = {hover} N",
+            origin.display(),
+            s.inner.hover_thrust_n
+        );
+    }
+    Ok((s, text, origin))
+}
+
+/// A started child process.
+struct Proc {
+    kind: ProcessKind,
+    child: Child,
+    log: PathBuf,
+    exit: Option<ExitStatus>,
+    status: Option<ProcessStatus>,
+}
+
+fn tail(path: &Path, lines: usize) -> String {
+    let text = std::fs::read_to_string(path).unwrap_or_default();
+    let all: Vec<&str> = text.lines().collect();
+    all[all.len().saturating_sub(lines)..].join("\n")
+}
+
+fn sibling_binary(name: &str) -> Result<PathBuf> {
+    let exe = std::env::current_exe().context("locating the rig executable")?;
+    let dir = exe.parent().ok_or_else(|| anyhow!("rig executable has no directory"))?;
+    let bin = dir.join(name);
+    if bin.is_file() {
+        Ok(bin)
+    } else {
+        bail!("{} not found next to {}: build the whole workspace (`cargo build --release`)", name, exe.display())
+    }
+}
+
+fn pct_us(p: &Percentiles) -> Value {
+    let us = |ns: u64| ns as f64 / 1000.0;
+    json!({
+        "count": p.count, "p50": us(p.p50_ns), "p90": us(p.p90_ns), "p99": us(p.p99_ns),
+        "p999": us(p.p999_ns), "max": us(p.max_ns),
+    })
+}
+
+/// Runs a scenario; returns the run directory and whether it succeeded.
+pub fn run(opts: &RunOptions) -> Result<(PathBuf, bool)> {
+    let (scenario, text, origin) = load_scenario(opts.scenario.as_deref())?;
+    let mode = opts.mode.unwrap_or(scenario.run.mode);
+    let run_dir = match &opts.out {
+        Some(d) => d.clone(),
+        None => PathBuf::from("runs").join(format!(
+            "{}-{}-{}",
+            scenario.run.name,
+            mode.name(),
+            std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_secs())
+        )),
+    };
+    std::fs::create_dir_all(run_dir.join("logs")).with_context(|| format!("creating {}", run_dir.display()))?;
+    let config_path = run_dir.join("config.toml");
+    let mut resolved = format!("# scenario: {}\n# mode of this run: {}\n", origin.display(), mode.name());
+    resolved.push_str(&text);
+    std::fs::write(&config_path, resolved).with_context(|| format!("writing {}", config_path.display()))?;
+
+    let prefix = opts.iox_prefix.clone().unwrap_or_else(unique_prefix);
+    let node = node(&prefix, "supervisor")?;
+    let _services = create_services(&node, mode)?;
+    let states = Inbox::<VehicleState>::open(&node, names::STATE, None, RECORDER_BUFFER)?;
+    let setpoints = Inbox::<AttitudeSetpoint>::open(&node, names::SETPOINT, None, RECORDER_BUFFER)?;
+    let statuses = Inbox::<ProcessStatus>::open(&node, names::STATUS, None, 256)?;
+    let control = Outbox::<RunControl>::open(&node, names::CONTROL, None, false)?;
+    let mut recorder = Recorder::create(&run_dir.join("trajectory.csv"), scenario.reference.clone())?;
+
+    // SAFETY: installing a handler that only stores to an atomic is async-signal-safe.
+    unsafe { libc::signal(libc::SIGINT, on_sigint as *const () as libc::sighandler_t) };
+
+    let wall = Instant::now();
+    let mut procs = Vec::new();
+    let mut failure: Option<(String, String)> = None;
+    for kind in ProcessKind::ALL {
+        let spawned = (|| -> Result<Proc> {
+            let bin = sibling_binary(kind.name())?;
+            let log = run_dir.join("logs").join(format!("{}.log", kind.name()));
+            let file = File::create(&log).with_context(|| format!("creating {}", log.display()))?;
+            let child = Command::new(&bin)
+                .arg("--config")
+                .arg(&config_path)
+                .arg("--run-dir")
+                .arg(&run_dir)
+                .arg("--iox-prefix")
+                .arg(&prefix)
+                .arg("--mode")
+                .arg(mode.name())
+                .stdin(Stdio::null())
+                .stdout(file.try_clone()?)
+                .stderr(file)
+                .process_group(0)
+                .spawn()
+                .with_context(|| format!("starting {}", bin.display()))?;
+            Ok(Proc { kind, child, log, exit: None, status: None })
+        })();
+        match spawned {
+            Ok(p) => procs.push(p),
+            Err(e) => {
+                failure = Some((kind.name().to_owned(), format!("{e:#}")));
+                break;
+            }
+        }
+    }
+
+    let sup_core = match mode {
+        Mode::Lockstep => scenario.lockstep.core,
+        Mode::Realtime => scenario.realtime.supervisor_core,
+    };
+    let mut notes = Vec::new();
+    if let Err(e) = pin_to_core(sup_core) {
+        notes.push(format!("supervisor not pinned: {e}"));
+    }
+
+    // Wait until every process is connected and ready.
+    let mut started = false;
+    let ready_deadline = Instant::now() + Duration::from_secs(30);
+    let total_ns = scenario.plant_steps() * scenario.rates.plant_period_ns();
+    let tty = std::io::stderr().is_terminal() && !opts.quiet;
+    let mut last_progress = Instant::now();
+    let mut last_flush = Instant::now();
+    let mut finished_at: Option<Instant> = None;
+    let mut got_end = false;
+    let mut pending_states: Vec<VehicleState> = Vec::with_capacity(RECORDER_BUFFER);
+
+    loop {
+        if INTERRUPTED.load(Ordering::SeqCst) && failure.is_none() {
+            failure = Some(("supervisor".into(), "interrupted (SIGINT)".into()));
+        }
+        // Statuses.
+        statuses.drain(|s, _| {
+            if let Some(p) = procs.iter_mut().find(|p| p.kind as u32 == s.process) {
+                p.status = Some(*s);
+            }
+        })?;
+        // Record: states first, then setpoints (see recorder docs).
+        pending_states.clear();
+        states.drain(|s, _| pending_states.push(*s))?;
+        setpoints.drain(|sp, _| recorder.on_setpoint(*sp))?;
+        for s in &pending_states {
+            got_end |= s.flags & state_flags::END_OF_RUN != 0;
+            recorder.on_state(*s)?;
+        }
+        // Children.
+        for p in &mut procs {
+            if p.exit.is_none() {
+                if let Some(st) = p.child.try_wait()? {
+                    p.exit = Some(st);
+                    let finished = p.status.is_some_and(|s| s.phase == phase::FINISHED);
+                    if failure.is_none() && !(st.success() && finished) {
+                        let why = format!(
+                            "{} exited ({st}) {}; last log lines:\n{}",
+                            p.kind.name(),
+                            if finished { "after finishing" } else { "before finishing" },
+                            tail(&p.log, 8)
+                        );
+                        failure = Some((p.kind.name().to_owned(), why));
+                    }
+                }
+            }
+            if failure.is_none() && p.status.is_some_and(|s| s.phase == phase::FAILED) {
+                failure = Some((p.kind.name().to_owned(), format!("{} reported a failure; see {}", p.kind.name(), p.log.display())));
+            }
+        }
+        if failure.is_some() {
+            break;
+        }
+        if !started {
+            let all_ready = procs.len() == ProcessKind::ALL.len()
+                && procs.iter().all(|p| p.status.is_some_and(|s| s.phase >= phase::READY));
+            if all_ready {
+                let epoch_ns = now_ns() + scenario.realtime.start_delay_ms * 1_000_000;
+                control.publish(RunControl { command: command::START, reserved: 0, epoch_ns })?;
+                started = true;
+            } else if Instant::now() > ready_deadline {
+                let missing: Vec<&str> = procs
+                    .iter()
+                    .filter(|p| !p.status.is_some_and(|s| s.phase >= phase::READY))
+                    .map(|p| p.kind.name())
+                    .collect();
+                failure = Some((missing.join(", "), "did not become ready within 30 s".into()));
+                break;
+            }
+        }
+        let all_finished = started && procs.iter().all(|p| p.status.is_some_and(|s| s.phase == phase::FINISHED));
+        if all_finished && got_end {
+            finished_at.get_or_insert_with(Instant::now);
+            break;
+        }
+        if last_flush.elapsed() > Duration::from_millis(500) {
+            recorder.flush()?;
+            last_flush = Instant::now();
+        }
+        if started && !opts.quiet && last_progress.elapsed() > Duration::from_millis(if tty { 100 } else { 5000 }) {
+            let sim = recorder.last_state.map_or(0, |s| s.sim_time_ns);
+            let pct = 100.0 * sim as f64 / total_ns.max(1) as f64;
+            let line = format!(
+                "[{}] t = {:6.2} / {:.2} s ({pct:3.0} %), wall {:.2} s",
+                mode.name(),
+                sim as f64 * 1e-9,
+                total_ns as f64 * 1e-9,
+                wall.elapsed().as_secs_f64()
+            );
+            if tty {
+                eprint!("\r{line}");
+            } else {
+                eprintln!("{line}");
+            }
+            last_progress = Instant::now();
+        }
+        sleep_until_ns(now_ns() + 1_000_000);
+    }
+    let wall_s = finished_at.map_or_else(|| wall.elapsed(), |t| t.duration_since(wall)).as_secs_f64();
+    if tty {
+        eprintln!();
+    }
+
+    // Stop everyone (they linger until STOP so that nothing they published is lost), reap.
+    let _ = control.publish(RunControl { command: command::STOP, reserved: 0, epoch_ns: 0 });
+    let stop_deadline = Instant::now() + Duration::from_secs(3);
+    loop {
+        statuses.drain(|s, _| {
+            if let Some(p) = procs.iter_mut().find(|p| p.kind as u32 == s.process) {
+                p.status = Some(*s);
+            }
+        })?;
+        pending_states.clear();
+        states.drain(|s, _| pending_states.push(*s))?;
+        setpoints.drain(|sp, _| recorder.on_setpoint(*sp))?;
+        for s in &pending_states {
+            recorder.on_state(*s)?;
+        }
+        for p in &mut procs {
+            if p.exit.is_none() {
+                p.exit = p.child.try_wait()?;
+            }
+        }
+        if procs.iter().all(|p| p.exit.is_some()) {
+            break;
+        }
+        if Instant::now() > stop_deadline {
+            for p in &mut procs {
+                if p.exit.is_none() {
+                    let _ = p.child.kill();
+                    p.exit = p.child.wait().ok();
+                    notes.push(format!("{} did not stop within 3 s and was killed", p.kind.name()));
+                }
+            }
+            break;
+        }
+        sleep_until_ns(now_ns() + 1_000_000);
+    }
+    if failure.is_none() {
+        for p in &procs {
+            if let Some(st) = p.exit {
+                if !st.success() {
+                    failure = Some((p.kind.name().to_owned(), format!("{} exited with {st} at the end of the run", p.kind.name())));
+                }
+            }
+        }
+    }
+    recorder.finish()?;
+
+    let summary = summarize(&scenario, mode, wall_s, &recorder, &procs, failure.as_ref(), &notes, &prefix);
+    let summary_path = run_dir.join("summary.json");
+    std::fs::write(&summary_path, serde_json::to_string_pretty(&summary)? + "\n")
+        .with_context(|| format!("writing {}", summary_path.display()))?;
+    write_timing(&run_dir, &procs)?;
+    if !opts.quiet {
+        print_summary(&summary, &run_dir);
+    }
+    if let Some((who, why)) = &failure {
+        eprintln!("rig: run failed in {who}: {why}");
+    }
+    Ok((run_dir, failure.is_none()))
+}
+
+fn process_timing(p: &Proc) -> Value {
+    match &p.status {
+        Some(s) => json!({
+            "phase": match s.phase { phase::READY => "ready", phase::RUNNING => "running", phase::FINISHED => "finished", phase::FAILED => "failed", _ => "unknown" },
+            "cycles": s.cycles,
+            "deadline_misses": s.deadline_misses,
+            "late_starts": s.late_starts,
+            "fallbacks": s.fallbacks,
+            "non_finite": s.non_finite,
+            "compute_us": pct_us(&s.compute),
+            "lateness_us": pct_us(&s.lateness),
+            "input_age_us": pct_us(&s.input_age),
+            "hop_latency_us": pct_us(&s.hop),
+        }),
+        None => json!({ "phase": "never reported" }),
+    }
+}
+
+#[allow(clippy::too_many_arguments)]
+fn summarize(
+    s: &FullScenario,
+    mode: Mode,
+    wall_s: f64,
+    rec: &Recorder,
+    procs: &[Proc],
+    failure: Option<&(String, String)>,
+    notes: &[String],
+    prefix: &str,
+) -> Value {
+    let all = tracking(&rec.samples, 0.0);
+    let late = tracking(&rec.samples, 5.0);
+    let mut timing = serde_json::Map::new();
+    let mut controllers = BTreeMap::new();
+    for p in procs {
+        timing.insert(p.kind.name().to_owned(), process_timing(p));
+        if let Some(st) = &p.status {
+            match p.kind {
+                ProcessKind::Outer => {
+                    let v = outer_loop::OuterVariant::from_u32(st.variant).map_or("unknown", |v| v.name());
+                    controllers.insert("outer", v);
+                }
+                ProcessKind::Inner => {
+                    let v = inner_loop::InnerVariant::from_u32(st.variant).map_or("unknown", |v| v.name());
+                    controllers.insert("inner", v);
+                }
+                ProcessKind::Plant => {}
+            }
+        }
+    }
+    if let Some(plant) = procs.iter().find(|p| p.kind == ProcessKind::Plant).and_then(|p| p.status.as_ref()) {
+        timing.insert("e2e_latency_us".into(), pct_us(&plant.e2e));
+    }
+    let sim_s = rec.last_state.map_or(0.0, |st| st.sim_time_ns as f64 * 1e-9);
+    json!({
+        "ok": failure.is_none(),
+        "scenario": s.run.name,
+        "mode": mode.name(),
+        "duration_s": sim_s,
+        "planned_duration_s": s.run.duration_s,
+        "wall_s": wall_s,
+        "realtime_factor": if wall_s > 0.0 { sim_s / wall_s } else { 0.0 },
+        "iox_prefix": prefix,
+        "rates_hz": { "plant": s.rates.plant_hz, "inner": s.rates.inner_hz, "outer": s.rates.outer_hz },
+        "controllers": controllers,
+        "wind": s.wind.enabled,
+        "tracking": {
+            "samples": all.samples,
+            "mean_m": all.mean_m,
+            "mae_m": all.mae_m,
+            "variance_m2": all.variance_m2,
+            "rmse_m": all.rmse_m,
+            "max_err_m": all.max_err_m,
+            "control_effort_rad_s": all.control_effort_rad_s,
+            "mae_after_5s_m": late.mae_m,
+            "rmse_after_5s_m": late.rmse_m,
+            "max_err_after_5s_m": late.max_err_m,
+        },
+        "timing": timing,
+        "recorder": { "rows": rec.samples.len(), "dropped_states": rec.dropped_states },
+        "notes": notes,
+        "failure": failure.map(|(who, why)| json!({ "process": who, "cause": why, "sim_time_s": sim_s })),
+    })
+}
+
+fn write_timing(run_dir: &Path, procs: &[Proc]) -> Result<()> {
+    let mut m = serde_json::Map::new();
+    for p in procs {
+        let mut v = process_timing(p);
+        if let (Some(s), Value::Object(o)) = (&p.status, &mut v) {
+            if p.kind == ProcessKind::Plant {
+                o.insert("e2e_latency_us".into(), pct_us(&s.e2e));
+            }
+        }
+        m.insert(p.kind.name().to_owned(), v);
+    }
+    let path = run_dir.join("timing.json");
+    std::fs::write(&path, serde_json::to_string_pretty(&Value::Object(m))? + "\n")
+        .with_context(|| format!("writing {}", path.display()))
+}
+
+fn print_summary(s: &Value, run_dir: &Path) {
+    let t = &s["tracking"];
+    let f = |v: &Value| v.as_f64().unwrap_or(f64::NAN);
+    let mut out = std::io::stdout().lock();
+    let _ = writeln!(out, "run:       {}", run_dir.display());
+    let _ = writeln!(
+        out,
+        "scenario:  {} ({}), outer {} / inner {}, {:.2} s simulated in {:.3} s wall",
+        s["scenario"].as_str().unwrap_or("?"),
+        s["mode"].as_str().unwrap_or("?"),
+        s["controllers"]["outer"].as_str().unwrap_or("?"),
+        s["controllers"]["inner"].as_str().unwrap_or("?"),
+        f(&s["duration_s"]),
+        f(&s["wall_s"]),
+    );
+    let _ = writeln!(
+        out,
+        "MAE 0-end: x {:.4}  y {:.4}  z {:.4} m   RMSE {:.4} m   max {:.4} m",
+        f(&t["mae_m"]["x"]),
+        f(&t["mae_m"]["y"]),
+        f(&t["mae_m"]["z"]),
+        f(&t["rmse_m"]),
+        f(&t["max_err_m"]),
+    );
+    let _ = writeln!(
+        out,
+        "MAE >5 s:  x {:.4}  y {:.4}  z {:.4} m",
+        f(&t["mae_after_5s_m"]["x"]),
+        f(&t["mae_after_5s_m"]["y"]),
+        f(&t["mae_after_5s_m"]["z"]),
+    );
+    for name in ["plant", "inner-loop", "outer-loop"] {
+        let p = &s["timing"][name];
+        let _ = writeln!(
+            out,
+            "{name:<11} cycles {:>6}  misses {:>4}  compute p50 {:.1} us  p99 {:.1} us  max {:.1} us",
+            p["cycles"].as_u64().unwrap_or(0),
+            p["deadline_misses"].as_u64().unwrap_or(0),
+            f(&p["compute_us"]["p50"]),
+            f(&p["compute_us"]["p99"]),
+            f(&p["compute_us"]["max"]),
+        );
+    }
+}
