@@ -29,7 +29,7 @@ use crate::{Error, Result, Wrench};
 /// Rotor speeds for a wrench.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Allocation {
-    /// Rotor speeds [rad/s], rotors 1–4 in the plant's numbering.
+    /// Rotor speeds \[rad/s\], rotors 1–4 in the plant's numbering.
     pub rotor_speed_rad_s: [f64; 4],
     /// `true` if the commanded wrench could not be produced exactly (any of steps 2–4 of the
     /// module docs reduced it, or a component was non-finite).
@@ -48,7 +48,7 @@ pub struct Allocator {
 }
 
 impl Allocator {
-    /// Builds the allocator for `geometry` and the speed range `[min, max]` [rad/s].
+    /// Builds the allocator for `geometry` and the speed range `[min, max]` \[rad/s\].
     ///
     /// Errors if a geometric constant is not positive and finite, if `0 ≤ min < max` does not
     /// hold, or if the mixer is singular.
@@ -94,13 +94,13 @@ impl Allocator {
         })
     }
 
-    /// Collective thrust range `[min, max]` [N] that equal rotor speeds can give.
+    /// Collective thrust range `[min, max]` \[N\] that equal rotor speeds can give.
     pub fn thrust_range_n(&self) -> (f64, f64) {
         let b = self.mixer[(0, 0)];
         (4.0 * b * self.min_sq, 4.0 * b * self.max_sq)
     }
 
-    /// Rotor speed range `[min, max]` [rad/s].
+    /// Rotor speed range `[min, max]` \[rad/s\].
     pub fn speed_range_rad_s(&self) -> (f64, f64) {
         (self.min_speed_rad_s, self.max_speed_rad_s)
     }

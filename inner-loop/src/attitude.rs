@@ -14,9 +14,9 @@ use nalgebra::{UnitQuaternion, Vector3};
 /// `angle_rad = η_ref − η` (so a positive error asks for a positive torque).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct AxisErrors {
-    /// Attitude error `e` [rad] about body x, y, z (see module docs).
+    /// Attitude error `e` \[rad\] about body x, y, z (see module docs).
     pub angle_rad: Vector3<f64>,
-    /// Rate error `ω − ω_sp` [rad/s], body frame.
+    /// Rate error `ω − ω_sp` \[rad/s\], body frame.
     pub rate_rad_s: Vector3<f64>,
 }
 
@@ -27,7 +27,7 @@ impl AxisErrors {
     }
 }
 
-/// Attitude error `e = 2 sign(q_e.w) vec(q_e)` with `q_e = q⁻¹ ⊗ q_sp`, body frame [rad].
+/// Attitude error `e = 2 sign(q_e.w) vec(q_e)` with `q_e = q⁻¹ ⊗ q_sp`, body frame \[rad\].
 pub fn attitude_error(
     attitude: &UnitQuaternion<f64>,
     attitude_sp: &UnitQuaternion<f64>,

@@ -5,7 +5,7 @@
 //! key as a dotted path relative to `[inner]` (e.g. `lqr.q_diag`), the value and the range.
 //!
 //! ```toml
-//! [inner]
+//! \[inner\]
 //! controller = "lqr"              # "pd" | "lqr" | "mpc"
 //! hover_thrust_n = 9.8            # thrust used when the commanded thrust is NaN/Inf
 //!
@@ -119,7 +119,7 @@ pub enum ControllerKind {
 pub struct InnerConfig {
     /// Which law runs: `"pd"`, `"lqr"` or `"mpc"`.
     pub controller: ControllerKind,
-    /// Collective thrust [N] commanded when the outer loop's thrust setpoint is NaN/Inf
+    /// Collective thrust \[N\] commanded when the outer loop's thrust setpoint is NaN/Inf
     /// (normally `m g`; 9.8 for the paper's 1 kg vehicle). Range (0, 1e4].
     pub hover_thrust_n: f64,
     /// `[inner.pd]`, required when `controller = "pd"`.
@@ -134,9 +134,9 @@ pub struct InnerConfig {
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct PdConfig {
-    /// Proportional gains [N m / rad], roll, pitch, yaw. Range [0, 1e3].
+    /// Proportional gains \[N m / rad\], roll, pitch, yaw. Range [0, 1e3].
     pub kp_nm_per_rad: [f64; 3],
-    /// Derivative gains [N m s / rad], roll, pitch, yaw. Range [0, 1e3].
+    /// Derivative gains \[N m s / rad\], roll, pitch, yaw. Range [0, 1e3].
     pub kd_nm_s_per_rad: [f64; 3],
 }
 
@@ -196,17 +196,17 @@ pub struct LqrConfig {
     pub q_diag: [f64; 4],
     /// `[q_yaw_angle, q_yaw_rate]`, same units and ranges as `q_diag`.
     pub q_yaw_diag: [f64; 2],
-    /// Torque weights `[r_roll, r_pitch, r_yaw]` [1/(N m)²]. Range (0, 1e6].
+    /// Torque weights `[r_roll, r_pitch, r_yaw]` \[1/(N m)²\]. Range (0, 1e6].
     pub r_diag: [f64; 3],
     /// `"none"`, `"speed"` or `"energy"`, see [`Scheduling`].
     pub scheduling: Scheduling,
     /// `"off"`, `"paper"` or `"exact"`, see [`Relaxation`].
     pub relaxation: Relaxation,
-    /// Relaxation factor ε [s²] of eq. (46); required unless `relaxation = "off"`. Range [0, 1].
+    /// Relaxation factor ε \[s²\] of eq. (46); required unless `relaxation = "off"`. Range [0, 1].
     pub relaxation_epsilon: Option<f64>,
-    /// Speed below which `Q` is unscaled [m/s]; required for `"speed"`. Range [0, 100].
+    /// Speed below which `Q` is unscaled \[m/s\]; required for `"speed"`. Range [0, 100].
     pub speed_low_m_s: Option<f64>,
-    /// Speed above which `Q` is scaled by `speed_q_factor` [m/s]; `> speed_low_m_s`, ≤ 100.
+    /// Speed above which `Q` is scaled by `speed_q_factor` \[m/s\]; `> speed_low_m_s`, ≤ 100.
     pub speed_high_m_s: Option<f64>,
     /// Scale of `Q` at high speed (paper: 1.4); required for `"speed"`. Range [0.1, 100].
     pub speed_q_factor: Option<f64>,
@@ -229,13 +229,13 @@ pub struct MpcConfig {
     pub q_diag: [f64; 4],
     /// Yaw stage weights, same meaning as [`LqrConfig::q_yaw_diag`].
     pub q_yaw_diag: [f64; 2],
-    /// Torque weights [1/(N m)²], roll, pitch, yaw. Range (0, 1e6].
+    /// Torque weights \[1/(N m)²\], roll, pitch, yaw. Range (0, 1e6].
     pub r_diag: [f64; 3],
-    /// Symmetric torque bound `|τ_i| ≤ limit_i` [N m], roll, pitch, yaw. Range (0, 100].
+    /// Symmetric torque bound `|τ_i| ≤ limit_i` \[N m\], roll, pitch, yaw. Range (0, 100].
     pub torque_limit_nm: [f64; 3],
     /// Clarabel iteration limit per solve. Range [1, 1000].
     pub max_iter: u32,
-    /// Clarabel wall-time limit per solve [ms]; a solve that hits it falls back. Range (0, 100].
+    /// Clarabel wall-time limit per solve \[ms\]; a solve that hits it falls back. Range (0, 100].
     pub time_limit_ms: f64,
 }
 

@@ -43,7 +43,7 @@ pub struct InnerController {
 
 impl InnerController {
     /// Builds the controller from a configuration (validated here), the vehicle model and the
-    /// inner-loop period `dt_s` [s] the gains are designed for.
+    /// inner-loop period `dt_s` \[s\] the gains are designed for.
     pub fn new(cfg: &InnerConfig, model: &AttitudeModel, dt_s: f64) -> Result<Self> {
         cfg.validate()?;
         model.validate()?;
@@ -87,12 +87,12 @@ impl InnerController {
         self.variant
     }
 
-    /// The period [s] the gains were designed for.
+    /// The period \[s\] the gains were designed for.
     pub fn design_dt_s(&self) -> f64 {
         self.design_dt_s
     }
 
-    /// One control step. `dt_s` is the time since the previous step [s]; the gains are those
+    /// One control step. `dt_s` is the time since the previous step \[s\]; the gains are those
     /// designed for the construction `dt_s` (a non-positive or non-finite `dt_s` trips the guard).
     pub fn step(&mut self, input: &InnerInput, dt_s: f64) -> InnerOutput {
         let q = usable_quaternion(&input.attitude);

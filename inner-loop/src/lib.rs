@@ -69,7 +69,7 @@ pub type Result<T> = std::result::Result<T, Error>;
 /// The rigid-body model the attitude designs use: diagonal inertia.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct AttitudeModel {
-    /// Principal moments of inertia `[Ixx, Iyy, Izz]` [kg m²] (paper Table 1: 4e-3, 4e-3, 8.4e-3).
+    /// Principal moments of inertia `[Ixx, Iyy, Izz]` \[kg m²\] (paper Table 1: 4e-3, 4e-3, 8.4e-3).
     pub inertia_kg_m2: Vector3<f64>,
 }
 
@@ -99,24 +99,24 @@ impl AttitudeModel {
 pub struct InnerInput {
     /// Measured attitude, body → world.
     pub attitude: UnitQuaternion<f64>,
-    /// Measured body rates [rad/s], body frame.
+    /// Measured body rates \[rad/s\], body frame.
     pub body_rates_rad_s: Vector3<f64>,
     /// Desired attitude, body → world.
     pub attitude_sp: UnitQuaternion<f64>,
-    /// Collective thrust `U1` [N] from the outer loop; passed through to the output.
+    /// Collective thrust `U1` \[N\] from the outer loop; passed through to the output.
     pub thrust_sp_n: f64,
-    /// Feed-forward yaw rate about world z [rad/s] (0 in the paper).
+    /// Feed-forward yaw rate about world z \[rad/s\] (0 in the paper).
     pub yaw_rate_sp_rad_s: f64,
-    /// Reference speed `|v_ref|` [m/s], used by speed gain scheduling (section 3.3).
+    /// Reference speed `|v_ref|` \[m/s\], used by speed gain scheduling (section 3.3).
     pub reference_speed_m_s: f64,
 }
 
 /// Collective thrust and body torque: `[U1, τx, τy, τz]` of eq. (2).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Wrench {
-    /// Collective thrust `U1` [N] along body +z.
+    /// Collective thrust `U1` \[N\] along body +z.
     pub thrust_n: f64,
-    /// Body torque `[τx, τy, τz]` [N m] (roll, pitch, yaw), FLU body frame.
+    /// Body torque `[τx, τy, τz]` \[N m\] (roll, pitch, yaw), FLU body frame.
     pub torque_nm: Vector3<f64>,
 }
 

@@ -258,7 +258,7 @@ impl LqrLaw {
         g
     }
 
-    /// Body torque [N m]: `τ_i = k_angle_i e_i − k_rate_i (ω_i − ω_sp,i)` at the scheduled gains.
+    /// Body torque \[N m\]: `τ_i = k_angle_i e_i − k_rate_i (ω_i − ω_sp,i)` at the scheduled gains.
     pub fn torque(&self, err: &AxisErrors, speed_m_s: f64) -> Vector3<f64> {
         let g = self.gains_at(self.schedule_factor(err, speed_m_s));
         Vector3::from_fn(|i, _| g[i][0] * err.angle_rad[i] - g[i][1] * err.rate_rad_s[i])

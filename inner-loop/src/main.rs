@@ -155,6 +155,11 @@ fn run(args: ProcessArgs) -> Result<()> {
         Mode::Realtime => scenario.realtime.inner_core,
     })
     .context("pinning the inner loop")?;
+    if mode == Mode::Realtime {
+        for note in rig::exec::setup_realtime(scenario.realtime.fifo_priority).notes {
+            eprintln!("inner-loop: realtime setup: {note}");
+        }
+    }
     let v = &scenario.vehicle;
     let dt_s = 1.0 / f64::from(scenario.rates.inner_hz);
     let ctrl = InnerController::new(

@@ -11,9 +11,9 @@ use crate::config::PdConfig;
 /// The PD law with its gains.
 #[derive(Debug, Clone, PartialEq)]
 pub struct PdLaw {
-    /// Proportional gains [N m / rad], roll, pitch, yaw.
+    /// Proportional gains \[N m / rad\], roll, pitch, yaw.
     pub kp_nm_per_rad: Vector3<f64>,
-    /// Derivative gains [N m s / rad], roll, pitch, yaw.
+    /// Derivative gains \[N m s / rad\], roll, pitch, yaw.
     pub kd_nm_s_per_rad: Vector3<f64>,
 }
 
@@ -26,7 +26,7 @@ impl PdLaw {
         }
     }
 
-    /// Body torque [N m] for the given errors.
+    /// Body torque \[N m\] for the given errors.
     pub fn torque(&self, err: &AxisErrors) -> Vector3<f64> {
         self.kp_nm_per_rad.component_mul(&err.angle_rad)
             - self.kd_nm_s_per_rad.component_mul(&err.rate_rad_s)

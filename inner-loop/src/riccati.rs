@@ -172,7 +172,6 @@ pub fn solve_care(
     z.view_mut((nx, nx), (nx, nx))
         .copy_from(&(-red.a_bar.transpose()));
     let mut iterations = 0;
-    let mut converged = false;
     while iterations < opts.max_iter {
         iterations += 1;
         let lu = z.clone().lu();
@@ -192,13 +191,11 @@ pub fn solve_care(
             return Err(fail(S, "sign iteration diverged"));
         }
         if step < opts.step_tol.max(1e-13) || (step < 1e-9 && c < 1.0 + 1e-6 && c > 1.0 - 1e-6) {
-            converged = true;
             break;
         }
     }
-    if !converged && iterations >= opts.max_iter {
-        // Not fatal yet: the Newton refinement below and the residual check decide.
-    }
+    // A sign iteration stopped by max_iter is not fatal by itself: the Newton refinement
+    // below and the residual check decide.
     let eye = DMatrix::<f64>::identity(nx, nx);
     let w11 = z.view((0, 0), (nx, nx)).clone_owned();
     let w12 = z.view((0, nx), (nx, nx)).clone_owned();
@@ -225,7 +222,7 @@ pub fn solve_care(
         let c = &red.q_bar + &p * &red.g * &p;
         let Some(next) = lyapunov(&ac, &c) else { break };
         let r_next = care_residual(&red, &next);
-        if !(r_next < residual) {
+        if r_next.is_nan() || r_next >= residual {
             break;
         }
         p = next;

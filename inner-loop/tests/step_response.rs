@@ -207,8 +207,8 @@ fn all_variants_settle_on_the_nonlinear_model() {
     let mut cases: Vec<(&str, f64, InnerVariant, f64, f64)> = CASES.to_vec();
     // PD baseline gains of the config example: measured 0.30 s, 5.1 % overshoot.
     cases.push(("pd", 0.0, InnerVariant::Pd, 0.35, 7.0));
-    // Inner MPC (N = 10, |τx| ≤ 0.5 N m): the limit is active at the start.
-    cases.push(("mpc", 0.0, InnerVariant::Mpc, 2.0, 50.0));
+    // Inner MPC (N = 10, same weights, |τx| ≤ 0.5 N m, active at the start): measured 0.41 s, 0 %.
+    cases.push(("mpc", 0.0, InnerVariant::Mpc, 0.45, 0.5));
     for (name, speed, variant, ts_max, os_max) in cases {
         let (m, v, worst) = nonlinear_response(name, speed);
         println!(

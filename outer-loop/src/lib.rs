@@ -19,8 +19,8 @@ mod error;
 pub mod kinematics;
 pub mod mpc;
 pub mod pd;
-pub mod pso;
 pub mod psmc;
+pub mod pso;
 mod types;
 
 pub use config::{ConfigError, OuterConfig};

@@ -9,7 +9,9 @@ use anyhow::{Context, Result};
 use clap::Parser;
 use nalgebra::{Quaternion, UnitQuaternion, Vector3};
 
-use outer_loop::{OuterConfig, OuterController, OuterInput, OuterStatus, ReferenceSample, VehicleModel};
+use outer_loop::{
+    OuterConfig, OuterController, OuterInput, OuterStatus, ReferenceSample, VehicleModel,
+};
 use rig::config::{Mode, Scenario};
 use rig::exec::{CycleTimer, now_ns, pin_to_core};
 use rig::ipc::{Inbox, LOOP_BUFFER, Outbox, names, wait_for};
@@ -45,8 +47,12 @@ struct Loop {
 impl Loop {
     fn compute(&mut self, state: &VehicleState, received_ns: u64) -> AttitudeSetpoint {
         let started = now_ns();
-        self.stats.hop.record(received_ns.saturating_sub(state.stamp.publish_ns));
-        self.stats.input_age.record(started.saturating_sub(state.stamp.publish_ns));
+        self.stats
+            .hop
+            .record(received_ns.saturating_sub(state.stamp.publish_ns));
+        self.stats
+            .input_age
+            .record(started.saturating_sub(state.stamp.publish_ns));
         let dt_s = match self.last_sim_ns {
             Some(last) if state.sim_time_ns > last => {
                 ((state.sim_time_ns - last) as f64 * 1e-9).clamp(0.5 * self.dt_s, 2.0 * self.dt_s)
@@ -67,7 +73,8 @@ impl Loop {
             });
         }
         let q = state.attitude_wxyz;
-        let attitude = UnitQuaternion::new_unchecked(Quaternion::new(q[0], q[1], q[2], q[3]).normalize());
+        let attitude =
+            UnitQuaternion::new_unchecked(Quaternion::new(q[0], q[1], q[2], q[3]).normalize());
         let out = self.ctrl.step(
             &OuterInput {
                 position_m: Vector3::from(state.position_m),
@@ -89,7 +96,12 @@ impl Loop {
         self.seq += 1;
         let publish_ns = now_ns();
         AttitudeSetpoint {
-            stamp: Stamp { seq, publish_ns, source_seq: state.stamp.seq, source_publish_ns: state.stamp.publish_ns },
+            stamp: Stamp {
+                seq,
+                publish_ns,
+                source_seq: state.stamp.seq,
+                source_publish_ns: state.stamp.publish_ns,
+            },
             thrust_n: out.target.thrust_n,
             attitude_wxyz: [tq.w, tq.i, tq.j, tq.k],
             yaw_rate_rad_s: out.target.yaw_rate_rad_s,
@@ -102,14 +114,19 @@ impl Loop {
 }
 
 fn run(args: ProcessArgs) -> Result<()> {
-    let scenario: OuterScenario =
-        rig::config::load(&args.config).with_context(|| format!("loading {}", args.config.display()))?;
+    let scenario: OuterScenario = rig::config::load(&args.config)
+        .with_context(|| format!("loading {}", args.config.display()))?;
     let mode = args.mode;
     pin_to_core(match mode {
         Mode::Lockstep => scenario.lockstep.core,
         Mode::Realtime => scenario.realtime.outer_core,
     })
     .context("pinning the outer loop")?;
+    if mode == Mode::Realtime {
+        for note in rig::exec::setup_realtime(scenario.realtime.fifo_priority).notes {
+            eprintln!("outer-loop: realtime setup: {note}");
+        }
+    }
     let v = &scenario.vehicle;
     let dt_s = 1.0 / f64::from(scenario.rates.outer_hz);
     let model = VehicleModel {
@@ -118,12 +135,22 @@ fn run(args: ProcessArgs) -> Result<()> {
         min_thrust_n: scenario.vehicle.min_thrust_n(),
         max_thrust_n: scenario.vehicle.max_thrust_n(),
     };
-    let ctrl = OuterController::new(&scenario.outer, &model, dt_s).context("building the outer controller")?;
+    let ctrl = OuterController::new(&scenario.outer, &model, dt_s)
+        .context("building the outer controller")?;
     let proc = Process::connect(ProcessKind::Outer, args).context("connecting to the rig")?;
     let lockstep = mode == Mode::Lockstep;
-    let states = Inbox::<VehicleState>::open(&proc.node, names::STATE, Some(names::WAKE_OUTER_STATE), LOOP_BUFFER)?;
-    let setpoints =
-        Outbox::<AttitudeSetpoint>::open(&proc.node, names::SETPOINT, Some(names::WAKE_INNER_SETPOINT), lockstep)?;
+    let states = Inbox::<VehicleState>::open(
+        &proc.node,
+        names::STATE,
+        Some(names::WAKE_OUTER_STATE),
+        LOOP_BUFFER,
+    )?;
+    let setpoints = Outbox::<AttitudeSetpoint>::open(
+        &proc.node,
+        names::SETPOINT,
+        Some(names::WAKE_INNER_SETPOINT),
+        lockstep,
+    )?;
     let variant = ctrl.variant().as_u32();
     let mut lp = Loop {
         ctrl,
@@ -136,14 +163,34 @@ fn run(args: ProcessArgs) -> Result<()> {
         last_sim_ns: None,
         dt_s,
     };
-    let start = proc.ready_and_wait_start(variant, Duration::from_secs(60)).context("waiting for the start command")?;
+    let start = proc
+        .ready_and_wait_start(variant, Duration::from_secs(60))
+        .context("waiting for the start command")?;
     let result = if lockstep {
         run_lockstep(&proc, &scenario, &mut lp, &states, &setpoints)
     } else {
-        run_realtime(&proc, &scenario, &mut lp, &states, &setpoints, start.epoch_ns)
+        run_realtime(
+            &proc,
+            &scenario,
+            &mut lp,
+            &states,
+            &setpoints,
+            start.epoch_ns,
+        )
     };
-    let ph = if result.is_ok() { phase::FINISHED } else { phase::FAILED };
-    proc.publish_status(ph, variant, &lp.stats, lp.fallbacks, lp.non_finite, lp.last_sim_ns.unwrap_or(0))?;
+    let ph = if result.is_ok() {
+        phase::FINISHED
+    } else {
+        phase::FAILED
+    };
+    proc.publish_status(
+        ph,
+        variant,
+        &lp.stats,
+        lp.fallbacks,
+        lp.non_finite,
+        lp.last_sim_ns.unwrap_or(0),
+    )?;
     proc.write_misses(&lp.stats)?;
     proc.linger(Duration::from_secs(10))?;
     result
@@ -160,15 +207,25 @@ fn run_lockstep(
     let timeout_ms = s.lockstep.answer_timeout_ms;
     let mut next_due = 0u64;
     loop {
-        let (state, received) = wait_for(states, timeout_ms, "plant", "the next state", || proc.stop_requested(), |inbox| {
-            let mut due = None;
-            inbox.drain(|st, t| {
-                if st.stamp.seq >= next_due && (st.stamp.seq % outer_ratio == 0 || st.flags & state_flags::END_OF_RUN != 0) {
-                    due = Some((*st, t));
-                }
-            })?;
-            Ok(due)
-        })?;
+        let (state, received) = wait_for(
+            states,
+            timeout_ms,
+            "plant",
+            "the next state",
+            || proc.stop_requested(),
+            |inbox| {
+                let mut due = None;
+                inbox.drain(|st, t| {
+                    if st.stamp.seq >= next_due
+                        && (st.stamp.seq % outer_ratio == 0
+                            || st.flags & state_flags::END_OF_RUN != 0)
+                    {
+                        due = Some((*st, t));
+                    }
+                })?;
+                Ok(due)
+            },
+        )?;
         if state.flags & state_flags::END_OF_RUN != 0 {
             return Ok(());
         }
@@ -178,7 +235,13 @@ fn run_lockstep(
         setpoints.publish(sp)?;
         setpoints.wake()?;
         lp.stats.record_lockstep(now_ns() - started);
-        proc.maybe_report(sp.controller, &lp.stats, lp.fallbacks, lp.non_finite, state.sim_time_ns)?;
+        proc.maybe_report(
+            sp.controller,
+            &lp.stats,
+            lp.fallbacks,
+            lp.non_finite,
+            state.sim_time_ns,
+        )?;
     }
 }
 
@@ -202,14 +265,29 @@ fn run_realtime(
         if let Some(latest) = states.latest()? {
             state = Some(latest);
         }
-        let Some((st, received)) = state else { continue };
+        let Some((st, received)) = state else {
+            continue;
+        };
         if st.flags & state_flags::END_OF_RUN != 0 {
             return Ok(());
         }
         let sp = lp.compute(&st, received);
         setpoints.publish(sp)?;
         let ended = now_ns();
-        lp.stats.record_realtime(tick.index, tick.scheduled_ns, tick.woke_ns, ended, period_ns, tolerance_ns);
-        proc.maybe_report(sp.controller, &lp.stats, lp.fallbacks, lp.non_finite, st.sim_time_ns)?;
+        lp.stats.record_realtime(
+            tick.index,
+            tick.scheduled_ns,
+            tick.woke_ns,
+            ended,
+            period_ns,
+            tolerance_ns,
+        );
+        proc.maybe_report(
+            sp.controller,
+            &lp.stats,
+            lp.fallbacks,
+            lp.non_finite,
+            st.sim_time_ns,
+        )?;
     }
 }

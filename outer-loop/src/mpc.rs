@@ -23,11 +23,13 @@
 //! q_vel, q_int)`; inputs after the control horizon are held (`ũ_i = ũ_{Nu−1}`, i >= Nu).
 //!
 //! # QP (condensed: states eliminated)
+//! So the problem is a small SOCP (Clarabel handles cones natively).
 //! Decision vector `[ũx_0..Nu−1, ũy_0..Nu−1, ũz_0..Nu−1, (s_x, s_y, s_z)]`: `3 Nu`
 //! variables, plus 3 slacks when a speed limit is set. Constraints, all as `G x <= h`:
 //! - thrust `min <= U1r_c + ũz_c <= max` (2 Nu rows),
-//! - tilt: (ux, uy) inside the octagon inscribed in the disc of radius `sin(tilt_limit)`
-//!   (8 Nu rows; guarantees `ux² + uy² <= sin² limit`, loses at most 7.6 % of the radius),
+//! - tilt: `‖(uxr_c + ũx_c, uyr_c + ũy_c)‖ <= sin(tilt_limit)`, the exact disc, as one
+//!   3-dimensional second-order cone per control move (3 Nu rows) — an inscribed
+//!   octagon (linear rows) lost 7.6 % of the tilt and made the wind case untrackable,
 //! - optional speed `|v_r,i + ṽ_i| <= v_max + s_a`, i = 1..Np, with `s_a >= 0` penalised by
 //!   `1e4 s + 1e3 s²` (exact penalty: equals the hard constraint whenever that is
 //!   feasible, and keeps the QP feasible when it is not) (6 Np + 3 rows).
@@ -36,8 +38,7 @@
 
 use clarabel::algebra::CscMatrix;
 use clarabel::solver::{
-    DefaultSettings, DefaultSettingsBuilder, DefaultSolver, IPSolver, SolverStatus,
-    SupportedConeT,
+    DefaultSettings, DefaultSettingsBuilder, DefaultSolver, IPSolver, SolverStatus, SupportedConeT,
 };
 use nalgebra::{DMatrix, Matrix3, Vector3};
 
@@ -162,9 +163,10 @@ impl Mpc {
         3 * self.nu + if self.max_speed_m_s.is_some() { 3 } else { 0 }
     }
 
-    /// Number of QP inequality rows: 10 N_u (+6 N_p + 3 with a speed limit).
+    /// Number of constraint rows: 2 N_u thrust rows + 3 N_u second-order-cone rows
+    /// (+6 N_p + 3 with a speed limit).
     pub fn num_constraints(&self) -> usize {
-        10 * self.nu
+        5 * self.nu
             + if self.max_speed_m_s.is_some() {
                 6 * self.np + 3
             } else {
@@ -217,7 +219,13 @@ impl Mpc {
         Vector3::new(-dp, -dv, 0.0)
     }
 
-    fn predict(&self, e0: &Vector3<f64>, b: f64, reference: &[ReferenceSample], a: usize) -> Prediction {
+    fn predict(
+        &self,
+        e0: &Vector3<f64>,
+        b: f64,
+        reference: &[ReferenceSample],
+        a: usize,
+    ) -> Prediction {
         let (np, nu) = (self.np, self.nu);
         let am = self.a_matrix();
         let mut m = nalgebra::OMatrix::<f64, nalgebra::U3, nalgebra::Dyn>::zeros(nu);
@@ -310,20 +318,10 @@ impl Mpc {
             h.push(rhs);
             row += 1;
         };
-        let r_oct = self.tilt_limit_rad.sin() * (std::f64::consts::PI / 8.0).cos();
-        let r_diag = std::f64::consts::SQRT_2 * r_oct;
         for (c, ur) in u_ref.iter().enumerate().take(nu) {
-            let (jx, jy, jz) = (c, nu + c, 2 * nu + c);
+            let jz = 2 * nu + c;
             push_row(&[(jz, 1.0)], self.max_thrust_n - ur[2], &mut h);
             push_row(&[(jz, -1.0)], ur[2] - self.min_thrust_n, &mut h);
-            push_row(&[(jx, 1.0)], r_oct - ur[0], &mut h);
-            push_row(&[(jx, -1.0)], r_oct + ur[0], &mut h);
-            push_row(&[(jy, 1.0)], r_oct - ur[1], &mut h);
-            push_row(&[(jy, -1.0)], r_oct + ur[1], &mut h);
-            push_row(&[(jx, 1.0), (jy, 1.0)], r_diag - ur[0] - ur[1], &mut h);
-            push_row(&[(jx, -1.0), (jy, -1.0)], r_diag + ur[0] + ur[1], &mut h);
-            push_row(&[(jx, 1.0), (jy, -1.0)], r_diag - ur[0] + ur[1], &mut h);
-            push_row(&[(jx, -1.0), (jy, 1.0)], r_diag + ur[0] - ur[1], &mut h);
         }
         if let Some(vmax) = speed {
             let mut coefs = Vec::with_capacity(nu + 1);
@@ -343,6 +341,14 @@ impl Mpc {
                 push_row(&[(js, -1.0)], 0.0, &mut h);
             }
         }
+        let n_lin = h.len();
+        // tilt: (sin(limit), uxr + ũx, uyr + ũy) in the second-order cone, one per c
+        let s_lim = self.tilt_limit_rad.sin();
+        for (c, ur) in u_ref.iter().enumerate().take(nu) {
+            push_row(&[], s_lim, &mut h);
+            push_row(&[(c, -1.0)], ur[0], &mut h);
+            push_row(&[(nu + c, -1.0)], ur[1], &mut h);
+        }
         let m_rows = h.len();
         let g = CscMatrix::new_from_triplets(m_rows, n, gi, gj, gv);
         let mut pi = Vec::new();
@@ -359,12 +365,13 @@ impl Mpc {
             }
         }
         let pm = CscMatrix::new_from_triplets(n, n, pi, pj, pv);
-        let cones = [SupportedConeT::NonnegativeConeT(m_rows)];
-        let mut solver =
-            match DefaultSolver::new(&pm, &q, &g, &h, &cones, self.settings.clone()) {
-                Ok(s) => s,
-                Err(_) => return unsolved(SolverStatus::NumericalError),
-            };
+        let mut cones = Vec::with_capacity(1 + nu);
+        cones.push(SupportedConeT::NonnegativeConeT(n_lin));
+        cones.extend((0..nu).map(|_| SupportedConeT::SecondOrderConeT(3)));
+        let mut solver = match DefaultSolver::new(&pm, &q, &g, &h, &cones, self.settings.clone()) {
+            Ok(s) => s,
+            Err(_) => return unsolved(SolverStatus::NumericalError),
+        };
         solver.solve();
         let sol = &solver.solution;
         if sol.status != SolverStatus::Solved || sol.x.iter().any(|v| !v.is_finite()) {
@@ -385,10 +392,7 @@ impl Mpc {
             .map(|i| {
                 let mut e = [Vector3::zeros(); 3];
                 for (a, pred) in preds.iter().enumerate() {
-                    let ua = nalgebra::DVector::from_iterator(
-                        nu,
-                        (0..nu).map(|k| x[a * nu + k]),
-                    );
+                    let ua = nalgebra::DVector::from_iterator(nu, (0..nu).map(|k| x[a * nu + k]));
                     e[a] = &pred.m[i] * ua + pred.c[i];
                 }
                 e
@@ -402,6 +406,195 @@ impl Mpc {
             reference_inputs: u_ref,
             predicted_errors,
             objective: sol.obj_val,
+        }
+    }
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
+mod tests {
+    use super::*;
+    use nalgebra::Vector3;
+
+    fn helix(t: f64) -> ReferenceSample {
+        let w = std::f64::consts::PI / 5.0;
+        let (s, c) = (w * t).sin_cos();
+        ReferenceSample {
+            position_m: Vector3::new(5.0 * s, 5.0 * c, 0.5 * t),
+            velocity_m_s: Vector3::new(5.0 * w * c, -5.0 * w * s, 0.5),
+            acceleration_m_s2: Vector3::new(-5.0 * w * w * s, -5.0 * w * w * c, 0.0),
+            yaw_rad: 0.0,
+        }
+    }
+
+    fn cfg(np: usize, nu: usize) -> MpcConfig {
+        MpcConfig {
+            prediction_horizon: np,
+            control_horizon: nu,
+            q_z_diag: [40.0, 1.0],
+            q_z_integral: 0.5,
+            r_z: 1.0,
+            q_xy_diag: [40.0, 30.0, 1.0, 2.0],
+            q_xy_integral: 0.7,
+            r_xy_diag: [1.0, 1.5],
+            integral_limit_m_s: 2.0,
+            max_speed_m_s: None,
+        }
+    }
+
+    const WIDE: VehicleModel = VehicleModel {
+        mass_kg: 1.0,
+        gravity_m_s2: 9.8,
+        min_thrust_n: 0.0,
+        max_thrust_n: 1000.0,
+    };
+
+    /// Independent finite-horizon LQ with affine term by backward Riccati recursion.
+    fn riccati(
+        a: &Matrix3<f64>,
+        b: &Vector3<f64>,
+        d: &[Vector3<f64>],
+        q: &Matrix3<f64>,
+        r: f64,
+        e0: &Vector3<f64>,
+    ) -> Vec<f64> {
+        let n = d.len();
+        let mut p = *q;
+        let mut pv = Vector3::zeros();
+        let mut gains = vec![(Vector3::zeros(), 0.0); n];
+        for i in (0..n).rev() {
+            let s = r + (b.transpose() * p * b)[0];
+            let kk = (b.transpose() * p * a) / s; // 1x3
+            let kf = (b.transpose() * (p * d[i] + pv))[0] / s;
+            let acl = a - b * kk;
+            let qi = if i == 0 { Matrix3::zeros() } else { *q };
+            let p_new = qi + acl.transpose() * p * acl + kk.transpose() * r * kk;
+            let pv_new = acl.transpose() * (p * (d[i] - b * kf) + pv) + kk.transpose() * (r * kf);
+            gains[i] = (kk.transpose(), kf);
+            p = p_new;
+            pv = pv_new;
+        }
+        let mut e = *e0;
+        let mut u = Vec::with_capacity(n);
+        for i in 0..n {
+            let ui = -(gains[i].0.dot(&e)) - gains[i].1;
+            u.push(ui);
+            e = a * e + b * ui + d[i];
+        }
+        u
+    }
+
+    #[test]
+    fn unconstrained_mpc_equals_riccati_lq() {
+        // GIVEN Nu = Np and constraints far from active, THEN Clarabel's plan equals the
+        // backward Riccati solution of the same affine LQ problem to 1e-6.
+        let np = 20;
+        let mut mpc = Mpc::new(&cfg(np, np), &WIDE, 80f64.to_radians(), 0.02);
+        let refs: Vec<_> = (0..=np).map(|i| helix(1.3 + 0.02 * i as f64)).collect();
+        let lin = Linearisation {
+            thrust_n: 10.4,
+            cos_tilt: 0.95,
+        };
+        let e0 = [
+            Vector3::new(0.04, -0.02, 0.05),
+            Vector3::new(-0.03, 0.04, -0.3),
+            Vector3::new(0.1, 0.05, 0.02),
+        ];
+        let sol = mpc.solve(&MpcProblem {
+            error0: e0,
+            reference: &refs,
+            lin,
+        });
+        assert_eq!(sol.status, SolverStatus::Solved);
+        let b = mpc.input_gains(&lin);
+        for a in 0..3 {
+            let d: Vec<_> = (0..np)
+                .map(|i| mpc.reference_residual(&refs[i], &refs[i + 1], a))
+                .collect();
+            let qd = Matrix3::from_diagonal(&Vector3::from(mpc.state_weights()[a]));
+            let bv = Vector3::new(0.0, 0.02 * b[a], 0.0);
+            let u = riccati(
+                &mpc.a_matrix(),
+                &bv,
+                &d,
+                &qd,
+                mpc.input_weights()[a],
+                &e0[a],
+            );
+            for (i, ui) in u.iter().enumerate() {
+                let got = sol.delta_inputs[i][a];
+                assert!((got - ui).abs() < 1e-6, "axis {a} step {i}: {got} vs {ui}");
+            }
+        }
+    }
+
+    #[test]
+    fn move_blocked_mpc_equals_batch_least_squares() {
+        // GIVEN Nu < Np, THEN the plan equals the dense batch least-squares optimum.
+        let (np, nu) = (30, 6);
+        let mut mpc = Mpc::new(&cfg(np, nu), &WIDE, 80f64.to_radians(), 0.02);
+        let refs: Vec<_> = (0..=np).map(|i| helix(0.4 + 0.02 * i as f64)).collect();
+        let lin = Linearisation {
+            thrust_n: 9.9,
+            cos_tilt: 1.0,
+        };
+        let e0 = [
+            Vector3::new(0.1, 0.1, 0.0),
+            Vector3::new(-0.2, 0.0, 0.1),
+            Vector3::new(0.05, -0.1, 0.0),
+        ];
+        let sol = mpc.solve(&MpcProblem {
+            error0: e0,
+            reference: &refs,
+            lin,
+        });
+        assert_eq!(sol.status, SolverStatus::Solved);
+        let b = mpc.input_gains(&lin);
+        let am = mpc.a_matrix();
+        for a in 0..3 {
+            // stack e_i = Σ ... by simulating unit inputs (superposition)
+            let sim = |u: &[f64]| {
+                let mut e = e0[a];
+                let mut out = Vec::new();
+                for i in 0..np {
+                    let ui = u[i.min(nu - 1)];
+                    e = am * e
+                        + Vector3::new(0.0, 0.02 * b[a] * ui, 0.0)
+                        + mpc.reference_residual(&refs[i], &refs[i + 1], a);
+                    out.push(e);
+                }
+                out
+            };
+            let base = sim(&vec![0.0; nu]);
+            let w = mpc.state_weights()[a].map(f64::sqrt);
+            let rows = 3 * np + nu;
+            let mut g = DMatrix::<f64>::zeros(rows, nu);
+            let mut y = nalgebra::DVector::<f64>::zeros(rows);
+            for c in 0..nu {
+                let mut u = vec![0.0; nu];
+                u[c] = 1.0;
+                let col = sim(&u);
+                for i in 0..np {
+                    for s in 0..3 {
+                        g[(3 * i + s, c)] = w[s] * (col[i][s] - base[i][s]);
+                    }
+                }
+                g[(3 * np + c, c)] = mpc.input_weights()[a].sqrt();
+            }
+            for i in 0..np {
+                for s in 0..3 {
+                    y[3 * i + s] = -w[s] * base[i][s];
+                }
+            }
+            let u = g.svd(true, true).solve(&y, 1e-14).unwrap();
+            for c in 0..nu {
+                let got = sol.delta_inputs[c][a];
+                assert!(
+                    (got - u[c]).abs() < 1e-6,
+                    "axis {a} move {c}: {got} vs {}",
+                    u[c]
+                );
+            }
         }
     }
 }

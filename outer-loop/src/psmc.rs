@@ -11,18 +11,31 @@
 //! axes measured at k−1 and k (so the inner loop's attitude lag is not mistaken for a
 //! disturbance). The velocity mismatch is rescaled by `Δt_nominal / Δt_measured`. Then
 //! ```text
-//!   ê_{k+1} = A e_k + B (ũ_MPC,0 + Δu) − δ_0 + m_k
-//!   f(Δu)  = Σ_a (q_pos,a ê_p,a² + q_vel,a ê_v,a²) / Δt² + λ |Δu|² + ρ Penalty
+//!   ê_{k+1} = A e_k + B (ũ_MPC,0 + Δu) − δ_0 + m_k      (prediction with mismatch)
+//!   ē_{k+1} = A e_k + B ũ_MPC,0 − δ_0                   (the MPC plan's own prediction)
+//!   f(Δu)  = Σ_a ‖ê_{k+1,a} − ē_{k+1,a}‖²_{Q_a} / Δt² + λ |Δu|² + ρ Penalty
+//!          = Σ_a (q_pos,a m_p,a² + q_vel,a (Δt b_a Δu_a + m_v,a)²) / Δt² + λ |Δu|² + ρ Penalty
 //!   λ      = λ0 (1 + |ė_k|),  ė_k = velocity error (m/s)
 //!   Penalty = Σ_a max(0, |v̂_a| − v_max)² + max(0, U1 − U1max)² + max(0, U1min − U1)²
 //!             + max(0, √(ux² + uy²) − sin(tilt_limit))²,   ρ = 1e6
 //! ```
+//! The tracking error is taken relative to the MPC plan's one-step prediction: the plan is
+//! optimal over the horizon for the nominal model, and the compensation's job is to make
+//! the next step come out as planned despite the mismatch. Using the raw error `ê_{k+1}`
+//! instead turns the PSO into a one-step deadbeat velocity controller that fights the MPC:
+//! in calm air it raised the post-transient error on the helix from 0.04 m to 0.19 m.
 //! The division by Δt² (an error *rate*) is ours: the paper's `e_k² + λ ΔU1²` with
 //! λ0 = 0.7 would outweigh the one-step effect of Δu (∝ Δt) by two to three orders of
 //! magnitude and the compensation would vanish. With it, a constant disturbance
 //! acceleration `d` gives Δux ≈ −d b/(b² + λ) (≈ 99 % compensation for b = g) and
 //! ΔU1 ≈ −m d /(1 + λ m²) (≈ 59 % for λ = 0.7). Note the paper's text says λ should
 //! *decrease* with |ė|, while its formula λ0 (1 + |ė|) increases; we follow the formula.
+//! Output: (ux, uy) are clamped radially to `sin(tilt_limit)`, eq. (39) gives roll and
+//! pitch, and the thrust is rescaled by `cos(tilt_k)/cos(tilt_cmd)` so that the vertical
+//! acceleration the z subsystem planned at the measured attitude is kept at the
+//! commanded attitude (without it the decoupled design starves the xy subsystem of
+//! thrust when the tilt saturates, and the wind case diverged), then clamped.
+//!
 //! With Euler's position row the position terms do not depend on Δu (they are reported in
 //! the fitness value only).
 
@@ -105,10 +118,13 @@ impl CompensationProblem {
     pub fn fitness(&self, du: &[f64; 3]) -> f64 {
         let mut err = 0.0;
         let mut pen = 0.0;
+        #[allow(clippy::needless_range_loop)] // a indexes five parallel per-axis arrays
         for a in 0..3 {
-            let ep = self.predicted_error[a][0] + self.mismatch[a][0];
-            let ev = self.predicted_error[a][1] + self.mismatch[a][1] + self.velocity_gain[a] * du[a];
-            err += self.weights[a][0] * ep * ep + self.weights[a][1] * ev * ev;
+            // deviation of the mismatch-corrected prediction from the MPC's plan
+            let dp = self.mismatch[a][0];
+            let dv = self.mismatch[a][1] + self.velocity_gain[a] * du[a];
+            err += self.weights[a][0] * dp * dp + self.weights[a][1] * dv * dv;
+            let ev = self.predicted_error[a][1] + dv;
             if let Some(vmax) = self.max_speed_m_s {
                 let v = self.reference_velocity_m_s[a] + ev;
                 pen += (v.abs() - vmax).max(0.0).powi(2);
@@ -200,9 +216,10 @@ impl PsmcController {
         let m = self.model.mass_kg;
         let g = self.model.gravity_m_s2;
         let lin = Linearisation {
-            thrust_n: self
-                .last_thrust_n
-                .clamp((0.5 * m * g).max(self.limits.min_thrust_n), self.limits.max_thrust_n),
+            thrust_n: self.last_thrust_n.clamp(
+                (0.5 * m * g).max(self.limits.min_thrust_n),
+                self.limits.max_thrust_n,
+            ),
             cos_tilt: body_z.z.max(0.2),
         };
         let p_err = position_m - r0.position_m;
@@ -219,21 +236,20 @@ impl PsmcController {
             delta_u: [0.0; 3],
         };
         let ur0 = self.mpc.reference_input(&r0, &lin);
-        let (u_mpc, status) = if sol.status == clarabel::solver::SolverStatus::Solved
-            && !sol.plan.is_empty()
-        {
-            self.plan = sol.plan;
-            self.plan_age = 0;
-            (self.plan[0], OuterStatus::Ok)
-        } else {
-            self.plan_age += 1;
-            let u = if self.plan.is_empty() {
-                ur0
+        let (u_mpc, status) =
+            if sol.status == clarabel::solver::SolverStatus::Solved && !sol.plan.is_empty() {
+                self.plan = sol.plan;
+                self.plan_age = 0;
+                (self.plan[0], OuterStatus::Ok)
             } else {
-                self.plan[self.plan_age.min(self.plan.len() - 1)]
+                self.plan_age += 1;
+                let u = if self.plan.is_empty() {
+                    ur0
+                } else {
+                    self.plan[self.plan_age.min(self.plan.len() - 1)]
+                };
+                (u, OuterStatus::SolverFallback)
             };
-            (u, OuterStatus::SolverFallback)
-        };
         let mut u = u_mpc;
 
         if let Some(comp) = self.compensator.as_mut() {
@@ -290,13 +306,18 @@ impl PsmcController {
             comp.last_best = res.best;
             stats.pso_best_fitness = res.fitness;
             stats.delta_u = res.best;
-            for a in 0..3 {
-                u[a] += res.best[a];
+            for (ua, da) in u.iter_mut().zip(res.best) {
+                *ua += da;
             }
         }
 
         let (ux, uy) = clamp_tilt_inputs(u[0], u[1], self.limits.tilt_limit_rad);
-        let target = attitude_from_inputs(ux, uy, u[2], r0.yaw_rad, &self.limits);
+        // Vertical-thrust preserving rescale: the z subsystem (eq. 27) planned U1 for the
+        // vertical acceleration U1 cos(tilt_k)/m at the measured tilt; deliver that vertical
+        // acceleration at the commanded tilt.
+        let cos_new = (1.0 - ux * ux - uy * uy).max(0.0).sqrt().max(0.2);
+        let u1 = u[2] * lin.cos_tilt / cos_new;
+        let target = attitude_from_inputs(ux, uy, u1, r0.yaw_rad, &self.limits);
 
         // integral states (eq. 23), anti-windup clamp
         let lim = self.integral_limit_m_s;

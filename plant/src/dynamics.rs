@@ -44,7 +44,11 @@ impl PlantParams {
     /// Checks that the parameters describe a vehicle that can exist and hover.
     pub fn validate(&self) -> Result<()> {
         let pos = |name: &'static str, v: f64| {
-            if v.is_finite() && v > 0.0 { Ok(()) } else { Err(PlantError::Parameter { name, value: v }) }
+            if v.is_finite() && v > 0.0 {
+                Ok(())
+            } else {
+                Err(PlantError::Parameter { name, value: v })
+            }
         };
         pos("mass_kg", self.mass_kg)?;
         pos("gravity_m_s2", self.gravity_m_s2)?;
@@ -55,17 +59,31 @@ impl PlantParams {
         pos("thrust_coeff_n_s2", self.geometry.thrust_coeff_n_s2)?;
         pos("drag_coeff_nm_s2", self.geometry.drag_coeff_nm_s2)?;
         if !(self.rotor_inertia_kg_m2 >= 0.0 && self.rotor_inertia_kg_m2.is_finite()) {
-            return Err(PlantError::Parameter { name: "rotor_inertia_kg_m2", value: self.rotor_inertia_kg_m2 });
+            return Err(PlantError::Parameter {
+                name: "rotor_inertia_kg_m2",
+                value: self.rotor_inertia_kg_m2,
+            });
         }
         if !(self.motor_time_constant_s >= 0.0 && self.motor_time_constant_s.is_finite()) {
-            return Err(PlantError::Parameter { name: "motor_time_constant_s", value: self.motor_time_constant_s });
+            return Err(PlantError::Parameter {
+                name: "motor_time_constant_s",
+                value: self.motor_time_constant_s,
+            });
         }
-        if !(self.min_rotor_speed_rad_s >= 0.0 && self.min_rotor_speed_rad_s < self.max_rotor_speed_rad_s) {
-            return Err(PlantError::Parameter { name: "min_rotor_speed_rad_s", value: self.min_rotor_speed_rad_s });
+        if !(self.min_rotor_speed_rad_s >= 0.0
+            && self.min_rotor_speed_rad_s < self.max_rotor_speed_rad_s)
+        {
+            return Err(PlantError::Parameter {
+                name: "min_rotor_speed_rad_s",
+                value: self.min_rotor_speed_rad_s,
+            });
         }
         let max_thrust = 4.0 * self.geometry.thrust_coeff_n_s2 * self.max_rotor_speed_rad_s.powi(2);
         if max_thrust <= self.mass_kg * self.gravity_m_s2 {
-            return Err(PlantError::CannotHover { max_thrust_n: max_thrust, weight_n: self.mass_kg * self.gravity_m_s2 });
+            return Err(PlantError::CannotHover {
+                max_thrust_n: max_thrust,
+                weight_n: self.mass_kg * self.gravity_m_s2,
+            });
         }
         Ok(())
     }
@@ -90,13 +108,19 @@ pub struct Wind {
 impl Wind {
     /// No wind.
     pub fn calm() -> Self {
-        Self { amplitude_n: Vector3::zeros(), frequency_hz: Vector3::zeros(), phase_rad: Vector3::zeros() }
+        Self {
+            amplitude_n: Vector3::zeros(),
+            frequency_hz: Vector3::zeros(),
+            phase_rad: Vector3::zeros(),
+        }
     }
 
     /// The force at time `t_s` [N].
     pub fn force_n(&self, t_s: f64) -> Vector3<f64> {
         Vector3::from_fn(|i, _| {
-            self.amplitude_n[i] * (2.0 * std::f64::consts::PI * self.frequency_hz[i] * t_s + self.phase_rad[i]).sin()
+            self.amplitude_n[i]
+                * (2.0 * std::f64::consts::PI * self.frequency_hz[i] * t_s + self.phase_rad[i])
+                    .sin()
         })
     }
 }
@@ -142,7 +166,13 @@ impl Raw {
         for (r, dr) in rotor.iter_mut().zip(d.drotor.iter()) {
             *r += h * dr;
         }
-        Raw { p: self.p + d.dp * h, v: self.v + d.dv * h, q: self.q + d.dq * h, w: self.w + d.dw * h, rotor }
+        Raw {
+            p: self.p + d.dp * h,
+            v: self.v + d.dv * h,
+            q: self.q + d.dq * h,
+            w: self.w + d.dw * h,
+            rotor,
+        }
     }
 }
 
@@ -171,10 +201,18 @@ impl Plant {
     pub fn new(params: PlantParams, wind: Wind, initial: PlantState) -> Result<Self> {
         params.validate()?;
         if initial.position_m[2] < 0.0 {
-            return Err(PlantError::Parameter { name: "initial z (below the ground)", value: initial.position_m[2] });
+            return Err(PlantError::Parameter {
+                name: "initial z (below the ground)",
+                value: initial.position_m[2],
+            });
         }
         let on_ground = initial.position_m[2] <= 0.0;
-        Ok(Self { params, wind, state: initial, on_ground })
+        Ok(Self {
+            params,
+            wind,
+            state: initial,
+            on_ground,
+        })
     }
 
     /// Current state.
@@ -233,7 +271,8 @@ impl Plant {
         next.q += (k1.dq + k2.dq * 2.0 + k3.dq * 2.0 + k4.dq) * h6;
         next.w += (k1.dw + k2.dw * 2.0 + k3.dw * 2.0 + k4.dw) * h6;
         for i in 0..4 {
-            next.rotor[i] += (k1.drotor[i] + 2.0 * k2.drotor[i] + 2.0 * k3.drotor[i] + k4.drotor[i]) * h6;
+            next.rotor[i] +=
+                (k1.drotor[i] + 2.0 * k2.drotor[i] + 2.0 * k3.drotor[i] + k4.drotor[i]) * h6;
             next.rotor[i] = next.rotor[i].clamp(p.min_rotor_speed_rad_s, p.max_rotor_speed_rad_s);
         }
         // Ground contact: an inelastic, sticking impact at z = 0 (static friction holds the
@@ -251,7 +290,11 @@ impl Plant {
             body_rates_rad_s: next.w,
             rotor_speed_rad_s: next.rotor,
         };
-        StepInfo { applied_command_rad_s: applied, non_finite_entries: non_finite, on_ground: self.on_ground }
+        StepInfo {
+            applied_command_rad_s: applied,
+            non_finite_entries: non_finite,
+            on_ground: self.on_ground,
+        }
     }
 
     fn lift_below_weight(&self, x: &Raw) -> bool {
@@ -265,7 +308,8 @@ impl Plant {
         let q = UnitQuaternion::new_normalize(x.q);
         let (u1, torque) = p.geometry.wrench_from_speeds(&x.rotor);
         let thrust_world = q * Vector3::new(0.0, 0.0, u1);
-        let mut dv = (thrust_world + self.wind.force_n(t_s)) / p.mass_kg - Vector3::new(0.0, 0.0, p.gravity_m_s2);
+        let mut dv = (thrust_world + self.wind.force_n(t_s)) / p.mass_kg
+            - Vector3::new(0.0, 0.0, p.gravity_m_s2);
         let mut dp = x.v;
         // On the ground and pushed into it: the normal force and friction cancel the push.
         if x.p.z <= 0.0 && x.v.z <= 0.0 && dv.z < 0.0 {
@@ -285,7 +329,13 @@ impl Plant {
                 drotor[k] = (command[k] - x.rotor[k]) / p.motor_time_constant_s;
             }
         }
-        Deriv { dp, dv, dq, dw, drotor }
+        Deriv {
+            dp,
+            dv,
+            dq,
+            dw,
+            drotor,
+        }
     }
 }
 
@@ -298,7 +348,11 @@ mod tests {
             mass_kg: 1.0,
             gravity_m_s2: 9.8,
             inertia_kg_m2: Vector3::new(4e-3, 4e-3, 8.4e-3),
-            geometry: RotorGeometry { arm_length_m: 0.2, thrust_coeff_n_s2: 2.72e-5, drag_coeff_nm_s2: 1.0e-6 },
+            geometry: RotorGeometry {
+                arm_length_m: 0.2,
+                thrust_coeff_n_s2: 2.72e-5,
+                drag_coeff_nm_s2: 1.0e-6,
+            },
             rotor_inertia_kg_m2: 6e-5,
             motor_time_constant_s: 0.005,
             min_rotor_speed_rad_s: 0.0,
@@ -327,7 +381,11 @@ mod tests {
             plant.step(&[h; 4], k as f64 * 1e-3, 1e-3);
         }
         let s = plant.state();
-        assert!((s.position_m - Vector3::new(0.0, 0.0, 2.0)).norm() < 1e-9, "{:?}", s.position_m);
+        assert!(
+            (s.position_m - Vector3::new(0.0, 0.0, 2.0)).norm() < 1e-9,
+            "{:?}",
+            s.position_m
+        );
         assert!(s.body_rates_rad_s.norm() < 1e-12);
     }
 
@@ -362,7 +420,10 @@ mod tests {
         }
         let expected = tau.x / 4e-3 * t;
         let got = plant.state().body_rates_rad_s.x;
-        assert!((got - expected).abs() < 1e-6 * expected.abs(), "{got} vs {expected}");
+        assert!(
+            (got - expected).abs() < 1e-6 * expected.abs(),
+            "{got} vs {expected}"
+        );
     }
 
     #[test]
@@ -411,7 +472,13 @@ mod tests {
         let info = plant.step(&[900.0, -5.0, f64::NAN, 300.0], 0.0, 1e-3);
         assert_eq!(info.applied_command_rad_s, [500.0, 0.0, 300.0, 300.0]);
         assert_eq!(info.non_finite_entries, 1);
-        assert!(plant.state().rotor_speed_rad_s.iter().all(|w| w.is_finite()));
+        assert!(
+            plant
+                .state()
+                .rotor_speed_rad_s
+                .iter()
+                .all(|w| w.is_finite())
+        );
     }
 
     #[test]
@@ -419,7 +486,11 @@ mod tests {
         let w = Wind {
             amplitude_n: Vector3::new(5.0, 4.0, 2.0),
             frequency_hz: Vector3::new(2.0 / 15.0, 2.0 / 15.0, 0.2),
-            phase_rad: Vector3::new(0.0, std::f64::consts::FRAC_PI_2, std::f64::consts::FRAC_PI_2),
+            phase_rad: Vector3::new(
+                0.0,
+                std::f64::consts::FRAC_PI_2,
+                std::f64::consts::FRAC_PI_2,
+            ),
         };
         let f0 = w.force_n(0.0);
         assert!((f0 - Vector3::new(0.0, 4.0, 2.0)).norm() < 1e-12);

@@ -75,26 +75,50 @@ fn wind(s: &PlantScenario) -> Wind {
 }
 
 fn run(args: ProcessArgs) -> Result<()> {
-    let scenario: PlantScenario =
-        rig::config::load(&args.config).with_context(|| format!("loading {}", args.config.display()))?;
+    let scenario: PlantScenario = rig::config::load(&args.config)
+        .with_context(|| format!("loading {}", args.config.display()))?;
     let mode = args.mode;
     let core = match mode {
         Mode::Lockstep => scenario.lockstep.core,
         Mode::Realtime => scenario.realtime.plant_core,
     };
     pin_to_core(core).context("pinning the plant")?;
+    if mode == Mode::Realtime {
+        for note in rig::exec::setup_realtime(scenario.realtime.fifo_priority).notes {
+            eprintln!("plant: realtime setup: {note}");
+        }
+    }
     let proc = Process::connect(ProcessKind::Plant, args).context("connecting to the rig")?;
     let lockstep = mode == Mode::Lockstep;
     let state_out = Outbox::<VehicleState>::open(&proc.node, names::STATE, None, lockstep)?;
     let wake_inner = open_notifier(&proc.node, names::WAKE_INNER_STATE)?;
     let wake_outer = open_notifier(&proc.node, names::WAKE_OUTER_STATE)?;
-    let commands = Inbox::<MotorCommand>::open(&proc.node, names::MOTOR, Some(names::WAKE_PLANT_COMMAND), LOOP_BUFFER)?;
-    let mut plant = Plant::new(params(&scenario), wind(&scenario), initial(&scenario)).context("building the plant")?;
+    let commands = Inbox::<MotorCommand>::open(
+        &proc.node,
+        names::MOTOR,
+        Some(names::WAKE_PLANT_COMMAND),
+        LOOP_BUFFER,
+    )?;
+    let mut plant = Plant::new(params(&scenario), wind(&scenario), initial(&scenario))
+        .context("building the plant")?;
 
-    let start = proc.ready_and_wait_start(0, Duration::from_secs(60)).context("waiting for the start command")?;
+    let start = proc
+        .ready_and_wait_start(0, Duration::from_secs(60))
+        .context("waiting for the start command")?;
     let mut stats = CycleStats::default();
     let mut non_finite = 0u64;
-    let result = cycle(&proc, &scenario, &mut plant, &state_out, &wake_inner, &wake_outer, &commands, start.epoch_ns, &mut stats, &mut non_finite);
+    let result = cycle(
+        &proc,
+        &scenario,
+        &mut plant,
+        &state_out,
+        &wake_inner,
+        &wake_outer,
+        &commands,
+        start.epoch_ns,
+        &mut stats,
+        &mut non_finite,
+    );
     let (phase, sim_ns) = match &result {
         Ok(sim) => (phase::FINISHED, *sim),
         Err(_) => (phase::FAILED, 0),
@@ -114,8 +138,12 @@ struct Held {
 impl Held {
     /// Takes a received command and records its hop and state-to-actuation latency.
     fn take(&mut self, c: &MotorCommand, received_ns: u64, stats: &mut CycleStats) {
-        stats.hop.record(received_ns.saturating_sub(c.stamp.publish_ns));
-        stats.e2e.record(received_ns.saturating_sub(c.stamp.source_publish_ns));
+        stats
+            .hop
+            .record(received_ns.saturating_sub(c.stamp.publish_ns));
+        stats
+            .e2e
+            .record(received_ns.saturating_sub(c.stamp.source_publish_ns));
         self.command = c.rotor_speed_rad_s;
         self.seq = c.stamp.seq;
     }
@@ -145,7 +173,10 @@ fn cycle(
     let mut timer = CycleTimer::new(epoch_ns, dt_ns);
 
     // The command in force: the initial rotor speed until the first command arrives.
-    let mut held = Held { command: [s.initial.rotor_speed_rad_s; 4], seq: NO_SEQ };
+    let mut held = Held {
+        command: [s.initial.rotor_speed_rad_s; 4],
+        seq: NO_SEQ,
+    };
     let mut applied = held.command;
     let mut applied_seq = NO_SEQ;
 
@@ -154,14 +185,23 @@ fn cycle(
         let started = tick.map_or_else(now_ns, |t| t.woke_ns);
         let sim_ns = k * dt_ns;
         let st = plant.state();
-        let mut flags = if plant.on_ground() { state_flags::ON_GROUND } else { 0 };
+        let mut flags = if plant.on_ground() {
+            state_flags::ON_GROUND
+        } else {
+            0
+        };
         if k == steps {
             flags |= state_flags::END_OF_RUN;
         }
         let q = st.attitude.quaternion();
         let publish_ns = now_ns();
         state_out.publish(VehicleState {
-            stamp: Stamp { seq: k, publish_ns, source_seq: k, source_publish_ns: publish_ns },
+            stamp: Stamp {
+                seq: k,
+                publish_ns,
+                source_seq: k,
+                source_publish_ns: publish_ns,
+            },
             sim_time_ns: sim_ns,
             position_m: st.position_m.into(),
             velocity_m_s: st.velocity_m_s.into(),
@@ -186,14 +226,21 @@ fn cycle(
         }
         if lockstep && inner_due {
             // Lockstep: time advances only once the inner loop answered this state.
-            wait_for(commands, timeout_ms, "inner-loop", &format!("the motor command for state {k}"), || proc.stop_requested(), |inbox| {
-                let mut answered = false;
-                inbox.drain(|c, t| {
-                    held.take(c, t, stats);
-                    answered |= c.stamp.source_seq == k;
-                })?;
-                Ok(answered.then_some(()))
-            })?;
+            wait_for(
+                commands,
+                timeout_ms,
+                "inner-loop",
+                &format!("the motor command for state {k}"),
+                || proc.stop_requested(),
+                |inbox| {
+                    let mut answered = false;
+                    inbox.drain(|c, t| {
+                        held.take(c, t, stats);
+                        answered |= c.stamp.source_seq == k;
+                    })?;
+                    Ok(answered.then_some(()))
+                },
+            )?;
         } else {
             commands.drain(|c, t| held.take(c, t, stats))?;
         }
@@ -208,7 +255,14 @@ fn cycle(
         match tick {
             None => stats.record_lockstep(ended - started),
             Some(t) => {
-                stats.record_realtime(t.index, t.scheduled_ns, t.woke_ns, ended, dt_ns, tolerance_ns);
+                stats.record_realtime(
+                    t.index,
+                    t.scheduled_ns,
+                    t.woke_ns,
+                    ended,
+                    dt_ns,
+                    tolerance_ns,
+                );
             }
         }
         proc.maybe_report(0, stats, 0, *non_finite, sim_ns)?;

@@ -85,7 +85,11 @@ mod tests {
     use super::*;
 
     fn geom() -> RotorGeometry {
-        RotorGeometry { arm_length_m: 0.2, thrust_coeff_n_s2: 2.72e-5, drag_coeff_nm_s2: 1.0e-6 }
+        RotorGeometry {
+            arm_length_m: 0.2,
+            thrust_coeff_n_s2: 2.72e-5,
+            drag_coeff_nm_s2: 1.0e-6,
+        }
     }
 
     #[test]

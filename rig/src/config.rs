@@ -118,6 +118,9 @@ pub struct RealtimeConfig {
     pub start_tolerance_us: u64,
     /// Delay from the start command to the first cycle of every process [ms], [1, 5000].
     pub start_delay_ms: u64,
+    /// SCHED_FIFO priority of the plant and loops, [0, 99]; 0 keeps SCHED_OTHER. Where the
+    /// system refuses it, the process log says so and the run goes on under SCHED_OTHER.
+    pub fifo_priority: i32,
 }
 
 /// `[lockstep]`
@@ -227,15 +230,33 @@ pub struct WindConfig {
 }
 
 fn bad(key: &str, value: impl std::fmt::Display, allowed: &str) -> ConfigError {
-    ConfigError { key: key.to_owned(), value: value.to_string(), allowed: allowed.to_owned() }
+    ConfigError {
+        key: key.to_owned(),
+        value: value.to_string(),
+        allowed: allowed.to_owned(),
+    }
 }
 
-fn finite_in(key: &str, v: f64, lo: f64, hi: f64, allowed: &str) -> std::result::Result<(), ConfigError> {
-    if v.is_finite() && v >= lo && v <= hi { Ok(()) } else { Err(bad(key, v, allowed)) }
+fn finite_in(
+    key: &str,
+    v: f64,
+    lo: f64,
+    hi: f64,
+    allowed: &str,
+) -> std::result::Result<(), ConfigError> {
+    if v.is_finite() && v >= lo && v <= hi {
+        Ok(())
+    } else {
+        Err(bad(key, v, allowed))
+    }
 }
 
 fn positive(key: &str, v: f64) -> std::result::Result<(), ConfigError> {
-    if v.is_finite() && v > 0.0 { Ok(()) } else { Err(bad(key, v, "a finite value > 0")) }
+    if v.is_finite() && v > 0.0 {
+        Ok(())
+    } else {
+        Err(bad(key, v, "a finite value > 0"))
+    }
 }
 
 impl<O, I> Scenario<O, I> {
@@ -250,10 +271,18 @@ impl<O, I> Scenario<O, I> {
             return Err(bad("rates.plant_hz", rt.plant_hz, "[100, 10000] Hz"));
         }
         if 1_000_000_000 % rt.plant_hz != 0 {
-            return Err(bad("rates.plant_hz", rt.plant_hz, "a rate whose period is a whole number of ns"));
+            return Err(bad(
+                "rates.plant_hz",
+                rt.plant_hz,
+                "a rate whose period is a whole number of ns",
+            ));
         }
         if rt.inner_hz == 0 || rt.plant_hz % rt.inner_hz != 0 {
-            return Err(bad("rates.inner_hz", rt.inner_hz, "a rate > 0 that divides rates.plant_hz"));
+            return Err(bad(
+                "rates.inner_hz",
+                rt.inner_hz,
+                "a rate > 0 that divides rates.plant_hz",
+            ));
         }
         if rt.outer_hz == 0 || rt.plant_hz % rt.outer_hz != 0 || rt.outer_hz > rt.inner_hz {
             return Err(bad(
@@ -264,41 +293,109 @@ impl<O, I> Scenario<O, I> {
         }
         let steps = r.duration_s * f64::from(rt.plant_hz);
         if (steps - steps.round()).abs() > 1e-6 {
-            return Err(bad("run.duration_s", r.duration_s, "a whole number of plant steps"));
+            return Err(bad(
+                "run.duration_s",
+                r.duration_s,
+                "a whole number of plant steps",
+            ));
         }
         let re = &self.realtime;
         let inner_period_us = 1_000_000 / u64::from(rt.inner_hz);
         let outer_period_us = 1_000_000 / u64::from(rt.outer_hz);
         if re.inner_phase_us >= inner_period_us {
-            return Err(bad("realtime.inner_phase_us", re.inner_phase_us, "below the inner period"));
+            return Err(bad(
+                "realtime.inner_phase_us",
+                re.inner_phase_us,
+                "below the inner period",
+            ));
         }
         if re.outer_phase_us >= outer_period_us {
-            return Err(bad("realtime.outer_phase_us", re.outer_phase_us, "below the outer period"));
+            return Err(bad(
+                "realtime.outer_phase_us",
+                re.outer_phase_us,
+                "below the outer period",
+            ));
         }
         if !(1..=5000).contains(&re.start_delay_ms) {
-            return Err(bad("realtime.start_delay_ms", re.start_delay_ms, "[1, 5000] ms"));
+            return Err(bad(
+                "realtime.start_delay_ms",
+                re.start_delay_ms,
+                "[1, 5000] ms",
+            ));
+        }
+        if !(0..=99).contains(&re.fifo_priority) {
+            return Err(bad(
+                "realtime.fifo_priority",
+                re.fifo_priority,
+                "[0, 99] (0: SCHED_OTHER)",
+            ));
         }
         if !(10..=600_000).contains(&self.lockstep.answer_timeout_ms) {
-            return Err(bad("lockstep.answer_timeout_ms", self.lockstep.answer_timeout_ms, "[10, 600000] ms"));
+            return Err(bad(
+                "lockstep.answer_timeout_ms",
+                self.lockstep.answer_timeout_ms,
+                "[10, 600000] ms",
+            ));
         }
         let v = &self.vehicle;
-        finite_in("vehicle.mass_kg", v.mass_kg, f64::MIN_POSITIVE, 100.0, "(0, 100] kg")?;
-        finite_in("vehicle.gravity_m_s2", v.gravity_m_s2, f64::MIN_POSITIVE, 20.0, "(0, 20] m/s²")?;
+        finite_in(
+            "vehicle.mass_kg",
+            v.mass_kg,
+            f64::MIN_POSITIVE,
+            100.0,
+            "(0, 100] kg",
+        )?;
+        finite_in(
+            "vehicle.gravity_m_s2",
+            v.gravity_m_s2,
+            f64::MIN_POSITIVE,
+            20.0,
+            "(0, 20] m/s²",
+        )?;
         for (i, axis) in ["x", "y", "z"].iter().enumerate() {
-            positive(&format!("vehicle.inertia_kg_m2[{i}] (I{axis}{axis})"), v.inertia_kg_m2[i])?;
+            positive(
+                &format!("vehicle.inertia_kg_m2[{i}] (I{axis}{axis})"),
+                v.inertia_kg_m2[i],
+            )?;
         }
-        finite_in("vehicle.arm_length_m", v.arm_length_m, f64::MIN_POSITIVE, 5.0, "(0, 5] m")?;
+        finite_in(
+            "vehicle.arm_length_m",
+            v.arm_length_m,
+            f64::MIN_POSITIVE,
+            5.0,
+            "(0, 5] m",
+        )?;
         positive("vehicle.thrust_coeff_n_s2", v.thrust_coeff_n_s2)?;
         positive("vehicle.drag_coeff_nm_s2", v.drag_coeff_nm_s2)?;
-        finite_in("vehicle.rotor_inertia_kg_m2", v.rotor_inertia_kg_m2, 0.0, 1.0, "[0, 1] kg m²")?;
-        finite_in("vehicle.motor_time_constant_s", v.motor_time_constant_s, 0.0, 1.0, "[0, 1] s")?;
-        finite_in("vehicle.min_rotor_speed_rad_s", v.min_rotor_speed_rad_s, 0.0, f64::MAX, "≥ 0 rad/s")?;
+        finite_in(
+            "vehicle.rotor_inertia_kg_m2",
+            v.rotor_inertia_kg_m2,
+            0.0,
+            1.0,
+            "[0, 1] kg m²",
+        )?;
+        finite_in(
+            "vehicle.motor_time_constant_s",
+            v.motor_time_constant_s,
+            0.0,
+            1.0,
+            "[0, 1] s",
+        )?;
+        finite_in(
+            "vehicle.min_rotor_speed_rad_s",
+            v.min_rotor_speed_rad_s,
+            0.0,
+            f64::MAX,
+            "≥ 0 rad/s",
+        )?;
         let hover = v.hover_rotor_speed_rad_s();
         if !(v.max_rotor_speed_rad_s.is_finite() && v.max_rotor_speed_rad_s > hover) {
             return Err(bad(
                 "vehicle.max_rotor_speed_rad_s",
                 v.max_rotor_speed_rad_s,
-                &format!("above the hover speed {hover:.1} rad/s (maximum thrust must exceed the weight)"),
+                &format!(
+                    "above the hover speed {hover:.1} rad/s (maximum thrust must exceed the weight)"
+                ),
             ));
         }
         if v.min_rotor_speed_rad_s >= hover {
@@ -309,11 +406,21 @@ impl<O, I> Scenario<O, I> {
             ));
         }
         let i = &self.initial;
-        if !i.position_m.iter().chain(&i.velocity_m_s).chain(&i.attitude_rpy_deg).all(|x| x.is_finite()) {
+        if !i
+            .position_m
+            .iter()
+            .chain(&i.velocity_m_s)
+            .chain(&i.attitude_rpy_deg)
+            .all(|x| x.is_finite())
+        {
             return Err(bad("initial", "non-finite value", "finite numbers"));
         }
         if i.position_m[2] < 0.0 {
-            return Err(bad("initial.position_m[2]", i.position_m[2], "≥ 0 m (the ground is z = 0)"));
+            return Err(bad(
+                "initial.position_m[2]",
+                i.position_m[2],
+                "≥ 0 m (the ground is z = 0)",
+            ));
         }
         finite_in(
             "initial.rotor_speed_rad_s",
@@ -323,25 +430,74 @@ impl<O, I> Scenario<O, I> {
             "within [vehicle.min_rotor_speed_rad_s, vehicle.max_rotor_speed_rad_s]",
         )?;
         match &self.reference {
-            ReferenceConfig::Helix { radius_m, angular_rate_rad_s, climb_rate_m_s, start_height_m, yaw_rad } => {
+            ReferenceConfig::Helix {
+                radius_m,
+                angular_rate_rad_s,
+                climb_rate_m_s,
+                start_height_m,
+                yaw_rad,
+            } => {
                 positive("reference.radius_m", *radius_m)?;
-                finite_in("reference.angular_rate_rad_s", *angular_rate_rad_s, -100.0, 100.0, "[-100, 100] rad/s")?;
-                finite_in("reference.climb_rate_m_s", *climb_rate_m_s, -100.0, 100.0, "[-100, 100] m/s")?;
-                finite_in("reference.start_height_m", *start_height_m, 0.0, 1e4, "[0, 10000] m")?;
+                finite_in(
+                    "reference.angular_rate_rad_s",
+                    *angular_rate_rad_s,
+                    -100.0,
+                    100.0,
+                    "[-100, 100] rad/s",
+                )?;
+                finite_in(
+                    "reference.climb_rate_m_s",
+                    *climb_rate_m_s,
+                    -100.0,
+                    100.0,
+                    "[-100, 100] m/s",
+                )?;
+                finite_in(
+                    "reference.start_height_m",
+                    *start_height_m,
+                    0.0,
+                    1e4,
+                    "[0, 10000] m",
+                )?;
                 finite_in("reference.yaw_rad", *yaw_rad, -10.0, 10.0, "[-10, 10] rad")?;
             }
-            ReferenceConfig::Hover { position_m, yaw_rad } => {
+            ReferenceConfig::Hover {
+                position_m,
+                yaw_rad,
+            } => {
                 if !position_m.iter().all(|x| x.is_finite()) || position_m[2] < 0.0 {
-                    return Err(bad("reference.position_m", format!("{position_m:?}"), "finite, z ≥ 0"));
+                    return Err(bad(
+                        "reference.position_m",
+                        format!("{position_m:?}"),
+                        "finite, z ≥ 0",
+                    ));
                 }
                 finite_in("reference.yaw_rad", *yaw_rad, -10.0, 10.0, "[-10, 10] rad")?;
             }
         }
         let w = &self.wind;
         for i in 0..3 {
-            finite_in(&format!("wind.amplitude_n[{i}]"), w.amplitude_n[i], 0.0, 1e3, "[0, 1000] N")?;
-            finite_in(&format!("wind.frequency_hz[{i}]"), w.frequency_hz[i], 0.0, 1e3, "[0, 1000] Hz")?;
-            finite_in(&format!("wind.phase_rad[{i}]"), w.phase_rad[i], -1e3, 1e3, "a finite phase in rad")?;
+            finite_in(
+                &format!("wind.amplitude_n[{i}]"),
+                w.amplitude_n[i],
+                0.0,
+                1e3,
+                "[0, 1000] N",
+            )?;
+            finite_in(
+                &format!("wind.frequency_hz[{i}]"),
+                w.frequency_hz[i],
+                0.0,
+                1e3,
+                "[0, 1000] Hz",
+            )?;
+            finite_in(
+                &format!("wind.phase_rad[{i}]"),
+                w.phase_rad[i],
+                -1e3,
+                1e3,
+                "a finite phase in rad",
+            )?;
         }
         Ok(())
     }
@@ -353,14 +509,22 @@ impl<O, I> Scenario<O, I> {
 }
 
 /// Parses a scenario from TOML text. `origin` names the file in errors.
-pub fn parse<O: DeserializeOwned, I: DeserializeOwned>(text: &str, origin: &Path) -> Result<Scenario<O, I>> {
-    toml::from_str(text).map_err(|e| RigError::ConfigParse { file: origin.to_path_buf(), message: e.to_string() })
+pub fn parse<O: DeserializeOwned, I: DeserializeOwned>(
+    text: &str,
+    origin: &Path,
+) -> Result<Scenario<O, I>> {
+    toml::from_str(text).map_err(|e| RigError::ConfigParse {
+        file: origin.to_path_buf(),
+        message: e.to_string(),
+    })
 }
 
 /// Reads, parses and validates the shared sections of a scenario file.
 pub fn load<O: DeserializeOwned, I: DeserializeOwned>(path: &Path) -> Result<Scenario<O, I>> {
-    let text = std::fs::read_to_string(path)
-        .map_err(|e| RigError::Io { what: format!("reading {}", path.display()), source: e })?;
+    let text = std::fs::read_to_string(path).map_err(|e| RigError::Io {
+        what: format!("reading {}", path.display()),
+        source: e,
+    })?;
     let s: Scenario<O, I> = parse(&text, path)?;
     s.validate().map_err(|e| e.in_file(path))?;
     Ok(s)
@@ -369,6 +533,9 @@ pub fn load<O: DeserializeOwned, I: DeserializeOwned>(path: &Path) -> Result<Sce
 impl ConfigError {
     /// Attaches the file name.
     pub fn in_file(self, file: &Path) -> RigError {
-        RigError::ConfigInvalid { file: PathBuf::from(file), error: self }
+        RigError::ConfigInvalid {
+            file: PathBuf::from(file),
+            error: self,
+        }
     }
 }

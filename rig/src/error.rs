@@ -78,5 +78,8 @@ pub type Result<T> = std::result::Result<T, RigError>;
 /// Maps any displayable iceoryx2 error into [`RigError::Ipc`].
 pub(crate) fn ipc<E: std::fmt::Debug>(what: impl Into<String>) -> impl FnOnce(E) -> RigError {
     let what = what.into();
-    move |e| RigError::Ipc { what, detail: format!("{e:?}") }
+    move |e| RigError::Ipc {
+        what,
+        detail: format!("{e:?}"),
+    }
 }

@@ -11,7 +11,10 @@ use crate::error::{Result, RigError};
 
 /// Now on CLOCK_MONOTONIC [ns], the clock every stamp uses.
 pub fn now_ns() -> u64 {
-    let mut ts = libc::timespec { tv_sec: 0, tv_nsec: 0 };
+    let mut ts = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
     // SAFETY: `ts` is a valid, writable timespec; CLOCK_MONOTONIC always exists on Linux.
     unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts) };
     (ts.tv_sec as u64) * 1_000_000_000 + ts.tv_nsec as u64
@@ -26,7 +29,12 @@ pub fn sleep_until_ns(deadline_ns: u64) {
     loop {
         // SAFETY: `ts` is a valid timespec; a null remainder is allowed with TIMER_ABSTIME.
         let rc = unsafe {
-            libc::clock_nanosleep(libc::CLOCK_MONOTONIC, libc::TIMER_ABSTIME, &ts, std::ptr::null_mut())
+            libc::clock_nanosleep(
+                libc::CLOCK_MONOTONIC,
+                libc::TIMER_ABSTIME,
+                &ts,
+                std::ptr::null_mut(),
+            )
         };
         if rc != libc::EINTR {
             return;
@@ -67,7 +75,11 @@ pub struct CycleTimer {
 impl CycleTimer {
     /// A timer whose first cycle is due at `start_ns`.
     pub fn new(start_ns: u64, period_ns: u64) -> Self {
-        Self { start_ns, period_ns: period_ns.max(1), next: 0 }
+        Self {
+            start_ns,
+            period_ns: period_ns.max(1),
+            next: 0,
+        }
     }
 
     /// Period [ns].
@@ -87,7 +99,11 @@ impl CycleTimer {
         }
         let scheduled_ns = self.start_ns + self.next * self.period_ns;
         sleep_until_ns(scheduled_ns);
-        let tick = Tick { index: self.next, scheduled_ns, woke_ns: now_ns() };
+        let tick = Tick {
+            index: self.next,
+            scheduled_ns,
+            woke_ns: now_ns(),
+        };
         self.next += 1;
         tick
     }
@@ -106,7 +122,10 @@ pub fn pin_to_core(core: usize) -> Result<()> {
     if core_affinity::set_for_current(id) {
         Ok(())
     } else {
-        Err(RigError::System { what: format!("pinning to core {core}"), detail: "sched_setaffinity failed".into() })
+        Err(RigError::System {
+            what: format!("pinning to core {core}"),
+            detail: "sched_setaffinity failed".into(),
+        })
     }
 }
 
@@ -117,19 +136,41 @@ pub struct RealtimeSetup {
     pub notes: Vec<String>,
 }
 
-/// Best-effort realtime setup of the calling process: `mlockall` and SCHED_FIFO at `priority`
-/// (1–99). Refusals (no CAP_SYS_NICE, a container limit) are recorded in the notes so that the
-/// run log says so.
+/// Best-effort realtime setup of the calling process: a 1 ns timer slack (Linux otherwise
+/// delays every timer wake-up of a normal task by up to 50 µs), `mlockall`, and SCHED_FIFO at
+/// `priority` (1–99; 0 keeps SCHED_OTHER). Refusals (no CAP_SYS_NICE, a container limit) are
+/// recorded in the notes so that the run log says so.
 pub fn setup_realtime(priority: i32) -> RealtimeSetup {
     let mut notes = Vec::new();
+    // SAFETY: PR_SET_TIMERSLACK takes one integer argument.
+    let rc = unsafe { libc::prctl(libc::PR_SET_TIMERSLACK, 1 as libc::c_ulong) };
+    if rc == 0 {
+        notes.push("timer slack 1 ns: ok".to_owned());
+    } else {
+        notes.push(format!(
+            "timer slack refused: {}",
+            std::io::Error::last_os_error()
+        ));
+    }
     // SAFETY: plain syscalls with valid arguments.
     let rc = unsafe { libc::mlockall(libc::MCL_CURRENT | libc::MCL_FUTURE) };
     if rc == 0 {
         notes.push("mlockall: ok".to_owned());
     } else {
-        notes.push(format!("mlockall refused: {}", std::io::Error::last_os_error()));
+        notes.push(format!(
+            "mlockall refused: {}",
+            std::io::Error::last_os_error()
+        ));
     }
-    let param = libc::sched_param { sched_priority: priority };
+    if priority == 0 {
+        notes.push(
+            "SCHED_FIFO not requested (realtime.fifo_priority = 0): running SCHED_OTHER".to_owned(),
+        );
+        return RealtimeSetup { notes };
+    }
+    let param = libc::sched_param {
+        sched_priority: priority,
+    };
     // SAFETY: `param` is valid for the call; pid 0 is the calling thread's process.
     let rc = unsafe { libc::sched_setscheduler(0, libc::SCHED_FIFO, &param) };
     if rc == 0 {

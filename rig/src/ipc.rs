@@ -57,7 +57,8 @@ pub fn unique_prefix() -> String {
 /// Creates a node whose services live under `prefix`.
 pub fn node(prefix: &str, name: &str) -> Result<Node<ipc::Service>> {
     let mut config = Config::default();
-    config.global.prefix = FileName::new(prefix.as_bytes()).map_err(ipc(format!("prefix `{prefix}`")))?;
+    config.global.prefix =
+        FileName::new(prefix.as_bytes()).map_err(ipc(format!("prefix `{prefix}`")))?;
     let node_name = NodeName::new(name).map_err(ipc(format!("node name `{name}`")))?;
     NodeBuilder::new()
         .name(&node_name)
@@ -74,7 +75,10 @@ fn service_name(name: &str) -> Result<ServiceName> {
 /// Creates every service of a run (supervisor only). Lockstep runs disable overflow so that no
 /// sample is ever lost (a full queue makes the publisher wait); realtime runs overwrite the
 /// oldest sample so that a slow reader never stalls a loop, and the recorder counts the gaps.
-pub fn create_services(node: &Node<ipc::Service>, mode: Mode) -> Result<Vec<Box<dyn std::any::Any>>> {
+pub fn create_services(
+    node: &Node<ipc::Service>,
+    mode: Mode,
+) -> Result<Vec<Box<dyn std::any::Any>>> {
     let overflow = mode == Mode::Realtime;
     let mut keep: Vec<Box<dyn std::any::Any>> = Vec::new();
     macro_rules! pubsub {
@@ -141,8 +145,11 @@ impl<T: Payload> Outbox<T> {
             .publish_subscribe::<T>()
             .open()
             .map_err(ipc(format!("opening {topic}")))?;
-        let strategy =
-            if block_when_full { BackpressureStrategy::RetryUntilDelivered } else { BackpressureStrategy::DiscardData };
+        let strategy = if block_when_full {
+            BackpressureStrategy::RetryUntilDelivered
+        } else {
+            BackpressureStrategy::DiscardData
+        };
         let publisher = service
             .publisher_builder()
             .backpressure_strategy(strategy)
@@ -152,13 +159,23 @@ impl<T: Payload> Outbox<T> {
             Some(name) => Some(open_notifier(node, name)?),
             None => None,
         };
-        Ok(Self { publisher, wake, topic })
+        Ok(Self {
+            publisher,
+            wake,
+            topic,
+        })
     }
 
     /// Publishes `msg` (written straight into shared memory) without waking anyone.
     pub fn publish(&self, msg: T) -> Result<()> {
-        let sample = self.publisher.loan_uninit().map_err(ipc(format!("loan on {}", self.topic)))?;
-        sample.write_payload(msg).send().map_err(ipc(format!("send on {}", self.topic)))?;
+        let sample = self
+            .publisher
+            .loan_uninit()
+            .map_err(ipc(format!("loan on {}", self.topic)))?;
+        sample
+            .write_payload(msg)
+            .send()
+            .map_err(ipc(format!("send on {}", self.topic)))?;
         Ok(())
     }
 
@@ -181,7 +198,9 @@ pub struct Wake {
 impl Wake {
     /// Wakes the listeners of this event.
     pub fn notify(&self) -> Result<()> {
-        self.notifier.notify().map_err(ipc(format!("notify on {}", self.name)))?;
+        self.notifier
+            .notify()
+            .map_err(ipc(format!("notify on {}", self.name)))?;
         Ok(())
     }
 }
@@ -237,13 +256,21 @@ impl<T: Payload> Inbox<T> {
             ),
             None => None,
         };
-        Ok(Self { subscriber, wake, topic })
+        Ok(Self {
+            subscriber,
+            wake,
+            topic,
+        })
     }
 
     /// Takes every queued sample, oldest first, calling `f(sample, receive_ns)`.
     pub fn drain(&self, mut f: impl FnMut(&T, u64)) -> Result<usize> {
         let mut n = 0;
-        while let Some(sample) = self.subscriber.receive().map_err(ipc(format!("receive on {}", self.topic)))? {
+        while let Some(sample) = self
+            .subscriber
+            .receive()
+            .map_err(ipc(format!("receive on {}", self.topic)))?
+        {
             f(&sample, now_ns());
             n += 1;
         }
@@ -261,7 +288,8 @@ impl<T: Payload> Inbox<T> {
     /// Returns at once for an inbox without an event.
     pub fn wait(&self, timeout: Duration) -> Result<()> {
         if let Some(l) = &self.wake {
-            l.timed_wait(|_| {}, timeout).map_err(ipc(format!("wait for {}", self.topic)))?;
+            l.timed_wait(|_| {}, timeout)
+                .map_err(ipc(format!("wait for {}", self.topic)))?;
         }
         Ok(())
     }
@@ -290,7 +318,11 @@ pub fn wait_for<T: Payload, R>(
         }
         let now = now_ns();
         if now >= deadline {
-            return Err(RigError::Timeout { peer: peer.to_owned(), what: what.to_owned(), timeout_ms });
+            return Err(RigError::Timeout {
+                peer: peer.to_owned(),
+                what: what.to_owned(),
+                timeout_ms,
+            });
         }
         inbox.wait(WAIT_SLICE.min(Duration::from_nanos(deadline - now)))?;
     }

@@ -27,7 +27,11 @@ pub struct Axes {
 
 impl Axes {
     fn from(a: [f64; 3]) -> Self {
-        Self { x: a[0], y: a[1], z: a[2] }
+        Self {
+            x: a[0],
+            y: a[1],
+            z: a[2],
+        }
     }
 }
 
@@ -104,7 +108,11 @@ mod tests {
     #[test]
     fn metrics_match_hand_computed_values() {
         // Errors (x, y, z): (1, 0, 0), (-1, 2, 0), (0, 0, 2) at t = 0, 1, 2.
-        let s = |t, e, u| TrackingSample { t_s: t, error_m: e, command_rad_s: u };
+        let s = |t, e, u| TrackingSample {
+            t_s: t,
+            error_m: e,
+            command_rad_s: u,
+        };
         let samples = [
             s(0.0, [1.0, 0.0, 0.0], [1.0, 1.0, 1.0, 1.0]),
             s(1.0, [-1.0, 2.0, 0.0], [2.0, -2.0, 2.0, 2.0]),

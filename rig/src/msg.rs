@@ -31,7 +31,12 @@ pub struct Stamp {
 impl Stamp {
     /// A stamp for a message computed from nothing yet.
     pub const fn unsourced(seq: u64, publish_ns: u64) -> Self {
-        Self { seq, publish_ns, source_seq: NO_SEQ, source_publish_ns: 0 }
+        Self {
+            seq,
+            publish_ns,
+            source_seq: NO_SEQ,
+            source_publish_ns: 0,
+        }
     }
 }
 

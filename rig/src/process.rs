@@ -36,7 +36,9 @@ pub fn parse_mode(s: &str) -> std::result::Result<Mode, String> {
     match s {
         "lockstep" => Ok(Mode::Lockstep),
         "realtime" => Ok(Mode::Realtime),
-        other => Err(format!("unknown mode `{other}`: allowed are lockstep, realtime")),
+        other => Err(format!(
+            "unknown mode `{other}`: allowed are lockstep, realtime"
+        )),
     }
 }
 
@@ -64,7 +66,15 @@ impl Process {
         let node = crate::ipc::node(&args.iox_prefix, kind.name())?;
         let control = Inbox::open(&node, names::CONTROL, None, 16)?;
         let status = Outbox::open(&node, names::STATUS, None, false)?;
-        Ok(Self { node, kind, args, control, status, stop: Cell::new(false), last_report_ns: Cell::new(0) })
+        Ok(Self {
+            node,
+            kind,
+            args,
+            control,
+            status,
+            stop: Cell::new(false),
+            last_report_ns: Cell::new(0),
+        })
     }
 
     /// True once the supervisor has sent STOP (sticky).
@@ -156,7 +166,14 @@ impl Process {
         sim_time_ns: u64,
     ) -> Result<()> {
         if now_ns() - self.last_report_ns.get() >= REPORT_INTERVAL_NS {
-            self.publish_status(phase::RUNNING, variant, stats, fallbacks, non_finite, sim_time_ns)?;
+            self.publish_status(
+                phase::RUNNING,
+                variant,
+                stats,
+                fallbacks,
+                non_finite,
+                sim_time_ns,
+            )?;
         }
         Ok(())
     }
@@ -174,7 +191,8 @@ impl Process {
     /// Writes this process's deadline misses to `<run_dir>/misses-<process>.csv`.
     pub fn write_misses(&self, stats: &CycleStats) -> Result<()> {
         use std::fmt::Write as _;
-        let mut text = String::from("process,cycle,scheduled_ns,started_ns,ended_ns,late_ns,overrun_ns\n");
+        let mut text =
+            String::from("process,cycle,scheduled_ns,started_ns,ended_ns,late_ns,overrun_ns\n");
         for m in &stats.misses {
             let _ = writeln!(
                 text,
@@ -188,7 +206,13 @@ impl Process {
                 m.ended_ns.saturating_sub(m.scheduled_ns),
             );
         }
-        let path = self.args.run_dir.join(format!("misses-{}.csv", self.kind.name()));
-        std::fs::write(&path, text).map_err(|e| RigError::Io { what: format!("writing {}", path.display()), source: e })
+        let path = self
+            .args
+            .run_dir
+            .join(format!("misses-{}.csv", self.kind.name()));
+        std::fs::write(&path, text).map_err(|e| RigError::Io {
+            what: format!("writing {}", path.display()),
+            source: e,
+        })
     }
 }

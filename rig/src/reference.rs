@@ -26,7 +26,13 @@ impl ReferenceConfig {
     /// The reference at time `t_s`, with analytic derivatives.
     pub fn at(&self, t_s: f64) -> ReferencePoint {
         match *self {
-            ReferenceConfig::Helix { radius_m: r, angular_rate_rad_s: w, climb_rate_m_s: c, start_height_m, yaw_rad } => {
+            ReferenceConfig::Helix {
+                radius_m: r,
+                angular_rate_rad_s: w,
+                climb_rate_m_s: c,
+                start_height_m,
+                yaw_rad,
+            } => {
                 let (s, co) = (w * t_s).sin_cos();
                 ReferencePoint {
                     position_m: [r * s, r * co, start_height_m + c * t_s],
@@ -35,7 +41,10 @@ impl ReferenceConfig {
                     yaw_rad,
                 }
             }
-            ReferenceConfig::Hover { position_m, yaw_rad } => ReferencePoint {
+            ReferenceConfig::Hover {
+                position_m,
+                yaw_rad,
+            } => ReferencePoint {
                 position_m,
                 velocity_m_s: [0.0; 3],
                 acceleration_m_s2: [0.0; 3],

@@ -63,7 +63,11 @@ impl NsHistogram {
     pub fn buckets(&self) -> Vec<(u64, u64)> {
         self.0
             .as_ref()
-            .map(|h| h.iter_recorded().map(|v| (v.value_iterated_to(), v.count_at_value())).collect())
+            .map(|h| {
+                h.iter_recorded()
+                    .map(|v| (v.value_iterated_to(), v.count_at_value()))
+                    .collect()
+            })
             .unwrap_or_default()
     }
 }
@@ -138,7 +142,12 @@ impl CycleStats {
         if miss {
             self.deadline_misses += 1;
             if self.misses.len() < MAX_KEPT_MISSES {
-                self.misses.push(Miss { cycle, scheduled_ns, started_ns, ended_ns });
+                self.misses.push(Miss {
+                    cycle,
+                    scheduled_ns,
+                    started_ns,
+                    ended_ns,
+                });
             }
         }
         miss
@@ -182,6 +191,9 @@ mod tests {
         assert_eq!(s.cycles, 100);
         assert_eq!(s.deadline_misses, 3);
         assert_eq!(s.late_starts, 1);
-        assert_eq!(s.misses.iter().map(|m| m.cycle).collect::<Vec<_>>(), vec![10, 20, 30]);
+        assert_eq!(
+            s.misses.iter().map(|m| m.cycle).collect::<Vec<_>>(),
+            vec![10, 20, 30]
+        );
     }
 }

@@ -12,7 +12,11 @@ use clap::{Parser, Subcommand};
 use rig::config::Mode;
 
 #[derive(Debug, Parser)]
-#[command(name = "rig", version, about = "quadrig hardware-in-the-loop rig supervisor")]
+#[command(
+    name = "rig",
+    version,
+    about = "quadrig hardware-in-the-loop rig supervisor"
+)]
 struct Cli {
     #[command(subcommand)]
     command: Cmd,
@@ -47,9 +51,20 @@ enum Cmd {
 fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
-        Cmd::Run { scenario, mode, out, iox_prefix, quiet } => {
-            run::run(&run::RunOptions { scenario, mode, out, iox_prefix, quiet }).map(|(_, ok)| ok)
-        }
+        Cmd::Run {
+            scenario,
+            mode,
+            out,
+            iox_prefix,
+            quiet,
+        } => run::run(&run::RunOptions {
+            scenario,
+            mode,
+            out,
+            iox_prefix,
+            quiet,
+        })
+        .map(|(_, ok)| ok),
         Cmd::Check { scenario } => run::load_scenario(Some(&scenario)).map(|_| {
             println!("{}: ok", scenario.display());
             true

@@ -118,9 +118,20 @@ impl Recorder {
             let _ = write!(l, "{v},");
         };
         put(t);
-        r.position_m.iter().chain(&r.velocity_m_s).for_each(|v| put(*v));
-        st.position_m.iter().chain(&st.velocity_m_s).chain(&st.attitude_wxyz).for_each(|v| put(*v));
-        [roll, pitch, yaw].iter().chain(&st.body_rates_rad_s).chain(&st.rotor_speed_rad_s).for_each(|v| put(*v));
+        r.position_m
+            .iter()
+            .chain(&r.velocity_m_s)
+            .for_each(|v| put(*v));
+        st.position_m
+            .iter()
+            .chain(&st.velocity_m_s)
+            .chain(&st.attitude_wxyz)
+            .for_each(|v| put(*v));
+        [roll, pitch, yaw]
+            .iter()
+            .chain(&st.body_rates_rad_s)
+            .chain(&st.rotor_speed_rad_s)
+            .for_each(|v| put(*v));
         cmd.iter().for_each(|v| put(*v));
         match &self.in_force {
             Some(sp) => {
@@ -136,7 +147,11 @@ impl Recorder {
         let _ = write!(l, "{},{}", st.stamp.seq, sp_src);
         writeln!(self.out, "{l}")?;
         let e = [0, 1, 2].map(|i| st.position_m[i] - r.position_m[i]);
-        self.samples.push(TrackingSample { t_s: t, error_m: e, command_rad_s: *cmd });
+        self.samples.push(TrackingSample {
+            t_s: t,
+            error_m: e,
+            command_rad_s: *cmd,
+        });
         Ok(())
     }
 }

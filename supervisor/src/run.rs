@@ -22,7 +22,8 @@ use rig::exec::{now_ns, pin_to_core, sleep_until_ns};
 use rig::ipc::{Inbox, Outbox, RECORDER_BUFFER, create_services, names, node, unique_prefix};
 use rig::metrics::tracking;
 use rig::msg::{
-    AttitudeSetpoint, Percentiles, ProcessKind, ProcessStatus, RunControl, VehicleState, command, phase, state_flags,
+    AttitudeSetpoint, Percentiles, ProcessKind, ProcessStatus, RunControl, VehicleState, command,
+    phase, state_flags,
 };
 
 use crate::recorder::Recorder;
@@ -57,18 +58,34 @@ extern "C" fn on_sigint(_: libc::c_int) {
 /// Loads and fully validates a scenario: shared sections and both controller sections.
 pub fn load_scenario(path: Option<&Path>) -> Result<(FullScenario, String, PathBuf)> {
     let (text, origin) = match path {
-        Some(p) => {
-            (std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?, p.to_path_buf())
-        }
-        None => (DEFAULT_SCENARIO.to_owned(), PathBuf::from("<embedded configs/helix-calm.toml>")),
+        Some(p) => (
+            std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?,
+            p.to_path_buf(),
+        ),
+        None => (
+            DEFAULT_SCENARIO.to_owned(),
+            PathBuf::from("<embedded configs/helix-calm.toml>"),
+        ),
     };
     let s: FullScenario = rig::config::parse(&text, &origin)?;
     s.validate().map_err(|e| e.in_file(&origin))?;
     s.outer.validate().map_err(|e| {
-        anyhow!("{}: key `outer.{}` = {}: allowed is {}", origin.display(), e.key, e.value, e.allowed)
+        anyhow!(
+            "{}: key `outer.{}` = {}: allowed is {}",
+            origin.display(),
+            e.key,
+            e.value,
+            e.allowed
+        )
     })?;
     s.inner.validate().map_err(|e| {
-        anyhow!("{}: key `inner.{}` = {}: allowed is {}", origin.display(), e.key, e.value, e.allowed)
+        anyhow!(
+            "{}: key `inner.{}` = {}: allowed is {}",
+            origin.display(),
+            e.key,
+            e.value,
+            e.allowed
+        )
     })?;
     let hover = s.vehicle.mass_kg * s.vehicle.gravity_m_s2;
     if (s.inner.hover_thrust_n - hover).abs() > 1e-6 * hover {
@@ -98,12 +115,18 @@ fn tail(path: &Path, lines: usize) -> String {
 
 fn sibling_binary(name: &str) -> Result<PathBuf> {
     let exe = std::env::current_exe().context("locating the rig executable")?;
-    let dir = exe.parent().ok_or_else(|| anyhow!("rig executable has no directory"))?;
+    let dir = exe
+        .parent()
+        .ok_or_else(|| anyhow!("rig executable has no directory"))?;
     let bin = dir.join(name);
     if bin.is_file() {
         Ok(bin)
     } else {
-        bail!("{} not found next to {}: build the whole workspace (`cargo build --release`)", name, exe.display())
+        bail!(
+            "{} not found next to {}: build the whole workspace (`cargo build --release`)",
+            name,
+            exe.display()
+        )
     }
 }
 
@@ -125,14 +148,22 @@ pub fn run(opts: &RunOptions) -> Result<(PathBuf, bool)> {
             "{}-{}-{}",
             scenario.run.name,
             mode.name(),
-            std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_secs())
+            std::time::SystemTime::now()
+                .duration_since(std::time::UNIX_EPOCH)
+                .map_or(0, |d| d.as_secs())
         )),
     };
-    std::fs::create_dir_all(run_dir.join("logs")).with_context(|| format!("creating {}", run_dir.display()))?;
+    std::fs::create_dir_all(run_dir.join("logs"))
+        .with_context(|| format!("creating {}", run_dir.display()))?;
     let config_path = run_dir.join("config.toml");
-    let mut resolved = format!("# scenario: {}\n# mode of this run: {}\n", origin.display(), mode.name());
+    let mut resolved = format!(
+        "# scenario: {}\n# mode of this run: {}\n",
+        origin.display(),
+        mode.name()
+    );
     resolved.push_str(&text);
-    std::fs::write(&config_path, resolved).with_context(|| format!("writing {}", config_path.display()))?;
+    std::fs::write(&config_path, resolved)
+        .with_context(|| format!("writing {}", config_path.display()))?;
 
     let prefix = opts.iox_prefix.clone().unwrap_or_else(unique_prefix);
     let node = node(&prefix, "supervisor")?;
@@ -141,7 +172,8 @@ pub fn run(opts: &RunOptions) -> Result<(PathBuf, bool)> {
     let setpoints = Inbox::<AttitudeSetpoint>::open(&node, names::SETPOINT, None, RECORDER_BUFFER)?;
     let statuses = Inbox::<ProcessStatus>::open(&node, names::STATUS, None, 256)?;
     let control = Outbox::<RunControl>::open(&node, names::CONTROL, None, false)?;
-    let mut recorder = Recorder::create(&run_dir.join("trajectory.csv"), scenario.reference.clone())?;
+    let mut recorder =
+        Recorder::create(&run_dir.join("trajectory.csv"), scenario.reference.clone())?;
 
     // SAFETY: installing a handler that only stores to an atomic is async-signal-safe.
     unsafe { libc::signal(libc::SIGINT, on_sigint as *const () as libc::sighandler_t) };
@@ -169,7 +201,13 @@ pub fn run(opts: &RunOptions) -> Result<(PathBuf, bool)> {
                 .process_group(0)
                 .spawn()
                 .with_context(|| format!("starting {}", bin.display()))?;
-            Ok(Proc { kind, child, log, exit: None, status: None })
+            Ok(Proc {
+                kind,
+                child,
+                log,
+                exit: None,
+                status: None,
+            })
         })();
         match spawned {
             Ok(p) => procs.push(p),
@@ -228,7 +266,11 @@ pub fn run(opts: &RunOptions) -> Result<(PathBuf, bool)> {
                         let why = format!(
                             "{} exited ({st}) {}; last log lines:\n{}",
                             p.kind.name(),
-                            if finished { "after finishing" } else { "before finishing" },
+                            if finished {
+                                "after finishing"
+                            } else {
+                                "before finishing"
+                            },
                             tail(&p.log, 8)
                         );
                         failure = Some((p.kind.name().to_owned(), why));
@@ -236,7 +278,14 @@ pub fn run(opts: &RunOptions) -> Result<(PathBuf, bool)> {
                 }
             }
             if failure.is_none() && p.status.is_some_and(|s| s.phase == phase::FAILED) {
-                failure = Some((p.kind.name().to_owned(), format!("{} reported a failure; see {}", p.kind.name(), p.log.display())));
+                failure = Some((
+                    p.kind.name().to_owned(),
+                    format!(
+                        "{} reported a failure; see {}",
+                        p.kind.name(),
+                        p.log.display()
+                    ),
+                ));
             }
         }
         if failure.is_some() {
@@ -244,22 +293,34 @@ pub fn run(opts: &RunOptions) -> Result<(PathBuf, bool)> {
         }
         if !started {
             let all_ready = procs.len() == ProcessKind::ALL.len()
-                && procs.iter().all(|p| p.status.is_some_and(|s| s.phase >= phase::READY));
+                && procs
+                    .iter()
+                    .all(|p| p.status.is_some_and(|s| s.phase >= phase::READY));
             if all_ready {
                 let epoch_ns = now_ns() + scenario.realtime.start_delay_ms * 1_000_000;
-                control.publish(RunControl { command: command::START, reserved: 0, epoch_ns })?;
+                control.publish(RunControl {
+                    command: command::START,
+                    reserved: 0,
+                    epoch_ns,
+                })?;
                 started = true;
             } else if Instant::now() > ready_deadline {
                 let missing: Vec<&str> = procs
                     .iter()
-                    .filter(|p| !p.status.is_some_and(|s| s.phase >= phase::READY))
+                    .filter(|p| p.status.is_none_or(|s| s.phase < phase::READY))
                     .map(|p| p.kind.name())
                     .collect();
-                failure = Some((missing.join(", "), "did not become ready within 30 s".into()));
+                failure = Some((
+                    missing.join(", "),
+                    "did not become ready within 30 s".into(),
+                ));
                 break;
             }
         }
-        let all_finished = started && procs.iter().all(|p| p.status.is_some_and(|s| s.phase == phase::FINISHED));
+        let all_finished = started
+            && procs
+                .iter()
+                .all(|p| p.status.is_some_and(|s| s.phase == phase::FINISHED));
         if all_finished && got_end {
             finished_at.get_or_insert_with(Instant::now);
             break;
@@ -268,7 +329,10 @@ pub fn run(opts: &RunOptions) -> Result<(PathBuf, bool)> {
             recorder.flush()?;
             last_flush = Instant::now();
         }
-        if started && !opts.quiet && last_progress.elapsed() > Duration::from_millis(if tty { 100 } else { 5000 }) {
+        if started
+            && !opts.quiet
+            && last_progress.elapsed() > Duration::from_millis(if tty { 100 } else { 5000 })
+        {
             let sim = recorder.last_state.map_or(0, |s| s.sim_time_ns);
             let pct = 100.0 * sim as f64 / total_ns.max(1) as f64;
             let line = format!(
@@ -287,13 +351,19 @@ pub fn run(opts: &RunOptions) -> Result<(PathBuf, bool)> {
         }
         sleep_until_ns(now_ns() + 1_000_000);
     }
-    let wall_s = finished_at.map_or_else(|| wall.elapsed(), |t| t.duration_since(wall)).as_secs_f64();
+    let wall_s = finished_at
+        .map_or_else(|| wall.elapsed(), |t| t.duration_since(wall))
+        .as_secs_f64();
     if tty {
         eprintln!();
     }
 
     // Stop everyone (they linger until STOP so that nothing they published is lost), reap.
-    let _ = control.publish(RunControl { command: command::STOP, reserved: 0, epoch_ns: 0 });
+    let _ = control.publish(RunControl {
+        command: command::STOP,
+        reserved: 0,
+        epoch_ns: 0,
+    });
     let stop_deadline = Instant::now() + Duration::from_secs(3);
     loop {
         statuses.drain(|s, _| {
@@ -320,7 +390,10 @@ pub fn run(opts: &RunOptions) -> Result<(PathBuf, bool)> {
                 if p.exit.is_none() {
                     let _ = p.child.kill();
                     p.exit = p.child.wait().ok();
-                    notes.push(format!("{} did not stop within 3 s and was killed", p.kind.name()));
+                    notes.push(format!(
+                        "{} did not stop within 3 s and was killed",
+                        p.kind.name()
+                    ));
                 }
             }
             break;
@@ -331,17 +404,32 @@ pub fn run(opts: &RunOptions) -> Result<(PathBuf, bool)> {
         for p in &procs {
             if let Some(st) = p.exit {
                 if !st.success() {
-                    failure = Some((p.kind.name().to_owned(), format!("{} exited with {st} at the end of the run", p.kind.name())));
+                    failure = Some((
+                        p.kind.name().to_owned(),
+                        format!("{} exited with {st} at the end of the run", p.kind.name()),
+                    ));
                 }
             }
         }
     }
     recorder.finish()?;
 
-    let summary = summarize(&scenario, mode, wall_s, &recorder, &procs, failure.as_ref(), &notes, &prefix);
+    let summary = summarize(
+        &scenario,
+        mode,
+        wall_s,
+        &recorder,
+        &procs,
+        failure.as_ref(),
+        &notes,
+        &prefix,
+    );
     let summary_path = run_dir.join("summary.json");
-    std::fs::write(&summary_path, serde_json::to_string_pretty(&summary)? + "\n")
-        .with_context(|| format!("writing {}", summary_path.display()))?;
+    std::fs::write(
+        &summary_path,
+        serde_json::to_string_pretty(&summary)? + "\n",
+    )
+    .with_context(|| format!("writing {}", summary_path.display()))?;
     write_timing(&run_dir, &procs)?;
     if !opts.quiet {
         print_summary(&summary, &run_dir);
@@ -390,21 +478,29 @@ fn summarize(
         if let Some(st) = &p.status {
             match p.kind {
                 ProcessKind::Outer => {
-                    let v = outer_loop::OuterVariant::from_u32(st.variant).map_or("unknown", |v| v.name());
+                    let v = outer_loop::OuterVariant::from_u32(st.variant)
+                        .map_or("unknown", |v| v.name());
                     controllers.insert("outer", v);
                 }
                 ProcessKind::Inner => {
-                    let v = inner_loop::InnerVariant::from_u32(st.variant).map_or("unknown", |v| v.name());
+                    let v = inner_loop::InnerVariant::from_u32(st.variant)
+                        .map_or("unknown", |v| v.name());
                     controllers.insert("inner", v);
                 }
                 ProcessKind::Plant => {}
             }
         }
     }
-    if let Some(plant) = procs.iter().find(|p| p.kind == ProcessKind::Plant).and_then(|p| p.status.as_ref()) {
+    if let Some(plant) = procs
+        .iter()
+        .find(|p| p.kind == ProcessKind::Plant)
+        .and_then(|p| p.status.as_ref())
+    {
         timing.insert("e2e_latency_us".into(), pct_us(&plant.e2e));
     }
-    let sim_s = rec.last_state.map_or(0.0, |st| st.sim_time_ns as f64 * 1e-9);
+    let sim_s = rec
+        .last_state
+        .map_or(0.0, |st| st.sim_time_ns as f64 * 1e-9);
     json!({
         "ok": failure.is_none(),
         "scenario": s.run.name,
@@ -448,8 +544,11 @@ fn write_timing(run_dir: &Path, procs: &[Proc]) -> Result<()> {
         m.insert(p.kind.name().to_owned(), v);
     }
     let path = run_dir.join("timing.json");
-    std::fs::write(&path, serde_json::to_string_pretty(&Value::Object(m))? + "\n")
-        .with_context(|| format!("writing {}", path.display()))
+    std::fs::write(
+        &path,
+        serde_json::to_string_pretty(&Value::Object(m))? + "\n",
+    )
+    .with_context(|| format!("writing {}", path.display()))
 }
 
 fn print_summary(s: &Value, run_dir: &Path) {

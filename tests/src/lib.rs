@@ -1,1 +1,168 @@
-//! placeholder
+//! Helpers for the end-to-end tests: locate the built binaries, write scenario variants, and
+//! run the real `rig` command under a watchdog with its own iceoryx2 prefix.
+//!
+//! The binaries must be built first (`cargo build --release` for `cargo test --release`); the
+//! tests look for them next to their own executable's profile directory.
+#![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output, Stdio};
+use std::time::{Duration, Instant};
+
+/// The repository root.
+pub fn repo_root() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .parent()
+        .unwrap()
+        .to_path_buf()
+}
+
+/// A binary of the workspace, built in the same profile as this test.
+pub fn binary(name: &str) -> PathBuf {
+    let exe = std::env::current_exe().unwrap();
+    // target/<profile>/deps/<test> → target/<profile>/<name>
+    let dir = exe.parent().and_then(Path::parent).unwrap();
+    let bin = dir.join(name);
+    assert!(
+        bin.is_file(),
+        "{} is missing: build the workspace in this profile first (e.g. `cargo build --release`)",
+        bin.display()
+    );
+    bin
+}
+
+/// A fresh scratch directory for one test.
+pub fn scratch(test: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("quadrig-e2e-{test}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+/// The default scenario with `edits` applied: each `(dotted.key, value)` replaces or adds a key
+/// (tables are created as needed); a `None` value removes it.
+pub fn scenario(base: &str, edits: &[(&str, Option<toml::Value>)]) -> String {
+    let text = std::fs::read_to_string(repo_root().join("configs").join(base)).unwrap();
+    let mut doc: toml::Table = text.parse().unwrap();
+    for (key, value) in edits {
+        let parts: Vec<&str> = key.split('.').collect();
+        let (last, path) = parts.split_last().unwrap();
+        let mut t = &mut doc;
+        for p in path {
+            t = t
+                .entry(p.to_string())
+                .or_insert_with(|| toml::Value::Table(toml::Table::new()))
+                .as_table_mut()
+                .unwrap();
+        }
+        match value {
+            Some(v) => {
+                t.insert(last.to_string(), v.clone());
+            }
+            None => {
+                t.remove(*last);
+            }
+        }
+    }
+    toml::to_string(&doc).unwrap()
+}
+
+/// Result of one `rig` invocation.
+#[derive(Debug)]
+pub struct RigRun {
+    /// Exit status, stdout and stderr.
+    pub output: Output,
+    /// How long it took.
+    pub wall: Duration,
+}
+
+impl RigRun {
+    /// stderr as text.
+    pub fn stderr(&self) -> String {
+        String::from_utf8_lossy(&self.output.stderr).into_owned()
+    }
+}
+
+/// Runs `rig <args>` and kills it if it is still running after `watchdog` (a hang is a
+/// failure, never a stuck test). Speed is not asserted.
+pub fn rig(args: &[&str], watchdog: Duration) -> RigRun {
+    let start = Instant::now();
+    let mut child = Command::new(binary("rig"))
+        .args(args)
+        .stdin(Stdio::null())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    loop {
+        if child.try_wait().unwrap().is_some() {
+            break;
+        }
+        if start.elapsed() > watchdog {
+            let _ = child.kill();
+            let out = child.wait_with_output().unwrap();
+            panic!(
+                "rig {args:?} still running after {watchdog:?}; killed. stderr:\n{}",
+                String::from_utf8_lossy(&out.stderr)
+            );
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let output = child.wait_with_output().unwrap();
+    RigRun {
+        output,
+        wall: start.elapsed(),
+    }
+}
+
+/// Writes `text` as a scenario in `dir` and runs it into `dir/<run>`; returns the run and the
+/// run directory.
+pub fn run_scenario(
+    dir: &Path,
+    run: &str,
+    text: &str,
+    extra: &[&str],
+    watchdog: Duration,
+) -> (RigRun, PathBuf) {
+    let file = dir.join(format!("{run}.toml"));
+    std::fs::write(&file, text).unwrap();
+    let out = dir.join(run);
+    let prefix = format!("e2e_{run}_{}_", std::process::id());
+    let mut args = vec![
+        "run",
+        file.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--iox-prefix",
+        &prefix,
+        "--quiet",
+    ];
+    args.extend_from_slice(extra);
+    (rig(&args, watchdog), out)
+}
+
+/// Parses `summary.json` of a run directory.
+pub fn summary(run_dir: &Path) -> serde_json::Value {
+    let text = std::fs::read_to_string(run_dir.join("summary.json")).unwrap();
+    serde_json::from_str(&text).unwrap()
+}
+
+/// A number at a JSON pointer such as `/tracking/mae_m/x`.
+pub fn num(v: &serde_json::Value, pointer: &str) -> f64 {
+    v.pointer(pointer)
+        .and_then(serde_json::Value::as_f64)
+        .unwrap_or_else(|| panic!("no number at {pointer} in {v}"))
+}
+
+/// TOML value helpers.
+pub fn f(v: f64) -> Option<toml::Value> {
+    Some(toml::Value::Float(v))
+}
+/// A TOML string.
+pub fn s(v: &str) -> Option<toml::Value> {
+    Some(toml::Value::String(v.to_owned()))
+}
+/// A TOML integer.
+pub fn i(v: i64) -> Option<toml::Value> {
+    Some(toml::Value::Integer(v))
+}

@@ -28,8 +28,8 @@ tilt_limit_deg = 40.0
 kp_per_s2 = [4.0, 4.0, 6.0]
 kd_per_s = [3.2, 3.2, 4.0]
 [mpc]
-prediction_horizon = 25
-control_horizon = 8
+prediction_horizon = 75
+control_horizon = 10
 q_z_diag = [40.0, 1.0]
 q_z_integral = 1.0
 r_z = 1.0
@@ -98,7 +98,14 @@ impl PointMass {
     }
 
     /// Advances `dt` with 1 ms substeps towards the commanded attitude/thrust.
-    pub fn advance(&mut self, t0: f64, dt: f64, q_cmd: &UnitQuaternion<f64>, thrust_cmd: f64, wind_on: bool) {
+    pub fn advance(
+        &mut self,
+        t0: f64,
+        dt: f64,
+        q_cmd: &UnitQuaternion<f64>,
+        thrust_cmd: f64,
+        wind_on: bool,
+    ) {
         let n = (dt / 0.001).round().max(1.0) as usize;
         let h = dt / n as f64;
         for k in 0..n {

@@ -1,0 +1,101 @@
+//! Config errors name the file and the key: a missing key, an unknown key, an out-of-range
+//! value and an impossible vehicle are each rejected by `rig check` before anything starts.
+#![allow(clippy::unwrap_used)] // test helpers; a failed unwrap is a failed test
+
+use std::time::Duration;
+
+use e2e::{f, i, rig, s, scenario, scratch};
+
+fn check(text: &str, name: &str) -> (bool, String) {
+    let dir = scratch(&format!("config-{name}"));
+    let file = dir.join(format!("{name}.toml"));
+    std::fs::write(&file, text).unwrap();
+    let r = rig(&["check", file.to_str().unwrap()], Duration::from_secs(30));
+    (r.output.status.success(), r.stderr())
+}
+
+#[test]
+fn the_shipped_scenarios_are_valid() {
+    for name in ["helix-calm.toml", "helix-wind.toml"] {
+        let (ok, err) = check(&scenario(name, &[]), name.trim_end_matches(".toml"));
+        assert!(ok, "{name}: {err}");
+    }
+}
+
+#[test]
+fn a_missing_key_is_named() {
+    let (ok, err) = check(
+        &scenario("helix-calm.toml", &[("vehicle.mass_kg", None)]),
+        "missing",
+    );
+    assert!(!ok);
+    assert!(
+        err.contains("missing.toml") && err.contains("mass_kg"),
+        "{err}"
+    );
+}
+
+#[test]
+fn an_unknown_key_is_named() {
+    let (ok, err) = check(
+        &scenario("helix-calm.toml", &[("vehicle.mass_lb", f(2.2))]),
+        "unknown",
+    );
+    assert!(!ok);
+    assert!(
+        err.contains("unknown.toml") && err.contains("mass_lb"),
+        "{err}"
+    );
+}
+
+#[test]
+fn an_out_of_range_value_is_named_with_its_range() {
+    let (ok, err) = check(
+        &scenario("helix-calm.toml", &[("vehicle.mass_kg", f(-1.0))]),
+        "range",
+    );
+    assert!(!ok);
+    assert!(
+        err.contains("range.toml") && err.contains("vehicle.mass_kg") && err.contains("(0, 100]"),
+        "{err}"
+    );
+}
+
+#[test]
+fn a_rate_that_does_not_divide_the_plant_rate_is_rejected() {
+    let (ok, err) = check(
+        &scenario("helix-calm.toml", &[("rates.inner_hz", i(300))]),
+        "rate",
+    );
+    assert!(!ok);
+    assert!(
+        err.contains("rates.inner_hz") && err.contains("divides"),
+        "{err}"
+    );
+}
+
+#[test]
+fn a_vehicle_that_cannot_hover_is_rejected() {
+    let (ok, err) = check(
+        &scenario(
+            "helix-calm.toml",
+            &[("vehicle.max_rotor_speed_rad_s", f(250.0))],
+        ),
+        "hover",
+    );
+    assert!(!ok);
+    assert!(
+        err.contains("max_rotor_speed_rad_s") && err.contains("hover"),
+        "{err}"
+    );
+}
+
+#[test]
+fn a_controller_key_is_named_with_its_section() {
+    let (ok, err) = check(
+        &scenario("helix-calm.toml", &[("inner.controller", s("lqg"))]),
+        "variant",
+    );
+    assert!(!ok);
+    assert!(err.contains("variant.toml") && err.contains("lqg"), "{err}");
+}

@@ -1,0 +1,60 @@
+//! End to end, lockstep: the three real processes fly a shortened helix over iceoryx2; the
+//! tracking error stays under a stated bound and two runs are byte-identical.
+#![allow(clippy::unwrap_used)] // test helpers; a failed unwrap is a failed test
+
+use std::time::Duration;
+
+use e2e::{f, num, run_scenario, s, scenario, scratch, summary};
+
+const WATCHDOG: Duration = Duration::from_secs(120);
+
+#[test]
+fn pd_flies_the_helix_and_two_runs_are_byte_identical() {
+    let dir = scratch("pd-helix");
+    let text = scenario("helix-calm.toml", &[("run.duration_s", f(8.0))]);
+    let (a, run_a) = run_scenario(&dir, "a", &text, &[], WATCHDOG);
+    assert!(a.output.status.success(), "run a failed:\n{}", a.stderr());
+    let (b, run_b) = run_scenario(&dir, "b", &text, &[], WATCHDOG);
+    assert!(b.output.status.success(), "run b failed:\n{}", b.stderr());
+
+    let csv_a = std::fs::read(run_a.join("trajectory.csv")).unwrap();
+    let csv_b = std::fs::read(run_b.join("trajectory.csv")).unwrap();
+    assert!(csv_a == csv_b, "lockstep runs differ");
+
+    // One row per plant step (8 s at 1 kHz, both ends included), every value a number.
+    let text = String::from_utf8(csv_a).unwrap();
+    let mut lines = text.lines();
+    let header: Vec<&str> = lines.next().unwrap().split(',').collect();
+    let rows: Vec<Vec<f64>> = lines
+        .map(|l| l.split(',').map(|v| v.parse::<f64>().unwrap()).collect())
+        .collect();
+    assert_eq!(rows.len(), 8001);
+    assert!(rows.iter().all(|r| r.len() == header.len()));
+    assert_eq!(rows[8000][0], 8.0);
+
+    let sum = summary(&run_a);
+    assert_eq!(sum["ok"], true);
+    assert_eq!(sum["mode"], "lockstep");
+    assert_eq!(num(&sum, "/duration_s"), 8.0);
+    assert_eq!(sum["controllers"]["outer"], "pd");
+    assert_eq!(sum["controllers"]["inner"], "pd");
+    // The 5 m start dominates the whole-run error; after 5 s the PD pair tracks to a few cm
+    // (20 s run on this rig: 0.015 m in x and y). Bounds leave margin for the shorter run.
+    for axis in ["x", "y"] {
+        let e = num(&sum, &format!("/tracking/mae_after_5s_m/{axis}"));
+        assert!(e < 0.08, "MAE after 5 s on {axis}: {e} m");
+    }
+    assert!(num(&sum, "/tracking/mae_after_5s_m/z") < 0.02);
+    // The initial 5 m y offset is the largest error; the vehicle never strays beyond it.
+    let max = num(&sum, "/tracking/max_err_m");
+    assert!((5.0..5.2).contains(&max), "max error {max} m");
+    // Every loop ran every cycle: 8000 plant steps, 4000 inner and 400 outer cycles.
+    assert_eq!(num(&sum, "/timing/plant/cycles"), 8000.0);
+    assert_eq!(num(&sum, "/timing/inner-loop/cycles"), 4000.0);
+    assert_eq!(num(&sum, "/timing/outer-loop/cycles"), 400.0);
+    assert_eq!(num(&sum, "/recorder/dropped_states"), 0.0);
+    for file in ["config.toml", "timing.json", "misses-plant.csv"] {
+        assert!(run_a.join(file).is_file(), "{file} missing");
+    }
+    let _ = s;
+}
