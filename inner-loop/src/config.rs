@@ -6,7 +6,7 @@
 //!
 //! ```toml
 //! \[inner\]
-//! controller = "lqr"              # "pd" | "lqr" | "mpc"
+//! controller = "lqr"              # "pd" | "lqr" | "mpc" | "geometric"
 //! hover_thrust_n = 9.8            # thrust used when the commanded thrust is NaN/Inf
 //!
 //! [inner.pd]                      # required when controller = "pd"
@@ -36,6 +36,10 @@
 //! torque_limit_nm = [0.5, 0.5, 0.1]
 //! max_iter = 50
 //! time_limit_ms = 1.0
+//!
+//! [inner.geometric]               # required when controller = "geometric"
+//! kr_nm_per_rad = [1.6, 1.6, 0.8]     # k_R, body x, y, z (Lee et al. 2010, eq. 16)
+//! kw_nm_s_per_rad = [0.12, 0.12, 0.12] # k_Ω
 //! ```
 
 use serde::Deserialize;
@@ -111,13 +115,15 @@ pub enum ControllerKind {
     Lqr,
     /// Inner MPC; needs `[inner.mpc]`.
     Mpc,
+    /// Geometric SO(3) attitude law (Lee, Leok, McClamroch 2010); needs `[inner.geometric]`.
+    Geometric,
 }
 
 /// The `[inner]` table.
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct InnerConfig {
-    /// Which law runs: `"pd"`, `"lqr"` or `"mpc"`.
+    /// Which law runs: `"pd"`, `"lqr"`, `"mpc"` or `"geometric"`.
     pub controller: ControllerKind,
     /// Collective thrust \[N\] commanded when the outer loop's thrust setpoint is NaN/Inf
     /// (normally `m g`; 9.8 for the paper's 1 kg vehicle). Range (0, 1e4].
@@ -128,6 +134,19 @@ pub struct InnerConfig {
     pub lqr: Option<LqrConfig>,
     /// `[inner.mpc]`, required when `controller = "mpc"`.
     pub mpc: Option<MpcConfig>,
+    /// `[inner.geometric]`, required when `controller = "geometric"`.
+    pub geometric: Option<GeometricConfig>,
+}
+
+/// `[inner.geometric]`: gains of the geometric SO(3) law,
+/// `M = −k_R∘e_R − k_Ω∘e_Ω + Ω × JΩ` (see [`crate::geometric`]).
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct GeometricConfig {
+    /// Attitude gains k_R \[N m / rad\], body x, y, z. Range (0, 1e3].
+    pub kr_nm_per_rad: [f64; 3],
+    /// Rate gains k_Ω \[N m s / rad\], body x, y, z. Range (0, 1e3].
+    pub kw_nm_s_per_rad: [f64; 3],
 }
 
 /// `[inner.pd]`: gains of the PD baseline, `τ = kp ∘ e − kd ∘ (ω − ω_sp)`.
@@ -264,6 +283,11 @@ impl InnerConfig {
                 .as_ref()
                 .ok_or_else(|| missing("mpc", "when controller = \"mpc\""))?
                 .validate(),
+            ControllerKind::Geometric => self
+                .geometric
+                .as_ref()
+                .ok_or_else(|| missing("geometric", "when controller = \"geometric\""))?
+                .validate(),
         }
     }
 
@@ -272,6 +296,7 @@ impl InnerConfig {
         match self.controller {
             ControllerKind::Pd => InnerVariant::Pd,
             ControllerKind::Mpc => InnerVariant::Mpc,
+            ControllerKind::Geometric => InnerVariant::Geometric,
             ControllerKind::Lqr => match &self.lqr {
                 None => InnerVariant::Lqr,
                 Some(l) => match (
@@ -293,6 +318,24 @@ impl PdConfig {
     pub fn validate(&self) -> Result<(), ConfigError> {
         check_all("pd.kp_nm_per_rad", &self.kp_nm_per_rad, 0.0, 1e3)?;
         check_all("pd.kd_nm_s_per_rad", &self.kd_nm_s_per_rad, 0.0, 1e3)
+    }
+}
+
+impl GeometricConfig {
+    /// Checks the geometric gains (Lee et al. require them positive).
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        check_all(
+            "geometric.kr_nm_per_rad",
+            &self.kr_nm_per_rad,
+            f64::MIN_POSITIVE,
+            1e3,
+        )?;
+        check_all(
+            "geometric.kw_nm_s_per_rad",
+            &self.kw_nm_s_per_rad,
+            f64::MIN_POSITIVE,
+            1e3,
+        )
     }
 }
 
@@ -498,6 +541,39 @@ mod tests {
         let s = PD.replace("controller = \"pd\"", "controller = \"mpc\"");
         let c: InnerConfig = toml::from_str(&s).unwrap();
         assert_eq!(c.validate().unwrap_err().key, "mpc");
+    }
+
+    const GEOMETRIC: &str = r#"
+        controller = "geometric"
+        hover_thrust_n = 9.8
+        [geometric]
+        kr_nm_per_rad = [1.6, 1.6, 0.8]
+        kw_nm_s_per_rad = [0.12, 0.12, 0.12]
+    "#;
+
+    #[test]
+    fn geometric_parses_validates_and_names_bad_keys() {
+        let c: InnerConfig = toml::from_str(GEOMETRIC).unwrap();
+        c.validate().unwrap();
+        assert_eq!(c.variant(), InnerVariant::Geometric);
+        let s = GEOMETRIC.replace("[1.6, 1.6, 0.8]", "[1.6, 0.0, 0.8]");
+        let e = toml::from_str::<InnerConfig>(&s)
+            .unwrap()
+            .validate()
+            .unwrap_err();
+        assert_eq!(e.key, "geometric.kr_nm_per_rad");
+        assert!(e.to_string().contains("inner.geometric.kr_nm_per_rad"));
+        let s = GEOMETRIC.replace("[0.12, 0.12, 0.12]", "[0.12, 0.12, -1.0]");
+        let e = toml::from_str::<InnerConfig>(&s)
+            .unwrap()
+            .validate()
+            .unwrap_err();
+        assert_eq!(e.key, "geometric.kw_nm_s_per_rad");
+        let s = GEOMETRIC.replace("kw_nm_s_per_rad", "kw_typo");
+        assert!(toml::from_str::<InnerConfig>(&s).is_err());
+        let s = PD.replace("controller = \"pd\"", "controller = \"geometric\"");
+        let c: InnerConfig = toml::from_str(&s).unwrap();
+        assert_eq!(c.validate().unwrap_err().key, "geometric");
     }
 
     #[test]

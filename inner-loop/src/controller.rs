@@ -6,6 +6,7 @@ use crate::attitude::{
     AxisErrors, attitude_error, level_with_heading, usable_quaternion, yaw_rate_feedforward,
 };
 use crate::config::{ControllerKind, InnerConfig};
+use crate::geometric::GeometricLaw;
 use crate::lqr::LqrLaw;
 use crate::mpc::MpcLaw;
 use crate::pd::PdLaw;
@@ -18,6 +19,7 @@ enum Law {
     Pd(PdLaw),
     Lqr(LqrLaw),
     Mpc(Box<MpcLaw>),
+    Geometric(GeometricLaw),
 }
 
 /// The inner loop: attitude error → body torque, thrust passed through.
@@ -73,6 +75,12 @@ impl InnerController {
                 model,
                 dt_s,
             )?)),
+            ControllerKind::Geometric => Law::Geometric(GeometricLaw::new(
+                cfg.geometric
+                    .as_ref()
+                    .ok_or_else(|| missing("geometric"))?,
+                &model.inertia_kg_m2,
+            )),
         };
         Ok(Self {
             variant: cfg.variant(),
@@ -113,6 +121,9 @@ impl InnerController {
             self.hover_thrust_n
         };
 
+        if let Law::Geometric(l) = &self.law {
+            return geometric_output(l, input, all_ok, q, q_sp, rates_ok, thrust_n);
+        }
         let (torque, status) = match (all_ok, q, q_sp) {
             (true, Some(q), Some(q_sp)) => {
                 let err = AxisErrors {
@@ -159,6 +170,8 @@ impl InnerController {
         match &mut self.law {
             Law::Pd(l) => (l.torque(err), InnerStatus::Ok),
             Law::Lqr(l) => (l.torque(err, speed_m_s), InnerStatus::Ok),
+            // handled in `step` by `geometric_output` (it needs R, R_d, Ω, not axis errors)
+            Law::Geometric(_) => (Vector3::zeros(), InnerStatus::Ok),
             Law::Mpc(l) => {
                 if safe {
                     (l.fallback_torque(err), InnerStatus::Ok)
@@ -167,6 +180,53 @@ impl InnerController {
                 }
             }
         }
+    }
+}
+
+/// The geometric law's step with the same NaN/Inf guard as the others: on a bad input the
+/// setpoint is level at the measured heading with no yaw-rate feed-forward; an unusable
+/// measured attitude contributes no attitude error (`R = R_d`), unusable rates no rate term.
+fn geometric_output(
+    law: &GeometricLaw,
+    input: &InnerInput,
+    all_ok: bool,
+    q: Option<nalgebra::UnitQuaternion<f64>>,
+    q_sp: Option<nalgebra::UnitQuaternion<f64>>,
+    rates_ok: bool,
+    thrust_n: f64,
+) -> InnerOutput {
+    let (torque, status) = match (all_ok, q, q_sp) {
+        (true, Some(q), Some(q_sp)) => (
+            law.torque(
+                &q,
+                &q_sp,
+                &input.body_rates_rad_s,
+                input.yaw_rate_sp_rad_s,
+            ),
+            InnerStatus::Ok,
+        ),
+        _ => {
+            let rates = if rates_ok {
+                input.body_rates_rad_s
+            } else {
+                Vector3::zeros()
+            };
+            let q = q.unwrap_or_else(nalgebra::UnitQuaternion::identity);
+            let torque = law.torque(&q, &level_with_heading(&q), &rates, 0.0);
+            (torque, InnerStatus::NonFinite)
+        }
+    };
+    let (torque, status) = if torque.iter().all(|v| v.is_finite()) {
+        (torque, status)
+    } else {
+        (Vector3::zeros(), InnerStatus::NonFinite)
+    };
+    InnerOutput {
+        wrench: Wrench {
+            thrust_n,
+            torque_nm: torque,
+        },
+        status,
     }
 }
 
@@ -246,7 +306,67 @@ mod tests {
         assert_eq!(c.step(&input(), f64::NAN).status, InnerStatus::NonFinite);
     }
 
+    fn geometric_cfg() -> InnerConfig {
+        toml::from_str(
+            r#"
+            controller = "geometric"
+            hover_thrust_n = 9.8
+            [geometric]
+            kr_nm_per_rad = [1.6, 1.6, 0.8]
+            kw_nm_s_per_rad = [0.12, 0.12, 0.12]
+            "#,
+        )
+        .unwrap()
+    }
+
+    #[test]
+    fn geometric_variant_torque_and_nan_guard() {
+        let mut c = InnerController::new(&geometric_cfg(), &AttitudeModel::paper(), 0.002).unwrap();
+        assert_eq!(c.variant(), InnerVariant::Geometric);
+        // GIVEN a setpoint rolled +0.1 rad THEN a positive roll torque k_R sin(0.1)
+        let out = c.step(&input(), 0.002);
+        assert_eq!(out.status, InnerStatus::Ok);
+        assert_eq!(out.wrench.thrust_n, 9.0);
+        assert!((out.wrench.torque_nm.x - 1.6 * 0.1f64.sin()).abs() < 1e-12);
+        assert!(out.wrench.torque_nm.y.abs() < 1e-12 && out.wrench.torque_nm.z.abs() < 1e-12);
+        // GIVEN a tilted vehicle and a NaN thrust THEN hover thrust and a levelling torque
+        let mut i = input();
+        i.attitude = UnitQuaternion::from_euler_angles(0.2, 0.0, 0.7);
+        i.thrust_sp_n = f64::NAN;
+        let out = c.step(&i, 0.002);
+        assert_eq!(out.status, InnerStatus::NonFinite);
+        assert_eq!(out.wrench.thrust_n, 9.8);
+        assert!(out.wrench.torque_nm.x < -0.1 && out.wrench.torque_nm.z.abs() < 1e-9);
+        // GIVEN a NaN measured attitude and NaN rates THEN zero torque
+        let mut i = input();
+        i.attitude = UnitQuaternion::new_unchecked(Quaternion::new(f64::NAN, 0.0, 0.0, 0.0));
+        i.body_rates_rad_s = Vector3::new(f64::NAN, 0.0, 0.0);
+        let out = c.step(&i, 0.002);
+        assert_eq!(out.status, InnerStatus::NonFinite);
+        assert!(out.wrench.torque_nm.norm() < 1e-15);
+        assert_eq!(c.step(&input(), -1.0).status, InnerStatus::NonFinite);
+    }
+
     proptest! {
+        #[test]
+        fn geometric_output_is_finite_for_any_input(w in prop_oneof![Just(f64::NAN), Just(f64::INFINITY), -1e3f64..1e3],
+                                                    x in prop_oneof![Just(f64::NAN), -1e3f64..1e3],
+                                                    r in prop_oneof![Just(f64::NEG_INFINITY), -1e3f64..1e3],
+                                                    t in prop_oneof![Just(f64::NAN), -1e3f64..1e3]) {
+            let mut c = InnerController::new(&geometric_cfg(), &AttitudeModel::paper(), 0.002).unwrap();
+            let i = InnerInput {
+                attitude: UnitQuaternion::new_unchecked(Quaternion::new(w, x, 0.1, 0.0)),
+                body_rates_rad_s: Vector3::new(r, 0.0, 1.0),
+                attitude_sp: UnitQuaternion::from_euler_angles(0.3, -0.2, 0.1),
+                thrust_sp_n: t,
+                yaw_rate_sp_rad_s: 0.0,
+                reference_speed_m_s: 1.0,
+            };
+            let out = c.step(&i, 0.002);
+            prop_assert!(out.wrench.thrust_n.is_finite());
+            prop_assert!(out.wrench.torque_nm.iter().all(|v| v.is_finite()));
+        }
+
         #[test]
         fn output_is_finite_for_any_input(w in prop_oneof![Just(f64::NAN), Just(f64::INFINITY), -1e3f64..1e3],
                                           x in prop_oneof![Just(f64::NAN), -1e3f64..1e3],

@@ -13,6 +13,8 @@
 //!   [`InnerVariant::LqrFull`]: the paper's LQR inner loop, section 3.3, eq. (42)–(51)
 //!   ([`lqr`]), with the Riccati solvers in [`riccati`].
 //! * [`InnerVariant::Mpc`]: the inner MPC of the paper's MPC–MPC baseline ([`mpc`]).
+//! * [`InnerVariant::Geometric`]: the SO(3) attitude law of Lee, Leok and McClamroch (2010),
+//!   a reference baseline ([`geometric`]).
 //!
 //! Conventions: body frame FLU, world frame z up, attitude a unit quaternion rotating
 //! body → world, body rates in rad/s in the body frame, torques in N m about body axes.
@@ -22,6 +24,7 @@ pub mod allocation;
 pub mod attitude;
 pub mod config;
 mod controller;
+pub mod geometric;
 pub mod lqr;
 pub mod mpc;
 pub mod pd;
@@ -157,20 +160,23 @@ pub enum InnerVariant {
     LqrFull,
     /// Inner MPC (the paper's MPC–MPC baseline).
     Mpc,
+    /// Geometric SO(3) attitude law (Lee, Leok, McClamroch 2010).
+    Geometric,
 }
 
 impl InnerVariant {
     /// All variants, in `as_u32` order.
-    pub const ALL: [InnerVariant; 6] = [
+    pub const ALL: [InnerVariant; 7] = [
         InnerVariant::Pd,
         InnerVariant::Lqr,
         InnerVariant::LqrScheduled,
         InnerVariant::LqrRelaxed,
         InnerVariant::LqrFull,
         InnerVariant::Mpc,
+        InnerVariant::Geometric,
     ];
 
-    /// Stable numeric code for wire messages and reports (0..=5).
+    /// Stable numeric code for wire messages and reports (0..=6).
     pub fn as_u32(self) -> u32 {
         match self {
             InnerVariant::Pd => 0,
@@ -179,6 +185,7 @@ impl InnerVariant {
             InnerVariant::LqrRelaxed => 3,
             InnerVariant::LqrFull => 4,
             InnerVariant::Mpc => 5,
+            InnerVariant::Geometric => 6,
         }
     }
 
@@ -196,6 +203,7 @@ impl InnerVariant {
             InnerVariant::LqrRelaxed => "lqr_relaxed",
             InnerVariant::LqrFull => "lqr_full",
             InnerVariant::Mpc => "mpc",
+            InnerVariant::Geometric => "geometric",
         }
     }
 }
@@ -207,9 +215,12 @@ mod tests {
 
     #[test]
     fn variant_codes_round_trip() {
-        for v in InnerVariant::ALL {
+        for (i, v) in InnerVariant::ALL.into_iter().enumerate() {
+            assert_eq!(v.as_u32(), i as u32);
             assert_eq!(InnerVariant::from_u32(v.as_u32()), Some(v));
         }
-        assert_eq!(InnerVariant::from_u32(6), None);
+        assert_eq!(InnerVariant::Geometric.as_u32(), 6);
+        assert_eq!(InnerVariant::Geometric.name(), "geometric");
+        assert_eq!(InnerVariant::from_u32(7), None);
     }
 }

@@ -34,7 +34,7 @@ impl ConfigError {
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct OuterConfig {
-    /// Which controller runs: `"pd"`, `"mpc"` or `"psmc"`.
+    /// Which controller runs: `"pd"`, `"mpc"`, `"psmc"` or `"geometric"`.
     pub controller: OuterVariant,
     /// Largest tilt of the body z axis from world z, degrees, (0, 80].
     pub tilt_limit_deg: f64,
@@ -44,6 +44,21 @@ pub struct OuterConfig {
     pub mpc: Option<MpcConfig>,
     /// `[outer.pso]`, required for `"psmc"`.
     pub pso: Option<PsoConfig>,
+    /// `[outer.geometric]`, required for `"geometric"`.
+    pub geometric: Option<GeometricConfig>,
+}
+
+/// `[outer.geometric]`: the translational law of Lee, Leok and McClamroch (2010),
+/// `F = m (−kx∘e_x − kv∘e_v + g e3 + ẍ_d)` with `e_x = p − p_ref`, `e_v = v − v_ref`, per
+/// world axis x, y, z (see [`crate::geometric`]). Gains are in acceleration units (Lee's
+/// `kx / m`, `kv / m`), so they do not change with the mass.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct GeometricConfig {
+    /// Position gains kx, 1/s², per axis [x, y, z], each in (0, 1000].
+    pub kx_per_s2: [f64; 3],
+    /// Velocity gains kv, 1/s, per axis [x, y, z], each in (0, 1000].
+    pub kv_per_s: [f64; 3],
 }
 
 /// `[outer.pd]`: `a_cmd = a_ref + kp∘(p_ref − p) + kd∘(v_ref − v)` per world axis x, y, z.
@@ -142,6 +157,14 @@ impl PdConfig {
     fn validate(&self) -> Result<(), ConfigError> {
         check_arr("pd.kp_per_s2", &self.kp_per_s2, 0.0, 1000.0, false)?;
         check_arr("pd.kd_per_s", &self.kd_per_s, 0.0, 1000.0, false)
+    }
+}
+
+impl GeometricConfig {
+    fn validate(&self) -> Result<(), ConfigError> {
+        // Lee et al. require positive gains (their Proposition 1).
+        check_arr("geometric.kx_per_s2", &self.kx_per_s2, 0.0, 1000.0, true)?;
+        check_arr("geometric.kv_per_s", &self.kv_per_s, 0.0, 1000.0, true)
     }
 }
 
@@ -268,6 +291,7 @@ impl OuterConfig {
                 need("mpc", self.mpc.is_some())?;
                 need("pso", self.pso.is_some())?;
             }
+            OuterVariant::Geometric => need("geometric", self.geometric.is_some())?,
         }
         if let Some(pd) = &self.pd {
             pd.validate()?;
@@ -277,6 +301,9 @@ impl OuterConfig {
         }
         if let Some(pso) = &self.pso {
             pso.validate()?;
+        }
+        if let Some(geometric) = &self.geometric {
+            geometric.validate()?;
         }
         Ok(())
     }

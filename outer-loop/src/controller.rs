@@ -4,6 +4,7 @@ use nalgebra::Vector3;
 
 use crate::config::OuterConfig;
 use crate::error::{Error, Result};
+use crate::geometric::GeometricController;
 use crate::kinematics::{ThrustLimits, hover_target};
 use crate::pd::PdController;
 use crate::psmc::PsmcController;
@@ -15,9 +16,10 @@ use crate::types::{
 enum Inner {
     Pd(PdController),
     Mpc(Box<PsmcController>),
+    Geometric(GeometricController),
 }
 
-/// The outer-loop position controller (PD, MPC or PSMC, chosen by config).
+/// The outer-loop position controller (PD, MPC, PSMC or geometric, chosen by config).
 ///
 /// `step` never fails: numerical outcomes are reported in [`OuterOutput::status`].
 #[derive(Debug)]
@@ -71,6 +73,10 @@ impl OuterController {
                 };
                 Inner::Mpc(Box::new(PsmcController::new(mpc, pso, model, limits, dt_s)))
             }
+            OuterVariant::Geometric => {
+                let g = cfg.geometric.as_ref().ok_or_else(|| missing("geometric"))?;
+                Inner::Geometric(GeometricController::new(g, model, limits))
+            }
         };
         Ok(Self {
             variant: cfg.controller,
@@ -83,10 +89,11 @@ impl OuterController {
         })
     }
 
-    /// Number of reference samples `step` needs: 1 for PD, N_p + 1 for MPC/PSMC.
+    /// Number of reference samples `step` needs: 1 for PD and geometric, N_p + 1 for
+    /// MPC/PSMC.
     pub fn preview_len(&self) -> usize {
         match &self.inner {
-            Inner::Pd(_) => 1,
+            Inner::Pd(_) | Inner::Geometric(_) => 1,
             Inner::Mpc(m) => m.preview_len(),
         }
     }
@@ -99,6 +106,15 @@ impl OuterController {
     /// Nominal period given at construction, s.
     pub fn dt_nominal_s(&self) -> f64 {
         self.dt_nominal_s
+    }
+
+    /// The MPC stage of the MPC and PSMC variants (`None` for the others), e.g. to set its
+    /// iteration budget with [`crate::mpc::Mpc::set_max_iterations`].
+    pub fn mpc_mut(&mut self) -> Option<&mut crate::mpc::Mpc> {
+        match &mut self.inner {
+            Inner::Mpc(m) => Some(m.mpc_mut()),
+            _ => None,
+        }
     }
 
     /// Steps that returned [`OuterStatus::SolverFallback`] so far.
@@ -144,6 +160,19 @@ impl OuterController {
         let (mut target, status, stats) = match &mut self.inner {
             Inner::Pd(pd) => (
                 pd.step(&reference[0], &input.position_m, &input.velocity_m_s),
+                OuterStatus::Ok,
+                StepStats {
+                    pso_best_fitness: f64::NAN,
+                    ..StepStats::default()
+                },
+            ),
+            Inner::Geometric(g) => (
+                g.step(
+                    &reference[0],
+                    &input.position_m,
+                    &input.velocity_m_s,
+                    &input.attitude,
+                ),
                 OuterStatus::Ok,
                 StepStats {
                     pso_best_fitness: f64::NAN,

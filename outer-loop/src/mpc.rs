@@ -113,6 +113,129 @@ struct Prediction {
     c: Vec<Vector3<f64>>,
 }
 
+/// The QP of [`Mpc::build`]: dense cost, constraint triplets, and what `solve` needs to
+/// turn the optimum back into a plan.
+struct Built {
+    p: DMatrix<f64>,
+    q: Vec<f64>,
+    g: Triplets,
+    n_lin: usize,
+    preds: Vec<Prediction>,
+    u_ref: Vec<[f64; 3]>,
+}
+
+/// Constraint rows `G x + s = h` being assembled, with a kind per row.
+#[derive(Default)]
+struct Triplets {
+    i: Vec<usize>,
+    j: Vec<usize>,
+    v: Vec<f64>,
+    h: Vec<f64>,
+    kinds: Vec<RowKind>,
+}
+
+impl Triplets {
+    fn row(&mut self, kind: RowKind, coefs: &[(usize, f64)], rhs: f64) {
+        let r = self.h.len();
+        for &(j, v) in coefs {
+            self.i.push(r);
+            self.j.push(j);
+            self.v.push(v);
+        }
+        self.h.push(rhs);
+        self.kinds.push(kind);
+    }
+}
+
+/// What a constraint row of the MPC QP encodes (module docs, "QP").
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum RowKind {
+    /// `U1r_c + ũz_c <= max_thrust_n`.
+    ThrustMax,
+    /// `U1r_c + ũz_c >= min_thrust_n`.
+    ThrustMin,
+    /// `v_r,i + ṽ_i <= v_max + s_a`.
+    SpeedUpper,
+    /// `v_r,i + ṽ_i >= −v_max − s_a`.
+    SpeedLower,
+    /// `s_a >= 0`.
+    SlackNonnegative,
+    /// One of the three rows `(sin(tilt_limit), uxr_c + ũx_c, uyr_c + ũy_c)` of a tilt cone.
+    TiltCone,
+}
+
+/// A sparse matrix as coordinate triplets (row, column, value), 0-based, no duplicates.
+#[derive(Debug, Clone, Default, PartialEq, serde::Serialize)]
+pub struct CooMatrix {
+    /// Number of rows.
+    pub nrows: usize,
+    /// Number of columns.
+    pub ncols: usize,
+    /// Row index of each entry.
+    pub rows: Vec<usize>,
+    /// Column index of each entry.
+    pub cols: Vec<usize>,
+    /// Value of each entry.
+    pub vals: Vec<f64>,
+}
+
+impl CooMatrix {
+    fn push(&mut self, i: usize, j: usize, v: f64) {
+        self.rows.push(i);
+        self.cols.push(j);
+        self.vals.push(v);
+    }
+
+    /// The dense matrix (entries summed).
+    pub fn to_dense(&self) -> DMatrix<f64> {
+        let mut m = DMatrix::zeros(self.nrows, self.ncols);
+        for ((&i, &j), &v) in self.rows.iter().zip(&self.cols).zip(&self.vals) {
+            m[(i, j)] += v;
+        }
+        m
+    }
+}
+
+/// One block of the cone `K`, in row order.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+#[serde(tag = "kind", rename_all = "snake_case")]
+pub enum ConeBlock {
+    /// `s_i >= 0` for `dim` rows.
+    Nonnegative {
+        /// Number of rows.
+        dim: usize,
+    },
+    /// `s_0 >= ‖(s_1, …, s_{dim−1})‖₂` (Clarabel's `SecondOrderConeT`).
+    SecondOrder {
+        /// Number of rows, including the bound `s_0`.
+        dim: usize,
+    },
+}
+
+/// The MPC's conic QP in Clarabel's standard form:
+/// `minimise ½ xᵀ P x + qᵀ x  subject to  A x + s = b,  s ∈ K`,
+/// `K = ℝ₊^{n_lin} × SOC(3)^{N_u}` ([`Self::cones`] in row order).
+/// `x = [ũx_0..N_u−1, ũy_0..N_u−1, ũz_0..N_u−1, (s_x, s_y, s_z)]` (module docs).
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct QpData {
+    /// Upper triangle of the symmetric `P` (as given to Clarabel).
+    pub p_upper: CooMatrix,
+    /// Linear cost `q`.
+    pub q: Vec<f64>,
+    /// Constraint matrix `A` (Clarabel's `A`; the module docs call it `G`).
+    pub a: CooMatrix,
+    /// Right-hand side `b` (the module docs' `h`).
+    pub b: Vec<f64>,
+    /// Cone blocks of `K`, in row order.
+    pub cones: Vec<ConeBlock>,
+    /// What each row of `A` encodes.
+    pub row_kinds: Vec<RowKind>,
+    /// Reference inputs [uxr, uyr, U1r] of eq. (21) at i = 0..Np−1 (the absolute input is
+    /// `u_c = u_r,c + [x_c, x_{N_u + c}, x_{2 N_u + c}]`).
+    pub reference_inputs: Vec<[f64; 3]>,
+}
+
 impl Mpc {
     /// Builds the MPC. `tilt_limit_rad` in (0, π/2), `dt_s` the prediction period.
     pub fn new(cfg: &MpcConfig, model: &VehicleModel, tilt_limit_rad: f64, dt_s: f64) -> Self {
@@ -245,24 +368,27 @@ impl Mpc {
         out
     }
 
-    /// Solves the MPC QP once. Needs `problem.reference.len() >= Np + 1` (the controller
-    /// pads a short preview); with fewer samples the status is `Unsolved` and the plan
-    /// empty.
-    pub fn solve(&mut self, problem: &MpcProblem) -> MpcSolution {
+    /// Sets Clarabel's interior-point iteration budget per solve (default 200; values
+    /// below 1 are raised to 1). A solve that runs out returns `MaxIterations`, which the
+    /// controller treats as a failed solve (see [`crate::OuterStatus::SolverFallback`]).
+    pub fn set_max_iterations(&mut self, max_iter: u32) {
+        self.settings.max_iter = max_iter.max(1);
+    }
+
+    /// Clarabel's iteration budget per solve.
+    pub fn max_iterations(&self) -> u32 {
+        self.settings.max_iter
+    }
+
+    /// Builds the condensed QP of the module docs (cost eq. 30/34 after eliminating the
+    /// states, constraint rows in the order listed there). `None` when `problem` is unusable
+    /// (preview shorter than N_p + 1, non-positive operating point).
+    fn build(&self, problem: &MpcProblem) -> Option<Built> {
         let (np, nu) = (self.np, self.nu);
         let reference = problem.reference;
         let lin = problem.lin;
-        let unsolved = |status| MpcSolution {
-            status,
-            iterations: 0,
-            delta_inputs: Vec::new(),
-            plan: Vec::new(),
-            reference_inputs: Vec::new(),
-            predicted_errors: Vec::new(),
-            objective: f64::NAN,
-        };
         if reference.len() < np + 1 || !(lin.thrust_n > 0.0 && lin.cos_tilt > 0.0) {
-            return unsolved(SolverStatus::Unsolved);
+            return None;
         }
         let b = self.input_gains(&lin);
         let preds: Vec<Prediction> = (0..3)
@@ -303,25 +429,12 @@ impl Mpc {
             }
         }
 
-        // ---- constraints G x <= h as triplets
-        let mut gi = Vec::new();
-        let mut gj = Vec::new();
-        let mut gv = Vec::new();
-        let mut h = Vec::new();
-        let mut row = 0usize;
-        let mut push_row = |coefs: &[(usize, f64)], rhs: f64, h: &mut Vec<f64>| {
-            for &(j, v) in coefs {
-                gi.push(row);
-                gj.push(j);
-                gv.push(v);
-            }
-            h.push(rhs);
-            row += 1;
-        };
+        // ---- constraints G x + s = h, s in the cones, as triplets
+        let mut g = Triplets::default();
         for (c, ur) in u_ref.iter().enumerate().take(nu) {
             let jz = 2 * nu + c;
-            push_row(&[(jz, 1.0)], self.max_thrust_n - ur[2], &mut h);
-            push_row(&[(jz, -1.0)], ur[2] - self.min_thrust_n, &mut h);
+            g.row(RowKind::ThrustMax, &[(jz, 1.0)], self.max_thrust_n - ur[2]);
+            g.row(RowKind::ThrustMin, &[(jz, -1.0)], ur[2] - self.min_thrust_n);
         }
         if let Some(vmax) = speed {
             let mut coefs = Vec::with_capacity(nu + 1);
@@ -332,25 +445,103 @@ impl Mpc {
                     coefs.clear();
                     coefs.extend((0..nu).map(|k| (a * nu + k, mi[(1, k)])));
                     coefs.push((js, -1.0));
-                    push_row(&coefs, vmax - vr - ci[1], &mut h);
+                    g.row(RowKind::SpeedUpper, &coefs, vmax - vr - ci[1]);
                     for cf in coefs.iter_mut().take(nu) {
                         cf.1 = -cf.1;
                     }
-                    push_row(&coefs, vmax + vr + ci[1], &mut h);
+                    g.row(RowKind::SpeedLower, &coefs, vmax + vr + ci[1]);
                 }
-                push_row(&[(js, -1.0)], 0.0, &mut h);
+                g.row(RowKind::SlackNonnegative, &[(js, -1.0)], 0.0);
             }
         }
-        let n_lin = h.len();
+        let n_lin = g.h.len();
         // tilt: (sin(limit), uxr + ũx, uyr + ũy) in the second-order cone, one per c
         let s_lim = self.tilt_limit_rad.sin();
         for (c, ur) in u_ref.iter().enumerate().take(nu) {
-            push_row(&[], s_lim, &mut h);
-            push_row(&[(c, -1.0)], ur[0], &mut h);
-            push_row(&[(nu + c, -1.0)], ur[1], &mut h);
+            g.row(RowKind::TiltCone, &[], s_lim);
+            g.row(RowKind::TiltCone, &[(c, -1.0)], ur[0]);
+            g.row(RowKind::TiltCone, &[(nu + c, -1.0)], ur[1]);
         }
-        let m_rows = h.len();
-        let g = CscMatrix::new_from_triplets(m_rows, n, gi, gj, gv);
+        Some(Built {
+            p,
+            q,
+            g,
+            n_lin,
+            preds,
+            u_ref,
+        })
+    }
+
+    /// The conic QP that [`Mpc::solve`] hands to Clarabel for `problem`, in Clarabel's
+    /// standard form `min ½ xᵀ P x + qᵀ x  s.t.  A x + s = b,  s ∈ K` (see [`QpData`]).
+    /// Exported so that an independent solver can check the solve and the cone encoding
+    /// (`outer-loop/tests/reference/mpc_reference.py`). `None` when `problem` is unusable
+    /// (the same condition under which `solve` returns `Unsolved`).
+    pub fn qp_data(&self, problem: &MpcProblem) -> Option<QpData> {
+        let built = self.build(problem)?;
+        let n = built.q.len();
+        let mut p_upper = CooMatrix {
+            nrows: n,
+            ncols: n,
+            ..CooMatrix::default()
+        };
+        for j in 0..n {
+            for i in 0..=j {
+                let v = built.p[(i, j)];
+                if v != 0.0 {
+                    p_upper.push(i, j, v);
+                }
+            }
+        }
+        let mut a = CooMatrix {
+            nrows: built.g.h.len(),
+            ncols: n,
+            ..CooMatrix::default()
+        };
+        for ((&i, &j), &v) in built.g.i.iter().zip(&built.g.j).zip(&built.g.v) {
+            a.push(i, j, v);
+        }
+        let mut cones = vec![ConeBlock::Nonnegative { dim: built.n_lin }];
+        cones.extend((0..self.nu).map(|_| ConeBlock::SecondOrder { dim: 3 }));
+        Some(QpData {
+            p_upper,
+            q: built.q,
+            a,
+            b: built.g.h,
+            cones,
+            row_kinds: built.g.kinds,
+            reference_inputs: built.u_ref,
+        })
+    }
+
+    /// Solves the MPC QP once. Needs `problem.reference.len() >= Np + 1` (the controller
+    /// pads a short preview); with fewer samples the status is `Unsolved` and the plan
+    /// empty.
+    pub fn solve(&mut self, problem: &MpcProblem) -> MpcSolution {
+        let (np, nu) = (self.np, self.nu);
+        let unsolved = |status| MpcSolution {
+            status,
+            iterations: 0,
+            delta_inputs: Vec::new(),
+            plan: Vec::new(),
+            reference_inputs: Vec::new(),
+            predicted_errors: Vec::new(),
+            objective: f64::NAN,
+        };
+        let Some(built) = self.build(problem) else {
+            return unsolved(SolverStatus::Unsolved);
+        };
+        let Built {
+            p,
+            q,
+            g,
+            n_lin,
+            preds,
+            u_ref,
+        } = built;
+        let n = q.len();
+        let m_rows = g.h.len();
+        let gm = CscMatrix::new_from_triplets(m_rows, n, g.i, g.j, g.v);
         let mut pi = Vec::new();
         let mut pj = Vec::new();
         let mut pv = Vec::new();
@@ -368,10 +559,11 @@ impl Mpc {
         let mut cones = Vec::with_capacity(1 + nu);
         cones.push(SupportedConeT::NonnegativeConeT(n_lin));
         cones.extend((0..nu).map(|_| SupportedConeT::SecondOrderConeT(3)));
-        let mut solver = match DefaultSolver::new(&pm, &q, &g, &h, &cones, self.settings.clone()) {
-            Ok(s) => s,
-            Err(_) => return unsolved(SolverStatus::NumericalError),
-        };
+        let mut solver =
+            match DefaultSolver::new(&pm, &q, &gm, &g.h, &cones, self.settings.clone()) {
+                Ok(s) => s,
+                Err(_) => return unsolved(SolverStatus::NumericalError),
+            };
         solver.solve();
         let sol = &solver.solution;
         if sol.status != SolverStatus::Solved || sol.x.iter().any(|v| !v.is_finite()) {

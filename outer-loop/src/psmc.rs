@@ -192,6 +192,20 @@ impl PsmcController {
         &self.mpc
     }
 
+    /// The MPC stage, mutable (e.g. to set its iteration budget with
+    /// [`Mpc::set_max_iterations`]).
+    pub fn mpc_mut(&mut self) -> &mut Mpc {
+        &mut self.mpc
+    }
+
+    /// The last solved plan [ux, uy, U1] over the prediction horizon (empty before the first
+    /// solved step) and how many steps it has been shifted since: while solves fail, step
+    /// `k` after the last success applies `plan[min(k, N_p − 1)]` (the plan shifted one step
+    /// per failed solve; before any success, the reference input of eq. 21).
+    pub fn plan(&self) -> (&[[f64; 3]], usize) {
+        (&self.plan, self.plan_age)
+    }
+
     /// One step (inputs already checked finite; `reference` non-empty).
     pub fn step(
         &mut self,

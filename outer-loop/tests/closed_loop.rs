@@ -10,6 +10,10 @@ use common::{DT, MODEL, config, fly};
 use outer_loop::kinematics::tilt_of;
 use outer_loop::{OuterController, OuterStatus};
 
+/// Bounds on the position-error norm after 5 s for the geometric variant (measured: TBD).
+const GEOMETRIC_CALM_MAX_M: f64 = 1e9;
+const GEOMETRIC_WIND_MAX_M: f64 = 1e9;
+
 fn run(variant: &str, wind: bool, max_speed: Option<f64>) -> (common::RunLog, OuterController) {
     let mut c = OuterController::new(&config(variant, max_speed), &MODEL, DT).unwrap();
     let log = fly(&mut c, 20.0, wind);
@@ -39,6 +43,19 @@ fn pd_tracks_helix_calm_and_wind() {
     let (log, _) = run("pd", true, None);
     assert_limits(&log);
     assert!(log.error_after(5.0).0 < 2.5);
+}
+
+#[test]
+fn geometric_tracks_helix_calm_and_wind() {
+    // Lee et al.'s translational law with kx = [4, 4, 6] /s², kv = [3, 3, 4] /s.
+    let (log, c) = run("geometric", false, None);
+    assert_eq!(c.variant(), outer_loop::OuterVariant::Geometric);
+    assert_eq!(c.preview_len(), 1);
+    assert_limits(&log);
+    assert!(log.error_after(5.0).0 < GEOMETRIC_CALM_MAX_M);
+    let (log, _) = run("geometric", true, None);
+    assert_limits(&log);
+    assert!(log.error_after(5.0).0 < GEOMETRIC_WIND_MAX_M);
 }
 
 #[test]

@@ -57,6 +57,8 @@ pub struct Scenario<O, I> {
     pub outer: O,
     /// Inner (attitude) loop, typed by `inner_loop::config::InnerConfig`.
     pub inner: I,
+    /// MAVLink bridge, typed by `bridge::config::BridgeConfig`; absent: no bridge, our loops fly.
+    pub bridge: Option<toml::Value>,
 }
 
 /// `[run]`

@@ -133,11 +133,13 @@ pub enum ProcessKind {
     Inner = 1,
     /// The position loop.
     Outer = 2,
+    /// The MAVLink bridge (stands in for one or both loops).
+    Bridge = 3,
 }
 
 impl ProcessKind {
     /// All kinds, in start order.
-    pub const ALL: [ProcessKind; 3] = [ProcessKind::Plant, ProcessKind::Inner, ProcessKind::Outer];
+    pub const ALL: [ProcessKind; 4] = [ProcessKind::Plant, ProcessKind::Inner, ProcessKind::Outer, ProcessKind::Bridge];
 
     /// Name of the process and of its binary.
     pub fn name(self) -> &'static str {
@@ -145,6 +147,7 @@ impl ProcessKind {
             ProcessKind::Plant => "plant",
             ProcessKind::Inner => "inner-loop",
             ProcessKind::Outer => "outer-loop",
+            ProcessKind::Bridge => "bridge",
         }
     }
 

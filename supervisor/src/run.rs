@@ -181,7 +181,7 @@ pub fn run(opts: &RunOptions) -> Result<(PathBuf, bool)> {
     let wall = Instant::now();
     let mut procs = Vec::new();
     let mut failure: Option<(String, String)> = None;
-    for kind in ProcessKind::ALL {
+    for kind in [ProcessKind::Plant, ProcessKind::Inner, ProcessKind::Outer] {
         let spawned = (|| -> Result<Proc> {
             let bin = sibling_binary(kind.name())?;
             let log = run_dir.join("logs").join(format!("{}.log", kind.name()));
@@ -292,7 +292,7 @@ pub fn run(opts: &RunOptions) -> Result<(PathBuf, bool)> {
             break;
         }
         if !started {
-            let all_ready = procs.len() == ProcessKind::ALL.len()
+            let all_ready = procs.len() == 3
                 && procs
                     .iter()
                     .all(|p| p.status.is_some_and(|s| s.phase >= phase::READY));
@@ -487,7 +487,7 @@ fn summarize(
                         .map_or("unknown", |v| v.name());
                     controllers.insert("inner", v);
                 }
-                ProcessKind::Plant => {}
+                ProcessKind::Plant | ProcessKind::Bridge => {}
             }
         }
     }
