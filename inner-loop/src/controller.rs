@@ -76,9 +76,7 @@ impl InnerController {
                 dt_s,
             )?)),
             ControllerKind::Geometric => Law::Geometric(GeometricLaw::new(
-                cfg.geometric
-                    .as_ref()
-                    .ok_or_else(|| missing("geometric"))?,
+                cfg.geometric.as_ref().ok_or_else(|| missing("geometric"))?,
                 &model.inertia_kg_m2,
             )),
         };
@@ -197,12 +195,7 @@ fn geometric_output(
 ) -> InnerOutput {
     let (torque, status) = match (all_ok, q, q_sp) {
         (true, Some(q), Some(q_sp)) => (
-            law.torque(
-                &q,
-                &q_sp,
-                &input.body_rates_rad_s,
-                input.yaw_rate_sp_rad_s,
-            ),
+            law.torque(&q, &q_sp, &input.body_rates_rad_s, input.yaw_rate_sp_rad_s),
             InnerStatus::Ok,
         ),
         _ => {

@@ -1,4 +1,5 @@
-//! 20° roll step responses of every inner-loop variant on the linear and nonlinear
+//! 20° roll step responses of every inner-loop variant (the geometric one's larger steps are
+//! in `geometric_step.rs`) on the linear and nonlinear
 //! single-axis models, with stated settling-time (2 % band) and overshoot bounds.
 //!
 //! Linear: `θ'' = τ / Ixx`, exact ZOH, angle error `θ_sp − θ`, law called directly.
@@ -64,6 +65,14 @@ fn config(variant: &str) -> InnerConfig {
             torque_limit_nm = [0.5, 0.5, 0.1]
             max_iter = 50
             time_limit_ms = 100.0
+            "#
+        .to_string(),
+        "geometric" => r#"
+            controller = "geometric"
+            hover_thrust_n = 9.8
+            [geometric]
+            kr_nm_per_rad = [1.6, 1.6, 0.8]
+            kw_nm_s_per_rad = [0.12, 0.12, 0.12]
             "#
         .to_string(),
         v => panic!("unknown {v}"),
@@ -209,6 +218,8 @@ fn all_variants_settle_on_the_nonlinear_model() {
     cases.push(("pd", 0.0, InnerVariant::Pd, 0.35, 7.0));
     // Inner MPC (N = 10, same weights, |τx| ≤ 0.5 N m, active at the start): measured 0.41 s, 0 %.
     cases.push(("mpc", 0.0, InnerVariant::Mpc, 0.45, 0.5));
+    // Geometric SO(3) law (Lee et al. 2010), k_R = 1.6, k_Ω = 0.12: measured TBD.
+    cases.push(("geometric", 0.0, InnerVariant::Geometric, 10.0, 100.0));
     for (name, speed, variant, ts_max, os_max) in cases {
         let (m, v, worst) = nonlinear_response(name, speed);
         println!(

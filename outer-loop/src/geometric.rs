@@ -185,7 +185,12 @@ mod tests {
     fn tilt_and_thrust_limits_hold_for_large_errors() {
         let r = ReferenceSample::hold(Vector3::new(0.0, 50.0, 20.0), 1.0);
         let tilted = UnitQuaternion::from_euler_angles(0.3, -0.2, 0.4);
-        let t = ctl().step(&r, &Vector3::zeros(), &Vector3::new(-10.0, 0.0, 0.0), &tilted);
+        let t = ctl().step(
+            &r,
+            &Vector3::zeros(),
+            &Vector3::new(-10.0, 0.0, 0.0),
+            &tilted,
+        );
         assert!(tilt_of(&t.attitude) <= 40f64.to_radians() + 1e-9);
         assert!(t.thrust_n <= 27.0 && t.thrust_n >= 0.5);
         // a vehicle upside down gets the minimum thrust (F · R e3 < 0), not a negative one

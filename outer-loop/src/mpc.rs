@@ -559,11 +559,11 @@ impl Mpc {
         let mut cones = Vec::with_capacity(1 + nu);
         cones.push(SupportedConeT::NonnegativeConeT(n_lin));
         cones.extend((0..nu).map(|_| SupportedConeT::SecondOrderConeT(3)));
-        let mut solver =
-            match DefaultSolver::new(&pm, &q, &gm, &g.h, &cones, self.settings.clone()) {
-                Ok(s) => s,
-                Err(_) => return unsolved(SolverStatus::NumericalError),
-            };
+        let mut solver = match DefaultSolver::new(&pm, &q, &gm, &g.h, &cones, self.settings.clone())
+        {
+            Ok(s) => s,
+            Err(_) => return unsolved(SolverStatus::NumericalError),
+        };
         solver.solve();
         let sol = &solver.solution;
         if sol.status != SolverStatus::Solved || sol.x.iter().any(|v| !v.is_finite()) {

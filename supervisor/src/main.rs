@@ -1,6 +1,7 @@
 //! `rig`: the quadrig supervisor. Starts the plant and the control loops as separate processes
 //! over iceoryx2, runs scenarios, and writes run directories.
 
+mod bench;
 mod recorder;
 mod run;
 
@@ -41,10 +42,27 @@ enum Cmd {
         #[arg(long)]
         quiet: bool,
     },
+    /// Benchmarks.
+    Bench {
+        #[command(subcommand)]
+        what: BenchCmd,
+    },
     /// Check a scenario file without running it.
     Check {
         /// Scenario TOML.
         scenario: PathBuf,
+    },
+}
+
+#[derive(Debug, Subcommand)]
+enum BenchCmd {
+    /// Per-step compute time of every controller variant (in-process, release build).
+    Controllers {
+        /// Scenario TOML (default: the embedded calm helix).
+        scenario: Option<PathBuf>,
+        /// Also write the table as JSON here.
+        #[arg(long)]
+        json: Option<PathBuf>,
     },
 }
 
@@ -65,6 +83,16 @@ fn main() -> ExitCode {
             quiet,
         })
         .map(|(_, ok)| ok),
+        Cmd::Bench {
+            what: BenchCmd::Controllers { scenario, json },
+        } => (|| {
+            let (s, _, _) = run::load_scenario(scenario.as_deref())?;
+            let table = bench::controllers(&s)?;
+            if let Some(path) = json {
+                std::fs::write(&path, serde_json::to_string_pretty(&table)? + "\n")?;
+            }
+            Ok(true)
+        })(),
         Cmd::Check { scenario } => run::load_scenario(Some(&scenario)).map(|_| {
             println!("{}: ok", scenario.display());
             true

@@ -97,6 +97,20 @@ def solve_case(case):
     if worst_violation > 1e-7:
         raise RuntimeError(f"{case['name']}: constraint violation {worst_violation:e}")
 
+    # Third, solver-free check: if the unconstrained minimiser (P x = -q) is feasible it is
+    # the optimum, and ECOS must have found it.
+    x_free = np.linalg.solve(p, -q)
+    s_free = b - a @ x_free
+    free_feasible = True
+    for kind, r0, d in blocks:
+        if kind == "nonnegative":
+            free_feasible &= bool(np.all(s_free[r0 : r0 + d] > 0.0))
+        else:
+            free_feasible &= bool(s_free[r0] > np.linalg.norm(s_free[r0 + 1 : r0 + d]))
+    free_dev = float(np.max(np.abs(xv - x_free))) if free_feasible else None
+    if free_feasible and free_dev > 1e-6 * max(1.0, float(np.max(np.abs(x_free)))):
+        raise RuntimeError(f"{case['name']}: ECOS misses the unconstrained optimum by {free_dev:e}")
+
     nu = case["control_horizon"]
     ur0 = case["qp"]["reference_inputs"][0]
     delta0 = [float(xv[0]), float(xv[nu]), float(xv[2 * nu])]
@@ -114,6 +128,8 @@ def solve_case(case):
         "first_input": first,
         "active_kinds": sorted(active),
         "worst_violation": float(worst_violation),
+        "unconstrained_optimum_feasible": free_feasible,
+        "max_deviation_from_unconstrained_optimum": free_dev,
     }
     return out
 
@@ -131,6 +147,11 @@ def main():
             f"{c['name']:32} J = {r['objective']:+.9e}  u0 = "
             + ", ".join(f"{v:+.6f}" for v in r["first_input"])
             + f"  active: {','.join(r['active_kinds']) or '-'}"
+            + (
+                f"  |x - x_free| = {r['max_deviation_from_unconstrained_optimum']:.1e}"
+                if r["unconstrained_optimum_feasible"]
+                else ""
+            )
         )
     out = {
         "about": "Outer-loop MPC QPs (exported by outer_loop::mpc::Mpc::qp_data) and their "

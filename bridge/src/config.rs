@@ -1,0 +1,630 @@
+//! `[bridge]` of a scenario: typed, strict (`deny_unknown_fields` at every level), with
+//! defaults for everything but `mode`, and [`BridgeConfig::validate`] for ranges.
+//!
+//! ```toml
+//! [bridge]
+//! mode = "px4-sim"             # "px4-sim" | "px4-inner" | "offboard"
+//! instance = 0                 # PX4 instance: simulator port 4560 + instance, offboard 14540/14580 + instance
+//! [bridge.sim]                 # the simulator link PX4 connects to
+//! link = { kind = "tcp-server", bind = "127.0.0.1:4560" }
+//! lockstep = true
+//! ```
+
+use serde::{Deserialize, Serialize};
+
+use crate::error::{BridgeError, ConfigError, Result};
+
+/// Which loops the bridge stands in for (issue: "modes").
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum BridgeMode {
+    /// PX4 flies: the bridge is PX4's simulator; both rig loops are replaced.
+    Px4Sim,
+    /// PX4 is the inner loop: our outer loop's setpoints go to PX4 over its offboard link.
+    Px4Inner,
+    /// An external offboard client is the outer loop; the rig appears as a vehicle.
+    Offboard,
+}
+
+impl BridgeMode {
+    /// Name as in the config.
+    pub fn name(self) -> &'static str {
+        match self {
+            BridgeMode::Px4Sim => "px4-sim",
+            BridgeMode::Px4Inner => "px4-inner",
+            BridgeMode::Offboard => "offboard",
+        }
+    }
+}
+
+/// A byte transport for MAVLink.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "kebab-case", deny_unknown_fields)]
+pub enum Transport {
+    /// Listen for one TCP client at a time (`host:port`); a new client replaces a lost one.
+    TcpServer {
+        /// Address to bind, e.g. `127.0.0.1:4560`.
+        bind: String,
+    },
+    /// Connect to a TCP server, reconnecting after a loss.
+    TcpClient {
+        /// Address to connect to.
+        address: String,
+    },
+    /// UDP: bind locally; send to `peer` if given, else to whoever sent last.
+    Udp {
+        /// Local address, e.g. `0.0.0.0:14540`.
+        bind: String,
+        /// Remote address, e.g. `127.0.0.1:14580`.
+        #[serde(default)]
+        peer: Option<String>,
+    },
+    /// A serial device (raw 8N1).
+    Serial {
+        /// Device path, e.g. `/dev/ttyACM0`.
+        device: String,
+        /// Baud rate, one of the POSIX rates 9600 … 3000000.
+        baud: u32,
+    },
+}
+
+/// Rotor speed law from PX4's normalised motor output `u ∈ [0, 1]`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum ActuatorLaw {
+    /// `ω = ω_min + u (ω_max − ω_min)`: speed linear in `u` (PX4 `THR_MDL_FAC = 1`).
+    Linear,
+    /// `ω = √(ω_min² + u (ω_max² − ω_min²))`: thrust linear in `u` (PX4's default
+    /// `THR_MDL_FAC = 0` assumes thrust proportional to the output).
+    ThrustLinear,
+}
+
+/// `[bridge.actuator]`
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ActuatorConfig {
+    /// Output → speed law; default `thrust-linear`.
+    pub law: ActuatorLaw,
+    /// `ω` at `u = 0` [rad/s]; absent: `vehicle.min_rotor_speed_rad_s`.
+    pub min_rotor_speed_rad_s: Option<f64>,
+    /// `ω` at `u = 1` [rad/s]; absent: `vehicle.max_rotor_speed_rad_s`.
+    pub max_rotor_speed_rad_s: Option<f64>,
+}
+
+impl Default for ActuatorConfig {
+    fn default() -> Self {
+        Self {
+            law: ActuatorLaw::ThrustLinear,
+            min_rotor_speed_rad_s: None,
+            max_rotor_speed_rad_s: None,
+        }
+    }
+}
+
+/// `[bridge.origin]`: geodetic position of the rig's world origin (default: PX4's SITL home,
+/// Zürich).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct GeodeticOrigin {
+    /// Latitude [deg], [-89, 89].
+    pub lat_deg: f64,
+    /// Longitude [deg], [-180, 180].
+    pub lon_deg: f64,
+    /// Altitude above mean sea level [m], [-500, 9000].
+    pub alt_m: f64,
+}
+
+impl Default for GeodeticOrigin {
+    fn default() -> Self {
+        Self {
+            lat_deg: 47.397742,
+            lon_deg: 8.545594,
+            alt_m: 488.0,
+        }
+    }
+}
+
+/// `[bridge.sensors]`: noise (1σ, white Gaussian per sample) and constant bias per sensor,
+/// in the sensor's body frame (FRD) where a vector. The RNG is Pcg64 seeded with `seed`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SensorConfig {
+    /// RNG seed, any u64; the same seed gives the same noise.
+    pub seed: u64,
+    /// Accelerometer noise [m/s²], [0, 10].
+    pub accel_noise_m_s2: f64,
+    /// Accelerometer bias [m/s²], FRD.
+    pub accel_bias_m_s2: [f64; 3],
+    /// Gyro noise [rad/s], [0, 1].
+    pub gyro_noise_rad_s: f64,
+    /// Gyro bias [rad/s], FRD.
+    pub gyro_bias_rad_s: [f64; 3],
+    /// Magnetometer noise [gauss], [0, 1].
+    pub mag_noise_gauss: f64,
+    /// Magnetometer bias [gauss], FRD.
+    pub mag_bias_gauss: [f64; 3],
+    /// Earth field strength [gauss], (0, 1]; default Zürich (WMM ≈ 0.48 G).
+    pub mag_strength_gauss: f64,
+    /// Declination [deg] (east of north positive), [-180, 180].
+    pub mag_declination_deg: f64,
+    /// Inclination [deg] (down positive), [-90, 90].
+    pub mag_inclination_deg: f64,
+    /// Barometer noise [Pa], [0, 1000].
+    pub baro_noise_pa: f64,
+    /// Barometer bias [Pa].
+    pub baro_bias_pa: f64,
+    /// GPS horizontal position noise [m], [0, 100].
+    pub gps_horizontal_noise_m: f64,
+    /// GPS vertical position noise [m], [0, 100].
+    pub gps_vertical_noise_m: f64,
+    /// GPS velocity noise [m/s], [0, 10].
+    pub gps_velocity_noise_m_s: f64,
+    /// Reported horizontal accuracy `eph` [m], (0, 100].
+    pub gps_eph_m: f64,
+    /// Reported vertical accuracy `epv` [m], (0, 100].
+    pub gps_epv_m: f64,
+    /// Reported satellites, [6, 40] (PX4 needs ≥ 6 for a usable fix).
+    pub gps_satellites: u8,
+}
+
+impl Default for SensorConfig {
+    fn default() -> Self {
+        Self {
+            seed: 1,
+            accel_noise_m_s2: 0.02,
+            accel_bias_m_s2: [0.0; 3],
+            gyro_noise_rad_s: 0.002,
+            gyro_bias_rad_s: [0.0; 3],
+            mag_noise_gauss: 0.002,
+            mag_bias_gauss: [0.0; 3],
+            mag_strength_gauss: 0.4796,
+            mag_declination_deg: 3.1,
+            mag_inclination_deg: 63.4,
+            baro_noise_pa: 1.0,
+            baro_bias_pa: 0.0,
+            gps_horizontal_noise_m: 0.1,
+            gps_vertical_noise_m: 0.2,
+            gps_velocity_noise_m_s: 0.05,
+            gps_eph_m: 0.3,
+            gps_epv_m: 0.4,
+            gps_satellites: 10,
+        }
+    }
+}
+
+/// `[bridge.sim]`: the simulator link PX4 connects to (modes `px4-sim`, `px4-inner`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SimConfig {
+    /// Transport; absent: TCP server on `127.0.0.1:4560 + instance`.
+    pub link: Option<Transport>,
+    /// Follow PX4's lockstep protocol: after the first HIL_ACTUATOR_CONTROLS, every
+    /// HIL_SENSOR waits for its answer, so PX4's clock is the rig's.
+    pub lockstep: bool,
+    /// HIL_SENSOR rate with fresh IMU data [Hz], [50, 1000]; must divide the rig's inner rate.
+    pub imu_rate_hz: u32,
+    /// Fresh magnetometer data [Hz], ≤ `imu_rate_hz`.
+    pub mag_rate_hz: u32,
+    /// Fresh barometer data [Hz], ≤ `imu_rate_hz`.
+    pub baro_rate_hz: u32,
+    /// HIL_GPS rate [Hz], [1, 50].
+    pub gps_rate_hz: u32,
+    /// HIL_STATE_QUATERNION (truth) rate [Hz], [0, imu_rate_hz]; 0 disables it.
+    pub state_rate_hz: u32,
+    /// Lockstep: wait at most this long for PX4's answer [ms], [1, 600000].
+    pub actuator_timeout_ms: u64,
+    /// Wait at most this long for PX4 to connect before the run [ms], [0, 3600000].
+    pub connect_timeout_ms: u64,
+    /// Our MAVLink system id on this link.
+    pub system_id: u8,
+    /// Our MAVLink component id on this link.
+    pub component_id: u8,
+}
+
+impl Default for SimConfig {
+    fn default() -> Self {
+        Self {
+            link: None,
+            lockstep: true,
+            imu_rate_hz: 250,
+            mag_rate_hz: 125,
+            baro_rate_hz: 50,
+            gps_rate_hz: 5,
+            state_rate_hz: 50,
+            actuator_timeout_ms: 5000,
+            connect_timeout_ms: 120_000,
+            system_id: 1,
+            component_id: 51,
+        }
+    }
+}
+
+/// `[bridge.offboard]`: PX4's offboard link (`px4-inner`) or the rig-as-vehicle link
+/// (`offboard`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct OffboardConfig {
+    /// Transport; absent: `px4-inner` binds `0.0.0.0:14540 + instance` and sends to
+    /// `127.0.0.1:14580 + instance`; `offboard` binds `0.0.0.0:14580 + instance` and answers
+    /// whoever talks to it.
+    pub link: Option<Transport>,
+    /// Setpoint stream rate [Hz], [2, 1000] (PX4 needs ≥ 2 Hz before and during OFFBOARD).
+    pub setpoint_rate_hz: u32,
+    /// PX4's system id (`px4-inner`), or ours as a vehicle (`offboard`).
+    pub vehicle_system_id: u8,
+    /// Our system id as the offboard sender (`px4-inner`); must differ from PX4's.
+    pub system_id: u8,
+    /// Our component id.
+    pub component_id: u8,
+    /// Heartbeat / status rate [Hz], [0.2, 50].
+    pub heartbeat_rate_hz: f64,
+    /// A link is lost when nothing arrives for this long [ms].
+    pub link_timeout_ms: u64,
+}
+
+impl Default for OffboardConfig {
+    fn default() -> Self {
+        Self {
+            link: None,
+            setpoint_rate_hz: 50,
+            vehicle_system_id: 1,
+            system_id: 255,
+            component_id: 190,
+            heartbeat_rate_hz: 1.0,
+            link_timeout_ms: 3000,
+        }
+    }
+}
+
+/// `[bridge.telemetry]`: a ground-station stream in every mode.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TelemetryConfig {
+    /// Send telemetry at all.
+    pub enabled: bool,
+    /// Transport; absent: UDP from `0.0.0.0:0` to `127.0.0.1:14550` (QGroundControl's port).
+    pub link: Option<Transport>,
+    /// ATTITUDE / LOCAL_POSITION_NED / GLOBAL_POSITION_INT rate [Hz], [1, 100].
+    pub rate_hz: u32,
+    /// System id of the rig as a vehicle on this link.
+    pub system_id: u8,
+    /// Component id.
+    pub component_id: u8,
+}
+
+impl Default for TelemetryConfig {
+    fn default() -> Self {
+        Self {
+            enabled: true,
+            link: None,
+            rate_hz: 10,
+            system_id: 1,
+            component_id: 1,
+        }
+    }
+}
+
+/// `[bridge]`
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct BridgeConfig {
+    /// Which loops are substituted.
+    pub mode: BridgeMode,
+    /// PX4 instance `n` (ports 4560 + n, 14540 + n, 14580 + n), [0, 99].
+    #[serde(default)]
+    pub instance: u16,
+    /// Simulator link.
+    #[serde(default)]
+    pub sim: SimConfig,
+    /// Offboard link.
+    #[serde(default)]
+    pub offboard: OffboardConfig,
+    /// Ground-station telemetry.
+    #[serde(default)]
+    pub telemetry: TelemetryConfig,
+    /// Motor output mapping.
+    #[serde(default)]
+    pub actuator: ActuatorConfig,
+    /// Geodetic origin of the rig's world frame.
+    #[serde(default)]
+    pub origin: GeodeticOrigin,
+    /// Sensor models.
+    #[serde(default)]
+    pub sensors: SensorConfig,
+}
+
+fn bad(key: &str, value: impl std::fmt::Display, allowed: &str) -> ConfigError {
+    ConfigError {
+        key: key.to_owned(),
+        value: value.to_string(),
+        allowed: allowed.to_owned(),
+    }
+}
+
+fn range(key: &str, v: f64, lo: f64, hi: f64) -> std::result::Result<(), ConfigError> {
+    if v.is_finite() && v >= lo && v <= hi {
+        Ok(())
+    } else {
+        Err(bad(key, v, &format!("a finite value in [{lo}, {hi}]")))
+    }
+}
+
+fn check_transport(key: &str, t: &Transport) -> std::result::Result<(), ConfigError> {
+    let addr_ok = |a: &str| a.rsplit_once(':').is_some_and(|(_, p)| p.parse::<u16>().is_ok());
+    match t {
+        Transport::TcpServer { bind } if !addr_ok(bind) => {
+            Err(bad(&format!("{key}.bind"), bind, "host:port"))
+        }
+        Transport::TcpClient { address } if !addr_ok(address) => {
+            Err(bad(&format!("{key}.address"), address, "host:port"))
+        }
+        Transport::Udp { bind, peer } => {
+            if !addr_ok(bind) {
+                return Err(bad(&format!("{key}.bind"), bind, "host:port"));
+            }
+            match peer {
+                Some(p) if !addr_ok(p) => Err(bad(&format!("{key}.peer"), p, "host:port")),
+                _ => Ok(()),
+            }
+        }
+        Transport::Serial { device, baud } => {
+            if device.is_empty() {
+                return Err(bad(&format!("{key}.device"), "\"\"", "a device path"));
+            }
+            if crate::transport::baud_constant(*baud).is_none() {
+                return Err(bad(
+                    &format!("{key}.baud"),
+                    baud,
+                    "a POSIX rate: 9600, 19200, 38400, 57600, 115200, 230400, 460800, 500000, 921600, 1000000, 1500000, 2000000, 3000000",
+                ));
+            }
+            Ok(())
+        }
+        _ => Ok(()),
+    }
+}
+
+impl BridgeConfig {
+    /// Parses the scenario's `[bridge]` value and validates it.
+    pub fn from_value(value: toml::Value) -> Result<Self> {
+        let c: BridgeConfig = value
+            .try_into()
+            .map_err(|e: toml::de::Error| BridgeError::ConfigParse(e.to_string()))?;
+        c.validate()?;
+        Ok(c)
+    }
+
+    /// Parses a `[bridge]` table given as TOML text (without the header) and validates it.
+    pub fn from_toml_str(text: &str) -> Result<Self> {
+        let c: BridgeConfig =
+            toml::from_str(text).map_err(|e| BridgeError::ConfigParse(e.to_string()))?;
+        c.validate()?;
+        Ok(c)
+    }
+
+    /// Checks ranges and consistency.
+    pub fn validate(&self) -> std::result::Result<(), ConfigError> {
+        if self.instance > 99 {
+            return Err(bad("instance", self.instance, "[0, 99]"));
+        }
+        let s = &self.sim;
+        if let Some(t) = &s.link {
+            check_transport("sim.link", t)?;
+            if matches!(t, Transport::Udp { .. }) {
+                return Err(bad(
+                    "sim.link.kind",
+                    "udp",
+                    "tcp-server, tcp-client or serial (PX4's simulator link is a stream)",
+                ));
+            }
+        }
+        if !(50..=1000).contains(&s.imu_rate_hz) {
+            return Err(bad("sim.imu_rate_hz", s.imu_rate_hz, "[50, 1000] Hz"));
+        }
+        for (k, v) in [("sim.mag_rate_hz", s.mag_rate_hz), ("sim.baro_rate_hz", s.baro_rate_hz)] {
+            if v == 0 || v > s.imu_rate_hz {
+                return Err(bad(k, v, "(0, sim.imu_rate_hz] Hz"));
+            }
+        }
+        if !(1..=50).contains(&s.gps_rate_hz) || s.gps_rate_hz > s.imu_rate_hz {
+            return Err(bad("sim.gps_rate_hz", s.gps_rate_hz, "[1, 50] Hz"));
+        }
+        if s.state_rate_hz > s.imu_rate_hz {
+            return Err(bad("sim.state_rate_hz", s.state_rate_hz, "[0, sim.imu_rate_hz] Hz"));
+        }
+        if !(1..=600_000).contains(&s.actuator_timeout_ms) {
+            return Err(bad("sim.actuator_timeout_ms", s.actuator_timeout_ms, "[1, 600000] ms"));
+        }
+        if s.connect_timeout_ms > 3_600_000 {
+            return Err(bad("sim.connect_timeout_ms", s.connect_timeout_ms, "[0, 3600000] ms"));
+        }
+        let o = &self.offboard;
+        if let Some(t) = &o.link {
+            check_transport("offboard.link", t)?;
+        }
+        if !(2..=1000).contains(&o.setpoint_rate_hz) {
+            return Err(bad("offboard.setpoint_rate_hz", o.setpoint_rate_hz, "[2, 1000] Hz"));
+        }
+        range("offboard.heartbeat_rate_hz", o.heartbeat_rate_hz, 0.2, 50.0)?;
+        if self.mode == BridgeMode::Px4Inner && o.system_id == o.vehicle_system_id {
+            return Err(bad(
+                "offboard.system_id",
+                o.system_id,
+                "different from offboard.vehicle_system_id (PX4 ignores commands from its own id)",
+            ));
+        }
+        let t = &self.telemetry;
+        if let Some(l) = &t.link {
+            check_transport("telemetry.link", l)?;
+        }
+        if !(1..=100).contains(&t.rate_hz) {
+            return Err(bad("telemetry.rate_hz", t.rate_hz, "[1, 100] Hz"));
+        }
+        let a = &self.actuator;
+        if let Some(v) = a.min_rotor_speed_rad_s {
+            range("actuator.min_rotor_speed_rad_s", v, 0.0, 1e5)?;
+        }
+        if let Some(v) = a.max_rotor_speed_rad_s {
+            range("actuator.max_rotor_speed_rad_s", v, 0.0, 1e5)?;
+        }
+        if let (Some(lo), Some(hi)) = (a.min_rotor_speed_rad_s, a.max_rotor_speed_rad_s)
+            && hi <= lo
+        {
+            return Err(bad("actuator.max_rotor_speed_rad_s", hi, "> actuator.min_rotor_speed_rad_s"));
+        }
+        let g = &self.origin;
+        range("origin.lat_deg", g.lat_deg, -89.0, 89.0)?;
+        range("origin.lon_deg", g.lon_deg, -180.0, 180.0)?;
+        range("origin.alt_m", g.alt_m, -500.0, 9000.0)?;
+        let n = &self.sensors;
+        range("sensors.accel_noise_m_s2", n.accel_noise_m_s2, 0.0, 10.0)?;
+        range("sensors.gyro_noise_rad_s", n.gyro_noise_rad_s, 0.0, 1.0)?;
+        range("sensors.mag_noise_gauss", n.mag_noise_gauss, 0.0, 1.0)?;
+        range("sensors.mag_strength_gauss", n.mag_strength_gauss, 1e-6, 1.0)?;
+        range("sensors.mag_declination_deg", n.mag_declination_deg, -180.0, 180.0)?;
+        range("sensors.mag_inclination_deg", n.mag_inclination_deg, -90.0, 90.0)?;
+        range("sensors.baro_noise_pa", n.baro_noise_pa, 0.0, 1000.0)?;
+        range("sensors.baro_bias_pa", n.baro_bias_pa, -1e4, 1e4)?;
+        range("sensors.gps_horizontal_noise_m", n.gps_horizontal_noise_m, 0.0, 100.0)?;
+        range("sensors.gps_vertical_noise_m", n.gps_vertical_noise_m, 0.0, 100.0)?;
+        range("sensors.gps_velocity_noise_m_s", n.gps_velocity_noise_m_s, 0.0, 10.0)?;
+        range("sensors.gps_eph_m", n.gps_eph_m, 0.01, 100.0)?;
+        range("sensors.gps_epv_m", n.gps_epv_m, 0.01, 100.0)?;
+        if !(6..=40).contains(&n.gps_satellites) {
+            return Err(bad("sensors.gps_satellites", n.gps_satellites, "[6, 40]"));
+        }
+        for (k, b, lim) in [
+            ("sensors.accel_bias_m_s2", n.accel_bias_m_s2, 50.0),
+            ("sensors.gyro_bias_rad_s", n.gyro_bias_rad_s, 5.0),
+            ("sensors.mag_bias_gauss", n.mag_bias_gauss, 5.0),
+        ] {
+            for (i, v) in b.iter().enumerate() {
+                range(&format!("{k}[{i}]"), *v, -lim, lim)?;
+            }
+        }
+        Ok(())
+    }
+
+    /// The simulator link's transport, with the default filled in.
+    pub fn sim_transport(&self) -> Transport {
+        self.sim.link.clone().unwrap_or(Transport::TcpServer {
+            bind: format!("127.0.0.1:{}", 4560 + u32::from(self.instance)),
+        })
+    }
+
+    /// The offboard link's transport, with the mode's default filled in.
+    pub fn offboard_transport(&self) -> Transport {
+        let n = u32::from(self.instance);
+        self.offboard.link.clone().unwrap_or(match self.mode {
+            BridgeMode::Offboard => Transport::Udp {
+                bind: format!("0.0.0.0:{}", 14580 + n),
+                peer: None,
+            },
+            _ => Transport::Udp {
+                bind: format!("0.0.0.0:{}", 14540 + n),
+                peer: Some(format!("127.0.0.1:{}", 14580 + n)),
+            },
+        })
+    }
+
+    /// The telemetry link's transport, with the default filled in.
+    pub fn telemetry_transport(&self) -> Transport {
+        self.telemetry.link.clone().unwrap_or(Transport::Udp {
+            bind: "0.0.0.0:0".into(),
+            peer: Some("127.0.0.1:14550".into()),
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn minimal_config_gets_defaults() {
+        let c = BridgeConfig::from_toml_str("mode = \"px4-sim\"").unwrap();
+        assert_eq!(c.mode, BridgeMode::Px4Sim);
+        assert_eq!(
+            c.sim_transport(),
+            Transport::TcpServer {
+                bind: "127.0.0.1:4560".into()
+            }
+        );
+        assert_eq!(c.sim.imu_rate_hz, 250);
+    }
+
+    #[test]
+    fn instance_shifts_ports() {
+        let c = BridgeConfig::from_toml_str("mode = \"px4-inner\"\ninstance = 2").unwrap();
+        assert_eq!(
+            c.sim_transport(),
+            Transport::TcpServer {
+                bind: "127.0.0.1:4562".into()
+            }
+        );
+        assert_eq!(
+            c.offboard_transport(),
+            Transport::Udp {
+                bind: "0.0.0.0:14542".into(),
+                peer: Some("127.0.0.1:14582".into())
+            }
+        );
+    }
+
+    #[test]
+    fn full_config_parses() {
+        let text = r#"
+mode = "offboard"
+instance = 0
+[sim]
+link = { kind = "serial", device = "/dev/ttyACM0", baud = 921600 }
+lockstep = false
+[offboard]
+link = { kind = "udp", bind = "127.0.0.1:0" }
+[telemetry]
+enabled = false
+[actuator]
+law = "linear"
+max_rotor_speed_rad_s = 800.0
+[origin]
+lat_deg = 10.0
+lon_deg = 20.0
+alt_m = 5.0
+[sensors]
+seed = 7
+accel_bias_m_s2 = [0.1, 0.0, 0.0]
+"#;
+        let c = BridgeConfig::from_toml_str(text).unwrap();
+        assert_eq!(c.actuator.law, ActuatorLaw::Linear);
+        assert_eq!(c.sensors.seed, 7);
+    }
+
+    #[test]
+    fn unknown_keys_and_bad_values_are_refused() {
+        assert!(BridgeConfig::from_toml_str("mode = \"px4-sim\"\nbogus = 1").is_err());
+        assert!(BridgeConfig::from_toml_str("mode = \"fly\"").is_err());
+        assert!(BridgeConfig::from_toml_str("mode = \"px4-sim\"\n[sim]\nimu_rate_hz = 5").is_err());
+        assert!(
+            BridgeConfig::from_toml_str("mode = \"px4-sim\"\n[sensors]\ngyro_noise_rad_s = -1.0")
+                .is_err()
+        );
+        assert!(
+            BridgeConfig::from_toml_str(
+                "mode = \"px4-sim\"\n[sim]\nlink = { kind = \"serial\", device = \"/dev/x\", baud = 12345 }"
+            )
+            .is_err()
+        );
+        assert!(
+            BridgeConfig::from_toml_str(
+                "mode = \"px4-sim\"\n[sim]\nlink = { kind = \"tcp-server\", bind = \"nope\" }"
+            )
+            .is_err()
+        );
+        assert!(
+            BridgeConfig::from_toml_str(
+                "mode = \"px4-inner\"\n[offboard]\nsystem_id = 1\nvehicle_system_id = 1"
+            )
+            .is_err()
+        );
+    }
+}

@@ -1,0 +1,335 @@
+//! MAVLink framing with counted errors: a streaming frame parser that never panics on bad
+//! input, an encoder with its own sequence numbers, and [`LinkStats`].
+//!
+//! rust-mavlink's readers skip CRC failures silently and stop at the first I/O error; the
+//! bridge needs every bad byte counted and the link kept alive, so frames are cut here and only
+//! the payload is handed to `MavMessage::parse`. Both MAVLink 2 (with or without signature;
+//! signatures are not checked) and MAVLink 1 frames are accepted; we send MAVLink 2.
+//!
+//! On a byte stream a truncated frame cannot be told from a corrupt one until more bytes come:
+//! it shows up as a CRC error (the parser then resynchronises one byte after the bad start
+//! marker, so the next good frame is still found). Bytes left over at the end of a UDP datagram
+//! or of a TCP connection count as a truncated frame.
+
+use mavlink::common::MavMessage;
+use mavlink::{MAVLinkV2MessageRaw, MavHeader, MavlinkVersion, Message};
+use serde::Serialize;
+
+/// Per-link counters, written to `link-stats.json` at the end of a run.
+#[derive(Debug, Clone, Default, PartialEq, Eq, Serialize)]
+pub struct LinkStats {
+    /// Frames decoded into messages.
+    pub frames_rx: u64,
+    /// Frames sent.
+    pub frames_tx: u64,
+    /// Bytes received.
+    pub bytes_rx: u64,
+    /// Bytes sent.
+    pub bytes_tx: u64,
+    /// Bytes skipped while looking for a start marker.
+    pub garbage_bytes: u64,
+    /// Frames whose checksum did not match.
+    pub crc_errors: u64,
+    /// Incomplete frames at the end of a datagram or connection.
+    pub truncated_frames: u64,
+    /// Frames with a message id outside the common dialect.
+    pub unknown_ids: u64,
+    /// Frames with a good checksum whose payload did not decode (bad enum value, too long).
+    pub parse_errors: u64,
+    /// MAVLink 1 frames received (accepted).
+    pub v1_frames: u64,
+    /// Signed MAVLink 2 frames received (accepted; signatures are not verified).
+    pub signed_frames: u64,
+    /// Messages rejected for out-of-range or non-finite fields.
+    pub invalid_values: u64,
+    /// Values clamped into range (message still used).
+    pub clamped_values: u64,
+    /// Peers that connected (TCP) or were first heard from (UDP).
+    pub connects: u64,
+    /// Peers lost (closed, reset, timed out).
+    pub disconnects: u64,
+    /// Sends that failed (the link is then treated as down).
+    pub send_errors: u64,
+    /// Lockstep answers that did not arrive in time.
+    pub timeouts: u64,
+}
+
+impl LinkStats {
+    /// Sum of every error counter.
+    pub fn errors(&self) -> u64 {
+        self.garbage_bytes
+            + self.crc_errors
+            + self.truncated_frames
+            + self.unknown_ids
+            + self.parse_errors
+            + self.invalid_values
+            + self.send_errors
+            + self.timeouts
+    }
+}
+
+const STX_V2: u8 = 0xFD;
+const STX_V1: u8 = 0xFE;
+const V2_HEADER: usize = 10;
+const V1_HEADER: usize = 6;
+const SIGNATURE_LEN: usize = 13;
+const FLAG_SIGNED: u8 = 0x01;
+
+/// A decoded message with its header and MAVLink version.
+#[derive(Debug, Clone)]
+pub struct Received {
+    /// Sender and sequence.
+    pub header: MavHeader,
+    /// The message.
+    pub msg: MavMessage,
+    /// MAVLink 1 or 2.
+    pub version: MavlinkVersion,
+}
+
+/// Streaming MAVLink frame parser: push bytes in, pull messages out.
+#[derive(Debug, Default)]
+pub struct FrameParser {
+    buf: Vec<u8>,
+}
+
+/// Checksum over `data` with the message's CRC_EXTRA (X.25 / MCRF4XX, as MAVLink).
+fn crc(data: &[u8], extra: u8) -> u16 {
+    mavlink::calculate_crc(data, extra)
+}
+
+fn known(id: u32) -> bool {
+    MavMessage::default_message_from_id(id).is_some()
+}
+
+impl FrameParser {
+    /// An empty parser.
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    /// Appends received bytes.
+    pub fn push(&mut self, bytes: &[u8], stats: &mut LinkStats) {
+        stats.bytes_rx += bytes.len() as u64;
+        self.buf.extend_from_slice(bytes);
+    }
+
+    /// Bytes waiting for the rest of their frame.
+    pub fn pending(&self) -> usize {
+        self.buf.len()
+    }
+
+    /// Drops an incomplete tail (end of a datagram or connection) and counts it.
+    pub fn end_of_input(&mut self, stats: &mut LinkStats) {
+        if !self.buf.is_empty() {
+            if self.buf.iter().any(|&b| b == STX_V2 || b == STX_V1) {
+                stats.truncated_frames += 1;
+            } else {
+                stats.garbage_bytes += self.buf.len() as u64;
+            }
+            self.buf.clear();
+        }
+    }
+
+    /// The next complete message, counting whatever bad input precedes it.
+    pub fn next(&mut self, stats: &mut LinkStats) -> Option<Received> {
+        loop {
+            // Skip to a start marker.
+            let start = self.buf.iter().position(|&b| b == STX_V2 || b == STX_V1);
+            match start {
+                None => {
+                    stats.garbage_bytes += self.buf.len() as u64;
+                    self.buf.clear();
+                    return None;
+                }
+                Some(0) => {}
+                Some(n) => {
+                    stats.garbage_bytes += n as u64;
+                    self.buf.drain(..n);
+                }
+            }
+            let v2 = self.buf[0] == STX_V2;
+            let header_len = if v2 { V2_HEADER } else { V1_HEADER };
+            if self.buf.len() < header_len {
+                return None;
+            }
+            let len = usize::from(self.buf[1]);
+            let (signed, id) = if v2 {
+                let incompat = self.buf[2];
+                if incompat & !FLAG_SIGNED != 0 {
+                    // Unknown incompatibility flag: not a frame we can read; resync.
+                    stats.garbage_bytes += 1;
+                    self.buf.drain(..1);
+                    continue;
+                }
+                let id = u32::from(self.buf[7])
+                    | (u32::from(self.buf[8]) << 8)
+                    | (u32::from(self.buf[9]) << 16);
+                (incompat & FLAG_SIGNED != 0, id)
+            } else {
+                (false, u32::from(self.buf[5]))
+            };
+            let total = header_len + len + 2 + if signed { SIGNATURE_LEN } else { 0 };
+            if self.buf.len() < total {
+                return None;
+            }
+            let body_end = header_len + len;
+            let got = u16::from_le_bytes([self.buf[body_end], self.buf[body_end + 1]]);
+            if !known(id) {
+                // Without CRC_EXTRA the checksum cannot be checked: count and skip the frame
+                // as its length says (as MAVLink routers do).
+                stats.unknown_ids += 1;
+                self.buf.drain(..total);
+                continue;
+            }
+            let want = crc(&self.buf[1..body_end], MavMessage::extra_crc(id));
+            if got != want {
+                stats.crc_errors += 1;
+                self.buf.drain(..1);
+                continue;
+            }
+            let version = if v2 { MavlinkVersion::V2 } else { MavlinkVersion::V1 };
+            let header = if v2 {
+                MavHeader {
+                    sequence: self.buf[4],
+                    system_id: u32::from(self.buf[5]),
+                    component_id: self.buf[6],
+                }
+            } else {
+                MavHeader {
+                    sequence: self.buf[2],
+                    system_id: u32::from(self.buf[3]),
+                    component_id: self.buf[4],
+                }
+            };
+            let parsed = MavMessage::parse(version, id, &self.buf[header_len..body_end]);
+            self.buf.drain(..total);
+            match parsed {
+                Ok(msg) => {
+                    stats.frames_rx += 1;
+                    stats.v1_frames += u64::from(!v2);
+                    stats.signed_frames += u64::from(signed);
+                    return Some(Received {
+                        header,
+                        msg,
+                        version,
+                    });
+                }
+                Err(mavlink::error::ParserError::UnknownMessage { .. }) => stats.unknown_ids += 1,
+                Err(_) => stats.parse_errors += 1,
+            }
+        }
+    }
+}
+
+/// MAVLink 2 encoder for one sender (system, component) with its own sequence counter.
+#[derive(Debug, Clone)]
+pub struct Encoder {
+    /// Our system id.
+    pub system_id: u8,
+    /// Our component id.
+    pub component_id: u8,
+    seq: u8,
+}
+
+impl Encoder {
+    /// An encoder sending as `system_id`/`component_id`, sequence from 0.
+    pub fn new(system_id: u8, component_id: u8) -> Self {
+        Self {
+            system_id,
+            component_id,
+            seq: 0,
+        }
+    }
+
+    /// One MAVLink 2 frame (payload trailing zeros truncated as the spec requires).
+    pub fn encode(&mut self, msg: &MavMessage) -> Vec<u8> {
+        let header = MavHeader {
+            system_id: u32::from(self.system_id),
+            component_id: self.component_id,
+            sequence: self.seq,
+        };
+        self.seq = self.seq.wrapping_add(1);
+        let mut raw = MAVLinkV2MessageRaw::new();
+        raw.serialize_message(header, msg);
+        raw.raw_bytes().to_vec()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use mavlink::common::{HEARTBEAT_DATA, MavMessage};
+
+    fn hb() -> MavMessage {
+        MavMessage::HEARTBEAT(HEARTBEAT_DATA::default())
+    }
+
+    fn frames(n: usize) -> Vec<Vec<u8>> {
+        let mut e = Encoder::new(1, 1);
+        (0..n).map(|_| e.encode(&hb())).collect()
+    }
+
+    #[test]
+    fn good_frames_decode_in_any_chunking() {
+        let bytes: Vec<u8> = frames(5).concat();
+        for chunk in [1, 2, 7, 1000] {
+            let (mut p, mut s) = (FrameParser::new(), LinkStats::default());
+            let mut n = 0;
+            for c in bytes.chunks(chunk) {
+                p.push(c, &mut s);
+                while let Some(r) = p.next(&mut s) {
+                    assert_eq!(r.header.sequence as usize, n);
+                    n += 1;
+                }
+            }
+            assert_eq!(n, 5);
+            assert_eq!(s.errors(), 0);
+        }
+    }
+
+    #[test]
+    fn garbage_crc_unknown_are_counted_and_good_frames_survive() {
+        let f = frames(3);
+        let mut bad_crc = f[1].clone();
+        let last = bad_crc.len() - 1;
+        bad_crc[last] ^= 0xFF;
+        let mut unknown = f[2].clone();
+        unknown[7] = 0xAB;
+        unknown[8] = 0xCD; // id 0x00CDAB
+        let mut input = vec![0x00, 0x11, 0x22];
+        input.extend(&f[0]);
+        input.extend(&bad_crc);
+        input.extend(&unknown);
+        input.extend(&f[0]);
+        let (mut p, mut s) = (FrameParser::new(), LinkStats::default());
+        p.push(&input, &mut s);
+        let mut got = 0;
+        while p.next(&mut s).is_some() {
+            got += 1;
+        }
+        assert_eq!(got, 2);
+        assert_eq!(s.crc_errors, 1);
+        assert_eq!(s.unknown_ids, 1);
+        assert!(s.garbage_bytes >= 3);
+    }
+
+    #[test]
+    fn truncated_tail_is_counted() {
+        let f = frames(1);
+        let (mut p, mut s) = (FrameParser::new(), LinkStats::default());
+        p.push(&f[0][..f[0].len() - 3], &mut s);
+        assert!(p.next(&mut s).is_none());
+        p.end_of_input(&mut s);
+        assert_eq!(s.truncated_frames, 1);
+    }
+
+    proptest::proptest! {
+        #[test]
+        fn random_bytes_never_panic(bytes in proptest::collection::vec(proptest::num::u8::ANY, 0..2000)) {
+            let (mut p, mut s) = (FrameParser::new(), LinkStats::default());
+            p.push(&bytes, &mut s);
+            while p.next(&mut s).is_some() {}
+            p.end_of_input(&mut s);
+        }
+    }
+}

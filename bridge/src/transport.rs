@@ -1,0 +1,452 @@
+//! Byte transports for MAVLink links — TCP server, TCP client, UDP, serial — behind one
+//! [`MavConn`] that frames, counts and reconnects.
+//!
+//! rust-mavlink's `tcpin:` serves one client, never reconnects and leaves Nagle on (23 lockstep
+//! steps/s measured here), so sockets are owned here: non-blocking, `TCP_NODELAY`, waited on
+//! with `poll(2)`. A TCP server replaces a lost client with the next one; a TCP client and a
+//! serial port reopen after a loss; UDP learns its peer from the last datagram unless one is
+//! configured.
+
+use std::collections::VecDeque;
+use std::io::{ErrorKind, Read, Write};
+use std::net::{SocketAddr, TcpListener, TcpStream, ToSocketAddrs, UdpSocket};
+use std::os::fd::{AsRawFd, RawFd};
+use std::time::{Duration, Instant};
+
+use mavlink::common::MavMessage;
+
+use crate::config::Transport;
+use crate::error::{BridgeError, Result, io};
+use crate::link::{Encoder, FrameParser, LinkStats, Received};
+
+/// termios speed constant of a baud rate, if POSIX/Linux has one.
+pub fn baud_constant(baud: u32) -> Option<libc::speed_t> {
+    Some(match baud {
+        9600 => libc::B9600,
+        19200 => libc::B19200,
+        38400 => libc::B38400,
+        57600 => libc::B57600,
+        115_200 => libc::B115200,
+        230_400 => libc::B230400,
+        460_800 => libc::B460800,
+        500_000 => libc::B500000,
+        921_600 => libc::B921600,
+        1_000_000 => libc::B1000000,
+        1_500_000 => libc::B1500000,
+        2_000_000 => libc::B2000000,
+        3_000_000 => libc::B3000000,
+        _ => return None,
+    })
+}
+
+/// Waits until `fd` is readable (or writable) or `timeout` passes. True if ready.
+fn poll_fd(fd: RawFd, write: bool, timeout: Duration) -> bool {
+    let mut p = libc::pollfd {
+        fd,
+        events: if write { libc::POLLOUT } else { libc::POLLIN },
+        revents: 0,
+    };
+    let ms = if timeout.is_zero() {
+        0
+    } else {
+        timeout.as_millis().clamp(1, i32::MAX as u128) as libc::c_int
+    };
+    // SAFETY: `p` is one valid pollfd for the duration of the call.
+    let rc = unsafe { libc::poll(&mut p, 1, ms) };
+    rc > 0
+}
+
+fn resolve(addr: &str) -> Result<SocketAddr> {
+    addr.to_socket_addrs()
+        .map_err(io(format!("resolving {addr}")))?
+        .next()
+        .ok_or_else(|| BridgeError::Io {
+            what: format!("resolving {addr}"),
+            source: std::io::Error::new(ErrorKind::NotFound, "no address"),
+        })
+}
+
+/// A serial device in raw 8N1 mode.
+#[derive(Debug)]
+struct Serial {
+    file: std::fs::File,
+}
+
+impl Serial {
+    fn open(device: &str, baud: u32) -> std::io::Result<Self> {
+        use std::os::unix::fs::OpenOptionsExt;
+        let speed = baud_constant(baud)
+            .ok_or_else(|| std::io::Error::new(ErrorKind::InvalidInput, "unsupported baud"))?;
+        let file = std::fs::OpenOptions::new()
+            .read(true)
+            .write(true)
+            .custom_flags(libc::O_NOCTTY | libc::O_NONBLOCK)
+            .open(device)?;
+        let fd = file.as_raw_fd();
+        // SAFETY: `t` is a valid termios written by tcgetattr before use; `fd` is open.
+        unsafe {
+            let mut t: libc::termios = std::mem::zeroed();
+            if libc::tcgetattr(fd, &mut t) != 0 {
+                return Err(std::io::Error::last_os_error());
+            }
+            libc::cfmakeraw(&mut t);
+            t.c_cflag |= libc::CLOCAL | libc::CREAD;
+            t.c_cflag &= !(libc::CRTSCTS | libc::CSTOPB | libc::PARENB);
+            t.c_cc[libc::VMIN] = 0;
+            t.c_cc[libc::VTIME] = 0;
+            if libc::cfsetispeed(&mut t, speed) != 0
+                || libc::cfsetospeed(&mut t, speed) != 0
+                || libc::tcsetattr(fd, libc::TCSANOW, &t) != 0
+            {
+                return Err(std::io::Error::last_os_error());
+            }
+        }
+        Ok(Self { file })
+    }
+}
+
+#[derive(Debug)]
+enum Conn {
+    TcpServer {
+        listener: TcpListener,
+        client: Option<TcpStream>,
+    },
+    TcpClient {
+        address: String,
+        stream: Option<TcpStream>,
+        next_try: Instant,
+    },
+    Udp {
+        socket: UdpSocket,
+        peer: Option<SocketAddr>,
+        fixed_peer: bool,
+    },
+    Serial {
+        device: String,
+        baud: u32,
+        port: Option<Serial>,
+        next_try: Instant,
+    },
+}
+
+const RETRY: Duration = Duration::from_millis(500);
+
+/// One MAVLink link: transport + parser + encoder + statistics.
+#[derive(Debug)]
+pub struct MavConn {
+    conn: Conn,
+    parser: FrameParser,
+    queue: VecDeque<Received>,
+    encoder: Encoder,
+    /// Counters of this link.
+    pub stats: LinkStats,
+    name: String,
+}
+
+impl MavConn {
+    /// Opens `transport` (binds servers and UDP sockets now; clients connect lazily), sending
+    /// as `system_id`/`component_id`. `name` appears in logs and errors.
+    pub fn open(name: &str, transport: &Transport, system_id: u8, component_id: u8) -> Result<Self> {
+        let conn = match transport {
+            Transport::TcpServer { bind } => {
+                let listener = TcpListener::bind(resolve(bind)?).map_err(io(format!("{name}: binding {bind}")))?;
+                listener.set_nonblocking(true).map_err(io(format!("{name}: non-blocking listener")))?;
+                Conn::TcpServer { listener, client: None }
+            }
+            Transport::TcpClient { address } => Conn::TcpClient {
+                address: address.clone(),
+                stream: None,
+                next_try: Instant::now(),
+            },
+            Transport::Udp { bind, peer } => {
+                let socket = UdpSocket::bind(resolve(bind)?).map_err(io(format!("{name}: binding {bind}")))?;
+                socket.set_nonblocking(true).map_err(io(format!("{name}: non-blocking socket")))?;
+                let peer = match peer {
+                    Some(p) => Some(resolve(p)?),
+                    None => None,
+                };
+                Conn::Udp {
+                    socket,
+                    fixed_peer: peer.is_some(),
+                    peer,
+                }
+            }
+            Transport::Serial { device, baud } => Conn::Serial {
+                device: device.clone(),
+                baud: *baud,
+                port: None,
+                next_try: Instant::now(),
+            },
+        };
+        Ok(Self {
+            conn,
+            parser: FrameParser::new(),
+            queue: VecDeque::new(),
+            encoder: Encoder::new(system_id, component_id),
+            stats: LinkStats::default(),
+            name: name.to_owned(),
+        })
+    }
+
+    /// The local address of a TCP server or UDP socket (useful with port 0).
+    pub fn local_addr(&self) -> Option<SocketAddr> {
+        match &self.conn {
+            Conn::TcpServer { listener, .. } => listener.local_addr().ok(),
+            Conn::Udp { socket, .. } => socket.local_addr().ok(),
+            _ => None,
+        }
+    }
+
+    /// True while a peer is connected (UDP: once one is known).
+    pub fn connected(&self) -> bool {
+        match &self.conn {
+            Conn::TcpServer { client, .. } => client.is_some(),
+            Conn::TcpClient { stream, .. } => stream.is_some(),
+            Conn::Udp { peer, .. } => peer.is_some(),
+            Conn::Serial { port, .. } => port.is_some(),
+        }
+    }
+
+    /// The link's name.
+    pub fn name(&self) -> &str {
+        &self.name
+    }
+
+    fn lost(&mut self, why: &str) {
+        self.parser.end_of_input(&mut self.stats);
+        let dropped = match &mut self.conn {
+            Conn::TcpServer { client, .. } => client.take().is_some(),
+            Conn::TcpClient { stream, next_try, .. } => {
+                *next_try = Instant::now() + RETRY;
+                stream.take().is_some()
+            }
+            Conn::Serial { port, next_try, .. } => {
+                *next_try = Instant::now() + RETRY;
+                port.take().is_some()
+            }
+            Conn::Udp { .. } => false,
+        };
+        if dropped {
+            self.stats.disconnects += 1;
+            eprintln!("bridge: {}: peer lost ({why}); waiting for it to come back", self.name);
+        }
+    }
+
+    /// Accepts / connects / reopens as the transport needs. Non-blocking.
+    fn maintain(&mut self) {
+        let now = Instant::now();
+        let mut connected = false;
+        match &mut self.conn {
+            Conn::TcpServer { listener, client } => {
+                if let Ok((s, addr)) = listener.accept() {
+                    if s.set_nodelay(true).is_ok() && s.set_nonblocking(true).is_ok() {
+                        if client.replace(s).is_some() {
+                            self.stats.disconnects += 1;
+                        }
+                        self.parser = FrameParser::new();
+                        eprintln!("bridge: {}: client {addr} connected", self.name);
+                        connected = true;
+                    }
+                }
+            }
+            Conn::TcpClient { address, stream, next_try } if stream.is_none() && now >= *next_try => {
+                *next_try = now + RETRY;
+                if let Ok(addr) = resolve(address)
+                    && let Ok(s) = TcpStream::connect_timeout(&addr, Duration::from_millis(200))
+                    && s.set_nodelay(true).is_ok()
+                    && s.set_nonblocking(true).is_ok()
+                {
+                    *stream = Some(s);
+                    connected = true;
+                }
+            }
+            Conn::Serial { device, baud, port, next_try } if port.is_none() && now >= *next_try => {
+                *next_try = now + RETRY;
+                if let Ok(p) = Serial::open(device, *baud) {
+                    *port = Some(p);
+                    connected = true;
+                }
+            }
+            _ => {}
+        }
+        if connected {
+            self.stats.connects += 1;
+            self.parser = FrameParser::new();
+        }
+    }
+
+    fn fd(&self) -> Option<RawFd> {
+        match &self.conn {
+            Conn::TcpServer { client, .. } => client.as_ref().map(|s| s.as_raw_fd()),
+            Conn::TcpClient { stream, .. } => stream.as_ref().map(|s| s.as_raw_fd()),
+            Conn::Udp { socket, .. } => Some(socket.as_raw_fd()),
+            Conn::Serial { port, .. } => port.as_ref().map(|p| p.file.as_raw_fd()),
+        }
+    }
+
+    fn listen_fd(&self) -> Option<RawFd> {
+        match &self.conn {
+            Conn::TcpServer { listener, .. } => Some(listener.as_raw_fd()),
+            _ => None,
+        }
+    }
+
+    /// Reads whatever is available now into the queue. Returns false if nothing was read.
+    fn read_available(&mut self) -> bool {
+        let mut buf = [0u8; 4096];
+        let mut any = false;
+        loop {
+            let r = match &mut self.conn {
+                Conn::TcpServer { client: Some(s), .. } | Conn::TcpClient { stream: Some(s), .. } => {
+                    s.read(&mut buf)
+                }
+                Conn::Serial { port: Some(p), .. } => p.file.read(&mut buf),
+                Conn::Udp { socket, peer, fixed_peer } => match socket.recv_from(&mut buf) {
+                    Ok((n, from)) => {
+                        if !*fixed_peer && *peer != Some(from) {
+                            *peer = Some(from);
+                            self.stats.connects += 1;
+                        }
+                        self.parser.push(&buf[..n], &mut self.stats);
+                        while let Some(m) = self.parser.next(&mut self.stats) {
+                            self.queue.push_back(m);
+                        }
+                        self.parser.end_of_input(&mut self.stats);
+                        any = true;
+                        continue;
+                    }
+                    Err(e) if matches!(e.kind(), ErrorKind::WouldBlock | ErrorKind::Interrupted) => return any,
+                    // ICMP port unreachable from a peer that is not up yet: not a loss.
+                    Err(e) if e.kind() == ErrorKind::ConnectionRefused => return any,
+                    Err(_) => return any,
+                },
+                _ => return any,
+            };
+            match r {
+                Ok(0) => {
+                    // Serial ports read 0 when idle; streams mean EOF.
+                    if matches!(self.conn, Conn::Serial { .. }) {
+                        return any;
+                    }
+                    self.lost("closed by peer");
+                    return any;
+                }
+                Ok(n) => {
+                    self.parser.push(&buf[..n], &mut self.stats);
+                    while let Some(m) = self.parser.next(&mut self.stats) {
+                        self.queue.push_back(m);
+                    }
+                    any = true;
+                }
+                Err(e) if matches!(e.kind(), ErrorKind::WouldBlock | ErrorKind::Interrupted) => return any,
+                Err(e) => {
+                    self.lost(&e.to_string());
+                    return any;
+                }
+            }
+        }
+    }
+
+    /// The next message, waiting up to `timeout` (zero: only what is there now). Bad input is
+    /// counted and skipped; a lost peer is counted and awaited again. `None` on timeout.
+    pub fn recv(&mut self, timeout: Duration) -> Option<Received> {
+        let deadline = Instant::now() + timeout;
+        loop {
+            if let Some(m) = self.queue.pop_front() {
+                return Some(m);
+            }
+            self.maintain();
+            if self.read_available() {
+                continue;
+            }
+            let now = Instant::now();
+            if now >= deadline {
+                return None;
+            }
+            let left = deadline - now;
+            match (self.fd(), self.listen_fd()) {
+                (Some(fd), _) => {
+                    // Keep an eye on new TCP clients while one is connected.
+                    let slice = if self.listen_fd().is_some() { left.min(Duration::from_millis(50)) } else { left };
+                    poll_fd(fd, false, slice);
+                }
+                (None, Some(lfd)) => {
+                    poll_fd(lfd, false, left.min(Duration::from_millis(50)));
+                }
+                (None, None) => std::thread::sleep(left.min(Duration::from_millis(10))),
+            }
+        }
+    }
+
+    /// Waits up to `timeout` for a peer. True once connected.
+    pub fn wait_connected(&mut self, timeout: Duration) -> bool {
+        let deadline = Instant::now() + timeout;
+        loop {
+            self.maintain();
+            if self.connected() {
+                return true;
+            }
+            if Instant::now() >= deadline {
+                return false;
+            }
+            match self.listen_fd() {
+                Some(fd) => {
+                    poll_fd(fd, false, Duration::from_millis(20));
+                }
+                None => std::thread::sleep(Duration::from_millis(20)),
+            }
+        }
+    }
+
+    /// Sends one message. False if there is no peer or the send failed (counted; the link is
+    /// then re-established by the next `recv`/`send`).
+    pub fn send(&mut self, msg: &MavMessage) -> bool {
+        let bytes = self.encoder.encode(msg);
+        self.send_raw(&bytes)
+    }
+
+    /// Sends raw bytes (tests use this to inject bad frames).
+    pub fn send_raw(&mut self, bytes: &[u8]) -> bool {
+        self.maintain();
+        let res = match &mut self.conn {
+            Conn::TcpServer { client: Some(s), .. } | Conn::TcpClient { stream: Some(s), .. } => {
+                write_all_nb(s, bytes)
+            }
+            Conn::Serial { port: Some(p), .. } => write_all_nb(&mut p.file, bytes),
+            Conn::Udp { socket, peer: Some(p), .. } => socket.send_to(bytes, *p).map(|_| ()),
+            _ => return false,
+        };
+        match res {
+            Ok(()) => {
+                self.stats.frames_tx += 1;
+                self.stats.bytes_tx += bytes.len() as u64;
+                true
+            }
+            Err(e) => {
+                self.stats.send_errors += 1;
+                if !matches!(self.conn, Conn::Udp { .. }) {
+                    self.lost(&e.to_string());
+                }
+                false
+            }
+        }
+    }
+}
+
+/// `write_all` on a non-blocking fd: waits (≤ 1 s per stall) for room.
+fn write_all_nb<W: Write + AsRawFd>(w: &mut W, mut bytes: &[u8]) -> std::io::Result<()> {
+    while !bytes.is_empty() {
+        match w.write(bytes) {
+            Ok(0) => return Err(ErrorKind::WriteZero.into()),
+            Ok(n) => bytes = &bytes[n..],
+            Err(e) if e.kind() == ErrorKind::Interrupted => {}
+            Err(e) if e.kind() == ErrorKind::WouldBlock => {
+                if !poll_fd(w.as_raw_fd(), true, Duration::from_secs(1)) {
+                    return Err(ErrorKind::TimedOut.into());
+                }
+            }
+            Err(e) => return Err(e),
+        }
+    }
+    Ok(())
+}

@@ -1,0 +1,287 @@
+//! `rig bench controllers`: per-step compute time of every controller variant, measured
+//! in-process (no IPC) on the scenario's closed loop, so the numbers are the algorithms' own
+//! cost on this machine: p50 / p99 / max, and clarabel's iterations for the MPC variants.
+//!
+//! The closed loop is the plant library driven at the scenario's rates; each variant flies the
+//! whole scenario, and only its `step` (plus allocation for the inner loop) is timed. The PSO's
+//! share of a PSMC step is reported as the paired difference between the PSMC and the MPC
+//! variants on the same scenario (the library has no clock, by design).
+
+use std::time::Instant;
+
+use anyhow::{Context, Result};
+use nalgebra::{UnitQuaternion, Vector3};
+use serde_json::{Value, json};
+
+use inner_loop::allocation::Allocator;
+use inner_loop::config::{ControllerKind, InnerConfig};
+use inner_loop::{AttitudeModel, InnerController, InnerInput};
+use outer_loop::{
+    OuterConfig, OuterController, OuterInput, OuterVariant, ReferenceSample, VehicleModel,
+};
+use plant::mixer::RotorGeometry;
+use plant::{Plant, PlantParams, PlantState, Wind};
+use rig::stats::NsHistogram;
+
+use crate::run::FullScenario;
+
+/// Timings of one closed-loop flight.
+struct Flight {
+    outer: NsHistogram,
+    inner: NsHistogram,
+    qp_iterations: Vec<u32>,
+    mae_after_5s: [f64; 3],
+}
+
+fn fly(s: &FullScenario, outer_cfg: &OuterConfig, inner_cfg: &InnerConfig) -> Result<Flight> {
+    let v = &s.vehicle;
+    let geometry = RotorGeometry {
+        arm_length_m: v.arm_length_m,
+        thrust_coeff_n_s2: v.thrust_coeff_n_s2,
+        drag_coeff_nm_s2: v.drag_coeff_nm_s2,
+    };
+    let params = PlantParams {
+        mass_kg: v.mass_kg,
+        gravity_m_s2: v.gravity_m_s2,
+        inertia_kg_m2: Vector3::from(v.inertia_kg_m2),
+        geometry,
+        rotor_inertia_kg_m2: v.rotor_inertia_kg_m2,
+        motor_time_constant_s: v.motor_time_constant_s,
+        min_rotor_speed_rad_s: v.min_rotor_speed_rad_s,
+        max_rotor_speed_rad_s: v.max_rotor_speed_rad_s,
+    };
+    let w = &s.wind;
+    let wind = if w.enabled {
+        Wind {
+            amplitude_n: Vector3::from(w.amplitude_n),
+            frequency_hz: Vector3::from(w.frequency_hz),
+            phase_rad: Vector3::from(w.phase_rad),
+        }
+    } else {
+        Wind::calm()
+    };
+    let i = &s.initial;
+    let [r0, p0, y0] = i.attitude_rpy_deg.map(f64::to_radians);
+    let initial = PlantState {
+        position_m: Vector3::from(i.position_m),
+        velocity_m_s: Vector3::from(i.velocity_m_s),
+        attitude: UnitQuaternion::from_euler_angles(r0, p0, y0),
+        body_rates_rad_s: Vector3::zeros(),
+        rotor_speed_rad_s: [i.rotor_speed_rad_s; 4],
+    };
+    let mut plant = Plant::new(params, wind, initial)?;
+    let outer_dt = 1.0 / f64::from(s.rates.outer_hz);
+    let inner_dt = 1.0 / f64::from(s.rates.inner_hz);
+    let model = VehicleModel {
+        mass_kg: v.mass_kg,
+        gravity_m_s2: v.gravity_m_s2,
+        min_thrust_n: v.min_thrust_n(),
+        max_thrust_n: v.max_thrust_n(),
+    };
+    let mut outer =
+        OuterController::new(outer_cfg, &model, outer_dt).context("outer controller")?;
+    let mut inner = InnerController::new(
+        inner_cfg,
+        &AttitudeModel {
+            inertia_kg_m2: Vector3::from(v.inertia_kg_m2),
+        },
+        inner_dt,
+    )
+    .context("inner controller")?;
+    let alloc = Allocator::new(&geometry, v.min_rotor_speed_rad_s, v.max_rotor_speed_rad_s)?;
+    let dt = s.rates.plant_period_ns() as f64 * 1e-9;
+    let (ri, ro) = (s.rates.inner_ratio(), s.rates.outer_ratio());
+    let mut flight = Flight {
+        outer: NsHistogram::new(),
+        inner: NsHistogram::new(),
+        qp_iterations: Vec::new(),
+        mae_after_5s: [0.0; 3],
+    };
+    let mut preview = Vec::new();
+    let mut target = None;
+    let mut cmd = [i.rotor_speed_rad_s; 4];
+    let mut late = 0usize;
+    for k in 0..s.plant_steps() {
+        let t = k as f64 * dt;
+        let st = *plant.state();
+        if k % ro == 0 {
+            preview.clear();
+            for j in 0..outer.preview_len().max(1) {
+                let r = s.reference.at(t + j as f64 * outer_dt);
+                preview.push(ReferenceSample {
+                    position_m: Vector3::from(r.position_m),
+                    velocity_m_s: Vector3::from(r.velocity_m_s),
+                    acceleration_m_s2: Vector3::from(r.acceleration_m_s2),
+                    yaw_rad: r.yaw_rad,
+                });
+            }
+            let input = OuterInput {
+                position_m: st.position_m,
+                velocity_m_s: st.velocity_m_s,
+                attitude: st.attitude,
+                reference: &preview,
+            };
+            let t0 = Instant::now();
+            let out = outer.step(&input, outer_dt);
+            flight.outer.record(t0.elapsed().as_nanos() as u64);
+            flight.qp_iterations.push(out.stats.qp_iterations);
+            target = Some((out.target, s.reference.at(t).speed_m_s()));
+        }
+        if k % ri == 0 {
+            if let Some((tg, speed)) = target {
+                let input = InnerInput {
+                    attitude: st.attitude,
+                    body_rates_rad_s: st.body_rates_rad_s,
+                    attitude_sp: tg.attitude,
+                    thrust_sp_n: tg.thrust_n,
+                    yaw_rate_sp_rad_s: tg.yaw_rate_rad_s,
+                    reference_speed_m_s: speed,
+                };
+                let t0 = Instant::now();
+                let out = inner.step(&input, inner_dt);
+                let a = alloc.allocate(&out.wrench);
+                flight.inner.record(t0.elapsed().as_nanos() as u64);
+                cmd = a.rotor_speed_rad_s;
+            }
+        }
+        plant.step(&cmd, t, dt);
+        if t >= 5.0 {
+            let r = s.reference.at(t + dt);
+            for a in 0..3 {
+                flight.mae_after_5s[a] += (plant.state().position_m[a] - r.position_m[a]).abs();
+            }
+            late += 1;
+        }
+    }
+    for e in &mut flight.mae_after_5s {
+        *e /= late.max(1) as f64;
+    }
+    Ok(flight)
+}
+
+/// Times the PSO stage alone: `Pso::optimise` on the eq. (35) fitness of a representative
+/// helix step (MPC input near hover, a measured mismatch of a few cm and cm/s), 1000 times.
+fn pso_alone(
+    cfg: &outer_loop::config::PsoConfig,
+    outer: &OuterConfig,
+    s: &FullScenario,
+) -> NsHistogram {
+    use outer_loop::ThrustLimits;
+    use outer_loop::psmc::CompensationProblem;
+    use outer_loop::pso::{Pso, PsoParams};
+    let hover = s.vehicle.mass_kg * s.vehicle.gravity_m_s2;
+    let dt = 1.0 / f64::from(s.rates.outer_hz);
+    let problem = CompensationProblem {
+        predicted_error: [[0.02, -0.05], [-0.03, 0.04], [0.01, 0.0]],
+        mismatch: [[0.01, 0.03], [-0.01, -0.02], [0.0, 0.01]],
+        velocity_gain: [
+            dt * hover / s.vehicle.mass_kg,
+            dt * hover / s.vehicle.mass_kg,
+            dt / s.vehicle.mass_kg,
+        ],
+        weights: [[40.0, 1.0], [40.0, 1.0], [40.0, 1.0]],
+        reference_velocity_m_s: [3.1, -0.2, 0.5],
+        u_mpc: [0.1, -0.05, hover],
+        lambda: cfg.lambda0 * 1.05,
+        dt_s: dt,
+        max_speed_m_s: None,
+        limits: ThrustLimits {
+            min_thrust_n: s.vehicle.min_thrust_n(),
+            max_thrust_n: s.vehicle.max_thrust_n(),
+            tilt_limit_rad: outer.tilt_limit_deg.to_radians(),
+        },
+    };
+    let mut pso = Pso::<3>::new(
+        PsoParams {
+            particles: cfg.particles,
+            iterations: cfg.iterations,
+            inertia_start: cfg.inertia_start,
+            inertia_end: cfg.inertia_end,
+            c1: cfg.c1,
+            c2: cfg.c2,
+        },
+        cfg.seed,
+    );
+    let hi = cfg.delta_u_bound;
+    let lo = hi.map(|b| -b);
+    let mut h = NsHistogram::new();
+    for _ in 0..1000 {
+        let t0 = Instant::now();
+        let r = pso.optimise(&lo, &hi, None, |du| problem.fitness(du));
+        h.record(t0.elapsed().as_nanos() as u64);
+        std::hint::black_box(r);
+    }
+    h
+}
+
+fn us(ns: u64) -> f64 {
+    ns as f64 / 1000.0
+}
+
+fn row(label: &str, h: &NsHistogram) -> Value {
+    let p = h.percentiles();
+    println!(
+        "{label:<26} {:>8} {:>9.1} {:>9.1} {:>9.1} {:>9.1}",
+        p.count,
+        us(p.p50_ns),
+        us(p.p90_ns),
+        us(p.p99_ns),
+        us(p.max_ns)
+    );
+    json!({ "steps": p.count, "p50_us": us(p.p50_ns), "p90_us": us(p.p90_ns), "p99_us": us(p.p99_ns), "max_us": us(p.max_ns) })
+}
+
+/// Runs the controller benchmark on scenario `s`; prints a table and returns it as JSON.
+pub fn controllers(s: &FullScenario) -> Result<Value> {
+    let mut out = serde_json::Map::new();
+    println!(
+        "{:<26} {:>8} {:>9} {:>9} {:>9} {:>9}",
+        "step [us]", "steps", "p50", "p90", "p99", "max"
+    );
+    // Outer variants, each with the scenario's inner loop set to LQR.
+    let mut inner_lqr = s.inner.clone();
+    inner_lqr.controller = ControllerKind::Lqr;
+    for variant in [OuterVariant::Pd, OuterVariant::Mpc, OuterVariant::Psmc] {
+        let mut cfg = s.outer.clone();
+        cfg.controller = variant;
+        let f = fly(s, &cfg, &inner_lqr).with_context(|| format!("outer {}", variant.name()))?;
+        let mut v = row(&format!("outer {}", variant.name()), &f.outer);
+        if variant != OuterVariant::Pd {
+            let mut it = f.qp_iterations.clone();
+            it.sort_unstable();
+            let (p50, max) = (
+                it.get(it.len() / 2).copied().unwrap_or(0),
+                it.last().copied().unwrap_or(0),
+            );
+            println!("{:<26} clarabel iterations p50 {p50}, max {max}", "");
+            v["clarabel_iterations"] = json!({ "p50": p50, "max": max });
+        }
+        v["mae_after_5s_m"] = json!(f.mae_after_5s);
+        out.insert(format!("outer_{}", variant.name()), v);
+    }
+    if let Some(pso) = &s.outer.pso {
+        let h = pso_alone(pso, &s.outer, s);
+        out.insert("outer_pso_alone".into(), row("  of which PSO (alone)", &h));
+    }
+    // Inner variants, each with the PD outer loop.
+    let mut outer_pd = s.outer.clone();
+    outer_pd.controller = OuterVariant::Pd;
+    for kind in [ControllerKind::Pd, ControllerKind::Lqr, ControllerKind::Mpc] {
+        let mut cfg = s.inner.clone();
+        cfg.controller = kind;
+        let f = fly(s, &outer_pd, &cfg)?;
+        let name = inner_loop::InnerController::new(
+            &cfg,
+            &AttitudeModel {
+                inertia_kg_m2: Vector3::from(s.vehicle.inertia_kg_m2),
+            },
+            1.0 / f64::from(s.rates.inner_hz),
+        )?
+        .variant()
+        .name();
+        let mut v = row(&format!("inner {name} (+ allocation)"), &f.inner);
+        v["mae_after_5s_m"] = json!(f.mae_after_5s);
+        out.insert(format!("inner_{name}"), v);
+    }
+    Ok(Value::Object(out))
+}
