@@ -201,6 +201,9 @@ pub struct SimConfig {
     /// Follow PX4's lockstep protocol: after the first HIL_ACTUATOR_CONTROLS, every
     /// HIL_SENSOR waits for its answer, so PX4's clock is the rig's.
     pub lockstep: bool,
+    /// Lockstep: an answer must carry `time_usec ≥` the HIL_SENSOR's (PX4 stamps outputs with
+    /// its lockstep clock); older answers are skipped. `false`: take the next one.
+    pub match_time: bool,
     /// HIL_SENSOR rate with fresh IMU data [Hz], [50, 1000]; must divide the rig's inner rate.
     pub imu_rate_hz: u32,
     /// Fresh magnetometer data [Hz], ≤ `imu_rate_hz`.
@@ -226,6 +229,7 @@ impl Default for SimConfig {
         Self {
             link: None,
             lockstep: true,
+            match_time: true,
             imu_rate_hz: 250,
             mag_rate_hz: 125,
             baro_rate_hz: 50,

@@ -8,7 +8,7 @@
 //! fix_type 3. HIL_ACTUATOR_CONTROLS `controls[0..4]` are PX4 quad-X motors 1–4 in [0, 1],
 //! mapped onto rig rotors by [`plant::mixer::PX4_TO_RIG`].
 
-use mavlink::common::{
+use mavlink::dialects::common::{
     HIL_ACTUATOR_CONTROLS_DATA, HIL_GPS_DATA, HIL_SENSOR_DATA, HIL_STATE_QUATERNION_DATA,
     HilSensorUpdatedFlags, MavMessage, MavModeFlag,
 };

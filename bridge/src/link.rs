@@ -11,7 +11,7 @@
 //! marker, so the next good frame is still found). Bytes left over at the end of a UDP datagram
 //! or of a TCP connection count as a truncated frame.
 
-use mavlink::common::MavMessage;
+use mavlink::dialects::common::MavMessage;
 use mavlink::{MAVLinkV2MessageRaw, MavHeader, MavlinkVersion, Message};
 use serde::Serialize;
 
@@ -175,10 +175,20 @@ impl FrameParser {
             let body_end = header_len + len;
             let got = u16::from_le_bytes([self.buf[body_end], self.buf[body_end + 1]]);
             if !known(id) {
-                // Without CRC_EXTRA the checksum cannot be checked: count and skip the frame
-                // as its length says (as MAVLink routers do).
-                stats.unknown_ids += 1;
-                self.buf.drain(..total);
+                // Without CRC_EXTRA the checksum cannot be checked. Trust the length only if a
+                // start marker (or the end of the input so far) follows the frame: then it is an
+                // unknown message, skipped whole. Otherwise it is a corrupt or truncated header
+                // (counted with the CRC errors) and we resync one byte on, so a good frame
+                // behind it is never swallowed.
+                let framed = self.buf.len() == total
+                    || matches!(self.buf.get(total), Some(&STX_V2) | Some(&STX_V1));
+                if framed {
+                    stats.unknown_ids += 1;
+                    self.buf.drain(..total);
+                } else {
+                    stats.crc_errors += 1;
+                    self.buf.drain(..1);
+                }
                 continue;
             }
             let want = crc(&self.buf[1..body_end], MavMessage::extra_crc(id));
@@ -258,7 +268,7 @@ impl Encoder {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use mavlink::common::{HEARTBEAT_DATA, MavMessage};
+    use mavlink::dialects::common::{HEARTBEAT_DATA, MavMessage};
 
     fn hb() -> MavMessage {
         MavMessage::HEARTBEAT(HEARTBEAT_DATA::default())

@@ -9,7 +9,7 @@
 
 use std::time::{Duration, Instant};
 
-use mavlink::common::MavMessage;
+use mavlink::dialects::common::MavMessage;
 
 use crate::config::{BridgeConfig, Transport};
 use crate::error::Result;
@@ -84,6 +84,7 @@ pub struct SimLink {
     map: ActuatorMap,
     gravity_m_s2: f64,
     lockstep: bool,
+    match_time: bool,
     timeout: Duration,
     imu: Schedule,
     mag: Schedule,
@@ -97,6 +98,8 @@ pub struct SimLink {
     pacing_start: Option<(Instant, u64)>,
     /// Lockstep round trips completed (HIL_SENSOR answered by HIL_ACTUATOR_CONTROLS).
     pub lockstep_steps: u64,
+    /// Lockstep answers stamped before the sensor they follow (skipped, kept as latest).
+    pub stale_answers: u64,
     /// HIL_ACTUATOR_CONTROLS received and used.
     pub actuator_msgs: u64,
     /// Of those, with PX4 armed.
@@ -124,6 +127,7 @@ impl SimLink {
             map,
             gravity_m_s2,
             lockstep: s.lockstep,
+            match_time: s.match_time,
             timeout: Duration::from_millis(s.actuator_timeout_ms),
             imu: Schedule::new(s.imu_rate_hz),
             mag: Schedule::new(s.mag_rate_hz),
@@ -136,6 +140,7 @@ impl SimLink {
             last: None,
             pacing_start: None,
             lockstep_steps: 0,
+            stale_answers: 0,
             actuator_msgs: 0,
             armed_msgs: 0,
         })
@@ -235,7 +240,19 @@ impl SimLink {
         let sensor_sent = self.send_sensors(truth);
         let mut out = StepOutcome { sensor_sent, fresh: false, timed_out: false };
         if sensor_sent && self.lockstep && self.first_actuator {
-            match self.recv_actuators(self.timeout) {
+            // PX4 stamps its outputs with its lockstep clock, i.e. the newest HIL_SENSOR time:
+            // an older stamp answers an earlier sensor (the boot transition) and is skipped.
+            let deadline = Instant::now() + self.timeout;
+            let mut answered = None;
+            while answered.is_none() {
+                let left = deadline.saturating_duration_since(Instant::now());
+                match self.recv_actuators(left) {
+                    Some(a) if !self.match_time || a.time_us >= truth.time_us => answered = Some(a),
+                    Some(_) => self.stale_answers += 1,
+                    None => break,
+                }
+            }
+            match answered {
                 Some(_) => {
                     self.lockstep_steps += 1;
                     out.fresh = true;

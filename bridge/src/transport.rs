@@ -13,7 +13,7 @@ use std::net::{SocketAddr, TcpListener, TcpStream, ToSocketAddrs, UdpSocket};
 use std::os::fd::{AsRawFd, RawFd};
 use std::time::{Duration, Instant};
 
-use mavlink::common::MavMessage;
+use mavlink::dialects::common::MavMessage;
 
 use crate::config::Transport;
 use crate::error::{BridgeError, Result, io};

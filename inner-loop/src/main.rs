@@ -35,7 +35,7 @@ mod status {
 fn main() -> ExitCode {
     let args = ProcessArgs::parse();
     match run(args) {
-        Ok(()) => ExitCode::SUCCESS,
+        Ok(code) => code,
         Err(e) => {
             eprintln!("inner-loop: error: {e:#}");
             ExitCode::FAILURE
@@ -146,7 +146,9 @@ impl Loop {
     }
 }
 
-fn run(args: ProcessArgs) -> Result<()> {
+/// Sets up and runs the process. Errors while cycling are reported (log line, FAILED status)
+/// here and give `ExitCode::FAILURE`; setup errors are returned.
+fn run(args: ProcessArgs) -> Result<ExitCode> {
     let scenario: InnerScenario = rig::config::load(&args.config)
         .with_context(|| format!("loading {}", args.config.display()))?;
     let mode = args.mode;
@@ -234,7 +236,11 @@ fn run(args: ProcessArgs) -> Result<()> {
     proc.publish_status(ph, variant, &lp.stats, lp.fallbacks, lp.non_finite, sim)?;
     proc.write_misses(&lp.stats)?;
     proc.linger(Duration::from_secs(10))?;
-    result
+    Ok(if result.is_ok() {
+        ExitCode::SUCCESS
+    } else {
+        ExitCode::FAILURE
+    })
 }
 
 fn run_lockstep(

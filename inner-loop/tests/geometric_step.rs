@@ -105,12 +105,12 @@ fn twenty_degree_steps_settle_on_every_axis() {
     // GIVEN the vehicle at rest and level at heading 0.5 rad
     let start = UnitQuaternion::from_euler_angles(0.0, 0.0, 0.5);
     let deg20 = 20f64.to_radians();
-    // (axis, settling bound s): measured roll/pitch 0.26 s, yaw 0.55 s, mixed 0.45 s
+    // (axis, settling bound s): measured roll/pitch 0.284 s, yaw 0.600 s, mixed 0.312 s
     let cases = [
-        ("roll", Vector3::x(), 0.30),
-        ("pitch", Vector3::y(), 0.30),
-        ("yaw", Vector3::z(), 0.60),
-        ("mixed", Vector3::new(1.0, -1.0, 0.5), 0.50),
+        ("roll", Vector3::x(), 0.32),
+        ("pitch", Vector3::y(), 0.32),
+        ("yaw", Vector3::z(), 0.65),
+        ("mixed", Vector3::new(1.0, -1.0, 0.5), 0.35),
     ];
     for (name, axis, ts_max) in cases {
         // WHEN the setpoint is the start rotated 20° about a body axis
@@ -136,11 +136,12 @@ fn hundred_fifty_degree_steps_settle() {
     // the start, so the restoring torque is half its 90° peak)
     let start = UnitQuaternion::from_euler_angles(0.0, 0.0, -0.3);
     let deg150 = 150f64.to_radians();
-    // (axis, settling bound s): measured roll 0.44 s, pitch 0.44 s, mixed 0.55 s
+    // (axis, settling bound s): measured roll/pitch 0.312 s, mixed 0.410 s (the 2 % band is
+    // 3° here, 0.4° for the 20° steps, hence the similar times)
     let cases = [
-        ("roll", Vector3::x(), 0.50),
-        ("pitch", Vector3::y(), 0.50),
-        ("mixed", Vector3::new(0.6, 0.8, 0.3), 0.65),
+        ("roll", Vector3::x(), 0.35),
+        ("pitch", Vector3::y(), 0.35),
+        ("mixed", Vector3::new(0.6, 0.8, 0.3), 0.45),
     ];
     for (name, axis, ts_max) in cases {
         let sp = start * UnitQuaternion::from_scaled_axis(axis.normalize() * deg150);

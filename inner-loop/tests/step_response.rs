@@ -218,8 +218,8 @@ fn all_variants_settle_on_the_nonlinear_model() {
     cases.push(("pd", 0.0, InnerVariant::Pd, 0.35, 7.0));
     // Inner MPC (N = 10, same weights, |τx| ≤ 0.5 N m, active at the start): measured 0.41 s, 0 %.
     cases.push(("mpc", 0.0, InnerVariant::Mpc, 0.45, 0.5));
-    // Geometric SO(3) law (Lee et al. 2010), k_R = 1.6, k_Ω = 0.12: measured TBD.
-    cases.push(("geometric", 0.0, InnerVariant::Geometric, 10.0, 100.0));
+    // Geometric SO(3) law (Lee et al. 2010), k_R = 1.6, k_Ω = 0.12: measured 0.284 s, 2.7 %.
+    cases.push(("geometric", 0.0, InnerVariant::Geometric, 0.32, 4.0));
     for (name, speed, variant, ts_max, os_max) in cases {
         let (m, v, worst) = nonlinear_response(name, speed);
         println!(

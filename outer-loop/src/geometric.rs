@@ -83,7 +83,7 @@ impl GeometricController {
         let b2 = b3.cross(&b1c);
         let n2 = b2.norm();
         // b3.z >= cos(tilt_limit) > 0 and b1c is horizontal, so |b3 × b1c| >= cos(tilt_limit).
-        if !(n2 > 1e-9) {
+        if n2.is_nan() || n2 <= 1e-9 {
             return hover_target(self.model.hover_thrust_n(), yaw, &self.limits);
         }
         let b2 = b2 / n2;
@@ -122,7 +122,7 @@ mod tests {
         };
         let cfg = GeometricConfig {
             kx_per_s2: [4.0, 4.0, 6.0],
-            kv_per_s: [3.0, 3.0, 4.0],
+            kv_per_s: [3.2, 3.2, 4.0],
         };
         GeometricController::new(&cfg, &model, limits)
     }

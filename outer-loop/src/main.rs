@@ -24,7 +24,7 @@ type OuterScenario = Scenario<OuterConfig, toml::Value>;
 fn main() -> ExitCode {
     let args = ProcessArgs::parse();
     match run(args) {
-        Ok(()) => ExitCode::SUCCESS,
+        Ok(code) => code,
         Err(e) => {
             eprintln!("outer-loop: error: {e:#}");
             ExitCode::FAILURE
@@ -113,7 +113,9 @@ impl Loop {
     }
 }
 
-fn run(args: ProcessArgs) -> Result<()> {
+/// Sets up and runs the process. Errors while cycling are reported (log line, FAILED status)
+/// here and give `ExitCode::FAILURE`; setup errors are returned.
+fn run(args: ProcessArgs) -> Result<ExitCode> {
     let scenario: OuterScenario = rig::config::load(&args.config)
         .with_context(|| format!("loading {}", args.config.display()))?;
     let mode = args.mode;
@@ -193,7 +195,11 @@ fn run(args: ProcessArgs) -> Result<()> {
     )?;
     proc.write_misses(&lp.stats)?;
     proc.linger(Duration::from_secs(10))?;
-    result
+    Ok(if result.is_ok() {
+        ExitCode::SUCCESS
+    } else {
+        ExitCode::FAILURE
+    })
 }
 
 fn run_lockstep(

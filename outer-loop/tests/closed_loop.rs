@@ -10,9 +10,12 @@ use common::{DT, MODEL, config, fly};
 use outer_loop::kinematics::tilt_of;
 use outer_loop::{OuterController, OuterStatus};
 
-/// Bounds on the position-error norm after 5 s for the geometric variant (measured: TBD).
-const GEOMETRIC_CALM_MAX_M: f64 = 1e9;
-const GEOMETRIC_WIND_MAX_M: f64 = 1e9;
+/// Bounds on the max position-error norm after 5 s for the geometric variant
+/// (kx = [4, 4, 6] /s², kv = [3.2, 3.2, 4] /s; measured 0.018 m calm, 1.86 m in wind,
+/// the same as PD with equal gains: with the 40° tilt limit nearly reached in wind, the
+/// result is sensitive to kv — kv = 3.0 gave 4.0 m).
+const GEOMETRIC_CALM_MAX_M: f64 = 0.03;
+const GEOMETRIC_WIND_MAX_M: f64 = 2.5;
 
 fn run(variant: &str, wind: bool, max_speed: Option<f64>) -> (common::RunLog, OuterController) {
     let mut c = OuterController::new(&config(variant, max_speed), &MODEL, DT).unwrap();
@@ -47,7 +50,7 @@ fn pd_tracks_helix_calm_and_wind() {
 
 #[test]
 fn geometric_tracks_helix_calm_and_wind() {
-    // Lee et al.'s translational law with kx = [4, 4, 6] /s², kv = [3, 3, 4] /s.
+    // Lee et al.'s translational law with kx = [4, 4, 6] /s², kv = [3.2, 3.2, 4] /s.
     let (log, c) = run("geometric", false, None);
     assert_eq!(c.variant(), outer_loop::OuterVariant::Geometric);
     assert_eq!(c.preview_len(), 1);

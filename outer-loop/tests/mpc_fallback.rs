@@ -64,7 +64,7 @@ fn failed_solves_apply_the_previous_plan_shifted() {
 
     // WHEN the solver gets a one-iteration budget for 5 steps
     ctl.mpc_mut().set_max_iterations(1);
-    for k in 1..=5 {
+    for (k, planned) in plan.iter().enumerate().take(6).skip(1) {
         let refs = preview(t, n);
         let bz = plant.q * Vector3::z();
         let (target, status, stats) = ctl.step(&plant.p, &plant.v, &bz, &refs, DT);
@@ -72,7 +72,7 @@ fn failed_solves_apply_the_previous_plan_shifted() {
         assert_eq!(status, OuterStatus::SolverFallback, "step {k}");
         assert!(stats.qp_iterations <= 1);
         assert_eq!(ctl.plan().1, k);
-        let (uxy, u1) = expected_target(plan[k], &bz);
+        let (uxy, u1) = expected_target(*planned, &bz);
         let z = target.attitude * Vector3::z();
         assert!(
             (z.x - uxy[0]).abs() < 1e-9 && (z.y - uxy[1]).abs() < 1e-9,

@@ -26,10 +26,14 @@ use outer_loop::{ReferenceSample, VehicleModel};
 use serde_json::{Value, json};
 
 /// Tolerance on each component of the first input [ux, uy, U1]:
-/// `|clarabel − ecos| <= U_REL_TOL · max(1, |ecos|)` (both solvers stop at ~1e-8 gaps).
-const U_REL_TOL: f64 = 1e9;
-/// Tolerance on the objective: `|clarabel − ecos| <= J_REL_TOL · max(1, |ecos|)`.
-const J_REL_TOL: f64 = 1e9;
+/// `|clarabel − ecos| <= U_REL_TOL · max(1, |ecos|)`. Both are interior-point solvers
+/// stopping at ~1e-8 relative gaps (Clarabel's defaults, ECOS at 1e-9); where constraints
+/// are active the cost is flat along some input directions and the two optima differ by up
+/// to 4.1e-5 (measured, tilt-saturated cases); unconstrained cases agree to 3e-8.
+const U_REL_TOL: f64 = 1e-4;
+/// Tolerance on the objective: `|clarabel − ecos| <= J_REL_TOL · max(1, |ecos|)`
+/// (measured worst: 7e-9).
+const J_REL_TOL: f64 = 1e-7;
 /// The stored QP must equal today's to this relative accuracy (JSON keeps 17 digits).
 const QP_REL_TOL: f64 = 1e-12;
 /// A constraint counts as active when its slack is below this (N, m/s, or − for the cone).
@@ -100,12 +104,13 @@ fn cases() -> Vec<Case> {
     vec![
         Case {
             name: "hover_small_error",
-            description: "hover at rest, 10-20 cm errors: unconstrained optimum",
+            description: "hover at rest, 1-2 cm errors: unconstrained optimum",
             np: 75,
             nu: 10,
             max_speed_m_s: None,
             traj: Traj::Hover,
-            error0: [[0.1, 0.0, 0.0], [-0.2, 0.1, 0.05], [0.15, -0.1, 0.0]],
+            // (the paper's weights saturate the tilt for position errors above ~10 cm)
+            error0: [[0.01, 0.0, 0.0], [-0.02, 0.01, 0.005], [0.015, -0.01, 0.0]],
             lin: hover,
             active: &[],
         },
@@ -187,7 +192,8 @@ fn cases() -> Vec<Case> {
                 [0.0, -0.5, 0.0],
             ],
             lin: hover,
-            active: &["speed_lower", "speed_upper", "tilt_cone"],
+            // the y axis (−π m/s reference, 5 m behind) needs the slack; x and z do not
+            active: &["slack_nonnegative", "speed_upper", "tilt_cone"],
         },
     ]
 }

@@ -83,3 +83,57 @@ fn non_finite_input_gives_level_hover_target() {
     };
     assert_eq!(c.step(&empty, 0.02).status, OuterStatus::NonFinite);
 }
+
+#[test]
+fn geometric_config_parses_validates_and_names_bad_keys() {
+    let s = r#"
+controller = "geometric"
+tilt_limit_deg = 40.0
+[geometric]
+kx_per_s2 = [4.0, 4.0, 6.0]
+kv_per_s = [3.2, 3.2, 4.0]
+"#;
+    let cfg: OuterConfig = toml::from_str(s).unwrap();
+    cfg.validate().unwrap();
+    let c = OuterController::new(&cfg, &MODEL, 0.02).unwrap();
+    assert_eq!(c.variant(), OuterVariant::Geometric);
+    assert_eq!(c.variant().name(), "geometric");
+    assert_eq!(c.variant().as_u32(), 3);
+    assert_eq!(c.preview_len(), 1);
+    // unknown key, zero gain, missing table
+    assert!(toml::from_str::<OuterConfig>(&s.replace("kv_per_s", "kd_per_s")).is_err());
+    let mut bad = cfg.clone();
+    bad.geometric.as_mut().unwrap().kx_per_s2[2] = 0.0;
+    let e = bad.validate().unwrap_err();
+    assert_eq!(e.key, "geometric.kx_per_s2");
+    assert!(e.allowed.contains("(0, 1000]"));
+    let mut bad = cfg.clone();
+    bad.geometric.as_mut().unwrap().kv_per_s[0] = f64::NAN;
+    assert_eq!(bad.validate().unwrap_err().key, "geometric.kv_per_s");
+    let mut bad = cfg;
+    bad.geometric = None;
+    assert_eq!(bad.validate().unwrap_err().key, "geometric");
+}
+
+#[test]
+fn geometric_non_finite_input_gives_level_hover_target() {
+    let s = r#"
+controller = "geometric"
+tilt_limit_deg = 40.0
+[geometric]
+kx_per_s2 = [4.0, 4.0, 6.0]
+kv_per_s = [3.2, 3.2, 4.0]
+"#;
+    let mut c = OuterController::new(&toml::from_str(s).unwrap(), &MODEL, 0.02).unwrap();
+    let r = [ReferenceSample::hold(Vector3::new(0.0, 5.0, 0.0), 0.4)];
+    let input = OuterInput {
+        position_m: Vector3::zeros(),
+        velocity_m_s: Vector3::new(0.0, f64::INFINITY, 0.0),
+        attitude: UnitQuaternion::identity(),
+        reference: &r,
+    };
+    let out = c.step(&input, 0.02);
+    assert_eq!(out.status, OuterStatus::NonFinite);
+    assert!((out.target.thrust_n - 9.8).abs() < 1e-12);
+    assert_eq!(c.non_finite_count(), 1);
+}

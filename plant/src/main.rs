@@ -22,7 +22,7 @@ type PlantScenario = Scenario<toml::Value, toml::Value>;
 fn main() -> ExitCode {
     let args = ProcessArgs::parse();
     match run(args) {
-        Ok(()) => ExitCode::SUCCESS,
+        Ok(code) => code,
         Err(e) => {
             eprintln!("plant: error: {e:#}");
             ExitCode::FAILURE
@@ -74,7 +74,9 @@ fn wind(s: &PlantScenario) -> Wind {
     }
 }
 
-fn run(args: ProcessArgs) -> Result<()> {
+/// Sets up and runs the process. Errors while cycling are reported (log line, FAILED status)
+/// here and give `ExitCode::FAILURE`; setup errors are returned.
+fn run(args: ProcessArgs) -> Result<ExitCode> {
     let scenario: PlantScenario = rig::config::load(&args.config)
         .with_context(|| format!("loading {}", args.config.display()))?;
     let mode = args.mode;
@@ -119,6 +121,9 @@ fn run(args: ProcessArgs) -> Result<()> {
         &mut stats,
         &mut non_finite,
     );
+    if let Err(e) = &result {
+        eprintln!("plant: error: {e:#}");
+    }
     let (phase, sim_ns) = match &result {
         Ok(sim) => (phase::FINISHED, *sim),
         Err(_) => (phase::FAILED, 0),
@@ -126,7 +131,7 @@ fn run(args: ProcessArgs) -> Result<()> {
     proc.publish_status(phase, 0, &stats, 0, non_finite, sim_ns)?;
     proc.write_misses(&stats)?;
     proc.linger(Duration::from_secs(10))?;
-    result.map(|_| ())
+    Ok(if result.is_ok() { ExitCode::SUCCESS } else { ExitCode::FAILURE })
 }
 
 /// The motor command in force.

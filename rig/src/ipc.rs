@@ -68,6 +68,25 @@ pub fn node(prefix: &str, name: &str) -> Result<Node<ipc::Service>> {
         .map_err(ipc("creating node"))
 }
 
+/// Removes the iceoryx2 resources of nodes under this node's prefix whose process died
+/// (a killed child leaves them behind); returns how many dead nodes were cleaned up. The
+/// supervisor calls it after reaping its children, so that nothing stale stays in `/dev/shm`.
+pub fn remove_dead_nodes(node: &Node<ipc::Service>) -> Result<usize> {
+    let mut dead = Vec::new();
+    Node::<ipc::Service>::list(node.config(), |state| {
+        if let NodeState::Dead(view) = state {
+            dead.push(view);
+        }
+        CallbackProgression::Continue
+    })
+    .map_err(ipc("listing nodes"))?;
+    let n = dead.len();
+    for view in dead {
+        view.try_remove_stale_resources().map_err(ipc("removing a dead node's resources"))?;
+    }
+    Ok(n)
+}
+
 fn service_name(name: &str) -> Result<ServiceName> {
     ServiceName::new(name).map_err(ipc(format!("service name `{name}`")))
 }

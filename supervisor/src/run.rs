@@ -218,6 +218,15 @@ pub fn run(opts: &RunOptions) -> Result<(PathBuf, bool)> {
         }
     }
 
+    let pids: serde_json::Map<String, Value> = procs
+        .iter()
+        .map(|p| (p.kind.name().to_owned(), json!(p.child.id())))
+        .collect();
+    std::fs::write(
+        run_dir.join("processes.json"),
+        serde_json::to_string_pretty(&Value::Object(pids))? + "\n",
+    )
+    .context("writing processes.json")?;
     let sup_core = match mode {
         Mode::Lockstep => scenario.lockstep.core,
         Mode::Realtime => scenario.realtime.supervisor_core,
@@ -281,9 +290,9 @@ pub fn run(opts: &RunOptions) -> Result<(PathBuf, bool)> {
                 failure = Some((
                     p.kind.name().to_owned(),
                     format!(
-                        "{} reported a failure; see {}",
+                        "{} reported a failure; last log lines:\n{}",
                         p.kind.name(),
-                        p.log.display()
+                        tail(&p.log, 4)
                     ),
                 ));
             }
@@ -354,6 +363,10 @@ pub fn run(opts: &RunOptions) -> Result<(PathBuf, bool)> {
     let wall_s = finished_at
         .map_or_else(|| wall.elapsed(), |t| t.duration_since(wall))
         .as_secs_f64();
+    let detected_s = wall.elapsed().as_secs_f64();
+    let detected_unix_ms = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_millis() as u64);
     if tty {
         eprintln!();
     }
@@ -413,8 +426,15 @@ pub fn run(opts: &RunOptions) -> Result<(PathBuf, bool)> {
         }
     }
     recorder.finish()?;
+    match rig::ipc::remove_dead_nodes(&node) {
+        Ok(0) => {}
+        Ok(n) => notes.push(format!(
+            "removed the iceoryx2 resources of {n} dead process(es)"
+        )),
+        Err(e) => notes.push(format!("could not clean up dead iceoryx2 nodes: {e}")),
+    }
 
-    let summary = summarize(
+    let mut summary = summarize(
         &scenario,
         mode,
         wall_s,
@@ -424,6 +444,10 @@ pub fn run(opts: &RunOptions) -> Result<(PathBuf, bool)> {
         &notes,
         &prefix,
     );
+    if let Some(f) = summary.get_mut("failure").and_then(Value::as_object_mut) {
+        f.insert("detected_after_start_s".into(), json!(detected_s));
+        f.insert("detected_unix_ms".into(), json!(detected_unix_ms));
+    }
     let summary_path = run_dir.join("summary.json");
     std::fs::write(
         &summary_path,

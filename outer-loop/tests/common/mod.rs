@@ -29,7 +29,7 @@ kp_per_s2 = [4.0, 4.0, 6.0]
 kd_per_s = [3.2, 3.2, 4.0]
 [geometric]
 kx_per_s2 = [4.0, 4.0, 6.0]
-kv_per_s = [3.0, 3.0, 4.0]
+kv_per_s = [3.2, 3.2, 4.0]
 [mpc]
 prediction_horizon = 75
 control_horizon = 10

@@ -30,7 +30,7 @@ import numpy as np
 import scipy.sparse as sp
 
 # ECOS tolerances (its defaults are 1e-8 / 1e-8 / 1e-8).
-ECOS_OPTS = dict(abstol=1e-10, reltol=1e-10, feastol=1e-10, max_iters=500)
+ECOS_OPTS = dict(abstol=1e-9, reltol=1e-9, feastol=1e-9, max_iters=500)
 # A nonnegative row is active when its slack is below this (absolute, in the row's units:
 # N for thrust, m/s for speed); a cone is active when s_0 - ||s_rest|| is below it.
 ACTIVE_TOL = 1e-6
