@@ -354,7 +354,10 @@ fn range(key: &str, v: f64, lo: f64, hi: f64) -> std::result::Result<(), ConfigE
 }
 
 fn check_transport(key: &str, t: &Transport) -> std::result::Result<(), ConfigError> {
-    let addr_ok = |a: &str| a.rsplit_once(':').is_some_and(|(_, p)| p.parse::<u16>().is_ok());
+    let addr_ok = |a: &str| {
+        a.rsplit_once(':')
+            .is_some_and(|(_, p)| p.parse::<u16>().is_ok())
+    };
     match t {
         Transport::TcpServer { bind } if !addr_ok(bind) => {
             Err(bad(&format!("{key}.bind"), bind, "host:port"))
@@ -425,7 +428,10 @@ impl BridgeConfig {
         if !(50..=1000).contains(&s.imu_rate_hz) {
             return Err(bad("sim.imu_rate_hz", s.imu_rate_hz, "[50, 1000] Hz"));
         }
-        for (k, v) in [("sim.mag_rate_hz", s.mag_rate_hz), ("sim.baro_rate_hz", s.baro_rate_hz)] {
+        for (k, v) in [
+            ("sim.mag_rate_hz", s.mag_rate_hz),
+            ("sim.baro_rate_hz", s.baro_rate_hz),
+        ] {
             if v == 0 || v > s.imu_rate_hz {
                 return Err(bad(k, v, "(0, sim.imu_rate_hz] Hz"));
             }
@@ -434,20 +440,36 @@ impl BridgeConfig {
             return Err(bad("sim.gps_rate_hz", s.gps_rate_hz, "[1, 50] Hz"));
         }
         if s.state_rate_hz > s.imu_rate_hz {
-            return Err(bad("sim.state_rate_hz", s.state_rate_hz, "[0, sim.imu_rate_hz] Hz"));
+            return Err(bad(
+                "sim.state_rate_hz",
+                s.state_rate_hz,
+                "[0, sim.imu_rate_hz] Hz",
+            ));
         }
         if !(1..=600_000).contains(&s.actuator_timeout_ms) {
-            return Err(bad("sim.actuator_timeout_ms", s.actuator_timeout_ms, "[1, 600000] ms"));
+            return Err(bad(
+                "sim.actuator_timeout_ms",
+                s.actuator_timeout_ms,
+                "[1, 600000] ms",
+            ));
         }
         if s.connect_timeout_ms > 3_600_000 {
-            return Err(bad("sim.connect_timeout_ms", s.connect_timeout_ms, "[0, 3600000] ms"));
+            return Err(bad(
+                "sim.connect_timeout_ms",
+                s.connect_timeout_ms,
+                "[0, 3600000] ms",
+            ));
         }
         let o = &self.offboard;
         if let Some(t) = &o.link {
             check_transport("offboard.link", t)?;
         }
         if !(2..=1000).contains(&o.setpoint_rate_hz) {
-            return Err(bad("offboard.setpoint_rate_hz", o.setpoint_rate_hz, "[2, 1000] Hz"));
+            return Err(bad(
+                "offboard.setpoint_rate_hz",
+                o.setpoint_rate_hz,
+                "[2, 1000] Hz",
+            ));
         }
         range("offboard.heartbeat_rate_hz", o.heartbeat_rate_hz, 0.2, 50.0)?;
         if self.mode == BridgeMode::Px4Inner && o.system_id == o.vehicle_system_id {
@@ -474,7 +496,11 @@ impl BridgeConfig {
         if let (Some(lo), Some(hi)) = (a.min_rotor_speed_rad_s, a.max_rotor_speed_rad_s)
             && hi <= lo
         {
-            return Err(bad("actuator.max_rotor_speed_rad_s", hi, "> actuator.min_rotor_speed_rad_s"));
+            return Err(bad(
+                "actuator.max_rotor_speed_rad_s",
+                hi,
+                "> actuator.min_rotor_speed_rad_s",
+            ));
         }
         let g = &self.origin;
         range("origin.lat_deg", g.lat_deg, -89.0, 89.0)?;
@@ -484,14 +510,44 @@ impl BridgeConfig {
         range("sensors.accel_noise_m_s2", n.accel_noise_m_s2, 0.0, 10.0)?;
         range("sensors.gyro_noise_rad_s", n.gyro_noise_rad_s, 0.0, 1.0)?;
         range("sensors.mag_noise_gauss", n.mag_noise_gauss, 0.0, 1.0)?;
-        range("sensors.mag_strength_gauss", n.mag_strength_gauss, 1e-6, 1.0)?;
-        range("sensors.mag_declination_deg", n.mag_declination_deg, -180.0, 180.0)?;
-        range("sensors.mag_inclination_deg", n.mag_inclination_deg, -90.0, 90.0)?;
+        range(
+            "sensors.mag_strength_gauss",
+            n.mag_strength_gauss,
+            1e-6,
+            1.0,
+        )?;
+        range(
+            "sensors.mag_declination_deg",
+            n.mag_declination_deg,
+            -180.0,
+            180.0,
+        )?;
+        range(
+            "sensors.mag_inclination_deg",
+            n.mag_inclination_deg,
+            -90.0,
+            90.0,
+        )?;
         range("sensors.baro_noise_pa", n.baro_noise_pa, 0.0, 1000.0)?;
         range("sensors.baro_bias_pa", n.baro_bias_pa, -1e4, 1e4)?;
-        range("sensors.gps_horizontal_noise_m", n.gps_horizontal_noise_m, 0.0, 100.0)?;
-        range("sensors.gps_vertical_noise_m", n.gps_vertical_noise_m, 0.0, 100.0)?;
-        range("sensors.gps_velocity_noise_m_s", n.gps_velocity_noise_m_s, 0.0, 10.0)?;
+        range(
+            "sensors.gps_horizontal_noise_m",
+            n.gps_horizontal_noise_m,
+            0.0,
+            100.0,
+        )?;
+        range(
+            "sensors.gps_vertical_noise_m",
+            n.gps_vertical_noise_m,
+            0.0,
+            100.0,
+        )?;
+        range(
+            "sensors.gps_velocity_noise_m_s",
+            n.gps_velocity_noise_m_s,
+            0.0,
+            10.0,
+        )?;
         range("sensors.gps_eph_m", n.gps_eph_m, 0.01, 100.0)?;
         range("sensors.gps_epv_m", n.gps_epv_m, 0.01, 100.0)?;
         if !(6..=40).contains(&n.gps_satellites) {

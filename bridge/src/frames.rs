@@ -131,7 +131,10 @@ mod tests {
         let q_rig = UnitQuaternion::from_euler_angles(0.0, 0.0, std::f64::consts::FRAC_PI_2);
         let q = attitude_rig_to_px4(&q_rig);
         let [r, p, y] = euler_ned(&q);
-        assert!(r.abs() < 1e-12 && p.abs() < 1e-12 && y.abs() < 1e-12, "{r} {p} {y}");
+        assert!(
+            r.abs() < 1e-12 && p.abs() < 1e-12 && y.abs() < 1e-12,
+            "{r} {p} {y}"
+        );
         assert!(same_rotation(&q, &UnitQuaternion::identity()));
     }
 

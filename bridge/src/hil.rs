@@ -98,13 +98,22 @@ pub fn hil_gps(time_us: u64, gps: &GpsSample, cfg: &SensorConfig) -> MavMessage 
 
 /// HIL_STATE_QUATERNION (truth) at `time_us`: attitude FRD → NED, rates FRD, position
 /// geodetic, velocity NED [cm/s], specific force FRD [mG].
-pub fn hil_state_quaternion(time_us: u64, t: &Truth, origin: &GeodeticOrigin, gravity_m_s2: f64) -> MavMessage {
+pub fn hil_state_quaternion(
+    time_us: u64,
+    t: &Truth,
+    origin: &GeodeticOrigin,
+    gravity_m_s2: f64,
+) -> MavMessage {
     let q_rig = quat_from_wxyz(t.attitude_wxyz).unwrap_or_else(nalgebra::UnitQuaternion::identity);
     let q = quat_to_wxyz(&crate::frames::attitude_rig_to_px4(&q_rig));
     let w = flu_to_frd(t.body_rates_rad_s);
     let (lat, lon, alt) = ned_to_geodetic(origin, enu_to_ned(t.position_m));
     let v = enu_to_ned(t.velocity_m_s);
-    let fw = [t.accel_m_s2[0], t.accel_m_s2[1], t.accel_m_s2[2] + gravity_m_s2];
+    let fw = [
+        t.accel_m_s2[0],
+        t.accel_m_s2[1],
+        t.accel_m_s2[2] + gravity_m_s2,
+    ];
     let fb = flu_to_frd(world_to_body(&q_rig, fw));
     let mg = |a: f64| (a / 9.806_65 * 1000.0).round() as i16;
     let cm = |v: f64| (v * 100.0).round() as i16;
@@ -188,7 +197,10 @@ pub enum ActuatorReject {
 
 /// Decodes PX4's motor outputs into rig rotor speeds (values outside [0, 1] are clamped
 /// and counted in [`Actuators::clamped`]; a non-finite value rejects the message).
-pub fn decode_actuators(m: &HIL_ACTUATOR_CONTROLS_DATA, map: &ActuatorMap) -> Result<Actuators, ActuatorReject> {
+pub fn decode_actuators(
+    m: &HIL_ACTUATOR_CONTROLS_DATA,
+    map: &ActuatorMap,
+) -> Result<Actuators, ActuatorReject> {
     let armed = m.mode.contains(MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED);
     let mut out = [map.min_rotor_speed_rad_s; 4];
     let mut clamped = 0;
@@ -231,7 +243,11 @@ mod tests {
             time_usec: 7,
             flags: Default::default(),
             controls: c,
-            mode: if armed { MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED } else { MavModeFlag::empty() },
+            mode: if armed {
+                MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED
+            } else {
+                MavModeFlag::empty()
+            },
         }
     }
 
@@ -255,7 +271,10 @@ mod tests {
         // 4 = rear-right = rig 3.
         let m = map(ActuatorLaw::Linear);
         let a = decode_actuators(&controls([0.25, 0.5, 0.75, 1.0], true), &m).unwrap();
-        assert_eq!(a.rotor_speed_rad_s, [m.speed(0.75), m.speed(0.5), m.speed(1.0), m.speed(0.25)]);
+        assert_eq!(
+            a.rotor_speed_rad_s,
+            [m.speed(0.75), m.speed(0.5), m.speed(1.0), m.speed(0.25)]
+        );
         assert!(a.armed && a.clamped == 0 && a.time_us == 7);
     }
 
@@ -269,7 +288,11 @@ mod tests {
         assert!(decode_actuators(&controls([f32::INFINITY, 0.5, 0.5, 0.5], true), &m).is_err());
         let a = decode_actuators(&controls([-0.5, 1.5, 0.5, 0.5], true), &m).unwrap();
         assert_eq!(a.clamped, 2);
-        assert!(a.rotor_speed_rad_s.iter().all(|w| (100.0..=500.0).contains(w)));
+        assert!(
+            a.rotor_speed_rad_s
+                .iter()
+                .all(|w| (100.0..=500.0).contains(w))
+        );
     }
 
     #[test]
@@ -301,14 +324,26 @@ mod tests {
 
     #[test]
     fn sensor_fields_are_set_as_given() {
-        let imu = ImuSample { accel_frd_m_s2: [0.0, 0.0, -9.8], gyro_frd_rad_s: [0.0; 3] };
-        let mag = MagSample { field_frd_gauss: [0.2, 0.0, 0.4] };
-        let baro = BaroSample { pressure_hpa: 955.0, pressure_alt_m: 488.0, temperature_c: 12.0 };
+        let imu = ImuSample {
+            accel_frd_m_s2: [0.0, 0.0, -9.8],
+            gyro_frd_rad_s: [0.0; 3],
+        };
+        let mag = MagSample {
+            field_frd_gauss: [0.2, 0.0, 0.4],
+        };
+        let baro = BaroSample {
+            pressure_hpa: 955.0,
+            pressure_alt_m: 488.0,
+            temperature_c: 12.0,
+        };
         let MavMessage::HIL_SENSOR(d) = hil_sensor(1, &imu, &mag, &baro, fields::ALL) else {
             unreachable!()
         };
         assert_eq!(d.fields_updated.bits(), 0x1FFF);
-        assert_eq!(fields::ACCEL | fields::GYRO | fields::MAG | fields::BARO, fields::ALL);
+        assert_eq!(
+            fields::ACCEL | fields::GYRO | fields::MAG | fields::BARO,
+            fields::ALL
+        );
         assert_eq!(d.zacc, -9.8f32);
     }
 }

@@ -197,7 +197,11 @@ impl FrameParser {
                 self.buf.drain(..1);
                 continue;
             }
-            let version = if v2 { MavlinkVersion::V2 } else { MavlinkVersion::V1 };
+            let version = if v2 {
+                MavlinkVersion::V2
+            } else {
+                MavlinkVersion::V1
+            };
             let header = if v2 {
                 MavHeader {
                     sequence: self.buf[4],

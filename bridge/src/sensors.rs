@@ -107,7 +107,12 @@ pub fn ned_to_geodetic(origin: &GeodeticOrigin, ned_m: [f64; 3]) -> (f64, f64, f
 }
 
 /// Inverse of [`ned_to_geodetic`].
-pub fn geodetic_to_ned(origin: &GeodeticOrigin, lat_deg: f64, lon_deg: f64, alt_m: f64) -> [f64; 3] {
+pub fn geodetic_to_ned(
+    origin: &GeodeticOrigin,
+    lat_deg: f64,
+    lon_deg: f64,
+    alt_m: f64,
+) -> [f64; 3] {
     let (rn, re) = radii(origin);
     let lat0 = origin.lat_deg.to_radians();
     [
@@ -147,7 +152,11 @@ impl SensorModel {
     /// Models with the given noise/bias, origin and local gravity [m/s²].
     pub fn new(cfg: &SensorConfig, origin: &GeodeticOrigin, gravity_m_s2: f64) -> Self {
         Self {
-            mag_ned: field_ned(cfg.mag_strength_gauss, cfg.mag_declination_deg, cfg.mag_inclination_deg),
+            mag_ned: field_ned(
+                cfg.mag_strength_gauss,
+                cfg.mag_declination_deg,
+                cfg.mag_inclination_deg,
+            ),
             rng: Pcg64::seed_from_u64(cfg.seed),
             cfg: cfg.clone(),
             origin: origin.clone(),
@@ -171,7 +180,11 @@ impl SensorModel {
     fn noisy3(&mut self, v: [f64; 3], sigma: f64, bias: [f64; 3]) -> [f64; 3] {
         let mut out = v;
         for (o, b) in out.iter_mut().zip(bias) {
-            *o += b + if sigma > 0.0 { sigma * self.normal() } else { 0.0 };
+            *o += b + if sigma > 0.0 {
+                sigma * self.normal()
+            } else {
+                0.0
+            };
         }
         out
     }
@@ -183,10 +196,18 @@ impl SensorModel {
     /// IMU: specific force `R⊤ (a − g)` and rates, in FRD, with bias and noise.
     pub fn imu(&mut self, t: &Truth) -> ImuSample {
         let q = Self::attitude(t);
-        let f_world = [t.accel_m_s2[0], t.accel_m_s2[1], t.accel_m_s2[2] + self.gravity_m_s2];
+        let f_world = [
+            t.accel_m_s2[0],
+            t.accel_m_s2[1],
+            t.accel_m_s2[2] + self.gravity_m_s2,
+        ];
         let f_frd = flu_to_frd(world_to_body(&q, f_world));
         let w_frd = flu_to_frd(t.body_rates_rad_s);
-        let (c, a_bias, g_bias) = (self.cfg.clone(), self.cfg.accel_bias_m_s2, self.cfg.gyro_bias_rad_s);
+        let (c, a_bias, g_bias) = (
+            self.cfg.clone(),
+            self.cfg.accel_bias_m_s2,
+            self.cfg.gyro_bias_rad_s,
+        );
         ImuSample {
             accel_frd_m_s2: self.noisy3(f_frd, c.accel_noise_m_s2, a_bias),
             gyro_frd_rad_s: self.noisy3(w_frd, c.gyro_noise_rad_s, g_bias),
@@ -221,7 +242,10 @@ impl SensorModel {
     /// GPS: geodetic position and NED velocity, with noise.
     pub fn gps(&mut self, t: &Truth) -> GpsSample {
         let mut ned = enu_to_ned(t.position_m);
-        let (h, v) = (self.cfg.gps_horizontal_noise_m, self.cfg.gps_vertical_noise_m);
+        let (h, v) = (
+            self.cfg.gps_horizontal_noise_m,
+            self.cfg.gps_vertical_noise_m,
+        );
         for (i, sigma) in [h, h, v].into_iter().enumerate() {
             if sigma > 0.0 {
                 ned[i] += sigma * self.normal();
@@ -283,7 +307,10 @@ mod tests {
     #[test]
     fn free_fall_reads_zero() {
         let mut m = SensorModel::new(&quiet(), &GeodeticOrigin::default(), 9.8);
-        let t = Truth { accel_m_s2: [0.0, 0.0, -9.8], ..at_rest() };
+        let t = Truth {
+            accel_m_s2: [0.0, 0.0, -9.8],
+            ..at_rest()
+        };
         let s = m.imu(&t);
         assert!(s.accel_frd_m_s2.iter().all(|a| a.abs() < 1e-12));
     }
@@ -293,15 +320,25 @@ mod tests {
         // Rolled +90° about FLU x: the left axis (FLU +y) now points world up.
         let q = UnitQuaternion::from_euler_angles(std::f64::consts::FRAC_PI_2, 0.0, 0.0);
         let mut m = SensorModel::new(&quiet(), &GeodeticOrigin::default(), 9.8);
-        let s = m.imu(&Truth { attitude_wxyz: crate::frames::quat_to_wxyz(&q), ..at_rest() });
+        let s = m.imu(&Truth {
+            attitude_wxyz: crate::frames::quat_to_wxyz(&q),
+            ..at_rest()
+        });
         // Body FLU +y points world up: the specific force (0,0,g) is body FLU +y = FRD −y.
-        assert!((s.accel_frd_m_s2[1] + 9.8).abs() < 1e-9, "{:?}", s.accel_frd_m_s2);
+        assert!(
+            (s.accel_frd_m_s2[1] + 9.8).abs() < 1e-9,
+            "{:?}",
+            s.accel_frd_m_s2
+        );
     }
 
     #[test]
     fn gyro_maps_flu_to_frd() {
         let mut m = SensorModel::new(&quiet(), &GeodeticOrigin::default(), 9.8);
-        let s = m.imu(&Truth { body_rates_rad_s: [0.1, 0.2, 0.3], ..at_rest() });
+        let s = m.imu(&Truth {
+            body_rates_rad_s: [0.1, 0.2, 0.3],
+            ..at_rest()
+        });
         assert_eq!(s.gyro_frd_rad_s, [0.1, -0.2, -0.3]);
     }
 
@@ -310,10 +347,17 @@ mod tests {
         let c = quiet();
         let mut m = SensorModel::new(&c, &GeodeticOrigin::default(), 9.8);
         let q = UnitQuaternion::from_euler_angles(0.0, 0.0, std::f64::consts::FRAC_PI_2);
-        let s = m.mag(&Truth { attitude_wxyz: crate::frames::quat_to_wxyz(&q), ..at_rest() });
-        let f = field_ned(c.mag_strength_gauss, c.mag_declination_deg, c.mag_inclination_deg);
-        for i in 0..3 {
-            assert!((s.field_frd_gauss[i] - f[i]).abs() < 1e-12);
+        let s = m.mag(&Truth {
+            attitude_wxyz: crate::frames::quat_to_wxyz(&q),
+            ..at_rest()
+        });
+        let f = field_ned(
+            c.mag_strength_gauss,
+            c.mag_declination_deg,
+            c.mag_inclination_deg,
+        );
+        for (got, want) in s.field_frd_gauss.iter().zip(f) {
+            assert!((got - want).abs() < 1e-12);
         }
         let n: f64 = s.field_frd_gauss.iter().map(|x| x * x).sum::<f64>().sqrt();
         assert!((n - c.mag_strength_gauss).abs() < 1e-12);
@@ -331,7 +375,10 @@ mod tests {
     #[test]
     fn baro_altitude_follows_height() {
         let mut m = SensorModel::new(&quiet(), &GeodeticOrigin::default(), 9.8);
-        let b = m.baro(&Truth { position_m: [0.0, 0.0, 10.0], ..at_rest() });
+        let b = m.baro(&Truth {
+            position_m: [0.0, 0.0, 10.0],
+            ..at_rest()
+        });
         assert!((b.pressure_alt_m - 498.0).abs() < 1e-6);
         assert!(b.pressure_hpa > 900.0 && b.pressure_hpa < 1000.0);
     }
@@ -341,12 +388,20 @@ mod tests {
         let o = GeodeticOrigin::default();
         let mut m = SensorModel::new(&quiet(), &o, 9.8);
         // Rig x = east 100 m, y = north 50 m, z = up 3 m.
-        let g = m.gps(&Truth { position_m: [100.0, 50.0, 3.0], velocity_m_s: [1.0, 2.0, 3.0], ..at_rest() });
+        let g = m.gps(&Truth {
+            position_m: [100.0, 50.0, 3.0],
+            velocity_m_s: [1.0, 2.0, 3.0],
+            ..at_rest()
+        });
         assert!(g.lon_deg > o.lon_deg && g.lat_deg > o.lat_deg);
         assert!((g.alt_m - (o.alt_m + 3.0)).abs() < 1e-9);
         assert_eq!(g.vel_ned_m_s, [2.0, 1.0, -3.0]);
         let ned = geodetic_to_ned(&o, g.lat_deg, g.lon_deg, g.alt_m);
-        assert!((ned[0] - 50.0).abs() < 1e-6 && (ned[1] - 100.0).abs() < 1e-6 && (ned[2] + 3.0).abs() < 1e-9);
+        assert!(
+            (ned[0] - 50.0).abs() < 1e-6
+                && (ned[1] - 100.0).abs() < 1e-6
+                && (ned[2] + 3.0).abs() < 1e-9
+        );
         // 1 deg of latitude is about 111.2 km here.
         let (lat1, _, _) = ned_to_geodetic(&o, [111_200.0, 0.0, 0.0]);
         assert!((lat1 - o.lat_deg - 1.0).abs() < 2e-3);
@@ -362,11 +417,16 @@ mod tests {
         };
         let run = |c: &SensorConfig| {
             let mut m = SensorModel::new(c, &GeodeticOrigin::default(), 9.8);
-            (0..20_000).map(|_| m.imu(&at_rest()).accel_frd_m_s2[0]).collect::<Vec<_>>()
+            (0..20_000)
+                .map(|_| m.imu(&at_rest()).accel_frd_m_s2[0])
+                .collect::<Vec<_>>()
         };
         let a = run(&c);
         assert_eq!(a, run(&c), "same seed, same samples");
-        let other = run(&SensorConfig { seed: 43, ..c.clone() });
+        let other = run(&SensorConfig {
+            seed: 43,
+            ..c.clone()
+        });
         assert_ne!(a, other);
         let mean = a.iter().sum::<f64>() / a.len() as f64;
         let var = a.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / a.len() as f64;

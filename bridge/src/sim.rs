@@ -33,7 +33,11 @@ impl AccelEstimator {
             && t_ns > t0
         {
             let dt = (t_ns - t0) as f64 * 1e-9;
-            self.last = [(v[0] - v0[0]) / dt, (v[1] - v0[1]) / dt, (v[2] - v0[2]) / dt];
+            self.last = [
+                (v[0] - v0[0]) / dt,
+                (v[1] - v0[1]) / dt,
+                (v[2] - v0[2]) / dt,
+            ];
         }
         self.prev = Some((t_ns, v));
         self.last
@@ -61,7 +65,11 @@ struct Schedule {
 impl Schedule {
     fn new(rate_hz: u32) -> Self {
         Self {
-            period_us: if rate_hz == 0 { u64::MAX } else { 1_000_000 / u64::from(rate_hz) },
+            period_us: if rate_hz == 0 {
+                u64::MAX
+            } else {
+                1_000_000 / u64::from(rate_hz)
+            },
             next_us: 0,
         }
     }
@@ -134,8 +142,14 @@ impl SimLink {
             baro: Schedule::new(s.baro_rate_hz),
             gps: Schedule::new(s.gps_rate_hz),
             state: Schedule::new(s.state_rate_hz),
-            last_mag: MagSample { field_frd_gauss: [0.0; 3] },
-            last_baro: BaroSample { pressure_hpa: 0.0, pressure_alt_m: 0.0, temperature_c: 0.0 },
+            last_mag: MagSample {
+                field_frd_gauss: [0.0; 3],
+            },
+            last_baro: BaroSample {
+                pressure_hpa: 0.0,
+                pressure_alt_m: 0.0,
+                temperature_c: 0.0,
+            },
             first_actuator: false,
             last: None,
             pacing_start: None,
@@ -188,17 +202,25 @@ impl SimLink {
             self.last_baro = self.sensors.baro(truth);
             flags |= fields::BARO;
         }
-        let sent = self
-            .conn
-            .send(&hil::hil_sensor(t, &imu, &self.last_mag, &self.last_baro, flags));
+        let sent = self.conn.send(&hil::hil_sensor(
+            t,
+            &imu,
+            &self.last_mag,
+            &self.last_baro,
+            flags,
+        ));
         if self.gps.due(t) {
             let g = self.sensors.gps(truth);
             self.conn.send(&hil::hil_gps(t, &g, self.sensors.config()));
         }
         if self.state.due(t) {
             let origin = self.sensors.origin().clone();
-            self.conn
-                .send(&hil::hil_state_quaternion(t, truth, &origin, self.gravity_m_s2));
+            self.conn.send(&hil::hil_state_quaternion(
+                t,
+                truth,
+                &origin,
+                self.gravity_m_s2,
+            ));
         }
         sent
     }
@@ -238,7 +260,11 @@ impl SimLink {
     /// timing mode requires. The rotor speeds to apply are [`SimLink::rotor_speeds`].
     pub fn step(&mut self, truth: &Truth) -> StepOutcome {
         let sensor_sent = self.send_sensors(truth);
-        let mut out = StepOutcome { sensor_sent, fresh: false, timed_out: false };
+        let mut out = StepOutcome {
+            sensor_sent,
+            fresh: false,
+            timed_out: false,
+        };
         if sensor_sent && self.lockstep && self.first_actuator {
             // PX4 stamps its outputs with its lockstep clock, i.e. the newest HIL_SENSOR time:
             // an older stamp answers an earlier sensor (the boot transition) and is skipped.
@@ -272,7 +298,9 @@ impl SimLink {
             }
         } else if sensor_sent && self.lockstep {
             // PX4 not answering yet: pace sensor time at most at wall-clock speed.
-            let (t0, s0) = *self.pacing_start.get_or_insert((Instant::now(), truth.time_us));
+            let (t0, s0) = *self
+                .pacing_start
+                .get_or_insert((Instant::now(), truth.time_us));
             let due = t0 + Duration::from_micros(truth.time_us.saturating_sub(s0));
             let wait = due.saturating_duration_since(Instant::now());
             if self.recv_actuators(wait).is_some() {
@@ -291,6 +319,11 @@ impl SimLink {
         self.last
             .map(|a| a.rotor_speed_rad_s)
             .unwrap_or([self.map.min_rotor_speed_rad_s; 4])
+    }
+
+    /// Switches the lockstep protocol on or off (realtime runs never block on PX4).
+    pub fn set_lockstep(&mut self, on: bool) {
+        self.lockstep = on;
     }
 
     /// True once PX4 has answered at least once.

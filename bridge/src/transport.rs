@@ -146,12 +146,23 @@ pub struct MavConn {
 impl MavConn {
     /// Opens `transport` (binds servers and UDP sockets now; clients connect lazily), sending
     /// as `system_id`/`component_id`. `name` appears in logs and errors.
-    pub fn open(name: &str, transport: &Transport, system_id: u8, component_id: u8) -> Result<Self> {
+    pub fn open(
+        name: &str,
+        transport: &Transport,
+        system_id: u8,
+        component_id: u8,
+    ) -> Result<Self> {
         let conn = match transport {
             Transport::TcpServer { bind } => {
-                let listener = TcpListener::bind(resolve(bind)?).map_err(io(format!("{name}: binding {bind}")))?;
-                listener.set_nonblocking(true).map_err(io(format!("{name}: non-blocking listener")))?;
-                Conn::TcpServer { listener, client: None }
+                let listener = TcpListener::bind(resolve(bind)?)
+                    .map_err(io(format!("{name}: binding {bind}")))?;
+                listener
+                    .set_nonblocking(true)
+                    .map_err(io(format!("{name}: non-blocking listener")))?;
+                Conn::TcpServer {
+                    listener,
+                    client: None,
+                }
             }
             Transport::TcpClient { address } => Conn::TcpClient {
                 address: address.clone(),
@@ -159,8 +170,11 @@ impl MavConn {
                 next_try: Instant::now(),
             },
             Transport::Udp { bind, peer } => {
-                let socket = UdpSocket::bind(resolve(bind)?).map_err(io(format!("{name}: binding {bind}")))?;
-                socket.set_nonblocking(true).map_err(io(format!("{name}: non-blocking socket")))?;
+                let socket = UdpSocket::bind(resolve(bind)?)
+                    .map_err(io(format!("{name}: binding {bind}")))?;
+                socket
+                    .set_nonblocking(true)
+                    .map_err(io(format!("{name}: non-blocking socket")))?;
                 let peer = match peer {
                     Some(p) => Some(resolve(p)?),
                     None => None,
@@ -216,7 +230,9 @@ impl MavConn {
         self.parser.end_of_input(&mut self.stats);
         let dropped = match &mut self.conn {
             Conn::TcpServer { client, .. } => client.take().is_some(),
-            Conn::TcpClient { stream, next_try, .. } => {
+            Conn::TcpClient {
+                stream, next_try, ..
+            } => {
                 *next_try = Instant::now() + RETRY;
                 stream.take().is_some()
             }
@@ -228,7 +244,10 @@ impl MavConn {
         };
         if dropped {
             self.stats.disconnects += 1;
-            eprintln!("bridge: {}: peer lost ({why}); waiting for it to come back", self.name);
+            eprintln!(
+                "bridge: {}: peer lost ({why}); waiting for it to come back",
+                self.name
+            );
         }
     }
 
@@ -238,18 +257,23 @@ impl MavConn {
         let mut connected = false;
         match &mut self.conn {
             Conn::TcpServer { listener, client } => {
-                if let Ok((s, addr)) = listener.accept() {
-                    if s.set_nodelay(true).is_ok() && s.set_nonblocking(true).is_ok() {
-                        if client.replace(s).is_some() {
-                            self.stats.disconnects += 1;
-                        }
-                        self.parser = FrameParser::new();
-                        eprintln!("bridge: {}: client {addr} connected", self.name);
-                        connected = true;
+                if let Ok((s, addr)) = listener.accept()
+                    && s.set_nodelay(true).is_ok()
+                    && s.set_nonblocking(true).is_ok()
+                {
+                    if client.replace(s).is_some() {
+                        self.stats.disconnects += 1;
                     }
+                    self.parser = FrameParser::new();
+                    eprintln!("bridge: {}: client {addr} connected", self.name);
+                    connected = true;
                 }
             }
-            Conn::TcpClient { address, stream, next_try } if stream.is_none() && now >= *next_try => {
+            Conn::TcpClient {
+                address,
+                stream,
+                next_try,
+            } if stream.is_none() && now >= *next_try => {
                 *next_try = now + RETRY;
                 if let Ok(addr) = resolve(address)
                     && let Ok(s) = TcpStream::connect_timeout(&addr, Duration::from_millis(200))
@@ -260,7 +284,12 @@ impl MavConn {
                     connected = true;
                 }
             }
-            Conn::Serial { device, baud, port, next_try } if port.is_none() && now >= *next_try => {
+            Conn::Serial {
+                device,
+                baud,
+                port,
+                next_try,
+            } if port.is_none() && now >= *next_try => {
                 *next_try = now + RETRY;
                 if let Ok(p) = Serial::open(device, *baud) {
                     *port = Some(p);
@@ -297,11 +326,18 @@ impl MavConn {
         let mut any = false;
         loop {
             let r = match &mut self.conn {
-                Conn::TcpServer { client: Some(s), .. } | Conn::TcpClient { stream: Some(s), .. } => {
-                    s.read(&mut buf)
+                Conn::TcpServer {
+                    client: Some(s), ..
                 }
+                | Conn::TcpClient {
+                    stream: Some(s), ..
+                } => s.read(&mut buf),
                 Conn::Serial { port: Some(p), .. } => p.file.read(&mut buf),
-                Conn::Udp { socket, peer, fixed_peer } => match socket.recv_from(&mut buf) {
+                Conn::Udp {
+                    socket,
+                    peer,
+                    fixed_peer,
+                } => match socket.recv_from(&mut buf) {
                     Ok((n, from)) => {
                         if !*fixed_peer && *peer != Some(from) {
                             *peer = Some(from);
@@ -315,7 +351,11 @@ impl MavConn {
                         any = true;
                         continue;
                     }
-                    Err(e) if matches!(e.kind(), ErrorKind::WouldBlock | ErrorKind::Interrupted) => return any,
+                    Err(e)
+                        if matches!(e.kind(), ErrorKind::WouldBlock | ErrorKind::Interrupted) =>
+                    {
+                        return any;
+                    }
                     // ICMP port unreachable from a peer that is not up yet: not a loss.
                     Err(e) if e.kind() == ErrorKind::ConnectionRefused => return any,
                     Err(_) => return any,
@@ -338,7 +378,9 @@ impl MavConn {
                     }
                     any = true;
                 }
-                Err(e) if matches!(e.kind(), ErrorKind::WouldBlock | ErrorKind::Interrupted) => return any,
+                Err(e) if matches!(e.kind(), ErrorKind::WouldBlock | ErrorKind::Interrupted) => {
+                    return any;
+                }
                 Err(e) => {
                     self.lost(&e.to_string());
                     return any;
@@ -367,7 +409,11 @@ impl MavConn {
             match (self.fd(), self.listen_fd()) {
                 (Some(fd), _) => {
                     // Keep an eye on new TCP clients while one is connected.
-                    let slice = if self.listen_fd().is_some() { left.min(Duration::from_millis(50)) } else { left };
+                    let slice = if self.listen_fd().is_some() {
+                        left.min(Duration::from_millis(50))
+                    } else {
+                        left
+                    };
                     poll_fd(fd, false, slice);
                 }
                 (None, Some(lfd)) => {
@@ -409,11 +455,18 @@ impl MavConn {
     pub fn send_raw(&mut self, bytes: &[u8]) -> bool {
         self.maintain();
         let res = match &mut self.conn {
-            Conn::TcpServer { client: Some(s), .. } | Conn::TcpClient { stream: Some(s), .. } => {
-                write_all_nb(s, bytes)
+            Conn::TcpServer {
+                client: Some(s), ..
             }
+            | Conn::TcpClient {
+                stream: Some(s), ..
+            } => write_all_nb(s, bytes),
             Conn::Serial { port: Some(p), .. } => write_all_nb(&mut p.file, bytes),
-            Conn::Udp { socket, peer: Some(p), .. } => socket.send_to(bytes, *p).map(|_| ()),
+            Conn::Udp {
+                socket,
+                peer: Some(p),
+                ..
+            } => socket.send_to(bytes, *p).map(|_| ()),
             _ => return false,
         };
         match res {

@@ -5,6 +5,12 @@
 //!
 //! The interpreter comes from `QUADRIG_PYTHON` (a venv with `pymavlink`); without it each test
 //! prints that it is skipped and passes.
+#![allow(
+    clippy::unwrap_used,
+    clippy::expect_used,
+    clippy::panic,
+    clippy::needless_range_loop
+)]
 
 use std::io::Write as _;
 use std::path::PathBuf;
@@ -31,7 +37,9 @@ fn python() -> Option<String> {
 }
 
 fn script(name: &str) -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/py").join(name)
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("tests/py")
+        .join(name)
 }
 
 /// Kills the child if the test fails before waiting for it.
@@ -53,9 +61,18 @@ fn f(x: f32) -> Value {
 
 /// Every message the bridge sends or reads, with the fields pymavlink needs to build it.
 fn corpus() -> Vec<(MavMessage, Value)> {
-    let imu = ImuSample { accel_frd_m_s2: [0.5, -0.25, -9.75], gyro_frd_rad_s: [0.01, -0.02, 0.03] };
-    let mag = MagSample { field_frd_gauss: [0.21, 0.015, 0.43] };
-    let baro = BaroSample { pressure_hpa: 955.5, pressure_alt_m: 488.25, temperature_c: 11.75 };
+    let imu = ImuSample {
+        accel_frd_m_s2: [0.5, -0.25, -9.75],
+        gyro_frd_rad_s: [0.01, -0.02, 0.03],
+    };
+    let mag = MagSample {
+        field_frd_gauss: [0.21, 0.015, 0.43],
+    };
+    let baro = BaroSample {
+        pressure_hpa: 955.5,
+        pressure_alt_m: 488.25,
+        temperature_c: 11.75,
+    };
     let mut v = Vec::new();
     let m = hil_sensor(123_456, &imu, &mag, &baro, 0x1FFF);
     if let MavMessage::HIL_SENSOR(d) = &m {
@@ -64,15 +81,28 @@ fn corpus() -> Vec<(MavMessage, Value)> {
             "abs_pressure": f(d.abs_pressure), "diff_pressure": f(d.diff_pressure), "pressure_alt": f(d.pressure_alt),
             "temperature": f(d.temperature), "fields_updated": d.fields_updated.bits(), "id": d.id})));
     }
-    let g = GpsSample { lat_deg: 47.3977, lon_deg: 8.5456, alt_m: 490.5, vel_ned_m_s: [1.0, -2.0, 0.5] };
+    let g = GpsSample {
+        lat_deg: 47.3977,
+        lon_deg: 8.5456,
+        alt_m: 490.5,
+        vel_ned_m_s: [1.0, -2.0, 0.5],
+    };
     let m = hil_gps(200_000, &g, &bridge::config::SensorConfig::default());
     if let MavMessage::HIL_GPS(d) = &m {
         v.push((m.clone(), json!({"time_usec": d.time_usec, "fix_type": d.fix_type, "lat": d.lat, "lon": d.lon, "alt": d.alt,
             "eph": d.eph, "epv": d.epv, "vel": d.vel, "vn": d.vn, "ve": d.ve, "vd": d.vd, "cog": d.cog,
             "satellites_visible": d.satellites_visible, "id": d.id, "yaw": d.yaw})));
     }
-    let t = Truth { time_us: 300_000, position_m: [1.0, 2.0, 3.0], velocity_m_s: [0.5, 0.25, -0.1], accel_m_s2: [0.1, 0.0, 0.2],
-        attitude_wxyz: bridge::frames::quat_to_wxyz(&UnitQuaternion::from_euler_angles(0.1, 0.2, 0.3)), body_rates_rad_s: [0.1, 0.2, 0.3] };
+    let t = Truth {
+        time_us: 300_000,
+        position_m: [1.0, 2.0, 3.0],
+        velocity_m_s: [0.5, 0.25, -0.1],
+        accel_m_s2: [0.1, 0.0, 0.2],
+        attitude_wxyz: bridge::frames::quat_to_wxyz(&UnitQuaternion::from_euler_angles(
+            0.1, 0.2, 0.3,
+        )),
+        body_rates_rad_s: [0.1, 0.2, 0.3],
+    };
     let m = hil_state_quaternion(300_000, &t, &Default::default(), 9.8);
     if let MavMessage::HIL_STATE_QUATERNION(d) = &m {
         v.push((m.clone(), json!({"time_usec": d.time_usec, "attitude_quaternion": d.attitude_quaternion.iter().map(|x| f(*x)).collect::<Vec<_>>(),
@@ -82,41 +112,134 @@ fn corpus() -> Vec<(MavMessage, Value)> {
     }
     let mut controls = [0.0f32; 16];
     controls[..4].copy_from_slice(&[0.25, 0.5, 0.75, 1.0]);
-    let d = HIL_ACTUATOR_CONTROLS_DATA { time_usec: 400_000, flags: HilActuatorControlsFlags::from_bits_truncate(1),
-        controls, mode: MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED | MavModeFlag::MAV_MODE_FLAG_CUSTOM_MODE_ENABLED };
+    let d = HIL_ACTUATOR_CONTROLS_DATA {
+        time_usec: 400_000,
+        flags: HilActuatorControlsFlags::from_bits_truncate(1),
+        controls,
+        mode: MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED
+            | MavModeFlag::MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+    };
     v.push((MavMessage::HIL_ACTUATOR_CONTROLS(d.clone()), json!({"time_usec": d.time_usec, "controls": controls.iter().map(|x| f(*x)).collect::<Vec<_>>(),
         "mode": d.mode.bits(), "flags": d.flags.bits()})));
-    let d = HEARTBEAT_DATA { custom_mode: 6 << 16, mavtype: MavType::MAV_TYPE_QUADROTOR, autopilot: MavAutopilot::MAV_AUTOPILOT_GENERIC,
-        base_mode: MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED | MavModeFlag::MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, system_status: MavState::MAV_STATE_ACTIVE, mavlink_version: 3 };
+    let d = HEARTBEAT_DATA {
+        custom_mode: 6 << 16,
+        mavtype: MavType::MAV_TYPE_QUADROTOR,
+        autopilot: MavAutopilot::MAV_AUTOPILOT_GENERIC,
+        base_mode: MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED
+            | MavModeFlag::MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+        system_status: MavState::MAV_STATE_ACTIVE,
+        mavlink_version: 3,
+    };
     v.push((MavMessage::HEARTBEAT(d.clone()), json!({"type": 2, "autopilot": 0, "base_mode": d.base_mode.bits(), "custom_mode": d.custom_mode,
         "system_status": 4, "mavlink_version": 3})));
-    let sensors = MavSysStatusSensor::MAV_SYS_STATUS_SENSOR_3D_GYRO | MavSysStatusSensor::MAV_SYS_STATUS_SENSOR_3D_ACCEL;
-    let d = SYS_STATUS_DATA { onboard_control_sensors_present: sensors, onboard_control_sensors_enabled: sensors,
-        onboard_control_sensors_health: sensors, load: 100, voltage_battery: 16_000, current_battery: -1, battery_remaining: -1,
-        drop_rate_comm: 0, errors_comm: 3, ..Default::default() };
+    let sensors = MavSysStatusSensor::MAV_SYS_STATUS_SENSOR_3D_GYRO
+        | MavSysStatusSensor::MAV_SYS_STATUS_SENSOR_3D_ACCEL;
+    let d = SYS_STATUS_DATA {
+        onboard_control_sensors_present: sensors,
+        onboard_control_sensors_enabled: sensors,
+        onboard_control_sensors_health: sensors,
+        load: 100,
+        voltage_battery: 16_000,
+        current_battery: -1,
+        battery_remaining: -1,
+        drop_rate_comm: 0,
+        errors_comm: 3,
+        // rust-mavlink's bitflags `Default` is the first flag, not empty: say empty.
+        onboard_control_sensors_present_extended: MavSysStatusSensorExtended::empty(),
+        onboard_control_sensors_enabled_extended: MavSysStatusSensorExtended::empty(),
+        onboard_control_sensors_health_extended: MavSysStatusSensorExtended::empty(),
+        ..Default::default()
+    };
     v.push((MavMessage::SYS_STATUS(d.clone()), json!({"onboard_control_sensors_present": 3, "onboard_control_sensors_enabled": 3,
         "onboard_control_sensors_health": 3, "load": 100, "voltage_battery": 16000, "current_battery": -1, "drop_rate_comm": 0,
         "errors_comm": 3, "errors_count1": 0, "errors_count2": 0, "errors_count3": 0, "errors_count4": 0, "battery_remaining": -1,
         "onboard_control_sensors_present_extended": 0, "onboard_control_sensors_enabled_extended": 0, "onboard_control_sensors_health_extended": 0})));
-    let d = ATTITUDE_DATA { time_boot_ms: 1234, roll: 0.1, pitch: -0.2, yaw: 1.5, rollspeed: 0.01, pitchspeed: 0.02, yawspeed: -0.03 };
-    v.push((MavMessage::ATTITUDE(d.clone()), json!({"time_boot_ms": 1234, "roll": f(0.1), "pitch": f(-0.2), "yaw": f(1.5),
-        "rollspeed": f(0.01), "pitchspeed": f(0.02), "yawspeed": f(-0.03)})));
-    let d = LOCAL_POSITION_NED_DATA { time_boot_ms: 99, x: 1.0, y: 2.0, z: -3.0, vx: 0.1, vy: 0.2, vz: -0.3 };
+    let d = ATTITUDE_DATA {
+        time_boot_ms: 1234,
+        roll: 0.1,
+        pitch: -0.2,
+        yaw: 1.5,
+        rollspeed: 0.01,
+        pitchspeed: 0.02,
+        yawspeed: -0.03,
+    };
+    v.push((
+        MavMessage::ATTITUDE(d.clone()),
+        json!({"time_boot_ms": 1234, "roll": f(0.1), "pitch": f(-0.2), "yaw": f(1.5),
+        "rollspeed": f(0.01), "pitchspeed": f(0.02), "yawspeed": f(-0.03)}),
+    ));
+    let d = LOCAL_POSITION_NED_DATA {
+        time_boot_ms: 99,
+        x: 1.0,
+        y: 2.0,
+        z: -3.0,
+        vx: 0.1,
+        vy: 0.2,
+        vz: -0.3,
+    };
     v.push((MavMessage::LOCAL_POSITION_NED(d.clone()), json!({"time_boot_ms": 99, "x": 1.0, "y": 2.0, "z": -3.0, "vx": f(0.1), "vy": f(0.2), "vz": f(-0.3)})));
-    let d = GLOBAL_POSITION_INT_DATA { time_boot_ms: 5, lat: 473_977_420, lon: 85_455_940, alt: 491_000, relative_alt: 3000, vx: 10, vy: -20, vz: 5, hdg: 9000 };
-    v.push((MavMessage::GLOBAL_POSITION_INT(d.clone()), json!({"time_boot_ms": 5, "lat": d.lat, "lon": d.lon, "alt": d.alt,
-        "relative_alt": 3000, "vx": 10, "vy": -20, "vz": 5, "hdg": 9000})));
-    let d = COMMAND_LONG_DATA { param1: 1.0, param2: 6.0, command: MavCmd::MAV_CMD_DO_SET_MODE, target_system: 1, target_component: 1, confirmation: 0, ..Default::default() };
+    let d = GLOBAL_POSITION_INT_DATA {
+        time_boot_ms: 5,
+        lat: 473_977_420,
+        lon: 85_455_940,
+        alt: 491_000,
+        relative_alt: 3000,
+        vx: 10,
+        vy: -20,
+        vz: 5,
+        hdg: 9000,
+    };
+    v.push((
+        MavMessage::GLOBAL_POSITION_INT(d.clone()),
+        json!({"time_boot_ms": 5, "lat": d.lat, "lon": d.lon, "alt": d.alt,
+        "relative_alt": 3000, "vx": 10, "vy": -20, "vz": 5, "hdg": 9000}),
+    ));
+    let d = COMMAND_LONG_DATA {
+        param1: 1.0,
+        param2: 6.0,
+        command: MavCmd::MAV_CMD_DO_SET_MODE,
+        target_system: 1,
+        target_component: 1,
+        confirmation: 0,
+        ..Default::default()
+    };
     v.push((MavMessage::COMMAND_LONG(d.clone()), json!({"target_system": 1, "target_component": 1, "command": 176, "confirmation": 0,
         "param1": 1.0, "param2": 6.0, "param3": 0.0, "param4": 0.0, "param5": 0.0, "param6": 0.0, "param7": 0.0})));
-    let d = COMMAND_ACK_DATA { command: MavCmd::MAV_CMD_COMPONENT_ARM_DISARM, result: MavResult::MAV_RESULT_ACCEPTED, progress: 0, result_param2: 0, target_system: 255, target_component: 190 };
+    let d = COMMAND_ACK_DATA {
+        command: MavCmd::MAV_CMD_COMPONENT_ARM_DISARM,
+        result: MavResult::MAV_RESULT_ACCEPTED,
+        progress: 0,
+        result_param2: 0,
+        target_system: 255,
+        target_component: 190,
+    };
     v.push((MavMessage::COMMAND_ACK(d.clone()), json!({"command": 400, "result": 0, "progress": 0, "result_param2": 0, "target_system": 255, "target_component": 190})));
-    let d = SET_ATTITUDE_TARGET_DATA { time_boot_ms: 77, q: [0.9, 0.1, 0.2, 0.3], body_roll_rate: 0.0, body_pitch_rate: 0.0, body_yaw_rate: 0.5,
-        thrust: 0.6, target_system: 1, target_component: 1, type_mask: AttitudeTargetTypemask::from_bits_truncate(3), thrust_body: [0.0; 3] };
+    let d = SET_ATTITUDE_TARGET_DATA {
+        time_boot_ms: 77,
+        q: [0.9, 0.1, 0.2, 0.3],
+        body_roll_rate: 0.0,
+        body_pitch_rate: 0.0,
+        body_yaw_rate: 0.5,
+        thrust: 0.6,
+        target_system: 1,
+        target_component: 1,
+        type_mask: AttitudeTargetTypemask::from_bits_truncate(3),
+        thrust_body: [0.0; 3],
+    };
     v.push((MavMessage::SET_ATTITUDE_TARGET(d.clone()), json!({"time_boot_ms": 77, "target_system": 1, "target_component": 1, "type_mask": 3,
         "q": d.q.iter().map(|x| f(*x)).collect::<Vec<_>>(), "body_roll_rate": 0.0, "body_pitch_rate": 0.0, "body_yaw_rate": 0.5, "thrust": f(0.6)})));
-    let d = SET_POSITION_TARGET_LOCAL_NED_DATA { time_boot_ms: 8, x: 1.0, y: 2.0, z: -3.0, yaw: 0.5, type_mask: PositionTargetTypemask::from_bits_truncate(0x0DF8),
-        target_system: 1, target_component: 1, coordinate_frame: MavFrame::MAV_FRAME_LOCAL_NED, ..Default::default() };
+    let d = SET_POSITION_TARGET_LOCAL_NED_DATA {
+        time_boot_ms: 8,
+        x: 1.0,
+        y: 2.0,
+        z: -3.0,
+        yaw: 0.5,
+        type_mask: PositionTargetTypemask::from_bits_truncate(0x0DF8),
+        target_system: 1,
+        target_component: 1,
+        coordinate_frame: MavFrame::MAV_FRAME_LOCAL_NED,
+        ..Default::default()
+    };
     v.push((MavMessage::SET_POSITION_TARGET_LOCAL_NED(d.clone()), json!({"time_boot_ms": 8, "target_system": 1, "target_component": 1, "coordinate_frame": 1,
         "type_mask": 0x0DF8, "x": 1.0, "y": 2.0, "z": -3.0, "vx": 0.0, "vy": 0.0, "vz": 0.0, "afx": 0.0, "afy": 0.0, "afz": 0.0, "yaw": 0.5, "yaw_rate": 0.0})));
     v
@@ -130,28 +253,48 @@ fn bytes_agree_with_pymavlink_both_ways() {
     let mut spec = Vec::new();
     for (seq, (m, fields)) in msgs.iter().enumerate() {
         let bytes = enc.encode(m);
-        spec.push(json!({"name": bridge::mavlink::Message::message_name(m), "fields": fields,
-            "sysid": 1, "compid": 51, "seq": seq, "hex": hex(&bytes)}));
+        spec.push(
+            json!({"name": bridge::mavlink::Message::message_name(m), "fields": fields,
+            "sysid": 1, "compid": 51, "seq": seq, "hex": hex(&bytes)}),
+        );
     }
     let dir = std::env::temp_dir().join(format!("bridge-codec-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let path = dir.join("spec.json");
-    std::fs::File::create(&path).unwrap().write_all(serde_json::to_string(&spec).unwrap().as_bytes()).unwrap();
-    let out = Command::new(&py).arg(script("codec.py")).arg(&path).output().unwrap();
-    assert!(out.status.success(), "codec.py failed: {}", String::from_utf8_lossy(&out.stderr));
+    std::fs::File::create(&path)
+        .unwrap()
+        .write_all(serde_json::to_string(&spec).unwrap().as_bytes())
+        .unwrap();
+    let out = Command::new(&py)
+        .arg(script("codec.py"))
+        .arg(&path)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "codec.py failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let back: Vec<Value> = serde_json::from_slice(&out.stdout).unwrap();
     assert_eq!(back.len(), msgs.len());
     for ((m, _), (s, b)) in msgs.iter().zip(spec.iter().zip(back.iter())) {
         let name = s["name"].as_str().unwrap();
         // Rust → pymavlink: pymavlink decodes our frame to the same field values.
-        assert_eq!(b["fields_ok"], json!(true), "{name}: pymavlink decoded different fields: {}", b["wrong"]);
+        assert_eq!(
+            b["fields_ok"],
+            json!(true),
+            "{name}: pymavlink decoded different fields: {}",
+            b["wrong"]
+        );
         // Same bytes from both encoders.
         assert_eq!(b["hex"], s["hex"], "{name}: bytes differ");
         // pymavlink → Rust: our parser reads pymavlink's frame back to the same message.
         let bytes = unhex(b["hex"].as_str().unwrap());
         let (mut p, mut st) = (FrameParser::new(), LinkStats::default());
         p.push(&bytes, &mut st);
-        let r = p.next(&mut st).unwrap_or_else(|| panic!("{name}: not parsed: {st:?}"));
+        let r = p
+            .next(&mut st)
+            .unwrap_or_else(|| panic!("{name}: not parsed: {st:?}"));
         assert_eq!(&r.msg, m, "{name}");
         assert_eq!(st.errors(), 0);
     }
@@ -162,7 +305,10 @@ fn hex(b: &[u8]) -> String {
 }
 
 fn unhex(s: &str) -> Vec<u8> {
-    (0..s.len()).step_by(2).map(|i| u8::from_str_radix(&s[i..i + 2], 16).unwrap()).collect()
+    (0..s.len())
+        .step_by(2)
+        .map(|i| u8::from_str_radix(&s[i..i + 2], 16).unwrap())
+        .collect()
 }
 
 // ---------------------------------------------------------------- (b), (c) PX4 peer
@@ -202,20 +348,41 @@ gps_velocity_noise_m_s = 0.0
 "#;
 
 fn map() -> ActuatorMap {
-    ActuatorMap { law: ActuatorLaw::ThrustLinear, min_rotor_speed_rad_s: 0.0, max_rotor_speed_rad_s: 500.0 }
+    ActuatorMap {
+        law: ActuatorLaw::ThrustLinear,
+        min_rotor_speed_rad_s: 0.0,
+        max_rotor_speed_rad_s: 500.0,
+    }
 }
 
 fn start_peer(py: &str, steps: usize, bad: bool) -> (SimLink, Reap) {
     let cfg = BridgeConfig::from_toml_str(QUIET).unwrap();
-    let mut sim = SimLink::with_transport(&cfg, &Transport::TcpServer { bind: "127.0.0.1:0".into() }, 9.8, map()).unwrap();
+    let mut sim = SimLink::with_transport(
+        &cfg,
+        &Transport::TcpServer {
+            bind: "127.0.0.1:0".into(),
+        },
+        9.8,
+        map(),
+    )
+    .unwrap();
     let port = sim.local_addr().unwrap().port();
     let mut cmd = Command::new(py);
-    cmd.arg(script("px4_peer.py")).arg(port.to_string()).arg(steps.to_string());
+    cmd.arg(script("px4_peer.py"))
+        .arg(port.to_string())
+        .arg(steps.to_string());
     if bad {
         cmd.arg("--bad");
     }
-    let child = cmd.stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().unwrap();
-    assert!(sim.wait_connected(Duration::from_secs(20)), "peer did not connect");
+    let child = cmd
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    assert!(
+        sim.wait_connected(Duration::from_secs(20)),
+        "peer did not connect"
+    );
     (sim, Reap(Some(child)))
 }
 
@@ -224,7 +391,11 @@ fn finish(mut reap: Reap) -> (bool, Value, String) {
     let out = child.wait_with_output().unwrap();
     let text = String::from_utf8_lossy(&out.stdout).to_string();
     let v: Value = serde_json::from_str(text.lines().last().unwrap_or("{}")).unwrap_or(json!({}));
-    (out.status.success(), v, String::from_utf8_lossy(&out.stderr).to_string())
+    (
+        out.status.success(),
+        v,
+        String::from_utf8_lossy(&out.stderr).to_string(),
+    )
 }
 
 #[test]
@@ -246,9 +417,18 @@ fn px4_peer_lockstep_frames_units_and_order() {
             let a = *sim.last_actuators().unwrap();
             assert_eq!(a.time_us, t_us);
             let u = controls_at(t_us);
-            let want = [m.speed(u[2].into()), m.speed(u[1].into()), m.speed(u[3].into()), m.speed(u[0].into())];
+            let want = [
+                m.speed(u[2].into()),
+                m.speed(u[1].into()),
+                m.speed(u[3].into()),
+                m.speed(u[0].into()),
+            ];
             for i in 0..4 {
-                assert!((a.rotor_speed_rad_s[i] - want[i]).abs() < 1e-9, "rotor {}", i + 1);
+                assert!(
+                    (a.rotor_speed_rad_s[i] - want[i]).abs() < 1e-9,
+                    "rotor {}",
+                    i + 1
+                );
             }
             aligned += 1;
         }
@@ -264,8 +444,11 @@ fn px4_peer_lockstep_frames_units_and_order() {
     assert_eq!(summary["counts"]["HIL_GPS"], json!(steps / 50));
     assert_eq!(summary["counts"]["HIL_STATE_QUATERNION"], json!(steps / 5));
     assert_eq!(sim.stats().errors(), 0, "{:?}", sim.stats());
-    eprintln!("lockstep with pymavlink peer: {steps} steps in {secs:.3} s = {:.0} steps/s (stale answers skipped: {})",
-        steps as f64 / secs, sim.stale_answers);
+    eprintln!(
+        "lockstep with pymavlink peer: {steps} steps in {secs:.3} s = {:.0} steps/s (stale answers skipped: {})",
+        steps as f64 / secs,
+        sim.stale_answers
+    );
 }
 
 #[test]
@@ -285,7 +468,11 @@ fn px4_peer_bad_input_is_counted_and_link_recovers() {
     let s = sim.stats().clone();
     eprintln!("bad-input link stats: {s:?}");
     assert!(s.garbage_bytes > 0, "garbage not counted");
-    assert!(s.crc_errors >= 2, "bad CRC + truncated frame: {}", s.crc_errors);
+    assert!(
+        s.crc_errors >= 2,
+        "bad CRC + truncated frame: {}",
+        s.crc_errors
+    );
     assert_eq!(s.unknown_ids, 1);
     assert_eq!(s.invalid_values, 1, "NaN controls");
     assert!(s.disconnects >= 1 && s.connects >= 2, "reconnect: {s:?}");

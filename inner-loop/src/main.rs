@@ -139,6 +139,7 @@ impl Loop {
             rotor_speed_rad_s: alloc.rotor_speed_rad_s,
             wrench: [w.thrust_n, w.torque_nm.x, w.torque_nm.y, w.torque_nm.z],
             setpoint_seq: sp_seq,
+            setpoint_source_publish_ns: sp.map_or(0, |sp| sp.stamp.source_publish_ns),
             controller: self.ctrl.variant().as_u32(),
             status: code,
             compute_ns: publish_ns - started,
@@ -255,6 +256,7 @@ fn run_lockstep(
     let timeout_ms = s.lockstep.answer_timeout_ms;
     let mut setpoint: Option<AttitudeSetpoint> = None;
     let mut next_due = 0u64;
+    let hop = &mut rig::stats::NsHistogram::new();
     loop {
         let (state, received) = wait_for(
             states,
@@ -289,15 +291,23 @@ fn run_lockstep(
                 &format!("the setpoint for state {k}"),
                 || proc.stop_requested(),
                 |inbox| {
-                    inbox.drain(|sp, _| setpoint = Some(*sp))?;
+                    inbox.drain(|sp, t| {
+                        hop.record(t.saturating_sub(sp.stamp.publish_ns));
+                        setpoint = Some(*sp);
+                    })?;
                     Ok(setpoint.filter(|sp| sp.stamp.source_seq == k).map(|_| ()))
                 },
             )?;
         } else {
-            setpoints.drain(|sp, _| setpoint = Some(*sp))?;
+            setpoints.drain(|sp, t| {
+                hop.record(t.saturating_sub(sp.stamp.publish_ns));
+                setpoint = Some(*sp);
+            })?;
         }
         let started = now_ns();
+        std::mem::swap(&mut lp.stats.hop_secondary, hop);
         let cmd = lp.compute(&state, received, setpoint.as_ref());
+        std::mem::swap(&mut lp.stats.hop_secondary, hop);
         commands.publish(cmd)?;
         commands.wake()?;
         lp.stats.record_lockstep(now_ns() - started);
@@ -333,9 +343,12 @@ fn run_realtime(
         if let Some(latest) = states.latest()? {
             state = Some(latest);
         }
-        if let Some((sp, _)) = setpoints.latest()? {
-            setpoint = Some(sp);
-        }
+        setpoints.drain(|sp, t| {
+            lp.stats
+                .hop_secondary
+                .record(t.saturating_sub(sp.stamp.publish_ns));
+            setpoint = Some(*sp);
+        })?;
         let Some((st, received)) = state else {
             continue;
         };

@@ -131,13 +131,18 @@ fn run(args: ProcessArgs) -> Result<ExitCode> {
     proc.publish_status(phase, 0, &stats, 0, non_finite, sim_ns)?;
     proc.write_misses(&stats)?;
     proc.linger(Duration::from_secs(10))?;
-    Ok(if result.is_ok() { ExitCode::SUCCESS } else { ExitCode::FAILURE })
+    Ok(if result.is_ok() {
+        ExitCode::SUCCESS
+    } else {
+        ExitCode::FAILURE
+    })
 }
 
 /// The motor command in force.
 struct Held {
     command: [f64; 4],
     seq: u64,
+    setpoint_seq: u64,
 }
 
 impl Held {
@@ -149,6 +154,14 @@ impl Held {
         stats
             .e2e
             .record(received_ns.saturating_sub(c.stamp.source_publish_ns));
+        // The first command computed from a new setpoint closes the state → outer → inner →
+        // plant path of that setpoint's source state.
+        if c.setpoint_seq != NO_SEQ && c.setpoint_seq != self.setpoint_seq {
+            stats
+                .e2e_outer
+                .record(received_ns.saturating_sub(c.setpoint_source_publish_ns));
+            self.setpoint_seq = c.setpoint_seq;
+        }
         self.command = c.rotor_speed_rad_s;
         self.seq = c.stamp.seq;
     }
@@ -181,6 +194,7 @@ fn cycle(
     let mut held = Held {
         command: [s.initial.rotor_speed_rad_s; 4],
         seq: NO_SEQ,
+        setpoint_seq: NO_SEQ,
     };
     let mut applied = held.command;
     let mut applied_seq = NO_SEQ;

@@ -82,7 +82,8 @@ pub fn remove_dead_nodes(node: &Node<ipc::Service>) -> Result<usize> {
     .map_err(ipc("listing nodes"))?;
     let n = dead.len();
     for view in dead {
-        view.try_remove_stale_resources().map_err(ipc("removing a dead node's resources"))?;
+        view.try_remove_stale_resources()
+            .map_err(ipc("removing a dead node's resources"))?;
     }
     Ok(n)
 }

@@ -115,6 +115,9 @@ pub struct MotorCommand {
     pub wrench: [f64; 4],
     /// Sequence number of the attitude setpoint used ([`NO_SEQ`] if none).
     pub setpoint_seq: u64,
+    /// Publish time of the plant state that setpoint was computed from [ns] (0 if none): the
+    /// start of the state → outer → inner → plant path.
+    pub setpoint_source_publish_ns: u64,
     /// Which inner controller ran (`inner_loop::InnerVariant::as_u32`).
     pub controller: u32,
     /// Outcome of this step (0 ok, 1 solver fallback, 2 non-finite, 3 stale setpoint).
@@ -139,7 +142,12 @@ pub enum ProcessKind {
 
 impl ProcessKind {
     /// All kinds, in start order.
-    pub const ALL: [ProcessKind; 4] = [ProcessKind::Plant, ProcessKind::Inner, ProcessKind::Outer, ProcessKind::Bridge];
+    pub const ALL: [ProcessKind; 4] = [
+        ProcessKind::Plant,
+        ProcessKind::Inner,
+        ProcessKind::Outer,
+        ProcessKind::Bridge,
+    ];
 
     /// Name of the process and of its binary.
     pub fn name(self) -> &'static str {
@@ -221,10 +229,15 @@ pub struct ProcessStatus {
     pub lateness: Percentiles,
     /// Age of the newest input at the start of the cycle.
     pub input_age: Percentiles,
-    /// Hop latency of the main input topic (publish → receive).
+    /// Hop latency of the main input topic (publish → receive): state for the loops, motor
+    /// command for the plant.
     pub hop: Percentiles,
-    /// Plant only: state publish → motor command received (state-to-actuation).
+    /// Hop latency of the second input topic (the inner loop's attitude setpoints).
+    pub hop_secondary: Percentiles,
+    /// Plant only: state publish → motor command received, through the inner loop.
     pub e2e: Percentiles,
+    /// Plant only: state publish → motor command received, through the outer and inner loops.
+    pub e2e_outer: Percentiles,
 }
 
 /// Commands of the supervisor to every process.

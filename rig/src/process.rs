@@ -152,7 +152,9 @@ impl Process {
             lateness: stats.lateness.percentiles(),
             input_age: stats.input_age.percentiles(),
             hop: stats.hop.percentiles(),
+            hop_secondary: stats.hop_secondary.percentiles(),
             e2e: stats.e2e.percentiles(),
+            e2e_outer: stats.e2e_outer.percentiles(),
         })
     }
 

@@ -102,8 +102,12 @@ pub struct CycleStats {
     pub input_age: NsHistogram,
     /// Hop latency (publish → receive) of the main input.
     pub hop: NsHistogram,
-    /// State-to-actuation latency (plant only).
+    /// Hop latency of the second input (the inner loop's setpoints).
+    pub hop_secondary: NsHistogram,
+    /// State-to-actuation latency through the inner loop (plant only).
     pub e2e: NsHistogram,
+    /// State-to-actuation latency through the outer and inner loops (plant only).
+    pub e2e_outer: NsHistogram,
     /// The first misses, kept for the report (bounded).
     pub misses: Vec<Miss>,
 }

@@ -32,6 +32,17 @@ fn pd_flies_the_helix_and_two_runs_are_byte_identical() {
     assert!(rows.iter().all(|r| r.len() == header.len()));
     assert_eq!(rows[8000][0], 8.0);
 
+    // Stamps survive the trip: the setpoint in force at every row was computed by the outer
+    // loop from the newest outer-tick state (every 20th plant step) — the state's sequence
+    // number went plant → outer → inner → supervisor unchanged. (The last state ends the run
+    // and is answered by nobody.)
+    let seq = header.iter().position(|h| *h == "state_seq").unwrap();
+    let src = header.iter().position(|h| *h == "setpoint_source_seq").unwrap();
+    for r in &rows[..rows.len() - 1] {
+        let k = r[seq] as u64;
+        assert_eq!(r[src] as u64, k - k % 20, "row {k}");
+    }
+
     let sum = summary(&run_a);
     assert_eq!(sum["ok"], true);
     assert_eq!(sum["mode"], "lockstep");
