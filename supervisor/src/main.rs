@@ -3,6 +3,7 @@
 
 mod bench;
 mod recorder;
+mod report;
 mod run;
 
 use std::path::PathBuf;
@@ -46,6 +47,11 @@ enum Cmd {
     Bench {
         #[command(subcommand)]
         what: BenchCmd,
+    },
+    /// A readable tracking, deadline-miss and latency report of a run directory.
+    Report {
+        /// The run directory.
+        run_dir: PathBuf,
     },
     /// Check a scenario file without running it.
     Check {
@@ -93,6 +99,10 @@ fn main() -> ExitCode {
             }
             Ok(true)
         })(),
+        Cmd::Report { run_dir } => report::report(&run_dir).map(|text| {
+            print!("{text}");
+            true
+        }),
         Cmd::Check { scenario } => run::load_scenario(Some(&scenario)).map(|_| {
             println!("{}: ok", scenario.display());
             true

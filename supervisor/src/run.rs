@@ -87,6 +87,17 @@ pub fn load_scenario(path: Option<&Path>) -> Result<(FullScenario, String, PathB
             e.allowed
         )
     })?;
+    if let Some(b) = &s.bridge {
+        let cfg = bridge::config::BridgeConfig::from_value(b.clone())
+            .map_err(|e| anyhow!("{}: [bridge]: {e}", origin.display()))?;
+        if cfg.mode != bridge::config::BridgeMode::Px4Sim {
+            bail!(
+                "{}: key `bridge.mode` = {:?}: allowed is \"px4-sim\" (the other modes are not implemented yet)",
+                origin.display(),
+                cfg.mode
+            );
+        }
+    }
     let hover = s.vehicle.mass_kg * s.vehicle.gravity_m_s2;
     if (s.inner.hover_thrust_n - hover).abs() > 1e-6 * hover {
         bail!(
@@ -181,7 +192,17 @@ pub fn run(opts: &RunOptions) -> Result<(PathBuf, bool)> {
     let wall = Instant::now();
     let mut procs = Vec::new();
     let mut failure: Option<(String, String)> = None;
-    for kind in [ProcessKind::Plant, ProcessKind::Inner, ProcessKind::Outer] {
+    // With a bridge in px4-sim mode, PX4 flies: the bridge takes both loops' places.
+    let kinds: &[ProcessKind] = match scenario.bridge {
+        Some(_) => &[ProcessKind::Plant, ProcessKind::Bridge],
+        None => &[ProcessKind::Plant, ProcessKind::Inner, ProcessKind::Outer],
+    };
+    // The bridge becomes ready only once PX4 has connected.
+    let ready_timeout = match scenario.bridge {
+        Some(_) => Duration::from_secs(3600),
+        None => Duration::from_secs(30),
+    };
+    for &kind in kinds {
         let spawned = (|| -> Result<Proc> {
             let bin = sibling_binary(kind.name())?;
             let log = run_dir.join("logs").join(format!("{}.log", kind.name()));
@@ -238,7 +259,7 @@ pub fn run(opts: &RunOptions) -> Result<(PathBuf, bool)> {
 
     // Wait until every process is connected and ready.
     let mut started = false;
-    let ready_deadline = Instant::now() + Duration::from_secs(30);
+    let ready_deadline = Instant::now() + ready_timeout;
     let total_ns = scenario.plant_steps() * scenario.rates.plant_period_ns();
     let tty = std::io::stderr().is_terminal() && !opts.quiet;
     let mut last_progress = Instant::now();
@@ -301,7 +322,7 @@ pub fn run(opts: &RunOptions) -> Result<(PathBuf, bool)> {
             break;
         }
         if !started {
-            let all_ready = procs.len() == 3
+            let all_ready = procs.len() == kinds.len()
                 && procs
                     .iter()
                     .all(|p| p.status.is_some_and(|s| s.phase >= phase::READY));
@@ -321,7 +342,7 @@ pub fn run(opts: &RunOptions) -> Result<(PathBuf, bool)> {
                     .collect();
                 failure = Some((
                     missing.join(", "),
-                    "did not become ready within 30 s".into(),
+                    format!("did not become ready within {ready_timeout:?}"),
                 ));
                 break;
             }
@@ -511,7 +532,11 @@ fn summarize(
                         .map_or("unknown", |v| v.name());
                     controllers.insert("inner", v);
                 }
-                ProcessKind::Plant | ProcessKind::Bridge => {}
+                ProcessKind::Bridge => {
+                    controllers.insert("outer", "px4 (bridge)");
+                    controllers.insert("inner", "px4 (bridge)");
+                }
+                ProcessKind::Plant => {}
             }
         }
     }

@@ -37,7 +37,10 @@ fn pd_flies_the_helix_and_two_runs_are_byte_identical() {
     // number went plant → outer → inner → supervisor unchanged. (The last state ends the run
     // and is answered by nobody.)
     let seq = header.iter().position(|h| *h == "state_seq").unwrap();
-    let src = header.iter().position(|h| *h == "setpoint_source_seq").unwrap();
+    let src = header
+        .iter()
+        .position(|h| *h == "setpoint_source_seq")
+        .unwrap();
     for r in &rows[..rows.len() - 1] {
         let k = r[seq] as u64;
         assert_eq!(r[src] as u64, k - k % 20, "row {k}");
