@@ -241,12 +241,17 @@ pub fn controllers(s: &FullScenario) -> Result<Value> {
     // Outer variants, each with the scenario's inner loop set to LQR.
     let mut inner_lqr = s.inner.clone();
     inner_lqr.controller = ControllerKind::Lqr;
-    for variant in [OuterVariant::Pd, OuterVariant::Mpc, OuterVariant::Psmc] {
+    for variant in [
+        OuterVariant::Pd,
+        OuterVariant::Geometric,
+        OuterVariant::Mpc,
+        OuterVariant::Psmc,
+    ] {
         let mut cfg = s.outer.clone();
         cfg.controller = variant;
         let f = fly(s, &cfg, &inner_lqr).with_context(|| format!("outer {}", variant.name()))?;
         let mut v = row(&format!("outer {}", variant.name()), &f.outer);
-        if variant != OuterVariant::Pd {
+        if matches!(variant, OuterVariant::Mpc | OuterVariant::Psmc) {
             let mut it = f.qp_iterations.clone();
             it.sort_unstable();
             let (p50, max) = (
@@ -266,7 +271,12 @@ pub fn controllers(s: &FullScenario) -> Result<Value> {
     // Inner variants, each with the PD outer loop.
     let mut outer_pd = s.outer.clone();
     outer_pd.controller = OuterVariant::Pd;
-    for kind in [ControllerKind::Pd, ControllerKind::Lqr, ControllerKind::Mpc] {
+    for kind in [
+        ControllerKind::Pd,
+        ControllerKind::Geometric,
+        ControllerKind::Lqr,
+        ControllerKind::Mpc,
+    ] {
         let mut cfg = s.inner.clone();
         cfg.controller = kind;
         let f = fly(s, &outer_pd, &cfg)?;
