@@ -59,6 +59,10 @@ struct Loop {
     seq: u64,
     last_sim_ns: Option<u64>,
     dt_s: f64,
+    /// Plant step [ns], to date a setpoint by the state it was computed from.
+    plant_dt_ns: u64,
+    /// A setpoint computed from a state older than this is stale [ns of simulated time].
+    setpoint_timeout_ns: u64,
 }
 
 impl Loop {
@@ -85,7 +89,13 @@ impl Loop {
         };
         self.last_sim_ns = Some(state.sim_time_ns);
         let attitude = quat(&state.attitude_wxyz);
-        // Before the first setpoint: hold a level attitude at hover thrust.
+        // Failsafe: before the first setpoint, or when the newest one was computed from a state
+        // older than the timeout, hold a level attitude at hover thrust.
+        let sp = sp.filter(|sp| {
+            let source_ns = sp.stamp.source_seq.saturating_mul(self.plant_dt_ns);
+            state.sim_time_ns.saturating_sub(source_ns) <= self.setpoint_timeout_ns
+        });
+        self.stats.failsafe_cycles += u64::from(sp.is_none());
         let (attitude_sp, thrust, yaw_rate, speed, sp_seq) = match sp {
             Some(sp) => (
                 quat(&sp.attitude_wxyz),
@@ -211,6 +221,8 @@ fn run(args: ProcessArgs) -> Result<ExitCode> {
         seq: 0,
         last_sim_ns: None,
         dt_s,
+        plant_dt_ns: scenario.rates.plant_period_ns(),
+        setpoint_timeout_ns: scenario.failsafe.setpoint_timeout_ms * 1_000_000,
     };
     let start = proc
         .ready_and_wait_start(variant, Duration::from_secs(60))

@@ -142,6 +142,7 @@ fn run(args: ProcessArgs) -> Result<ExitCode> {
 struct Held {
     command: [f64; 4],
     seq: u64,
+    source_seq: u64,
     setpoint_seq: u64,
 }
 
@@ -164,6 +165,7 @@ impl Held {
         }
         self.command = c.rotor_speed_rad_s;
         self.seq = c.stamp.seq;
+        self.source_seq = c.stamp.source_seq;
     }
 }
 
@@ -188,12 +190,14 @@ fn cycle(
     let (inner_ratio, outer_ratio) = (s.rates.inner_ratio(), s.rates.outer_ratio());
     let timeout_ms = s.lockstep.answer_timeout_ms;
     let tolerance_ns = s.realtime.start_tolerance_us * 1000;
+    let command_timeout_ns = s.failsafe.command_timeout_ms * 1_000_000;
     let mut timer = CycleTimer::new(epoch_ns, dt_ns);
 
     // The command in force: the initial rotor speed until the first command arrives.
     let mut held = Held {
         command: [s.initial.rotor_speed_rad_s; 4],
         seq: NO_SEQ,
+        source_seq: 0,
         setpoint_seq: NO_SEQ,
     };
     let mut applied = held.command;
@@ -266,7 +270,15 @@ fn cycle(
         if proc.stop_requested()? {
             return Err(rig::RigError::Stopped.into());
         }
-        let info = plant.step(&held.command, sim_ns as f64 * 1e-9, dt_s);
+        // Failsafe: hold the last command while it is fresh, then cut the motors.
+        let source_ns = if held.seq == NO_SEQ { 0 } else { held.source_seq * dt_ns };
+        let command = if sim_ns.saturating_sub(source_ns) > command_timeout_ns {
+            stats.failsafe_cycles += 1;
+            [s.vehicle.min_rotor_speed_rad_s; 4]
+        } else {
+            held.command
+        };
+        let info = plant.step(&command, sim_ns as f64 * 1e-9, dt_s);
         *non_finite += u64::from(info.non_finite_entries > 0);
         applied = info.applied_command_rad_s;
         applied_seq = held.seq;

@@ -53,6 +53,8 @@ pub struct Scenario<O, I> {
     pub reference: ReferenceConfig,
     /// Harmonic wind forces (paper Table 3).
     pub wind: WindConfig,
+    /// Failsafe thresholds for stale inputs.
+    pub failsafe: FailsafeConfig,
     /// Outer (position) loop, typed by `outer_loop::config::OuterConfig`.
     pub outer: O,
     /// Inner (attitude) loop, typed by `inner_loop::config::InnerConfig`.
@@ -217,6 +219,20 @@ pub enum ReferenceConfig {
     },
 }
 
+/// `[failsafe]`: what the loops and the plant do when their input goes stale. Ages are in
+/// simulated time (in realtime mode, simulated time is wall time), so lockstep runs stay
+/// deterministic.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FailsafeConfig {
+    /// The inner loop holds a level attitude at hover thrust when the newest attitude setpoint
+    /// was computed from a state older than this [ms], [1, 10000].
+    pub setpoint_timeout_ms: u64,
+    /// The plant holds the last motor command while it is younger than this [ms] and then
+    /// cuts the motors to the minimum rotor speed, [1, 10000].
+    pub command_timeout_ms: u64,
+}
+
 /// `[wind]`: `F_i(t) = A_i sin(2π f_i t + φ_i)` in the world frame (paper Table 3).
 #[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -279,14 +295,14 @@ impl<O, I> Scenario<O, I> {
                 "a rate whose period is a whole number of ns",
             ));
         }
-        if rt.inner_hz == 0 || rt.plant_hz % rt.inner_hz != 0 {
+        if rt.inner_hz == 0 || !rt.plant_hz.is_multiple_of(rt.inner_hz) {
             return Err(bad(
                 "rates.inner_hz",
                 rt.inner_hz,
                 "a rate > 0 that divides rates.plant_hz",
             ));
         }
-        if rt.outer_hz == 0 || rt.plant_hz % rt.outer_hz != 0 || rt.outer_hz > rt.inner_hz {
+        if rt.outer_hz == 0 || !rt.plant_hz.is_multiple_of(rt.outer_hz) || rt.outer_hz > rt.inner_hz {
             return Err(bad(
                 "rates.outer_hz",
                 rt.outer_hz,
@@ -476,6 +492,13 @@ impl<O, I> Scenario<O, I> {
                 }
                 finite_in("reference.yaw_rad", *yaw_rad, -10.0, 10.0, "[-10, 10] rad")?;
             }
+        }
+        let fs = &self.failsafe;
+        if !(1..=10_000).contains(&fs.setpoint_timeout_ms) {
+            return Err(bad("failsafe.setpoint_timeout_ms", fs.setpoint_timeout_ms, "[1, 10000] ms"));
+        }
+        if !(1..=10_000).contains(&fs.command_timeout_ms) {
+            return Err(bad("failsafe.command_timeout_ms", fs.command_timeout_ms, "[1, 10000] ms"));
         }
         let w = &self.wind;
         for i in 0..3 {

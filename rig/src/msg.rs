@@ -221,6 +221,8 @@ pub struct ProcessStatus {
     pub fallbacks: u64,
     /// Steps with a non-finite input or output.
     pub non_finite: u64,
+    /// Cycles spent in a failsafe (inner: stale setpoint; plant: held or cut motor command).
+    pub failsafe_cycles: u64,
     /// Simulated time of the newest state this process handled [ns].
     pub sim_time_ns: u64,
     /// Compute time per cycle.

@@ -147,6 +147,7 @@ impl Process {
             late_starts: stats.late_starts,
             fallbacks,
             non_finite,
+            failsafe_cycles: stats.failsafe_cycles,
             sim_time_ns,
             compute: stats.compute.percentiles(),
             lateness: stats.lateness.percentiles(),

@@ -94,6 +94,8 @@ pub struct CycleStats {
     pub deadline_misses: u64,
     /// Of those, late starts.
     pub late_starts: u64,
+    /// Cycles spent in a failsafe (stale input).
+    pub failsafe_cycles: u64,
     /// Compute time per cycle.
     pub compute: NsHistogram,
     /// Start lateness (realtime only).

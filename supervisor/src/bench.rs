@@ -127,22 +127,22 @@ fn fly(s: &FullScenario, outer_cfg: &OuterConfig, inner_cfg: &InnerConfig) -> Re
             flight.qp_iterations.push(out.stats.qp_iterations);
             target = Some((out.target, s.reference.at(t).speed_m_s()));
         }
-        if k % ri == 0 {
-            if let Some((tg, speed)) = target {
-                let input = InnerInput {
-                    attitude: st.attitude,
-                    body_rates_rad_s: st.body_rates_rad_s,
-                    attitude_sp: tg.attitude,
-                    thrust_sp_n: tg.thrust_n,
-                    yaw_rate_sp_rad_s: tg.yaw_rate_rad_s,
-                    reference_speed_m_s: speed,
-                };
-                let t0 = Instant::now();
-                let out = inner.step(&input, inner_dt);
-                let a = alloc.allocate(&out.wrench);
-                flight.inner.record(t0.elapsed().as_nanos() as u64);
-                cmd = a.rotor_speed_rad_s;
-            }
+        if k % ri == 0
+            && let Some((tg, speed)) = target
+        {
+            let input = InnerInput {
+                attitude: st.attitude,
+                body_rates_rad_s: st.body_rates_rad_s,
+                attitude_sp: tg.attitude,
+                thrust_sp_n: tg.thrust_n,
+                yaw_rate_sp_rad_s: tg.yaw_rate_rad_s,
+                reference_speed_m_s: speed,
+            };
+            let t0 = Instant::now();
+            let out = inner.step(&input, inner_dt);
+            let a = alloc.allocate(&out.wrench);
+            flight.inner.record(t0.elapsed().as_nanos() as u64);
+            cmd = a.rotor_speed_rad_s;
         }
         plant.step(&cmd, t, dt);
         if t >= 5.0 {

@@ -2,6 +2,8 @@
 //! over iceoryx2, runs scenarios, and writes run directories.
 
 mod bench;
+mod experiment;
+mod plots;
 mod recorder;
 mod report;
 mod run;
@@ -42,6 +44,15 @@ enum Cmd {
         /// No progress line and no summary on stdout.
         #[arg(long)]
         quiet: bool,
+    },
+    /// Run a matrix of controller pairs × scenarios × Monte Carlo runs in lockstep and write
+    /// results.csv, report.md (ours beside the paper's tables) and plots.
+    Experiment {
+        /// Experiment TOML (see configs/experiments/).
+        file: PathBuf,
+        /// Report directory to write (default: runs/<name>-<unix time>).
+        #[arg(long)]
+        out: Option<PathBuf>,
     },
     /// Benchmarks.
     Bench {
@@ -89,6 +100,9 @@ fn main() -> ExitCode {
             quiet,
         })
         .map(|(_, ok)| ok),
+        Cmd::Experiment { file, out } => {
+            experiment::experiment(&experiment::ExperimentOptions { file, out })
+        }
         Cmd::Bench {
             what: BenchCmd::Controllers { scenario, json },
         } => (|| {

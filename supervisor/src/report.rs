@@ -136,10 +136,11 @@ pub fn report(dir: &Path) -> Result<String> {
         };
         let _ = writeln!(
             o,
-            "  {p:<11} {cycles} cycles, {misses} deadline misses ({rate:.3} %), {} late starts, {} fallbacks, {} non-finite",
+            "  {p:<11} {cycles} cycles, {misses} deadline misses ({rate:.3} %), {} late starts, {} fallbacks, {} non-finite, {} in failsafe",
             v["late_starts"].as_u64().unwrap_or(0),
             v["fallbacks"].as_u64().unwrap_or(0),
             v["non_finite"].as_u64().unwrap_or(0),
+            v["failsafe_cycles"].as_u64().unwrap_or(0),
         );
         let _ = writeln!(o, "    compute      {}", pct(&v["compute_us"]));
         if s["mode"] == "realtime" {

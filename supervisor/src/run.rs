@@ -49,6 +49,9 @@ pub struct RunOptions {
     pub quiet: bool,
 }
 
+/// How long after the plant's last state every process must have reported FINISHED.
+const END_GRACE: Duration = Duration::from_secs(2);
+
 static INTERRUPTED: AtomicBool = AtomicBool::new(false);
 
 extern "C" fn on_sigint(_: libc::c_int) {
@@ -266,6 +269,7 @@ pub fn run(opts: &RunOptions) -> Result<(PathBuf, bool)> {
     let mut last_flush = Instant::now();
     let mut finished_at: Option<Instant> = None;
     let mut got_end = false;
+    let mut end_seen: Option<Instant> = None;
     let mut pending_states: Vec<VehicleState> = Vec::with_capacity(RECORDER_BUFFER);
 
     loop {
@@ -288,23 +292,23 @@ pub fn run(opts: &RunOptions) -> Result<(PathBuf, bool)> {
         }
         // Children.
         for p in &mut procs {
-            if p.exit.is_none() {
-                if let Some(st) = p.child.try_wait()? {
-                    p.exit = Some(st);
-                    let finished = p.status.is_some_and(|s| s.phase == phase::FINISHED);
-                    if failure.is_none() && !(st.success() && finished) {
-                        let why = format!(
-                            "{} exited ({st}) {}; last log lines:\n{}",
-                            p.kind.name(),
-                            if finished {
-                                "after finishing"
-                            } else {
-                                "before finishing"
-                            },
-                            tail(&p.log, 8)
-                        );
-                        failure = Some((p.kind.name().to_owned(), why));
-                    }
+            if p.exit.is_none()
+                && let Some(st) = p.child.try_wait()?
+            {
+                p.exit = Some(st);
+                let finished = p.status.is_some_and(|s| s.phase == phase::FINISHED);
+                if failure.is_none() && !(st.success() && finished) {
+                    let why = format!(
+                        "{} exited ({st}) {}; last log lines:\n{}",
+                        p.kind.name(),
+                        if finished {
+                            "after finishing"
+                        } else {
+                            "before finishing"
+                        },
+                        tail(&p.log, 8)
+                    );
+                    failure = Some((p.kind.name().to_owned(), why));
                 }
             }
             if failure.is_none() && p.status.is_some_and(|s| s.phase == phase::FAILED) {
@@ -354,6 +358,24 @@ pub fn run(opts: &RunOptions) -> Result<(PathBuf, bool)> {
         if all_finished && got_end {
             finished_at.get_or_insert_with(Instant::now);
             break;
+        }
+        // The plant ended the run; whoever has not finished shortly after is hung.
+        if got_end {
+            let ended = *end_seen.get_or_insert_with(Instant::now);
+            if ended.elapsed() > END_GRACE {
+                let hung: Vec<&str> = procs
+                    .iter()
+                    .filter(|p| p.status.is_none_or(|s| s.phase != phase::FINISHED))
+                    .map(|p| p.kind.name())
+                    .collect();
+                failure = Some((
+                    hung.join(", "),
+                    format!(
+                        "did not finish within {END_GRACE:?} of the end of the run (hung or stopped)"
+                    ),
+                ));
+                break;
+            }
         }
         if last_flush.elapsed() > Duration::from_millis(500) {
             recorder.flush()?;
@@ -436,13 +458,13 @@ pub fn run(opts: &RunOptions) -> Result<(PathBuf, bool)> {
     }
     if failure.is_none() {
         for p in &procs {
-            if let Some(st) = p.exit {
-                if !st.success() {
-                    failure = Some((
-                        p.kind.name().to_owned(),
-                        format!("{} exited with {st} at the end of the run", p.kind.name()),
-                    ));
-                }
+            if let Some(st) = p.exit
+                && !st.success()
+            {
+                failure = Some((
+                    p.kind.name().to_owned(),
+                    format!("{} exited with {st} at the end of the run", p.kind.name()),
+                ));
             }
         }
     }
@@ -494,6 +516,7 @@ fn process_timing(p: &Proc) -> Value {
             "late_starts": s.late_starts,
             "fallbacks": s.fallbacks,
             "non_finite": s.non_finite,
+            "failsafe_cycles": s.failsafe_cycles,
             "compute_us": pct_us(&s.compute),
             "lateness_us": pct_us(&s.lateness),
             "input_age_us": pct_us(&s.input_age),
@@ -585,10 +608,11 @@ fn write_timing(run_dir: &Path, procs: &[Proc]) -> Result<()> {
     let mut m = serde_json::Map::new();
     for p in procs {
         let mut v = process_timing(p);
-        if let (Some(s), Value::Object(o)) = (&p.status, &mut v) {
-            if p.kind == ProcessKind::Plant {
-                o.insert("e2e_latency_us".into(), pct_us(&s.e2e));
-            }
+        if let (Some(s), Value::Object(o)) = (&p.status, &mut v)
+            && p.kind == ProcessKind::Plant
+        {
+            o.insert("e2e_latency_us".into(), pct_us(&s.e2e));
+            o.insert("e2e_outer_latency_us".into(), pct_us(&s.e2e_outer));
         }
         m.insert(p.kind.name().to_owned(), v);
     }

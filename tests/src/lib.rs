@@ -6,7 +6,7 @@
 #![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
 
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output, Stdio};
+use std::process::{Child, Command, Output, Stdio};
 use std::time::{Duration, Instant};
 
 /// The repository root.
@@ -165,4 +165,75 @@ pub fn s(v: &str) -> Option<toml::Value> {
 /// A TOML integer.
 pub fn i(v: i64) -> Option<toml::Value> {
     Some(toml::Value::Integer(v))
+}
+
+/// Starts `rig run` on `text` without waiting for it.
+pub fn start(dir: &Path, name: &str, text: &str) -> (Child, std::path::PathBuf) {
+    let file = dir.join(format!("{name}.toml"));
+    std::fs::write(&file, text).unwrap();
+    let out = dir.join(name);
+    let prefix = format!("e2e_fault_{name}_{}_", std::process::id());
+    let child = Command::new(binary("rig"))
+        .args([
+            "run",
+            file.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+            "--iox-prefix",
+            &prefix,
+            "--quiet",
+        ])
+        .stdin(Stdio::null())
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    (child, out)
+}
+
+/// Waits (bounded) until `cond` holds.
+pub fn wait_until(what: &str, timeout: Duration, mut cond: impl FnMut() -> bool) {
+    let t0 = Instant::now();
+    while !cond() {
+        assert!(t0.elapsed() < timeout, "timed out waiting for {what}");
+        std::thread::sleep(Duration::from_millis(10));
+    }
+}
+
+/// Waits for the child with a watchdog; returns its exit code.
+pub fn wait_exit(child: &mut Child, timeout: Duration) -> Option<i32> {
+    let t0 = Instant::now();
+    loop {
+        if let Some(st) = child.try_wait().unwrap() {
+            return st.code();
+        }
+        if t0.elapsed() > timeout {
+            let _ = child.kill();
+            panic!("rig did not exit within {timeout:?}");
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    }
+}
+
+/// The pid of `process` from the run's `processes.json`.
+pub fn pid_of(run: &Path, process: &str) -> u32 {
+    let text = std::fs::read_to_string(run.join("processes.json")).unwrap();
+    let v: serde_json::Value = serde_json::from_str(&text).unwrap();
+    v[process].as_u64().unwrap() as u32
+}
+
+/// Sends a signal (`-KILL`, `-STOP`) with kill(1).
+pub fn signal(pid: u32, sig: &str) {
+    let ok = Command::new("kill")
+        .args([sig, &pid.to_string()])
+        .status()
+        .unwrap()
+        .success();
+    assert!(ok, "kill {sig} {pid}");
+}
+
+/// Rows of `trajectory.csv` on disk so far.
+pub fn recorded_rows(run: &Path) -> usize {
+    std::fs::read_to_string(run.join("trajectory.csv"))
+        .map_or(0, |t| t.lines().count().saturating_sub(1))
 }

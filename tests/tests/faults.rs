@@ -3,79 +3,12 @@
 //! starts cleanly; a loop that hangs in lockstep aborts the run with a message naming it.
 #![allow(clippy::unwrap_used, clippy::panic)] // test helpers; a failure is a failed test
 
-use std::path::Path;
-use std::process::{Child, Command, Stdio};
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
-use e2e::{binary, f, i, run_scenario, scenario, scratch, summary};
-
-/// Starts `rig run` on `text` without waiting for it.
-fn start(dir: &Path, name: &str, text: &str) -> (Child, std::path::PathBuf) {
-    let file = dir.join(format!("{name}.toml"));
-    std::fs::write(&file, text).unwrap();
-    let out = dir.join(name);
-    let prefix = format!("e2e_fault_{name}_{}_", std::process::id());
-    let child = Command::new(binary("rig"))
-        .args([
-            "run",
-            file.to_str().unwrap(),
-            "--out",
-            out.to_str().unwrap(),
-            "--iox-prefix",
-            &prefix,
-            "--quiet",
-        ])
-        .stdin(Stdio::null())
-        .stdout(Stdio::null())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
-    (child, out)
-}
-
-/// Waits (bounded) until `cond` holds.
-fn wait_until(what: &str, timeout: Duration, mut cond: impl FnMut() -> bool) {
-    let t0 = Instant::now();
-    while !cond() {
-        assert!(t0.elapsed() < timeout, "timed out waiting for {what}");
-        std::thread::sleep(Duration::from_millis(10));
-    }
-}
-
-/// Waits for the child with a watchdog; returns its exit code.
-fn wait_exit(child: &mut Child, timeout: Duration) -> Option<i32> {
-    let t0 = Instant::now();
-    loop {
-        if let Some(st) = child.try_wait().unwrap() {
-            return st.code();
-        }
-        if t0.elapsed() > timeout {
-            let _ = child.kill();
-            panic!("rig did not exit within {timeout:?}");
-        }
-        std::thread::sleep(Duration::from_millis(10));
-    }
-}
-
-fn pid_of(run: &Path, process: &str) -> u32 {
-    let text = std::fs::read_to_string(run.join("processes.json")).unwrap();
-    let v: serde_json::Value = serde_json::from_str(&text).unwrap();
-    v[process].as_u64().unwrap() as u32
-}
-
-fn signal(pid: u32, sig: &str) {
-    let ok = Command::new("kill")
-        .args([sig, &pid.to_string()])
-        .status()
-        .unwrap()
-        .success();
-    assert!(ok, "kill {sig} {pid}");
-}
-
-fn recorded_rows(run: &Path) -> usize {
-    std::fs::read_to_string(run.join("trajectory.csv"))
-        .map_or(0, |t| t.lines().count().saturating_sub(1))
-}
+use e2e::{
+    f, i, pid_of, recorded_rows, run_scenario, scenario, scratch, signal, start, summary,
+    wait_exit, wait_until,
+};
 
 #[test]
 fn killing_any_process_fails_the_run_cleanly_and_the_next_run_starts() {

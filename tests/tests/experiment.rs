@@ -1,0 +1,247 @@
+//! End to end, `rig experiment`: a short matrix (two pairs, one seeded Monte Carlo run, 3 s of
+//! the wind helix) through the real processes writes every report table row, every figure as
+//! PNG and SVG, and a `results.csv` that parses with one row per case; the same seed gives the
+//! same numbers; a bad experiment key is named in the error.
+#![allow(clippy::unwrap_used, clippy::panic)] // test code: a failed unwrap is a failed test
+
+use std::path::Path;
+use std::time::Duration;
+
+use e2e::{repo_root, rig, scratch};
+
+const WATCHDOG: Duration = Duration::from_secs(300);
+
+const PAIRS: [&str; 2] = ["PD", "PSMC–LQR"];
+
+fn experiment_text(outer0: &str) -> String {
+    let base = repo_root().join("configs").join("helix-wind.toml");
+    format!(
+        r#"name = "e2e-short"
+description = "two pairs, one seeded run, 3 s"
+duration_s = 3.0
+
+[[scenarios]]
+name = "wind"
+base = {base:?}
+
+[monte_carlo]
+runs = 1
+rng = "pcg64"
+seed = 7
+draw = "wind-phases"
+
+[[pairs]]
+label = "PD"
+outer = "{outer0}"
+inner = "pd"
+
+[[pairs]]
+label = "PSMC–LQR"
+outer = "psmc"
+inner = "lqr"
+lqr_scheduling = "speed"
+lqr_relaxation = "paper"
+
+[paper]
+table = "Table 4 (wind)"
+rows = "metrics"
+compare = "values"
+columns = [
+  {{ label = "X-Mean Error", metric = "mae_x" }},
+  {{ label = "RMSE", metric = "rmse" }},
+]
+
+[paper.values]
+"PD" = [0.6103, 1.0]
+"PSMC–LQR" = [0.3370, 0.5]
+
+[[effects]]
+name = "PSMC–LQR instead of PD"
+base = "PD"
+with = "PSMC–LQR"
+"#,
+        base = base.display().to_string()
+    )
+}
+
+/// A minimal RFC 4180 reader: rows of fields, quotes honoured.
+fn parse_csv(text: &str) -> Vec<Vec<String>> {
+    let mut rows = Vec::new();
+    let mut row = Vec::new();
+    let mut field = String::new();
+    let mut quoted = false;
+    let mut chars = text.chars().peekable();
+    while let Some(c) = chars.next() {
+        match (quoted, c) {
+            (true, '"') if chars.peek() == Some(&'"') => {
+                field.push('"');
+                chars.next();
+            }
+            (true, '"') => quoted = false,
+            (true, c) => field.push(c),
+            (false, '"') => quoted = true,
+            (false, ',') => row.push(std::mem::take(&mut field)),
+            (false, '\n') => {
+                row.push(std::mem::take(&mut field));
+                rows.push(std::mem::take(&mut row));
+            }
+            (false, c) => field.push(c),
+        }
+    }
+    assert!(
+        field.is_empty() && row.is_empty(),
+        "CSV does not end with a newline"
+    );
+    rows
+}
+
+fn run_experiment(dir: &Path, name: &str) -> std::path::PathBuf {
+    let file = dir.join(format!("{name}.toml"));
+    std::fs::write(&file, experiment_text("pd")).unwrap();
+    let out = dir.join(name);
+    let r = rig(
+        &[
+            "experiment",
+            file.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+        ],
+        WATCHDOG,
+    );
+    assert!(
+        r.output.status.success(),
+        "rig experiment failed:\n{}",
+        r.stderr()
+    );
+    out
+}
+
+/// The metric columns (everything from `mean_x_m` to `max_err_after_5s_m`) of every row.
+fn metric_columns(rows: &[Vec<String>]) -> Vec<Vec<String>> {
+    let header = &rows[0];
+    let from = header.iter().position(|h| h == "mean_x_m").unwrap();
+    let to = header
+        .iter()
+        .position(|h| h == "max_err_after_5s_m")
+        .unwrap();
+    rows[1..].iter().map(|r| r[from..=to].to_vec()).collect()
+}
+
+#[test]
+fn short_experiment_writes_tables_plots_and_a_reproducible_csv() {
+    let dir = scratch("experiment");
+    // GIVEN a two-pair, one-run, 3 s experiment on the wind helix
+    // WHEN it runs twice with the same seed
+    let first = run_experiment(&dir, "first");
+    let second = run_experiment(&dir, "second");
+
+    // THEN results.csv parses: a header and one row per case, every row as wide as the header
+    let text = std::fs::read_to_string(first.join("results.csv")).unwrap();
+    let rows = parse_csv(&text);
+    assert_eq!(rows.len(), 1 + PAIRS.len(), "{text}");
+    let header = &rows[0];
+    for r in &rows[1..] {
+        assert_eq!(r.len(), header.len());
+    }
+    let col = |name: &str| header.iter().position(|h| h == name).unwrap();
+    let pairs: Vec<&str> = rows[1..].iter().map(|r| r[col("pair")].as_str()).collect();
+    assert_eq!(pairs, PAIRS);
+    for r in &rows[1..] {
+        assert_eq!(r[col("ok")], "true");
+        assert_eq!(r[col("rng_seed")], "7");
+        // the whole-run metrics are numbers; the after-5 s ones are empty for a 3 s run
+        for name in [
+            "mean_x_m",
+            "mae_x_m",
+            "mae_y_m",
+            "mae_z_m",
+            "var_x_m2",
+            "rmse_m",
+            "max_err_m",
+            "effort_rad_s",
+            "wind_phase_x_rad",
+            "outer_loop_compute_p50_us",
+            "inner_loop_compute_max_us",
+        ] {
+            let v: f64 = r[col(name)]
+                .parse()
+                .unwrap_or_else(|_| panic!("{name} = {:?} is not a number", r[col(name)]));
+            assert!(v.is_finite(), "{name} = {v}");
+        }
+        let phase: f64 = r[col("wind_phase_y_rad")].parse().unwrap();
+        assert!((0.0..std::f64::consts::TAU).contains(&phase));
+        assert_eq!(r[col("rmse_after_5s_m")], "");
+        // the case's run directory is there
+        assert!(
+            first
+                .join("cases")
+                .join(&r[col("case")])
+                .join("summary.json")
+                .is_file()
+        );
+    }
+    // the two rows saw the same wind (common random numbers)
+    assert_eq!(
+        rows[1][col("wind_phase_x_rad")],
+        rows[2][col("wind_phase_x_rad")]
+    );
+
+    // AND the same seed gives the same numbers
+    let again = parse_csv(&std::fs::read_to_string(second.join("results.csv")).unwrap());
+    assert_eq!(metric_columns(&rows), metric_columns(&again));
+
+    // AND report.md has every table row: ours, beside the paper's, orderings, effects
+    let report = std::fs::read_to_string(first.join("report.md")).unwrap();
+    for pair in PAIRS {
+        assert!(
+            report.contains(&format!("| {pair} |")),
+            "no row for {pair} in:\n{report}"
+        );
+    }
+    for row in [
+        "| X-Mean Error (MAE x) |",
+        "| RMSE (RMSE) |",
+        "| PSMC–LQR instead of PD (PD → PSMC–LQR) | X-Mean Error |",
+        "#### Controller ordering",
+        "#### Where ours disagree with the paper",
+        "the comparison with the paper uses the **MAE**",
+    ] {
+        assert!(report.contains(row), "no {row:?} in:\n{report}");
+    }
+    assert!(!report.contains("**failed**"), "a plot failed:\n{report}");
+
+    // AND every figure exists as a non-empty PNG and SVG
+    for fig in ["helix3d", "tracking", "errors", "motors"] {
+        let png = std::fs::read(first.join("plots").join(format!("wind-{fig}.png"))).unwrap();
+        assert!(png.len() > 1000 && png.starts_with(b"\x89PNG"), "{fig}.png");
+        let svg =
+            std::fs::read_to_string(first.join("plots").join(format!("wind-{fig}.svg"))).unwrap();
+        assert!(
+            svg.contains("<svg") && svg.contains("<polyline"),
+            "{fig}.svg"
+        );
+    }
+}
+
+#[test]
+fn a_bad_experiment_key_is_named() {
+    let dir = scratch("experiment-bad");
+    let file = dir.join("bad.toml");
+    std::fs::write(&file, experiment_text("bogus")).unwrap();
+    let r = rig(
+        &[
+            "experiment",
+            file.to_str().unwrap(),
+            "--out",
+            dir.join("out").to_str().unwrap(),
+        ],
+        WATCHDOG,
+    );
+    assert!(!r.output.status.success());
+    let err = r.stderr();
+    assert!(
+        err.contains("pairs[0].outer") && err.contains("bogus"),
+        "{err}"
+    );
+    assert!(!dir.join("out").join("results.csv").exists());
+}
