@@ -271,7 +271,11 @@ fn cycle(
             return Err(rig::RigError::Stopped.into());
         }
         // Failsafe: hold the last command while it is fresh, then cut the motors.
-        let source_ns = if held.seq == NO_SEQ { 0 } else { held.source_seq * dt_ns };
+        let source_ns = if held.seq == NO_SEQ {
+            0
+        } else {
+            held.source_seq * dt_ns
+        };
         let command = if sim_ns.saturating_sub(source_ns) > command_timeout_ns {
             stats.failsafe_cycles += 1;
             [s.vehicle.min_rotor_speed_rad_s; 4]

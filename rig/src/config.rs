@@ -302,7 +302,8 @@ impl<O, I> Scenario<O, I> {
                 "a rate > 0 that divides rates.plant_hz",
             ));
         }
-        if rt.outer_hz == 0 || !rt.plant_hz.is_multiple_of(rt.outer_hz) || rt.outer_hz > rt.inner_hz {
+        if rt.outer_hz == 0 || !rt.plant_hz.is_multiple_of(rt.outer_hz) || rt.outer_hz > rt.inner_hz
+        {
             return Err(bad(
                 "rates.outer_hz",
                 rt.outer_hz,
@@ -495,10 +496,18 @@ impl<O, I> Scenario<O, I> {
         }
         let fs = &self.failsafe;
         if !(1..=10_000).contains(&fs.setpoint_timeout_ms) {
-            return Err(bad("failsafe.setpoint_timeout_ms", fs.setpoint_timeout_ms, "[1, 10000] ms"));
+            return Err(bad(
+                "failsafe.setpoint_timeout_ms",
+                fs.setpoint_timeout_ms,
+                "[1, 10000] ms",
+            ));
         }
         if !(1..=10_000).contains(&fs.command_timeout_ms) {
-            return Err(bad("failsafe.command_timeout_ms", fs.command_timeout_ms, "[1, 10000] ms"));
+            return Err(bad(
+                "failsafe.command_timeout_ms",
+                fs.command_timeout_ms,
+                "[1, 10000] ms",
+            ));
         }
         let w = &self.wind;
         for i in 0..3 {
