@@ -109,22 +109,24 @@ impl CycleTimer {
     }
 }
 
-/// Pins the calling thread to the given core index (as core_affinity lists them).
+/// Pins the calling thread to CPU `core` (its OS number). The number is taken as is, not as
+/// an index into the current affinity mask, so a process started by an already pinned parent
+/// can still move to another core.
 pub fn pin_to_core(core: usize) -> Result<()> {
-    let cores = core_affinity::get_core_ids().ok_or_else(|| RigError::System {
-        what: "listing cores".into(),
-        detail: "core_affinity could not read the CPU set".into(),
-    })?;
-    let id = cores.get(core).copied().ok_or_else(|| RigError::System {
-        what: format!("pinning to core {core}"),
-        detail: format!("this machine has {} usable cores", cores.len()),
-    })?;
-    if core_affinity::set_for_current(id) {
+    // SAFETY: sysconf has no preconditions.
+    let online = unsafe { libc::sysconf(libc::_SC_NPROCESSORS_ONLN) };
+    if online > 0 && core >= online as usize {
+        return Err(RigError::System {
+            what: format!("pinning to core {core}"),
+            detail: format!("this machine has {online} online cores (0..{})", online - 1),
+        });
+    }
+    if core_affinity::set_for_current(core_affinity::CoreId { id: core }) {
         Ok(())
     } else {
         Err(RigError::System {
             what: format!("pinning to core {core}"),
-            detail: "sched_setaffinity failed".into(),
+            detail: "sched_setaffinity refused".into(),
         })
     }
 }

@@ -92,15 +92,15 @@ fn service_name(name: &str) -> Result<ServiceName> {
     ServiceName::new(name).map_err(ipc(format!("service name `{name}`")))
 }
 
+/// Handles that keep a run's services alive while they are held.
+pub type ServiceHandles = Vec<Box<dyn std::any::Any>>;
+
 /// Creates every service of a run (supervisor only). Lockstep runs disable overflow so that no
 /// sample is ever lost (a full queue makes the publisher wait); realtime runs overwrite the
 /// oldest sample so that a slow reader never stalls a loop, and the recorder counts the gaps.
-pub fn create_services(
-    node: &Node<ipc::Service>,
-    mode: Mode,
-) -> Result<Vec<Box<dyn std::any::Any>>> {
+pub fn create_services(node: &Node<ipc::Service>, mode: Mode) -> Result<ServiceHandles> {
     let overflow = mode == Mode::Realtime;
-    let mut keep: Vec<Box<dyn std::any::Any>> = Vec::new();
+    let mut keep: ServiceHandles = Vec::new();
     macro_rules! pubsub {
         ($name:expr, $t:ty) => {{
             let s = node

@@ -2,6 +2,7 @@
 //! over iceoryx2, runs scenarios, and writes run directories.
 
 mod bench;
+mod latency;
 mod experiment;
 mod plots;
 mod recorder;
@@ -50,7 +51,7 @@ enum Cmd {
     Experiment {
         /// Experiment TOML (see configs/experiments/).
         file: PathBuf,
-        /// Report directory to write (default: runs/<name>-<unix time>).
+        /// Report directory to write (default: `runs/<name>-<unix time>`).
         #[arg(long)]
         out: Option<PathBuf>,
     },
@@ -81,6 +82,33 @@ enum BenchCmd {
         #[arg(long)]
         json: Option<PathBuf>,
     },
+    /// The rig's hop against raw iceoryx2 ping-pong, and state-to-actuation in realtime.
+    Latency {
+        /// Ping-pong round trips per configuration.
+        #[arg(long, default_value_t = 5000)]
+        rounds: u64,
+        /// Busy background threads to run meanwhile.
+        #[arg(long, default_value_t = 0)]
+        load: usize,
+        /// Simulated seconds of each rig run.
+        #[arg(long, default_value_t = 10.0)]
+        rig_seconds: f64,
+        /// Write the table as JSON here (default runs/bench-latency.json).
+        #[arg(long)]
+        json: Option<PathBuf>,
+    },
+    /// The echo peer of `rig bench latency` (internal).
+    #[command(hide = true)]
+    Pong {
+        #[arg(long)]
+        prefix: String,
+        #[arg(long)]
+        core: usize,
+        #[arg(long)]
+        rounds: u64,
+        #[arg(long)]
+        event: bool,
+    },
 }
 
 fn main() -> ExitCode {
@@ -102,6 +130,19 @@ fn main() -> ExitCode {
         .map(|(_, ok)| ok),
         Cmd::Experiment { file, out } => {
             experiment::experiment(&experiment::ExperimentOptions { file, out })
+        }
+        Cmd::Bench { what: BenchCmd::Latency { rounds, load, rig_seconds, json } } => (|| {
+            let table = latency::latency(rounds, load, rig_seconds)?;
+            let path = json.unwrap_or_else(latency::default_json);
+            if let Some(dir) = path.parent() {
+                std::fs::create_dir_all(dir)?;
+            }
+            std::fs::write(&path, serde_json::to_string_pretty(&table)? + "\n")?;
+            println!("wrote {}", path.display());
+            Ok(true)
+        })(),
+        Cmd::Bench { what: BenchCmd::Pong { prefix, core, rounds, event } } => {
+            latency::pong(&prefix, event, core, rounds).map(|()| true)
         }
         Cmd::Bench {
             what: BenchCmd::Controllers { scenario, json },

@@ -1,0 +1,290 @@
+//! `rig bench latency`: the rig's own hop against a raw iceoryx2 ping-pong of the same payload
+//! (busy-poll and event wake-up, same core and across cores), and the rig's state-to-actuation
+//! latency in realtime mode, measured in one invocation on this machine. `--load N` runs N
+//! busy threads beside it to show what a busy neighbour does.
+//!
+//! The ping-pong peer is this same executable (`rig bench pong`, hidden), so both ends are
+//! separate processes exactly like the rig's.
+
+use std::path::PathBuf;
+use std::process::{Command, Stdio};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Duration;
+
+use anyhow::{Context, Result, bail};
+use iceoryx2::prelude::*;
+use serde_json::{Value, json};
+
+use rig::exec::{now_ns, pin_to_core};
+use rig::ipc::{Inbox, Outbox, ServiceHandles, node, unique_prefix};
+use rig::msg::{Stamp, VehicleState};
+use rig::stats::NsHistogram;
+
+const PING: &str = "bench/ping";
+const PONG: &str = "bench/pong";
+const PING_EV: &str = "bench/ping/wake";
+const PONG_EV: &str = "bench/pong/wake";
+
+fn payload(seq: u64) -> VehicleState {
+    VehicleState {
+        stamp: Stamp {
+            seq,
+            publish_ns: now_ns(),
+            source_seq: seq,
+            source_publish_ns: 0,
+        },
+        sim_time_ns: 0,
+        position_m: [0.0; 3],
+        velocity_m_s: [0.0; 3],
+        attitude_wxyz: [1.0, 0.0, 0.0, 0.0],
+        body_rates_rad_s: [0.0; 3],
+        rotor_speed_rad_s: [0.0; 4],
+        applied_command_rad_s: [0.0; 4],
+        applied_command_seq: 0,
+        wind_force_n: [0.0; 3],
+        flags: 0,
+        reserved: 0,
+    }
+}
+
+fn create(prefix: &str) -> Result<(Node<ipc::Service>, ServiceHandles)> {
+    let n = node(prefix, "bench")?;
+    let mut keep: ServiceHandles = Vec::new();
+    for name in [PING, PONG] {
+        let s = n
+            .service_builder(&ServiceName::new(name).map_err(|e| anyhow::anyhow!("{e:?}"))?)
+            .publish_subscribe::<VehicleState>()
+            .subscriber_max_buffer_size(16)
+            .enable_safe_overflow(true)
+            .create()
+            .map_err(|e| anyhow::anyhow!("creating {name}: {e:?}"))?;
+        keep.push(Box::new(s));
+    }
+    for name in [PING_EV, PONG_EV] {
+        let s = n
+            .service_builder(&ServiceName::new(name).map_err(|e| anyhow::anyhow!("{e:?}"))?)
+            .event()
+            .create()
+            .map_err(|e| anyhow::anyhow!("creating {name}: {e:?}"))?;
+        keep.push(Box::new(s));
+    }
+    Ok((n, keep))
+}
+
+/// The echo side: returns every ping, stamped with its receive time in `source_publish_ns`.
+pub fn pong(prefix: &str, event: bool, core: usize, rounds: u64) -> Result<()> {
+    pin_to_core(core)?;
+    let n = node(prefix, "pong")?;
+    let inbox = Inbox::<VehicleState>::open(&n, PING, event.then_some(PING_EV), 16)?;
+    let outbox = Outbox::<VehicleState>::open(&n, PONG, event.then_some(PONG_EV), false)?;
+    let deadline = now_ns() + 60_000_000_000;
+    let mut done = 0;
+    while done < rounds && now_ns() < deadline {
+        if event {
+            inbox.wait(Duration::from_millis(100))?;
+        }
+        let mut got = Vec::new();
+        inbox.drain(|s, t| {
+            let mut r = *s;
+            r.stamp.source_publish_ns = t;
+            got.push(r);
+        })?;
+        for r in got {
+            outbox.publish(r)?;
+            outbox.wake()?;
+            done += 1;
+        }
+    }
+    Ok(())
+}
+
+/// Round trips and one-way hops of one configuration.
+fn ping_pong(
+    event: bool,
+    ping_core: usize,
+    pong_core: usize,
+    rounds: u64,
+) -> Result<(NsHistogram, NsHistogram)> {
+    let prefix = unique_prefix();
+    let (n, _keep) = create(&prefix)?;
+    let exe = std::env::current_exe()?;
+    let mut child = Command::new(exe)
+        .args([
+            "bench",
+            "pong",
+            "--prefix",
+            &prefix,
+            "--core",
+            &pong_core.to_string(),
+            "--rounds",
+            &rounds.to_string(),
+        ])
+        .args(if event { vec!["--event"] } else { vec![] })
+        .stdin(Stdio::null())
+        .spawn()
+        .context("starting the pong peer")?;
+    pin_to_core(ping_core)?;
+    let outbox = Outbox::<VehicleState>::open(&n, PING, event.then_some(PING_EV), false)?;
+    let inbox = Inbox::<VehicleState>::open(&n, PONG, event.then_some(PONG_EV), 16)?;
+    std::thread::sleep(Duration::from_millis(300)); // let the peer connect
+    let (mut rtt, mut hop) = (NsHistogram::new(), NsHistogram::new());
+    for seq in 0..rounds {
+        let sent = payload(seq);
+        outbox.publish(sent)?;
+        outbox.wake()?;
+        let give_up = now_ns() + 1_000_000_000;
+        loop {
+            if event {
+                inbox.wait(Duration::from_millis(100))?;
+            }
+            let mut back = None;
+            inbox.drain(|s, t| {
+                if s.stamp.seq == seq {
+                    back = Some((*s, t));
+                }
+            })?;
+            if let Some((s, t)) = back {
+                rtt.record(t - s.stamp.publish_ns);
+                hop.record(s.stamp.source_publish_ns.saturating_sub(s.stamp.publish_ns));
+                break;
+            }
+            if now_ns() > give_up {
+                let _ = child.kill();
+                bail!("the pong peer did not answer ping {seq}");
+            }
+        }
+    }
+    let _ = child.wait();
+    Ok((rtt, hop))
+}
+
+fn pct(h: &NsHistogram) -> Value {
+    let p = h.percentiles();
+    json!({ "p50_us": p.p50_ns as f64 / 1e3, "p99_us": p.p99_ns as f64 / 1e3, "max_us": p.max_ns as f64 / 1e3, "count": p.count })
+}
+
+/// Runs the whole latency benchmark; prints a table and returns it as JSON.
+pub fn latency(rounds: u64, load: usize, rig_seconds: f64) -> Result<Value> {
+    let stop = Arc::new(AtomicBool::new(false));
+    let mut load_threads = Vec::new();
+    for _ in 0..load {
+        let stop = stop.clone();
+        load_threads.push(std::thread::spawn(move || {
+            let mut x = 0u64;
+            while !stop.load(Ordering::Relaxed) {
+                x = std::hint::black_box(x.wrapping_mul(6364136223846793005).wrapping_add(1));
+            }
+        }));
+    }
+    let mut out = serde_json::Map::new();
+    println!(
+        "{:<36} {:>10} {:>10} {:>10}",
+        "one-way hop [us]", "p50", "p99", "max"
+    );
+    let line = |label: &str, v: &Value| {
+        println!(
+            "{label:<36} {:>10.1} {:>10.1} {:>10.1}",
+            v["p50_us"].as_f64().unwrap_or(f64::NAN),
+            v["p99_us"].as_f64().unwrap_or(f64::NAN),
+            v["max_us"].as_f64().unwrap_or(f64::NAN)
+        );
+    };
+    for (label, key, event, a, b) in [
+        (
+            "raw iceoryx2, busy-poll, cross-core",
+            "raw_poll_cross_core",
+            false,
+            0,
+            1,
+        ),
+        (
+            "raw iceoryx2, event, same core",
+            "raw_event_same_core",
+            true,
+            0,
+            0,
+        ),
+        (
+            "raw iceoryx2, event, cross-core",
+            "raw_event_cross_core",
+            true,
+            0,
+            1,
+        ),
+    ] {
+        let (rtt, hop) = ping_pong(event, a, b, rounds)?;
+        let v = json!({ "hop": pct(&hop), "round_trip": pct(&rtt) });
+        line(label, &v["hop"]);
+        out.insert(key.into(), v);
+    }
+    // The rig itself: a lockstep run (event wake-ups, one core) for the hop, and a realtime
+    // run for state-to-actuation.
+    let dir = std::env::temp_dir().join(format!("quadrig-bench-latency-{}", std::process::id()));
+    let mut rig_hops = serde_json::Map::new();
+    for (mode, name) in [
+        (rig::config::Mode::Lockstep, "lockstep"),
+        (rig::config::Mode::Realtime, "realtime"),
+    ] {
+        let text = crate::run::DEFAULT_SCENARIO.replace(
+            "duration_s = 20.0",
+            &format!("duration_s = {rig_seconds:.1}"),
+        );
+        std::fs::create_dir_all(&dir)?;
+        let file = dir.join(format!("{name}.toml"));
+        std::fs::write(&file, text)?;
+        let (run_dir, ok) = crate::run::run(&crate::run::RunOptions {
+            scenario: Some(file),
+            mode: Some(mode),
+            out: Some(dir.join(name)),
+            iox_prefix: None,
+            quiet: true,
+        })?;
+        if !ok {
+            bail!("the {name} rig run failed; see {}", run_dir.display());
+        }
+        let s: Value =
+            serde_json::from_str(&std::fs::read_to_string(run_dir.join("summary.json"))?)?;
+        let us = |v: &Value| json!({ "p50_us": v["p50"], "p99_us": v["p99"], "max_us": v["max"] });
+        let hop = us(&s["timing"]["inner-loop"]["hop_latency_us"]);
+        line(&format!("rig state → inner-loop hop, {name}"), &hop);
+        let e2e = us(&s["timing"]["e2e_latency_us"]);
+        line(&format!("rig state → actuation, {name}"), &e2e);
+        let misses: u64 = ["plant", "inner-loop", "outer-loop"]
+            .iter()
+            .map(|p| s["timing"][p]["deadline_misses"].as_u64().unwrap_or(0))
+            .sum();
+        rig_hops.insert(
+            name.into(),
+            json!({ "state_to_inner_hop": hop, "state_to_actuation": e2e, "deadline_misses": misses, "run_dir": run_dir }),
+        );
+        if mode == rig::config::Mode::Realtime {
+            println!(
+                "{:<36} {misses} over {rig_seconds} s",
+                "rig deadline misses, realtime"
+            );
+        }
+    }
+    out.insert("rig".into(), Value::Object(rig_hops));
+    out.insert("background_load_threads".into(), json!(load));
+    stop.store(true, Ordering::Relaxed);
+    for t in load_threads {
+        let _ = t.join();
+    }
+    let raw = out["raw_event_same_core"]["hop"]["p99_us"]
+        .as_f64()
+        .unwrap_or(f64::NAN);
+    let rig_hop = out["rig"]["lockstep"]["state_to_inner_hop"]["p99_us"]
+        .as_f64()
+        .unwrap_or(f64::NAN);
+    println!(
+        "rig hop p99 / raw same-core event hop p99 = {:.2}",
+        rig_hop / raw
+    );
+    Ok(Value::Object(out))
+}
+
+/// Where `rig bench latency --json` writes by default.
+pub fn default_json() -> PathBuf {
+    PathBuf::from("runs").join("bench-latency.json")
+}
