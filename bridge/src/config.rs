@@ -85,9 +85,9 @@ pub enum ActuatorLaw {
 pub struct ActuatorConfig {
     /// Output → speed law; default `thrust-linear`.
     pub law: ActuatorLaw,
-    /// `ω` at `u = 0` [rad/s]; absent: `vehicle.min_rotor_speed_rad_s`.
+    /// `ω` at `u = 0` \[rad/s\]; absent: `vehicle.min_rotor_speed_rad_s`.
     pub min_rotor_speed_rad_s: Option<f64>,
-    /// `ω` at `u = 1` [rad/s]; absent: `vehicle.max_rotor_speed_rad_s`.
+    /// `ω` at `u = 1` \[rad/s\]; absent: `vehicle.max_rotor_speed_rad_s`.
     pub max_rotor_speed_rad_s: Option<f64>,
 }
 
@@ -106,11 +106,11 @@ impl Default for ActuatorConfig {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct GeodeticOrigin {
-    /// Latitude [deg], [-89, 89].
+    /// Latitude \[deg\], [-89, 89].
     pub lat_deg: f64,
-    /// Longitude [deg], [-180, 180].
+    /// Longitude \[deg\], [-180, 180].
     pub lon_deg: f64,
-    /// Altitude above mean sea level [m], [-500, 9000].
+    /// Altitude above mean sea level \[m\], [-500, 9000].
     pub alt_m: f64,
 }
 
@@ -131,37 +131,37 @@ impl Default for GeodeticOrigin {
 pub struct SensorConfig {
     /// RNG seed, any u64; the same seed gives the same noise.
     pub seed: u64,
-    /// Accelerometer noise [m/s²], [0, 10].
+    /// Accelerometer noise \[m/s²\], [0, 10].
     pub accel_noise_m_s2: f64,
-    /// Accelerometer bias [m/s²], FRD.
+    /// Accelerometer bias \[m/s²\], FRD.
     pub accel_bias_m_s2: [f64; 3],
-    /// Gyro noise [rad/s], [0, 1].
+    /// Gyro noise \[rad/s\], [0, 1].
     pub gyro_noise_rad_s: f64,
-    /// Gyro bias [rad/s], FRD.
+    /// Gyro bias \[rad/s\], FRD.
     pub gyro_bias_rad_s: [f64; 3],
-    /// Magnetometer noise [gauss], [0, 1].
+    /// Magnetometer noise \[gauss\], [0, 1].
     pub mag_noise_gauss: f64,
-    /// Magnetometer bias [gauss], FRD.
+    /// Magnetometer bias \[gauss\], FRD.
     pub mag_bias_gauss: [f64; 3],
-    /// Earth field strength [gauss], (0, 1]; default Zürich (WMM ≈ 0.48 G).
+    /// Earth field strength \[gauss\], (0, 1]; default Zürich (WMM ≈ 0.48 G).
     pub mag_strength_gauss: f64,
-    /// Declination [deg] (east of north positive), [-180, 180].
+    /// Declination \[deg\] (east of north positive), [-180, 180].
     pub mag_declination_deg: f64,
-    /// Inclination [deg] (down positive), [-90, 90].
+    /// Inclination \[deg\] (down positive), [-90, 90].
     pub mag_inclination_deg: f64,
-    /// Barometer noise [Pa], [0, 1000].
+    /// Barometer noise \[Pa\], [0, 1000].
     pub baro_noise_pa: f64,
-    /// Barometer bias [Pa].
+    /// Barometer bias \[Pa\].
     pub baro_bias_pa: f64,
-    /// GPS horizontal position noise [m], [0, 100].
+    /// GPS horizontal position noise \[m\], [0, 100].
     pub gps_horizontal_noise_m: f64,
-    /// GPS vertical position noise [m], [0, 100].
+    /// GPS vertical position noise \[m\], [0, 100].
     pub gps_vertical_noise_m: f64,
-    /// GPS velocity noise [m/s], [0, 10].
+    /// GPS velocity noise \[m/s\], [0, 10].
     pub gps_velocity_noise_m_s: f64,
-    /// Reported horizontal accuracy `eph` [m], (0, 100].
+    /// Reported horizontal accuracy `eph` \[m\], (0, 100].
     pub gps_eph_m: f64,
-    /// Reported vertical accuracy `epv` [m], (0, 100].
+    /// Reported vertical accuracy `epv` \[m\], (0, 100].
     pub gps_epv_m: f64,
     /// Reported satellites, [6, 40] (PX4 needs ≥ 6 for a usable fix).
     pub gps_satellites: u8,
@@ -204,19 +204,19 @@ pub struct SimConfig {
     /// Lockstep: an answer must carry `time_usec ≥` the HIL_SENSOR's (PX4 stamps outputs with
     /// its lockstep clock); older answers are skipped. `false`: take the next one.
     pub match_time: bool,
-    /// HIL_SENSOR rate with fresh IMU data [Hz], [50, 1000]; must divide the rig's inner rate.
+    /// HIL_SENSOR rate with fresh IMU data \[Hz\], [50, 1000]; must divide the rig's inner rate.
     pub imu_rate_hz: u32,
-    /// Fresh magnetometer data [Hz], ≤ `imu_rate_hz`.
+    /// Fresh magnetometer data \[Hz\], ≤ `imu_rate_hz`.
     pub mag_rate_hz: u32,
-    /// Fresh barometer data [Hz], ≤ `imu_rate_hz`.
+    /// Fresh barometer data \[Hz\], ≤ `imu_rate_hz`.
     pub baro_rate_hz: u32,
-    /// HIL_GPS rate [Hz], [1, 50].
+    /// HIL_GPS rate \[Hz\], [1, 50].
     pub gps_rate_hz: u32,
-    /// HIL_STATE_QUATERNION (truth) rate [Hz], [0, imu_rate_hz]; 0 disables it.
+    /// HIL_STATE_QUATERNION (truth) rate \[Hz\], [0, imu_rate_hz]; 0 disables it.
     pub state_rate_hz: u32,
-    /// Lockstep: wait at most this long for PX4's answer [ms], [1, 600000].
+    /// Lockstep: wait at most this long for PX4's answer \[ms\], [1, 600000].
     pub actuator_timeout_ms: u64,
-    /// Wait at most this long for PX4 to connect before the run [ms], [0, 3600000].
+    /// Wait at most this long for PX4 to connect before the run \[ms\], [0, 3600000].
     pub connect_timeout_ms: u64,
     /// Our MAVLink system id on this link.
     pub system_id: u8,
@@ -252,7 +252,7 @@ pub struct OffboardConfig {
     /// `127.0.0.1:14580 + instance`; `offboard` binds `0.0.0.0:14580 + instance` and answers
     /// whoever talks to it.
     pub link: Option<Transport>,
-    /// Setpoint stream rate [Hz], [2, 1000] (PX4 needs ≥ 2 Hz before and during OFFBOARD).
+    /// Setpoint stream rate \[Hz\], [2, 1000] (PX4 needs ≥ 2 Hz before and during OFFBOARD).
     pub setpoint_rate_hz: u32,
     /// PX4's system id (`px4-inner`), or ours as a vehicle (`offboard`).
     pub vehicle_system_id: u8,
@@ -260,9 +260,9 @@ pub struct OffboardConfig {
     pub system_id: u8,
     /// Our component id.
     pub component_id: u8,
-    /// Heartbeat / status rate [Hz], [0.2, 50].
+    /// Heartbeat / status rate \[Hz\], [0.2, 50].
     pub heartbeat_rate_hz: f64,
-    /// A link is lost when nothing arrives for this long [ms].
+    /// A link is lost when nothing arrives for this long \[ms\].
     pub link_timeout_ms: u64,
 }
 
@@ -288,7 +288,7 @@ pub struct TelemetryConfig {
     pub enabled: bool,
     /// Transport; absent: UDP from `0.0.0.0:0` to `127.0.0.1:14550` (QGroundControl's port).
     pub link: Option<Transport>,
-    /// ATTITUDE / LOCAL_POSITION_NED / GLOBAL_POSITION_INT rate [Hz], [1, 100].
+    /// ATTITUDE / LOCAL_POSITION_NED / GLOBAL_POSITION_INT rate \[Hz\], [1, 100].
     pub rate_hz: u32,
     /// System id of the rig as a vehicle on this link.
     pub system_id: u8,

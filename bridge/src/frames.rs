@@ -83,7 +83,7 @@ pub fn wxyz_px4_to_rig(q: [f64; 4]) -> Option<[f64; 4]> {
     quat_from_wxyz(q).map(|q| quat_to_wxyz(&attitude_px4_to_rig(&q)))
 }
 
-/// Roll, pitch, yaw (ZYX Tait–Bryan) [rad] of a PX4 (FRD → NED) attitude, as MAVLink ATTITUDE
+/// Roll, pitch, yaw (ZYX Tait–Bryan) \[rad\] of a PX4 (FRD → NED) attitude, as MAVLink ATTITUDE
 /// reports them.
 pub fn euler_ned(q_ned_frd: &UnitQuaternion<f64>) -> [f64; 3] {
     let (r, p, y) = q_ned_frd.euler_angles();

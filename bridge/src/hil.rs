@@ -2,9 +2,9 @@
 //! truth and sensor samples, and HIL_ACTUATOR_CONTROLS into rig rotor speeds.
 //!
 //! Units and frames as PX4's `simulator_mavlink` reads them: HIL_SENSOR body FRD, accel =
-//! specific force [m/s²], gyro [rad/s], mag [gauss], pressure [hPa], temperature [°C];
+//! specific force \[m/s²\], gyro \[rad/s\], mag \[gauss\], pressure \[hPa\], temperature \[°C\];
 //! `fields_updated` groups are set whole (IMU 0x3F, mag 0x1C0, baro 0x1E00; all 0x1FFF).
-//! HIL_GPS lat/lon [degE7], alt [mm] AMSL, eph/epv [cm], velocities [cm/s] NED, cog [cdeg],
+//! HIL_GPS lat/lon \[degE7\], alt \[mm\] AMSL, eph/epv \[cm\], velocities \[cm/s\] NED, cog \[cdeg\],
 //! fix_type 3. HIL_ACTUATOR_CONTROLS `controls[0..4]` are PX4 quad-X motors 1–4 in [0, 1],
 //! mapped onto rig rotors by [`plant::mixer::PX4_TO_RIG`].
 
@@ -97,7 +97,7 @@ pub fn hil_gps(time_us: u64, gps: &GpsSample, cfg: &SensorConfig) -> MavMessage 
 }
 
 /// HIL_STATE_QUATERNION (truth) at `time_us`: attitude FRD → NED, rates FRD, position
-/// geodetic, velocity NED [cm/s], specific force FRD [mG].
+/// geodetic, velocity NED \[cm/s\], specific force FRD \[mG\].
 pub fn hil_state_quaternion(
     time_us: u64,
     t: &Truth,
@@ -143,9 +143,9 @@ pub fn hil_state_quaternion(
 pub struct ActuatorMap {
     /// The law.
     pub law: ActuatorLaw,
-    /// `ω(0)` [rad/s].
+    /// `ω(0)` \[rad/s\].
     pub min_rotor_speed_rad_s: f64,
-    /// `ω(1)` [rad/s].
+    /// `ω(1)` \[rad/s\].
     pub max_rotor_speed_rad_s: f64,
 }
 
@@ -173,9 +173,9 @@ impl ActuatorMap {
 /// A decoded HIL_ACTUATOR_CONTROLS.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Actuators {
-    /// PX4's time of the outputs [µs].
+    /// PX4's time of the outputs \[µs\].
     pub time_us: u64,
-    /// Rotor speeds, rig rotors 1–4 [rad/s].
+    /// Rotor speeds, rig rotors 1–4 \[rad/s\].
     pub rotor_speed_rad_s: [f64; 4],
     /// PX4 reports itself armed (`mode` has MAV_MODE_FLAG_SAFETY_ARMED); disarmed outputs
     /// give `ω_min` on every rotor whatever the values.

@@ -2,7 +2,7 @@
 //! rig's control loops, and streams telemetry to a ground station.
 //!
 //! Pure parts ([`frames`], [`sensors`], [`hil`], [`link`]'s parser, [`config`]) have no clock
-//! and no sockets; [`transport`] owns sockets and serial ports; [`sim`] and [`vehicle`]
+//! and no sockets; [`transport`] owns sockets and serial ports; [`sim`] and the vehicle side
 //! combine them into the protocol endpoints the `bridge` process drives.
 #![warn(missing_docs)]
 

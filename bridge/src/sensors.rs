@@ -15,79 +15,79 @@ use crate::frames::{enu_to_ned, flu_to_frd, quat_from_wxyz, world_to_body};
 /// Truth the sensors sample, in rig frames.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Truth {
-    /// Simulated time [µs].
+    /// Simulated time \[µs\].
     pub time_us: u64,
-    /// Position, world ENU [m].
+    /// Position, world ENU \[m\].
     pub position_m: [f64; 3],
-    /// Velocity, world ENU [m/s].
+    /// Velocity, world ENU \[m/s\].
     pub velocity_m_s: [f64; 3],
-    /// Kinematic acceleration `dv/dt`, world ENU [m/s²] (gravity not included).
+    /// Kinematic acceleration `dv/dt`, world ENU \[m/s²\] (gravity not included).
     pub accel_m_s2: [f64; 3],
     /// Attitude `[w,x,y,z]`, FLU → ENU.
     pub attitude_wxyz: [f64; 4],
-    /// Body rates, FLU [rad/s].
+    /// Body rates, FLU \[rad/s\].
     pub body_rates_rad_s: [f64; 3],
 }
 
 /// Accelerometer and gyro, body FRD.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct ImuSample {
-    /// Specific force `R⊤ (a − g)` [m/s²] (at rest, level: `(0, 0, −g)`).
+    /// Specific force `R⊤ (a − g)` \[m/s²\] (at rest, level: `(0, 0, −g)`).
     pub accel_frd_m_s2: [f64; 3],
-    /// Angular rate [rad/s].
+    /// Angular rate \[rad/s\].
     pub gyro_frd_rad_s: [f64; 3],
 }
 
-/// Magnetometer, body FRD [gauss].
+/// Magnetometer, body FRD \[gauss\].
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct MagSample {
-    /// Field in the body frame [gauss].
+    /// Field in the body frame \[gauss\].
     pub field_frd_gauss: [f64; 3],
 }
 
 /// Barometer.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct BaroSample {
-    /// Static pressure [hPa].
+    /// Static pressure \[hPa\].
     pub pressure_hpa: f64,
-    /// Pressure altitude (ISA) of that pressure [m].
+    /// Pressure altitude (ISA) of that pressure \[m\].
     pub pressure_alt_m: f64,
-    /// Air temperature (ISA) [°C].
+    /// Air temperature (ISA) \[°C\].
     pub temperature_c: f64,
 }
 
 /// GPS fix.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct GpsSample {
-    /// Latitude [deg].
+    /// Latitude \[deg\].
     pub lat_deg: f64,
-    /// Longitude [deg].
+    /// Longitude \[deg\].
     pub lon_deg: f64,
-    /// Altitude above mean sea level [m].
+    /// Altitude above mean sea level \[m\].
     pub alt_m: f64,
-    /// Velocity, NED [m/s].
+    /// Velocity, NED \[m/s\].
     pub vel_ned_m_s: [f64; 3],
 }
 
-/// ISA sea-level pressure [Pa].
+/// ISA sea-level pressure \[Pa\].
 pub const ISA_P0_PA: f64 = 101_325.0;
-/// ISA sea-level temperature [K].
+/// ISA sea-level temperature \[K\].
 pub const ISA_T0_K: f64 = 288.15;
-/// ISA troposphere lapse rate [K/m].
+/// ISA troposphere lapse rate \[K/m\].
 pub const ISA_LAPSE_K_M: f64 = 0.0065;
 const ISA_EXPONENT: f64 = 5.255_877; // g0 M / (R L)
 
-/// ISA troposphere pressure at altitude `h` AMSL [Pa].
+/// ISA troposphere pressure at altitude `h` AMSL \[Pa\].
 pub fn isa_pressure_pa(h_m: f64) -> f64 {
     ISA_P0_PA * (1.0 - ISA_LAPSE_K_M * h_m / ISA_T0_K).powf(ISA_EXPONENT)
 }
 
-/// Inverse of [`isa_pressure_pa`] [m].
+/// Inverse of [`isa_pressure_pa`] \[m\].
 pub fn isa_altitude_m(p_pa: f64) -> f64 {
     ISA_T0_K / ISA_LAPSE_K_M * (1.0 - (p_pa / ISA_P0_PA).powf(1.0 / ISA_EXPONENT))
 }
 
-/// ISA temperature at altitude `h` [K].
+/// ISA temperature at altitude `h` \[K\].
 pub fn isa_temperature_k(h_m: f64) -> f64 {
     ISA_T0_K - ISA_LAPSE_K_M * h_m
 }
@@ -95,7 +95,7 @@ pub fn isa_temperature_k(h_m: f64) -> f64 {
 const WGS84_A: f64 = 6_378_137.0;
 const WGS84_E2: f64 = 6.694_379_990_14e-3;
 
-/// Local NED offset from `origin` [m] → latitude, longitude [deg], altitude AMSL [m]
+/// Local NED offset from `origin` \[m\] → latitude, longitude \[deg\], altitude AMSL \[m\]
 /// (tangent-plane approximation with the WGS84 radii of curvature at the origin; error below
 /// 1 cm within 1 km).
 pub fn ned_to_geodetic(origin: &GeodeticOrigin, ned_m: [f64; 3]) -> (f64, f64, f64) {
@@ -122,7 +122,7 @@ pub fn geodetic_to_ned(
     ]
 }
 
-/// Meridian and prime-vertical radii at the origin, plus its altitude [m].
+/// Meridian and prime-vertical radii at the origin, plus its altitude \[m\].
 fn radii(origin: &GeodeticOrigin) -> (f64, f64) {
     let s = origin.lat_deg.to_radians().sin();
     let w = 1.0 - WGS84_E2 * s * s;
@@ -131,7 +131,7 @@ fn radii(origin: &GeodeticOrigin) -> (f64, f64) {
     (rn + origin.alt_m, re + origin.alt_m)
 }
 
-/// The Earth's field in NED [gauss] from strength, declination and inclination.
+/// The Earth's field in NED \[gauss\] from strength, declination and inclination.
 pub fn field_ned(strength_gauss: f64, declination_deg: f64, inclination_deg: f64) -> [f64; 3] {
     let (d, i) = (declination_deg.to_radians(), inclination_deg.to_radians());
     let h = strength_gauss * i.cos();
@@ -149,7 +149,7 @@ pub struct SensorModel {
 }
 
 impl SensorModel {
-    /// Models with the given noise/bias, origin and local gravity [m/s²].
+    /// Models with the given noise/bias, origin and local gravity \[m/s²\].
     pub fn new(cfg: &SensorConfig, origin: &GeodeticOrigin, gravity_m_s2: f64) -> Self {
         Self {
             mag_ned: field_ned(

@@ -26,7 +26,7 @@ pub struct AccelEstimator {
 }
 
 impl AccelEstimator {
-    /// Acceleration [m/s²] at time `t_ns` with velocity `v` (world frame): backward difference;
+    /// Acceleration \[m/s²\] at time `t_ns` with velocity `v` (world frame): backward difference;
     /// the first call and repeated times give the previous value (0 at first).
     pub fn update(&mut self, t_ns: u64, v: [f64; 3]) -> [f64; 3] {
         if let Some((t0, v0)) = self.prev

@@ -5,7 +5,7 @@
 //! key as a dotted path relative to `[inner]` (e.g. `lqr.q_diag`), the value and the range.
 //!
 //! ```toml
-//! \[inner\]
+//! [inner]
 //! controller = "lqr"              # "pd" | "lqr" | "mpc" | "geometric"
 //! hover_thrust_n = 9.8            # thrust used when the commanded thrust is NaN/Inf
 //!

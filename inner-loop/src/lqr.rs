@@ -66,7 +66,7 @@ pub struct LqrLaw {
     schedule: Schedule,
     /// Schedule factors `f` of the grid, increasing.
     factors: Vec<f64>,
-    /// `gains[j][axis]` at `factors[j]`.
+    /// `gains[j][axis]` at `factors\[j\]`.
     gains: Vec<[AxisGain; 3]>,
     inertia_kg_m2: Vector3<f64>,
     dt_s: f64,

@@ -59,9 +59,9 @@ struct Loop {
     seq: u64,
     last_sim_ns: Option<u64>,
     dt_s: f64,
-    /// Plant step [ns], to date a setpoint by the state it was computed from.
+    /// Plant step \[ns\], to date a setpoint by the state it was computed from.
     plant_dt_ns: u64,
-    /// A setpoint computed from a state older than this is stale [ns of simulated time].
+    /// A setpoint computed from a state older than this is stale \[ns of simulated time\].
     setpoint_timeout_ns: u64,
 }
 

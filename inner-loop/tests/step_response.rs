@@ -187,7 +187,7 @@ fn nonlinear_response(variant: &str, speed_m_s: f64) -> (Metrics, InnerVariant, 
     (metrics(&trace), ctl.variant(), worst_step_s)
 }
 
-/// (config, reference speed, expected variant, max settling time [s], max overshoot [%]).
+/// (config, reference speed, expected variant, max settling time \[s\], max overshoot [%]).
 const CASES: &[(&str, f64, InnerVariant, f64, f64)] = &[
     // The paper's weights (Q = diag(200, 200, 2, 2), R = 1) give an overdamped loop whose slow
     // pole is near −10 rad/s: about 0.40 s to the 2 % band, no overshoot (measured 0.394–0.400 s).

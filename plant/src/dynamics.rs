@@ -22,21 +22,21 @@ use crate::{PlantError, Result};
 /// Physical parameters of the vehicle.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct PlantParams {
-    /// Mass [kg].
+    /// Mass \[kg\].
     pub mass_kg: f64,
-    /// Gravitational acceleration [m/s²].
+    /// Gravitational acceleration \[m/s²\].
     pub gravity_m_s2: f64,
-    /// Principal moments of inertia [kg m²].
+    /// Principal moments of inertia \[kg m²\].
     pub inertia_kg_m2: Vector3<f64>,
     /// Rotor geometry and coefficients of eq. (2).
     pub geometry: RotorGeometry,
-    /// Rotor inertia `I_r` [kg m²].
+    /// Rotor inertia `I_r` \[kg m²\].
     pub rotor_inertia_kg_m2: f64,
-    /// Motor time constant [s]; 0 is an ideal motor.
+    /// Motor time constant \[s\]; 0 is an ideal motor.
     pub motor_time_constant_s: f64,
-    /// Rotor speed limits [rad/s].
+    /// Rotor speed limits \[rad/s\].
     pub min_rotor_speed_rad_s: f64,
-    /// Rotor speed limits [rad/s].
+    /// Rotor speed limits \[rad/s\].
     pub max_rotor_speed_rad_s: f64,
 }
 
@@ -88,7 +88,7 @@ impl PlantParams {
         Ok(())
     }
 
-    /// Rotor speed at which the rotors carry the weight [rad/s].
+    /// Rotor speed at which the rotors carry the weight \[rad/s\].
     pub fn hover_rotor_speed_rad_s(&self) -> f64 {
         (self.mass_kg * self.gravity_m_s2 / (4.0 * self.geometry.thrust_coeff_n_s2)).sqrt()
     }
@@ -97,11 +97,11 @@ impl PlantParams {
 /// Harmonic wind forces `F_i(t) = A_i sin(2π f_i t + φ_i)` in the world frame (Table 3).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Wind {
-    /// Amplitudes [N].
+    /// Amplitudes \[N\].
     pub amplitude_n: Vector3<f64>,
-    /// Frequencies [Hz].
+    /// Frequencies \[Hz\].
     pub frequency_hz: Vector3<f64>,
-    /// Phases [rad].
+    /// Phases \[rad\].
     pub phase_rad: Vector3<f64>,
 }
 
@@ -115,7 +115,7 @@ impl Wind {
         }
     }
 
-    /// The force at time `t_s` [N].
+    /// The force at time `t_s` \[N\].
     pub fn force_n(&self, t_s: f64) -> Vector3<f64> {
         Vector3::from_fn(|i, _| {
             self.amplitude_n[i]
@@ -128,15 +128,15 @@ impl Wind {
 /// The plant's full state.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct PlantState {
-    /// Position, world frame [m].
+    /// Position, world frame \[m\].
     pub position_m: Vector3<f64>,
-    /// Velocity, world frame [m/s].
+    /// Velocity, world frame \[m/s\].
     pub velocity_m_s: Vector3<f64>,
     /// Attitude, body → world.
     pub attitude: UnitQuaternion<f64>,
-    /// Body rates [rad/s].
+    /// Body rates \[rad/s\].
     pub body_rates_rad_s: Vector3<f64>,
-    /// Rotor speeds [rad/s].
+    /// Rotor speeds \[rad/s\].
     pub rotor_speed_rad_s: [f64; 4],
 }
 
@@ -179,7 +179,7 @@ impl Raw {
 /// What one [`Plant::step`] did.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct StepInfo {
-    /// The command after saturation and the non-finite guard [rad/s].
+    /// The command after saturation and the non-finite guard \[rad/s\].
     pub applied_command_rad_s: [f64; 4],
     /// Command entries that were NaN/Inf and were replaced by the current rotor speed.
     pub non_finite_entries: u32,
@@ -230,7 +230,7 @@ impl Plant {
         self.on_ground
     }
 
-    /// Wind force at `t_s` [N].
+    /// Wind force at `t_s` \[N\].
     pub fn wind_force_n(&self, t_s: f64) -> Vector3<f64> {
         self.wind.force_n(t_s)
     }

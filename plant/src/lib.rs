@@ -22,9 +22,9 @@ pub enum PlantError {
     /// The rotors at full speed cannot carry the weight.
     #[error("maximum thrust {max_thrust_n:.2} N does not exceed the weight {weight_n:.2} N")]
     CannotHover {
-        /// Maximum collective thrust [N].
+        /// Maximum collective thrust \[N\].
         max_thrust_n: f64,
-        /// Weight [N].
+        /// Weight \[N\].
         weight_n: f64,
     },
 }

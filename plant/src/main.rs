@@ -169,7 +169,7 @@ impl Held {
     }
 }
 
-/// Runs the plant's cycles; returns the simulated time reached [ns].
+/// Runs the plant's cycles; returns the simulated time reached \[ns\].
 #[allow(clippy::too_many_arguments)]
 fn cycle(
     proc: &Process,

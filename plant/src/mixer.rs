@@ -29,13 +29,13 @@ pub const ROTOR_SIGNS: [(f64, f64); 4] = [(1.0, 1.0), (-1.0, 1.0), (-1.0, -1.0),
 /// Yaw reaction sign of each rotor: +1 for a clockwise rotor (1, 3), −1 for counter-clockwise.
 pub const ROTOR_YAW_SIGN: [f64; 4] = [1.0, -1.0, 1.0, -1.0];
 
-/// For PX4 motor index `j` (0-based, quad-X order), `PX4_TO_RIG[j]` is our 0-based rotor index.
+/// For PX4 motor index `j` (0-based, quad-X order), `PX4_TO_RIG\[j\]` is our 0-based rotor index.
 pub const PX4_TO_RIG: [usize; 4] = [3, 1, 0, 2];
 
 /// The geometric and aerodynamic constants of eq. (2).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct RotorGeometry {
-    /// Distance from a rotor axis to the centre of mass, `l` [m].
+    /// Distance from a rotor axis to the centre of mass, `l` \[m\].
     pub arm_length_m: f64,
     /// Thrust coefficient `b` [N s²]: thrust of one rotor is `b ω²`.
     pub thrust_coeff_n_s2: f64,
@@ -45,7 +45,7 @@ pub struct RotorGeometry {
 
 impl RotorGeometry {
     /// The mixer matrix `M` of eq. (2): `[U1, U2, U3, U4]ᵀ = M · [ω1², ω2², ω3², ω4²]ᵀ`,
-    /// with `U1` the collective thrust [N] and `U2..U4` the body torques about x, y, z [N m].
+    /// with `U1` the collective thrust \[N\] and `U2..U4` the body torques about x, y, z \[N m\].
     pub fn mixer_matrix(&self) -> Matrix4<f64> {
         let b = self.thrust_coeff_n_s2;
         let a = self.arm_length_m * std::f64::consts::FRAC_1_SQRT_2;
@@ -61,14 +61,14 @@ impl RotorGeometry {
         m
     }
 
-    /// Collective thrust [N] and body torque [N m] produced by the given rotor speeds [rad/s].
+    /// Collective thrust \[N\] and body torque \[N m\] produced by the given rotor speeds \[rad/s\].
     pub fn wrench_from_speeds(&self, speeds_rad_s: &[f64; 4]) -> (f64, Vector3<f64>) {
         let sq = Vector4::from_iterator(speeds_rad_s.iter().map(|w| w * w));
         let u = self.mixer_matrix() * sq;
         (u[0], Vector3::new(u[1], u[2], u[3]))
     }
 
-    /// Sum of signed rotor speeds `ω_sum = ω1 − ω2 + ω3 − ω4` [rad/s] of eq. (1), which sets the
+    /// Sum of signed rotor speeds `ω_sum = ω1 − ω2 + ω3 − ω4` \[rad/s\] of eq. (1), which sets the
     /// rotor gyroscopic torque. With our spin directions the rotors' total angular momentum about
     /// body z is `−I_r ω_sum`.
     pub fn omega_sum(speeds_rad_s: &[f64; 4]) -> f64 {

@@ -69,7 +69,7 @@ pub struct Scenario<O, I> {
 pub struct RunConfig {
     /// Scenario name, used in run directory names.
     pub name: String,
-    /// Simulated duration [s], (0, 3600].
+    /// Simulated duration \[s\], (0, 3600].
     pub duration_s: f64,
     /// Default timing mode; `rig run --mode` overrides it.
     pub mode: Mode,
@@ -79,11 +79,11 @@ pub struct RunConfig {
 #[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Rates {
-    /// Plant integration rate [Hz], [100, 10000].
+    /// Plant integration rate \[Hz\], [100, 10000].
     pub plant_hz: u32,
-    /// Inner (attitude) loop rate [Hz]; divides `plant_hz`.
+    /// Inner (attitude) loop rate \[Hz\]; divides `plant_hz`.
     pub inner_hz: u32,
-    /// Outer (position) loop rate [Hz]; divides `plant_hz` and is at most `inner_hz`.
+    /// Outer (position) loop rate \[Hz\]; divides `plant_hz` and is at most `inner_hz`.
     pub outer_hz: u32,
 }
 
@@ -96,7 +96,7 @@ impl Rates {
     pub fn outer_ratio(&self) -> u64 {
         u64::from(self.plant_hz / self.outer_hz)
     }
-    /// Plant step [ns].
+    /// Plant step \[ns\].
     pub fn plant_period_ns(&self) -> u64 {
         1_000_000_000 / u64::from(self.plant_hz)
     }
@@ -114,13 +114,13 @@ pub struct RealtimeConfig {
     pub outer_core: usize,
     /// Core the supervisor (recorder) is pinned to.
     pub supervisor_core: usize,
-    /// Offset of the inner loop's cycle grid after the plant's [µs], below the inner period.
+    /// Offset of the inner loop's cycle grid after the plant's \[µs\], below the inner period.
     pub inner_phase_us: u64,
-    /// Offset of the outer loop's cycle grid after the plant's [µs], below the outer period.
+    /// Offset of the outer loop's cycle grid after the plant's \[µs\], below the outer period.
     pub outer_phase_us: u64,
-    /// A cycle that starts later than this after its scheduled time is a deadline miss [µs].
+    /// A cycle that starts later than this after its scheduled time is a deadline miss \[µs\].
     pub start_tolerance_us: u64,
-    /// Delay from the start command to the first cycle of every process [ms], [1, 5000].
+    /// Delay from the start command to the first cycle of every process \[ms\], [1, 5000].
     pub start_delay_ms: u64,
     /// SCHED_FIFO priority of the plant and loops, [0, 99]; 0 keeps SCHED_OTHER. Where the
     /// system refuses it, the process log says so and the run goes on under SCHED_OTHER.
@@ -134,7 +134,7 @@ pub struct LockstepConfig {
     /// Core every process is pinned to in lockstep mode: the processes take turns, and a
     /// wake-up on the same core costs ~10 µs here against ~90 µs across cores (DESIGN.md).
     pub core: usize,
-    /// A loop that has not answered within this time aborts the run [ms], [10, 600000].
+    /// A loop that has not answered within this time aborts the run \[ms\], [10, 600000].
     pub answer_timeout_ms: u64,
 }
 
@@ -142,38 +142,38 @@ pub struct LockstepConfig {
 #[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Vehicle {
-    /// Mass [kg], (0, 100].
+    /// Mass \[kg\], (0, 100].
     pub mass_kg: f64,
-    /// Gravitational acceleration [m/s²], (0, 20].
+    /// Gravitational acceleration \[m/s²\], (0, 20].
     pub gravity_m_s2: f64,
-    /// Principal moments of inertia `[Ixx, Iyy, Izz]` [kg m²], each > 0.
+    /// Principal moments of inertia `[Ixx, Iyy, Izz]` \[kg m²\], each > 0.
     pub inertia_kg_m2: [f64; 3],
-    /// Rotor axis to centre of mass, `l` of eq. (2) [m], (0, 5].
+    /// Rotor axis to centre of mass, `l` of eq. (2) \[m\], (0, 5].
     pub arm_length_m: f64,
-    /// Thrust coefficient `b` of eq. (2) [N s²], > 0.
+    /// Thrust coefficient `b` of eq. (2) \[N s²\], > 0.
     pub thrust_coeff_n_s2: f64,
-    /// Yaw drag coefficient `d` of eq. (2) [N m s²], > 0.
+    /// Yaw drag coefficient `d` of eq. (2) \[N m s²\], > 0.
     pub drag_coeff_nm_s2: f64,
-    /// Rotor inertia `I_r` of eq. (1) [kg m²], ≥ 0.
+    /// Rotor inertia `I_r` of eq. (1) \[kg m²\], ≥ 0.
     pub rotor_inertia_kg_m2: f64,
-    /// First-order motor time constant [s], [0, 1]; 0 means an ideal motor.
+    /// First-order motor time constant \[s\], [0, 1]; 0 means an ideal motor.
     pub motor_time_constant_s: f64,
-    /// Lowest rotor speed [rad/s], ≥ 0.
+    /// Lowest rotor speed \[rad/s\], ≥ 0.
     pub min_rotor_speed_rad_s: f64,
-    /// Highest rotor speed [rad/s], above the hover speed.
+    /// Highest rotor speed \[rad/s\], above the hover speed.
     pub max_rotor_speed_rad_s: f64,
 }
 
 impl Vehicle {
-    /// Rotor speed at which the four rotors carry the weight [rad/s].
+    /// Rotor speed at which the four rotors carry the weight \[rad/s\].
     pub fn hover_rotor_speed_rad_s(&self) -> f64 {
         (self.mass_kg * self.gravity_m_s2 / (4.0 * self.thrust_coeff_n_s2)).sqrt()
     }
-    /// Largest collective thrust [N].
+    /// Largest collective thrust \[N\].
     pub fn max_thrust_n(&self) -> f64 {
         4.0 * self.thrust_coeff_n_s2 * self.max_rotor_speed_rad_s.powi(2)
     }
-    /// Smallest collective thrust [N].
+    /// Smallest collective thrust \[N\].
     pub fn min_thrust_n(&self) -> f64 {
         4.0 * self.thrust_coeff_n_s2 * self.min_rotor_speed_rad_s.powi(2)
     }
@@ -183,13 +183,13 @@ impl Vehicle {
 #[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct InitialState {
-    /// Position [m]; z ≥ 0 (the ground is z = 0).
+    /// Position \[m\]; z ≥ 0 (the ground is z = 0).
     pub position_m: [f64; 3],
-    /// Velocity [m/s].
+    /// Velocity \[m/s\].
     pub velocity_m_s: [f64; 3],
-    /// Roll, pitch, yaw (ZYX) [deg].
+    /// Roll, pitch, yaw (ZYX) \[deg\].
     pub attitude_rpy_deg: [f64; 3],
-    /// Rotor speed of all four rotors at t = 0 [rad/s], within the rotor speed limits.
+    /// Rotor speed of all four rotors at t = 0 \[rad/s\], within the rotor speed limits.
     pub rotor_speed_rad_s: f64,
 }
 
@@ -199,22 +199,22 @@ pub struct InitialState {
 pub enum ReferenceConfig {
     /// The paper's helix: `x = r sin(ωt)`, `y = r cos(ωt)`, `z = z0 + c t`, constant yaw.
     Helix {
-        /// Radius `r` [m], > 0.
+        /// Radius `r` \[m\], > 0.
         radius_m: f64,
-        /// Angular rate `ω` [rad/s] (the paper: π/5).
+        /// Angular rate `ω` \[rad/s\] (the paper: π/5).
         angular_rate_rad_s: f64,
-        /// Climb rate `c` [m/s].
+        /// Climb rate `c` \[m/s\].
         climb_rate_m_s: f64,
-        /// Height at t = 0 [m].
+        /// Height at t = 0 \[m\].
         start_height_m: f64,
-        /// Yaw [rad].
+        /// Yaw \[rad\].
         yaw_rad: f64,
     },
     /// Hold a fixed point.
     Hover {
-        /// Position [m].
+        /// Position \[m\].
         position_m: [f64; 3],
-        /// Yaw [rad].
+        /// Yaw \[rad\].
         yaw_rad: f64,
     },
 }
@@ -226,9 +226,9 @@ pub enum ReferenceConfig {
 #[serde(deny_unknown_fields)]
 pub struct FailsafeConfig {
     /// The inner loop holds a level attitude at hover thrust when the newest attitude setpoint
-    /// was computed from a state older than this [ms], [1, 10000].
+    /// was computed from a state older than this \[ms\], [1, 10000].
     pub setpoint_timeout_ms: u64,
-    /// The plant holds the last motor command while it is younger than this [ms] and then
+    /// The plant holds the last motor command while it is younger than this \[ms\] and then
     /// cuts the motors to the minimum rotor speed, [1, 10000].
     pub command_timeout_ms: u64,
 }
@@ -239,11 +239,11 @@ pub struct FailsafeConfig {
 pub struct WindConfig {
     /// Apply the wind forces.
     pub enabled: bool,
-    /// Amplitudes `A` per world axis [N], each ≥ 0.
+    /// Amplitudes `A` per world axis \[N\], each ≥ 0.
     pub amplitude_n: [f64; 3],
-    /// Frequencies `f` [Hz], each ≥ 0.
+    /// Frequencies `f` \[Hz\], each ≥ 0.
     pub frequency_hz: [f64; 3],
-    /// Phases `φ` [rad].
+    /// Phases `φ` \[rad\].
     pub phase_rad: [f64; 3],
 }
 

@@ -9,7 +9,7 @@
 
 use crate::error::{Result, RigError};
 
-/// Now on CLOCK_MONOTONIC [ns], the clock every stamp uses.
+/// Now on CLOCK_MONOTONIC \[ns\], the clock every stamp uses.
 pub fn now_ns() -> u64 {
     let mut ts = libc::timespec {
         tv_sec: 0,
@@ -47,14 +47,14 @@ pub fn sleep_until_ns(deadline_ns: u64) {
 pub struct Tick {
     /// Cycle index from 0.
     pub index: u64,
-    /// When the cycle was due [ns].
+    /// When the cycle was due \[ns\].
     pub scheduled_ns: u64,
-    /// When the process actually woke [ns].
+    /// When the process actually woke \[ns\].
     pub woke_ns: u64,
 }
 
 impl Tick {
-    /// Start lateness against the schedule [ns].
+    /// Start lateness against the schedule \[ns\].
     pub fn lateness_ns(&self) -> u64 {
         self.woke_ns.saturating_sub(self.scheduled_ns)
     }
@@ -82,7 +82,7 @@ impl CycleTimer {
         }
     }
 
-    /// Period [ns].
+    /// Period \[ns\].
     pub fn period_ns(&self) -> u64 {
         self.period_ns
     }

@@ -6,11 +6,11 @@ use serde::Serialize;
 /// One sample of the tracked quantities.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct TrackingSample {
-    /// Simulated time [s].
+    /// Simulated time \[s\].
     pub t_s: f64,
-    /// Position error `p − p_ref` [m].
+    /// Position error `p − p_ref` \[m\].
     pub error_m: [f64; 3],
-    /// Actuator command (rotor speeds) [rad/s].
+    /// Actuator command (rotor speeds) \[rad/s\].
     pub command_rad_s: [f64; 4],
 }
 
@@ -40,17 +40,17 @@ impl Axes {
 pub struct Tracking {
     /// Samples in the window.
     pub samples: usize,
-    /// Mean signed error per axis [m].
+    /// Mean signed error per axis \[m\].
     pub mean_m: Axes,
-    /// Mean absolute error per axis, eq. (59)–(61) [m].
+    /// Mean absolute error per axis, eq. (59)–(61) \[m\].
     pub mae_m: Axes,
-    /// Error variance per axis (population) [m²].
+    /// Error variance per axis (population) \[m²\].
     pub variance_m2: Axes,
-    /// Root mean square of the 3-D error norm, eq. (63) [m].
+    /// Root mean square of the 3-D error norm, eq. (63) \[m\].
     pub rmse_m: f64,
-    /// Largest 3-D error norm, eq. (62) [m].
+    /// Largest 3-D error norm, eq. (62) \[m\].
     pub max_err_m: f64,
-    /// Mean 1-norm of the rotor speed command, eq. (64) [rad/s].
+    /// Mean 1-norm of the rotor speed command, eq. (64) \[rad/s\].
     pub control_effort_rad_s: f64,
 }
 

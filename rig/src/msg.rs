@@ -55,23 +55,23 @@ pub mod state_flags {
 pub struct VehicleState {
     /// `seq` is the plant step `k`; the source of a state is the state itself.
     pub stamp: Stamp,
-    /// Simulated time `k · dt` [ns].
+    /// Simulated time `k · dt` \[ns\].
     pub sim_time_ns: u64,
-    /// Position in the world frame [m].
+    /// Position in the world frame \[m\].
     pub position_m: [f64; 3],
-    /// Velocity in the world frame [m/s].
+    /// Velocity in the world frame \[m/s\].
     pub velocity_m_s: [f64; 3],
     /// Attitude quaternion `[w, x, y, z]`, body → world.
     pub attitude_wxyz: [f64; 4],
-    /// Body angular rates `[p, q, r]` [rad/s].
+    /// Body angular rates `[p, q, r]` \[rad/s\].
     pub body_rates_rad_s: [f64; 3],
-    /// Rotor speeds, rotors 1–4 (numbering in `plant::mixer`) [rad/s].
+    /// Rotor speeds, rotors 1–4 (numbering in `plant::mixer`) \[rad/s\].
     pub rotor_speed_rad_s: [f64; 4],
-    /// Rotor speed command the plant applied over the step that ended at this state [rad/s].
+    /// Rotor speed command the plant applied over the step that ended at this state \[rad/s\].
     pub applied_command_rad_s: [f64; 4],
     /// Sequence number of the motor command applied over that step ([`NO_SEQ`] if none yet).
     pub applied_command_seq: u64,
-    /// Wind force acting on the vehicle at this time, world frame [N].
+    /// Wind force acting on the vehicle at this time, world frame \[N\].
     pub wind_force_n: [f64; 3],
     /// Bit set of [`state_flags`].
     pub flags: u32,
@@ -86,19 +86,19 @@ pub struct VehicleState {
 pub struct AttitudeSetpoint {
     /// Identity and source state.
     pub stamp: Stamp,
-    /// Collective thrust `U1` [N].
+    /// Collective thrust `U1` \[N\].
     pub thrust_n: f64,
     /// Desired attitude `[w, x, y, z]`, body → world.
     pub attitude_wxyz: [f64; 4],
-    /// Feed-forward yaw rate [rad/s].
+    /// Feed-forward yaw rate \[rad/s\].
     pub yaw_rate_rad_s: f64,
-    /// Norm of the reference velocity at this time [m/s] (inner-loop gain scheduling).
+    /// Norm of the reference velocity at this time \[m/s\] (inner-loop gain scheduling).
     pub reference_speed_m_s: f64,
     /// Which outer controller ran (`outer_loop::OuterVariant::as_u32`).
     pub controller: u32,
     /// Outcome of this step (`outer_loop::OuterStatus` as u32: 0 ok, 1 solver fallback, 2 non-finite).
     pub status: u32,
-    /// Compute time of this step [ns].
+    /// Compute time of this step \[ns\].
     pub compute_ns: u64,
 }
 
@@ -109,20 +109,20 @@ pub struct AttitudeSetpoint {
 pub struct MotorCommand {
     /// Identity and source state.
     pub stamp: Stamp,
-    /// Commanded rotor speeds, rotors 1–4 [rad/s].
+    /// Commanded rotor speeds, rotors 1–4 \[rad/s\].
     pub rotor_speed_rad_s: [f64; 4],
     /// Wrench the controller asked for before allocation: `[U1 N, τx N m, τy N m, τz N m]`.
     pub wrench: [f64; 4],
     /// Sequence number of the attitude setpoint used ([`NO_SEQ`] if none).
     pub setpoint_seq: u64,
-    /// Publish time of the plant state that setpoint was computed from [ns] (0 if none): the
+    /// Publish time of the plant state that setpoint was computed from \[ns\] (0 if none): the
     /// start of the state → outer → inner → plant path.
     pub setpoint_source_publish_ns: u64,
     /// Which inner controller ran (`inner_loop::InnerVariant::as_u32`).
     pub controller: u32,
     /// Outcome of this step (0 ok, 1 solver fallback, 2 non-finite, 3 stale setpoint).
     pub status: u32,
-    /// Compute time of this step [ns].
+    /// Compute time of this step \[ns\].
     pub compute_ns: u64,
 }
 
@@ -177,22 +177,22 @@ pub mod phase {
     pub const FAILED: u32 = 4;
 }
 
-/// Summary of a latency/duration distribution [ns].
+/// Summary of a latency/duration distribution \[ns\].
 #[repr(C)]
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, ZeroCopySend)]
 #[type_name("quadrig::Percentiles")]
 pub struct Percentiles {
     /// Number of recorded values.
     pub count: u64,
-    /// Median [ns].
+    /// Median \[ns\].
     pub p50_ns: u64,
-    /// 90th percentile [ns].
+    /// 90th percentile \[ns\].
     pub p90_ns: u64,
-    /// 99th percentile [ns].
+    /// 99th percentile \[ns\].
     pub p99_ns: u64,
-    /// 99.9th percentile [ns].
+    /// 99.9th percentile \[ns\].
     pub p999_ns: u64,
-    /// Maximum [ns].
+    /// Maximum \[ns\].
     pub max_ns: u64,
 }
 
@@ -223,7 +223,7 @@ pub struct ProcessStatus {
     pub non_finite: u64,
     /// Cycles spent in a failsafe (inner: stale setpoint; plant: held or cut motor command).
     pub failsafe_cycles: u64,
-    /// Simulated time of the newest state this process handled [ns].
+    /// Simulated time of the newest state this process handled \[ns\].
     pub sim_time_ns: u64,
     /// Compute time per cycle.
     pub compute: Percentiles,

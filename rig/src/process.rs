@@ -57,7 +57,7 @@ pub struct Process {
     last_report_ns: Cell<u64>,
 }
 
-/// Interval of the periodic status reports [ns].
+/// Interval of the periodic status reports \[ns\].
 pub const REPORT_INTERVAL_NS: u64 = 500_000_000;
 
 impl Process {

@@ -5,18 +5,18 @@ use crate::config::ReferenceConfig;
 /// Reference position, velocity, acceleration and yaw at one instant (world frame, z up).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct ReferencePoint {
-    /// Position [m].
+    /// Position \[m\].
     pub position_m: [f64; 3],
-    /// Velocity [m/s].
+    /// Velocity \[m/s\].
     pub velocity_m_s: [f64; 3],
-    /// Acceleration [m/s²].
+    /// Acceleration \[m/s²\].
     pub acceleration_m_s2: [f64; 3],
-    /// Yaw [rad].
+    /// Yaw \[rad\].
     pub yaw_rad: f64,
 }
 
 impl ReferencePoint {
-    /// Norm of the reference velocity [m/s].
+    /// Norm of the reference velocity \[m/s\].
     pub fn speed_m_s(&self) -> f64 {
         self.velocity_m_s.iter().map(|v| v * v).sum::<f64>().sqrt()
     }

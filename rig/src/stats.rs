@@ -5,7 +5,7 @@ use hdrhistogram::Histogram;
 
 use crate::msg::Percentiles;
 
-/// Highest value a histogram tracks [ns] (60 s); larger values saturate.
+/// Highest value a histogram tracks \[ns\] (60 s); larger values saturate.
 const MAX_NS: u64 = 60_000_000_000;
 
 /// One HDR histogram of nanosecond values (3 significant digits).
@@ -27,7 +27,7 @@ impl NsHistogram {
         Self(Histogram::new_with_bounds(1, MAX_NS, 3).ok())
     }
 
-    /// Records one value [ns], saturating at 60 s.
+    /// Records one value \[ns\], saturating at 60 s.
     pub fn record(&mut self, ns: u64) {
         if let Some(h) = &mut self.0 {
             h.saturating_record(ns.min(MAX_NS));
@@ -77,11 +77,11 @@ impl NsHistogram {
 pub struct Miss {
     /// Cycle index.
     pub cycle: u64,
-    /// When the cycle was due [ns].
+    /// When the cycle was due \[ns\].
     pub scheduled_ns: u64,
-    /// When it started [ns].
+    /// When it started \[ns\].
     pub started_ns: u64,
-    /// When its work ended [ns].
+    /// When its work ended \[ns\].
     pub ended_ns: u64,
 }
 

@@ -40,7 +40,7 @@ pub struct ExperimentFile {
     /// One line describing the experiment, shown at the top of `report.md`.
     #[serde(default)]
     pub description: Option<String>,
-    /// Simulated duration of every case [s]; replaces `run.duration_s` of the base files.
+    /// Simulated duration of every case \[s\]; replaces `run.duration_s` of the base files.
     pub duration_s: f64,
     /// The scenarios, each a base scenario file.
     pub scenarios: Vec<ScenarioEntry>,
@@ -57,7 +57,7 @@ pub struct ExperimentFile {
     pub effects: Vec<Effect>,
 }
 
-/// `[[scenarios]]`
+/// `[\[scenarios\]]`
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ScenarioEntry {
@@ -67,7 +67,7 @@ pub struct ScenarioEntry {
     pub base: PathBuf,
 }
 
-/// `[[pairs]]`: one outer/inner controller combination.
+/// `[\[pairs\]]`: one outer/inner controller combination.
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct PairEntry {
@@ -140,7 +140,7 @@ pub enum Compare {
     Ordering,
 }
 
-/// `[[paper.columns]]`
+/// `[\[paper.columns\]]`
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct PaperColumn {
@@ -150,7 +150,7 @@ pub struct PaperColumn {
     pub metric: Metric,
 }
 
-/// `[[effects]]`: what one change does, `with` compared with `base`.
+/// `[\[effects\]]`: what one change does, `with` compared with `base`.
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Effect {
@@ -165,55 +165,55 @@ pub struct Effect {
 /// The tracking metrics of one run (all from `summary.json`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
 pub enum Metric {
-    /// Signed mean error, x [m].
+    /// Signed mean error, x \[m\].
     #[serde(rename = "mean_x")]
     MeanX,
-    /// Signed mean error, y [m].
+    /// Signed mean error, y \[m\].
     #[serde(rename = "mean_y")]
     MeanY,
-    /// Signed mean error, z [m].
+    /// Signed mean error, z \[m\].
     #[serde(rename = "mean_z")]
     MeanZ,
-    /// Mean absolute error, x [m] (eq. 59).
+    /// Mean absolute error, x \[m\] (eq. 59).
     #[serde(rename = "mae_x")]
     MaeX,
-    /// Mean absolute error, y [m] (eq. 60).
+    /// Mean absolute error, y \[m\] (eq. 60).
     #[serde(rename = "mae_y")]
     MaeY,
-    /// Mean absolute error, z [m] (eq. 61).
+    /// Mean absolute error, z \[m\] (eq. 61).
     #[serde(rename = "mae_z")]
     MaeZ,
-    /// Error variance, x [m²].
+    /// Error variance, x \[m²\].
     #[serde(rename = "var_x")]
     VarX,
-    /// Error variance, y [m²].
+    /// Error variance, y \[m²\].
     #[serde(rename = "var_y")]
     VarY,
-    /// Error variance, z [m²].
+    /// Error variance, z \[m²\].
     #[serde(rename = "var_z")]
     VarZ,
-    /// RMSE of the 3-D error [m] (eq. 63).
+    /// RMSE of the 3-D error \[m\] (eq. 63).
     #[serde(rename = "rmse")]
     Rmse,
-    /// Largest 3-D error [m] (eq. 62).
+    /// Largest 3-D error \[m\] (eq. 62).
     #[serde(rename = "max_err")]
     MaxErr,
-    /// Mean 1-norm of the rotor speed command [rad/s] (eq. 64).
+    /// Mean 1-norm of the rotor speed command \[rad/s\] (eq. 64).
     #[serde(rename = "effort")]
     Effort,
-    /// MAE x after the first 5 s [m].
+    /// MAE x after the first 5 s \[m\].
     #[serde(rename = "mae5_x")]
     Mae5X,
-    /// MAE y after the first 5 s [m].
+    /// MAE y after the first 5 s \[m\].
     #[serde(rename = "mae5_y")]
     Mae5Y,
-    /// MAE z after the first 5 s [m].
+    /// MAE z after the first 5 s \[m\].
     #[serde(rename = "mae5_z")]
     Mae5Z,
-    /// RMSE after the first 5 s [m].
+    /// RMSE after the first 5 s \[m\].
     #[serde(rename = "rmse5")]
     Rmse5,
-    /// Largest 3-D error after the first 5 s [m].
+    /// Largest 3-D error after the first 5 s \[m\].
     #[serde(rename = "max_err5")]
     MaxErr5,
 }
@@ -615,11 +615,11 @@ pub struct CaseResult {
     pub ok: bool,
     /// Why it failed, if it did.
     pub failure: Option<String>,
-    /// Wall time of the run [s].
+    /// Wall time of the run \[s\].
     pub wall_s: f64,
     /// Metric values in [`Metric::ALL`] order (NaN if missing).
     pub values: [f64; Metric::ALL.len()],
-    /// Compute time p50 and max per process in [`PROCESSES`] order [µs].
+    /// Compute time p50 and max per process in [`PROCESSES`] order \[µs\].
     pub compute_us: [[f64; 2]; 3],
     /// Fallbacks of the inner and outer loops (e.g. MPC not solved).
     pub fallbacks: [f64; 2],
@@ -1226,7 +1226,7 @@ impl ReportCtx<'_> {
         if best_ours != best_paper {
             let list = |m: &BTreeMap<usize, usize>| {
                 let mut v: Vec<(usize, usize)> = m.iter().map(|(p, n)| (*p, *n)).collect();
-                v.sort_by(|a, b| b.1.cmp(&a.1));
+                v.sort_by_key(|x| std::cmp::Reverse(x.1));
                 v.iter()
                     .map(|(p, n)| format!("{} in {n}", self.exp.pairs[*p].label))
                     .collect::<Vec<_>>()
@@ -1343,7 +1343,7 @@ impl ReportCtx<'_> {
         }
     }
 
-    /// Standard deviation of the paired relative difference over Monte Carlo runs [%]
+    /// Standard deviation of the paired relative difference over Monte Carlo runs \[%\]
     /// (common random numbers: run k of both pairs saw the same wind).
     fn paired_noise(&self, scenario: usize, b: usize, w: usize, m: Metric) -> Option<f64> {
         if self.runs < 2 {

@@ -2,8 +2,8 @@
 //! over iceoryx2, runs scenarios, and writes run directories.
 
 mod bench;
-mod latency;
 mod experiment;
+mod latency;
 mod plots;
 mod recorder;
 mod report;
@@ -131,7 +131,15 @@ fn main() -> ExitCode {
         Cmd::Experiment { file, out } => {
             experiment::experiment(&experiment::ExperimentOptions { file, out })
         }
-        Cmd::Bench { what: BenchCmd::Latency { rounds, load, rig_seconds, json } } => (|| {
+        Cmd::Bench {
+            what:
+                BenchCmd::Latency {
+                    rounds,
+                    load,
+                    rig_seconds,
+                    json,
+                },
+        } => (|| {
             let table = latency::latency(rounds, load, rig_seconds)?;
             let path = json.unwrap_or_else(latency::default_json);
             if let Some(dir) = path.parent() {
@@ -141,9 +149,15 @@ fn main() -> ExitCode {
             println!("wrote {}", path.display());
             Ok(true)
         })(),
-        Cmd::Bench { what: BenchCmd::Pong { prefix, core, rounds, event } } => {
-            latency::pong(&prefix, event, core, rounds).map(|()| true)
-        }
+        Cmd::Bench {
+            what:
+                BenchCmd::Pong {
+                    prefix,
+                    core,
+                    rounds,
+                    event,
+                },
+        } => latency::pong(&prefix, event, core, rounds).map(|()| true),
         Cmd::Bench {
             what: BenchCmd::Controllers { scenario, json },
         } => (|| {

@@ -78,13 +78,13 @@ fn ensure_font() -> Result<()> {
 pub struct Trace {
     /// Pair label.
     pub label: String,
-    /// Time [s].
+    /// Time \[s\].
     pub t: Vec<f64>,
-    /// Reference position x, y, z [m].
+    /// Reference position x, y, z \[m\].
     pub reference: [Vec<f64>; 3],
-    /// Position x, y, z [m].
+    /// Position x, y, z \[m\].
     pub position: [Vec<f64>; 3],
-    /// Rotor speeds 1–4 [rad/s].
+    /// Rotor speeds 1–4 \[rad/s\].
     pub rotors: [Vec<f64>; 4],
 }
 
@@ -252,11 +252,11 @@ impl Figure for Helix3d<'_> {
                 })
                 .collect();
             chart
-                .draw_series(LineSeries::new(pts, BLACK.stroke_width(3)))
+                .draw_series(LineSeries::new(pts, BLACK.stroke_width(2)))
                 .map_err(pe)?
                 .label("reference")
                 .legend(|(x, y)| {
-                    PathElement::new(vec![(x, y), (x + 24, y)], BLACK.stroke_width(3))
+                    PathElement::new(vec![(x, y), (x + 24, y)], BLACK.stroke_width(2))
                 });
         }
         for (i, t) in self.traces.iter().enumerate() {

@@ -42,7 +42,7 @@ pub struct Recorder {
     line: String,
 }
 
-/// ZYX roll, pitch, yaw of a `[w, x, y, z]` quaternion [rad].
+/// ZYX roll, pitch, yaw of a `[w, x, y, z]` quaternion \[rad\].
 fn rpy(q: &[f64; 4]) -> (f64, f64, f64) {
     let [w, x, y, z] = *q;
     let roll = (2.0 * (w * x + y * z)).atan2(1.0 - 2.0 * (x * x + y * y));
