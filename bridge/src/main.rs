@@ -19,7 +19,7 @@ use bridge::sensors::Truth;
 use bridge::sim::{AccelEstimator, SimLink};
 use rig::config::{Mode, Scenario};
 use rig::exec::{CycleTimer, now_ns, pin_to_core};
-use rig::ipc::{Inbox, LOOP_BUFFER, Outbox, names, wait_for};
+use rig::ipc::{Inbox, LOOP_BUFFER, Outbox, names, next_due_state};
 use rig::msg::{MotorCommand, NO_SEQ, ProcessKind, Stamp, VehicleState, phase, state_flags};
 use rig::process::{Process, ProcessArgs};
 use rig::stats::CycleStats;
@@ -253,28 +253,13 @@ fn run_lockstep(
     let timeout_ms = s.lockstep.answer_timeout_ms;
     let mut next_due = 0u64;
     loop {
-        let (state, received) = wait_for(
-            states,
-            timeout_ms,
-            "plant",
-            "the next state",
-            || proc.stop_requested(),
-            |inbox| {
-                let mut due = None;
-                inbox.drain(|st, t| {
-                    if st.stamp.seq >= next_due
-                        && (st.stamp.seq % inner_ratio == 0
-                            || st.flags & state_flags::END_OF_RUN != 0)
-                    {
-                        due = Some((*st, t));
-                    }
-                })?;
-                Ok(due)
-            },
-        )?;
-        if state.flags & state_flags::END_OF_RUN != 0 {
+        let Some((state, received)) =
+            next_due_state(states, inner_ratio, next_due, timeout_ms, || {
+                proc.stop_requested()
+            })?
+        else {
             return Ok(());
-        }
+        };
         next_due = state.stamp.seq + 1;
         let started = now_ns();
         let cmd = lp.compute(&state, received);

@@ -15,7 +15,7 @@ use inner_loop::{AttitudeModel, InnerController, InnerInput, InnerStatus};
 use plant::mixer::RotorGeometry;
 use rig::config::{Mode, Scenario};
 use rig::exec::{CycleTimer, now_ns, pin_to_core};
-use rig::ipc::{Inbox, LOOP_BUFFER, Outbox, names, wait_for};
+use rig::ipc::{Inbox, LOOP_BUFFER, Outbox, names, next_due_state, wait_for};
 use rig::msg::{
     AttitudeSetpoint, MotorCommand, NO_SEQ, ProcessKind, Stamp, VehicleState, phase, state_flags,
 };
@@ -270,28 +270,13 @@ fn run_lockstep(
     let mut next_due = 0u64;
     let hop = &mut rig::stats::NsHistogram::new();
     loop {
-        let (state, received) = wait_for(
-            states,
-            timeout_ms,
-            "plant",
-            "the next state",
-            || proc.stop_requested(),
-            |inbox| {
-                let mut due = None;
-                inbox.drain(|st, t| {
-                    if st.stamp.seq >= next_due
-                        && (st.stamp.seq % inner_ratio == 0
-                            || st.flags & state_flags::END_OF_RUN != 0)
-                    {
-                        due = Some((*st, t));
-                    }
-                })?;
-                Ok(due)
-            },
-        )?;
-        if state.flags & state_flags::END_OF_RUN != 0 {
+        let Some((state, received)) =
+            next_due_state(states, inner_ratio, next_due, timeout_ms, || {
+                proc.stop_requested()
+            })?
+        else {
             return Ok(());
-        }
+        };
         let k = state.stamp.seq;
         next_due = k + 1;
         if k % outer_ratio == 0 {

@@ -20,7 +20,9 @@ use iceoryx2::prelude::*;
 use crate::config::Mode;
 use crate::error::{Result, RigError, ipc};
 use crate::exec::now_ns;
-use crate::msg::{AttitudeSetpoint, MotorCommand, ProcessStatus, RunControl, VehicleState};
+use crate::msg::{
+    AttitudeSetpoint, MotorCommand, ProcessStatus, RunControl, VehicleState, state_flags,
+};
 
 /// Service names, in one place.
 pub mod names {
@@ -346,4 +348,34 @@ pub fn wait_for<T: Payload, R>(
         }
         inbox.wait(WAIT_SLICE.min(Duration::from_nanos(deadline - now)))?;
     }
+}
+
+/// Lockstep: waits for the next plant state a loop running every `ratio` plant steps must
+/// answer (the newest with `seq >= next_due` on its grid) and returns it with its receive time,
+/// or `None` when the plant ended the run. Fails with [`RigError::Timeout`] naming the plant.
+pub fn next_due_state(
+    states: &Inbox<VehicleState>,
+    ratio: u64,
+    next_due: u64,
+    timeout_ms: u64,
+    stop: impl FnMut() -> Result<bool>,
+) -> Result<Option<(VehicleState, u64)>> {
+    let (state, received) = wait_for(
+        states,
+        timeout_ms,
+        "plant",
+        "the next state",
+        stop,
+        |inbox| {
+            let mut due = None;
+            inbox.drain(|st, t| {
+                let end = st.flags & state_flags::END_OF_RUN != 0;
+                if st.stamp.seq >= next_due && (st.stamp.seq % ratio == 0 || end) {
+                    due = Some((*st, t));
+                }
+            })?;
+            Ok(due)
+        },
+    )?;
+    Ok((state.flags & state_flags::END_OF_RUN == 0).then_some((state, received)))
 }
