@@ -188,7 +188,8 @@ fn cycle(
     let dt_ns = s.rates.plant_period_ns();
     let dt_s = dt_ns as f64 * 1e-9;
     let (inner_ratio, outer_ratio) = (s.rates.inner_ratio(), s.rates.outer_ratio());
-    let timeout_ms = s.lockstep.answer_timeout_ms;
+    // Waits nest: see `rig::ipc::next_due_state`.
+    let timeout_ms = rig::ipc::PLANT_WAIT_FACTOR * s.lockstep.answer_timeout_ms;
     let tolerance_ns = s.realtime.start_tolerance_us * 1000;
     let command_timeout_ns = s.failsafe.command_timeout_ms * 1_000_000;
     let mut timer = CycleTimer::new(epoch_ns, dt_ns);

@@ -350,19 +350,30 @@ pub fn wait_for<T: Payload, R>(
     }
 }
 
+/// How many answer timeouts the plant waits for the inner loop (see [`next_due_state`]).
+pub const PLANT_WAIT_FACTOR: u64 = 2;
+/// How many answer timeouts a loop waits for the plant (see [`next_due_state`]).
+pub const LOOP_WAIT_FACTOR: u64 = 3;
+
 /// Lockstep: waits for the next plant state a loop running every `ratio` plant steps must
 /// answer (the newest with `seq >= next_due` on its grid) and returns it with its receive time,
 /// or `None` when the plant ended the run. Fails with [`RigError::Timeout`] naming the plant.
+///
+/// Lockstep waits form a chain (a loop waits for the plant, the plant for the inner loop, the
+/// inner loop for the outer loop), and the innermost wait must expire first so that the
+/// process that hangs is the one named: the inner loop waits `answer_timeout_ms` for the outer
+/// loop, the plant [`PLANT_WAIT_FACTOR`] times that for the inner loop, and a loop
+/// [`LOOP_WAIT_FACTOR`] times that for the plant.
 pub fn next_due_state(
     states: &Inbox<VehicleState>,
     ratio: u64,
     next_due: u64,
-    timeout_ms: u64,
+    answer_timeout_ms: u64,
     stop: impl FnMut() -> Result<bool>,
 ) -> Result<Option<(VehicleState, u64)>> {
     let (state, received) = wait_for(
         states,
-        timeout_ms,
+        LOOP_WAIT_FACTOR * answer_timeout_ms,
         "plant",
         "the next state",
         stop,

@@ -73,8 +73,9 @@ fn a_hung_loop_in_lockstep_aborts_the_run_naming_it() {
     let sum = summary(&run);
     assert_eq!(sum["ok"], false);
     let cause = sum["failure"]["cause"].as_str().unwrap();
+    // The plant waits 2 × answer_timeout_ms for the inner loop (rig::ipc::PLANT_WAIT_FACTOR).
     assert!(
-        cause.contains("no answer from inner-loop within 300 ms"),
+        cause.contains("no answer from inner-loop within 600 ms"),
         "{cause}"
     );
     // The stopped process was killed and reaped by the supervisor, not left behind.
