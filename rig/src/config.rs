@@ -125,6 +125,10 @@ pub struct RealtimeConfig {
     /// SCHED_FIFO priority of the plant and loops, [0, 99]; 0 keeps SCHED_OTHER. Where the
     /// system refuses it, the process log says so and the run goes on under SCHED_OTHER.
     pub fifo_priority: i32,
+    /// Keep the rig's cores out of idle with a SCHED_IDLE spinner per core (the supervisor
+    /// runs them). On a VM an idle vCPU halts, and waking it costs hundreds of µs; a spinner
+    /// at idle priority yields to every real task at once but keeps the vCPU running.
+    pub keep_cores_awake: bool,
 }
 
 /// `[lockstep]`

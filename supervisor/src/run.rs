@@ -58,6 +58,48 @@ extern "C" fn on_sigint(_: libc::c_int) {
     INTERRUPTED.store(true, Ordering::SeqCst);
 }
 
+/// SCHED_IDLE spinner threads, one per core, that keep the cores from idling while a realtime
+/// run is on (see `realtime.keep_cores_awake`); stopped when dropped.
+struct KeepAwake {
+    stop: std::sync::Arc<AtomicBool>,
+    threads: Vec<std::thread::JoinHandle<()>>,
+}
+
+impl KeepAwake {
+    fn start(cores: &[usize]) -> Self {
+        let stop = std::sync::Arc::new(AtomicBool::new(false));
+        let threads = cores
+            .iter()
+            .map(|&core| {
+                let stop = stop.clone();
+                std::thread::spawn(move || {
+                    if pin_to_core(core).is_err() {
+                        return;
+                    }
+                    let param = libc::sched_param { sched_priority: 0 };
+                    // SAFETY: plain syscall on the calling thread with a valid parameter.
+                    if unsafe { libc::sched_setscheduler(0, libc::SCHED_IDLE, &param) } != 0 {
+                        return; // never spin at normal priority
+                    }
+                    while !stop.load(Ordering::Relaxed) {
+                        std::hint::spin_loop();
+                    }
+                })
+            })
+            .collect();
+        Self { stop, threads }
+    }
+}
+
+impl Drop for KeepAwake {
+    fn drop(&mut self) {
+        self.stop.store(true, Ordering::Relaxed);
+        for t in self.threads.drain(..) {
+            let _ = t.join();
+        }
+    }
+}
+
 /// Loads and fully validates a scenario: shared sections and both controller sections.
 pub fn load_scenario(path: Option<&Path>) -> Result<(FullScenario, String, PathBuf)> {
     let (text, origin) = match path {
@@ -251,6 +293,16 @@ pub fn run(opts: &RunOptions) -> Result<(PathBuf, bool)> {
         serde_json::to_string_pretty(&Value::Object(pids))? + "\n",
     )
     .context("writing processes.json")?;
+    let awake = match mode {
+        Mode::Realtime if scenario.realtime.keep_cores_awake => {
+            let r = &scenario.realtime;
+            let mut cores = vec![r.plant_core, r.inner_core, r.outer_core];
+            cores.sort_unstable();
+            cores.dedup();
+            Some(KeepAwake::start(&cores))
+        }
+        _ => None,
+    };
     let sup_core = match mode {
         Mode::Lockstep => scenario.lockstep.core,
         Mode::Realtime => scenario.realtime.supervisor_core,
@@ -414,6 +466,7 @@ pub fn run(opts: &RunOptions) -> Result<(PathBuf, bool)> {
         eprintln!();
     }
 
+    drop(awake);
     // Stop everyone (they linger until STOP so that nothing they published is lost), reap.
     let _ = control.publish(RunControl {
         command: command::STOP,
