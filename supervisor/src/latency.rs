@@ -226,10 +226,33 @@ pub fn latency(rounds: u64, load: usize, rig_seconds: f64) -> Result<Value> {
         (rig::config::Mode::Lockstep, "lockstep"),
         (rig::config::Mode::Realtime, "realtime"),
     ] {
-        let text = crate::run::DEFAULT_SCENARIO.replace(
-            "duration_s = 20.0",
-            &format!("duration_s = {rig_seconds:.1}"),
+        // The PD pair: the hop then measures the transport and the scheduling, not an MPC solve
+        // that happens to run on the same core first.
+        let mut doc: toml::Table = crate::run::DEFAULT_SCENARIO.parse()?;
+        let set = |doc: &mut toml::Table, table: &str, key: &str, v: toml::Value| {
+            if let Some(t) = doc.get_mut(table).and_then(toml::Value::as_table_mut) {
+                t.insert(key.to_owned(), v);
+            }
+        };
+        set(
+            &mut doc,
+            "run",
+            "duration_s",
+            toml::Value::Float(rig_seconds),
         );
+        set(
+            &mut doc,
+            "outer",
+            "controller",
+            toml::Value::String("pd".into()),
+        );
+        set(
+            &mut doc,
+            "inner",
+            "controller",
+            toml::Value::String("pd".into()),
+        );
+        let text = toml::to_string(&doc)?;
         std::fs::create_dir_all(&dir)?;
         let file = dir.join(format!("{name}.toml"));
         std::fs::write(&file, text)?;

@@ -11,7 +11,14 @@ const WATCHDOG: Duration = Duration::from_secs(120);
 #[test]
 fn pd_flies_the_helix_and_two_runs_are_byte_identical() {
     let dir = scratch("pd-helix");
-    let text = scenario("helix-calm.toml", &[("run.duration_s", f(8.0))]);
+    let text = scenario(
+        "helix-calm.toml",
+        &[
+            ("run.duration_s", f(8.0)),
+            ("outer.controller", s("pd")),
+            ("inner.controller", s("pd")),
+        ],
+    );
     let (a, run_a) = run_scenario(&dir, "a", &text, &[], WATCHDOG);
     assert!(a.output.status.success(), "run a failed:\n{}", a.stderr());
     let (b, run_b) = run_scenario(&dir, "b", &text, &[], WATCHDOG);
@@ -70,5 +77,4 @@ fn pd_flies_the_helix_and_two_runs_are_byte_identical() {
     for file in ["config.toml", "timing.json", "misses-plant.csv"] {
         assert!(run_a.join(file).is_file(), "{file} missing");
     }
-    let _ = s;
 }
