@@ -125,7 +125,12 @@ fn run(args: ProcessArgs) -> Result<ExitCode> {
     })
     .context("pinning the outer loop")?;
     if mode == Mode::Realtime {
-        for note in rig::exec::setup_realtime(scenario.realtime.fifo_priority).notes {
+        for note in rig::exec::setup_realtime(rig::exec::rate_monotonic_priority(
+            scenario.realtime.fifo_priority,
+            ProcessKind::Outer,
+        ))
+        .notes
+        {
             eprintln!("outer-loop: realtime setup: {note}");
         }
     }

@@ -86,7 +86,12 @@ fn run(args: ProcessArgs) -> Result<ExitCode> {
     };
     pin_to_core(core).context("pinning the plant")?;
     if mode == Mode::Realtime {
-        for note in rig::exec::setup_realtime(scenario.realtime.fifo_priority).notes {
+        for note in rig::exec::setup_realtime(rig::exec::rate_monotonic_priority(
+            scenario.realtime.fifo_priority,
+            ProcessKind::Plant,
+        ))
+        .notes
+        {
             eprintln!("plant: realtime setup: {note}");
         }
     }

@@ -122,8 +122,10 @@ pub struct RealtimeConfig {
     pub start_tolerance_us: u64,
     /// Delay from the start command to the first cycle of every process \[ms\], [1, 5000].
     pub start_delay_ms: u64,
-    /// SCHED_FIFO priority of the plant and loops, [0, 99]; 0 keeps SCHED_OTHER. Where the
-    /// system refuses it, the process log says so and the run goes on under SCHED_OTHER.
+    /// Base SCHED_FIFO priority, [0, 99]; 0 keeps SCHED_OTHER. Priorities are rate-monotonic
+    /// (`rig::exec::rate_monotonic_priority`): outer loop = base, inner loop = base + 1, plant =
+    /// base + 2. Where the system refuses it, the process log says so and the run goes on
+    /// under SCHED_OTHER.
     pub fifo_priority: i32,
     /// Keep the rig's cores out of idle with a SCHED_IDLE spinner per core (the supervisor
     /// runs them). On a VM an idle vCPU halts, and waking it costs hundreds of µs; a spinner

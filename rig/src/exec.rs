@@ -131,6 +131,23 @@ pub fn pin_to_core(core: usize) -> Result<()> {
     }
 }
 
+/// SCHED_FIFO priority of `kind` for the configured base priority, rate-monotonic: the faster
+/// the loop, the higher its priority (plant 1 kHz = base + 2, inner loop and bridge = base + 1,
+/// outer loop = base), so a 0.5 ms MPC solve of the outer loop never delays an inner-loop
+/// cycle on the same core. A base of 0 keeps SCHED_OTHER for everyone.
+pub fn rate_monotonic_priority(base: i32, kind: crate::msg::ProcessKind) -> i32 {
+    use crate::msg::ProcessKind;
+    if base == 0 {
+        return 0;
+    }
+    let offset = match kind {
+        ProcessKind::Plant => 2,
+        ProcessKind::Inner | ProcessKind::Bridge => 1,
+        ProcessKind::Outer => 0,
+    };
+    (base + offset).min(99)
+}
+
 /// What [`setup_realtime`] achieved; each refusal is reported, never silently dropped.
 #[derive(Debug, Clone, Default)]
 pub struct RealtimeSetup {
