@@ -15,7 +15,7 @@ use outer_loop::{
 use rig::config::{Mode, Scenario};
 use rig::exec::{CycleTimer, now_ns, pin_to_core};
 use rig::ipc::{Inbox, LOOP_BUFFER, Outbox, names, next_due_state};
-use rig::msg::{AttitudeSetpoint, ProcessKind, Stamp, VehicleState, phase, state_flags};
+use rig::msg::{AttitudeSetpoint, ProcessKind, Stamp, VehicleState, state_flags};
 use rig::process::{Process, ProcessArgs};
 use rig::stats::CycleStats;
 
@@ -185,26 +185,9 @@ fn run(args: ProcessArgs) -> Result<ExitCode> {
             start.epoch_ns,
         )
     };
-    let ph = if result.is_ok() {
-        phase::FINISHED
-    } else {
-        phase::FAILED
-    };
-    proc.publish_status(
-        ph,
-        variant,
-        &lp.stats,
-        lp.fallbacks,
-        lp.non_finite,
-        lp.last_sim_ns.unwrap_or(0),
-    )?;
-    proc.write_misses(&lp.stats)?;
-    proc.linger(Duration::from_secs(10))?;
-    Ok(if result.is_ok() {
-        ExitCode::SUCCESS
-    } else {
-        ExitCode::FAILURE
-    })
+    let sim = lp.last_sim_ns.unwrap_or(0);
+    let counts = (lp.fallbacks, lp.non_finite);
+    Ok(proc.finish(result.as_ref().err(), variant, &lp.stats, counts, sim)?)
 }
 
 fn run_lockstep(

@@ -13,7 +13,7 @@ use plant::{Plant, PlantParams, PlantState, Wind};
 use rig::config::{Mode, Scenario};
 use rig::exec::{CycleTimer, now_ns, pin_to_core};
 use rig::ipc::{Inbox, LOOP_BUFFER, Outbox, Wake, names, open_notifier, wait_for};
-use rig::msg::{MotorCommand, NO_SEQ, ProcessKind, Stamp, VehicleState, phase, state_flags};
+use rig::msg::{MotorCommand, NO_SEQ, ProcessKind, Stamp, VehicleState, state_flags};
 use rig::process::{Process, ProcessArgs};
 use rig::stats::CycleStats;
 
@@ -126,21 +126,8 @@ fn run(args: ProcessArgs) -> Result<ExitCode> {
         &mut stats,
         &mut non_finite,
     );
-    if let Err(e) = &result {
-        eprintln!("plant: error: {e:#}");
-    }
-    let (phase, sim_ns) = match &result {
-        Ok(sim) => (phase::FINISHED, *sim),
-        Err(_) => (phase::FAILED, 0),
-    };
-    proc.publish_status(phase, 0, &stats, 0, non_finite, sim_ns)?;
-    proc.write_misses(&stats)?;
-    proc.linger(Duration::from_secs(10))?;
-    Ok(if result.is_ok() {
-        ExitCode::SUCCESS
-    } else {
-        ExitCode::FAILURE
-    })
+    let sim_ns = *result.as_ref().unwrap_or(&0);
+    Ok(proc.finish(result.as_ref().err(), 0, &stats, (0, non_finite), sim_ns)?)
 }
 
 /// The motor command in force.

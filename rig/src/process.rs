@@ -191,6 +191,37 @@ impl Process {
         Ok(())
     }
 
+    /// Ends the process after its cycles: logs `error` if cycling failed (before the FAILED
+    /// report, so the supervisor finds the reason in the log), publishes the final report,
+    /// writes the misses, waits for the supervisor's STOP so that nothing published is lost,
+    /// and returns the exit code.
+    pub fn finish<E: std::fmt::Display>(
+        &self,
+        error: Option<&E>,
+        variant: u32,
+        stats: &CycleStats,
+        counts: (u64, u64),
+        sim_time_ns: u64,
+    ) -> Result<std::process::ExitCode> {
+        if let Some(e) = error {
+            eprintln!("{}: error: {e:#}", self.kind.name());
+        }
+        let ph = if error.is_none() {
+            phase::FINISHED
+        } else {
+            phase::FAILED
+        };
+        let (fallbacks, non_finite) = counts;
+        self.publish_status(ph, variant, stats, fallbacks, non_finite, sim_time_ns)?;
+        self.write_misses(stats)?;
+        self.linger(Duration::from_secs(10))?;
+        Ok(if error.is_none() {
+            std::process::ExitCode::SUCCESS
+        } else {
+            std::process::ExitCode::FAILURE
+        })
+    }
+
     /// Writes this process's deadline misses to `<run_dir>/misses-<process>.csv`.
     pub fn write_misses(&self, stats: &CycleStats) -> Result<()> {
         use std::fmt::Write as _;
