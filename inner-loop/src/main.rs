@@ -13,8 +13,8 @@ use inner_loop::allocation::Allocator;
 use inner_loop::config::InnerConfig;
 use inner_loop::{AttitudeModel, InnerController, InnerInput, InnerStatus};
 use plant::mixer::RotorGeometry;
-use rig::config::{Mode, Scenario};
-use rig::exec::{CycleTimer, now_ns, pin_to_core};
+use rig::config::{Injector, Mode, Scenario};
+use rig::exec::{CycleTimer, now_ns, pin_to_core, spin_for_ns};
 use rig::ipc::{Inbox, LOOP_BUFFER, Outbox, names, next_due_state, wait_for};
 use rig::msg::{
     AttitudeSetpoint, MotorCommand, NO_SEQ, ProcessKind, Stamp, VehicleState, state_flags,
@@ -63,9 +63,26 @@ struct Loop {
     plant_dt_ns: u64,
     /// A setpoint computed from a state older than this is stale \[ns of simulated time\].
     setpoint_timeout_ns: u64,
+    /// Faults to inject (`[[inject]]`).
+    inject: Injector,
 }
 
 impl Loop {
+    /// Puts a received setpoint in force, unless it carries a NaN or infinite value: then it is
+    /// rejected and counted (`non_finite`), and the one in force stays (the stale-setpoint
+    /// failsafe takes over if no good one follows).
+    fn take_setpoint(&mut self, sp: &AttitudeSetpoint, in_force: &mut Option<AttitudeSetpoint>) {
+        let finite = [sp.thrust_n, sp.yaw_rate_rad_s, sp.reference_speed_m_s]
+            .iter()
+            .chain(&sp.attitude_wxyz)
+            .all(|v| v.is_finite());
+        if finite {
+            *in_force = Some(*sp);
+        } else {
+            self.non_finite += 1;
+        }
+    }
+
     /// One control step from `state` (received at `received_ns`) and the setpoint in force.
     fn compute(
         &mut self,
@@ -228,10 +245,15 @@ fn run(args: ProcessArgs) -> Result<ExitCode> {
         dt_s,
         plant_dt_ns: scenario.rates.plant_period_ns(),
         setpoint_timeout_ns: scenario.failsafe.setpoint_timeout_ms * 1_000_000,
+        inject: Injector::for_process(&scenario.inject, ProcessKind::Inner),
     };
     let start = proc
         .ready_and_wait_start(variant, Duration::from_secs(60))
         .context("waiting for the start command")?;
+    // Everyone is up: connect the ports now rather than in the first cycles.
+    states.connect()?;
+    setpoints.connect()?;
+    commands.connect()?;
     let result = if lockstep {
         run_lockstep(&proc, &scenario, &mut lp, &states, &setpoints, &commands)
     } else {
@@ -282,25 +304,29 @@ fn run_lockstep(
                 &format!("the setpoint for state {k}"),
                 || proc.stop_requested(),
                 |inbox| {
+                    let mut answered = false;
                     inbox.drain(|sp, t| {
                         hop.record(t.saturating_sub(sp.stamp.publish_ns));
-                        setpoint = Some(*sp);
+                        answered |= sp.stamp.source_seq == k;
+                        lp.take_setpoint(sp, &mut setpoint);
                     })?;
-                    Ok(setpoint.filter(|sp| sp.stamp.source_seq == k).map(|_| ()))
+                    Ok(answered.then_some(()))
                 },
             )?;
         } else {
             setpoints.drain(|sp, t| {
                 hop.record(t.saturating_sub(sp.stamp.publish_ns));
-                setpoint = Some(*sp);
+                lp.take_setpoint(sp, &mut setpoint);
             })?;
         }
         let started = now_ns();
         std::mem::swap(&mut lp.stats.hop_secondary, hop);
         let cmd = lp.compute(&state, received, setpoint.as_ref());
         std::mem::swap(&mut lp.stats.hop_secondary, hop);
-        commands.publish(cmd)?;
+        let cycle = k / inner_ratio;
+        commands.publish(lp.inject.output(cycle, cmd))?;
         commands.wake()?;
+        spin_for_ns(lp.inject.overrun_ns(cycle));
         lp.stats.record_lockstep(now_ns() - started);
         proc.maybe_report(
             cmd.controller,
@@ -338,7 +364,7 @@ fn run_realtime(
             lp.stats
                 .hop_secondary
                 .record(t.saturating_sub(sp.stamp.publish_ns));
-            setpoint = Some(*sp);
+            lp.take_setpoint(sp, &mut setpoint);
         })?;
         let Some((st, received)) = state else {
             continue;
@@ -347,7 +373,8 @@ fn run_realtime(
             return Ok(());
         }
         let cmd = lp.compute(&st, received, setpoint.as_ref());
-        commands.publish(cmd)?;
+        commands.publish(lp.inject.output(tick.index, cmd))?;
+        spin_for_ns(lp.inject.overrun_ns(tick.index));
         let ended = now_ns();
         lp.stats.record_realtime(
             tick.index,

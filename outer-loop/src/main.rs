@@ -12,8 +12,8 @@ use nalgebra::{Quaternion, UnitQuaternion, Vector3};
 use outer_loop::{
     OuterConfig, OuterController, OuterInput, OuterStatus, ReferenceSample, VehicleModel,
 };
-use rig::config::{Mode, Scenario};
-use rig::exec::{CycleTimer, now_ns, pin_to_core};
+use rig::config::{Injector, Mode, Scenario};
+use rig::exec::{CycleTimer, now_ns, pin_to_core, spin_for_ns};
 use rig::ipc::{Inbox, LOOP_BUFFER, Outbox, names, next_due_state};
 use rig::msg::{AttitudeSetpoint, ProcessKind, Stamp, VehicleState, state_flags};
 use rig::process::{Process, ProcessArgs};
@@ -42,6 +42,8 @@ struct Loop {
     seq: u64,
     last_sim_ns: Option<u64>,
     dt_s: f64,
+    /// Faults to inject (`[[inject]]`).
+    inject: Injector,
 }
 
 impl Loop {
@@ -169,10 +171,14 @@ fn run(args: ProcessArgs) -> Result<ExitCode> {
         seq: 0,
         last_sim_ns: None,
         dt_s,
+        inject: Injector::for_process(&scenario.inject, ProcessKind::Outer),
     };
     let start = proc
         .ready_and_wait_start(variant, Duration::from_secs(60))
         .context("waiting for the start command")?;
+    // Everyone is up: connect the ports now rather than in the first cycles.
+    states.connect()?;
+    setpoints.connect()?;
     let result = if lockstep {
         run_lockstep(&proc, &scenario, &mut lp, &states, &setpoints)
     } else {
@@ -211,8 +217,10 @@ fn run_lockstep(
         next_due = state.stamp.seq + 1;
         let started = now_ns();
         let sp = lp.compute(&state, received);
-        setpoints.publish(sp)?;
+        let cycle = state.stamp.seq / outer_ratio;
+        setpoints.publish(lp.inject.output(cycle, sp))?;
         setpoints.wake()?;
+        spin_for_ns(lp.inject.overrun_ns(cycle));
         lp.stats.record_lockstep(now_ns() - started);
         proc.maybe_report(
             sp.controller,
@@ -251,7 +259,8 @@ fn run_realtime(
             return Ok(());
         }
         let sp = lp.compute(&st, received);
-        setpoints.publish(sp)?;
+        setpoints.publish(lp.inject.output(tick.index, sp))?;
+        spin_for_ns(lp.inject.overrun_ns(tick.index));
         let ended = now_ns();
         lp.stats.record_realtime(
             tick.index,

@@ -10,8 +10,8 @@ use nalgebra::{UnitQuaternion, Vector3};
 
 use plant::mixer::RotorGeometry;
 use plant::{Plant, PlantParams, PlantState, Wind};
-use rig::config::{Mode, Scenario};
-use rig::exec::{CycleTimer, now_ns, pin_to_core};
+use rig::config::{Injector, Mode, Scenario};
+use rig::exec::{CycleTimer, now_ns, pin_to_core, spin_for_ns};
 use rig::ipc::{Inbox, LOOP_BUFFER, Outbox, Wake, names, open_notifier, wait_for};
 use rig::msg::{MotorCommand, NO_SEQ, ProcessKind, Stamp, VehicleState, state_flags};
 use rig::process::{Process, ProcessArgs};
@@ -112,6 +112,9 @@ fn run(args: ProcessArgs) -> Result<ExitCode> {
     let start = proc
         .ready_and_wait_start(0, Duration::from_secs(60))
         .context("waiting for the start command")?;
+    // Everyone is up: connect the ports now rather than in the first cycles.
+    state_out.connect()?;
+    commands.connect()?;
     let mut stats = CycleStats::default();
     let mut non_finite = 0u64;
     let result = cycle(
@@ -136,6 +139,8 @@ struct Held {
     seq: u64,
     source_seq: u64,
     setpoint_seq: u64,
+    /// Commands rejected for a non-finite rotor speed.
+    rejected: u64,
 }
 
 impl Held {
@@ -154,6 +159,12 @@ impl Held {
                 .e2e_outer
                 .record(received_ns.saturating_sub(c.setpoint_source_publish_ns));
             self.setpoint_seq = c.setpoint_seq;
+        }
+        // A command with a NaN or infinite speed is rejected: the one in force stays (and the
+        // command-timeout failsafe takes over if no good one follows).
+        if !c.rotor_speed_rad_s.iter().all(|w| w.is_finite()) {
+            self.rejected += 1;
+            return;
         }
         self.command = c.rotor_speed_rad_s;
         self.seq = c.stamp.seq;
@@ -192,7 +203,10 @@ fn cycle(
         seq: NO_SEQ,
         source_seq: 0,
         setpoint_seq: NO_SEQ,
+        rejected: 0,
     };
+    let inject = Injector::for_process(&s.inject, ProcessKind::Plant);
+    let mut clamped = 0u64;
     let mut applied = held.command;
     let mut applied_seq = NO_SEQ;
 
@@ -211,7 +225,7 @@ fn cycle(
         }
         let q = st.attitude.quaternion();
         let publish_ns = now_ns();
-        state_out.publish(VehicleState {
+        let state = VehicleState {
             stamp: Stamp {
                 seq: k,
                 publish_ns,
@@ -229,7 +243,8 @@ fn cycle(
             wind_force_n: plant.wind_force_n(sim_ns as f64 * 1e-9).into(),
             flags,
             reserved: 0,
-        })?;
+        };
+        state_out.publish(inject.output(k, state))?;
         let inner_due = k % inner_ratio == 0;
         if inner_due || k == steps {
             wake_inner.notify()?;
@@ -276,9 +291,11 @@ fn cycle(
             held.command
         };
         let info = plant.step(&command, sim_ns as f64 * 1e-9, dt_s);
-        *non_finite += u64::from(info.non_finite_entries > 0);
+        clamped += u64::from(info.non_finite_entries > 0);
+        *non_finite = held.rejected + clamped;
         applied = info.applied_command_rad_s;
         applied_seq = held.seq;
+        spin_for_ns(inject.overrun_ns(k));
         let ended = now_ns();
         match tick {
             None => stats.record_lockstep(ended - started),

@@ -12,6 +12,7 @@ use serde::de::DeserializeOwned;
 use serde::{Deserialize, Serialize};
 
 use crate::error::{ConfigError, Result, RigError};
+use crate::msg::{AttitudeSetpoint, MotorCommand, ProcessKind, VehicleState};
 
 /// Timing mode of a run.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -61,6 +62,12 @@ pub struct Scenario<O, I> {
     pub inner: I,
     /// MAVLink bridge, typed by `bridge::config::BridgeConfig`; absent: no bridge, our loops fly.
     pub bridge: Option<toml::Value>,
+    /// What the supervisor does when a process fails; absent: every process `never`.
+    #[serde(default)]
+    pub supervision: Supervision,
+    /// Faults to inject at given cycles (`[[inject]]`, for tests and drills); absent: none.
+    #[serde(default)]
+    pub inject: Vec<Injection>,
 }
 
 /// `[run]`
@@ -251,6 +258,167 @@ pub struct WindConfig {
     pub frequency_hz: [f64; 3],
     /// Phases `φ` \[rad\].
     pub phase_rad: [f64; 3],
+}
+
+/// `[supervision]`: a restart policy per process.
+///
+/// ```toml
+/// [supervision]
+/// outer = { restart = "on-failure", max_restarts = 3 }
+/// ```
+#[derive(Debug, Clone, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Supervision {
+    /// The plant. It is the rig's clock: only `never` is allowed (a new plant would start
+    /// from the initial state, so the run would no longer be one flight).
+    #[serde(default)]
+    pub plant: RestartPolicy,
+    /// The inner loop.
+    #[serde(default)]
+    pub inner: RestartPolicy,
+    /// The outer loop.
+    #[serde(default)]
+    pub outer: RestartPolicy,
+}
+
+impl Supervision {
+    /// The policy of `kind` (the bridge is never restarted: its peer's session would be lost).
+    pub fn policy(&self, kind: ProcessKind) -> RestartPolicy {
+        match kind {
+            ProcessKind::Plant => self.plant,
+            ProcessKind::Inner => self.inner,
+            ProcessKind::Outer => self.outer,
+            ProcessKind::Bridge => RestartPolicy::default(),
+        }
+    }
+}
+
+/// When the supervisor restarts a failed process.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RestartPolicy {
+    /// `never`: a failure ends the run; `on-failure`: restart the process.
+    pub restart: Restart,
+    /// At most this many restarts in one run, [0, 100]; the next failure ends the run.
+    #[serde(default)]
+    pub max_restarts: u32,
+}
+
+/// See [`RestartPolicy::restart`].
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Restart {
+    /// A failure ends the run.
+    #[default]
+    Never,
+    /// The supervisor starts the process again and it rejoins the running rig (realtime
+    /// mode only: in lockstep the plant cannot wait for a process that is starting).
+    OnFailure,
+}
+
+/// One injected fault (`[[inject]]`): in cycle `cycle` of `process`, `fault` happens.
+///
+/// ```toml
+/// [[inject]]
+/// process = "inner-loop"   # plant | inner-loop | outer-loop
+/// cycle = 200              # the process's cycle index from 0 (realtime: its grid index)
+/// fault = "overrun"        # overrun | nan-output
+/// busy_us = 2500           # overrun only: extra busy time in that cycle
+/// ```
+///
+/// `overrun` busy-waits `busy_us` after the cycle's work, so the cycle ends late; `nan-output`
+/// publishes the cycle's output (the plant's state, the inner loop's motor command, the outer
+/// loop's setpoint) with NaN in every float, to drive the receivers' non-finite fallbacks.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Injection {
+    /// Which process.
+    pub process: ProcessKind,
+    /// Cycle index of that process.
+    pub cycle: u64,
+    /// What happens.
+    pub fault: Fault,
+    /// Extra busy time for `overrun` \[µs\], [1, 1000000]; not allowed for other faults.
+    #[serde(default)]
+    pub busy_us: Option<u64>,
+}
+
+/// See [`Injection::fault`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Fault {
+    /// The cycle's work takes `busy_us` longer.
+    Overrun,
+    /// The cycle's output is published with NaN fields.
+    NanOutput,
+}
+
+/// A message that can carry an injected NaN fault.
+pub trait Poison {
+    /// The message with NaN in every float it carries to its receivers.
+    fn poisoned(self) -> Self;
+}
+
+impl Poison for VehicleState {
+    fn poisoned(self) -> Self {
+        VehicleState::poisoned(self)
+    }
+}
+
+impl Poison for AttitudeSetpoint {
+    fn poisoned(self) -> Self {
+        AttitudeSetpoint::poisoned(self)
+    }
+}
+
+impl Poison for MotorCommand {
+    fn poisoned(self) -> Self {
+        MotorCommand::poisoned(self)
+    }
+}
+
+/// The faults of one process, looked up per cycle.
+#[derive(Debug, Clone, Default)]
+pub struct Injector {
+    faults: Vec<(u64, Fault, u64)>,
+}
+
+impl Injector {
+    /// The injections of `scenario` that concern `kind`.
+    pub fn for_process(injections: &[Injection], kind: ProcessKind) -> Self {
+        Self {
+            faults: injections
+                .iter()
+                .filter(|i| i.process == kind)
+                .map(|i| (i.cycle, i.fault, i.busy_us.unwrap_or(0) * 1000))
+                .collect(),
+        }
+    }
+
+    /// Extra busy time in cycle `cycle` \[ns\] (0: none).
+    pub fn overrun_ns(&self, cycle: u64) -> u64 {
+        self.faults
+            .iter()
+            .filter(|(c, f, _)| *c == cycle && *f == Fault::Overrun)
+            .map(|(_, _, ns)| ns)
+            .sum()
+    }
+
+    /// True if cycle `cycle`'s output is to be published with NaN fields.
+    pub fn nan_output(&self, cycle: u64) -> bool {
+        self.faults
+            .iter()
+            .any(|(c, f, _)| *c == cycle && *f == Fault::NanOutput)
+    }
+
+    /// `msg` as cycle `cycle` publishes it: poisoned if a `nan-output` fault is injected there.
+    pub fn output<T: Poison>(&self, cycle: u64, msg: T) -> T {
+        if self.nan_output(cycle) {
+            msg.poisoned()
+        } else {
+            msg
+        }
+    }
 }
 
 fn bad(key: &str, value: impl std::fmt::Display, allowed: &str) -> ConfigError {
@@ -539,6 +707,50 @@ impl<O, I> Scenario<O, I> {
                 "a finite phase in rad",
             )?;
         }
+        let sv = &self.supervision;
+        if sv.plant.restart != Restart::Never {
+            return Err(bad(
+                "supervision.plant.restart",
+                "\"on-failure\"",
+                "\"never\" (the plant is the rig's clock)",
+            ));
+        }
+        for (key, p) in [("inner", sv.inner), ("outer", sv.outer)] {
+            if p.max_restarts > 100 {
+                return Err(bad(
+                    &format!("supervision.{key}.max_restarts"),
+                    p.max_restarts,
+                    "[0, 100]",
+                ));
+            }
+        }
+        for (n, i) in self.inject.iter().enumerate() {
+            if i.process == ProcessKind::Bridge {
+                return Err(bad(
+                    &format!("inject[{n}].process"),
+                    "\"bridge\"",
+                    "\"plant\", \"inner-loop\" or \"outer-loop\"",
+                ));
+            }
+            match (i.fault, i.busy_us) {
+                (Fault::Overrun, Some(us)) if (1..=1_000_000).contains(&us) => {}
+                (Fault::Overrun, v) => {
+                    return Err(bad(
+                        &format!("inject[{n}].busy_us"),
+                        format!("{v:?}"),
+                        "[1, 1000000] µs (required for fault = \"overrun\")",
+                    ));
+                }
+                (Fault::NanOutput, None) => {}
+                (Fault::NanOutput, Some(us)) => {
+                    return Err(bad(
+                        &format!("inject[{n}].busy_us"),
+                        us,
+                        "absent for fault = \"nan-output\"",
+                    ));
+                }
+            }
+        }
         Ok(())
     }
 
@@ -576,6 +788,96 @@ impl ConfigError {
         RigError::ConfigInvalid {
             file: PathBuf::from(file),
             error: self,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    type Any = Scenario<toml::Value, toml::Value>;
+
+    fn shipped() -> String {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/helix-calm.toml");
+        std::fs::read_to_string(path).unwrap()
+    }
+
+    fn with(extra: &str) -> std::result::Result<Any, String> {
+        let text = format!("{}\n{extra}\n", shipped());
+        let s: Any = parse(&text, Path::new("t.toml")).map_err(|e| e.to_string())?;
+        s.validate().map_err(|e| e.key)?;
+        Ok(s)
+    }
+
+    #[test]
+    fn injections_parse_and_are_looked_up_per_process_and_cycle() {
+        let s = with(
+            r#"
+[[inject]]
+process = "inner-loop"
+cycle = 7
+fault = "overrun"
+busy_us = 30
+[[inject]]
+process = "plant"
+cycle = 9
+fault = "nan-output"
+"#,
+        )
+        .unwrap();
+        let inner = Injector::for_process(&s.inject, ProcessKind::Inner);
+        assert_eq!(inner.overrun_ns(7), 30_000);
+        assert_eq!(inner.overrun_ns(8), 0);
+        assert!(!inner.nan_output(9));
+        let plant = Injector::for_process(&s.inject, ProcessKind::Plant);
+        assert!(plant.nan_output(9) && !plant.nan_output(7));
+        assert_eq!(plant.overrun_ns(7), 0);
+    }
+
+    #[test]
+    fn bad_injections_and_policies_name_their_key() {
+        let cases = [
+            (
+                "[[inject]]\nprocess = \"inner-loop\"\ncycle = 1\nfault = \"overrun\"",
+                "inject[0].busy_us",
+            ),
+            (
+                "[[inject]]\nprocess = \"plant\"\ncycle = 1\nfault = \"nan-output\"\nbusy_us = 5",
+                "inject[0].busy_us",
+            ),
+            (
+                "[[inject]]\nprocess = \"bridge\"\ncycle = 1\nfault = \"nan-output\"",
+                "inject[0].process",
+            ),
+            (
+                "[supervision]\nplant = { restart = \"on-failure\", max_restarts = 1 }",
+                "supervision.plant.restart",
+            ),
+            (
+                "[supervision]\nouter = { restart = \"on-failure\", max_restarts = 101 }",
+                "supervision.outer.max_restarts",
+            ),
+        ];
+        for (extra, key) in cases {
+            assert_eq!(with(extra).err().as_deref(), Some(key), "{extra}");
+        }
+        // Unknown processes, faults and policy keys are parse errors.
+        for extra in [
+            "[[inject]]\nprocess = \"gcs\"\ncycle = 1\nfault = \"nan-output\"",
+            "[[inject]]\nprocess = \"plant\"\ncycle = 1\nfault = \"melt\"",
+            "[supervision]\ninner = { restart = \"always\" }",
+            "[supervision]\ninner = { restart = \"never\", retries = 2 }",
+        ] {
+            assert!(with(extra).is_err(), "{extra}");
+        }
+    }
+
+    #[test]
+    fn supervision_defaults_to_never() {
+        let s = with("").unwrap();
+        for k in ProcessKind::ALL {
+            assert_eq!(s.supervision.policy(k).restart, Restart::Never);
         }
     }
 }

@@ -20,6 +20,15 @@ pub fn now_ns() -> u64 {
     (ts.tv_sec as u64) * 1_000_000_000 + ts.tv_nsec as u64
 }
 
+/// Busy-waits `ns` on CLOCK_MONOTONIC: an injected overrun (`rig::config::Fault::Overrun`)
+/// must occupy the CPU as real work would, not sleep.
+pub fn spin_for_ns(ns: u64) {
+    let end = now_ns().saturating_add(ns);
+    while now_ns() < end {
+        std::hint::spin_loop();
+    }
+}
+
 /// Sleeps until the absolute CLOCK_MONOTONIC time `deadline_ns` (returns at once if it passed).
 pub fn sleep_until_ns(deadline_ns: u64) {
     let ts = libc::timespec {

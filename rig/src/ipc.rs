@@ -188,6 +188,15 @@ impl<T: Payload> Outbox<T> {
         })
     }
 
+    /// Connects to every subscriber now, so that the first publish does not pay for it (call
+    /// once all processes are up, i.e. after START).
+    pub fn connect(&self) -> Result<()> {
+        use iceoryx2::port::update_connections::UpdateConnections;
+        self.publisher
+            .update_connections()
+            .map_err(ipc(format!("connecting the publisher on {}", self.topic)))
+    }
+
     /// Publishes `msg` (written straight into shared memory) without waking anyone.
     pub fn publish(&self, msg: T) -> Result<()> {
         let sample = self
@@ -283,6 +292,16 @@ impl<T: Payload> Inbox<T> {
             wake,
             topic,
         })
+    }
+
+    /// Connects to every publisher now (maps their data segments), so that the first receive
+    /// does not pay for it: measured 1.7 ms for the inner loop's first state otherwise. Call
+    /// once all processes are up, i.e. after START.
+    pub fn connect(&self) -> Result<()> {
+        use iceoryx2::port::update_connections::UpdateConnections;
+        self.subscriber
+            .update_connections()
+            .map_err(ipc(format!("connecting the subscriber on {}", self.topic)))
     }
 
     /// Takes every queued sample, oldest first, calling `f(sample, receive_ns)`.

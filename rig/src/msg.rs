@@ -79,6 +79,17 @@ pub struct VehicleState {
     pub reserved: u32,
 }
 
+impl VehicleState {
+    /// This state with NaN in every kinematic field (fault injection, `rig::config::Fault`).
+    pub fn poisoned(mut self) -> Self {
+        self.position_m = [f64::NAN; 3];
+        self.velocity_m_s = [f64::NAN; 3];
+        self.attitude_wxyz = [f64::NAN; 4];
+        self.body_rates_rad_s = [f64::NAN; 3];
+        self
+    }
+}
+
 /// The outer loop's output: collective thrust and attitude for the inner loop.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
@@ -100,6 +111,17 @@ pub struct AttitudeSetpoint {
     pub status: u32,
     /// Compute time of this step \[ns\].
     pub compute_ns: u64,
+}
+
+impl AttitudeSetpoint {
+    /// This setpoint with NaN in every command field (fault injection).
+    pub fn poisoned(mut self) -> Self {
+        self.thrust_n = f64::NAN;
+        self.attitude_wxyz = [f64::NAN; 4];
+        self.yaw_rate_rad_s = f64::NAN;
+        self.reference_speed_m_s = f64::NAN;
+        self
+    }
 }
 
 /// The inner loop's output: rotor speed commands for the plant.
@@ -126,17 +148,33 @@ pub struct MotorCommand {
     pub compute_ns: u64,
 }
 
+impl MotorCommand {
+    /// This command with NaN rotor speeds and wrench (fault injection).
+    pub fn poisoned(mut self) -> Self {
+        self.rotor_speed_rad_s = [f64::NAN; 4];
+        self.wrench = [f64::NAN; 4];
+        self
+    }
+}
+
 /// Which process a [`ProcessStatus`] describes.
+/// In configs it is spelled as [`ProcessKind::name`].
 #[repr(u32)]
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, serde::Serialize, serde::Deserialize,
+)]
 pub enum ProcessKind {
     /// The quadrotor simulation.
+    #[serde(rename = "plant")]
     Plant = 0,
     /// The attitude loop.
+    #[serde(rename = "inner-loop")]
     Inner = 1,
     /// The position loop.
+    #[serde(rename = "outer-loop")]
     Outer = 2,
     /// The MAVLink bridge (stands in for one or both loops).
+    #[serde(rename = "bridge")]
     Bridge = 3,
 }
 
@@ -217,6 +255,8 @@ pub struct ProcessStatus {
     pub deadline_misses: u64,
     /// Of those, cycles that started later than the start tolerance.
     pub late_starts: u64,
+    /// Of those, cycles the timer skipped (the process was more than a period behind).
+    pub skipped_cycles: u64,
     /// Numerical fallbacks taken (QP not solved, non-finite input, stale input).
     pub fallbacks: u64,
     /// Steps with a non-finite input or output.

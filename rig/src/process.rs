@@ -57,6 +57,11 @@ pub struct Process {
     last_report_ns: Cell<u64>,
 }
 
+/// Header of `misses-<process>.csv` (and of the run's merged `misses.csv`); `late_ns` is the
+/// start lateness, `end_ns` the end of the work after the scheduled start (skipped cycles: 0).
+pub const MISSES_CSV_HEADER: &str =
+    "process,cycle,kind,scheduled_ns,started_ns,ended_ns,late_ns,end_ns\n";
+
 /// Interval of the periodic status reports \[ns\].
 pub const REPORT_INTERVAL_NS: u64 = 500_000_000;
 
@@ -145,6 +150,7 @@ impl Process {
             cycles: stats.cycles,
             deadline_misses: stats.deadline_misses,
             late_starts: stats.late_starts,
+            skipped_cycles: stats.skipped_cycles,
             fallbacks,
             non_finite,
             failsafe_cycles: stats.failsafe_cycles,
@@ -214,6 +220,7 @@ impl Process {
         let (fallbacks, non_finite) = counts;
         self.publish_status(ph, variant, stats, fallbacks, non_finite, sim_time_ns)?;
         self.write_misses(stats)?;
+        self.write_histograms(stats)?;
         self.linger(Duration::from_secs(10))?;
         Ok(if error.is_none() {
             std::process::ExitCode::SUCCESS
@@ -222,17 +229,38 @@ impl Process {
         })
     }
 
+    /// Writes this process's histograms to `<run_dir>/histograms-<process>.json`:
+    /// `{ "<name>": [[value_ns, count], …] }` for each non-empty one (the supervisor merges the
+    /// files into `histograms.json` and plots them).
+    pub fn write_histograms(&self, stats: &CycleStats) -> Result<()> {
+        let map: serde_json::Map<String, serde_json::Value> = stats
+            .named_histograms()
+            .into_iter()
+            .map(|(name, h)| (name.to_owned(), serde_json::json!(h.buckets())))
+            .collect();
+        let path = self
+            .args
+            .run_dir
+            .join(format!("histograms-{}.json", self.kind.name()));
+        std::fs::write(&path, serde_json::Value::Object(map).to_string()).map_err(|e| {
+            RigError::Io {
+                what: format!("writing {}", path.display()),
+                source: e,
+            }
+        })
+    }
+
     /// Writes this process's deadline misses to `<run_dir>/misses-<process>.csv`.
     pub fn write_misses(&self, stats: &CycleStats) -> Result<()> {
         use std::fmt::Write as _;
-        let mut text =
-            String::from("process,cycle,scheduled_ns,started_ns,ended_ns,late_ns,overrun_ns\n");
+        let mut text = String::from(MISSES_CSV_HEADER);
         for m in &stats.misses {
             let _ = writeln!(
                 text,
-                "{},{},{},{},{},{},{}",
+                "{},{},{},{},{},{},{},{}",
                 self.kind.name(),
                 m.cycle,
+                m.kind.name(),
                 m.scheduled_ns,
                 m.started_ns,
                 m.ended_ns,

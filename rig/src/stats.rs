@@ -72,16 +72,43 @@ impl NsHistogram {
     }
 }
 
+/// Why a realtime cycle missed its deadline.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum MissKind {
+    /// It started later than the tolerance after its scheduled time.
+    LateStart,
+    /// Its work ended after its period.
+    Overrun,
+    /// Both.
+    LateStartAndOverrun,
+    /// It never ran: the process was more than a period behind and the timer skipped it.
+    Skipped,
+}
+
+impl MissKind {
+    /// Name as in `misses.csv`.
+    pub fn name(self) -> &'static str {
+        match self {
+            MissKind::LateStart => "late-start",
+            MissKind::Overrun => "overrun",
+            MissKind::LateStartAndOverrun => "late-start+overrun",
+            MissKind::Skipped => "skipped",
+        }
+    }
+}
+
 /// One deadline miss, for `misses.csv`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Miss {
     /// Cycle index.
     pub cycle: u64,
+    /// Why.
+    pub kind: MissKind,
     /// When the cycle was due \[ns\].
     pub scheduled_ns: u64,
-    /// When it started \[ns\].
+    /// When it started \[ns\] (0 if skipped).
     pub started_ns: u64,
-    /// When its work ended \[ns\].
+    /// When its work ended \[ns\] (0 if skipped).
     pub ended_ns: u64,
 }
 
@@ -94,6 +121,8 @@ pub struct CycleStats {
     pub deadline_misses: u64,
     /// Of those, late starts.
     pub late_starts: u64,
+    /// Of those, cycles the timer skipped because the process was more than a period behind.
+    pub skipped_cycles: u64,
     /// Cycles spent in a failsafe (stale input).
     pub failsafe_cycles: u64,
     /// Compute time per cycle.
@@ -112,6 +141,9 @@ pub struct CycleStats {
     pub e2e_outer: NsHistogram,
     /// The first misses, kept for the report (bounded).
     pub misses: Vec<Miss>,
+    /// Index of the cycle expected next (realtime), to notice skipped cycles; `None` before
+    /// the first cycle (a restarted process joins the grid at a later index).
+    next_cycle: Option<u64>,
 }
 
 /// At most this many individual misses are kept per process.
@@ -124,8 +156,32 @@ impl CycleStats {
         self.compute.record(compute_ns);
     }
 
+    /// The non-empty histograms with their names in `histograms.json`.
+    pub fn named_histograms(&self) -> Vec<(&'static str, &NsHistogram)> {
+        [
+            ("compute", &self.compute),
+            ("lateness", &self.lateness),
+            ("input_age", &self.input_age),
+            ("hop", &self.hop),
+            ("setpoint_hop", &self.hop_secondary),
+            ("e2e", &self.e2e),
+            ("e2e_outer", &self.e2e_outer),
+        ]
+        .into_iter()
+        .filter(|(_, h)| !h.is_empty())
+        .collect()
+    }
+
+    fn keep(&mut self, miss: Miss) {
+        self.deadline_misses += 1;
+        if self.misses.len() < MAX_KEPT_MISSES {
+            self.misses.push(miss);
+        }
+    }
+
     /// Records a realtime cycle due at `scheduled_ns` with period `period_ns`, started at
-    /// `started_ns` and finished at `ended_ns`; returns true if it is a deadline miss.
+    /// `started_ns` and finished at `ended_ns`; returns true if it is a deadline miss. Cycle
+    /// indices between the previous cycle and this one were skipped: each is a miss.
     pub fn record_realtime(
         &mut self,
         cycle: u64,
@@ -135,6 +191,17 @@ impl CycleStats {
         period_ns: u64,
         start_tolerance_ns: u64,
     ) -> bool {
+        for skipped in self.next_cycle.unwrap_or(cycle)..cycle {
+            self.skipped_cycles += 1;
+            self.keep(Miss {
+                cycle: skipped,
+                kind: MissKind::Skipped,
+                scheduled_ns: scheduled_ns.saturating_sub((cycle - skipped) * period_ns),
+                started_ns: 0,
+                ended_ns: 0,
+            });
+        }
+        self.next_cycle = Some(self.next_cycle.map_or(cycle + 1, |n| n.max(cycle + 1)));
         self.cycles += 1;
         let late = started_ns.saturating_sub(scheduled_ns);
         self.lateness.record(late);
@@ -144,19 +211,20 @@ impl CycleStats {
         if late_start {
             self.late_starts += 1;
         }
-        let miss = late_start || overrun;
-        if miss {
-            self.deadline_misses += 1;
-            if self.misses.len() < MAX_KEPT_MISSES {
-                self.misses.push(Miss {
-                    cycle,
-                    scheduled_ns,
-                    started_ns,
-                    ended_ns,
-                });
-            }
-        }
-        miss
+        let kind = match (late_start, overrun) {
+            (true, true) => MissKind::LateStartAndOverrun,
+            (true, false) => MissKind::LateStart,
+            (false, true) => MissKind::Overrun,
+            (false, false) => return false,
+        };
+        self.keep(Miss {
+            cycle,
+            kind,
+            scheduled_ns,
+            started_ns,
+            ended_ns,
+        });
+        true
     }
 }
 
@@ -198,8 +266,32 @@ mod tests {
         assert_eq!(s.deadline_misses, 3);
         assert_eq!(s.late_starts, 1);
         assert_eq!(
-            s.misses.iter().map(|m| m.cycle).collect::<Vec<_>>(),
-            vec![10, 20, 30]
+            s.misses
+                .iter()
+                .map(|m| (m.cycle, m.kind))
+                .collect::<Vec<_>>(),
+            vec![
+                (10, MissKind::Overrun),
+                (20, MissKind::Overrun),
+                (30, MissKind::LateStart)
+            ]
         );
+    }
+
+    #[test]
+    fn skipped_cycles_are_misses() {
+        let mut s = CycleStats::default();
+        let period = 1_000_000;
+        // The first cycle may have any index (a process restarted mid-run joins late).
+        for k in [7u64, 8, 11, 12] {
+            let sched = k * period;
+            s.record_realtime(k, sched, sched + 10, sched + 100, period, 200_000);
+        }
+        assert_eq!(s.cycles, 4);
+        assert_eq!(s.skipped_cycles, 2);
+        assert_eq!(s.deadline_misses, 2);
+        let skipped: Vec<_> = s.misses.iter().map(|m| (m.cycle, m.scheduled_ns)).collect();
+        assert_eq!(skipped, vec![(9, 9 * period), (10, 10 * period)]);
+        assert!(s.misses.iter().all(|m| m.kind == MissKind::Skipped));
     }
 }

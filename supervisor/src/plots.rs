@@ -543,3 +543,273 @@ pub fn scenario_plots(
         ),
     ]
 }
+
+/// Log-spaced bins per decade of the latency histograms.
+const BINS_PER_DECADE: f64 = 20.0;
+
+/// One process's histograms from `histograms.json`, re-binned on a log axis: per metric, the
+/// `(bin centre µs, count)` of every non-empty bin.
+type Spectra = Vec<(String, Vec<(f64, f64)>)>;
+
+fn rebin(buckets: &[(u64, u64)]) -> Vec<(f64, f64)> {
+    let mut bins: std::collections::BTreeMap<i64, u64> = std::collections::BTreeMap::new();
+    for &(v_ns, n) in buckets {
+        let us = (v_ns.max(1) as f64) / 1e3;
+        *bins
+            .entry((us.log10() * BINS_PER_DECADE).floor() as i64)
+            .or_default() += n;
+    }
+    let (Some(lo), Some(hi)) = (
+        bins.keys().next().copied(),
+        bins.keys().next_back().copied(),
+    ) else {
+        return Vec::new();
+    };
+    // Every bin between the first and the last, empty ones at the axis floor, so that the
+    // curve is the histogram's outline rather than a line across gaps.
+    (lo..=hi)
+        .map(|b| {
+            let n = bins.get(&b).copied().unwrap_or(0);
+            (
+                10f64.powf((b as f64 + 0.5) / BINS_PER_DECADE),
+                if n == 0 { HIST_FLOOR } else { n as f64 },
+            )
+        })
+        .collect()
+}
+
+/// Where an empty bin is drawn on the log count axis (below 1).
+const HIST_FLOOR: f64 = 0.8;
+
+/// The run's latency histograms: a log–log panel per process, a curve per metric.
+struct Histograms {
+    processes: Vec<(String, Spectra)>,
+}
+
+impl Figure for Histograms {
+    fn size(&self) -> (u32, u32) {
+        (
+            1200,
+            80 + 360 * self.processes.len().div_ceil(2).max(1) as u32,
+        )
+    }
+
+    fn draw<DB: DrawingBackend>(&self, root: &DrawingArea<DB, Shift>) -> Result<()> {
+        root.fill(&WHITE).map_err(pe)?;
+        let root = root
+            .margin(12, 0, 0, 0)
+            .titled(
+                "latency and compute histograms (log-log)",
+                ("sans-serif", 26),
+            )
+            .map_err(pe)?;
+        let panels = root.split_evenly((self.processes.len().div_ceil(2).max(1), 2));
+        for ((name, spectra), area) in self.processes.iter().zip(panels.iter()) {
+            let xs = spectra.iter().flat_map(|(_, b)| b.iter().map(|p| p.0));
+            let x_lo = xs.clone().fold(f64::INFINITY, f64::min).min(1.0);
+            let x_hi = xs.fold(0.0f64, f64::max).max(10.0) * 1.5;
+            let y_hi = spectra
+                .iter()
+                .flat_map(|(_, b)| b.iter().map(|p| p.1))
+                .fold(1.0f64, f64::max)
+                * 2.0;
+            let mut chart = ChartBuilder::on(area)
+                .caption(name, ("sans-serif", 18))
+                .margin(10)
+                .x_label_area_size(35)
+                .y_label_area_size(65)
+                .build_cartesian_2d(
+                    (x_lo * 0.7..x_hi).log_scale(),
+                    (HIST_FLOOR..y_hi).log_scale(),
+                )
+                .map_err(pe)?;
+            chart
+                .configure_mesh()
+                .x_desc("µs")
+                .y_desc("cycles")
+                .label_style(("sans-serif", 14))
+                .light_line_style(BLACK.mix(0.05))
+                .draw()
+                .map_err(pe)?;
+            for (i, (metric, bins)) in spectra.iter().enumerate() {
+                let c = color(i);
+                chart
+                    .draw_series(LineSeries::new(bins.iter().copied(), c.stroke_width(2)))
+                    .map_err(pe)?
+                    .label(metric.as_str())
+                    .legend(move |(x, y)| {
+                        PathElement::new(vec![(x, y), (x + 24, y)], c.stroke_width(2))
+                    });
+            }
+            chart
+                .configure_series_labels()
+                .label_font(("sans-serif", 14))
+                .border_style(BLACK)
+                .background_style(WHITE.mix(0.9))
+                .position(SeriesLabelPosition::UpperRight)
+                .draw()
+                .map_err(pe)?;
+        }
+        Ok(())
+    }
+}
+
+/// One process's panel of the miss timeline: name, period \[µs\], and each miss as
+/// `(t s, µs, kind)`.
+type ProcessMisses = (String, f64, Vec<(f64, f64, String)>);
+
+/// Deadline misses over the run: a panel per process, one marker per miss at its time, how
+/// late it started (late starts) or when its work ended (overruns), with the period drawn.
+struct MissTimeline {
+    duration_s: f64,
+    processes: Vec<ProcessMisses>,
+}
+
+impl Figure for MissTimeline {
+    fn size(&self) -> (u32, u32) {
+        (1200, 80 + 260 * self.processes.len().max(1) as u32)
+    }
+
+    fn draw<DB: DrawingBackend>(&self, root: &DrawingArea<DB, Shift>) -> Result<()> {
+        root.fill(&WHITE).map_err(pe)?;
+        let root = root
+            .margin(12, 0, 0, 0)
+            .titled("deadline misses over the run", ("sans-serif", 26))
+            .map_err(pe)?;
+        let panels = root.split_evenly((self.processes.len().max(1), 1));
+        let kinds = ["late-start", "overrun", "late-start+overrun", "skipped"];
+        for ((name, period_us, misses), area) in self.processes.iter().zip(panels.iter()) {
+            let y_hi = misses
+                .iter()
+                .map(|m| m.1)
+                .fold(*period_us, f64::max)
+                .max(1.0)
+                * 3.0;
+            let mut chart = ChartBuilder::on(area)
+                .caption(
+                    format!("{name}: {} misses", misses.len()),
+                    ("sans-serif", 18),
+                )
+                .margin(10)
+                .x_label_area_size(35)
+                .y_label_area_size(65)
+                .build_cartesian_2d(0.0..self.duration_s.max(1e-3), (1.0..y_hi).log_scale())
+                .map_err(pe)?;
+            chart
+                .configure_mesh()
+                .x_desc("t [s]")
+                .y_desc("late start / end of work [µs]")
+                .label_style(("sans-serif", 14))
+                .light_line_style(BLACK.mix(0.05))
+                .draw()
+                .map_err(pe)?;
+            chart
+                .draw_series(LineSeries::new(
+                    [(0.0, *period_us), (self.duration_s, *period_us)],
+                    BLACK.mix(0.5).stroke_width(1),
+                ))
+                .map_err(pe)?
+                .label("period (deadline)")
+                .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 24, y)], BLACK.mix(0.5)));
+            for (i, kind) in kinds.iter().enumerate() {
+                let c = color(i + 3);
+                let pts: Vec<(f64, f64)> = misses
+                    .iter()
+                    .filter(|m| m.2 == *kind)
+                    .map(|m| (m.0, m.1.max(1.0)))
+                    .collect();
+                if pts.is_empty() {
+                    continue;
+                }
+                chart
+                    .draw_series(pts.into_iter().map(|p| Circle::new(p, 3, c.filled())))
+                    .map_err(pe)?
+                    .label(*kind)
+                    .legend(move |(x, y)| Circle::new((x + 12, y), 3, c.filled()));
+            }
+            chart
+                .configure_series_labels()
+                .label_font(("sans-serif", 14))
+                .border_style(BLACK)
+                .background_style(WHITE.mix(0.9))
+                .position(SeriesLabelPosition::UpperRight)
+                .draw()
+                .map_err(pe)?;
+        }
+        Ok(())
+    }
+}
+
+/// The timing figures of a realtime run in `dir`: `latency-histograms` from `histograms.json`
+/// and `misses-timeline` from `misses.csv`, times relative to the run's epoch, over
+/// `duration_s`. `periods` gives the period \[ns\] of each process that ran. Returns, per
+/// figure, its description and the files written or why it failed.
+pub fn timing_plots(
+    dir: &Path,
+    epoch_ns: u64,
+    duration_s: f64,
+    periods: &[(&str, u64)],
+) -> Vec<(String, Result<Vec<PathBuf>>)> {
+    let histograms = (|| -> Result<Vec<PathBuf>> {
+        let path = dir.join("histograms.json");
+        let text = std::fs::read_to_string(&path)
+            .with_context(|| format!("reading {}", path.display()))?;
+        let v: serde_json::Value =
+            serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
+        let mut processes = Vec::new();
+        for (name, _) in periods {
+            let Some(obj) = v[*name].as_object() else {
+                continue;
+            };
+            let spectra: Spectra = obj
+                .iter()
+                .map(|(metric, b)| {
+                    let buckets: Vec<(u64, u64)> =
+                        serde_json::from_value(b.clone()).unwrap_or_default();
+                    (metric.clone(), rebin(&buckets))
+                })
+                .filter(|(_, b)| !b.is_empty())
+                .collect();
+            processes.push(((*name).to_owned(), spectra));
+        }
+        render(&Histograms { processes }, &dir.join("latency-histograms"))
+    })();
+    let timeline = (|| -> Result<Vec<PathBuf>> {
+        let rows = crate::report::read_misses(&dir.join("misses.csv"))?;
+        let last_s = rows
+            .iter()
+            .map(|r| r.scheduled_ns.saturating_sub(epoch_ns) as f64 * 1e-9)
+            .fold(0.0f64, f64::max);
+        let duration_s = duration_s.max(last_s);
+        let processes = periods
+            .iter()
+            .map(|(name, period_ns)| {
+                let misses = rows
+                    .iter()
+                    .filter(|r| r.process == *name)
+                    .map(|r| {
+                        let t = r.scheduled_ns.saturating_sub(epoch_ns) as f64 * 1e-9;
+                        let us = match r.kind.as_str() {
+                            "late-start" => r.late_ns as f64 / 1e3,
+                            "skipped" => *period_ns as f64 / 1e3,
+                            _ => r.end_ns as f64 / 1e3,
+                        };
+                        (t, us, r.kind.clone())
+                    })
+                    .collect();
+                ((*name).to_owned(), *period_ns as f64 / 1e3, misses)
+            })
+            .collect();
+        render(
+            &MissTimeline {
+                duration_s,
+                processes,
+            },
+            &dir.join("misses-timeline"),
+        )
+    })();
+    vec![
+        ("latency histograms".to_owned(), histograms),
+        ("deadline-miss timeline".to_owned(), timeline),
+    ]
+}

@@ -37,6 +37,9 @@ pub struct Recorder {
     pub samples: Vec<TrackingSample>,
     /// States lost between received ones (realtime overflow), from sequence gaps.
     pub dropped_states: u64,
+    /// Rows whose state or command had a NaN or infinite value: written as received, left
+    /// out of the metrics (which would otherwise all be NaN).
+    pub non_finite_rows: u64,
     /// Newest state seen.
     pub last_state: Option<VehicleState>,
     line: String,
@@ -65,6 +68,7 @@ impl Recorder {
             in_force: None,
             samples: Vec::new(),
             dropped_states: 0,
+            non_finite_rows: 0,
             last_state: None,
             line: String::with_capacity(1024),
         })
@@ -147,6 +151,10 @@ impl Recorder {
         let _ = write!(l, "{},{}", st.stamp.seq, sp_src);
         writeln!(self.out, "{l}")?;
         let e = [0, 1, 2].map(|i| st.position_m[i] - r.position_m[i]);
+        if !e.iter().chain(cmd).all(|v| v.is_finite()) {
+            self.non_finite_rows += 1;
+            return Ok(());
+        }
         self.samples.push(TrackingSample {
             t_s: t,
             error_m: e,

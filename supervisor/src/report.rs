@@ -1,10 +1,10 @@
 //! `rig report <run-dir>`: a readable tracking, deadline-miss and latency report of any run,
-//! from its `summary.json` and `misses-<process>.csv`.
+//! from its `summary.json` and `misses.csv`; and the merge of the processes' timing files.
 
 use std::fmt::Write as _;
 use std::path::Path;
 
-use anyhow::{Context, Result};
+use anyhow::{Context, Result, bail};
 use serde_json::Value;
 
 const PROCESSES: [&str; 4] = ["plant", "inner-loop", "outer-loop", "bridge"];
@@ -23,33 +23,113 @@ fn pct(v: &Value) -> String {
     )
 }
 
-/// One deadline miss read back from `misses-<process>.csv`.
-struct MissRow {
-    cycle: u64,
-    scheduled_ns: u64,
-    late_ns: u64,
-    overrun_ns: u64,
+/// One deadline miss read back from `misses.csv` (header `rig::process::MISSES_CSV_HEADER`).
+#[derive(Debug, Clone, PartialEq)]
+pub struct MissRow {
+    /// Process name.
+    pub process: String,
+    /// Cycle index.
+    pub cycle: u64,
+    /// `late-start`, `overrun`, `late-start+overrun` or `skipped`.
+    pub kind: String,
+    /// When the cycle was due \[ns, CLOCK_MONOTONIC\].
+    pub scheduled_ns: u64,
+    /// Start lateness \[ns\].
+    pub late_ns: u64,
+    /// End of the work after the scheduled start \[ns\] (0 if skipped).
+    pub end_ns: u64,
 }
 
-fn read_misses(path: &Path) -> Result<Vec<MissRow>> {
+/// Reads a `misses.csv` (or one process's `misses-<process>.csv`).
+pub fn read_misses(path: &Path) -> Result<Vec<MissRow>> {
     let text =
         std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    let mut lines = text.lines();
+    let header = lines.next().unwrap_or_default();
+    if format!("{header}\n") != rig::process::MISSES_CSV_HEADER {
+        bail!(
+            "{}: header `{header}` is not `{}`",
+            path.display(),
+            rig::process::MISSES_CSV_HEADER.trim_end()
+        );
+    }
     let mut rows = Vec::new();
-    for (i, line) in text.lines().enumerate().skip(1) {
+    for (i, line) in lines.enumerate() {
         let v: Vec<&str> = line.split(',').collect();
         let num = |j: usize| -> Result<u64> {
             v.get(j)
                 .and_then(|x| x.parse().ok())
-                .with_context(|| format!("{}: line {}: bad field {j}", path.display(), i + 1))
+                .with_context(|| format!("{}: line {}: bad field {j}", path.display(), i + 2))
+        };
+        let text = |j: usize| -> Result<String> {
+            v.get(j)
+                .map(|x| (*x).to_owned())
+                .with_context(|| format!("{}: line {}: missing field {j}", path.display(), i + 2))
         };
         rows.push(MissRow {
+            process: text(0)?,
             cycle: num(1)?,
-            scheduled_ns: num(2)?,
-            late_ns: num(5)?,
-            overrun_ns: num(6)?,
+            kind: text(2)?,
+            scheduled_ns: num(3)?,
+            late_ns: num(6)?,
+            end_ns: num(7)?,
         });
     }
     Ok(rows)
+}
+
+/// Merges the processes' `misses-<process>.csv` into `misses.csv` (ordered by scheduled time)
+/// and their `histograms-<process>.json` into `histograms.json` (`{ process: { name:
+/// [[value_ns, count], …] } }`), then removes the per-process files. A file that cannot be read
+/// is left in place and named in the returned notes.
+pub fn merge_timing_files(dir: &Path) -> Result<Vec<String>> {
+    let mut notes = Vec::new();
+    let mut rows: Vec<(u64, String)> = Vec::new();
+    let mut histograms = serde_json::Map::new();
+    for p in PROCESSES {
+        let misses = dir.join(format!("misses-{p}.csv"));
+        if misses.is_file() {
+            match std::fs::read_to_string(&misses) {
+                Ok(text) => {
+                    for line in text.lines().skip(1) {
+                        let scheduled = line
+                            .split(',')
+                            .nth(3)
+                            .and_then(|x| x.parse().ok())
+                            .unwrap_or(0);
+                        rows.push((scheduled, line.to_owned()));
+                    }
+                    let _ = std::fs::remove_file(&misses);
+                }
+                Err(e) => notes.push(format!("could not read {}: {e}", misses.display())),
+            }
+        }
+        let hist = dir.join(format!("histograms-{p}.json"));
+        if hist.is_file() {
+            match std::fs::read_to_string(&hist)
+                .map_err(anyhow::Error::from)
+                .and_then(|t| Ok(serde_json::from_str::<Value>(&t)?))
+            {
+                Ok(v) => {
+                    histograms.insert(p.to_owned(), v);
+                    let _ = std::fs::remove_file(&hist);
+                }
+                Err(e) => notes.push(format!("could not read {}: {e}", hist.display())),
+            }
+        }
+    }
+    rows.sort_by_key(|(t, _)| *t);
+    let mut text = String::from(rig::process::MISSES_CSV_HEADER);
+    for (_, line) in rows {
+        text.push_str(&line);
+        text.push('\n');
+    }
+    let path = dir.join("misses.csv");
+    std::fs::write(&path, text).with_context(|| format!("writing {}", path.display()))?;
+    let path = dir.join("histograms.json");
+    std::fs::write(&path, Value::Object(histograms).to_string() + "\n")
+        .with_context(|| format!("writing {}", path.display()))?;
+    Ok(notes)
 }
 
 /// Builds the report text of the run in `dir`.
@@ -163,41 +243,45 @@ pub fn report(dir: &Path) -> Result<String> {
         }
     }
     let _ = writeln!(o, "\ndeadline misses");
-    let mut any = false;
+    let file = dir.join("misses.csv");
+    let rows = if file.is_file() {
+        read_misses(&file)?
+    } else {
+        Vec::new()
+    };
+    // Timeline from the run's epoch (realtime), else from the first miss.
+    let t0 = s["epoch_ns"]
+        .as_u64()
+        .filter(|&e| e > 0)
+        .or_else(|| rows.iter().map(|r| r.scheduled_ns).min())
+        .unwrap_or(0);
+    let span_s = (f(&s["duration_s"]).max(0.0).ceil() as usize).clamp(1, 3600);
     for p in PROCESSES {
-        let file = dir.join(format!("misses-{p}.csv"));
-        if !file.is_file() {
+        let mine: Vec<&MissRow> = rows.iter().filter(|r| r.process == p).collect();
+        if mine.is_empty() {
             continue;
         }
-        let rows = read_misses(&file)?;
-        if rows.is_empty() {
-            continue;
-        }
-        any = true;
-        let t0 = rows[0].scheduled_ns;
-        // Timeline: misses per second of the run.
-        let span_s = ((rows[rows.len() - 1].scheduled_ns - t0) / 1_000_000_000 + 1) as usize;
-        let mut per_s = vec![0usize; span_s.min(3600)];
-        for r in &rows {
-            let i = ((r.scheduled_ns - t0) / 1_000_000_000) as usize;
-            if let Some(c) = per_s.get_mut(i) {
+        let count = |k: &str| mine.iter().filter(|r| r.kind == k).count();
+        let late = mine.iter().map(|r| r.late_ns).max().unwrap_or(0);
+        let end = mine.iter().map(|r| r.end_ns).max().unwrap_or(0);
+        let _ = writeln!(
+            o,
+            "  {p:<11} {} misses: {} late starts, {} overruns, {} both, {} skipped; worst start {:.1} us late, worst end {:.1} us after the scheduled start",
+            mine.len(),
+            count("late-start"),
+            count("overrun"),
+            count("late-start+overrun"),
+            count("skipped"),
+            late as f64 / 1e3,
+            end as f64 / 1e3
+        );
+        let mut per_s = vec![0usize; span_s];
+        for r in &mine {
+            let i = (r.scheduled_ns.saturating_sub(t0) / 1_000_000_000) as usize;
+            if let Some(c) = per_s.get_mut(i.min(span_s - 1)) {
                 *c += 1;
             }
         }
-        let late = rows
-            .iter()
-            .filter(|r| r.late_ns > 0)
-            .map(|r| r.late_ns)
-            .max()
-            .unwrap_or(0);
-        let over = rows.iter().map(|r| r.overrun_ns).max().unwrap_or(0);
-        let _ = writeln!(
-            o,
-            "  {p:<11} {} misses; worst start {:.1} us late, worst end {:.1} us after the deadline's start",
-            rows.len(),
-            late as f64 / 1e3,
-            over as f64 / 1e3
-        );
         let line: String = per_s
             .iter()
             .map(|&c| match c {
@@ -207,18 +291,22 @@ pub fn report(dir: &Path) -> Result<String> {
                 _ => '#',
             })
             .collect();
-        let _ = writeln!(o, "    per second from the first miss: {line}");
-        for r in rows.iter().take(5) {
+        let _ = writeln!(
+            o,
+            "    per second of the run (. none, 1, + 2-9, # 10+): {line}"
+        );
+        for r in mine.iter().take(5) {
             let _ = writeln!(
                 o,
-                "    cycle {:>7}: started {:>8.1} us late, ended {:>8.1} us after schedule",
+                "    cycle {:>7} {:<18} started {:>8.1} us late, ended {:>8.1} us after schedule",
                 r.cycle,
+                r.kind,
                 r.late_ns as f64 / 1e3,
-                r.overrun_ns as f64 / 1e3
+                r.end_ns as f64 / 1e3
             );
         }
     }
-    if !any {
+    if rows.is_empty() {
         let _ = writeln!(o, "  none");
     }
     Ok(o)

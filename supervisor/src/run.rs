@@ -314,6 +314,7 @@ pub fn run(opts: &RunOptions) -> Result<(PathBuf, bool)> {
 
     // Wait until every process is connected and ready.
     let mut started = false;
+    let mut epoch_ns = 0u64;
     let ready_deadline = Instant::now() + ready_timeout;
     let total_ns = scenario.plant_steps() * scenario.rates.plant_period_ns();
     let tty = std::io::stderr().is_terminal() && !opts.quiet;
@@ -383,7 +384,7 @@ pub fn run(opts: &RunOptions) -> Result<(PathBuf, bool)> {
                     .iter()
                     .all(|p| p.status.is_some_and(|s| s.phase >= phase::READY));
             if all_ready {
-                let epoch_ns = now_ns() + scenario.realtime.start_delay_ms * 1_000_000;
+                epoch_ns = now_ns() + scenario.realtime.start_delay_ms * 1_000_000;
                 control.publish(RunControl {
                     command: command::START,
                     reserved: 0,
@@ -522,6 +523,29 @@ pub fn run(opts: &RunOptions) -> Result<(PathBuf, bool)> {
         }
     }
     recorder.finish()?;
+    notes.extend(crate::report::merge_timing_files(&run_dir)?);
+    if mode == Mode::Realtime {
+        let r = &scenario.rates;
+        let periods: Vec<(&str, u64)> = procs
+            .iter()
+            .map(|p| {
+                let hz = match p.kind {
+                    ProcessKind::Plant | ProcessKind::Bridge => r.plant_hz,
+                    ProcessKind::Inner => r.inner_hz,
+                    ProcessKind::Outer => r.outer_hz,
+                };
+                (p.kind.name(), 1_000_000_000 / u64::from(hz))
+            })
+            .collect();
+        let sim_s = recorder
+            .last_state
+            .map_or(0.0, |st| st.sim_time_ns as f64 * 1e-9);
+        for (what, outcome) in crate::plots::timing_plots(&run_dir, epoch_ns, sim_s, &periods) {
+            if let Err(e) = outcome {
+                notes.push(format!("{what} not drawn: {e:#}"));
+            }
+        }
+    }
     match rig::ipc::remove_dead_nodes(&node) {
         Ok(0) => {}
         Ok(n) => notes.push(format!(
@@ -540,6 +564,7 @@ pub fn run(opts: &RunOptions) -> Result<(PathBuf, bool)> {
         &notes,
         &prefix,
     );
+    summary["epoch_ns"] = json!(epoch_ns);
     if let Some(f) = summary.get_mut("failure").and_then(Value::as_object_mut) {
         f.insert("detected_after_start_s".into(), json!(detected_s));
         f.insert("detected_unix_ms".into(), json!(detected_unix_ms));
@@ -567,6 +592,7 @@ fn process_timing(p: &Proc) -> Value {
             "cycles": s.cycles,
             "deadline_misses": s.deadline_misses,
             "late_starts": s.late_starts,
+            "skipped_cycles": s.skipped_cycles,
             "fallbacks": s.fallbacks,
             "non_finite": s.non_finite,
             "failsafe_cycles": s.failsafe_cycles,
@@ -651,7 +677,11 @@ fn summarize(
             "max_err_after_5s_m": late.max_err_m,
         },
         "timing": timing,
-        "recorder": { "rows": rec.samples.len(), "dropped_states": rec.dropped_states },
+        "recorder": {
+            "rows": rec.samples.len() as u64 + rec.non_finite_rows,
+            "dropped_states": rec.dropped_states,
+            "non_finite_rows": rec.non_finite_rows,
+        },
         "notes": notes,
         "failure": failure.map(|(who, why)| json!({ "process": who, "cause": why, "sim_time_s": sim_s })),
     })

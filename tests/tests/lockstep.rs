@@ -74,7 +74,12 @@ fn pd_flies_the_helix_and_two_runs_are_byte_identical() {
     assert_eq!(num(&sum, "/timing/inner-loop/cycles"), 4000.0);
     assert_eq!(num(&sum, "/timing/outer-loop/cycles"), 400.0);
     assert_eq!(num(&sum, "/recorder/dropped_states"), 0.0);
-    for file in ["config.toml", "timing.json", "misses-plant.csv"] {
+    for file in [
+        "config.toml",
+        "timing.json",
+        "misses.csv",
+        "histograms.json",
+    ] {
         assert!(run_a.join(file).is_file(), "{file} missing");
     }
 }
