@@ -17,7 +17,7 @@ use serde_json::{Value, json};
 
 use inner_loop::config::InnerConfig;
 use outer_loop::OuterConfig;
-use rig::config::{Mode, Scenario};
+use rig::config::{Mode, Restart, Scenario};
 use rig::exec::{now_ns, pin_to_core, sleep_until_ns};
 use rig::ipc::{Inbox, Outbox, RECORDER_BUFFER, create_services, names, node, unique_prefix};
 use rig::metrics::tracking;
@@ -161,6 +161,12 @@ struct Proc {
     log: PathBuf,
     exit: Option<ExitStatus>,
     status: Option<ProcessStatus>,
+    /// The last status of each earlier instance (one per restart).
+    earlier: Vec<ProcessStatus>,
+    /// One record per restart, for `summary.json`.
+    restarts: Vec<Value>,
+    /// A restarted instance not yet sent START: when it was started.
+    awaiting_start: Option<Instant>,
 }
 
 fn tail(path: &Path, lines: usize) -> String {
@@ -247,36 +253,47 @@ pub fn run(opts: &RunOptions) -> Result<(PathBuf, bool)> {
         Some(_) => Duration::from_secs(3600),
         None => Duration::from_secs(30),
     };
+    // Starts one process; `restart` appends to its log instead of creating it.
+    let spawn = |kind: ProcessKind, restart: Option<&str>| -> Result<(Child, PathBuf)> {
+        let bin = sibling_binary(kind.name())?;
+        let log = run_dir.join("logs").join(format!("{}.log", kind.name()));
+        let mut file = match restart {
+            None => File::create(&log),
+            Some(_) => File::options().append(true).create(true).open(&log),
+        }
+        .with_context(|| format!("opening {}", log.display()))?;
+        if let Some(why) = restart {
+            writeln!(file, "--- restarted by the supervisor after: {why}")?;
+        }
+        let child = Command::new(&bin)
+            .arg("--config")
+            .arg(&config_path)
+            .arg("--run-dir")
+            .arg(&run_dir)
+            .arg("--iox-prefix")
+            .arg(&prefix)
+            .arg("--mode")
+            .arg(mode.name())
+            .stdin(Stdio::null())
+            .stdout(file.try_clone()?)
+            .stderr(file)
+            .process_group(0)
+            .spawn()
+            .with_context(|| format!("starting {}", bin.display()))?;
+        Ok((child, log))
+    };
     for &kind in kinds {
-        let spawned = (|| -> Result<Proc> {
-            let bin = sibling_binary(kind.name())?;
-            let log = run_dir.join("logs").join(format!("{}.log", kind.name()));
-            let file = File::create(&log).with_context(|| format!("creating {}", log.display()))?;
-            let child = Command::new(&bin)
-                .arg("--config")
-                .arg(&config_path)
-                .arg("--run-dir")
-                .arg(&run_dir)
-                .arg("--iox-prefix")
-                .arg(&prefix)
-                .arg("--mode")
-                .arg(mode.name())
-                .stdin(Stdio::null())
-                .stdout(file.try_clone()?)
-                .stderr(file)
-                .process_group(0)
-                .spawn()
-                .with_context(|| format!("starting {}", bin.display()))?;
-            Ok(Proc {
+        match spawn(kind, None) {
+            Ok((child, log)) => procs.push(Proc {
                 kind,
                 child,
                 log,
                 exit: None,
                 status: None,
-            })
-        })();
-        match spawned {
-            Ok(p) => procs.push(p),
+                earlier: Vec::new(),
+                restarts: Vec::new(),
+                awaiting_start: None,
+            }),
             Err(e) => {
                 failure = Some((kind.name().to_owned(), format!("{e:#}")));
                 break;
@@ -284,15 +301,7 @@ pub fn run(opts: &RunOptions) -> Result<(PathBuf, bool)> {
         }
     }
 
-    let pids: serde_json::Map<String, Value> = procs
-        .iter()
-        .map(|p| (p.kind.name().to_owned(), json!(p.child.id())))
-        .collect();
-    std::fs::write(
-        run_dir.join("processes.json"),
-        serde_json::to_string_pretty(&Value::Object(pids))? + "\n",
-    )
-    .context("writing processes.json")?;
+    write_pids(&run_dir, &procs)?;
     let awake = match mode {
         Mode::Realtime if scenario.realtime.keep_cores_awake => {
             let r = &scenario.realtime;
@@ -331,7 +340,11 @@ pub fn run(opts: &RunOptions) -> Result<(PathBuf, bool)> {
         }
         // Statuses.
         statuses.drain(|s, _| {
-            if let Some(p) = procs.iter_mut().find(|p| p.kind as u32 == s.process) {
+            // By pid: a late report of a replaced instance is not the new one's.
+            if let Some(p) = procs
+                .iter_mut()
+                .find(|p| p.kind as u32 == s.process && p.child.id() == s.pid)
+            {
                 p.status = Some(*s);
             }
         })?;
@@ -343,15 +356,17 @@ pub fn run(opts: &RunOptions) -> Result<(PathBuf, bool)> {
             got_end |= s.flags & state_flags::END_OF_RUN != 0;
             recorder.on_state(*s)?;
         }
-        // Children.
+        // Children: a failed one is restarted if its policy allows, else the run fails.
+        let mut restarted = false;
         for p in &mut procs {
+            let mut why = None;
             if p.exit.is_none()
                 && let Some(st) = p.child.try_wait()?
             {
                 p.exit = Some(st);
                 let finished = p.status.is_some_and(|s| s.phase == phase::FINISHED);
-                if failure.is_none() && !(st.success() && finished) {
-                    let why = format!(
+                if !(st.success() && finished) {
+                    why = Some(format!(
                         "{} exited ({st}) {}; last log lines:\n{}",
                         p.kind.name(),
                         if finished {
@@ -360,18 +375,96 @@ pub fn run(opts: &RunOptions) -> Result<(PathBuf, bool)> {
                             "before finishing"
                         },
                         tail(&p.log, 8)
-                    );
-                    failure = Some((p.kind.name().to_owned(), why));
+                    ));
                 }
             }
-            if failure.is_none() && p.status.is_some_and(|s| s.phase == phase::FAILED) {
+            if why.is_none() && p.status.is_some_and(|s| s.phase == phase::FAILED) {
+                why = Some(format!(
+                    "{} reported a failure; last log lines:\n{}",
+                    p.kind.name(),
+                    tail(&p.log, 4)
+                ));
+            }
+            let Some(why) = why else { continue };
+            if failure.is_some() {
+                continue;
+            }
+            let policy = scenario.supervision.policy(p.kind);
+            let may_restart = mode == Mode::Realtime
+                && started
+                && !got_end
+                && policy.restart == Restart::OnFailure
+                && (p.restarts.len() as u32) < policy.max_restarts;
+            if !may_restart {
+                failure = Some((p.kind.name().to_owned(), why));
+                continue;
+            }
+            // Restart: make sure the old instance is gone, free its iceoryx2 ports, start a
+            // new one; it gets START (with the run's epoch) once it reports READY.
+            if p.exit.is_none() {
+                let _ = p.child.kill();
+                p.exit = p.child.wait().ok();
+            }
+            let _ = rig::ipc::remove_dead_nodes(&node);
+            let cause = why
+                .split("; last log lines")
+                .next()
+                .unwrap_or_default()
+                .to_owned();
+            match spawn(p.kind, Some(&cause)) {
+                Ok((child, _)) => {
+                    let sim_s = recorder
+                        .last_state
+                        .map_or(0.0, |st| st.sim_time_ns as f64 * 1e-9);
+                    eprintln!(
+                        "rig: {} failed at t = {sim_s:.3} s ({cause}); restarting ({} of {})",
+                        p.kind.name(),
+                        p.restarts.len() + 1,
+                        policy.max_restarts
+                    );
+                    p.earlier.extend(p.status.take());
+                    p.restarts.push(json!({
+                        "sim_time_s": sim_s,
+                        "wall_s": wall.elapsed().as_secs_f64(),
+                        "cause": cause,
+                        "old_pid": p.child.id(),
+                        "new_pid": child.id(),
+                    }));
+                    p.child = child;
+                    p.exit = None;
+                    p.awaiting_start = Some(Instant::now());
+                    restarted = true;
+                }
+                Err(e) => {
+                    failure = Some((
+                        p.kind.name().to_owned(),
+                        format!("{why}\nrestarting it failed: {e:#}"),
+                    ));
+                }
+            }
+        }
+        if restarted {
+            write_pids(&run_dir, &procs)?;
+        }
+        // A restarted instance that is ready joins the running rig on the run's grid.
+        for p in &mut procs {
+            let Some(since) = p.awaiting_start else {
+                continue;
+            };
+            if p.status.is_some_and(|s| s.phase >= phase::READY) {
+                control.publish(RunControl {
+                    command: command::START,
+                    reserved: 0,
+                    epoch_ns,
+                })?;
+                if let Some(r) = p.restarts.last_mut() {
+                    r["ready_after_ms"] = json!(since.elapsed().as_secs_f64() * 1e3);
+                }
+                p.awaiting_start = None;
+            } else if since.elapsed() > Duration::from_secs(30) && failure.is_none() {
                 failure = Some((
                     p.kind.name().to_owned(),
-                    format!(
-                        "{} reported a failure; last log lines:\n{}",
-                        p.kind.name(),
-                        tail(&p.log, 4)
-                    ),
+                    "restarted, but did not become ready within 30 s".to_owned(),
                 ));
             }
         }
@@ -477,7 +570,11 @@ pub fn run(opts: &RunOptions) -> Result<(PathBuf, bool)> {
     let stop_deadline = Instant::now() + Duration::from_secs(3);
     loop {
         statuses.drain(|s, _| {
-            if let Some(p) = procs.iter_mut().find(|p| p.kind as u32 == s.process) {
+            // By pid: a late report of a replaced instance is not the new one's.
+            if let Some(p) = procs
+                .iter_mut()
+                .find(|p| p.kind as u32 == s.process && p.child.id() == s.pid)
+            {
                 p.status = Some(*s);
             }
         })?;
@@ -565,6 +662,7 @@ pub fn run(opts: &RunOptions) -> Result<(PathBuf, bool)> {
         &prefix,
     );
     summary["epoch_ns"] = json!(epoch_ns);
+    summary["restarts"] = json!(procs.iter().map(|p| p.restarts.len()).sum::<usize>());
     if let Some(f) = summary.get_mut("failure").and_then(Value::as_object_mut) {
         f.insert("detected_after_start_s".into(), json!(detected_s));
         f.insert("detected_unix_ms".into(), json!(detected_unix_ms));
@@ -585,24 +683,45 @@ pub fn run(opts: &RunOptions) -> Result<(PathBuf, bool)> {
     Ok((run_dir, failure.is_none()))
 }
 
+/// Writes `processes.json`: the PID of every process of the run (rewritten after a restart).
+fn write_pids(run_dir: &Path, procs: &[Proc]) -> Result<()> {
+    let pids: serde_json::Map<String, Value> = procs
+        .iter()
+        .map(|p| (p.kind.name().to_owned(), json!(p.child.id())))
+        .collect();
+    // Written aside and renamed, so that a reader never sees a half-written file.
+    let tmp = run_dir.join(".processes.json.tmp");
+    std::fs::write(
+        &tmp,
+        serde_json::to_string_pretty(&Value::Object(pids))? + "\n",
+    )
+    .context("writing processes.json")?;
+    std::fs::rename(&tmp, run_dir.join("processes.json")).context("writing processes.json")
+}
+
+/// A process's timing block. After restarts the counters are totals over every instance (an
+/// earlier instance's as of its last report, at most 0.5 s before it died); the percentiles are
+/// the last instance's.
 fn process_timing(p: &Proc) -> Value {
-    match &p.status {
-        Some(s) => json!({
-            "phase": match s.phase { phase::READY => "ready", phase::RUNNING => "running", phase::FINISHED => "finished", phase::FAILED => "failed", _ => "unknown" },
-            "cycles": s.cycles,
-            "deadline_misses": s.deadline_misses,
-            "late_starts": s.late_starts,
-            "skipped_cycles": s.skipped_cycles,
-            "fallbacks": s.fallbacks,
-            "non_finite": s.non_finite,
-            "failsafe_cycles": s.failsafe_cycles,
-            "compute_us": pct_us(&s.compute),
-            "lateness_us": pct_us(&s.lateness),
-            "input_age_us": pct_us(&s.input_age),
-            "hop_latency_us": pct_us(&s.hop),
-        }),
-        None => json!({ "phase": "never reported" }),
-    }
+    let Some(s) = &p.status else {
+        return json!({ "phase": "never reported", "restarts": p.restarts });
+    };
+    let total = |f: fn(&ProcessStatus) -> u64| f(s) + p.earlier.iter().map(f).sum::<u64>();
+    json!({
+        "phase": match s.phase { phase::READY => "ready", phase::RUNNING => "running", phase::FINISHED => "finished", phase::FAILED => "failed", _ => "unknown" },
+        "cycles": total(|s| s.cycles),
+        "deadline_misses": total(|s| s.deadline_misses),
+        "late_starts": total(|s| s.late_starts),
+        "skipped_cycles": total(|s| s.skipped_cycles),
+        "fallbacks": total(|s| s.fallbacks),
+        "non_finite": total(|s| s.non_finite),
+        "failsafe_cycles": total(|s| s.failsafe_cycles),
+        "compute_us": pct_us(&s.compute),
+        "lateness_us": pct_us(&s.lateness),
+        "input_age_us": pct_us(&s.input_age),
+        "hop_latency_us": pct_us(&s.hop),
+        "restarts": p.restarts,
+    })
 }
 
 #[allow(clippy::too_many_arguments)]
