@@ -12,7 +12,6 @@ use nalgebra::{Quaternion, UnitQuaternion, Vector3};
 use inner_loop::allocation::Allocator;
 use inner_loop::config::InnerConfig;
 use inner_loop::{AttitudeModel, InnerController, InnerInput, InnerStatus};
-use plant::mixer::RotorGeometry;
 use rig::config::{Injector, Mode, Scenario};
 use rig::exec::{CycleTimer, now_ns, pin_to_core, spin_for_ns};
 use rig::ipc::{Inbox, LOOP_BUFFER, Outbox, names, next_due_state, wait_for};
@@ -205,11 +204,7 @@ fn run(args: ProcessArgs) -> Result<ExitCode> {
         dt_s,
     )
     .context("building the inner controller")?;
-    let geometry = RotorGeometry {
-        arm_length_m: v.arm_length_m,
-        thrust_coeff_n_s2: v.thrust_coeff_n_s2,
-        drag_coeff_nm_s2: v.drag_coeff_nm_s2,
-    };
+    let geometry = plant::scenario::geometry(&scenario);
     let alloc = Allocator::new(&geometry, v.min_rotor_speed_rad_s, v.max_rotor_speed_rad_s)
         .context("building the allocator")?;
     let proc = Process::connect(ProcessKind::Inner, args).context("connecting to the rig")?;

@@ -246,9 +246,9 @@ impl PsoConfig {
         check("pso.c2", self.c2, 0.0, 4.0, false)?;
         check("pso.lambda0", self.lambda0, 0.0, 1e6, false)?;
         let b = self.delta_u_bound;
-        if check("pso.delta_u_bound", b[0].min(b[1]), 0.0, 1.0, false).is_err()
-            || b[0] > 1.0
-            || b[1] > 1.0
+        // Each element on its own: `f64::min` would pass a NaN through (found by the fuzzer).
+        if check("pso.delta_u_bound", b[0], 0.0, 1.0, false).is_err()
+            || check("pso.delta_u_bound", b[1], 0.0, 1.0, false).is_err()
             || check("pso.delta_u_bound", b[2], 0.0, 100.0, false).is_err()
         {
             return Err(ConfigError::new(

@@ -5,6 +5,7 @@
 
 pub mod dynamics;
 pub mod mixer;
+pub mod scenario;
 
 pub use dynamics::{Plant, PlantParams, PlantState, StepInfo, Wind};
 

@@ -6,10 +6,8 @@ use std::time::Duration;
 
 use anyhow::{Context, Result};
 use clap::Parser;
-use nalgebra::{UnitQuaternion, Vector3};
 
-use plant::mixer::RotorGeometry;
-use plant::{Plant, PlantParams, PlantState, Wind};
+use plant::Plant;
 use rig::config::{Injector, Mode, Scenario};
 use rig::exec::{CycleTimer, now_ns, pin_to_core, spin_for_ns};
 use rig::ipc::{Inbox, LOOP_BUFFER, Outbox, Wake, names, open_notifier, wait_for};
@@ -27,50 +25,6 @@ fn main() -> ExitCode {
             eprintln!("plant: error: {e:#}");
             ExitCode::FAILURE
         }
-    }
-}
-
-/// Physical parameters from the scenario's `[vehicle]`.
-fn params(s: &PlantScenario) -> PlantParams {
-    let v = &s.vehicle;
-    PlantParams {
-        mass_kg: v.mass_kg,
-        gravity_m_s2: v.gravity_m_s2,
-        inertia_kg_m2: Vector3::from(v.inertia_kg_m2),
-        geometry: RotorGeometry {
-            arm_length_m: v.arm_length_m,
-            thrust_coeff_n_s2: v.thrust_coeff_n_s2,
-            drag_coeff_nm_s2: v.drag_coeff_nm_s2,
-        },
-        rotor_inertia_kg_m2: v.rotor_inertia_kg_m2,
-        motor_time_constant_s: v.motor_time_constant_s,
-        min_rotor_speed_rad_s: v.min_rotor_speed_rad_s,
-        max_rotor_speed_rad_s: v.max_rotor_speed_rad_s,
-    }
-}
-
-fn initial(s: &PlantScenario) -> PlantState {
-    let i = &s.initial;
-    let [r, p, y] = i.attitude_rpy_deg.map(f64::to_radians);
-    PlantState {
-        position_m: Vector3::from(i.position_m),
-        velocity_m_s: Vector3::from(i.velocity_m_s),
-        attitude: UnitQuaternion::from_euler_angles(r, p, y),
-        body_rates_rad_s: Vector3::zeros(),
-        rotor_speed_rad_s: [i.rotor_speed_rad_s; 4],
-    }
-}
-
-fn wind(s: &PlantScenario) -> Wind {
-    let w = &s.wind;
-    if w.enabled {
-        Wind {
-            amplitude_n: Vector3::from(w.amplitude_n),
-            frequency_hz: Vector3::from(w.frequency_hz),
-            phase_rad: Vector3::from(w.phase_rad),
-        }
-    } else {
-        Wind::calm()
     }
 }
 
@@ -106,8 +60,7 @@ fn run(args: ProcessArgs) -> Result<ExitCode> {
         Some(names::WAKE_PLANT_COMMAND),
         LOOP_BUFFER,
     )?;
-    let mut plant = Plant::new(params(&scenario), wind(&scenario), initial(&scenario))
-        .context("building the plant")?;
+    let mut plant = plant::scenario::plant(&scenario).context("building the plant")?;
 
     let start = proc
         .ready_and_wait_start(0, Duration::from_secs(60))

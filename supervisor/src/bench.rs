@@ -10,7 +10,7 @@
 use std::time::Instant;
 
 use anyhow::{Context, Result};
-use nalgebra::{UnitQuaternion, Vector3};
+use nalgebra::Vector3;
 use serde_json::{Value, json};
 
 use inner_loop::allocation::Allocator;
@@ -19,8 +19,6 @@ use inner_loop::{AttitudeModel, InnerController, InnerInput};
 use outer_loop::{
     OuterConfig, OuterController, OuterInput, OuterVariant, ReferenceSample, VehicleModel,
 };
-use plant::mixer::RotorGeometry;
-use plant::{Plant, PlantParams, PlantState, Wind};
 use rig::stats::NsHistogram;
 
 use crate::run::FullScenario;
@@ -35,41 +33,9 @@ struct Flight {
 
 fn fly(s: &FullScenario, outer_cfg: &OuterConfig, inner_cfg: &InnerConfig) -> Result<Flight> {
     let v = &s.vehicle;
-    let geometry = RotorGeometry {
-        arm_length_m: v.arm_length_m,
-        thrust_coeff_n_s2: v.thrust_coeff_n_s2,
-        drag_coeff_nm_s2: v.drag_coeff_nm_s2,
-    };
-    let params = PlantParams {
-        mass_kg: v.mass_kg,
-        gravity_m_s2: v.gravity_m_s2,
-        inertia_kg_m2: Vector3::from(v.inertia_kg_m2),
-        geometry,
-        rotor_inertia_kg_m2: v.rotor_inertia_kg_m2,
-        motor_time_constant_s: v.motor_time_constant_s,
-        min_rotor_speed_rad_s: v.min_rotor_speed_rad_s,
-        max_rotor_speed_rad_s: v.max_rotor_speed_rad_s,
-    };
-    let w = &s.wind;
-    let wind = if w.enabled {
-        Wind {
-            amplitude_n: Vector3::from(w.amplitude_n),
-            frequency_hz: Vector3::from(w.frequency_hz),
-            phase_rad: Vector3::from(w.phase_rad),
-        }
-    } else {
-        Wind::calm()
-    };
     let i = &s.initial;
-    let [r0, p0, y0] = i.attitude_rpy_deg.map(f64::to_radians);
-    let initial = PlantState {
-        position_m: Vector3::from(i.position_m),
-        velocity_m_s: Vector3::from(i.velocity_m_s),
-        attitude: UnitQuaternion::from_euler_angles(r0, p0, y0),
-        body_rates_rad_s: Vector3::zeros(),
-        rotor_speed_rad_s: [i.rotor_speed_rad_s; 4],
-    };
-    let mut plant = Plant::new(params, wind, initial)?;
+    let geometry = plant::scenario::geometry(s);
+    let mut plant = plant::scenario::plant(s)?;
     let outer_dt = 1.0 / f64::from(s.rates.outer_hz);
     let inner_dt = 1.0 / f64::from(s.rates.inner_hz);
     let model = VehicleModel {

@@ -3,6 +3,8 @@
 
 mod bench;
 mod experiment;
+#[cfg(test)]
+mod fuzz;
 mod latency;
 mod plots;
 mod recorder;

@@ -112,7 +112,16 @@ pub fn load_scenario(path: Option<&Path>) -> Result<(FullScenario, String, PathB
             PathBuf::from("<embedded configs/helix-calm.toml>"),
         ),
     };
-    let s: FullScenario = rig::config::parse(&text, &origin)?;
+    let s = scenario_from_text(&text, &origin)?;
+    Ok((s, text, origin))
+}
+
+/// Parses and validates a scenario's text: every section typed and checked, every error naming
+/// `origin`, the key, the value and what is allowed. Never panics, whatever the text (fuzzed in
+/// `crate::fuzz`).
+pub fn scenario_from_text(text: &str, origin: &Path) -> Result<FullScenario> {
+    let origin = origin.to_path_buf();
+    let s: FullScenario = rig::config::parse(text, &origin)?;
     s.validate().map_err(|e| e.in_file(&origin))?;
     s.outer.validate().map_err(|e| {
         anyhow!(
@@ -151,7 +160,7 @@ pub fn load_scenario(path: Option<&Path>) -> Result<(FullScenario, String, PathB
             s.inner.hover_thrust_n
         );
     }
-    Ok((s, text, origin))
+    Ok(s)
 }
 
 /// A started child process.

@@ -1,0 +1,230 @@
+//! Fuzz target for the bridge's MAVLink input: byte streams built from valid frames of every
+//! message the bridge reads (with arbitrary field values, NaN and infinities included), then
+//! mutated (bit flips, truncation, duplication, garbage), delivered in arbitrary chunks to the
+//! streaming parser; every decoded HIL_ACTUATOR_CONTROLS goes through the actuator decoding.
+//! The properties: never a panic, every byte accounted for, and an unmutated stream decodes to
+//! exactly the frames that were sent.
+//!
+//! proptest rather than cargo-fuzz, so that it runs on the stable toolchain in the normal test
+//! suite (`QUADRIG_FUZZ_CASES`, default 2000); `QUADRIG_FUZZ_CASES=1000000` runs a campaign
+//! (README, "Fuzzing").
+#![allow(clippy::unwrap_used)] // test code
+
+use bridge::config::ActuatorLaw;
+use bridge::hil::{ActuatorMap, decode_actuators};
+use bridge::link::{Encoder, FrameParser, LinkStats};
+use bridge::mavlink::dialects::common::*;
+use proptest::prelude::*;
+use proptest::test_runner::{Config, TestRunner};
+
+/// f32 values with the edge cases over-represented.
+fn float() -> impl Strategy<Value = f32> {
+    prop_oneof![
+        3 => -2.0f32..2.0,
+        1 => prop::sample::select(vec![
+            f32::NAN, f32::INFINITY, f32::NEG_INFINITY, f32::MAX, f32::MIN, -0.0, 1e-45,
+        ]),
+        1 => any::<f32>(),
+    ]
+}
+
+/// A message the bridge reads, with arbitrary contents.
+fn message() -> impl Strategy<Value = MavMessage> {
+    prop_oneof![
+        (
+            any::<u64>(),
+            prop::collection::vec(float(), 16),
+            any::<u8>(),
+            any::<u64>()
+        )
+            .prop_map(|(t, c, mode, flags)| {
+                let mut controls = [0.0f32; 16];
+                controls.copy_from_slice(&c);
+                MavMessage::HIL_ACTUATOR_CONTROLS(HIL_ACTUATOR_CONTROLS_DATA {
+                    time_usec: t,
+                    flags: HilActuatorControlsFlags::from_bits_truncate(flags),
+                    controls,
+                    mode: MavModeFlag::from_bits_truncate(mode),
+                })
+            }),
+        (any::<u32>(), any::<u8>(), any::<u8>()).prop_map(|(custom_mode, base, status)| {
+            MavMessage::HEARTBEAT(HEARTBEAT_DATA {
+                custom_mode,
+                mavtype: MavType::MAV_TYPE_GCS,
+                autopilot: MavAutopilot::MAV_AUTOPILOT_PX4,
+                base_mode: MavModeFlag::from_bits_truncate(base),
+                system_status: if status % 2 == 0 {
+                    MavState::MAV_STATE_ACTIVE
+                } else {
+                    MavState::MAV_STATE_STANDBY
+                },
+                mavlink_version: 3,
+            })
+        }),
+        (prop::collection::vec(float(), 7), any::<u8>()).prop_map(|(p, which)| {
+            MavMessage::COMMAND_LONG(COMMAND_LONG_DATA {
+                param1: p[0],
+                param2: p[1],
+                param3: p[2],
+                param4: p[3],
+                param5: p[4],
+                param6: p[5],
+                param7: p[6],
+                command: match which % 3 {
+                    0 => MavCmd::MAV_CMD_COMPONENT_ARM_DISARM,
+                    1 => MavCmd::MAV_CMD_DO_SET_MODE,
+                    _ => MavCmd::MAV_CMD_REQUEST_MESSAGE,
+                },
+                target_system: 1,
+                target_component: 1,
+                confirmation: which,
+            })
+        }),
+        (prop::collection::vec(float(), 8), any::<u8>()).prop_map(|(v, mask)| {
+            MavMessage::SET_ATTITUDE_TARGET(SET_ATTITUDE_TARGET_DATA {
+                time_boot_ms: 1,
+                q: [v[0], v[1], v[2], v[3]],
+                body_roll_rate: v[4],
+                body_pitch_rate: v[5],
+                body_yaw_rate: v[6],
+                thrust: v[7],
+                target_system: 1,
+                target_component: 1,
+                type_mask: AttitudeTargetTypemask::from_bits_truncate(mask),
+                thrust_body: [0.0; 3],
+            })
+        }),
+        (prop::collection::vec(float(), 4), any::<u16>()).prop_map(|(v, mask)| {
+            MavMessage::SET_POSITION_TARGET_LOCAL_NED(SET_POSITION_TARGET_LOCAL_NED_DATA {
+                time_boot_ms: 1,
+                x: v[0],
+                y: v[1],
+                z: v[2],
+                yaw: v[3],
+                type_mask: PositionTargetTypemask::from_bits_truncate(mask),
+                target_system: 1,
+                target_component: 1,
+                coordinate_frame: MavFrame::MAV_FRAME_LOCAL_NED,
+                ..Default::default()
+            })
+        }),
+    ]
+}
+
+/// What happens to one frame on the way.
+#[derive(Debug, Clone)]
+enum Damage {
+    None,
+    FlipBit(usize, u8),
+    Truncate(usize),
+    Duplicate,
+    GarbageBefore(Vec<u8>),
+}
+
+fn damage() -> impl Strategy<Value = Damage> {
+    prop_oneof![
+        4 => Just(Damage::None),
+        2 => (any::<usize>(), 0u8..8).prop_map(|(i, b)| Damage::FlipBit(i, b)),
+        1 => any::<usize>().prop_map(Damage::Truncate),
+        1 => Just(Damage::Duplicate),
+        1 => prop::collection::vec(any::<u8>(), 1..40).prop_map(Damage::GarbageBefore),
+    ]
+}
+
+fn map() -> ActuatorMap {
+    ActuatorMap {
+        law: ActuatorLaw::ThrustLinear,
+        min_rotor_speed_rad_s: 100.0,
+        max_rotor_speed_rad_s: 800.0,
+    }
+}
+
+/// Parses `bytes` in chunks of `chunk`; returns the decoded messages and the statistics.
+fn parse(bytes: &[u8], chunk: usize) -> (Vec<MavMessage>, LinkStats) {
+    let (mut p, mut s) = (FrameParser::new(), LinkStats::default());
+    let mut got = Vec::new();
+    for c in bytes.chunks(chunk.max(1)) {
+        p.push(c, &mut s);
+        while let Some(r) = p.next(&mut s) {
+            if let MavMessage::HIL_ACTUATOR_CONTROLS(d) = &r.msg
+                && let Ok(a) = decode_actuators(d, &map())
+            {
+                assert!(a.rotor_speed_rad_s.iter().all(|w| w.is_finite()));
+            }
+            got.push(r.msg);
+        }
+    }
+    p.end_of_input(&mut s);
+    (got, s)
+}
+
+fn cases() -> u32 {
+    std::env::var("QUADRIG_FUZZ_CASES")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(2000)
+}
+
+#[test]
+fn fuzz_mavlink_input() {
+    let n = cases();
+    let mut runner = TestRunner::new(Config {
+        cases: n,
+        failure_persistence: None,
+        ..Config::default()
+    });
+    let strategy = (
+        prop::collection::vec((message(), damage()), 1..12),
+        1usize..300,
+    );
+    let result = runner.run(&strategy, |(frames, chunk)| {
+        let mut enc = Encoder::new(1, 1);
+        let mut bytes = Vec::new();
+        let mut clean = true;
+        for (msg, dmg) in &frames {
+            let mut f = enc.encode(msg);
+            match dmg {
+                Damage::None => {}
+                Damage::FlipBit(i, b) => {
+                    let i = i % f.len();
+                    f[i] ^= 1 << b;
+                    clean = false;
+                }
+                Damage::Truncate(i) => {
+                    f.truncate(i % f.len());
+                    clean = false;
+                }
+                Damage::Duplicate => {
+                    let again = f.clone();
+                    f.extend(again);
+                    clean = false;
+                }
+                Damage::GarbageBefore(g) => {
+                    let mut with = g.clone();
+                    with.extend(&f);
+                    f = with;
+                    clean = false;
+                }
+            }
+            bytes.extend(f);
+        }
+        let (got, stats) = parse(&bytes, chunk);
+        prop_assert_eq!(stats.bytes_rx, bytes.len() as u64);
+        if clean {
+            // Nothing damaged: every frame decodes, in order, equal to what was sent (NaN
+            // fields compared bit for bit through their encoding).
+            prop_assert_eq!(stats.errors(), 0);
+            prop_assert_eq!(got.len(), frames.len());
+            let mut a = Encoder::new(1, 1);
+            let mut b = Encoder::new(1, 1);
+            for (g, (m, _)) in got.iter().zip(&frames) {
+                prop_assert_eq!(a.encode(g), b.encode(m));
+            }
+        }
+        Ok(())
+    });
+    eprintln!("fuzz_mavlink_input: {n} inputs");
+    if let Err(e) = result {
+        panic!("{e}");
+    }
+}

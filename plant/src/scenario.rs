@@ -1,0 +1,65 @@
+//! The plant's parameters, wind and initial state from a scenario's shared sections: the one
+//! conversion the `plant` process, the controller bench and the config fuzz target share.
+
+use nalgebra::{UnitQuaternion, Vector3};
+use rig::config::Scenario;
+
+use crate::mixer::RotorGeometry;
+use crate::{Plant, PlantParams, PlantState, Result, Wind};
+
+/// Physical parameters from `[vehicle]`.
+pub fn params<O, I>(s: &Scenario<O, I>) -> PlantParams {
+    let v = &s.vehicle;
+    PlantParams {
+        mass_kg: v.mass_kg,
+        gravity_m_s2: v.gravity_m_s2,
+        inertia_kg_m2: Vector3::from(v.inertia_kg_m2),
+        geometry: geometry(s),
+        rotor_inertia_kg_m2: v.rotor_inertia_kg_m2,
+        motor_time_constant_s: v.motor_time_constant_s,
+        min_rotor_speed_rad_s: v.min_rotor_speed_rad_s,
+        max_rotor_speed_rad_s: v.max_rotor_speed_rad_s,
+    }
+}
+
+/// Rotor geometry from `[vehicle]` (also the inner loop's allocation).
+pub fn geometry<O, I>(s: &Scenario<O, I>) -> RotorGeometry {
+    let v = &s.vehicle;
+    RotorGeometry {
+        arm_length_m: v.arm_length_m,
+        thrust_coeff_n_s2: v.thrust_coeff_n_s2,
+        drag_coeff_nm_s2: v.drag_coeff_nm_s2,
+    }
+}
+
+/// State at t = 0 from `[initial]` (body rates zero).
+pub fn initial<O, I>(s: &Scenario<O, I>) -> PlantState {
+    let i = &s.initial;
+    let [r, p, y] = i.attitude_rpy_deg.map(f64::to_radians);
+    PlantState {
+        position_m: Vector3::from(i.position_m),
+        velocity_m_s: Vector3::from(i.velocity_m_s),
+        attitude: UnitQuaternion::from_euler_angles(r, p, y),
+        body_rates_rad_s: Vector3::zeros(),
+        rotor_speed_rad_s: [i.rotor_speed_rad_s; 4],
+    }
+}
+
+/// Wind forces from `[wind]` (calm when disabled).
+pub fn wind<O, I>(s: &Scenario<O, I>) -> Wind {
+    let w = &s.wind;
+    if w.enabled {
+        Wind {
+            amplitude_n: Vector3::from(w.amplitude_n),
+            frequency_hz: Vector3::from(w.frequency_hz),
+            phase_rad: Vector3::from(w.phase_rad),
+        }
+    } else {
+        Wind::calm()
+    }
+}
+
+/// The plant of the scenario.
+pub fn plant<O, I>(s: &Scenario<O, I>) -> Result<Plant> {
+    Plant::new(params(s), wind(s), initial(s))
+}
