@@ -245,23 +245,38 @@ impl Default for SimConfig {
 
 /// `[bridge.offboard]`: PX4's offboard link (`px4-inner`) or the rig-as-vehicle link
 /// (`offboard`).
+///
+/// Mode `offboard` follows PX4's ports for instance `n`: the vehicle listens on `14580 + n` and
+/// sends to the offboard client on `14540 + n` (MAVSDK's `udpin://0.0.0.0:14540`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct OffboardConfig {
     /// Transport; absent: `px4-inner` binds `0.0.0.0:14540 + instance` and sends to
-    /// `127.0.0.1:14580 + instance`; `offboard` binds `0.0.0.0:14580 + instance` and answers
-    /// whoever talks to it.
+    /// `127.0.0.1:14580 + instance`; `offboard` binds `0.0.0.0:14580 + instance` and sends to
+    /// `127.0.0.1:14540 + instance`.
     pub link: Option<Transport>,
     /// Setpoint stream rate \[Hz\], [2, 1000] (PX4 needs ≥ 2 Hz before and during OFFBOARD).
     pub setpoint_rate_hz: u32,
-    /// PX4's system id (`px4-inner`), or ours as a vehicle (`offboard`).
+    /// PX4's system id (`px4-inner`), or ours as a vehicle (`offboard`), [1, 255].
     pub vehicle_system_id: u8,
+    /// Our component id as a vehicle (`offboard`), [1, 255]; 1 = MAV_COMP_ID_AUTOPILOT1, which
+    /// MAVSDK and QGroundControl look for.
+    pub vehicle_component_id: u8,
     /// Our system id as the offboard sender (`px4-inner`); must differ from PX4's.
     pub system_id: u8,
-    /// Our component id.
+    /// Our component id as the offboard sender (`px4-inner`).
     pub component_id: u8,
     /// Heartbeat / status rate \[Hz\], [0.2, 50].
     pub heartbeat_rate_hz: f64,
+    /// `offboard`: ATTITUDE, ATTITUDE_QUATERNION, LOCAL_POSITION_NED and GLOBAL_POSITION_INT
+    /// rate \[Hz\], [1, 100]; at most the bridge's cycle rate (`rates.outer_hz`).
+    pub telemetry_rate_hz: u32,
+    /// `offboard`: offboard loss — in OFFBOARD, no valid SET_ATTITUDE_TARGET for this long
+    /// switches the vehicle to HOLD \[ms\], [50, 60000] (PX4's `COM_OF_LOSS_T`, default 1 s).
+    pub setpoint_timeout_ms: u64,
+    /// `offboard`: wait at most this long for the client's first message before the run
+    /// \[ms\], [0, 3600000].
+    pub connect_timeout_ms: u64,
     /// A link is lost when nothing arrives for this long \[ms\].
     pub link_timeout_ms: u64,
 }
@@ -272,25 +287,31 @@ impl Default for OffboardConfig {
             link: None,
             setpoint_rate_hz: 50,
             vehicle_system_id: 1,
+            vehicle_component_id: 1,
             system_id: 255,
             component_id: 190,
             heartbeat_rate_hz: 1.0,
+            telemetry_rate_hz: 25,
+            setpoint_timeout_ms: 1000,
+            connect_timeout_ms: 120_000,
             link_timeout_ms: 3000,
         }
     }
 }
 
-/// `[bridge.telemetry]`: a ground-station stream in every mode.
+/// `[bridge.telemetry]`: a ground-station stream (QGroundControl) in every mode, off unless
+/// `enabled = true`. Scheduled on simulated time: in lockstep it runs as fast as the rig.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct TelemetryConfig {
-    /// Send telemetry at all.
+    /// Send telemetry at all (default `false`).
     pub enabled: bool,
     /// Transport; absent: UDP from `0.0.0.0:0` to `127.0.0.1:14550` (QGroundControl's port).
     pub link: Option<Transport>,
-    /// ATTITUDE / LOCAL_POSITION_NED / GLOBAL_POSITION_INT rate \[Hz\], [1, 100].
+    /// ATTITUDE / ATTITUDE_QUATERNION / LOCAL_POSITION_NED / GLOBAL_POSITION_INT rate \[Hz\],
+    /// [1, 100]; HEARTBEAT, SYS_STATUS, EXTENDED_SYS_STATE and HOME_POSITION go at 1 Hz.
     pub rate_hz: u32,
-    /// System id of the rig as a vehicle on this link.
+    /// System id of the rig as a vehicle on this link (PX4 SITL itself sends as 1 on 14550).
     pub system_id: u8,
     /// Component id.
     pub component_id: u8,
@@ -299,7 +320,7 @@ pub struct TelemetryConfig {
 impl Default for TelemetryConfig {
     fn default() -> Self {
         Self {
-            enabled: true,
+            enabled: false,
             link: None,
             rate_hz: 10,
             system_id: 1,
@@ -472,6 +493,45 @@ impl BridgeConfig {
             ));
         }
         range("offboard.heartbeat_rate_hz", o.heartbeat_rate_hz, 0.2, 50.0)?;
+        if !(1..=100).contains(&o.telemetry_rate_hz) {
+            return Err(bad(
+                "offboard.telemetry_rate_hz",
+                o.telemetry_rate_hz,
+                "[1, 100] Hz",
+            ));
+        }
+        if !(50..=60_000).contains(&o.setpoint_timeout_ms) {
+            return Err(bad(
+                "offboard.setpoint_timeout_ms",
+                o.setpoint_timeout_ms,
+                "[50, 60000] ms",
+            ));
+        }
+        if o.connect_timeout_ms > 3_600_000 {
+            return Err(bad(
+                "offboard.connect_timeout_ms",
+                o.connect_timeout_ms,
+                "[0, 3600000] ms",
+            ));
+        }
+        if o.vehicle_system_id == 0 {
+            return Err(bad("offboard.vehicle_system_id", 0, "[1, 255]"));
+        }
+        if o.vehicle_component_id == 0 {
+            return Err(bad("offboard.vehicle_component_id", 0, "[1, 255]"));
+        }
+        if self.mode == BridgeMode::Offboard
+            && matches!(
+                o.link,
+                Some(Transport::TcpServer { .. } | Transport::TcpClient { .. })
+            )
+        {
+            return Err(bad(
+                "offboard.link.kind",
+                "tcp",
+                "udp or serial (offboard clients talk datagrams: MAVSDK udpin/udpout, QGroundControl)",
+            ));
+        }
         if self.mode == BridgeMode::Px4Inner && o.system_id == o.vehicle_system_id {
             return Err(bad(
                 "offboard.system_id",
@@ -578,7 +638,7 @@ impl BridgeConfig {
         self.offboard.link.clone().unwrap_or(match self.mode {
             BridgeMode::Offboard => Transport::Udp {
                 bind: format!("0.0.0.0:{}", 14580 + n),
-                peer: None,
+                peer: Some(format!("127.0.0.1:{}", 14540 + n)),
             },
             _ => Transport::Udp {
                 bind: format!("0.0.0.0:{}", 14540 + n),

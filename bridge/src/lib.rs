@@ -1,9 +1,10 @@
 //! The MAVLink bridge: lets PX4 SITL, a real autopilot or an offboard client stand in for the
 //! rig's control loops, and streams telemetry to a ground station.
 //!
-//! Pure parts ([`frames`], [`sensors`], [`hil`], [`link`]'s parser, [`config`]) have no clock
-//! and no sockets; [`transport`] owns sockets and serial ports; [`sim`] and the vehicle side
-//! combine them into the protocol endpoints the `bridge` process drives.
+//! Pure parts ([`frames`], [`sensors`], [`hil`], [`telemetry`], [`vehicle`], [`link`]'s parser,
+//! [`config`]) have no clock and no sockets; [`transport`] owns sockets and serial ports;
+//! [`sim`] (PX4's simulator link) and [`offboard`] (the rig as a vehicle, ground-station
+//! telemetry) combine them into the protocol endpoints the `bridge` process drives.
 #![warn(missing_docs)]
 
 pub mod config;
@@ -11,9 +12,21 @@ pub mod error;
 pub mod frames;
 pub mod hil;
 pub mod link;
+pub mod offboard;
 pub mod sensors;
 pub mod sim;
+pub mod telemetry;
 pub mod transport;
+pub mod vehicle;
+
+/// `controller` / `variant` values the bridge reports (in [`rig::msg::MotorCommand`],
+/// [`rig::msg::AttitudeSetpoint`] and its status), so the run's summary can say who flew.
+pub mod controller_id {
+    /// PX4 through the simulator link (mode `px4-sim`): both loops.
+    pub const PX4: u32 = 100;
+    /// An offboard client through the offboard link (mode `offboard`): the outer loop.
+    pub const OFFBOARD: u32 = 101;
+}
 
 pub use error::{BridgeError, ConfigError, Result};
 pub use mavlink;

@@ -5,24 +5,42 @@
 //! Mode `px4-sim`: the bridge takes the inner loop's place (state in on `names::STATE` woken by
 //! `names::WAKE_INNER_STATE`, motor commands out on `names::MOTOR` waking
 //! `names::WAKE_PLANT_COMMAND`, `stamp.source_seq` = the state's seq) and PX4 computes the
-//! commands through the simulator link. At the end it writes `<run-dir>/link-stats.json`.
+//! commands through the simulator link.
+//!
+//! Mode `offboard` (realtime only): the bridge takes the outer loop's place. It presents the
+//! rig as a PX4-like vehicle on the offboard link (`bridge::offboard::OffboardLink`), and on
+//! the outer loop's grid (`rates.outer_hz`, `realtime.outer_core` / `outer_phase_us`) it
+//! publishes on `names::SETPOINT` what the vehicle state machine says: the client's attitude
+//! target, a level idle setpoint at minimum thrust (disarmed / MANUAL), or nothing (HOLD: the
+//! inner loop's stale-setpoint failsafe). Setpoints are stamped with the newest plant state at
+//! the cycle that published them.
+//!
+//! Both modes can stream ground-station telemetry (`[bridge.telemetry]`). At the end the bridge
+//! writes `<run-dir>/link-stats.json`: every link's counters and the latency of its MAVLink
+//! output (plant state published → datagram sent).
 
 use std::process::ExitCode;
 use std::time::Duration;
 
 use anyhow::{Context, Result, bail};
 use clap::Parser;
+use nalgebra::UnitQuaternion;
 
 use bridge::config::{BridgeConfig, BridgeMode};
+use bridge::controller_id;
 use bridge::hil::ActuatorMap;
+use bridge::offboard::{GcsLink, OffboardLink, OutLatency, px4_sim_status};
 use bridge::sensors::Truth;
 use bridge::sim::{AccelEstimator, SimLink};
+use bridge::vehicle::{Output, ThrustMap};
 use rig::config::{Mode, Scenario};
 use rig::exec::{CycleTimer, now_ns, pin_to_core};
 use rig::ipc::{Inbox, LOOP_BUFFER, Outbox, names, next_due_state};
-use rig::msg::{MotorCommand, NO_SEQ, ProcessKind, Stamp, VehicleState, phase, state_flags};
+use rig::msg::{
+    AttitudeSetpoint, MotorCommand, NO_SEQ, ProcessKind, Stamp, VehicleState, phase, state_flags,
+};
 use rig::process::{Process, ProcessArgs};
-use rig::stats::CycleStats;
+use rig::stats::{CycleStats, NsHistogram};
 
 type BridgeScenario = Scenario<toml::Value, toml::Value>;
 
@@ -33,8 +51,16 @@ mod status {
     pub const WAITING_FOR_PX4: u32 = 3;
 }
 
+/// Status codes of [`AttitudeSetpoint::status`] in mode `offboard`.
+mod sp_status {
+    /// The client's attitude target.
+    pub const TARGET: u32 = 0;
+    /// Disarmed or MANUAL: level, minimum thrust.
+    pub const IDLE: u32 = 4;
+}
+
 /// `MotorCommand::controller` value for "PX4 through the bridge".
-const CONTROLLER_PX4: u32 = 100;
+const CONTROLLER_PX4: u32 = controller_id::PX4;
 
 fn main() -> ExitCode {
     let args = ProcessArgs::parse();
@@ -60,11 +86,14 @@ fn truth(state: &VehicleState, accel: &mut AccelEstimator) -> Truth {
 
 struct Loop {
     sim: SimLink,
+    gcs: Option<GcsLink>,
     accel: AccelEstimator,
     stats: CycleStats,
     fallbacks: u64,
     seq: u64,
     last_sim_ns: Option<u64>,
+    /// HIL_SENSOR output latency.
+    latency: OutLatency,
 }
 
 impl Loop {
@@ -79,6 +108,19 @@ impl Loop {
         self.last_sim_ns = Some(state.sim_time_ns);
         let t = truth(state, &mut self.accel);
         let out = self.sim.step(&t);
+        if out.sensor_sent {
+            let sent = self.sim.last_sensor_sent_ns;
+            self.latency
+                .state_to_send
+                .record(sent.saturating_sub(state.stamp.publish_ns));
+            self.latency
+                .receive_to_send
+                .record(sent.saturating_sub(received_ns));
+        }
+        if let Some(g) = &mut self.gcs {
+            let armed = self.sim.last_actuators().is_some_and(|a| a.armed);
+            g.update(state, received_ns, &px4_sim_status(armed));
+        }
         self.fallbacks += u64::from(out.timed_out);
         let code = if out.timed_out {
             status::NO_ANSWER
@@ -117,11 +159,13 @@ fn run(args: ProcessArgs) -> Result<()> {
         .with_context(|| format!("{}: no [bridge] table", args.config.display()))?;
     let cfg =
         BridgeConfig::from_value(value).with_context(|| format!("{}", args.config.display()))?;
-    if cfg.mode != BridgeMode::Px4Sim {
-        bail!(
-            "bridge.mode = \"{}\" is not implemented by this build (only \"px4-sim\")",
+    match cfg.mode {
+        BridgeMode::Px4Sim => {}
+        BridgeMode::Offboard => return run_offboard(args, &scenario, &cfg),
+        BridgeMode::Px4Inner => bail!(
+            "bridge.mode = \"{}\" is not implemented by this build (\"px4-sim\", \"offboard\")",
             cfg.mode.name()
-        );
+        ),
     }
     if !scenario.rates.inner_hz.is_multiple_of(cfg.sim.imu_rate_hz) {
         bail!(
@@ -178,8 +222,11 @@ fn run(args: ProcessArgs) -> Result<()> {
             cfg.sim.connect_timeout_ms
         );
     }
+    let gcs = GcsLink::open(&cfg).context("opening the telemetry link")?;
     let mut lp = Loop {
         sim,
+        gcs,
+        latency: OutLatency::default(),
         accel: AccelEstimator::default(),
         stats: CycleStats::default(),
         fallbacks: 0,
@@ -222,6 +269,25 @@ fn run(args: ProcessArgs) -> Result<()> {
     result
 }
 
+fn gcs_json(gcs: Option<&GcsLink>) -> serde_json::Value {
+    match gcs {
+        Some(g) => serde_json::json!({
+            "link": g.stats(),
+            "commands_refused": g.commands_refused,
+            "latency": g.latency.to_json(),
+            "errors": g.stats().errors(),
+        }),
+        None => serde_json::Value::Null,
+    }
+}
+
+fn write_json(proc: &Process, doc: &serde_json::Value) -> Result<()> {
+    let path = proc.args.run_dir.join("link-stats.json");
+    std::fs::write(&path, serde_json::to_string_pretty(doc)?)
+        .with_context(|| format!("writing {}", path.display()))?;
+    Ok(())
+}
+
 fn write_link_stats(proc: &Process, cfg: &BridgeConfig, lp: &Loop) -> Result<()> {
     let s = &lp.sim;
     let doc = serde_json::json!({
@@ -232,13 +298,12 @@ fn write_link_stats(proc: &Process, cfg: &BridgeConfig, lp: &Loop) -> Result<()>
             "stale_answers": s.stale_answers,
             "actuator_msgs": s.actuator_msgs,
             "armed_msgs": s.armed_msgs,
+            "latency": lp.latency.to_json(),
             "errors": s.stats().errors(),
         },
+        "telemetry": gcs_json(lp.gcs.as_ref()),
     });
-    let path = proc.args.run_dir.join("link-stats.json");
-    std::fs::write(&path, serde_json::to_string_pretty(&doc)?)
-        .with_context(|| format!("writing {}", path.display()))?;
-    Ok(())
+    write_json(proc, &doc)
 }
 
 fn run_lockstep(
@@ -318,6 +383,267 @@ fn run_realtime(
             &lp.stats,
             lp.fallbacks,
             lp.sim.stats().invalid_values,
+            st.sim_time_ns,
+        )?;
+    }
+}
+
+/// Mode `offboard`: the bridge's state while it stands in for the outer loop.
+struct OffboardLoop {
+    link: OffboardLink,
+    gcs: Option<GcsLink>,
+    map: ThrustMap,
+    stats: CycleStats,
+    seq: u64,
+    last_sim_ns: Option<u64>,
+    /// Cycles in HOLD (nothing published: the inner loop's failsafe flies).
+    hold_cycles: u64,
+    /// Cycles that published the idle setpoint.
+    idle_cycles: u64,
+    /// Cycles that published the client's target.
+    target_cycles: u64,
+    /// Age of the client's target when it was published \[ns\].
+    target_age: NsHistogram,
+    /// Load of the last cycle \[‰ of the period\].
+    load_permille: u16,
+}
+
+impl OffboardLoop {
+    /// One cycle at `state`: link in, state machine, telemetry out; the setpoint to publish.
+    fn cycle(&mut self, state: &VehicleState, received_ns: u64) -> Option<AttitudeSetpoint> {
+        let started = now_ns();
+        self.stats
+            .hop
+            .record(received_ns.saturating_sub(state.stamp.publish_ns));
+        self.stats
+            .input_age
+            .record(started.saturating_sub(state.stamp.publish_ns));
+        self.last_sim_ns = Some(state.sim_time_ns);
+        self.link.poll(Duration::ZERO);
+        let out = self.link.cycle(state, received_ns, self.load_permille);
+        if let Some(g) = &mut self.gcs {
+            g.update(state, received_ns, &self.link.vehicle.status());
+        }
+        let (attitude_wxyz, thrust_n, yaw_rate_rad_s, code) = match out {
+            Output::Hold => {
+                self.hold_cycles += 1;
+                return None;
+            }
+            Output::Idle => {
+                self.idle_cycles += 1;
+                let q = bridge::frames::quat_from_wxyz(state.attitude_wxyz)
+                    .unwrap_or_else(UnitQuaternion::identity);
+                let (_, _, yaw) = q.euler_angles();
+                let level = UnitQuaternion::from_euler_angles(0.0, 0.0, yaw);
+                (
+                    bridge::frames::quat_to_wxyz(&level),
+                    self.map.min_thrust_n,
+                    0.0,
+                    sp_status::IDLE,
+                )
+            }
+            Output::Target(t) => {
+                self.target_cycles += 1;
+                self.target_age
+                    .record(started.saturating_sub(t.received_ns));
+                (
+                    t.attitude_wxyz,
+                    t.thrust_n,
+                    t.yaw_rate_rad_s,
+                    sp_status::TARGET,
+                )
+            }
+        };
+        let seq = self.seq;
+        self.seq += 1;
+        let publish_ns = now_ns();
+        Some(AttitudeSetpoint {
+            stamp: Stamp {
+                seq,
+                publish_ns,
+                source_seq: state.stamp.seq,
+                source_publish_ns: state.stamp.publish_ns,
+            },
+            thrust_n,
+            attitude_wxyz,
+            yaw_rate_rad_s,
+            reference_speed_m_s: 0.0,
+            controller: controller_id::OFFBOARD,
+            status: code,
+            compute_ns: publish_ns - started,
+        })
+    }
+}
+
+/// Mode `offboard`: realtime only (an offboard client cannot follow a lockstep clock).
+fn run_offboard(args: ProcessArgs, scenario: &BridgeScenario, cfg: &BridgeConfig) -> Result<()> {
+    if args.mode != Mode::Realtime {
+        bail!(
+            "bridge.mode = \"offboard\" runs in realtime only (an offboard client cannot follow the rig's lockstep clock): set run.mode = \"realtime\" or pass --mode realtime"
+        );
+    }
+    if cfg.offboard.telemetry_rate_hz > scenario.rates.outer_hz {
+        bail!(
+            "bridge.offboard.telemetry_rate_hz = {} must not exceed rates.outer_hz = {} (the bridge cycles on the outer loop's grid)",
+            cfg.offboard.telemetry_rate_hz,
+            scenario.rates.outer_hz
+        );
+    }
+    pin_to_core(scenario.realtime.outer_core).context("pinning the bridge")?;
+    for note in rig::exec::setup_realtime(rig::exec::rate_monotonic_priority(
+        scenario.realtime.fifo_priority,
+        ProcessKind::Outer,
+    ))
+    .notes
+    {
+        eprintln!("bridge: realtime setup: {note}");
+    }
+    let v = &scenario.vehicle;
+    let map = ThrustMap {
+        min_thrust_n: v.min_thrust_n(),
+        max_thrust_n: v.max_thrust_n(),
+    };
+    let link = OffboardLink::open(cfg, map).context("opening the offboard link")?;
+    let gcs = GcsLink::open(cfg).context("opening the telemetry link")?;
+    let proc = Process::connect(ProcessKind::Bridge, args).context("connecting to the rig")?;
+    let states = Inbox::<VehicleState>::open(&proc.node, names::STATE, None, LOOP_BUFFER)?;
+    let setpoints = Outbox::<AttitudeSetpoint>::open(
+        &proc.node,
+        names::SETPOINT,
+        Some(names::WAKE_INNER_SETPOINT),
+        false,
+    )?;
+    let mut lp = OffboardLoop {
+        link,
+        gcs,
+        map,
+        stats: CycleStats::default(),
+        seq: 0,
+        last_sim_ns: None,
+        hold_cycles: 0,
+        idle_cycles: 0,
+        target_cycles: 0,
+        target_age: NsHistogram::new(),
+        load_permille: 0,
+    };
+    eprintln!(
+        "bridge: offboard: vehicle {}/{} on {:?}; waiting for the client (up to {} s)",
+        cfg.offboard.vehicle_system_id,
+        cfg.offboard.vehicle_component_id,
+        cfg.offboard_transport(),
+        cfg.offboard.connect_timeout_ms / 1000
+    );
+    let deadline = now_ns() + cfg.offboard.connect_timeout_ms * 1_000_000;
+    while !lp.link.wait_for_client(Duration::from_millis(50)) {
+        if proc.stop_requested()? {
+            bail!("stopped while waiting for the offboard client");
+        }
+        if now_ns() > deadline {
+            bail!(
+                "no offboard client was heard on {:?} within {} ms",
+                cfg.offboard_transport(),
+                cfg.offboard.connect_timeout_ms
+            );
+        }
+    }
+    eprintln!("bridge: offboard: client heard");
+    let start = proc
+        .ready_and_wait_start(controller_id::OFFBOARD, Duration::from_secs(60))
+        .context("waiting for the start command")?;
+    let result = offboard_realtime(
+        &proc,
+        scenario,
+        &mut lp,
+        &states,
+        &setpoints,
+        start.epoch_ns,
+    );
+    let l = &lp.link;
+    let doc = serde_json::json!({
+        "mode": cfg.mode.name(),
+        "offboard": {
+            "link": l.stats(),
+            "vehicle": l.vehicle.counters,
+            "final_mode": l.vehicle.mode(),
+            "final_armed": l.vehicle.armed(),
+            "target_cycles": lp.target_cycles,
+            "idle_cycles": lp.idle_cycles,
+            "hold_cycles": lp.hold_cycles,
+            "target_age_us": {
+                "count": lp.target_age.percentiles().count,
+                "p50": lp.target_age.percentiles().p50_ns as f64 / 1000.0,
+                "p99": lp.target_age.percentiles().p99_ns as f64 / 1000.0,
+                "max": lp.target_age.percentiles().max_ns as f64 / 1000.0,
+            },
+            "latency": l.latency.to_json(),
+            "errors": l.stats().errors(),
+        },
+        "telemetry": gcs_json(lp.gcs.as_ref()),
+    });
+    write_json(&proc, &doc)?;
+    let sim_ns = lp.last_sim_ns.unwrap_or(0);
+    let invalid = lp.link.stats().invalid_values;
+    let code = proc.finish(
+        result.as_ref().err(),
+        controller_id::OFFBOARD,
+        &lp.stats,
+        (0, invalid),
+        sim_ns,
+    )?;
+    if code == ExitCode::SUCCESS {
+        Ok(())
+    } else {
+        bail!("offboard run failed (see above)")
+    }
+}
+
+fn offboard_realtime(
+    proc: &Process,
+    s: &BridgeScenario,
+    lp: &mut OffboardLoop,
+    states: &Inbox<VehicleState>,
+    setpoints: &Outbox<AttitudeSetpoint>,
+    epoch_ns: u64,
+) -> Result<()> {
+    let period_ns = 1_000_000_000 / u64::from(s.rates.outer_hz);
+    let tolerance_ns = s.realtime.start_tolerance_us * 1000;
+    let mut timer = CycleTimer::new(epoch_ns + s.realtime.outer_phase_us * 1000, period_ns);
+    let mut state: Option<(VehicleState, u64)> = None;
+    loop {
+        let tick = timer.wait();
+        if proc.stop_requested()? {
+            return Ok(());
+        }
+        if let Some(latest) = states.latest()? {
+            state = Some(latest);
+        }
+        let Some((st, received)) = state else {
+            // No state yet: still answer the client.
+            lp.link.poll(Duration::ZERO);
+            continue;
+        };
+        if st.flags & state_flags::END_OF_RUN != 0 {
+            return Ok(());
+        }
+        if let Some(sp) = lp.cycle(&st, received) {
+            setpoints.publish(sp)?;
+        }
+        let ended = now_ns();
+        lp.load_permille =
+            ((ended.saturating_sub(tick.woke_ns)) * 1000 / period_ns).min(1000) as u16;
+        lp.stats.record_realtime(
+            tick.index,
+            tick.scheduled_ns,
+            tick.woke_ns,
+            ended,
+            period_ns,
+            tolerance_ns,
+        );
+        proc.maybe_report(
+            controller_id::OFFBOARD,
+            &lp.stats,
+            0,
+            lp.link.stats().invalid_values,
             st.sim_time_ns,
         )?;
     }

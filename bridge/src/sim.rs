@@ -112,6 +112,8 @@ pub struct SimLink {
     pub actuator_msgs: u64,
     /// Of those, with PX4 armed.
     pub armed_msgs: u64,
+    /// When the newest HIL_SENSOR was handed to the OS \[ns, CLOCK_MONOTONIC\] (0 before any).
+    pub last_sensor_sent_ns: u64,
 }
 
 impl SimLink {
@@ -157,6 +159,7 @@ impl SimLink {
             stale_answers: 0,
             actuator_msgs: 0,
             armed_msgs: 0,
+            last_sensor_sent_ns: 0,
         })
     }
 
@@ -209,6 +212,9 @@ impl SimLink {
             &self.last_baro,
             flags,
         ));
+        if sent {
+            self.last_sensor_sent_ns = rig::exec::now_ns();
+        }
         if self.gps.due(t) {
             let g = self.sensors.gps(truth);
             self.conn.send(&hil::hil_gps(t, &g, self.sensors.config()));

@@ -135,12 +135,18 @@ pub fn load_scenario(path: Option<&Path>) -> Result<(FullScenario, String, PathB
     if let Some(b) = &s.bridge {
         let cfg = bridge::config::BridgeConfig::from_value(b.clone())
             .map_err(|e| anyhow!("{}: [bridge]: {e}", origin.display()))?;
-        if cfg.mode != bridge::config::BridgeMode::Px4Sim {
-            bail!(
-                "{}: key `bridge.mode` = {:?}: allowed is \"px4-sim\" (the other modes are not implemented yet)",
+        match cfg.mode {
+            bridge::config::BridgeMode::Px4Sim => {}
+            bridge::config::BridgeMode::Offboard if s.run.mode != Mode::Realtime => bail!(
+                "{}: key `run.mode` = \"{}\": allowed with bridge.mode = \"offboard\" is \"realtime\" (an offboard client cannot follow the rig's lockstep clock)",
                 origin.display(),
-                cfg.mode
-            );
+                s.run.mode.name()
+            ),
+            bridge::config::BridgeMode::Offboard => {}
+            bridge::config::BridgeMode::Px4Inner => bail!(
+                "{}: key `bridge.mode` = \"px4-inner\": allowed are \"px4-sim\" and \"offboard\" (px4-inner is not implemented yet)",
+                origin.display()
+            ),
         }
     }
     let hover = s.vehicle.mass_kg * s.vehicle.gravity_m_s2;
@@ -198,6 +204,17 @@ fn pct_us(p: &Percentiles) -> Value {
 pub fn run(opts: &RunOptions) -> Result<(PathBuf, bool)> {
     let (scenario, text, origin) = load_scenario(opts.scenario.as_deref())?;
     let mode = opts.mode.unwrap_or(scenario.run.mode);
+    let bridge_mode = match &scenario.bridge {
+        Some(b) => Some(bridge::config::BridgeConfig::from_value(b.clone())?.mode),
+        None => None,
+    };
+    let offboard = bridge_mode == Some(bridge::config::BridgeMode::Offboard);
+    if offboard && mode != Mode::Realtime {
+        bail!(
+            "--mode {}: bridge.mode = \"offboard\" runs in realtime only (an offboard client cannot follow the rig's lockstep clock)",
+            mode.name()
+        );
+    }
     let run_dir = match &opts.out {
         Some(d) => d.clone(),
         None => PathBuf::from("runs").join(format!(
@@ -237,12 +254,16 @@ pub fn run(opts: &RunOptions) -> Result<(PathBuf, bool)> {
     let wall = Instant::now();
     let mut procs = Vec::new();
     let mut failure: Option<(String, String)> = None;
-    // With a bridge in px4-sim mode, PX4 flies: the bridge takes both loops' places.
-    let kinds: &[ProcessKind] = match scenario.bridge {
+    // With a bridge in px4-sim mode, PX4 flies: the bridge takes both loops' places; in
+    // offboard mode an offboard client is the outer loop: the bridge takes the outer loop's.
+    let kinds: &[ProcessKind] = match bridge_mode {
+        Some(bridge::config::BridgeMode::Offboard) => {
+            &[ProcessKind::Plant, ProcessKind::Inner, ProcessKind::Bridge]
+        }
         Some(_) => &[ProcessKind::Plant, ProcessKind::Bridge],
         None => &[ProcessKind::Plant, ProcessKind::Inner, ProcessKind::Outer],
     };
-    // The bridge becomes ready only once PX4 has connected.
+    // The bridge becomes ready only once PX4 (or the offboard client) has connected.
     let ready_timeout = match scenario.bridge {
         Some(_) => Duration::from_secs(3600),
         None => Duration::from_secs(30),
@@ -607,6 +628,9 @@ fn summarize(
                     let v = inner_loop::InnerVariant::from_u32(st.variant)
                         .map_or("unknown", |v| v.name());
                     controllers.insert("inner", v);
+                }
+                ProcessKind::Bridge if st.variant == bridge::controller_id::OFFBOARD => {
+                    controllers.insert("outer", "mavlink offboard client (bridge)");
                 }
                 ProcessKind::Bridge => {
                     controllers.insert("outer", "px4 (bridge)");
