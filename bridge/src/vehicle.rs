@@ -9,7 +9,7 @@
 //! |---|---|
 //! | disarmed, or armed in MANUAL (the initial mode) | [`Output::Idle`]: level at the current heading, minimum thrust (motors at `ω_min`; no stick input = zero throttle) |
 //! | armed in OFFBOARD with a target younger than `setpoint_timeout_ms` | [`Output::Target`]: the client's attitude and thrust |
-//! | HOLD (AUTO.LOITER): commanded, or offboard loss (no valid target for `setpoint_timeout_ms`, PX4's `COM_OF_LOSS_T`) | [`Output::Hold`]: nothing, so the inner loop's stale-setpoint failsafe holds level at hover thrust (the rig's outer loop is not running: no position hold) |
+//! | HOLD (AUTO.LOITER): commanded, or offboard loss (armed in OFFBOARD, no valid target for `setpoint_timeout_ms`, PX4's `COM_OF_LOSS_T`) | [`Output::Hold`]: nothing, so the inner loop's stale-setpoint failsafe holds level at hover thrust (the rig's outer loop is not running: no position hold) |
 //!
 //! Commands: ARM_DISARM (400, param1 1/0) is accepted; DO_SET_MODE (176) with
 //! MAV_MODE_FLAG_CUSTOM_MODE_ENABLED accepts PX4 main modes MANUAL (1), AUTO.LOITER (4/3) and
@@ -117,7 +117,7 @@ pub struct AttitudeTarget {
 }
 
 /// Why a SET_ATTITUDE_TARGET was not used.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
+#[derive(Debug, Clone, Copy, PartialEq, thiserror::Error)]
 pub enum TargetReject {
     /// ATTITUDE_IGNORE: a body-rate setpoint, which needs a rate loop the rig does not have.
     #[error("attitude ignored (rate-only setpoints are not supported)")]
@@ -130,7 +130,7 @@ pub enum TargetReject {
     NonFinite(&'static str),
     /// The quaternion is not close to unit length.
     #[error("quaternion norm {0:.3} not within 10 % of 1")]
-    BadQuaternion(u32),
+    BadQuaternion(f64),
 }
 
 /// Decodes SET_ATTITUDE_TARGET into the rig's frames (see the module docs). `previous` gives
@@ -156,9 +156,9 @@ pub fn decode_attitude_target(
     }
     let norm = q.iter().map(|c| c * c).sum::<f64>().sqrt();
     if !(0.9..=1.1).contains(&norm) {
-        return Err(TargetReject::BadQuaternion((norm * 1000.0) as u32));
+        return Err(TargetReject::BadQuaternion(norm));
     }
-    let q_ned_frd = quat_from_wxyz(q).ok_or(TargetReject::BadQuaternion(0))?;
+    let q_ned_frd = quat_from_wxyz(q).ok_or(TargetReject::BadQuaternion(norm))?;
     let raw_thrust = if mask & THRUST_BODY_SET != 0 {
         let z = f64::from(d.thrust_body[2]);
         if !z.is_finite() {
@@ -244,8 +244,10 @@ pub struct VehicleCounters {
     pub unsupported_targets: u64,
     /// SET_POSITION_TARGET_LOCAL_NED received (not implemented: ignored and counted).
     pub position_targets_ignored: u64,
-    /// Offboard losses (OFFBOARD → HOLD for want of targets).
+    /// Offboard losses (armed in OFFBOARD → HOLD for want of targets).
     pub offboard_losses: u64,
+    /// Commands answered UNSUPPORTED, by MAV_CMD id.
+    pub unsupported_by_id: std::collections::BTreeMap<u32, u64>,
 }
 
 /// The vehicle state machine.
@@ -440,7 +442,21 @@ impl Vehicle {
         match result {
             MavResult::MAV_RESULT_ACCEPTED => self.counters.accepted += 1,
             MavResult::MAV_RESULT_DENIED => self.counters.denied += 1,
-            _ => self.counters.unsupported += 1,
+            _ => {
+                self.counters.unsupported += 1;
+                let n = self
+                    .counters
+                    .unsupported_by_id
+                    .entry(cmd as u32)
+                    .or_insert(0);
+                *n += 1;
+                if *n == 1 {
+                    eprintln!(
+                        "bridge: offboard: command {cmd:?} ({}) answered {result:?}",
+                        cmd as u32
+                    );
+                }
+            }
         }
         result
     }
@@ -467,7 +483,7 @@ impl Vehicle {
 
     /// Advances the state machine to `now_ns` (offboard loss) and says what to publish.
     pub fn update(&mut self, now_ns: u64) -> Output {
-        if self.mode == FlightMode::Offboard && !self.fresh(now_ns) {
+        if self.armed && self.mode == FlightMode::Offboard && !self.fresh(now_ns) {
             self.counters.offboard_losses += 1;
             eprintln!("bridge: offboard: no setpoint within the timeout: offboard loss, HOLD");
             self.mode = FlightMode::Hold;
@@ -607,6 +623,26 @@ mod tests {
         assert_eq!(v.update(1012 * MS), Output::Idle);
         assert_eq!((v.counters.arms, v.counters.disarms), (1, 1));
         assert_eq!(s.errors(), 0);
+    }
+
+    #[test]
+    fn no_offboard_loss_while_disarmed() {
+        // GIVEN OFFBOARD entered before arming, and the client stops sending
+        let (mut v, mut s) = (vehicle(), LinkStats::default());
+        v.handle(&target(LEVEL_NORTH, 0.5, 7), 0, &mut s);
+        v.handle(&cmd(MavCmd::MAV_CMD_DO_SET_MODE, 1.0, 6.0, 0.0), 0, &mut s);
+        // THEN disarmed it idles and stays in OFFBOARD (PX4 triggers offboard loss only armed)
+        assert_eq!(v.update(5000 * MS), Output::Idle);
+        assert_eq!(v.mode(), FlightMode::Offboard);
+        assert_eq!(v.counters.offboard_losses, 0);
+        // AND armed without a fresh target it is an offboard loss at once
+        v.handle(
+            &cmd(MavCmd::MAV_CMD_COMPONENT_ARM_DISARM, 1.0, 0.0, 0.0),
+            5000 * MS,
+            &mut s,
+        );
+        assert_eq!(v.update(5001 * MS), Output::Hold);
+        assert_eq!(v.counters.offboard_losses, 1);
     }
 
     #[test]
