@@ -242,7 +242,144 @@ fn corpus() -> Vec<(MavMessage, Value)> {
     };
     v.push((MavMessage::SET_POSITION_TARGET_LOCAL_NED(d.clone()), json!({"time_boot_ms": 8, "target_system": 1, "target_component": 1, "coordinate_frame": 1,
         "type_mask": 0x0DF8, "x": 1.0, "y": 2.0, "z": -3.0, "vx": 0.0, "vy": 0.0, "vz": 0.0, "afx": 0.0, "afy": 0.0, "afz": 0.0, "yaw": 0.5, "yaw_rate": 0.0})));
+    // The offboard vehicle's and the ground station's telemetry, as the bridge encodes it.
+    let st = rig_state();
+    let status = bridge::vehicle::Vehicle::new(
+        1,
+        1,
+        bridge::vehicle::ThrustMap {
+            min_thrust_n: 0.0,
+            max_thrust_n: 27.2,
+        },
+        1_000_000_000,
+    )
+    .status();
+    let armed = bridge::telemetry::VehicleStatus {
+        armed: true,
+        custom_mode: bridge::vehicle::FlightMode::Offboard.custom_mode(),
+        system_status: MavState::MAV_STATE_ACTIVE,
+        ..status
+    };
+    for s in [status, armed] {
+        let m = bridge::telemetry::heartbeat(&s);
+        if let MavMessage::HEARTBEAT(d) = &m {
+            v.push((m.clone(), json!({"type": 2, "autopilot": 12, "base_mode": d.base_mode.bits(), "custom_mode": d.custom_mode,
+                "system_status": d.system_status as u8, "mavlink_version": 3})));
+        }
+    }
+    let link = LinkStats {
+        frames_rx: 97,
+        crc_errors: 3,
+        ..Default::default()
+    };
+    let m = bridge::telemetry::sys_status(250, &link);
+    if let MavMessage::SYS_STATUS(d) = &m {
+        let bits = d.onboard_control_sensors_present.bits();
+        v.push((m.clone(), json!({"onboard_control_sensors_present": bits, "onboard_control_sensors_enabled": bits,
+            "onboard_control_sensors_health": bits, "load": 250, "voltage_battery": 65535, "current_battery": -1, "drop_rate_comm": 300,
+            "errors_comm": 3, "errors_count1": 0, "errors_count2": 0, "errors_count3": 0, "errors_count4": 0, "battery_remaining": -1,
+            "onboard_control_sensors_present_extended": 0, "onboard_control_sensors_enabled_extended": 0, "onboard_control_sensors_health_extended": 0})));
+    }
+    let m = bridge::telemetry::extended_sys_state(&st);
+    v.push((m, json!({"vtol_state": 0, "landed_state": 2})));
+    let o = bridge::config::GeodeticOrigin::default();
+    let m = bridge::telemetry::home_position(&o, 1_234_567);
+    if let MavMessage::HOME_POSITION(d) = &m {
+        v.push((m.clone(), json!({"latitude": d.latitude, "longitude": d.longitude, "altitude": d.altitude, "x": 0.0, "y": 0.0, "z": 0.0,
+            "q": [1.0, 0.0, 0.0, 0.0], "approach_x": 0.0, "approach_y": 0.0, "approach_z": 0.0, "time_usec": 1_234_567})));
+    }
+    let m = bridge::telemetry::attitude(&st);
+    if let MavMessage::ATTITUDE(d) = &m {
+        v.push((m.clone(), json!({"time_boot_ms": d.time_boot_ms, "roll": f(d.roll), "pitch": f(d.pitch), "yaw": f(d.yaw),
+            "rollspeed": f(d.rollspeed), "pitchspeed": f(d.pitchspeed), "yawspeed": f(d.yawspeed)})));
+    }
+    let m = bridge::telemetry::attitude_quaternion(&st);
+    if let MavMessage::ATTITUDE_QUATERNION(d) = &m {
+        v.push((m.clone(), json!({"time_boot_ms": d.time_boot_ms, "q1": f(d.q1), "q2": f(d.q2), "q3": f(d.q3), "q4": f(d.q4),
+            "rollspeed": f(d.rollspeed), "pitchspeed": f(d.pitchspeed), "yawspeed": f(d.yawspeed), "repr_offset_q": [0.0, 0.0, 0.0, 0.0]})));
+    }
+    let m = bridge::telemetry::local_position_ned(&st);
+    if let MavMessage::LOCAL_POSITION_NED(d) = &m {
+        v.push((
+            m.clone(),
+            json!({"time_boot_ms": d.time_boot_ms, "x": f(d.x), "y": f(d.y), "z": f(d.z),
+            "vx": f(d.vx), "vy": f(d.vy), "vz": f(d.vz)}),
+        ));
+    }
+    let m = bridge::telemetry::global_position_int(&st, &o);
+    if let MavMessage::GLOBAL_POSITION_INT(d) = &m {
+        v.push((
+            m.clone(),
+            json!({"time_boot_ms": d.time_boot_ms, "lat": d.lat, "lon": d.lon, "alt": d.alt,
+            "relative_alt": d.relative_alt, "vx": d.vx, "vy": d.vy, "vz": d.vz, "hdg": d.hdg}),
+        ));
+    }
+    // What an offboard client sends: COMMAND_INT, arming, MAVSDK's set_attitude type_mask (7).
+    let d = COMMAND_INT_DATA {
+        param1: 1.0,
+        param2: 4.0,
+        param3: 3.0,
+        command: MavCmd::MAV_CMD_DO_SET_MODE,
+        target_system: 1,
+        target_component: 1,
+        frame: MavFrame::MAV_FRAME_GLOBAL,
+        ..Default::default()
+    };
+    v.push((MavMessage::COMMAND_INT(d.clone()), json!({"target_system": 1, "target_component": 1, "frame": 0, "command": 176,
+        "current": 0, "autocontinue": 0, "param1": 1.0, "param2": 4.0, "param3": 3.0, "param4": 0.0, "x": 0, "y": 0, "z": 0.0})));
+    let d = COMMAND_LONG_DATA {
+        param1: 1.0,
+        command: MavCmd::MAV_CMD_COMPONENT_ARM_DISARM,
+        target_system: 1,
+        target_component: 1,
+        ..Default::default()
+    };
+    v.push((MavMessage::COMMAND_LONG(d.clone()), json!({"target_system": 1, "target_component": 1, "command": 400, "confirmation": 0,
+        "param1": 1.0, "param2": 0.0, "param3": 0.0, "param4": 0.0, "param5": 0.0, "param6": 0.0, "param7": 0.0})));
+    let d = COMMAND_ACK_DATA {
+        command: MavCmd::MAV_CMD_DO_SET_MODE,
+        result: MavResult::MAV_RESULT_DENIED,
+        progress: 0,
+        result_param2: 0,
+        target_system: 245,
+        target_component: 190,
+    };
+    v.push((MavMessage::COMMAND_ACK(d.clone()), json!({"command": 176, "result": 2, "progress": 0, "result_param2": 0, "target_system": 245, "target_component": 190})));
+    let d = SET_ATTITUDE_TARGET_DATA {
+        time_boot_ms: 1000,
+        q: [0.7, 0.1, -0.1, 0.7],
+        body_roll_rate: 0.0,
+        body_pitch_rate: 0.0,
+        body_yaw_rate: 0.0,
+        thrust: 0.36,
+        target_system: 1,
+        target_component: 1,
+        type_mask: AttitudeTargetTypemask::from_bits_truncate(7),
+        thrust_body: [0.0; 3],
+    };
+    v.push((MavMessage::SET_ATTITUDE_TARGET(d.clone()), json!({"time_boot_ms": 1000, "target_system": 1, "target_component": 1, "type_mask": 7,
+        "q": d.q.iter().map(|x| f(*x)).collect::<Vec<_>>(), "body_roll_rate": 0.0, "body_pitch_rate": 0.0, "body_yaw_rate": 0.0, "thrust": f(0.36)})));
     v
+}
+
+/// A rig state in flight (1 m east, 2 m north, 3 m up, climbing, banked and yawed).
+fn rig_state() -> rig::msg::VehicleState {
+    rig::msg::VehicleState {
+        stamp: rig::msg::Stamp::unsourced(0, 0),
+        sim_time_ns: 12_345_000_000,
+        position_m: [1.0, 2.0, 3.0],
+        velocity_m_s: [0.5, -0.25, 0.75],
+        attitude_wxyz: bridge::frames::quat_to_wxyz(&UnitQuaternion::from_euler_angles(
+            0.1, -0.2, 0.3,
+        )),
+        body_rates_rad_s: [0.1, -0.2, 0.3],
+        rotor_speed_rad_s: [300.0; 4],
+        applied_command_rad_s: [300.0; 4],
+        applied_command_seq: 0,
+        wind_force_n: [0.0; 3],
+        flags: 0,
+        reserved: 0,
+    }
 }
 
 #[test]
