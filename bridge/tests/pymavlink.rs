@@ -1,10 +1,11 @@
 //! Tests against pymavlink, an independent MAVLink implementation: byte-for-byte codec
 //! agreement for every message the bridge sends or reads, and a loopback run where a
 //! pymavlink script plays PX4's simulator side (lockstep, frames, units, bitmasks, bad input,
-//! reconnect).
+//! reconnect), and one where a pymavlink offboard client feeds the rig-as-vehicle link bad input
+//! between its commands.
 //!
 //! The interpreter comes from `QUADRIG_PYTHON` (a venv with `pymavlink`); without it each test
-//! prints that it is skipped and passes.
+//! prints that it is skipped and passes, unless `CI` is set: then it fails.
 #![allow(
     clippy::unwrap_used,
     clippy::expect_used,
@@ -30,6 +31,10 @@ fn python() -> Option<String> {
     match std::env::var("QUADRIG_PYTHON") {
         Ok(p) if !p.is_empty() => Some(p),
         _ => {
+            assert!(
+                std::env::var_os("CI").is_none(),
+                "CI is set but QUADRIG_PYTHON is not: the pymavlink tests must run in CI"
+            );
             eprintln!("skipped: set QUADRIG_PYTHON to a Python with pymavlink (CI does)");
             None
         }
@@ -615,4 +620,88 @@ fn px4_peer_bad_input_is_counted_and_link_recovers() {
     assert!(s.disconnects >= 1 && s.connects >= 2, "reconnect: {s:?}");
     assert!(s.timeouts >= 1, "the dropped step timed out");
     assert_eq!(sim.actuator_msgs, steps as u64, "every good answer used");
+}
+
+// ---------------------------------------------------------------- (d) offboard client, bad input
+
+#[test]
+fn offboard_client_bad_input_is_counted_and_answered() {
+    let Some(py) = python() else { return };
+    let listen = std::net::UdpSocket::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port();
+    let cfg =
+        BridgeConfig::from_toml_str("mode = \"offboard\"\n[offboard]\nheartbeat_rate_hz = 10.0")
+            .unwrap();
+    let mut link = bridge::offboard::OffboardLink::with_transport(
+        &cfg,
+        &Transport::Udp {
+            bind: "127.0.0.1:0".into(),
+            peer: Some(format!("127.0.0.1:{listen}")),
+        },
+        bridge::vehicle::ThrustMap {
+            min_thrust_n: 0.0,
+            max_thrust_n: 27.2,
+        },
+    )
+    .unwrap();
+    let port = link.local_addr().unwrap().port();
+    let child = Command::new(&py)
+        .arg(script("offboard_bad_peer.py"))
+        .arg(listen.to_string())
+        .arg(port.to_string())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut reap = Reap(Some(child));
+    let deadline = Instant::now() + Duration::from_secs(40);
+    let mut st = rig_state();
+    st.sim_time_ns = 0;
+    // Cycle the vehicle as the bridge does (telemetry on simulated time, 20 ms per cycle).
+    while reap.0.as_mut().unwrap().try_wait().unwrap().is_none() {
+        assert!(Instant::now() < deadline, "peer did not finish");
+        st.sim_time_ns += 20_000_000;
+        let _ = link.cycle(&st, 0, 0);
+        link.poll(Duration::from_millis(20));
+    }
+    let (ok, v, err) = finish(reap);
+    assert!(ok, "peer failed: {v} {err}");
+    // Answers: DENIED (OFFBOARD before a valid setpoint), ACCEPTED (arm), ACCEPTED (OFFBOARD),
+    // UNSUPPORTED (REQUEST_MESSAGE), ACCEPTED (HOLD over MAVLink 1); none for system 9.
+    assert_eq!(
+        v["acks"],
+        json!([[176, 2], [400, 0], [176, 0], [512, 3], [176, 0]]),
+        "{v}"
+    );
+    // The last HEARTBEAT: armed with a custom mode (129), AUTO.LOITER, quadrotor, PX4.
+    let hb = v["heartbeats"].as_array().unwrap();
+    assert_eq!(
+        hb.last().unwrap(),
+        &json!([129, (4 << 16) | (3 << 24), 2, 12]),
+        "{v}"
+    );
+    assert_eq!(
+        hb[0],
+        json!([1, 1 << 16, 2, 12]),
+        "first: disarmed, MANUAL: {v}"
+    );
+    let s = link.stats();
+    eprintln!(
+        "offboard bad-input link stats: {s:?}\nvehicle: {:?}",
+        link.vehicle.counters
+    );
+    assert!(s.garbage_bytes > 0, "garbage not counted");
+    assert!(s.crc_errors >= 1, "bad CRC");
+    assert_eq!(s.unknown_ids, 1);
+    assert!(s.truncated_frames >= 1, "truncated frame");
+    assert_eq!(s.invalid_values, 3, "NaN q, zero q, infinite thrust");
+    assert_eq!(s.clamped_values, 1, "thrust 1.5");
+    assert_eq!(s.v1_frames, 1);
+    let c = &link.vehicle.counters;
+    assert_eq!((c.invalid_targets, c.unsupported_targets), (3, 1));
+    assert_eq!((c.not_for_us, c.arms, c.attitude_targets), (1, 1, 1));
+    assert_eq!(link.vehicle.target().unwrap().thrust_normalised, 1.0);
 }
