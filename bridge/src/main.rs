@@ -11,9 +11,11 @@
 //! rig as a PX4-like vehicle on the offboard link (`bridge::offboard::OffboardLink`), and on
 //! the outer loop's grid (`rates.outer_hz`, `realtime.outer_core` / `outer_phase_us`) it
 //! publishes on `names::SETPOINT` what the vehicle state machine says: the client's attitude
-//! target, a level idle setpoint at minimum thrust (disarmed / MANUAL), or nothing (HOLD: the
-//! inner loop's stale-setpoint failsafe). Setpoints are stamped with the newest plant state at
-//! the cycle that published them.
+//! target; for a position target, the output of our outer-loop controller (the scenario's
+//! `[outer]`, run in this process on the outer loop's grid) on that reference; a level idle
+//! setpoint at minimum thrust (disarmed / MANUAL); or nothing (HOLD: the inner loop's
+//! stale-setpoint failsafe). Setpoints are stamped with the newest plant state at the cycle
+//! that published them.
 //!
 //! Both modes can stream ground-station telemetry (`[bridge.telemetry]`). At the end the bridge
 //! writes `<run-dir>/link-stats.json`: every link's counters and the latency of its MAVLink
@@ -24,7 +26,7 @@ use std::time::Duration;
 
 use anyhow::{Context, Result, bail};
 use clap::Parser;
-use nalgebra::UnitQuaternion;
+use nalgebra::{UnitQuaternion, Vector3};
 
 use bridge::config::{BridgeConfig, BridgeMode};
 use bridge::controller_id;
@@ -32,7 +34,10 @@ use bridge::hil::ActuatorMap;
 use bridge::offboard::{GcsLink, OffboardLink, OutLatency, px4_sim_status};
 use bridge::sensors::Truth;
 use bridge::sim::{AccelEstimator, SimLink};
-use bridge::vehicle::{Output, ThrustMap};
+use bridge::vehicle::{Output, PositionTarget, ThrustMap};
+use outer_loop::{
+    OuterConfig, OuterController, OuterInput, OuterStatus, ReferenceSample, VehicleModel,
+};
 use rig::config::{Mode, Scenario};
 use rig::exec::{CycleTimer, now_ns, pin_to_core};
 use rig::ipc::{Inbox, LOOP_BUFFER, Outbox, names, next_due_state};
@@ -57,6 +62,10 @@ mod sp_status {
     pub const TARGET: u32 = 0;
     /// Disarmed or MANUAL: level, minimum thrust.
     pub const IDLE: u32 = 4;
+    /// Our outer-loop controller on the client's position target.
+    pub const POSITION: u32 = 5;
+    /// As [`POSITION`], but the controller fell back (solver) or saw a non-finite value.
+    pub const POSITION_FALLBACK: u32 = 6;
 }
 
 /// `MotorCommand::controller` value for "PX4 through the bridge".
@@ -402,6 +411,17 @@ struct OffboardLoop {
     idle_cycles: u64,
     /// Cycles that published the client's target.
     target_cycles: u64,
+    /// Cycles that flew the client's position target with our outer-loop controller.
+    position_cycles: u64,
+    /// Of those, with a solver fallback or a non-finite value.
+    position_fallbacks: u64,
+    /// Our outer-loop controller, for position targets.
+    outer: OuterController,
+    /// Its design period \[s\].
+    outer_dt_s: f64,
+    preview: Vec<ReferenceSample>,
+    /// Heading held while flying a position target without yaw \[rad\].
+    held_yaw: Option<f64>,
     /// Age of the client's target when it was published \[ns\].
     target_age: NsHistogram,
     /// Load of the last cycle \[‰ of the period\].
@@ -418,13 +438,36 @@ impl OffboardLoop {
         self.stats
             .input_age
             .record(started.saturating_sub(state.stamp.publish_ns));
-        self.last_sim_ns = Some(state.sim_time_ns);
         self.link.poll(Duration::ZERO);
         let out = self.link.cycle(state, received_ns, self.load_permille);
         if let Some(g) = &mut self.gcs {
             g.update(state, received_ns, &self.link.vehicle.status());
         }
+        let prev_sim_ns = self.last_sim_ns;
+        self.last_sim_ns = Some(state.sim_time_ns);
+        if !matches!(out, Output::Position(_)) {
+            self.held_yaw = None;
+        }
         let (attitude_wxyz, thrust_n, yaw_rate_rad_s, code) = match out {
+            Output::Position(t) => {
+                self.position_cycles += 1;
+                self.target_age
+                    .record(started.saturating_sub(t.received_ns));
+                let dt_s = match prev_sim_ns {
+                    Some(last) if state.sim_time_ns > last => ((state.sim_time_ns - last) as f64
+                        * 1e-9)
+                        .clamp(0.5 * self.outer_dt_s, 2.0 * self.outer_dt_s),
+                    _ => self.outer_dt_s,
+                };
+                let (q, thrust, yaw_rate, ok) = self.fly_position(state, &t, dt_s);
+                self.position_fallbacks += u64::from(!ok);
+                let code = if ok {
+                    sp_status::POSITION
+                } else {
+                    sp_status::POSITION_FALLBACK
+                };
+                (q, thrust, yaw_rate, code)
+            }
             Output::Hold => {
                 self.hold_cycles += 1;
                 return None;
@@ -454,6 +497,10 @@ impl OffboardLoop {
                 )
             }
         };
+        let reference_speed_m_s = match out {
+            Output::Position(t) => Vector3::from(t.velocity_m_s).norm(),
+            _ => 0.0,
+        };
         let seq = self.seq;
         self.seq += 1;
         let publish_ns = now_ns();
@@ -467,11 +514,56 @@ impl OffboardLoop {
             thrust_n,
             attitude_wxyz,
             yaw_rate_rad_s,
-            reference_speed_m_s: 0.0,
+            reference_speed_m_s,
             controller: controller_id::OFFBOARD,
             status: code,
             compute_ns: publish_ns - started,
         })
+    }
+}
+
+impl OffboardLoop {
+    /// Our outer-loop controller on the client's position target: the reference over the
+    /// controller's preview is the target moving with its velocity feed-forward. Returns the
+    /// attitude `[w,x,y,z]`, thrust \[N\], yaw rate \[rad/s\] and whether the step was clean.
+    fn fly_position(
+        &mut self,
+        state: &VehicleState,
+        t: &PositionTarget,
+        dt_s: f64,
+    ) -> ([f64; 4], f64, f64, bool) {
+        let attitude = bridge::frames::quat_from_wxyz(state.attitude_wxyz)
+            .unwrap_or_else(UnitQuaternion::identity);
+        let yaw = match t.yaw_rad {
+            Some(y) => y,
+            None => *self.held_yaw.get_or_insert(attitude.euler_angles().2),
+        };
+        let (p, v) = (Vector3::from(t.position_m), Vector3::from(t.velocity_m_s));
+        self.preview.clear();
+        for i in 0..self.outer.preview_len().max(1) {
+            self.preview.push(ReferenceSample {
+                position_m: p + v * (i as f64 * self.outer_dt_s),
+                velocity_m_s: v,
+                acceleration_m_s2: Vector3::zeros(),
+                yaw_rad: yaw,
+            });
+        }
+        let out = self.outer.step(
+            &OuterInput {
+                position_m: Vector3::from(state.position_m),
+                velocity_m_s: Vector3::from(state.velocity_m_s),
+                attitude,
+                reference: &self.preview,
+            },
+            dt_s,
+        );
+        let q = out.target.attitude.quaternion();
+        (
+            [q.w, q.i, q.j, q.k],
+            out.target.thrust_n,
+            out.target.yaw_rate_rad_s,
+            out.status == OuterStatus::Ok,
+        )
     }
 }
 
@@ -503,6 +595,22 @@ fn run_offboard(args: ProcessArgs, scenario: &BridgeScenario, cfg: &BridgeConfig
         min_thrust_n: v.min_thrust_n(),
         max_thrust_n: v.max_thrust_n(),
     };
+    // Position targets are flown by our outer-loop controller (the scenario's `[outer]`),
+    // run here on the outer loop's grid.
+    let typed: Scenario<OuterConfig, toml::Value> = rig::config::load(&args.config)
+        .with_context(|| format!("loading [outer] of {}", args.config.display()))?;
+    let outer_dt_s = 1.0 / f64::from(scenario.rates.outer_hz);
+    let outer = OuterController::new(
+        &typed.outer,
+        &VehicleModel {
+            mass_kg: v.mass_kg,
+            gravity_m_s2: v.gravity_m_s2,
+            min_thrust_n: v.min_thrust_n(),
+            max_thrust_n: v.max_thrust_n(),
+        },
+        outer_dt_s,
+    )
+    .context("building the outer controller for position targets")?;
     let link = OffboardLink::open(cfg, map).context("opening the offboard link")?;
     let gcs = GcsLink::open(cfg).context("opening the telemetry link")?;
     let proc = Process::connect(ProcessKind::Bridge, args).context("connecting to the rig")?;
@@ -523,6 +631,12 @@ fn run_offboard(args: ProcessArgs, scenario: &BridgeScenario, cfg: &BridgeConfig
         hold_cycles: 0,
         idle_cycles: 0,
         target_cycles: 0,
+        position_cycles: 0,
+        position_fallbacks: 0,
+        outer,
+        outer_dt_s,
+        preview: Vec::new(),
+        held_yaw: None,
         target_age: NsHistogram::new(),
         load_permille: 0,
     };
@@ -567,6 +681,9 @@ fn run_offboard(args: ProcessArgs, scenario: &BridgeScenario, cfg: &BridgeConfig
             "final_mode": l.vehicle.mode(),
             "final_armed": l.vehicle.armed(),
             "target_cycles": lp.target_cycles,
+            "position_cycles": lp.position_cycles,
+            "position_fallbacks": lp.position_fallbacks,
+            "outer_controller": lp.outer.variant().name(),
             "idle_cycles": lp.idle_cycles,
             "hold_cycles": lp.hold_cycles,
             "target_age_us": {
@@ -587,7 +704,7 @@ fn run_offboard(args: ProcessArgs, scenario: &BridgeScenario, cfg: &BridgeConfig
         result.as_ref().err(),
         controller_id::OFFBOARD,
         &lp.stats,
-        (0, invalid),
+        (lp.position_fallbacks, invalid),
         sim_ns,
     )?;
     if code == ExitCode::SUCCESS {

@@ -8,7 +8,8 @@
 //! | state | published to the inner loop |
 //! |---|---|
 //! | disarmed, or armed in MANUAL (the initial mode) | [`Output::Idle`]: level at the current heading, minimum thrust (motors at `ω_min`; no stick input = zero throttle) |
-//! | armed in OFFBOARD with a target younger than `setpoint_timeout_ms` | [`Output::Target`]: the client's attitude and thrust |
+//! | armed in OFFBOARD with an attitude target younger than `setpoint_timeout_ms` | [`Output::Target`]: the client's attitude and thrust |
+//! | armed in OFFBOARD with a position target younger than `setpoint_timeout_ms` | [`Output::Position`]: the reference for our outer-loop controller, which the bridge runs |
 //! | HOLD (AUTO.LOITER): commanded, or offboard loss (armed in OFFBOARD, no valid target for `setpoint_timeout_ms`, PX4's `COM_OF_LOSS_T`) | [`Output::Hold`]: nothing, so the inner loop's stale-setpoint failsafe holds level at hover thrust (the rig's outer loop is not running: no position hold) |
 //!
 //! Commands: ARM_DISARM (400, param1 1/0) is accepted; DO_SET_MODE (176) with
@@ -29,14 +30,21 @@
 //! roll and pitch rates are not used (the inner loop takes no rate feed-forward). A non-finite
 //! field or a quaternion whose norm is not within 10 % of 1 rejects the message; a thrust
 //! outside [0, 1] is clamped; each is counted.
+//!
+//! SET_POSITION_TARGET_LOCAL_NED (MAV_FRAME_LOCAL_NED, from the rig's world origin): position is
+//! required (a type_mask that ignores any position axis is refused: velocity- and
+//! acceleration-only control is not supported); velocity components not ignored are the
+//! reference's velocity feed-forward; acceleration and force fields are not used; yaw, if not
+//! ignored, is the reference heading (NED yaw `ψ` → rig yaw `π/2 − ψ`), otherwise the current
+//! heading is kept. The newest target of either kind is the one flown.
 
 use mavlink::dialects::common::{
-    COMMAND_ACK_DATA, MavAutopilot, MavCmd, MavMessage, MavResult, MavState,
-    SET_ATTITUDE_TARGET_DATA,
+    COMMAND_ACK_DATA, MavAutopilot, MavCmd, MavFrame, MavMessage, MavResult, MavState,
+    SET_ATTITUDE_TARGET_DATA, SET_POSITION_TARGET_LOCAL_NED_DATA,
 };
 use serde::Serialize;
 
-use crate::frames::{attitude_px4_to_rig, quat_from_wxyz, quat_to_wxyz};
+use crate::frames::{attitude_px4_to_rig, ned_to_enu, quat_from_wxyz, quat_to_wxyz};
 use crate::link::{LinkStats, Received};
 use crate::telemetry::VehicleStatus;
 
@@ -205,13 +213,120 @@ pub fn decode_attitude_target(
     ))
 }
 
+/// A decoded position target in the rig's world frame (ENU, z up).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PositionTarget {
+    /// Position \[m\].
+    pub position_m: [f64; 3],
+    /// Velocity feed-forward \[m/s\] (0 where ignored).
+    pub velocity_m_s: [f64; 3],
+    /// Heading \[rad\] (rig yaw about z up, 0 = east); `None`: keep the current heading.
+    pub yaw_rad: Option<f64>,
+    /// When it arrived \[ns, the caller's clock\].
+    pub received_ns: u64,
+}
+
+/// Why a SET_POSITION_TARGET_LOCAL_NED was not used.
+#[derive(Debug, Clone, Copy, PartialEq, thiserror::Error)]
+pub enum PositionReject {
+    /// Not MAV_FRAME_LOCAL_NED.
+    #[error("coordinate frame {0:?} (only MAV_FRAME_LOCAL_NED)")]
+    Frame(MavFrame),
+    /// A position axis is ignored (velocity/acceleration-only control).
+    #[error(
+        "position ignored in type_mask {0:#x} (velocity/acceleration-only targets are not supported)"
+    )]
+    PositionIgnored(u16),
+    /// A non-finite field that is used.
+    #[error("non-finite {0}")]
+    NonFinite(&'static str),
+}
+
+impl PositionReject {
+    /// True for a well-formed target the rig cannot fly (as opposed to a bad value).
+    pub fn unsupported(&self) -> bool {
+        !matches!(self, PositionReject::NonFinite(_))
+    }
+}
+
+/// Decodes SET_POSITION_TARGET_LOCAL_NED into the rig's world frame (see the module docs).
+pub fn decode_position_target(
+    d: &SET_POSITION_TARGET_LOCAL_NED_DATA,
+    received_ns: u64,
+) -> Result<PositionTarget, PositionReject> {
+    const POS_IGNORE: u16 = 0x7;
+    const VX_IGNORE: u16 = 0x8;
+    const VY_IGNORE: u16 = 0x10;
+    const VZ_IGNORE: u16 = 0x20;
+    const YAW_IGNORE: u16 = 0x400;
+    if d.coordinate_frame != MavFrame::MAV_FRAME_LOCAL_NED {
+        return Err(PositionReject::Frame(d.coordinate_frame));
+    }
+    let mask = d.type_mask.bits();
+    if mask & POS_IGNORE != 0 {
+        return Err(PositionReject::PositionIgnored(mask));
+    }
+    let p = [d.x, d.y, d.z].map(f64::from);
+    if p.iter().any(|v| !v.is_finite()) {
+        return Err(PositionReject::NonFinite("position"));
+    }
+    let mut v = [0.0; 3];
+    for (i, (bit, val)) in [(VX_IGNORE, d.vx), (VY_IGNORE, d.vy), (VZ_IGNORE, d.vz)]
+        .into_iter()
+        .enumerate()
+    {
+        if mask & bit == 0 {
+            let x = f64::from(val);
+            if !x.is_finite() {
+                return Err(PositionReject::NonFinite("velocity"));
+            }
+            v[i] = x;
+        }
+    }
+    let yaw = if mask & YAW_IGNORE == 0 {
+        let y = f64::from(d.yaw);
+        if !y.is_finite() {
+            return Err(PositionReject::NonFinite("yaw"));
+        }
+        Some(std::f64::consts::FRAC_PI_2 - y)
+    } else {
+        None
+    };
+    Ok(PositionTarget {
+        position_m: ned_to_enu(p),
+        velocity_m_s: ned_to_enu(v),
+        yaw_rad: yaw,
+        received_ns,
+    })
+}
+
+/// The client's newest target.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Target {
+    /// SET_ATTITUDE_TARGET.
+    Attitude(AttitudeTarget),
+    /// SET_POSITION_TARGET_LOCAL_NED.
+    Position(PositionTarget),
+}
+
+impl Target {
+    fn received_ns(&self) -> u64 {
+        match self {
+            Target::Attitude(t) => t.received_ns,
+            Target::Position(t) => t.received_ns,
+        }
+    }
+}
+
 /// What the bridge publishes to the inner loop now.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Output {
     /// Level at the current heading, minimum thrust.
     Idle,
-    /// The client's target.
+    /// The client's attitude target.
     Target(AttitudeTarget),
+    /// The client's position target: the bridge runs our outer-loop controller on it.
+    Position(PositionTarget),
     /// Nothing: the inner loop's stale-setpoint failsafe takes over.
     Hold,
 }
@@ -242,8 +357,13 @@ pub struct VehicleCounters {
     pub invalid_targets: u64,
     /// SET_ATTITUDE_TARGET rejected for a type_mask the rig cannot fly.
     pub unsupported_targets: u64,
-    /// SET_POSITION_TARGET_LOCAL_NED received (not implemented: ignored and counted).
-    pub position_targets_ignored: u64,
+    /// SET_POSITION_TARGET_LOCAL_NED used.
+    pub position_targets: u64,
+    /// SET_POSITION_TARGET_LOCAL_NED rejected for a frame or type_mask the rig cannot fly.
+    pub unsupported_position_targets: u64,
+    /// SET_POSITION_TARGET_LOCAL_NED rejected for a non-finite field (also counted in the
+    /// link's `invalid_values`).
+    pub invalid_position_targets: u64,
     /// Offboard losses (armed in OFFBOARD → HOLD for want of targets).
     pub offboard_losses: u64,
     /// Commands answered UNSUPPORTED, by MAV_CMD id.
@@ -260,6 +380,7 @@ pub struct Vehicle {
     armed: bool,
     mode: FlightMode,
     target: Option<AttitudeTarget>,
+    newest: Option<Target>,
     /// Counters.
     pub counters: VehicleCounters,
 }
@@ -276,6 +397,7 @@ impl Vehicle {
             armed: false,
             mode: FlightMode::Manual,
             target: None,
+            newest: None,
             counters: VehicleCounters::default(),
         }
     }
@@ -290,9 +412,14 @@ impl Vehicle {
         self.mode
     }
 
-    /// The newest valid target.
+    /// The newest valid attitude target.
     pub fn target(&self) -> Option<&AttitudeTarget> {
         self.target.as_ref()
+    }
+
+    /// The newest valid target of either kind.
+    pub fn newest(&self) -> Option<&Target> {
+        self.newest.as_ref()
     }
 
     /// What the HEARTBEAT says.
@@ -310,8 +437,8 @@ impl Vehicle {
     }
 
     fn fresh(&self, now_ns: u64) -> bool {
-        self.target
-            .is_some_and(|t| now_ns.saturating_sub(t.received_ns) <= self.setpoint_timeout_ns)
+        self.newest
+            .is_some_and(|t| now_ns.saturating_sub(t.received_ns()) <= self.setpoint_timeout_ns)
     }
 
     fn for_us(&self, system: u8, component: u8) -> bool {
@@ -354,6 +481,7 @@ impl Vehicle {
                         stats.clamped_values += u64::from(clamped);
                         self.counters.attitude_targets += 1;
                         self.target = Some(t);
+                        self.newest = Some(Target::Attitude(t));
                     }
                     Err(e @ (TargetReject::AttitudeIgnored | TargetReject::NoThrust)) => {
                         self.counters.unsupported_targets += 1;
@@ -378,13 +506,29 @@ impl Vehicle {
                 None
             }
             MavMessage::SET_POSITION_TARGET_LOCAL_NED(d) => {
-                if self.for_us(d.target_system, d.target_component) {
-                    self.counters.position_targets_ignored += 1;
-                    if self.counters.position_targets_ignored.is_power_of_two() {
-                        eprintln!(
-                            "bridge: offboard: SET_POSITION_TARGET_LOCAL_NED is not implemented (ignored; {} so far)",
-                            self.counters.position_targets_ignored
-                        );
+                if !self.for_us(d.target_system, d.target_component) {
+                    self.counters.not_for_us += 1;
+                    return None;
+                }
+                match decode_position_target(d, now_ns) {
+                    Ok(t) => {
+                        self.counters.position_targets += 1;
+                        self.newest = Some(Target::Position(t));
+                    }
+                    Err(e) => {
+                        let n = if e.unsupported() {
+                            self.counters.unsupported_position_targets += 1;
+                            self.counters.unsupported_position_targets
+                        } else {
+                            stats.invalid_values += 1;
+                            self.counters.invalid_position_targets += 1;
+                            self.counters.invalid_position_targets
+                        };
+                        if n.is_power_of_two() {
+                            eprintln!(
+                                "bridge: offboard: SET_POSITION_TARGET_LOCAL_NED not used ({e}); {n} so far"
+                            );
+                        }
                     }
                 }
                 None
@@ -488,9 +632,10 @@ impl Vehicle {
             eprintln!("bridge: offboard: no setpoint within the timeout: offboard loss, HOLD");
             self.mode = FlightMode::Hold;
         }
-        match (self.armed, self.mode, self.target) {
+        match (self.armed, self.mode, self.newest) {
             (false, _, _) | (true, FlightMode::Manual, _) => Output::Idle,
-            (true, FlightMode::Offboard, Some(t)) => Output::Target(t),
+            (true, FlightMode::Offboard, Some(Target::Attitude(t))) => Output::Target(t),
+            (true, FlightMode::Offboard, Some(Target::Position(t))) => Output::Position(t),
             (true, FlightMode::Hold, _) | (true, FlightMode::Offboard, None) => Output::Hold,
         }
     }
@@ -772,7 +917,85 @@ mod tests {
         assert_eq!(v.target().unwrap().thrust_normalised, 1.0);
     }
 
+    fn position(x: f32, y: f32, z: f32, yaw: f32, mask: u16) -> Received {
+        use mavlink::dialects::common::PositionTargetTypemask;
+        from_gcs(MavMessage::SET_POSITION_TARGET_LOCAL_NED(
+            SET_POSITION_TARGET_LOCAL_NED_DATA {
+                time_boot_ms: 0,
+                x,
+                y,
+                z,
+                vx: 0.5,
+                vy: -0.25,
+                vz: 0.1,
+                yaw,
+                type_mask: PositionTargetTypemask::from_bits_truncate(mask),
+                target_system: 1,
+                target_component: 1,
+                coordinate_frame: MavFrame::MAV_FRAME_LOCAL_NED,
+                ..Default::default()
+            },
+        ))
+    }
+
+    #[test]
+    fn position_target_frames_and_mask() {
+        let (mut v, mut s) = (vehicle(), LinkStats::default());
+        // GIVEN MAVSDK's set_position_ned (0x9F8: velocity, acceleration, yaw rate ignored):
+        // 1 m north, 2 m east, 1.5 m up, heading north
+        v.handle(&position(1.0, 2.0, -1.5, 0.0, 0x09F8), 7, &mut s);
+        let Some(Target::Position(t)) = v.newest().copied() else {
+            panic!("no position target")
+        };
+        // THEN the rig's ENU position is (2 east, 1 north, 1.5 up), no velocity feed-forward,
+        // heading north = rig yaw 90°
+        assert_eq!(t.position_m, [2.0, 1.0, 1.5]);
+        assert_eq!(t.velocity_m_s, [0.0; 3]);
+        assert!((t.yaw_rad.unwrap() - std::f64::consts::FRAC_PI_2).abs() < 1e-12);
+        // Velocity used (bits clear): NED (0.5, −0.25, 0.1) → ENU (−0.25, 0.5, −0.1); yaw
+        // ignored → keep the heading
+        v.handle(&position(0.0, 0.0, -1.0, 0.0, 0x0DC0 | 0x400), 8, &mut s);
+        let Some(Target::Position(t)) = v.newest().copied() else {
+            panic!()
+        };
+        assert_eq!(t.velocity_m_s, [-0.25f32 as f64, 0.5, -0.1f32 as f64]);
+        assert_eq!(t.yaw_rad, None);
+        // Velocity-only (position ignored) is unsupported; NaN position is invalid
+        v.handle(&position(0.0, 0.0, 0.0, 0.0, 0x0DC7), 9, &mut s);
+        v.handle(&position(f32::NAN, 0.0, 0.0, 0.0, 0x0DF8), 9, &mut s);
+        assert_eq!(v.counters.unsupported_position_targets, 1);
+        assert_eq!(v.counters.invalid_position_targets, 1);
+        assert_eq!(s.invalid_values, 1);
+        assert_eq!(v.counters.position_targets, 2);
+        // AND a position target allows OFFBOARD and is what is flown
+        v.handle(
+            &cmd(MavCmd::MAV_CMD_COMPONENT_ARM_DISARM, 1.0, 0.0, 0.0),
+            10,
+            &mut s,
+        );
+        let r = result(v.handle(&cmd(MavCmd::MAV_CMD_DO_SET_MODE, 1.0, 6.0, 0.0), 10, &mut s));
+        assert_eq!(r.1, MavResult::MAV_RESULT_ACCEPTED);
+        assert!(matches!(v.update(11), Output::Position(_)));
+        // The newest of either kind wins
+        v.handle(&target(LEVEL_NORTH, 0.5, 7), 12, &mut s);
+        assert!(matches!(v.update(13), Output::Target(_)));
+    }
+
     proptest! {
+        #[test]
+        fn position_decode_never_panics(
+            p in proptest::array::uniform3(proptest::num::f32::ANY),
+            yaw in proptest::num::f32::ANY,
+            mask in proptest::num::u16::ANY,
+        ) {
+            let (mut v, mut s) = (vehicle(), LinkStats::default());
+            v.handle(&position(p[0], p[1], p[2], yaw, mask), 0, &mut s);
+            if let Some(Target::Position(t)) = v.newest() {
+                prop_assert!(t.position_m.iter().chain(t.velocity_m_s.iter()).all(|x| x.is_finite()));
+                prop_assert!(t.yaw_rad.is_none_or(f64::is_finite));
+            }
+        }
+
         #[test]
         fn never_panics_and_output_is_finite(
             q in proptest::array::uniform4(proptest::num::f32::ANY),

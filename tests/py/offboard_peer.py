@@ -5,7 +5,9 @@ the wheel ships), independently of the rig.
 It connects to the vehicle, waits for telemetry, arms, streams attitude setpoints, starts
 OFFBOARD and flies: climb to 1.5 m and hold it (its own altitude loop on LOCAL_POSITION_NED,
 thrust through SET_ATTITUDE_TARGET), a roll step of +10 deg, a pitch step of +8 deg (PX4 NED/FRD
-angles), level again, descend until MAVSDK reports the vehicle landed, and disarm. Every
+angles), level again, hold a point 1 m north of where it is (SET_POSITION_TARGET_LOCAL_NED,
+flown by the rig's own outer-loop controller), descend until MAVSDK reports the vehicle
+landed, and disarm. Every
 MAVSDK result (arm, offboard start, flight mode, armed state, landed state) is recorded.
 
 Usage: offboard_peer.py LISTEN_PORT GRPC_PORT
@@ -19,7 +21,7 @@ import sys
 import time
 
 from mavsdk_grpc import System
-from mavsdk_grpc.offboard import Attitude, OffboardError
+from mavsdk_grpc.offboard import Attitude, OffboardError, PositionNedYaw
 from mavsdk_grpc.action import ActionError
 
 # The rig's default vehicle (configs/helix-calm.toml): mass, gravity, maximum collective thrust
@@ -36,6 +38,7 @@ PITCH_STEP_DEG = 8.0
 class Peer:
     def __init__(self):
         self.z_up = 0.0      # from LOCAL_POSITION_NED, up positive
+        self.north = self.east = 0.0
         self.vz_up = 0.0
         self.yaw_deg = None  # from ATTITUDE (NED heading)
         self.roll_deg = 0.0
@@ -57,6 +60,7 @@ class Peer:
 async def watch_position(drone, peer):
     async for pv in drone.telemetry.position_velocity_ned():
         peer.z_up = -pv.position.down_m
+        peer.north, peer.east = pv.position.north_m, pv.position.east_m
         peer.vz_up = -pv.velocity.down_m_s
         peer.position_msgs += 1
 
@@ -154,6 +158,14 @@ async def run(listen_port, grpc_port, peer):
         await fly(drone, peer, 3.0, ALTITUDE_M, 0.0, PITCH_STEP_DEG, yaw)
         peer.step("pitch_step", abs(peer.pitch_deg - PITCH_STEP_DEG) < 3.0, pitch_deg=round(peer.pitch_deg, 2))
         await fly(drone, peer, 1.5, ALTITUDE_M, 0.0, 0.0, yaw)
+        # A position target: the rig's outer loop flies to it and holds it.
+        goal = (round(peer.north + 1.0, 2), round(peer.east, 2), -ALTITUDE_M)
+        t_end = time.monotonic() + 8.0
+        while time.monotonic() < t_end:
+            await drone.offboard.set_position_ned(PositionNedYaw(goal[0], goal[1], goal[2], yaw))
+            await asyncio.sleep(1.0 / LOOP_HZ)
+        err = math.sqrt((peer.north - goal[0]) ** 2 + (peer.east - goal[1]) ** 2 + (-peer.z_up - goal[2]) ** 2)
+        peer.step("position_hold", err < 0.3, goal_ned_m=list(goal), error_m=round(err, 3))
         # Descend at 0.5 m/s until the vehicle reports itself on the ground.
         await fly(drone, peer, 8.0, peer.z_up, 0.0, 0.0, yaw, z_rate=-0.5,
                   stop=lambda: peer.landed == "ON_GROUND")

@@ -2,7 +2,8 @@
 //! (`tests/py/offboard_peer.py`, MAVSDK's gRPC API with the `mavsdk_server` the `mavsdk-grpc`
 //! wheel ships) connects to the rig as to a PX4 vehicle, arms, starts OFFBOARD and flies
 //! attitude setpoints that our inner loop executes on the real plant in realtime: climb to
-//! 1.5 m, a roll step, a pitch step, descend, land, disarm. Checked here from the run's own
+//! 1.5 m, a roll step, a pitch step, a position target flown by our outer-loop controller,
+//! descend, land, disarm. Checked here from the run's own
 //! records (trajectory.csv, link-stats.json) and from a ground-station socket of the test.
 //!
 //! Needs `QUADRIG_PYTHON` with `mavsdk-grpc` (CI sets it, from `.ci/requirements.txt`): with `CI`
@@ -195,6 +196,7 @@ fn mavsdk_flies_attitude_setpoints_through_the_bridge() {
         "climbed",
         "roll_step",
         "pitch_step",
+        "position_hold",
         "landed",
         "disarm",
         "disarmed_reported",
@@ -246,6 +248,35 @@ fn mavsdk_flies_attitude_setpoints_through_the_bridge() {
             "{name}: altitude left 1.5 ± 0.3 m"
         );
     }
+    // The position target (NED from MAVSDK) was held: 2 s within 0.15 m of it, in ENU.
+    let step = result["steps"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|s| s["name"] == "position_hold")
+        .unwrap();
+    let g = &step["goal_ned_m"];
+    let goal_enu = [
+        g[1].as_f64().unwrap(),
+        g[0].as_f64().unwrap(),
+        -g[2].as_f64().unwrap(),
+    ];
+    let (x, y) = (col("x_m"), col("y_m"));
+    let near: Vec<bool> = rows
+        .iter()
+        .map(|r| {
+            ((r[x] - goal_enu[0]).powi(2)
+                + (r[y] - goal_enu[1]).powi(2)
+                + (r[z] - goal_enu[2]).powi(2))
+            .sqrt()
+                < 0.15
+        })
+        .collect();
+    let longest = near.split(|n| !n).map(<[bool]>::len).max().unwrap_or(0);
+    assert!(
+        longest >= 2000,
+        "held the position target for only {longest} plant steps: {step}"
+    );
     // Landed and disarmed: back on the ground, idle setpoint (minimum thrust) at the end.
     let last = rows.last().unwrap();
     assert!(last[z].abs() < 0.05, "ended at z = {} m", last[z]);
@@ -269,6 +300,11 @@ fn mavsdk_flies_attitude_setpoints_through_the_bridge() {
         "{stats}"
     );
     assert!(o["target_cycles"].as_u64().unwrap() > 500, "{stats}");
+    assert!(o["position_cycles"].as_u64().unwrap() > 200, "{stats}");
+    assert!(
+        o["vehicle"]["position_targets"].as_u64().unwrap() > 100,
+        "{stats}"
+    );
     assert!(o["latency"]["state_to_send_us"]["count"].as_u64().unwrap() > 1000);
     let t = &stats["telemetry"];
     assert_eq!(t["errors"], 0, "{stats}");
