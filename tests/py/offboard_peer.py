@@ -6,8 +6,9 @@ It connects to the vehicle, waits for telemetry, arms, streams attitude setpoint
 OFFBOARD and flies: climb to 1.5 m and hold it (its own altitude loop on LOCAL_POSITION_NED,
 thrust through SET_ATTITUDE_TARGET), a roll step of +10 deg, a pitch step of +8 deg (PX4 NED/FRD
 angles), level again, hold a point 1 m north of where it is (SET_POSITION_TARGET_LOCAL_NED,
-flown by the rig's own outer-loop controller), descend until MAVSDK reports the vehicle
-landed, and disarm. Every
+flown by the rig's own outer-loop controller), stop offboard (HOLD: the rig's inner-loop
+failsafe holds level at hover thrust), start it again, descend until MAVSDK reports the
+vehicle landed, and disarm. Every
 MAVSDK result (arm, offboard start, flight mode, armed state, landed state) is recorded.
 
 Usage: offboard_peer.py LISTEN_PORT GRPC_PORT
@@ -166,6 +167,26 @@ async def run(listen_port, grpc_port, peer):
             await asyncio.sleep(1.0 / LOOP_HZ)
         err = math.sqrt((peer.north - goal[0]) ** 2 + (peer.east - goal[1]) ** 2 + (-peer.z_up - goal[2]) ** 2)
         peer.step("position_hold", err < 0.3, goal_ned_m=list(goal), error_m=round(err, 3))
+        # offboard.stop(): MAVSDK switches to HOLD; the setpoint stream ends, the rig's inner loop
+        # holds level at hover thrust (its stale-setpoint failsafe).
+        try:
+            await drone.offboard.stop()
+            stop_ok, stop_err = True, None
+        except OffboardError as e:
+            stop_ok, stop_err = False, str(e._result.result)
+        peer.step("offboard_stop", stop_ok, error=stop_err)
+        await until("HOLD in telemetry", 10, lambda: peer.flight_mode == "HOLD")
+        z_hold = peer.z_up
+        await asyncio.sleep(1.5)
+        peer.step("hold", abs(peer.z_up - z_hold) < 0.3, flight_mode=peer.flight_mode,
+                  z_start_m=round(z_hold, 3), z_end_m=round(peer.z_up, 3))
+        # Back to OFFBOARD to land.
+        for _ in range(6):
+            await drone.offboard.set_attitude(Attitude(0.0, 0.0, yaw, HOVER_T))
+            await asyncio.sleep(1.0 / LOOP_HZ)
+        await drone.offboard.start()
+        await until("OFFBOARD again", 10, lambda: peer.flight_mode == "OFFBOARD")
+        peer.step("offboard_restart", True)
         # Descend at 0.5 m/s until the vehicle reports itself on the ground.
         await fly(drone, peer, 8.0, peer.z_up, 0.0, 0.0, yaw, z_rate=-0.5,
                   stop=lambda: peer.landed == "ON_GROUND")

@@ -3,7 +3,7 @@
 //! wheel ships) connects to the rig as to a PX4 vehicle, arms, starts OFFBOARD and flies
 //! attitude setpoints that our inner loop executes on the real plant in realtime: climb to
 //! 1.5 m, a roll step, a pitch step, a position target flown by our outer-loop controller,
-//! descend, land, disarm. Checked here from the run's own
+//! HOLD (offboard stopped: the inner loop's failsafe), OFFBOARD again, descend, land, disarm. Checked here from the run's own
 //! records (trajectory.csv, link-stats.json) and from a ground-station socket of the test.
 //!
 //! Needs `QUADRIG_PYTHON` with `mavsdk-grpc` (CI sets it, from `.ci/requirements.txt`): with `CI`
@@ -197,6 +197,9 @@ fn mavsdk_flies_attitude_setpoints_through_the_bridge() {
         "roll_step",
         "pitch_step",
         "position_hold",
+        "offboard_stop",
+        "hold",
+        "offboard_restart",
         "landed",
         "disarm",
         "disarmed_reported",
@@ -301,6 +304,21 @@ fn mavsdk_flies_attitude_setpoints_through_the_bridge() {
     );
     assert!(o["target_cycles"].as_u64().unwrap() > 500, "{stats}");
     assert!(o["position_cycles"].as_u64().unwrap() > 200, "{stats}");
+    // HOLD after offboard.stop(): the bridge published nothing for 1.5 s and the inner loop's
+    // stale-setpoint failsafe flew (500 Hz, after its 100 ms timeout).
+    assert!(o["hold_cycles"].as_u64().unwrap() >= 60, "{stats}");
+    assert!(
+        sum["timing"]["inner-loop"]["failsafe_cycles"]
+            .as_u64()
+            .unwrap()
+            >= 500,
+        "{}",
+        sum["timing"]["inner-loop"]
+    );
+    assert_eq!(
+        o["vehicle"]["mode_changes"], 3,
+        "OFFBOARD, HOLD, OFFBOARD: {stats}"
+    );
     assert!(
         o["vehicle"]["position_targets"].as_u64().unwrap() > 100,
         "{stats}"
