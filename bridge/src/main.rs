@@ -74,7 +74,7 @@ const CONTROLLER_PX4: u32 = controller_id::PX4;
 fn main() -> ExitCode {
     let args = ProcessArgs::parse();
     match run(args) {
-        Ok(()) => ExitCode::SUCCESS,
+        Ok(code) => code,
         Err(e) => {
             eprintln!("bridge: error: {e:#}");
             ExitCode::FAILURE
@@ -159,7 +159,8 @@ impl Loop {
     }
 }
 
-fn run(args: ProcessArgs) -> Result<()> {
+/// Sets up and runs the process; `Err` for errors the process has not reported itself.
+fn run(args: ProcessArgs) -> Result<ExitCode> {
     let scenario: BridgeScenario = rig::config::load(&args.config)
         .with_context(|| format!("loading {}", args.config.display()))?;
     let value = scenario
@@ -275,7 +276,7 @@ fn run(args: ProcessArgs) -> Result<()> {
     proc.write_misses(&lp.stats)?;
     write_link_stats(&proc, &cfg, &lp)?;
     proc.linger(Duration::from_secs(10))?;
-    result
+    result.map(|()| ExitCode::SUCCESS)
 }
 
 fn gcs_json(gcs: Option<&GcsLink>) -> serde_json::Value {
@@ -568,7 +569,13 @@ impl OffboardLoop {
 }
 
 /// Mode `offboard`: realtime only (an offboard client cannot follow a lockstep clock).
-fn run_offboard(args: ProcessArgs, scenario: &BridgeScenario, cfg: &BridgeConfig) -> Result<()> {
+/// Errors while cycling are reported by `Process::finish` (log line, FAILED status) and give
+/// `ExitCode::FAILURE`; setup errors are returned.
+fn run_offboard(
+    args: ProcessArgs,
+    scenario: &BridgeScenario,
+    cfg: &BridgeConfig,
+) -> Result<ExitCode> {
     if args.mode != Mode::Realtime {
         bail!(
             "bridge.mode = \"offboard\" runs in realtime only (an offboard client cannot follow the rig's lockstep clock): set run.mode = \"realtime\" or pass --mode realtime"
@@ -700,18 +707,13 @@ fn run_offboard(args: ProcessArgs, scenario: &BridgeScenario, cfg: &BridgeConfig
     write_json(&proc, &doc)?;
     let sim_ns = lp.last_sim_ns.unwrap_or(0);
     let invalid = lp.link.stats().invalid_values;
-    let code = proc.finish(
+    Ok(proc.finish(
         result.as_ref().err(),
         controller_id::OFFBOARD,
         &lp.stats,
         (lp.position_fallbacks, invalid),
         sim_ns,
-    )?;
-    if code == ExitCode::SUCCESS {
-        Ok(())
-    } else {
-        bail!("offboard run failed (see above)")
-    }
+    )?)
 }
 
 fn offboard_realtime(
