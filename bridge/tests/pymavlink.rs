@@ -1,10 +1,11 @@
 //! Tests against pymavlink, an independent MAVLink implementation: byte-for-byte codec
 //! agreement for every message the bridge sends or reads, and a loopback run where a
 //! pymavlink script plays PX4's simulator side (lockstep, frames, units, bitmasks, bad input,
-//! reconnect).
+//! reconnect), and one where a pymavlink offboard client feeds the rig-as-vehicle link bad input
+//! between its commands.
 //!
 //! The interpreter comes from `QUADRIG_PYTHON` (a venv with `pymavlink`); without it each test
-//! prints that it is skipped and passes.
+//! prints that it is skipped and passes, unless `CI` is set: then it fails.
 #![allow(
     clippy::unwrap_used,
     clippy::expect_used,
@@ -30,6 +31,10 @@ fn python() -> Option<String> {
     match std::env::var("QUADRIG_PYTHON") {
         Ok(p) if !p.is_empty() => Some(p),
         _ => {
+            assert!(
+                std::env::var_os("CI").is_none(),
+                "CI is set but QUADRIG_PYTHON is not: the pymavlink tests must run in CI"
+            );
             eprintln!("skipped: set QUADRIG_PYTHON to a Python with pymavlink (CI does)");
             None
         }
@@ -242,7 +247,144 @@ fn corpus() -> Vec<(MavMessage, Value)> {
     };
     v.push((MavMessage::SET_POSITION_TARGET_LOCAL_NED(d.clone()), json!({"time_boot_ms": 8, "target_system": 1, "target_component": 1, "coordinate_frame": 1,
         "type_mask": 0x0DF8, "x": 1.0, "y": 2.0, "z": -3.0, "vx": 0.0, "vy": 0.0, "vz": 0.0, "afx": 0.0, "afy": 0.0, "afz": 0.0, "yaw": 0.5, "yaw_rate": 0.0})));
+    // The offboard vehicle's and the ground station's telemetry, as the bridge encodes it.
+    let st = rig_state();
+    let status = bridge::vehicle::Vehicle::new(
+        1,
+        1,
+        bridge::vehicle::ThrustMap {
+            min_thrust_n: 0.0,
+            max_thrust_n: 27.2,
+        },
+        1_000_000_000,
+    )
+    .status();
+    let armed = bridge::telemetry::VehicleStatus {
+        armed: true,
+        custom_mode: bridge::vehicle::FlightMode::Offboard.custom_mode(),
+        system_status: MavState::MAV_STATE_ACTIVE,
+        ..status
+    };
+    for s in [status, armed] {
+        let m = bridge::telemetry::heartbeat(&s);
+        if let MavMessage::HEARTBEAT(d) = &m {
+            v.push((m.clone(), json!({"type": 2, "autopilot": 12, "base_mode": d.base_mode.bits(), "custom_mode": d.custom_mode,
+                "system_status": d.system_status as u8, "mavlink_version": 3})));
+        }
+    }
+    let link = LinkStats {
+        frames_rx: 97,
+        crc_errors: 3,
+        ..Default::default()
+    };
+    let m = bridge::telemetry::sys_status(250, &link);
+    if let MavMessage::SYS_STATUS(d) = &m {
+        let bits = d.onboard_control_sensors_present.bits();
+        v.push((m.clone(), json!({"onboard_control_sensors_present": bits, "onboard_control_sensors_enabled": bits,
+            "onboard_control_sensors_health": bits, "load": 250, "voltage_battery": 65535, "current_battery": -1, "drop_rate_comm": 300,
+            "errors_comm": 3, "errors_count1": 0, "errors_count2": 0, "errors_count3": 0, "errors_count4": 0, "battery_remaining": -1,
+            "onboard_control_sensors_present_extended": 0, "onboard_control_sensors_enabled_extended": 0, "onboard_control_sensors_health_extended": 0})));
+    }
+    let m = bridge::telemetry::extended_sys_state(&st);
+    v.push((m, json!({"vtol_state": 0, "landed_state": 2})));
+    let o = bridge::config::GeodeticOrigin::default();
+    let m = bridge::telemetry::home_position(&o, 1_234_567);
+    if let MavMessage::HOME_POSITION(d) = &m {
+        v.push((m.clone(), json!({"latitude": d.latitude, "longitude": d.longitude, "altitude": d.altitude, "x": 0.0, "y": 0.0, "z": 0.0,
+            "q": [1.0, 0.0, 0.0, 0.0], "approach_x": 0.0, "approach_y": 0.0, "approach_z": 0.0, "time_usec": 1_234_567})));
+    }
+    let m = bridge::telemetry::attitude(&st);
+    if let MavMessage::ATTITUDE(d) = &m {
+        v.push((m.clone(), json!({"time_boot_ms": d.time_boot_ms, "roll": f(d.roll), "pitch": f(d.pitch), "yaw": f(d.yaw),
+            "rollspeed": f(d.rollspeed), "pitchspeed": f(d.pitchspeed), "yawspeed": f(d.yawspeed)})));
+    }
+    let m = bridge::telemetry::attitude_quaternion(&st);
+    if let MavMessage::ATTITUDE_QUATERNION(d) = &m {
+        v.push((m.clone(), json!({"time_boot_ms": d.time_boot_ms, "q1": f(d.q1), "q2": f(d.q2), "q3": f(d.q3), "q4": f(d.q4),
+            "rollspeed": f(d.rollspeed), "pitchspeed": f(d.pitchspeed), "yawspeed": f(d.yawspeed), "repr_offset_q": [0.0, 0.0, 0.0, 0.0]})));
+    }
+    let m = bridge::telemetry::local_position_ned(&st);
+    if let MavMessage::LOCAL_POSITION_NED(d) = &m {
+        v.push((
+            m.clone(),
+            json!({"time_boot_ms": d.time_boot_ms, "x": f(d.x), "y": f(d.y), "z": f(d.z),
+            "vx": f(d.vx), "vy": f(d.vy), "vz": f(d.vz)}),
+        ));
+    }
+    let m = bridge::telemetry::global_position_int(&st, &o);
+    if let MavMessage::GLOBAL_POSITION_INT(d) = &m {
+        v.push((
+            m.clone(),
+            json!({"time_boot_ms": d.time_boot_ms, "lat": d.lat, "lon": d.lon, "alt": d.alt,
+            "relative_alt": d.relative_alt, "vx": d.vx, "vy": d.vy, "vz": d.vz, "hdg": d.hdg}),
+        ));
+    }
+    // What an offboard client sends: COMMAND_INT, arming, MAVSDK's set_attitude type_mask (7).
+    let d = COMMAND_INT_DATA {
+        param1: 1.0,
+        param2: 4.0,
+        param3: 3.0,
+        command: MavCmd::MAV_CMD_DO_SET_MODE,
+        target_system: 1,
+        target_component: 1,
+        frame: MavFrame::MAV_FRAME_GLOBAL,
+        ..Default::default()
+    };
+    v.push((MavMessage::COMMAND_INT(d.clone()), json!({"target_system": 1, "target_component": 1, "frame": 0, "command": 176,
+        "current": 0, "autocontinue": 0, "param1": 1.0, "param2": 4.0, "param3": 3.0, "param4": 0.0, "x": 0, "y": 0, "z": 0.0})));
+    let d = COMMAND_LONG_DATA {
+        param1: 1.0,
+        command: MavCmd::MAV_CMD_COMPONENT_ARM_DISARM,
+        target_system: 1,
+        target_component: 1,
+        ..Default::default()
+    };
+    v.push((MavMessage::COMMAND_LONG(d.clone()), json!({"target_system": 1, "target_component": 1, "command": 400, "confirmation": 0,
+        "param1": 1.0, "param2": 0.0, "param3": 0.0, "param4": 0.0, "param5": 0.0, "param6": 0.0, "param7": 0.0})));
+    let d = COMMAND_ACK_DATA {
+        command: MavCmd::MAV_CMD_DO_SET_MODE,
+        result: MavResult::MAV_RESULT_DENIED,
+        progress: 0,
+        result_param2: 0,
+        target_system: 245,
+        target_component: 190,
+    };
+    v.push((MavMessage::COMMAND_ACK(d.clone()), json!({"command": 176, "result": 2, "progress": 0, "result_param2": 0, "target_system": 245, "target_component": 190})));
+    let d = SET_ATTITUDE_TARGET_DATA {
+        time_boot_ms: 1000,
+        q: [0.7, 0.1, -0.1, 0.7],
+        body_roll_rate: 0.0,
+        body_pitch_rate: 0.0,
+        body_yaw_rate: 0.0,
+        thrust: 0.36,
+        target_system: 1,
+        target_component: 1,
+        type_mask: AttitudeTargetTypemask::from_bits_truncate(7),
+        thrust_body: [0.0; 3],
+    };
+    v.push((MavMessage::SET_ATTITUDE_TARGET(d.clone()), json!({"time_boot_ms": 1000, "target_system": 1, "target_component": 1, "type_mask": 7,
+        "q": d.q.iter().map(|x| f(*x)).collect::<Vec<_>>(), "body_roll_rate": 0.0, "body_pitch_rate": 0.0, "body_yaw_rate": 0.0, "thrust": f(0.36)})));
     v
+}
+
+/// A rig state in flight (1 m east, 2 m north, 3 m up, climbing, banked and yawed).
+fn rig_state() -> rig::msg::VehicleState {
+    rig::msg::VehicleState {
+        stamp: rig::msg::Stamp::unsourced(0, 0),
+        sim_time_ns: 12_345_000_000,
+        position_m: [1.0, 2.0, 3.0],
+        velocity_m_s: [0.5, -0.25, 0.75],
+        attitude_wxyz: bridge::frames::quat_to_wxyz(&UnitQuaternion::from_euler_angles(
+            0.1, -0.2, 0.3,
+        )),
+        body_rates_rad_s: [0.1, -0.2, 0.3],
+        rotor_speed_rad_s: [300.0; 4],
+        applied_command_rad_s: [300.0; 4],
+        applied_command_seq: 0,
+        wind_force_n: [0.0; 3],
+        flags: 0,
+        reserved: 0,
+    }
 }
 
 #[test]
@@ -478,4 +620,88 @@ fn px4_peer_bad_input_is_counted_and_link_recovers() {
     assert!(s.disconnects >= 1 && s.connects >= 2, "reconnect: {s:?}");
     assert!(s.timeouts >= 1, "the dropped step timed out");
     assert_eq!(sim.actuator_msgs, steps as u64, "every good answer used");
+}
+
+// ---------------------------------------------------------------- (d) offboard client, bad input
+
+#[test]
+fn offboard_client_bad_input_is_counted_and_answered() {
+    let Some(py) = python() else { return };
+    let listen = std::net::UdpSocket::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port();
+    let cfg =
+        BridgeConfig::from_toml_str("mode = \"offboard\"\n[offboard]\nheartbeat_rate_hz = 10.0")
+            .unwrap();
+    let mut link = bridge::offboard::OffboardLink::with_transport(
+        &cfg,
+        &Transport::Udp {
+            bind: "127.0.0.1:0".into(),
+            peer: Some(format!("127.0.0.1:{listen}")),
+        },
+        bridge::vehicle::ThrustMap {
+            min_thrust_n: 0.0,
+            max_thrust_n: 27.2,
+        },
+    )
+    .unwrap();
+    let port = link.local_addr().unwrap().port();
+    let child = Command::new(&py)
+        .arg(script("offboard_bad_peer.py"))
+        .arg(listen.to_string())
+        .arg(port.to_string())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut reap = Reap(Some(child));
+    let deadline = Instant::now() + Duration::from_secs(40);
+    let mut st = rig_state();
+    st.sim_time_ns = 0;
+    // Cycle the vehicle as the bridge does (telemetry on simulated time, 20 ms per cycle).
+    while reap.0.as_mut().unwrap().try_wait().unwrap().is_none() {
+        assert!(Instant::now() < deadline, "peer did not finish");
+        st.sim_time_ns += 20_000_000;
+        let _ = link.cycle(&st, 0, 0);
+        link.poll(Duration::from_millis(20));
+    }
+    let (ok, v, err) = finish(reap);
+    assert!(ok, "peer failed: {v} {err}");
+    // Answers: DENIED (OFFBOARD before a valid setpoint), ACCEPTED (arm), ACCEPTED (OFFBOARD),
+    // UNSUPPORTED (REQUEST_MESSAGE), ACCEPTED (HOLD over MAVLink 1); none for system 9.
+    assert_eq!(
+        v["acks"],
+        json!([[176, 2], [400, 0], [176, 0], [512, 3], [176, 0]]),
+        "{v}"
+    );
+    // The last HEARTBEAT: armed with a custom mode (129), AUTO.LOITER, quadrotor, PX4.
+    let hb = v["heartbeats"].as_array().unwrap();
+    assert_eq!(
+        hb.last().unwrap(),
+        &json!([129, (4 << 16) | (3 << 24), 2, 12]),
+        "{v}"
+    );
+    assert_eq!(
+        hb[0],
+        json!([1, 1 << 16, 2, 12]),
+        "first: disarmed, MANUAL: {v}"
+    );
+    let s = link.stats();
+    eprintln!(
+        "offboard bad-input link stats: {s:?}\nvehicle: {:?}",
+        link.vehicle.counters
+    );
+    assert!(s.garbage_bytes > 0, "garbage not counted");
+    assert!(s.crc_errors >= 1, "bad CRC");
+    assert_eq!(s.unknown_ids, 1);
+    assert!(s.truncated_frames >= 1, "truncated frame");
+    assert_eq!(s.invalid_values, 3, "NaN q, zero q, infinite thrust");
+    assert_eq!(s.clamped_values, 1, "thrust 1.5");
+    assert_eq!(s.v1_frames, 1);
+    let c = &link.vehicle.counters;
+    assert_eq!((c.invalid_targets, c.unsupported_targets), (3, 1));
+    assert_eq!((c.not_for_us, c.arms, c.attitude_targets), (1, 1, 1));
+    assert_eq!(link.vehicle.target().unwrap().thrust_normalised, 1.0);
 }
