@@ -42,7 +42,7 @@ use rig::config::{Mode, Scenario};
 use rig::exec::{CycleTimer, now_ns, pin_to_core};
 use rig::ipc::{Inbox, LOOP_BUFFER, Outbox, names, next_due_state};
 use rig::msg::{
-    AttitudeSetpoint, MotorCommand, NO_SEQ, ProcessKind, Stamp, VehicleState, phase, state_flags,
+    AttitudeSetpoint, MotorCommand, NO_SEQ, ProcessKind, Stamp, VehicleState, state_flags,
 };
 use rig::process::{Process, ProcessArgs};
 use rig::stats::{CycleStats, NsHistogram};
@@ -246,6 +246,9 @@ fn run(args: ProcessArgs) -> Result<ExitCode> {
     let start = proc
         .ready_and_wait_start(CONTROLLER_PX4, Duration::from_secs(60))
         .context("waiting for the start command")?;
+    // Everyone is up: connect the ports now rather than in the first cycles.
+    states.connect()?;
+    commands.connect()?;
     let result = if lockstep {
         run_lockstep(&proc, &scenario, &mut lp, &states, &commands)
     } else {
@@ -258,25 +261,16 @@ fn run(args: ProcessArgs) -> Result<ExitCode> {
             start.epoch_ns,
         )
     };
-    let ph = if result.is_ok() {
-        phase::FINISHED
-    } else {
-        phase::FAILED
-    };
+    write_link_stats(&proc, &cfg, &lp)?;
     let sim_ns = lp.last_sim_ns.unwrap_or(0);
     let non_finite = lp.sim.stats().invalid_values;
-    proc.publish_status(
-        ph,
+    Ok(proc.finish(
+        result.as_ref().err(),
         CONTROLLER_PX4,
         &lp.stats,
-        lp.fallbacks,
-        non_finite,
+        (lp.fallbacks, non_finite),
         sim_ns,
-    )?;
-    proc.write_misses(&lp.stats)?;
-    write_link_stats(&proc, &cfg, &lp)?;
-    proc.linger(Duration::from_secs(10))?;
-    result.map(|()| ExitCode::SUCCESS)
+    )?)
 }
 
 fn gcs_json(gcs: Option<&GcsLink>) -> serde_json::Value {
@@ -671,6 +665,9 @@ fn run_offboard(
     let start = proc
         .ready_and_wait_start(controller_id::OFFBOARD, Duration::from_secs(60))
         .context("waiting for the start command")?;
+    // Everyone is up: connect the ports now rather than in the first cycles.
+    states.connect()?;
+    setpoints.connect()?;
     let result = offboard_realtime(
         &proc,
         scenario,

@@ -1,7 +1,9 @@
 //! Fuzz target for the bridge's MAVLink input: byte streams built from valid frames of every
 //! message the bridge reads (with arbitrary field values, NaN and infinities included), then
 //! mutated (bit flips, truncation, duplication, garbage), delivered in arbitrary chunks to the
-//! streaming parser; every decoded HIL_ACTUATOR_CONTROLS goes through the actuator decoding.
+//! streaming parser; every decoded HIL_ACTUATOR_CONTROLS goes through the actuator decoding
+//! (px4-sim mode) and every message through the offboard vehicle's state machine (offboard
+//! mode: commands, mode changes, attitude and position targets), whose output must be finite.
 //! The properties: never a panic, every byte accounted for, and an unmutated stream decodes to
 //! exactly the frames that were sent.
 //!
@@ -14,6 +16,7 @@ use bridge::config::ActuatorLaw;
 use bridge::hil::{ActuatorMap, decode_actuators};
 use bridge::link::{Encoder, FrameParser, LinkStats};
 use bridge::mavlink::dialects::common::*;
+use bridge::vehicle::{Output, ThrustMap, Vehicle};
 use proptest::prelude::*;
 use proptest::test_runner::{Config, TestRunner};
 
@@ -142,7 +145,20 @@ fn map() -> ActuatorMap {
 /// Parses `bytes` in chunks of `chunk`; returns the decoded messages and the statistics.
 fn parse(bytes: &[u8], chunk: usize) -> (Vec<MavMessage>, LinkStats) {
     let (mut p, mut s) = (FrameParser::new(), LinkStats::default());
+    let mut vehicle = Vehicle::new(
+        1,
+        1,
+        ThrustMap {
+            min_thrust_n: 0.5,
+            max_thrust_n: 27.0,
+        },
+        1_000_000_000,
+    );
+    // The vehicle counts rejected values (a NaN quaternion, say) in its own statistics, so
+    // that `s` holds what the parser saw.
+    let mut vehicle_stats = LinkStats::default();
     let mut got = Vec::new();
+    let mut now_ns = 1_000_000u64;
     for c in bytes.chunks(chunk.max(1)) {
         p.push(c, &mut s);
         while let Some(r) = p.next(&mut s) {
@@ -150,6 +166,16 @@ fn parse(bytes: &[u8], chunk: usize) -> (Vec<MavMessage>, LinkStats) {
                 && let Ok(a) = decode_actuators(d, &map())
             {
                 assert!(a.rotor_speed_rad_s.iter().all(|w| w.is_finite()));
+            }
+            now_ns += 2_000_000;
+            let _answer = vehicle.handle(&r, now_ns, &mut vehicle_stats);
+            match vehicle.update(now_ns) {
+                Output::Target(t) => {
+                    assert!(t.thrust_n.is_finite() && (0.5..=27.0).contains(&t.thrust_n));
+                    assert!(t.attitude_wxyz.iter().all(|q| q.is_finite()), "{t:?}");
+                }
+                Output::Position(t) => assert!(format!("{t:?}").find("NaN").is_none(), "{t:?}"),
+                Output::Idle | Output::Hold => {}
             }
             got.push(r.msg);
         }
