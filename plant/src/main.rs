@@ -9,7 +9,7 @@ use clap::Parser;
 
 use plant::Plant;
 use rig::config::{Injector, Mode, Scenario};
-use rig::exec::{CycleTimer, now_ns, pin_to_core, spin_for_ns};
+use rig::exec::{CycleTimer, now_ns, pin_to_core, sleep_until_ns, spin_for_ns};
 use rig::ipc::{Inbox, LOOP_BUFFER, Outbox, Wake, names, open_notifier, wait_for};
 use rig::msg::{MotorCommand, NO_SEQ, ProcessKind, Stamp, VehicleState, state_flags};
 use rig::process::{Process, ProcessArgs};
@@ -69,7 +69,7 @@ fn run(args: ProcessArgs) -> Result<ExitCode> {
     state_out.connect()?;
     commands.connect()?;
     let mut stats = CycleStats::default();
-    let mut non_finite = 0u64;
+    let mut counts = Counts::default();
     let result = cycle(
         &proc,
         &scenario,
@@ -80,10 +80,23 @@ fn run(args: ProcessArgs) -> Result<ExitCode> {
         &commands,
         start.epoch_ns,
         &mut stats,
-        &mut non_finite,
+        &mut counts,
     );
     let sim_ns = *result.as_ref().unwrap_or(&0);
-    Ok(proc.finish(result.as_ref().err(), 0, &stats, (0, non_finite), sim_ns)?)
+    let reported = (counts.late_commands, counts.non_finite);
+    Ok(proc.finish(result.as_ref().err(), 0, &stats, reported, sim_ns)?)
+}
+
+/// Poll interval of the realtime command wait \[ns\].
+const COMMAND_POLL_NS: u64 = 5_000;
+
+/// The plant's counters, reported as `fallbacks` and `non_finite`.
+#[derive(Debug, Default)]
+struct Counts {
+    /// Motor commands rejected or steps clamped for a non-finite value.
+    non_finite: u64,
+    /// Realtime: inner-loop states whose command missed `realtime.plant_command_wait_us`.
+    late_commands: u64,
 }
 
 /// The motor command in force.
@@ -137,7 +150,7 @@ fn cycle(
     commands: &Inbox<MotorCommand>,
     epoch_ns: u64,
     stats: &mut CycleStats,
-    non_finite: &mut u64,
+    counts: &mut Counts,
 ) -> Result<u64> {
     let lockstep = proc.args.mode == Mode::Lockstep;
     let steps = s.plant_steps();
@@ -148,7 +161,12 @@ fn cycle(
     let timeout_ms = rig::ipc::PLANT_WAIT_FACTOR * s.lockstep.answer_timeout_ms;
     let tolerance_ns = s.realtime.start_tolerance_us * 1000;
     let command_timeout_ns = s.failsafe.command_timeout_ms * 1_000_000;
-    let mut timer = CycleTimer::new(epoch_ns, dt_ns);
+    let command_wait_ns = if lockstep {
+        0
+    } else {
+        s.realtime.plant_command_wait_us * 1000
+    };
+    let mut timer = CycleTimer::catching_up(epoch_ns, dt_ns);
 
     // The command in force: the initial rotor speed until the first command arrives.
     let mut held = Held {
@@ -225,6 +243,26 @@ fn cycle(
                     Ok(answered.then_some(()))
                 },
             )?;
+        } else if inner_due && command_wait_ns > 0 {
+            // Realtime: wait, within this cycle, for the command computed from the state just
+            // published; a later one waits for the next tick and is counted. The wait polls
+            // with short absolute sleeps: an iceoryx2 event wait times out through
+            // SO_RCVTIMEO, which the kernel rounds up to a whole jiffy (measured: a 300 µs
+            // wait took 1.1 ms).
+            let deadline = started + command_wait_ns;
+            let mut answered = false;
+            loop {
+                commands.drain(|c, t| {
+                    held.take(c, t, stats);
+                    answered |= c.stamp.source_seq == k;
+                })?;
+                let now = now_ns();
+                if answered || now >= deadline {
+                    break;
+                }
+                sleep_until_ns((now + COMMAND_POLL_NS).min(deadline));
+            }
+            counts.late_commands += u64::from(!answered);
         } else {
             commands.drain(|c, t| held.take(c, t, stats))?;
         }
@@ -245,7 +283,7 @@ fn cycle(
         };
         let info = plant.step(&command, sim_ns as f64 * 1e-9, dt_s);
         clamped += u64::from(info.non_finite_entries > 0);
-        *non_finite = held.rejected + clamped;
+        counts.non_finite = held.rejected + clamped;
         applied = info.applied_command_rad_s;
         applied_seq = held.seq;
         spin_for_ns(inject.overrun_ns(k));
@@ -263,7 +301,7 @@ fn cycle(
                 );
             }
         }
-        proc.maybe_report(0, stats, 0, *non_finite, sim_ns)?;
+        proc.maybe_report(0, stats, counts.late_commands, counts.non_finite, sim_ns)?;
     }
     Ok(steps * dt_ns)
 }

@@ -127,6 +127,13 @@ pub struct RealtimeConfig {
     pub outer_phase_us: u64,
     /// A cycle that starts later than this after its scheduled time is a deadline miss \[µs\].
     pub start_tolerance_us: u64,
+    /// After publishing a state the inner loop is due at, the plant waits up to this long for
+    /// the motor command computed from it and applies it over this very step, as lockstep
+    /// does \[µs\], below the plant period minus the start tolerance. 0: the plant takes the
+    /// newest command at its next tick, one plant period of state-to-actuation latency.
+    /// A command later than the window is applied at the next tick and counted
+    /// (`timing.plant.fallbacks`).
+    pub plant_command_wait_us: u64,
     /// Delay from the start command to the first cycle of every process \[ms\], [1, 5000].
     pub start_delay_ms: u64,
     /// Base SCHED_FIFO priority, [0, 99]; 0 keeps SCHED_OTHER. Priorities are rate-monotonic
@@ -507,6 +514,14 @@ impl<O, I> Scenario<O, I> {
                 "realtime.outer_phase_us",
                 re.outer_phase_us,
                 "below the outer period",
+            ));
+        }
+        let plant_period_us = 1_000_000 / u64::from(rt.plant_hz);
+        if re.plant_command_wait_us + re.start_tolerance_us >= plant_period_us {
+            return Err(bad(
+                "realtime.plant_command_wait_us",
+                re.plant_command_wait_us,
+                "below the plant period minus realtime.start_tolerance_us",
             ));
         }
         if !(1..=5000).contains(&re.start_delay_ms) {

@@ -79,6 +79,7 @@ pub struct CycleTimer {
     start_ns: u64,
     period_ns: u64,
     next: u64,
+    skip: bool,
 }
 
 impl CycleTimer {
@@ -88,6 +89,17 @@ impl CycleTimer {
             start_ns,
             period_ns: period_ns.max(1),
             next: 0,
+            skip: true,
+        }
+    }
+
+    /// A timer that never skips: a late cycle is due at once, so the cycles catch up back to
+    /// back. For the plant, whose step `k` must stay at `k · period` of wall time (its state
+    /// is simulated time, and a skipped step would leave it behind for the rest of the run).
+    pub fn catching_up(start_ns: u64, period_ns: u64) -> Self {
+        Self {
+            skip: false,
+            ..Self::new(start_ns, period_ns)
         }
     }
 
@@ -100,7 +112,7 @@ impl CycleTimer {
     /// period late, the cycles in between are skipped rather than run back to back.
     pub fn wait(&mut self) -> Tick {
         let now = now_ns();
-        if now > self.start_ns {
+        if self.skip && now > self.start_ns {
             let behind = (now - self.start_ns) / self.period_ns;
             if behind > self.next {
                 self.next = behind;
@@ -229,5 +241,22 @@ mod tests {
         let b = t.wait();
         assert!(b.index >= 5);
         assert_eq!(b.scheduled_ns, start + b.index * 1_000_000);
+    }
+
+    #[test]
+    fn a_catching_up_timer_runs_late_cycles_back_to_back() {
+        let start = now_ns() + 1_000_000;
+        let mut t = CycleTimer::catching_up(start, 1_000_000);
+        assert_eq!(t.wait().index, 0);
+        sleep_until_ns(start + 3_500_000);
+        for k in 1..=3 {
+            let tick = t.wait();
+            assert_eq!(tick.index, k);
+            assert_eq!(tick.scheduled_ns, start + k * 1_000_000);
+            assert!(tick.woke_ns >= start + 3_500_000, "ran at once, late");
+        }
+        let on_time = t.wait();
+        assert_eq!(on_time.index, 4);
+        assert!(on_time.woke_ns >= start + 4_000_000);
     }
 }
