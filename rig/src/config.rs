@@ -154,6 +154,10 @@ pub struct LockstepConfig {
     /// Core every process is pinned to in lockstep mode: the processes take turns, and a
     /// wake-up on the same core costs ~10 µs here against ~90 µs across cores (DESIGN.md).
     pub core: usize,
+    /// Core the supervisor (recorder) is pinned to in lockstep mode. Another core than
+    /// `core`: the recorder drains and writes the states every millisecond, and on the rig's
+    /// core it would delay the loops' wake-ups.
+    pub supervisor_core: usize,
     /// A loop that has not answered within this time aborts the run \[ms\], [10, 600000].
     pub answer_timeout_ms: u64,
 }

@@ -343,7 +343,7 @@ pub fn run(opts: &RunOptions) -> Result<(PathBuf, bool)> {
         _ => None,
     };
     let sup_core = match mode {
-        Mode::Lockstep => scenario.lockstep.core,
+        Mode::Lockstep => scenario.lockstep.supervisor_core,
         Mode::Realtime => scenario.realtime.supervisor_core,
     };
     let mut notes = Vec::new();

@@ -1,23 +1,37 @@
 //! End to end through the MAVLink bridge: a pymavlink stand-in for PX4 (its own attitude and
 //! altitude controller, `tests/py/hover_peer.py`) connects to the bridge's simulator endpoint
 //! and flies the rig's plant in lockstep, replacing both of our loops; the vehicle climbs to
-//! and holds 1 m. Needs `QUADRIG_PYTHON` with pymavlink (CI sets it); without it the test says
-//! so and passes.
+//! and holds 1 m; and the bridge killed mid-flight fails the run cleanly. Needs
+//! `QUADRIG_PYTHON` with pymavlink (CI sets it; with `CI` set and no interpreter the tests
+//! fail); without it the tests say so and pass.
 #![allow(clippy::unwrap_used)] // test helpers; a failed unwrap is a failed test
 
 use std::net::TcpListener;
 use std::process::{Command, Stdio};
 use std::time::Duration;
 
-use e2e::{f, num, repo_root, run_scenario, s, scenario, scratch, summary};
+use e2e::{
+    f, num, pid_of, recorded_rows, repo_root, run_scenario, s, scenario, scratch, signal, start,
+    summary, wait_exit, wait_until,
+};
 
-#[test]
-fn a_mavlink_autopilot_flies_the_plant_through_the_bridge() {
-    let Ok(python) = std::env::var("QUADRIG_PYTHON") else {
-        println!("QUADRIG_PYTHON not set: the pymavlink peer test did not run");
-        return;
-    };
-    // A free port for the simulator link.
+/// The interpreter with pymavlink, or `None` (outside CI) to skip.
+fn python() -> Option<String> {
+    match std::env::var("QUADRIG_PYTHON") {
+        Ok(p) => Some(p),
+        Err(_) => {
+            assert!(
+                std::env::var_os("CI").is_none(),
+                "CI is set but QUADRIG_PYTHON is not: the pymavlink peer tests must run in CI"
+            );
+            println!("QUADRIG_PYTHON not set: the pymavlink peer test did not run");
+            None
+        }
+    }
+}
+
+/// A px4-sim scenario of `duration_s` on a free port, and the hover peer started on it.
+fn px4_sim(python: &str, duration_s: f64) -> (String, std::process::Child) {
     let port = TcpListener::bind("127.0.0.1:0")
         .unwrap()
         .local_addr()
@@ -25,12 +39,14 @@ fn a_mavlink_autopilot_flies_the_plant_through_the_bridge() {
         .port();
     let mut text = scenario(
         "helix-calm.toml",
-        &[("run.duration_s", f(6.0)), ("bridge.mode", s("px4-sim"))],
+        &[
+            ("run.duration_s", f(duration_s)),
+            ("bridge.mode", s("px4-sim")),
+        ],
     );
     text.push_str(&format!(
         "\n[bridge.sim]\nlockstep = true\nlink = {{ kind = \"tcp-server\", bind = \"127.0.0.1:{port}\" }}\n"
     ));
-    let dir = scratch("bridge-px4-sim");
     let peer = Command::new(python)
         .arg(repo_root().join("tests/py/hover_peer.py"))
         .arg(port.to_string())
@@ -38,6 +54,45 @@ fn a_mavlink_autopilot_flies_the_plant_through_the_bridge() {
         .stderr(Stdio::piped())
         .spawn()
         .unwrap();
+    (text, peer)
+}
+
+#[test]
+fn a_killed_bridge_fails_the_run_cleanly() {
+    let Some(python) = python() else { return };
+    let (text, mut peer) = px4_sim(&python, 600.0);
+    let dir = scratch("bridge-kill");
+    let (mut child, run) = start(&dir, "bk", &text);
+    wait_until("processes.json", Duration::from_secs(30), || {
+        run.join("processes.json").is_file()
+    });
+    wait_until("recorded rows", Duration::from_secs(120), || {
+        recorded_rows(&run) > 1000
+    });
+    signal(pid_of(&run, "bridge"), "-KILL");
+    let code = wait_exit(&mut child, Duration::from_secs(30));
+    let _ = peer.kill();
+    let _ = peer.wait();
+    assert_ne!(code, Some(0));
+    let sum = summary(&run);
+    assert_eq!(sum["failure"]["process"], "bridge", "{}", sum["failure"]);
+    assert!(
+        sum["failure"]["cause"]
+            .as_str()
+            .unwrap()
+            .contains("SIGKILL"),
+        "{}",
+        sum["failure"]
+    );
+    assert!(recorded_rows(&run) > 1000, "trajectory lost");
+    assert!(run.join("logs").join("bridge.log").is_file());
+}
+
+#[test]
+fn a_mavlink_autopilot_flies_the_plant_through_the_bridge() {
+    let Some(python) = python() else { return };
+    let (text, peer) = px4_sim(&python, 6.0);
+    let dir = scratch("bridge-px4-sim");
     let (r, run) = run_scenario(&dir, "px4sim", &text, &[], Duration::from_secs(180));
     let peer_out = peer.wait_with_output().unwrap();
     assert!(r.output.status.success(), "rig failed:\n{}", r.stderr());
