@@ -71,9 +71,15 @@ fn a_killed_controller_is_restarted_and_the_flight_goes_on() {
     // Both new instances ran to the end of the run: their last reports are FINISHED.
     assert_eq!(sum["timing"]["inner-loop"]["phase"], "finished");
     assert_eq!(sum["timing"]["outer-loop"]["phase"], "finished");
-    // Every plant step was recorded, and the helix was tracked again after the restarts: the
-    // error after 5 s (the last restart was at ~3.5 s) is that of an undisturbed flight.
-    assert_eq!(num(&sum, "/recorder/rows"), 8001.0);
+    // The plant ran every step through both restarts (rows the recorder could not keep up with
+    // in realtime are counted as dropped, not lost silently), and the helix was tracked again
+    // after the restarts: the error after 5 s (the last restart was at ~3.5 s) is that of an
+    // undisturbed flight.
+    assert_eq!(num(&sum, "/timing/plant/cycles"), 8000.0);
+    assert_eq!(
+        num(&sum, "/recorder/rows") + num(&sum, "/recorder/dropped_states"),
+        8001.0
+    );
     for axis in ["x", "y", "z"] {
         let mae = num(&sum, &format!("/tracking/mae_after_5s_m/{axis}"));
         assert!(mae < 0.05, "MAE {axis} after 5 s {mae} m");
