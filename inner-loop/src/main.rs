@@ -13,7 +13,7 @@ use inner_loop::allocation::Allocator;
 use inner_loop::config::InnerConfig;
 use inner_loop::{AttitudeModel, InnerController, InnerInput, InnerStatus};
 use rig::config::{Injector, Mode, Scenario};
-use rig::exec::{CycleTimer, now_ns, pin_to_core, spin_for_ns};
+use rig::exec::{CycleTimer, now_ns, spin_for_ns};
 use rig::ipc::{Inbox, LOOP_BUFFER, Outbox, names, next_due_state, wait_for};
 use rig::msg::{
     AttitudeSetpoint, MotorCommand, NO_SEQ, ProcessKind, Stamp, VehicleState, state_flags,
@@ -179,21 +179,8 @@ fn run(args: ProcessArgs) -> Result<ExitCode> {
     let scenario: InnerScenario = rig::config::load(&args.config)
         .with_context(|| format!("loading {}", args.config.display()))?;
     let mode = args.mode;
-    pin_to_core(match mode {
-        Mode::Lockstep => scenario.lockstep.core,
-        Mode::Realtime => scenario.realtime.inner_core,
-    })
-    .context("pinning the inner loop")?;
-    if mode == Mode::Realtime {
-        for note in rig::exec::setup_realtime(rig::exec::rate_monotonic_priority(
-            scenario.realtime.fifo_priority,
-            ProcessKind::Inner,
-        ))
-        .notes
-        {
-            eprintln!("inner-loop: realtime setup: {note}");
-        }
-    }
+    rig::process::place("inner-loop", ProcessKind::Inner, &scenario, mode)
+        .context("placing the inner loop")?;
     let v = &scenario.vehicle;
     let dt_s = 1.0 / f64::from(scenario.rates.inner_hz);
     let ctrl = InnerController::new(

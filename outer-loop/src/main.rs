@@ -13,7 +13,7 @@ use outer_loop::{
     OuterConfig, OuterController, OuterInput, OuterStatus, ReferenceSample, VehicleModel,
 };
 use rig::config::{Injector, Mode, Scenario};
-use rig::exec::{CycleTimer, now_ns, pin_to_core, spin_for_ns};
+use rig::exec::{CycleTimer, now_ns, spin_for_ns};
 use rig::ipc::{Inbox, LOOP_BUFFER, Outbox, names, next_due_state};
 use rig::msg::{AttitudeSetpoint, ProcessKind, Stamp, VehicleState, state_flags};
 use rig::process::{Process, ProcessArgs};
@@ -121,21 +121,8 @@ fn run(args: ProcessArgs) -> Result<ExitCode> {
     let scenario: OuterScenario = rig::config::load(&args.config)
         .with_context(|| format!("loading {}", args.config.display()))?;
     let mode = args.mode;
-    pin_to_core(match mode {
-        Mode::Lockstep => scenario.lockstep.core,
-        Mode::Realtime => scenario.realtime.outer_core,
-    })
-    .context("pinning the outer loop")?;
-    if mode == Mode::Realtime {
-        for note in rig::exec::setup_realtime(rig::exec::rate_monotonic_priority(
-            scenario.realtime.fifo_priority,
-            ProcessKind::Outer,
-        ))
-        .notes
-        {
-            eprintln!("outer-loop: realtime setup: {note}");
-        }
-    }
+    rig::process::place("outer-loop", ProcessKind::Outer, &scenario, mode)
+        .context("placing the outer loop")?;
     let v = &scenario.vehicle;
     let dt_s = 1.0 / f64::from(scenario.rates.outer_hz);
     let model = VehicleModel {

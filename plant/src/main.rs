@@ -9,7 +9,7 @@ use clap::Parser;
 
 use plant::Plant;
 use rig::config::{Injector, Mode, Scenario};
-use rig::exec::{CycleTimer, now_ns, pin_to_core, sleep_until_ns, spin_for_ns};
+use rig::exec::{CycleTimer, now_ns, sleep_until_ns, spin_for_ns};
 use rig::ipc::{Inbox, LOOP_BUFFER, Outbox, Wake, names, open_notifier, wait_for};
 use rig::msg::{MotorCommand, NO_SEQ, ProcessKind, Stamp, VehicleState, state_flags};
 use rig::process::{Process, ProcessArgs};
@@ -34,21 +34,8 @@ fn run(args: ProcessArgs) -> Result<ExitCode> {
     let scenario: PlantScenario = rig::config::load(&args.config)
         .with_context(|| format!("loading {}", args.config.display()))?;
     let mode = args.mode;
-    let core = match mode {
-        Mode::Lockstep => scenario.lockstep.core,
-        Mode::Realtime => scenario.realtime.plant_core,
-    };
-    pin_to_core(core).context("pinning the plant")?;
-    if mode == Mode::Realtime {
-        for note in rig::exec::setup_realtime(rig::exec::rate_monotonic_priority(
-            scenario.realtime.fifo_priority,
-            ProcessKind::Plant,
-        ))
-        .notes
-        {
-            eprintln!("plant: realtime setup: {note}");
-        }
-    }
+    rig::process::place("plant", ProcessKind::Plant, &scenario, mode)
+        .context("placing the plant")?;
     let proc = Process::connect(ProcessKind::Plant, args).context("connecting to the rig")?;
     let lockstep = mode == Mode::Lockstep;
     let state_out = Outbox::<VehicleState>::open(&proc.node, names::STATE, None, lockstep)?;

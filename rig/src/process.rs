@@ -7,7 +7,7 @@ use std::time::Duration;
 
 use iceoryx2::prelude::*;
 
-use crate::config::Mode;
+use crate::config::{Mode, Scenario};
 use crate::error::{Result, RigError};
 use crate::exec::{now_ns, sleep_until_ns};
 use crate::ipc::{Inbox, Outbox, names};
@@ -55,6 +55,28 @@ pub struct Process {
     status: Outbox<ProcessStatus>,
     stop: Cell<bool>,
     last_report_ns: Cell<u64>,
+}
+
+/// Places the calling process in the role `role` (the process it is, or stands in for): pins
+/// it to that role's core for `mode` (lockstep: `[lockstep] core`; realtime: the role's core in
+/// `[realtime]`, the bridge standing in for the inner loop on `inner_core`) and, in realtime
+/// mode, applies [`crate::exec::setup_realtime`] at the role's rate-monotonic priority,
+/// logging every outcome to stderr (the process log) under `name`.
+pub fn place<O, I>(name: &str, role: ProcessKind, s: &Scenario<O, I>, mode: Mode) -> Result<()> {
+    let rt = &s.realtime;
+    crate::exec::pin_to_core(match (mode, role) {
+        (Mode::Lockstep, _) => s.lockstep.core,
+        (Mode::Realtime, ProcessKind::Plant) => rt.plant_core,
+        (Mode::Realtime, ProcessKind::Inner | ProcessKind::Bridge) => rt.inner_core,
+        (Mode::Realtime, ProcessKind::Outer) => rt.outer_core,
+    })?;
+    if mode == Mode::Realtime {
+        let priority = crate::exec::rate_monotonic_priority(rt.fifo_priority, role);
+        for note in crate::exec::setup_realtime(priority).notes {
+            eprintln!("{name}: realtime setup: {note}");
+        }
+    }
+    Ok(())
 }
 
 /// Header of `misses-<process>.csv` (and of the run's merged `misses.csv`); `late_ns` is the
