@@ -222,6 +222,23 @@ pub fn report(dir: &Path) -> Result<String> {
             v["non_finite"].as_u64().unwrap_or(0),
             v["failsafe_cycles"].as_u64().unwrap_or(0),
         );
+        if let Some(rs) = v["restarts"].as_array() {
+            for r in rs {
+                let _ = writeln!(
+                    o,
+                    "    restarted at t = {:.3} s (ready {:.1} ms later): {}",
+                    f(&r["sim_time_s"]),
+                    f(&r["ready_after_ms"]),
+                    r["cause"].as_str().unwrap_or("?")
+                );
+            }
+        }
+        if p == "plant" && s["mode"] == "realtime" {
+            let _ = writeln!(
+                o,
+                "    (plant fallbacks: commands that missed realtime.plant_command_wait_us)"
+            );
+        }
         let _ = writeln!(o, "    compute      {}", pct(&v["compute_us"]));
         if s["mode"] == "realtime" {
             let _ = writeln!(o, "    lateness     {}", pct(&v["lateness_us"]));
