@@ -277,8 +277,13 @@ pub struct OffboardConfig {
     /// `offboard`: wait at most this long for the client's first message before the run
     /// \[ms\], [0, 3600000].
     pub connect_timeout_ms: u64,
-    /// A link is lost when nothing arrives for this long \[ms\].
+    /// A link is lost when nothing arrives for this long \[ms\], [100, 600000]; `px4-inner`:
+    /// PX4's HEARTBEAT is lost when none arrives for this long (by the run's clock: simulated
+    /// time in lockstep).
     pub link_timeout_ms: u64,
+    /// `px4-inner`: stream SET_ATTITUDE_TARGET for this long before asking PX4 to arm and to
+    /// switch to OFFBOARD \[ms\], [500, 60000] (PX4 refuses OFFBOARD without a stream).
+    pub stream_before_switch_ms: u64,
 }
 
 impl Default for OffboardConfig {
@@ -295,6 +300,7 @@ impl Default for OffboardConfig {
             setpoint_timeout_ms: 1000,
             connect_timeout_ms: 120_000,
             link_timeout_ms: 3000,
+            stream_before_switch_ms: 1000,
         }
     }
 }
@@ -514,13 +520,27 @@ impl BridgeConfig {
                 "[0, 3600000] ms",
             ));
         }
+        if !(100..=600_000).contains(&o.link_timeout_ms) {
+            return Err(bad(
+                "offboard.link_timeout_ms",
+                o.link_timeout_ms,
+                "[100, 600000] ms",
+            ));
+        }
+        if !(500..=60_000).contains(&o.stream_before_switch_ms) {
+            return Err(bad(
+                "offboard.stream_before_switch_ms",
+                o.stream_before_switch_ms,
+                "[500, 60000] ms",
+            ));
+        }
         if o.vehicle_system_id == 0 {
             return Err(bad("offboard.vehicle_system_id", 0, "[1, 255]"));
         }
         if o.vehicle_component_id == 0 {
             return Err(bad("offboard.vehicle_component_id", 0, "[1, 255]"));
         }
-        if self.mode == BridgeMode::Offboard
+        if matches!(self.mode, BridgeMode::Offboard | BridgeMode::Px4Inner)
             && matches!(
                 o.link,
                 Some(Transport::TcpServer { .. } | Transport::TcpClient { .. })

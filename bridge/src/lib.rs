@@ -3,7 +3,7 @@
 //!
 //! Pure parts ([`frames`], [`sensors`], [`hil`], [`telemetry`], [`vehicle`], [`link`]'s parser,
 //! [`config`]) have no clock and no sockets; [`transport`] owns sockets and serial ports;
-//! [`sim`] (PX4's simulator link) and [`offboard`] (the rig as a vehicle, ground-station
+//! [`sim`] (PX4's simulator link), [`px4_inner`] (our side of PX4's offboard link) and [`offboard`] (the rig as a vehicle, ground-station
 //! telemetry) combine them into the protocol endpoints the `bridge` process drives.
 #![warn(missing_docs)]
 
@@ -13,6 +13,7 @@ pub mod frames;
 pub mod hil;
 pub mod link;
 pub mod offboard;
+pub mod px4_inner;
 pub mod sensors;
 pub mod sim;
 pub mod telemetry;
@@ -26,6 +27,8 @@ pub mod controller_id {
     pub const PX4: u32 = 100;
     /// An offboard client through the offboard link (mode `offboard`): the outer loop.
     pub const OFFBOARD: u32 = 101;
+    /// PX4 through both links (mode `px4-inner`): the inner loop; our outer loop flies.
+    pub const PX4_INNER: u32 = 102;
 }
 
 pub use error::{BridgeError, ConfigError, Result};

@@ -17,7 +17,22 @@
 //! stale-setpoint failsafe). Setpoints are stamped with the newest plant state at the cycle
 //! that published them.
 //!
-//! Both modes can stream ground-station telemetry (`[bridge.telemetry]`). At the end the bridge
+//! Mode `px4-inner`: PX4 is the inner loop. As in `px4-sim` the bridge takes the inner loop's
+//! place on iceoryx2 and runs the simulator link (PX4's motor outputs drive the plant); it also
+//! reads our outer loop's setpoints (`names::SETPOINT`, woken by `names::WAKE_INNER_SETPOINT`)
+//! and streams them to PX4 as SET_ATTITUDE_TARGET over PX4's offboard link
+//! (`bridge::px4_inner::Px4Client`: setpoint stream, then ARM and OFFBOARD, PX4's HEARTBEAT
+//! watched). Order within one inner-due state `k` in lockstep: (1) when the outer loop is due
+//! at `k`, wait for its setpoint computed from `k` (as the inner loop does); (2) offboard link:
+//! read PX4's messages, send SET_ATTITUDE_TARGET for that setpoint and any due command;
+//! (3) simulator link: HIL_SENSOR for `k`, wait for its HIL_ACTUATOR_CONTROLS; (4) publish the
+//! motor command with `source_seq = k`. So the attitude target computed from state `k` is in
+//! PX4's offboard socket before the HIL_SENSOR of `k` is sent: a lockstep PX4 that reads its
+//! offboard link before answering a HIL_SENSOR flies it in the same step (both links are local
+//! sockets; a datagram sent is queued at the receiver when `send` returns). Commands use the
+//! run's simulated clock (in realtime simulated time is wall time).
+//!
+//! Every mode can stream ground-station telemetry (`[bridge.telemetry]`). At the end the bridge
 //! writes `<run-dir>/link-stats.json`: every link's counters and the latency of its MAVLink
 //! output (plant state published → datagram sent).
 
@@ -32,6 +47,7 @@ use bridge::config::{BridgeConfig, BridgeMode};
 use bridge::controller_id;
 use bridge::hil::ActuatorMap;
 use bridge::offboard::{GcsLink, OffboardLink, OutLatency, px4_sim_status};
+use bridge::px4_inner::Px4Client;
 use bridge::sensors::Truth;
 use bridge::sim::{AccelEstimator, SimLink};
 use bridge::vehicle::{Output, PositionTarget, ThrustMap};
@@ -40,7 +56,7 @@ use outer_loop::{
 };
 use rig::config::{Mode, Scenario};
 use rig::exec::{CycleTimer, now_ns, pin_to_core};
-use rig::ipc::{Inbox, LOOP_BUFFER, Outbox, names, next_due_state};
+use rig::ipc::{Inbox, LOOP_BUFFER, Outbox, names, next_due_state, wait_for};
 use rig::msg::{
     AttitudeSetpoint, MotorCommand, NO_SEQ, ProcessKind, Stamp, VehicleState, state_flags,
 };
@@ -103,6 +119,51 @@ struct Loop {
     last_sim_ns: Option<u64>,
     /// HIL_SENSOR output latency.
     latency: OutLatency,
+    /// `controller` of the commands and the status (`PX4` or `PX4_INNER`).
+    controller: u32,
+    /// Mode `px4-inner`: the offboard link to PX4 and our outer loop's setpoints.
+    inner: Option<InnerSide>,
+}
+
+/// Mode `px4-inner`: what the bridge adds to the px4-sim loop.
+struct InnerSide {
+    setpoints: Inbox<AttitudeSetpoint>,
+    sink: SetpointSink,
+}
+
+/// Mode `px4-inner`: where our outer loop's setpoints go.
+struct SetpointSink {
+    client: Px4Client,
+    /// Setpoints that carried a NaN or infinite value (not streamed).
+    non_finite: u64,
+    /// Receive hop of the setpoints (outer loop → bridge).
+    hop: NsHistogram,
+}
+
+impl SetpointSink {
+    /// Takes every setpoint received so far; true if one was computed from state `k`.
+    fn drain(
+        &mut self,
+        inbox: &Inbox<AttitudeSetpoint>,
+        k: Option<u64>,
+    ) -> std::result::Result<bool, rig::RigError> {
+        let mut answered = false;
+        let (client, hop, non_finite) = (&mut self.client, &mut self.hop, &mut self.non_finite);
+        inbox.drain(|sp, t| {
+            hop.record(t.saturating_sub(sp.stamp.publish_ns));
+            answered |= Some(sp.stamp.source_seq) == k;
+            let finite = [sp.thrust_n, sp.yaw_rate_rad_s]
+                .iter()
+                .chain(&sp.attitude_wxyz)
+                .all(|v| v.is_finite());
+            if finite {
+                client.set_setpoint(sp);
+            } else {
+                *non_finite += 1;
+            }
+        })?;
+        Ok(answered)
+    }
 }
 
 impl Loop {
@@ -116,6 +177,15 @@ impl Loop {
             .record(started.saturating_sub(state.stamp.publish_ns));
         self.last_sim_ns = Some(state.sim_time_ns);
         let t = truth(state, &mut self.accel);
+        // px4-inner: the attitude target goes out before this state's HIL_SENSOR.
+        let mut setpoint_meta = (NO_SEQ, 0);
+        if let Some(side) = &mut self.inner {
+            let client = &mut side.sink.client;
+            client.update(state.sim_time_ns);
+            if let Some(sp) = client.newest() {
+                setpoint_meta = (sp.stamp.seq, sp.stamp.source_publish_ns);
+            }
+        }
         let out = self.sim.step(&t);
         if out.sensor_sent {
             let sent = self.sim.last_sensor_sent_ns;
@@ -150,9 +220,9 @@ impl Loop {
             },
             rotor_speed_rad_s: self.sim.rotor_speeds(),
             wrench: [f64::NAN; 4],
-            setpoint_seq: NO_SEQ,
-            setpoint_source_publish_ns: 0,
-            controller: CONTROLLER_PX4,
+            setpoint_seq: setpoint_meta.0,
+            setpoint_source_publish_ns: setpoint_meta.1,
+            controller: self.controller,
             status: code,
             compute_ns: publish_ns - started,
         }
@@ -170,13 +240,15 @@ fn run(args: ProcessArgs) -> Result<ExitCode> {
     let cfg =
         BridgeConfig::from_value(value).with_context(|| format!("{}", args.config.display()))?;
     match cfg.mode {
-        BridgeMode::Px4Sim => {}
+        BridgeMode::Px4Sim | BridgeMode::Px4Inner => {}
         BridgeMode::Offboard => return run_offboard(args, &scenario, &cfg),
-        BridgeMode::Px4Inner => bail!(
-            "bridge.mode = \"{}\" is not implemented by this build (\"px4-sim\", \"offboard\")",
-            cfg.mode.name()
-        ),
     }
+    let px4_inner = cfg.mode == BridgeMode::Px4Inner;
+    let controller = if px4_inner {
+        controller_id::PX4_INNER
+    } else {
+        CONTROLLER_PX4
+    };
     if !scenario.rates.inner_hz.is_multiple_of(cfg.sim.imu_rate_hz) {
         bail!(
             "bridge.sim.imu_rate_hz = {} must divide rates.inner_hz = {} (sensors go out on inner ticks)",
@@ -233,7 +305,42 @@ fn run(args: ProcessArgs) -> Result<ExitCode> {
         );
     }
     let gcs = GcsLink::open(&cfg).context("opening the telemetry link")?;
+    let inner = if px4_inner {
+        let client = Px4Client::open(
+            &cfg,
+            ThrustMap {
+                min_thrust_n: v.min_thrust_n(),
+                max_thrust_n: v.max_thrust_n(),
+            },
+            scenario.failsafe.setpoint_timeout_ms * 1_000_000,
+            scenario.rates.plant_period_ns(),
+        )
+        .context("opening the offboard link to PX4")?;
+        eprintln!(
+            "bridge: px4-inner: offboard link to PX4 {}/{} on {:?}",
+            cfg.offboard.vehicle_system_id,
+            cfg.offboard.vehicle_component_id,
+            cfg.offboard_transport()
+        );
+        Some(InnerSide {
+            setpoints: Inbox::<AttitudeSetpoint>::open(
+                &proc.node,
+                names::SETPOINT,
+                Some(names::WAKE_INNER_SETPOINT),
+                LOOP_BUFFER,
+            )?,
+            sink: SetpointSink {
+                client,
+                non_finite: 0,
+                hop: NsHistogram::new(),
+            },
+        })
+    } else {
+        None
+    };
     let mut lp = Loop {
+        controller,
+        inner,
         sim,
         gcs,
         latency: OutLatency::default(),
@@ -244,11 +351,14 @@ fn run(args: ProcessArgs) -> Result<ExitCode> {
         last_sim_ns: None,
     };
     let start = proc
-        .ready_and_wait_start(CONTROLLER_PX4, Duration::from_secs(60))
+        .ready_and_wait_start(controller, Duration::from_secs(60))
         .context("waiting for the start command")?;
     // Everyone is up: connect the ports now rather than in the first cycles.
     states.connect()?;
     commands.connect()?;
+    if let Some(side) = &lp.inner {
+        side.setpoints.connect()?;
+    }
     let result = if lockstep {
         run_lockstep(&proc, &scenario, &mut lp, &states, &commands)
     } else {
@@ -263,10 +373,14 @@ fn run(args: ProcessArgs) -> Result<ExitCode> {
     };
     write_link_stats(&proc, &cfg, &lp)?;
     let sim_ns = lp.last_sim_ns.unwrap_or(0);
-    let non_finite = lp.sim.stats().invalid_values;
+    let non_finite = lp.sim.stats().invalid_values
+        + lp.inner.as_ref().map_or(0, |i| {
+            let k = &i.sink;
+            k.non_finite + k.client.stats().invalid_values + k.client.counters.setpoints_rejected
+        });
     Ok(proc.finish(
         result.as_ref().err(),
-        CONTROLLER_PX4,
+        controller,
         &lp.stats,
         (lp.fallbacks, non_finite),
         sim_ns,
@@ -306,6 +420,22 @@ fn write_link_stats(proc: &Process, cfg: &BridgeConfig, lp: &Loop) -> Result<()>
             "errors": s.stats().errors(),
         },
         "telemetry": gcs_json(lp.gcs.as_ref()),
+        "px4_offboard": lp.inner.as_ref().map_or(serde_json::Value::Null, |side| {
+            let i = &side.sink;
+            let c = &i.client;
+            let hop = i.hop.percentiles();
+            serde_json::json!({
+                "link": c.stats(),
+                "client": c.counters,
+                "non_finite_setpoints": i.non_finite,
+                "final_armed": c.armed(),
+                "final_offboard": c.offboard(),
+                "px4_alive": c.alive(),
+                "engaged_at_s": c.engaged_at_ns.map(|t| t as f64 * 1e-9),
+                "setpoint_hop_us": {"count": hop.count, "p50": hop.p50_ns as f64 / 1000.0, "p99": hop.p99_ns as f64 / 1000.0},
+                "errors": c.stats().errors(),
+            })
+        }),
     });
     write_json(proc, &doc)
 }
@@ -317,7 +447,7 @@ fn run_lockstep(
     states: &Inbox<VehicleState>,
     commands: &Outbox<MotorCommand>,
 ) -> Result<()> {
-    let inner_ratio = s.rates.inner_ratio();
+    let (inner_ratio, outer_ratio) = (s.rates.inner_ratio(), s.rates.outer_ratio());
     // PX4 may take up to its own timeout to answer; the plant must not give up first.
     let timeout_ms = s.lockstep.answer_timeout_ms;
     let mut next_due = 0u64;
@@ -329,14 +459,31 @@ fn run_lockstep(
         else {
             return Ok(());
         };
-        next_due = state.stamp.seq + 1;
+        let k = state.stamp.seq;
+        next_due = k + 1;
+        if let Some(side) = &mut lp.inner {
+            if k.is_multiple_of(outer_ratio) {
+                // The outer loop is due at this state too: wait for its setpoint from it.
+                let sink = &mut side.sink;
+                wait_for(
+                    &side.setpoints,
+                    timeout_ms,
+                    "outer-loop",
+                    &format!("the setpoint for state {k}"),
+                    || proc.stop_requested(),
+                    |inbox| Ok(sink.drain(inbox, Some(k))?.then_some(())),
+                )?;
+            } else {
+                side.sink.drain(&side.setpoints, None)?;
+            }
+        }
         let started = now_ns();
         let cmd = lp.compute(&state, received);
         commands.publish(cmd)?;
         commands.wake()?;
         lp.stats.record_lockstep(now_ns() - started);
         proc.maybe_report(
-            CONTROLLER_PX4,
+            lp.controller,
             &lp.stats,
             lp.fallbacks,
             lp.sim.stats().invalid_values,
@@ -371,6 +518,9 @@ fn run_realtime(
         if st.flags & state_flags::END_OF_RUN != 0 {
             return Ok(());
         }
+        if let Some(side) = &mut lp.inner {
+            side.sink.drain(&side.setpoints, None)?;
+        }
         let cmd = lp.compute(&st, received);
         commands.publish(cmd)?;
         let ended = now_ns();
@@ -383,7 +533,7 @@ fn run_realtime(
             tolerance_ns,
         );
         proc.maybe_report(
-            CONTROLLER_PX4,
+            lp.controller,
             &lp.stats,
             lp.fallbacks,
             lp.sim.stats().invalid_values,

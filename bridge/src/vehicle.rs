@@ -107,6 +107,18 @@ impl ThrustMap {
     pub fn thrust_n(&self, t: f64) -> f64 {
         self.min_thrust_n + t * (self.max_thrust_n - self.min_thrust_n)
     }
+
+    /// The inverse: thrust \[N\] → `t = (T − T_min) / (T_max − T_min)` clamped to [0, 1], and
+    /// whether it was clamped. A non-finite thrust or an empty range gives `(0, true)`.
+    pub fn normalised(&self, thrust_n: f64) -> (f64, bool) {
+        let span = self.max_thrust_n - self.min_thrust_n;
+        let t = (thrust_n - self.min_thrust_n) / span;
+        if !t.is_finite() || span <= 0.0 {
+            return (0.0, true);
+        }
+        let c = t.clamp(0.0, 1.0);
+        (c, c != t)
+    }
 }
 
 /// A decoded attitude target in the rig's frames.

@@ -151,11 +151,7 @@ pub fn scenario_from_text(text: &str, origin: &Path) -> Result<FullScenario> {
                 origin.display(),
                 s.run.mode.name()
             ),
-            bridge::config::BridgeMode::Offboard => {}
-            bridge::config::BridgeMode::Px4Inner => bail!(
-                "{}: key `bridge.mode` = \"px4-inner\": allowed are \"px4-sim\" and \"offboard\" (px4-inner is not implemented yet)",
-                origin.display()
-            ),
+            bridge::config::BridgeMode::Offboard | bridge::config::BridgeMode::Px4Inner => {}
         }
     }
     let hover = s.vehicle.mass_kg * s.vehicle.gravity_m_s2;
@@ -270,10 +266,14 @@ pub fn run(opts: &RunOptions) -> Result<(PathBuf, bool)> {
     let mut procs = Vec::new();
     let mut failure: Option<(String, String)> = None;
     // With a bridge in px4-sim mode, PX4 flies: the bridge takes both loops' places; in
-    // offboard mode an offboard client is the outer loop: the bridge takes the outer loop's.
+    // offboard mode an offboard client is the outer loop: the bridge takes the outer loop's;
+    // in px4-inner mode PX4 is the inner loop: the bridge takes the inner loop's.
     let kinds: &[ProcessKind] = match bridge_mode {
         Some(bridge::config::BridgeMode::Offboard) => {
             &[ProcessKind::Plant, ProcessKind::Inner, ProcessKind::Bridge]
+        }
+        Some(bridge::config::BridgeMode::Px4Inner) => {
+            &[ProcessKind::Plant, ProcessKind::Outer, ProcessKind::Bridge]
         }
         Some(_) => &[ProcessKind::Plant, ProcessKind::Bridge],
         None => &[ProcessKind::Plant, ProcessKind::Inner, ProcessKind::Outer],
@@ -785,6 +785,9 @@ fn summarize(
                 }
                 ProcessKind::Bridge if st.variant == bridge::controller_id::OFFBOARD => {
                     controllers.insert("outer", "mavlink offboard client (bridge)");
+                }
+                ProcessKind::Bridge if st.variant == bridge::controller_id::PX4_INNER => {
+                    controllers.insert("inner", "px4 (bridge)");
                 }
                 ProcessKind::Bridge => {
                     controllers.insert("outer", "px4 (bridge)");

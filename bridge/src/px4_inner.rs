@@ -1,0 +1,556 @@
+//! Mode `px4-inner`: PX4 as the rig's inner loop. [`Px4Client`] is our side of PX4's offboard
+//! link (PX4 is the vehicle, we are its offboard client); the simulator link is
+//! [`crate::sim::SimLink`], as in `px4-sim`.
+//!
+//! What goes to PX4, in this order:
+//! 1. SET_ATTITUDE_TARGET from the newest [`AttitudeSetpoint`] of our outer loop
+//!    ([`attitude_target`]), whenever a new one arrives and at least every
+//!    `1 / offboard.setpoint_rate_hz`, from the first setpoint on. A setpoint computed from a
+//!    state older than the rig's `failsafe.setpoint_timeout_ms` is not sent (our outer loop is
+//!    gone: PX4's own offboard-loss failsafe takes over).
+//! 2. After `offboard.stream_before_switch_ms` of streaming: COMMAND_LONG
+//!    MAV_CMD_COMPONENT_ARM_DISARM (400, param1 = 1) until PX4 is armed, then MAV_CMD_DO_SET_MODE
+//!    (176, param1 = MAV_MODE_FLAG_CUSTOM_MODE_ENABLED = 1, param2 = PX4 main mode OFFBOARD = 6)
+//!    until PX4 is in OFFBOARD; each repeated every [`COMMAND_RETRY_NS`] until answered
+//!    MAV_RESULT_ACCEPTED or the HEARTBEAT shows the state.
+//! 3. A HEARTBEAT of our own (MAV_TYPE_ONBOARD_CONTROLLER) at `offboard.heartbeat_rate_hz`.
+//!
+//! Proof of life: PX4's HEARTBEAT (from `offboard.vehicle_system_id`). Its armed bit and
+//! `custom_mode` are authoritative; a COMMAND_ACK ACCEPTED counts as the new state until the
+//! next HEARTBEAT. Leaving OFFBOARD or disarming once engaged is counted and logged, and the
+//! client requests arming / OFFBOARD again; no HEARTBEAT for `offboard.link_timeout_ms` is
+//! counted and logged, and the client keeps streaming and requesting. Nothing here panics.
+//!
+//! Time: [`Px4Client::update`] takes the run's simulated time (the state's `sim_time_ns`), so a
+//! lockstep PX4, whose clock is HIL_SENSOR's, sees the same schedule; in realtime simulated time
+//! is wall time.
+
+use std::time::Duration;
+
+use mavlink::dialects::common::{
+    AttitudeTargetTypemask, COMMAND_LONG_DATA, HEARTBEAT_DATA, MavAutopilot, MavCmd, MavMessage,
+    MavModeFlag, MavResult, MavState, MavType, SET_ATTITUDE_TARGET_DATA,
+};
+use rig::msg::AttitudeSetpoint;
+use serde::Serialize;
+
+use crate::config::{BridgeConfig, Transport};
+use crate::error::Result;
+use crate::frames::{attitude_rig_to_px4, quat_from_wxyz, quat_to_wxyz};
+use crate::link::LinkStats;
+use crate::transport::MavConn;
+use crate::vehicle::{ThrustMap, px4_mode};
+
+/// An unanswered command is sent again after this long \[ns\] (0.5 s).
+pub const COMMAND_RETRY_NS: u64 = 500_000_000;
+
+/// SET_ATTITUDE_TARGET `type_mask` we send: body roll and pitch rates ignored (bits 1, 2);
+/// attitude, thrust and the yaw-rate feed-forward are used.
+pub const TYPE_MASK: u8 = 0b0000_0011;
+
+/// Why a setpoint was not encoded.
+#[derive(Debug, Clone, Copy, PartialEq, thiserror::Error)]
+pub enum EncodeReject {
+    /// A NaN or infinite thrust or yaw rate.
+    #[error("non-finite {0}")]
+    NonFinite(&'static str),
+    /// A zero or non-finite quaternion.
+    #[error("degenerate attitude quaternion")]
+    BadQuaternion,
+}
+
+/// SET_ATTITUDE_TARGET for `sp`: attitude FLU → ENU converted to FRD → NED, thrust \[N\] to
+/// PX4's normalised thrust with the inverse of the thrust map `T = T_min + t (T_max − T_min)`
+/// (clamped to [0, 1]; the flag says whether it was clamped), yaw rate (rig z up) negated into
+/// `body_yaw_rate` (FRD z down; the same small-tilt approximation the `offboard` decoder
+/// makes), [`TYPE_MASK`]. `time_boot_ms` is the run's clock.
+pub fn attitude_target(
+    sp: &AttitudeSetpoint,
+    map: &ThrustMap,
+    time_boot_ms: u32,
+    target_system: u8,
+    target_component: u8,
+) -> std::result::Result<(MavMessage, bool), EncodeReject> {
+    if !sp.thrust_n.is_finite() {
+        return Err(EncodeReject::NonFinite("thrust"));
+    }
+    if !sp.yaw_rate_rad_s.is_finite() {
+        return Err(EncodeReject::NonFinite("yaw rate"));
+    }
+    let q = quat_from_wxyz(sp.attitude_wxyz).ok_or(EncodeReject::BadQuaternion)?;
+    let q_px4 = quat_to_wxyz(&attitude_rig_to_px4(&q));
+    let (t, clamped) = map.normalised(sp.thrust_n);
+    Ok((
+        MavMessage::SET_ATTITUDE_TARGET(SET_ATTITUDE_TARGET_DATA {
+            time_boot_ms,
+            q: q_px4.map(|c| c as f32),
+            body_roll_rate: 0.0,
+            body_pitch_rate: 0.0,
+            body_yaw_rate: -sp.yaw_rate_rad_s as f32,
+            thrust: t as f32,
+            target_system,
+            target_component,
+            type_mask: AttitudeTargetTypemask::from_bits_truncate(TYPE_MASK),
+            thrust_body: [0.0; 3],
+        }),
+        clamped,
+    ))
+}
+
+/// COMMAND_LONG `command` to PX4 with `param1`, `param2`.
+fn command(target: (u8, u8), command: MavCmd, param1: f32, param2: f32) -> MavMessage {
+    MavMessage::COMMAND_LONG(COMMAND_LONG_DATA {
+        param1,
+        param2,
+        param3: 0.0,
+        param4: 0.0,
+        param5: 0.0,
+        param6: 0.0,
+        param7: 0.0,
+        command,
+        target_system: target.0,
+        target_component: target.1,
+        confirmation: 0,
+    })
+}
+
+/// What the client counted.
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct Px4Counters {
+    /// SET_ATTITUDE_TARGET sent.
+    pub setpoints_sent: u64,
+    /// Of those, before the first arming request.
+    pub setpoints_before_switch: u64,
+    /// Setpoints whose thrust was clamped into [0, 1].
+    pub thrust_clamped: u64,
+    /// Setpoints not sent: non-finite or degenerate.
+    pub setpoints_rejected: u64,
+    /// Send opportunities skipped because the newest setpoint was stale.
+    pub stale_setpoint_skips: u64,
+    /// ARM requests sent.
+    pub arm_requests: u64,
+    /// DO_SET_MODE OFFBOARD requests sent.
+    pub mode_requests: u64,
+    /// COMMAND_ACK ACCEPTED for our ARM / DO_SET_MODE.
+    pub acks_accepted: u64,
+    /// COMMAND_ACK with any other result for them (logged; the request is retried).
+    pub acks_rejected: u64,
+    /// HEARTBEATs from PX4.
+    pub heartbeats: u64,
+    /// HEARTBEAT losses (none for `link_timeout_ms`).
+    pub heartbeat_losses: u64,
+    /// Times PX4 was armed in OFFBOARD (engaged) after not being so.
+    pub engagements: u64,
+    /// Once engaged: PX4 reported leaving OFFBOARD while armed.
+    pub left_offboard: u64,
+    /// Once engaged: PX4 reported disarmed.
+    pub disarmed: u64,
+    /// Messages from other systems, or of types we do not use.
+    pub ignored: u64,
+}
+
+/// Our side of PX4's offboard link (see the module docs).
+#[derive(Debug)]
+pub struct Px4Client {
+    conn: MavConn,
+    map: ThrustMap,
+    target: (u8, u8),
+    stream_before_ns: u64,
+    setpoint_period_ns: u64,
+    heartbeat_period_ns: u64,
+    heartbeat_timeout_ns: u64,
+    stale_ns: u64,
+    plant_dt_ns: u64,
+    newest: Option<AttitudeSetpoint>,
+    newest_sent: bool,
+    first_sent_ns: Option<u64>,
+    last_sent_ns: Option<u64>,
+    last_own_heartbeat_ns: Option<u64>,
+    last_command_ns: Option<u64>,
+    last_px4_heartbeat_ns: Option<u64>,
+    alive: bool,
+    armed: bool,
+    offboard: bool,
+    engaged: bool,
+    /// When PX4 first reported armed in OFFBOARD \[ns, the run's clock\].
+    pub engaged_at_ns: Option<u64>,
+    /// Counters.
+    pub counters: Px4Counters,
+}
+
+impl Px4Client {
+    /// Opens the configured offboard link to PX4. `stale_ns`: a setpoint computed from a state
+    /// older than this is not sent; `plant_dt_ns`: the plant step (dates a setpoint by its
+    /// source state).
+    pub fn open(
+        cfg: &BridgeConfig,
+        map: ThrustMap,
+        stale_ns: u64,
+        plant_dt_ns: u64,
+    ) -> Result<Self> {
+        Self::with_transport(cfg, &cfg.offboard_transport(), map, stale_ns, plant_dt_ns)
+    }
+
+    /// As [`Px4Client::open`] on an explicit transport.
+    pub fn with_transport(
+        cfg: &BridgeConfig,
+        transport: &Transport,
+        map: ThrustMap,
+        stale_ns: u64,
+        plant_dt_ns: u64,
+    ) -> Result<Self> {
+        let o = &cfg.offboard;
+        Ok(Self {
+            conn: MavConn::open("px4-offboard", transport, o.system_id, o.component_id)?,
+            map,
+            target: (o.vehicle_system_id, o.vehicle_component_id),
+            stream_before_ns: o.stream_before_switch_ms * 1_000_000,
+            setpoint_period_ns: 1_000_000_000 / u64::from(o.setpoint_rate_hz.max(1)),
+            heartbeat_period_ns: (1e9 / o.heartbeat_rate_hz) as u64,
+            heartbeat_timeout_ns: o.link_timeout_ms * 1_000_000,
+            stale_ns,
+            plant_dt_ns,
+            newest: None,
+            newest_sent: false,
+            first_sent_ns: None,
+            last_sent_ns: None,
+            last_own_heartbeat_ns: None,
+            last_command_ns: None,
+            last_px4_heartbeat_ns: None,
+            alive: false,
+            armed: false,
+            offboard: false,
+            engaged: false,
+            engaged_at_ns: None,
+            counters: Px4Counters::default(),
+        })
+    }
+
+    /// Link counters.
+    pub fn stats(&self) -> &LinkStats {
+        &self.conn.stats
+    }
+
+    /// Local address of the UDP socket.
+    pub fn local_addr(&self) -> Option<std::net::SocketAddr> {
+        self.conn.local_addr()
+    }
+
+    /// PX4 armed (newest HEARTBEAT or accepted command).
+    pub fn armed(&self) -> bool {
+        self.armed
+    }
+
+    /// PX4 in OFFBOARD (newest HEARTBEAT or accepted command).
+    pub fn offboard(&self) -> bool {
+        self.offboard
+    }
+
+    /// PX4's HEARTBEAT is current.
+    pub fn alive(&self) -> bool {
+        self.alive
+    }
+
+    /// A new setpoint from our outer loop (the newest is what is streamed).
+    pub fn set_setpoint(&mut self, sp: &AttitudeSetpoint) {
+        if self.newest.is_none_or(|n| n.stamp.seq != sp.stamp.seq) {
+            self.newest = Some(*sp);
+            self.newest_sent = false;
+        }
+    }
+
+    /// The newest setpoint's seq and source publish time, if any.
+    pub fn newest(&self) -> Option<&AttitudeSetpoint> {
+        self.newest.as_ref()
+    }
+
+    /// One cycle at simulated time `now_ns`: reads what PX4 sent, then sends the setpoint,
+    /// commands and heartbeat that are due. Returns whether a SET_ATTITUDE_TARGET went out.
+    pub fn update(&mut self, now_ns: u64) -> bool {
+        self.read(now_ns);
+        self.check_heartbeat(now_ns);
+        let sent = self.stream(now_ns);
+        self.request(now_ns);
+        if self
+            .last_own_heartbeat_ns
+            .is_none_or(|t| now_ns.saturating_sub(t) >= self.heartbeat_period_ns)
+        {
+            self.last_own_heartbeat_ns = Some(now_ns);
+            self.conn.send(&MavMessage::HEARTBEAT(HEARTBEAT_DATA {
+                custom_mode: 0,
+                mavtype: MavType::MAV_TYPE_ONBOARD_CONTROLLER,
+                autopilot: MavAutopilot::MAV_AUTOPILOT_INVALID,
+                base_mode: MavModeFlag::empty(),
+                system_status: MavState::MAV_STATE_ACTIVE,
+                mavlink_version: 3,
+            }));
+        }
+        sent
+    }
+
+    fn stream(&mut self, now_ns: u64) -> bool {
+        let sim_time_ns = now_ns;
+        let Some(sp) = self.newest else {
+            return false;
+        };
+        let due = !self.newest_sent
+            || self
+                .last_sent_ns
+                .is_none_or(|t| now_ns.saturating_sub(t) >= self.setpoint_period_ns);
+        if !due {
+            return false;
+        }
+        let source_ns = sp.stamp.source_seq.saturating_mul(self.plant_dt_ns);
+        if sim_time_ns.saturating_sub(source_ns) > self.stale_ns {
+            self.counters.stale_setpoint_skips += 1;
+            if self.counters.stale_setpoint_skips.is_power_of_two() {
+                eprintln!(
+                    "bridge: px4-inner: newest setpoint is from state {} ({} ms old): not streamed ({} skips)",
+                    sp.stamp.source_seq,
+                    sim_time_ns.saturating_sub(source_ns) / 1_000_000,
+                    self.counters.stale_setpoint_skips
+                );
+            }
+            self.newest_sent = true;
+            return false;
+        }
+        let time_boot_ms = (now_ns / 1_000_000) as u32;
+        match attitude_target(&sp, &self.map, time_boot_ms, self.target.0, self.target.1) {
+            Ok((msg, clamped)) => {
+                self.newest_sent = true;
+                self.counters.thrust_clamped += u64::from(clamped);
+                if !self.conn.send(&msg) {
+                    return false;
+                }
+                self.last_sent_ns = Some(now_ns);
+                self.first_sent_ns.get_or_insert(now_ns);
+                self.counters.setpoints_sent += 1;
+                if self.counters.arm_requests == 0 {
+                    self.counters.setpoints_before_switch += 1;
+                }
+                true
+            }
+            Err(e) => {
+                self.newest_sent = true;
+                self.counters.setpoints_rejected += 1;
+                if self.counters.setpoints_rejected.is_power_of_two() {
+                    eprintln!(
+                        "bridge: px4-inner: setpoint {} not sent ({e}); {} so far",
+                        sp.stamp.seq, self.counters.setpoints_rejected
+                    );
+                }
+                false
+            }
+        }
+    }
+
+    fn request(&mut self, now_ns: u64) {
+        let Some(first) = self.first_sent_ns else {
+            return;
+        };
+        if now_ns.saturating_sub(first) < self.stream_before_ns || (self.armed && self.offboard) {
+            return;
+        }
+        if self
+            .last_command_ns
+            .is_some_and(|t| now_ns.saturating_sub(t) < COMMAND_RETRY_NS)
+        {
+            return;
+        }
+        self.last_command_ns = Some(now_ns);
+        let msg = if !self.armed {
+            self.counters.arm_requests += 1;
+            command(self.target, MavCmd::MAV_CMD_COMPONENT_ARM_DISARM, 1.0, 0.0)
+        } else {
+            self.counters.mode_requests += 1;
+            command(
+                self.target,
+                MavCmd::MAV_CMD_DO_SET_MODE,
+                MavModeFlag::MAV_MODE_FLAG_CUSTOM_MODE_ENABLED.bits() as f32,
+                f32::from(px4_mode::MAIN_OFFBOARD),
+            )
+        };
+        self.conn.send(&msg);
+    }
+
+    fn check_heartbeat(&mut self, now_ns: u64) {
+        if self.alive
+            && self
+                .last_px4_heartbeat_ns
+                .is_some_and(|t| now_ns.saturating_sub(t) > self.heartbeat_timeout_ns)
+        {
+            self.alive = false;
+            self.counters.heartbeat_losses += 1;
+            eprintln!(
+                "bridge: px4-inner: no HEARTBEAT from PX4 for {} ms ({} losses); streaming and requesting on",
+                self.heartbeat_timeout_ns / 1_000_000,
+                self.counters.heartbeat_losses
+            );
+        }
+    }
+
+    fn read(&mut self, now_ns: u64) {
+        while let Some(r) = self.conn.recv(Duration::ZERO) {
+            if r.header.system_id != u32::from(self.target.0) {
+                self.counters.ignored += 1;
+                continue;
+            }
+            match &r.msg {
+                MavMessage::HEARTBEAT(h) if r.header.component_id == self.target.1 => {
+                    self.counters.heartbeats += 1;
+                    self.last_px4_heartbeat_ns = Some(now_ns);
+                    if !self.alive {
+                        self.alive = true;
+                        eprintln!(
+                            "bridge: px4-inner: PX4 heartbeat (custom_mode {:#x})",
+                            h.custom_mode
+                        );
+                    }
+                    self.armed = h
+                        .base_mode
+                        .contains(MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED);
+                    self.offboard =
+                        (h.custom_mode >> 16) & 0xff == u32::from(px4_mode::MAIN_OFFBOARD);
+                    self.track_engagement(now_ns, true);
+                }
+                MavMessage::COMMAND_ACK(a)
+                    if matches!(
+                        a.command,
+                        MavCmd::MAV_CMD_COMPONENT_ARM_DISARM | MavCmd::MAV_CMD_DO_SET_MODE
+                    ) =>
+                {
+                    if a.result == MavResult::MAV_RESULT_ACCEPTED {
+                        self.counters.acks_accepted += 1;
+                        if a.command == MavCmd::MAV_CMD_COMPONENT_ARM_DISARM {
+                            self.armed = true;
+                        } else {
+                            self.offboard = true;
+                        }
+                        // The next request may follow at once.
+                        self.last_command_ns = None;
+                        self.track_engagement(now_ns, false);
+                    } else {
+                        self.counters.acks_rejected += 1;
+                        eprintln!(
+                            "bridge: px4-inner: PX4 answered {:?} with {:?}; retrying",
+                            a.command, a.result
+                        );
+                    }
+                }
+                _ => self.counters.ignored += 1,
+            }
+        }
+    }
+
+    fn track_engagement(&mut self, now_ns: u64, from_heartbeat: bool) {
+        let engaged = self.armed && self.offboard;
+        if engaged && !self.engaged {
+            self.counters.engagements += 1;
+            self.engaged_at_ns.get_or_insert(now_ns);
+            eprintln!(
+                "bridge: px4-inner: PX4 armed in OFFBOARD at t = {:.3} s",
+                now_ns as f64 * 1e-9
+            );
+        } else if !engaged && self.engaged && from_heartbeat {
+            if self.armed {
+                self.counters.left_offboard += 1;
+                eprintln!("bridge: px4-inner: PX4 left OFFBOARD; requesting it again");
+            } else {
+                self.counters.disarmed += 1;
+                eprintln!("bridge: px4-inner: PX4 disarmed; requesting arming again");
+            }
+        }
+        self.engaged = engaged;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rig::msg::Stamp;
+
+    fn sp(wxyz: [f64; 4], thrust_n: f64, yaw_rate: f64) -> AttitudeSetpoint {
+        AttitudeSetpoint {
+            stamp: Stamp {
+                seq: 1,
+                publish_ns: 0,
+                source_seq: 0,
+                source_publish_ns: 0,
+            },
+            thrust_n,
+            attitude_wxyz: wxyz,
+            yaw_rate_rad_s: yaw_rate,
+            reference_speed_m_s: 0.0,
+            controller: 0,
+            status: 0,
+            compute_ns: 0,
+        }
+    }
+
+    const MAP: ThrustMap = ThrustMap {
+        min_thrust_n: 2.0,
+        max_thrust_n: 22.0,
+    };
+
+    fn data(m: &MavMessage) -> &SET_ATTITUDE_TARGET_DATA {
+        match m {
+            MavMessage::SET_ATTITUDE_TARGET(d) => d,
+            other => panic!("not SET_ATTITUDE_TARGET: {other:?}"),
+        }
+    }
+
+    #[test]
+    fn level_facing_east_is_yaw_90_deg_in_ned() {
+        // Rig level with body x along world x (east): PX4 yaw = +90° (east of north).
+        let (m, clamped) =
+            attitude_target(&sp([1.0, 0.0, 0.0, 0.0], 12.0, 0.5), &MAP, 7, 1, 1).unwrap();
+        let d = data(&m);
+        assert!(!clamped);
+        let q = quat_from_wxyz(d.q.map(f64::from)).unwrap();
+        let (r, p, y) = q.euler_angles();
+        assert!(r.abs() < 1e-6 && p.abs() < 1e-6, "{r} {p}");
+        assert!((y - std::f64::consts::FRAC_PI_2).abs() < 1e-6, "{y}");
+        // (12 − 2) / (22 − 2)
+        assert!((f64::from(d.thrust) - 0.5).abs() < 1e-6);
+        assert!((f64::from(d.body_yaw_rate) + 0.5).abs() < 1e-6);
+        assert_eq!(d.type_mask.bits(), 3);
+        assert_eq!(
+            (d.time_boot_ms, d.target_system, d.target_component),
+            (7, 1, 1)
+        );
+    }
+
+    #[test]
+    fn round_trips_through_the_offboard_decoder() {
+        // Banked and yawed: our encoder, then the offboard mode's decoder, give the setpoint back.
+        let q = nalgebra::UnitQuaternion::from_euler_angles(0.2, -0.1, 1.0);
+        let wxyz = quat_to_wxyz(&q);
+        let (m, _) = attitude_target(&sp(wxyz, 7.0, -0.3), &MAP, 0, 1, 1).unwrap();
+        let (t, clamped) = crate::vehicle::decode_attitude_target(data(&m), &MAP, None, 0).unwrap();
+        assert!(!clamped);
+        assert!((t.thrust_n - 7.0).abs() < 1e-5);
+        assert!((t.yaw_rate_rad_s + 0.3).abs() < 1e-6);
+        let back = quat_from_wxyz(t.attitude_wxyz).unwrap();
+        assert!(back.angle_to(&q) < 1e-6);
+    }
+
+    #[test]
+    fn thrust_is_clamped_and_bad_values_refused() {
+        let (m, clamped) =
+            attitude_target(&sp([1.0, 0.0, 0.0, 0.0], 40.0, 0.0), &MAP, 0, 1, 1).unwrap();
+        assert!(clamped);
+        assert_eq!(data(&m).thrust, 1.0);
+        let (m, clamped) =
+            attitude_target(&sp([1.0, 0.0, 0.0, 0.0], 0.0, 0.0), &MAP, 0, 1, 1).unwrap();
+        assert!(clamped);
+        assert_eq!(data(&m).thrust, 0.0);
+        assert_eq!(
+            attitude_target(&sp([1.0, 0.0, 0.0, 0.0], f64::NAN, 0.0), &MAP, 0, 1, 1).unwrap_err(),
+            EncodeReject::NonFinite("thrust")
+        );
+        assert_eq!(
+            attitude_target(&sp([0.0; 4], 5.0, 0.0), &MAP, 0, 1, 1).unwrap_err(),
+            EncodeReject::BadQuaternion
+        );
+    }
+}
