@@ -694,6 +694,32 @@ mod tests {
     }
 
     #[test]
+    fn px4_inner_offboard_keys_are_checked() {
+        let c = BridgeConfig::from_toml_str("mode = \"px4-inner\"").unwrap();
+        assert_eq!(c.offboard.stream_before_switch_ms, 1000);
+        for (text, key) in [
+            (
+                "[offboard]\nstream_before_switch_ms = 100",
+                "offboard.stream_before_switch_ms",
+            ),
+            (
+                "[offboard]\nlink_timeout_ms = 10",
+                "offboard.link_timeout_ms",
+            ),
+            ("[offboard]\nsystem_id = 1", "offboard.system_id"),
+            (
+                "[offboard]\nlink = { kind = \"tcp-client\", address = \"127.0.0.1:1\" }",
+                "offboard.link.kind",
+            ),
+        ] {
+            let e = BridgeConfig::from_toml_str(&format!("mode = \"px4-inner\"\n{text}"))
+                .unwrap_err()
+                .to_string();
+            assert!(e.contains(key), "{text}: {e}");
+        }
+    }
+
+    #[test]
     fn instance_shifts_ports() {
         let c = BridgeConfig::from_toml_str("mode = \"px4-inner\"\ninstance = 2").unwrap();
         assert_eq!(

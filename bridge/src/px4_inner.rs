@@ -553,4 +553,187 @@ mod tests {
             EncodeReject::BadQuaternion
         );
     }
+
+    /// A fake PX4 on a local UDP socket: decodes what the client sends, sends HEARTBEAT / ACK.
+    struct FakePx4 {
+        sock: std::net::UdpSocket,
+        enc: crate::link::Encoder,
+        parser: crate::link::FrameParser,
+        to: std::net::SocketAddr,
+    }
+
+    impl FakePx4 {
+        fn read(&mut self) -> Vec<MavMessage> {
+            let mut st = LinkStats::default();
+            let mut buf = [0u8; 2048];
+            while let Ok(n) = self.sock.recv(&mut buf) {
+                self.parser.push(&buf[..n], &mut st);
+            }
+            assert_eq!(st.errors(), 0);
+            std::iter::from_fn(|| self.parser.next(&mut st).map(|r| r.msg)).collect()
+        }
+
+        fn send(&mut self, m: &MavMessage) {
+            self.sock.send_to(&self.enc.encode(m), self.to).unwrap();
+        }
+
+        fn heartbeat(&mut self, armed: bool, custom_mode: u32) {
+            let mut base = MavModeFlag::MAV_MODE_FLAG_CUSTOM_MODE_ENABLED;
+            if armed {
+                base |= MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED;
+            }
+            self.send(&MavMessage::HEARTBEAT(HEARTBEAT_DATA {
+                custom_mode,
+                mavtype: MavType::MAV_TYPE_QUADROTOR,
+                autopilot: MavAutopilot::MAV_AUTOPILOT_PX4,
+                base_mode: base,
+                system_status: MavState::MAV_STATE_ACTIVE,
+                mavlink_version: 3,
+            }));
+        }
+
+        fn ack(&mut self, command: MavCmd, result: MavResult) {
+            self.send(&MavMessage::COMMAND_ACK(
+                mavlink::dialects::common::COMMAND_ACK_DATA {
+                    command,
+                    result,
+                    progress: 0,
+                    result_param2: 0,
+                    target_system: 255,
+                    target_component: 190,
+                },
+            ));
+        }
+    }
+
+    fn commands(msgs: &[MavMessage]) -> Vec<(MavCmd, f32, f32)> {
+        msgs.iter()
+            .filter_map(|m| match m {
+                MavMessage::COMMAND_LONG(c) => Some((c.command, c.param1, c.param2)),
+                _ => None,
+            })
+            .collect()
+    }
+
+    /// Waits for datagrams sent on loopback to be readable.
+    fn settle() {
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+
+    #[test]
+    fn streams_then_arms_then_offboard_and_recovers_from_losses() {
+        let px4 = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
+        px4.set_nonblocking(true).unwrap();
+        let cfg = BridgeConfig::from_toml_str("mode = \"px4-inner\"").unwrap();
+        let transport = Transport::Udp {
+            bind: "127.0.0.1:0".into(),
+            peer: Some(px4.local_addr().unwrap().to_string()),
+        };
+        const MS: u64 = 1_000_000;
+        let mut c = Px4Client::with_transport(&cfg, &transport, MAP, 100 * MS, MS).unwrap();
+        let mut px4 = FakePx4 {
+            sock: px4,
+            enc: crate::link::Encoder::new(1, 1),
+            parser: crate::link::FrameParser::new(),
+            to: c.local_addr().unwrap(),
+        };
+        let mut setpoint = sp([1.0, 0.0, 0.0, 0.0], 12.0, 0.0);
+        // 1 s of 50 Hz setpoints (stream_before_switch_ms = 1000): no command yet.
+        let mut t = 0;
+        while t < 1000 * MS {
+            setpoint.stamp.seq += 1;
+            setpoint.stamp.source_seq = t / MS;
+            c.set_setpoint(&setpoint);
+            assert!(c.update(t));
+            t += 20 * MS;
+        }
+        settle();
+        let msgs = px4.read();
+        let targets = msgs
+            .iter()
+            .filter(|m| matches!(m, MavMessage::SET_ATTITUDE_TARGET(_)))
+            .count();
+        assert_eq!(targets, 50);
+        assert!(commands(&msgs).is_empty());
+        assert_eq!(c.counters.setpoints_before_switch, 50);
+        // Then ARM (param1 1); unanswered, it is repeated after the retry period only.
+        let mut step = |c: &mut Px4Client, t: &mut u64| {
+            setpoint.stamp.seq += 1;
+            setpoint.stamp.source_seq = *t / MS;
+            c.set_setpoint(&setpoint);
+            c.update(*t);
+            *t += 20 * MS;
+        };
+        step(&mut c, &mut t);
+        settle();
+        let cmds = commands(&px4.read());
+        assert_eq!(cmds, vec![(MavCmd::MAV_CMD_COMPONENT_ARM_DISARM, 1.0, 0.0)]);
+        for _ in 0..25 {
+            step(&mut c, &mut t);
+        }
+        settle();
+        assert_eq!(commands(&px4.read()).len(), 1, "repeated after 0.5 s");
+        // ARM accepted: next DO_SET_MODE (1, 6); OFFBOARD accepted and confirmed by HEARTBEAT.
+        px4.ack(
+            MavCmd::MAV_CMD_COMPONENT_ARM_DISARM,
+            MavResult::MAV_RESULT_ACCEPTED,
+        );
+        settle();
+        step(&mut c, &mut t);
+        settle();
+        let cmds = commands(&px4.read());
+        assert_eq!(cmds, vec![(MavCmd::MAV_CMD_DO_SET_MODE, 1.0, 6.0)]);
+        px4.ack(MavCmd::MAV_CMD_DO_SET_MODE, MavResult::MAV_RESULT_ACCEPTED);
+        px4.heartbeat(true, 6 << 16);
+        settle();
+        step(&mut c, &mut t);
+        assert!(c.armed() && c.offboard() && c.alive());
+        assert_eq!(c.counters.engagements, 1);
+        assert_eq!(c.counters.acks_accepted, 2);
+        // PX4 leaves OFFBOARD (HOLD): counted, OFFBOARD requested again.
+        px4.heartbeat(true, (4 << 16) | (3 << 24));
+        settle();
+        step(&mut c, &mut t);
+        assert_eq!(c.counters.left_offboard, 1);
+        settle();
+        assert_eq!(
+            commands(&px4.read()),
+            vec![(MavCmd::MAV_CMD_DO_SET_MODE, 1.0, 6.0)]
+        );
+        // A DENIED answer is counted; the request is retried.
+        px4.ack(MavCmd::MAV_CMD_DO_SET_MODE, MavResult::MAV_RESULT_DENIED);
+        settle();
+        step(&mut c, &mut t);
+        assert_eq!(c.counters.acks_rejected, 1);
+        // Disarmed: counted once engaged again.
+        px4.heartbeat(true, 6 << 16);
+        settle();
+        step(&mut c, &mut t);
+        assert_eq!(c.counters.engagements, 2);
+        px4.heartbeat(false, 6 << 16);
+        settle();
+        step(&mut c, &mut t);
+        assert_eq!(c.counters.disarmed, 1);
+        assert!(!c.armed());
+        // Heartbeats stop: after link_timeout_ms (3 s) one loss is counted; streaming goes on.
+        let sent = c.counters.setpoints_sent;
+        for _ in 0..200 {
+            step(&mut c, &mut t);
+        }
+        assert_eq!(c.counters.heartbeat_losses, 1);
+        assert!(!c.alive());
+        assert_eq!(c.counters.setpoints_sent, sent + 200);
+        settle();
+        let cmds = commands(&px4.read());
+        assert!(
+            cmds.iter()
+                .all(|c| c.0 == MavCmd::MAV_CMD_COMPONENT_ARM_DISARM)
+        );
+        assert!(cmds.len() >= 7, "arming re-requested every 0.5 s: {cmds:?}");
+        // A stale setpoint (outer loop gone) is not streamed.
+        let before = c.counters.setpoints_sent;
+        c.update(t + 500 * MS);
+        assert_eq!(c.counters.setpoints_sent, before);
+        assert_eq!(c.counters.stale_setpoint_skips, 1);
+    }
 }

@@ -364,6 +364,42 @@ fn corpus() -> Vec<(MavMessage, Value)> {
     };
     v.push((MavMessage::SET_ATTITUDE_TARGET(d.clone()), json!({"time_boot_ms": 1000, "target_system": 1, "target_component": 1, "type_mask": 7,
         "q": d.q.iter().map(|x| f(*x)).collect::<Vec<_>>(), "body_roll_rate": 0.0, "body_pitch_rate": 0.0, "body_yaw_rate": 0.0, "thrust": f(0.36)})));
+    // Mode px4-inner: our outer loop's setpoint as the bridge streams it to PX4 (rig level,
+    // facing world x = east: PX4 yaw 90°; 12 N of [2, 22] N: thrust 0.5; yaw rate 0.5 rad/s
+    // up: body_yaw_rate −0.5; type_mask 3, body roll/pitch rates ignored).
+    let sp = rig::msg::AttitudeSetpoint {
+        stamp: rig::msg::Stamp {
+            seq: 3,
+            publish_ns: 0,
+            source_seq: 0,
+            source_publish_ns: 0,
+        },
+        thrust_n: 12.0,
+        attitude_wxyz: [1.0, 0.0, 0.0, 0.0],
+        yaw_rate_rad_s: 0.5,
+        reference_speed_m_s: 0.0,
+        controller: 0,
+        status: 0,
+        compute_ns: 0,
+    };
+    let map = bridge::vehicle::ThrustMap {
+        min_thrust_n: 2.0,
+        max_thrust_n: 22.0,
+    };
+    let (m, _) = bridge::px4_inner::attitude_target(&sp, &map, 1234, 1, 1).unwrap();
+    let MavMessage::SET_ATTITUDE_TARGET(d) = &m else {
+        panic!("not SET_ATTITUDE_TARGET")
+    };
+    let h = std::f32::consts::FRAC_1_SQRT_2;
+    assert!(
+        d.q.iter()
+            .zip([h, 0.0, 0.0, h])
+            .all(|(a, b)| (a - b).abs() < 1e-6),
+        "{:?}",
+        d.q
+    );
+    v.push((m.clone(), json!({"time_boot_ms": 1234, "target_system": 1, "target_component": 1, "type_mask": 3,
+        "q": d.q.iter().map(|x| f(*x)).collect::<Vec<_>>(), "body_roll_rate": 0.0, "body_pitch_rate": 0.0, "body_yaw_rate": -0.5, "thrust": 0.5})));
     v
 }
 
