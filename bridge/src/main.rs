@@ -256,6 +256,18 @@ fn run(args: ProcessArgs) -> Result<ExitCode> {
             scenario.rates.inner_hz
         );
     }
+    // Nested lockstep timeouts: in px4-inner the bridge may wait up to answer_timeout_ms for
+    // our outer loop and then up to actuator_timeout_ms for PX4; the plant waits
+    // PLANT_WAIT_FACTOR × answer_timeout_ms for the bridge in all.
+    let budget_ms = (rig::ipc::PLANT_WAIT_FACTOR - 1) * scenario.lockstep.answer_timeout_ms;
+    if px4_inner && args.mode == Mode::Lockstep && cfg.sim.actuator_timeout_ms > budget_ms {
+        bail!(
+            "bridge.sim.actuator_timeout_ms = {} must not exceed {} ms in px4-inner lockstep (the plant waits {} x lockstep.answer_timeout_ms for the outer loop's setpoint and PX4's answer together)",
+            cfg.sim.actuator_timeout_ms,
+            budget_ms,
+            rig::ipc::PLANT_WAIT_FACTOR
+        );
+    }
     let mode = args.mode;
     pin_to_core(match mode {
         Mode::Lockstep => scenario.lockstep.core,

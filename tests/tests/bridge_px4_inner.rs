@@ -139,7 +139,7 @@ fn px4_as_the_inner_loop_flies_our_outer_loops_setpoints() {
         worst.1 = worst.1.max(v[x].hypot(v[y]));
     }
     println!(
-        "hover over the last 3 s: max |z - 1.5| = {:.4} m, max horizontal = {:.4} m",
+        "hover over the last 3 s: max |z - 1.5| = {:.2e} m, max horizontal = {:.2e} m",
         worst.0, worst.1
     );
     assert!(rows > 1000, "{rows} rows in the last 3 s");
