@@ -14,12 +14,15 @@ PX4 needs the stream first); armed in OFFBOARD without a setpoint for 1 s it fal
 (PX4's COM_OF_LOSS_T). Before each HIL_SENSOR answer it reads everything on the offboard link,
 so a setpoint sent before that HIL_SENSOR is flown in the same step.
 
-Flight: disarmed, or armed but not in OFFBOARD, the motors output 0 (the vehicle rests on the
-ground). Armed in OFFBOARD it tracks the newest SET_ATTITUDE_TARGET: quaternion error PD on
+Flight: disarmed, the motors output 0 (the vehicle rests on the ground); armed but not in
+OFFBOARD (HOLD), it holds level at the vehicle's weight m g (as PX4's HOLD would hover; on
+the ground this does not lift off). Armed in OFFBOARD it tracks the newest SET_ATTITUDE_TARGET: quaternion error PD on
 the attitude (body FRD), the yaw-rate feed-forward, and the collective thrust
 T = T_min + t (T_max - T_min) of the normalised thrust t, mixed onto the four motors.
 
-Usage: px4_inner_peer.py SIM_PORT OFFBOARD_BIND_PORT BRIDGE_PORT
+Usage: px4_inner_peer.py SIM_PORT OFFBOARD_BIND_PORT BRIDGE_PORT [KICK_S]
+With KICK_S, at that simulated time it leaves OFFBOARD for HOLD once (as an operator or a
+failsafe would), to check that the bridge notices and switches it back.
 Prints one JSON summary line; exits 0 when the bridge closes the simulator link.
 """
 import json
@@ -33,6 +36,7 @@ os.environ["MAVLINK20"] = "1"
 from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
 
 # The rig's default vehicle (configs/helix-calm.toml).
+MASS, G = 1.0, 9.8
 IXX, IYY, IZZ = 4.0e-3, 4.0e-3, 8.4e-3
 B, D, ARM = 2.72e-5, 1.0e-6, 0.2 / math.sqrt(2.0)
 W_MIN, W_MAX = 0.0, 500.0
@@ -202,6 +206,7 @@ class Vehicle:
 
 def main():
     sim_port, bind_port, bridge_port = (int(a) for a in sys.argv[1:4])
+    kick_us = int(float(sys.argv[4]) * 1e6) if len(sys.argv) > 4 else None
     udp = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     udp.bind(("127.0.0.1", bind_port))
     udp.setblocking(False)
@@ -224,14 +229,27 @@ def main():
                 q_att = tuple(m.attitude_quaternion)
             elif t == "HIL_SENSOR":
                 veh.tick(m.time_usec)
+                if kick_us is not None and m.time_usec >= kick_us and veh.offboard():
+                    kick_us = None
+                    veh.s["kicked_s"] = m.time_usec * 1e-6
+                    veh.change(veh.armed, HOLD_MODE)
                 # The bridge's outer loop runs at 50 Hz: at each 20 ms tick the setpoint computed
                 # from this very state must already be here.
                 if m.time_usec % 20_000 == 0 and veh.sp is not None:
                     outer_ticks += 1
                     fresh_at_outer_tick += int(veh.sp_boot_ms == m.time_usec // 1000)
                 u = [0.0] * 4
-                if veh.engaged() and q_att is not None:
-                    q_sp, thrust_norm, yaw_rate_sp = veh.sp
+                target = None
+                if veh.engaged():
+                    target = veh.sp
+                elif veh.armed and q_att is not None:
+                    # HOLD: level at the current heading, thrust m g.
+                    w, x, y, z = q_att
+                    yaw = math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+                    level = (math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2))
+                    target = (level, (MASS * G - T_MIN) / (T_MAX - T_MIN), 0.0)
+                if target is not None and q_att is not None:
+                    q_sp, thrust_norm, yaw_rate_sp = target
                     qe = qmul(qconj(q_att), q_sp)
                     if qe[0] < 0:
                         qe = tuple(-c for c in qe)

@@ -42,16 +42,21 @@ fn hover_point() -> Option<toml::Value> {
     ))
 }
 
-#[test]
-fn px4_as_the_inner_loop_flies_our_outer_loops_setpoints() {
-    let Some(python) = python() else { return };
+/// One lockstep px4-inner run of `duration_s` with the stand-in (told to leave OFFBOARD at
+/// `kick_s`, if given). Returns the stand-in's summary, the link statistics and the worst
+/// vertical and horizontal hover errors over the last 3 s.
+fn fly(
+    python: &str,
+    name: &str,
+    duration_s: f64,
+    kick_s: Option<f64>,
+) -> (serde_json::Value, serde_json::Value, (f64, f64)) {
     let sim_port = TcpListener::bind("127.0.0.1:0")
         .unwrap()
         .local_addr()
         .unwrap()
         .port();
     let (bridge_port, px4_port) = (free_udp_port(), free_udp_port());
-    let duration_s = 10.0;
     let mut text = scenario(
         "helix-calm.toml",
         &[
@@ -72,15 +77,16 @@ fn px4_as_the_inner_loop_flies_our_outer_loops_setpoints() {
         "\n[bridge.sim]\nlockstep = true\nlink = {{ kind = \"tcp-server\", bind = \"127.0.0.1:{sim_port}\" }}\n\
          [bridge.offboard]\nlink = {{ kind = \"udp\", bind = \"127.0.0.1:{bridge_port}\", peer = \"127.0.0.1:{px4_port}\" }}\n"
     ));
-    let peer = Command::new(&python)
+    let peer = Command::new(python)
         .arg(repo_root().join("tests/py/px4_inner_peer.py"))
         .args([sim_port, px4_port, bridge_port].map(|p| p.to_string()))
+        .args(kick_s.map(|k| k.to_string()))
         .stdout(Stdio::piped())
         .stderr(Stdio::piped())
         .spawn()
         .unwrap();
-    let dir = scratch("bridge-px4-inner");
-    let (r, run) = run_scenario(&dir, "px4inner", &text, &[], Duration::from_secs(240));
+    let dir = scratch(&format!("bridge-{name}"));
+    let (r, run) = run_scenario(&dir, name, &text, &[], Duration::from_secs(240));
     let peer_out = peer.wait_with_output().unwrap();
     assert!(r.output.status.success(), "rig failed:\n{}", r.stderr());
     assert!(
@@ -100,6 +106,38 @@ fn px4_as_the_inner_loop_flies_our_outer_loops_setpoints() {
     let p: serde_json::Value =
         serde_json::from_str(String::from_utf8_lossy(&peer_out.stdout).trim()).unwrap();
     println!("stand-in: {p}");
+    let csv = std::fs::read_to_string(run.join("trajectory.csv")).unwrap();
+    let header: Vec<&str> = csv.lines().next().unwrap().split(',').collect();
+    let col = |n: &str| header.iter().position(|h| *h == n).unwrap();
+    let (t, x, y, z) = (col("t_s"), col("x_m"), col("y_m"), col("z_m"));
+    let mut worst = (0.0f64, 0.0f64);
+    let mut rows = 0;
+    for line in csv.lines().skip(1) {
+        let v: Vec<f64> = line.split(',').map(|c| c.parse().unwrap()).collect();
+        if v[t] < duration_s - 3.0 {
+            continue;
+        }
+        rows += 1;
+        worst.0 = worst.0.max((v[z] - 1.5).abs());
+        worst.1 = worst.1.max(v[x].hypot(v[y]));
+    }
+    println!(
+        "hover over the last 3 s: max |z - 1.5| = {:.2e} m, max horizontal = {:.2e} m",
+        worst.0, worst.1
+    );
+    assert!(rows > 1000, "{rows} rows in the last 3 s");
+    let stats: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run.join("link-stats.json")).unwrap())
+            .unwrap();
+    println!("link-stats: {stats}");
+    (p, stats, worst)
+}
+
+#[test]
+fn px4_as_the_inner_loop_flies_our_outer_loops_setpoints() {
+    let Some(python) = python() else { return };
+    let duration_s = 10.0;
+    let (p, stats, worst) = fly(&python, "px4inner", duration_s, None);
     // Lockstep: every IMU sample (250 Hz) answered.
     assert!(p["answered"].as_u64().unwrap() >= 2450, "{p}");
     // A setpoint stream (50 Hz for the configured 1 s) before it was asked to arm.
@@ -123,34 +161,10 @@ fn px4_as_the_inner_loop_flies_our_outer_loops_setpoints() {
     assert_eq!(p["outer_ticks"], p["fresh_at_outer_tick"], "{p}");
 
     // Reached and held the hover point over the last 3 s.
-    let csv = std::fs::read_to_string(run.join("trajectory.csv")).unwrap();
-    let header: Vec<&str> = csv.lines().next().unwrap().split(',').collect();
-    let col = |n: &str| header.iter().position(|h| *h == n).unwrap();
-    let (t, x, y, z) = (col("t_s"), col("x_m"), col("y_m"), col("z_m"));
-    let mut worst = (0.0f64, 0.0f64);
-    let mut rows = 0;
-    for line in csv.lines().skip(1) {
-        let v: Vec<f64> = line.split(',').map(|c| c.parse().unwrap()).collect();
-        if v[t] < duration_s - 3.0 {
-            continue;
-        }
-        rows += 1;
-        worst.0 = worst.0.max((v[z] - 1.5).abs());
-        worst.1 = worst.1.max(v[x].hypot(v[y]));
-    }
-    println!(
-        "hover over the last 3 s: max |z - 1.5| = {:.2e} m, max horizontal = {:.2e} m",
-        worst.0, worst.1
-    );
-    assert!(rows > 1000, "{rows} rows in the last 3 s");
     assert!(worst.0 < 0.15, "max |z - 1.5| = {} m", worst.0);
     assert!(worst.1 < 0.3, "max horizontal error = {} m", worst.1);
 
     // Link statistics of both links, no errors.
-    let stats: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(run.join("link-stats.json")).unwrap())
-            .unwrap();
-    println!("link-stats: {stats}");
     assert_eq!(stats["mode"], "px4-inner");
     assert_eq!(stats["sim"]["errors"], 0, "{stats}");
     assert_eq!(stats["px4_offboard"]["errors"], 0, "{stats}");
@@ -164,4 +178,38 @@ fn px4_as_the_inner_loop_flies_our_outer_loops_setpoints() {
     assert_eq!(c["setpoints_rejected"], 0, "{stats}");
     assert!(c["heartbeats"].as_u64().unwrap() >= 9, "{stats}");
     assert_eq!(stats["px4_offboard"]["final_offboard"], true, "{stats}");
+}
+
+#[test]
+fn the_bridge_puts_px4_back_into_offboard_when_it_leaves() {
+    let Some(python) = python() else { return };
+    // The stand-in drops to HOLD at 4 s (it hovers level at m g there); the bridge sees it in the
+    // next HEARTBEAT (1 Hz), counts it and asks for OFFBOARD again.
+    let (p, stats, worst) = fly(&python, "px4kick", 10.0, Some(4.0));
+    assert!(
+        (4.0..4.01).contains(&p["kicked_s"].as_f64().unwrap()),
+        "{p}"
+    );
+    assert_eq!(p["acks"]["176:0"], 2, "{p}");
+    let changes = p["mode_changes"].as_array().unwrap();
+    let modes: Vec<&str> = changes
+        .iter()
+        .map(|c| c["mode"].as_str().unwrap())
+        .collect();
+    assert_eq!(modes, ["HOLD", "OFFBOARD", "HOLD", "OFFBOARD"], "{p}");
+    let back_s = changes[3]["t_s"].as_f64().unwrap();
+    assert!(
+        back_s - 4.0 <= 1.6,
+        "back in OFFBOARD only at {back_s} s: {p}"
+    );
+    assert_eq!(p["final_offboard"], true, "{p}");
+    let c = &stats["px4_offboard"]["client"];
+    assert_eq!(c["left_offboard"], 1, "{stats}");
+    assert_eq!(c["engagements"], 2, "{stats}");
+    assert_eq!(c["disarmed"], 0, "{stats}");
+    assert_eq!(stats["px4_offboard"]["errors"], 0, "{stats}");
+    assert_eq!(stats["sim"]["errors"], 0, "{stats}");
+    // Flown back to the hover point.
+    assert!(worst.0 < 0.15, "max |z - 1.5| = {} m", worst.0);
+    assert!(worst.1 < 0.3, "max horizontal error = {} m", worst.1);
 }
