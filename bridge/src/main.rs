@@ -55,7 +55,7 @@ use outer_loop::{
     OuterConfig, OuterController, OuterInput, OuterStatus, ReferenceSample, VehicleModel,
 };
 use rig::config::{Mode, Scenario};
-use rig::exec::{CycleTimer, now_ns, pin_to_core};
+use rig::exec::{CycleTimer, now_ns};
 use rig::ipc::{Inbox, LOOP_BUFFER, Outbox, names, next_due_state, wait_for};
 use rig::msg::{
     AttitudeSetpoint, MotorCommand, NO_SEQ, ProcessKind, Stamp, VehicleState, state_flags,
@@ -269,11 +269,9 @@ fn run(args: ProcessArgs) -> Result<ExitCode> {
         );
     }
     let mode = args.mode;
-    pin_to_core(match mode {
-        Mode::Lockstep => scenario.lockstep.core,
-        Mode::Realtime => scenario.realtime.inner_core,
-    })
-    .context("pinning the bridge")?;
+    // In the inner loop's place (px4-sim, px4-inner): its core and priority.
+    rig::process::place("bridge", ProcessKind::Bridge, &scenario, mode)
+        .context("placing the bridge")?;
     let v = &scenario.vehicle;
     let map = ActuatorMap {
         law: cfg.actuator.law,
@@ -744,15 +742,9 @@ fn run_offboard(
             scenario.rates.outer_hz
         );
     }
-    pin_to_core(scenario.realtime.outer_core).context("pinning the bridge")?;
-    for note in rig::exec::setup_realtime(rig::exec::rate_monotonic_priority(
-        scenario.realtime.fifo_priority,
-        ProcessKind::Outer,
-    ))
-    .notes
-    {
-        eprintln!("bridge: realtime setup: {note}");
-    }
+    // In the outer loop's place (offboard): its core and priority.
+    rig::process::place("bridge", ProcessKind::Outer, scenario, args.mode)
+        .context("placing the bridge")?;
     let v = &scenario.vehicle;
     let map = ThrustMap {
         min_thrust_n: v.min_thrust_n(),

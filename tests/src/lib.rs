@@ -237,3 +237,39 @@ pub fn recorded_rows(run: &Path) -> usize {
     std::fs::read_to_string(run.join("trajectory.csv"))
         .map_or(0, |t| t.lines().count().saturating_sub(1))
 }
+
+/// The Python interpreter of the peer tests (`QUADRIG_PYTHON`), checked to import `module`;
+/// `None` (the test says so and passes) when it is not set, except under CI (`CI` set), where
+/// a missing peer fails the test.
+pub fn python_peer(module: &str) -> Option<String> {
+    match std::env::var("QUADRIG_PYTHON") {
+        Ok(p) if !p.is_empty() => {
+            let ok = Command::new(&p)
+                .args(["-c", &format!("import {module}")])
+                .status()
+                .is_ok_and(|s| s.success());
+            assert!(
+                ok,
+                "QUADRIG_PYTHON = {p} cannot import {module}: install .ci/requirements.txt"
+            );
+            Some(p)
+        }
+        _ => {
+            assert!(
+                std::env::var_os("CI").is_none(),
+                "CI is set but QUADRIG_PYTHON is not: the {module} peer tests must run in CI"
+            );
+            println!("QUADRIG_PYTHON not set: the {module} peer test did not run");
+            None
+        }
+    }
+}
+
+/// A UDP port free on 127.0.0.1 right now.
+pub fn free_udp_port() -> u16 {
+    std::net::UdpSocket::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port()
+}

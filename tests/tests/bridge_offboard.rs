@@ -16,39 +16,9 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 
-use e2e::{f, i, repo_root, rig, run_scenario, s, scenario, scratch, summary};
-
-fn python() -> Option<String> {
-    match std::env::var("QUADRIG_PYTHON") {
-        Ok(p) if !p.is_empty() => {
-            let ok = Command::new(&p)
-                .args(["-c", "import mavsdk_grpc"])
-                .status()
-                .is_ok_and(|s| s.success());
-            assert!(
-                ok,
-                "QUADRIG_PYTHON = {p} cannot import mavsdk_grpc: install .ci/requirements.txt"
-            );
-            Some(p)
-        }
-        _ => {
-            assert!(
-                std::env::var_os("CI").is_none(),
-                "CI is set but QUADRIG_PYTHON is not: the MAVSDK peer test must run in CI"
-            );
-            println!("QUADRIG_PYTHON not set: the MAVSDK offboard test did not run");
-            None
-        }
-    }
-}
-
-fn free_udp_port() -> u16 {
-    UdpSocket::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port()
-}
+use e2e::{
+    f, free_udp_port, i, python_peer, repo_root, rig, run_scenario, s, scenario, scratch, summary,
+};
 
 fn udp_link(bind: &str, peer: &str) -> Option<toml::Value> {
     let mut t = toml::Table::new();
@@ -102,7 +72,9 @@ fn segment(rows: &[Vec<f64>], sp: usize, value: f64) -> Option<(usize, usize)> {
 
 #[test]
 fn mavsdk_flies_attitude_setpoints_through_the_bridge() {
-    let Some(py) = python() else { return };
+    let Some(py) = python_peer("mavsdk_grpc") else {
+        return;
+    };
     // Distinct ports per test: the vehicle's socket, MAVSDK's, the ground station's, gRPC.
     let (vehicle_port, client_port) = (free_udp_port(), free_udp_port());
     let gcs = UdpSocket::bind("127.0.0.1:0").unwrap();

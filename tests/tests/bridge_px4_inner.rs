@@ -7,34 +7,13 @@
 //! fails); without it the test says so and passes.
 #![allow(clippy::unwrap_used)] // test helpers; a failed unwrap is a failed test
 
-use std::net::{TcpListener, UdpSocket};
+use std::net::TcpListener;
 use std::process::{Command, Stdio};
 use std::time::Duration;
 
-use e2e::{f, num, repo_root, run_scenario, s, scenario, scratch, summary};
-
-/// The interpreter with pymavlink, or `None` (outside CI) to skip.
-fn python() -> Option<String> {
-    match std::env::var("QUADRIG_PYTHON") {
-        Ok(p) => Some(p),
-        Err(_) => {
-            assert!(
-                std::env::var_os("CI").is_none(),
-                "CI is set but QUADRIG_PYTHON is not: the pymavlink peer tests must run in CI"
-            );
-            println!("QUADRIG_PYTHON not set: the pymavlink peer test did not run");
-            None
-        }
-    }
-}
-
-fn free_udp_port() -> u16 {
-    UdpSocket::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port()
-}
+use e2e::{
+    f, free_udp_port, num, python_peer, repo_root, run_scenario, s, scenario, scratch, summary,
+};
 
 fn hover_point() -> Option<toml::Value> {
     Some(toml::Value::Array(
@@ -135,7 +114,9 @@ fn fly(
 
 #[test]
 fn px4_as_the_inner_loop_flies_our_outer_loops_setpoints() {
-    let Some(python) = python() else { return };
+    let Some(python) = python_peer("pymavlink") else {
+        return;
+    };
     let duration_s = 10.0;
     let (p, stats, worst) = fly(&python, "px4inner", duration_s, None);
     // Lockstep: every IMU sample (250 Hz) answered.
@@ -182,7 +163,9 @@ fn px4_as_the_inner_loop_flies_our_outer_loops_setpoints() {
 
 #[test]
 fn the_bridge_puts_px4_back_into_offboard_when_it_leaves() {
-    let Some(python) = python() else { return };
+    let Some(python) = python_peer("pymavlink") else {
+        return;
+    };
     // The stand-in drops to HOLD at 4 s (it hovers level at m g there); the bridge sees it in the
     // next HEARTBEAT (1 Hz), counts it and asks for OFFBOARD again.
     let (p, stats, worst) = fly(&python, "px4kick", 10.0, Some(4.0));

@@ -11,24 +11,9 @@ use std::process::{Command, Stdio};
 use std::time::Duration;
 
 use e2e::{
-    f, num, pid_of, recorded_rows, repo_root, run_scenario, s, scenario, scratch, signal, start,
-    summary, wait_exit, wait_until,
+    f, num, pid_of, python_peer, recorded_rows, repo_root, run_scenario, s, scenario, scratch,
+    signal, start, summary, wait_exit, wait_until,
 };
-
-/// The interpreter with pymavlink, or `None` (outside CI) to skip.
-fn python() -> Option<String> {
-    match std::env::var("QUADRIG_PYTHON") {
-        Ok(p) => Some(p),
-        Err(_) => {
-            assert!(
-                std::env::var_os("CI").is_none(),
-                "CI is set but QUADRIG_PYTHON is not: the pymavlink peer tests must run in CI"
-            );
-            println!("QUADRIG_PYTHON not set: the pymavlink peer test did not run");
-            None
-        }
-    }
-}
 
 /// A px4-sim scenario of `duration_s` on a free port, and the hover peer started on it.
 fn px4_sim(python: &str, duration_s: f64) -> (String, std::process::Child) {
@@ -59,7 +44,9 @@ fn px4_sim(python: &str, duration_s: f64) -> (String, std::process::Child) {
 
 #[test]
 fn a_killed_bridge_fails_the_run_cleanly() {
-    let Some(python) = python() else { return };
+    let Some(python) = python_peer("pymavlink") else {
+        return;
+    };
     let (text, mut peer) = px4_sim(&python, 600.0);
     let dir = scratch("bridge-kill");
     let (mut child, run) = start(&dir, "bk", &text);
@@ -90,7 +77,9 @@ fn a_killed_bridge_fails_the_run_cleanly() {
 
 #[test]
 fn a_mavlink_autopilot_flies_the_plant_through_the_bridge() {
-    let Some(python) = python() else { return };
+    let Some(python) = python_peer("pymavlink") else {
+        return;
+    };
     let (text, peer) = px4_sim(&python, 6.0);
     let dir = scratch("bridge-px4-sim");
     let (r, run) = run_scenario(&dir, "px4sim", &text, &[], Duration::from_secs(180));
