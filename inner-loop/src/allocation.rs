@@ -1,7 +1,7 @@
 //! Control allocation: the inverse of the plant's mixer (eq. 2) with prioritised saturation.
 //!
 //! The plant maps squared rotor speeds to `[U1, τx, τy, τz] = M ω²`
-//! ([`plant::mixer::RotorGeometry::mixer_matrix`], rotors 1 FL CW, 2 RL CCW, 3 RR CW, 4 FR CCW,
+//! ([`rig::mixer::RotorGeometry::mixer_matrix`], rotors 1 FL CW, 2 RL CCW, 3 RR CW, 4 FR CCW,
 //! FLU body frame). [`Allocator::allocate`] inverts exactly that `M`.
 //!
 //! # Saturation policy
@@ -22,7 +22,7 @@
 //! `[ω_min, ω_max]`.
 
 use nalgebra::{Matrix4, Vector4};
-use plant::mixer::RotorGeometry;
+use rig::mixer::RotorGeometry;
 
 use crate::{Error, Result, Wrench};
 

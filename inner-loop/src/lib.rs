@@ -29,6 +29,7 @@ pub mod lqr;
 pub mod mpc;
 pub mod pd;
 pub mod riccati;
+pub mod stage;
 
 pub use controller::InnerController;
 
@@ -77,6 +78,13 @@ pub struct AttitudeModel {
 }
 
 impl AttitudeModel {
+    /// The attitude model of the rig's vehicle (`[vehicle]`).
+    pub fn of(v: &rig::vehicle::Vehicle) -> Self {
+        Self {
+            inertia_kg_m2: v.inertia(),
+        }
+    }
+
     /// The paper's vehicle (Table 1): `Ixx = Iyy = 4e-3`, `Izz = 8.4e-3` kg m².
     pub fn paper() -> Self {
         Self {

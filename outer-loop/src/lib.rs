@@ -23,6 +23,7 @@ pub mod mpc;
 pub mod pd;
 pub mod psmc;
 pub mod pso;
+pub mod stage;
 mod types;
 
 pub use config::{ConfigError, OuterConfig};

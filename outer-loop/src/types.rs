@@ -20,6 +20,16 @@ pub struct VehicleModel {
 }
 
 impl VehicleModel {
+    /// The model of the rig's vehicle: its mass, gravity and the thrust range of its rotors.
+    pub fn of(v: &rig::config::Vehicle) -> Self {
+        Self {
+            mass_kg: v.mass_kg,
+            gravity_m_s2: v.gravity_m_s2,
+            min_thrust_n: v.min_thrust_n(),
+            max_thrust_n: v.max_thrust_n(),
+        }
+    }
+
     /// Hover thrust `m g` in N.
     pub fn hover_thrust_n(&self) -> f64 {
         self.mass_kg * self.gravity_m_s2

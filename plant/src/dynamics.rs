@@ -16,82 +16,55 @@
 
 use nalgebra::{Quaternion, UnitQuaternion, Vector3};
 
-use crate::mixer::RotorGeometry;
+use rig::mixer::RotorGeometry;
+use rig::vehicle::Vehicle;
+
 use crate::{PlantError, Result};
 
-/// Physical parameters of the vehicle.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct PlantParams {
-    /// Mass \[kg\].
-    pub mass_kg: f64,
-    /// Gravitational acceleration \[m/s²\].
-    pub gravity_m_s2: f64,
-    /// Principal moments of inertia \[kg m²\].
-    pub inertia_kg_m2: Vector3<f64>,
-    /// Rotor geometry and coefficients of eq. (2).
-    pub geometry: RotorGeometry,
-    /// Rotor inertia `I_r` \[kg m²\].
-    pub rotor_inertia_kg_m2: f64,
-    /// Motor time constant \[s\]; 0 is an ideal motor.
-    pub motor_time_constant_s: f64,
-    /// Rotor speed limits \[rad/s\].
-    pub min_rotor_speed_rad_s: f64,
-    /// Rotor speed limits \[rad/s\].
-    pub max_rotor_speed_rad_s: f64,
-}
-
-impl PlantParams {
-    /// Checks that the parameters describe a vehicle that can exist and hover.
-    pub fn validate(&self) -> Result<()> {
-        let pos = |name: &'static str, v: f64| {
-            if v.is_finite() && v > 0.0 {
-                Ok(())
-            } else {
-                Err(PlantError::Parameter { name, value: v })
-            }
-        };
-        pos("mass_kg", self.mass_kg)?;
-        pos("gravity_m_s2", self.gravity_m_s2)?;
-        for v in self.inertia_kg_m2.iter() {
-            pos("inertia_kg_m2", *v)?;
+/// Checks that `v` describes a vehicle that can exist and hover (a scenario's `[vehicle]` is
+/// checked with ranges by `rig::config::Scenario::validate`; this guards hand-built ones).
+pub fn validate(v: &Vehicle) -> Result<()> {
+    let pos = |name: &'static str, v: f64| {
+        if v.is_finite() && v > 0.0 {
+            Ok(())
+        } else {
+            Err(PlantError::Parameter { name, value: v })
         }
-        pos("arm_length_m", self.geometry.arm_length_m)?;
-        pos("thrust_coeff_n_s2", self.geometry.thrust_coeff_n_s2)?;
-        pos("drag_coeff_nm_s2", self.geometry.drag_coeff_nm_s2)?;
-        if !(self.rotor_inertia_kg_m2 >= 0.0 && self.rotor_inertia_kg_m2.is_finite()) {
-            return Err(PlantError::Parameter {
-                name: "rotor_inertia_kg_m2",
-                value: self.rotor_inertia_kg_m2,
-            });
-        }
-        if !(self.motor_time_constant_s >= 0.0 && self.motor_time_constant_s.is_finite()) {
-            return Err(PlantError::Parameter {
-                name: "motor_time_constant_s",
-                value: self.motor_time_constant_s,
-            });
-        }
-        if !(self.min_rotor_speed_rad_s >= 0.0
-            && self.min_rotor_speed_rad_s < self.max_rotor_speed_rad_s)
-        {
-            return Err(PlantError::Parameter {
-                name: "min_rotor_speed_rad_s",
-                value: self.min_rotor_speed_rad_s,
-            });
-        }
-        let max_thrust = 4.0 * self.geometry.thrust_coeff_n_s2 * self.max_rotor_speed_rad_s.powi(2);
-        if max_thrust <= self.mass_kg * self.gravity_m_s2 {
-            return Err(PlantError::CannotHover {
-                max_thrust_n: max_thrust,
-                weight_n: self.mass_kg * self.gravity_m_s2,
-            });
-        }
-        Ok(())
+    };
+    pos("mass_kg", v.mass_kg)?;
+    pos("gravity_m_s2", v.gravity_m_s2)?;
+    for i in v.inertia_kg_m2 {
+        pos("inertia_kg_m2", i)?;
     }
-
-    /// Rotor speed at which the rotors carry the weight \[rad/s\].
-    pub fn hover_rotor_speed_rad_s(&self) -> f64 {
-        (self.mass_kg * self.gravity_m_s2 / (4.0 * self.geometry.thrust_coeff_n_s2)).sqrt()
+    pos("arm_length_m", v.arm_length_m)?;
+    pos("thrust_coeff_n_s2", v.thrust_coeff_n_s2)?;
+    pos("drag_coeff_nm_s2", v.drag_coeff_nm_s2)?;
+    if !(v.rotor_inertia_kg_m2 >= 0.0 && v.rotor_inertia_kg_m2.is_finite()) {
+        return Err(PlantError::Parameter {
+            name: "rotor_inertia_kg_m2",
+            value: v.rotor_inertia_kg_m2,
+        });
     }
+    if !(v.motor_time_constant_s >= 0.0 && v.motor_time_constant_s.is_finite()) {
+        return Err(PlantError::Parameter {
+            name: "motor_time_constant_s",
+            value: v.motor_time_constant_s,
+        });
+    }
+    if !(v.min_rotor_speed_rad_s >= 0.0 && v.min_rotor_speed_rad_s < v.max_rotor_speed_rad_s) {
+        return Err(PlantError::Parameter {
+            name: "min_rotor_speed_rad_s",
+            value: v.min_rotor_speed_rad_s,
+        });
+    }
+    let max_thrust = v.max_thrust_n();
+    if max_thrust <= v.hover_thrust_n() {
+        return Err(PlantError::CannotHover {
+            max_thrust_n: max_thrust,
+            weight_n: v.hover_thrust_n(),
+        });
+    }
+    Ok(())
 }
 
 /// Harmonic wind forces `F_i(t) = A_i sin(2π f_i t + φ_i)` in the world frame (Table 3).
@@ -190,7 +163,10 @@ pub struct StepInfo {
 /// The quadrotor simulation. Pure: time and the command come in as arguments.
 #[derive(Debug, Clone)]
 pub struct Plant {
-    params: PlantParams,
+    params: Vehicle,
+    /// `params`' rotor geometry and inertia, as the integration uses them.
+    geometry: RotorGeometry,
+    inertia: Vector3<f64>,
     wind: Wind,
     state: PlantState,
     on_ground: bool,
@@ -198,8 +174,8 @@ pub struct Plant {
 
 impl Plant {
     /// A plant in `initial`, with wind `wind`.
-    pub fn new(params: PlantParams, wind: Wind, initial: PlantState) -> Result<Self> {
-        params.validate()?;
+    pub fn new(params: Vehicle, wind: Wind, initial: PlantState) -> Result<Self> {
+        validate(&params)?;
         if initial.position_m[2] < 0.0 {
             return Err(PlantError::Parameter {
                 name: "initial z (below the ground)",
@@ -208,6 +184,8 @@ impl Plant {
         }
         let on_ground = initial.position_m[2] <= 0.0;
         Ok(Self {
+            geometry: params.rotor_geometry(),
+            inertia: params.inertia(),
             params,
             wind,
             state: initial,
@@ -220,8 +198,8 @@ impl Plant {
         &self.state
     }
 
-    /// Parameters.
-    pub fn params(&self) -> &PlantParams {
+    /// The vehicle it simulates.
+    pub fn params(&self) -> &Vehicle {
         &self.params
     }
 
@@ -298,7 +276,7 @@ impl Plant {
     }
 
     fn lift_below_weight(&self, x: &Raw) -> bool {
-        let (u1, _) = self.params.geometry.wrench_from_speeds(&x.rotor);
+        let (u1, _) = self.geometry.wrench_from_speeds(&x.rotor);
         let up = UnitQuaternion::new_normalize(x.q) * Vector3::z();
         u1 * up.z <= self.params.mass_kg * self.params.gravity_m_s2
     }
@@ -306,7 +284,7 @@ impl Plant {
     fn deriv(&self, x: &Raw, command: &[f64; 4], t_s: f64) -> Deriv {
         let p = &self.params;
         let q = UnitQuaternion::new_normalize(x.q);
-        let (u1, torque) = p.geometry.wrench_from_speeds(&x.rotor);
+        let (u1, torque) = self.geometry.wrench_from_speeds(&x.rotor);
         let thrust_world = q * Vector3::new(0.0, 0.0, u1);
         let mut dv = (thrust_world + self.wind.force_n(t_s)) / p.mass_kg
             - Vector3::new(0.0, 0.0, p.gravity_m_s2);
@@ -317,7 +295,7 @@ impl Plant {
             dp = Vector3::zeros();
         }
         let w = x.w;
-        let i = p.inertia_kg_m2;
+        let i = self.inertia;
         let iw = i.component_mul(&w);
         let omega_sum = RotorGeometry::omega_sum(&x.rotor);
         let gyro = Vector3::new(w.y, -w.x, 0.0) * (p.rotor_inertia_kg_m2 * omega_sum);
@@ -343,16 +321,14 @@ impl Plant {
 mod tests {
     use super::*;
 
-    fn params() -> PlantParams {
-        PlantParams {
+    fn params() -> Vehicle {
+        Vehicle {
             mass_kg: 1.0,
             gravity_m_s2: 9.8,
-            inertia_kg_m2: Vector3::new(4e-3, 4e-3, 8.4e-3),
-            geometry: RotorGeometry {
-                arm_length_m: 0.2,
-                thrust_coeff_n_s2: 2.72e-5,
-                drag_coeff_nm_s2: 1.0e-6,
-            },
+            inertia_kg_m2: [4e-3, 4e-3, 8.4e-3],
+            arm_length_m: 0.2,
+            thrust_coeff_n_s2: 2.72e-5,
+            drag_coeff_nm_s2: 1.0e-6,
             rotor_inertia_kg_m2: 6e-5,
             motor_time_constant_s: 0.005,
             min_rotor_speed_rad_s: 0.0,
@@ -412,7 +388,7 @@ mod tests {
         p.gravity_m_s2 = 9.8;
         let (hi, lo) = (320.0, 300.0);
         let cmd = [hi, hi, lo, lo];
-        let (_, tau) = p.geometry.wrench_from_speeds(&cmd);
+        let (_, tau) = p.rotor_geometry().wrench_from_speeds(&cmd);
         let mut plant = Plant::new(p, Wind::calm(), at(50.0, hi)).unwrap();
         let t = 0.2;
         for k in 0..200 {

@@ -4,10 +4,12 @@
 #![warn(missing_docs)]
 
 pub mod dynamics;
-pub mod mixer;
+pub use rig::mixer;
 pub mod scenario;
+pub mod stage;
 
-pub use dynamics::{Plant, PlantParams, PlantState, StepInfo, Wind};
+pub use dynamics::{Plant, PlantState, StepInfo, Wind};
+pub use rig::vehicle::Vehicle;
 
 /// Errors of the plant library.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]

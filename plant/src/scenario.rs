@@ -3,33 +3,18 @@
 
 use nalgebra::{UnitQuaternion, Vector3};
 use rig::config::Scenario;
+use rig::mixer::RotorGeometry;
 
-use crate::mixer::RotorGeometry;
-use crate::{Plant, PlantParams, PlantState, Result, Wind};
+use crate::{Plant, PlantState, Result, Vehicle, Wind};
 
-/// Physical parameters from `[vehicle]`.
-pub fn params<O, I>(s: &Scenario<O, I>) -> PlantParams {
-    let v = &s.vehicle;
-    PlantParams {
-        mass_kg: v.mass_kg,
-        gravity_m_s2: v.gravity_m_s2,
-        inertia_kg_m2: Vector3::from(v.inertia_kg_m2),
-        geometry: geometry(s),
-        rotor_inertia_kg_m2: v.rotor_inertia_kg_m2,
-        motor_time_constant_s: v.motor_time_constant_s,
-        min_rotor_speed_rad_s: v.min_rotor_speed_rad_s,
-        max_rotor_speed_rad_s: v.max_rotor_speed_rad_s,
-    }
+/// The vehicle of `[vehicle]`.
+pub fn params<O, I>(s: &Scenario<O, I>) -> Vehicle {
+    s.vehicle
 }
 
 /// Rotor geometry from `[vehicle]` (also the inner loop's allocation).
 pub fn geometry<O, I>(s: &Scenario<O, I>) -> RotorGeometry {
-    let v = &s.vehicle;
-    RotorGeometry {
-        arm_length_m: v.arm_length_m,
-        thrust_coeff_n_s2: v.thrust_coeff_n_s2,
-        drag_coeff_nm_s2: v.drag_coeff_nm_s2,
-    }
+    s.vehicle.rotor_geometry()
 }
 
 /// State at t = 0 from `[initial]` (body rates zero).

@@ -13,6 +13,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::error::{ConfigError, Result, RigError};
 use crate::msg::{AttitudeSetpoint, MotorCommand, ProcessKind, VehicleState};
+pub use crate::vehicle::Vehicle;
 
 /// Timing mode of a run.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -160,47 +161,6 @@ pub struct LockstepConfig {
     pub supervisor_core: usize,
     /// A loop that has not answered within this time aborts the run \[ms\], [10, 600000].
     pub answer_timeout_ms: u64,
-}
-
-/// `[vehicle]`: paper Table 1 plus the parameters the paper leaves open (see README).
-#[derive(Debug, Clone, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct Vehicle {
-    /// Mass \[kg\], (0, 100].
-    pub mass_kg: f64,
-    /// Gravitational acceleration \[m/s²\], (0, 20].
-    pub gravity_m_s2: f64,
-    /// Principal moments of inertia `[Ixx, Iyy, Izz]` \[kg m²\], each > 0.
-    pub inertia_kg_m2: [f64; 3],
-    /// Rotor axis to centre of mass, `l` of eq. (2) \[m\], (0, 5].
-    pub arm_length_m: f64,
-    /// Thrust coefficient `b` of eq. (2) \[N s²\], > 0.
-    pub thrust_coeff_n_s2: f64,
-    /// Yaw drag coefficient `d` of eq. (2) \[N m s²\], > 0.
-    pub drag_coeff_nm_s2: f64,
-    /// Rotor inertia `I_r` of eq. (1) \[kg m²\], ≥ 0.
-    pub rotor_inertia_kg_m2: f64,
-    /// First-order motor time constant \[s\], [0, 1]; 0 means an ideal motor.
-    pub motor_time_constant_s: f64,
-    /// Lowest rotor speed \[rad/s\], ≥ 0.
-    pub min_rotor_speed_rad_s: f64,
-    /// Highest rotor speed \[rad/s\], above the hover speed.
-    pub max_rotor_speed_rad_s: f64,
-}
-
-impl Vehicle {
-    /// Rotor speed at which the four rotors carry the weight \[rad/s\].
-    pub fn hover_rotor_speed_rad_s(&self) -> f64 {
-        (self.mass_kg * self.gravity_m_s2 / (4.0 * self.thrust_coeff_n_s2)).sqrt()
-    }
-    /// Largest collective thrust \[N\].
-    pub fn max_thrust_n(&self) -> f64 {
-        4.0 * self.thrust_coeff_n_s2 * self.max_rotor_speed_rad_s.powi(2)
-    }
-    /// Smallest collective thrust \[N\].
-    pub fn min_thrust_n(&self) -> f64 {
-        4.0 * self.thrust_coeff_n_s2 * self.min_rotor_speed_rad_s.powi(2)
-    }
 }
 
 /// `[initial]`
@@ -493,6 +453,16 @@ impl<O, I> Scenario<O, I> {
                 "rates.outer_hz",
                 rt.outer_hz,
                 "a rate > 0 that divides rates.plant_hz and is at most rates.inner_hz",
+            ));
+        }
+        if !rt.inner_hz.is_multiple_of(rt.outer_hz) {
+            // The inner loop reads a setpoint on its own ticks only: with an outer period that is
+            // not a whole number of inner periods, which setpoint an inner tick sees depends on
+            // how the processes happen to be scheduled, and lockstep runs are not repeatable.
+            return Err(bad(
+                "rates.outer_hz",
+                rt.outer_hz,
+                "a rate that divides rates.inner_hz (the outer period a whole number of inner periods)",
             ));
         }
         let steps = r.duration_s * f64::from(rt.plant_hz);
@@ -890,6 +860,23 @@ fault = "nan-output"
         ] {
             assert!(with(extra).is_err(), "{extra}");
         }
+    }
+
+    #[test]
+    fn an_outer_period_that_is_not_a_whole_number_of_inner_periods_is_refused() {
+        // GIVEN plant 1000 Hz, inner 500 Hz, outer 200 Hz: every rate divides the plant's, but
+        // an outer tick (every 5 plant steps) falls between inner ticks (every 2)
+        let text = shipped().replace("outer_hz = 50", "outer_hz = 200");
+        assert!(text.contains("outer_hz = 200") && text.contains("inner_hz = 500"));
+        let s: Any = parse(&text, Path::new("t.toml")).unwrap();
+        // THEN validation names the key and says why
+        let e = s.validate().unwrap_err();
+        assert_eq!(e.key, "rates.outer_hz");
+        assert!(e.allowed.contains("divides rates.inner_hz"), "{e}");
+        // while 100 Hz (5 inner periods) is fine
+        let text = shipped().replace("outer_hz = 50", "outer_hz = 100");
+        let s: Any = parse(&text, Path::new("t.toml")).unwrap();
+        assert!(s.validate().is_ok());
     }
 
     #[test]

@@ -7,9 +7,12 @@ pub mod error;
 pub mod exec;
 pub mod ipc;
 pub mod metrics;
+pub mod mixer;
 pub mod msg;
 pub mod process;
 pub mod reference;
+pub mod stage;
 pub mod stats;
+pub mod vehicle;
 
 pub use error::{ConfigError, Result, RigError};

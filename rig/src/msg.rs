@@ -107,7 +107,7 @@ pub struct AttitudeSetpoint {
     pub reference_speed_m_s: f64,
     /// Which outer controller ran (`outer_loop::OuterVariant::as_u32`).
     pub controller: u32,
-    /// Outcome of this step (`outer_loop::OuterStatus` as u32: 0 ok, 1 solver fallback, 2 non-finite).
+    /// Outcome of this step: a [`SetpointStatus`] as u32.
     pub status: u32,
     /// Compute time of this step \[ns\].
     pub compute_ns: u64,
@@ -142,7 +142,7 @@ pub struct MotorCommand {
     pub setpoint_source_publish_ns: u64,
     /// Which inner controller ran (`inner_loop::InnerVariant::as_u32`).
     pub controller: u32,
-    /// Outcome of this step (0 ok, 1 solver fallback, 2 non-finite, 3 stale setpoint).
+    /// Outcome of this step: a [`CommandStatus`] as u32.
     pub status: u32,
     /// Compute time of this step \[ns\].
     pub compute_ns: u64,
@@ -156,6 +156,87 @@ impl MotorCommand {
         self
     }
 }
+
+/// Outcome of one motor command ([`MotorCommand::status`]), whoever computed it: one code
+/// space for the inner loop and the bridge, so a code means one thing in every run.
+#[repr(u32)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum CommandStatus {
+    /// Computed from a setpoint in force (or, from the bridge, PX4's answer to this state).
+    Ok = 0,
+    /// The inner loop's solver failed and its fallback law ran.
+    SolverFallback = 1,
+    /// The inner loop saw a non-finite value and held a safe output.
+    NonFinite = 2,
+    /// No fresh setpoint: the inner loop's failsafe (level attitude, hover thrust).
+    NoSetpoint = 3,
+    /// The bridge: PX4 did not answer this state in time; the last outputs are repeated.
+    NoAnswer = 4,
+    /// The bridge: PX4 has not answered yet (start-up).
+    WaitingForPx4 = 5,
+}
+
+/// Outcome of one attitude setpoint ([`AttitudeSetpoint::status`]), whoever computed it: the
+/// outer loop or the bridge in mode `offboard`.
+#[repr(u32)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum SetpointStatus {
+    /// The outer loop's controller stepped cleanly, or (offboard) the client's attitude target.
+    Ok = 0,
+    /// The outer loop's solver failed and its fallback law ran.
+    SolverFallback = 1,
+    /// The outer loop saw a non-finite value and held a safe output.
+    NonFinite = 2,
+    /// Offboard: disarmed or MANUAL, a level setpoint at minimum thrust.
+    Idle = 4,
+    /// Offboard: our outer-loop controller on the client's position target.
+    Position = 5,
+    /// Offboard: as [`SetpointStatus::Position`], but the controller fell back or saw a
+    /// non-finite value.
+    PositionFallback = 6,
+}
+
+macro_rules! wire_enum {
+    ($t:ty, [$($v:ident),*]) => {
+        impl $t {
+            /// Every value, in code order.
+            pub const ALL: &'static [$t] = &[$(<$t>::$v),*];
+
+            /// The wire code.
+            pub fn code(self) -> u32 {
+                self as u32
+            }
+
+            /// Decodes a wire code (`None` for a code no one writes).
+            pub fn from_code(code: u32) -> Option<Self> {
+                Self::ALL.iter().copied().find(|s| s.code() == code)
+            }
+        }
+    };
+}
+
+wire_enum!(
+    CommandStatus,
+    [
+        Ok,
+        SolverFallback,
+        NonFinite,
+        NoSetpoint,
+        NoAnswer,
+        WaitingForPx4
+    ]
+);
+wire_enum!(
+    SetpointStatus,
+    [
+        Ok,
+        SolverFallback,
+        NonFinite,
+        Idle,
+        Position,
+        PositionFallback
+    ]
+);
 
 /// Which process a [`ProcessStatus`] describes.
 /// In configs it is spelled as [`ProcessKind::name`].
@@ -301,4 +382,41 @@ pub struct RunControl {
     pub reserved: u32,
     /// Realtime mode: the common epoch of every process's cycle grid [ns, CLOCK_MONOTONIC].
     pub epoch_ns: u64,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::collections::HashSet;
+
+    #[test]
+    fn every_command_status_has_its_own_code() {
+        // GIVEN every outcome the inner loop and the bridge report
+        let codes: HashSet<u32> = CommandStatus::ALL.iter().map(|s| s.code()).collect();
+        // THEN no two share a code, and each code decodes to its outcome
+        assert_eq!(codes.len(), CommandStatus::ALL.len());
+        for s in CommandStatus::ALL {
+            assert_eq!(CommandStatus::from_code(s.code()), Some(*s));
+        }
+        // The bridge's "no answer" and "waiting for PX4" are not the inner loop's solver
+        // fallback and stale setpoint (they were codes 1 and 3 of both).
+        assert_ne!(
+            CommandStatus::NoAnswer.code(),
+            CommandStatus::SolverFallback.code()
+        );
+        assert_ne!(
+            CommandStatus::WaitingForPx4.code(),
+            CommandStatus::NoSetpoint.code()
+        );
+        assert_eq!(CommandStatus::from_code(99), None);
+    }
+
+    #[test]
+    fn every_setpoint_status_has_its_own_code() {
+        let codes: HashSet<u32> = SetpointStatus::ALL.iter().map(|s| s.code()).collect();
+        assert_eq!(codes.len(), SetpointStatus::ALL.len());
+        for s in SetpointStatus::ALL {
+            assert_eq!(SetpointStatus::from_code(s.code()), Some(*s));
+        }
+    }
 }

@@ -300,3 +300,30 @@ impl Process {
         })
     }
 }
+
+/// The end of a process's `main`: the exit code `result` carries, or `FAILURE` with the error
+/// logged under `name` (setup errors; errors while cycling were reported by the executor).
+pub fn exit<E: std::fmt::Display>(
+    name: &str,
+    result: std::result::Result<std::process::ExitCode, E>,
+) -> std::process::ExitCode {
+    match result {
+        Ok(code) => code,
+        Err(e) => {
+            eprintln!("{name}: error: {e:#}");
+            std::process::ExitCode::FAILURE
+        }
+    }
+}
+
+/// The start of a process in its own role: loads the scenario `args` names and [`place`]s the
+/// process as `kind`.
+pub fn load_and_place<O, I>(kind: ProcessKind, args: &ProcessArgs) -> Result<Scenario<O, I>>
+where
+    O: serde::de::DeserializeOwned,
+    I: serde::de::DeserializeOwned,
+{
+    let s = crate::config::load(&args.config)?;
+    place(kind.name(), kind, &s, args.mode)?;
+    Ok(s)
+}

@@ -115,7 +115,8 @@ pub struct Miss {
 /// Statistics of one process's cycles.
 #[derive(Debug, Clone, Default)]
 pub struct CycleStats {
-    /// Cycles run.
+    /// Cycles due: the cycles run and, in realtime, the ones the timer skipped (so that every
+    /// miss rate has the same denominator).
     pub cycles: u64,
     /// Cycles whose work ended after the period, or that started later than the tolerance.
     pub deadline_misses: u64,
@@ -144,6 +145,21 @@ pub struct CycleStats {
     /// Index of the cycle expected next (realtime), to notice skipped cycles; `None` before
     /// the first cycle (a restarted process joins the grid at a later index).
     next_cycle: Option<u64>,
+}
+
+/// The times of one realtime cycle, for [`CycleStats::record_realtime_cycle`] \[ns\].
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct RealtimeCycle {
+    /// Cycle index on the timer's grid.
+    pub cycle: u64,
+    /// When it was due.
+    pub scheduled_ns: u64,
+    /// When it started.
+    pub started_ns: u64,
+    /// When its work ended.
+    pub ended_ns: u64,
+    /// Time it spent waiting for a peer (not compute).
+    pub waited_ns: u64,
 }
 
 /// At most this many individual misses are kept per process.
@@ -181,7 +197,7 @@ impl CycleStats {
 
     /// Records a realtime cycle due at `scheduled_ns` with period `period_ns`, started at
     /// `started_ns` and finished at `ended_ns`; returns true if it is a deadline miss. Cycle
-    /// indices between the previous cycle and this one were skipped: each is a miss.
+    /// indices between the previous cycle and this one were skipped: each is a miss and a cycle.
     pub fn record_realtime(
         &mut self,
         cycle: u64,
@@ -191,7 +207,33 @@ impl CycleStats {
         period_ns: u64,
         start_tolerance_ns: u64,
     ) -> bool {
+        let timing = RealtimeCycle {
+            cycle,
+            scheduled_ns,
+            started_ns,
+            ended_ns,
+            waited_ns: 0,
+        };
+        self.record_realtime_cycle(&timing, period_ns, start_tolerance_ns)
+    }
+
+    /// As [`CycleStats::record_realtime`], for a cycle that spent `t.waited_ns` of its time
+    /// waiting for a peer: the wait counts against the deadline but not as compute.
+    pub fn record_realtime_cycle(
+        &mut self,
+        t: &RealtimeCycle,
+        period_ns: u64,
+        start_tolerance_ns: u64,
+    ) -> bool {
+        let RealtimeCycle {
+            cycle,
+            scheduled_ns,
+            started_ns,
+            ended_ns,
+            waited_ns,
+        } = *t;
         for skipped in self.next_cycle.unwrap_or(cycle)..cycle {
+            self.cycles += 1;
             self.skipped_cycles += 1;
             self.keep(Miss {
                 cycle: skipped,
@@ -205,7 +247,11 @@ impl CycleStats {
         self.cycles += 1;
         let late = started_ns.saturating_sub(scheduled_ns);
         self.lateness.record(late);
-        self.compute.record(ended_ns.saturating_sub(started_ns));
+        self.compute.record(
+            ended_ns
+                .saturating_sub(started_ns)
+                .saturating_sub(waited_ns),
+        );
         let late_start = late > start_tolerance_ns;
         let overrun = ended_ns > scheduled_ns + period_ns;
         if late_start {
@@ -287,11 +333,33 @@ mod tests {
             let sched = k * period;
             s.record_realtime(k, sched, sched + 10, sched + 100, period, 200_000);
         }
-        assert_eq!(s.cycles, 4);
+        // Four cycles ran and two were skipped: six were due, two of them missed (one
+        // denominator for every rate).
+        assert_eq!(s.cycles, 6);
         assert_eq!(s.skipped_cycles, 2);
         assert_eq!(s.deadline_misses, 2);
         let skipped: Vec<_> = s.misses.iter().map(|m| (m.cycle, m.scheduled_ns)).collect();
         assert_eq!(skipped, vec![(9, 9 * period), (10, 10 * period)]);
         assert!(s.misses.iter().all(|m| m.kind == MissKind::Skipped));
+        assert_eq!(
+            s.compute.len(),
+            4,
+            "only the cycles that ran have a compute time"
+        );
+    }
+
+    #[test]
+    fn a_wait_for_a_peer_is_not_compute() {
+        let mut s = CycleStats::default();
+        let t = RealtimeCycle {
+            cycle: 0,
+            scheduled_ns: 0,
+            started_ns: 10_000,
+            ended_ns: 510_000,
+            waited_ns: 400_000,
+        };
+        assert!(!s.record_realtime_cycle(&t, 1_000_000, 200_000));
+        let c = s.compute.percentiles();
+        assert!((99_900..=100_100).contains(&c.max_ns), "{c:?}");
     }
 }

@@ -38,22 +38,11 @@ fn fly(s: &FullScenario, outer_cfg: &OuterConfig, inner_cfg: &InnerConfig) -> Re
     let mut plant = plant::scenario::plant(s)?;
     let outer_dt = 1.0 / f64::from(s.rates.outer_hz);
     let inner_dt = 1.0 / f64::from(s.rates.inner_hz);
-    let model = VehicleModel {
-        mass_kg: v.mass_kg,
-        gravity_m_s2: v.gravity_m_s2,
-        min_thrust_n: v.min_thrust_n(),
-        max_thrust_n: v.max_thrust_n(),
-    };
+    let model = VehicleModel::of(v);
     let mut outer =
         OuterController::new(outer_cfg, &model, outer_dt).context("outer controller")?;
-    let mut inner = InnerController::new(
-        inner_cfg,
-        &AttitudeModel {
-            inertia_kg_m2: Vector3::from(v.inertia_kg_m2),
-        },
-        inner_dt,
-    )
-    .context("inner controller")?;
+    let mut inner = InnerController::new(inner_cfg, &AttitudeModel::of(v), inner_dt)
+        .context("inner controller")?;
     let alloc = Allocator::new(&geometry, v.min_rotor_speed_rad_s, v.max_rotor_speed_rad_s)?;
     let dt = s.rates.plant_period_ns() as f64 * 1e-9;
     let (ri, ro) = (s.rates.inner_ratio(), s.rates.outer_ratio());
@@ -248,9 +237,7 @@ pub fn controllers(s: &FullScenario) -> Result<Value> {
         let f = fly(s, &outer_pd, &cfg)?;
         let name = inner_loop::InnerController::new(
             &cfg,
-            &AttitudeModel {
-                inertia_kg_m2: Vector3::from(s.vehicle.inertia_kg_m2),
-            },
+            &AttitudeModel::of(&s.vehicle),
             1.0 / f64::from(s.rates.inner_hz),
         )?
         .variant()

@@ -146,12 +146,7 @@ fn build_and_step(text: &str) {
     };
     let inner_dt = 1.0 / f64::from(s.rates.inner_hz);
     let outer_dt = 1.0 / f64::from(s.rates.outer_hz);
-    let model = VehicleModel {
-        mass_kg: v.mass_kg,
-        gravity_m_s2: v.gravity_m_s2,
-        min_thrust_n: v.min_thrust_n(),
-        max_thrust_n: v.max_thrust_n(),
-    };
+    let model = VehicleModel::of(v);
     let st = *plant.state();
     if let Ok(mut outer) = OuterController::new(&s.outer, &model, outer_dt) {
         let preview: Vec<ReferenceSample> = (0..outer.preview_len().max(1))
@@ -175,9 +170,7 @@ fn build_and_step(text: &str) {
             outer_dt,
         );
     }
-    let attitude_model = AttitudeModel {
-        inertia_kg_m2: Vector3::from(v.inertia_kg_m2),
-    };
+    let attitude_model = AttitudeModel::of(v);
     let geometry = plant::scenario::geometry(&s);
     if let (Ok(mut inner), Ok(alloc)) = (
         InnerController::new(&s.inner, &attitude_model, inner_dt),

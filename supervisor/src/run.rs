@@ -893,8 +893,12 @@ fn print_summary(s: &Value, run_dir: &Path) {
         f(&t["mae_after_5s_m"]["y"]),
         f(&t["mae_after_5s_m"]["z"]),
     );
-    for name in ["plant", "inner-loop", "outer-loop"] {
+    for name in ProcessKind::ALL.map(ProcessKind::name) {
+        // Only the processes that ran (in px4-sim the bridge stands in for the inner loop).
         let p = &s["timing"][name];
+        if p.is_null() {
+            continue;
+        }
         let _ = writeln!(
             out,
             "{name:<11} cycles {:>6}  misses {:>4}  compute p50 {:.1} us  p99 {:.1} us  max {:.1} us",

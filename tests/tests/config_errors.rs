@@ -75,6 +75,21 @@ fn a_rate_that_does_not_divide_the_plant_rate_is_rejected() {
 }
 
 #[test]
+fn an_outer_period_between_inner_ticks_is_rejected() {
+    // Plant 1000 / inner 500 / outer 200 Hz: every rate divides the plant's, but an outer tick
+    // falls between two inner ticks, so lockstep runs were not repeatable.
+    let (ok, err) = check(
+        &scenario("helix-calm.toml", &[("rates.outer_hz", i(200))]),
+        "outer-rate",
+    );
+    assert!(!ok, "rig check accepted outer 200 Hz with inner 500 Hz");
+    assert!(
+        err.contains("rates.outer_hz") && err.contains("divides rates.inner_hz"),
+        "{err}"
+    );
+}
+
+#[test]
 fn a_vehicle_that_cannot_hover_is_rejected() {
     let (ok, err) = check(
         &scenario(

@@ -83,3 +83,57 @@ fn pd_flies_the_helix_and_two_runs_are_byte_identical() {
         assert!(run_a.join(file).is_file(), "{file} missing");
     }
 }
+
+/// A short PD–PD lockstep run with `inject` (a TOML array, may be empty); the run directory.
+fn short_pd_run(name: &str, inject: &str) -> std::path::PathBuf {
+    let dir = scratch(name);
+    let inject: toml::Table = format!("inject = [{inject}]").parse().unwrap();
+    let text = scenario(
+        "helix-calm.toml",
+        &[
+            ("run.duration_s", f(2.0)),
+            ("outer.controller", s("pd")),
+            ("inner.controller", s("pd")),
+            ("inject", Some(inject["inject"].clone())),
+        ],
+    );
+    let (r, run) = run_scenario(&dir, "a", &text, &[], WATCHDOG);
+    assert!(r.output.status.success(), "run failed:\n{}", r.stderr());
+    run
+}
+
+/// The count of values in histogram `name` of `process` in `histograms.json`.
+fn histogram_count(run: &std::path::Path, process: &str, name: &str) -> u64 {
+    let text = std::fs::read_to_string(run.join("histograms.json")).unwrap();
+    let h: serde_json::Value = serde_json::from_str(&text).unwrap();
+    h[process][name]
+        .as_array()
+        .map_or(0, |b| b.iter().map(|b| b[1].as_u64().unwrap()).sum())
+}
+
+#[test]
+fn lockstep_setpoint_hops_are_recorded() {
+    // GIVEN a 2 s lockstep run: the outer loop publishes 100 setpoints (50 Hz), the inner
+    // loop receives every one of them
+    let run = short_pd_run("setpoint-hop", "");
+    // THEN the inner loop's setpoint hop histogram holds one sample per setpoint received
+    // (it used to be swapped out and back around every step, so it stayed empty)
+    let n = histogram_count(&run, "inner-loop", "setpoint_hop");
+    assert!((100..=101).contains(&n), "{n} setpoint hops");
+}
+
+#[test]
+fn the_plant_compute_time_excludes_its_wait_for_the_inner_loop() {
+    // GIVEN an inner-loop cycle made 40 ms long while the plant waits for its command
+    let run = short_pd_run(
+        "plant-compute",
+        r#"{ process = "inner-loop", cycle = 100, fault = "overrun", busy_us = 40000 }"#,
+    );
+    let sum = summary(&run);
+    // THEN the inner loop's compute shows it ...
+    let inner_max = num(&sum, "/timing/inner-loop/compute_us/max");
+    assert!(inner_max >= 40_000.0, "inner compute max {inner_max} us");
+    // ... and the plant's does not: its compute is its own step, not the wait
+    let plant_max = num(&sum, "/timing/plant/compute_us/max");
+    assert!(plant_max < 20_000.0, "plant compute max {plant_max} us");
+}

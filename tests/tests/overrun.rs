@@ -113,9 +113,11 @@ fn injected_overruns_are_counted_exactly() {
         .iter()
         .map(|b| b[1].as_u64().unwrap())
         .sum();
+    // Cycles count the skipped ones too (one denominator for every miss rate); only the cycles
+    // that ran have a compute time.
     assert_eq!(
         inner_compute as f64,
-        num(&sum, "/timing/inner-loop/cycles"),
-        "one compute sample per inner cycle"
+        num(&sum, "/timing/inner-loop/cycles") - num(&sum, "/timing/inner-loop/skipped_cycles"),
+        "one compute sample per inner cycle run"
     );
 }

@@ -1,0 +1,657 @@
+//! The one cycle every process runs, written once. A stage provides only its step; the
+//! executor owns the rest: lockstep waits, the realtime timer, `dt` from the simulation stamps
+//! and its clamp, hop / input-age / compute statistics (compute without the waits), fault
+//! injection, publish and wake, status reports and the finish.
+//!
+//! Two shapes, after PX4's `ModuleBase` + `ScheduledWorkItem` (a module writes only its
+//! `Run()`) and copper-rs's `CuTask` (`process(input, output)`; the runtime schedules and
+//! times it):
+//!
+//! - a **loop** ([`Stage`], run by [`Executor::serve`]) answers plant states on its grid
+//!   (every `ratio` plant steps): the inner loop, the outer loop and the bridge's modes. In
+//!   lockstep it waits for the due state (and, where it reads setpoints, for the setpoint the
+//!   outer loop computes from that state when the outer loop is due too); in realtime it wakes
+//!   on its timer and takes the newest inputs.
+//! - the **clock** ([`Source`], run by [`Executor::serve_source`]): the plant publishes state
+//!   `k`, wakes the loops due at `k`, waits for the inner loop's answer where it is due (lockstep:
+//!   always; realtime: within `realtime.plant_command_wait_us`) and integrates one step.
+//!
+//! Adding a stage: implement [`Stage`] (or [`Source`]), open its ports with a [`LoopPorts`]
+//! constructor, pick its [`Schedule`] and call [`Executor::serve`]; the main stays a few lines.
+
+use std::path::Path;
+use std::process::ExitCode;
+use std::time::Duration;
+
+use crate::config::{Injector, Mode, Poison, Scenario};
+use crate::error::{Result, RigError};
+use crate::exec::{CycleTimer, Tick, now_ns, sleep_until_ns, spin_for_ns};
+use crate::ipc::{
+    Inbox, LOOP_BUFFER, Outbox, PLANT_WAIT_FACTOR, Payload, Wake, names, next_due_state,
+    open_notifier, wait_for,
+};
+use crate::msg::{AttitudeSetpoint, MotorCommand, ProcessKind, Stamp, VehicleState, state_flags};
+use crate::process::Process;
+use crate::stats::{CycleStats, RealtimeCycle};
+
+/// How long a process waits for the supervisor's start command.
+const START_TIMEOUT: Duration = Duration::from_secs(60);
+
+/// Poll interval of the plant's realtime command wait \[ns\]. The wait polls with short
+/// absolute sleeps: an iceoryx2 event wait times out through `SO_RCVTIMEO`, which the kernel
+/// rounds up to a whole jiffy (measured: a 300 µs wait took 1.1 ms).
+const COMMAND_POLL_NS: u64 = 5_000;
+
+/// A stage's counters, reported as `fallbacks` and `non_finite` in its status.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct Counts {
+    /// Steps that fell back (a solver fallback, a peer that did not answer).
+    pub fallbacks: u64,
+    /// Inputs rejected or outputs held for a non-finite value.
+    pub non_finite: u64,
+}
+
+/// What one cycle of a loop works on.
+#[derive(Debug, Clone, Copy)]
+pub struct Cycle {
+    /// Cycle index: the state's sequence number over the loop's ratio (lockstep) or the
+    /// timer's index (realtime). Faults are injected by it.
+    pub index: u64,
+    /// The plant state this cycle answers.
+    pub state: VehicleState,
+    /// When the state was received \[ns\].
+    pub received_ns: u64,
+    /// When the step started, after every wait \[ns\] (for the output's `compute_ns`).
+    pub started_ns: u64,
+    /// Time step \[s\]: the simulated time since the previous cycle's state, clamped to
+    /// `[0.5, 2]` design periods (PX4 style); the design period on the first cycle.
+    pub dt_s: f64,
+    /// Realtime: load of the previous cycle in ‰ of the period (0 in lockstep).
+    pub load_permille: u16,
+}
+
+impl Cycle {
+    /// The stamp of an output computed in this cycle: sequence `seq`, published now, from
+    /// this cycle's state.
+    pub fn stamp(&self, seq: u64) -> Stamp {
+        Stamp {
+            seq,
+            publish_ns: now_ns(),
+            source_seq: self.state.stamp.seq,
+            source_publish_ns: self.state.stamp.publish_ns,
+        }
+    }
+}
+
+/// A loop: it answers plant states with one output per cycle.
+pub trait Stage {
+    /// What it publishes.
+    type Output: Payload + Poison;
+
+    /// The controller code it reports in its status.
+    fn variant(&self) -> u32;
+
+    /// One step on `cycle`; `None` publishes nothing this cycle. `stats` is for the counters
+    /// only the stage knows (failsafe cycles).
+    fn step(&mut self, cycle: &Cycle, stats: &mut CycleStats) -> Option<Self::Output>;
+
+    /// Takes an attitude setpoint received at `received_ns` (stages with setpoint ports).
+    fn take_setpoint(&mut self, _sp: &AttitudeSetpoint, _received_ns: u64) {}
+
+    /// Realtime: a tick before the first plant state arrived.
+    fn idle(&mut self) {}
+
+    /// Its counters.
+    fn counts(&self) -> Counts;
+
+    /// After the last cycle, before the final report: writes the stage's own run files into
+    /// `run_dir`.
+    fn stop(&mut self, _run_dir: &Path) -> std::io::Result<()> {
+        Ok(())
+    }
+}
+
+/// The clock: the plant. The executor stamps, publishes and wakes; the source builds the state,
+/// takes commands and integrates.
+pub trait Source {
+    /// The state at simulated time `sim_ns` (the executor fills its stamp and END_OF_RUN).
+    fn state(&mut self, sim_ns: u64) -> VehicleState;
+
+    /// Takes a motor command received at `received_ns`.
+    fn take_command(&mut self, command: &MotorCommand, received_ns: u64, stats: &mut CycleStats);
+
+    /// Integrates step `k` (from `sim_ns`).
+    fn step(&mut self, k: u64, sim_ns: u64, stats: &mut CycleStats);
+
+    /// Its counters (the executor adds the realtime commands that missed their window to
+    /// `fallbacks`).
+    fn counts(&self) -> Counts;
+}
+
+/// When a loop runs, from the scenario and its role.
+#[derive(Debug, Clone)]
+pub struct Schedule {
+    /// Lockstep or realtime.
+    pub mode: Mode,
+    /// Plant steps per cycle (the plant: per inner-loop cycle).
+    pub ratio: u64,
+    /// Lockstep, loops that read setpoints: plant steps per outer-loop cycle. At a state on
+    /// that grid the loop waits for the setpoint computed from it.
+    pub setpoint_ratio: u64,
+    /// Realtime period \[ns\].
+    pub period_ns: u64,
+    /// Realtime phase after the epoch \[ns\].
+    pub phase_ns: u64,
+    /// Realtime start tolerance \[ns\].
+    pub tolerance_ns: u64,
+    /// Design time step \[s\] (the centre of the `dt` clamp).
+    pub dt_s: f64,
+    /// `lockstep.answer_timeout_ms`.
+    pub answer_timeout_ms: u64,
+    /// The plant in realtime: how long it waits for the inner loop's command at a step the
+    /// inner loop is due (`realtime.plant_command_wait_us`) \[ns\]; 0 elsewhere.
+    pub command_wait_ns: u64,
+    /// Faults to inject.
+    pub inject: Injector,
+}
+
+impl Schedule {
+    fn on_grid<O, I>(s: &Scenario<O, I>, mode: Mode, kind: ProcessKind, hz: u32) -> Self {
+        Self {
+            mode,
+            ratio: 1,
+            setpoint_ratio: s.rates.outer_ratio(),
+            period_ns: 1_000_000_000 / u64::from(hz),
+            phase_ns: 0,
+            tolerance_ns: s.realtime.start_tolerance_us * 1000,
+            dt_s: 1.0 / f64::from(hz),
+            answer_timeout_ms: s.lockstep.answer_timeout_ms,
+            command_wait_ns: 0,
+            inject: Injector::for_process(&s.inject, kind),
+        }
+    }
+
+    /// On the inner loop's grid (the inner loop, the bridge in its place), injecting the
+    /// faults of `kind`.
+    pub fn inner<O, I>(s: &Scenario<O, I>, mode: Mode, kind: ProcessKind) -> Self {
+        Self {
+            ratio: s.rates.inner_ratio(),
+            phase_ns: s.realtime.inner_phase_us * 1000,
+            ..Self::on_grid(s, mode, kind, s.rates.inner_hz)
+        }
+    }
+
+    /// On the outer loop's grid (the outer loop, the bridge in its place).
+    pub fn outer<O, I>(s: &Scenario<O, I>, mode: Mode, kind: ProcessKind) -> Self {
+        Self {
+            ratio: s.rates.outer_ratio(),
+            phase_ns: s.realtime.outer_phase_us * 1000,
+            ..Self::on_grid(s, mode, kind, s.rates.outer_hz)
+        }
+    }
+
+    /// The plant's: every plant step. `ratio` is the inner loop's (the steps at which the
+    /// plant waits for its command) and `setpoint_ratio` the outer loop's (the steps at which
+    /// it wakes it).
+    pub fn plant<O, I>(s: &Scenario<O, I>, mode: Mode) -> Self {
+        let command_wait_ns = match mode {
+            Mode::Lockstep => 0,
+            Mode::Realtime => s.realtime.plant_command_wait_us * 1000,
+        };
+        Self {
+            ratio: s.rates.inner_ratio(),
+            command_wait_ns,
+            ..Self::on_grid(s, mode, ProcessKind::Plant, s.rates.plant_hz)
+        }
+    }
+
+    fn lockstep(&self) -> bool {
+        self.mode == Mode::Lockstep
+    }
+}
+
+/// A loop's ports: the plant state in, optionally the outer loop's setpoints in, its output.
+#[derive(Debug)]
+pub struct LoopPorts<T: Payload> {
+    /// Plant states.
+    pub states: Inbox<VehicleState>,
+    /// Attitude setpoints (loops in the inner loop's place that read them).
+    pub setpoints: Option<Inbox<AttitudeSetpoint>>,
+    /// The output.
+    pub output: Outbox<T>,
+}
+
+impl LoopPorts<MotorCommand> {
+    /// In the inner loop's place: states woken on inner ticks, setpoints if `with_setpoints`,
+    /// motor commands out waking the plant.
+    pub fn inner(proc: &Process, mode: Mode, with_setpoints: bool) -> Result<Self> {
+        let setpoints = if with_setpoints {
+            Some(Inbox::open(
+                &proc.node,
+                names::SETPOINT,
+                Some(names::WAKE_INNER_SETPOINT),
+                LOOP_BUFFER,
+            )?)
+        } else {
+            None
+        };
+        Ok(Self {
+            states: states_inbox(proc, Some(names::WAKE_INNER_STATE))?,
+            setpoints,
+            output: Outbox::open(
+                &proc.node,
+                names::MOTOR,
+                Some(names::WAKE_PLANT_COMMAND),
+                mode == Mode::Lockstep,
+            )?,
+        })
+    }
+}
+
+impl LoopPorts<AttitudeSetpoint> {
+    /// In the outer loop's place: states (woken on outer ticks if `woken`), attitude
+    /// setpoints out waking the inner loop.
+    pub fn outer(proc: &Process, mode: Mode, woken: bool) -> Result<Self> {
+        let wake = woken.then_some(names::WAKE_OUTER_STATE);
+        Ok(Self {
+            states: states_inbox(proc, wake)?,
+            setpoints: None,
+            output: Outbox::open(
+                &proc.node,
+                names::SETPOINT,
+                Some(names::WAKE_INNER_SETPOINT),
+                mode == Mode::Lockstep,
+            )?,
+        })
+    }
+}
+
+fn states_inbox(proc: &Process, wake: Option<&'static str>) -> Result<Inbox<VehicleState>> {
+    Inbox::open(&proc.node, names::STATE, wake, LOOP_BUFFER)
+}
+
+/// The plant's ports.
+struct SourcePorts {
+    states: Outbox<VehicleState>,
+    wake_inner: Wake,
+    wake_outer: Wake,
+    commands: Inbox<MotorCommand>,
+}
+
+/// Runs one process's cycles and accounts for them.
+#[derive(Debug)]
+pub struct Executor<'p> {
+    proc: &'p Process,
+    schedule: Schedule,
+    stats: CycleStats,
+    last_sim_ns: Option<u64>,
+    load_permille: u16,
+    /// The plant in realtime: states whose command missed the wait window.
+    late_answers: u64,
+}
+
+impl<'p> Executor<'p> {
+    /// An executor for `proc` on `schedule`.
+    pub fn new(proc: &'p Process, schedule: Schedule) -> Self {
+        Self {
+            proc,
+            schedule,
+            stats: CycleStats::default(),
+            last_sim_ns: None,
+            load_permille: 0,
+            late_answers: 0,
+        }
+    }
+
+    /// The statistics so far.
+    pub fn stats(&self) -> &CycleStats {
+        &self.stats
+    }
+
+    /// Runs a loop: READY, the start command, the cycles until the plant's last state (or an
+    /// error), the stage's [`Stage::stop`], the final report and the exit code.
+    pub fn serve<S: Stage>(
+        mut self,
+        stage: &mut S,
+        ports: &LoopPorts<S::Output>,
+    ) -> Result<ExitCode> {
+        let start = self
+            .proc
+            .ready_and_wait_start(stage.variant(), START_TIMEOUT)?;
+        // Everyone is up: connect the ports now rather than in the first cycles.
+        ports.states.connect()?;
+        if let Some(sp) = &ports.setpoints {
+            sp.connect()?;
+        }
+        ports.output.connect()?;
+        let mut result = if self.schedule.lockstep() {
+            self.lockstep(stage, ports)
+        } else {
+            self.realtime(stage, ports, start.epoch_ns)
+        };
+        let stopped = stage
+            .stop(&self.proc.args.run_dir)
+            .map_err(|e| RigError::Io {
+                what: format!("writing the run files of {}", self.proc.kind.name()),
+                source: e,
+            });
+        if result.is_ok() {
+            result = stopped;
+        }
+        let sim_ns = self.last_sim_ns.unwrap_or(0);
+        self.finish(result, stage.variant(), stage.counts(), sim_ns)
+    }
+
+    fn finish(self, result: Result<()>, variant: u32, c: Counts, sim_ns: u64) -> Result<ExitCode> {
+        let counts = (c.fallbacks + self.late_answers, c.non_finite);
+        self.proc
+            .finish(result.as_ref().err(), variant, &self.stats, counts, sim_ns)
+    }
+
+    fn report(&self, variant: u32, c: Counts, sim_ns: u64) -> Result<()> {
+        let fallbacks = c.fallbacks + self.late_answers;
+        self.proc
+            .maybe_report(variant, &self.stats, fallbacks, c.non_finite, sim_ns)
+    }
+
+    fn lockstep<S: Stage>(&mut self, stage: &mut S, ports: &LoopPorts<S::Output>) -> Result<()> {
+        let ratio = self.schedule.ratio;
+        let timeout_ms = self.schedule.answer_timeout_ms;
+        let proc = self.proc;
+        let mut next_due = 0u64;
+        loop {
+            let Some((state, received)) =
+                next_due_state(&ports.states, ratio, next_due, timeout_ms, || {
+                    proc.stop_requested()
+                })?
+            else {
+                return Ok(());
+            };
+            let k = state.stamp.seq;
+            next_due = k + 1;
+            if let Some(inbox) = &ports.setpoints {
+                let due = k.is_multiple_of(self.schedule.setpoint_ratio).then_some(k);
+                self.take_setpoints(stage, inbox, due)?;
+            }
+            self.cycle(stage, ports, k / ratio, (state, received), None)?;
+        }
+    }
+
+    fn realtime<S: Stage>(
+        &mut self,
+        stage: &mut S,
+        ports: &LoopPorts<S::Output>,
+        epoch_ns: u64,
+    ) -> Result<()> {
+        let start_ns = epoch_ns + self.schedule.phase_ns;
+        let mut timer = CycleTimer::new(start_ns, self.schedule.period_ns);
+        let mut state: Option<(VehicleState, u64)> = None;
+        loop {
+            let tick = timer.wait();
+            if self.proc.stop_requested()? {
+                return Ok(());
+            }
+            if let Some(latest) = ports.states.latest()? {
+                state = Some(latest);
+            }
+            if let Some(inbox) = &ports.setpoints {
+                self.take_setpoints(stage, inbox, None)?;
+            }
+            let Some(input) = state else {
+                stage.idle();
+                continue;
+            };
+            if input.0.flags & state_flags::END_OF_RUN != 0 {
+                return Ok(());
+            }
+            self.cycle(stage, ports, tick.index, input, Some(tick))?;
+        }
+    }
+
+    /// Takes every setpoint received so far. With `due = Some(k)` (lockstep, the outer loop
+    /// is due at state `k`) it waits until the one computed from state `k` arrived.
+    fn take_setpoints<S: Stage>(
+        &mut self,
+        stage: &mut S,
+        inbox: &Inbox<AttitudeSetpoint>,
+        due: Option<u64>,
+    ) -> Result<()> {
+        let hop = &mut self.stats.hop_secondary;
+        let mut take = |inbox: &Inbox<AttitudeSetpoint>| {
+            let mut answered = false;
+            inbox.drain(|sp, t| {
+                hop.record(t.saturating_sub(sp.stamp.publish_ns));
+                answered |= Some(sp.stamp.source_seq) == due;
+                stage.take_setpoint(sp, t);
+            })?;
+            Ok(answered.then_some(()))
+        };
+        let Some(k) = due else {
+            return take(inbox).map(|_| ());
+        };
+        let proc = self.proc;
+        wait_for(
+            inbox,
+            self.schedule.answer_timeout_ms,
+            "outer-loop",
+            &format!("the setpoint for state {k}"),
+            || proc.stop_requested(),
+            take,
+        )
+    }
+
+    /// One step of a loop on `input` (state, receive time), then publish, inject, account and
+    /// report.
+    fn cycle<S: Stage>(
+        &mut self,
+        stage: &mut S,
+        ports: &LoopPorts<S::Output>,
+        index: u64,
+        (state, received_ns): (VehicleState, u64),
+        tick: Option<Tick>,
+    ) -> Result<()> {
+        let started_ns = now_ns();
+        let published = state.stamp.publish_ns;
+        self.stats.hop.record(received_ns.saturating_sub(published));
+        self.stats
+            .input_age
+            .record(started_ns.saturating_sub(published));
+        let dt_s = self.dt_s(state.sim_time_ns);
+        let cycle = Cycle {
+            index,
+            state,
+            received_ns,
+            started_ns,
+            dt_s,
+            load_permille: self.load_permille,
+        };
+        if let Some(out) = stage.step(&cycle, &mut self.stats) {
+            ports
+                .output
+                .publish(self.schedule.inject.output(index, out))?;
+            ports.output.wake()?;
+        }
+        spin_for_ns(self.schedule.inject.overrun_ns(index));
+        self.account(tick, started_ns, 0);
+        self.report(stage.variant(), stage.counts(), state.sim_time_ns)
+    }
+
+    /// `dt` from the simulated time since the previous cycle, clamped around the design period.
+    fn dt_s(&mut self, sim_ns: u64) -> f64 {
+        let design = self.schedule.dt_s;
+        let dt = match self.last_sim_ns {
+            Some(last) if sim_ns > last => {
+                ((sim_ns - last) as f64 * 1e-9).clamp(0.5 * design, 2.0 * design)
+            }
+            _ => design,
+        };
+        self.last_sim_ns = Some(sim_ns);
+        dt
+    }
+
+    /// Records a cycle that started at `started_ns` and spent `waited_ns` waiting for a peer.
+    fn account(&mut self, tick: Option<Tick>, started_ns: u64, waited_ns: u64) {
+        let ended_ns = now_ns();
+        let Some(t) = tick else {
+            let compute = ended_ns
+                .saturating_sub(started_ns)
+                .saturating_sub(waited_ns);
+            self.stats.record_lockstep(compute);
+            return;
+        };
+        let period_ns = self.schedule.period_ns;
+        let busy = ended_ns.saturating_sub(t.woke_ns);
+        self.load_permille = (busy * 1000 / period_ns).min(1000) as u16;
+        let timing = RealtimeCycle {
+            cycle: t.index,
+            scheduled_ns: t.scheduled_ns,
+            started_ns: t.woke_ns,
+            ended_ns,
+            waited_ns,
+        };
+        self.stats
+            .record_realtime_cycle(&timing, period_ns, self.schedule.tolerance_ns);
+    }
+
+    /// Runs the plant: READY, the start command, `steps + 1` states (the last one marked
+    /// END_OF_RUN), the final report and the exit code.
+    pub fn serve_source<S: Source>(mut self, source: &mut S, steps: u64) -> Result<ExitCode> {
+        let node = &self.proc.node;
+        let lockstep = self.schedule.lockstep();
+        let ports = SourcePorts {
+            states: Outbox::open(node, names::STATE, None, lockstep)?,
+            wake_inner: open_notifier(node, names::WAKE_INNER_STATE)?,
+            wake_outer: open_notifier(node, names::WAKE_OUTER_STATE)?,
+            commands: Inbox::open(
+                node,
+                names::MOTOR,
+                Some(names::WAKE_PLANT_COMMAND),
+                LOOP_BUFFER,
+            )?,
+        };
+        let start = self.proc.ready_and_wait_start(0, START_TIMEOUT)?;
+        ports.states.connect()?;
+        ports.commands.connect()?;
+        let result = self.clock(source, &ports, steps, start.epoch_ns);
+        let sim_ns = *result.as_ref().unwrap_or(&0);
+        self.finish(result.map(|_| ()), 0, source.counts(), sim_ns)
+    }
+
+    /// The plant's cycles; returns the simulated time reached \[ns\].
+    fn clock<S: Source>(
+        &mut self,
+        source: &mut S,
+        ports: &SourcePorts,
+        steps: u64,
+        epoch_ns: u64,
+    ) -> Result<u64> {
+        let dt_ns = self.schedule.period_ns;
+        let mut timer = CycleTimer::catching_up(epoch_ns, dt_ns);
+        for k in 0..=steps {
+            let tick = (!self.schedule.lockstep()).then(|| timer.wait());
+            let started_ns = tick.map_or_else(now_ns, |t| t.woke_ns);
+            let sim_ns = k * dt_ns;
+            let mut state = source.state(sim_ns);
+            let end = k == steps;
+            if end {
+                state.flags |= state_flags::END_OF_RUN;
+            }
+            let publish_ns = now_ns();
+            state.stamp = Stamp {
+                seq: k,
+                publish_ns,
+                source_seq: k,
+                source_publish_ns: publish_ns,
+            };
+            ports
+                .states
+                .publish(self.schedule.inject.output(k, state))?;
+            // The plant wakes each loop only on the steps where it is due.
+            let inner_due = k.is_multiple_of(self.schedule.ratio);
+            if inner_due || end {
+                ports.wake_inner.notify()?;
+            }
+            if k.is_multiple_of(self.schedule.setpoint_ratio) || end {
+                ports.wake_outer.notify()?;
+            }
+            if end {
+                return Ok(sim_ns);
+            }
+            let waited_ns =
+                self.take_commands(source, &ports.commands, k, inner_due, started_ns)?;
+            if self.proc.stop_requested()? {
+                return Err(RigError::Stopped);
+            }
+            source.step(k, sim_ns, &mut self.stats);
+            spin_for_ns(self.schedule.inject.overrun_ns(k));
+            self.account(tick, started_ns, waited_ns);
+            self.report(0, source.counts(), sim_ns)?;
+        }
+        Ok(steps * dt_ns)
+    }
+
+    /// Takes the motor commands received so far; where the inner loop is due at `k`, waits
+    /// for the one computed from state `k` (lockstep: until it comes; realtime: up to
+    /// `realtime.plant_command_wait_us` after the cycle started, a later one is applied at the
+    /// next step and counted). Returns the time spent waiting \[ns\].
+    fn take_commands<S: Source>(
+        &mut self,
+        source: &mut S,
+        commands: &Inbox<MotorCommand>,
+        k: u64,
+        inner_due: bool,
+        started_ns: u64,
+    ) -> Result<u64> {
+        let stats = &mut self.stats;
+        let mut answered = false;
+        let wait_ns = self.schedule.command_wait_ns;
+        let waited_from = now_ns();
+        if !inner_due || (!self.schedule.lockstep() && wait_ns == 0) {
+            drain_commands(source, stats, commands, k, &mut answered)?;
+            return Ok(0);
+        }
+        if self.schedule.lockstep() {
+            // Lockstep: time advances only once the inner loop answered this state.
+            let proc = self.proc;
+            wait_for(
+                commands,
+                PLANT_WAIT_FACTOR * self.schedule.answer_timeout_ms,
+                "inner-loop",
+                &format!("the motor command for state {k}"),
+                || proc.stop_requested(),
+                |inbox| {
+                    drain_commands(source, stats, inbox, k, &mut answered)?;
+                    Ok(answered.then_some(()))
+                },
+            )?;
+        } else {
+            let deadline = started_ns + wait_ns;
+            loop {
+                drain_commands(source, stats, commands, k, &mut answered)?;
+                let now = now_ns();
+                if answered || now >= deadline {
+                    break;
+                }
+                sleep_until_ns((now + COMMAND_POLL_NS).min(deadline));
+            }
+            self.late_answers += u64::from(!answered);
+        }
+        Ok(now_ns().saturating_sub(waited_from))
+    }
+}
+
+/// Hands every received motor command to `source`; sets `answered` once the one computed from
+/// state `k` is among them.
+fn drain_commands<S: Source>(
+    source: &mut S,
+    stats: &mut CycleStats,
+    inbox: &Inbox<MotorCommand>,
+    k: u64,
+    answered: &mut bool,
+) -> Result<()> {
+    inbox.drain(|c, t| {
+        source.take_command(c, t, stats);
+        *answered |= c.stamp.source_seq == k;
+    })?;
+    Ok(())
+}
