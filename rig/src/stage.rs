@@ -465,14 +465,18 @@ impl<'p> Executor<'p> {
             dt_s,
             load_permille: self.load_permille,
         };
+        let mut handed_off_ns = 0;
         if let Some(out) = stage.step(&cycle, &mut self.stats) {
             ports
                 .output
                 .publish(self.schedule.inject.output(index, out))?;
+            // Lockstep: the peer woken may run at once on this core; its time is not ours.
+            let wake_ns = now_ns();
             ports.output.wake()?;
+            handed_off_ns = now_ns().saturating_sub(wake_ns);
         }
         spin_for_ns(self.schedule.inject.overrun_ns(index));
-        self.account(tick, started_ns, 0);
+        self.account(tick, started_ns, handed_off_ns);
         self.report(stage.variant(), stage.counts(), state.sim_time_ns)
     }
 
@@ -489,7 +493,8 @@ impl<'p> Executor<'p> {
         dt
     }
 
-    /// Records a cycle that started at `started_ns` and spent `waited_ns` waiting for a peer.
+    /// Records a cycle that started at `started_ns` and spent `waited_ns` waiting for (or
+    /// handing the core to) a peer: that time counts against the deadline, not as compute.
     fn account(&mut self, tick: Option<Tick>, started_ns: u64, waited_ns: u64) {
         let ended_ns = now_ns();
         let Some(t) = tick else {
@@ -566,6 +571,9 @@ impl<'p> Executor<'p> {
             ports
                 .states
                 .publish(self.schedule.inject.output(k, state))?;
+            // From here until the commands are taken the plant hands the core to the loops it
+            // wakes and waits for their answer: not its compute time.
+            let handoff_ns = now_ns();
             // The plant wakes each loop only on the steps where it is due.
             let inner_due = k.is_multiple_of(self.schedule.ratio);
             if inner_due || end {
@@ -577,8 +585,8 @@ impl<'p> Executor<'p> {
             if end {
                 return Ok(sim_ns);
             }
-            let waited_ns =
-                self.take_commands(source, &ports.commands, k, inner_due, started_ns)?;
+            self.take_commands(source, &ports.commands, k, inner_due, started_ns)?;
+            let waited_ns = now_ns().saturating_sub(handoff_ns);
             if self.proc.stop_requested()? {
                 return Err(RigError::Stopped);
             }
@@ -593,7 +601,7 @@ impl<'p> Executor<'p> {
     /// Takes the motor commands received so far; where the inner loop is due at `k`, waits
     /// for the one computed from state `k` (lockstep: until it comes; realtime: up to
     /// `realtime.plant_command_wait_us` after the cycle started, a later one is applied at the
-    /// next step and counted). Returns the time spent waiting \[ns\].
+    /// next step and counted).
     fn take_commands<S: Source>(
         &mut self,
         source: &mut S,
@@ -601,14 +609,12 @@ impl<'p> Executor<'p> {
         k: u64,
         inner_due: bool,
         started_ns: u64,
-    ) -> Result<u64> {
+    ) -> Result<()> {
         let stats = &mut self.stats;
         let mut answered = false;
         let wait_ns = self.schedule.command_wait_ns;
-        let waited_from = now_ns();
         if !inner_due || (!self.schedule.lockstep() && wait_ns == 0) {
-            drain_commands(source, stats, commands, k, &mut answered)?;
-            return Ok(0);
+            return drain_commands(source, stats, commands, k, &mut answered);
         }
         if self.schedule.lockstep() {
             // Lockstep: time advances only once the inner loop answered this state.
@@ -636,7 +642,7 @@ impl<'p> Executor<'p> {
             }
             self.late_answers += u64::from(!answered);
         }
-        Ok(now_ns().saturating_sub(waited_from))
+        Ok(())
     }
 }
 

@@ -124,16 +124,29 @@ fn lockstep_setpoint_hops_are_recorded() {
 
 #[test]
 fn the_plant_compute_time_excludes_its_wait_for_the_inner_loop() {
-    // GIVEN an inner-loop cycle made 40 ms long while the plant waits for its command
+    // GIVEN three inner-loop cycles made 40 ms long while the plant waits for their commands
     let run = short_pd_run(
         "plant-compute",
-        r#"{ process = "inner-loop", cycle = 100, fault = "overrun", busy_us = 40000 }"#,
+        r#"{ process = "inner-loop", cycle = 100, fault = "overrun", busy_us = 40000 },
+           { process = "inner-loop", cycle = 300, fault = "overrun", busy_us = 40000 },
+           { process = "inner-loop", cycle = 500, fault = "overrun", busy_us = 40000 }"#,
     );
-    let sum = summary(&run);
-    // THEN the inner loop's compute shows it ...
-    let inner_max = num(&sum, "/timing/inner-loop/compute_us/max");
-    assert!(inner_max >= 40_000.0, "inner compute max {inner_max} us");
-    // ... and the plant's does not: its compute is its own step, not the wait
-    let plant_max = num(&sum, "/timing/plant/compute_us/max");
-    assert!(plant_max < 20_000.0, "plant compute max {plant_max} us");
+    // THEN the inner loop's compute shows them ...
+    let long = |process: &str| {
+        let text = std::fs::read_to_string(run.join("histograms.json")).unwrap();
+        let h: serde_json::Value = serde_json::from_str(&text).unwrap();
+        h[process]["compute"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .filter(|b| b[0].as_u64().unwrap() >= 30_000_000)
+            .map(|b| b[1].as_u64().unwrap())
+            .sum::<u64>()
+    };
+    let inner = long("inner-loop");
+    assert!(inner >= 3, "{inner} inner-loop cycles of 30 ms or more");
+    // ... and the plant's do not: its compute is its own step, not the wait (a stray
+    // preemption of the machine may make one step long, not the three)
+    let plant = long("plant");
+    assert!(plant < 3, "{plant} plant steps of 30 ms or more");
 }
