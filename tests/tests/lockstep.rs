@@ -8,8 +8,13 @@ use e2e::{f, num, run_scenario, s, scenario, scratch, summary};
 
 const WATCHDOG: Duration = Duration::from_secs(120);
 
+/// The tests of this file run one at a time: a run's iceoryx2 prefix is unique per process
+/// and start time, not per thread.
+static ONE_AT_A_TIME: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
 #[test]
 fn pd_flies_the_helix_and_two_runs_are_byte_identical() {
+    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
     let dir = scratch("pd-helix");
     let text = scenario(
         "helix-calm.toml",
@@ -86,6 +91,7 @@ fn pd_flies_the_helix_and_two_runs_are_byte_identical() {
 
 /// A short PD–PD lockstep run with `inject` (a TOML array, may be empty); the run directory.
 fn short_pd_run(name: &str, inject: &str) -> std::path::PathBuf {
+    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
     let dir = scratch(name);
     let inject: toml::Table = format!("inject = [{inject}]").parse().unwrap();
     let text = scenario(
