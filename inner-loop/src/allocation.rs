@@ -17,7 +17,13 @@
 //! 4. Yaw torque is added last, scaled by the largest feasible `α ∈ [0, 1]`.
 //!
 //! So when yaw cannot be met, thrust and roll/pitch torque are still delivered exactly, and when
-//! roll/pitch cannot be met either, thrust is still delivered. Non-finite wrench components are
+//! roll/pitch cannot be met either, thrust is still delivered. That is
+//! [`Priority::ThrustFirst`]. With [`Priority::AttitudeFirst`] steps 2–3 change places, as
+//! PX4's multicopter mixer desaturates: the collective thrust is shifted (up or down, the
+//! least that fits) so that the full roll/pitch torque fits in the box; only when the
+//! torque's spread over the rotors is wider than the box itself is it scaled, with the thrust
+//! at the middle of the range. Near the rotor limits that keeps the attitude loop's authority
+//! — the vehicle stays controllable — at the cost of a brief thrust error. Non-finite wrench components are
 //! treated as zero (and flagged as saturated). Output speeds are always finite and in
 //! `[ω_min, ω_max]`.
 
@@ -36,6 +42,17 @@ pub struct Allocation {
     pub saturated: bool,
 }
 
+/// What [`Allocator::allocate`] keeps first when the rotors saturate (module docs).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Priority {
+    /// Collective thrust, then roll/pitch, then yaw.
+    #[default]
+    ThrustFirst,
+    /// Roll/pitch, then collective thrust, then yaw (PX4's desaturation).
+    AttitudeFirst,
+}
+
 /// Inverse mixer with rotor-speed limits.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Allocator {
@@ -45,9 +62,21 @@ pub struct Allocator {
     max_sq: f64,
     min_speed_rad_s: f64,
     max_speed_rad_s: f64,
+    priority: Priority,
 }
 
 impl Allocator {
+    /// The same allocator with saturation priority `priority`.
+    pub fn with_priority(mut self, priority: Priority) -> Self {
+        self.priority = priority;
+        self
+    }
+
+    /// The saturation priority in use.
+    pub fn priority(&self) -> Priority {
+        self.priority
+    }
+
     /// Builds the allocator for `geometry` and the speed range `[min, max]` \[rad/s\].
     ///
     /// Errors if a geometric constant is not positive and finite, if `0 ≤ min < max` does not
@@ -91,6 +120,7 @@ impl Allocator {
             max_sq: max_speed_rad_s * max_speed_rad_s,
             min_speed_rad_s,
             max_speed_rad_s,
+            priority: Priority::ThrustFirst,
         })
     }
 
@@ -122,11 +152,14 @@ impl Allocator {
         } else {
             saturated = true;
             let (t_lo, t_hi) = self.thrust_range_n();
-            let thrust = u[0].clamp(t_lo, t_hi);
-            let base = self.inverse.column(0) * thrust;
             let d_xy = self.inverse.column(1) * u[1] + self.inverse.column(2) * u[2];
-            let beta = self.max_scale(&base, &d_xy);
-            let with_xy = base + d_xy * beta;
+            let with_xy = match self.priority {
+                Priority::ThrustFirst => {
+                    let base = self.inverse.column(0) * u[0].clamp(t_lo, t_hi);
+                    base + d_xy * self.max_scale(&base, &d_xy)
+                }
+                Priority::AttitudeFirst => self.attitude_first(u[0].clamp(t_lo, t_hi), &d_xy),
+            };
             let d_z = self.inverse.column(3) * u[3];
             let alpha = self.max_scale(&with_xy, &d_z);
             with_xy + d_z * alpha
@@ -145,6 +178,31 @@ impl Allocator {
             rotor_speed_rad_s: speeds,
             saturated,
         }
+    }
+
+    /// Squared speeds for thrust `thrust` (within the range) and the roll/pitch part `d_xy`,
+    /// roll/pitch first (module docs).
+    fn attitude_first(&self, thrust: f64, d_xy: &Vector4<f64>) -> Vector4<f64> {
+        let c = self.inverse.column(0).into_owned(); // ω² per newton of thrust, > 0 per rotor
+        // thrust interval in which the full roll/pitch torque fits
+        let (mut lo, mut hi) = (f64::NEG_INFINITY, f64::INFINITY);
+        for i in 0..4 {
+            lo = lo.max((self.min_sq - d_xy[i]) / c[i]);
+            hi = hi.min((self.max_sq - d_xy[i]) / c[i]);
+        }
+        if lo <= hi {
+            return c * thrust.clamp(lo, hi) + d_xy;
+        }
+        // the torque's spread is wider than the box: scale it, thrust at the middle
+        let (d_lo, d_hi) = d_xy
+            .iter()
+            .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &x| {
+                (a.min(x), b.max(x))
+            });
+        let beta = ((self.max_sq - self.min_sq) / (d_hi - d_lo)).clamp(0.0, 1.0);
+        let mid = 0.5 * (self.max_sq + self.min_sq) - 0.5 * beta * (d_hi + d_lo);
+        let thrust_mid = mid / c[0];
+        c * thrust_mid + d_xy * beta
     }
 
     fn inside(&self, sq: &Vector4<f64>) -> bool {
@@ -306,6 +364,45 @@ mod tests {
             out.rotor_speed_rad_s
                 .iter()
                 .all(|s| s.is_finite() && *s >= MIN && *s <= MAX)
+        );
+    }
+
+    #[test]
+    fn attitude_first_shifts_thrust_to_keep_roll_pitch() {
+        // GIVEN a high thrust with a roll/pitch torque that does not fit on top of it
+        let a = alloc().with_priority(Priority::AttitudeFirst);
+        let (_, hi) = a.thrust_range_n();
+        let thrust = 0.85 * hi;
+        let w = Wrench {
+            thrust_n: thrust,
+            torque_nm: Vector3::new(0.5, -0.3, 0.0),
+        };
+        let out = a.allocate(&w);
+        let back = wrench_of(&out.rotor_speed_rad_s);
+        // THEN the roll/pitch torque is delivered exactly and the thrust is reduced only
+        assert!(out.saturated);
+        assert!((back.torque_nm.x - 0.5).abs() < 1e-9 && (back.torque_nm.y + 0.3).abs() < 1e-9);
+        assert!(
+            back.thrust_n < thrust && back.thrust_n > 0.5 * thrust,
+            "{}",
+            back.thrust_n
+        );
+        // and thrust-first keeps the thrust and scales the torque instead
+        let out = alloc().allocate(&w);
+        let back_t = wrench_of(&out.rotor_speed_rad_s);
+        assert!((back_t.thrust_n - thrust).abs() < 1e-9);
+        assert!(back_t.torque_nm.x < 0.5);
+        // a torque wider than the box is scaled, direction kept, speeds in range
+        let out = a.allocate(&Wrench {
+            thrust_n: thrust,
+            torque_nm: Vector3::new(40.0, 20.0, 0.0),
+        });
+        let back = wrench_of(&out.rotor_speed_rad_s);
+        assert!((back.torque_nm.x / back.torque_nm.y - 2.0).abs() < 1e-6);
+        assert!(
+            out.rotor_speed_rad_s
+                .iter()
+                .all(|s| *s >= MIN - 1e-9 && *s <= MAX + 1e-9)
         );
     }
 

@@ -136,6 +136,10 @@ pub struct InnerConfig {
     pub mpc: Option<MpcConfig>,
     /// `[inner.geometric]`, required when `controller = "geometric"`.
     pub geometric: Option<GeometricConfig>,
+    /// What the allocator gives up first when the rotors saturate:
+    /// `"thrust-first"` or `"attitude-first"` (see [`crate::allocation`]). Absent:
+    /// `"thrust-first"`, the rig's original policy.
+    pub allocation: Option<crate::allocation::Priority>,
 }
 
 /// `[inner.geometric]`: gains of the geometric SO(3) law,

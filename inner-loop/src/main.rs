@@ -193,7 +193,8 @@ fn run(args: ProcessArgs) -> Result<ExitCode> {
     .context("building the inner controller")?;
     let geometry = plant::scenario::geometry(&scenario);
     let alloc = Allocator::new(&geometry, v.min_rotor_speed_rad_s, v.max_rotor_speed_rad_s)
-        .context("building the allocator")?;
+        .context("building the allocator")?
+        .with_priority(scenario.inner.allocation.unwrap_or_default());
     let proc = Process::connect(ProcessKind::Inner, args).context("connecting to the rig")?;
     let lockstep = mode == Mode::Lockstep;
     let states = Inbox::<VehicleState>::open(

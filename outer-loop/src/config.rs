@@ -46,6 +46,33 @@ pub struct OuterConfig {
     pub pso: Option<PsoConfig>,
     /// `[outer.geometric]`, required for `"geometric"`.
     pub geometric: Option<GeometricConfig>,
+    /// `[outer.observer]`: the disturbance observer of the offset-free MPC (MPC and PSMC
+    /// only, see [`crate::observer`]). Absent: no disturbance estimate, as in the paper.
+    pub observer: Option<ObserverConfig>,
+}
+
+/// `[outer.observer]`: the disturbance observer of [`crate::observer`].
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ObserverConfig {
+    /// Time constant T_d of the estimate's error decay, s, [0.01, 10]; a force that varies
+    /// is followed with a lag of about T_d.
+    pub time_constant_s: f64,
+    /// Bound on each axis of the estimated external acceleration, m/s², (0, 100].
+    pub limit_m_s2: f64,
+}
+
+impl ObserverConfig {
+    fn validate(&self) -> Result<(), ConfigError> {
+        check(
+            "observer.time_constant_s",
+            self.time_constant_s,
+            0.01,
+            10.0,
+            false,
+        )?;
+        check("observer.limit_m_s2", self.limit_m_s2, 0.0, 100.0, true)
+    }
 }
 
 /// `[outer.geometric]`: the translational law of Lee, Leok and McClamroch (2010),
@@ -103,6 +130,11 @@ pub struct MpcConfig {
     /// Optional per-axis speed limit |v_i| <= max_speed_m_s over the prediction horizon,
     /// m/s, > 0. Imposed as an exact-penalty soft constraint (the QP stays feasible).
     pub max_speed_m_s: Option<f64>,
+    /// Time constant τ of the closed inner (attitude) loop as the prediction model sees it,
+    /// s, [0.001, 1]: the horizontal thrust direction follows its command as a first-order
+    /// lag, `u̇_act = (u_cmd − u_act) / τ` (module docs of [`crate::mpc`]). Absent: the
+    /// paper's model, in which the commanded attitude is reached at once.
+    pub attitude_time_constant_s: Option<f64>,
 }
 
 /// `[outer.pso]`: the PSO compensator of Algorithm 1 / eq. (13)–(16), (35)–(38).
@@ -128,6 +160,19 @@ pub struct PsoConfig {
     pub delta_u_bound: [f64; 3],
     /// Seed of the swarm's random generator (Pcg64), any u64.
     pub seed: u64,
+    /// `[outer.pso.rollout]`: score each candidate by a rollout of the nonlinear model
+    /// (see [`crate::psmc`]). Absent: the one-step fitness, our reading of eq. (35).
+    pub rollout: Option<RolloutConfig>,
+}
+
+/// `[outer.pso.rollout]`: the rollout fitness of [`crate::psmc::RolloutProblem`].
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RolloutConfig {
+    /// Outer-loop steps simulated per candidate, 1 ..= 50 (at most the MPC's N_p).
+    pub steps: usize,
+    /// Weight λ of |Δu|² in the rollout fitness, >= 0 (units of the tracking cost).
+    pub lambda: f64,
 }
 
 fn check(key: &str, v: f64, lo: f64, hi: f64, lo_open: bool) -> Result<(), ConfigError> {
@@ -214,6 +259,9 @@ impl MpcConfig {
         if let Some(v) = self.max_speed_m_s {
             check("mpc.max_speed_m_s", v, 0.0, 100.0, true)?;
         }
+        if let Some(v) = self.attitude_time_constant_s {
+            check("mpc.attitude_time_constant_s", v, 0.001, 1.0, false)?;
+        }
         Ok(())
     }
 }
@@ -256,6 +304,12 @@ impl PsoConfig {
                 b,
                 "[ux in [0, 1], uy in [0, 1], U1 in [0, 100] N]",
             ));
+        }
+        if let Some(r) = &self.rollout {
+            if !(1..=50).contains(&r.steps) {
+                return Err(ConfigError::new("pso.rollout.steps", r.steps, "1 ..= 50"));
+            }
+            check("pso.rollout.lambda", r.lambda, 0.0, 1e6, false)?;
         }
         Ok(())
     }
@@ -304,6 +358,19 @@ impl OuterConfig {
         }
         if let Some(geometric) = &self.geometric {
             geometric.validate()?;
+        }
+        if let Some(observer) = &self.observer {
+            observer.validate()?;
+        }
+        if let (Some(pso), Some(mpc)) = (&self.pso, &self.mpc)
+            && let Some(r) = &pso.rollout
+            && r.steps > mpc.prediction_horizon
+        {
+            return Err(ConfigError::new(
+                "pso.rollout.steps",
+                r.steps,
+                "at most mpc.prediction_horizon",
+            ));
         }
         Ok(())
     }

@@ -71,7 +71,14 @@ impl OuterController {
                 } else {
                     None
                 };
-                Inner::Mpc(Box::new(PsmcController::new(mpc, pso, model, limits, dt_s)))
+                Inner::Mpc(Box::new(PsmcController::new(
+                    mpc,
+                    pso,
+                    cfg.observer.as_ref(),
+                    model,
+                    limits,
+                    dt_s,
+                )))
             }
             OuterVariant::Geometric => {
                 let g = cfg.geometric.as_ref().ok_or_else(|| missing("geometric"))?;
@@ -113,6 +120,15 @@ impl OuterController {
     pub fn mpc_mut(&mut self) -> Option<&mut crate::mpc::Mpc> {
         match &mut self.inner {
             Inner::Mpc(m) => Some(m.mpc_mut()),
+            _ => None,
+        }
+    }
+
+    /// The disturbance observer's estimate of the external acceleration, m/s², world frame
+    /// (`None` for variants without an observer).
+    pub fn disturbance_estimate(&self) -> Option<Vector3<f64>> {
+        match &self.inner {
+            Inner::Mpc(m) if m.has_observer() => Some(m.disturbance_estimate()),
             _ => None,
         }
     }

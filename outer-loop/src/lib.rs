@@ -20,6 +20,7 @@ mod error;
 pub mod geometric;
 pub mod kinematics;
 pub mod mpc;
+pub mod observer;
 pub mod pd;
 pub mod psmc;
 pub mod pso;

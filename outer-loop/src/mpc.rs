@@ -35,12 +35,38 @@
 //!   feasible, and keeps the QP feasible when it is not) (6 Np + 3 rows).
 //!
 //! The unconstrained optimum is eq. (34); the constrained one comes from Clarabel.
+//!
+//! # Offset-free extension (ours; the `tuned` parameter set)
+//! Two additions make the prediction match the vehicle it controls; both default off, so
+//! the paper's model above stays as it is.
+//! - **Disturbance.** An estimate `d` of the external acceleration (m/s², from
+//!   [`crate::observer`]) enters the steady-state target: the reference inputs become
+//!   `uxr = m (ẍr − d_x) / U1_k`, `uyr = m (ÿr − d_y) / U1_k`,
+//!   `U1r = m (z̈r + g − d_z) / (cos θ_k cos φ_k)`, so that `b_a u_r + d_a = a_r` at every
+//!   preview sample, and the error dynamics are unchanged: an estimated constant force
+//!   leaves no steady-state error (the integral state is then not needed).
+//! - **Inner-loop lag** (`attitude_time_constant_s` = τ). The horizontal thrust direction
+//!   follows its command as a first-order lag; the x and y error states gain the achieved
+//!   input deviation `ũ_act = u_act − u_r`, measured at k from the body z axis:
+//!   ```text
+//!     ṗ̃ = ṽ,   ṽ̇ = b ũ_act,   ũ̇_act = (ũ − ũ_act)/τ − u̇_r
+//!   ```
+//!   discretised exactly (zero-order hold), `ε = e^{−Δt/τ}`, `h = Δt`:
+//!   ```text
+//!     A = [[1, h, 0, b(τh − τ²(1−ε))], [0, 1, 0, bτ(1−ε)], [h, 0, 1, 0], [0, 0, 0, ε]]
+//!     B = [b(h²/2 − τh + τ²(1−ε)), b(h − τ(1−ε)), 0, 1 − ε]ᵀ
+//!   ```
+//!   and the reference residual, exact for the previewed acceleration held over a step,
+//!   `δ = [p_r,i+1 − p_r,i − h v_r,i − ½h² a_r,i,  v_r,i+1 − v_r,i − h a_r,i,  0,
+//!   u_r,i+1 − u_r,i]`: the last entry is the jerk of the reference (its acceleration
+//!   previewed along the horizon) divided by `b`. The z axis keeps the paper's model: the
+//!   thrust magnitude follows its command within the motors' 5 ms, a quarter of a step.
 
 use clarabel::algebra::CscMatrix;
 use clarabel::solver::{
     DefaultSettings, DefaultSettingsBuilder, DefaultSolver, IPSolver, SolverStatus, SupportedConeT,
 };
-use nalgebra::{DMatrix, Matrix3, Vector3};
+use nalgebra::{DMatrix, DVector, Matrix3, Vector3};
 
 use crate::config::MpcConfig;
 use crate::types::{ReferenceSample, VehicleModel};
@@ -68,6 +94,11 @@ pub struct MpcProblem<'a> {
     pub reference: &'a [ReferenceSample],
     /// Operating point.
     pub lin: Linearisation,
+    /// Estimated external acceleration, world frame, m/s² (zero: the paper's model).
+    pub disturbance_m_s2: Vector3<f64>,
+    /// Measured horizontal components (ux, uy) of the body z axis: the initial achieved
+    /// input of the inner-loop lag model (unused without `attitude_time_constant_s`).
+    pub tilt_inputs: [f64; 2],
 }
 
 /// Result of one MPC solve.
@@ -104,13 +135,21 @@ pub struct Mpc {
     q: [[f64; 3]; 3],
     r: [f64; 3],
     max_speed_m_s: Option<f64>,
+    attitude_tau_s: Option<f64>,
     settings: DefaultSettings<f64>,
 }
 
-/// Per-axis condensed prediction: `e_i = M_i U + c_i`, i = 1..Np.
+/// Per-axis condensed prediction: `e_i = M_i U + c_i`, i = 1..Np, over the axis's error
+/// state (3 entries, or 4 with the inner-loop lag).
 struct Prediction {
-    m: Vec<nalgebra::OMatrix<f64, nalgebra::U3, nalgebra::Dyn>>,
-    c: Vec<Vector3<f64>>,
+    m: Vec<DMatrix<f64>>,
+    c: Vec<DVector<f64>>,
+}
+
+/// One axis's discrete error model `e⁺ = A e + B ũ + r_i` (module docs).
+struct AxisModel {
+    a: DMatrix<f64>,
+    b: DVector<f64>,
 }
 
 /// The QP of [`Mpc::build`]: dense cost, constraint triplets, and what `solve` needs to
@@ -262,6 +301,7 @@ impl Mpc {
             ],
             r: [cfg.r_xy_diag[0], cfg.r_xy_diag[1], cfg.r_z],
             max_speed_m_s: cfg.max_speed_m_s,
+            attitude_tau_s: cfg.attitude_time_constant_s,
             settings,
         }
     }
@@ -319,14 +359,101 @@ impl Mpc {
         self.r
     }
 
-    /// Reference inputs of eq. (21) for one reference sample.
-    pub fn reference_input(&self, r: &ReferenceSample, lin: &Linearisation) -> [f64; 3] {
+    /// Reference inputs of eq. (21) for one reference sample, with the estimated external
+    /// acceleration `d` (m/s²) taken out (module docs, "Offset-free extension"; `d = 0` is
+    /// eq. 21 as the paper gives it).
+    pub fn reference_input(
+        &self,
+        r: &ReferenceSample,
+        lin: &Linearisation,
+        d: &Vector3<f64>,
+    ) -> [f64; 3] {
         let m = self.mass_kg;
         [
-            m * r.acceleration_m_s2.x / lin.thrust_n,
-            m * r.acceleration_m_s2.y / lin.thrust_n,
-            m * (r.acceleration_m_s2.z + self.gravity_m_s2) / lin.cos_tilt,
+            m * (r.acceleration_m_s2.x - d.x) / lin.thrust_n,
+            m * (r.acceleration_m_s2.y - d.y) / lin.thrust_n,
+            m * (r.acceleration_m_s2.z + self.gravity_m_s2 - d.z) / lin.cos_tilt,
         ]
+    }
+
+    /// The inner-loop time constant τ of the prediction model, s (`None`: the paper's model).
+    pub fn attitude_time_constant(&self) -> Option<f64> {
+        self.attitude_tau_s
+    }
+
+    /// Whether axis `a` carries the inner-loop lag state.
+    fn lagged(&self, a: usize) -> bool {
+        a < 2 && self.attitude_tau_s.is_some()
+    }
+
+    /// The discrete error model of axis `a` with input gain `b` (module docs).
+    fn axis_model(&self, a: usize, b: f64) -> AxisModel {
+        let h = self.dt_s;
+        match self.attitude_tau_s {
+            Some(tau) if a < 2 => {
+                let eps = (-h / tau).exp();
+                let one = 1.0 - eps;
+                let am = DMatrix::from_row_slice(
+                    4,
+                    4,
+                    &[
+                        1.0,
+                        h,
+                        0.0,
+                        b * (tau * h - tau * tau * one),
+                        0.0,
+                        1.0,
+                        0.0,
+                        b * tau * one,
+                        h,
+                        0.0,
+                        1.0,
+                        0.0,
+                        0.0,
+                        0.0,
+                        0.0,
+                        eps,
+                    ],
+                );
+                let bm = DVector::from_column_slice(&[
+                    b * (0.5 * h * h - tau * h + tau * tau * one),
+                    b * (h - tau * one),
+                    0.0,
+                    one,
+                ]);
+                AxisModel { a: am, b: bm }
+            }
+            _ => {
+                let a3 = self.a_matrix();
+                AxisModel {
+                    a: DMatrix::from_fn(3, 3, |i, j| a3[(i, j)]),
+                    b: DVector::from_column_slice(&[0.0, h * b, 0.0]),
+                }
+            }
+        }
+    }
+
+    /// Residual `r_i` of axis `a` between preview samples `i` → `i + 1` (module docs);
+    /// `ur` are the reference inputs of the two samples on this axis.
+    fn residual(
+        &self,
+        r0: &ReferenceSample,
+        r1: &ReferenceSample,
+        a: usize,
+        ur: [f64; 2],
+    ) -> DVector<f64> {
+        if self.lagged(a) {
+            let h = self.dt_s;
+            let dp = r1.position_m[a]
+                - r0.position_m[a]
+                - h * r0.velocity_m_s[a]
+                - 0.5 * h * h * r0.acceleration_m_s2[a];
+            let dv = r1.velocity_m_s[a] - r0.velocity_m_s[a] - h * r0.acceleration_m_s2[a];
+            DVector::from_column_slice(&[-dp, -dv, 0.0, -(ur[1] - ur[0])])
+        } else {
+            let d = self.reference_residual(r0, r1, a);
+            DVector::from_column_slice(d.as_slice())
+        }
     }
 
     /// Affine term `d_i = −δ_i` for axis `a` between preview samples `r0` → `r1`.
@@ -342,28 +469,32 @@ impl Mpc {
         Vector3::new(-dp, -dv, 0.0)
     }
 
+    /// Condensed prediction of axis `a` from its initial error `e0` (3 or 4 entries).
     fn predict(
         &self,
-        e0: &Vector3<f64>,
+        e0: DVector<f64>,
         b: f64,
         reference: &[ReferenceSample],
+        u_ref: &[[f64; 3]],
         a: usize,
     ) -> Prediction {
         let (np, nu) = (self.np, self.nu);
-        let am = self.a_matrix();
-        let mut m = nalgebra::OMatrix::<f64, nalgebra::U3, nalgebra::Dyn>::zeros(nu);
-        let mut c = *e0;
+        let model = self.axis_model(a, b);
+        let mut m = DMatrix::<f64>::zeros(e0.len(), nu);
+        let mut c = e0;
         let mut out = Prediction {
             m: Vec::with_capacity(np),
             c: Vec::with_capacity(np),
         };
         for i in 0..np {
-            let mut next = am * &m;
-            next[(1, i.min(nu - 1))] += self.dt_s * b;
+            let mut next = &model.a * &m;
+            let mut col = next.column_mut(i.min(nu - 1));
+            col += &model.b;
             m = next;
-            c = am * c + self.reference_residual(&reference[i], &reference[i + 1], a);
+            let ur = [u_ref[i][a], u_ref[(i + 1).min(u_ref.len() - 1)][a]];
+            c = &model.a * c + self.residual(&reference[i], &reference[i + 1], a, ur);
             out.m.push(m.clone());
-            out.c.push(c);
+            out.c.push(c.clone());
         }
         out
     }
@@ -391,13 +522,32 @@ impl Mpc {
             return None;
         }
         let b = self.input_gains(&lin);
-        let preds: Vec<Prediction> = (0..3)
-            .map(|a| self.predict(&problem.error0[a], b[a], reference, a))
-            .collect();
-        let u_ref: Vec<[f64; 3]> = reference[..np]
+        let d = problem.disturbance_m_s2;
+        if !d.iter().all(|x| x.is_finite()) || !problem.tilt_inputs.iter().all(|x| x.is_finite()) {
+            return None;
+        }
+        let u_ref: Vec<[f64; 3]> = reference[..=np]
             .iter()
-            .map(|r| self.reference_input(r, &lin))
+            .map(|r| self.reference_input(r, &lin, &d))
             .collect();
+        let preds: Vec<Prediction> = (0..3)
+            .map(|a| {
+                let e = &problem.error0[a];
+                let e0 = if self.lagged(a) {
+                    DVector::from_column_slice(&[
+                        e[0],
+                        e[1],
+                        e[2],
+                        problem.tilt_inputs[a] - u_ref[0][a],
+                    ])
+                } else {
+                    DVector::from_column_slice(e.as_slice())
+                };
+                self.predict(e0, b[a], reference, &u_ref, a)
+            })
+            .collect();
+        let mut u_ref = u_ref;
+        u_ref.truncate(np);
 
         // ---- cost: P = 2 (Σ Mᵀ Q M + R I), q = 2 Σ Mᵀ Q c per axis block
         let speed = self.max_speed_m_s;
@@ -405,12 +555,14 @@ impl Mpc {
         let mut p = DMatrix::<f64>::zeros(n, n);
         let mut q = vec![0.0; n];
         for (a, pred) in preds.iter().enumerate() {
-            let qd = Matrix3::from_diagonal(&Vector3::from(self.q[a]));
+            let mut qv = DVector::<f64>::zeros(pred.c[0].len());
+            qv.rows_mut(0, 3).copy_from_slice(&self.q[a]);
+            let qd = DMatrix::from_diagonal(&qv);
             let off = a * nu;
             let mut h = DMatrix::<f64>::zeros(nu, nu);
             let mut f = nalgebra::DVector::<f64>::zeros(nu);
             for (mi, ci) in pred.m.iter().zip(&pred.c) {
-                let qm = qd * mi;
+                let qm = &qd * mi;
                 h += mi.transpose() * &qm;
                 f += qm.transpose() * ci;
             }
@@ -585,7 +737,8 @@ impl Mpc {
                 let mut e = [Vector3::zeros(); 3];
                 for (a, pred) in preds.iter().enumerate() {
                     let ua = nalgebra::DVector::from_iterator(nu, (0..nu).map(|k| x[a * nu + k]));
-                    e[a] = &pred.m[i] * ua + pred.c[i];
+                    let ei = &pred.m[i] * ua + &pred.c[i];
+                    e[a] = Vector3::new(ei[0], ei[1], ei[2]);
                 }
                 e
             })
@@ -631,6 +784,7 @@ mod tests {
             r_xy_diag: [1.0, 1.5],
             integral_limit_m_s: 2.0,
             max_speed_m_s: None,
+            attitude_time_constant_s: None,
         }
     }
 
@@ -696,6 +850,8 @@ mod tests {
             error0: e0,
             reference: &refs,
             lin,
+            disturbance_m_s2: Vector3::zeros(),
+            tilt_inputs: [0.0; 2],
         });
         assert_eq!(sol.status, SolverStatus::Solved);
         let b = mpc.input_gains(&lin);
@@ -739,6 +895,8 @@ mod tests {
             error0: e0,
             reference: &refs,
             lin,
+            disturbance_m_s2: Vector3::zeros(),
+            tilt_inputs: [0.0; 2],
         });
         assert_eq!(sol.status, SolverStatus::Solved);
         let b = mpc.input_gains(&lin);
@@ -786,6 +944,137 @@ mod tests {
                     "axis {a} move {c}: {got} vs {}",
                     u[c]
                 );
+            }
+        }
+    }
+
+    /// Finite-horizon LQ with affine term on a general model (backward Riccati recursion).
+    fn riccati_dyn(
+        a: &DMatrix<f64>,
+        b: &DVector<f64>,
+        d: &[DVector<f64>],
+        q: &DMatrix<f64>,
+        r: f64,
+        e0: &DVector<f64>,
+    ) -> Vec<f64> {
+        let n = d.len();
+        let mut p = q.clone();
+        let mut pv = DVector::zeros(a.nrows());
+        let mut gains = Vec::with_capacity(n);
+        for i in (0..n).rev() {
+            let s = r + (b.transpose() * &p * b)[0];
+            let kk = (b.transpose() * &p * a) / s;
+            let kf = (b.transpose() * (&p * &d[i] + &pv))[0] / s;
+            let acl = a - b * &kk;
+            let qi = if i == 0 {
+                DMatrix::zeros(a.nrows(), a.ncols())
+            } else {
+                q.clone()
+            };
+            let p_new = qi + acl.transpose() * &p * &acl + kk.transpose() * r * &kk;
+            let pv_new =
+                acl.transpose() * (&p * (&d[i] - b * kf) + &pv) + kk.transpose() * (r * kf);
+            gains.push((kk.transpose(), kf));
+            p = p_new;
+            pv = pv_new;
+        }
+        gains.reverse();
+        let mut e = e0.clone();
+        let mut u = Vec::with_capacity(n);
+        for i in 0..n {
+            let ui = -(gains[i].0.dot(&e)) - gains[i].1;
+            u.push(ui);
+            e = a * &e + b * ui + &d[i];
+        }
+        u
+    }
+
+    #[test]
+    fn unconstrained_offset_free_mpc_with_the_attitude_lag_equals_riccati_lq() {
+        // GIVEN the inner-loop lag model, an estimated disturbance and a measured tilt, with
+        // Nu = Np and no active constraint
+        // WHEN the MPC solves
+        // THEN its x and y moves equal the backward Riccati solution of the same LQ problem,
+        // whose model is discretised here independently (matrix exponential of the
+        // continuous lag system, disturbance as a second input) to 1e-6.
+        let (np, tau, h) = (20, 0.05, 0.02);
+        let mut c = cfg(np, np);
+        c.attitude_time_constant_s = Some(tau);
+        let mut mpc = Mpc::new(&c, &WIDE, 80f64.to_radians(), h);
+        let refs: Vec<_> = (0..=np).map(|i| helix(2.1 + h * i as f64)).collect();
+        let lin = Linearisation {
+            thrust_n: 10.4,
+            cos_tilt: 0.95,
+        };
+        let dist = Vector3::new(1.5, -2.0, 0.7);
+        let tilt_inputs = [0.08, -0.05];
+        let e0 = [
+            Vector3::new(0.04, -0.02, 0.05),
+            Vector3::new(-0.03, 0.04, -0.3),
+            Vector3::new(0.1, 0.05, 0.02),
+        ];
+        let sol = mpc.solve(&MpcProblem {
+            error0: e0,
+            reference: &refs,
+            lin,
+            disturbance_m_s2: dist,
+            tilt_inputs,
+        });
+        assert_eq!(sol.status, SolverStatus::Solved);
+        let b = mpc.input_gains(&lin);
+        let ur: Vec<[f64; 3]> = refs
+            .iter()
+            .map(|r| mpc.reference_input(r, &lin, &dist))
+            .collect();
+        for a in 0..2 {
+            // continuous [p, v, u_act] with inputs [u_cmd, d], exact discretisation
+            let mut m5 = nalgebra::Matrix5::<f64>::zeros();
+            m5[(0, 1)] = 1.0;
+            m5[(1, 2)] = b[a];
+            m5[(2, 2)] = -1.0 / tau;
+            m5[(2, 3)] = 1.0 / tau;
+            m5[(1, 4)] = 1.0;
+            let ex = (m5 * h).exp();
+            let phi = ex.fixed_view::<3, 3>(0, 0).into_owned();
+            let gam = ex.fixed_view::<3, 1>(0, 3).into_owned();
+            let ed = ex.fixed_view::<3, 1>(0, 4).into_owned();
+            // error state [p~, v~, integral, u~_act]
+            let mut am = DMatrix::<f64>::zeros(4, 4);
+            let mut bm = DVector::<f64>::zeros(4);
+            let map = [0usize, 1, 3];
+            for (i, &si) in map.iter().enumerate() {
+                for (j, &sj) in map.iter().enumerate() {
+                    am[(si, sj)] = phi[(i, j)];
+                }
+                bm[si] = gam[i];
+            }
+            am[(2, 0)] = h;
+            am[(2, 2)] = 1.0;
+            let res: Vec<DVector<f64>> = (0..np)
+                .map(|i| {
+                    let xr = |k: usize| {
+                        nalgebra::Vector3::new(
+                            refs[k].position_m[a],
+                            refs[k].velocity_m_s[a],
+                            ur[k][a],
+                        )
+                    };
+                    let r3 = phi * xr(i) + gam * ur[i][a] + ed * dist[a] - xr(i + 1);
+                    DVector::from_column_slice(&[r3[0], r3[1], 0.0, r3[2]])
+                })
+                .collect();
+            let w = mpc.state_weights()[a];
+            let q = DMatrix::from_diagonal(&DVector::from_column_slice(&[w[0], w[1], w[2], 0.0]));
+            let e = DVector::from_column_slice(&[
+                e0[a][0],
+                e0[a][1],
+                e0[a][2],
+                tilt_inputs[a] - ur[0][a],
+            ]);
+            let u = riccati_dyn(&am, &bm, &res, &q, mpc.input_weights()[a], &e);
+            for (i, ui) in u.iter().enumerate() {
+                let got = sol.delta_inputs[i][a];
+                assert!((got - ui).abs() < 1e-6, "axis {a} step {i}: {got} vs {ui}");
             }
         }
     }

@@ -38,12 +38,34 @@
 //!
 //! With Euler's position row the position terms do not depend on Δu (they are reported in
 //! the fitness value only).
+//!
+//! This fitness is a convex quadratic in Δu plus penalties that are zero inside the
+//! limits: its minimiser has a closed form, and the swarm only adds seeded noise around it.
+//! It stays as the paper's reading (`paper` parameter set).
+//!
+//! # Rollout fitness (ours; `[outer.pso.rollout]`, the `tuned` set)
+//! What a linear MPC cannot see is the nonlinearity between its plan and the vehicle: the
+//! tilt disc clamps (ux, uy) radially, the thrust is rescaled by `cos(tilt_k)/cos(tilt_cmd)`
+//! and clamped to its limits, the thrust direction lags its command, and the xy input
+//! gain `U1/m` was frozen at the previous thrust. [`RolloutProblem`] simulates exactly that
+//! over `steps` outer periods — the command at k is `u_MPC,0 + Δu`, later steps follow the
+//! MPC plan — with the point mass of eq. (17) under the observer's estimated external
+//! acceleration and the inner loop as the first-order lag of the MPC's model:
+//! ```text
+//!   z_{i+1} = normalise(z_i + (1 − e^{−Δt/τ}) (z_cmd,i − z_i)),  z̄ = normalise(z_i + z_{i+1})
+//!   a_i = U1_i z̄ / m − g e3 + d̂,   p, v ← exact step under constant a_i
+//!   f(Δu) = Σ_{i=1..steps} Σ_a (q_pos,a p̃²_{i,a} + q_vel,a ṽ²_{i,a}) + λ |Δu|²
+//! ```
+//! with the MPC's position and velocity weights. Where no limit is active this is nearly
+//! the MPC's own cost and Δu stays near zero; where the tilt or thrust saturates the
+//! fitness is non-smooth and not convex in Δu, and the swarm searches it.
 
 use nalgebra::Vector3;
 
-use crate::config::{MpcConfig, PsoConfig};
+use crate::config::{MpcConfig, ObserverConfig, PsoConfig};
 use crate::kinematics::{ThrustLimits, attitude_from_inputs, clamp_tilt_inputs};
 use crate::mpc::{Linearisation, Mpc, MpcProblem};
+use crate::observer::DisturbanceObserver;
 use crate::pso::{Pso, PsoParams};
 use crate::types::{AttitudeTarget, OuterStatus, ReferenceSample, StepStats, VehicleModel};
 
@@ -65,6 +87,7 @@ pub struct Compensator {
     pso: Pso<3>,
     bound: [f64; 3],
     lambda0: f64,
+    rollout: Option<crate::config::RolloutConfig>,
     last_best: [f64; 3],
 }
 
@@ -83,6 +106,7 @@ impl Compensator {
             pso: Pso::new(params, cfg.seed),
             bound: cfg.delta_u_bound,
             lambda0: cfg.lambda0,
+            rollout: cfg.rollout.clone(),
             last_best: [0.0; 3],
         }
     }
@@ -140,11 +164,96 @@ impl CompensationProblem {
     }
 }
 
+/// Everything the rollout fitness (module docs, "Rollout fitness") needs at one step.
+#[derive(Debug, Clone, Copy)]
+pub struct RolloutProblem<'a> {
+    /// Measured position, m, and velocity, m/s, at k.
+    pub position_m: Vector3<f64>,
+    /// Measured velocity, m/s, at k.
+    pub velocity_m_s: Vector3<f64>,
+    /// Measured body z axis at k (world frame, unit).
+    pub body_z: Vector3<f64>,
+    /// The MPC's plan of absolute inputs [ux, uy, U1], at least `steps` entries.
+    pub plan: &'a [[f64; 3]],
+    /// Reference samples k .. k + steps.
+    pub reference: &'a [ReferenceSample],
+    /// Estimated external acceleration, m/s².
+    pub disturbance_m_s2: Vector3<f64>,
+    /// cos(tilt_k) the plan's thrust was computed at (the thrust rescale of the module docs).
+    pub cos_tilt: f64,
+    /// Inner-loop time constant τ, s (`None`: the attitude is reached at once).
+    pub attitude_time_constant_s: Option<f64>,
+    /// (pos, vel) weights per axis.
+    pub weights: [[f64; 2]; 3],
+    /// Weight λ of |Δu|².
+    pub lambda: f64,
+    /// Outer periods simulated.
+    pub steps: usize,
+    /// Period Δt, s.
+    pub dt_s: f64,
+    /// Mass, kg.
+    pub mass_kg: f64,
+    /// Gravity, m/s².
+    pub gravity_m_s2: f64,
+    /// Thrust/tilt limits.
+    pub limits: ThrustLimits,
+}
+
+/// The command the controller sends for inputs `u` = [ux, uy, U1] computed at `cos_tilt`:
+/// tilt clamp, vertical-thrust preserving rescale, thrust clamp (module docs). Returns the
+/// commanded body z axis and thrust.
+fn command(u: &[f64; 3], cos_tilt: f64, limits: &ThrustLimits) -> (Vector3<f64>, f64) {
+    let (ux, uy) = clamp_tilt_inputs(u[0], u[1], limits.tilt_limit_rad);
+    let cz = (1.0 - ux * ux - uy * uy).max(0.0).sqrt();
+    let u1 = (u[2] * cos_tilt / cz.max(0.2)).clamp(limits.min_thrust_n, limits.max_thrust_n);
+    (Vector3::new(ux, uy, cz), u1)
+}
+
+impl RolloutProblem<'_> {
+    /// The rollout fitness f(Δu) of the module docs.
+    pub fn fitness(&self, du: &[f64; 3]) -> f64 {
+        let dt = self.dt_s;
+        let follow = match self.attitude_time_constant_s {
+            Some(tau) => 1.0 - (-dt / tau).exp(),
+            None => 1.0,
+        };
+        let g = Vector3::new(0.0, 0.0, self.gravity_m_s2);
+        let (mut p, mut v, mut z) = (self.position_m, self.velocity_m_s, self.body_z);
+        let mut cost = 0.0;
+        let n = self
+            .steps
+            .min(self.plan.len())
+            .min(self.reference.len().saturating_sub(1));
+        for i in 0..n {
+            let mut u = self.plan[i];
+            if i == 0 {
+                for (ua, da) in u.iter_mut().zip(du) {
+                    *ua += da;
+                }
+            }
+            let (z_cmd, u1) = command(&u, self.cos_tilt, &self.limits);
+            let z_next = (z + follow * (z_cmd - z)).normalize();
+            let zbar = (z + z_next).normalize();
+            let acc = u1 / self.mass_kg * zbar - g + self.disturbance_m_s2;
+            p += dt * v + 0.5 * dt * dt * acc;
+            v += dt * acc;
+            z = z_next;
+            let r = &self.reference[i + 1];
+            let (ep, ev) = (p - r.position_m, v - r.velocity_m_s);
+            for a in 0..3 {
+                cost += self.weights[a][0] * ep[a] * ep[a] + self.weights[a][1] * ev[a] * ev[a];
+            }
+        }
+        cost + self.lambda * (du[0] * du[0] + du[1] * du[1] + du[2] * du[2])
+    }
+}
+
 /// MPC (and optionally PSO) controller state.
 #[derive(Debug, Clone)]
 pub struct PsmcController {
     mpc: Mpc,
     compensator: Option<Compensator>,
+    observer: Option<DisturbanceObserver>,
     model: VehicleModel,
     limits: ThrustLimits,
     dt_s: f64,
@@ -158,10 +267,11 @@ pub struct PsmcController {
 }
 
 impl PsmcController {
-    /// MPC-only when `pso` is `None`, PSMC otherwise.
+    /// MPC-only when `pso` is `None`, PSMC otherwise; offset-free when `observer` is given.
     pub fn new(
         mpc_cfg: &MpcConfig,
         pso: Option<&PsoConfig>,
+        observer: Option<&ObserverConfig>,
         model: &VehicleModel,
         limits: ThrustLimits,
         dt_s: f64,
@@ -169,6 +279,7 @@ impl PsmcController {
         Self {
             mpc: Mpc::new(mpc_cfg, model, limits.tilt_limit_rad, dt_s),
             compensator: pso.map(Compensator::new),
+            observer: observer.map(|o| DisturbanceObserver::new(o.time_constant_s, o.limit_m_s2)),
             model: *model,
             limits,
             dt_s,
@@ -185,6 +296,19 @@ impl PsmcController {
     /// Reference samples needed: N_p + 1.
     pub fn preview_len(&self) -> usize {
         self.mpc.prediction_horizon() + 1
+    }
+
+    /// The disturbance observer's estimate of the external acceleration, m/s² (zero without
+    /// an observer).
+    pub fn disturbance_estimate(&self) -> Vector3<f64> {
+        self.observer
+            .as_ref()
+            .map_or_else(Vector3::zeros, DisturbanceObserver::estimate)
+    }
+
+    /// Whether the controller runs a disturbance observer (offset-free MPC).
+    pub fn has_observer(&self) -> bool {
+        self.observer.is_some()
     }
 
     /// The MPC stage.
@@ -239,17 +363,23 @@ impl PsmcController {
         let p_err = position_m - r0.position_m;
         let v_err = velocity_m_s - r0.velocity_m_s;
         let error0 = [0, 1, 2].map(|a| Vector3::new(p_err[a], v_err[a], self.integral[a]));
+        if let Some(obs) = self.observer.as_mut() {
+            obs.update(velocity_m_s, body_z, m, g, dt_s);
+        }
+        let d = self.disturbance_estimate();
         let sol = self.mpc.solve(&MpcProblem {
             error0,
             reference: refs,
             lin,
+            disturbance_m_s2: d,
+            tilt_inputs: [body_z.x, body_z.y],
         });
         let mut stats = StepStats {
             qp_iterations: sol.iterations,
             pso_best_fitness: f64::NAN,
             delta_u: [0.0; 3],
         };
-        let ur0 = self.mpc.reference_input(&r0, &lin);
+        let ur0 = self.mpc.reference_input(&r0, &lin, &d);
         let (u_mpc, status) =
             if sol.status == clarabel::solver::SolverStatus::Solved && !sol.plan.is_empty() {
                 self.plan = sol.plan;
@@ -266,7 +396,47 @@ impl PsmcController {
             };
         let mut u = u_mpc;
 
-        if let Some(comp) = self.compensator.as_mut() {
+        if let Some(comp) = self.compensator.as_mut()
+            && let Some(rollout) = comp.rollout.clone()
+        {
+            // the plan from the input applied now on (shifted while solves fail)
+            let held = [u_mpc];
+            let plan: &[[f64; 3]] = if self.plan.is_empty() {
+                &held
+            } else {
+                &self.plan[self.plan_age.min(self.plan.len() - 1)..]
+            };
+            let qw = self.mpc.state_weights();
+            let problem = RolloutProblem {
+                position_m: *position_m,
+                velocity_m_s: *velocity_m_s,
+                body_z: *body_z,
+                plan,
+                reference: refs,
+                disturbance_m_s2: d,
+                cos_tilt: lin.cos_tilt,
+                attitude_time_constant_s: self.mpc.attitude_time_constant(),
+                weights: [0, 1, 2].map(|a| [qw[a][0], qw[a][1]]),
+                lambda: rollout.lambda,
+                steps: rollout.steps,
+                dt_s: self.dt_s,
+                mass_kg: m,
+                gravity_m_s2: g,
+                limits: self.limits,
+            };
+            let hi = comp.bound;
+            let lo = hi.map(|x| -x);
+            let warm = comp.last_best;
+            let res = comp
+                .pso
+                .optimise(&lo, &hi, Some(&warm), |du| problem.fitness(du));
+            comp.last_best = res.best;
+            stats.pso_best_fitness = res.fitness;
+            stats.delta_u = res.best;
+            for (ua, da) in u.iter_mut().zip(res.best) {
+                *ua += da;
+            }
+        } else if let Some(comp) = self.compensator.as_mut() {
             let b = self.mpc.input_gains(&lin);
             let dt = self.dt_s;
             let mut predicted_error = [[0.0; 2]; 3];
@@ -339,6 +509,9 @@ impl PsmcController {
             self.integral[a] = (self.integral[a] + dt_s * p_err[a]).clamp(-lim, lim);
         }
         self.last_thrust_n = target.thrust_n;
+        if let Some(obs) = self.observer.as_mut() {
+            obs.commanded(target.thrust_n);
+        }
         self.previous = Some(Previous {
             position_m: *position_m,
             velocity_m_s: *velocity_m_s,
@@ -347,5 +520,167 @@ impl PsmcController {
         });
         self.scratch_ref = scratch;
         (target, status, stats)
+    }
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
+mod tests {
+    use super::*;
+    use crate::pso::{Pso, PsoParams};
+
+    fn reference(t0: f64, n: usize, dt: f64) -> Vec<ReferenceSample> {
+        let w = std::f64::consts::PI / 5.0;
+        (0..=n)
+            .map(|i| {
+                let t = t0 + dt * i as f64;
+                let (s, c) = (w * t).sin_cos();
+                ReferenceSample {
+                    position_m: Vector3::new(5.0 * s, 5.0 * c, 0.5 * t),
+                    velocity_m_s: Vector3::new(5.0 * w * c, -5.0 * w * s, 0.5),
+                    acceleration_m_s2: Vector3::new(-5.0 * w * w * s, -5.0 * w * w * c, 0.0),
+                    yaw_rad: 0.0,
+                }
+            })
+            .collect()
+    }
+
+    /// GIVEN a state off the reference with the MPC's plan pressing on the tilt limit, a
+    /// strong estimated wind and the attitude lag (the rollout fitness is then non-smooth)
+    /// WHEN the swarm of the tuned set (10 particles, 8 iterations) minimises it
+    /// THEN its answer is within 2 % of the improvement over Δu = 0 that a brute-force grid
+    /// (41³ points over the same box) finds, or better than the grid.
+    #[test]
+    fn pso_reaches_the_grid_minimum_of_the_rollout_fitness() {
+        let dt = 0.02;
+        let refs = reference(3.0, 10, dt);
+        let limits = ThrustLimits {
+            min_thrust_n: 0.0,
+            max_thrust_n: 27.2,
+            tilt_limit_rad: 60f64.to_radians(),
+        };
+        for (case, (ux, uy, u1, d)) in [
+            (0.80, -0.30, 12.0, Vector3::new(-4.0, 3.0, -1.5)),
+            (0.20, 0.10, 10.5, Vector3::new(2.0, 0.0, 0.0)),
+            (0.60, 0.55, 26.0, Vector3::new(-5.0, -4.0, 2.0)),
+        ]
+        .into_iter()
+        .enumerate()
+        {
+            let plan: Vec<[f64; 3]> = (0..10).map(|i| [ux - 0.01 * i as f64, uy, u1]).collect();
+            let problem = RolloutProblem {
+                position_m: refs[0].position_m + Vector3::new(0.3, -0.4, 0.1),
+                velocity_m_s: refs[0].velocity_m_s + Vector3::new(-0.5, 0.2, 0.0),
+                body_z: Vector3::new(0.3, -0.1, 1.0).normalize(),
+                plan: &plan,
+                reference: &refs,
+                disturbance_m_s2: d,
+                cos_tilt: 0.9,
+                attitude_time_constant_s: Some(0.05),
+                weights: [[40.0, 1.0], [40.0, 1.0], [40.0, 1.0]],
+                lambda: 1.0,
+                steps: 10,
+                dt_s: dt,
+                mass_kg: 1.0,
+                gravity_m_s2: 9.8,
+                limits,
+            };
+            let hi = [0.15, 0.15, 1.5];
+            let lo = hi.map(|x: f64| -x);
+            let mut pso = Pso::<3>::new(
+                PsoParams {
+                    particles: 10,
+                    iterations: 8,
+                    inertia_start: 0.9,
+                    inertia_end: 0.4,
+                    c1: 0.8,
+                    c2: 0.8,
+                },
+                1,
+            );
+            let res = pso.optimise(&lo, &hi, None, |du| problem.fitness(du));
+            let n = 40;
+            let mut grid_min = f64::INFINITY;
+            for i in 0..=n {
+                for j in 0..=n {
+                    for k in 0..=n {
+                        let du = [
+                            lo[0] + (hi[0] - lo[0]) * i as f64 / n as f64,
+                            lo[1] + (hi[1] - lo[1]) * j as f64 / n as f64,
+                            lo[2] + (hi[2] - lo[2]) * k as f64 / n as f64,
+                        ];
+                        grid_min = grid_min.min(problem.fitness(&du));
+                    }
+                }
+            }
+            let f0 = problem.fitness(&[0.0; 3]);
+            let gain = f0 - grid_min;
+            assert!(gain > 0.0, "case {case}: the grid finds no improvement");
+            assert!(
+                res.fitness <= grid_min + 0.02 * gain,
+                "case {case}: PSO {} vs grid {grid_min} (f(0) = {f0})",
+                res.fitness
+            );
+        }
+    }
+
+    #[test]
+    fn rollout_with_no_limit_active_and_no_disturbance_barely_corrects() {
+        // GIVEN the vehicle on the reference with the reference's own inputs as the plan
+        // THEN the best correction is small (the rollout agrees with the plan).
+        let dt = 0.02;
+        let refs = reference(1.0, 10, dt);
+        let limits = ThrustLimits {
+            min_thrust_n: 0.0,
+            max_thrust_n: 27.2,
+            tilt_limit_rad: 60f64.to_radians(),
+        };
+        let z0 = (refs[0].acceleration_m_s2 + Vector3::new(0.0, 0.0, 9.8)).normalize();
+        // the plan's U1 is rescaled by cos(tilt_k)/cos(tilt_cmd) when applied
+        let plan: Vec<[f64; 3]> = refs[..10]
+            .iter()
+            .map(|r| {
+                let f = r.acceleration_m_s2 + Vector3::new(0.0, 0.0, 9.8);
+                let z = f.normalize();
+                [z.x, z.y, f.norm() * z.z / z0.z]
+            })
+            .collect();
+        let problem = RolloutProblem {
+            position_m: refs[0].position_m,
+            velocity_m_s: refs[0].velocity_m_s,
+            body_z: z0,
+            plan: &plan,
+            reference: &refs,
+            disturbance_m_s2: Vector3::zeros(),
+            cos_tilt: z0.z,
+            attitude_time_constant_s: None,
+            weights: [[40.0, 1.0]; 3],
+            lambda: 1.0,
+            steps: 10,
+            dt_s: dt,
+            mass_kg: 1.0,
+            gravity_m_s2: 9.8,
+            limits,
+        };
+        let mut pso = Pso::<3>::new(
+            PsoParams {
+                particles: 10,
+                iterations: 8,
+                inertia_start: 0.9,
+                inertia_end: 0.4,
+                c1: 0.8,
+                c2: 0.8,
+            },
+            3,
+        );
+        let res = pso.optimise(&[-0.15, -0.15, -1.5], &[0.15, 0.15, 1.5], None, |du| {
+            problem.fitness(du)
+        });
+        assert!(
+            problem.fitness(&[0.0; 3]) < 1e-3,
+            "{}",
+            problem.fitness(&[0.0; 3])
+        );
+        assert!(res.best.iter().all(|d| d.abs() < 0.05), "{:?}", res.best);
     }
 }

@@ -45,7 +45,7 @@ fn expected_target(u: [f64; 3], body_z: &Vector3<f64>) -> ([f64; 2], f64) {
 fn failed_solves_apply_the_previous_plan_shifted() {
     // GIVEN the MPC flying the helix from rest for 1 s with every solve successful
     let cfg = config("mpc", None);
-    let mut ctl = PsmcController::new(cfg.mpc.as_ref().unwrap(), None, &MODEL, limits(), DT);
+    let mut ctl = PsmcController::new(cfg.mpc.as_ref().unwrap(), None, None, &MODEL, limits(), DT);
     let n = ctl.preview_len();
     let mut plant = PointMass::at_rest();
     let mut t = 0.0;

@@ -61,6 +61,7 @@ fn mpc_config(np: usize, nu: usize, max_speed_m_s: Option<f64>) -> MpcConfig {
         r_xy_diag: [1.0, 1.0],
         integral_limit_m_s: 2.0,
         max_speed_m_s,
+        attitude_time_constant_s: None,
     }
 }
 
@@ -230,6 +231,8 @@ fn problem<'a>(b: &'a Built, c: &Case) -> MpcProblem<'a> {
         error0: b.error0,
         reference: &b.reference,
         lin: c.lin,
+        disturbance_m_s2: nalgebra::Vector3::zeros(),
+        tilt_inputs: [0.0; 2],
     }
 }
 

@@ -80,6 +80,12 @@ pub struct RunConfig {
     pub duration_s: f64,
     /// Default timing mode; `rig run --mode` overrides it.
     pub mode: Mode,
+    /// Controller parameter set whose `[outer]` and `[inner]` tables the scenario's own are
+    /// laid over: `"paper"`, `"tuned"` or a file path relative to the scenario (resolved by
+    /// the supervisor before anything else reads the scenario). Absent: the scenario carries
+    /// every gain itself.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub params: Option<String>,
 }
 
 /// `[rates]`: every rate must divide the plant rate.
@@ -238,6 +244,18 @@ pub enum ReferenceConfig {
     Hover {
         /// Position \[m\].
         position_m: [f64; 3],
+        /// Yaw \[rad\].
+        yaw_rad: f64,
+    },
+    /// A figure-eight (lemniscate of Gerono) at constant height:
+    /// `x = a sin(ωt)`, `y = (a/2) sin(2ωt)`, `z = h`, `ω = 2π / period`, constant yaw.
+    Lemniscate {
+        /// Half-width `a` along x \[m\], > 0.
+        half_width_m: f64,
+        /// Period of one figure-eight \[s\], (0, 3600].
+        period_s: f64,
+        /// Height `h` \[m\], [0, 10000].
+        height_m: f64,
         /// Yaw \[rad\].
         yaw_rad: f64,
     },
@@ -684,6 +702,25 @@ impl<O, I> Scenario<O, I> {
                         "finite, z ≥ 0",
                     ));
                 }
+                finite_in("reference.yaw_rad", *yaw_rad, -10.0, 10.0, "[-10, 10] rad")?;
+            }
+            ReferenceConfig::Lemniscate {
+                half_width_m,
+                period_s,
+                height_m,
+                yaw_rad,
+            } => {
+                positive("reference.half_width_m", *half_width_m)?;
+                finite_in(
+                    "reference.half_width_m",
+                    *half_width_m,
+                    0.0,
+                    1e4,
+                    "(0, 10000] m",
+                )?;
+                positive("reference.period_s", *period_s)?;
+                finite_in("reference.period_s", *period_s, 0.0, 3600.0, "(0, 3600] s")?;
+                finite_in("reference.height_m", *height_m, 0.0, 1e4, "[0, 10000] m")?;
                 finite_in("reference.yaw_rad", *yaw_rad, -10.0, 10.0, "[-10, 10] rad")?;
             }
         }

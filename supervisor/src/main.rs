@@ -3,9 +3,11 @@
 
 mod bench;
 mod experiment;
+mod feasibility;
 #[cfg(test)]
 mod fuzz;
 mod latency;
+mod params;
 mod plots;
 mod recorder;
 mod report;
@@ -174,7 +176,14 @@ fn main() -> ExitCode {
             print!("{text}");
             true
         }),
-        Cmd::Check { scenario } => run::load_scenario(Some(&scenario)).map(|_| {
+        Cmd::Check { scenario } => run::load_scenario(Some(&scenario)).map(|(s, _, _)| {
+            let (lines, warnings) = feasibility::demand(&s).report();
+            for l in &lines {
+                println!("{}: {l}", scenario.display());
+            }
+            for w in &warnings {
+                println!("{}: warning: {w}", scenario.display());
+            }
             println!("{}: ok", scenario.display());
             true
         }),

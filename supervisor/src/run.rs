@@ -112,6 +112,7 @@ pub fn load_scenario(path: Option<&Path>) -> Result<(FullScenario, String, PathB
             PathBuf::from("<embedded configs/helix-calm.toml>"),
         ),
     };
+    let text = crate::params::resolve(&text, &origin)?;
     let s = scenario_from_text(&text, &origin)?;
     Ok((s, text, origin))
 }
@@ -121,7 +122,8 @@ pub fn load_scenario(path: Option<&Path>) -> Result<(FullScenario, String, PathB
 /// `crate::fuzz`).
 pub fn scenario_from_text(text: &str, origin: &Path) -> Result<FullScenario> {
     let origin = origin.to_path_buf();
-    let s: FullScenario = rig::config::parse(text, &origin)?;
+    let text = crate::params::resolve(text, &origin)?;
+    let s: FullScenario = rig::config::parse(&text, &origin)?;
     s.validate().map_err(|e| e.in_file(&origin))?;
     s.outer.validate().map_err(|e| {
         anyhow!(

@@ -109,6 +109,19 @@ impl PointMass {
         thrust_cmd: f64,
         wind_on: bool,
     ) {
+        let force = |t: f64| if wind_on { wind(t) } else { Vector3::zeros() };
+        self.advance_with(t0, dt, q_cmd, thrust_cmd, &force);
+    }
+
+    /// As [`Self::advance`] with the external force `force(t)` (N, world frame).
+    pub fn advance_with(
+        &mut self,
+        t0: f64,
+        dt: f64,
+        q_cmd: &UnitQuaternion<f64>,
+        thrust_cmd: f64,
+        force: &dyn Fn(f64) -> Vector3<f64>,
+    ) {
         let n = (dt / 0.001).round().max(1.0) as usize;
         let h = dt / n as f64;
         for k in 0..n {
@@ -117,7 +130,7 @@ impl PointMass {
             self.q = self.q.slerp(q_cmd, aq);
             let at = 1.0 - (-h / self.tau_thrust_s).exp();
             self.thrust += (thrust_cmd - self.thrust) * at;
-            let f_wind = if wind_on { wind(t) } else { Vector3::zeros() };
+            let f_wind = force(t);
             let acc = (self.thrust * (self.q * Vector3::z()) + f_wind) / MODEL.mass_kg
                 - Vector3::new(0.0, 0.0, MODEL.gravity_m_s2);
             self.p += h * self.v + 0.5 * h * h * acc;

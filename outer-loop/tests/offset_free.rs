@@ -1,0 +1,110 @@
+//! The offset-free MPC of the `tuned` parameter set on the internal point mass (attitude lag
+//! 50 ms, thrust lag 20 ms: not the controller's own model): a constant external force
+//! leaves no steady-state position error with the MPC alone (no PSO, no integral state),
+//! and the observer's estimate converges to the applied force.
+#![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
+
+mod common;
+
+use common::{DT, MODEL, PointMass};
+use nalgebra::Vector3;
+use outer_loop::{OuterConfig, OuterController, OuterInput, ReferenceSample};
+
+/// `[outer]` of `configs/params/tuned.toml` with `controller = "mpc"`.
+fn tuned_mpc() -> OuterConfig {
+    let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../configs/params/tuned.toml");
+    let set: toml::Table = std::fs::read_to_string(path).unwrap().parse().unwrap();
+    let mut outer = set["outer"].as_table().unwrap().clone();
+    outer.insert("controller".into(), toml::Value::String("mpc".into()));
+    let cfg: OuterConfig = toml::Value::Table(outer).try_into().unwrap();
+    assert!(cfg.observer.is_some(), "the tuned set has an observer");
+    assert_eq!(cfg.mpc.as_ref().unwrap().q_xy_integral, 0.0);
+    assert_eq!(cfg.mpc.as_ref().unwrap().q_z_integral, 0.0);
+    cfg
+}
+
+#[test]
+fn constant_force_leaves_no_steady_state_error_and_is_estimated() {
+    // GIVEN a hover point and a constant force of (3, -2, 1.5) N on the 1 kg vehicle
+    let force = Vector3::new(3.0, -2.0, 1.5);
+    let mut c = OuterController::new(&tuned_mpc(), &MODEL, DT).unwrap();
+    let target = Vector3::new(0.0, 0.0, 2.0);
+    let mut plant = PointMass::at_rest();
+    plant.p = target;
+    let refs = vec![ReferenceSample::hold(target, 0.0); c.preview_len()];
+    let mut settled_at = None;
+    let mut errors = Vec::new();
+    for k in 0..(10.0 / DT) as usize {
+        let t = k as f64 * DT;
+        let out = c.step(
+            &OuterInput {
+                position_m: plant.p,
+                velocity_m_s: plant.v,
+                attitude: plant.q,
+                reference: &refs,
+            },
+            DT,
+        );
+        let d = c.disturbance_estimate().unwrap();
+        if settled_at.is_none() && (d * MODEL.mass_kg - force).norm() < 0.02 * force.norm() {
+            settled_at = Some(t);
+        }
+        plant.advance_with(t, DT, &out.target.attitude, out.target.thrust_n, &|_| force);
+        errors.push((t, (plant.p - target).norm()));
+    }
+    // THEN the estimate is within 2 % of the force within 0.5 s (10 time constants of 0.05 s)
+    let settled = settled_at.expect("the estimate never came within 2 % of the force");
+    println!("estimate within 2 % after {settled:.2} s");
+    assert!(settled < 0.5, "estimate settled after {settled} s");
+    let d = c.disturbance_estimate().unwrap() * MODEL.mass_kg;
+    assert!(
+        (d - force).norm() < 1e-6 * force.norm(),
+        "final estimate {d:?}"
+    );
+    // AND the position error vanishes: below 1 mm after 3 s, below 1 µm at the end
+    let worst_after_3 = errors
+        .iter()
+        .filter(|(t, _)| *t >= 3.0)
+        .map(|e| e.1)
+        .fold(0.0, f64::max);
+    let last = errors.last().unwrap().1;
+    println!("max error after 3 s {worst_after_3:.2e} m, final {last:.2e} m");
+    assert!(worst_after_3 < 1e-3, "{worst_after_3}");
+    assert!(last < 1e-6, "{last}");
+}
+
+#[test]
+fn without_the_observer_the_same_force_leaves_an_offset() {
+    // The paper's structure with the integral weights at zero: the force shows as an offset,
+    // which is what the observer removes (so the test above cannot pass by accident).
+    let mut cfg = tuned_mpc();
+    cfg.observer = None;
+    let force = Vector3::new(3.0, -2.0, 1.5);
+    let mut c = OuterController::new(&cfg, &MODEL, DT).unwrap();
+    assert!(c.disturbance_estimate().is_none());
+    let target = Vector3::new(0.0, 0.0, 2.0);
+    let mut plant = PointMass::at_rest();
+    plant.p = target;
+    let refs = vec![ReferenceSample::hold(target, 0.0); c.preview_len()];
+    for k in 0..(10.0 / DT) as usize {
+        let out = c.step(
+            &OuterInput {
+                position_m: plant.p,
+                velocity_m_s: plant.v,
+                attitude: plant.q,
+                reference: &refs,
+            },
+            DT,
+        );
+        plant.advance_with(
+            k as f64 * DT,
+            DT,
+            &out.target.attitude,
+            out.target.thrust_n,
+            &|_| force,
+        );
+    }
+    let offset = (plant.p - target).norm();
+    println!("offset without observer {offset:.3} m");
+    assert!(offset > 0.01, "{offset}");
+}

@@ -1,0 +1,167 @@
+//! Controller parameter sets: a scenario names one with `[run] params = "tuned"` (or
+//! `"paper"`, or a path to a file of its own), and its `[outer]` and `[inner]` tables are
+//! laid over the set's, key by key, before anything is parsed.
+//!
+//! The two shipped sets are `configs/params/paper.toml` (the paper's weights, periods and
+//! PSO parameters as given) and `configs/params/tuned.toml` (ours, with the design reasoning
+//! in the file). They are compiled in, so `rig run` needs no files beside the binary; one
+//! set flies every scenario that names it, so no scenario carries gains of its own unless
+//! it says so in its own tables (which then win, and show in the run's `config.toml`).
+//! Parsing stays typed: the merged text is what every process reads, with
+//! `deny_unknown_fields` and `validate()` as before.
+
+use std::path::Path;
+
+use anyhow::{Context, Result, anyhow, bail};
+
+/// The paper's parameter set (`configs/params/paper.toml`).
+pub const PAPER: &str = include_str!("../../configs/params/paper.toml");
+/// Our tuned parameter set (`configs/params/tuned.toml`).
+pub const TUNED: &str = include_str!("../../configs/params/tuned.toml");
+
+/// The names of the shipped sets, as `[run] params` takes them.
+pub const SHIPPED: [&str; 2] = ["paper", "tuned"];
+
+/// The text of parameter set `name`: a shipped set, or a file relative to `origin`'s folder.
+fn set_text(name: &str, origin: &Path) -> Result<String> {
+    match name {
+        "paper" => Ok(PAPER.to_owned()),
+        "tuned" => Ok(TUNED.to_owned()),
+        path => {
+            let file = origin.parent().unwrap_or(Path::new(".")).join(path);
+            std::fs::read_to_string(&file).with_context(|| {
+                format!(
+                    "{}: key `run.params` = {path:?}: allowed is \"paper\", \"tuned\" or a readable file ({} is not)",
+                    origin.display(),
+                    file.display()
+                )
+            })
+        }
+    }
+}
+
+/// Lays `over` onto `base`: tables merge key by key (recursively), anything else replaces.
+fn merge(base: &mut toml::Table, over: toml::Table) {
+    for (k, v) in over {
+        match (base.get_mut(&k), v) {
+            (Some(toml::Value::Table(b)), toml::Value::Table(o)) => merge(b, o),
+            (_, v) => {
+                base.insert(k, v);
+            }
+        }
+    }
+}
+
+/// Resolves `[run] params` in a scenario's text: the returned text has the set's `[outer]`
+/// and `[inner]` tables with the scenario's own keys laid over them. A scenario without the
+/// key is returned as it is (it must then carry every gain itself). Text that is not TOML
+/// is returned as it is too, so that the typed parser reports the error with its position.
+pub fn resolve(text: &str, origin: &Path) -> Result<String> {
+    let Ok(mut doc) = text.parse::<toml::Table>() else {
+        return Ok(text.to_owned());
+    };
+    let name = match doc.get("run").and_then(|r| r.get("params")) {
+        None => return Ok(text.to_owned()),
+        Some(toml::Value::String(s)) => s.clone(),
+        Some(v) => bail!(
+            "{}: key `run.params` = {v}: allowed is \"paper\", \"tuned\" or a file path (a string)",
+            origin.display()
+        ),
+    };
+    let set_src = set_text(&name, origin)?;
+    let mut set: toml::Table = set_src
+        .parse()
+        .map_err(|e| anyhow!("parameter set {name:?}: {e}"))?;
+    if let Some(k) = set.keys().find(|k| *k != "outer" && *k != "inner") {
+        bail!("parameter set {name:?}: table `{k}`: allowed are only [outer] and [inner]");
+    }
+    for section in ["outer", "inner"] {
+        let mut base = match set.remove(section) {
+            Some(toml::Value::Table(t)) => t,
+            Some(_) => bail!("parameter set {name:?}: `{section}` is not a table"),
+            None => toml::Table::new(),
+        };
+        match doc.remove(section) {
+            Some(toml::Value::Table(own)) => merge(&mut base, own),
+            Some(v) => {
+                // not a table: leave it for the typed parser to reject
+                doc.insert(section.to_owned(), v);
+                continue;
+            }
+            None => {}
+        }
+        doc.insert(section.to_owned(), toml::Value::Table(base));
+    }
+    let mut out = format!(
+        "# [outer] and [inner]: parameter set {name:?} with this scenario's keys over it\n"
+    );
+    out.push_str(&toml::to_string(&doc).context("writing the resolved scenario")?);
+    Ok(out)
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn scenario_keys_win_over_the_set_and_the_rest_of_the_set_stays() {
+        let text = "[run]\nparams = \"tuned\"\n[outer]\ncontroller = \"pd\"\n[outer.pd]\nkp_per_s2 = [1.0, 2.0, 3.0]\n";
+        let out: toml::Table = resolve(text, Path::new("s.toml")).unwrap().parse().unwrap();
+        let set: toml::Table = TUNED.parse().unwrap();
+        assert_eq!(out["outer"]["controller"].as_str(), Some("pd"));
+        assert_eq!(
+            out["outer"]["pd"]["kp_per_s2"],
+            toml::Value::try_from([1.0, 2.0, 3.0]).unwrap()
+        );
+        assert_eq!(
+            out["outer"]["pd"]["kd_per_s"],
+            set["outer"]["pd"]["kd_per_s"]
+        );
+        assert_eq!(out["inner"]["lqr"], set["inner"]["lqr"]);
+    }
+
+    #[test]
+    fn unknown_sets_and_wrong_types_are_named() {
+        let e = resolve("[run]\nparams = \"nope.toml\"\n", Path::new("dir/s.toml")).unwrap_err();
+        assert!(format!("{e:#}").contains("run.params"), "{e:#}");
+        let e = resolve("[run]\nparams = 3\n", Path::new("s.toml")).unwrap_err();
+        assert!(format!("{e:#}").contains("run.params"), "{e:#}");
+        // no key: unchanged
+        assert_eq!(
+            resolve("[run]\nname = \"x\"\n", Path::new("s.toml")).unwrap(),
+            "[run]\nname = \"x\"\n"
+        );
+    }
+
+    #[test]
+    fn the_two_sets_differ_only_in_values_they_document() {
+        let paper: toml::Table = PAPER.parse().unwrap();
+        let tuned: toml::Table = TUNED.parse().unwrap();
+        // the paper's weights are the paper's
+        let lqr = &paper["inner"]["lqr"];
+        assert_eq!(
+            lqr["q_diag"],
+            toml::Value::try_from([200.0, 200.0, 2.0, 2.0]).unwrap()
+        );
+        assert_eq!(
+            lqr["r_diag"],
+            toml::Value::try_from([1.0, 1.0, 1.0]).unwrap()
+        );
+        let mpc = &paper["outer"]["mpc"];
+        assert_eq!(
+            mpc["q_xy_diag"],
+            toml::Value::try_from([40.0, 40.0, 1.0, 1.0]).unwrap()
+        );
+        assert_eq!(mpc["q_z_diag"], toml::Value::try_from([40.0, 1.0]).unwrap());
+        let pso = &paper["outer"]["pso"];
+        assert_eq!(pso["particles"].as_integer(), Some(10));
+        assert_eq!(pso["iterations"].as_integer(), Some(8));
+        assert_eq!(pso["lambda0"].as_float(), Some(0.7));
+        assert!(
+            paper["outer"].get("observer").is_none(),
+            "the paper has no observer"
+        );
+        assert!(tuned["outer"].get("observer").is_some());
+    }
+}
