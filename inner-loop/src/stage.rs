@@ -44,7 +44,8 @@ impl InnerStage {
             &v.rotor_geometry(),
             v.min_rotor_speed_rad_s,
             v.max_rotor_speed_rad_s,
-        )?;
+        )?
+        .with_priority(s.inner.allocation.unwrap_or_default());
         Ok(Self {
             ctrl,
             alloc,
