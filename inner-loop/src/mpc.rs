@@ -261,26 +261,20 @@ mod tests {
     }
 
     #[test]
-    fn step_fits_well_within_the_period() {
-        // Median over many solves must stay well under the 2 ms period in an optimised build
-        // (measured ~0.35 ms for N = 10, 30 variables); unoptimised builds only report it.
+    fn repeated_solves_stay_solved_and_bounded() {
+        // GIVEN one law reused over a sweep of errors (solve time is measured by
+        // `rig bench controllers`, not asserted here)
         let mut m = MpcLaw::new(&cfg(50), &AttitudeModel::paper(), 0.002).unwrap();
-        let mut times: Vec<f64> = (0..200)
-            .map(|i| {
-                let t0 = std::time::Instant::now();
-                let _ = m.torque(&err(0.4 * (i as f64 * 0.1).sin()));
-                t0.elapsed().as_secs_f64()
-            })
-            .collect();
-        times.sort_by(f64::total_cmp);
-        let median = times[times.len() / 2];
-        println!(
-            "inner MPC solve: median {:.0} us, max {:.0} us",
-            median * 1e6,
-            times[times.len() - 1] * 1e6
-        );
-        if !cfg!(debug_assertions) {
-            assert!(median < 1.0e-3, "median solve {median} s");
+        for i in 0..200 {
+            // WHEN it solves again
+            let (tau, status) = m.torque(&err(0.4 * (f64::from(i) * 0.1).sin()));
+            // THEN every solve succeeds within the torque limits
+            assert_eq!(status, InnerStatus::Ok, "solve {i}");
+            assert!(
+                tau.x.abs() <= 0.5 + 1e-9 && tau.z.abs() <= 0.1 + 1e-9,
+                "{tau}"
+            );
         }
+        assert_eq!(m.fallback_count(), 0);
     }
 }
