@@ -12,7 +12,10 @@
 
 use serde::{Deserialize, Serialize};
 
+use rig::config::{Mode, Scenario, Vehicle};
+
 use crate::error::{BridgeError, ConfigError, Result};
+use crate::hil::{ActuatorMap, CollectiveThrustMap};
 
 /// Which loops the bridge stands in for (issue: "modes").
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -645,6 +648,99 @@ impl BridgeConfig {
         Ok(())
     }
 
+    /// Checks what depends on the rest of the scenario and on the run's timing `mode` (which
+    /// `rig run --mode` may override): the IMU rate against `rates.inner_hz`, the simulator
+    /// answer timeout against the lockstep budget in px4-inner, the rotor speed range with the
+    /// vehicle's defaults filled in, and the offboard telemetry rate against `rates.outer_hz`.
+    /// The supervisor calls it before it starts any process.
+    pub fn validate_in<O, I>(
+        &self,
+        scenario: &Scenario<O, I>,
+        mode: Mode,
+    ) -> std::result::Result<(), ConfigError> {
+        let rates = &scenario.rates;
+        match self.mode {
+            BridgeMode::Offboard => {
+                if self.offboard.telemetry_rate_hz > rates.outer_hz {
+                    return Err(bad(
+                        "offboard.telemetry_rate_hz",
+                        self.offboard.telemetry_rate_hz,
+                        &format!(
+                            "at most rates.outer_hz = {} Hz (the bridge cycles on the outer loop's grid)",
+                            rates.outer_hz
+                        ),
+                    ));
+                }
+            }
+            BridgeMode::Px4Sim | BridgeMode::Px4Inner => {
+                if !rates.inner_hz.is_multiple_of(self.sim.imu_rate_hz) {
+                    return Err(bad(
+                        "sim.imu_rate_hz",
+                        self.sim.imu_rate_hz,
+                        &format!(
+                            "a divisor of rates.inner_hz = {} Hz (sensors go out on inner ticks)",
+                            rates.inner_hz
+                        ),
+                    ));
+                }
+                // Nested lockstep timeouts: in px4-inner the bridge may wait up to
+                // answer_timeout_ms for our outer loop and then up to actuator_timeout_ms for
+                // PX4; the plant waits PLANT_WAIT_FACTOR × answer_timeout_ms for both.
+                let budget_ms =
+                    (rig::ipc::PLANT_WAIT_FACTOR - 1) * scenario.lockstep.answer_timeout_ms;
+                if self.mode == BridgeMode::Px4Inner
+                    && mode == Mode::Lockstep
+                    && self.sim.actuator_timeout_ms > budget_ms
+                {
+                    return Err(bad(
+                        "sim.actuator_timeout_ms",
+                        self.sim.actuator_timeout_ms,
+                        &format!(
+                            "at most {budget_ms} ms in px4-inner lockstep (the plant waits {} x lockstep.answer_timeout_ms for the outer loop's setpoint and PX4's answer together)",
+                            rig::ipc::PLANT_WAIT_FACTOR
+                        ),
+                    ));
+                }
+                let map = self.actuator_map(&scenario.vehicle);
+                if map.max_rotor_speed_rad_s <= map.min_rotor_speed_rad_s {
+                    return Err(bad(
+                        "actuator.max_rotor_speed_rad_s",
+                        map.max_rotor_speed_rad_s,
+                        &format!(
+                            "> the minimum rotor speed {} rad/s (actuator.min_rotor_speed_rad_s, else vehicle.min_rotor_speed_rad_s)",
+                            map.min_rotor_speed_rad_s
+                        ),
+                    ));
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// PX4's normalised thrust ↔ collective thrust through [`BridgeConfig::actuator_map`]
+    /// (px4-inner sends our outer loop's thrust to PX4 through it).
+    pub fn thrust_map(&self, vehicle: &Vehicle) -> CollectiveThrustMap {
+        CollectiveThrustMap {
+            actuator: self.actuator_map(vehicle),
+            thrust_coeff_n_s2: vehicle.thrust_coeff_n_s2,
+        }
+    }
+
+    /// PX4's motor output → rotor speed map: `[bridge.actuator]` with the vehicle's speed
+    /// limits where it leaves them out.
+    pub fn actuator_map(&self, vehicle: &Vehicle) -> ActuatorMap {
+        let a = &self.actuator;
+        ActuatorMap {
+            law: a.law,
+            min_rotor_speed_rad_s: a
+                .min_rotor_speed_rad_s
+                .unwrap_or(vehicle.min_rotor_speed_rad_s),
+            max_rotor_speed_rad_s: a
+                .max_rotor_speed_rad_s
+                .unwrap_or(vehicle.max_rotor_speed_rad_s),
+        }
+    }
+
     /// The simulator link's transport, with the default filled in.
     pub fn sim_transport(&self) -> Transport {
         self.sim.link.clone().unwrap_or(Transport::TcpServer {
@@ -792,5 +888,105 @@ accel_bias_m_s2 = [0.1, 0.0, 0.0]
             )
             .is_err()
         );
+    }
+}
+
+#[cfg(test)]
+mod scenario_tests {
+    //! [`BridgeConfig::validate_in`] and the maps built from `[bridge.actuator]`, on the shipped
+    //! calm helix with a `[bridge]` table added.
+    #![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
+
+    use super::*;
+
+    type AnyScenario = Scenario<toml::Value, toml::Value>;
+
+    fn scenario(extra: &str) -> (AnyScenario, BridgeConfig) {
+        let root = std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR"));
+        let path = root.join("../configs/helix-calm.toml");
+        let text = std::fs::read_to_string(&path).unwrap() + "\n" + extra;
+        let s: AnyScenario = rig::config::parse(&text, &path).unwrap();
+        let b = BridgeConfig::from_value(s.bridge.clone().unwrap()).unwrap();
+        (s, b)
+    }
+
+    #[test]
+    fn imu_rate_must_divide_the_inner_rate() {
+        // GIVEN inner 500 Hz and an IMU at 200 Hz (valid on its own, not a divisor of 500)
+        let (s, b) = scenario("[bridge]\nmode = \"px4-sim\"\n[bridge.sim]\nimu_rate_hz = 200\n");
+        assert_eq!(s.rates.inner_hz, 500);
+        // WHEN checked against the scenario THEN it is refused, naming the key
+        let e = b.validate_in(&s, Mode::Lockstep).unwrap_err();
+        assert_eq!(e.key, "sim.imu_rate_hz");
+        // and 250 Hz is accepted
+        let (s, b) = scenario("[bridge]\nmode = \"px4-sim\"\n[bridge.sim]\nimu_rate_hz = 250\n");
+        b.validate_in(&s, Mode::Lockstep).unwrap();
+    }
+
+    #[test]
+    fn px4_inner_answer_timeout_must_fit_the_lockstep_budget() {
+        let extra = "[bridge]\nmode = \"px4-inner\"\n[bridge.sim]\nactuator_timeout_ms = 600000\n";
+        let (s, b) = scenario(extra);
+        let e = b.validate_in(&s, Mode::Lockstep).unwrap_err();
+        assert_eq!(e.key, "sim.actuator_timeout_ms");
+        // The budget binds in lockstep only.
+        b.validate_in(&s, Mode::Realtime).unwrap();
+    }
+
+    #[test]
+    fn rotor_speed_range_is_checked_with_the_vehicle_defaults() {
+        // Only the minimum given, above the vehicle's maximum: an empty range.
+        let (s, b) = scenario(&format!(
+            "[bridge]\nmode = \"px4-sim\"\n[bridge.actuator]\nmin_rotor_speed_rad_s = {}\n",
+            s_max() + 1.0
+        ));
+        let e = b.validate_in(&s, Mode::Lockstep).unwrap_err();
+        assert_eq!(e.key, "actuator.max_rotor_speed_rad_s");
+    }
+
+    fn s_max() -> f64 {
+        scenario("[bridge]\nmode = \"px4-sim\"\n")
+            .0
+            .vehicle
+            .max_rotor_speed_rad_s
+    }
+
+    #[test]
+    fn offboard_telemetry_may_not_outrun_the_outer_loop() {
+        let extra = "[bridge]\nmode = \"offboard\"\n[bridge.offboard]\ntelemetry_rate_hz = 100\n";
+        let (mut s, b) = scenario(extra);
+        s.rates.outer_hz = 50;
+        let e = b.validate_in(&s, Mode::Realtime).unwrap_err();
+        assert_eq!(e.key, "offboard.telemetry_rate_hz");
+        s.rates.outer_hz = 100;
+        b.validate_in(&s, Mode::Realtime).unwrap();
+    }
+
+    #[test]
+    fn px4_inner_thrust_follows_the_actuator_section() {
+        // GIVEN speed-linear motors with limits of their own (not the vehicle's)
+        let (s, b) = scenario(
+            "[bridge]\nmode = \"px4-inner\"\n[bridge.actuator]\nlaw = \"linear\"\nmin_rotor_speed_rad_s = 150.0\nmax_rotor_speed_rad_s = 600.0\n",
+        );
+        let v = &s.vehicle;
+        let map = b.thrust_map(v);
+        assert_eq!(map.actuator.min_rotor_speed_rad_s, 150.0);
+        for thrust in [2.5, 5.0, v.mass_kg * v.gravity_m_s2, 20.0, 35.0] {
+            // WHEN a thrust is normalised for PX4 and PX4 drives every motor at that output
+            let (t, clamped) = map.normalised(thrust);
+            let omega = b.actuator_map(v).speed(t);
+            // THEN the simulated rotors give that thrust back
+            assert!(!clamped, "{thrust} N clamped");
+            let back = 4.0 * v.thrust_coeff_n_s2 * omega * omega;
+            assert!(
+                (back - thrust).abs() < 1e-9 * thrust,
+                "{thrust} N -> {back} N"
+            );
+            assert!((map.thrust_n(t) - thrust).abs() < 1e-9 * thrust);
+        }
+        // Out of range: clamped and flagged.
+        assert_eq!(map.normalised(1e4), (1.0, true));
+        assert_eq!(map.normalised(0.0), (0.0, true));
+        assert_eq!(map.normalised(f64::NAN), (0.0, true));
     }
 }

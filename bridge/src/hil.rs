@@ -170,6 +170,46 @@ impl ActuatorMap {
     }
 }
 
+/// PX4's normalised collective thrust `t ∈ [0, 1]` ↔ collective thrust \[N\] through the
+/// simulator's motor law: with every motor at output `u = t` (hover, no attitude demand) the
+/// rotors turn at [`ActuatorMap::speed`]`(t)`, so `T(t) = 4 b ω(t)²`. The px4-inner mode sends
+/// our outer loop's thrust to PX4 through its inverse.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct CollectiveThrustMap {
+    /// The simulator's motor output → rotor speed map.
+    pub actuator: ActuatorMap,
+    /// Rotor thrust coefficient `b` \[N s²\], thrust per rotor `b ω²`.
+    pub thrust_coeff_n_s2: f64,
+}
+
+impl CollectiveThrustMap {
+    /// `T(t) = 4 b ω(t)²` for `t` already in [0, 1].
+    pub fn thrust_n(&self, t: f64) -> f64 {
+        4.0 * self.thrust_coeff_n_s2 * self.actuator.speed(t).powi(2)
+    }
+
+    /// The inverse: thrust \[N\] → `t` clamped to [0, 1], and whether it was clamped. A
+    /// non-finite thrust, a non-positive coefficient or an empty speed range gives `(0, true)`.
+    pub fn normalised(&self, thrust_n: f64) -> (f64, bool) {
+        let a = &self.actuator;
+        let (lo, hi) = (a.min_rotor_speed_rad_s, a.max_rotor_speed_rad_s);
+        if !thrust_n.is_finite() || self.thrust_coeff_n_s2 <= 0.0 || hi <= lo {
+            return (0.0, true);
+        }
+        // ω² per rotor; below zero no speed gives it (clamped to t = 0 below).
+        let omega_sq = thrust_n / (4.0 * self.thrust_coeff_n_s2);
+        let t = match a.law {
+            ActuatorLaw::Linear => (omega_sq.max(0.0).sqrt() - lo) / (hi - lo),
+            ActuatorLaw::ThrustLinear => (omega_sq - lo * lo) / (hi * hi - lo * lo),
+        };
+        if !t.is_finite() {
+            return (0.0, true);
+        }
+        let c = t.clamp(0.0, 1.0);
+        (c, c != t)
+    }
+}
+
 /// A decoded HIL_ACTUATOR_CONTROLS.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Actuators {

@@ -318,10 +318,7 @@ fn run(args: ProcessArgs) -> Result<ExitCode> {
     let inner = if px4_inner {
         let client = Px4Client::open(
             &cfg,
-            ThrustMap {
-                min_thrust_n: v.min_thrust_n(),
-                max_thrust_n: v.max_thrust_n(),
-            },
+            cfg.thrust_map(v),
             scenario.failsafe.setpoint_timeout_ms * 1_000_000,
             scenario.rates.plant_period_ns(),
         )

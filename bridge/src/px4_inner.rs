@@ -37,16 +37,19 @@ use serde::Serialize;
 use crate::config::{BridgeConfig, Transport};
 use crate::error::Result;
 use crate::frames::{attitude_rig_to_px4, quat_from_wxyz, quat_to_wxyz};
+use crate::hil::CollectiveThrustMap;
 use crate::link::LinkStats;
 use crate::transport::MavConn;
-use crate::vehicle::{ThrustMap, px4_mode};
+use crate::vehicle::px4_mode;
 
 /// An unanswered command is sent again after this long \[ns\] (0.5 s).
 pub const COMMAND_RETRY_NS: u64 = 500_000_000;
 
 /// SET_ATTITUDE_TARGET `type_mask` we send: body roll and pitch rates ignored (bits 1, 2);
 /// attitude, thrust and the yaw-rate feed-forward are used.
-pub const TYPE_MASK: u8 = 0b0000_0011;
+pub const TYPE_MASK: AttitudeTargetTypemask =
+    AttitudeTargetTypemask::ATTITUDE_TARGET_TYPEMASK_BODY_ROLL_RATE_IGNORE
+        .union(AttitudeTargetTypemask::ATTITUDE_TARGET_TYPEMASK_BODY_PITCH_RATE_IGNORE);
 
 /// Why a setpoint was not encoded.
 #[derive(Debug, Clone, Copy, PartialEq, thiserror::Error)]
@@ -60,13 +63,13 @@ pub enum EncodeReject {
 }
 
 /// SET_ATTITUDE_TARGET for `sp`: attitude FLU → ENU converted to FRD → NED, thrust \[N\] to
-/// PX4's normalised thrust with the inverse of the thrust map `T = T_min + t (T_max − T_min)`
-/// (clamped to [0, 1]; the flag says whether it was clamped), yaw rate (rig z up) negated into
+/// PX4's normalised thrust with the inverse of the simulator's thrust map
+/// [`CollectiveThrustMap`] (clamped to [0, 1]; the flag says whether it was clamped), yaw rate (rig z up) negated into
 /// `body_yaw_rate` (FRD z down; the same small-tilt approximation the `offboard` decoder
 /// makes), [`TYPE_MASK`]. `time_boot_ms` is the run's clock.
 pub fn attitude_target(
     sp: &AttitudeSetpoint,
-    map: &ThrustMap,
+    map: &CollectiveThrustMap,
     time_boot_ms: u32,
     target_system: u8,
     target_component: u8,
@@ -90,7 +93,7 @@ pub fn attitude_target(
             thrust: t as f32,
             target_system,
             target_component,
-            type_mask: AttitudeTargetTypemask::from_bits_truncate(TYPE_MASK),
+            type_mask: TYPE_MASK,
             thrust_body: [0.0; 3],
         }),
         clamped,
@@ -153,7 +156,7 @@ pub struct Px4Counters {
 #[derive(Debug)]
 pub struct Px4Client {
     conn: MavConn,
-    map: ThrustMap,
+    map: CollectiveThrustMap,
     target: (u8, u8),
     stream_before_ns: u64,
     setpoint_period_ns: u64,
@@ -184,7 +187,7 @@ impl Px4Client {
     /// source state).
     pub fn open(
         cfg: &BridgeConfig,
-        map: ThrustMap,
+        map: CollectiveThrustMap,
         stale_ns: u64,
         plant_dt_ns: u64,
     ) -> Result<Self> {
@@ -195,7 +198,7 @@ impl Px4Client {
     pub fn with_transport(
         cfg: &BridgeConfig,
         transport: &Transport,
-        map: ThrustMap,
+        map: CollectiveThrustMap,
         stale_ns: u64,
         plant_dt_ns: u64,
     ) -> Result<Self> {
@@ -487,7 +490,24 @@ mod tests {
         }
     }
 
-    const MAP: ThrustMap = ThrustMap {
+    use crate::config::ActuatorLaw;
+    use crate::hil::ActuatorMap;
+    use crate::vehicle::ThrustMap;
+
+    /// Thrust-linear motors with `b = 1/4`: `T(0) = 4 b ω_min² = 2 N`, `T(1) = 22 N`.
+    fn map() -> CollectiveThrustMap {
+        CollectiveThrustMap {
+            actuator: ActuatorMap {
+                law: ActuatorLaw::ThrustLinear,
+                min_rotor_speed_rad_s: 2f64.sqrt(),
+                max_rotor_speed_rad_s: 22f64.sqrt(),
+            },
+            thrust_coeff_n_s2: 0.25,
+        }
+    }
+
+    /// The offboard decoder's linear map over the same range.
+    const DECODE: ThrustMap = ThrustMap {
         min_thrust_n: 2.0,
         max_thrust_n: 22.0,
     };
@@ -503,7 +523,7 @@ mod tests {
     fn level_facing_east_is_yaw_90_deg_in_ned() {
         // Rig level with body x along world x (east): PX4 yaw = +90° (east of north).
         let (m, clamped) =
-            attitude_target(&sp([1.0, 0.0, 0.0, 0.0], 12.0, 0.5), &MAP, 7, 1, 1).unwrap();
+            attitude_target(&sp([1.0, 0.0, 0.0, 0.0], 12.0, 0.5), &map(), 7, 1, 1).unwrap();
         let d = data(&m);
         assert!(!clamped);
         let q = quat_from_wxyz(d.q.map(f64::from)).unwrap();
@@ -525,8 +545,9 @@ mod tests {
         // Banked and yawed: our encoder, then the offboard mode's decoder, give the setpoint back.
         let q = nalgebra::UnitQuaternion::from_euler_angles(0.2, -0.1, 1.0);
         let wxyz = quat_to_wxyz(&q);
-        let (m, _) = attitude_target(&sp(wxyz, 7.0, -0.3), &MAP, 0, 1, 1).unwrap();
-        let (t, clamped) = crate::vehicle::decode_attitude_target(data(&m), &MAP, None, 0).unwrap();
+        let (m, _) = attitude_target(&sp(wxyz, 7.0, -0.3), &map(), 0, 1, 1).unwrap();
+        let (t, clamped) =
+            crate::vehicle::decode_attitude_target(data(&m), &DECODE, None, 0).unwrap();
         assert!(!clamped);
         assert!((t.thrust_n - 7.0).abs() < 1e-5);
         assert!((t.yaw_rate_rad_s + 0.3).abs() < 1e-6);
@@ -537,19 +558,19 @@ mod tests {
     #[test]
     fn thrust_is_clamped_and_bad_values_refused() {
         let (m, clamped) =
-            attitude_target(&sp([1.0, 0.0, 0.0, 0.0], 40.0, 0.0), &MAP, 0, 1, 1).unwrap();
+            attitude_target(&sp([1.0, 0.0, 0.0, 0.0], 40.0, 0.0), &map(), 0, 1, 1).unwrap();
         assert!(clamped);
         assert_eq!(data(&m).thrust, 1.0);
         let (m, clamped) =
-            attitude_target(&sp([1.0, 0.0, 0.0, 0.0], 0.0, 0.0), &MAP, 0, 1, 1).unwrap();
+            attitude_target(&sp([1.0, 0.0, 0.0, 0.0], 0.0, 0.0), &map(), 0, 1, 1).unwrap();
         assert!(clamped);
         assert_eq!(data(&m).thrust, 0.0);
         assert_eq!(
-            attitude_target(&sp([1.0, 0.0, 0.0, 0.0], f64::NAN, 0.0), &MAP, 0, 1, 1).unwrap_err(),
+            attitude_target(&sp([1.0, 0.0, 0.0, 0.0], f64::NAN, 0.0), &map(), 0, 1, 1).unwrap_err(),
             EncodeReject::NonFinite("thrust")
         );
         assert_eq!(
-            attitude_target(&sp([0.0; 4], 5.0, 0.0), &MAP, 0, 1, 1).unwrap_err(),
+            attitude_target(&sp([0.0; 4], 5.0, 0.0), &map(), 0, 1, 1).unwrap_err(),
             EncodeReject::BadQuaternion
         );
     }
@@ -630,7 +651,7 @@ mod tests {
             peer: Some(px4.local_addr().unwrap().to_string()),
         };
         const MS: u64 = 1_000_000;
-        let mut c = Px4Client::with_transport(&cfg, &transport, MAP, 100 * MS, MS).unwrap();
+        let mut c = Px4Client::with_transport(&cfg, &transport, map(), 100 * MS, MS).unwrap();
         let mut px4 = FakePx4 {
             sock: px4,
             enc: crate::link::Encoder::new(1, 1),

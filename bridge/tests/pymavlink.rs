@@ -382,9 +382,14 @@ fn corpus() -> Vec<(MavMessage, Value)> {
         status: 0,
         compute_ns: 0,
     };
-    let map = bridge::vehicle::ThrustMap {
-        min_thrust_n: 2.0,
-        max_thrust_n: 22.0,
+    // Thrust-linear motors with b = 1/4: T(0) = 2 N, T(1) = 22 N.
+    let map = bridge::hil::CollectiveThrustMap {
+        actuator: bridge::hil::ActuatorMap {
+            law: bridge::config::ActuatorLaw::ThrustLinear,
+            min_rotor_speed_rad_s: 2f64.sqrt(),
+            max_rotor_speed_rad_s: 22f64.sqrt(),
+        },
+        thrust_coeff_n_s2: 0.25,
     };
     let (m, _) = bridge::px4_inner::attitude_target(&sp, &map, 1234, 1, 1).unwrap();
     let MavMessage::SET_ATTITUDE_TARGET(d) = &m else {
