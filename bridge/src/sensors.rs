@@ -7,6 +7,7 @@
 
 use nalgebra::{UnitQuaternion, Vector3};
 use rand::{RngExt, SeedableRng};
+use rand_distr::StandardNormal;
 use rand_pcg::Pcg64;
 
 use crate::config::{GeodeticOrigin, SensorConfig};
@@ -169,12 +170,9 @@ impl SensorModel {
         &self.origin
     }
 
-    /// One standard normal sample (Box–Muller).
+    /// One standard normal sample.
     fn normal(&mut self) -> f64 {
-        let u1: f64 = self.rng.random();
-        let u2: f64 = self.rng.random();
-        let u1 = u1.max(f64::MIN_POSITIVE);
-        (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
+        self.rng.sample(StandardNormal)
     }
 
     fn noisy3(&mut self, v: [f64; 3], sigma: f64, bias: [f64; 3]) -> [f64; 3] {

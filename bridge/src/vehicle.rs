@@ -39,8 +39,9 @@
 //! heading is kept. The newest target of either kind is the one flown.
 
 use mavlink::dialects::common::{
-    COMMAND_ACK_DATA, MavAutopilot, MavCmd, MavFrame, MavMessage, MavResult, MavState,
-    SET_ATTITUDE_TARGET_DATA, SET_POSITION_TARGET_LOCAL_NED_DATA,
+    AttitudeTargetTypemask as AttMask, COMMAND_ACK_DATA, MavAutopilot, MavCmd, MavFrame,
+    MavMessage, MavResult, MavState, PositionTargetTypemask as PosMask, SET_ATTITUDE_TARGET_DATA,
+    SET_POSITION_TARGET_LOCAL_NED_DATA,
 };
 use serde::Serialize;
 
@@ -162,12 +163,8 @@ pub fn decode_attitude_target(
     previous: Option<&AttitudeTarget>,
     received_ns: u64,
 ) -> Result<(AttitudeTarget, bool), TargetReject> {
-    let mask = d.type_mask.bits();
-    const YAW_RATE_IGNORE: u8 = 4;
-    const THRUST_BODY_SET: u8 = 32;
-    const THROTTLE_IGNORE: u8 = 64;
-    const ATTITUDE_IGNORE: u8 = 128;
-    if mask & ATTITUDE_IGNORE != 0 {
+    let mask = d.type_mask;
+    if mask.contains(AttMask::ATTITUDE_TARGET_TYPEMASK_ATTITUDE_IGNORE) {
         return Err(TargetReject::AttitudeIgnored);
     }
     let q = d.q.map(f64::from);
@@ -179,13 +176,13 @@ pub fn decode_attitude_target(
         return Err(TargetReject::BadQuaternion(norm));
     }
     let q_ned_frd = quat_from_wxyz(q).ok_or(TargetReject::BadQuaternion(norm))?;
-    let raw_thrust = if mask & THRUST_BODY_SET != 0 {
+    let raw_thrust = if mask.contains(AttMask::ATTITUDE_TARGET_TYPEMASK_THRUST_BODY_SET) {
         let z = f64::from(d.thrust_body[2]);
         if !z.is_finite() {
             return Err(TargetReject::NonFinite("thrust_body"));
         }
         Some(-z)
-    } else if mask & THROTTLE_IGNORE != 0 {
+    } else if mask.contains(AttMask::ATTITUDE_TARGET_TYPEMASK_THROTTLE_IGNORE) {
         None
     } else {
         let t = f64::from(d.thrust);
@@ -204,7 +201,7 @@ pub fn decode_attitude_target(
             false,
         ),
     };
-    let yaw_rate = if mask & YAW_RATE_IGNORE == 0 {
+    let yaw_rate = if !mask.contains(AttMask::ATTITUDE_TARGET_TYPEMASK_BODY_YAW_RATE_IGNORE) {
         let r = f64::from(d.body_yaw_rate);
         if !r.is_finite() {
             return Err(TargetReject::NonFinite("body_yaw_rate"));
@@ -266,28 +263,30 @@ pub fn decode_position_target(
     d: &SET_POSITION_TARGET_LOCAL_NED_DATA,
     received_ns: u64,
 ) -> Result<PositionTarget, PositionReject> {
-    const POS_IGNORE: u16 = 0x7;
-    const VX_IGNORE: u16 = 0x8;
-    const VY_IGNORE: u16 = 0x10;
-    const VZ_IGNORE: u16 = 0x20;
-    const YAW_IGNORE: u16 = 0x400;
     if d.coordinate_frame != MavFrame::MAV_FRAME_LOCAL_NED {
         return Err(PositionReject::Frame(d.coordinate_frame));
     }
-    let mask = d.type_mask.bits();
-    if mask & POS_IGNORE != 0 {
-        return Err(PositionReject::PositionIgnored(mask));
+    let mask = d.type_mask;
+    let position = PosMask::POSITION_TARGET_TYPEMASK_X_IGNORE
+        | PosMask::POSITION_TARGET_TYPEMASK_Y_IGNORE
+        | PosMask::POSITION_TARGET_TYPEMASK_Z_IGNORE;
+    if mask.intersects(position) {
+        return Err(PositionReject::PositionIgnored(mask.bits()));
     }
     let p = [d.x, d.y, d.z].map(f64::from);
     if p.iter().any(|v| !v.is_finite()) {
         return Err(PositionReject::NonFinite("position"));
     }
     let mut v = [0.0; 3];
-    for (i, (bit, val)) in [(VX_IGNORE, d.vx), (VY_IGNORE, d.vy), (VZ_IGNORE, d.vz)]
-        .into_iter()
-        .enumerate()
+    for (i, (bit, val)) in [
+        (PosMask::POSITION_TARGET_TYPEMASK_VX_IGNORE, d.vx),
+        (PosMask::POSITION_TARGET_TYPEMASK_VY_IGNORE, d.vy),
+        (PosMask::POSITION_TARGET_TYPEMASK_VZ_IGNORE, d.vz),
+    ]
+    .into_iter()
+    .enumerate()
     {
-        if mask & bit == 0 {
+        if !mask.contains(bit) {
             let x = f64::from(val);
             if !x.is_finite() {
                 return Err(PositionReject::NonFinite("velocity"));
@@ -295,7 +294,7 @@ pub fn decode_position_target(
             v[i] = x;
         }
     }
-    let yaw = if mask & YAW_IGNORE == 0 {
+    let yaw = if !mask.contains(PosMask::POSITION_TARGET_TYPEMASK_YAW_IGNORE) {
         let y = f64::from(d.yaw);
         if !y.is_finite() {
             return Err(PositionReject::NonFinite("yaw"));
