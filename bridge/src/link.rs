@@ -13,10 +13,11 @@
 
 use mavlink::dialects::common::MavMessage;
 use mavlink::{MAVLinkV2MessageRaw, MavHeader, MavlinkVersion, Message};
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 /// Per-link counters, written to `link-stats.json` at the end of a run.
-#[derive(Debug, Clone, Default, PartialEq, Eq, Serialize)]
+#[derive(Debug, Clone, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(default)]
 pub struct LinkStats {
     /// Frames decoded into messages.
     pub frames_rx: u64,

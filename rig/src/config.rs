@@ -271,11 +271,13 @@ pub struct WindConfig {
     pub phase_rad: [f64; 3],
 }
 
-/// `[supervision]`: a restart policy per process.
+/// `[supervision]`: a restart policy per process, and what losing the autopilot behind the
+/// bridge does.
 ///
 /// ```toml
 /// [supervision]
 /// outer = { restart = "on-failure", max_restarts = 3 }
+/// autopilot = { on_loss = "reconnect" }
 /// ```
 #[derive(Debug, Clone, Default, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -290,6 +292,31 @@ pub struct Supervision {
     /// The outer loop.
     #[serde(default)]
     pub outer: RestartPolicy,
+    /// The autopilot (PX4) behind the bridge in modes `px4-sim` and `px4-inner`.
+    #[serde(default)]
+    pub autopilot: AutopilotPolicy,
+}
+
+/// `[supervision.autopilot]`
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct AutopilotPolicy {
+    /// What a lost simulator link (the autopilot closed it, or stopped answering in lockstep)
+    /// does to the run; default `fail`.
+    #[serde(default)]
+    pub on_loss: OnAutopilotLoss,
+}
+
+/// See [`AutopilotPolicy::on_loss`].
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum OnAutopilotLoss {
+    /// Any loss fails the run.
+    #[default]
+    Fail,
+    /// The bridge waits for the autopilot to connect again; the loss is reported, and the run
+    /// fails only if the autopilot is not connected when it ends.
+    Reconnect,
 }
 
 impl Supervision {

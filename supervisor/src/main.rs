@@ -10,6 +10,7 @@ mod plots;
 mod recorder;
 mod report;
 mod run;
+mod summary;
 
 use std::path::PathBuf;
 use std::process::ExitCode;

@@ -8,8 +8,8 @@
 //! exact and the file is byte-identical across runs (no wall-clock value is written).
 
 use std::collections::VecDeque;
+use std::fmt::Write as _;
 use std::fs::File;
-use std::io::{BufWriter, Write};
 use std::path::Path;
 
 use anyhow::{Context, Result};
@@ -28,7 +28,7 @@ wind_x_n,wind_y_n,wind_z_n,state_seq,setpoint_source_seq";
 /// Streams the trajectory and collects the tracking samples.
 #[derive(Debug)]
 pub struct Recorder {
-    out: BufWriter<File>,
+    out: csv::Writer<File>,
     reference: ReferenceConfig,
     pending: Option<VehicleState>,
     setpoints: VecDeque<AttitudeSetpoint>,
@@ -42,7 +42,10 @@ pub struct Recorder {
     pub non_finite_rows: u64,
     /// Newest state seen.
     pub last_state: Option<VehicleState>,
-    line: String,
+    /// The row being built, reused.
+    row: csv::StringRecord,
+    /// One number being formatted, reused.
+    num: String,
 }
 
 /// ZYX roll, pitch, yaw of a `[w, x, y, z]` quaternion \[rad\].
@@ -58,8 +61,11 @@ impl Recorder {
     /// Creates `path` and writes the header.
     pub fn create(path: &Path, reference: ReferenceConfig) -> Result<Self> {
         let file = File::create(path).with_context(|| format!("creating {}", path.display()))?;
-        let mut out = BufWriter::new(file);
-        writeln!(out, "{HEADER}")?;
+        let mut out = csv::WriterBuilder::new()
+            .terminator(csv::Terminator::Any(b'\n'))
+            .from_writer(file);
+        out.write_record(HEADER.split(','))
+            .with_context(|| format!("writing {}", path.display()))?;
         Ok(Self {
             out,
             reference,
@@ -70,7 +76,8 @@ impl Recorder {
             dropped_states: 0,
             non_finite_rows: 0,
             last_state: None,
-            line: String::with_capacity(1024),
+            row: csv::StringRecord::with_capacity(1024, HEADER.split(',').count()),
+            num: String::with_capacity(32),
         })
     }
 
@@ -106,7 +113,6 @@ impl Recorder {
     }
 
     fn write_row(&mut self, st: &VehicleState, cmd: &[f64; 4]) -> Result<()> {
-        use std::fmt::Write as _;
         while let Some(front) = self.setpoints.front() {
             if front.stamp.source_seq != NO_SEQ && front.stamp.source_seq > st.stamp.seq {
                 break;
@@ -116,40 +122,43 @@ impl Recorder {
         let t = st.sim_time_ns as f64 * 1e-9;
         let r = self.reference.at(t);
         let (roll, pitch, yaw) = rpy(&st.attitude_wxyz);
-        let l = &mut self.line;
-        l.clear();
-        let mut put = |v: f64| {
-            let _ = write!(l, "{v},");
+        let (row, num) = (&mut self.row, &mut self.num);
+        row.clear();
+        // Rust's shortest round-trip form (`Display`), as the file has always been written.
+        let mut put = |v: &dyn std::fmt::Display| {
+            num.clear();
+            let _ = write!(num, "{v}");
+            row.push_field(num);
         };
-        put(t);
+        put(&t);
         r.position_m
             .iter()
             .chain(&r.velocity_m_s)
-            .for_each(|v| put(*v));
+            .for_each(|v| put(v));
         st.position_m
             .iter()
             .chain(&st.velocity_m_s)
             .chain(&st.attitude_wxyz)
-            .for_each(|v| put(*v));
+            .for_each(|v| put(v));
         [roll, pitch, yaw]
             .iter()
             .chain(&st.body_rates_rad_s)
             .chain(&st.rotor_speed_rad_s)
-            .for_each(|v| put(*v));
-        cmd.iter().for_each(|v| put(*v));
+            .for_each(|v| put(v));
+        cmd.iter().for_each(|v| put(v));
         match &self.in_force {
             Some(sp) => {
-                put(sp.thrust_n);
-                sp.attitude_wxyz.iter().for_each(|v| put(*v));
+                put(&sp.thrust_n);
+                sp.attitude_wxyz.iter().for_each(|v| put(v));
                 let (a, b, c) = rpy(&sp.attitude_wxyz);
-                [a, b, c].iter().for_each(|v| put(*v));
+                [a, b, c].iter().for_each(|v| put(v));
             }
-            None => (0..8).for_each(|_| put(f64::NAN)),
+            None => (0..8).for_each(|_| put(&f64::NAN)),
         }
-        st.wind_force_n.iter().for_each(|v| put(*v));
-        let sp_src = self.in_force.map_or(-1, |sp| sp.stamp.source_seq as i64);
-        let _ = write!(l, "{},{}", st.stamp.seq, sp_src);
-        writeln!(self.out, "{l}")?;
+        st.wind_force_n.iter().for_each(|v| put(v));
+        put(&st.stamp.seq);
+        put(&self.in_force.map_or(-1, |sp| sp.stamp.source_seq as i64));
+        self.out.write_record(&self.row)?;
         let e = [0, 1, 2].map(|i| st.position_m[i] - r.position_m[i]);
         if !e.iter().chain(cmd).all(|v| v.is_finite()) {
             self.non_finite_rows += 1;

@@ -5,26 +5,25 @@ use std::fmt::Write as _;
 use std::path::Path;
 
 use anyhow::{Context, Result, bail};
+use serde::Deserialize;
 use serde_json::Value;
 
+use rig::config::Mode;
+use rig::msg::ProcessKind;
+
+use crate::summary::{Pct, Summary};
+
+const KINDS: [ProcessKind; 4] = [
+    ProcessKind::Plant,
+    ProcessKind::Inner,
+    ProcessKind::Outer,
+    ProcessKind::Bridge,
+];
 const PROCESSES: [&str; 4] = ["plant", "inner-loop", "outer-loop", "bridge"];
 
-fn f(v: &Value) -> f64 {
-    v.as_f64().unwrap_or(f64::NAN)
-}
-
-fn pct(v: &Value) -> String {
-    format!(
-        "p50 {:>8.1}  p99 {:>8.1}  p99.9 {:>8.1}  max {:>8.1}",
-        f(&v["p50"]),
-        f(&v["p99"]),
-        f(&v["p999"]),
-        f(&v["max"])
-    )
-}
-
-/// One deadline miss read back from `misses.csv` (header `rig::process::MISSES_CSV_HEADER`).
-#[derive(Debug, Clone, PartialEq)]
+/// One deadline miss read back from `misses.csv` (header `rig::process::MISSES_CSV_HEADER`;
+/// the columns not named here are skipped).
+#[derive(Debug, Clone, PartialEq, Deserialize)]
 pub struct MissRow {
     /// Process name.
     pub process: String,
@@ -42,10 +41,14 @@ pub struct MissRow {
 
 /// Reads a `misses.csv` (or one process's `misses-<process>.csv`).
 pub fn read_misses(path: &Path) -> Result<Vec<MissRow>> {
-    let text =
-        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
-    let mut lines = text.lines();
-    let header = lines.next().unwrap_or_default();
+    let mut r =
+        csv::Reader::from_path(path).with_context(|| format!("reading {}", path.display()))?;
+    let header = r
+        .headers()
+        .with_context(|| format!("reading {}", path.display()))?
+        .iter()
+        .collect::<Vec<_>>()
+        .join(",");
     if format!("{header}\n") != rig::process::MISSES_CSV_HEADER {
         bail!(
             "{}: header `{header}` is not `{}`",
@@ -53,29 +56,10 @@ pub fn read_misses(path: &Path) -> Result<Vec<MissRow>> {
             rig::process::MISSES_CSV_HEADER.trim_end()
         );
     }
-    let mut rows = Vec::new();
-    for (i, line) in lines.enumerate() {
-        let v: Vec<&str> = line.split(',').collect();
-        let num = |j: usize| -> Result<u64> {
-            v.get(j)
-                .and_then(|x| x.parse().ok())
-                .with_context(|| format!("{}: line {}: bad field {j}", path.display(), i + 2))
-        };
-        let text = |j: usize| -> Result<String> {
-            v.get(j)
-                .map(|x| (*x).to_owned())
-                .with_context(|| format!("{}: line {}: missing field {j}", path.display(), i + 2))
-        };
-        rows.push(MissRow {
-            process: text(0)?,
-            cycle: num(1)?,
-            kind: text(2)?,
-            scheduled_ns: num(3)?,
-            late_ns: num(6)?,
-            end_ns: num(7)?,
-        });
-    }
-    Ok(rows)
+    r.deserialize()
+        .enumerate()
+        .map(|(i, row)| row.with_context(|| format!("{}: line {}", path.display(), i + 2)))
+        .collect()
 }
 
 /// Merges the processes' `misses-<process>.csv` into `misses.csv` (ordered by scheduled time)
@@ -132,130 +116,143 @@ pub fn merge_timing_files(dir: &Path) -> Result<Vec<String>> {
     Ok(notes)
 }
 
+fn pct(v: &Pct) -> String {
+    format!(
+        "p50 {:>8.1}  p99 {:>8.1}  p99.9 {:>8.1}  max {:>8.1}",
+        v.p50, v.p99, v.p999, v.max
+    )
+}
+
+/// A distribution that has values.
+fn some(p: Option<&Pct>) -> Option<&Pct> {
+    p.filter(|p| p.count > 0)
+}
+
 /// Builds the report text of the run in `dir`.
 pub fn report(dir: &Path) -> Result<String> {
-    let path = dir.join("summary.json");
-    let s: Value = serde_json::from_str(
-        &std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?,
-    )
-    .with_context(|| format!("parsing {}", path.display()))?;
+    let s = Summary::read(dir)?;
+    let realtime = s.mode == Mode::Realtime;
     let mut o = String::new();
+    let name = |c: &Option<String>| c.clone().unwrap_or_else(|| "?".to_owned());
     let _ = writeln!(o, "run        {}", dir.display());
     let _ = writeln!(
         o,
         "scenario   {} ({} mode, wind {}), outer {} / inner {}",
-        s["scenario"].as_str().unwrap_or("?"),
-        s["mode"].as_str().unwrap_or("?"),
-        s["wind"],
-        s["controllers"]["outer"].as_str().unwrap_or("?"),
-        s["controllers"]["inner"].as_str().unwrap_or("?"),
+        s.scenario,
+        s.mode.name(),
+        s.wind,
+        name(&s.controllers.outer),
+        name(&s.controllers.inner),
     );
     let _ = writeln!(
         o,
         "time       {:.3} s simulated in {:.3} s wall",
-        f(&s["duration_s"]),
-        f(&s["wall_s"])
+        s.duration_s, s.wall_s
     );
-    match s.get("failure") {
-        Some(fail) if !fail.is_null() => {
+    match &s.failure {
+        Some(fail) => {
             let _ = writeln!(
                 o,
                 "FAILED     in {} at t = {:.3} s: {}",
-                fail["process"].as_str().unwrap_or("?"),
-                f(&fail["sim_time_s"]),
-                fail["cause"].as_str().unwrap_or("?")
+                fail.process, fail.sim_time_s, fail.cause
             );
         }
-        _ => {
+        None => {
             let _ = writeln!(o, "result     ok");
         }
     }
-    let t = &s["tracking"];
-    let _ = writeln!(o, "\ntracking [m]            x          y          z");
-    for (label, key) in [
-        ("mean (signed)", "mean_m"),
-        ("MAE 0-end", "mae_m"),
-        ("MAE after 5 s", "mae_after_5s_m"),
-    ] {
+    if let Some(a) = &s.autopilot
+        && a.lost
+    {
         let _ = writeln!(
             o,
-            "  {label:<16} {:>9.4}  {:>9.4}  {:>9.4}",
-            f(&t[key]["x"]),
-            f(&t[key]["y"]),
-            f(&t[key]["z"])
+            "autopilot  LOST: simulator link dropped {} time(s), {} lockstep answer(s) missed, {} at the end",
+            a.disconnects,
+            a.answer_timeouts,
+            if a.connected_at_end {
+                "connected again"
+            } else {
+                "not connected"
+            }
         );
     }
+    let t = &s.tracking;
+    let _ = writeln!(o, "\ntracking [m]            x          y          z");
+    for (label, a) in [
+        ("mean (signed)", &t.mean_m),
+        ("MAE 0-end", &t.mae_m),
+        ("MAE after 5 s", &t.mae_after_5s_m),
+    ] {
+        let _ = writeln!(o, "  {label:<16} {:>9.4}  {:>9.4}  {:>9.4}", a.x, a.y, a.z);
+    }
+    let v = &t.variance_m2;
     let _ = writeln!(
         o,
         "  variance [m²]    {:>9.5}  {:>9.5}  {:>9.5}",
-        f(&t["variance_m2"]["x"]),
-        f(&t["variance_m2"]["y"]),
-        f(&t["variance_m2"]["z"])
+        v.x, v.y, v.z
     );
     let _ = writeln!(
         o,
         "  RMSE {:.4} m, max {:.4} m; after 5 s RMSE {:.4} m, max {:.4} m; effort {:.1} rad/s",
-        f(&t["rmse_m"]),
-        f(&t["max_err_m"]),
-        f(&t["rmse_after_5s_m"]),
-        f(&t["max_err_after_5s_m"]),
-        f(&t["control_effort_rad_s"])
+        t.rmse_m, t.max_err_m, t.rmse_after_5s_m, t.max_err_after_5s_m, t.control_effort_rad_s
     );
     let _ = writeln!(o, "\ntiming [us]");
-    for p in PROCESSES {
-        let v = &s["timing"][p];
-        if v.is_null() {
+    for kind in KINDS {
+        let Some(v) = s.timing.get(kind) else {
             continue;
-        }
-        let cycles = v["cycles"].as_u64().unwrap_or(0);
-        let misses = v["deadline_misses"].as_u64().unwrap_or(0);
-        let rate = if cycles > 0 {
-            100.0 * misses as f64 / cycles as f64
+        };
+        let p = kind.name();
+        let rate = if v.cycles > 0 {
+            100.0 * v.deadline_misses as f64 / v.cycles as f64
         } else {
             0.0
         };
         let _ = writeln!(
             o,
-            "  {p:<11} {cycles} cycles, {misses} deadline misses ({rate:.3} %), {} late starts, {} fallbacks, {} non-finite, {} in failsafe",
-            v["late_starts"].as_u64().unwrap_or(0),
-            v["fallbacks"].as_u64().unwrap_or(0),
-            v["non_finite"].as_u64().unwrap_or(0),
-            v["failsafe_cycles"].as_u64().unwrap_or(0),
+            "  {p:<11} {} cycles, {} deadline misses ({rate:.3} %), {} late starts, {} fallbacks, {} non-finite, {} in failsafe",
+            v.cycles,
+            v.deadline_misses,
+            v.late_starts,
+            v.fallbacks,
+            v.non_finite,
+            v.failsafe_cycles,
         );
-        if let Some(rs) = v["restarts"].as_array() {
-            for r in rs {
-                let _ = writeln!(
-                    o,
-                    "    restarted at t = {:.3} s (ready {:.1} ms later): {}",
-                    f(&r["sim_time_s"]),
-                    f(&r["ready_after_ms"]),
-                    r["cause"].as_str().unwrap_or("?")
-                );
-            }
+        for r in &v.restarts {
+            let _ = writeln!(
+                o,
+                "    restarted at t = {:.3} s (ready {:.1} ms later): {}",
+                r.sim_time_s,
+                r.ready_after_ms.unwrap_or(f64::NAN),
+                r.cause
+            );
         }
-        if p == "plant" && s["mode"] == "realtime" {
+        if kind == ProcessKind::Plant && realtime {
             let _ = writeln!(
                 o,
                 "    (plant fallbacks: commands that missed realtime.plant_command_wait_us)"
             );
         }
-        let _ = writeln!(o, "    compute      {}", pct(&v["compute_us"]));
-        if s["mode"] == "realtime" {
-            let _ = writeln!(o, "    lateness     {}", pct(&v["lateness_us"]));
+        if let Some(c) = &v.compute_us {
+            let _ = writeln!(o, "    compute      {}", pct(c));
         }
-        if v["hop_latency_us"]["count"].as_u64().unwrap_or(0) > 0 {
-            let _ = writeln!(o, "    hop          {}", pct(&v["hop_latency_us"]));
+        if realtime && let Some(l) = &v.lateness_us {
+            let _ = writeln!(o, "    lateness     {}", pct(l));
         }
-        if v["setpoint_hop_latency_us"]["count"].as_u64().unwrap_or(0) > 0 {
-            let _ = writeln!(o, "    setpoint hop {}", pct(&v["setpoint_hop_latency_us"]));
+        if let Some(h) = some(v.hop_latency_us.as_ref()) {
+            let _ = writeln!(o, "    hop          {}", pct(h));
+        }
+        if let Some(h) = some(v.setpoint_hop_latency_us.as_ref()) {
+            let _ = writeln!(o, "    setpoint hop {}", pct(h));
         }
     }
-    for (label, key) in [
-        ("state → inner → plant", "e2e_latency_us"),
-        ("state → outer → inner → plant", "e2e_outer_latency_us"),
+    for (label, v) in [
+        ("state → inner → plant", s.timing.e2e_latency_us.as_ref()),
+        (
+            "state → outer → inner → plant",
+            s.timing.e2e_outer_latency_us.as_ref(),
+        ),
     ] {
-        let v = &s["timing"][key];
-        if !v.is_null() {
+        if let Some(v) = some(v) {
             let _ = writeln!(o, "  {label:<30} {}", pct(v));
         }
     }
@@ -267,12 +264,11 @@ pub fn report(dir: &Path) -> Result<String> {
         Vec::new()
     };
     // Timeline from the run's epoch (realtime), else from the first miss.
-    let t0 = s["epoch_ns"]
-        .as_u64()
+    let t0 = Some(s.epoch_ns)
         .filter(|&e| e > 0)
         .or_else(|| rows.iter().map(|r| r.scheduled_ns).min())
         .unwrap_or(0);
-    let span_s = (f(&s["duration_s"]).max(0.0).ceil() as usize).clamp(1, 3600);
+    let span_s = (s.duration_s.max(0.0).ceil() as usize).clamp(1, 3600);
     for p in PROCESSES {
         let mine: Vec<&MissRow> = rows.iter().filter(|r| r.process == p).collect();
         if mine.is_empty() {
@@ -327,4 +323,49 @@ pub fn report(dir: &Path) -> Result<String> {
         let _ = writeln!(o, "  none");
     }
     Ok(o)
+}
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used)]
+
+    use super::*;
+
+    #[test]
+    fn misses_read_back_by_column_name() {
+        let dir = std::env::temp_dir().join(format!("misses-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("misses.csv");
+        let text = format!(
+            "{}plant,7,overrun,1000,1010,2500,10,1500\ninner-loop,3,skipped,4000,0,0,0,0\n",
+            rig::process::MISSES_CSV_HEADER
+        );
+        std::fs::write(&path, text).unwrap();
+        let rows = read_misses(&path).unwrap();
+        assert_eq!(rows.len(), 2);
+        assert_eq!(
+            rows[0],
+            MissRow {
+                process: "plant".into(),
+                cycle: 7,
+                kind: "overrun".into(),
+                scheduled_ns: 1000,
+                late_ns: 10,
+                end_ns: 1500,
+            }
+        );
+        assert_eq!(rows[1].kind, "skipped");
+        // A bad number names the line.
+        std::fs::write(
+            &path,
+            format!(
+                "{}plant,x,overrun,1,1,1,1,1\n",
+                rig::process::MISSES_CSV_HEADER
+            ),
+        )
+        .unwrap();
+        let e = format!("{:#}", read_misses(&path).unwrap_err());
+        assert!(e.contains("line 2"), "{e}");
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
 }

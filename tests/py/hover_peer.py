@@ -4,7 +4,10 @@ HIL_STATE_QUATERNION (attitude NED/FRD, velocity, altitude), and answers every H
 one HIL_ACTUATOR_CONTROLS (strict lockstep, PX4 quad-X motor order) that holds the vehicle
 level at 1 m above its start. Written against pymavlink only, independently of the rig.
 
-Usage: hover_peer.py PORT   Prints one JSON summary line; exits 0 when the bridge closes.
+Usage: hover_peer.py PORT [CLOSE_AT_S [reconnect]]
+Prints one JSON summary line; exits 0 when the bridge closes. With CLOSE_AT_S the peer closes
+its link at the first HIL_SENSOR at or after that simulated time (an autopilot that goes away);
+with `reconnect` it connects again at once and flies on.
 """
 import json
 import math
@@ -60,7 +63,11 @@ def connect(port):
 
 
 def main():
-    sock = connect(int(sys.argv[1]))
+    port = int(sys.argv[1])
+    close_at_us = float(sys.argv[2]) * 1e6 if len(sys.argv) > 2 else None
+    reconnect = len(sys.argv) > 3 and sys.argv[3] == "reconnect"
+    closed = 0
+    sock = connect(port)
     mav = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)
     att = None           # (roll, pitch, yaw) NED/FRD
     alt0 = None
@@ -87,6 +94,16 @@ def main():
                     alt0 = alt
                 if yaw_hold is None:
                     yaw_hold = att[2]
+            elif t == "HIL_SENSOR" and close_at_us is not None and m.time_usec >= close_at_us:
+                close_at_us = None
+                closed += 1
+                sock.close()
+                if not reconnect:
+                    print(json.dumps({"answered": answered, "counts": counts, "closed": closed}))
+                    return
+                sock = connect(port)
+                mav = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)
+                break
             elif t == "HIL_SENSOR":
                 p, q_, r = m.xgyro, m.ygyro, m.zgyro
                 if att is None:
@@ -104,7 +121,7 @@ def main():
                     m.time_usec, u + [0.0] * 12, ARMED, 0)
                 sock.sendall(msg.pack(mav))
                 answered += 1
-    print(json.dumps({"answered": answered, "counts": counts}))
+    print(json.dumps({"answered": answered, "counts": counts, "closed": closed}))
 
 
 main()

@@ -1,22 +1,26 @@
 //! End to end through the MAVLink bridge: a pymavlink stand-in for PX4 (its own attitude and
 //! altitude controller, `tests/py/hover_peer.py`) connects to the bridge's simulator endpoint
 //! and flies the rig's plant in lockstep, replacing both of our loops; the vehicle climbs to
-//! and holds 1 m; and the bridge killed mid-flight fails the run cleanly. Needs
+//! and holds 1 m; the bridge killed mid-flight fails the run cleanly; and an autopilot that
+//! closes its link mid-run fails the run (summary, report, exit status) unless the scenario's
+//! `supervision.autopilot.on_loss = "reconnect"` lets it come back. Needs
 //! `QUADRIG_PYTHON` with pymavlink (CI sets it; with `CI` set and no interpreter the tests
 //! fail); without it the tests say so and pass.
 #![allow(clippy::unwrap_used)] // test helpers; a failed unwrap is a failed test
 
 use std::net::TcpListener;
+use std::path::Path;
 use std::process::{Command, Stdio};
 use std::time::Duration;
 
 use e2e::{
-    f, num, pid_of, python_peer, recorded_rows, repo_root, run_scenario, s, scenario, scratch,
+    f, num, pid_of, python_peer, recorded_rows, repo_root, rig, run_scenario, s, scenario, scratch,
     signal, start, summary, wait_exit, wait_until,
 };
 
-/// A px4-sim scenario of `duration_s` on a free port, and the hover peer started on it.
-fn px4_sim(python: &str, duration_s: f64) -> (String, std::process::Child) {
+/// A px4-sim scenario of `duration_s` on a free port, and the hover peer started on it (with
+/// `peer_args` after the port).
+fn px4_sim(python: &str, duration_s: f64, peer_args: &[&str]) -> (String, std::process::Child) {
     let port = TcpListener::bind("127.0.0.1:0")
         .unwrap()
         .local_addr()
@@ -35,6 +39,7 @@ fn px4_sim(python: &str, duration_s: f64) -> (String, std::process::Child) {
     let peer = Command::new(python)
         .arg(repo_root().join("tests/py/hover_peer.py"))
         .arg(port.to_string())
+        .args(peer_args)
         .stdout(Stdio::piped())
         .stderr(Stdio::piped())
         .spawn()
@@ -47,7 +52,7 @@ fn a_killed_bridge_fails_the_run_cleanly() {
     let Some(python) = python_peer("pymavlink") else {
         return;
     };
-    let (text, mut peer) = px4_sim(&python, 600.0);
+    let (text, mut peer) = px4_sim(&python, 600.0, &[]);
     let dir = scratch("bridge-kill");
     let (mut child, run) = start(&dir, "bk", &text);
     wait_until("processes.json", Duration::from_secs(30), || {
@@ -80,7 +85,7 @@ fn a_mavlink_autopilot_flies_the_plant_through_the_bridge() {
     let Some(python) = python_peer("pymavlink") else {
         return;
     };
-    let (text, peer) = px4_sim(&python, 6.0);
+    let (text, peer) = px4_sim(&python, 6.0, &[]);
     let dir = scratch("bridge-px4-sim");
     let (r, run) = run_scenario(&dir, "px4sim", &text, &[], Duration::from_secs(180));
     let peer_out = peer.wait_with_output().unwrap();
@@ -128,4 +133,64 @@ fn a_mavlink_autopilot_flies_the_plant_through_the_bridge() {
         stats["sim"]["lockstep_steps"].as_u64().unwrap() >= 1400,
         "{stats}"
     );
+}
+
+/// `rig report` of a run directory.
+fn report(run: &Path) -> String {
+    let r = rig(&["report", run.to_str().unwrap()], Duration::from_secs(30));
+    assert!(r.output.status.success(), "{}", r.stderr());
+    String::from_utf8_lossy(&r.output.stdout).into_owned()
+}
+
+#[test]
+fn an_autopilot_that_goes_away_fails_the_run() {
+    let Some(python) = python_peer("pymavlink") else {
+        return;
+    };
+    // GIVEN an autopilot that closes its simulator link at 2 s of a 4 s run
+    let (text, peer) = px4_sim(&python, 4.0, &["2.0"]);
+    let text = text + "actuator_timeout_ms = 500\n";
+    let dir = scratch("bridge-px4-lost");
+    // WHEN the run goes on to its end
+    let (r, run) = run_scenario(&dir, "lost", &text, &[], Duration::from_secs(180));
+    let peer_out = peer.wait_with_output().unwrap();
+    assert!(peer_out.status.success(), "peer failed");
+    // THEN the exit status, the summary and the report all say it was lost
+    assert!(!r.output.status.success(), "rig exited 0:\n{}", r.stderr());
+    let sum = summary(&run);
+    assert_eq!(sum["ok"], false);
+    assert_eq!(sum["autopilot"]["lost"], true, "{}", sum["autopilot"]);
+    assert_eq!(sum["failure"]["process"], "bridge", "{}", sum["failure"]);
+    let cause = sum["failure"]["cause"].as_str().unwrap();
+    assert!(cause.contains("autopilot was lost"), "{cause}");
+    let text = report(&run);
+    assert!(text.contains("autopilot  LOST"), "{text}");
+    assert!(text.contains("FAILED     in bridge"), "{text}");
+}
+
+#[test]
+fn an_autopilot_that_comes_back_is_allowed_by_a_reconnect_policy() {
+    let Some(python) = python_peer("pymavlink") else {
+        return;
+    };
+    // GIVEN a reconnect policy and an autopilot that drops its link at 2 s and connects again
+    let (text, peer) = px4_sim(&python, 4.0, &["2.0", "reconnect"]);
+    let text =
+        text + "actuator_timeout_ms = 500\n[supervision.autopilot]\non_loss = \"reconnect\"\n";
+    let dir = scratch("bridge-px4-back");
+    let (r, run) = run_scenario(&dir, "back", &text, &[], Duration::from_secs(180));
+    let peer_out = peer.wait_with_output().unwrap();
+    assert!(peer_out.status.success(), "peer failed");
+    // THEN the run is ok, and the loss is still on record
+    assert!(r.output.status.success(), "rig failed:\n{}", r.stderr());
+    let sum = summary(&run);
+    assert_eq!(sum["ok"], true, "{}", sum["failure"]);
+    assert_eq!(sum["autopilot"]["lost"], true, "{}", sum["autopilot"]);
+    assert_eq!(
+        sum["autopilot"]["connected_at_end"], true,
+        "{}",
+        sum["autopilot"]
+    );
+    assert_eq!(num(&sum, "/duration_s"), 4.0);
+    assert!(report(&run).contains("autopilot  LOST"));
 }

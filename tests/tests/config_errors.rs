@@ -99,3 +99,56 @@ fn a_controller_key_is_named_with_its_section() {
     assert!(!ok);
     assert!(err.contains("variant.toml") && err.contains("lqg"), "{err}");
 }
+
+#[test]
+fn bridge_errors_that_need_the_rest_of_the_scenario_are_refused_by_check() {
+    // Each was found only by the bridge process after `rig run` had started everything.
+    type Edits<'a> = &'a [(&'a str, Option<toml::Value>)];
+    let cases: [(&str, Edits, &str); 4] = [
+        (
+            "imu",
+            &[
+                ("bridge.mode", s("px4-sim")),
+                ("bridge.sim.imu_rate_hz", i(200)),
+            ],
+            "bridge.sim.imu_rate_hz",
+        ),
+        (
+            "budget",
+            &[
+                ("bridge.mode", s("px4-inner")),
+                ("bridge.sim.actuator_timeout_ms", i(600_000)),
+            ],
+            "bridge.sim.actuator_timeout_ms",
+        ),
+        (
+            "speeds",
+            &[
+                ("bridge.mode", s("px4-sim")),
+                ("bridge.actuator.min_rotor_speed_rad_s", f(600.0)),
+            ],
+            "bridge.actuator.max_rotor_speed_rad_s",
+        ),
+        (
+            "telemetry",
+            &[
+                ("run.mode", s("realtime")),
+                ("rates.outer_hz", i(50)),
+                ("bridge.mode", s("offboard")),
+                ("bridge.offboard.telemetry_rate_hz", i(100)),
+            ],
+            "bridge.offboard.telemetry_rate_hz",
+        ),
+    ];
+    for (name, edits, key) in cases {
+        let (ok, err) = check(
+            &scenario("helix-calm.toml", edits),
+            &format!("bridge-{name}"),
+        );
+        assert!(!ok, "{name}: rig check accepted it");
+        assert!(
+            err.contains(&format!("bridge-{name}.toml")) && err.contains(key),
+            "{name}: {err}"
+        );
+    }
+}

@@ -4,7 +4,7 @@
 
 use std::time::Duration;
 
-use e2e::{f, num, run_scenario, s, scenario, scratch, summary};
+use e2e::{f, num, rig, run_scenario, s, scenario, scratch, summary};
 
 const WATCHDOG: Duration = Duration::from_secs(120);
 
@@ -74,6 +74,19 @@ fn pd_flies_the_helix_and_two_runs_are_byte_identical() {
     assert_eq!(num(&sum, "/timing/inner-loop/cycles"), 4000.0);
     assert_eq!(num(&sum, "/timing/outer-loop/cycles"), 400.0);
     assert_eq!(num(&sum, "/recorder/dropped_states"), 0.0);
+    // `rig report` reads the summary the run wrote, both end-to-end paths included.
+    let report = rig(&["report", run_a.to_str().unwrap()], WATCHDOG);
+    assert!(report.output.status.success(), "{}", report.stderr());
+    let text = String::from_utf8_lossy(&report.output.stdout);
+    for path in ["state → inner → plant", "state → outer → inner → plant"] {
+        assert!(
+            text.lines().any(|l| l.trim_start().starts_with(path)),
+            "no `{path}` line in the report:\n{text}"
+        );
+    }
+    // One outer → inner → plant path per outer cycle (400 in 8 s).
+    let paths = num(&sum, "/timing/e2e_outer_latency_us/count");
+    assert!((390.0..=400.0).contains(&paths), "{paths} outer paths");
     for file in [
         "config.toml",
         "timing.json",

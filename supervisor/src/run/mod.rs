@@ -1,0 +1,309 @@
+//! `rig run`: starts the plant and both loops as separate processes on a per-run iceoryx2
+//! prefix, waits until every one is connected, runs the scenario, records it, stops and reaps
+//! the processes, and writes the run directory. A failure of any process stops the rest, keeps
+//! what was recorded, and is written to `summary.json` under `failure`.
+//!
+//! [`spawn`] starts, stops and reaps the processes; [`watch`] is the supervisor's loop while
+//! the run is on, with its state in one [`watch::RunState`]; [`restart`] handles a failed
+//! process; [`record`] takes in states, setpoints and status reports; [`summarize`] writes
+//! `summary.json` and `timing.json`.
+
+mod record;
+mod restart;
+mod spawn;
+mod summarize;
+mod watch;
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{Context, Result, anyhow, bail};
+
+use inner_loop::config::InnerConfig;
+use outer_loop::OuterConfig;
+use rig::config::{Mode, Scenario};
+use rig::exec::pin_to_core;
+use rig::ipc::{Outbox, create_services, names, node, unique_prefix};
+use rig::msg::{ProcessKind, RunControl};
+
+use record::Recording;
+use spawn::{KeepAwake, Spawner};
+use summarize::Ending;
+use watch::{Ctx, RunState};
+
+/// The scenario type with every section typed.
+pub type FullScenario = Scenario<OuterConfig, InnerConfig>;
+
+/// The default scenario, embedded so that `rig run` works from anywhere.
+pub const DEFAULT_SCENARIO: &str = include_str!("../../../configs/helix-calm.toml");
+
+/// Options of one run.
+#[derive(Debug, Clone)]
+pub struct RunOptions {
+    /// Scenario file; `None` runs the embedded default.
+    pub scenario: Option<PathBuf>,
+    /// Timing mode override.
+    pub mode: Option<Mode>,
+    /// Run directory; default `runs/<name>-<mode>-<unix time>`.
+    pub out: Option<PathBuf>,
+    /// iceoryx2 prefix; default unique per run.
+    pub iox_prefix: Option<String>,
+    /// Suppress the progress line and the human summary.
+    pub quiet: bool,
+}
+
+/// Loads and fully validates a scenario: shared sections and both controller sections.
+pub fn load_scenario(path: Option<&Path>) -> Result<(FullScenario, String, PathBuf)> {
+    let (text, origin) = match path {
+        Some(p) => (
+            std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?,
+            p.to_path_buf(),
+        ),
+        None => (
+            DEFAULT_SCENARIO.to_owned(),
+            PathBuf::from("<embedded configs/helix-calm.toml>"),
+        ),
+    };
+    let s = scenario_from_text(&text, &origin)?;
+    Ok((s, text, origin))
+}
+
+/// Parses and validates a scenario's text: every section typed and checked, every error naming
+/// `origin`, the key, the value and what is allowed. Never panics, whatever the text (fuzzed in
+/// `crate::fuzz`).
+pub fn scenario_from_text(text: &str, origin: &Path) -> Result<FullScenario> {
+    let origin = origin.to_path_buf();
+    let s: FullScenario = rig::config::parse(text, &origin)?;
+    s.validate().map_err(|e| e.in_file(&origin))?;
+    s.outer.validate().map_err(|e| {
+        anyhow!(
+            "{}: key `outer.{}` = {}: allowed is {}",
+            origin.display(),
+            e.key,
+            e.value,
+            e.allowed
+        )
+    })?;
+    s.inner.validate().map_err(|e| {
+        anyhow!(
+            "{}: key `inner.{}` = {}: allowed is {}",
+            origin.display(),
+            e.key,
+            e.value,
+            e.allowed
+        )
+    })?;
+    if let Some(b) = &s.bridge {
+        let cfg = bridge::config::BridgeConfig::from_value(b.clone())
+            .map_err(|e| anyhow!("{}: [bridge]: {e}", origin.display()))?;
+        cfg.validate_in(&s, s.run.mode)
+            .map_err(|e| anyhow!("{}: {e}", origin.display()))?;
+        match cfg.mode {
+            bridge::config::BridgeMode::Px4Sim => {}
+            bridge::config::BridgeMode::Offboard if s.run.mode != Mode::Realtime => bail!(
+                "{}: key `run.mode` = \"{}\": allowed with bridge.mode = \"offboard\" is \"realtime\" (an offboard client cannot follow the rig's lockstep clock)",
+                origin.display(),
+                s.run.mode.name()
+            ),
+            bridge::config::BridgeMode::Offboard | bridge::config::BridgeMode::Px4Inner => {}
+        }
+    }
+    let hover = s.vehicle.mass_kg * s.vehicle.gravity_m_s2;
+    if (s.inner.hover_thrust_n - hover).abs() > 1e-6 * hover {
+        bail!(
+            "{}: key `inner.hover_thrust_n` = {}: allowed is the vehicle's weight m g = {hover} N",
+            origin.display(),
+            s.inner.hover_thrust_n
+        );
+    }
+    Ok(s)
+}
+
+/// Runs a scenario; returns the run directory and whether it succeeded.
+pub fn run(opts: &RunOptions) -> Result<(PathBuf, bool)> {
+    let (scenario, text, origin) = load_scenario(opts.scenario.as_deref())?;
+    let mode = opts.mode.unwrap_or(scenario.run.mode);
+    let bridge_mode = match &scenario.bridge {
+        Some(b) => {
+            let cfg = bridge::config::BridgeConfig::from_value(b.clone())?;
+            // Again with the run's mode (`--mode` may differ from the scenario's).
+            cfg.validate_in(&scenario, mode)
+                .map_err(|e| anyhow!("{}: {e} (with --mode {})", origin.display(), mode.name()))?;
+            Some(cfg.mode)
+        }
+        None => None,
+    };
+    if bridge_mode == Some(bridge::config::BridgeMode::Offboard) && mode != Mode::Realtime {
+        bail!(
+            "--mode {}: bridge.mode = \"offboard\" runs in realtime only (an offboard client cannot follow the rig's lockstep clock)",
+            mode.name()
+        );
+    }
+    let run_dir = match &opts.out {
+        Some(d) => d.clone(),
+        None => PathBuf::from("runs").join(format!(
+            "{}-{}-{}",
+            scenario.run.name,
+            mode.name(),
+            std::time::SystemTime::now()
+                .duration_since(std::time::UNIX_EPOCH)
+                .map_or(0, |d| d.as_secs())
+        )),
+    };
+    std::fs::create_dir_all(run_dir.join("logs"))
+        .with_context(|| format!("creating {}", run_dir.display()))?;
+    let config_path = run_dir.join("config.toml");
+    let mut resolved = format!(
+        "# scenario: {}\n# mode of this run: {}\n",
+        origin.display(),
+        mode.name()
+    );
+    resolved.push_str(&text);
+    std::fs::write(&config_path, resolved)
+        .with_context(|| format!("writing {}", config_path.display()))?;
+
+    let prefix = opts.iox_prefix.clone().unwrap_or_else(unique_prefix);
+    let node = node(&prefix, "supervisor")?;
+    let _services = create_services(&node, mode)?;
+    let mut rec = Recording::open(&node, &run_dir, scenario.reference.clone())?;
+    let control = Outbox::<RunControl>::open(&node, names::CONTROL, None, false)?;
+    watch::install_sigint();
+
+    let ctx = Ctx {
+        scenario: &scenario,
+        mode,
+        run_dir: run_dir.clone(),
+        kinds: spawn::kinds(bridge_mode),
+        spawner: Spawner {
+            config_path,
+            run_dir: run_dir.clone(),
+            prefix: prefix.clone(),
+            mode,
+        },
+        node: &node,
+        control: &control,
+        quiet: opts.quiet,
+    };
+    let wall = Instant::now();
+    let (procs, failure) = ctx.spawner.start_all(ctx.kinds);
+    let mut st = RunState {
+        procs,
+        failure,
+        notes: Vec::new(),
+        epoch_ns: None,
+        end_seen: None,
+        finished_at: None,
+        wall,
+    };
+    spawn::write_pids(&run_dir, &st.procs)?;
+    let awake = match mode {
+        Mode::Realtime if scenario.realtime.keep_cores_awake => {
+            let r = &scenario.realtime;
+            let mut cores = vec![r.plant_core, r.inner_core, r.outer_core];
+            cores.sort_unstable();
+            cores.dedup();
+            Some(KeepAwake::start(&cores))
+        }
+        _ => None,
+    };
+    let sup_core = match mode {
+        Mode::Lockstep => scenario.lockstep.supervisor_core,
+        Mode::Realtime => scenario.realtime.supervisor_core,
+    };
+    if let Err(e) = pin_to_core(sup_core) {
+        st.notes.push(format!("supervisor not pinned: {e}"));
+    }
+
+    watch::watch(&ctx, &mut st, &mut rec)?;
+    let wall_s = st
+        .finished_at
+        .map_or_else(|| wall.elapsed(), |t| t.duration_since(wall))
+        .as_secs_f64();
+    let detected_s = wall.elapsed().as_secs_f64();
+    let detected_unix_ms = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_millis() as u64);
+
+    drop(awake);
+    spawn::stop_and_reap(&control, &mut rec, &mut st.procs, &mut st.notes)?;
+    let bad_exit = st.procs.iter().find_map(|p| {
+        let code = p.exit.filter(|c| !c.success())?;
+        let who = p.kind.name();
+        Some((
+            who.to_owned(),
+            format!("{who} exited with {code} at the end of the run"),
+        ))
+    });
+    if let Some(fault) = bad_exit {
+        st.fail(fault);
+    }
+    rec.recorder.finish()?;
+    st.notes
+        .extend(crate::report::merge_timing_files(&run_dir)?);
+    let autopilot = summarize::autopilot_link(
+        &run_dir,
+        bridge_mode,
+        scenario.supervision.autopilot.on_loss,
+        &mut st.notes,
+    );
+    if let Some(fault) = autopilot.as_ref().and_then(summarize::autopilot_fault) {
+        st.fail(fault);
+    }
+    let epoch_ns = st.epoch_ns.unwrap_or(0);
+    if mode == Mode::Realtime {
+        let r = &scenario.rates;
+        let periods: Vec<(&str, u64)> = st
+            .procs
+            .iter()
+            .map(|p| {
+                let hz = match p.kind {
+                    ProcessKind::Plant | ProcessKind::Bridge => r.plant_hz,
+                    ProcessKind::Inner => r.inner_hz,
+                    ProcessKind::Outer => r.outer_hz,
+                };
+                (p.kind.name(), 1_000_000_000 / u64::from(hz))
+            })
+            .collect();
+        for (what, outcome) in crate::plots::timing_plots(&run_dir, epoch_ns, rec.sim_s(), &periods)
+        {
+            if let Err(e) = outcome {
+                st.notes.push(format!("{what} not drawn: {e:#}"));
+            }
+        }
+    }
+    match rig::ipc::remove_dead_nodes(&node) {
+        Ok(0) => {}
+        Ok(n) => st.notes.push(format!(
+            "removed the iceoryx2 resources of {n} dead process(es)"
+        )),
+        Err(e) => st
+            .notes
+            .push(format!("could not clean up dead iceoryx2 nodes: {e}")),
+    }
+
+    let summary = summarize::summarize(
+        Ending {
+            scenario: &scenario,
+            mode,
+            prefix: &prefix,
+            wall_s,
+            detected_s,
+            detected_unix_ms,
+            failure: st.failure.as_ref(),
+            notes: &st.notes,
+            epoch_ns,
+            autopilot,
+        },
+        &rec,
+        &st.procs,
+    );
+    summary.write(&run_dir)?;
+    summarize::write_timing(&run_dir, &st.procs)?;
+    if !opts.quiet {
+        summarize::print_summary(&summary, &run_dir);
+    }
+    if let Some((who, why)) = &st.failure {
+        eprintln!("rig: run failed in {who}: {why}");
+    }
+    Ok((run_dir, st.failure.is_none()))
+}

@@ -1,0 +1,256 @@
+//! Starting, stopping and reaping the processes of a run: which processes a bridge mode needs,
+//! the child processes with their logs, `processes.json`, and the cores kept awake meanwhile.
+
+use std::fs::File;
+use std::io::Write;
+use std::os::unix::process::CommandExt;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, ExitStatus, Stdio};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, Result, anyhow, bail};
+
+use bridge::config::BridgeMode;
+use rig::config::Mode;
+use rig::exec::{now_ns, pin_to_core, sleep_until_ns};
+use rig::ipc::Outbox;
+use rig::msg::{ProcessKind, ProcessStatus, RunControl, command};
+
+use super::record::Recording;
+use crate::summary::RestartRecord;
+
+/// The processes a run starts. With a bridge in px4-sim mode, PX4 flies: the bridge takes both
+/// loops' places; in offboard mode an offboard client is the outer loop: the bridge takes the
+/// outer loop's; in px4-inner mode PX4 is the inner loop: the bridge takes the inner loop's.
+pub(super) fn kinds(bridge: Option<BridgeMode>) -> &'static [ProcessKind] {
+    match bridge {
+        Some(BridgeMode::Offboard) => {
+            &[ProcessKind::Plant, ProcessKind::Inner, ProcessKind::Bridge]
+        }
+        Some(BridgeMode::Px4Inner) => {
+            &[ProcessKind::Plant, ProcessKind::Outer, ProcessKind::Bridge]
+        }
+        Some(BridgeMode::Px4Sim) => &[ProcessKind::Plant, ProcessKind::Bridge],
+        None => &[ProcessKind::Plant, ProcessKind::Inner, ProcessKind::Outer],
+    }
+}
+
+/// A started child process and what the supervisor knows of it.
+#[derive(Debug)]
+pub(super) struct Proc {
+    pub kind: ProcessKind,
+    pub child: Child,
+    pub log: PathBuf,
+    pub exit: Option<ExitStatus>,
+    pub status: Option<ProcessStatus>,
+    /// The last status of each earlier instance (one per restart).
+    pub earlier: Vec<ProcessStatus>,
+    /// One record per restart, for `summary.json`.
+    pub restarts: Vec<RestartRecord>,
+    /// A restarted instance not yet sent START: when it was started.
+    pub awaiting_start: Option<Instant>,
+}
+
+impl Proc {
+    /// The phase of its last report is at least `phase` (see [`rig::msg::phase`]).
+    pub fn reached(&self, phase: u32) -> bool {
+        self.status.is_some_and(|s| s.phase >= phase)
+    }
+
+    /// Its last report is `phase`.
+    pub fn is(&self, phase: u32) -> bool {
+        self.status.is_some_and(|s| s.phase == phase)
+    }
+}
+
+/// Starts the processes of one run, all with the same arguments.
+#[derive(Debug)]
+pub(super) struct Spawner {
+    pub config_path: PathBuf,
+    pub run_dir: PathBuf,
+    pub prefix: String,
+    pub mode: Mode,
+}
+
+impl Spawner {
+    /// Starts one process; `restart` (why it is started again) appends to its log instead of
+    /// creating it.
+    pub fn spawn(&self, kind: ProcessKind, restart: Option<&str>) -> Result<(Child, PathBuf)> {
+        let bin = sibling_binary(kind.name())?;
+        let log = self
+            .run_dir
+            .join("logs")
+            .join(format!("{}.log", kind.name()));
+        let mut file = match restart {
+            None => File::create(&log),
+            Some(_) => File::options().append(true).create(true).open(&log),
+        }
+        .with_context(|| format!("opening {}", log.display()))?;
+        if let Some(why) = restart {
+            writeln!(file, "--- restarted by the supervisor after: {why}")?;
+        }
+        let child = Command::new(&bin)
+            .arg("--config")
+            .arg(&self.config_path)
+            .arg("--run-dir")
+            .arg(&self.run_dir)
+            .arg("--iox-prefix")
+            .arg(&self.prefix)
+            .arg("--mode")
+            .arg(self.mode.name())
+            .stdin(Stdio::null())
+            .stdout(file.try_clone()?)
+            .stderr(file)
+            .process_group(0)
+            .spawn()
+            .with_context(|| format!("starting {}", bin.display()))?;
+        Ok((child, log))
+    }
+
+    /// Starts every process of `kinds` in order. The first that cannot be started ends the
+    /// list; its name and the error are returned with the ones started.
+    pub fn start_all(&self, kinds: &[ProcessKind]) -> (Vec<Proc>, Option<(String, String)>) {
+        let mut procs = Vec::new();
+        for &kind in kinds {
+            match self.spawn(kind, None) {
+                Ok((child, log)) => procs.push(Proc {
+                    kind,
+                    child,
+                    log,
+                    exit: None,
+                    status: None,
+                    earlier: Vec::new(),
+                    restarts: Vec::new(),
+                    awaiting_start: None,
+                }),
+                Err(e) => return (procs, Some((kind.name().to_owned(), format!("{e:#}")))),
+            }
+        }
+        (procs, None)
+    }
+}
+
+fn sibling_binary(name: &str) -> Result<PathBuf> {
+    let exe = std::env::current_exe().context("locating the rig executable")?;
+    let dir = exe
+        .parent()
+        .ok_or_else(|| anyhow!("rig executable has no directory"))?;
+    let bin = dir.join(name);
+    if bin.is_file() {
+        Ok(bin)
+    } else {
+        bail!(
+            "{} not found next to {}: build the whole workspace (`cargo build --release`)",
+            name,
+            exe.display()
+        )
+    }
+}
+
+/// The last `lines` lines of a log.
+pub(super) fn tail(path: &Path, lines: usize) -> String {
+    let text = std::fs::read_to_string(path).unwrap_or_default();
+    let all: Vec<&str> = text.lines().collect();
+    all[all.len().saturating_sub(lines)..].join("\n")
+}
+
+/// Writes `processes.json`: the PID of every process of the run (rewritten after a restart).
+pub(super) fn write_pids(run_dir: &Path, procs: &[Proc]) -> Result<()> {
+    let pids: std::collections::BTreeMap<&str, u32> = procs
+        .iter()
+        .map(|p| (p.kind.name(), p.child.id()))
+        .collect();
+    // Written aside and renamed, so that a reader never sees a half-written file.
+    let tmp = run_dir.join(".processes.json.tmp");
+    std::fs::write(&tmp, serde_json::to_string_pretty(&pids)? + "\n")
+        .context("writing processes.json")?;
+    std::fs::rename(&tmp, run_dir.join("processes.json")).context("writing processes.json")
+}
+
+/// How long the processes have to exit after STOP before they are killed.
+const STOP_GRACE: Duration = Duration::from_secs(3);
+
+/// Sends STOP (the processes linger until then so that nothing they published is lost), keeps
+/// recording until every process has exited, kills whoever is still there after
+/// [`STOP_GRACE`], and reaps them all (a zombie would keep its iceoryx2 resources).
+pub(super) fn stop_and_reap(
+    control: &Outbox<RunControl>,
+    rec: &mut Recording,
+    procs: &mut [Proc],
+    notes: &mut Vec<String>,
+) -> Result<()> {
+    let _ = control.publish(RunControl {
+        command: command::STOP,
+        reserved: 0,
+        epoch_ns: 0,
+    });
+    let deadline = Instant::now() + STOP_GRACE;
+    loop {
+        rec.drain(procs)?;
+        for p in procs.iter_mut() {
+            if p.exit.is_none() {
+                p.exit = p.child.try_wait()?;
+            }
+        }
+        if procs.iter().all(|p| p.exit.is_some()) {
+            return Ok(());
+        }
+        if Instant::now() > deadline {
+            for p in procs.iter_mut().filter(|p| p.exit.is_none()) {
+                let _ = p.child.kill();
+                p.exit = p.child.wait().ok();
+                notes.push(format!(
+                    "{} did not stop within {STOP_GRACE:?} and was killed",
+                    p.kind.name()
+                ));
+            }
+            return Ok(());
+        }
+        sleep_until_ns(now_ns() + 1_000_000);
+    }
+}
+
+/// SCHED_IDLE spinner threads, one per core, that keep the cores from idling while a realtime
+/// run is on (see `realtime.keep_cores_awake`); stopped when dropped.
+#[derive(Debug)]
+pub(super) struct KeepAwake {
+    stop: Arc<AtomicBool>,
+    threads: Vec<std::thread::JoinHandle<()>>,
+}
+
+impl KeepAwake {
+    pub fn start(cores: &[usize]) -> Self {
+        let stop = Arc::new(AtomicBool::new(false));
+        let threads = cores
+            .iter()
+            .map(|&core| {
+                let stop = stop.clone();
+                std::thread::spawn(move || {
+                    if pin_to_core(core).is_err() {
+                        return;
+                    }
+                    let param = libc::sched_param { sched_priority: 0 };
+                    // SAFETY: plain syscall on the calling thread with a valid parameter.
+                    if unsafe { libc::sched_setscheduler(0, libc::SCHED_IDLE, &param) } != 0 {
+                        return; // never spin at normal priority
+                    }
+                    while !stop.load(Ordering::Relaxed) {
+                        std::hint::spin_loop();
+                    }
+                })
+            })
+            .collect();
+        Self { stop, threads }
+    }
+}
+
+impl Drop for KeepAwake {
+    fn drop(&mut self) {
+        self.stop.store(true, Ordering::Relaxed);
+        for t in self.threads.drain(..) {
+            let _ = t.join();
+        }
+    }
+}
