@@ -1,0 +1,532 @@
+//! The experiment file (`configs/experiments/*.toml`): typed, strict, validated before any
+//! case runs, and loaded with its base scenarios.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result, anyhow, bail};
+use serde::Deserialize;
+
+use rig::msg::ProcessKind;
+
+use crate::summary::Summary;
+
+/// A whole experiment file.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ExperimentFile {
+    /// Name, used in the default report directory name.
+    pub name: String,
+    /// One line describing the experiment, shown at the top of `report.md`.
+    #[serde(default)]
+    pub description: Option<String>,
+    /// Simulated duration of every case \[s\]; replaces `run.duration_s` of the base files.
+    pub duration_s: f64,
+    /// The scenarios, each a base scenario file.
+    pub scenarios: Vec<ScenarioEntry>,
+    /// The controller pairs, in the order of the paper's table.
+    pub pairs: Vec<PairEntry>,
+    /// Monte Carlo runs over the wind phases; absent: one run per case with the base phases.
+    #[serde(default)]
+    pub monte_carlo: Option<MonteCarlo>,
+    /// The paper's numbers to set beside ours; absent: our numbers only.
+    #[serde(default)]
+    pub paper: Option<PaperTable>,
+    /// Named effects of one change (e.g. adding PSO): a pair compared with another.
+    #[serde(default)]
+    pub effects: Vec<Effect>,
+}
+
+/// `[\[scenarios\]]`
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ScenarioEntry {
+    /// Short name, used in case names (`[a-z0-9-]`).
+    pub name: String,
+    /// Base scenario file, relative to the experiment file's directory.
+    pub base: PathBuf,
+}
+
+/// `[\[pairs\]]`: one outer/inner controller combination.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PairEntry {
+    /// Label as in the paper's table, e.g. "PSMC–LQR".
+    pub label: String,
+    /// `outer.controller`: "pd" | "mpc" | "psmc" | "geometric".
+    pub outer: String,
+    /// `inner.controller`: "pd" | "lqr" | "mpc" | "geometric".
+    pub inner: String,
+    /// `inner.lqr.scheduling` override ("none" | "speed" | "energy"); only with inner = "lqr".
+    #[serde(default)]
+    pub lqr_scheduling: Option<String>,
+    /// `inner.lqr.relaxation` override ("off" | "paper" | "exact"); only with inner = "lqr".
+    #[serde(default)]
+    pub lqr_relaxation: Option<String>,
+}
+
+/// `[monte_carlo]`
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct MonteCarlo {
+    /// Runs per pair and scenario, [1, 1000].
+    pub runs: usize,
+    /// Random generator: only "pcg64" (rand_pcg::Pcg64).
+    pub rng: String,
+    /// Seed of the generator, any u64.
+    pub seed: u64,
+    /// What is drawn: only "wind-phases" (each of `wind.phase_rad` uniform in [0, 2π)).
+    pub draw: String,
+}
+
+/// `[paper]`: one of the paper's tables.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PaperTable {
+    /// Caption, e.g. "Table 2: tracking error statistics, wind-free".
+    pub table: String,
+    /// "metrics": metrics as rows and pairs as columns (Tables 2, 4); "pairs": the reverse
+    /// (Table 5).
+    pub rows: TableRows,
+    /// "values": the numbers are comparable with ours; "ordering": only the order of the pairs
+    /// is (the paper's units are unclear).
+    pub compare: Compare,
+    /// The paper's columns (or rows, for `rows = "metrics"`), each compared with one metric.
+    pub columns: Vec<PaperColumn>,
+    /// The paper's numbers: pair label → one value per column.
+    pub values: BTreeMap<String, Vec<f64>>,
+    /// Free text printed under the table.
+    #[serde(default)]
+    pub note: Option<String>,
+}
+
+/// Layout of the paper's table.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum TableRows {
+    /// Metrics as rows, pairs as columns.
+    Metrics,
+    /// Pairs as rows, metrics as columns.
+    Pairs,
+}
+
+/// What can be compared with the paper.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Compare {
+    /// Values and ordering.
+    Values,
+    /// Ordering only.
+    Ordering,
+}
+
+/// `[\[paper.columns\]]`
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PaperColumn {
+    /// The paper's name of the quantity, e.g. "X-Mean Error".
+    pub label: String,
+    /// Our metric it is compared with (see [`Metric`]).
+    pub metric: Metric,
+}
+
+/// `[\[effects\]]`: what one change does, `with` compared with `base`.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Effect {
+    /// Name of the change, e.g. "PSO compensation".
+    pub name: String,
+    /// Pair label without the change.
+    pub base: String,
+    /// Pair label with the change.
+    pub with: String,
+}
+
+/// The tracking metrics of one run (all from `summary.json`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+pub enum Metric {
+    /// Signed mean error, x \[m\].
+    #[serde(rename = "mean_x")]
+    MeanX,
+    /// Signed mean error, y \[m\].
+    #[serde(rename = "mean_y")]
+    MeanY,
+    /// Signed mean error, z \[m\].
+    #[serde(rename = "mean_z")]
+    MeanZ,
+    /// Mean absolute error, x \[m\] (eq. 59).
+    #[serde(rename = "mae_x")]
+    MaeX,
+    /// Mean absolute error, y \[m\] (eq. 60).
+    #[serde(rename = "mae_y")]
+    MaeY,
+    /// Mean absolute error, z \[m\] (eq. 61).
+    #[serde(rename = "mae_z")]
+    MaeZ,
+    /// Error variance, x \[m²\].
+    #[serde(rename = "var_x")]
+    VarX,
+    /// Error variance, y \[m²\].
+    #[serde(rename = "var_y")]
+    VarY,
+    /// Error variance, z \[m²\].
+    #[serde(rename = "var_z")]
+    VarZ,
+    /// RMSE of the 3-D error \[m\] (eq. 63).
+    #[serde(rename = "rmse")]
+    Rmse,
+    /// Largest 3-D error \[m\] (eq. 62).
+    #[serde(rename = "max_err")]
+    MaxErr,
+    /// Mean 1-norm of the rotor speed command \[rad/s\] (eq. 64).
+    #[serde(rename = "effort")]
+    Effort,
+    /// MAE x after the first 5 s \[m\].
+    #[serde(rename = "mae5_x")]
+    Mae5X,
+    /// MAE y after the first 5 s \[m\].
+    #[serde(rename = "mae5_y")]
+    Mae5Y,
+    /// MAE z after the first 5 s \[m\].
+    #[serde(rename = "mae5_z")]
+    Mae5Z,
+    /// RMSE after the first 5 s \[m\].
+    #[serde(rename = "rmse5")]
+    Rmse5,
+    /// Largest 3-D error after the first 5 s \[m\].
+    #[serde(rename = "max_err5")]
+    MaxErr5,
+}
+
+impl Metric {
+    /// Every metric, in CSV order.
+    pub const ALL: [Metric; 17] = [
+        Metric::MeanX,
+        Metric::MeanY,
+        Metric::MeanZ,
+        Metric::MaeX,
+        Metric::MaeY,
+        Metric::MaeZ,
+        Metric::VarX,
+        Metric::VarY,
+        Metric::VarZ,
+        Metric::Rmse,
+        Metric::MaxErr,
+        Metric::Effort,
+        Metric::Mae5X,
+        Metric::Mae5Y,
+        Metric::Mae5Z,
+        Metric::Rmse5,
+        Metric::MaxErr5,
+    ];
+
+    /// Column name in `results.csv` (with the unit).
+    pub fn column(self) -> &'static str {
+        match self {
+            Metric::MeanX => "mean_x_m",
+            Metric::MeanY => "mean_y_m",
+            Metric::MeanZ => "mean_z_m",
+            Metric::MaeX => "mae_x_m",
+            Metric::MaeY => "mae_y_m",
+            Metric::MaeZ => "mae_z_m",
+            Metric::VarX => "var_x_m2",
+            Metric::VarY => "var_y_m2",
+            Metric::VarZ => "var_z_m2",
+            Metric::Rmse => "rmse_m",
+            Metric::MaxErr => "max_err_m",
+            Metric::Effort => "effort_rad_s",
+            Metric::Mae5X => "mae_after_5s_x_m",
+            Metric::Mae5Y => "mae_after_5s_y_m",
+            Metric::Mae5Z => "mae_after_5s_z_m",
+            Metric::Rmse5 => "rmse_after_5s_m",
+            Metric::MaxErr5 => "max_err_after_5s_m",
+        }
+    }
+
+    /// Short label for report tables.
+    pub fn label(self) -> &'static str {
+        match self {
+            Metric::MeanX => "mean x",
+            Metric::MeanY => "mean y",
+            Metric::MeanZ => "mean z",
+            Metric::MaeX => "MAE x",
+            Metric::MaeY => "MAE y",
+            Metric::MaeZ => "MAE z",
+            Metric::VarX => "var x",
+            Metric::VarY => "var y",
+            Metric::VarZ => "var z",
+            Metric::Rmse => "RMSE",
+            Metric::MaxErr => "MaxErr",
+            Metric::Effort => "effort",
+            Metric::Mae5X => "MAE>5s x",
+            Metric::Mae5Y => "MAE>5s y",
+            Metric::Mae5Z => "MAE>5s z",
+            Metric::Rmse5 => "RMSE>5s",
+            Metric::MaxErr5 => "MaxErr>5s",
+        }
+    }
+
+    /// Its value in a run's summary.
+    pub(super) fn value(self, s: &Summary) -> f64 {
+        let t = &s.tracking;
+        match self {
+            Metric::MeanX => t.mean_m.x,
+            Metric::MeanY => t.mean_m.y,
+            Metric::MeanZ => t.mean_m.z,
+            Metric::MaeX => t.mae_m.x,
+            Metric::MaeY => t.mae_m.y,
+            Metric::MaeZ => t.mae_m.z,
+            Metric::VarX => t.variance_m2.x,
+            Metric::VarY => t.variance_m2.y,
+            Metric::VarZ => t.variance_m2.z,
+            Metric::Rmse => t.rmse_m,
+            Metric::MaxErr => t.max_err_m,
+            Metric::Effort => t.control_effort_rad_s,
+            Metric::Mae5X => t.mae_after_5s_m.x,
+            Metric::Mae5Y => t.mae_after_5s_m.y,
+            Metric::Mae5Z => t.mae_after_5s_m.z,
+            Metric::Rmse5 => t.rmse_after_5s_m,
+            Metric::MaxErr5 => t.max_err_after_5s_m,
+        }
+    }
+
+    pub(super) fn index(self) -> usize {
+        Metric::ALL.iter().position(|m| *m == self).unwrap_or(0)
+    }
+}
+
+/// Processes whose per-step compute time is reported.
+pub(super) const PROCESSES: [ProcessKind; 3] =
+    [ProcessKind::Plant, ProcessKind::Inner, ProcessKind::Outer];
+
+pub(super) const OUTERS: [&str; 4] = ["pd", "mpc", "psmc", "geometric"];
+pub(super) const INNERS: [&str; 4] = ["pd", "lqr", "mpc", "geometric"];
+pub(super) const SCHEDULINGS: [&str; 3] = ["none", "speed", "energy"];
+pub(super) const RELAXATIONS: [&str; 3] = ["off", "paper", "exact"];
+
+/// File-name form of a label: lower-case letters and digits joined by `-`, `+` as "plus".
+pub(super) fn slug(s: &str) -> String {
+    let mut out = String::new();
+    let mut sep = false;
+    for c in s.replace('+', " plus ").chars() {
+        if c.is_ascii_alphanumeric() {
+            if sep && !out.is_empty() {
+                out.push('-');
+            }
+            sep = false;
+            out.push(c.to_ascii_lowercase());
+        } else {
+            sep = true;
+        }
+    }
+    out
+}
+
+impl PairEntry {
+    /// Case-name part of this pair.
+    pub fn slug(&self) -> String {
+        slug(&self.label)
+    }
+}
+
+impl ExperimentFile {
+    /// Parses an experiment file.
+    pub fn parse(text: &str, origin: &Path) -> Result<Self> {
+        toml::from_str(text).map_err(|e| anyhow!("{}: {e}", origin.display()))
+    }
+
+    /// Checks the keys the types cannot: ranges, names, and that the paper's rows name pairs.
+    pub fn validate(&self) -> std::result::Result<(), String> {
+        let bad = |key: &str, value: &dyn std::fmt::Display, allowed: &str| {
+            Err(format!("key `{key}` = {value}: allowed is {allowed}"))
+        };
+        if self.name.is_empty() || slug(&self.name) != self.name {
+            return bad(
+                "name",
+                &format!("{:?}", self.name),
+                "a non-empty name of [a-z0-9-]",
+            );
+        }
+        if !(self.duration_s.is_finite() && self.duration_s > 0.0 && self.duration_s <= 3600.0) {
+            return bad("duration_s", &self.duration_s, "(0, 3600] s");
+        }
+        if self.scenarios.is_empty() {
+            return bad("scenarios", &"[]", "at least one [[scenarios]] entry");
+        }
+        for (i, s) in self.scenarios.iter().enumerate() {
+            if s.name.is_empty() || slug(&s.name) != s.name {
+                return bad(
+                    &format!("scenarios[{i}].name"),
+                    &format!("{:?}", s.name),
+                    "a non-empty name of [a-z0-9-]",
+                );
+            }
+            if self.scenarios[..i].iter().any(|o| o.name == s.name) {
+                return bad(
+                    &format!("scenarios[{i}].name"),
+                    &format!("{:?}", s.name),
+                    "a name no other scenario has",
+                );
+            }
+        }
+        if self.pairs.is_empty() {
+            return bad("pairs", &"[]", "at least one [[pairs]] entry");
+        }
+        for (i, p) in self.pairs.iter().enumerate() {
+            if p.slug().is_empty() {
+                return bad(
+                    &format!("pairs[{i}].label"),
+                    &format!("{:?}", p.label),
+                    "a label with at least one letter or digit",
+                );
+            }
+            if self.pairs[..i]
+                .iter()
+                .any(|o| o.label == p.label || o.slug() == p.slug())
+            {
+                return bad(
+                    &format!("pairs[{i}].label"),
+                    &format!("{:?}", p.label),
+                    "a label (and file-name form) no other pair has",
+                );
+            }
+            if !OUTERS.contains(&p.outer.as_str()) {
+                return bad(
+                    &format!("pairs[{i}].outer"),
+                    &format!("{:?}", p.outer),
+                    &format!("one of {OUTERS:?}"),
+                );
+            }
+            if !INNERS.contains(&p.inner.as_str()) {
+                return bad(
+                    &format!("pairs[{i}].inner"),
+                    &format!("{:?}", p.inner),
+                    &format!("one of {INNERS:?}"),
+                );
+            }
+            for (key, v, allowed) in [
+                ("lqr_scheduling", &p.lqr_scheduling, &SCHEDULINGS[..]),
+                ("lqr_relaxation", &p.lqr_relaxation, &RELAXATIONS[..]),
+            ] {
+                if let Some(v) = v {
+                    if p.inner != "lqr" {
+                        return bad(
+                            &format!("pairs[{i}].{key}"),
+                            &format!("{v:?}"),
+                            "only with inner = \"lqr\"",
+                        );
+                    }
+                    if !allowed.contains(&v.as_str()) {
+                        return bad(
+                            &format!("pairs[{i}].{key}"),
+                            &format!("{v:?}"),
+                            &format!("one of {allowed:?}"),
+                        );
+                    }
+                }
+            }
+        }
+        if let Some(mc) = &self.monte_carlo {
+            if !(1..=1000).contains(&mc.runs) {
+                return bad("monte_carlo.runs", &mc.runs, "[1, 1000]");
+            }
+            if mc.rng != "pcg64" {
+                return bad(
+                    "monte_carlo.rng",
+                    &format!("{:?}", mc.rng),
+                    "\"pcg64\" (rand_pcg::Pcg64)",
+                );
+            }
+            if mc.draw != "wind-phases" {
+                return bad(
+                    "monte_carlo.draw",
+                    &format!("{:?}", mc.draw),
+                    "\"wind-phases\"",
+                );
+            }
+        }
+        if let Some(p) = &self.paper {
+            if p.columns.is_empty() {
+                return bad("paper.columns", &"[]", "at least one column");
+            }
+            for (label, v) in &p.values {
+                if !self.pairs.iter().any(|q| &q.label == label) {
+                    return bad(
+                        &format!("paper.values.{label:?}"),
+                        &"…",
+                        "a key that is the label of one of the [[pairs]]",
+                    );
+                }
+                if v.len() != p.columns.len() || v.iter().any(|x| !x.is_finite()) {
+                    return bad(
+                        &format!("paper.values.{label:?}"),
+                        &format!("{v:?}"),
+                        &format!(
+                            "{} finite numbers, one per paper.columns entry",
+                            p.columns.len()
+                        ),
+                    );
+                }
+            }
+        }
+        for (i, e) in self.effects.iter().enumerate() {
+            for (key, label) in [("base", &e.base), ("with", &e.with)] {
+                if !self.pairs.iter().any(|q| &q.label == label) {
+                    return bad(
+                        &format!("effects[{i}].{key}"),
+                        &format!("{label:?}"),
+                        "the label of one of the [[pairs]]",
+                    );
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// Runs per pair and scenario.
+    pub fn runs(&self) -> usize {
+        self.monte_carlo.as_ref().map_or(1, |m| m.runs)
+    }
+}
+
+/// Loads and validates an experiment file and its base scenarios; returns the experiment and
+/// each scenario's base table.
+pub fn load(file: &Path) -> Result<(ExperimentFile, Vec<(PathBuf, toml::Table)>)> {
+    let text =
+        std::fs::read_to_string(file).with_context(|| format!("reading {}", file.display()))?;
+    let exp = ExperimentFile::parse(&text, file)?;
+    exp.validate()
+        .map_err(|e| anyhow!("{}: {e}", file.display()))?;
+    let dir = file.parent().unwrap_or(Path::new("."));
+    let mut bases = Vec::new();
+    for (i, s) in exp.scenarios.iter().enumerate() {
+        let path = dir.join(&s.base);
+        let text = std::fs::read_to_string(&path).with_context(|| {
+            format!(
+                "{}: key `scenarios[{i}].base`: reading {}",
+                file.display(),
+                path.display()
+            )
+        })?;
+        let table: toml::Table = text
+            .parse()
+            .with_context(|| format!("parsing {}", path.display()))?;
+        if exp.monte_carlo.is_some() {
+            let wind = table
+                .get("wind")
+                .and_then(|w| w.get("enabled"))
+                .and_then(toml::Value::as_bool);
+            if wind != Some(true) {
+                bail!(
+                    "{}: key `monte_carlo` draws wind phases, but scenario `{}` ({}) has \
+                     wind.enabled = false: allowed is a scenario with wind",
+                    file.display(),
+                    s.name,
+                    path.display()
+                );
+            }
+        }
+        bases.push((path, table));
+    }
+    Ok((exp, bases))
+}
