@@ -68,20 +68,18 @@ pub fn read_misses(path: &Path) -> Result<Vec<MissRow>> {
 /// is left in place and named in the returned notes.
 pub fn merge_timing_files(dir: &Path) -> Result<Vec<String>> {
     let mut notes = Vec::new();
-    let mut rows: Vec<(u64, String)> = Vec::new();
+    let mut rows: Vec<(u64, csv::StringRecord)> = Vec::new();
     let mut histograms = serde_json::Map::new();
     for p in PROCESSES {
         let misses = dir.join(format!("misses-{p}.csv"));
         if misses.is_file() {
-            match std::fs::read_to_string(&misses) {
-                Ok(text) => {
-                    for line in text.lines().skip(1) {
-                        let scheduled = line
-                            .split(',')
-                            .nth(3)
-                            .and_then(|x| x.parse().ok())
-                            .unwrap_or(0);
-                        rows.push((scheduled, line.to_owned()));
+            let read = csv::Reader::from_path(&misses)
+                .and_then(|mut r| r.records().collect::<csv::Result<Vec<_>>>());
+            match read {
+                Ok(records) => {
+                    for rec in records {
+                        let scheduled = rec.get(3).and_then(|x| x.parse().ok()).unwrap_or(0);
+                        rows.push((scheduled, rec));
                     }
                     let _ = std::fs::remove_file(&misses);
                 }
@@ -103,13 +101,19 @@ pub fn merge_timing_files(dir: &Path) -> Result<Vec<String>> {
         }
     }
     rows.sort_by_key(|(t, _)| *t);
-    let mut text = String::from(rig::process::MISSES_CSV_HEADER);
-    for (_, line) in rows {
-        text.push_str(&line);
-        text.push('\n');
-    }
     let path = dir.join("misses.csv");
-    std::fs::write(&path, text).with_context(|| format!("writing {}", path.display()))?;
+    let write = || -> Result<()> {
+        let mut w = csv::WriterBuilder::new()
+            .terminator(csv::Terminator::Any(b'\n'))
+            .from_path(&path)?;
+        w.write_record(rig::process::MISSES_CSV_HEADER.trim_end().split(','))?;
+        for (_, rec) in &rows {
+            w.write_record(rec)?;
+        }
+        w.flush()?;
+        Ok(())
+    };
+    write().with_context(|| format!("writing {}", path.display()))?;
     let path = dir.join("histograms.json");
     std::fs::write(&path, Value::Object(histograms).to_string() + "\n")
         .with_context(|| format!("writing {}", path.display()))?;
@@ -366,6 +370,34 @@ mod tests {
         .unwrap();
         let e = format!("{:#}", read_misses(&path).unwrap_err());
         assert!(e.contains("line 2"), "{e}");
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn per_process_misses_merge_in_time_order() {
+        let dir = std::env::temp_dir().join(format!("merge-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let h = rig::process::MISSES_CSV_HEADER;
+        std::fs::write(
+            dir.join("misses-plant.csv"),
+            format!("{h}plant,1,overrun,300,0,0,0,0\nplant,2,overrun,100,0,0,0,0\n"),
+        )
+        .unwrap();
+        std::fs::write(
+            dir.join("misses-inner-loop.csv"),
+            format!("{h}inner-loop,5,skipped,200,0,0,0,0\n"),
+        )
+        .unwrap();
+        let notes = merge_timing_files(&dir).unwrap();
+        assert!(notes.is_empty(), "{notes:?}");
+        let text = std::fs::read_to_string(dir.join("misses.csv")).unwrap();
+        assert_eq!(
+            text,
+            format!(
+                "{h}plant,2,overrun,100,0,0,0,0\ninner-loop,5,skipped,200,0,0,0,0\nplant,1,overrun,300,0,0,0,0\n"
+            )
+        );
+        assert!(!dir.join("misses-plant.csv").exists());
         std::fs::remove_dir_all(&dir).unwrap();
     }
 }
