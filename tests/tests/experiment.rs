@@ -19,6 +19,7 @@ fn experiment_text(outer0: &str) -> String {
         r#"name = "e2e-short"
 description = "two pairs, one seeded run, 3 s"
 duration_s = 3.0
+params = ["paper", "tuned"]
 
 [[scenarios]]
 name = "wind"
@@ -138,14 +139,17 @@ fn short_experiment_writes_tables_plots_and_a_reproducible_csv() {
     // THEN results.csv parses: a header and one row per case, every row as wide as the header
     let text = std::fs::read_to_string(first.join("results.csv")).unwrap();
     let rows = parse_csv(&text);
-    assert_eq!(rows.len(), 1 + PAIRS.len(), "{text}");
+    // (both parameter sets of each pair)
+    assert_eq!(rows.len(), 1 + 2 * PAIRS.len(), "{text}");
     let header = &rows[0];
     for r in &rows[1..] {
         assert_eq!(r.len(), header.len());
     }
     let col = |name: &str| header.iter().position(|h| h == name).unwrap();
     let pairs: Vec<&str> = rows[1..].iter().map(|r| r[col("pair")].as_str()).collect();
-    assert_eq!(pairs, PAIRS);
+    assert_eq!(pairs, [PAIRS, PAIRS].concat());
+    let sets: Vec<&str> = rows[1..].iter().map(|r| r[col("params")].as_str()).collect();
+    assert_eq!(sets, ["paper", "paper", "tuned", "tuned"]);
     for r in &rows[1..] {
         assert_eq!(r[col("ok")], "true");
         assert_eq!(r[col("rng_seed")], "7");
@@ -211,7 +215,7 @@ fn short_experiment_writes_tables_plots_and_a_reproducible_csv() {
     assert!(!report.contains("**failed**"), "a plot failed:\n{report}");
 
     // AND every figure exists as a non-empty PNG and SVG
-    for fig in ["helix3d", "tracking", "errors", "motors"] {
+    for fig in ["paper-helix3d", "tuned-helix3d", "tuned-tracking", "tuned-errors", "tuned-motors"] {
         let png = std::fs::read(first.join("plots").join(format!("wind-{fig}.png"))).unwrap();
         assert!(png.len() > 1000 && png.starts_with(b"\x89PNG"), "{fig}.png");
         let svg =

@@ -16,7 +16,6 @@ use bridge::offboard::{GcsLink, OutLatency, px4_sim_status};
 use bridge::px4_inner::Px4Client;
 use bridge::sensors::Truth;
 use bridge::sim::{AccelEstimator, SimLink};
-use bridge::vehicle::ThrustMap;
 use rig::config::Mode;
 use rig::msg::{AttitudeSetpoint, CommandStatus, MotorCommand, NO_SEQ, ProcessKind};
 use rig::process::{Process, ProcessArgs};
@@ -238,10 +237,7 @@ pub fn run(args: ProcessArgs, scenario: &BridgeScenario, cfg: &BridgeConfig) -> 
     let sink = if px4_inner {
         let client = Px4Client::open(
             cfg,
-            ThrustMap {
-                min_thrust_n: v.min_thrust_n(),
-                max_thrust_n: v.max_thrust_n(),
-            },
+            cfg.thrust_map(v),
             scenario.failsafe.setpoint_timeout_ms * 1_000_000,
             scenario.rates.plant_period_ns(),
         )
