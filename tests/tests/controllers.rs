@@ -52,6 +52,8 @@ fn fly(name: &str, outer: &str, inner: &str) -> (serde_json::Value, std::path::P
         "helix-calm.toml",
         &[
             ("run.duration_s", f(10.0)),
+            // the paper's parameter set: these bounds are the reproduction's
+            ("run.params", s("paper")),
             ("outer.controller", s(outer)),
             ("inner.controller", s(inner)),
         ],

@@ -148,7 +148,10 @@ fn short_experiment_writes_tables_plots_and_a_reproducible_csv() {
     let col = |name: &str| header.iter().position(|h| h == name).unwrap();
     let pairs: Vec<&str> = rows[1..].iter().map(|r| r[col("pair")].as_str()).collect();
     assert_eq!(pairs, [PAIRS, PAIRS].concat());
-    let sets: Vec<&str> = rows[1..].iter().map(|r| r[col("params")].as_str()).collect();
+    let sets: Vec<&str> = rows[1..]
+        .iter()
+        .map(|r| r[col("params")].as_str())
+        .collect();
     assert_eq!(sets, ["paper", "paper", "tuned", "tuned"]);
     for r in &rows[1..] {
         assert_eq!(r[col("ok")], "true");
@@ -215,7 +218,13 @@ fn short_experiment_writes_tables_plots_and_a_reproducible_csv() {
     assert!(!report.contains("**failed**"), "a plot failed:\n{report}");
 
     // AND every figure exists as a non-empty PNG and SVG
-    for fig in ["paper-helix3d", "tuned-helix3d", "tuned-tracking", "tuned-errors", "tuned-motors"] {
+    for fig in [
+        "paper-helix3d",
+        "tuned-helix3d",
+        "tuned-tracking",
+        "tuned-errors",
+        "tuned-motors",
+    ] {
         let png = std::fs::read(first.join("plots").join(format!("wind-{fig}.png"))).unwrap();
         assert!(png.len() > 1000 && png.starts_with(b"\x89PNG"), "{fig}.png");
         let svg =

@@ -348,7 +348,11 @@ impl ExperimentFile {
             Err(format!("key `{key}` = {value}: allowed is {allowed}"))
         };
         if self.params.is_empty() {
-            return bad("params", &"[]", "one or more parameter sets, e.g. [\"paper\", \"tuned\"]");
+            return bad(
+                "params",
+                &"[]",
+                "one or more parameter sets, e.g. [\"paper\", \"tuned\"]",
+            );
         }
         for (i, p) in self.params.iter().enumerate() {
             if slug(p).is_empty() || self.params[..i].contains(p) {
