@@ -112,6 +112,28 @@ impl Compensator {
     }
 }
 
+impl Compensator {
+    /// Runs the swarm over `±bound` (warm-started at the last answer) on `fitness` and adds
+    /// the best Δu to `u` (eq. 37–38); the result goes into `stats`.
+    fn compensate(
+        &mut self,
+        u: &mut [f64; 3],
+        stats: &mut StepStats,
+        fitness: impl FnMut(&[f64; 3]) -> f64,
+    ) {
+        let hi = self.bound;
+        let lo = hi.map(|x| -x);
+        let warm = self.last_best;
+        let res = self.pso.optimise(&lo, &hi, Some(&warm), fitness);
+        self.last_best = res.best;
+        stats.pso_best_fitness = res.fitness;
+        stats.delta_u = res.best;
+        for (ua, da) in u.iter_mut().zip(res.best) {
+            *ua += da;
+        }
+    }
+}
+
 /// Everything the PSO fitness of eq. (35) needs at one step.
 #[derive(Debug, Clone, Copy)]
 pub struct CompensationProblem {
@@ -424,18 +446,7 @@ impl PsmcController {
                 gravity_m_s2: g,
                 limits: self.limits,
             };
-            let hi = comp.bound;
-            let lo = hi.map(|x| -x);
-            let warm = comp.last_best;
-            let res = comp
-                .pso
-                .optimise(&lo, &hi, Some(&warm), |du| problem.fitness(du));
-            comp.last_best = res.best;
-            stats.pso_best_fitness = res.fitness;
-            stats.delta_u = res.best;
-            for (ua, da) in u.iter_mut().zip(res.best) {
-                *ua += da;
-            }
+            comp.compensate(&mut u, &mut stats, |du| problem.fitness(du));
         } else if let Some(comp) = self.compensator.as_mut() {
             let b = self.mpc.input_gains(&lin);
             let dt = self.dt_s;
@@ -481,18 +492,7 @@ impl PsmcController {
                 max_speed_m_s: self.mpc.max_speed(),
                 limits: self.limits,
             };
-            let hi = comp.bound;
-            let lo = hi.map(|x| -x);
-            let warm = comp.last_best;
-            let res = comp
-                .pso
-                .optimise(&lo, &hi, Some(&warm), |du| problem.fitness(du));
-            comp.last_best = res.best;
-            stats.pso_best_fitness = res.fitness;
-            stats.delta_u = res.best;
-            for (ua, da) in u.iter_mut().zip(res.best) {
-                *ua += da;
-            }
+            comp.compensate(&mut u, &mut stats, |du| problem.fitness(du));
         }
 
         let (ux, uy) = clamp_tilt_inputs(u[0], u[1], self.limits.tilt_limit_rad);
