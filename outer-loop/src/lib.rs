@@ -1,6 +1,6 @@
 //! `outer_loop`: the position (outer-loop) controllers of quadrig — PD baseline, MPC and
 //! PSMC (MPC + PSO compensation) after section 3.2 of the paper
-//! (`/work/shared/paper/psmc-lqr-sensors-2025.txt`), and the geometric SE(3) tracking
+//! (Chen et al., Sensors 25(22), 2025), and the geometric SE(3) tracking
 //! law of Lee, Leok and McClamroch (2010) as a reference baseline ([`geometric`]).
 //!
 //! Pure library: no clock, no I/O. A process calls [`OuterController::step`] once per
