@@ -529,6 +529,19 @@ mod tests {
     use super::*;
     use crate::pso::{Pso, PsoParams};
 
+    /// The swarm of both shipped sets (the paper's: 10 particles, 8 iterations).
+    fn paper_swarm(seed: u64) -> Pso<3> {
+        let params = PsoParams {
+            particles: 10,
+            iterations: 8,
+            inertia_start: 0.9,
+            inertia_end: 0.4,
+            c1: 0.8,
+            c2: 0.8,
+        };
+        Pso::new(params, seed)
+    }
+
     fn reference(t0: f64, n: usize, dt: f64) -> Vec<ReferenceSample> {
         let w = std::f64::consts::PI / 5.0;
         (0..=n)
@@ -587,17 +600,7 @@ mod tests {
             };
             let hi = [0.15, 0.15, 1.5];
             let lo = hi.map(|x: f64| -x);
-            let mut pso = Pso::<3>::new(
-                PsoParams {
-                    particles: 10,
-                    iterations: 8,
-                    inertia_start: 0.9,
-                    inertia_end: 0.4,
-                    c1: 0.8,
-                    c2: 0.8,
-                },
-                1,
-            );
+            let mut pso = paper_swarm(1);
             let res = pso.optimise(&lo, &hi, None, |du| problem.fitness(du));
             let n = 40;
             let mut grid_min = f64::INFINITY;
@@ -662,17 +665,7 @@ mod tests {
             gravity_m_s2: 9.8,
             limits,
         };
-        let mut pso = Pso::<3>::new(
-            PsoParams {
-                particles: 10,
-                iterations: 8,
-                inertia_start: 0.9,
-                inertia_end: 0.4,
-                c1: 0.8,
-                c2: 0.8,
-            },
-            3,
-        );
+        let mut pso = paper_swarm(3);
         let res = pso.optimise(&[-0.15, -0.15, -1.5], &[0.15, 0.15, 1.5], None, |du| {
             problem.fitness(du)
         });
