@@ -140,6 +140,11 @@ pub struct InnerConfig {
     /// `"thrust-first"` or `"attitude-first"` (see [`crate::allocation`]). Absent:
     /// `"thrust-first"`, the rig's original policy.
     pub allocation: Option<crate::allocation::Priority>,
+    /// Weight of the heading in the attitude error, (0, 1]: the tilt-prioritised error of
+    /// [`crate::attitude::tilt_prioritised_setpoint`] (PX4's `MC_YAW_WEIGHT`) for the PD, LQR
+    /// and MPC laws. Absent: the full quaternion error (the paper's eq. 44 state, weight 1).
+    /// The geometric law keeps its SO(3) error.
+    pub yaw_weight: Option<f64>,
 }
 
 /// `[inner.geometric]`: gains of the geometric SO(3) law,
@@ -271,6 +276,9 @@ impl InnerConfig {
             f64::MIN_POSITIVE,
             1e4,
         )?;
+        if let Some(w) = self.yaw_weight {
+            check_range("yaw_weight", w, f64::MIN_POSITIVE, 1.0)?;
+        }
         match self.controller {
             ControllerKind::Pd => self
                 .pd

@@ -3,7 +3,8 @@
 use nalgebra::Vector3;
 
 use crate::attitude::{
-    AxisErrors, attitude_error, level_with_heading, usable_quaternion, yaw_rate_feedforward,
+    AxisErrors, attitude_error, level_with_heading, tilt_prioritised_setpoint, usable_quaternion,
+    yaw_rate_feedforward,
 };
 use crate::config::{ControllerKind, InnerConfig};
 use crate::geometric::GeometricLaw;
@@ -41,6 +42,7 @@ pub struct InnerController {
     law: Law,
     hover_thrust_n: f64,
     design_dt_s: f64,
+    yaw_weight: Option<f64>,
 }
 
 impl InnerController {
@@ -85,6 +87,7 @@ impl InnerController {
             law,
             hover_thrust_n: cfg.hover_thrust_n,
             design_dt_s: dt_s,
+            yaw_weight: cfg.yaw_weight,
         })
     }
 
@@ -124,6 +127,10 @@ impl InnerController {
         }
         let (torque, status) = match (all_ok, q, q_sp) {
             (true, Some(q), Some(q_sp)) => {
+                let q_sp = match self.yaw_weight {
+                    Some(w) => tilt_prioritised_setpoint(&q, &q_sp, w),
+                    None => q_sp,
+                };
                 let err = AxisErrors {
                     angle_rad: attitude_error(&q, &q_sp),
                     rate_rad_s: input.body_rates_rad_s

@@ -38,6 +38,11 @@ pub struct OuterConfig {
     pub controller: OuterVariant,
     /// Largest tilt of the body z axis from world z, degrees, (0, 80].
     pub tilt_limit_deg: f64,
+    /// Largest collective thrust the outer loop commands, as a fraction of what the rotors
+    /// give together, (0, 1]: the rest is the attitude loop's torque headroom (a collective at
+    /// the rotors' limit leaves them no thrust difference to turn the vehicle with). Absent:
+    /// 1, the rotors' whole thrust (as the paper set flies).
+    pub thrust_limit_fraction: Option<f64>,
     /// `[outer.pd]`, required for `"pd"`.
     pub pd: Option<PdConfig>,
     /// `[outer.mpc]`, required for `"mpc"` and `"psmc"`.
@@ -321,9 +326,17 @@ impl OuterConfig {
         self.tilt_limit_deg.to_radians()
     }
 
+    /// The collective thrust ceiling for rotors that give `rotor_max_thrust_n` together, N.
+    pub fn max_thrust_n(&self, rotor_max_thrust_n: f64) -> f64 {
+        rotor_max_thrust_n * self.thrust_limit_fraction.unwrap_or(1.0)
+    }
+
     /// Checks every range and that the tables the chosen controller needs are present.
     pub fn validate(&self) -> Result<(), ConfigError> {
         check("tilt_limit_deg", self.tilt_limit_deg, 0.0, 80.0, true)?;
+        if let Some(f) = self.thrust_limit_fraction {
+            check("thrust_limit_fraction", f, 0.0, 1.0, true)?;
+        }
         let need = |name: &str, present: bool| {
             if present {
                 Ok(())

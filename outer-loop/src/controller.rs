@@ -48,6 +48,11 @@ impl OuterController {
     /// reference preview and of the MPC's prediction model), 1e-4 ..= 1 s.
     pub fn new(cfg: &OuterConfig, model: &VehicleModel, dt_s: f64) -> Result<Self> {
         cfg.validate()?;
+        // every variant commands at most the configured share of the rotors' thrust
+        let model = &VehicleModel {
+            max_thrust_n: cfg.max_thrust_n(model.max_thrust_n),
+            ..*model
+        };
         model.validate().map_err(Error::Model)?;
         if !(dt_s.is_finite() && (1e-4..=1.0).contains(&dt_s)) {
             return Err(Error::InvalidDt(dt_s));

@@ -486,13 +486,17 @@ impl Mpc {
             m: Vec::with_capacity(np),
             c: Vec::with_capacity(np),
         };
+        let mut next = m.clone();
+        let mut c_next = c.clone();
         for i in 0..np {
-            let mut next = &model.a * &m;
+            model.a.mul_to(&m, &mut next);
             let mut col = next.column_mut(i.min(nu - 1));
             col += &model.b;
-            m = next;
+            std::mem::swap(&mut m, &mut next);
             let ur = [u_ref[i][a], u_ref[(i + 1).min(u_ref.len() - 1)][a]];
-            c = &model.a * c + self.residual(&reference[i], &reference[i + 1], a, ur);
+            model.a.mul_to(&c, &mut c_next);
+            c_next += self.residual(&reference[i], &reference[i + 1], a, ur);
+            std::mem::swap(&mut c, &mut c_next);
             out.m.push(m.clone());
             out.c.push(c.clone());
         }
@@ -555,23 +559,33 @@ impl Mpc {
         let mut p = DMatrix::<f64>::zeros(n, n);
         let mut q = vec![0.0; n];
         for (a, pred) in preds.iter().enumerate() {
-            let mut qv = DVector::<f64>::zeros(pred.c[0].len());
-            qv.rows_mut(0, 3).copy_from_slice(&self.q[a]);
-            let qd = DMatrix::from_diagonal(&qv);
+            // Σ_i M_iᵀ Q M_i and Σ_i M_iᵀ Q c_i row by row (Q is diagonal and weights only
+            // the first three states; the lag state is unweighted): written out instead of
+            // as matrix products, which allocate per sample and were a third of the step.
             let off = a * nu;
             let mut h = DMatrix::<f64>::zeros(nu, nu);
-            let mut f = nalgebra::DVector::<f64>::zeros(nu);
+            let mut f = vec![0.0; nu];
             for (mi, ci) in pred.m.iter().zip(&pred.c) {
-                let qm = &qd * mi;
-                h += mi.transpose() * &qm;
-                f += qm.transpose() * ci;
+                for (r, &w) in self.q[a].iter().enumerate() {
+                    if w == 0.0 {
+                        continue;
+                    }
+                    for j in 0..nu {
+                        let wm = w * mi[(r, j)];
+                        f[j] += wm * ci[r];
+                        for k in j..nu {
+                            h[(j, k)] += wm * mi[(r, k)];
+                        }
+                    }
+                }
             }
-            for i in 0..nu {
-                h[(i, i)] += self.r[a];
-            }
-            p.view_mut((off, off), (nu, nu)).copy_from(&(2.0 * h));
-            for i in 0..nu {
-                q[off + i] = 2.0 * f[i];
+            for j in 0..nu {
+                h[(j, j)] += self.r[a];
+                for k in j..nu {
+                    p[(off + j, off + k)] = 2.0 * h[(j, k)];
+                    p[(off + k, off + j)] = 2.0 * h[(j, k)];
+                }
+                q[off + j] = 2.0 * f[j];
             }
         }
         if speed.is_some() {

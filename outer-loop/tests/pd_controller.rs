@@ -137,3 +137,31 @@ kv_per_s = [3.2, 3.2, 4.0]
     assert!((out.target.thrust_n - 9.8).abs() < 1e-12);
     assert_eq!(c.non_finite_count(), 1);
 }
+
+#[test]
+fn thrust_ceiling_holds_for_every_target_and_is_validated() {
+    // GIVEN a 0.5 ceiling (13.5 N of the 27 N) and a reference 50 m above the vehicle
+    let mut cfg = pd_cfg();
+    cfg.thrust_limit_fraction = Some(0.5);
+    let mut c = OuterController::new(&cfg, &MODEL, 0.02).unwrap();
+    assert!((c.limits().max_thrust_n - 13.5).abs() < 1e-12);
+    let r = [ReferenceSample::hold(Vector3::new(0.0, 0.0, 50.0), 0.0)];
+    let input = OuterInput {
+        position_m: Vector3::zeros(),
+        velocity_m_s: Vector3::zeros(),
+        attitude: UnitQuaternion::identity(),
+        reference: &r,
+    };
+    // THEN the PD's full-thrust demand is cut at the ceiling
+    assert!((c.step(&input, 0.02).target.thrust_n - 13.5).abs() < 1e-12);
+    // AND a ceiling outside (0, 1], or one below the weight, is refused naming the key
+    for bad in [0.0, 1.2, f64::NAN] {
+        cfg.thrust_limit_fraction = Some(bad);
+        assert_eq!(cfg.validate().unwrap_err().key, "thrust_limit_fraction");
+    }
+    cfg.thrust_limit_fraction = Some(0.3);
+    assert!(
+        OuterController::new(&cfg, &MODEL, 0.02).is_err(),
+        "8.1 N < m g"
+    );
+}

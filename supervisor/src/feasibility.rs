@@ -25,7 +25,8 @@ pub struct Demand {
     pub min_thrust_n: (f64, f64),
     /// The outer loop's tilt limit, degrees.
     pub tilt_limit_deg: f64,
-    /// The vehicle's thrust range, N.
+    /// The thrust the outer loop may command, N: the rotors' range under the outer loop's
+    /// `thrust_limit_fraction`.
     pub thrust_range_n: (f64, f64),
 }
 
@@ -41,7 +42,10 @@ pub fn demand(s: &FullScenario) -> Demand {
         max_thrust_n: (f64::NEG_INFINITY, 0.0),
         min_thrust_n: (f64::INFINITY, 0.0),
         tilt_limit_deg: s.outer.tilt_limit_deg,
-        thrust_range_n: (s.vehicle.min_thrust_n(), s.vehicle.max_thrust_n()),
+        thrust_range_n: (
+            s.vehicle.min_thrust_n(),
+            s.outer.max_thrust_n(s.vehicle.max_thrust_n()),
+        ),
     };
     for k in 0..=n {
         let t = (k as f64 * dt).min(s.run.duration_s);

@@ -22,7 +22,7 @@ fn column(text: &str, name: &str) -> Vec<String> {
 }
 
 #[test]
-fn tuned_mpc_lqr_keeps_the_helix_at_every_table5_wind_phase() {
+fn tuned_mpc_lqr_and_psmc_lqr_keep_the_helix_at_every_table5_wind_phase() {
     // GIVEN the helix in the Table 3 wind with the ten wind phase triples of Table 5 (seed 2025)
     let dir = scratch("tracking-mc");
     let base = repo_root().join("configs").join("helix-wind.toml");
@@ -48,12 +48,17 @@ draw = "wind-phases"
 label = "MPC–LQR"
 outer = "mpc"
 inner = "lqr"
+
+[[pairs]]
+label = "PSMC–LQR"
+outer = "psmc"
+inner = "lqr"
 "#,
             base = base.display().to_string()
         ),
     )
     .unwrap();
-    // WHEN the tuned MPC–LQR flies all ten
+    // WHEN the tuned MPC–LQR and PSMC–LQR fly all ten
     let out = dir.join("out");
     let r = rig(
         &[
@@ -73,7 +78,7 @@ inner = "lqr"
     // its RMSE 0.5 m
     let text = std::fs::read_to_string(out.join("results.csv")).unwrap();
     let cases = column(&text, "case");
-    assert_eq!(cases.len(), 10, "{text}");
+    assert_eq!(cases.len(), 20, "{text}");
     for ((case, max), rmse) in cases
         .iter()
         .zip(column(&text, "max_err_after_5s_m"))
