@@ -245,6 +245,11 @@ pub struct LqrConfig {
     /// Number of precomputed gains over the factor range, interpolated linearly in between;
     /// required unless `scheduling = "none"`. Range [2, 1000].
     pub schedule_grid_points: Option<usize>,
+    /// Largest body rate the law steers toward, per axis \[rad/s\] (roll, pitch, yaw), in
+    /// (0, 100]: the law written as a rate loop, `τ = −k_rate (ω̃ − clamp((k_angle / k_rate) e,
+    /// ±limit))`, the LQR itself while the rate it asks for is within the limit (see
+    /// [`crate::lqr`]). Absent: no limit (the paper's law).
+    pub rate_limit_rad_s: Option<[f64; 3]>,
 }
 
 /// `[inner.mpc]`: the inner MPC of the MPC–MPC baseline (per-axis double integrator).
@@ -398,6 +403,11 @@ impl LqrConfig {
                 .relaxation_epsilon
                 .ok_or_else(|| missing(&k("relaxation_epsilon"), "unless relaxation = \"off\""))?;
             check_range(&k("relaxation_epsilon"), e, 0.0, 1.0)?;
+        }
+        if let Some(l) = &self.rate_limit_rad_s {
+            for v in l {
+                check_range(&k("rate_limit_rad_s"), *v, f64::MIN_POSITIVE, 100.0)?;
+            }
         }
         if self.scheduling != Scheduling::None {
             let n = self.schedule_grid_points.ok_or_else(|| {

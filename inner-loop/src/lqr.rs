@@ -28,6 +28,14 @@
 //! `schedule_grid_points` factors evenly spaced over the factor range, and `step` interpolates
 //! them linearly in `f`: no Riccati solve at run time.
 //!
+//! # Rate limit (`rate_limit_rad_s`, ours)
+//!
+//! The same law, regrouped as a rate loop, `τ_i = k_rate_i (ω_r,i − ω̃_i)` with the rate it
+//! steers toward `ω_r,i = (k_angle_i / k_rate_i) e_i` — and that rate clamped to `±limit_i`
+//! (PX4's `MC_ROLLRATE_MAX` in its cascade). Within the limit it is the LQR exactly; for a large
+//! attitude error the vehicle turns at the limit and can brake in time, where the linear law
+//! asks for torque the rotors cannot give and overshoots.
+//!
 //! # Discretisation
 //!
 //! `design = "discrete"` (recommended): DARE on the exact zero-order-hold model at the
@@ -70,6 +78,7 @@ pub struct LqrLaw {
     gains: Vec<[AxisGain; 3]>,
     inertia_kg_m2: Vector3<f64>,
     dt_s: f64,
+    rate_limit_rad_s: Option<[f64; 3]>,
 }
 
 /// Exact zero-order-hold model of `θ'' = τ / I` at period `dt`.
@@ -195,6 +204,7 @@ impl LqrLaw {
             gains,
             inertia_kg_m2: model.inertia_kg_m2,
             dt_s,
+            rate_limit_rad_s: cfg.rate_limit_rad_s,
         };
         // The sampled loop must be stable at every grid factor and between them (continuous
         // gains can fail this at long periods: their fast pole ignores the hold).
@@ -258,10 +268,21 @@ impl LqrLaw {
         g
     }
 
-    /// Body torque \[N m\]: `τ_i = k_angle_i e_i − k_rate_i (ω_i − ω_sp,i)` at the scheduled gains.
+    /// Body torque \[N m\]: `τ_i = k_angle_i e_i − k_rate_i (ω_i − ω_sp,i)` at the scheduled
+    /// gains; with a rate limit, the same law as a rate loop whose rate setpoint
+    /// `(k_angle_i / k_rate_i) e_i` is clamped to `±limit_i` (module docs).
     pub fn torque(&self, err: &AxisErrors, speed_m_s: f64) -> Vector3<f64> {
         let g = self.gains_at(self.schedule_factor(err, speed_m_s));
-        Vector3::from_fn(|i, _| g[i][0] * err.angle_rad[i] - g[i][1] * err.rate_rad_s[i])
+        Vector3::from_fn(|i, _| {
+            let [ka, kr] = g[i];
+            match self.rate_limit_rad_s {
+                Some(l) if kr > 0.0 => {
+                    let rate_sp = (ka / kr * err.angle_rad[i]).clamp(-l[i], l[i]);
+                    kr * (rate_sp - err.rate_rad_s[i])
+                }
+                _ => ka * err.angle_rad[i] - kr * err.rate_rad_s[i],
+            }
+        })
     }
 
     /// Largest closed-loop eigenvalue modulus over the three axes of the sampled loop
@@ -320,6 +341,42 @@ mod tests {
         let g = law.gains_at(1.0);
         assert!((g[0][0] - 9.901942113767463).abs() < 1e-8);
         assert!((g[0][1] - 1.0294173658697312).abs() < 1e-8);
+    }
+
+    #[test]
+    fn rate_limit_is_the_lqr_within_it_and_caps_the_rate_beyond() {
+        let plain = LqrLaw::new(
+            &cfg("none", "off", "discrete"),
+            &AttitudeModel::paper(),
+            0.002,
+        )
+        .unwrap();
+        let mut c = cfg("none", "off", "discrete");
+        c.rate_limit_rad_s = Some([4.0, 4.0, 2.0]);
+        let limited = LqrLaw::new(&c, &AttitudeModel::paper(), 0.002).unwrap();
+        let [ka, kr] = plain.gains_at(1.0)[0];
+        // GIVEN a small error (asked rate (ka/kr) 0.1 = 0.96 rad/s, inside the limit)
+        let small = AxisErrors {
+            angle_rad: Vector3::new(0.1, -0.05, 0.2),
+            rate_rad_s: Vector3::new(0.3, 0.0, -0.1),
+        };
+        // THEN the two laws agree
+        assert!((limited.torque(&small, 0.0) - plain.torque(&small, 0.0)).norm() < 1e-12);
+        // GIVEN a 1 rad roll error while already turning at 4 rad/s toward it
+        let large = AxisErrors {
+            angle_rad: Vector3::new(1.0, 0.0, 0.0),
+            rate_rad_s: Vector3::new(4.0, 0.0, 0.0), // ω − ω_sp > 0 closes e > 0
+        };
+        // THEN the limited law holds the rate (no torque) where the plain one still accelerates
+        assert!(limited.torque(&large, 0.0).x.abs() < 1e-12);
+        let push = plain.torque(&large, 0.0).x;
+        assert!(
+            (push - (ka - 4.0 * kr)).abs() < 1e-9 && push > 1.0,
+            "{push}"
+        );
+        // AND a limit that is not positive is refused naming the key
+        c.rate_limit_rad_s = Some([4.0, 0.0, 2.0]);
+        assert_eq!(c.validate("lqr").unwrap_err().key, "lqr.rate_limit_rad_s");
     }
 
     #[test]
