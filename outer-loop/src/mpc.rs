@@ -809,7 +809,8 @@ mod tests {
         max_thrust_n: 1000.0,
     };
 
-    /// Independent finite-horizon LQ with affine term by backward Riccati recursion.
+    /// Independent finite-horizon LQ with affine term by backward Riccati recursion, on the
+    /// 3-state model ([`riccati_dyn`] in fixed sizes).
     fn riccati(
         a: &Matrix3<f64>,
         b: &Vector3<f64>,
@@ -818,30 +819,10 @@ mod tests {
         r: f64,
         e0: &Vector3<f64>,
     ) -> Vec<f64> {
-        let n = d.len();
-        let mut p = *q;
-        let mut pv = Vector3::zeros();
-        let mut gains = vec![(Vector3::zeros(), 0.0); n];
-        for i in (0..n).rev() {
-            let s = r + (b.transpose() * p * b)[0];
-            let kk = (b.transpose() * p * a) / s; // 1x3
-            let kf = (b.transpose() * (p * d[i] + pv))[0] / s;
-            let acl = a - b * kk;
-            let qi = if i == 0 { Matrix3::zeros() } else { *q };
-            let p_new = qi + acl.transpose() * p * acl + kk.transpose() * r * kk;
-            let pv_new = acl.transpose() * (p * (d[i] - b * kf) + pv) + kk.transpose() * (r * kf);
-            gains[i] = (kk.transpose(), kf);
-            p = p_new;
-            pv = pv_new;
-        }
-        let mut e = *e0;
-        let mut u = Vec::with_capacity(n);
-        for i in 0..n {
-            let ui = -(gains[i].0.dot(&e)) - gains[i].1;
-            u.push(ui);
-            e = a * e + b * ui + d[i];
-        }
-        u
+        let dy = |v: &Vector3<f64>| DVector::from_column_slice(v.as_slice());
+        let dm = |m: &Matrix3<f64>| DMatrix::from_column_slice(3, 3, m.as_slice());
+        let d: Vec<DVector<f64>> = d.iter().map(dy).collect();
+        riccati_dyn(&dm(a), &dy(b), &d, &dm(q), r, &dy(e0))
     }
 
     #[test]

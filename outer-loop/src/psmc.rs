@@ -529,6 +529,15 @@ mod tests {
     use super::*;
     use crate::pso::{Pso, PsoParams};
 
+    /// Thrust range of the rig's vehicle and a 60° tilt limit: the rollout tests' limits.
+    fn rollout_limits() -> ThrustLimits {
+        ThrustLimits {
+            min_thrust_n: 0.0,
+            max_thrust_n: 27.2,
+            tilt_limit_rad: 60f64.to_radians(),
+        }
+    }
+
     /// The swarm of both shipped sets (the paper's: 10 particles, 8 iterations).
     fn paper_swarm(seed: u64) -> Pso<3> {
         let params = PsoParams {
@@ -567,11 +576,7 @@ mod tests {
     fn pso_reaches_the_grid_minimum_of_the_rollout_fitness() {
         let dt = 0.02;
         let refs = reference(3.0, 10, dt);
-        let limits = ThrustLimits {
-            min_thrust_n: 0.0,
-            max_thrust_n: 27.2,
-            tilt_limit_rad: 60f64.to_radians(),
-        };
+        let limits = rollout_limits();
         for (case, (ux, uy, u1, d)) in [
             (0.80, -0.30, 12.0, Vector3::new(-4.0, 3.0, -1.5)),
             (0.20, 0.10, 10.5, Vector3::new(2.0, 0.0, 0.0)),
@@ -633,11 +638,7 @@ mod tests {
         // THEN the best correction is small (the rollout agrees with the plan).
         let dt = 0.02;
         let refs = reference(1.0, 10, dt);
-        let limits = ThrustLimits {
-            min_thrust_n: 0.0,
-            max_thrust_n: 27.2,
-            tilt_limit_rad: 60f64.to_radians(),
-        };
+        let limits = rollout_limits();
         let z0 = (refs[0].acceleration_m_s2 + Vector3::new(0.0, 0.0, 9.8)).normalize();
         // the plan's U1 is rescaled by cos(tilt_k)/cos(tilt_cmd) when applied
         let plan: Vec<[f64; 3]> = refs[..10]

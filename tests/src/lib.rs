@@ -141,6 +141,19 @@ pub fn run_scenario(
     (rig(&args, watchdog), out)
 }
 
+/// Runs `rig experiment <file> --out <out>` under the watchdog.
+pub fn run_experiment(file: &Path, out: &Path, watchdog: Duration) -> RigRun {
+    rig(
+        &[
+            "experiment",
+            file.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+        ],
+        watchdog,
+    )
+}
+
 /// Parses `summary.json` of a run directory.
 pub fn summary(run_dir: &Path) -> serde_json::Value {
     let text = std::fs::read_to_string(run_dir.join("summary.json")).unwrap();

@@ -7,7 +7,7 @@
 use std::path::Path;
 use std::time::Duration;
 
-use e2e::{repo_root, rig, scratch};
+use e2e::{repo_root, scratch};
 
 const WATCHDOG: Duration = Duration::from_secs(300);
 
@@ -100,15 +100,7 @@ fn run_experiment(dir: &Path, name: &str) -> std::path::PathBuf {
     let file = dir.join(format!("{name}.toml"));
     std::fs::write(&file, experiment_text("pd")).unwrap();
     let out = dir.join(name);
-    let r = rig(
-        &[
-            "experiment",
-            file.to_str().unwrap(),
-            "--out",
-            out.to_str().unwrap(),
-        ],
-        WATCHDOG,
-    );
+    let r = e2e::run_experiment(&file, &out, WATCHDOG);
     assert!(
         r.output.status.success(),
         "rig experiment failed:\n{}",
@@ -241,15 +233,7 @@ fn a_bad_experiment_key_is_named() {
     let dir = scratch("experiment-bad");
     let file = dir.join("bad.toml");
     std::fs::write(&file, experiment_text("bogus")).unwrap();
-    let r = rig(
-        &[
-            "experiment",
-            file.to_str().unwrap(),
-            "--out",
-            dir.join("out").to_str().unwrap(),
-        ],
-        WATCHDOG,
-    );
+    let r = e2e::run_experiment(&file, &dir.join("out"), WATCHDOG);
     assert!(!r.output.status.success());
     let err = r.stderr();
     assert!(

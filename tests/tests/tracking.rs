@@ -7,7 +7,7 @@
 
 use std::time::Duration;
 
-use e2e::{num, repo_root, rig, run_scenario, scenario, scratch, summary};
+use e2e::{num, repo_root, run_experiment, run_scenario, scenario, scratch, summary};
 
 const WATCHDOG: Duration = Duration::from_secs(1200);
 
@@ -60,15 +60,7 @@ inner = "lqr"
     .unwrap();
     // WHEN the tuned MPC–LQR and PSMC–LQR fly all ten
     let out = dir.join("out");
-    let r = rig(
-        &[
-            "experiment",
-            file.to_str().unwrap(),
-            "--out",
-            out.to_str().unwrap(),
-        ],
-        WATCHDOG,
-    );
+    let r = run_experiment(&file, &out, WATCHDOG);
     assert!(
         r.output.status.success(),
         "rig experiment failed:\n{}",
