@@ -122,13 +122,15 @@ pub struct MpcConfig {
     pub q_z_diag: [f64; 2],
     /// Weight of the z integral state ∫z̃ dt (1/(m s)²), >= 0.
     pub q_z_integral: f64,
-    /// z input weight on Ũ1 = U1 − U1r (1/N²), > 0.
+    /// z input weight, > 0: on Ũ1 = U1 − U1r (1/N²) with the paper's inputs, on the vertical
+    /// specific thrust (1/(m/s²)²) with `inputs = "specific-thrust"`.
     pub r_z: f64,
     /// xy state weights [x̃, ỹ (1/m²), ẋ̃, ẏ̃ (s²/m²)], each >= 0, positions > 0.
     pub q_xy_diag: [f64; 4],
     /// Weight of the x and y integral states (1/(m s)²), >= 0.
     pub q_xy_integral: f64,
-    /// xy input weights on ũx, ũy (dimensionless inputs of eq. 18–19), each > 0.
+    /// xy input weights on ũx, ũy, each > 0: dimensionless inputs (eq. 18–19) with the
+    /// paper's inputs, 1/(m/s²)² with `inputs = "specific-thrust"` (see [`MpcInputs`]).
     pub r_xy_diag: [f64; 2],
     /// Anti-windup bound on each integral state |∫p̃ dt|, m·s, >= 0.
     pub integral_limit_m_s: f64,
@@ -140,6 +142,22 @@ pub struct MpcConfig {
     /// lag, `u̇_act = (u_cmd − u_act) / τ` (module docs of [`crate::mpc`]). Absent: the
     /// paper's model, in which the commanded attitude is reached at once.
     pub attitude_time_constant_s: Option<f64>,
+    /// What the MPC plans (see [`MpcInputs`]). Absent: the paper's inputs, eq. (27)/(29).
+    pub inputs: Option<MpcInputs>,
+}
+
+/// The MPC's input variables (module docs of [`crate::mpc`], "Inputs").
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum MpcInputs {
+    /// The paper's (eq. 18–19, 27, 29): the horizontal components (ux, uy) of the thrust
+    /// direction and the collective thrust U1, the model linearised at the previous thrust
+    /// and the measured tilt.
+    ThrustDirection,
+    /// The thrust vector per unit mass `f = T z_B / m` (m/s²), world frame: the translational
+    /// model is then linear and exact (`a = f − g e3 + d`), the tilt limit a cone
+    /// `|f_xy| <= tan(tilt_limit) f_z` and the thrust ceiling a cone `|f| <= T_max / m`.
+    SpecificThrust,
 }
 
 /// `[outer.pso]`: the PSO compensator of Algorithm 1 / eq. (13)–(16), (35)–(38).

@@ -61,6 +61,26 @@
 //!   u_r,i+1 − u_r,i]`: the last entry is the jerk of the reference (its acceleration
 //!   previewed along the horizon) divided by `b`. The z axis keeps the paper's model: the
 //!   thrust magnitude follows its command within the motors' 5 ms, a quarter of a step.
+//!
+//! # Specific-thrust inputs (ours; `inputs = "specific-thrust"`, the `tuned` set)
+//! The paper's inputs make the model wrong exactly where it matters, in the transient: the
+//! horizontal acceleration is `U1 ux / m`, and with the vertical acceleration held
+//! (`U1 = m (z̈ + g) / cos(tilt)`) it is `(z̈ + g) tan(tilt)`, so the gain `b_x = U1_k / m`
+//! frozen at the measured tilt is 2.4× too small for a plan that tilts from level to 65°,
+//! and too large on the way back. Planning the thrust vector per unit mass
+//! `f = T z_B / m` instead (m/s², world frame) makes the translational model linear and
+//! exact, `a = f − g e3 + d`, for every axis with the same `b_a = 1` — no
+//! re-linearisation, the Hessian the same at every step — and the limits exact convex cones:
+//! ```text
+//!   tilt:    ‖(f_x, f_y)‖ <= tan(tilt_limit) f_z      (a 3-dimensional second-order cone)
+//!   ceiling: ‖(f_x, f_y, f_z)‖ <= T_max / m           (a 4-dimensional second-order cone)
+//!   floor:   f_z >= T_min / m                          (linear; sufficient for ‖f‖ >= T_min/m)
+//! ```
+//! The reference inputs are `f_r = a_r + g e3 − d`. With the inner-loop lag the lag state is
+//! the horizontal specific thrust, measured at k as `U1_k z_B,xy / m`; the vertical one is
+//! delivered at once if the controller sets the thrust for the tilt the attitude will have
+//! during the coming period (`crate::psmc`, "Thrust"). [`Mpc::thrust_inputs`] turns a
+//! planned `f` into the paper's `[ux, uy, U1]` form for the compensator and the output.
 
 use clarabel::algebra::CscMatrix;
 use clarabel::solver::{
@@ -68,7 +88,7 @@ use clarabel::solver::{
 };
 use nalgebra::{DMatrix, DVector, Matrix3, Vector3};
 
-use crate::config::MpcConfig;
+use crate::config::{MpcConfig, MpcInputs};
 use crate::types::{ReferenceSample, VehicleModel};
 
 /// Linear penalty on the speed-limit slack (exact-penalty weight).
@@ -136,6 +156,7 @@ pub struct Mpc {
     r: [f64; 3],
     max_speed_m_s: Option<f64>,
     attitude_tau_s: Option<f64>,
+    inputs: MpcInputs,
     settings: DefaultSettings<f64>,
 }
 
@@ -200,8 +221,12 @@ pub enum RowKind {
     SpeedLower,
     /// `s_a >= 0`.
     SlackNonnegative,
-    /// One of the three rows `(sin(tilt_limit), uxr_c + ũx_c, uyr_c + ũy_c)` of a tilt cone.
+    /// One of the three rows `(sin(tilt_limit), uxr_c + ũx_c, uyr_c + ũy_c)` of a tilt cone
+    /// (specific thrust: `(tan(tilt_limit) f_z,c, f_x,c, f_y,c)`).
     TiltCone,
+    /// One of the four rows `(T_max / m, f_x,c, f_y,c, f_z,c)` of a thrust-ceiling cone
+    /// (specific-thrust inputs only; the floor is a `ThrustMin` row `f_z,c >= T_min / m`).
+    ThrustCone,
 }
 
 /// A sparse matrix as coordinate triplets (row, column, value), 0-based, no duplicates.
@@ -254,7 +279,8 @@ pub enum ConeBlock {
 
 /// The MPC's conic QP in Clarabel's standard form:
 /// `minimise ½ xᵀ P x + qᵀ x  subject to  A x + s = b,  s ∈ K`,
-/// `K = ℝ₊^{n_lin} × SOC(3)^{N_u}` ([`Self::cones`] in row order).
+/// `K = ℝ₊^{n_lin} × SOC(3)^{N_u}` (specific thrust: `× SOC(4)^{N_u}`; [`Self::cones`] in
+/// row order).
 /// `x = [ũx_0..N_u−1, ũy_0..N_u−1, ũz_0..N_u−1, (s_x, s_y, s_z)]` (module docs).
 #[derive(Debug, Clone, PartialEq, serde::Serialize)]
 pub struct QpData {
@@ -302,6 +328,7 @@ impl Mpc {
             r: [cfg.r_xy_diag[0], cfg.r_xy_diag[1], cfg.r_z],
             max_speed_m_s: cfg.max_speed_m_s,
             attitude_tau_s: cfg.attitude_time_constant_s,
+            inputs: cfg.inputs.unwrap_or(MpcInputs::ThrustDirection),
             settings,
         }
     }
@@ -327,9 +354,14 @@ impl Mpc {
     }
 
     /// Number of constraint rows: 2 N_u thrust rows + 3 N_u second-order-cone rows
-    /// (+6 N_p + 3 with a speed limit).
+    /// (specific thrust: N_u floor rows + 3 N_u + 4 N_u cone rows) (+6 N_p + 3 with a speed
+    /// limit).
     pub fn num_constraints(&self) -> usize {
-        5 * self.nu
+        let per_move = match self.inputs {
+            MpcInputs::ThrustDirection => 5,
+            MpcInputs::SpecificThrust => 8,
+        };
+        per_move * self.nu
             + if self.max_speed_m_s.is_some() {
                 6 * self.np + 3
             } else {
@@ -345,8 +377,38 @@ impl Mpc {
 
     /// Input gains b_a per axis [x, y, z] (acceleration per unit input) at `lin`.
     pub fn input_gains(&self, lin: &Linearisation) -> [f64; 3] {
-        let bxy = lin.thrust_n / self.mass_kg;
-        [bxy, bxy, lin.cos_tilt / self.mass_kg]
+        match self.inputs {
+            MpcInputs::ThrustDirection => {
+                let bxy = lin.thrust_n / self.mass_kg;
+                [bxy, bxy, lin.cos_tilt / self.mass_kg]
+            }
+            MpcInputs::SpecificThrust => [1.0; 3],
+        }
+    }
+
+    /// The input variables this MPC plans.
+    pub fn inputs(&self) -> MpcInputs {
+        self.inputs
+    }
+
+    /// An input `u` of this MPC (a plan entry, a reference input) in the paper's form
+    /// `[ux, uy, U1]` with U1 "computed at `lin.cos_tilt`" (the controller delivers the
+    /// vertical thrust `U1 cos_tilt`). The identity for the paper's inputs; for specific
+    /// thrust `f`, `(ux, uy) = f_xy / ‖f‖` and `U1 = m f_z / cos_tilt`, so that delivered at
+    /// the commanded tilt the thrust is `m ‖f‖`.
+    pub fn thrust_inputs(&self, u: &[f64; 3], lin: &Linearisation) -> [f64; 3] {
+        match self.inputs {
+            MpcInputs::ThrustDirection => *u,
+            MpcInputs::SpecificThrust => {
+                let norm = (u[0] * u[0] + u[1] * u[1] + u[2] * u[2]).sqrt();
+                if !(norm > 0.0 && u[2] > 0.0) {
+                    // not a thrust the vehicle can give: the floor of the QP excludes it,
+                    // so only a caller's own input gets here; no tilt, the floor thrust
+                    return [0.0, 0.0, self.min_thrust_n / lin.cos_tilt];
+                }
+                [u[0] / norm, u[1] / norm, self.mass_kg * u[2] / lin.cos_tilt]
+            }
+        }
     }
 
     /// State weights diag(Q) per axis [x, y, z] as [pos, vel, int].
@@ -369,11 +431,15 @@ impl Mpc {
         d: &Vector3<f64>,
     ) -> [f64; 3] {
         let m = self.mass_kg;
-        [
-            m * (r.acceleration_m_s2.x - d.x) / lin.thrust_n,
-            m * (r.acceleration_m_s2.y - d.y) / lin.thrust_n,
-            m * (r.acceleration_m_s2.z + self.gravity_m_s2 - d.z) / lin.cos_tilt,
-        ]
+        let f = r.acceleration_m_s2 + Vector3::new(0.0, 0.0, self.gravity_m_s2) - d;
+        match self.inputs {
+            MpcInputs::ThrustDirection => [
+                m * f.x / lin.thrust_n,
+                m * f.y / lin.thrust_n,
+                m * f.z / lin.cos_tilt,
+            ],
+            MpcInputs::SpecificThrust => [f.x, f.y, f.z],
+        }
     }
 
     /// The inner-loop time constant τ of the prediction model, s (`None`: the paper's model).
@@ -534,6 +600,11 @@ impl Mpc {
             .iter()
             .map(|r| self.reference_input(r, &lin, &d))
             .collect();
+        // the achieved input now, in this MPC's units (lag model only)
+        let achieved_scale = match self.inputs {
+            MpcInputs::ThrustDirection => 1.0,
+            MpcInputs::SpecificThrust => lin.thrust_n / self.mass_kg,
+        };
         let preds: Vec<Prediction> = (0..3)
             .map(|a| {
                 let e = &problem.error0[a];
@@ -542,7 +613,7 @@ impl Mpc {
                         e[0],
                         e[1],
                         e[2],
-                        problem.tilt_inputs[a] - u_ref[0][a],
+                        achieved_scale * problem.tilt_inputs[a] - u_ref[0][a],
                     ])
                 } else {
                     DVector::from_column_slice(e.as_slice())
@@ -597,10 +668,22 @@ impl Mpc {
 
         // ---- constraints G x + s = h, s in the cones, as triplets
         let mut g = Triplets::default();
+        let m = self.mass_kg;
         for (c, ur) in u_ref.iter().enumerate().take(nu) {
             let jz = 2 * nu + c;
-            g.row(RowKind::ThrustMax, &[(jz, 1.0)], self.max_thrust_n - ur[2]);
-            g.row(RowKind::ThrustMin, &[(jz, -1.0)], ur[2] - self.min_thrust_n);
+            match self.inputs {
+                MpcInputs::ThrustDirection => {
+                    g.row(RowKind::ThrustMax, &[(jz, 1.0)], self.max_thrust_n - ur[2]);
+                    g.row(RowKind::ThrustMin, &[(jz, -1.0)], ur[2] - self.min_thrust_n);
+                }
+                MpcInputs::SpecificThrust => {
+                    g.row(
+                        RowKind::ThrustMin,
+                        &[(jz, -1.0)],
+                        ur[2] - self.min_thrust_n / m,
+                    );
+                }
+            }
         }
         if let Some(vmax) = speed {
             let mut coefs = Vec::with_capacity(nu + 1);
@@ -621,12 +704,28 @@ impl Mpc {
             }
         }
         let n_lin = g.h.len();
-        // tilt: (sin(limit), uxr + ũx, uyr + ũy) in the second-order cone, one per c
-        let s_lim = self.tilt_limit_rad.sin();
+        // tilt: (sin(limit), uxr + ũx, uyr + ũy) in the second-order cone, one per c;
+        // specific thrust: (tan(limit) f_z, f_x, f_y), then the ceiling (T_max/m, f)
         for (c, ur) in u_ref.iter().enumerate().take(nu) {
-            g.row(RowKind::TiltCone, &[], s_lim);
+            match self.inputs {
+                MpcInputs::ThrustDirection => {
+                    g.row(RowKind::TiltCone, &[], self.tilt_limit_rad.sin());
+                }
+                MpcInputs::SpecificThrust => {
+                    let t = self.tilt_limit_rad.tan();
+                    g.row(RowKind::TiltCone, &[(2 * nu + c, -t)], t * ur[2]);
+                }
+            }
             g.row(RowKind::TiltCone, &[(c, -1.0)], ur[0]);
             g.row(RowKind::TiltCone, &[(nu + c, -1.0)], ur[1]);
+        }
+        if self.inputs == MpcInputs::SpecificThrust {
+            for (c, ur) in u_ref.iter().enumerate().take(nu) {
+                g.row(RowKind::ThrustCone, &[], self.max_thrust_n / m);
+                for (a, &ura) in ur.iter().enumerate() {
+                    g.row(RowKind::ThrustCone, &[(a * nu + c, -1.0)], ura);
+                }
+            }
         }
         Some(Built {
             p,
@@ -636,6 +735,16 @@ impl Mpc {
             preds,
             u_ref,
         })
+    }
+
+    /// The cone blocks of the QP, in row order, after `n_lin` linear rows.
+    fn cones(&self, n_lin: usize) -> Vec<ConeBlock> {
+        let mut cones = vec![ConeBlock::Nonnegative { dim: n_lin }];
+        cones.extend((0..self.nu).map(|_| ConeBlock::SecondOrder { dim: 3 }));
+        if self.inputs == MpcInputs::SpecificThrust {
+            cones.extend((0..self.nu).map(|_| ConeBlock::SecondOrder { dim: 4 }));
+        }
+        cones
     }
 
     /// The conic QP that [`Mpc::solve`] hands to Clarabel for `problem`, in Clarabel's
@@ -667,8 +776,7 @@ impl Mpc {
         for ((&i, &j), &v) in built.g.i.iter().zip(&built.g.j).zip(&built.g.v) {
             a.push(i, j, v);
         }
-        let mut cones = vec![ConeBlock::Nonnegative { dim: built.n_lin }];
-        cones.extend((0..self.nu).map(|_| ConeBlock::SecondOrder { dim: 3 }));
+        let cones = self.cones(built.n_lin);
         Some(QpData {
             p_upper,
             q: built.q,
@@ -722,9 +830,14 @@ impl Mpc {
             }
         }
         let pm = CscMatrix::new_from_triplets(n, n, pi, pj, pv);
-        let mut cones = Vec::with_capacity(1 + nu);
-        cones.push(SupportedConeT::NonnegativeConeT(n_lin));
-        cones.extend((0..nu).map(|_| SupportedConeT::SecondOrderConeT(3)));
+        let cones: Vec<SupportedConeT<f64>> = self
+            .cones(n_lin)
+            .into_iter()
+            .map(|c| match c {
+                ConeBlock::Nonnegative { dim } => SupportedConeT::NonnegativeConeT(dim),
+                ConeBlock::SecondOrder { dim } => SupportedConeT::SecondOrderConeT(dim),
+            })
+            .collect();
         let mut solver = match DefaultSolver::new(&pm, &q, &gm, &g.h, &cones, self.settings.clone())
         {
             Ok(s) => s,
@@ -799,6 +912,7 @@ mod tests {
             integral_limit_m_s: 2.0,
             max_speed_m_s: None,
             attitude_time_constant_s: None,
+            inputs: None,
         }
     }
 
@@ -986,6 +1100,12 @@ mod tests {
 
     #[test]
     fn unconstrained_offset_free_mpc_with_the_attitude_lag_equals_riccati_lq() {
+        for inputs in [MpcInputs::ThrustDirection, MpcInputs::SpecificThrust] {
+            lag_mpc_equals_riccati_lq(inputs);
+        }
+    }
+
+    fn lag_mpc_equals_riccati_lq(inputs: MpcInputs) {
         // GIVEN the inner-loop lag model, an estimated disturbance and a measured tilt, with
         // Nu = Np and no active constraint
         // WHEN the MPC solves
@@ -995,6 +1115,7 @@ mod tests {
         let (np, tau, h) = (20, 0.05, 0.02);
         let mut c = cfg(np, np);
         c.attitude_time_constant_s = Some(tau);
+        c.inputs = Some(inputs);
         let mut mpc = Mpc::new(&c, &WIDE, 80f64.to_radians(), h);
         let refs: Vec<_> = (0..=np).map(|i| helix(2.1 + h * i as f64)).collect();
         let lin = Linearisation {
@@ -1060,17 +1181,117 @@ mod tests {
                 .collect();
             let w = mpc.state_weights()[a];
             let q = DMatrix::from_diagonal(&DVector::from_column_slice(&[w[0], w[1], w[2], 0.0]));
-            let e = DVector::from_column_slice(&[
-                e0[a][0],
-                e0[a][1],
-                e0[a][2],
-                tilt_inputs[a] - ur[0][a],
-            ]);
+            // the achieved input now: the tilt itself, or the horizontal specific thrust
+            let achieved = match inputs {
+                MpcInputs::ThrustDirection => tilt_inputs[a],
+                MpcInputs::SpecificThrust => lin.thrust_n / WIDE.mass_kg * tilt_inputs[a],
+            };
+            let e =
+                DVector::from_column_slice(&[e0[a][0], e0[a][1], e0[a][2], achieved - ur[0][a]]);
             let u = riccati_dyn(&am, &bm, &res, &q, mpc.input_weights()[a], &e);
             for (i, ui) in u.iter().enumerate() {
                 let got = sol.delta_inputs[i][a];
-                assert!((got - ui).abs() < 1e-6, "axis {a} step {i}: {got} vs {ui}");
+                assert!(
+                    (got - ui).abs() < 1e-6,
+                    "{inputs:?} axis {a} step {i}: {got} vs {ui}"
+                );
             }
         }
+    }
+
+    /// The rig's vehicle under the tuned set's limits: 24.5 N ceiling, 65° tilt.
+    const CEILING: VehicleModel = VehicleModel {
+        mass_kg: 1.0,
+        gravity_m_s2: 9.8,
+        min_thrust_n: 0.5,
+        max_thrust_n: 24.5,
+    };
+
+    fn specific_thrust_plan(e0: [Vector3<f64>; 3]) -> (Mpc, MpcSolution) {
+        let np = 30;
+        let mut c = cfg(np, 8);
+        c.attitude_time_constant_s = Some(0.05);
+        c.inputs = Some(MpcInputs::SpecificThrust);
+        c.r_xy_diag = [0.0104, 0.0104];
+        let mut mpc = Mpc::new(&c, &CEILING, 65f64.to_radians(), 0.02);
+        let refs: Vec<_> = (0..=np).map(|i| helix(0.02 * i as f64)).collect();
+        let sol = mpc.solve(&MpcProblem {
+            error0: e0,
+            reference: &refs,
+            lin: Linearisation {
+                thrust_n: 9.8,
+                cos_tilt: 1.0,
+            },
+            disturbance_m_s2: Vector3::new(3.0, -2.0, 1.0),
+            tilt_inputs: [0.0; 2],
+        });
+        assert_eq!(sol.status, SolverStatus::Solved);
+        (mpc, sol)
+    }
+
+    #[test]
+    fn specific_thrust_plan_keeps_the_tilt_and_thrust_cones_and_presses_on_them() {
+        // GIVEN specific-thrust inputs, the rig's limits and the helix's 5 m start (5 m off in
+        // y, and 1 m below for the second case)
+        // WHEN the MPC plans
+        // THEN every planned f keeps |f_xy| <= tan(65°) f_z, |f| <= 24.5 N / m and
+        // f_z >= 0.5 N / m, and the plan presses on the tilt cone (first case) and on the
+        // ceiling (second case) to 1e-6.
+        let tan = 65f64.to_radians().tan();
+        let at = |e0: [Vector3<f64>; 3]| {
+            let (_, sol) = specific_thrust_plan(e0);
+            let (mut tilt_active, mut ceiling_active) = (false, false);
+            for f in &sol.plan {
+                let fxy = f[0].hypot(f[1]);
+                let norm = (fxy * fxy + f[2] * f[2]).sqrt();
+                assert!(fxy <= tan * f[2] + 1e-6, "tilt cone: {f:?}");
+                assert!(norm <= 24.5 + 1e-6, "ceiling: {f:?}");
+                assert!(f[2] >= 0.5 - 1e-6, "floor: {f:?}");
+                tilt_active |= fxy >= tan * f[2] - 1e-6;
+                ceiling_active |= norm >= 24.5 - 1e-6;
+            }
+            (tilt_active, ceiling_active)
+        };
+        let y_off = [
+            Vector3::zeros(),
+            Vector3::new(-5.0, 0.0, 0.0),
+            Vector3::zeros(),
+        ];
+        assert!(at(y_off).0, "the tilt cone binds in the 5 m start");
+        let y_and_z_off = [
+            Vector3::zeros(),
+            Vector3::new(-5.0, 0.0, 0.0),
+            Vector3::new(-1.0, -0.5, 0.0),
+        ];
+        assert!(at(y_and_z_off).1, "the ceiling binds when climbing too");
+    }
+
+    #[test]
+    fn specific_thrust_in_the_papers_form_is_the_same_thrust_vector() {
+        // GIVEN a specific-thrust plan and the measured tilt the paper's form refers to
+        // WHEN each entry is turned into [ux, uy, U1] and delivered at the commanded tilt
+        // (U1 cos_tilt / cos_cmd)
+        // THEN the thrust vector is m f (1e-12), and the reference input is a_r + g e3 − d.
+        let (mpc, sol) = specific_thrust_plan([
+            Vector3::new(0.2, 0.1, 0.0),
+            Vector3::new(-0.3, 0.2, 0.0),
+            Vector3::new(0.1, 0.0, 0.0),
+        ]);
+        let lin = Linearisation {
+            thrust_n: 12.0,
+            cos_tilt: 0.8,
+        };
+        for f in &sol.plan {
+            let [ux, uy, u1] = mpc.thrust_inputs(f, &lin);
+            let cos_cmd = (1.0 - ux * ux - uy * uy).sqrt();
+            let thrust = u1 * lin.cos_tilt / cos_cmd;
+            let vec = thrust * Vector3::new(ux, uy, cos_cmd) / CEILING.mass_kg;
+            assert!((vec - Vector3::from(*f)).norm() < 1e-12, "{f:?} -> {vec:?}");
+        }
+        let r = helix(1.0);
+        let d = Vector3::new(3.0, -2.0, 1.0);
+        let ur = mpc.reference_input(&r, &lin, &d);
+        let want = r.acceleration_m_s2 + Vector3::new(0.0, 0.0, 9.8) - d;
+        assert!((Vector3::from(ur) - want).norm() < 1e-12);
     }
 }

@@ -39,6 +39,19 @@
 //! With Euler's position row the position terms do not depend on Δu (they are reported in
 //! the fitness value only).
 //!
+//! # Thrust
+//! Every input reaches the fitness functions and the output in the paper's form
+//! `[ux, uy, U1]`, U1 computed at the measured `cos(tilt_k)` (an MPC with specific-thrust
+//! inputs is converted by [`Mpc::thrust_inputs`]); the thrust sent is `U1 cos(tilt_k) /
+//! cos(tilt_d)`, the vertical thrust as planned delivered at a tilt `tilt_d` ([`ThrustLaw`]):
+//! - the paper's inputs: at the commanded tilt (the rescale above);
+//! - specific-thrust inputs: at the tilt the attitude will have on average over the coming
+//!   period, predicted with the MPC's lag model (`z_{k+1} = normalise(z_k + (1 − e^{−Δt/τ})
+//!   (z_cmd − z_k))`, `tilt_d` that of `normalise(z_k + z_{k+1})`) — that MPC's model has the
+//!   vertical specific thrust delivered at once while the direction turns. At the commanded
+//!   tilt, the vehicle starting level from 5 m off the helix climbed 0.19 m in 0.5 s: the
+//!   thrust for 65° was there before the tilt.
+//!
 //! This fitness is a convex quadratic in Δu plus penalties that are zero inside the
 //! limits: its minimiser has a closed form, and the swarm only adds seeded noise around it.
 //! It stays as the paper's reading (`paper` parameter set).
@@ -62,7 +75,7 @@
 
 use nalgebra::Vector3;
 
-use crate::config::{MpcConfig, ObserverConfig, PsoConfig};
+use crate::config::{MpcConfig, MpcInputs, ObserverConfig, PsoConfig};
 use crate::kinematics::{ThrustLimits, attitude_from_inputs, clamp_tilt_inputs};
 use crate::mpc::{Linearisation, Mpc, MpcProblem};
 use crate::observer::DisturbanceObserver;
@@ -195,7 +208,8 @@ pub struct RolloutProblem<'a> {
     pub velocity_m_s: Vector3<f64>,
     /// Measured body z axis at k (world frame, unit).
     pub body_z: Vector3<f64>,
-    /// The MPC's plan of absolute inputs [ux, uy, U1], at least `steps` entries.
+    /// The MPC's plan of absolute inputs [ux, uy, U1] (U1 at `cos_tilt`), at least `steps`
+    /// entries.
     pub plan: &'a [[f64; 3]],
     /// Reference samples k .. k + steps.
     pub reference: &'a [ReferenceSample],
@@ -205,6 +219,8 @@ pub struct RolloutProblem<'a> {
     pub cos_tilt: f64,
     /// Inner-loop time constant τ, s (`None`: the attitude is reached at once).
     pub attitude_time_constant_s: Option<f64>,
+    /// How the controller delivers the thrust (module docs, "Thrust").
+    pub thrust_law: ThrustLaw,
     /// (pos, vel) weights per axis.
     pub weights: [[f64; 2]; 3],
     /// Weight λ of |Δu|².
@@ -221,14 +237,44 @@ pub struct RolloutProblem<'a> {
     pub limits: ThrustLimits,
 }
 
-/// The command the controller sends for inputs `u` = [ux, uy, U1] computed at `cos_tilt`:
-/// tilt clamp, vertical-thrust preserving rescale, thrust clamp (module docs). Returns the
-/// commanded body z axis and thrust.
-fn command(u: &[f64; 3], cos_tilt: f64, limits: &ThrustLimits) -> (Vector3<f64>, f64) {
+/// At which tilt the planned vertical thrust is delivered (module docs, "Thrust").
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum ThrustLaw {
+    /// At the commanded tilt (the paper's inputs).
+    CommandedTilt,
+    /// At the mean tilt over the coming period under the first-order attitude lag; `follow`
+    /// = 1 − e^{−Δt/τ} is the fraction of the turn made in one period (1: no lag).
+    PredictedTilt {
+        /// 1 − e^{−Δt/τ}, in (0, 1].
+        follow: f64,
+    },
+}
+
+/// The command the controller sends for inputs `u` = [ux, uy, U1] computed at `cos_tilt`
+/// with the body z axis at `body_z`: tilt clamp, vertical-thrust preserving rescale by
+/// `law`, thrust clamp (module docs). Returns the commanded body z axis and thrust.
+fn command(
+    u: &[f64; 3],
+    cos_tilt: f64,
+    body_z: &Vector3<f64>,
+    law: ThrustLaw,
+    limits: &ThrustLimits,
+) -> (Vector3<f64>, f64) {
     let (ux, uy) = clamp_tilt_inputs(u[0], u[1], limits.tilt_limit_rad);
     let cz = (1.0 - ux * ux - uy * uy).max(0.0).sqrt();
-    let u1 = (u[2] * cos_tilt / cz.max(0.2)).clamp(limits.min_thrust_n, limits.max_thrust_n);
-    (Vector3::new(ux, uy, cz), u1)
+    let z_cmd = Vector3::new(ux, uy, cz);
+    let cos_delivered = match law {
+        ThrustLaw::CommandedTilt => cz,
+        ThrustLaw::PredictedTilt { follow } => {
+            let z_next = (body_z + follow * (z_cmd - body_z))
+                .try_normalize(1e-9)
+                .unwrap_or(z_cmd);
+            (body_z + z_next).try_normalize(1e-9).unwrap_or(z_cmd).z
+        }
+    };
+    let u1 =
+        (u[2] * cos_tilt / cos_delivered.max(0.2)).clamp(limits.min_thrust_n, limits.max_thrust_n);
+    (z_cmd, u1)
 }
 
 impl RolloutProblem<'_> {
@@ -253,7 +299,7 @@ impl RolloutProblem<'_> {
                     *ua += da;
                 }
             }
-            let (z_cmd, u1) = command(&u, self.cos_tilt, &self.limits);
+            let (z_cmd, u1) = command(&u, self.cos_tilt, &z, self.thrust_law, &self.limits);
             let z_next = (z + follow * (z_cmd - z)).normalize();
             let zbar = (z + z_next).normalize();
             let acc = u1 / self.mass_kg * zbar - g + self.disturbance_m_s2;
@@ -278,6 +324,7 @@ pub struct PsmcController {
     observer: Option<DisturbanceObserver>,
     model: VehicleModel,
     limits: ThrustLimits,
+    thrust_law: ThrustLaw,
     dt_s: f64,
     integral_limit_m_s: f64,
     integral: Vector3<f64>,
@@ -286,6 +333,7 @@ pub struct PsmcController {
     plan_age: usize,
     previous: Option<Previous>,
     scratch_ref: Vec<ReferenceSample>,
+    scratch_plan: Vec<[f64; 3]>,
 }
 
 impl PsmcController {
@@ -298,8 +346,17 @@ impl PsmcController {
         limits: ThrustLimits,
         dt_s: f64,
     ) -> Self {
+        let thrust_law = match mpc_cfg.inputs {
+            None | Some(MpcInputs::ThrustDirection) => ThrustLaw::CommandedTilt,
+            Some(MpcInputs::SpecificThrust) => ThrustLaw::PredictedTilt {
+                follow: mpc_cfg
+                    .attitude_time_constant_s
+                    .map_or(1.0, |tau| 1.0 - (-dt_s / tau).exp()),
+            },
+        };
         Self {
             mpc: Mpc::new(mpc_cfg, model, limits.tilt_limit_rad, dt_s),
+            thrust_law,
             compensator: pso.map(Compensator::new),
             observer: observer.map(|o| DisturbanceObserver::new(o.time_constant_s, o.limit_m_s2)),
             model: *model,
@@ -312,6 +369,7 @@ impl PsmcController {
             plan_age: 0,
             previous: None,
             scratch_ref: Vec::new(),
+            scratch_plan: Vec::new(),
         }
     }
 
@@ -401,18 +459,22 @@ impl PsmcController {
             pso_best_fitness: f64::NAN,
             delta_u: [0.0; 3],
         };
-        let ur0 = self.mpc.reference_input(&r0, &lin, &d);
+        // inputs in the paper's [ux, uy, U1] form from here on (module docs, "Thrust")
+        let ur0 = self
+            .mpc
+            .thrust_inputs(&self.mpc.reference_input(&r0, &lin, &d), &lin);
         let (u_mpc, status) =
             if sol.status == clarabel::solver::SolverStatus::Solved && !sol.plan.is_empty() {
                 self.plan = sol.plan;
                 self.plan_age = 0;
-                (self.plan[0], OuterStatus::Ok)
+                (self.mpc.thrust_inputs(&self.plan[0], &lin), OuterStatus::Ok)
             } else {
                 self.plan_age += 1;
                 let u = if self.plan.is_empty() {
                     ur0
                 } else {
-                    self.plan[self.plan_age.min(self.plan.len() - 1)]
+                    let held = self.plan[self.plan_age.min(self.plan.len() - 1)];
+                    self.mpc.thrust_inputs(&held, &lin)
                 };
                 (u, OuterStatus::SolverFallback)
             };
@@ -422,22 +484,29 @@ impl PsmcController {
             && let Some(rollout) = comp.rollout.clone()
         {
             // the plan from the input applied now on (shifted while solves fail)
-            let held = [u_mpc];
-            let plan: &[[f64; 3]] = if self.plan.is_empty() {
-                &held
+            let mut plan = std::mem::take(&mut self.scratch_plan);
+            plan.clear();
+            if self.plan.is_empty() {
+                plan.push(u_mpc);
             } else {
-                &self.plan[self.plan_age.min(self.plan.len() - 1)..]
-            };
+                let from = self.plan_age.min(self.plan.len() - 1);
+                plan.extend(
+                    self.plan[from..]
+                        .iter()
+                        .map(|p| self.mpc.thrust_inputs(p, &lin)),
+                );
+            }
             let qw = self.mpc.state_weights();
             let problem = RolloutProblem {
                 position_m: *position_m,
                 velocity_m_s: *velocity_m_s,
                 body_z: *body_z,
-                plan,
+                plan: &plan,
                 reference: refs,
                 disturbance_m_s2: d,
                 cos_tilt: lin.cos_tilt,
                 attitude_time_constant_s: self.mpc.attitude_time_constant(),
+                thrust_law: self.thrust_law,
                 weights: [0, 1, 2].map(|a| [qw[a][0], qw[a][1]]),
                 lambda: rollout.lambda,
                 steps: rollout.steps,
@@ -447,8 +516,10 @@ impl PsmcController {
                 limits: self.limits,
             };
             comp.compensate(&mut u, &mut stats, |du| problem.fitness(du));
+            self.scratch_plan = plan;
         } else if let Some(comp) = self.compensator.as_mut() {
-            let b = self.mpc.input_gains(&lin);
+            // gains of the [ux, uy, U1] form at the operating point (eq. 27, 29)
+            let b = [lin.thrust_n / m, lin.thrust_n / m, lin.cos_tilt / m];
             let dt = self.dt_s;
             let mut predicted_error = [[0.0; 2]; 3];
             let mut weights = [[0.0; 2]; 3];
@@ -495,13 +566,11 @@ impl PsmcController {
             comp.compensate(&mut u, &mut stats, |du| problem.fitness(du));
         }
 
-        let (ux, uy) = clamp_tilt_inputs(u[0], u[1], self.limits.tilt_limit_rad);
         // Vertical-thrust preserving rescale: the z subsystem (eq. 27) planned U1 for the
         // vertical acceleration U1 cos(tilt_k)/m at the measured tilt; deliver that vertical
-        // acceleration at the commanded tilt.
-        let cos_new = (1.0 - ux * ux - uy * uy).max(0.0).sqrt().max(0.2);
-        let u1 = u[2] * lin.cos_tilt / cos_new;
-        let target = attitude_from_inputs(ux, uy, u1, r0.yaw_rad, &self.limits);
+        // acceleration at the tilt of the thrust law (module docs, "Thrust").
+        let (z_cmd, u1) = command(&u, lin.cos_tilt, body_z, self.thrust_law, &self.limits);
+        let target = attitude_from_inputs(z_cmd.x, z_cmd.y, u1, r0.yaw_rad, &self.limits);
 
         // integral states (eq. 23), anti-windup clamp
         let lim = self.integral_limit_m_s;
@@ -594,6 +663,7 @@ mod tests {
                 reference: &refs,
                 disturbance_m_s2: d,
                 cos_tilt: 0.9,
+                thrust_law: ThrustLaw::CommandedTilt,
                 attitude_time_constant_s: Some(0.05),
                 weights: [[40.0, 1.0], [40.0, 1.0], [40.0, 1.0]],
                 lambda: 1.0,
@@ -657,6 +727,7 @@ mod tests {
             reference: &refs,
             disturbance_m_s2: Vector3::zeros(),
             cos_tilt: z0.z,
+            thrust_law: ThrustLaw::CommandedTilt,
             attitude_time_constant_s: None,
             weights: [[40.0, 1.0]; 3],
             lambda: 1.0,

@@ -8,8 +8,9 @@
 //! stored QP must equal the one the MPC builds today (else the reference is stale and must be
 //! regenerated), and Clarabel's first input and objective must match ECOS's within
 //! [`U_REL_TOL`] and [`J_REL_TOL`]. The cases cover unconstrained optima and optima with the
-//! tilt cone, the upper or lower thrust row, and the soft speed rows active; the set of
-//! active constraint kinds ECOS finds must be the one each case is built for.
+//! tilt cone, the upper or lower thrust row, and the soft speed rows active, and, with
+//! specific-thrust inputs, the tilt cone and the thrust-ceiling cone; the set of active
+//! constraint kinds ECOS finds must be the one each case is built for.
 //!
 //! With `QUADRIG_PYTHON` set to an interpreter that has numpy, scipy, cvxpy and ecos, the
 //! script is also run live on freshly exported cases; with `QUADRIG_UPDATE_REFERENCE=1` as
@@ -20,7 +21,7 @@ use std::path::{Path, PathBuf};
 
 use clarabel::solver::SolverStatus;
 use nalgebra::{DMatrix, Vector3};
-use outer_loop::config::MpcConfig;
+use outer_loop::config::{MpcConfig, MpcInputs};
 use outer_loop::mpc::{Linearisation, Mpc, MpcProblem, QpData};
 use outer_loop::{ReferenceSample, VehicleModel};
 use serde_json::{Value, json};
@@ -48,8 +49,11 @@ const MODEL: VehicleModel = VehicleModel {
 const DT: f64 = 0.02;
 const TILT_LIMIT_DEG: f64 = 40.0;
 
-/// The scenario files' `[outer.mpc]` (paper weights), with horizons and speed limit per case.
-fn mpc_config(np: usize, nu: usize, max_speed_m_s: Option<f64>) -> MpcConfig {
+/// The scenario files' `[outer.mpc]` (paper weights), with horizons and speed limit per case;
+/// with specific-thrust inputs the same weights in those units (R = 1 on ux is 1/g² on the
+/// specific thrust) and the tuned set's 50 ms attitude lag.
+fn mpc_config(np: usize, nu: usize, max_speed_m_s: Option<f64>, inputs: MpcInputs) -> MpcConfig {
+    let specific = inputs == MpcInputs::SpecificThrust;
     MpcConfig {
         prediction_horizon: np,
         control_horizon: nu,
@@ -58,10 +62,11 @@ fn mpc_config(np: usize, nu: usize, max_speed_m_s: Option<f64>) -> MpcConfig {
         r_z: 1.0,
         q_xy_diag: [40.0, 40.0, 1.0, 1.0],
         q_xy_integral: 1.0,
-        r_xy_diag: [1.0, 1.0],
+        r_xy_diag: if specific { [0.0104; 2] } else { [1.0; 2] },
         integral_limit_m_s: 2.0,
         max_speed_m_s,
-        attitude_time_constant_s: None,
+        attitude_time_constant_s: specific.then_some(0.05),
+        inputs: Some(inputs),
     }
 }
 
@@ -95,6 +100,8 @@ struct Case {
     lin: Linearisation,
     /// Constraint kinds (`RowKind` snake-case names) active at the optimum.
     active: &'static [&'static str],
+    /// The MPC's input variables.
+    inputs: MpcInputs,
 }
 
 fn cases() -> Vec<Case> {
@@ -114,6 +121,7 @@ fn cases() -> Vec<Case> {
             error0: [[0.01, 0.0, 0.0], [-0.02, 0.01, 0.005], [0.015, -0.01, 0.0]],
             lin: hover,
             active: &[],
+            inputs: MpcInputs::ThrustDirection,
         },
         Case {
             name: "helix_tracking",
@@ -128,6 +136,7 @@ fn cases() -> Vec<Case> {
                 cos_tilt: 0.93,
             },
             active: &[],
+            inputs: MpcInputs::ThrustDirection,
         },
         Case {
             name: "helix_start_tilt_saturated",
@@ -143,6 +152,7 @@ fn cases() -> Vec<Case> {
             ],
             lin: hover,
             active: &["tilt_cone"],
+            inputs: MpcInputs::ThrustDirection,
         },
         Case {
             name: "climb_thrust_max",
@@ -154,6 +164,7 @@ fn cases() -> Vec<Case> {
             error0: [[0.0, 0.0, 0.0], [0.0, 0.0, 0.0], [-4.0, 0.0, 0.0]],
             lin: hover,
             active: &["thrust_max"],
+            inputs: MpcInputs::ThrustDirection,
         },
         Case {
             name: "drop_thrust_min",
@@ -165,6 +176,7 @@ fn cases() -> Vec<Case> {
             error0: [[0.0, 0.0, 0.0], [0.0, 0.0, 0.0], [4.0, 0.0, 0.0]],
             lin: hover,
             active: &["thrust_min"],
+            inputs: MpcInputs::ThrustDirection,
         },
         Case {
             name: "tilt_and_thrust_max",
@@ -179,6 +191,7 @@ fn cases() -> Vec<Case> {
                 cos_tilt: 0.85,
             },
             active: &["thrust_max", "tilt_cone"],
+            inputs: MpcInputs::ThrustDirection,
         },
         Case {
             name: "speed_limited_start",
@@ -195,6 +208,36 @@ fn cases() -> Vec<Case> {
             lin: hover,
             // the y axis (−π m/s reference, 5 m behind) needs the slack; x and z do not
             active: &["slack_nonnegative", "speed_upper", "tilt_cone"],
+            inputs: MpcInputs::ThrustDirection,
+        },
+        Case {
+            name: "specific_thrust_tilt_cone",
+            description: "specific-thrust inputs with the attitude lag, 2 m from a hover point: \
+                          tilt cone |f_xy| <= tan(limit) f_z active, the ceiling not",
+            np: 75,
+            nu: 10,
+            max_speed_m_s: None,
+            traj: Traj::Hover,
+            error0: [[0.0, 0.0, 0.0], [-2.0, 0.0, 0.0], [0.0, 0.0, 0.0]],
+            lin: hover,
+            active: &["tilt_cone"],
+            inputs: MpcInputs::SpecificThrust,
+        },
+        Case {
+            name: "specific_thrust_tilt_and_ceiling",
+            description: "specific-thrust inputs, 6 m horizontal and 4 m vertical error: tilt \
+                          cone and thrust-ceiling cone |f| <= T_max / m active",
+            np: 75,
+            nu: 10,
+            max_speed_m_s: None,
+            traj: Traj::Hover,
+            error0: [[-6.0, 0.0, 0.0], [3.0, 1.0, 0.0], [-4.0, -1.0, 0.0]],
+            lin: Linearisation {
+                thrust_n: 12.0,
+                cos_tilt: 0.85,
+            },
+            active: &["thrust_cone", "tilt_cone"],
+            inputs: MpcInputs::SpecificThrust,
         },
     ]
 }
@@ -207,7 +250,7 @@ struct Built {
 
 fn build(c: &Case) -> Built {
     let mpc = Mpc::new(
-        &mpc_config(c.np, c.nu, c.max_speed_m_s),
+        &mpc_config(c.np, c.nu, c.max_speed_m_s, c.inputs),
         &MODEL,
         TILT_LIMIT_DEG.to_radians(),
         DT,
@@ -253,6 +296,7 @@ fn export(c: &Case) -> Value {
             Traj::Helix(t0) => format!("paper helix from t = {t0} s"),
         },
         "lin": { "thrust_n": c.lin.thrust_n, "cos_tilt": c.lin.cos_tilt },
+        "inputs": format!("{:?}", c.inputs),
         "error0": c.error0,
         "expected_active": c.active,
         "qp": serde_json::to_value(&qp).unwrap(),
@@ -309,9 +353,33 @@ fn assert_close_rel(name: &str, what: &str, got: &DMatrix<f64>, want: &DMatrix<f
 
 /// Constraint kinds active in Clarabel's own solution (thrust rows and tilt cones of the
 /// control moves).
-fn rust_active(plan: &[[f64; 3]], nu: usize) -> Vec<&'static str> {
+fn rust_active(plan: &[[f64; 3]], nu: usize, inputs: MpcInputs) -> Vec<&'static str> {
     let s = TILT_LIMIT_DEG.to_radians().sin();
     let mut out = Vec::new();
+    if inputs == MpcInputs::SpecificThrust {
+        let (t, m) = (TILT_LIMIT_DEG.to_radians().tan(), MODEL.mass_kg);
+        let moves = &plan[..nu];
+        let norm = |f: &[f64; 3]| (f[0] * f[0] + f[1] * f[1] + f[2] * f[2]).sqrt();
+        if moves
+            .iter()
+            .any(|f| MODEL.max_thrust_n / m - norm(f) <= ACTIVE_TOL)
+        {
+            out.push("thrust_cone");
+        }
+        if moves
+            .iter()
+            .any(|f| f[2] - MODEL.min_thrust_n / m <= ACTIVE_TOL)
+        {
+            out.push("thrust_min");
+        }
+        if moves
+            .iter()
+            .any(|f| t * f[2] - f[0].hypot(f[1]) <= ACTIVE_TOL)
+        {
+            out.push("tilt_cone");
+        }
+        return out;
+    }
     if plan[..nu]
         .iter()
         .any(|u| MODEL.max_thrust_n - u[2] <= ACTIVE_TOL)
@@ -392,12 +460,12 @@ fn check_file(path: &Path) -> usize {
             .map(|v| v.as_str().unwrap())
             .collect();
         assert_eq!(ecos_active, want, "{}: active set found by ECOS", c.name);
-        let mut ours = rust_active(&sol.plan, c.nu);
+        let mut ours = rust_active(&sol.plan, c.nu, c.inputs);
         ours.sort_unstable();
         let mut want_ours: Vec<&str> = want
             .iter()
             .copied()
-            .filter(|k| ["thrust_max", "thrust_min", "tilt_cone"].contains(k))
+            .filter(|k| ["thrust_max", "thrust_min", "tilt_cone", "thrust_cone"].contains(k))
             .collect();
         want_ours.sort_unstable();
         assert_eq!(ours, want_ours, "{}: active set of Clarabel's plan", c.name);

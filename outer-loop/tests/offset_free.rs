@@ -1,7 +1,8 @@
 //! The offset-free MPC of the `tuned` parameter set on the internal point mass (attitude lag
 //! 50 ms, thrust lag 20 ms: not the controller's own model): a constant external force
 //! leaves no steady-state position error with the MPC alone (no PSO, no integral state),
-//! and the observer's estimate converges to the applied force.
+//! the observer's estimate converges to the applied force, and a sideways step at the tilt
+//! limit keeps the altitude.
 #![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
 
 mod common;
@@ -107,4 +108,65 @@ fn without_the_observer_the_same_force_leaves_an_offset() {
     let offset = (plant.p - target).norm();
     println!("offset without observer {offset:.3} m");
     assert!(offset > 0.01, "{offset}");
+}
+
+/// Flies a 5 m sideways step from hover at 2 m with `cfg` on the lagged point mass; returns
+/// the largest altitude error over 4 s and the position error at the end, m.
+fn sideways_step(cfg: &OuterConfig) -> (f64, f64) {
+    let mut c = OuterController::new(cfg, &MODEL, DT).unwrap();
+    let mut plant = PointMass::at_rest();
+    plant.p = Vector3::new(0.0, 0.0, 2.0);
+    let target = Vector3::new(0.0, 5.0, 2.0);
+    let refs = vec![ReferenceSample::hold(target, 0.0); c.preview_len()];
+    let mut worst_z: f64 = 0.0;
+    for k in 0..(4.0 / DT) as usize {
+        let out = c.step(
+            &OuterInput {
+                position_m: plant.p,
+                velocity_m_s: plant.v,
+                attitude: plant.q,
+                reference: &refs,
+            },
+            DT,
+        );
+        plant.advance(
+            k as f64 * DT,
+            DT,
+            &out.target.attitude,
+            out.target.thrust_n,
+            false,
+        );
+        worst_z = worst_z.max((plant.p.z - target.z).abs());
+    }
+    (worst_z, (plant.p - target).norm())
+}
+
+#[test]
+fn a_sideways_step_at_the_tilt_limit_keeps_the_altitude_with_specific_thrust_inputs() {
+    // GIVEN hover at 2 m and the reference 5 m to the side (the tilt limit binds)
+    // WHEN the tuned MPC flies it, planning the specific thrust and delivering the vertical
+    // thrust at the tilt its lag model predicts
+    let tuned = tuned_mpc();
+    assert_eq!(
+        tuned.mpc.as_ref().unwrap().inputs,
+        Some(outer_loop::config::MpcInputs::SpecificThrust)
+    );
+    let (z_err, end_err) = sideways_step(&tuned);
+    // AND, for contrast, the same weights on the paper's inputs (R = 1 on ux is 1/g² on the
+    // specific thrust)
+    let mut paper_inputs = tuned.clone();
+    let mpc = paper_inputs.mpc.as_mut().unwrap();
+    mpc.inputs = Some(outer_loop::config::MpcInputs::ThrustDirection);
+    mpc.r_xy_diag = [1.0, 1.0];
+    let (z_err_paper, end_err_paper) = sideways_step(&paper_inputs);
+    println!(
+        "largest altitude error: specific thrust {z_err:.4} m, paper inputs {z_err_paper:.4} m; \
+         at 4 s {end_err:.2e} / {end_err_paper:.2e} m"
+    );
+    // THEN the altitude stays within 5 cm (measured 3.0 cm; the point mass's 20 ms thrust lag
+    // is not in the model), less than half of what the paper's inputs lose (measured
+    // 10.2 cm), and the step is complete (1 mm) after 4 s
+    assert!(z_err < 0.05, "{z_err}");
+    assert!(z_err < 0.5 * z_err_paper, "{z_err} vs {z_err_paper}");
+    assert!(end_err < 1e-3, "{end_err}");
 }

@@ -114,15 +114,17 @@ fn fly(s: &FullScenario, outer_cfg: &OuterConfig, inner_cfg: &InnerConfig) -> Re
     Ok(flight)
 }
 
-/// Times the PSO stage alone: `Pso::optimise` on the eq. (35) fitness of a representative
-/// helix step (MPC input near hover, a measured mismatch of a few cm and cm/s), 1000 times.
+/// Times the PSO stage alone, 1000 times, on the fitness the scenario configures: the
+/// rollout fitness (`[outer.pso.rollout]`: `steps` periods of a plan near hover, a few cm off
+/// the reference) or the eq. (35) one-step fitness of a representative helix step (MPC input
+/// near hover, a measured mismatch of a few cm and cm/s).
 fn pso_alone(
     cfg: &outer_loop::config::PsoConfig,
     outer: &OuterConfig,
     s: &FullScenario,
 ) -> NsHistogram {
     use outer_loop::ThrustLimits;
-    use outer_loop::psmc::CompensationProblem;
+    use outer_loop::psmc::{CompensationProblem, RolloutProblem, ThrustLaw};
     use outer_loop::pso::{Pso, PsoParams};
     let hover = s.vehicle.mass_kg * s.vehicle.gravity_m_s2;
     let dt = 1.0 / f64::from(s.rates.outer_hz);
@@ -160,9 +162,53 @@ fn pso_alone(
     let hi = cfg.delta_u_bound;
     let lo = hi.map(|b| -b);
     let mut h = NsHistogram::new();
+    let Some(rollout) = &cfg.rollout else {
+        for _ in 0..1000 {
+            let t0 = Instant::now();
+            let r = pso.optimise(&lo, &hi, None, |du| problem.fitness(du));
+            h.record(t0.elapsed().as_nanos() as u64);
+            std::hint::black_box(r);
+        }
+        return h;
+    };
+    let mpc = outer.mpc.as_ref();
+    let tau = mpc.and_then(|m| m.attitude_time_constant_s);
+    let thrust_law = match mpc.and_then(|m| m.inputs) {
+        Some(outer_loop::config::MpcInputs::SpecificThrust) => ThrustLaw::PredictedTilt {
+            follow: tau.map_or(1.0, |t| 1.0 - (-dt / t).exp()),
+        },
+        _ => ThrustLaw::CommandedTilt,
+    };
+    let plan = vec![[0.02, -0.01, hover]; rollout.steps];
+    let reference =
+        vec![ReferenceSample::hold(Vector3::new(0.0, 0.0, 1.0), 0.0); rollout.steps + 1];
+    let fitness = RolloutProblem {
+        position_m: Vector3::new(0.03, -0.02, 1.01),
+        velocity_m_s: Vector3::new(0.05, 0.02, 0.0),
+        body_z: Vector3::z(),
+        plan: &plan,
+        reference: &reference,
+        disturbance_m_s2: Vector3::new(0.5, -0.3, 0.1),
+        cos_tilt: 1.0,
+        attitude_time_constant_s: tau,
+        thrust_law,
+        weights: mpc.map_or([[40.0, 1.0]; 3], |m| {
+            [
+                [m.q_xy_diag[0], m.q_xy_diag[2]],
+                [m.q_xy_diag[1], m.q_xy_diag[3]],
+                m.q_z_diag,
+            ]
+        }),
+        lambda: rollout.lambda,
+        steps: rollout.steps,
+        dt_s: dt,
+        mass_kg: s.vehicle.mass_kg,
+        gravity_m_s2: s.vehicle.gravity_m_s2,
+        limits: problem.limits,
+    };
     for _ in 0..1000 {
         let t0 = Instant::now();
-        let r = pso.optimise(&lo, &hi, None, |du| problem.fitness(du));
+        let r = pso.optimise(&lo, &hi, None, |du| fitness.fitness(du));
         h.record(t0.elapsed().as_nanos() as u64);
         std::hint::black_box(r);
     }

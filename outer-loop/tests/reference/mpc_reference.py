@@ -6,7 +6,8 @@ checks `outer_loop::mpc::Mpc::solve` (Clarabel). The Rust side exports, per case
 it hands to Clarabel (`Mpc::qp_data`) in Clarabel's standard form
 
     minimise  1/2 x'P x + q'x   subject to   A x + s = b,   s in K,
-    K = R+^{n_lin} x SOC(3)^{N_u}   (blocks listed in `cones`, in row order),
+    K = R+^{n_lin} x SOC(3)^{N_u} (x SOC(4)^{N_u}: the thrust ceiling of specific-thrust
+    inputs)   (blocks listed in `cones`, in row order),
 
 with P given as its upper triangle. This script rebuilds the problem from those matrices
 with its own reading of the cone encoding (s = b - A x; nonnegative rows s >= 0; second-
