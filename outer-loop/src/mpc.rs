@@ -36,6 +36,12 @@
 //!
 //! The unconstrained optimum is eq. (34); the constrained one comes from Clarabel.
 //!
+//! What does not change between steps is not rebuilt: the prediction matrices and the
+//! Hessian depend only on each axis's input gain and are kept until it changes (with
+//! specific-thrust inputs, never), and Clarabel's solver is built once and its data
+//! overwritten in place each step (the sparsity pattern and the cones are fixed; see
+//! [`Mpc::set_solver_reuse`] for the cold path).
+//!
 //! # Offset-free extension (ours; the `tuned` parameter set)
 //! Two additions make the prediction match the vehicle it controls; both default off, so
 //! the paper's model above stays as it is.
@@ -158,13 +164,42 @@ pub struct Mpc {
     attitude_tau_s: Option<f64>,
     inputs: MpcInputs,
     settings: DefaultSettings<f64>,
+    condensed: [Option<Condensed>; 3],
+    reuse_solver: bool,
+    solver: SolverCache,
 }
 
-/// Per-axis condensed prediction: `e_i = M_i U + c_i`, i = 1..Np, over the axis's error
-/// state (3 entries, or 4 with the inner-loop lag).
-struct Prediction {
+/// What the condensed prediction `e_i = M_i U + c_i` (i = 1..Np, over the axis's error state
+/// of 3 entries, or 4 with the inner-loop lag) of one axis keeps from step to step: `M_i` and
+/// the Hessian block `Σ M_iᵀ Q M_i + R I` depend only on the axis's model, i.e. its input gain
+/// `b`. With specific-thrust inputs `b = 1` at every step and they are built once; with the
+/// paper's inputs `b` follows the thrust and they are rebuilt when it changes.
+#[derive(Debug, Clone, PartialEq)]
+struct Condensed {
+    b: f64,
     m: Vec<DMatrix<f64>>,
-    c: Vec<DVector<f64>>,
+    hessian: DMatrix<f64>,
+}
+
+/// Clarabel's solver for the MPC's QP, kept between steps and updated in place
+/// (`update_P`, `update_q`, `update_A`, `update_b`: the sparsity and the cones are the same at
+/// every step), so that its setup (equilibration, KKT structure, symbolic factorisation) is
+/// done once. A clone starts without one and builds its own at its first solve.
+#[derive(Default)]
+struct SolverCache(Option<DefaultSolver<f64>>);
+
+impl Clone for SolverCache {
+    fn clone(&self) -> Self {
+        Self(None)
+    }
+}
+
+impl std::fmt::Debug for SolverCache {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("SolverCache")
+            .field("built", &self.0.is_some())
+            .finish()
+    }
 }
 
 /// One axis's discrete error model `e⁺ = A e + B ũ + r_i` (module docs).
@@ -180,7 +215,8 @@ struct Built {
     q: Vec<f64>,
     g: Triplets,
     n_lin: usize,
-    preds: Vec<Prediction>,
+    /// The affine parts `c_i` of the prediction per axis (`M_i` are in the [`Condensed`]).
+    offsets: [Vec<DVector<f64>>; 3],
     u_ref: Vec<[f64; 3]>,
 }
 
@@ -304,11 +340,22 @@ pub struct QpData {
 impl Mpc {
     /// Builds the MPC. `tilt_limit_rad` in (0, π/2), `dt_s` the prediction period.
     pub fn new(cfg: &MpcConfig, model: &VehicleModel, tilt_limit_rad: f64, dt_s: f64) -> Self {
+        // Presolve off and structural zeros kept: what Clarabel's data updates need. The QP
+        // has no infinite bounds, so presolve would not change it anyway. Equilibration off:
+        // a kept solver would keep the first step's scaling, and on this QP Ruiz scaling costs
+        // iterations rather than saving them (`rig bench controllers`, tuned helix: p50 7
+        // iterations without it, 10 with it on a new solver and 15 with it on a kept one).
         let settings = DefaultSettingsBuilder::default()
             .verbose(false)
+            .presolve_enable(false)
+            .input_sparse_dropzeros(false)
+            .equilibrate_enable(false)
             .build()
             .unwrap_or_else(|_| DefaultSettings {
                 verbose: false,
+                presolve_enable: false,
+                input_sparse_dropzeros: false,
+                equilibrate_enable: false,
                 ..DefaultSettings::default()
             });
         Self {
@@ -330,6 +377,9 @@ impl Mpc {
             attitude_tau_s: cfg.attitude_time_constant_s,
             inputs: cfg.inputs.unwrap_or(MpcInputs::ThrustDirection),
             settings,
+            condensed: [None, None, None],
+            reuse_solver: true,
+            solver: SolverCache::default(),
         }
     }
 
@@ -535,38 +585,75 @@ impl Mpc {
         Vector3::new(-dp, -dv, 0.0)
     }
 
-    /// Condensed prediction of axis `a` from its initial error `e0` (3 or 4 entries).
-    fn predict(
+    /// The prediction matrices `M_i` and the Hessian block of axis `a` with input gain `b`.
+    fn condense(&self, a: usize, b: f64) -> Condensed {
+        let (np, nu) = (self.np, self.nu);
+        let model = self.axis_model(a, b);
+        let n = model.b.len();
+        let mut m = DMatrix::<f64>::zeros(n, nu);
+        let mut next = m.clone();
+        let mut ms = Vec::with_capacity(np);
+        // Σ_i M_iᵀ Q M_i row by row (Q is diagonal and weights only the first three states;
+        // the lag state is unweighted): written out instead of as matrix products, which
+        // allocate per sample.
+        let mut hessian = DMatrix::<f64>::zeros(nu, nu);
+        for i in 0..np {
+            model.a.mul_to(&m, &mut next);
+            let mut col = next.column_mut(i.min(nu - 1));
+            col += &model.b;
+            std::mem::swap(&mut m, &mut next);
+            for (r, &w) in self.q[a].iter().enumerate() {
+                if w == 0.0 {
+                    continue;
+                }
+                for j in 0..nu {
+                    let wm = w * m[(r, j)];
+                    for k in j..nu {
+                        hessian[(j, k)] += wm * m[(r, k)];
+                    }
+                }
+            }
+            ms.push(m.clone());
+        }
+        for j in 0..nu {
+            hessian[(j, j)] += self.r[a];
+            for k in j + 1..nu {
+                hessian[(k, j)] = hessian[(j, k)];
+            }
+        }
+        Condensed { b, m: ms, hessian }
+    }
+
+    /// The affine parts `c_i`, i = 1..Np, of axis `a`'s prediction from its initial error
+    /// `e0` (3 or 4 entries).
+    fn offsets(
         &self,
         e0: DVector<f64>,
         b: f64,
         reference: &[ReferenceSample],
         u_ref: &[[f64; 3]],
         a: usize,
-    ) -> Prediction {
-        let (np, nu) = (self.np, self.nu);
+    ) -> Vec<DVector<f64>> {
         let model = self.axis_model(a, b);
-        let mut m = DMatrix::<f64>::zeros(e0.len(), nu);
         let mut c = e0;
-        let mut out = Prediction {
-            m: Vec::with_capacity(np),
-            c: Vec::with_capacity(np),
-        };
-        let mut next = m.clone();
         let mut c_next = c.clone();
-        for i in 0..np {
-            model.a.mul_to(&m, &mut next);
-            let mut col = next.column_mut(i.min(nu - 1));
-            col += &model.b;
-            std::mem::swap(&mut m, &mut next);
+        let mut out = Vec::with_capacity(self.np);
+        for i in 0..self.np {
             let ur = [u_ref[i][a], u_ref[(i + 1).min(u_ref.len() - 1)][a]];
             model.a.mul_to(&c, &mut c_next);
             c_next += self.residual(&reference[i], &reference[i + 1], a, ur);
             std::mem::swap(&mut c, &mut c_next);
-            out.m.push(m.clone());
-            out.c.push(c.clone());
+            out.push(c.clone());
         }
         out
+    }
+
+    /// Keeps (`true`, the default) or drops Clarabel's solver between steps (module docs of
+    /// [`SolverCache`]); `false` builds a new one at every solve, the cold path the controller
+    /// bench compares against.
+    pub fn set_solver_reuse(&mut self, reuse: bool) {
+        self.reuse_solver = reuse;
+        self.solver = SolverCache::default();
     }
 
     /// Sets Clarabel's interior-point iteration budget per solve (default 200; values
@@ -574,6 +661,7 @@ impl Mpc {
     /// controller treats as a failed solve (see [`crate::OuterStatus::SolverFallback`]).
     pub fn set_max_iterations(&mut self, max_iter: u32) {
         self.settings.max_iter = max_iter.max(1);
+        self.solver = SolverCache::default();
     }
 
     /// Clarabel's iteration budget per solve.
@@ -584,7 +672,7 @@ impl Mpc {
     /// Builds the condensed QP of the module docs (cost eq. 30/34 after eliminating the
     /// states, constraint rows in the order listed there). `None` when `problem` is unusable
     /// (preview shorter than N_p + 1, non-positive operating point).
-    fn build(&self, problem: &MpcProblem) -> Option<Built> {
+    fn build(&self, problem: &MpcProblem, cache: &mut [Option<Condensed>; 3]) -> Option<Built> {
         let (np, nu) = (self.np, self.nu);
         let reference = problem.reference;
         let lin = problem.lin;
@@ -605,22 +693,25 @@ impl Mpc {
             MpcInputs::ThrustDirection => 1.0,
             MpcInputs::SpecificThrust => lin.thrust_n / self.mass_kg,
         };
-        let preds: Vec<Prediction> = (0..3)
-            .map(|a| {
-                let e = &problem.error0[a];
-                let e0 = if self.lagged(a) {
-                    DVector::from_column_slice(&[
-                        e[0],
-                        e[1],
-                        e[2],
-                        achieved_scale * problem.tilt_inputs[a] - u_ref[0][a],
-                    ])
-                } else {
-                    DVector::from_column_slice(e.as_slice())
-                };
-                self.predict(e0, b[a], reference, &u_ref, a)
-            })
-            .collect();
+        for (a, slot) in cache.iter_mut().enumerate() {
+            if slot.as_ref().is_none_or(|c| c.b != b[a]) {
+                *slot = Some(self.condense(a, b[a]));
+            }
+        }
+        let offsets: [Vec<DVector<f64>>; 3] = std::array::from_fn(|a| {
+            let e = &problem.error0[a];
+            let e0 = if self.lagged(a) {
+                DVector::from_column_slice(&[
+                    e[0],
+                    e[1],
+                    e[2],
+                    achieved_scale * problem.tilt_inputs[a] - u_ref[0][a],
+                ])
+            } else {
+                DVector::from_column_slice(e.as_slice())
+            };
+            self.offsets(e0, b[a], reference, &u_ref, a)
+        });
         let mut u_ref = u_ref;
         u_ref.truncate(np);
 
@@ -629,32 +720,24 @@ impl Mpc {
         let n = self.num_variables();
         let mut p = DMatrix::<f64>::zeros(n, n);
         let mut q = vec![0.0; n];
-        for (a, pred) in preds.iter().enumerate() {
-            // Σ_i M_iᵀ Q M_i and Σ_i M_iᵀ Q c_i row by row (Q is diagonal and weights only
-            // the first three states; the lag state is unweighted): written out instead of
-            // as matrix products, which allocate per sample and were a third of the step.
+        for (a, (slot, cs)) in cache.iter().zip(&offsets).enumerate() {
+            let cond = slot.as_ref()?;
+            // Σ_i M_iᵀ Q c_i row by row, as the Hessian block (Q diagonal, lag unweighted)
             let off = a * nu;
-            let mut h = DMatrix::<f64>::zeros(nu, nu);
             let mut f = vec![0.0; nu];
-            for (mi, ci) in pred.m.iter().zip(&pred.c) {
+            for (mi, ci) in cond.m.iter().zip(cs) {
                 for (r, &w) in self.q[a].iter().enumerate() {
                     if w == 0.0 {
                         continue;
                     }
-                    for j in 0..nu {
-                        let wm = w * mi[(r, j)];
-                        f[j] += wm * ci[r];
-                        for k in j..nu {
-                            h[(j, k)] += wm * mi[(r, k)];
-                        }
+                    for (j, fj) in f.iter_mut().enumerate() {
+                        *fj += w * mi[(r, j)] * ci[r];
                     }
                 }
             }
             for j in 0..nu {
-                h[(j, j)] += self.r[a];
-                for k in j..nu {
-                    p[(off + j, off + k)] = 2.0 * h[(j, k)];
-                    p[(off + k, off + j)] = 2.0 * h[(j, k)];
+                for k in 0..nu {
+                    p[(off + j, off + k)] = 2.0 * cond.hessian[(j, k)];
                 }
                 q[off + j] = 2.0 * f[j];
             }
@@ -687,9 +770,10 @@ impl Mpc {
         }
         if let Some(vmax) = speed {
             let mut coefs = Vec::with_capacity(nu + 1);
-            for (a, pred) in preds.iter().enumerate() {
+            for (a, (slot, cs)) in cache.iter().zip(&offsets).enumerate() {
+                let cond = slot.as_ref()?;
                 let js = 3 * nu + a;
-                for (i, (mi, ci)) in pred.m.iter().zip(&pred.c).enumerate() {
+                for (i, (mi, ci)) in cond.m.iter().zip(cs).enumerate() {
                     let vr = reference[i + 1].velocity_m_s[a];
                     coefs.clear();
                     coefs.extend((0..nu).map(|k| (a * nu + k, mi[(1, k)])));
@@ -732,9 +816,31 @@ impl Mpc {
             q,
             g,
             n_lin,
-            preds,
+            offsets,
             u_ref,
         })
+    }
+
+    /// The upper triangle of `p` on the QP's fixed sparsity pattern (the axis blocks and the
+    /// slack diagonal, zeros included: the pattern a kept solver's `update_P` needs).
+    fn p_upper_triplets(&self, p: &DMatrix<f64>) -> (Vec<usize>, Vec<usize>, Vec<f64>) {
+        let nu = self.nu;
+        let (mut pi, mut pj, mut pv) = (Vec::new(), Vec::new(), Vec::new());
+        for a in 0..3 {
+            for k in 0..nu {
+                for j in 0..=k {
+                    pi.push(a * nu + j);
+                    pj.push(a * nu + k);
+                    pv.push(p[(a * nu + j, a * nu + k)]);
+                }
+            }
+        }
+        for j in 3 * nu..p.ncols() {
+            pi.push(j);
+            pj.push(j);
+            pv.push(p[(j, j)]);
+        }
+        (pi, pj, pv)
     }
 
     /// The cone blocks of the QP, in row order, after `n_lin` linear rows.
@@ -753,21 +859,17 @@ impl Mpc {
     /// (`outer-loop/tests/reference/mpc_reference.py`). `None` when `problem` is unusable
     /// (the same condition under which `solve` returns `Unsolved`).
     pub fn qp_data(&self, problem: &MpcProblem) -> Option<QpData> {
-        let built = self.build(problem)?;
+        let mut cache = self.condensed.clone();
+        let built = self.build(problem, &mut cache)?;
         let n = built.q.len();
-        let mut p_upper = CooMatrix {
+        let (rows, cols, vals) = self.p_upper_triplets(&built.p);
+        let p_upper = CooMatrix {
             nrows: n,
             ncols: n,
-            ..CooMatrix::default()
+            rows,
+            cols,
+            vals,
         };
-        for j in 0..n {
-            for i in 0..=j {
-                let v = built.p[(i, j)];
-                if v != 0.0 {
-                    p_upper.push(i, j, v);
-                }
-            }
-        }
         let mut a = CooMatrix {
             nrows: built.g.h.len(),
             ncols: n,
@@ -802,52 +904,56 @@ impl Mpc {
             predicted_errors: Vec::new(),
             objective: f64::NAN,
         };
-        let Some(built) = self.build(problem) else {
-            return unsolved(SolverStatus::Unsolved);
-        };
-        let Built {
+        let mut cache = std::mem::take(&mut self.condensed);
+        let built = self.build(problem, &mut cache);
+        self.condensed = cache;
+        let Some(Built {
             p,
             q,
             g,
             n_lin,
-            preds,
+            offsets,
             u_ref,
-        } = built;
+        }) = built
+        else {
+            return unsolved(SolverStatus::Unsolved);
+        };
         let n = q.len();
-        let m_rows = g.h.len();
-        let gm = CscMatrix::new_from_triplets(m_rows, n, g.i, g.j, g.v);
-        let mut pi = Vec::new();
-        let mut pj = Vec::new();
-        let mut pv = Vec::new();
-        for j in 0..n {
-            for i in 0..=j {
-                let v = p[(i, j)];
-                if v != 0.0 {
-                    pi.push(i);
-                    pj.push(j);
-                    pv.push(v);
-                }
-            }
-        }
+        let (pi, pj, pv) = self.p_upper_triplets(&p);
         let pm = CscMatrix::new_from_triplets(n, n, pi, pj, pv);
-        let cones: Vec<SupportedConeT<f64>> = self
-            .cones(n_lin)
-            .into_iter()
-            .map(|c| match c {
-                ConeBlock::Nonnegative { dim } => SupportedConeT::NonnegativeConeT(dim),
-                ConeBlock::SecondOrder { dim } => SupportedConeT::SecondOrderConeT(dim),
-            })
-            .collect();
-        let mut solver = match DefaultSolver::new(&pm, &q, &gm, &g.h, &cones, self.settings.clone())
-        {
-            Ok(s) => s,
-            Err(_) => return unsolved(SolverStatus::NumericalError),
+        let gm = CscMatrix::new_from_triplets(g.h.len(), n, g.i, g.j, g.v);
+        // the kept solver, its data overwritten in place; a new one when there is none, when
+        // reuse is off, or when an update is refused (it cannot be: same pattern every step)
+        let updated = self.reuse_solver
+            && self.solver.0.as_mut().is_some_and(|s| {
+                s.update_P(&pm).is_ok()
+                    && s.update_q(&q).is_ok()
+                    && s.update_A(&gm).is_ok()
+                    && s.update_b(&g.h).is_ok()
+            });
+        if !updated {
+            let cones: Vec<SupportedConeT<f64>> = self
+                .cones(n_lin)
+                .into_iter()
+                .map(|c| match c {
+                    ConeBlock::Nonnegative { dim } => SupportedConeT::NonnegativeConeT(dim),
+                    ConeBlock::SecondOrder { dim } => SupportedConeT::SecondOrderConeT(dim),
+                })
+                .collect();
+            self.solver.0 =
+                DefaultSolver::new(&pm, &q, &gm, &g.h, &cones, self.settings.clone()).ok();
+        }
+        let Some(solver) = self.solver.0.as_mut() else {
+            return unsolved(SolverStatus::NumericalError);
         };
         solver.solve();
         let sol = &solver.solution;
         if sol.status != SolverStatus::Solved || sol.x.iter().any(|v| !v.is_finite()) {
             let mut out = unsolved(sol.status);
             out.iterations = sol.iterations;
+            if !self.reuse_solver {
+                self.solver.0 = None;
+            }
             return out;
         }
         let x = &sol.x;
@@ -862,15 +968,16 @@ impl Mpc {
         let predicted_errors = (0..np)
             .map(|i| {
                 let mut e = [Vector3::zeros(); 3];
-                for (a, pred) in preds.iter().enumerate() {
+                for (a, (slot, cs)) in self.condensed.iter().zip(&offsets).enumerate() {
+                    let Some(cond) = slot else { continue };
                     let ua = nalgebra::DVector::from_iterator(nu, (0..nu).map(|k| x[a * nu + k]));
-                    let ei = &pred.m[i] * ua + &pred.c[i];
+                    let ei = &cond.m[i] * ua + &cs[i];
                     e[a] = Vector3::new(ei[0], ei[1], ei[2]);
                 }
                 e
             })
             .collect();
-        MpcSolution {
+        let out = MpcSolution {
             status: sol.status,
             iterations: sol.iterations,
             delta_inputs,
@@ -878,7 +985,11 @@ impl Mpc {
             reference_inputs: u_ref,
             predicted_errors,
             objective: sol.obj_val,
+        };
+        if !self.reuse_solver {
+            self.solver.0 = None;
         }
+        out
     }
 }
 

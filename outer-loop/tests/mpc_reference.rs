@@ -488,6 +488,56 @@ fn check_file(path: &Path) -> usize {
 }
 
 #[test]
+fn a_kept_solver_matches_the_committed_ecos_reference_case_after_case() {
+    // GIVEN one MPC per configuration, its Clarabel solver kept and its data overwritten in
+    // place (`update_P/q/A/b`) from case to case
+    let text = std::fs::read_to_string(reference_dir().join("mpc_reference.json")).unwrap();
+    let doc: Value = serde_json::from_str(&text).unwrap();
+    let stored = doc["cases"].as_array().unwrap();
+    let all = cases();
+    let mut solved = 0;
+    for first in &all {
+        let same: Vec<&Case> = all
+            .iter()
+            .filter(|c| {
+                (c.np, c.nu, c.max_speed_m_s, c.inputs)
+                    == (first.np, first.nu, first.max_speed_m_s, first.inputs)
+            })
+            .collect();
+        if same[0].name != first.name || same.len() < 2 {
+            continue; // each group once; a group of one has nothing to update from
+        }
+        let mut mpc = build(first).mpc;
+        // WHEN it solves the group's cases in turn, twice (each after a different one)
+        for c in same.iter().chain(same.iter()) {
+            let b = build(c);
+            let sol = mpc.solve(&problem(&b, c));
+            assert_eq!(sol.status, SolverStatus::Solved, "{}", c.name);
+            // THEN each optimum is ECOS's, to the tolerances of a fresh solve
+            let r = &stored.iter().find(|s| s["name"] == c.name).unwrap()["reference"];
+            for (k, (got, want)) in sol.plan[0].iter().zip(f64s(&r["first_input"])).enumerate() {
+                let d = (got - want).abs();
+                assert!(
+                    d <= U_REL_TOL * want.abs().max(1.0),
+                    "{}: kept solver's first input [{k}] {got} vs ecos {want}",
+                    c.name
+                );
+            }
+            let j_ref = r["objective"].as_f64().unwrap();
+            let dj = (sol.objective - j_ref).abs();
+            assert!(
+                dj <= J_REL_TOL * j_ref.abs().max(1.0),
+                "{}: objective",
+                c.name
+            );
+            solved += 1;
+        }
+    }
+    println!("{solved} solves with a kept solver matched ECOS");
+    assert!(solved >= 10, "{solved}");
+}
+
+#[test]
 fn mpc_matches_committed_ecos_reference() {
     let n = check_file(&reference_dir().join("mpc_reference.json"));
     println!("checked {n} committed ECOS cases");

@@ -7,22 +7,9 @@
 
 mod common;
 
-use common::{DT, MODEL, PointMass};
+use common::{DT, MODEL, PointMass, tuned_mpc};
 use nalgebra::Vector3;
 use outer_loop::{OuterConfig, OuterController, OuterInput, ReferenceSample};
-
-/// `[outer]` of `configs/params/tuned.toml` with `controller = "mpc"`.
-fn tuned_mpc() -> OuterConfig {
-    let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../configs/params/tuned.toml");
-    let set: toml::Table = std::fs::read_to_string(path).unwrap().parse().unwrap();
-    let mut outer = set["outer"].as_table().unwrap().clone();
-    outer.insert("controller".into(), toml::Value::String("mpc".into()));
-    let cfg: OuterConfig = toml::Value::Table(outer).try_into().unwrap();
-    assert!(cfg.observer.is_some(), "the tuned set has an observer");
-    assert_eq!(cfg.mpc.as_ref().unwrap().q_xy_integral, 0.0);
-    assert_eq!(cfg.mpc.as_ref().unwrap().q_z_integral, 0.0);
-    cfg
-}
 
 #[test]
 fn constant_force_leaves_no_steady_state_error_and_is_estimated() {

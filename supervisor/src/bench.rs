@@ -5,7 +5,10 @@
 //! The closed loop is the plant library driven at the scenario's rates; each variant flies the
 //! whole scenario, and only its `step` (plus allocation for the inner loop) is timed. The PSO's
 //! share of a PSMC step is reported as the paired difference between the PSMC and the MPC
-//! variants on the same scenario (the library has no clock, by design).
+//! variants on the same scenario (the library has no clock, by design), and beside it the PSO
+//! alone on a representative step. The MPC variants fly twice: with the solver kept and
+//! updated in place (what the rig runs) and with a new solver every step (the cold path);
+//! the ratio of their p99 is printed and written.
 
 use std::time::Instant;
 
@@ -31,7 +34,14 @@ struct Flight {
     mae_after_5s: [f64; 3],
 }
 
-fn fly(s: &FullScenario, outer_cfg: &OuterConfig, inner_cfg: &InnerConfig) -> Result<Flight> {
+/// Flies scenario `s` with the given loops; `cold_solver`: the MPC builds a new Clarabel solver
+/// every step instead of updating its kept one (the cold path).
+fn fly(
+    s: &FullScenario,
+    outer_cfg: &OuterConfig,
+    inner_cfg: &InnerConfig,
+    cold_solver: bool,
+) -> Result<Flight> {
     let v = &s.vehicle;
     let i = &s.initial;
     let geometry = plant::scenario::geometry(s);
@@ -41,6 +51,9 @@ fn fly(s: &FullScenario, outer_cfg: &OuterConfig, inner_cfg: &InnerConfig) -> Re
     let model = VehicleModel::of(v);
     let mut outer =
         OuterController::new(outer_cfg, &model, outer_dt).context("outer controller")?;
+    if cold_solver && let Some(mpc) = outer.mpc_mut() {
+        mpc.set_solver_reuse(false);
+    }
     let mut inner = InnerController::new(inner_cfg, &AttitudeModel::of(v), inner_dt)
         .context("inner controller")?;
     let alloc = Allocator::new(&geometry, v.min_rotor_speed_rad_s, v.max_rotor_speed_rad_s)?;
@@ -242,16 +255,34 @@ pub fn controllers(s: &FullScenario) -> Result<Value> {
     // Outer variants, each with the scenario's inner loop set to LQR.
     let mut inner_lqr = s.inner.clone();
     inner_lqr.controller = ControllerKind::Lqr;
-    for variant in [
-        OuterVariant::Pd,
-        OuterVariant::Geometric,
-        OuterVariant::Mpc,
-        OuterVariant::Psmc,
+    let mut p99 = std::collections::HashMap::new();
+    for (variant, cold) in [
+        (OuterVariant::Pd, false),
+        (OuterVariant::Geometric, false),
+        (OuterVariant::Mpc, false),
+        (OuterVariant::Mpc, true),
+        (OuterVariant::Psmc, false),
+        (OuterVariant::Psmc, true),
     ] {
         let mut cfg = s.outer.clone();
         cfg.controller = variant;
-        let f = fly(s, &cfg, &inner_lqr).with_context(|| format!("outer {}", variant.name()))?;
-        let mut v = row(&format!("outer {}", variant.name()), &f.outer);
+        let f =
+            fly(s, &cfg, &inner_lqr, cold).with_context(|| format!("outer {}", variant.name()))?;
+        let (label, key) = if cold {
+            (
+                format!("outer {} (cold solver)", variant.name()),
+                format!("outer_{}_cold", variant.name()),
+            )
+        } else {
+            (
+                format!("outer {}", variant.name()),
+                format!("outer_{}", variant.name()),
+            )
+        };
+        let mut v = row(&label, &f.outer);
+        let p = v["p99_us"].as_f64().unwrap_or(f64::NAN);
+        p99.insert(key.clone(), p);
+        out.insert(format!("{key}_p99_us"), json!(p));
         if matches!(variant, OuterVariant::Mpc | OuterVariant::Psmc) {
             let mut it = f.qp_iterations.clone();
             it.sort_unstable();
@@ -263,7 +294,19 @@ pub fn controllers(s: &FullScenario) -> Result<Value> {
             v["clarabel_iterations"] = json!({ "p50": p50, "max": max });
         }
         v["mae_after_5s_m"] = json!(f.mae_after_5s);
-        out.insert(format!("outer_{}", variant.name()), v);
+        out.insert(key, v);
+    }
+    for name in ["mpc", "psmc"] {
+        let (kept, cold) = (
+            p99[&format!("outer_{name}")],
+            p99[&format!("outer_{name}_cold")],
+        );
+        let ratio = kept / cold;
+        println!(
+            "{:<26} p99 kept / cold solver = {ratio:.2}",
+            format!("  outer {name}")
+        );
+        out.insert(format!("outer_{name}_p99_kept_over_cold"), json!(ratio));
     }
     if let Some(pso) = &s.outer.pso {
         let h = pso_alone(pso, &s.outer, s);
@@ -280,7 +323,7 @@ pub fn controllers(s: &FullScenario) -> Result<Value> {
     ] {
         let mut cfg = s.inner.clone();
         cfg.controller = kind;
-        let f = fly(s, &outer_pd, &cfg)?;
+        let f = fly(s, &outer_pd, &cfg, false)?;
         let name = inner_loop::InnerController::new(
             &cfg,
             &AttitudeModel::of(&s.vehicle),

@@ -17,6 +17,7 @@ mod summary;
 use std::path::PathBuf;
 use std::process::ExitCode;
 
+use anyhow::Context;
 use clap::{Parser, Subcommand};
 
 use rig::config::Mode;
@@ -83,9 +84,9 @@ enum BenchCmd {
     Controllers {
         /// Scenario TOML (default: the embedded calm helix).
         scenario: Option<PathBuf>,
-        /// Also write the table as JSON here.
-        #[arg(long)]
-        json: Option<PathBuf>,
+        /// Where the table is also written as JSON.
+        #[arg(long, default_value = "runs/bench-controllers.json")]
+        json: PathBuf,
     },
     /// The rig's hop against raw iceoryx2 ping-pong, and state-to-actuation in realtime.
     Latency {
@@ -168,9 +169,13 @@ fn main() -> ExitCode {
         } => (|| {
             let (s, _, _) = run::load_scenario(scenario.as_deref())?;
             let table = bench::controllers(&s)?;
-            if let Some(path) = json {
-                std::fs::write(&path, serde_json::to_string_pretty(&table)? + "\n")?;
+            if let Some(dir) = json.parent().filter(|d| !d.as_os_str().is_empty()) {
+                std::fs::create_dir_all(dir)
+                    .with_context(|| format!("creating {}", dir.display()))?;
             }
+            std::fs::write(&json, serde_json::to_string_pretty(&table)? + "\n")
+                .with_context(|| format!("writing {}", json.display()))?;
+            println!("written {}", json.display());
             Ok(true)
         })(),
         Cmd::Report { run_dir } => report::report(&run_dir).map(|text| {

@@ -56,6 +56,19 @@ seed = 1
     toml::from_str(&s).unwrap()
 }
 
+/// `[outer]` of `configs/params/tuned.toml` with `controller = "mpc"`.
+pub fn tuned_mpc() -> OuterConfig {
+    let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../configs/params/tuned.toml");
+    let set: toml::Table = std::fs::read_to_string(path).unwrap().parse().unwrap();
+    let mut outer = set["outer"].as_table().unwrap().clone();
+    outer.insert("controller".into(), toml::Value::String("mpc".into()));
+    let cfg: OuterConfig = toml::Value::Table(outer).try_into().unwrap();
+    assert!(cfg.observer.is_some(), "the tuned set has an observer");
+    assert_eq!(cfg.mpc.as_ref().unwrap().q_xy_integral, 0.0);
+    assert_eq!(cfg.mpc.as_ref().unwrap().q_z_integral, 0.0);
+    cfg
+}
+
 /// Helix of section 5.1 at time t.
 pub fn helix(t: f64) -> ReferenceSample {
     let w = std::f64::consts::PI / 5.0;
