@@ -70,6 +70,10 @@ fn run(args: ProcessArgs) -> Result<ExitCode> {
         .with_context(|| format!("{}: no [bridge] table", args.config.display()))?;
     let cfg =
         BridgeConfig::from_value(value).with_context(|| format!("{}", args.config.display()))?;
+    // the checks that need the rest of the scenario: the same the supervisor made before the
+    // start (a process started by hand gets them too)
+    cfg.validate_in(&scenario, args.mode)
+        .with_context(|| format!("{}: [bridge]", args.config.display()))?;
     match cfg.mode {
         BridgeMode::Px4Sim | BridgeMode::Px4Inner => mode::px4::run(args, &scenario, &cfg),
         BridgeMode::Offboard => mode::offboard::run(args, &scenario, &cfg),

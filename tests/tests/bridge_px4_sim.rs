@@ -87,7 +87,21 @@ fn a_mavlink_autopilot_flies_the_plant_through_the_bridge() {
     };
     let (text, peer) = px4_sim(&python, 6.0, &[]);
     let dir = scratch("bridge-px4-sim");
-    let (r, run) = run_scenario(&dir, "px4sim", &text, &[], Duration::from_secs(180));
+    // not `--quiet`: the printed summary is checked below
+    let (file, run) = (dir.join("px4sim.toml"), dir.join("px4sim"));
+    std::fs::write(&file, &text).unwrap();
+    let prefix = format!("e2e_px4sim_{}_", std::process::id());
+    let r = rig(
+        &[
+            "run",
+            file.to_str().unwrap(),
+            "--out",
+            run.to_str().unwrap(),
+            "--iox-prefix",
+            &prefix,
+        ],
+        Duration::from_secs(180),
+    );
     let peer_out = peer.wait_with_output().unwrap();
     assert!(r.output.status.success(), "rig failed:\n{}", r.stderr());
     assert!(
@@ -98,6 +112,13 @@ fn a_mavlink_autopilot_flies_the_plant_through_the_bridge() {
     let sum = summary(&run);
     assert_eq!(sum["controllers"]["inner"], "px4 (bridge)");
     assert_eq!(num(&sum, "/duration_s"), 6.0);
+    // The printed summary times the processes that ran, and only those (the bridge stands in
+    // for our loops): no line for the loops, no NaN.
+    let printed = String::from_utf8_lossy(&r.output.stdout);
+    let starts = |p: &str| printed.lines().any(|l| l.starts_with(p));
+    assert!(starts("plant ") && starts("bridge "), "{printed}");
+    assert!(!starts("inner-loop") && !starts("outer-loop"), "{printed}");
+    assert!(!printed.contains("NaN"), "{printed}");
     // The peer answered every IMU sample (250 Hz over 6 s, strict lockstep).
     let peer_summary: serde_json::Value =
         serde_json::from_str(String::from_utf8_lossy(&peer_out.stdout).trim()).unwrap();

@@ -229,13 +229,6 @@ pub fn run(args: ProcessArgs, scenario: &BridgeScenario, cfg: &BridgeConfig) -> 
             "bridge.mode = \"offboard\" runs in realtime only (an offboard client cannot follow the rig's lockstep clock): set run.mode = \"realtime\" or pass --mode realtime"
         );
     }
-    if cfg.offboard.telemetry_rate_hz > scenario.rates.outer_hz {
-        bail!(
-            "bridge.offboard.telemetry_rate_hz = {} must not exceed rates.outer_hz = {} (the bridge cycles on the outer loop's grid)",
-            cfg.offboard.telemetry_rate_hz,
-            scenario.rates.outer_hz
-        );
-    }
     // In the outer loop's place (offboard): its core and priority.
     rig::process::place("bridge", ProcessKind::Outer, scenario, args.mode)
         .context("placing the bridge")?;

@@ -11,7 +11,6 @@ use anyhow::{Context, Result, bail};
 
 use bridge::config::{BridgeConfig, BridgeMode};
 use bridge::controller_id;
-use bridge::hil::ActuatorMap;
 use bridge::offboard::{GcsLink, OutLatency, px4_sim_status};
 use bridge::px4_inner::Px4Client;
 use bridge::sensors::Truth;
@@ -180,44 +179,13 @@ pub fn run(args: ProcessArgs, scenario: &BridgeScenario, cfg: &BridgeConfig) -> 
     } else {
         controller_id::PX4
     };
-    if !scenario.rates.inner_hz.is_multiple_of(cfg.sim.imu_rate_hz) {
-        bail!(
-            "bridge.sim.imu_rate_hz = {} must divide rates.inner_hz = {} (sensors go out on inner ticks)",
-            cfg.sim.imu_rate_hz,
-            scenario.rates.inner_hz
-        );
-    }
-    // Nested lockstep timeouts: in px4-inner the bridge may wait up to answer_timeout_ms for
-    // our outer loop and then up to actuator_timeout_ms for PX4; the plant waits
-    // PLANT_WAIT_FACTOR × answer_timeout_ms for the bridge in all.
-    let budget_ms = (rig::ipc::PLANT_WAIT_FACTOR - 1) * scenario.lockstep.answer_timeout_ms;
-    if px4_inner && args.mode == Mode::Lockstep && cfg.sim.actuator_timeout_ms > budget_ms {
-        bail!(
-            "bridge.sim.actuator_timeout_ms = {} must not exceed {} ms in px4-inner lockstep (the plant waits {} x lockstep.answer_timeout_ms for the outer loop's setpoint and PX4's answer together)",
-            cfg.sim.actuator_timeout_ms,
-            budget_ms,
-            rig::ipc::PLANT_WAIT_FACTOR
-        );
-    }
     let mode = args.mode;
     // In the inner loop's place (px4-sim, px4-inner): its core and priority.
     rig::process::place("bridge", ProcessKind::Bridge, scenario, mode)
         .context("placing the bridge")?;
     let v = &scenario.vehicle;
-    let map = ActuatorMap {
-        law: cfg.actuator.law,
-        min_rotor_speed_rad_s: cfg
-            .actuator
-            .min_rotor_speed_rad_s
-            .unwrap_or(v.min_rotor_speed_rad_s),
-        max_rotor_speed_rad_s: cfg
-            .actuator
-            .max_rotor_speed_rad_s
-            .unwrap_or(v.max_rotor_speed_rad_s),
-    };
-    if map.max_rotor_speed_rad_s <= map.min_rotor_speed_rad_s {
-        bail!("bridge.actuator: maximum rotor speed must exceed the minimum");
-    }
+    // checked by `BridgeConfig::validate_in` before dispatch
+    let map = cfg.actuator_map(v);
     let mut sim = SimLink::open(cfg, v.gravity_m_s2, map).context("opening the simulator link")?;
     sim.set_lockstep(mode == Mode::Lockstep && cfg.sim.lockstep);
     let proc = Process::connect(ProcessKind::Bridge, args).context("connecting to the rig")?;

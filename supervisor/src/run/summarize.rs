@@ -272,21 +272,19 @@ pub(super) fn print_summary(s: &Summary, run_dir: &Path) {
         let Some(p) = s.timing.get(kind) else {
             continue;
         };
-        let c = p.compute_us.unwrap_or(Pct {
-            p50: f64::NAN,
-            p99: f64::NAN,
-            max: f64::NAN,
-            ..Pct::default()
-        });
+        let compute = match p.compute_us {
+            Some(c) => format!(
+                "compute p50 {:.1} us  p99 {:.1} us  max {:.1} us",
+                c.p50, c.p99, c.max
+            ),
+            None => "compute: no cycle timed".to_owned(),
+        };
         let _ = writeln!(
             out,
-            "{:<11} cycles {:>6}  misses {:>4}  compute p50 {:.1} us  p99 {:.1} us  max {:.1} us",
+            "{:<11} cycles {:>6}  misses {:>4}  {compute}",
             kind.name(),
             p.cycles,
             p.deadline_misses,
-            c.p50,
-            c.p99,
-            c.max,
         );
     }
     if let Some(a) = &s.autopilot
