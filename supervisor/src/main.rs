@@ -9,6 +9,7 @@ mod fuzz;
 mod latency;
 mod params;
 mod plots;
+mod realtime_bench;
 mod recorder;
 mod report;
 mod run;
@@ -103,6 +104,17 @@ enum BenchCmd {
         #[arg(long)]
         json: Option<PathBuf>,
     },
+    /// Late starts of a realtime run against a bare timer on the same cores at the same time.
+    Realtime {
+        /// Scenario TOML (default: the embedded calm helix).
+        scenario: Option<PathBuf>,
+        /// Seconds of the realtime run.
+        #[arg(long, default_value_t = 20.0)]
+        seconds: f64,
+        /// Where the table is also written as JSON.
+        #[arg(long, default_value = "runs/bench-realtime.json")]
+        json: PathBuf,
+    },
     /// The echo peer of `rig bench latency` (internal).
     #[command(hide = true)]
     Pong {
@@ -115,6 +127,17 @@ enum BenchCmd {
         #[arg(long)]
         event: bool,
     },
+}
+
+/// Writes a benchmark's table as JSON to `path` (its folder created).
+fn write_bench_json(path: &std::path::Path, table: &serde_json::Value) -> anyhow::Result<()> {
+    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    }
+    std::fs::write(path, serde_json::to_string_pretty(table)? + "\n")
+        .with_context(|| format!("writing {}", path.display()))?;
+    println!("wrote {}", path.display());
+    Ok(())
 }
 
 fn main() -> ExitCode {
@@ -147,12 +170,19 @@ fn main() -> ExitCode {
                 },
         } => (|| {
             let table = latency::latency(rounds, load, rig_seconds)?;
-            let path = json.unwrap_or_else(latency::default_json);
-            if let Some(dir) = path.parent() {
-                std::fs::create_dir_all(dir)?;
-            }
-            std::fs::write(&path, serde_json::to_string_pretty(&table)? + "\n")?;
-            println!("wrote {}", path.display());
+            write_bench_json(&json.unwrap_or_else(latency::default_json), &table)?;
+            Ok(true)
+        })(),
+        Cmd::Bench {
+            what:
+                BenchCmd::Realtime {
+                    scenario,
+                    seconds,
+                    json,
+                },
+        } => (|| {
+            let table = realtime_bench::realtime(scenario.as_deref(), seconds)?;
+            write_bench_json(&json, &table)?;
             Ok(true)
         })(),
         Cmd::Bench {
@@ -169,13 +199,7 @@ fn main() -> ExitCode {
         } => (|| {
             let (s, _, _) = run::load_scenario(scenario.as_deref())?;
             let table = bench::controllers(&s)?;
-            if let Some(dir) = json.parent().filter(|d| !d.as_os_str().is_empty()) {
-                std::fs::create_dir_all(dir)
-                    .with_context(|| format!("creating {}", dir.display()))?;
-            }
-            std::fs::write(&json, serde_json::to_string_pretty(&table)? + "\n")
-                .with_context(|| format!("writing {}", json.display()))?;
-            println!("written {}", json.display());
+            write_bench_json(&json, &table)?;
             Ok(true)
         })(),
         Cmd::Report { run_dir } => report::report(&run_dir).map(|text| {

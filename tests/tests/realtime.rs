@@ -31,3 +31,42 @@ fn a_short_realtime_run_completes_and_reports_its_duration() {
     // The plant received motor commands: state-to-actuation latency was measured.
     assert!(num(&sum, "/timing/e2e_latency_us/count") > 0.0);
 }
+
+#[test]
+fn the_realtime_bench_counts_the_rig_and_a_bare_timer_over_the_same_window() {
+    let dir = scratch("bench-realtime");
+    let json = dir.join("bench-realtime.json");
+    let r = e2e::rig(
+        &[
+            "bench",
+            "realtime",
+            "--seconds",
+            "1",
+            "--json",
+            json.to_str().unwrap(),
+        ],
+        Duration::from_secs(90),
+    );
+    assert!(r.output.status.success(), "bench failed:\n{}", r.stderr());
+    let doc: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    for key in ["rig_late_starts_per_10k", "baseline_late_starts_per_10k"] {
+        let v = doc[key].as_f64().unwrap_or(f64::NAN);
+        assert!(v.is_finite() && v >= 0.0, "{key} = {}", doc[key]);
+    }
+    // one bare timer per rig process, over the rig's own second: as many cycles as it ran
+    for (p, cycles) in [
+        ("plant", 1000.0),
+        ("inner-loop", 500.0),
+        ("outer-loop", 50.0),
+    ] {
+        let rig = num(&doc, &format!("/processes/{p}/rig_cycles"));
+        let bare = num(&doc, &format!("/processes/{p}/baseline_cycles"));
+        assert_eq!(rig, cycles, "{p}");
+        assert!(
+            (bare - rig).abs() <= 1.0,
+            "{p}: bare timer {bare} cycles, rig {rig}"
+        );
+    }
+    assert!(doc["steal_percent"].is_number(), "{}", doc["steal_percent"]);
+}

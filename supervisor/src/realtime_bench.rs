@@ -1,0 +1,278 @@
+//! `rig bench realtime`: the rig's late starts in a realtime run against a bare timer's,
+//! measured at the same time on the same cores.
+//!
+//! While the scenario runs in realtime, one thread per rig process (plant, inner loop, outer
+//! loop) sleeps on the same absolute-deadline timer the processes use
+//! ([`rig::exec::CycleTimer`], `clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME)`), pinned to
+//! that process's core with its SCHED_FIFO priority and period, and does no work — what
+//! cyclictest measures, with the rig's own timer and lateness rule (a start later than
+//! `realtime.start_tolerance_us`). What the rig adds to what the machine gives a bare timer is
+//! the difference of the two late-start rates; the machine's steal time over the run
+//! (`/proc/stat`) says how much of it the hypervisor took. Written by hand rather than with
+//! cyclictest (rt-tests) because the baseline must use the rig's timer, periods, cores and
+//! priorities exactly, and run inside the same measurement window.
+
+use std::path::Path;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+
+use anyhow::{Context, Result, bail};
+use serde_json::{Value, json};
+
+use rig::config::Mode;
+use rig::exec::{CycleTimer, now_ns, pin_to_core, rate_monotonic_priority, setup_realtime};
+use rig::msg::ProcessKind;
+
+use crate::summary::Summary;
+
+/// The processes a baseline timer stands beside.
+const KINDS: [ProcessKind; 3] = [ProcessKind::Plant, ProcessKind::Inner, ProcessKind::Outer];
+
+/// One bare timer's wake-ups: (scheduled ns, start lateness ns, cycles skipped before it).
+type Ticks = Vec<(u64, u64, u64)>;
+
+/// What one bare timer saw over the rig's window.
+#[derive(Debug, Clone, Copy, Default)]
+struct TimerCount {
+    /// Cycles due (skipped ones included).
+    cycles: u64,
+    /// Cycles that started later than the tolerance.
+    late_starts: u64,
+    /// Cycles skipped because the timer was more than a period late.
+    skipped: u64,
+    /// Largest start lateness, ns.
+    max_late_ns: u64,
+}
+
+impl TimerCount {
+    /// The wake-ups scheduled in `[from_ns, to_ns)` (the rig's cycles: its grid from the
+    /// epoch for the run's duration), counted with lateness rule `tolerance_ns`.
+    fn within(ticks: &Ticks, from_ns: u64, to_ns: u64, tolerance_ns: u64) -> Self {
+        let mut c = Self::default();
+        for &(_, late, skipped) in ticks.iter().filter(|t| (from_ns..to_ns).contains(&t.0)) {
+            c.cycles += 1 + skipped;
+            c.skipped += skipped;
+            c.max_late_ns = c.max_late_ns.max(late);
+            if late > tolerance_ns {
+                c.late_starts += 1;
+            }
+        }
+        c
+    }
+}
+
+/// Aggregate CPU counters of `/proc/stat`'s first line: (steal, total) in clock ticks.
+fn cpu_ticks() -> Option<(u64, u64)> {
+    let text = std::fs::read_to_string("/proc/stat").ok()?;
+    let line = text.lines().find(|l| l.starts_with("cpu "))?;
+    let v: Vec<u64> = line
+        .split_whitespace()
+        .skip(1)
+        .filter_map(|x| x.parse().ok())
+        .collect();
+    // user nice system idle iowait irq softirq steal [guest guest_nice: inside user/nice]
+    let steal = *v.get(7)?;
+    Some((steal, v.iter().take(8).sum()))
+}
+
+fn load_average() -> Option<f64> {
+    std::fs::read_to_string("/proc/loadavg")
+        .ok()?
+        .split_whitespace()
+        .next()?
+        .parse()
+        .ok()
+}
+
+/// A bare timer on `core` at `priority` with period `period_ns` until `stop`: its wake-ups,
+/// and whether the system refused part of the realtime setup.
+fn bare_timer(
+    core: usize,
+    priority: i32,
+    period_ns: u64,
+    stop: &AtomicBool,
+) -> Result<(Ticks, bool)> {
+    pin_to_core(core).with_context(|| format!("pinning a baseline timer to core {core}"))?;
+    let refused = setup_realtime(priority)
+        .notes
+        .iter()
+        .any(|n| n.contains("refused"));
+    let mut ticks = Vec::new();
+    let mut timer = CycleTimer::new(now_ns() + period_ns, period_ns);
+    let mut expected = 0;
+    while !stop.load(Ordering::Relaxed) {
+        let tick = timer.wait();
+        ticks.push((
+            tick.scheduled_ns,
+            tick.lateness_ns(),
+            tick.index.saturating_sub(expected),
+        ));
+        expected = tick.index + 1;
+    }
+    Ok((ticks, refused))
+}
+
+fn per_10k(events: u64, cycles: u64) -> f64 {
+    if cycles == 0 {
+        f64::NAN
+    } else {
+        1e4 * events as f64 / cycles as f64
+    }
+}
+
+/// Runs the benchmark for `seconds` of scenario `scenario` (default: the embedded calm
+/// helix); prints a table and returns it as JSON.
+pub fn realtime(scenario: Option<&Path>, seconds: f64) -> Result<Value> {
+    if !(seconds.is_finite() && seconds > 0.0) {
+        bail!("--seconds = {seconds}: allowed is a positive number of seconds");
+    }
+    let (s, text, origin) = crate::run::load_scenario(scenario)?;
+    let mut doc: toml::Table = text
+        .parse()
+        .with_context(|| format!("{}: re-reading the scenario", origin.display()))?;
+    if let Some(run) = doc.get_mut("run").and_then(toml::Value::as_table_mut) {
+        run.insert("duration_s".into(), toml::Value::Float(seconds));
+    }
+    let dir = std::env::temp_dir().join(format!("quadrig-bench-realtime-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+    let file = dir.join("scenario.toml");
+    std::fs::write(&file, toml::to_string(&doc)?)
+        .with_context(|| format!("writing {}", file.display()))?;
+
+    let rt = &s.realtime;
+    let tolerance_ns = rt.start_tolerance_us * 1000;
+    let periods = [
+        s.rates.plant_period_ns(),
+        1_000_000_000 / u64::from(s.rates.inner_hz),
+        1_000_000_000 / u64::from(s.rates.outer_hz),
+    ];
+    let cores = [rt.plant_core, rt.inner_core, rt.outer_core];
+    let stop = Arc::new(AtomicBool::new(false));
+    let (load_before, ticks_before) = (load_average(), cpu_ticks());
+    let timers: Vec<_> = KINDS
+        .iter()
+        .zip(cores.iter().zip(periods))
+        .map(|(&kind, (&core, period))| {
+            let stop = Arc::clone(&stop);
+            let priority = rate_monotonic_priority(rt.fifo_priority, kind);
+            std::thread::Builder::new()
+                .name(format!("bare-timer-{}", kind.name()))
+                .spawn(move || bare_timer(core, priority, period, &stop))
+        })
+        .collect::<std::io::Result<_>>()
+        .context("starting the baseline timers")?;
+
+    let run = crate::run::run(&crate::run::RunOptions {
+        scenario: Some(file),
+        mode: Some(Mode::Realtime),
+        out: Some(dir.join("run")),
+        iox_prefix: None,
+        quiet: true,
+    });
+    stop.store(true, Ordering::Relaxed);
+    let ticks: Vec<(Ticks, bool)> = timers
+        .into_iter()
+        .map(|t| match t.join() {
+            Ok(r) => r,
+            Err(_) => bail!("a baseline timer thread panicked"),
+        })
+        .collect::<Result<_>>()?;
+    let (run_dir, ok) = run?;
+    if !ok {
+        bail!("the realtime rig run failed; see {}", run_dir.display());
+    }
+    let (load_after, ticks_after) = (load_average(), cpu_ticks());
+    let steal_percent = match (ticks_before, ticks_after) {
+        (Some((s0, t0)), Some((s1, t1))) if t1 > t0 => {
+            100.0 * s1.saturating_sub(s0) as f64 / (t1 - t0) as f64
+        }
+        _ => f64::NAN,
+    };
+    let summary: Summary = serde_json::from_str(
+        &std::fs::read_to_string(run_dir.join("summary.json"))
+            .with_context(|| format!("reading {}/summary.json", run_dir.display()))?,
+    )
+    .context("parsing the run's summary.json")?;
+    // the bare timers over the rig's own window: its grid from the epoch, for the duration
+    // (the rig's start-up, which the processes do not time, is left out of both)
+    let window = (
+        summary.epoch_ns,
+        summary.epoch_ns + (summary.duration_s * 1e9) as u64,
+    );
+    let counts: Vec<TimerCount> = ticks
+        .iter()
+        .map(|(t, _)| TimerCount::within(t, window.0, window.1, tolerance_ns))
+        .collect();
+
+    println!(
+        "{:<12} {:>9} {:>12} {:>9} {:>12} {:>14} {:>14}",
+        "process",
+        "rig cyc",
+        "rig late/10k",
+        "bare cyc",
+        "bare late/10k",
+        "rig skipped",
+        "bare max [us]"
+    );
+    let (mut rig_late, mut rig_cycles, mut bare_late, mut bare_cycles) = (0, 0, 0, 0);
+    let mut per_process = serde_json::Map::new();
+    for ((kind, c), (_, refused)) in KINDS.iter().zip(&counts).zip(&ticks) {
+        let Some(p) = summary.timing.get(*kind) else {
+            bail!("the run's summary has no timing for {}", kind.name());
+        };
+        rig_late += p.late_starts;
+        rig_cycles += p.cycles;
+        bare_late += c.late_starts;
+        bare_cycles += c.cycles;
+        let (r, b) = (
+            per_10k(p.late_starts, p.cycles),
+            per_10k(c.late_starts, c.cycles),
+        );
+        println!(
+            "{:<12} {:>9} {:>12.2} {:>9} {:>12.2} {:>14} {:>14.1}",
+            kind.name(),
+            p.cycles,
+            r,
+            c.cycles,
+            b,
+            p.skipped_cycles,
+            c.max_late_ns as f64 / 1000.0
+        );
+        per_process.insert(
+            kind.name().into(),
+            json!({
+                "rig_cycles": p.cycles,
+                "rig_late_starts": p.late_starts,
+                "rig_skipped_cycles": p.skipped_cycles,
+                "rig_late_starts_per_10k": r,
+                "baseline_cycles": c.cycles,
+                "baseline_late_starts": c.late_starts,
+                "baseline_skipped_cycles": c.skipped,
+                "baseline_late_starts_per_10k": b,
+                "baseline_max_late_us": c.max_late_ns as f64 / 1000.0,
+                "baseline_realtime_refused": refused,
+            }),
+        );
+    }
+    let (rig_rate, bare_rate) = (
+        per_10k(rig_late, rig_cycles),
+        per_10k(bare_late, bare_cycles),
+    );
+    println!(
+        "all: rig {rig_rate:.2} late starts per 10 000 cycles, bare timer {bare_rate:.2}; steal {steal_percent:.2} % of CPU time; load average {} -> {}",
+        load_before.map_or("?".into(), |l| format!("{l:.2}")),
+        load_after.map_or("?".into(), |l| format!("{l:.2}")),
+    );
+    Ok(json!({
+        "scenario": summary.scenario,
+        "seconds": seconds,
+        "start_tolerance_us": rt.start_tolerance_us,
+        "rig_late_starts_per_10k": rig_rate,
+        "baseline_late_starts_per_10k": bare_rate,
+        "processes": per_process,
+        "steal_percent": steal_percent,
+        "load_average_before": load_before,
+        "load_average_after": load_after,
+        "run_dir": run_dir,
+    }))
+}
