@@ -7,9 +7,13 @@ use rig::mixer::RotorGeometry;
 
 use crate::{Plant, PlantState, Result, Vehicle, Wind};
 
-/// The vehicle of `[vehicle]`.
+/// The vehicle the plant flies: `[vehicle]`, scaled by `[mismatch]` when the scenario has one
+/// (the controllers are told `[vehicle]`).
 pub fn params<O, I>(s: &Scenario<O, I>) -> Vehicle {
-    s.vehicle
+    match &s.mismatch {
+        Some(m) => m.apply(&s.vehicle),
+        None => s.vehicle,
+    }
 }
 
 /// Rotor geometry from `[vehicle]` (also the inner loop's allocation).

@@ -55,6 +55,10 @@ pub struct Scenario<O, I> {
     pub reference: ReferenceConfig,
     /// Harmonic wind forces (paper Table 3).
     pub wind: WindConfig,
+    /// Model error: the plant's vehicle differs from `[vehicle]`, which is what the
+    /// controllers are told; absent: the plant is `[vehicle]` exactly.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub mismatch: Option<ModelMismatch>,
     /// Failsafe thresholds for stale inputs.
     pub failsafe: FailsafeConfig,
     /// Outer (position) loop, typed by `outer_loop::config::OuterConfig`.
@@ -247,6 +251,33 @@ pub struct WindConfig {
     pub frequency_hz: [f64; 3],
     /// Phases `φ` \[rad\].
     pub phase_rad: [f64; 3],
+}
+
+/// `[mismatch]`: the plant's vehicle as scale factors of `[vehicle]` (what the controllers
+/// are told), each in [0.5, 2]. The plant's mass is `vehicle.mass_kg × mass_scale`, its inertia
+/// `vehicle.inertia_kg_m2 × inertia_scale` (each axis), its rotors' thrust coefficient
+/// `vehicle.thrust_coeff_n_s2 × thrust_coeff_scale`.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ModelMismatch {
+    /// Plant mass over `vehicle.mass_kg`.
+    pub mass_scale: f64,
+    /// Plant inertia over `vehicle.inertia_kg_m2`, every axis.
+    pub inertia_scale: f64,
+    /// Plant thrust coefficient over `vehicle.thrust_coeff_n_s2`.
+    pub thrust_coeff_scale: f64,
+}
+
+impl ModelMismatch {
+    /// The vehicle the plant flies: `told` scaled.
+    pub fn apply(&self, told: &Vehicle) -> Vehicle {
+        Vehicle {
+            mass_kg: told.mass_kg * self.mass_scale,
+            inertia_kg_m2: told.inertia_kg_m2.map(|j| j * self.inertia_scale),
+            thrust_coeff_n_s2: told.thrust_coeff_n_s2 * self.thrust_coeff_scale,
+            ..*told
+        }
+    }
 }
 
 /// `[supervision]`: a restart policy per process, and what losing the autopilot behind the
@@ -760,6 +791,15 @@ impl<O, I> Scenario<O, I> {
                 "a finite phase in rad",
             )?;
         }
+        if let Some(m) = &self.mismatch {
+            for (key, v) in [
+                ("mismatch.mass_scale", m.mass_scale),
+                ("mismatch.inertia_scale", m.inertia_scale),
+                ("mismatch.thrust_coeff_scale", m.thrust_coeff_scale),
+            ] {
+                finite_in(key, v, 0.5, 2.0, "[0.5, 2]")?;
+            }
+        }
         let sv = &self.supervision;
         if sv.plant.restart != Restart::Never {
             return Err(bad(
@@ -886,6 +926,43 @@ fault = "nan-output"
         let plant = Injector::for_process(&s.inject, ProcessKind::Plant);
         assert!(plant.nan_output(9) && !plant.nan_output(7));
         assert_eq!(plant.overrun_ns(7), 0);
+    }
+
+    #[test]
+    fn a_model_mismatch_scales_the_plants_vehicle_only_and_is_range_checked() {
+        // GIVEN [mismatch] with a 20 % heavier, 10 % stiffer-to-turn vehicle and 5 % weaker rotors
+        let s =
+            with("[mismatch]\nmass_scale = 1.2\ninertia_scale = 1.1\nthrust_coeff_scale = 0.95")
+                .unwrap();
+        let m = s.mismatch.unwrap();
+        let plant = m.apply(&s.vehicle);
+        // THEN the plant's vehicle is scaled and everything else kept
+        assert_eq!(plant.mass_kg, s.vehicle.mass_kg * 1.2);
+        for a in 0..3 {
+            assert_eq!(plant.inertia_kg_m2[a], s.vehicle.inertia_kg_m2[a] * 1.1);
+        }
+        assert_eq!(plant.thrust_coeff_n_s2, s.vehicle.thrust_coeff_n_s2 * 0.95);
+        assert_eq!(plant.arm_length_m, s.vehicle.arm_length_m);
+        assert_eq!(plant.max_rotor_speed_rad_s, s.vehicle.max_rotor_speed_rad_s);
+        // AND a scale outside [0.5, 2] (or not a number) is refused, naming its key
+        for (text, key) in [
+            (
+                "mass_scale = 2.5\ninertia_scale = 1.0\nthrust_coeff_scale = 1.0",
+                "mismatch.mass_scale",
+            ),
+            (
+                "mass_scale = 1.0\ninertia_scale = 0.4\nthrust_coeff_scale = 1.0",
+                "mismatch.inertia_scale",
+            ),
+            (
+                "mass_scale = 1.0\ninertia_scale = 1.0\nthrust_coeff_scale = nan",
+                "mismatch.thrust_coeff_scale",
+            ),
+        ] {
+            assert_eq!(with(&format!("[mismatch]\n{text}")).unwrap_err(), key);
+        }
+        // AND without [mismatch] there is none
+        assert!(with("").unwrap().mismatch.is_none());
     }
 
     #[test]

@@ -32,8 +32,11 @@ pub struct Demand {
 
 /// The demand of `s` sampled at the outer-loop rate over the whole run.
 pub fn demand(s: &FullScenario) -> Demand {
-    let m = s.vehicle.mass_kg;
-    let g = s.vehicle.gravity_m_s2;
+    // the vehicle that flies: `[vehicle]` under `[mismatch]` (its rotors give the outer loop's
+    // commands scaled by the thrust-coefficient error)
+    let v = plant::scenario::params(s);
+    let m = v.mass_kg;
+    let g = v.gravity_m_s2;
     let w = &s.wind;
     let dt = 1.0 / f64::from(s.rates.outer_hz);
     let n = (s.run.duration_s / dt).ceil() as usize;
@@ -42,10 +45,7 @@ pub fn demand(s: &FullScenario) -> Demand {
         max_thrust_n: (f64::NEG_INFINITY, 0.0),
         min_thrust_n: (f64::INFINITY, 0.0),
         tilt_limit_deg: s.outer.tilt_limit_deg,
-        thrust_range_n: (
-            s.vehicle.min_thrust_n(),
-            s.outer.max_thrust_n(s.vehicle.max_thrust_n()),
-        ),
+        thrust_range_n: (v.min_thrust_n(), s.outer.max_thrust_n(v.max_thrust_n())),
     };
     for k in 0..=n {
         let t = (k as f64 * dt).min(s.run.duration_s);

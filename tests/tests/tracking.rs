@@ -7,7 +7,7 @@
 
 use std::time::Duration;
 
-use e2e::{num, repo_root, run_experiment, run_scenario, scenario, scratch, summary};
+use e2e::{num, repo_root, run_experiment, run_scenario, s, scenario, scratch, summary};
 
 const WATCHDOG: Duration = Duration::from_secs(1200);
 
@@ -98,4 +98,35 @@ fn tuned_psmc_lqr_flies_the_figure_eight_in_wind() {
         let e = num(&s, &format!("/tracking/mae_after_5s_m/{axis}"));
         assert!(e < 0.02, "MAE after 5 s on {axis}: {e} m");
     }
+}
+
+#[test]
+fn the_offset_free_mpc_flies_a_vehicle_heavier_than_it_is_told() {
+    // GIVEN the helix in wind flown by a plant 20 % heavier than the controllers' model
+    let dir = scratch("tracking-heavy");
+    let after_5s = |edits: &[(&str, Option<toml::Value>)], run_name: &str| {
+        let text = scenario("helix-wind-heavy.toml", edits);
+        let (r, run) = run_scenario(&dir, run_name, &text, &[], WATCHDOG);
+        assert!(r.output.status.success(), "{}", r.stderr());
+        let s = summary(&run);
+        ["x", "y", "z"].map(|a| num(&s, &format!("/tracking/mae_after_5s_m/{a}")))
+    };
+    // WHEN tuned PSMC–LQR flies it, and the PD baseline for contrast
+    let psmc = after_5s(&[], "heavy-psmc");
+    let pd = after_5s(
+        &[("outer.controller", s("pd")), ("inner.controller", s("pd"))],
+        "heavy-pd",
+    );
+    println!("after 5 s: PSMC-LQR {psmc:?} m, PD {pd:?} m");
+    // THEN the disturbance observer takes the missing weight as a force and the MPC tracks
+    // within 1 cm per axis after the transient (measured 2.9 / 2.1 / 3.3 mm), while PD sags
+    // by the weight it does not know of (measured 0.33 m in z)
+    for (a, e) in psmc.iter().enumerate() {
+        assert!(*e < 0.01, "PSMC-LQR MAE after 5 s, axis {a}: {e} m");
+    }
+    assert!(
+        pd[2] > 0.1,
+        "PD's z error {} m: is the mismatch applied?",
+        pd[2]
+    );
 }
