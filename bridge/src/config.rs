@@ -56,7 +56,7 @@ pub enum Transport {
     },
     /// UDP: bind locally; send to `peer` if given, else to whoever sent last.
     Udp {
-        /// Local address, e.g. `0.0.0.0:14540`.
+        /// Local address, e.g. `127.0.0.1:14540` (`0.0.0.0:14540`: every interface).
         bind: String,
         /// Remote address, e.g. `127.0.0.1:14580`.
         #[serde(default)]
@@ -254,9 +254,10 @@ impl Default for SimConfig {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct OffboardConfig {
-    /// Transport; absent: `px4-inner` binds `0.0.0.0:14540 + instance` and sends to
-    /// `127.0.0.1:14580 + instance`; `offboard` binds `0.0.0.0:14580 + instance` and sends to
-    /// `127.0.0.1:14540 + instance`.
+    /// Transport; absent: `px4-inner` binds `127.0.0.1:14540 + instance` and sends to
+    /// `127.0.0.1:14580 + instance`; `offboard` binds `127.0.0.1:14580 + instance` and sends to
+    /// `127.0.0.1:14540 + instance` (loopback: another interface only when the scenario names
+    /// it).
     pub link: Option<Transport>,
     /// Setpoint stream rate \[Hz\], [2, 1000] (PX4 needs ≥ 2 Hz before and during OFFBOARD).
     pub setpoint_rate_hz: u32,
@@ -315,7 +316,7 @@ impl Default for OffboardConfig {
 pub struct TelemetryConfig {
     /// Send telemetry at all (default `false`).
     pub enabled: bool,
-    /// Transport; absent: UDP from `0.0.0.0:0` to `127.0.0.1:14550` (QGroundControl's port).
+    /// Transport; absent: UDP from `127.0.0.1:0` to `127.0.0.1:14550` (QGroundControl's port).
     pub link: Option<Transport>,
     /// ATTITUDE / ATTITUDE_QUATERNION / LOCAL_POSITION_NED / GLOBAL_POSITION_INT rate \[Hz\],
     /// [1, 100]; HEARTBEAT, SYS_STATUS, EXTENDED_SYS_STATE and HOME_POSITION go at 1 Hz.
@@ -753,20 +754,49 @@ impl BridgeConfig {
         let n = u32::from(self.instance);
         self.offboard.link.clone().unwrap_or(match self.mode {
             BridgeMode::Offboard => Transport::Udp {
-                bind: format!("0.0.0.0:{}", 14580 + n),
+                bind: format!("127.0.0.1:{}", 14580 + n),
                 peer: Some(format!("127.0.0.1:{}", 14540 + n)),
             },
             _ => Transport::Udp {
-                bind: format!("0.0.0.0:{}", 14540 + n),
+                bind: format!("127.0.0.1:{}", 14540 + n),
                 peer: Some(format!("127.0.0.1:{}", 14580 + n)),
             },
         })
     }
 
+    /// One line saying where a link listens or connects (`rig run` prints it).
+    pub fn describe(name: &str, t: &Transport) -> String {
+        match t {
+            Transport::TcpServer { bind } => format!("{name}: listens on tcp {bind}"),
+            Transport::TcpClient { address } => format!("{name}: connects to tcp {address}"),
+            Transport::Udp { bind, peer } => match peer {
+                Some(p) => format!("{name}: listens on udp {bind}, sends to {p}"),
+                None => format!("{name}: listens on udp {bind}, answers the last sender"),
+            },
+            Transport::Serial { device, baud } => format!("{name}: serial {device} at {baud} baud"),
+        }
+    }
+
+    /// Every link this configuration opens, by name (`sim`, `offboard`, `telemetry`), with the
+    /// defaults filled in: what the rig listens on (`rig run` prints it).
+    pub fn links(&self) -> Vec<(&'static str, Transport)> {
+        let mut out = Vec::new();
+        if self.mode != BridgeMode::Offboard {
+            out.push(("sim", self.sim_transport()));
+        }
+        if self.mode != BridgeMode::Px4Sim {
+            out.push(("offboard", self.offboard_transport()));
+        }
+        if self.telemetry.enabled {
+            out.push(("telemetry", self.telemetry_transport()));
+        }
+        out
+    }
+
     /// The telemetry link's transport, with the default filled in.
     pub fn telemetry_transport(&self) -> Transport {
         self.telemetry.link.clone().unwrap_or(Transport::Udp {
-            bind: "0.0.0.0:0".into(),
+            bind: "127.0.0.1:0".into(),
             peer: Some("127.0.0.1:14550".into()),
         })
     }
@@ -827,10 +857,30 @@ mod tests {
         assert_eq!(
             c.offboard_transport(),
             Transport::Udp {
-                bind: "0.0.0.0:14542".into(),
+                bind: "127.0.0.1:14542".into(),
                 peer: Some("127.0.0.1:14582".into())
             }
         );
+    }
+
+    #[test]
+    fn the_default_links_listen_on_loopback_only() {
+        // GIVEN every mode's defaults (instance 7: ports no other test uses), telemetry on
+        for mode in ["px4-sim", "px4-inner", "offboard"] {
+            let c = BridgeConfig::from_toml_str(&format!(
+                "mode = \"{mode}\"\ninstance = 7\n[telemetry]\nenabled = true"
+            ))
+            .unwrap();
+            let links = c.links();
+            assert!(!links.is_empty());
+            for (name, t) in links {
+                // WHEN the link is opened as the bridge opens it
+                let conn = crate::transport::MavConn::open(name, &t, 1, 1).unwrap();
+                // THEN its socket is bound to a loopback address
+                let addr = conn.local_addr().expect("a bound socket");
+                assert!(addr.ip().is_loopback(), "{mode} {name}: {addr}");
+            }
+        }
     }
 
     #[test]

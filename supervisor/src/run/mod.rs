@@ -131,6 +131,14 @@ pub fn run(opts: &RunOptions) -> Result<(PathBuf, bool)> {
             // Again with the run's mode (`--mode` may differ from the scenario's).
             cfg.validate_in(&scenario, mode)
                 .map_err(|e| anyhow!("{}: {e} (with --mode {})", origin.display(), mode.name()))?;
+            if !opts.quiet {
+                for (name, t) in cfg.links() {
+                    println!(
+                        "bridge {}",
+                        bridge::config::BridgeConfig::describe(name, &t)
+                    );
+                }
+            }
             Some(cfg.mode)
         }
         None => None,
