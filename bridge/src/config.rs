@@ -54,13 +54,16 @@ pub enum Transport {
         /// Address to connect to.
         address: String,
     },
-    /// UDP: bind locally; send to `peer` if given, else to whoever sent last.
+    /// UDP: bind locally; send to `peer` if given, else to the sender it accepted.
     Udp {
         /// Local address, e.g. `127.0.0.1:14540` (`0.0.0.0:14540`: every interface).
         bind: String,
         /// Remote address, e.g. `127.0.0.1:14580`.
         #[serde(default)]
         peer: Option<String>,
+        /// Whose datagrams are read (see [`Senders`]). Absent: `"pinned"`.
+        #[serde(default)]
+        senders: Senders,
     },
     /// A serial device (raw 8N1).
     Serial {
@@ -69,6 +72,19 @@ pub enum Transport {
         /// Baud rate, one of the POSIX rates 9600 … 3000000.
         baud: u32,
     },
+}
+
+/// Whose datagrams a UDP link reads.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Senders {
+    /// One sender: the configured `peer`, or else the first that is heard; datagrams from
+    /// any other address are dropped and counted (`LinkStats::foreign_datagrams`). A learned
+    /// sender silent for [`crate::transport::PIN_RELEASE`] gives its place to the next.
+    #[default]
+    Pinned,
+    /// Every sender (several clients on one link); replies go to `peer`, or else to the last.
+    Any,
 }
 
 /// Rotor speed law from PX4's normalised motor output `u ∈ [0, 1]`.
@@ -396,7 +412,7 @@ fn check_transport(key: &str, t: &Transport) -> std::result::Result<(), ConfigEr
         Transport::TcpClient { address } if !addr_ok(address) => {
             Err(bad(&format!("{key}.address"), address, "host:port"))
         }
-        Transport::Udp { bind, peer } => {
+        Transport::Udp { bind, peer, .. } => {
             if !addr_ok(bind) {
                 return Err(bad(&format!("{key}.bind"), bind, "host:port"));
             }
@@ -756,10 +772,12 @@ impl BridgeConfig {
             BridgeMode::Offboard => Transport::Udp {
                 bind: format!("127.0.0.1:{}", 14580 + n),
                 peer: Some(format!("127.0.0.1:{}", 14540 + n)),
+                senders: Senders::Pinned,
             },
             _ => Transport::Udp {
                 bind: format!("127.0.0.1:{}", 14540 + n),
                 peer: Some(format!("127.0.0.1:{}", 14580 + n)),
+                senders: Senders::Pinned,
             },
         })
     }
@@ -769,7 +787,7 @@ impl BridgeConfig {
         match t {
             Transport::TcpServer { bind } => format!("{name}: listens on tcp {bind}"),
             Transport::TcpClient { address } => format!("{name}: connects to tcp {address}"),
-            Transport::Udp { bind, peer } => match peer {
+            Transport::Udp { bind, peer, .. } => match peer {
                 Some(p) => format!("{name}: listens on udp {bind}, sends to {p}"),
                 None => format!("{name}: listens on udp {bind}, answers the last sender"),
             },
@@ -798,6 +816,7 @@ impl BridgeConfig {
         self.telemetry.link.clone().unwrap_or(Transport::Udp {
             bind: "127.0.0.1:0".into(),
             peer: Some("127.0.0.1:14550".into()),
+            senders: Senders::Pinned,
         })
     }
 }
@@ -858,7 +877,8 @@ mod tests {
             c.offboard_transport(),
             Transport::Udp {
                 bind: "127.0.0.1:14542".into(),
-                peer: Some("127.0.0.1:14582".into())
+                peer: Some("127.0.0.1:14582".into()),
+                senders: Senders::Pinned,
             }
         );
     }

@@ -47,6 +47,8 @@ pub struct LinkStats {
     pub clamped_values: u64,
     /// Peers that connected (TCP) or were first heard from (UDP).
     pub connects: u64,
+    /// UDP datagrams from an address other than the pinned sender's (dropped unread).
+    pub foreign_datagrams: u64,
     /// Peers lost (closed, reset, timed out).
     pub disconnects: u64,
     /// Sends that failed (the link is then treated as down).

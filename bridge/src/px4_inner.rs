@@ -649,6 +649,7 @@ mod tests {
         let transport = Transport::Udp {
             bind: "127.0.0.1:0".into(),
             peer: Some(px4.local_addr().unwrap().to_string()),
+            senders: crate::config::Senders::Pinned,
         };
         const MS: u64 = 1_000_000;
         let mut c = Px4Client::with_transport(&cfg, &transport, map(), 100 * MS, MS).unwrap();

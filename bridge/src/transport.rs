@@ -15,7 +15,7 @@ use std::time::{Duration, Instant};
 
 use mavlink::dialects::common::MavMessage;
 
-use crate::config::Transport;
+use crate::config::{Senders, Transport};
 use crate::error::{BridgeError, Result, io};
 use crate::link::{Encoder, FrameParser, LinkStats, Received};
 
@@ -120,6 +120,10 @@ enum Conn {
         socket: UdpSocket,
         peer: Option<SocketAddr>,
         fixed_peer: bool,
+        senders: Senders,
+        /// When the accepted sender was last heard (a learned pin is released after
+        /// [`PIN_RELEASE`] of silence).
+        last_heard: Option<Instant>,
     },
     Serial {
         device: String,
@@ -130,6 +134,10 @@ enum Conn {
 }
 
 const RETRY: Duration = Duration::from_millis(500);
+
+/// How long a learned, pinned UDP sender may stay silent before another may take its place
+/// (a client that restarts on a new port gets back in; PX4 and MAVSDK send at ≥ 1 Hz).
+pub const PIN_RELEASE: Duration = Duration::from_secs(3);
 
 /// One MAVLink link: transport + parser + encoder + statistics.
 #[derive(Debug)]
@@ -169,7 +177,11 @@ impl MavConn {
                 stream: None,
                 next_try: Instant::now(),
             },
-            Transport::Udp { bind, peer } => {
+            Transport::Udp {
+                bind,
+                peer,
+                senders,
+            } => {
                 let socket = UdpSocket::bind(resolve(bind)?)
                     .map_err(io(format!("{name}: binding {bind}")))?;
                 socket
@@ -183,6 +195,8 @@ impl MavConn {
                     socket,
                     fixed_peer: peer.is_some(),
                     peer,
+                    senders: *senders,
+                    last_heard: None,
                 }
             }
             Transport::Serial { device, baud } => Conn::Serial {
@@ -337,12 +351,32 @@ impl MavConn {
                     socket,
                     peer,
                     fixed_peer,
+                    senders,
+                    last_heard,
                 } => match socket.recv_from(&mut buf) {
                     Ok((n, from)) => {
+                        let now = Instant::now();
+                        let pinned = *senders == Senders::Pinned;
+                        let released = !*fixed_peer
+                            && last_heard.is_none_or(|t| now.duration_since(t) > PIN_RELEASE);
+                        if pinned && peer.is_some_and(|p| p != from) && !released {
+                            // another sender while one is accepted: dropped, counted, the
+                            // first of them named in the log
+                            if self.stats.foreign_datagrams == 0 {
+                                eprintln!(
+                                    "bridge: {}: datagrams from {from} dropped (the link is pinned to {})",
+                                    self.name,
+                                    peer.map_or_else(String::new, |p| p.to_string())
+                                );
+                            }
+                            self.stats.foreign_datagrams += 1;
+                            continue;
+                        }
                         if !*fixed_peer && *peer != Some(from) {
                             *peer = Some(from);
                             self.stats.connects += 1;
                         }
+                        *last_heard = Some(now);
                         self.parser.push(&buf[..n], &mut self.stats);
                         while let Some(m) = self.parser.next(&mut self.stats) {
                             self.queue.push_back(m);
@@ -502,4 +536,62 @@ fn write_all_nb<W: Write + AsRawFd>(w: &mut W, mut bytes: &[u8]) -> std::io::Res
         }
     }
     Ok(())
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
+mod tests {
+    use super::*;
+    use mavlink::dialects::common::{HEARTBEAT_DATA, MavAutopilot, MavModeFlag, MavState, MavType};
+
+    fn heartbeat() -> MavMessage {
+        MavMessage::HEARTBEAT(HEARTBEAT_DATA {
+            custom_mode: 0,
+            mavtype: MavType::MAV_TYPE_GCS,
+            autopilot: MavAutopilot::MAV_AUTOPILOT_INVALID,
+            base_mode: MavModeFlag::empty(),
+            system_status: MavState::MAV_STATE_ACTIVE,
+            mavlink_version: 3,
+        })
+    }
+
+    /// A UDP link on loopback with `senders`, and two clients that each send one heartbeat.
+    fn two_senders(senders: Senders) -> (MavConn, usize) {
+        let transport = Transport::Udp {
+            bind: "127.0.0.1:0".into(),
+            peer: None,
+            senders,
+        };
+        let mut link = MavConn::open("test", &transport, 1, 1).unwrap();
+        let to = link.local_addr().unwrap();
+        let mut enc = Encoder::new(255, 190);
+        let first = UdpSocket::bind("127.0.0.1:0").unwrap();
+        let second = UdpSocket::bind("127.0.0.1:0").unwrap();
+        let mut got = 0;
+        for sock in [&first, &second, &first, &second] {
+            sock.send_to(&enc.encode(&heartbeat()), to).unwrap();
+            if link.recv(Duration::from_millis(200)).is_some() {
+                got += 1;
+            }
+        }
+        (link, got)
+    }
+
+    #[test]
+    fn a_pinned_udp_link_reads_only_its_first_sender_and_counts_the_rest() {
+        // GIVEN a link with no configured peer, pinned (the default)
+        // WHEN two clients send in turn
+        let (link, got) = two_senders(Senders::default());
+        // THEN only the first client's two frames are read; the other's are dropped and counted
+        assert_eq!(got, 2);
+        assert_eq!(link.stats.foreign_datagrams, 2);
+        assert_eq!(link.stats.connects, 1);
+    }
+
+    #[test]
+    fn a_link_open_to_any_sender_reads_both() {
+        let (link, got) = two_senders(Senders::Any);
+        assert_eq!(got, 4);
+        assert_eq!(link.stats.foreign_datagrams, 0);
+    }
 }

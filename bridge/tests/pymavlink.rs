@@ -681,6 +681,7 @@ fn offboard_client_bad_input_is_counted_and_answered() {
         &Transport::Udp {
             bind: "127.0.0.1:0".into(),
             peer: Some(format!("127.0.0.1:{listen}")),
+            senders: bridge::config::Senders::Pinned,
         },
         bridge::vehicle::ThrustMap {
             min_thrust_n: 0.0,
