@@ -304,6 +304,12 @@ pub struct OffboardConfig {
     /// `px4-inner`: stream SET_ATTITUDE_TARGET for this long before asking PX4 to arm and to
     /// switch to OFFBOARD \[ms\], [500, 60000] (PX4 refuses OFFBOARD without a stream).
     pub stream_before_switch_ms: u64,
+    /// `offboard`: may the client arm, disarm and change the flight mode (default `true`)?
+    /// `false`, for benches where the client should only stream setpoints: the rig starts
+    /// armed in OFFBOARD, ARM_DISARM and DO_SET_MODE are answered DENIED (counted as
+    /// `locked_commands`), and a setpoint stream that stops holds level at hover thrust
+    /// until it resumes instead of switching to HOLD.
+    pub client_arming: bool,
 }
 
 impl Default for OffboardConfig {
@@ -321,6 +327,7 @@ impl Default for OffboardConfig {
             connect_timeout_ms: 120_000,
             link_timeout_ms: 3000,
             stream_before_switch_ms: 1000,
+            client_arming: true,
         }
     }
 }

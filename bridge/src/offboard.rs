@@ -75,12 +75,19 @@ impl OffboardLink {
         )?;
         Ok(Self {
             conn,
-            vehicle: Vehicle::new(
-                o.vehicle_system_id,
-                o.vehicle_component_id,
-                map,
-                o.setpoint_timeout_ms * 1_000_000,
-            ),
+            vehicle: {
+                let v = Vehicle::new(
+                    o.vehicle_system_id,
+                    o.vehicle_component_id,
+                    map,
+                    o.setpoint_timeout_ms * 1_000_000,
+                );
+                if o.client_arming {
+                    v
+                } else {
+                    v.locked_in_offboard()
+                }
+            },
             stream: TelemetryStream::new(
                 f64::from(o.telemetry_rate_hz),
                 o.heartbeat_rate_hz,

@@ -377,6 +377,9 @@ pub struct VehicleCounters {
     pub invalid_position_targets: u64,
     /// Offboard losses (armed in OFFBOARD → HOLD for want of targets).
     pub offboard_losses: u64,
+    /// ARM_DISARM and DO_SET_MODE refused because the client may not arm
+    /// (`offboard.client_arming = false`).
+    pub locked_commands: u64,
     /// Commands answered UNSUPPORTED, by MAV_CMD id.
     pub unsupported_by_id: std::collections::BTreeMap<u32, u64>,
 }
@@ -390,6 +393,8 @@ pub struct Vehicle {
     setpoint_timeout_ns: u64,
     armed: bool,
     mode: FlightMode,
+    /// Arming and modes are the rig's, not the client's (`offboard.client_arming = false`).
+    locked: bool,
     target: Option<AttitudeTarget>,
     newest: Option<Target>,
     /// Counters.
@@ -407,10 +412,21 @@ impl Vehicle {
             setpoint_timeout_ns,
             armed: false,
             mode: FlightMode::Manual,
+            locked: false,
             target: None,
             newest: None,
             counters: VehicleCounters::default(),
         }
+    }
+
+    /// The vehicle for a client that may only stream setpoints: armed in OFFBOARD from the
+    /// start, refusing ARM_DISARM and DO_SET_MODE, never leaving OFFBOARD (a stale stream is
+    /// published as [`Output::Hold`] until it resumes).
+    pub fn locked_in_offboard(mut self) -> Self {
+        self.armed = true;
+        self.mode = FlightMode::Offboard;
+        self.locked = true;
+        self
     }
 
     /// Armed?
@@ -551,6 +567,15 @@ impl Vehicle {
     fn command(&mut self, cmd: MavCmd, p1: f32, p2: f32, p3: f32, now_ns: u64) -> MavResult {
         self.counters.commands += 1;
         let result = match cmd {
+            MavCmd::MAV_CMD_COMPONENT_ARM_DISARM | MavCmd::MAV_CMD_DO_SET_MODE if self.locked => {
+                self.counters.locked_commands += 1;
+                if self.counters.locked_commands == 1 {
+                    eprintln!(
+                        "bridge: offboard: {cmd:?} refused: arming and modes are the rig's (offboard.client_arming = false)"
+                    );
+                }
+                MavResult::MAV_RESULT_DENIED
+            }
             MavCmd::MAV_CMD_COMPONENT_ARM_DISARM => {
                 if p1 == 1.0 {
                     if !self.armed {
@@ -638,6 +663,13 @@ impl Vehicle {
 
     /// Advances the state machine to `now_ns` (offboard loss) and says what to publish.
     pub fn update(&mut self, now_ns: u64) -> Output {
+        if self.locked {
+            return match self.newest {
+                Some(Target::Attitude(t)) if self.fresh(now_ns) => Output::Target(t),
+                Some(Target::Position(t)) if self.fresh(now_ns) => Output::Position(t),
+                _ => Output::Hold,
+            };
+        }
         if self.armed && self.mode == FlightMode::Offboard && !self.fresh(now_ns) {
             self.counters.offboard_losses += 1;
             eprintln!("bridge: offboard: no setpoint within the timeout: offboard loss, HOLD");
@@ -723,6 +755,38 @@ mod tests {
     }
 
     const LEVEL_NORTH: [f32; 4] = [1.0, 0.0, 0.0, 0.0];
+
+    #[test]
+    fn a_locked_vehicle_flies_the_stream_and_refuses_arming_and_modes() {
+        let (mut v, mut s) = (vehicle().locked_in_offboard(), LinkStats::default());
+        // GIVEN a vehicle the client may not arm: armed in OFFBOARD from the start, holding
+        // level until a setpoint arrives
+        assert!(v.armed());
+        assert_eq!(v.mode(), FlightMode::Offboard);
+        assert_eq!(v.update(0), Output::Hold);
+        // WHEN the client disarms, or switches to MANUAL: DENIED, counted, nothing changes
+        for c in [
+            cmd(MavCmd::MAV_CMD_COMPONENT_ARM_DISARM, 0.0, 0.0, 0.0),
+            cmd(MavCmd::MAV_CMD_DO_SET_MODE, 1.0, 1.0, 0.0),
+        ] {
+            assert_eq!(
+                result(v.handle(&c, MS, &mut s)).1,
+                MavResult::MAV_RESULT_DENIED
+            );
+        }
+        assert_eq!(v.counters.locked_commands, 2);
+        assert!(v.armed());
+        assert_eq!(v.mode(), FlightMode::Offboard);
+        // THEN its setpoints are flown at once, a stream that stops holds level without
+        // leaving OFFBOARD, and one that resumes is flown again
+        v.handle(&target(LEVEL_NORTH, 0.5, 7), 10 * MS, &mut s);
+        assert!(matches!(v.update(11 * MS), Output::Target(_)));
+        assert_eq!(v.update(1011 * MS), Output::Hold);
+        assert_eq!(v.mode(), FlightMode::Offboard);
+        assert_eq!(v.counters.offboard_losses, 0);
+        v.handle(&target(LEVEL_NORTH, 0.5, 7), 1500 * MS, &mut s);
+        assert!(matches!(v.update(1501 * MS), Output::Target(_)));
+    }
 
     #[test]
     fn arm_offboard_fly_then_loss_holds() {
