@@ -648,9 +648,9 @@ impl Mpc {
         out
     }
 
-    /// Keeps (`true`, the default) or drops Clarabel's solver between steps (module docs of
-    /// [`SolverCache`]); `false` builds a new one at every solve, the cold path the controller
-    /// bench compares against.
+    /// Keeps (`true`, the default) or drops Clarabel's solver between steps (the module docs,
+    /// "QP"); `false` builds a new one at every solve, the cold path the controller bench
+    /// compares against.
     pub fn set_solver_reuse(&mut self, reuse: bool) {
         self.reuse_solver = reuse;
         self.solver = SolverCache::default();
