@@ -46,9 +46,10 @@
 //! cos(tilt_d)`, the vertical thrust as planned delivered at a tilt `tilt_d` ([`ThrustLaw`]):
 //! - the paper's inputs: at the commanded tilt (the rescale above);
 //! - specific-thrust inputs: at the tilt the attitude will have on average over the coming
-//!   period, predicted with the MPC's lag model (`z_{k+1} = normalise(z_k + (1 − e^{−Δt/τ})
-//!   (z_cmd − z_k))`, `tilt_d` that of `normalise(z_k + z_{k+1})`) — that MPC's model has the
-//!   vertical specific thrust delivered at once while the direction turns. At the commanded
+//!   period, predicted with a first-order lag of the MPC's time constant τ
+//!   (`z_{k+1} = normalise(z_k + (1 − e^{−Δt/τ}) (z_cmd − z_k))`, `tilt_d` that of
+//!   `normalise(z_k + z_{k+1})`) — that MPC's model has the vertical specific thrust
+//!   delivered at once while the direction turns. At the commanded
 //!   tilt, the vehicle starting level from 5 m off the helix climbed 0.19 m in 0.5 s: the
 //!   thrust for 65° was there before the tilt.
 //!
@@ -250,6 +251,21 @@ pub enum ThrustLaw {
     },
 }
 
+impl ThrustLaw {
+    /// The law an MPC configured as `cfg` and run at period `dt_s` needs: predicted tilt for
+    /// specific-thrust inputs, commanded tilt for the paper's.
+    pub fn for_mpc(cfg: &MpcConfig, dt_s: f64) -> Self {
+        match cfg.inputs {
+            None | Some(MpcInputs::ThrustDirection) => Self::CommandedTilt,
+            Some(MpcInputs::SpecificThrust) => Self::PredictedTilt {
+                follow: cfg
+                    .attitude_time_constant_s
+                    .map_or(1.0, |tau| 1.0 - (-dt_s / tau).exp()),
+            },
+        }
+    }
+}
+
 /// The command the controller sends for inputs `u` = [ux, uy, U1] computed at `cos_tilt`
 /// with the body z axis at `body_z`: tilt clamp, vertical-thrust preserving rescale by
 /// `law`, thrust clamp (module docs). Returns the commanded body z axis and thrust.
@@ -346,17 +362,9 @@ impl PsmcController {
         limits: ThrustLimits,
         dt_s: f64,
     ) -> Self {
-        let thrust_law = match mpc_cfg.inputs {
-            None | Some(MpcInputs::ThrustDirection) => ThrustLaw::CommandedTilt,
-            Some(MpcInputs::SpecificThrust) => ThrustLaw::PredictedTilt {
-                follow: mpc_cfg
-                    .attitude_time_constant_s
-                    .map_or(1.0, |tau| 1.0 - (-dt_s / tau).exp()),
-            },
-        };
         Self {
             mpc: Mpc::new(mpc_cfg, model, limits.tilt_limit_rad, dt_s),
-            thrust_law,
+            thrust_law: ThrustLaw::for_mpc(mpc_cfg, dt_s),
             compensator: pso.map(Compensator::new),
             observer: observer.map(|o| DisturbanceObserver::new(o.time_constant_s, o.limit_m_s2)),
             model: *model,

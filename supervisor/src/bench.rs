@@ -186,12 +186,7 @@ fn pso_alone(
     };
     let mpc = outer.mpc.as_ref();
     let tau = mpc.and_then(|m| m.attitude_time_constant_s);
-    let thrust_law = match mpc.and_then(|m| m.inputs) {
-        Some(outer_loop::config::MpcInputs::SpecificThrust) => ThrustLaw::PredictedTilt {
-            follow: tau.map_or(1.0, |t| 1.0 - (-dt / t).exp()),
-        },
-        _ => ThrustLaw::CommandedTilt,
-    };
+    let thrust_law = mpc.map_or(ThrustLaw::CommandedTilt, |m| ThrustLaw::for_mpc(m, dt));
     let plan = vec![[0.02, -0.01, hover]; rollout.steps];
     let reference =
         vec![ReferenceSample::hold(Vector3::new(0.0, 0.0, 1.0), 0.0); rollout.steps + 1];
