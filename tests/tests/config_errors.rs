@@ -16,9 +16,24 @@ fn check(text: &str, name: &str) -> (bool, String) {
 
 #[test]
 fn the_shipped_scenarios_are_valid() {
-    for name in ["helix-calm.toml", "helix-wind.toml"] {
-        let (ok, err) = check(&scenario(name, &[]), name.trim_end_matches(".toml"));
-        assert!(ok, "{name}: {err}");
+    // every scenario in configs/, checked where it lies (`params` and relative paths resolve
+    // against its folder)
+    let dir = e2e::repo_root().join("configs");
+    let mut names: Vec<_> = std::fs::read_dir(&dir)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.extension().is_some_and(|x| x == "toml"))
+        .collect();
+    names.sort();
+    assert!(names.len() >= 6, "{names:?}");
+    for file in names {
+        let r = rig(&["check", file.to_str().unwrap()], Duration::from_secs(30));
+        assert!(
+            r.output.status.success(),
+            "{}: {}",
+            file.display(),
+            r.stderr()
+        );
     }
 }
 
