@@ -146,7 +146,7 @@ pub struct MpcConfig {
     pub inputs: Option<MpcInputs>,
 }
 
-/// The MPC's input variables (module docs of [`crate::mpc`], "Inputs").
+/// The MPC's input variables (module docs of [`crate::mpc`], "Specific-thrust inputs").
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum MpcInputs {
