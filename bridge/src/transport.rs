@@ -4,8 +4,9 @@
 //! rust-mavlink's `tcpin:` serves one client, never reconnects and leaves Nagle on (23 lockstep
 //! steps/s measured here), so sockets are owned here: non-blocking, `TCP_NODELAY`, waited on
 //! with `poll(2)`. A TCP server replaces a lost client with the next one; a TCP client and a
-//! serial port reopen after a loss; UDP learns its peer from the last datagram unless one is
-//! configured.
+//! serial port reopen after a loss; UDP reads one sender — the configured peer, or else the
+//! first heard, until it falls silent for [`PIN_RELEASE`] — and drops and counts the others
+//! (`senders = "any"`: every sender, replies to the peer or the last).
 
 use std::collections::VecDeque;
 use std::io::{ErrorKind, Read, Write};
