@@ -401,6 +401,26 @@ fn rust_active(plan: &[[f64; 3]], nu: usize, inputs: MpcInputs) -> Vec<&'static 
     out
 }
 
+/// Clarabel's first input and objective against the ECOS `reference` of case `name`, within
+/// [`U_REL_TOL`] and [`J_REL_TOL`].
+fn assert_matches_ecos(name: &str, sol: &outer_loop::mpc::MpcSolution, reference: &Value) {
+    let u_ref = f64s(&reference["first_input"]);
+    for (k, (got, want)) in sol.plan[0].iter().zip(&u_ref).enumerate() {
+        let d = (got - want).abs();
+        assert!(
+            d <= U_REL_TOL * want.abs().max(1.0),
+            "{name}: first input [{k}] clarabel {got} vs ecos {want} (|d| = {d:e})"
+        );
+    }
+    let j_ref = reference["objective"].as_f64().unwrap();
+    let dj = (sol.objective - j_ref).abs();
+    assert!(
+        dj <= J_REL_TOL * j_ref.abs().max(1.0),
+        "{name}: objective clarabel {} vs ecos {j_ref} (|d| = {dj:e})",
+        sol.objective
+    );
+}
+
 /// Checks every case of a reference file against today's MPC; returns the cases checked.
 fn check_file(path: &Path) -> usize {
     let text =
@@ -434,22 +454,9 @@ fn check_file(path: &Path) -> usize {
         // THEN its first input and objective match ECOS's
         let r = &s["reference"];
         let u_ref = f64s(&r["first_input"]);
-        for (k, (got, want)) in sol.plan[0].iter().zip(&u_ref).enumerate() {
-            let d = (got - want).abs();
-            assert!(
-                d <= U_REL_TOL * want.abs().max(1.0),
-                "{}: first input [{k}] clarabel {got} vs ecos {want} (|d| = {d:e})",
-                c.name
-            );
-        }
         let j_ref = r["objective"].as_f64().unwrap();
         let dj = (sol.objective - j_ref).abs();
-        assert!(
-            dj <= J_REL_TOL * j_ref.abs().max(1.0),
-            "{}: objective clarabel {} vs ecos {j_ref} (|d| = {dj:e})",
-            c.name,
-            sol.objective
-        );
+        assert_matches_ecos(c.name, &sol, r);
         // AND the constraints the case is built for are the ones active
         let mut want: Vec<&str> = c.active.to_vec();
         want.sort_unstable();
@@ -515,21 +522,7 @@ fn a_kept_solver_matches_the_committed_ecos_reference_case_after_case() {
             assert_eq!(sol.status, SolverStatus::Solved, "{}", c.name);
             // THEN each optimum is ECOS's, to the tolerances of a fresh solve
             let r = &stored.iter().find(|s| s["name"] == c.name).unwrap()["reference"];
-            for (k, (got, want)) in sol.plan[0].iter().zip(f64s(&r["first_input"])).enumerate() {
-                let d = (got - want).abs();
-                assert!(
-                    d <= U_REL_TOL * want.abs().max(1.0),
-                    "{}: kept solver's first input [{k}] {got} vs ecos {want}",
-                    c.name
-                );
-            }
-            let j_ref = r["objective"].as_f64().unwrap();
-            let dj = (sol.objective - j_ref).abs();
-            assert!(
-                dj <= J_REL_TOL * j_ref.abs().max(1.0),
-                "{}: objective",
-                c.name
-            );
+            assert_matches_ecos(c.name, &sol, r);
             solved += 1;
         }
     }

@@ -9,7 +9,7 @@ mod common;
 
 use common::{DT, MODEL, PointMass, tuned_mpc};
 use nalgebra::Vector3;
-use outer_loop::{OuterConfig, OuterController, OuterInput, ReferenceSample};
+use outer_loop::{OuterConfig, OuterController, ReferenceSample};
 
 #[test]
 fn constant_force_leaves_no_steady_state_error_and_is_estimated() {
@@ -24,15 +24,7 @@ fn constant_force_leaves_no_steady_state_error_and_is_estimated() {
     let mut errors = Vec::new();
     for k in 0..(10.0 / DT) as usize {
         let t = k as f64 * DT;
-        let out = c.step(
-            &OuterInput {
-                position_m: plant.p,
-                velocity_m_s: plant.v,
-                attitude: plant.q,
-                reference: &refs,
-            },
-            DT,
-        );
+        let out = c.step(&plant.input(&refs), DT);
         let d = c.disturbance_estimate().unwrap();
         if settled_at.is_none() && (d * MODEL.mass_kg - force).norm() < 0.02 * force.norm() {
             settled_at = Some(t);
@@ -75,15 +67,7 @@ fn without_the_observer_the_same_force_leaves_an_offset() {
     plant.p = target;
     let refs = vec![ReferenceSample::hold(target, 0.0); c.preview_len()];
     for k in 0..(10.0 / DT) as usize {
-        let out = c.step(
-            &OuterInput {
-                position_m: plant.p,
-                velocity_m_s: plant.v,
-                attitude: plant.q,
-                reference: &refs,
-            },
-            DT,
-        );
+        let out = c.step(&plant.input(&refs), DT);
         plant.advance_with(
             k as f64 * DT,
             DT,
@@ -107,15 +91,7 @@ fn sideways_step(cfg: &OuterConfig) -> (f64, f64) {
     let refs = vec![ReferenceSample::hold(target, 0.0); c.preview_len()];
     let mut worst_z: f64 = 0.0;
     for k in 0..(4.0 / DT) as usize {
-        let out = c.step(
-            &OuterInput {
-                position_m: plant.p,
-                velocity_m_s: plant.v,
-                attitude: plant.q,
-                reference: &refs,
-            },
-            DT,
-        );
+        let out = c.step(&plant.input(&refs), DT);
         plant.advance(
             k as f64 * DT,
             DT,

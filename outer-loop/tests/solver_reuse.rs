@@ -8,7 +8,7 @@
 mod common;
 
 use common::{DT, MODEL, PointMass, config, helix, tuned_mpc};
-use outer_loop::{OuterConfig, OuterController, OuterInput, ReferenceSample};
+use outer_loop::{OuterConfig, OuterController, ReferenceSample};
 
 /// Flies the helix in wind with the kept solver and steps a cold twin on the same inputs;
 /// returns the largest differences in thrust (N) and attitude (rad) over the flight.
@@ -22,12 +22,7 @@ fn kept_against_cold(cfg: &OuterConfig) -> (f64, f64) {
     for k in 0..(12.0 / DT) as usize {
         let t = k as f64 * DT;
         let refs: Vec<ReferenceSample> = (0..n).map(|i| helix(t + i as f64 * DT)).collect();
-        let input = OuterInput {
-            position_m: plant.p,
-            velocity_m_s: plant.v,
-            attitude: plant.q,
-            reference: &refs,
-        };
+        let input = plant.input(&refs);
         let a = kept.step(&input, DT);
         let b = cold.step(&input, DT);
         assert_eq!(a.status, b.status, "step {k}");

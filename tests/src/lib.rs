@@ -124,6 +124,19 @@ pub fn run_scenario(
     extra: &[&str],
     watchdog: Duration,
 ) -> (RigRun, PathBuf) {
+    let mut args = vec!["--quiet"];
+    args.extend_from_slice(extra);
+    run_scenario_printing(dir, run, text, &args, watchdog)
+}
+
+/// As [`run_scenario`] without `--quiet`: the run's printed summary is in the stdout.
+pub fn run_scenario_printing(
+    dir: &Path,
+    run: &str,
+    text: &str,
+    extra: &[&str],
+    watchdog: Duration,
+) -> (RigRun, PathBuf) {
     let file = dir.join(format!("{run}.toml"));
     std::fs::write(&file, text).unwrap();
     let out = dir.join(run);
@@ -135,7 +148,6 @@ pub fn run_scenario(
         out.to_str().unwrap(),
         "--iox-prefix",
         &prefix,
-        "--quiet",
     ];
     args.extend_from_slice(extra);
     (rig(&args, watchdog), out)

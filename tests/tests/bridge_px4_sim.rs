@@ -14,8 +14,8 @@ use std::process::{Command, Stdio};
 use std::time::Duration;
 
 use e2e::{
-    f, num, pid_of, python_peer, recorded_rows, repo_root, rig, run_scenario, s, scenario, scratch,
-    signal, start, summary, wait_exit, wait_until,
+    f, num, pid_of, python_peer, recorded_rows, repo_root, rig, run_scenario,
+    run_scenario_printing, s, scenario, scratch, signal, start, summary, wait_exit, wait_until,
 };
 
 /// A px4-sim scenario of `duration_s` on a free port, and the hover peer started on it (with
@@ -88,20 +88,7 @@ fn a_mavlink_autopilot_flies_the_plant_through_the_bridge() {
     let (text, peer) = px4_sim(&python, 6.0, &[]);
     let dir = scratch("bridge-px4-sim");
     // not `--quiet`: the printed summary is checked below
-    let (file, run) = (dir.join("px4sim.toml"), dir.join("px4sim"));
-    std::fs::write(&file, &text).unwrap();
-    let prefix = format!("e2e_px4sim_{}_", std::process::id());
-    let r = rig(
-        &[
-            "run",
-            file.to_str().unwrap(),
-            "--out",
-            run.to_str().unwrap(),
-            "--iox-prefix",
-            &prefix,
-        ],
-        Duration::from_secs(180),
-    );
+    let (r, run) = run_scenario_printing(&dir, "px4sim", &text, &[], Duration::from_secs(180));
     let peer_out = peer.wait_with_output().unwrap();
     assert!(r.output.status.success(), "rig failed:\n{}", r.stderr());
     assert!(

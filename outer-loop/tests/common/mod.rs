@@ -113,6 +113,16 @@ impl PointMass {
         }
     }
 
+    /// What the outer loop measures of this state, with the reference preview `reference`.
+    pub fn input<'a>(&self, reference: &'a [ReferenceSample]) -> OuterInput<'a> {
+        OuterInput {
+            position_m: self.p,
+            velocity_m_s: self.v,
+            attitude: self.q,
+            reference,
+        }
+    }
+
     /// Advances `dt` with 1 ms substeps towards the commanded attitude/thrust.
     pub fn advance(
         &mut self,
@@ -185,12 +195,7 @@ pub fn fly(ctrl: &mut OuterController, duration: f64, wind_on: bool) -> RunLog {
     for k in 0..steps {
         let t = k as f64 * DT;
         let refs: Vec<ReferenceSample> = (0..n).map(|i| helix(t + i as f64 * DT)).collect();
-        let input = OuterInput {
-            position_m: plant.p,
-            velocity_m_s: plant.v,
-            attitude: plant.q,
-            reference: &refs,
-        };
+        let input = plant.input(&refs);
         let out = ctrl.step(&input, DT);
         log.t.push(t);
         log.err.push(plant.p - refs[0].position_m);
