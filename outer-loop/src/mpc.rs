@@ -218,6 +218,9 @@ struct Built {
     /// The affine parts `c_i` of the prediction per axis (`M_i` are in the [`Condensed`]).
     offsets: [Vec<DVector<f64>>; 3],
     u_ref: Vec<[f64; 3]>,
+    /// Whether a [`Condensed`] was rebuilt: only then do `P` and `A` differ from the previous
+    /// step's (`q` and `b` change every step).
+    model_changed: bool,
 }
 
 /// Constraint rows `G x + s = h` being assembled, with a kind per row.
@@ -693,9 +696,11 @@ impl Mpc {
             MpcInputs::ThrustDirection => 1.0,
             MpcInputs::SpecificThrust => lin.thrust_n / self.mass_kg,
         };
+        let mut model_changed = false;
         for (a, slot) in cache.iter_mut().enumerate() {
             if slot.as_ref().is_none_or(|c| c.b != b[a]) {
                 *slot = Some(self.condense(a, b[a]));
+                model_changed = true;
             }
         }
         let offsets: [Vec<DVector<f64>>; 3] = std::array::from_fn(|a| {
@@ -818,6 +823,7 @@ impl Mpc {
             n_lin,
             offsets,
             u_ref,
+            model_changed,
         })
     }
 
@@ -914,6 +920,7 @@ impl Mpc {
             n_lin,
             offsets,
             u_ref,
+            model_changed,
         }) = built
         else {
             return unsolved(SolverStatus::Unsolved);
@@ -924,11 +931,12 @@ impl Mpc {
         let gm = CscMatrix::new_from_triplets(g.h.len(), n, g.i, g.j, g.v);
         // the kept solver, its data overwritten in place; a new one when there is none, when
         // reuse is off, or when an update is refused (it cannot be: same pattern every step)
+        // (P and A only when the model changed: with specific-thrust inputs they never do)
         let updated = self.reuse_solver
             && self.solver.0.as_mut().is_some_and(|s| {
-                s.update_P(&pm).is_ok()
+                (!model_changed || s.update_P(&pm).is_ok())
                     && s.update_q(&q).is_ok()
-                    && s.update_A(&gm).is_ok()
+                    && (!model_changed || s.update_A(&gm).is_ok())
                     && s.update_b(&g.h).is_ok()
             });
         if !updated {
