@@ -362,6 +362,65 @@ impl Default for TelemetryConfig {
     }
 }
 
+/// A link of the bridge, as `[bridge.signing] links` names it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum LinkName {
+    /// The simulator link (`[bridge.sim]`; PX4 SITL's simulator link does not sign, a HITL
+    /// autopilot's MAVLink instance can).
+    Sim,
+    /// The offboard link (`[bridge.offboard]`).
+    Offboard,
+    /// The ground-station link (`[bridge.telemetry]`).
+    Telemetry,
+}
+
+impl LinkName {
+    /// Name as in the config and in `link-stats.json`.
+    pub fn name(self) -> &'static str {
+        match self {
+            LinkName::Sim => "sim",
+            LinkName::Offboard => "offboard",
+            LinkName::Telemetry => "telemetry",
+        }
+    }
+
+    /// The MAVLink signing link id our frames carry on this link (one per link, as the spec
+    /// asks of a system with several).
+    pub fn link_id(self) -> u8 {
+        match self {
+            LinkName::Sim => 0,
+            LinkName::Offboard => 1,
+            LinkName::Telemetry => 2,
+        }
+    }
+}
+
+/// `[bridge.signing]`: MAVLink 2 message signing on the links it names. Frames we send there
+/// are signed; frames we read must be signed with the key and newer than their stream's last,
+/// the rest is dropped and counted (`unsigned_dropped`, `bad_signatures`, `replayed_frames` in
+/// `link-stats.json`), the first of each kind logged with its source.
+///
+/// ```toml
+/// [bridge.signing]
+/// key_file = "keys/bench.key"   # 32 bytes or 64 hex digits; chmod 600
+/// links = ["offboard"]
+/// ```
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SigningConfig {
+    /// The file holding the 32-byte secret key (never the key itself in the scenario): 32 raw
+    /// bytes or 64 hexadecimal digits, readable by its owner only. A relative path is relative
+    /// to the scenario file's folder.
+    pub key_file: std::path::PathBuf,
+    /// The links that sign and verify, each one this mode opens (see
+    /// [`BridgeConfig::links`]); at least one.
+    pub links: Vec<LinkName>,
+    /// The key, read from `key_file` by [`BridgeConfig::from_value`].
+    #[serde(skip)]
+    key: Option<crate::signing::SecretKey>,
+}
+
 /// `[bridge]`
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -389,6 +448,9 @@ pub struct BridgeConfig {
     /// Sensor models.
     #[serde(default)]
     pub sensors: SensorConfig,
+    /// MAVLink 2 signing (absent: no link signs or checks signatures).
+    #[serde(default)]
+    pub signing: Option<SigningConfig>,
 }
 
 fn bad(key: &str, value: impl std::fmt::Display, allowed: &str) -> ConfigError {
@@ -446,21 +508,43 @@ fn check_transport(key: &str, t: &Transport) -> std::result::Result<(), ConfigEr
 }
 
 impl BridgeConfig {
-    /// Parses the scenario's `[bridge]` value and validates it.
+    /// Parses the scenario's `[bridge]` value, validates it and reads the signing key file,
+    /// if any (a relative `signing.key_file` is taken as it is, from the working directory:
+    /// the supervisor makes it absolute against the scenario's folder).
     pub fn from_value(value: toml::Value) -> Result<Self> {
-        let c: BridgeConfig = value
+        let mut c: BridgeConfig = value
             .try_into()
             .map_err(|e: toml::de::Error| BridgeError::ConfigParse(e.to_string()))?;
         c.validate()?;
+        if let Some(sg) = &mut c.signing {
+            sg.key = Some(crate::signing::SecretKey::from_file(
+                &sg.key_file,
+                "signing.key_file",
+            )?);
+        }
         Ok(c)
+    }
+
+    /// Does link `name` (as [`BridgeConfig::links`] names it) sign and verify?
+    pub fn signed(&self, name: &str) -> bool {
+        self.signing
+            .as_ref()
+            .is_some_and(|s| s.links.iter().any(|l| l.name() == name))
+    }
+
+    /// The key and link id link `link` signs with, if `[bridge.signing]` names it (and its key
+    /// was read: [`BridgeConfig::from_value`]).
+    pub fn signing_for(&self, link: LinkName) -> Option<(crate::signing::SecretKey, u8)> {
+        let sg = self.signing.as_ref()?;
+        let key = sg.key.clone()?;
+        sg.links.contains(&link).then_some((key, link.link_id()))
     }
 
     /// Parses a `[bridge]` table given as TOML text (without the header) and validates it.
     pub fn from_toml_str(text: &str) -> Result<Self> {
-        let c: BridgeConfig =
+        let value: toml::Table =
             toml::from_str(text).map_err(|e| BridgeError::ConfigParse(e.to_string()))?;
-        c.validate()?;
-        Ok(c)
+        Self::from_value(toml::Value::Table(value))
     }
 
     /// Checks ranges and consistency.
@@ -592,6 +676,26 @@ impl BridgeConfig {
         }
         if !(1..=100).contains(&t.rate_hz) {
             return Err(bad("telemetry.rate_hz", t.rate_hz, "[1, 100] Hz"));
+        }
+        if let Some(sg) = &self.signing {
+            if sg.key_file.as_os_str().is_empty() {
+                return Err(bad("signing.key_file", "\"\"", "the path of a key file"));
+            }
+            let opened: Vec<&str> = self.links().iter().map(|(n, _)| *n).collect();
+            if sg.links.is_empty() {
+                return Err(bad(
+                    "signing.links",
+                    "[]",
+                    &format!("one or more of the links this mode opens: {opened:?}"),
+                ));
+            }
+            if let Some(l) = sg.links.iter().find(|l| !opened.contains(&l.name())) {
+                return Err(bad(
+                    "signing.links",
+                    format!("[.., {:?}, ..]", l.name()),
+                    &format!("links this mode ({}) opens: {opened:?}", self.mode.name()),
+                ));
+            }
         }
         let a = &self.actuator;
         if let Some(v) = a.min_rotor_speed_rad_s {

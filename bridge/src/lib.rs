@@ -2,7 +2,7 @@
 //! rig's control loops, and streams telemetry to a ground station.
 //!
 //! Pure parts ([`frames`], [`sensors`], [`hil`], [`telemetry`], [`vehicle`], [`link`]'s parser,
-//! [`config`]) have no clock and no sockets; [`transport`] owns sockets and serial ports;
+//! [`config`], [`signing`]) have no clock and no sockets; [`transport`] owns sockets and serial ports;
 //! [`sim`] (PX4's simulator link), [`px4_inner`] (our side of PX4's offboard link) and [`offboard`] (the rig as a vehicle, ground-station
 //! telemetry) combine them into the protocol endpoints the `bridge` process drives.
 #![warn(missing_docs)]
@@ -15,6 +15,7 @@ pub mod link;
 pub mod offboard;
 pub mod px4_inner;
 pub mod sensors;
+pub mod signing;
 pub mod sim;
 pub mod telemetry;
 pub mod transport;

@@ -3,8 +3,12 @@
 //!
 //! rust-mavlink's readers skip CRC failures silently and stop at the first I/O error; the
 //! bridge needs every bad byte counted and the link kept alive, so frames are cut here and only
-//! the payload is handed to `MavMessage::parse`. Both MAVLink 2 (with or without signature;
-//! signatures are not checked) and MAVLink 1 frames are accepted; we send MAVLink 2.
+//! the payload is handed to `MavMessage::parse`. Without a key both MAVLink 2 (with or without
+//! signature; signatures are then not checked) and MAVLink 1 frames are accepted; with a key
+//! ([`FrameParser::signed`]) only MAVLink 2 frames signed with it, newer than their stream's
+//! last (`crate::signing`), and the rest is dropped and counted. We send MAVLink 2, signed when
+//! the encoder has a key ([`Encoder::signed`]). Signing time is an input (`set_clock`), as
+//! everything else here: the transport sets it from the wall clock.
 //!
 //! On a byte stream a truncated frame cannot be told from a corrupt one until more bytes come:
 //! it shows up as a CRC error (the parser then resynchronises one byte after the bad start
@@ -14,6 +18,8 @@
 use mavlink::dialects::common::MavMessage;
 use mavlink::{MAVLinkV2MessageRaw, MavHeader, MavlinkVersion, Message};
 use serde::{Deserialize, Serialize};
+
+use crate::signing::{Rejection, SIGNATURE_LEN, SecretKey, Signer, Verifier};
 
 /// Per-link counters, written to `link-stats.json` at the end of a run.
 #[derive(Debug, Clone, Default, PartialEq, Eq, Serialize, Deserialize)]
@@ -39,8 +45,14 @@ pub struct LinkStats {
     pub parse_errors: u64,
     /// MAVLink 1 frames received (accepted).
     pub v1_frames: u64,
-    /// Signed MAVLink 2 frames received (accepted; signatures are not verified).
+    /// Signed MAVLink 2 frames received and accepted (verified when the link has a key).
     pub signed_frames: u64,
+    /// With a key: unsigned frames (MAVLink 1 included), dropped unread.
+    pub unsigned_dropped: u64,
+    /// With a key: frames whose signature does not match it, dropped unread.
+    pub bad_signatures: u64,
+    /// With a key: signed frames with an old timestamp (replays), dropped unread.
+    pub replayed_frames: u64,
     /// Messages rejected for out-of-range or non-finite fields.
     pub invalid_values: u64,
     /// Values clamped into range (message still used).
@@ -68,6 +80,9 @@ impl LinkStats {
             + self.invalid_values
             + self.send_errors
             + self.timeouts
+            + self.unsigned_dropped
+            + self.bad_signatures
+            + self.replayed_frames
     }
 }
 
@@ -75,7 +90,6 @@ const STX_V2: u8 = 0xFD;
 const STX_V1: u8 = 0xFE;
 const V2_HEADER: usize = 10;
 const V1_HEADER: usize = 6;
-const SIGNATURE_LEN: usize = 13;
 const FLAG_SIGNED: u8 = 0x01;
 
 /// A decoded message with its header and MAVLink version.
@@ -89,10 +103,24 @@ pub struct Received {
     pub version: MavlinkVersion,
 }
 
+/// A frame the parser dropped for its signature: why, and who it claimed to be from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Refused {
+    /// Why.
+    pub why: Rejection,
+    /// The frame's system id.
+    pub system_id: u8,
+    /// The frame's component id.
+    pub component_id: u8,
+}
+
 /// Streaming MAVLink frame parser: push bytes in, pull messages out.
 #[derive(Debug, Default)]
 pub struct FrameParser {
     buf: Vec<u8>,
+    verifier: Option<Verifier>,
+    clock: u64,
+    refused: Option<Refused>,
 }
 
 /// Checksum over `data` with the message's CRC_EXTRA (X.25 / MCRF4XX, as MAVLink).
@@ -105,9 +133,34 @@ fn known(id: u32) -> bool {
 }
 
 impl FrameParser {
-    /// An empty parser.
+    /// An empty parser that accepts unsigned and signed frames alike (signatures unchecked).
     pub fn new() -> Self {
         Self::default()
+    }
+
+    /// An empty parser that accepts only frames signed with `key` (MAVLink 2 signing).
+    pub fn signed(key: SecretKey) -> Self {
+        Self {
+            verifier: Some(Verifier::new(key)),
+            ..Self::default()
+        }
+    }
+
+    /// The same parser with its buffer emptied (a new connection), its signing streams kept:
+    /// a replay stays a replay across reconnects.
+    pub fn reset(&mut self) {
+        self.buf.clear();
+    }
+
+    /// Sets the signing clock: 10 µs units since 2015 (`crate::signing`). Only a parser with
+    /// a key reads it.
+    pub fn set_clock(&mut self, now: u64) {
+        self.clock = now;
+    }
+
+    /// The frame most recently dropped for its signature, taken (the transport logs the first).
+    pub fn take_refused(&mut self) -> Option<Refused> {
+        self.refused.take()
     }
 
     /// Appends received bytes.
@@ -200,6 +253,27 @@ impl FrameParser {
                 self.buf.drain(..1);
                 continue;
             }
+            if let Some(v) = &mut self.verifier
+                && let Err(why) = v.check(&self.buf[..total], self.clock)
+            {
+                match why {
+                    Rejection::Unsigned => stats.unsigned_dropped += 1,
+                    Rejection::BadSignature => stats.bad_signatures += 1,
+                    Rejection::Replayed => stats.replayed_frames += 1,
+                }
+                let (system_id, component_id) = if v2 {
+                    (self.buf[5], self.buf[6])
+                } else {
+                    (self.buf[3], self.buf[4])
+                };
+                self.refused = Some(Refused {
+                    why,
+                    system_id,
+                    component_id,
+                });
+                self.buf.drain(..total);
+                continue;
+            }
             let version = if v2 {
                 MavlinkVersion::V2
             } else {
@@ -246,19 +320,37 @@ pub struct Encoder {
     /// Our component id.
     pub component_id: u8,
     seq: u8,
+    signer: Option<Signer>,
+    clock: u64,
 }
 
 impl Encoder {
-    /// An encoder sending as `system_id`/`component_id`, sequence from 0.
+    /// An encoder sending as `system_id`/`component_id`, sequence from 0, unsigned.
     pub fn new(system_id: u8, component_id: u8) -> Self {
         Self {
             system_id,
             component_id,
             seq: 0,
+            signer: None,
+            clock: 0,
         }
     }
 
-    /// One MAVLink 2 frame (payload trailing zeros truncated as the spec requires).
+    /// The same, signing every frame with `key` as link `link_id`.
+    pub fn signed(system_id: u8, component_id: u8, key: SecretKey, link_id: u8) -> Self {
+        Self {
+            signer: Some(Signer::new(key, link_id)),
+            ..Self::new(system_id, component_id)
+        }
+    }
+
+    /// Sets the signing clock (as [`FrameParser::set_clock`]); only a signing encoder reads it.
+    pub fn set_clock(&mut self, now: u64) {
+        self.clock = now;
+    }
+
+    /// One MAVLink 2 frame (payload trailing zeros truncated as the spec requires), signed if
+    /// the encoder has a key.
     pub fn encode(&mut self, msg: &MavMessage) -> Vec<u8> {
         let header = MavHeader {
             system_id: u32::from(self.system_id),
@@ -267,7 +359,13 @@ impl Encoder {
         };
         self.seq = self.seq.wrapping_add(1);
         let mut raw = MAVLinkV2MessageRaw::new();
-        raw.serialize_message(header, msg);
+        match &mut self.signer {
+            Some(signer) => {
+                raw.serialize_message_for_signing(header, msg);
+                signer.sign(&mut raw, self.clock);
+            }
+            None => raw.serialize_message(header, msg),
+        }
         raw.raw_bytes().to_vec()
     }
 }
@@ -338,6 +436,55 @@ mod tests {
         assert!(p.next(&mut s).is_none());
         p.end_of_input(&mut s);
         assert_eq!(s.truncated_frames, 1);
+    }
+
+    #[test]
+    fn a_signing_parser_takes_only_frames_signed_with_its_key() {
+        use crate::signing::SecretKey;
+        let now = 40_000_000_000;
+        let key = SecretKey::new([5; 32]);
+        let mut good = Encoder::signed(1, 1, key.clone(), 2);
+        good.set_clock(now);
+        let mut forger = Encoder::signed(1, 1, SecretKey::new([6; 32]), 2);
+        forger.set_clock(now + 100); // newer than the stream's last: refused for its signature
+        let first = good.encode(&hb());
+        let mut input = first.clone();
+        input.extend(Encoder::new(1, 1).encode(&hb())); // unsigned
+        input.extend(forger.encode(&hb())); // wrong key
+        input.extend(good.encode(&hb()));
+        input.extend(&first); // replayed
+        let (mut p, mut s) = (FrameParser::signed(key.clone()), LinkStats::default());
+        p.set_clock(now);
+        p.push(&input, &mut s);
+        let mut seqs = Vec::new();
+        while let Some(r) = p.next(&mut s) {
+            seqs.push(r.header.sequence);
+        }
+        assert_eq!(seqs, [0, 1], "the two good frames, in order");
+        assert_eq!(
+            (
+                s.unsigned_dropped,
+                s.bad_signatures,
+                s.replayed_frames,
+                s.signed_frames
+            ),
+            (1, 1, 1, 2)
+        );
+        assert_eq!(s.errors(), 3);
+        assert_eq!(p.take_refused().map(|r| r.why), Some(Rejection::Replayed));
+        // a new connection keeps the streams: the replay is still one
+        p.reset();
+        p.push(&first, &mut s);
+        assert!(p.next(&mut s).is_none());
+        assert_eq!(s.replayed_frames, 2);
+        // without a key the same bytes are all read (signatures unchecked)
+        let (mut p, mut s) = (FrameParser::new(), LinkStats::default());
+        p.push(&input, &mut s);
+        let mut n = 0;
+        while p.next(&mut s).is_some() {
+            n += 1;
+        }
+        assert_eq!((n, s.signed_frames, s.errors()), (5, 4, 0));
     }
 
     proptest::proptest! {

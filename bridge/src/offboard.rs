@@ -10,7 +10,7 @@ use rig::exec::now_ns;
 use rig::msg::VehicleState;
 use rig::stats::NsHistogram;
 
-use crate::config::{BridgeConfig, Transport};
+use crate::config::{BridgeConfig, LinkName, Transport};
 use crate::error::Result;
 use crate::link::LinkStats;
 use crate::telemetry::{TelemetryStream, VehicleStatus, heartbeat};
@@ -72,7 +72,8 @@ impl OffboardLink {
             transport,
             o.vehicle_system_id,
             o.vehicle_component_id,
-        )?;
+        )?
+        .with_signing(cfg.signing_for(LinkName::Offboard));
         Ok(Self {
             conn,
             vehicle: {
@@ -198,7 +199,8 @@ impl GcsLink {
     pub fn with_transport(cfg: &BridgeConfig, transport: &Transport) -> Result<Self> {
         let t = &cfg.telemetry;
         Ok(Self {
-            conn: MavConn::open("telemetry", transport, t.system_id, t.component_id)?,
+            conn: MavConn::open("telemetry", transport, t.system_id, t.component_id)?
+                .with_signing(cfg.signing_for(LinkName::Telemetry)),
             stream: TelemetryStream::new(f64::from(t.rate_hz), 1.0, cfg.origin.clone()),
             latency: OutLatency::default(),
             commands_refused: 0,

@@ -34,7 +34,7 @@ use mavlink::dialects::common::{
 use rig::msg::AttitudeSetpoint;
 use serde::Serialize;
 
-use crate::config::{BridgeConfig, Transport};
+use crate::config::{BridgeConfig, LinkName, Transport};
 use crate::error::Result;
 use crate::frames::{attitude_rig_to_px4, quat_from_wxyz, quat_to_wxyz};
 use crate::hil::CollectiveThrustMap;
@@ -204,7 +204,8 @@ impl Px4Client {
     ) -> Result<Self> {
         let o = &cfg.offboard;
         Ok(Self {
-            conn: MavConn::open("px4-offboard", transport, o.system_id, o.component_id)?,
+            conn: MavConn::open("px4-offboard", transport, o.system_id, o.component_id)?
+                .with_signing(cfg.signing_for(LinkName::Offboard)),
             map,
             target: (o.vehicle_system_id, o.vehicle_component_id),
             stream_before_ns: o.stream_before_switch_ms * 1_000_000,

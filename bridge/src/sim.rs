@@ -11,7 +11,7 @@ use std::time::{Duration, Instant};
 
 use mavlink::dialects::common::MavMessage;
 
-use crate::config::{BridgeConfig, Transport};
+use crate::config::{BridgeConfig, LinkName, Transport};
 use crate::error::Result;
 use crate::hil::{self, ActuatorMap, Actuators, fields};
 use crate::link::LinkStats;
@@ -129,7 +129,8 @@ impl SimLink {
         gravity_m_s2: f64,
         map: ActuatorMap,
     ) -> Result<Self> {
-        let conn = MavConn::open("sim", transport, cfg.sim.system_id, cfg.sim.component_id)?;
+        let conn = MavConn::open("sim", transport, cfg.sim.system_id, cfg.sim.component_id)?
+            .with_signing(cfg.signing_for(LinkName::Sim));
         let s = &cfg.sim;
         Ok(Self {
             conn,

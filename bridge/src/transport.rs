@@ -12,13 +12,14 @@ use std::collections::VecDeque;
 use std::io::{ErrorKind, Read, Write};
 use std::net::{SocketAddr, TcpListener, TcpStream, ToSocketAddrs, UdpSocket};
 use std::os::fd::{AsRawFd, RawFd};
-use std::time::{Duration, Instant};
+use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use mavlink::dialects::common::MavMessage;
 
 use crate::config::{Senders, Transport};
 use crate::error::{BridgeError, Result, io};
 use crate::link::{Encoder, FrameParser, LinkStats, Received};
+use crate::signing::{Rejection, SecretKey, timestamp_from_unix_us};
 
 /// termios speed constant of a baud rate, if POSIX/Linux has one.
 pub fn baud_constant(baud: u32) -> Option<libc::speed_t> {
@@ -150,6 +151,40 @@ pub struct MavConn {
     /// Counters of this link.
     pub stats: LinkStats,
     name: String,
+    /// MAVLink 2 signing on: the parser and encoder read the wall clock we give them.
+    signing: bool,
+    /// Kinds of refused frame already logged (one line per kind; the counters have the rest).
+    logged: Vec<Rejection>,
+}
+
+/// The MAVLink signing clock now: 10 µs units since 2015 (`crate::signing`), from the wall
+/// clock, as the signing spec asks.
+fn signing_clock() -> u64 {
+    let unix_us = SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .map_or(0, |d| u64::try_from(d.as_micros()).unwrap_or(u64::MAX));
+    timestamp_from_unix_us(unix_us)
+}
+
+/// Logs the first refused frame of each kind on link `name`, naming its source.
+fn log_refused(
+    parser: &mut FrameParser,
+    logged: &mut Vec<Rejection>,
+    name: &str,
+    source: impl FnOnce() -> String,
+) {
+    if let Some(r) = parser.take_refused()
+        && !logged.contains(&r.why)
+    {
+        logged.push(r.why);
+        eprintln!(
+            "bridge: {name}: frame from {} (system {}, component {}) dropped: {}; later ones are counted in link-stats.json",
+            source(),
+            r.system_id,
+            r.component_id,
+            r.why.describe()
+        );
+    }
 }
 
 impl MavConn {
@@ -214,7 +249,27 @@ impl MavConn {
             encoder: Encoder::new(system_id, component_id),
             stats: LinkStats::default(),
             name: name.to_owned(),
+            signing: false,
+            logged: Vec::new(),
         })
+    }
+
+    /// The same link with MAVLink 2 signing when `signing` is `Some((key, link id))`: every
+    /// frame sent is signed, and only frames signed with the key, newer than their stream's
+    /// last, are read (the rest dropped and counted). A UDP sender is accepted (and pinned) by
+    /// its first frame that is read, so unsigned or forged traffic never takes the link.
+    pub fn with_signing(mut self, signing: Option<(SecretKey, u8)>) -> Self {
+        if let Some((key, link_id)) = signing {
+            self.parser = FrameParser::signed(key.clone());
+            self.encoder = Encoder::signed(
+                self.encoder.system_id,
+                self.encoder.component_id,
+                key,
+                link_id,
+            );
+            self.signing = true;
+        }
+        self
     }
 
     /// The local address of a TCP server or UDP socket (useful with port 0).
@@ -279,7 +334,7 @@ impl MavConn {
                     if client.replace(s).is_some() {
                         self.stats.disconnects += 1;
                     }
-                    self.parser = FrameParser::new();
+                    self.parser.reset();
                     eprintln!("bridge: {}: client {addr} connected", self.name);
                     connected = true;
                 }
@@ -315,7 +370,7 @@ impl MavConn {
         }
         if connected {
             self.stats.connects += 1;
-            self.parser = FrameParser::new();
+            self.parser.reset();
         }
     }
 
@@ -373,16 +428,27 @@ impl MavConn {
                             self.stats.foreign_datagrams += 1;
                             continue;
                         }
-                        if !*fixed_peer && *peer != Some(from) {
-                            *peer = Some(from);
-                            self.stats.connects += 1;
+                        if self.signing {
+                            self.parser.set_clock(signing_clock());
                         }
-                        *last_heard = Some(now);
+                        let before = self.queue.len();
                         self.parser.push(&buf[..n], &mut self.stats);
                         while let Some(m) = self.parser.next(&mut self.stats) {
                             self.queue.push_back(m);
                         }
                         self.parser.end_of_input(&mut self.stats);
+                        log_refused(&mut self.parser, &mut self.logged, &self.name, || {
+                            from.to_string()
+                        });
+                        // a sender is accepted (and, pinned, holds the link) by its first
+                        // frame that is read: garbage or refused frames never take the link
+                        if self.queue.len() > before {
+                            if !*fixed_peer && *peer != Some(from) {
+                                *peer = Some(from);
+                                self.stats.connects += 1;
+                            }
+                            *last_heard = Some(now);
+                        }
                         any = true;
                         continue;
                     }
@@ -407,10 +473,31 @@ impl MavConn {
                     return any;
                 }
                 Ok(n) => {
+                    if self.signing {
+                        self.parser.set_clock(signing_clock());
+                    }
                     self.parser.push(&buf[..n], &mut self.stats);
                     while let Some(m) = self.parser.next(&mut self.stats) {
                         self.queue.push_back(m);
                     }
+                    let conn = &self.conn;
+                    log_refused(
+                        &mut self.parser,
+                        &mut self.logged,
+                        &self.name,
+                        || match conn {
+                            Conn::TcpServer {
+                                client: Some(s), ..
+                            }
+                            | Conn::TcpClient {
+                                stream: Some(s), ..
+                            } => s
+                                .peer_addr()
+                                .map_or_else(|_| "tcp".into(), |a| a.to_string()),
+                            Conn::Serial { device, .. } => device.clone(),
+                            _ => String::new(),
+                        },
+                    );
                     any = true;
                 }
                 Err(e) if matches!(e.kind(), ErrorKind::WouldBlock | ErrorKind::Interrupted) => {
@@ -482,6 +569,9 @@ impl MavConn {
     /// Sends one message. False if there is no peer or the send failed (counted; the link is
     /// then re-established by the next `recv`/`send`).
     pub fn send(&mut self, msg: &MavMessage) -> bool {
+        if self.signing {
+            self.encoder.set_clock(signing_clock());
+        }
         let bytes = self.encoder.encode(msg);
         self.send_raw(&bytes)
     }
@@ -587,6 +677,49 @@ mod tests {
         assert_eq!(got, 2);
         assert_eq!(link.stats.foreign_datagrams, 2);
         assert_eq!(link.stats.connects, 1);
+    }
+
+    #[test]
+    fn garbage_or_an_unsigned_frame_never_takes_a_pinned_signed_link() {
+        // GIVEN a pinned UDP link with a key and no configured peer
+        let key = SecretKey::new([3; 32]);
+        let transport = Transport::Udp {
+            bind: "127.0.0.1:0".into(),
+            peer: None,
+            senders: Senders::Pinned,
+        };
+        let mut link = MavConn::open("test", &transport, 1, 1)
+            .unwrap()
+            .with_signing(Some((key.clone(), 1)));
+        let to = link.local_addr().unwrap();
+        let (noise, client) = (
+            UdpSocket::bind("127.0.0.1:0").unwrap(),
+            UdpSocket::bind("127.0.0.1:0").unwrap(),
+        );
+        // WHEN one sender sends garbage and an unsigned frame first, then another a signed one
+        noise.send_to(b"\xfd\x01garbage", to).unwrap();
+        noise
+            .send_to(&Encoder::new(255, 190).encode(&heartbeat()), to)
+            .unwrap();
+        assert!(link.recv(Duration::from_millis(200)).is_none());
+        let mut signed = Encoder::signed(255, 190, key, 0);
+        signed.set_clock(signing_clock());
+        client.send_to(&signed.encode(&heartbeat()), to).unwrap();
+        // THEN the signed sender is read and holds the link; the other one is now foreign
+        assert!(link.recv(Duration::from_millis(500)).is_some());
+        noise
+            .send_to(&Encoder::new(255, 190).encode(&heartbeat()), to)
+            .unwrap();
+        assert!(link.recv(Duration::from_millis(200)).is_none());
+        assert_eq!(link.stats.connects, 1);
+        assert_eq!(link.stats.unsigned_dropped, 1);
+        assert_eq!(link.stats.foreign_datagrams, 1);
+        // and what it sends is signed
+        link.send(&heartbeat());
+        let mut buf = [0u8; 512];
+        let n = client.recv(&mut buf).unwrap();
+        assert_eq!(buf[2] & 1, 1, "signed flag");
+        assert_eq!(buf[n - 13], 1, "our link id");
     }
 
     #[test]

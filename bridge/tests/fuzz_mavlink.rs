@@ -5,7 +5,8 @@
 //! (px4-sim mode) and every message through the offboard vehicle's state machine (offboard
 //! mode: commands, mode changes, attitude and position targets), whose output must be finite.
 //! The properties: never a panic, every byte accounted for, and an unmutated stream decodes to
-//! exactly the frames that were sent.
+//! exactly the frames that were sent. A second target does the same over a signed link
+//! (`fuzz_signed_mavlink_input`: wrong keys, unsigned frames, replays, rewritten timestamps).
 //!
 //! proptest rather than cargo-fuzz, so that it runs on the stable toolchain in the normal test
 //! suite (`QUADRIG_FUZZ_CASES`, default 2000); `QUADRIG_FUZZ_CASES=1000000` runs a campaign
@@ -250,6 +251,142 @@ fn fuzz_mavlink_input() {
         Ok(())
     });
     eprintln!("fuzz_mavlink_input: {n} inputs");
+    if let Err(e) = result {
+        panic!("{e}");
+    }
+}
+
+/// What happens to one signed frame on the way: the damage above, or an attack on signing.
+#[derive(Debug, Clone)]
+enum Attack {
+    Damage(Damage),
+    /// The same message signed with another key.
+    WrongKey,
+    /// The same message unsigned.
+    Unsigned,
+    /// An earlier frame of the stream sent again, byte for byte.
+    ReplayEarlier(usize),
+    /// The frame's timestamp rewritten (bytes 1..7 of the signature block) to an earlier one.
+    OlderTimestamp(u8),
+}
+
+fn attack() -> impl Strategy<Value = Attack> {
+    prop_oneof![
+        6 => damage().prop_map(Attack::Damage),
+        1 => Just(Attack::WrongKey),
+        1 => Just(Attack::Unsigned),
+        1 => any::<usize>().prop_map(Attack::ReplayEarlier),
+        1 => (1u8..255).prop_map(Attack::OlderTimestamp),
+    ]
+}
+
+/// Signed input: a stream of frames signed with the link's key, each damaged or attacked, in
+/// arbitrary chunks through a signing parser. The properties: never a panic; what is accepted
+/// is a frame that was sent intact, each at most once and in order (sequence numbers strictly
+/// increasing: no replay, no forgery, no altered frame gets through); every refused frame is
+/// counted; an unattacked stream is accepted whole.
+#[test]
+fn fuzz_signed_mavlink_input() {
+    use bridge::signing::SecretKey;
+    const T0: u64 = 37_899_936_000_000;
+    let n = cases();
+    let key = SecretKey::new([0x42; 32]);
+    let mut runner = TestRunner::new(Config {
+        cases: n,
+        failure_persistence: None,
+        ..Config::default()
+    });
+    let strategy = (
+        prop::collection::vec((message(), attack()), 1..12),
+        1usize..300,
+    );
+    let result = runner.run(&strategy, |(frames, chunk)| {
+        let mut enc = Encoder::signed(1, 1, key.clone(), 0);
+        enc.set_clock(T0);
+        let mut forger = Encoder::signed(1, 1, SecretKey::new([0x43; 32]), 0);
+        forger.set_clock(T0 + 1_000);
+        let mut plain = Encoder::new(1, 1);
+        let mut sent: Vec<Vec<u8>> = Vec::new();
+        let mut bytes = Vec::new();
+        let mut clean = true;
+        for (msg, att) in &frames {
+            let mut f = enc.encode(msg);
+            sent.push(f.clone());
+            match att {
+                Attack::Damage(Damage::None) => {}
+                Attack::Damage(Damage::FlipBit(i, b)) => {
+                    let i = i % f.len();
+                    f[i] ^= 1 << b;
+                    clean = false;
+                }
+                Attack::Damage(Damage::Truncate(i)) => {
+                    f.truncate(i % f.len());
+                    clean = false;
+                }
+                Attack::Damage(Damage::Duplicate) => {
+                    let again = f.clone();
+                    f.extend(again);
+                    clean = false;
+                }
+                Attack::Damage(Damage::GarbageBefore(g)) => {
+                    let mut with = g.clone();
+                    with.extend(&f);
+                    f = with;
+                    clean = false;
+                }
+                Attack::WrongKey => {
+                    f = forger.encode(msg);
+                    clean = false;
+                }
+                Attack::Unsigned => {
+                    f = plain.encode(msg);
+                    clean = false;
+                }
+                Attack::ReplayEarlier(j) => {
+                    f = sent[j % sent.len()].clone();
+                    clean = false;
+                }
+                Attack::OlderTimestamp(d) => {
+                    let at = f.len() - 12;
+                    let mut ts = [0u8; 8];
+                    ts[..6].copy_from_slice(&f[at..at + 6]);
+                    let old = u64::from_le_bytes(ts).saturating_sub(u64::from(*d));
+                    f[at..at + 6].copy_from_slice(&old.to_le_bytes()[..6]);
+                    clean = false;
+                }
+            }
+            bytes.extend(f);
+        }
+        let (mut p, mut s) = (FrameParser::signed(key.clone()), LinkStats::default());
+        p.set_clock(T0);
+        let mut got = Vec::new();
+        for c in bytes.chunks(chunk) {
+            p.push(c, &mut s);
+            while let Some(r) = p.next(&mut s) {
+                got.push(r);
+            }
+        }
+        p.end_of_input(&mut s);
+        prop_assert_eq!(s.bytes_rx, bytes.len() as u64);
+        let mut last: Option<u8> = None;
+        for r in &got {
+            let seq = r.header.sequence;
+            prop_assert!(last.is_none_or(|l| seq > l), "out of order or twice: {seq}");
+            last = Some(seq);
+            // the accepted message is the one sent with that sequence number, unaltered
+            let mut a = Encoder::new(1, 1);
+            let mut b = Encoder::new(1, 1);
+            let (m, _) = &frames[usize::from(seq)];
+            prop_assert_eq!(a.encode(&r.msg), b.encode(m));
+        }
+        prop_assert_eq!(s.signed_frames, got.len() as u64);
+        if clean {
+            prop_assert_eq!(s.errors(), 0);
+            prop_assert_eq!(got.len(), frames.len());
+        }
+        Ok(())
+    });
+    eprintln!("fuzz_signed_mavlink_input: {n} inputs");
     if let Err(e) = result {
         panic!("{e}");
     }

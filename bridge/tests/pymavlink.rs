@@ -23,6 +23,7 @@ use bridge::hil::{ActuatorMap, hil_gps, hil_sensor, hil_state_quaternion};
 use bridge::link::{Encoder, FrameParser, LinkStats};
 use bridge::mavlink::dialects::common::*;
 use bridge::sensors::{BaroSample, GpsSample, ImuSample, MagSample, Truth};
+use bridge::signing::SecretKey;
 use bridge::sim::SimLink;
 use nalgebra::UnitQuaternion;
 use serde_json::{Value, json};
@@ -428,27 +429,44 @@ fn rig_state() -> rig::msg::VehicleState {
     }
 }
 
-#[test]
-fn bytes_agree_with_pymavlink_both_ways() {
-    let Some(py) = python() else { return };
+/// Signing for the codec check: key, link id, first timestamp.
+type Signing = (SecretKey, u8, u64);
+
+/// Every message of the corpus encoded here and by pymavlink (signed with `signing` if given):
+/// same bytes, and each side decodes (and, signed, verifies) the other's frame.
+fn codec_agrees_with_pymavlink(py: &str, signing: Option<Signing>) {
     let msgs = corpus();
-    let mut enc = Encoder::new(1, 51);
+    let mut enc = match &signing {
+        Some((key, link_id, t0)) => {
+            let mut e = Encoder::signed(1, 51, key.clone(), *link_id);
+            e.set_clock(*t0); // a fixed clock: timestamps t0, t0 + 1, ...
+            e
+        }
+        None => Encoder::new(1, 51),
+    };
     let mut spec = Vec::new();
     for (seq, (m, fields)) in msgs.iter().enumerate() {
         let bytes = enc.encode(m);
-        spec.push(
-            json!({"name": bridge::mavlink::Message::message_name(m), "fields": fields,
-            "sysid": 1, "compid": 51, "seq": seq, "hex": hex(&bytes)}),
-        );
+        let mut entry = json!({"name": bridge::mavlink::Message::message_name(m), "fields": fields,
+            "sysid": 1, "compid": 51, "seq": seq, "hex": hex(&bytes)});
+        if let Some((key, link_id, t0)) = &signing {
+            entry["sign"] =
+                json!({"key": hex(key.bytes()), "link_id": link_id, "timestamp": t0 + seq as u64});
+        }
+        spec.push(entry);
     }
-    let dir = std::env::temp_dir().join(format!("bridge-codec-{}", std::process::id()));
+    let dir = std::env::temp_dir().join(format!(
+        "bridge-codec-{}-{}",
+        std::process::id(),
+        signing.is_some()
+    ));
     std::fs::create_dir_all(&dir).unwrap();
     let path = dir.join("spec.json");
     std::fs::File::create(&path)
         .unwrap()
         .write_all(serde_json::to_string(&spec).unwrap().as_bytes())
         .unwrap();
-    let out = Command::new(&py)
+    let out = Command::new(py)
         .arg(script("codec.py"))
         .arg(&path)
         .output()
@@ -462,25 +480,49 @@ fn bytes_agree_with_pymavlink_both_ways() {
     assert_eq!(back.len(), msgs.len());
     for ((m, _), (s, b)) in msgs.iter().zip(spec.iter().zip(back.iter())) {
         let name = s["name"].as_str().unwrap();
-        // Rust → pymavlink: pymavlink decodes our frame to the same field values.
+        // Rust → pymavlink: pymavlink decodes (signed: and verifies) our frame to the same
+        // field values.
         assert_eq!(
             b["fields_ok"],
             json!(true),
             "{name}: pymavlink decoded different fields: {}",
             b["wrong"]
         );
-        // Same bytes from both encoders.
+        // Same bytes from both encoders (signed: the same signature).
         assert_eq!(b["hex"], s["hex"], "{name}: bytes differ");
-        // pymavlink → Rust: our parser reads pymavlink's frame back to the same message.
+        // pymavlink → Rust: our parser reads (signed: and verifies) pymavlink's frame back to
+        // the same message.
         let bytes = unhex(b["hex"].as_str().unwrap());
-        let (mut p, mut st) = (FrameParser::new(), LinkStats::default());
+        let (mut p, mut st) = match &signing {
+            Some((key, _, t0)) => {
+                let mut p = FrameParser::signed(key.clone());
+                p.set_clock(*t0);
+                (p, LinkStats::default())
+            }
+            None => (FrameParser::new(), LinkStats::default()),
+        };
         p.push(&bytes, &mut st);
         let r = p
             .next(&mut st)
             .unwrap_or_else(|| panic!("{name}: not parsed: {st:?}"));
         assert_eq!(&r.msg, m, "{name}");
         assert_eq!(st.errors(), 0);
+        assert_eq!(st.signed_frames, u64::from(signing.is_some()));
     }
+}
+
+#[test]
+fn bytes_agree_with_pymavlink_both_ways() {
+    let Some(py) = python() else { return };
+    codec_agrees_with_pymavlink(&py, None);
+}
+
+#[test]
+fn signed_bytes_agree_with_pymavlink_both_ways() {
+    let Some(py) = python() else { return };
+    let key = SecretKey::new(std::array::from_fn(|i| (i as u8).wrapping_mul(37) ^ 0xA5));
+    // 2026-12-18 in 10 µs units since 2015, as pymavlink's setup_signing would start
+    codec_agrees_with_pymavlink(&py, Some((key, 7, 37_899_936_000_000)));
 }
 
 fn hex(b: &[u8]) -> String {

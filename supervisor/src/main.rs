@@ -13,6 +13,7 @@ mod realtime_bench;
 mod recorder;
 mod report;
 mod run;
+mod signing_bench;
 mod summary;
 
 use std::path::PathBuf;
@@ -115,6 +116,15 @@ enum BenchCmd {
         #[arg(long, default_value = "runs/bench-realtime.json")]
         json: PathBuf,
     },
+    /// What MAVLink 2 signing costs per frame: encode and parse, unsigned against signed.
+    Signing {
+        /// Timed batches (of 64 frames) per row.
+        #[arg(long, default_value_t = 4000)]
+        batches: usize,
+        /// Where the table is also written as JSON.
+        #[arg(long, default_value = "runs/bench-signing.json")]
+        json: PathBuf,
+    },
     /// The echo peer of `rig bench latency` (internal).
     #[command(hide = true)]
     Pong {
@@ -182,6 +192,13 @@ fn main() -> ExitCode {
                 },
         } => (|| {
             let table = realtime_bench::realtime(scenario.as_deref(), seconds)?;
+            write_bench_json(&json, &table)?;
+            Ok(true)
+        })(),
+        Cmd::Bench {
+            what: BenchCmd::Signing { batches, json },
+        } => (|| {
+            let table = signing_bench::signing(batches)?;
             write_bench_json(&json, &table)?;
             Ok(true)
         })(),

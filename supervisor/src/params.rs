@@ -1,6 +1,8 @@
-//! Controller parameter sets: a scenario names one with `[run] params = "tuned"` (or
-//! `"paper"`, or a path to a file of its own), and its `[outer]` and `[inner]` tables are
-//! laid over the set's, key by key, before anything is parsed.
+//! Controller parameter sets, and the other files a scenario refers to. A scenario names a
+//! set with `[run] params = "tuned"` (or `"paper"`, or a path to a file of its own), and its
+//! `[outer]` and `[inner]` tables are laid over the set's, key by key, before anything is
+//! parsed. A relative signing key file (`bridge.signing.key_file`) is made absolute against
+//! the scenario's folder.
 //!
 //! The two shipped sets are `configs/params/paper.toml` (the paper's weights, periods and
 //! PSO parameters as given) and `configs/params/tuned.toml` (ours, with the design reasoning
@@ -52,11 +54,42 @@ fn merge(base: &mut toml::Table, over: toml::Table) {
     }
 }
 
+/// Resolves what a scenario's text refers to outside itself: `[run] params` (see
+/// [`resolve_params`]) and a relative `bridge.signing.key_file`, made absolute against
+/// `origin`'s folder so that every process, started in the run's folder, reads the same file.
+pub fn resolve(text: &str, origin: &Path) -> Result<String> {
+    let text = resolve_params(text, origin)?;
+    anchor_key_file(&text, origin)
+}
+
+/// `bridge.signing.key_file`, if relative, joined to `origin`'s folder (made absolute).
+/// Anything else, and text that is not TOML, is returned unchanged.
+fn anchor_key_file(text: &str, origin: &Path) -> Result<String> {
+    let Ok(mut doc) = text.parse::<toml::Table>() else {
+        return Ok(text.to_owned());
+    };
+    let Some(toml::Value::String(file)) = doc
+        .get_mut("bridge")
+        .and_then(|b| b.get_mut("signing"))
+        .and_then(|s| s.get_mut("key_file"))
+    else {
+        return Ok(text.to_owned());
+    };
+    if file.is_empty() || Path::new(file.as_str()).is_absolute() {
+        return Ok(text.to_owned());
+    }
+    let dir = origin.parent().unwrap_or(Path::new("."));
+    let dir = std::path::absolute(dir)
+        .with_context(|| format!("{}: the scenario's folder", origin.display()))?;
+    *file = dir.join(file.as_str()).display().to_string();
+    toml::to_string(&doc).context("writing the resolved scenario")
+}
+
 /// Resolves `[run] params` in a scenario's text: the returned text has the set's `[outer]`
 /// and `[inner]` tables with the scenario's own keys laid over them. A scenario without the
 /// key is returned as it is (it must then carry every gain itself). Text that is not TOML
 /// is returned as it is too, so that the typed parser reports the error with its position.
-pub fn resolve(text: &str, origin: &Path) -> Result<String> {
+pub fn resolve_params(text: &str, origin: &Path) -> Result<String> {
     let Ok(mut doc) = text.parse::<toml::Table>() else {
         return Ok(text.to_owned());
     };
@@ -119,6 +152,21 @@ mod tests {
             set["outer"]["pd"]["kd_per_s"]
         );
         assert_eq!(out["inner"]["lqr"], set["inner"]["lqr"]);
+    }
+
+    #[test]
+    fn a_relative_key_file_is_anchored_at_the_scenario_and_an_absolute_one_kept() {
+        let text = "[bridge]\nmode = \"offboard\"\n[bridge.signing]\nkey_file = \"keys/k\"\nlinks = [\"offboard\"]\n";
+        let out: toml::Table = resolve(text, Path::new("/srv/bench/s.toml"))
+            .unwrap()
+            .parse()
+            .unwrap();
+        assert_eq!(
+            out["bridge"]["signing"]["key_file"].as_str(),
+            Some("/srv/bench/keys/k")
+        );
+        let abs = text.replace("keys/k", "/etc/k");
+        assert_eq!(resolve(&abs, Path::new("/srv/s.toml")).unwrap(), abs);
     }
 
     #[test]

@@ -5,6 +5,9 @@ one HIL_ACTUATOR_CONTROLS (strict lockstep, PX4 quad-X motor order) that holds t
 level at 1 m above its start. Written against pymavlink only, independently of the rig.
 
 Usage: hover_peer.py PORT [CLOSE_AT_S [reconnect]]
+With HOVER_PEER_KEY (64 hex digits) in the environment the peer signs its frames with that
+MAVLink 2 key and accepts only frames signed with it (pymavlink's own signing; a frame that
+fails is counted as `bad_data`).
 Prints one JSON summary line; exits 0 when the bridge closes. With CLOSE_AT_S the peer closes
 its link at the first HIL_SENSOR at or after that simulated time (an autopilot that goes away);
 with `reconnect` it connects again at once and flies on.
@@ -62,13 +65,26 @@ def connect(port):
     raise SystemExit("cannot connect to 127.0.0.1:%d" % port)
 
 
+def new_mav():
+    mav = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)
+    key = os.environ.get("HOVER_PEER_KEY")
+    if key:
+        # what pymavlink's mavutil.setup_signing does, for a bare MAVLink object
+        mav.signing.secret_key = bytes.fromhex(key)
+        mav.signing.sign_outgoing = True
+        mav.signing.link_id = 0
+        mav.signing.timestamp = int((time.time() - 1420070400) * 100 * 1000)
+        mav.robust_parsing = True
+    return mav
+
+
 def main():
     port = int(sys.argv[1])
     close_at_us = float(sys.argv[2]) * 1e6 if len(sys.argv) > 2 else None
     reconnect = len(sys.argv) > 3 and sys.argv[3] == "reconnect"
     closed = 0
     sock = connect(port)
-    mav = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)
+    mav = new_mav()
     att = None           # (roll, pitch, yaw) NED/FRD
     alt0 = None
     alt = vz_up = 0.0
@@ -102,7 +118,7 @@ def main():
                     print(json.dumps({"answered": answered, "counts": counts, "closed": closed}))
                     return
                 sock = connect(port)
-                mav = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)
+                mav = new_mav()
                 break
             elif t == "HIL_SENSOR":
                 p, q_, r = m.xgyro, m.ygyro, m.zgyro

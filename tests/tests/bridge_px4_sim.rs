@@ -21,6 +21,17 @@ use e2e::{
 /// A px4-sim scenario of `duration_s` on a free port, and the hover peer started on it (with
 /// `peer_args` after the port).
 fn px4_sim(python: &str, duration_s: f64, peer_args: &[&str]) -> (String, std::process::Child) {
+    px4_sim_keyed(python, duration_s, peer_args, None)
+}
+
+/// As [`px4_sim`]; with `key = Some((hex, file))` the simulator link is MAVLink 2 signed with
+/// the key in `file` and the peer signs with `hex`.
+fn px4_sim_keyed(
+    python: &str,
+    duration_s: f64,
+    peer_args: &[&str],
+    key: Option<(&str, &Path)>,
+) -> (String, std::process::Child) {
     let port = TcpListener::bind("127.0.0.1:0")
         .unwrap()
         .local_addr()
@@ -36,7 +47,15 @@ fn px4_sim(python: &str, duration_s: f64, peer_args: &[&str]) -> (String, std::p
     text.push_str(&format!(
         "\n[bridge.sim]\nlockstep = true\nlink = {{ kind = \"tcp-server\", bind = \"127.0.0.1:{port}\" }}\n"
     ));
-    let peer = Command::new(python)
+    let mut peer = Command::new(python);
+    if let Some((hex, file)) = key {
+        text.push_str(&format!(
+            "\n[bridge.signing]\nkey_file = {:?}\nlinks = [\"sim\"]\n",
+            file.display().to_string()
+        ));
+        peer.env("HOVER_PEER_KEY", hex);
+    }
+    let peer = peer
         .arg(repo_root().join("tests/py/hover_peer.py"))
         .arg(port.to_string())
         .args(peer_args)
@@ -201,4 +220,68 @@ fn an_autopilot_that_comes_back_is_allowed_by_a_reconnect_policy() {
     );
     assert_eq!(num(&sum, "/duration_s"), 4.0);
     assert!(report(&run).contains("autopilot  LOST"));
+}
+
+#[test]
+fn a_signing_autopilot_flies_over_a_signed_simulator_link() {
+    use std::os::unix::fs::PermissionsExt;
+    let Some(python) = python_peer("pymavlink") else {
+        return;
+    };
+    let dir = scratch("bridge-px4-sim-signed");
+    let hex = "a5".repeat(32);
+    let key_file = dir.join("sim.key");
+    std::fs::write(&key_file, &hex).unwrap();
+    std::fs::set_permissions(&key_file, std::fs::Permissions::from_mode(0o600)).unwrap();
+    // The same flight unsigned and signed, back to back: the signing cost on the bridge's
+    // output (plant state published -> HIL_SENSOR sent) is printed, not asserted.
+    let mut latency = Vec::new();
+    for (name, key) in [
+        ("plain", None),
+        ("signed", Some((hex.as_str(), key_file.as_path()))),
+    ] {
+        let (text, peer) = px4_sim_keyed(&python, 6.0, &[], key);
+        let (r, run) = run_scenario(&dir, name, &text, &[], Duration::from_secs(180));
+        let out = peer.wait_with_output().unwrap();
+        assert!(
+            r.output.status.success(),
+            "{name}: rig failed:\n{}",
+            r.stderr()
+        );
+        let peer_summary: serde_json::Value =
+            serde_json::from_str(String::from_utf8_lossy(&out.stdout).trim()).unwrap();
+        // every IMU sample answered; every frame of ours passed pymavlink's signature check
+        assert!(
+            peer_summary["answered"].as_u64().unwrap() >= 1400,
+            "{name}: {peer_summary}"
+        );
+        assert!(
+            peer_summary["counts"].get("BAD_DATA").is_none(),
+            "{name}: {peer_summary}"
+        );
+        let stats: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(run.join("link-stats.json")).unwrap())
+                .unwrap();
+        let sim = &stats["sim"];
+        assert_eq!(sim["errors"], 0, "{name}: {stats}");
+        let signed = sim["link"]["signed_frames"].as_u64().unwrap();
+        if key.is_some() {
+            assert!(
+                signed >= 1400,
+                "{name}: the peer's answers were signed: {stats}"
+            );
+        } else {
+            assert_eq!(signed, 0, "{stats}");
+        }
+        latency.push((
+            name,
+            sim["latency"]["state_to_send_us"]["p50"].clone(),
+            sim["latency"]["state_to_send_us"]["p99"].clone(),
+        ));
+    }
+    for (name, p50, p99) in latency {
+        eprintln!(
+            "simulator link {name}: state published -> HIL_SENSOR sent p50 {p50} us, p99 {p99} us"
+        );
+    }
 }

@@ -10,7 +10,7 @@ use std::time::Duration;
 use anyhow::{Context, Result, bail};
 use nalgebra::{UnitQuaternion, Vector3};
 
-use bridge::config::BridgeConfig;
+use bridge::config::{BridgeConfig, LinkName};
 use bridge::controller_id;
 use bridge::offboard::{GcsLink, OffboardLink};
 use bridge::vehicle::{Output, PositionTarget, ThrustMap};
@@ -265,10 +265,15 @@ pub fn run(args: ProcessArgs, scenario: &BridgeScenario, cfg: &BridgeConfig) -> 
         target_age: NsHistogram::new(),
     };
     eprintln!(
-        "bridge: offboard: vehicle {}/{} on {:?}; waiting for the client (up to {} s)",
+        "bridge: offboard: vehicle {}/{}; {}{}; waiting for the client (up to {} s)",
         cfg.offboard.vehicle_system_id,
         cfg.offboard.vehicle_component_id,
-        cfg.offboard_transport(),
+        BridgeConfig::describe("link", &cfg.offboard_transport()),
+        if cfg.signing_for(LinkName::Offboard).is_some() {
+            ", MAVLink 2 signed (unsigned and wrongly signed frames dropped)"
+        } else {
+            ""
+        },
         cfg.offboard.connect_timeout_ms / 1000
     );
     let deadline = now_ns() + cfg.offboard.connect_timeout_ms * 1_000_000;

@@ -134,8 +134,13 @@ pub fn run(opts: &RunOptions) -> Result<(PathBuf, bool)> {
             if !opts.quiet {
                 for (name, t) in cfg.links() {
                     println!(
-                        "bridge {}",
-                        bridge::config::BridgeConfig::describe(name, &t)
+                        "bridge {}{}",
+                        bridge::config::BridgeConfig::describe(name, &t),
+                        if cfg.signed(name) {
+                            " (MAVLink 2 signed)"
+                        } else {
+                            ""
+                        }
                     );
                 }
             }
