@@ -33,12 +33,6 @@ pub struct OuterController {
     non_finite_count: u64,
 }
 
-fn wrap_pi(a: f64) -> f64 {
-    let two_pi = std::f64::consts::TAU;
-    let r = (a + std::f64::consts::PI).rem_euclid(two_pi) - std::f64::consts::PI;
-    if r.is_finite() { r } else { 0.0 }
-}
-
 fn finite_v(v: &Vector3<f64>) -> bool {
     v.iter().all(|x| x.is_finite())
 }
@@ -173,11 +167,7 @@ impl OuterController {
             self.non_finite_count += 1;
             return self.non_finite_output(input);
         }
-        let yaw_rate = if reference.len() >= 2 {
-            wrap_pi(reference[1].yaw_rad - reference[0].yaw_rad) / self.dt_nominal_s
-        } else {
-            0.0
-        };
+        let yaw_rate = reference[0].yaw_rate_rad_s;
         let (mut target, status, stats) = match &mut self.inner {
             Inner::Pd(pd) => (
                 pd.step(&reference[0], &input.position_m, &input.velocity_m_s),

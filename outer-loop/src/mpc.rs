@@ -1015,6 +1015,7 @@ mod tests {
             velocity_m_s: Vector3::new(5.0 * w * c, -5.0 * w * s, 0.5),
             acceleration_m_s2: Vector3::new(-5.0 * w * w * s, -5.0 * w * w * c, 0.0),
             yaw_rad: 0.0,
+            yaw_rate_rad_s: 0.0,
         }
     }
 

@@ -53,12 +53,7 @@ impl Stage for OuterStage {
         self.preview.clear();
         for i in 0..n {
             let r = self.reference.at(t0 + i as f64 * self.dt_s);
-            self.preview.push(ReferenceSample {
-                position_m: Vector3::from(r.position_m),
-                velocity_m_s: Vector3::from(r.velocity_m_s),
-                acceleration_m_s2: Vector3::from(r.acceleration_m_s2),
-                yaw_rad: r.yaw_rad,
-            });
+            self.preview.push(ReferenceSample::from(&r));
         }
         let q = state.attitude_wxyz;
         let attitude =

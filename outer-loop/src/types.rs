@@ -89,6 +89,20 @@ pub struct ReferenceSample {
     pub acceleration_m_s2: Vector3<f64>,
     /// Reference yaw ψ_r, rad.
     pub yaw_rad: f64,
+    /// Reference yaw rate, rad/s (fed forward to the attitude loop).
+    pub yaw_rate_rad_s: f64,
+}
+
+impl From<&rig::reference::ReferencePoint> for ReferenceSample {
+    fn from(r: &rig::reference::ReferencePoint) -> Self {
+        Self {
+            position_m: Vector3::from(r.position_m),
+            velocity_m_s: Vector3::from(r.velocity_m_s),
+            acceleration_m_s2: Vector3::from(r.acceleration_m_s2),
+            yaw_rad: r.yaw_rad,
+            yaw_rate_rad_s: r.yaw_rate_rad_s,
+        }
+    }
 }
 
 impl ReferenceSample {
@@ -99,6 +113,7 @@ impl ReferenceSample {
             velocity_m_s: Vector3::zeros(),
             acceleration_m_s2: Vector3::zeros(),
             yaw_rad,
+            yaw_rate_rad_s: 0.0,
         }
     }
 
@@ -107,6 +122,7 @@ impl ReferenceSample {
             && self.velocity_m_s.iter().all(|v| v.is_finite())
             && self.acceleration_m_s2.iter().all(|v| v.is_finite())
             && self.yaw_rad.is_finite()
+            && self.yaw_rate_rad_s.is_finite()
     }
 }
 

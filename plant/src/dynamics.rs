@@ -14,6 +14,7 @@
 //! ω̇_i = (sat(ω_cmd,i) − ω_i) / τ_m
 //! ```
 
+use crate::air::{Air, Drag};
 use nalgebra::{Quaternion, UnitQuaternion, Vector3};
 
 use rig::mixer::RotorGeometry;
@@ -168,6 +169,8 @@ pub struct Plant {
     geometry: RotorGeometry,
     inertia: Vector3<f64>,
     wind: Wind,
+    air: Air,
+    drag: Drag,
     state: PlantState,
     on_ground: bool,
 }
@@ -188,9 +191,20 @@ impl Plant {
             inertia: params.inertia(),
             params,
             wind,
+            air: Air::still(),
+            drag: Drag::none(),
             state: initial,
             on_ground,
         })
+    }
+
+    /// The same plant in moving air `air`, with drag `drag` on the air-relative velocity
+    /// (`[air]`, `[drag]`). The air's turbulence must be sampled at the step the plant is
+    /// stepped with.
+    pub fn with_air(mut self, air: Air, drag: Drag) -> Self {
+        self.air = air;
+        self.drag = drag;
+        self
     }
 
     /// Current state.
@@ -208,9 +222,19 @@ impl Plant {
         self.on_ground
     }
 
-    /// Wind force at `t_s` \[N\].
+    /// External force on the vehicle now, at `t_s` \[N\]: the harmonic wind force plus the
+    /// drag on the current state in the current air.
     pub fn wind_force_n(&self, t_s: f64) -> Vector3<f64> {
-        self.wind.force_n(t_s)
+        self.wind.force_n(t_s) + self.drag_n(&self.state.attitude, &self.state.velocity_m_s, t_s)
+    }
+
+    /// Drag at attitude `q` and velocity `v` at `t_s` \[N\] (zero without `[drag]`).
+    fn drag_n(&self, q: &UnitQuaternion<f64>, v: &Vector3<f64>, t_s: f64) -> Vector3<f64> {
+        if self.drag.is_none() {
+            Vector3::zeros()
+        } else {
+            self.drag.force_n(q, &(v - self.air.velocity_m_s(t_s)))
+        }
     }
 
     /// Advances by `dt_s` from time `t_s` with rotor speed command `command` (held over the
@@ -261,6 +285,7 @@ impl Plant {
             next.v = Vector3::zeros();
         }
         self.on_ground = next.p.z <= 0.0 && self.lift_below_weight(&next);
+        self.air.advance();
         self.state = PlantState {
             position_m: next.p,
             velocity_m_s: next.v,
@@ -286,7 +311,8 @@ impl Plant {
         let q = UnitQuaternion::new_normalize(x.q);
         let (u1, torque) = self.geometry.wrench_from_speeds(&x.rotor);
         let thrust_world = q * Vector3::new(0.0, 0.0, u1);
-        let mut dv = (thrust_world + self.wind.force_n(t_s)) / p.mass_kg
+        let mut dv = (thrust_world + self.wind.force_n(t_s) + self.drag_n(&q, &x.v, t_s))
+            / p.mass_kg
             - Vector3::new(0.0, 0.0, p.gravity_m_s2);
         let mut dp = x.v;
         // On the ground and pushed into it: the normal force and friction cancel the push.

@@ -1,8 +1,10 @@
-//! Quadrotor plant: rigid-body dynamics of eq. (1), the mixer of eq. (2), motors and wind.
+//! Quadrotor plant: rigid-body dynamics of eq. (1), the mixer of eq. (2), motors, wind, and
+//! the air (mean wind, gusts, Dryden turbulence) with drag.
 //!
 //! Pure library: no clock, no IPC. The `plant` binary owns the I/O.
 #![warn(missing_docs)]
 
+pub mod air;
 pub mod dynamics;
 pub use rig::mixer;
 pub mod scenario;

@@ -1,10 +1,11 @@
-//! The plant's parameters, wind and initial state from a scenario's shared sections: the one
+//! The plant's parameters, wind, air, drag and initial state from a scenario's shared sections: the one
 //! conversion the `plant` process, the controller bench and the config fuzz target share.
 
 use nalgebra::{UnitQuaternion, Vector3};
 use rig::config::Scenario;
 use rig::mixer::RotorGeometry;
 
+use crate::air::{Air, Drag};
 use crate::{Plant, PlantState, Result, Vehicle, Wind};
 
 /// The vehicle the plant flies: `[vehicle]`, scaled by `[mismatch]` when the scenario has one
@@ -48,7 +49,20 @@ pub fn wind<O, I>(s: &Scenario<O, I>) -> Wind {
     }
 }
 
+/// The air of `[air]` (still when absent), its turbulence sampled at the plant's step.
+pub fn air<O, I>(s: &Scenario<O, I>) -> Air {
+    match &s.air {
+        Some(a) => Air::new(a, s.rates.plant_period_ns() as f64 * 1e-9),
+        None => Air::still(),
+    }
+}
+
+/// The drag of `[drag]` (none when absent).
+pub fn drag<O, I>(s: &Scenario<O, I>) -> Drag {
+    s.drag.as_ref().map_or_else(Drag::none, Drag::new)
+}
+
 /// The plant of the scenario.
 pub fn plant<O, I>(s: &Scenario<O, I>) -> Result<Plant> {
-    Plant::new(params(s), wind(s), initial(s))
+    Ok(Plant::new(params(s), wind(s), initial(s))?.with_air(air(s), drag(s)))
 }

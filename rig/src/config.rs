@@ -11,8 +11,10 @@ use std::path::{Path, PathBuf};
 use serde::de::DeserializeOwned;
 use serde::{Deserialize, Serialize};
 
+pub use crate::atmosphere::{AirConfig, DragConfig, Gust, Turbulence};
 use crate::error::{ConfigError, Result, RigError};
 use crate::msg::{AttitudeSetpoint, MotorCommand, ProcessKind, VehicleState};
+pub use crate::reference::ReferenceConfig;
 pub use crate::vehicle::Vehicle;
 
 /// Timing mode of a run.
@@ -59,6 +61,13 @@ pub struct Scenario<O, I> {
     /// controllers are told; absent: the plant is `[vehicle]` exactly.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub mismatch: Option<ModelMismatch>,
+    /// The air around the vehicle (mean wind, gusts, turbulence), felt through `[drag]`;
+    /// absent: still air.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub air: Option<AirConfig>,
+    /// Aerodynamic drag of the plant; absent: none (the paper's model).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub drag: Option<DragConfig>,
     /// Failsafe thresholds for stale inputs.
     pub failsafe: FailsafeConfig,
     /// Outer (position) loop, typed by `outer_loop::config::OuterConfig`.
@@ -185,44 +194,6 @@ pub struct InitialState {
     pub attitude_rpy_deg: [f64; 3],
     /// Rotor speed of all four rotors at t = 0 \[rad/s\], within the rotor speed limits.
     pub rotor_speed_rad_s: f64,
-}
-
-/// `[reference]`: the trajectory to track.
-#[derive(Debug, Clone, Serialize, Deserialize)]
-#[serde(tag = "kind", rename_all = "lowercase", deny_unknown_fields)]
-pub enum ReferenceConfig {
-    /// The paper's helix: `x = r sin(ωt)`, `y = r cos(ωt)`, `z = z0 + c t`, constant yaw.
-    Helix {
-        /// Radius `r` \[m\], > 0.
-        radius_m: f64,
-        /// Angular rate `ω` \[rad/s\] (the paper: π/5).
-        angular_rate_rad_s: f64,
-        /// Climb rate `c` \[m/s\].
-        climb_rate_m_s: f64,
-        /// Height at t = 0 \[m\].
-        start_height_m: f64,
-        /// Yaw \[rad\].
-        yaw_rad: f64,
-    },
-    /// Hold a fixed point.
-    Hover {
-        /// Position \[m\].
-        position_m: [f64; 3],
-        /// Yaw \[rad\].
-        yaw_rad: f64,
-    },
-    /// A figure-eight (lemniscate of Gerono) at constant height:
-    /// `x = a sin(ωt)`, `y = (a/2) sin(2ωt)`, `z = h`, `ω = 2π / period`, constant yaw.
-    Lemniscate {
-        /// Half-width `a` along x \[m\], > 0.
-        half_width_m: f64,
-        /// Period of one figure-eight \[s\], (0, 3600].
-        period_s: f64,
-        /// Height `h` \[m\], [0, 10000].
-        height_m: f64,
-        /// Yaw \[rad\].
-        yaw_rad: f64,
-    },
 }
 
 /// `[failsafe]`: what the loops and the plant do when their input goes stale. Ages are in
@@ -468,7 +439,7 @@ impl Injector {
     }
 }
 
-fn bad(key: &str, value: impl std::fmt::Display, allowed: &str) -> ConfigError {
+pub(crate) fn bad(key: &str, value: impl std::fmt::Display, allowed: &str) -> ConfigError {
     ConfigError {
         key: key.to_owned(),
         value: value.to_string(),
@@ -476,7 +447,7 @@ fn bad(key: &str, value: impl std::fmt::Display, allowed: &str) -> ConfigError {
     }
 }
 
-fn finite_in(
+pub(crate) fn finite_in(
     key: &str,
     v: f64,
     lo: f64,
@@ -490,7 +461,7 @@ fn finite_in(
     }
 }
 
-fn positive(key: &str, v: f64) -> std::result::Result<(), ConfigError> {
+pub(crate) fn positive(key: &str, v: f64) -> std::result::Result<(), ConfigError> {
     if v.is_finite() && v > 0.0 {
         Ok(())
     } else {
@@ -687,71 +658,7 @@ impl<O, I> Scenario<O, I> {
             v.max_rotor_speed_rad_s,
             "within [vehicle.min_rotor_speed_rad_s, vehicle.max_rotor_speed_rad_s]",
         )?;
-        match &self.reference {
-            ReferenceConfig::Helix {
-                radius_m,
-                angular_rate_rad_s,
-                climb_rate_m_s,
-                start_height_m,
-                yaw_rad,
-            } => {
-                positive("reference.radius_m", *radius_m)?;
-                finite_in(
-                    "reference.angular_rate_rad_s",
-                    *angular_rate_rad_s,
-                    -100.0,
-                    100.0,
-                    "[-100, 100] rad/s",
-                )?;
-                finite_in(
-                    "reference.climb_rate_m_s",
-                    *climb_rate_m_s,
-                    -100.0,
-                    100.0,
-                    "[-100, 100] m/s",
-                )?;
-                finite_in(
-                    "reference.start_height_m",
-                    *start_height_m,
-                    0.0,
-                    1e4,
-                    "[0, 10000] m",
-                )?;
-                finite_in("reference.yaw_rad", *yaw_rad, -10.0, 10.0, "[-10, 10] rad")?;
-            }
-            ReferenceConfig::Hover {
-                position_m,
-                yaw_rad,
-            } => {
-                if !position_m.iter().all(|x| x.is_finite()) || position_m[2] < 0.0 {
-                    return Err(bad(
-                        "reference.position_m",
-                        format!("{position_m:?}"),
-                        "finite, z ≥ 0",
-                    ));
-                }
-                finite_in("reference.yaw_rad", *yaw_rad, -10.0, 10.0, "[-10, 10] rad")?;
-            }
-            ReferenceConfig::Lemniscate {
-                half_width_m,
-                period_s,
-                height_m,
-                yaw_rad,
-            } => {
-                positive("reference.half_width_m", *half_width_m)?;
-                finite_in(
-                    "reference.half_width_m",
-                    *half_width_m,
-                    0.0,
-                    1e4,
-                    "(0, 10000] m",
-                )?;
-                positive("reference.period_s", *period_s)?;
-                finite_in("reference.period_s", *period_s, 0.0, 3600.0, "(0, 3600] s")?;
-                finite_in("reference.height_m", *height_m, 0.0, 1e4, "[0, 10000] m")?;
-                finite_in("reference.yaw_rad", *yaw_rad, -10.0, 10.0, "[-10, 10] rad")?;
-            }
-        }
+        self.reference.validate()?;
         let fs = &self.failsafe;
         if !(1..=10_000).contains(&fs.setpoint_timeout_ms) {
             return Err(bad(
@@ -799,6 +706,12 @@ impl<O, I> Scenario<O, I> {
             ] {
                 finite_in(key, v, 0.5, 2.0, "[0.5, 2]")?;
             }
+        }
+        if let Some(a) = &self.air {
+            a.validate()?;
+        }
+        if let Some(d) = &self.drag {
+            d.validate()?;
         }
         let sv = &self.supervision;
         if sv.plant.restart != Restart::Never {

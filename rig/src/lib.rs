@@ -2,11 +2,13 @@
 //! the executor for lockstep and realtime timing, timing statistics and tracking metrics.
 #![warn(missing_docs)]
 
+pub mod atmosphere;
 pub mod config;
 pub mod error;
 pub mod exec;
 pub mod ipc;
 pub mod metrics;
+pub mod minsnap;
 pub mod mixer;
 pub mod msg;
 pub mod process;

@@ -76,12 +76,7 @@ fn fly(
             preview.clear();
             for j in 0..outer.preview_len().max(1) {
                 let r = s.reference.at(t + j as f64 * outer_dt);
-                preview.push(ReferenceSample {
-                    position_m: Vector3::from(r.position_m),
-                    velocity_m_s: Vector3::from(r.velocity_m_s),
-                    acceleration_m_s2: Vector3::from(r.acceleration_m_s2),
-                    yaw_rad: r.yaw_rad,
-                });
+                preview.push(ReferenceSample::from(&r));
             }
             let input = OuterInput {
                 position_m: st.position_m,

@@ -5,7 +5,10 @@
 //! For a point mass (eq. 17) to follow `p_r(t)` under the wind force `F_w(t)` the rotors
 //! must give `F(t) = m (p̈_r + g e3) − F_w(t)`: thrust `|F|` and tilt `acos(F_z / |F|)`.
 //! That is the steady demand; the transient from an initial state off the reference and
-//! the feedback that corrects errors come on top, which is what the margins are for.
+//! the feedback that corrects errors come on top, which is what the margins are for. With
+//! `[drag]` the drag on the reference velocity relative to the air (`[air]`: mean and gusts
+//! as given, Dryden turbulence as 3 σ more air-relative speed) is part of `F_w`, taken on a
+//! level body.
 
 use crate::run::FullScenario;
 
@@ -47,9 +50,43 @@ pub fn demand(s: &FullScenario) -> Demand {
         tilt_limit_deg: s.outer.tilt_limit_deg,
         thrust_range_n: (v.min_thrust_n(), s.outer.max_thrust_n(v.max_thrust_n())),
     };
+    // the air without its turbulence (mean and gusts, exact), and the turbulence as a
+    // worst-case 3 σ added to the air-relative speed; drag taken on a level body
+    let drag = plant::scenario::drag(s);
+    let (air, gust_3sigma) = match &s.air {
+        Some(a) => {
+            let sigma = match a.turbulence {
+                Some(rig::config::Turbulence::Dryden { intensity_m_s, .. }) => {
+                    intensity_m_s.iter().copied().fold(0.0, f64::max)
+                }
+                None => 0.0,
+            };
+            let calm = rig::config::AirConfig {
+                turbulence: None,
+                ..a.clone()
+            };
+            (plant::air::Air::new(&calm, dt), 3.0 * sigma)
+        }
+        None => (plant::air::Air::still(), 0.0),
+    };
+    let level = nalgebra::UnitQuaternion::identity();
     for k in 0..=n {
         let t = (k as f64 * dt).min(s.run.duration_s);
         let r = s.reference.at(t);
+        let mut v_rel = nalgebra::Vector3::from(r.velocity_m_s) - air.velocity_m_s(t);
+        if gust_3sigma > 0.0 {
+            let dir = if v_rel.norm() > 1e-9 {
+                v_rel.normalize()
+            } else {
+                nalgebra::Vector3::x()
+            };
+            v_rel += dir * gust_3sigma;
+        }
+        let drag_n = if drag.is_none() {
+            nalgebra::Vector3::zeros()
+        } else {
+            drag.force_n(&level, &v_rel)
+        };
         let mut f = [0.0; 3];
         for (a, fa) in f.iter_mut().enumerate() {
             let wind = if w.enabled {
@@ -59,7 +96,7 @@ pub fn demand(s: &FullScenario) -> Demand {
                 0.0
             };
             let gravity = if a == 2 { g } else { 0.0 };
-            *fa = m * (r.acceleration_m_s2[a] + gravity) - wind;
+            *fa = m * (r.acceleration_m_s2[a] + gravity) - wind - drag_n[a];
         }
         let thrust = (f[0] * f[0] + f[1] * f[1] + f[2] * f[2]).sqrt();
         let tilt = if thrust > 0.0 {

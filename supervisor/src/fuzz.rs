@@ -9,7 +9,7 @@
 
 use std::path::Path;
 
-use nalgebra::{UnitQuaternion, Vector3};
+use nalgebra::UnitQuaternion;
 use proptest::prelude::*;
 use proptest::test_runner::{Config, TestRunner};
 
@@ -152,12 +152,7 @@ fn build_and_step(text: &str) {
         let preview: Vec<ReferenceSample> = (0..outer.preview_len().max(1))
             .map(|j| {
                 let r = s.reference.at(j as f64 * outer_dt);
-                ReferenceSample {
-                    position_m: Vector3::from(r.position_m),
-                    velocity_m_s: Vector3::from(r.velocity_m_s),
-                    acceleration_m_s2: Vector3::from(r.acceleration_m_s2),
-                    yaw_rad: r.yaw_rad,
-                }
+                ReferenceSample::from(&r)
             })
             .collect();
         let _ = outer.step(

@@ -200,6 +200,7 @@ impl OffboardStage {
                 velocity_m_s: v,
                 acceleration_m_s2: Vector3::zeros(),
                 yaw_rad: yaw,
+                yaw_rate_rad_s: 0.0,
             });
         }
         let out = self.outer.step(

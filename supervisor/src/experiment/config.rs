@@ -82,7 +82,8 @@ pub struct MonteCarlo {
     pub rng: String,
     /// Seed of the generator, any u64.
     pub seed: u64,
-    /// What is drawn: only "wind-phases" (each of `wind.phase_rad` uniform in [0, 2π)).
+    /// What is drawn: only "wind-phases" (each of `wind.phase_rad` uniform in [0, 2π); a
+    /// scenario with `[air] turbulence` flies run `k` with seed `seed + k`).
     pub draw: String,
 }
 
@@ -539,10 +540,12 @@ pub fn load(file: &Path) -> Result<(ExperimentFile, Vec<(PathBuf, toml::Table)>)
                 .get("wind")
                 .and_then(|w| w.get("enabled"))
                 .and_then(toml::Value::as_bool);
-            if wind != Some(true) {
+            let turbulence = table.get("air").and_then(|a| a.get("turbulence")).is_some();
+            if wind != Some(true) && !turbulence {
                 bail!(
-                    "{}: key `monte_carlo` draws wind phases, but scenario `{}` ({}) has \
-                     wind.enabled = false: allowed is a scenario with wind",
+                    "{}: key `monte_carlo` draws wind phases and turbulence seeds, but scenario \
+                     `{}` ({}) has wind.enabled = false and no air.turbulence: allowed is a \
+                     scenario with wind or turbulence",
                     file.display(),
                     s.name,
                     path.display()

@@ -94,6 +94,18 @@ pub(super) fn case_text(
             "wind.phase_rad",
             toml::Value::Array(ph.iter().map(|p| toml::Value::Float(*p)).collect()),
         )?;
+        // turbulence too: run k flies the Dryden gusts of seed `monte_carlo.seed + k`
+        if let Some(mc) = &exp.monte_carlo
+            && base.get("air").and_then(|a| a.get("turbulence")).is_some()
+        {
+            // (TOML integers are i64: the seed is kept within them)
+            let seed = mc.seed.wrapping_add(case.run as u64) & (i64::MAX as u64);
+            set(
+                &mut doc,
+                "air.turbulence.seed",
+                toml::Value::Integer(seed as i64),
+            )?;
+        }
     }
     let mut text = format!(
         "# experiment {}, case {}: base {}, pair {:?} (outer {}, inner {}), run {}\n",

@@ -1,0 +1,155 @@
+//! The scenarios beyond the paper's helix, through the real processes: the minimum-snap
+//! waypoint flight in gusts and the helix in Dryden turbulence are flown by the tuned set
+//! (the same parameters as every scenario) within stated bounds; turbulence runs are
+//! byte-identical in lockstep with the same seed and differ with another; and each bad input
+//! of the new sections is refused by `rig check` before anything starts, naming its key.
+#![allow(clippy::unwrap_used)] // test helpers; a failed unwrap is a failed test
+
+use std::time::Duration;
+
+use e2e::{f, i, num, rig, run_scenario, s, scenario, scratch, summary};
+
+/// Scenario edits: dotted key, value (`None` removes it).
+type Edits = Vec<(&'static str, Option<toml::Value>)>;
+
+fn run(dir: &std::path::Path, name: &str, text: &str) -> std::path::PathBuf {
+    let (r, run) = run_scenario(dir, name, text, &[], Duration::from_secs(300));
+    assert!(r.output.status.success(), "{name}: {}", r.stderr());
+    run
+}
+
+#[test]
+fn the_tuned_set_flies_the_waypoints_in_gusts_and_the_helix_in_turbulence() {
+    let dir = scratch("scenarios-fly");
+    for (base, bound_m) in [
+        // the waypoint flight starts on its first waypoint: no transient to forgive
+        ("waypoints-gusts.toml", 0.02),
+        // the helix starts 5 m off: judged after 5 s, as every helix
+        ("helix-dryden.toml", 0.02),
+    ] {
+        for (outer, inner) in [("psmc", "lqr"), ("mpc", "lqr")] {
+            let name = format!("{}-{outer}", base.trim_end_matches(".toml"));
+            let text = scenario(
+                base,
+                &[
+                    ("outer.controller", s(outer)),
+                    ("inner.controller", s(inner)),
+                ],
+            );
+            let sum = summary(&run(&dir, &name, &text));
+            let max_after = num(&sum, "/tracking/max_err_after_5s_m");
+            let rmse_after = num(&sum, "/tracking/rmse_after_5s_m");
+            eprintln!(
+                "{name}: max error after 5 s {max_after:.4} m, RMSE after 5 s {rmse_after:.4} m"
+            );
+            assert!(
+                max_after < bound_m,
+                "{name}: max error after 5 s {max_after} m (bound {bound_m} m)"
+            );
+        }
+    }
+}
+
+#[test]
+fn turbulence_is_byte_identical_with_its_seed_and_differs_with_another() {
+    let dir = scratch("scenarios-seed");
+    let short = |seed: i64| {
+        scenario(
+            "helix-dryden.toml",
+            &[("run.duration_s", f(3.0)), ("air.turbulence.seed", i(seed))],
+        )
+    };
+    let csv = |name: &str, text: &str| {
+        std::fs::read(run(&dir, name, text).join("trajectory.csv")).unwrap()
+    };
+    let a = csv("a", &short(11));
+    let b = csv("b", &short(11));
+    let c = csv("c", &short(12));
+    assert!(a == b, "same seed, different trajectories");
+    assert!(a != c, "another seed, the same trajectory");
+}
+
+#[test]
+fn bad_references_and_air_are_refused_naming_the_key() {
+    let dir = scratch("scenarios-bad");
+    let cases: Vec<(&str, Edits, &str)> = vec![
+        (
+            "unknown-kind",
+            vec![("reference.kind", s("spiral"))],
+            "spiral",
+        ),
+        (
+            "one-waypoint",
+            vec![(
+                "reference.waypoints_m",
+                Some(toml::Value::Array(vec![
+                    toml::Value::try_from([0.0, 0.0, 1.0]).unwrap(),
+                ])),
+            )],
+            "reference.waypoints_m",
+        ),
+        (
+            "nan-waypoint",
+            vec![(
+                "reference.waypoints_m",
+                Some(toml::Value::Array(vec![
+                    toml::Value::try_from([0.0, 0.0, 1.0]).unwrap(),
+                    toml::Value::try_from([f64::NAN, 0.0, 1.0]).unwrap(),
+                ])),
+            )],
+            "reference.waypoints_m[1]",
+        ),
+        (
+            "negative-intensity",
+            vec![(
+                "air.turbulence.intensity_m_s",
+                Some(toml::Value::try_from([1.0, -1.0, 0.5]).unwrap()),
+            )],
+            "air.turbulence.intensity_m_s[1]",
+        ),
+        (
+            "dryden-without-wind",
+            vec![(
+                "air.mean_m_s",
+                Some(toml::Value::try_from([0.0, 0.0, 0.0]).unwrap()),
+            )],
+            "air.mean_m_s",
+        ),
+        (
+            "negative-drag",
+            vec![("drag.body_n_s2_m2", f(-0.1))],
+            "drag.body_n_s2_m2",
+        ),
+        (
+            "gust-without-duration",
+            vec![(
+                "air.gusts",
+                Some(toml::Value::Array(vec![toml::Value::Table({
+                    let mut t = toml::Table::new();
+                    t.insert("start_s".into(), toml::Value::Float(1.0));
+                    t.insert("duration_s".into(), toml::Value::Float(0.0));
+                    t.insert(
+                        "peak_m_s".into(),
+                        toml::Value::try_from([1.0, 0.0, 0.0]).unwrap(),
+                    );
+                    t
+                })])),
+            )],
+            "air.gusts[0].duration_s",
+        ),
+    ];
+    for (name, edits, key) in cases {
+        let base = if name.contains("waypoint") {
+            "waypoints-gusts.toml"
+        } else {
+            "helix-dryden.toml"
+        };
+        let file = dir.join(format!("{name}.toml"));
+        std::fs::write(&file, scenario(base, &edits)).unwrap();
+        let r = rig(&["check", file.to_str().unwrap()], Duration::from_secs(30));
+        assert!(!r.output.status.success(), "{name}: accepted");
+        let err = r.stderr();
+        assert!(err.contains(key), "{name}: {err}");
+        assert!(!dir.join(name).exists(), "{name}: nothing ran");
+    }
+}
