@@ -304,6 +304,7 @@ mod tests {
             applied_command_rad_s: [300.0; 4],
             applied_command_seq: NO_SEQ,
             wind_force_n: [0.0; 3],
+            sensed: rig::msg::Sensed::default(),
             flags: 0,
             reserved: 0,
         }

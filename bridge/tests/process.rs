@@ -38,6 +38,7 @@ fn state(k: u64, flags: u32) -> VehicleState {
         applied_command_rad_s: [0.0; 4],
         applied_command_seq: NO_SEQ,
         wind_force_n: [0.0; 3],
+        sensed: rig::msg::Sensed::default(),
         flags,
         reserved: 0,
     }

@@ -424,6 +424,7 @@ fn rig_state() -> rig::msg::VehicleState {
         applied_command_rad_s: [300.0; 4],
         applied_command_seq: 0,
         wind_force_n: [0.0; 3],
+        sensed: rig::msg::Sensed::default(),
         flags: 0,
         reserved: 0,
     }

@@ -8,6 +8,7 @@ pub mod air;
 pub mod dynamics;
 pub use rig::mixer;
 pub mod scenario;
+pub mod sensing;
 pub mod stage;
 
 pub use dynamics::{Plant, PlantState, StepInfo, Wind};

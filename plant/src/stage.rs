@@ -1,13 +1,15 @@
-//! The plant as the rig's clock ([`rig::stage::Source`]): builds the state message, holds the
-//! motor command in force (with the command-timeout failsafe) and integrates one step. The
+//! The plant as the rig's clock ([`rig::stage::Source`]): builds the state message (the truth,
+//! and what the loops sense under `[sensing]`), holds the motor command in force (with the
+//! command-timeout failsafe) and integrates one step. The
 //! executor in `rig` owns the timing, the waits and the ports.
 
 use rig::config::Scenario;
-use rig::msg::{MotorCommand, NO_SEQ, VehicleState};
+use rig::msg::{MotorCommand, NO_SEQ, Sensed, VehicleState};
 use rig::stage::{Counts, Source};
 use rig::stats::CycleStats;
 
 use crate::Plant;
+use crate::sensing::Sensing;
 
 /// The plant and the motor command in force.
 #[derive(Debug)]
@@ -24,6 +26,8 @@ pub struct PlantStage {
     applied_seq: u64,
     /// Steps clamped for a non-finite value.
     clamped: u64,
+    /// What the loops see (`[sensing]`), if not the truth.
+    sensing: Option<Sensing>,
 }
 
 /// The motor command in force.
@@ -56,6 +60,10 @@ impl PlantStage {
             applied: command,
             applied_seq: NO_SEQ,
             clamped: 0,
+            sensing: s
+                .sensing
+                .as_ref()
+                .map(|c| Sensing::new(c, s.rates.plant_period_ns())),
         })
     }
 }
@@ -64,10 +72,23 @@ impl Source for PlantStage {
     fn state(&mut self, sim_ns: u64) -> VehicleState {
         let st = self.plant.state();
         let q = st.attitude.quaternion();
-        let flags = if self.plant.on_ground() {
+        let mut flags = if self.plant.on_ground() {
             rig::msg::state_flags::ON_GROUND
         } else {
             0
+        };
+        let truth = Sensed {
+            position_m: st.position_m.into(),
+            velocity_m_s: st.velocity_m_s.into(),
+            attitude_wxyz: [q.w, q.i, q.j, q.k],
+            body_rates_rad_s: st.body_rates_rad_s.into(),
+        };
+        let sensed = match &mut self.sensing {
+            Some(model) => {
+                flags |= rig::msg::state_flags::SENSED;
+                model.sense(truth)
+            }
+            None => truth,
         };
         VehicleState {
             stamp: rig::msg::Stamp::unsourced(0, 0),
@@ -80,6 +101,7 @@ impl Source for PlantStage {
             applied_command_rad_s: self.applied,
             applied_command_seq: self.applied_seq,
             wind_force_n: self.plant.wind_force_n(sim_ns as f64 * 1e-9).into(),
+            sensed,
             flags,
             reserved: 0,
         }

@@ -15,6 +15,7 @@ pub use crate::atmosphere::{AirConfig, DragConfig, Gust, Turbulence};
 use crate::error::{ConfigError, Result, RigError};
 use crate::msg::{AttitudeSetpoint, MotorCommand, ProcessKind, VehicleState};
 pub use crate::reference::ReferenceConfig;
+pub use crate::sensing::SensingConfig;
 pub use crate::vehicle::Vehicle;
 
 /// Timing mode of a run.
@@ -68,6 +69,9 @@ pub struct Scenario<O, I> {
     /// Aerodynamic drag of the plant; absent: none (the paper's model).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub drag: Option<DragConfig>,
+    /// What the loops see instead of the truth (noise, bias, delay); absent: the truth.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub sensing: Option<SensingConfig>,
     /// Failsafe thresholds for stale inputs.
     pub failsafe: FailsafeConfig,
     /// Outer (position) loop, typed by `outer_loop::config::OuterConfig`.
@@ -712,6 +716,9 @@ impl<O, I> Scenario<O, I> {
         }
         if let Some(d) = &self.drag {
             d.validate()?;
+        }
+        if let Some(sn) = &self.sensing {
+            sn.validate(self.rates.plant_period_ns())?;
         }
         let sv = &self.supervision;
         if sv.plant.restart != Restart::Never {

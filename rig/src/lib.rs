@@ -13,6 +13,7 @@ pub mod mixer;
 pub mod msg;
 pub mod process;
 pub mod reference;
+pub mod sensing;
 pub mod stage;
 pub mod stats;
 pub mod vehicle;

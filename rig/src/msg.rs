@@ -46,6 +46,24 @@ pub mod state_flags {
     pub const END_OF_RUN: u32 = 1 << 0;
     /// The vehicle rests on the ground (contact constraint active).
     pub const ON_GROUND: u32 = 1 << 1;
+    /// `sensed` holds what the loops see (`[sensing]`: noise, bias, delay), not the truth.
+    pub const SENSED: u32 = 1 << 2;
+}
+
+/// The kinematics as the loops sense them (`[sensing]`); the rest of [`VehicleState`] is the
+/// truth, which the recorder and the metrics use.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[type_name("quadrig::Sensed")]
+pub struct Sensed {
+    /// Position \[m\].
+    pub position_m: [f64; 3],
+    /// Velocity \[m/s\].
+    pub velocity_m_s: [f64; 3],
+    /// Attitude `[w, x, y, z]`.
+    pub attitude_wxyz: [f64; 4],
+    /// Body rates \[rad/s\].
+    pub body_rates_rad_s: [f64; 3],
 }
 
 /// The plant's truth state, published once per plant step.
@@ -73,6 +91,8 @@ pub struct VehicleState {
     pub applied_command_seq: u64,
     /// Wind force acting on the vehicle at this time, world frame \[N\].
     pub wind_force_n: [f64; 3],
+    /// What the loops sense, when [`state_flags::SENSED`] is set.
+    pub sensed: Sensed,
     /// Bit set of [`state_flags`].
     pub flags: u32,
     /// Explicit padding so the layout has no implicit holes.
@@ -80,12 +100,33 @@ pub struct VehicleState {
 }
 
 impl VehicleState {
+    /// The state as the loops see it: with [`state_flags::SENSED`], the sensed kinematics in
+    /// place of the true ones; otherwise the state itself.
+    pub fn as_sensed(&self) -> Self {
+        if self.flags & state_flags::SENSED == 0 {
+            return *self;
+        }
+        Self {
+            position_m: self.sensed.position_m,
+            velocity_m_s: self.sensed.velocity_m_s,
+            attitude_wxyz: self.sensed.attitude_wxyz,
+            body_rates_rad_s: self.sensed.body_rates_rad_s,
+            ..*self
+        }
+    }
+
     /// This state with NaN in every kinematic field (fault injection, `rig::config::Fault`).
     pub fn poisoned(mut self) -> Self {
         self.position_m = [f64::NAN; 3];
         self.velocity_m_s = [f64::NAN; 3];
         self.attitude_wxyz = [f64::NAN; 4];
         self.body_rates_rad_s = [f64::NAN; 3];
+        self.sensed = Sensed {
+            position_m: [f64::NAN; 3],
+            velocity_m_s: [f64::NAN; 3],
+            attitude_wxyz: [f64::NAN; 4],
+            body_rates_rad_s: [f64::NAN; 3],
+        };
         self
     }
 }

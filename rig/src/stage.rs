@@ -57,7 +57,8 @@ pub struct Cycle {
     /// Cycle index: the state's sequence number over the loop's ratio (lockstep) or the
     /// timer's index (realtime). Faults are injected by it.
     pub index: u64,
-    /// The plant state this cycle answers.
+    /// The plant state this cycle answers, as the loops sense it
+    /// ([`VehicleState::as_sensed`]).
     pub state: VehicleState,
     /// When the state was received \[ns\].
     pub received_ns: u64,
@@ -459,7 +460,8 @@ impl<'p> Executor<'p> {
         let dt_s = self.dt_s(state.sim_time_ns);
         let cycle = Cycle {
             index,
-            state,
+            // the loops see what they sense (`[sensing]`); the recorder keeps the truth
+            state: state.as_sensed(),
             received_ns,
             started_ns,
             dt_s,

@@ -43,6 +43,7 @@ fn payload(seq: u64) -> VehicleState {
         applied_command_rad_s: [0.0; 4],
         applied_command_seq: 0,
         wind_force_n: [0.0; 3],
+        sensed: rig::msg::Sensed::default(),
         flags: 0,
         reserved: 0,
     }

@@ -1,8 +1,10 @@
 //! The scenarios beyond the paper's helix, through the real processes: the minimum-snap
 //! waypoint flight in gusts and the helix in Dryden turbulence are flown by the tuned set
 //! (the same parameters as every scenario) within stated bounds; turbulence runs are
-//! byte-identical in lockstep with the same seed and differ with another; and each bad input
-//! of the new sections is refused by `rig check` before anything starts, naming its key.
+//! byte-identical in lockstep with the same seed and differ with another; what the loops see
+//! under `[sensing]` is not what is recorded (a biased position shows as the same offset of
+//! the true track); and each bad input of the new sections is refused by `rig check` before
+//! anything starts, naming its key.
 #![allow(clippy::unwrap_used)] // test helpers; a failed unwrap is a failed test
 
 use std::time::Duration;
@@ -69,6 +71,59 @@ fn turbulence_is_byte_identical_with_its_seed_and_differs_with_another() {
     assert!(a != c, "another seed, the same trajectory");
 }
 
+/// `[sensing]` with position noise `noise_m`, an x bias `bias_m` and a 4 ms delay, as edits.
+fn sensing(seed: i64, noise_m: f64, bias_m: f64) -> Option<toml::Value> {
+    let mut t = toml::Table::new();
+    let v3 = |x: f64| toml::Value::try_from([x, 0.0, 0.0]).unwrap();
+    t.insert("seed".into(), toml::Value::Integer(seed));
+    t.insert("delay_ms".into(), toml::Value::Float(4.0));
+    t.insert("position_noise_m".into(), toml::Value::Float(noise_m));
+    t.insert("position_bias_m".into(), v3(bias_m));
+    t.insert("velocity_noise_m_s".into(), toml::Value::Float(noise_m));
+    t.insert("velocity_bias_m_s".into(), v3(0.0));
+    t.insert("attitude_noise_rad".into(), toml::Value::Float(0.001));
+    t.insert("attitude_bias_rad".into(), v3(0.0));
+    t.insert("rate_noise_rad_s".into(), toml::Value::Float(0.002));
+    t.insert("rate_bias_rad_s".into(), v3(0.0));
+    Some(toml::Value::Table(t))
+}
+
+#[test]
+fn the_loops_fly_what_they_sense_and_the_record_keeps_the_truth() {
+    let dir = scratch("scenarios-sensing");
+    // GIVEN the calm helix, the loops seeing x 0.3 m too large (plus noise and a delay)
+    let text = scenario("helix-calm.toml", &[("sensing", sensing(5, 0.005, 0.3))]);
+    let sum = summary(&run(&dir, "biased", &text));
+    // THEN the true track sits 0.3 m short in x (the loops hold the sensed x on the
+    // reference), and y and z are flown as without the bias
+    let x = num(&sum, "/tracking/mae_after_5s_m/x");
+    let y = num(&sum, "/tracking/mae_after_5s_m/y");
+    let mean_x = num(&sum, "/tracking/mean_m/x");
+    eprintln!("biased sensing: MAE after 5 s x {x:.4} m, y {y:.4} m, mean x error {mean_x:.4} m");
+    assert!((x - 0.3).abs() < 0.02, "x {x}");
+    assert!(y < 0.02, "y {y}");
+    // AND noise runs are byte-identical with their seed and differ with another
+    let short = |seed| {
+        scenario(
+            "helix-calm.toml",
+            &[
+                ("run.duration_s", f(2.0)),
+                ("sensing", sensing(seed, 0.01, 0.0)),
+            ],
+        )
+    };
+    let csv = |name: &str, text: &str| {
+        std::fs::read(run(&dir, name, text).join("trajectory.csv")).unwrap()
+    };
+    let (a, b, c) = (
+        csv("n1", &short(1)),
+        csv("n1b", &short(1)),
+        csv("n2", &short(2)),
+    );
+    assert!(a == b, "same seed, different trajectories");
+    assert!(a != c, "another seed, the same trajectory");
+}
+
 #[test]
 fn bad_references_and_air_are_refused_naming_the_key() {
     let dir = scratch("scenarios-bad");
@@ -114,6 +169,17 @@ fn bad_references_and_air_are_refused_naming_the_key() {
                 Some(toml::Value::try_from([0.0, 0.0, 0.0]).unwrap()),
             )],
             "air.mean_m_s",
+        ),
+        (
+            "half-period-delay",
+            vec![("sensing", {
+                let mut v = sensing(1, 0.0, 0.0).unwrap();
+                v.as_table_mut()
+                    .unwrap()
+                    .insert("delay_ms".into(), toml::Value::Float(0.5));
+                Some(v)
+            })],
+            "sensing.delay_ms",
         ),
         (
             "negative-drag",
