@@ -5,6 +5,7 @@
 pub mod config;
 pub mod error;
 pub mod exec;
+pub mod inproc;
 pub mod ipc;
 pub mod metrics;
 pub mod mixer;

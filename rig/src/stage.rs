@@ -208,6 +208,18 @@ impl Schedule {
     fn lockstep(&self) -> bool {
         self.mode == Mode::Lockstep
     }
+
+    /// Plant step `k` is on this schedule's grid: a loop answers it; the plant waits there for
+    /// the inner loop's command and wakes the inner loop.
+    pub fn due(&self, k: u64) -> bool {
+        k.is_multiple_of(self.ratio)
+    }
+
+    /// Plant step `k` is on the outer loop's grid: the plant wakes the outer loop, and a loop
+    /// that reads setpoints waits (lockstep) for the one computed from state `k`.
+    pub fn setpoint_due(&self, k: u64) -> bool {
+        k.is_multiple_of(self.setpoint_ratio)
+    }
 }
 
 /// A loop's ports: the plant state in, optionally the outer loop's setpoints in, its output.
@@ -278,178 +290,50 @@ struct SourcePorts {
     commands: Inbox<MotorCommand>,
 }
 
-/// Runs one process's cycles and accounts for them.
+/// What a process does each cycle apart from its ports, written once: `dt` from the stamps and
+/// its clamp, the [`Cycle`] handed to a stage, fault injection, the plant's state stamps, and
+/// the accounting of compute against waits. The processes' [`Executor`] runs its cycles through
+/// it between its waits, publishes and wakes; [`crate::inproc`] runs the same calls in the
+/// lockstep order in one process.
 #[derive(Debug)]
-pub struct Executor<'p> {
-    proc: &'p Process,
-    schedule: Schedule,
+pub(crate) struct Cycles {
+    pub(crate) schedule: Schedule,
     stats: CycleStats,
     last_sim_ns: Option<u64>,
     load_permille: u16,
-    /// The plant in realtime: states whose command missed the wait window.
-    late_answers: u64,
 }
 
-impl<'p> Executor<'p> {
-    /// An executor for `proc` on `schedule`.
-    pub fn new(proc: &'p Process, schedule: Schedule) -> Self {
+impl Cycles {
+    /// No cycle run yet on `schedule`.
+    pub(crate) fn new(schedule: Schedule) -> Self {
         Self {
-            proc,
             schedule,
             stats: CycleStats::default(),
             last_sim_ns: None,
             load_permille: 0,
-            late_answers: 0,
         }
     }
 
     /// The statistics so far.
-    pub fn stats(&self) -> &CycleStats {
+    pub(crate) fn stats(&self) -> &CycleStats {
         &self.stats
     }
 
-    /// Runs a loop: READY, the start command, the cycles until the plant's last state (or an
-    /// error), the stage's [`Stage::stop`], the final report and the exit code.
-    pub fn serve<S: Stage>(
-        mut self,
-        stage: &mut S,
-        ports: &LoopPorts<S::Output>,
-    ) -> Result<ExitCode> {
-        let start = self
-            .proc
-            .ready_and_wait_start(stage.variant(), START_TIMEOUT)?;
-        // Everyone is up: connect the ports now rather than in the first cycles.
-        ports.states.connect()?;
-        if let Some(sp) = &ports.setpoints {
-            sp.connect()?;
-        }
-        ports.output.connect()?;
-        let mut result = if self.schedule.lockstep() {
-            self.lockstep(stage, ports)
-        } else {
-            self.realtime(stage, ports, start.epoch_ns)
-        };
-        let stopped = stage
-            .stop(&self.proc.args.run_dir)
-            .map_err(|e| RigError::Io {
-                what: format!("writing the run files of {}", self.proc.kind.name()),
-                source: e,
-            });
-        if result.is_ok() {
-            result = stopped;
-        }
-        let sim_ns = self.last_sim_ns.unwrap_or(0);
-        self.finish(result, stage.variant(), stage.counts(), sim_ns)
+    /// The statistics, once the cycles are over.
+    pub(crate) fn into_stats(self) -> CycleStats {
+        self.stats
     }
 
-    fn finish(self, result: Result<()>, variant: u32, c: Counts, sim_ns: u64) -> Result<ExitCode> {
-        let counts = (c.fallbacks + self.late_answers, c.non_finite);
-        self.proc
-            .finish(result.as_ref().err(), variant, &self.stats, counts, sim_ns)
-    }
-
-    fn report(&self, variant: u32, c: Counts, sim_ns: u64) -> Result<()> {
-        let fallbacks = c.fallbacks + self.late_answers;
-        self.proc
-            .maybe_report(variant, &self.stats, fallbacks, c.non_finite, sim_ns)
-    }
-
-    fn lockstep<S: Stage>(&mut self, stage: &mut S, ports: &LoopPorts<S::Output>) -> Result<()> {
-        let ratio = self.schedule.ratio;
-        let timeout_ms = self.schedule.answer_timeout_ms;
-        let proc = self.proc;
-        let mut next_due = 0u64;
-        loop {
-            let Some((state, received)) =
-                next_due_state(&ports.states, ratio, next_due, timeout_ms, || {
-                    proc.stop_requested()
-                })?
-            else {
-                return Ok(());
-            };
-            let k = state.stamp.seq;
-            next_due = k + 1;
-            if let Some(inbox) = &ports.setpoints {
-                let due = k.is_multiple_of(self.schedule.setpoint_ratio).then_some(k);
-                self.take_setpoints(stage, inbox, due)?;
-            }
-            self.cycle(stage, ports, k / ratio, (state, received), None)?;
-        }
-    }
-
-    fn realtime<S: Stage>(
+    /// A loop's step `index` on `state` received at `received_ns`: records the hop and the
+    /// input age, builds the [`Cycle`] and runs the stage. Returns when the step started and
+    /// the output as it is to be published (poisoned where a `nan-output` fault is injected).
+    pub(crate) fn step<S: Stage>(
         &mut self,
         stage: &mut S,
-        ports: &LoopPorts<S::Output>,
-        epoch_ns: u64,
-    ) -> Result<()> {
-        let start_ns = epoch_ns + self.schedule.phase_ns;
-        let mut timer = CycleTimer::new(start_ns, self.schedule.period_ns);
-        let mut state: Option<(VehicleState, u64)> = None;
-        loop {
-            let tick = timer.wait();
-            if self.proc.stop_requested()? {
-                return Ok(());
-            }
-            if let Some(latest) = ports.states.latest()? {
-                state = Some(latest);
-            }
-            if let Some(inbox) = &ports.setpoints {
-                self.take_setpoints(stage, inbox, None)?;
-            }
-            let Some(input) = state else {
-                stage.idle();
-                continue;
-            };
-            if input.0.flags & state_flags::END_OF_RUN != 0 {
-                return Ok(());
-            }
-            self.cycle(stage, ports, tick.index, input, Some(tick))?;
-        }
-    }
-
-    /// Takes every setpoint received so far. With `due = Some(k)` (lockstep, the outer loop
-    /// is due at state `k`) it waits until the one computed from state `k` arrived.
-    fn take_setpoints<S: Stage>(
-        &mut self,
-        stage: &mut S,
-        inbox: &Inbox<AttitudeSetpoint>,
-        due: Option<u64>,
-    ) -> Result<()> {
-        let hop = &mut self.stats.hop_secondary;
-        let mut take = |inbox: &Inbox<AttitudeSetpoint>| {
-            let mut answered = false;
-            inbox.drain(|sp, t| {
-                hop.record(t.saturating_sub(sp.stamp.publish_ns));
-                answered |= Some(sp.stamp.source_seq) == due;
-                stage.take_setpoint(sp, t);
-            })?;
-            Ok(answered.then_some(()))
-        };
-        let Some(k) = due else {
-            return take(inbox).map(|_| ());
-        };
-        let proc = self.proc;
-        wait_for(
-            inbox,
-            self.schedule.answer_timeout_ms,
-            "outer-loop",
-            &format!("the setpoint for state {k}"),
-            || proc.stop_requested(),
-            take,
-        )
-    }
-
-    /// One step of a loop on `input` (state, receive time), then publish, inject, account and
-    /// report.
-    fn cycle<S: Stage>(
-        &mut self,
-        stage: &mut S,
-        ports: &LoopPorts<S::Output>,
         index: u64,
-        (state, received_ns): (VehicleState, u64),
-        tick: Option<Tick>,
-    ) -> Result<()> {
+        state: VehicleState,
+        received_ns: u64,
+    ) -> (u64, Option<S::Output>) {
         let started_ns = now_ns();
         let published = state.stamp.publish_ns;
         self.stats.hop.record(received_ns.saturating_sub(published));
@@ -465,19 +349,82 @@ impl<'p> Executor<'p> {
             dt_s,
             load_permille: self.load_permille,
         };
-        let mut handed_off_ns = 0;
-        if let Some(out) = stage.step(&cycle, &mut self.stats) {
-            ports
-                .output
-                .publish(self.schedule.inject.output(index, out))?;
-            // Lockstep: the peer woken may run at once on this core; its time is not ours.
-            let wake_ns = now_ns();
-            ports.output.wake()?;
-            handed_off_ns = now_ns().saturating_sub(wake_ns);
-        }
+        let out = stage.step(&cycle, &mut self.stats);
+        let inject = &self.schedule.inject;
+        (started_ns, out.map(|o| inject.output(index, o)))
+    }
+
+    /// Hands a setpoint received at `received_ns` to `stage` and records its hop.
+    pub(crate) fn take_setpoint<S: Stage>(
+        &mut self,
+        stage: &mut S,
+        sp: &AttitudeSetpoint,
+        received_ns: u64,
+    ) {
+        self.stats
+            .hop_secondary
+            .record(received_ns.saturating_sub(sp.stamp.publish_ns));
+        stage.take_setpoint(sp, received_ns);
+    }
+
+    /// The end of cycle `index` that started at `started_ns` and spent `waited_ns` handing the
+    /// core to a peer: the injected overrun, then the accounting.
+    pub(crate) fn end<T: Into<Option<Tick>>>(
+        &mut self,
+        index: u64,
+        tick: T,
+        started_ns: u64,
+        waited_ns: u64,
+    ) {
         spin_for_ns(self.schedule.inject.overrun_ns(index));
-        self.account(tick, started_ns, handed_off_ns);
-        self.report(stage.variant(), stage.counts(), state.sim_time_ns)
+        self.account(tick.into(), started_ns, waited_ns);
+    }
+
+    /// The plant's state `k` of a run of `steps` steps, as it is published now: built by the
+    /// source at `k` plant periods, the last one marked END_OF_RUN, stamped, poisoned where a
+    /// `nan-output` fault is injected.
+    pub(crate) fn source_state<S: Source>(
+        &mut self,
+        source: &mut S,
+        k: u64,
+        steps: u64,
+    ) -> VehicleState {
+        let mut state = source.state(k * self.schedule.period_ns);
+        if k == steps {
+            state.flags |= state_flags::END_OF_RUN;
+        }
+        let publish_ns = now_ns();
+        state.stamp = Stamp {
+            seq: k,
+            publish_ns,
+            source_seq: k,
+            source_publish_ns: publish_ns,
+        };
+        self.schedule.inject.output(k, state)
+    }
+
+    /// Hands a motor command received at `received_ns` to the plant.
+    pub(crate) fn take_command<S: Source>(
+        &mut self,
+        source: &mut S,
+        command: &MotorCommand,
+        received_ns: u64,
+    ) {
+        source.take_command(command, received_ns, &mut self.stats);
+    }
+
+    /// Integrates plant step `k`; with the injected overrun and the accounting of a step that
+    /// started at `started_ns` (`tick` in realtime) and waited `waited_ns` for the loops.
+    pub(crate) fn integrate<S: Source>(
+        &mut self,
+        source: &mut S,
+        k: u64,
+        tick: Option<Tick>,
+        started_ns: u64,
+        waited_ns: u64,
+    ) {
+        source.step(k, k * self.schedule.period_ns, &mut self.stats);
+        self.end(k, tick, started_ns, waited_ns);
     }
 
     /// `dt` from the simulated time since the previous cycle, clamped around the design period.
@@ -517,12 +464,202 @@ impl<'p> Executor<'p> {
         self.stats
             .record_realtime_cycle(&timing, period_ns, self.schedule.tolerance_ns);
     }
+}
+
+/// Runs one process's cycles and accounts for them.
+#[derive(Debug)]
+pub struct Executor<'p> {
+    proc: &'p Process,
+    cycles: Cycles,
+    /// The plant in realtime: states whose command missed the wait window.
+    late_answers: u64,
+}
+
+impl<'p> Executor<'p> {
+    /// An executor for `proc` on `schedule`.
+    pub fn new(proc: &'p Process, schedule: Schedule) -> Self {
+        Self {
+            proc,
+            cycles: Cycles::new(schedule),
+            late_answers: 0,
+        }
+    }
+
+    /// The statistics so far.
+    pub fn stats(&self) -> &CycleStats {
+        self.cycles.stats()
+    }
+
+    /// Runs a loop: READY, the start command, the cycles until the plant's last state (or an
+    /// error), the stage's [`Stage::stop`], the final report and the exit code.
+    pub fn serve<S: Stage>(
+        mut self,
+        stage: &mut S,
+        ports: &LoopPorts<S::Output>,
+    ) -> Result<ExitCode> {
+        let start = self
+            .proc
+            .ready_and_wait_start(stage.variant(), START_TIMEOUT)?;
+        // Everyone is up: connect the ports now rather than in the first cycles.
+        ports.states.connect()?;
+        if let Some(sp) = &ports.setpoints {
+            sp.connect()?;
+        }
+        ports.output.connect()?;
+        let mut result = if self.cycles.schedule.lockstep() {
+            self.lockstep(stage, ports)
+        } else {
+            self.realtime(stage, ports, start.epoch_ns)
+        };
+        let stopped = stage
+            .stop(&self.proc.args.run_dir)
+            .map_err(|e| RigError::Io {
+                what: format!("writing the run files of {}", self.proc.kind.name()),
+                source: e,
+            });
+        if result.is_ok() {
+            result = stopped;
+        }
+        let sim_ns = self.cycles.last_sim_ns.unwrap_or(0);
+        self.finish(result, stage.variant(), stage.counts(), sim_ns)
+    }
+
+    fn finish(self, result: Result<()>, variant: u32, c: Counts, sim_ns: u64) -> Result<ExitCode> {
+        let counts = (c.fallbacks + self.late_answers, c.non_finite);
+        self.proc.finish(
+            result.as_ref().err(),
+            variant,
+            self.cycles.stats(),
+            counts,
+            sim_ns,
+        )
+    }
+
+    fn report(&self, variant: u32, c: Counts, sim_ns: u64) -> Result<()> {
+        let fallbacks = c.fallbacks + self.late_answers;
+        self.proc.maybe_report(
+            variant,
+            self.cycles.stats(),
+            fallbacks,
+            c.non_finite,
+            sim_ns,
+        )
+    }
+
+    fn lockstep<S: Stage>(&mut self, stage: &mut S, ports: &LoopPorts<S::Output>) -> Result<()> {
+        let ratio = self.cycles.schedule.ratio;
+        let timeout_ms = self.cycles.schedule.answer_timeout_ms;
+        let proc = self.proc;
+        let mut next_due = 0u64;
+        loop {
+            let Some((state, received)) =
+                next_due_state(&ports.states, ratio, next_due, timeout_ms, || {
+                    proc.stop_requested()
+                })?
+            else {
+                return Ok(());
+            };
+            let k = state.stamp.seq;
+            next_due = k + 1;
+            if let Some(inbox) = &ports.setpoints {
+                let due = self.cycles.schedule.setpoint_due(k).then_some(k);
+                self.take_setpoints(stage, inbox, due)?;
+            }
+            self.cycle(stage, ports, k / ratio, (state, received), None)?;
+        }
+    }
+
+    fn realtime<S: Stage>(
+        &mut self,
+        stage: &mut S,
+        ports: &LoopPorts<S::Output>,
+        epoch_ns: u64,
+    ) -> Result<()> {
+        let start_ns = epoch_ns + self.cycles.schedule.phase_ns;
+        let mut timer = CycleTimer::new(start_ns, self.cycles.schedule.period_ns);
+        let mut state: Option<(VehicleState, u64)> = None;
+        loop {
+            let tick = timer.wait();
+            if self.proc.stop_requested()? {
+                return Ok(());
+            }
+            if let Some(latest) = ports.states.latest()? {
+                state = Some(latest);
+            }
+            if let Some(inbox) = &ports.setpoints {
+                self.take_setpoints(stage, inbox, None)?;
+            }
+            let Some(input) = state else {
+                stage.idle();
+                continue;
+            };
+            if input.0.flags & state_flags::END_OF_RUN != 0 {
+                return Ok(());
+            }
+            self.cycle(stage, ports, tick.index, input, Some(tick))?;
+        }
+    }
+
+    /// Takes every setpoint received so far. With `due = Some(k)` (lockstep, the outer loop
+    /// is due at state `k`) it waits until the one computed from state `k` arrived.
+    fn take_setpoints<S: Stage>(
+        &mut self,
+        stage: &mut S,
+        inbox: &Inbox<AttitudeSetpoint>,
+        due: Option<u64>,
+    ) -> Result<()> {
+        let cycles = &mut self.cycles;
+        let timeout_ms = cycles.schedule.answer_timeout_ms;
+        let mut take = |inbox: &Inbox<AttitudeSetpoint>| {
+            let mut answered = false;
+            inbox.drain(|sp, t| {
+                answered |= Some(sp.stamp.source_seq) == due;
+                cycles.take_setpoint(stage, sp, t);
+            })?;
+            Ok(answered.then_some(()))
+        };
+        let Some(k) = due else {
+            return take(inbox).map(|_| ());
+        };
+        let proc = self.proc;
+        wait_for(
+            inbox,
+            timeout_ms,
+            "outer-loop",
+            &format!("the setpoint for state {k}"),
+            || proc.stop_requested(),
+            take,
+        )
+    }
+
+    /// One step of a loop on `input` (state, receive time), then publish, inject, account and
+    /// report.
+    fn cycle<S: Stage>(
+        &mut self,
+        stage: &mut S,
+        ports: &LoopPorts<S::Output>,
+        index: u64,
+        (state, received_ns): (VehicleState, u64),
+        tick: Option<Tick>,
+    ) -> Result<()> {
+        let (started_ns, out) = self.cycles.step(stage, index, state, received_ns);
+        let mut handed_off_ns = 0;
+        if let Some(out) = out {
+            ports.output.publish(out)?;
+            // Lockstep: the peer woken may run at once on this core; its time is not ours.
+            let wake_ns = now_ns();
+            ports.output.wake()?;
+            handed_off_ns = now_ns().saturating_sub(wake_ns);
+        }
+        self.cycles.end(index, tick, started_ns, handed_off_ns);
+        self.report(stage.variant(), stage.counts(), state.sim_time_ns)
+    }
 
     /// Runs the plant: READY, the start command, `steps + 1` states (the last one marked
     /// END_OF_RUN), the final report and the exit code.
     pub fn serve_source<S: Source>(mut self, source: &mut S, steps: u64) -> Result<ExitCode> {
         let node = &self.proc.node;
-        let lockstep = self.schedule.lockstep();
+        let lockstep = self.cycles.schedule.lockstep();
         let ports = SourcePorts {
             states: Outbox::open(node, names::STATE, None, lockstep)?,
             wake_inner: open_notifier(node, names::WAKE_INNER_STATE)?,
@@ -550,36 +687,25 @@ impl<'p> Executor<'p> {
         steps: u64,
         epoch_ns: u64,
     ) -> Result<u64> {
-        let dt_ns = self.schedule.period_ns;
+        let dt_ns = self.cycles.schedule.period_ns;
+        let lockstep = self.cycles.schedule.lockstep();
         let mut timer = CycleTimer::catching_up(epoch_ns, dt_ns);
         for k in 0..=steps {
-            let tick = (!self.schedule.lockstep()).then(|| timer.wait());
+            let tick = (!lockstep).then(|| timer.wait());
             let started_ns = tick.map_or_else(now_ns, |t| t.woke_ns);
             let sim_ns = k * dt_ns;
-            let mut state = source.state(sim_ns);
-            let end = k == steps;
-            if end {
-                state.flags |= state_flags::END_OF_RUN;
-            }
-            let publish_ns = now_ns();
-            state.stamp = Stamp {
-                seq: k,
-                publish_ns,
-                source_seq: k,
-                source_publish_ns: publish_ns,
-            };
-            ports
-                .states
-                .publish(self.schedule.inject.output(k, state))?;
+            let state = self.cycles.source_state(source, k, steps);
+            ports.states.publish(state)?;
             // From here until the commands are taken the plant hands the core to the loops it
             // wakes and waits for their answer: not its compute time.
             let handoff_ns = now_ns();
             // The plant wakes each loop only on the steps where it is due.
-            let inner_due = k.is_multiple_of(self.schedule.ratio);
+            let end = k == steps;
+            let inner_due = self.cycles.schedule.due(k);
             if inner_due || end {
                 ports.wake_inner.notify()?;
             }
-            if k.is_multiple_of(self.schedule.setpoint_ratio) || end {
+            if self.cycles.schedule.setpoint_due(k) || end {
                 ports.wake_outer.notify()?;
             }
             if end {
@@ -590,9 +716,8 @@ impl<'p> Executor<'p> {
             if self.proc.stop_requested()? {
                 return Err(RigError::Stopped);
             }
-            source.step(k, sim_ns, &mut self.stats);
-            spin_for_ns(self.schedule.inject.overrun_ns(k));
-            self.account(tick, started_ns, waited_ns);
+            self.cycles
+                .integrate(source, k, tick, started_ns, waited_ns);
             self.report(0, source.counts(), sim_ns)?;
         }
         Ok(steps * dt_ns)
@@ -610,30 +735,32 @@ impl<'p> Executor<'p> {
         inner_due: bool,
         started_ns: u64,
     ) -> Result<()> {
-        let stats = &mut self.stats;
+        let lockstep = self.cycles.schedule.lockstep();
+        let wait_ns = self.cycles.schedule.command_wait_ns;
+        let timeout_ms = self.cycles.schedule.answer_timeout_ms;
+        let cycles = &mut self.cycles;
         let mut answered = false;
-        let wait_ns = self.schedule.command_wait_ns;
-        if !inner_due || (!self.schedule.lockstep() && wait_ns == 0) {
-            return drain_commands(source, stats, commands, k, &mut answered);
+        if !inner_due || (!lockstep && wait_ns == 0) {
+            return drain_commands(cycles, source, commands, k, &mut answered);
         }
-        if self.schedule.lockstep() {
+        if lockstep {
             // Lockstep: time advances only once the inner loop answered this state.
             let proc = self.proc;
             wait_for(
                 commands,
-                PLANT_WAIT_FACTOR * self.schedule.answer_timeout_ms,
+                PLANT_WAIT_FACTOR * timeout_ms,
                 "inner-loop",
                 &format!("the motor command for state {k}"),
                 || proc.stop_requested(),
                 |inbox| {
-                    drain_commands(source, stats, inbox, k, &mut answered)?;
+                    drain_commands(cycles, source, inbox, k, &mut answered)?;
                     Ok(answered.then_some(()))
                 },
             )?;
         } else {
             let deadline = started_ns + wait_ns;
             loop {
-                drain_commands(source, stats, commands, k, &mut answered)?;
+                drain_commands(cycles, source, commands, k, &mut answered)?;
                 let now = now_ns();
                 if answered || now >= deadline {
                     break;
@@ -649,14 +776,14 @@ impl<'p> Executor<'p> {
 /// Hands every received motor command to `source`; sets `answered` once the one computed from
 /// state `k` is among them.
 fn drain_commands<S: Source>(
+    cycles: &mut Cycles,
     source: &mut S,
-    stats: &mut CycleStats,
     inbox: &Inbox<MotorCommand>,
     k: u64,
     answered: &mut bool,
 ) -> Result<()> {
     inbox.drain(|c, t| {
-        source.take_command(c, t, stats);
+        cycles.take_command(source, c, t);
         *answered |= c.stamp.source_seq == k;
     })?;
     Ok(())
