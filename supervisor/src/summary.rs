@@ -35,6 +35,10 @@ pub struct Summary {
     /// Wall time from the first spawn to the end of the run \[s\].
     #[serde(deserialize_with = "real")]
     pub wall_s: f64,
+    /// Of `wall_s`, the start-up: from the first spawn to START, every process ready \[s\]
+    /// (0 if the run never started, and in summaries written before it was recorded).
+    #[serde(default, deserialize_with = "real")]
+    pub startup_s: f64,
     /// Simulated over wall time.
     #[serde(deserialize_with = "real")]
     pub realtime_factor: f64,

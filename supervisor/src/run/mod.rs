@@ -207,6 +207,7 @@ pub fn run(opts: &RunOptions) -> Result<(PathBuf, bool)> {
         notes: Vec::new(),
         epoch_ns: None,
         end_seen: None,
+        started_at: None,
         finished_at: None,
         wall,
     };
@@ -234,6 +235,9 @@ pub fn run(opts: &RunOptions) -> Result<(PathBuf, bool)> {
         .finished_at
         .map_or_else(|| wall.elapsed(), |t| t.duration_since(wall))
         .as_secs_f64();
+    let startup_s = st
+        .started_at
+        .map_or(0.0, |t| t.duration_since(wall).as_secs_f64());
     let detected_s = wall.elapsed().as_secs_f64();
     let detected_unix_ms = std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
@@ -302,6 +306,7 @@ pub fn run(opts: &RunOptions) -> Result<(PathBuf, bool)> {
             mode,
             prefix: &prefix,
             wall_s,
+            startup_s,
             detected_s,
             detected_unix_ms,
             failure: st.failure.as_ref(),

@@ -144,6 +144,8 @@ pub(super) struct Ending<'a> {
     pub prefix: &'a str,
     /// Wall time of the run proper \[s\].
     pub wall_s: f64,
+    /// Of it, from the first spawn to START \[s\].
+    pub startup_s: f64,
     /// Wall time when the failure (if any) was seen \[s\].
     pub detected_s: f64,
     pub detected_unix_ms: u64,
@@ -177,6 +179,7 @@ pub(super) fn summarize(e: Ending, rec: &Recording, procs: &[Proc]) -> Summary {
         duration_s: sim_s,
         planned_duration_s: s.run.duration_s,
         wall_s: e.wall_s,
+        startup_s: e.startup_s,
         realtime_factor: if e.wall_s > 0.0 {
             sim_s / e.wall_s
         } else {

@@ -63,6 +63,8 @@ pub(super) struct RunState {
     pub epoch_ns: Option<u64>,
     /// When the plant's END_OF_RUN state was first seen.
     pub end_seen: Option<Instant>,
+    /// When START was sent.
+    pub started_at: Option<Instant>,
     /// When every process had finished after the end of the run.
     pub finished_at: Option<Instant>,
     /// When the processes were spawned.
@@ -128,6 +130,7 @@ pub(super) fn watch(ctx: &Ctx, st: &mut RunState, rec: &mut Recording) -> Result
                 let epoch_ns = now_ns() + ctx.scenario.realtime.start_delay_ms * 1_000_000;
                 send_start(ctx.control, epoch_ns)?;
                 st.epoch_ns = Some(epoch_ns);
+                st.started_at = Some(Instant::now());
             } else if Instant::now() > ready_deadline {
                 let missing = st.names_where(|p| !p.reached(phase::READY));
                 st.fail((
