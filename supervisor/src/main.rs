@@ -7,6 +7,7 @@ mod feasibility;
 #[cfg(test)]
 mod fuzz;
 mod latency;
+mod lockstep_bench;
 mod params;
 mod plots;
 mod realtime_bench;
@@ -88,6 +89,25 @@ enum BenchCmd {
         scenario: Option<PathBuf>,
         /// Where the table is also written as JSON.
         #[arg(long, default_value = "runs/bench-controllers.json")]
+        json: PathBuf,
+    },
+    /// The rig's lockstep run against the same scenario stepped in one process (no IPC), for
+    /// PSMC–LQR and PD–PD: identical trajectories, and wall(rig) / wall(in-process). Fails if
+    /// a trajectory differs.
+    Lockstep {
+        /// Scenario TOML (default: the embedded calm helix); its controllers are set per pair.
+        scenario: Option<PathBuf>,
+        /// Rounds per pair (the ratio reported is the median).
+        #[arg(long, default_value_t = 3)]
+        rounds: usize,
+        /// Simulated seconds (default: the scenario's `run.duration_s`).
+        #[arg(long)]
+        seconds: Option<f64>,
+        /// Where the runs go (default: a new folder in the system's temporary directory).
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// Where the table is also written as JSON.
+        #[arg(long, default_value = "runs/bench-lockstep.json")]
         json: PathBuf,
     },
     /// The rig's hop against raw iceoryx2 ping-pong, and state-to-actuation in realtime.
@@ -194,6 +214,25 @@ fn main() -> ExitCode {
             let table = realtime_bench::realtime(scenario.as_deref(), seconds)?;
             write_bench_json(&json, &table)?;
             Ok(true)
+        })(),
+        Cmd::Bench {
+            what:
+                BenchCmd::Lockstep {
+                    scenario,
+                    rounds,
+                    seconds,
+                    out,
+                    json,
+                },
+        } => (|| {
+            let (table, identical) = lockstep_bench::lockstep(&lockstep_bench::Options {
+                scenario,
+                rounds,
+                seconds,
+                out,
+            })?;
+            write_bench_json(&json, &table)?;
+            Ok(identical)
         })(),
         Cmd::Bench {
             what: BenchCmd::Signing { batches, json },

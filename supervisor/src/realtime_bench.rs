@@ -75,7 +75,8 @@ fn cpu_ticks() -> Option<(u64, u64)> {
     Some((steal, v.iter().take(8).sum()))
 }
 
-fn load_average() -> Option<f64> {
+/// The 1-minute load average of `/proc/loadavg`.
+pub(crate) fn load_average() -> Option<f64> {
     std::fs::read_to_string("/proc/loadavg")
         .ok()?
         .split_whitespace()

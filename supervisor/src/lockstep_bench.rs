@@ -1,0 +1,414 @@
+//! `rig bench lockstep`: the rig's lockstep run through its processes against the same
+//! scenario stepped in one process through the same libraries (plant, inner loop, outer loop,
+//! recorder) with no IPC, for the PSMC–LQR and PD–PD pairs: are the trajectories the same, and
+//! what does the transport cost (wall of the rig over wall in one process)?
+//!
+//! The in-process run ([`in_process`]) builds the very stage types the process mains build, from
+//! the scenario text the processes read, and steps them with [`rig::inproc::lockstep`]: the
+//! executor's own per-cycle code in the order its lockstep waits impose. Its states and setpoints
+//! go to the supervisor's [`Recorder`], so `trajectory.csv` is written by the same code as a
+//! rig run's. The two files are compared byte for byte; every column is compared (a lockstep
+//! `trajectory.csv` carries no wall-clock value), and a difference is reported by row and column.
+//!
+//! The walls: the rig's is the run's `wall_s` as the supervisor measures it (from spawning the
+//! processes until every one has finished: start-up, scenario parsing and controller set-up in
+//! each process, the START handshake and the run), and its start-up part `startup_s` is
+//! reported beside it; the in-process wall runs from parsing the scenario text to the last row
+//! of `trajectory.csv` written (set-up and the run). The in-process run is pinned to the rig's
+//! lockstep core (`[lockstep] core`), as the processes are; the rig's recorder runs on its own
+//! core (`[lockstep] supervisor_core`), the in-process recorder on the same thread.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{Context, Result, bail};
+use serde_json::{Value, json};
+
+use inner_loop::config::InnerConfig;
+use inner_loop::stage::InnerStage;
+use outer_loop::OuterConfig;
+use outer_loop::stage::OuterStage;
+use plant::stage::PlantStage;
+use rig::config::{Mode, Scenario};
+use rig::inproc::{LockstepStats, Published, Schedules};
+use rig::msg::ProcessKind;
+
+use crate::recorder::Recorder;
+use crate::summary::Summary;
+
+/// The pairs flown: name, outer controller, inner controller, and the target for the
+/// ratio wall(rig) / wall(in-process).
+pub const PAIRS: [(&str, &str, &str, f64); 2] =
+    [("psmc-lqr", "psmc", "lqr", 1.3), ("pd-pd", "pd", "pd", 3.0)];
+
+/// Options of `rig bench lockstep`.
+#[derive(Debug, Clone)]
+pub struct Options {
+    /// Scenario file (default: the embedded calm helix).
+    pub scenario: Option<PathBuf>,
+    /// Rounds per pair.
+    pub rounds: usize,
+    /// Simulated seconds (default: the scenario's `run.duration_s`).
+    pub seconds: Option<f64>,
+    /// Where the runs go (default: a folder in the system's temporary directory).
+    pub out: Option<PathBuf>,
+}
+
+/// What an in-process run did.
+#[derive(Debug)]
+pub struct InProcessRun {
+    /// From parsing the scenario text to the last trajectory row written \[s\].
+    pub wall_s: f64,
+    /// Each stage's cycle statistics.
+    pub stats: LockstepStats,
+}
+
+/// Runs the scenario `text` (resolved, as the processes read it; `origin` names it in errors)
+/// in lockstep in this process and writes `out_dir/trajectory.csv`.
+pub fn in_process(text: &str, origin: &Path, out_dir: &Path) -> Result<InProcessRun> {
+    let t0 = Instant::now();
+    let full = crate::run::scenario_from_text(text, origin)?;
+    if full.bridge.is_some() {
+        bail!(
+            "{}: [bridge]: the in-process lockstep run flies the plant, inner and outer loops only",
+            origin.display()
+        );
+    }
+    // Typed as each process main types it.
+    let inner_s: Scenario<toml::Value, InnerConfig> = rig::config::parse(text, origin)?;
+    let outer_s: Scenario<OuterConfig, toml::Value> = rig::config::parse(text, origin)?;
+    rig::process::place("in-process run", ProcessKind::Plant, &full, Mode::Lockstep)?;
+    let mut plant = PlantStage::new(&full).context("building the plant")?;
+    let mut inner = InnerStage::new(&inner_s).context("building the inner loop")?;
+    let mut outer = OuterStage::new(&outer_s).context("building the outer controller")?;
+    std::fs::create_dir_all(out_dir).with_context(|| format!("creating {}", out_dir.display()))?;
+    let mut rec = Recorder::create(&out_dir.join("trajectory.csv"), full.reference.clone())?;
+    let stats = rig::inproc::lockstep(
+        &mut plant,
+        &mut outer,
+        &mut inner,
+        Schedules::lockstep(&full),
+        full.plant_steps(),
+        |msg| match msg {
+            Published::State(st) => rec.on_state(*st),
+            Published::Setpoint(sp) => {
+                rec.on_setpoint(*sp);
+                Ok(())
+            }
+            Published::Command(_) => Ok(()),
+        },
+    )?;
+    rec.finish()?;
+    Ok(InProcessRun {
+        wall_s: t0.elapsed().as_secs_f64(),
+        stats,
+    })
+}
+
+/// How two `trajectory.csv` files compare.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Comparison {
+    /// Byte for byte the same.
+    pub identical: bool,
+    /// Data rows of each file.
+    pub rows: (usize, usize),
+    /// Data rows that differ (rows present in one file only count).
+    pub differing_rows: usize,
+    /// The first differing data row (0-based) and the columns that differ in it.
+    pub first: Option<(usize, Vec<String>)>,
+}
+
+impl Comparison {
+    /// One line for the table and the JSON.
+    pub fn describe(&self) -> String {
+        if self.identical {
+            return "byte-identical".into();
+        }
+        let first = match &self.first {
+            Some((row, cols)) => format!("; first at data row {row}, columns {}", cols.join(" ")),
+            None => String::new(),
+        };
+        format!(
+            "{} of {} / {} data rows differ{first}",
+            self.differing_rows, self.rows.0, self.rows.1
+        )
+    }
+}
+
+/// Compares two `trajectory.csv` texts byte for byte and, if they differ, row by row and
+/// column by column (the header names the columns).
+pub fn compare(a: &str, b: &str) -> Comparison {
+    let (la, lb): (Vec<&str>, Vec<&str>) = (a.lines().collect(), b.lines().collect());
+    let header: Vec<&str> = la.first().map_or_else(Vec::new, |h| h.split(',').collect());
+    let rows = (la.len().saturating_sub(1), lb.len().saturating_sub(1));
+    let mut c = Comparison {
+        identical: a == b,
+        rows,
+        differing_rows: 0,
+        first: None,
+    };
+    if c.identical {
+        return c;
+    }
+    for i in 1..la.len().max(lb.len()) {
+        let (ra, rb) = (la.get(i).copied(), lb.get(i).copied());
+        if ra == rb {
+            continue;
+        }
+        c.differing_rows += 1;
+        if c.first.is_none() {
+            let (fa, fb): (Vec<&str>, Vec<&str>) = (
+                ra.map_or_else(Vec::new, |r| r.split(',').collect()),
+                rb.map_or_else(Vec::new, |r| r.split(',').collect()),
+            );
+            let cols = (0..fa.len().max(fb.len()))
+                .filter(|&j| fa.get(j) != fb.get(j))
+                .map(|j| {
+                    header
+                        .get(j)
+                        .map_or_else(|| format!("#{j}"), |h| h.to_string())
+                })
+                .collect();
+            c.first = Some((i - 1, cols));
+        }
+    }
+    if c.differing_rows == 0 {
+        // Same rows, different bytes: line endings or a trailing newline.
+        c.first = Some((rows.0, vec!["(line endings)".into()]));
+    }
+    c
+}
+
+/// Total compute \[s\] of a histogram's `(value_ns, count)` buckets.
+fn total_s(buckets: &[(u64, u64)]) -> f64 {
+    buckets
+        .iter()
+        .map(|&(v, n)| v as f64 * n as f64)
+        .sum::<f64>()
+        * 1e-9
+}
+
+/// Total compute \[s\] per process of a rig run, from its `histograms.json`.
+fn rig_compute_s(run_dir: &Path) -> Result<Value> {
+    let path = run_dir.join("histograms.json");
+    let text =
+        std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
+    let h: Value =
+        serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
+    let mut out = serde_json::Map::new();
+    for kind in ["plant", "inner-loop", "outer-loop"] {
+        let buckets: Vec<(u64, u64)> = h
+            .pointer(&format!("/{kind}/compute"))
+            .and_then(Value::as_array)
+            .map(|a| {
+                a.iter()
+                    .filter_map(|b| Some((b.get(0)?.as_u64()?, b.get(1)?.as_u64()?)))
+                    .collect()
+            })
+            .unwrap_or_default();
+        out.insert(kind.into(), json!(total_s(&buckets)));
+    }
+    Ok(Value::Object(out))
+}
+
+/// The median of `v` (NaN if empty).
+fn median(v: &[f64]) -> f64 {
+    let mut s = v.to_vec();
+    s.sort_by(f64::total_cmp);
+    match s.len() {
+        0 => f64::NAN,
+        n if n % 2 == 1 => s[n / 2],
+        n => 0.5 * (s[n / 2 - 1] + s[n / 2]),
+    }
+}
+
+/// The scenario of `pair` as a TOML text: the base `doc` with its controllers, lockstep mode
+/// and, if given, its duration.
+fn pair_text(doc: &toml::Table, outer: &str, inner: &str, seconds: Option<f64>) -> Result<String> {
+    let mut doc = doc.clone();
+    let mut set = |section: &str, key: &str, v: toml::Value| -> Result<()> {
+        let Some(t) = doc.get_mut(section).and_then(toml::Value::as_table_mut) else {
+            bail!("the scenario has no [{section}] table");
+        };
+        t.insert(key.into(), v);
+        Ok(())
+    };
+    set("outer", "controller", outer.into())?;
+    set("inner", "controller", inner.into())?;
+    set("run", "mode", "lockstep".into())?;
+    if let Some(s) = seconds {
+        set("run", "duration_s", s.into())?;
+    }
+    toml::to_string(&doc).context("writing the pair's scenario")
+}
+
+/// Runs the benchmark; prints the table and returns it as JSON, and whether every pair's
+/// trajectories were identical in every round.
+pub fn lockstep(opts: &Options) -> Result<(Value, bool)> {
+    if opts.rounds == 0 {
+        bail!("--rounds 0: allowed is at least one round");
+    }
+    if let Some(s) = opts.seconds.filter(|s| !(s.is_finite() && *s > 0.0)) {
+        bail!("--seconds = {s}: allowed is a positive number of seconds");
+    }
+    let (_, text, origin) = crate::run::load_scenario(opts.scenario.as_deref())?;
+    let doc: toml::Table = text
+        .parse()
+        .with_context(|| format!("{}: re-reading the scenario", origin.display()))?;
+    let out = opts.out.clone().unwrap_or_else(|| {
+        std::env::temp_dir().join(format!("quadrig-bench-lockstep-{}", std::process::id()))
+    });
+    let load_before = crate::realtime_bench::load_average();
+    println!(
+        "{:<9} {:>5} {:>12} {:>12} {:>7} {:>11}  trajectory",
+        "pair", "round", "rig wall [s]", "in-proc [s]", "ratio", "startup [s]"
+    );
+    let mut pairs = serde_json::Map::new();
+    let mut all_identical = true;
+    for (name, outer, inner, target) in PAIRS {
+        let pair_dir = out.join(name);
+        std::fs::create_dir_all(&pair_dir)
+            .with_context(|| format!("creating {}", pair_dir.display()))?;
+        let file = pair_dir.join("scenario.toml");
+        std::fs::write(&file, pair_text(&doc, outer, inner, opts.seconds)?)
+            .with_context(|| format!("writing {}", file.display()))?;
+        // The text the rig's processes read (`run::run` resolves the file the same way).
+        let (_, pair_scenario, _) = crate::run::load_scenario(Some(&file))?;
+        let mut rounds = Vec::new();
+        let (mut ratios, mut walls_rig, mut walls_in) = (Vec::new(), Vec::new(), Vec::new());
+        let mut identical = true;
+        for round in 1..=opts.rounds {
+            let dir = pair_dir.join(format!("round-{round}"));
+            let load = crate::realtime_bench::load_average();
+            let t0 = Instant::now();
+            let (run_dir, ok) = crate::run::run(&crate::run::RunOptions {
+                scenario: Some(file.clone()),
+                mode: Some(Mode::Lockstep),
+                out: Some(dir.join("rig")),
+                iox_prefix: None,
+                quiet: true,
+            })?;
+            let command_s = t0.elapsed().as_secs_f64();
+            if !ok {
+                bail!("the rig's lockstep run failed; see {}", run_dir.display());
+            }
+            let summary = Summary::read(&run_dir)?;
+            let ip = in_process(&pair_scenario, &file, &dir.join("in-process"))?;
+            let read = |p: PathBuf| {
+                std::fs::read_to_string(&p).with_context(|| format!("reading {}", p.display()))
+            };
+            let cmp = compare(
+                &read(run_dir.join("trajectory.csv"))?,
+                &read(dir.join("in-process").join("trajectory.csv"))?,
+            );
+            identical &= cmp.identical;
+            let ratio = summary.wall_s / ip.wall_s;
+            println!(
+                "{name:<9} {round:>5} {:>12.3} {:>12.3} {ratio:>7.2} {:>11.3}  {}",
+                summary.wall_s,
+                ip.wall_s,
+                summary.startup_s,
+                cmp.describe()
+            );
+            ratios.push(ratio);
+            walls_rig.push(summary.wall_s);
+            walls_in.push(ip.wall_s);
+            let s = &ip.stats;
+            rounds.push(json!({
+                "wall_rig_s": summary.wall_s,
+                "wall_in_process_s": ip.wall_s,
+                "ratio": ratio,
+                "rig_startup_s": summary.startup_s,
+                "ratio_after_startup": (summary.wall_s - summary.startup_s) / ip.wall_s,
+                "rig_command_s": command_s,
+                "identical": cmp.identical,
+                "trajectory": cmp.describe(),
+                "rows": cmp.rows.0,
+                "compute_s": {
+                    "rig": rig_compute_s(&run_dir)?,
+                    "in_process": {
+                        "plant": total_s(&s.plant.compute.buckets()),
+                        "inner-loop": total_s(&s.inner.compute.buckets()),
+                        "outer-loop": total_s(&s.outer.compute.buckets()),
+                    },
+                },
+                "load_average": load,
+                "run_dir": run_dir,
+            }));
+        }
+        all_identical &= identical;
+        let ratio = median(&ratios);
+        pairs.insert(
+            name.into(),
+            json!({
+                "outer": outer,
+                "inner": inner,
+                "ratio": ratio,
+                "target_ratio": target,
+                "meets_target": ratio <= target,
+                "identical": identical,
+                "wall_rig_s": median(&walls_rig),
+                "wall_in_process_s": median(&walls_in),
+                "rounds": rounds,
+            }),
+        );
+    }
+    let load_after = crate::realtime_bench::load_average();
+    for (name, p) in &pairs {
+        println!(
+            "{name}: median ratio {:.2} (target at most {}), trajectories {}",
+            p["ratio"].as_f64().unwrap_or(f64::NAN),
+            p["target_ratio"],
+            if p["identical"] == true {
+                "identical in every round"
+            } else {
+                "DIFFER"
+            }
+        );
+    }
+    println!(
+        "load average {} -> {}; runs in {}",
+        load_before.map_or("?".into(), |l| format!("{l:.2}")),
+        load_after.map_or("?".into(), |l| format!("{l:.2}")),
+        out.display()
+    );
+    Ok((
+        json!({
+            "scenario": origin,
+            "rounds": opts.rounds,
+            "wall_rig": "summary.json wall_s: spawn of the processes to every process finished",
+            "wall_in_process": "parsing the scenario text to the last trajectory row written",
+            "pairs": pairs,
+            "load_average": { "before": load_before, "after": load_after },
+            "out": out,
+        }),
+        all_identical,
+    ))
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_comparison_names_the_first_differing_row_and_columns() {
+        let a = "t_s,x_m,y_m\n0,1,2\n0.001,1,2\n";
+        assert!(compare(a, a).identical);
+        let b = "t_s,x_m,y_m\n0,1,2\n0.001,1.5,3\n";
+        let c = compare(a, b);
+        assert!(!c.identical);
+        assert_eq!(c.differing_rows, 1);
+        assert_eq!(c.first, Some((1, vec!["x_m".into(), "y_m".into()])));
+        // A missing row counts as differing.
+        let d = compare(a, "t_s,x_m,y_m\n0,1,2\n");
+        assert_eq!((d.rows, d.differing_rows), ((2, 1), 1));
+    }
+
+    #[test]
+    fn the_median_of_an_even_count_is_the_mean_of_the_middle_two() {
+        assert_eq!(median(&[3.0, 1.0, 2.0]), 2.0);
+        assert_eq!(median(&[4.0, 1.0, 2.0, 3.0]), 2.5);
+        assert!(median(&[]).is_nan());
+    }
+}
