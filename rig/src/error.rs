@@ -83,3 +83,14 @@ pub(crate) fn ipc<E: std::fmt::Debug>(what: impl Into<String>) -> impl FnOnce(E)
         detail: format!("{e:?}"),
     }
 }
+
+/// As [`ipc`], with `what` built only when there is an error: for the calls made every cycle
+/// (loan, send, receive, notify, wait), where an eager `format!` allocated on every call.
+pub(crate) fn ipc_lazy<E: std::fmt::Debug>(
+    what: impl FnOnce() -> String,
+) -> impl FnOnce(E) -> RigError {
+    move |e| RigError::Ipc {
+        what: what(),
+        detail: format!("{e:?}"),
+    }
+}

@@ -18,7 +18,7 @@ use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
 
 use crate::config::Mode;
-use crate::error::{Result, RigError, ipc};
+use crate::error::{Result, RigError, ipc, ipc_lazy};
 use crate::exec::now_ns;
 use crate::msg::{
     AttitudeSetpoint, MotorCommand, ProcessStatus, RunControl, VehicleState, state_flags,
@@ -202,11 +202,11 @@ impl<T: Payload> Outbox<T> {
         let sample = self
             .publisher
             .loan_uninit()
-            .map_err(ipc(format!("loan on {}", self.topic)))?;
+            .map_err(ipc_lazy(|| format!("loan on {}", self.topic)))?;
         sample
             .write_payload(msg)
             .send()
-            .map_err(ipc(format!("send on {}", self.topic)))?;
+            .map_err(ipc_lazy(|| format!("send on {}", self.topic)))?;
         Ok(())
     }
 
@@ -231,7 +231,7 @@ impl Wake {
     pub fn notify(&self) -> Result<()> {
         self.notifier
             .notify()
-            .map_err(ipc(format!("notify on {}", self.name)))?;
+            .map_err(ipc_lazy(|| format!("notify on {}", self.name)))?;
         Ok(())
     }
 }
@@ -310,7 +310,7 @@ impl<T: Payload> Inbox<T> {
         while let Some(sample) = self
             .subscriber
             .receive()
-            .map_err(ipc(format!("receive on {}", self.topic)))?
+            .map_err(ipc_lazy(|| format!("receive on {}", self.topic)))?
         {
             f(&sample, now_ns());
             n += 1;
@@ -330,7 +330,7 @@ impl<T: Payload> Inbox<T> {
     pub fn wait(&self, timeout: Duration) -> Result<()> {
         if let Some(l) = &self.wake {
             l.timed_wait(|_| {}, timeout)
-                .map_err(ipc(format!("wait for {}", self.topic)))?;
+                .map_err(ipc_lazy(|| format!("wait for {}", self.topic)))?;
         }
         Ok(())
     }
@@ -340,12 +340,14 @@ impl<T: Payload> Inbox<T> {
 pub const WAIT_SLICE: Duration = Duration::from_millis(20);
 
 /// Lockstep: waits on `inbox` until `take` (which drains it) yields a value, checking `stop`
-/// between slices; fails with [`RigError::Timeout`] naming `peer` after `timeout_ms`.
+/// between slices; fails with [`RigError::Timeout`] naming `peer` and `what` after
+/// `timeout_ms`. `what` is formatted only then: the plant waits at every inner-loop step, and
+/// formatting it eagerly cost as much CPU as the plant's dynamics (profiled).
 pub fn wait_for<T: Payload, R>(
     inbox: &Inbox<T>,
     timeout_ms: u64,
     peer: &str,
-    what: &str,
+    what: std::fmt::Arguments<'_>,
     mut stop: impl FnMut() -> Result<bool>,
     mut take: impl FnMut(&Inbox<T>) -> Result<Option<R>>,
 ) -> Result<R> {
@@ -361,7 +363,7 @@ pub fn wait_for<T: Payload, R>(
         if now >= deadline {
             return Err(RigError::Timeout {
                 peer: peer.to_owned(),
-                what: what.to_owned(),
+                what: what.to_string(),
                 timeout_ms,
             });
         }
@@ -394,7 +396,7 @@ pub fn next_due_state(
         states,
         LOOP_WAIT_FACTOR * answer_timeout_ms,
         "plant",
-        "the next state",
+        format_args!("the next state"),
         stop,
         |inbox| {
             let mut due = None;

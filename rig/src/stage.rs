@@ -626,7 +626,7 @@ impl<'p> Executor<'p> {
             inbox,
             timeout_ms,
             "outer-loop",
-            &format!("the setpoint for state {k}"),
+            format_args!("the setpoint for state {k}"),
             || proc.stop_requested(),
             take,
         )
@@ -750,7 +750,7 @@ impl<'p> Executor<'p> {
                 commands,
                 PLANT_WAIT_FACTOR * timeout_ms,
                 "inner-loop",
-                &format!("the motor command for state {k}"),
+                format_args!("the motor command for state {k}"),
                 || proc.stop_requested(),
                 |inbox| {
                     drain_commands(cycles, source, inbox, k, &mut answered)?;
