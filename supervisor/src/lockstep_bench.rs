@@ -16,7 +16,11 @@
 //! reported beside it; the in-process wall runs from parsing the scenario text to the last row
 //! of `trajectory.csv` written (set-up and the run). The in-process run is pinned to the rig's
 //! lockstep core (`[lockstep] core`), as the processes are; the rig's recorder runs on its own
-//! core (`[lockstep] supervisor_core`), the in-process recorder on the same thread.
+//! core (`[lockstep] supervisor_core`), the in-process recorder on the same thread (its share
+//! of the in-process wall is reported as `in_process_recorder_s`, and the in-process plant's
+//! compute includes it). Per round the JSON also has each process's total compute in both runs
+//! (from the compute histograms), which with the walls says how much of the rig's time is
+//! transport and scheduling.
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -30,6 +34,7 @@ use outer_loop::OuterConfig;
 use outer_loop::stage::OuterStage;
 use plant::stage::PlantStage;
 use rig::config::{Mode, Scenario};
+use rig::exec::now_ns;
 use rig::inproc::{LockstepStats, Published, Schedules};
 use rig::msg::ProcessKind;
 
@@ -59,6 +64,8 @@ pub struct Options {
 pub struct InProcessRun {
     /// From parsing the scenario text to the last trajectory row written \[s\].
     pub wall_s: f64,
+    /// Of it, in the recorder (the rig's runs on a core of its own) \[s\].
+    pub recorder_s: f64,
     /// Each stage's cycle statistics.
     pub stats: LockstepStats,
 }
@@ -83,24 +90,33 @@ pub fn in_process(text: &str, origin: &Path, out_dir: &Path) -> Result<InProcess
     let mut outer = OuterStage::new(&outer_s).context("building the outer controller")?;
     std::fs::create_dir_all(out_dir).with_context(|| format!("creating {}", out_dir.display()))?;
     let mut rec = Recorder::create(&out_dir.join("trajectory.csv"), full.reference.clone())?;
+    let mut recorder_ns = 0;
     let stats = rig::inproc::lockstep(
         &mut plant,
         &mut outer,
         &mut inner,
         Schedules::lockstep(&full),
         full.plant_steps(),
-        |msg| match msg {
-            Published::State(st) => rec.on_state(*st),
-            Published::Setpoint(sp) => {
-                rec.on_setpoint(*sp);
-                Ok(())
-            }
-            Published::Command(_) => Ok(()),
+        |msg| {
+            let t = now_ns();
+            let r = match msg {
+                Published::State(st) => rec.on_state(*st),
+                Published::Setpoint(sp) => {
+                    rec.on_setpoint(*sp);
+                    Ok(())
+                }
+                Published::Command(_) => Ok(()),
+            };
+            recorder_ns += now_ns().saturating_sub(t);
+            r
         },
     )?;
+    let t = now_ns();
     rec.finish()?;
+    recorder_ns += now_ns().saturating_sub(t);
     Ok(InProcessRun {
         wall_s: t0.elapsed().as_secs_f64(),
+        recorder_s: recorder_ns as f64 * 1e-9,
         stats,
     })
 }
@@ -324,6 +340,7 @@ pub fn lockstep(opts: &Options) -> Result<(Value, bool)> {
                 "identical": cmp.identical,
                 "trajectory": cmp.describe(),
                 "rows": cmp.rows.0,
+                "in_process_recorder_s": ip.recorder_s,
                 "compute_s": {
                     "rig": rig_compute_s(&run_dir)?,
                     "in_process": {
@@ -354,7 +371,7 @@ pub fn lockstep(opts: &Options) -> Result<(Value, bool)> {
         );
     }
     let load_after = crate::realtime_bench::load_average();
-    for (name, p) in &pairs {
+    for (name, p) in PAIRS.iter().filter_map(|(n, ..)| Some((n, pairs.get(*n)?))) {
         println!(
             "{name}: median ratio {:.2} (target at most {}), trajectories {}",
             p["ratio"].as_f64().unwrap_or(f64::NAN),
