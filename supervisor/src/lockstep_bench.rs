@@ -258,7 +258,29 @@ fn pair_text(doc: &toml::Table, outer: &str, inner: &str, seconds: Option<f64>) 
     toml::to_string(&doc).context("writing the pair's scenario")
 }
 
-/// Runs the benchmark; prints the table and returns it as JSON, and whether every pair's
+/// One short untimed rig run of the first pair, so that no timed round pays for loading the
+/// binaries from disk (measured: 1.5 s of start-up in the first run after a build, 0.06 s after).
+fn warm_up(doc: &toml::Table, out: &Path) -> Result<()> {
+    let (_, outer, inner, _) = PAIRS[0];
+    let dir = out.join("warm-up");
+    std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+    let file = dir.join("scenario.toml");
+    std::fs::write(&file, pair_text(doc, outer, inner, Some(0.2))?)
+        .with_context(|| format!("writing {}", file.display()))?;
+    let (run_dir, ok) = crate::run::run(&crate::run::RunOptions {
+        scenario: Some(file),
+        mode: Some(Mode::Lockstep),
+        out: Some(dir.join("rig")),
+        iox_prefix: None,
+        quiet: true,
+    })?;
+    if !ok {
+        bail!("the warm-up lockstep run failed; see {}", run_dir.display());
+    }
+    Ok(())
+}
+
+/// Runs the benchmark (after an untimed warm-up run); prints the table and returns it as JSON, and whether every pair's
 /// trajectories were identical in every round.
 pub fn lockstep(opts: &Options) -> Result<(Value, bool)> {
     if opts.rounds == 0 {
@@ -274,6 +296,7 @@ pub fn lockstep(opts: &Options) -> Result<(Value, bool)> {
     let out = opts.out.clone().unwrap_or_else(|| {
         std::env::temp_dir().join(format!("quadrig-bench-lockstep-{}", std::process::id()))
     });
+    warm_up(&doc, &out)?;
     let load_before = crate::realtime_bench::load_average();
     println!(
         "{:<9} {:>5} {:>12} {:>12} {:>7} {:>11}  trajectory",
