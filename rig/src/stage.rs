@@ -369,15 +369,9 @@ impl Cycles {
 
     /// The end of cycle `index` that started at `started_ns` and spent `waited_ns` handing the
     /// core to a peer: the injected overrun, then the accounting.
-    pub(crate) fn end<T: Into<Option<Tick>>>(
-        &mut self,
-        index: u64,
-        tick: T,
-        started_ns: u64,
-        waited_ns: u64,
-    ) {
+    pub(crate) fn end(&mut self, index: u64, tick: Option<Tick>, started_ns: u64, waited_ns: u64) {
         spin_for_ns(self.schedule.inject.overrun_ns(index));
-        self.account(tick.into(), started_ns, waited_ns);
+        self.account(tick, started_ns, waited_ns);
     }
 
     /// The plant's state `k` of a run of `steps` steps, as it is published now: built by the
