@@ -6,6 +6,7 @@ pub mod atmosphere;
 pub mod config;
 pub mod error;
 pub mod exec;
+pub mod inproc;
 pub mod ipc;
 pub mod metrics;
 pub mod minsnap;
