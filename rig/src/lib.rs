@@ -17,6 +17,7 @@ pub mod reference;
 pub mod sensing;
 pub mod stage;
 pub mod stats;
+pub mod track;
 pub mod vehicle;
 
 pub use error::{ConfigError, Result, RigError};

@@ -4,7 +4,7 @@
 //!
 //! ```toml
 //! [reference]
-//! kind = "waypoints"               # hover | step | circle | helix | lemniscate | waypoints
+//! kind = "waypoints"               # hover | step | circle | helix | lemniscate | waypoints | csv
 //! waypoints_m = [[0, 0, 1], [3, 0, 1.5], [3, 3, 2]]
 //! speed_m_s = 2.0                  # segment times from a velocity ramp (or segment_times_s)
 //! acceleration_m_s2 = 2.0
@@ -18,6 +18,7 @@ use serde::{Deserialize, Serialize};
 use crate::config::{bad, finite_in, positive};
 use crate::error::ConfigError;
 use crate::minsnap::MinSnap;
+use crate::track::Track;
 
 /// Reference position, velocity, acceleration, jerk, yaw and yaw rate at one instant (world
 /// frame, z up).
@@ -157,6 +158,18 @@ pub enum ReferenceConfig {
         /// The solved trajectory, built once on first use.
         #[serde(skip)]
         solved: OnceLock<Option<MinSnap>>,
+    },
+    /// A time-stamped file of positions (optionally velocities, accelerations, yaw),
+    /// interpolated smoothly (`crate::track`); at rest at the first row before it and at the
+    /// last after it.
+    Csv {
+        /// The file; a relative path is relative to the scenario file's folder.
+        file: std::path::PathBuf,
+        /// Yaw where the file has no `yaw_rad` column.
+        yaw_rad: Yaw,
+        /// The file, read once on first use.
+        #[serde(skip)]
+        loaded: OnceLock<Result<Track, String>>,
     },
 }
 
@@ -393,6 +406,26 @@ impl ReferenceConfig {
                 })?;
                 check_yaw(yaw_rad)
             }
+            ReferenceConfig::Csv { file, yaw_rad, .. } => {
+                if let Some(Err(e)) = self.track() {
+                    return Err(bad(
+                        "reference.file",
+                        format!("{:?}", file.display().to_string()),
+                        &format!("a readable track file: {e}"),
+                    ));
+                }
+                check_yaw(yaw_rad)
+            }
+        }
+    }
+
+    /// The file of a `csv` reference, read on first use.
+    fn track(&self) -> Option<&Result<Track, String>> {
+        match self {
+            ReferenceConfig::Csv { file, loaded, .. } => {
+                Some(loaded.get_or_init(|| Track::from_file(file)))
+            }
+            _ => None,
         }
     }
 
@@ -428,6 +461,10 @@ impl ReferenceConfig {
             ReferenceConfig::Hover { .. } => Some(0.0),
             ReferenceConfig::Step { steps, .. } => steps.last().map(|s| s.t_s),
             ReferenceConfig::Waypoints { .. } => self.min_snap().map(MinSnap::duration_s),
+            ReferenceConfig::Csv { .. } => match self.track() {
+                Some(Ok(t)) => Some(t.end_s()),
+                _ => None,
+            },
             _ => None,
         }
     }
@@ -523,10 +560,27 @@ impl ReferenceConfig {
                     *yaw_rad,
                 ),
             },
+            ReferenceConfig::Csv { yaw_rad, .. } => match self.track() {
+                Some(Ok(t)) => {
+                    let (d, _) = t.eval(t_s);
+                    (d[0], d[1], d[2], d[3], *yaw_rad)
+                }
+                _ => ([0.0; 3], [0.0; 3], [0.0; 3], [0.0; 3], *yaw_rad),
+            },
         };
-        let (yaw_rad, yaw_rate_rad_s) = match yaw {
-            Yaw::Fixed(y) => (y, 0.0),
-            Yaw::Mode(YawMode::AlongVelocity) => heading(v, a, j),
+        let (yaw, file_yaw) = match (self, yaw) {
+            (ReferenceConfig::Csv { .. }, y) => match self.track() {
+                Some(Ok(t)) => (y, t.eval(t_s).1),
+                _ => (y, None),
+            },
+            (_, y) => (y, None),
+        };
+        let (yaw_rad, yaw_rate_rad_s) = match (file_yaw, yaw) {
+            (Some(fy), _) => fy,
+            (None, y) => match y {
+                Yaw::Fixed(y) => (y, 0.0),
+                Yaw::Mode(YawMode::AlongVelocity) => heading(v, a, j),
+            },
         };
         ReferencePoint {
             position_m: p,

@@ -1,8 +1,8 @@
 //! Controller parameter sets, and the other files a scenario refers to. A scenario names a
 //! set with `[run] params = "tuned"` (or `"paper"`, or a path to a file of its own), and its
 //! `[outer]` and `[inner]` tables are laid over the set's, key by key, before anything is
-//! parsed. A relative signing key file (`bridge.signing.key_file`) is made absolute against
-//! the scenario's folder.
+//! parsed. A relative signing key file (`bridge.signing.key_file`) or reference file
+//! (`reference.file`) is made absolute against the scenario's folder.
 //!
 //! The two shipped sets are `configs/params/paper.toml` (the paper's weights, periods and
 //! PSO parameters as given) and `configs/params/tuned.toml` (ours, with the design reasoning
@@ -55,33 +55,44 @@ fn merge(base: &mut toml::Table, over: toml::Table) {
 }
 
 /// Resolves what a scenario's text refers to outside itself: `[run] params` (see
-/// [`resolve_params`]) and a relative `bridge.signing.key_file`, made absolute against
-/// `origin`'s folder so that every process, started in the run's folder, reads the same file.
+/// [`resolve_params`]) and a relative `bridge.signing.key_file` or `reference.file`, made
+/// absolute against `origin`'s folder so that every process reads the same file.
 pub fn resolve(text: &str, origin: &Path) -> Result<String> {
     let text = resolve_params(text, origin)?;
-    anchor_key_file(&text, origin)
+    anchor_files(&text, origin)
 }
 
-/// `bridge.signing.key_file`, if relative, joined to `origin`'s folder (made absolute).
+/// `bridge.signing.key_file` and `reference.file`, if relative, joined to `origin`'s folder
+/// (made absolute).
 /// Anything else, and text that is not TOML, is returned unchanged.
-fn anchor_key_file(text: &str, origin: &Path) -> Result<String> {
+fn anchor_files(text: &str, origin: &Path) -> Result<String> {
     let Ok(mut doc) = text.parse::<toml::Table>() else {
         return Ok(text.to_owned());
     };
-    let Some(toml::Value::String(file)) = doc
-        .get_mut("bridge")
-        .and_then(|b| b.get_mut("signing"))
-        .and_then(|s| s.get_mut("key_file"))
-    else {
-        return Ok(text.to_owned());
-    };
-    if file.is_empty() || Path::new(file.as_str()).is_absolute() {
-        return Ok(text.to_owned());
-    }
     let dir = origin.parent().unwrap_or(Path::new("."));
     let dir = std::path::absolute(dir)
         .with_context(|| format!("{}: the scenario's folder", origin.display()))?;
-    *file = dir.join(file.as_str()).display().to_string();
+    let mut changed = false;
+    for (section, sub, key) in [
+        ("bridge", Some("signing"), "key_file"),
+        ("reference", None, "file"),
+    ] {
+        let table = doc.get_mut(section);
+        let table = match sub {
+            Some(sub) => table.and_then(|t| t.get_mut(sub)),
+            None => table,
+        };
+        if let Some(toml::Value::String(file)) = table.and_then(|t| t.get_mut(key))
+            && !file.is_empty()
+            && !Path::new(file.as_str()).is_absolute()
+        {
+            *file = dir.join(file.as_str()).display().to_string();
+            changed = true;
+        }
+    }
+    if !changed {
+        return Ok(text.to_owned());
+    }
     toml::to_string(&doc).context("writing the resolved scenario")
 }
 

@@ -125,6 +125,61 @@ fn the_loops_fly_what_they_sense_and_the_record_keeps_the_truth() {
 }
 
 #[test]
+fn a_csv_track_next_to_the_scenario_is_flown_and_a_bad_one_is_refused_naming_line_and_column() {
+    let dir = scratch("scenarios-csv");
+    // a circle of radius 2 m at 2 m height, sampled every 0.5 s with its velocities
+    let mut csv = String::from("# a sampled circle\nt_s,x_m,y_m,z_m,vx_m_s,vy_m_s,vz_m_s\n");
+    let w = 0.5;
+    for k in 0..=40 {
+        let t = f64::from(k) * 0.5;
+        let (s_, c) = (w * t).sin_cos();
+        let ramp = (t / 2.0).min(1.0); // climb to 2 m over the first 2 s
+        csv.push_str(&format!(
+            "{t},{},{},{},{},{},{}\n",
+            2.0 * c - 2.0,
+            2.0 * s_,
+            2.0 * ramp,
+            -2.0 * w * s_,
+            2.0 * w * c,
+            if t < 2.0 { 1.0 } else { 0.0 }
+        ));
+    }
+    std::fs::write(dir.join("circle.csv"), &csv).unwrap();
+    let mut reference = toml::Table::new();
+    reference.insert("kind".into(), toml::Value::String("csv".into()));
+    reference.insert("file".into(), toml::Value::String("circle.csv".into()));
+    reference.insert("yaw_rad".into(), toml::Value::Float(0.0));
+    let text = scenario(
+        "helix-calm.toml",
+        &[("reference", Some(toml::Value::Table(reference.clone())))],
+    );
+    let sum = summary(&run(&dir, "csv", &text));
+    let max_after = num(&sum, "/tracking/max_err_after_5s_m");
+    eprintln!("csv circle: max error after 5 s {max_after:.4} m");
+    assert!(max_after < 0.08, "max error after 5 s {max_after} m");
+    // a row out of order: refused before anything starts, naming the line and the column
+    let bad = csv.replacen("\n1.5,", "\n0.2,", 1);
+    std::fs::write(dir.join("bad.csv"), bad).unwrap();
+    reference.insert("file".into(), toml::Value::String("bad.csv".into()));
+    let file = dir.join("bad.toml");
+    std::fs::write(
+        &file,
+        scenario(
+            "helix-calm.toml",
+            &[("reference", Some(toml::Value::Table(reference)))],
+        ),
+    )
+    .unwrap();
+    let r = rig(&["check", file.to_str().unwrap()], Duration::from_secs(30));
+    assert!(!r.output.status.success());
+    let err = r.stderr();
+    assert!(
+        err.contains("reference.file") && err.contains("line 6, column t_s"),
+        "{err}"
+    );
+}
+
+#[test]
 fn bad_references_and_air_are_refused_naming_the_key() {
     let dir = scratch("scenarios-bad");
     let cases: Vec<(&str, Edits, &str)> = vec![
