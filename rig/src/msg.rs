@@ -89,7 +89,8 @@ pub struct VehicleState {
     pub applied_command_rad_s: [f64; 4],
     /// Sequence number of the motor command applied over that step ([`NO_SEQ`] if none yet).
     pub applied_command_seq: u64,
-    /// Wind force acting on the vehicle at this time, world frame \[N\].
+    /// External force on the vehicle at this time, world frame \[N\]: the `[wind]` force plus
+    /// the `[drag]` in the `[air]`.
     pub wind_force_n: [f64; 3],
     /// What the loops sense, when [`state_flags::SENSED`] is set.
     pub sensed: Sensed,
