@@ -48,13 +48,43 @@ impl ReferencePoint {
 /// Yaw along a reference: a constant \[rad\], or `"along-velocity"` (the heading of the
 /// horizontal velocity, and while that is below 1 cm/s the heading of the horizontal
 /// acceleration, else 0).
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 #[serde(untagged)]
 pub enum Yaw {
     /// A constant yaw \[rad\], [-10, 10].
     Fixed(f64),
     /// A yaw mode by name.
     Mode(YawMode),
+}
+
+impl<'de> Deserialize<'de> for Yaw {
+    /// A number, or `"along-velocity"`; anything else is refused saying so (serde's untagged
+    /// error would name neither).
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        struct V;
+        impl serde::de::Visitor<'_> for V {
+            type Value = Yaw;
+            fn expecting(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+                f.write_str("a yaw angle in rad or \"along-velocity\"")
+            }
+            fn visit_f64<E: serde::de::Error>(self, v: f64) -> Result<Yaw, E> {
+                Ok(Yaw::Fixed(v))
+            }
+            fn visit_i64<E: serde::de::Error>(self, v: i64) -> Result<Yaw, E> {
+                Ok(Yaw::Fixed(v as f64))
+            }
+            fn visit_u64<E: serde::de::Error>(self, v: u64) -> Result<Yaw, E> {
+                Ok(Yaw::Fixed(v as f64))
+            }
+            fn visit_str<E: serde::de::Error>(self, v: &str) -> Result<Yaw, E> {
+                match v {
+                    "along-velocity" => Ok(Yaw::Mode(YawMode::AlongVelocity)),
+                    _ => Err(E::invalid_value(serde::de::Unexpected::Str(v), &self)),
+                }
+            }
+        }
+        d.deserialize_any(V)
+    }
 }
 
 /// See [`Yaw`].
@@ -697,6 +727,26 @@ mod tests {
         check_derivatives(&s, &[1.0, 3.0]);
         assert_eq!(s.at(1.999).position_m, [0.0, 0.0, 1.0]);
         assert_eq!(s.at(2.0).position_m, [1.0, 0.0, 1.0]);
+    }
+
+    #[test]
+    fn yaw_is_a_number_or_along_velocity_and_anything_else_is_named() {
+        #[derive(Deserialize)]
+        struct T {
+            yaw_rad: Yaw,
+        }
+        let y = |text: &str| toml::from_str::<T>(text).map(|t| t.yaw_rad);
+        assert_eq!(y("yaw_rad = 0.5").unwrap(), Yaw::Fixed(0.5));
+        assert_eq!(y("yaw_rad = 1").unwrap(), Yaw::Fixed(1.0));
+        assert_eq!(
+            y("yaw_rad = \"along-velocity\"").unwrap(),
+            Yaw::Mode(YawMode::AlongVelocity)
+        );
+        let e = y("yaw_rad = \"sideways\"").unwrap_err().to_string();
+        assert!(
+            e.contains("sideways") && e.contains("along-velocity"),
+            "{e}"
+        );
     }
 
     #[test]
