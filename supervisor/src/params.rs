@@ -69,9 +69,11 @@ fn anchor_files(text: &str, origin: &Path) -> Result<String> {
     let Ok(mut doc) = text.parse::<toml::Table>() else {
         return Ok(text.to_owned());
     };
-    let dir = origin.parent().unwrap_or(Path::new("."));
-    let dir = std::path::absolute(dir)
-        .with_context(|| format!("{}: the scenario's folder", origin.display()))?;
+    // a bare file name's folder is the working directory ("" is not a path to make absolute)
+    let dir = origin
+        .parent()
+        .filter(|d| !d.as_os_str().is_empty())
+        .unwrap_or(Path::new("."));
     let mut changed = false;
     for (section, sub, key) in [
         ("bridge", Some("signing"), "key_file"),
@@ -86,7 +88,10 @@ fn anchor_files(text: &str, origin: &Path) -> Result<String> {
             && !file.is_empty()
             && !Path::new(file.as_str()).is_absolute()
         {
-            *file = dir.join(file.as_str()).display().to_string();
+            let abs = std::path::absolute(dir.join(file.as_str())).with_context(|| {
+                format!("{}: key `{section}.{key}` = {file:?}", origin.display())
+            })?;
+            *file = abs.display().to_string();
             changed = true;
         }
     }
@@ -178,6 +183,25 @@ mod tests {
         );
         let abs = text.replace("keys/k", "/etc/k");
         assert_eq!(resolve(&abs, Path::new("/srv/s.toml")).unwrap(), abs);
+    }
+
+    #[test]
+    fn a_bare_file_name_or_the_embedded_scenario_resolves_against_the_working_directory() {
+        // no file to anchor: unchanged, whatever the origin
+        for origin in ["s.toml", "<embedded configs/helix-calm.toml>"] {
+            assert_eq!(
+                resolve("[run]\nname = \"x\"\n", Path::new(origin)).unwrap(),
+                "[run]\nname = \"x\"\n"
+            );
+        }
+        // a relative file next to a bare file name: under the working directory
+        let text = "[reference]\nkind = \"csv\"\nfile = \"t.csv\"\nyaw_rad = 0.0\n";
+        let out: toml::Table = resolve(text, Path::new("s.toml")).unwrap().parse().unwrap();
+        let want = std::env::current_dir().unwrap().join("t.csv");
+        assert_eq!(
+            out["reference"]["file"].as_str(),
+            Some(want.display().to_string().as_str())
+        );
     }
 
     #[test]
