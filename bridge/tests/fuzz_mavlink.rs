@@ -125,6 +125,30 @@ enum Damage {
     GarbageBefore(Vec<u8>),
 }
 
+impl Damage {
+    /// `frame` as it arrives; `false` if it was damaged.
+    fn apply(&self, mut frame: Vec<u8>) -> (Vec<u8>, bool) {
+        match self {
+            Damage::None => return (frame, true),
+            Damage::FlipBit(i, b) => {
+                let i = i % frame.len();
+                frame[i] ^= 1 << b;
+            }
+            Damage::Truncate(i) => frame.truncate(i % frame.len()),
+            Damage::Duplicate => {
+                let again = frame.clone();
+                frame.extend(again);
+            }
+            Damage::GarbageBefore(g) => {
+                let mut with = g.clone();
+                with.extend(&frame);
+                frame = with;
+            }
+        }
+        (frame, false)
+    }
+}
+
 fn damage() -> impl Strategy<Value = Damage> {
     prop_oneof![
         4 => Just(Damage::None),
@@ -209,30 +233,8 @@ fn fuzz_mavlink_input() {
         let mut bytes = Vec::new();
         let mut clean = true;
         for (msg, dmg) in &frames {
-            let mut f = enc.encode(msg);
-            match dmg {
-                Damage::None => {}
-                Damage::FlipBit(i, b) => {
-                    let i = i % f.len();
-                    f[i] ^= 1 << b;
-                    clean = false;
-                }
-                Damage::Truncate(i) => {
-                    f.truncate(i % f.len());
-                    clean = false;
-                }
-                Damage::Duplicate => {
-                    let again = f.clone();
-                    f.extend(again);
-                    clean = false;
-                }
-                Damage::GarbageBefore(g) => {
-                    let mut with = g.clone();
-                    with.extend(&f);
-                    f = with;
-                    clean = false;
-                }
-            }
+            let (f, intact) = dmg.apply(enc.encode(msg));
+            clean &= intact;
             bytes.extend(f);
         }
         let (got, stats) = parse(&bytes, chunk);
@@ -313,26 +315,10 @@ fn fuzz_signed_mavlink_input() {
             let mut f = enc.encode(msg);
             sent.push(f.clone());
             match att {
-                Attack::Damage(Damage::None) => {}
-                Attack::Damage(Damage::FlipBit(i, b)) => {
-                    let i = i % f.len();
-                    f[i] ^= 1 << b;
-                    clean = false;
-                }
-                Attack::Damage(Damage::Truncate(i)) => {
-                    f.truncate(i % f.len());
-                    clean = false;
-                }
-                Attack::Damage(Damage::Duplicate) => {
-                    let again = f.clone();
-                    f.extend(again);
-                    clean = false;
-                }
-                Attack::Damage(Damage::GarbageBefore(g)) => {
-                    let mut with = g.clone();
-                    with.extend(&f);
-                    f = with;
-                    clean = false;
+                Attack::Damage(d) => {
+                    let (g, intact) = d.apply(f);
+                    f = g;
+                    clean &= intact;
                 }
                 Attack::WrongKey => {
                     f = forger.encode(msg);

@@ -501,6 +501,8 @@ impl ReferenceConfig {
 
     /// The reference at time `t_s`, with analytic derivatives.
     pub fn at(&self, t_s: f64) -> ReferencePoint {
+        // a file's own yaw column, which wins over `yaw_rad`
+        let mut file_yaw = None;
         let (p, v, a, j, yaw) = match self {
             ReferenceConfig::Helix {
                 radius_m: r,
@@ -592,25 +594,17 @@ impl ReferenceConfig {
             },
             ReferenceConfig::Csv { yaw_rad, .. } => match self.track() {
                 Some(Ok(t)) => {
-                    let (d, _) = t.eval(t_s);
+                    let (d, fy) = t.eval(t_s);
+                    file_yaw = fy;
                     (d[0], d[1], d[2], d[3], *yaw_rad)
                 }
                 _ => ([0.0; 3], [0.0; 3], [0.0; 3], [0.0; 3], *yaw_rad),
             },
         };
-        let (yaw, file_yaw) = match (self, yaw) {
-            (ReferenceConfig::Csv { .. }, y) => match self.track() {
-                Some(Ok(t)) => (y, t.eval(t_s).1),
-                _ => (y, None),
-            },
-            (_, y) => (y, None),
-        };
         let (yaw_rad, yaw_rate_rad_s) = match (file_yaw, yaw) {
             (Some(fy), _) => fy,
-            (None, y) => match y {
-                Yaw::Fixed(y) => (y, 0.0),
-                Yaw::Mode(YawMode::AlongVelocity) => heading(v, a, j),
-            },
+            (None, Yaw::Fixed(y)) => (y, 0.0),
+            (None, Yaw::Mode(YawMode::AlongVelocity)) => heading(v, a, j),
         };
         ReferencePoint {
             position_m: p,
@@ -802,51 +796,51 @@ mod tests {
         assert_eq!(r.at(-1.0).velocity_m_s, [0.0; 3]);
     }
 
+    /// A waypoint reference with constant yaw: given segment times, or a velocity ramp.
+    fn waypoints_ref(
+        waypoints_m: Vec<[f64; 3]>,
+        segment_times_s: Option<Vec<f64>>,
+        ramp: Option<(f64, f64)>,
+    ) -> ReferenceConfig {
+        ReferenceConfig::Waypoints {
+            waypoints_m,
+            segment_times_s,
+            speed_m_s: ramp.map(|r| r.0),
+            acceleration_m_s2: ramp.map(|r| r.1),
+            yaw_rad: Yaw::Fixed(0.0),
+            solved: OnceLock::new(),
+        }
+    }
+
     #[test]
     fn bad_references_name_their_key() {
         let cases: Vec<(ReferenceConfig, &str)> = vec![
             (
-                ReferenceConfig::Waypoints {
-                    waypoints_m: vec![[0.0, 0.0, 1.0]],
-                    segment_times_s: None,
-                    speed_m_s: Some(1.0),
-                    acceleration_m_s2: Some(1.0),
-                    yaw_rad: Yaw::Fixed(0.0),
-                    solved: OnceLock::new(),
-                },
+                waypoints_ref(vec![[0.0, 0.0, 1.0]], None, Some((1.0, 1.0))),
                 "reference.waypoints_m",
             ),
             (
-                ReferenceConfig::Waypoints {
-                    waypoints_m: vec![[0.0, 0.0, 1.0], [f64::NAN, 0.0, 1.0]],
-                    segment_times_s: None,
-                    speed_m_s: Some(1.0),
-                    acceleration_m_s2: Some(1.0),
-                    yaw_rad: Yaw::Fixed(0.0),
-                    solved: OnceLock::new(),
-                },
+                waypoints_ref(
+                    vec![[0.0, 0.0, 1.0], [f64::NAN, 0.0, 1.0]],
+                    None,
+                    Some((1.0, 1.0)),
+                ),
                 "reference.waypoints_m[1]",
             ),
             (
-                ReferenceConfig::Waypoints {
-                    waypoints_m: vec![[0.0, 0.0, 1.0], [1.0, 0.0, 1.0]],
-                    segment_times_s: Some(vec![-1.0]),
-                    speed_m_s: None,
-                    acceleration_m_s2: None,
-                    yaw_rad: Yaw::Fixed(0.0),
-                    solved: OnceLock::new(),
-                },
+                waypoints_ref(
+                    vec![[0.0, 0.0, 1.0], [1.0, 0.0, 1.0]],
+                    Some(vec![-1.0]),
+                    None,
+                ),
                 "reference.segment_times_s[0]",
             ),
             (
-                ReferenceConfig::Waypoints {
-                    waypoints_m: vec![[0.0, 0.0, 1.0], [0.0, 0.0, 1.0]],
-                    segment_times_s: None,
-                    speed_m_s: Some(1.0),
-                    acceleration_m_s2: Some(1.0),
-                    yaw_rad: Yaw::Fixed(0.0),
-                    solved: OnceLock::new(),
-                },
+                waypoints_ref(
+                    vec![[0.0, 0.0, 1.0], [0.0, 0.0, 1.0]],
+                    None,
+                    Some((1.0, 1.0)),
+                ),
                 "reference.waypoints_m[1]",
             ),
             (
