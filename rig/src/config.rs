@@ -86,6 +86,35 @@ pub struct Scenario<O, I> {
     /// Faults to inject at given cycles (`[[inject]]`, for tests and drills); absent: none.
     #[serde(default)]
     pub inject: Vec<Injection>,
+    /// Serve the run live to Foxglove over its WebSocket protocol (`rig run --live` does the
+    /// same); absent: no server, the run is still recorded to `run.mcap`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub live: Option<LiveConfig>,
+}
+
+/// `[live]`: the Foxglove WebSocket server of a run.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LiveConfig {
+    /// Address the server listens on, `host:port` (port 0: any free port, printed at the
+    /// start). Loopback unless the scenario names another interface.
+    pub address: String,
+}
+
+impl LiveConfig {
+    /// The address Foxglove's app connects to by default.
+    pub const DEFAULT_ADDRESS: &'static str = "127.0.0.1:8765";
+
+    /// The address as a socket address.
+    pub fn socket_addr(&self) -> std::result::Result<std::net::SocketAddr, ConfigError> {
+        self.address.parse().map_err(|_| {
+            bad(
+                "live.address",
+                &self.address,
+                "an IP address and port, `host:port`",
+            )
+        })
+    }
 }
 
 /// `[run]`
@@ -476,6 +505,9 @@ pub(crate) fn positive(key: &str, v: f64) -> std::result::Result<(), ConfigError
 impl<O, I> Scenario<O, I> {
     /// Checks the shared sections: ranges, rate divisibility and physical consistency.
     pub fn validate(&self) -> std::result::Result<(), ConfigError> {
+        if let Some(live) = &self.live {
+            live.socket_addr()?;
+        }
         let r = &self.run;
         if !(r.duration_s.is_finite() && r.duration_s > 0.0 && r.duration_s <= 3600.0) {
             return Err(bad("run.duration_s", r.duration_s, "(0, 3600] s"));

@@ -120,7 +120,7 @@ where
                 publish(Published::Setpoint(&sp))?;
                 setpoints.push(sp);
             }
-            oc.end(index, None, started, 0);
+            oc.end(index, None, (started, 0), outer.counts());
         }
         if ic.schedule.due(k) {
             let mut answered = false;
@@ -139,7 +139,7 @@ where
                 publish(Published::Command(&c))?;
                 commands.push(c);
             }
-            ic.end(index, None, started, 0);
+            ic.end(index, None, (started, 0), inner.counts());
         }
         let mut answered = false;
         for c in commands.drain(..) {

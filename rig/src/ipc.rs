@@ -21,7 +21,8 @@ use crate::config::Mode;
 use crate::error::{Result, RigError, ipc, ipc_lazy};
 use crate::exec::now_ns;
 use crate::msg::{
-    AttitudeSetpoint, MotorCommand, ProcessStatus, RunControl, VehicleState, state_flags,
+    AttitudeSetpoint, MotorCommand, ProcessStatus, RunControl, TimingBatch, VehicleState,
+    state_flags,
 };
 
 /// Service names, in one place.
@@ -34,6 +35,8 @@ pub mod names {
     pub const MOTOR: &str = "quadrig/motor_command";
     /// Processes → supervisor: [`crate::msg::ProcessStatus`].
     pub const STATUS: &str = "quadrig/status";
+    /// Processes → supervisor: [`crate::msg::TimingBatch`], every cycle's timing.
+    pub const TIMING: &str = "quadrig/timing";
     /// Supervisor → processes: [`crate::msg::RunControl`].
     pub const CONTROL: &str = "quadrig/control";
     /// Event: a state the inner loop must answer (lockstep).
@@ -50,6 +53,9 @@ pub mod names {
 pub const LOOP_BUFFER: usize = 256;
 /// Subscriber queue depth of the supervisor's recorder.
 pub const RECORDER_BUFFER: usize = 8192;
+/// Subscriber queue depth of the supervisor's timing inbox, in batches of
+/// [`crate::msg::TIMING_BATCH`] cycles (a batch is 6 KiB: this queue is 3 MiB per publisher).
+pub const TIMING_BUFFER: usize = 512;
 
 /// A fresh, valid iceoryx2 prefix for one run: `qr<pid>_<ns>_`.
 pub fn unique_prefix() -> String {
@@ -104,13 +110,16 @@ pub fn create_services(node: &Node<ipc::Service>, mode: Mode) -> Result<ServiceH
     let overflow = mode == Mode::Realtime;
     let mut keep: ServiceHandles = Vec::new();
     macro_rules! pubsub {
-        ($name:expr, $t:ty) => {{
+        ($name:expr, $t:ty) => {
+            pubsub!($name, $t, 8, RECORDER_BUFFER)
+        };
+        ($name:expr, $t:ty, $subscribers:expr, $buffer:expr) => {{
             let s = node
                 .service_builder(&service_name($name)?)
                 .publish_subscribe::<$t>()
                 .max_publishers(4)
-                .max_subscribers(8)
-                .subscriber_max_buffer_size(RECORDER_BUFFER)
+                .max_subscribers($subscribers)
+                .subscriber_max_buffer_size($buffer)
                 .history_size(0)
                 .enable_safe_overflow(overflow)
                 .create()
@@ -123,6 +132,8 @@ pub fn create_services(node: &Node<ipc::Service>, mode: Mode) -> Result<ServiceH
     pubsub!(names::MOTOR, MotorCommand);
     pubsub!(names::STATUS, ProcessStatus);
     pubsub!(names::CONTROL, RunControl);
+    // Read by the supervisor only.
+    pubsub!(names::TIMING, TimingBatch, 2, TIMING_BUFFER);
     for name in [
         names::WAKE_INNER_STATE,
         names::WAKE_OUTER_STATE,

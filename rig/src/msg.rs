@@ -405,6 +405,86 @@ pub struct ProcessStatus {
     pub e2e_outer: Percentiles,
 }
 
+/// Flag bits of [`CycleRecord::flags`].
+pub mod cycle_flags {
+    /// The cycle started later than the start tolerance after its scheduled time.
+    pub const LATE_START: u32 = 1 << 0;
+    /// Its work ended after its period.
+    pub const OVERRUN: u32 = 1 << 1;
+    /// It never ran: the timer skipped it (the process was more than a period behind).
+    pub const SKIPPED: u32 = 1 << 2;
+    /// The process flew a failsafe this cycle (stale input, held or cut command).
+    pub const FAILSAFE: u32 = 1 << 3;
+    /// The stage took a numerical fallback this cycle (solver, non-finite or late input).
+    pub const FALLBACK: u32 = 1 << 4;
+    /// The stage met a non-finite input or output this cycle.
+    pub const NON_FINITE: u32 = 1 << 5;
+}
+
+/// A time in a [`CycleRecord`] that the cycle did not have (no input of that kind arrived).
+pub const NO_TIME: u64 = u64::MAX;
+
+/// The timing of one cycle of one process, as its executor accounted it \[ns\].
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, ZeroCopySend)]
+#[type_name("quadrig::CycleRecord")]
+pub struct CycleRecord {
+    /// Cycle index (realtime: on the timer's grid; lockstep: the process's own count).
+    pub cycle: u64,
+    /// Simulated time of the state the cycle worked on \[ns\].
+    pub sim_time_ns: u64,
+    /// Realtime: when the cycle was due [ns, CLOCK_MONOTONIC]; lockstep: when it started.
+    pub scheduled_ns: u64,
+    /// When it started [ns, CLOCK_MONOTONIC] (0 if skipped).
+    pub started_ns: u64,
+    /// Compute time, without the waits for peers \[ns\].
+    pub compute_ns: u64,
+    /// Start lateness against the schedule (lockstep: 0) \[ns\].
+    pub late_ns: u64,
+    /// Age of the newest input at the start \[ns\], or [`NO_TIME`].
+    pub input_age_ns: u64,
+    /// Hop latency of the main input received this cycle \[ns\], or [`NO_TIME`].
+    pub hop_ns: u64,
+    /// Hop latency of the second input (the inner loop's setpoints) \[ns\], or [`NO_TIME`].
+    pub hop_secondary_ns: u64,
+    /// Plant: state-to-actuation latency of the command taken this cycle \[ns\], or [`NO_TIME`].
+    pub e2e_ns: u64,
+    /// Bits of [`cycle_flags`].
+    pub flags: u32,
+    /// Explicit padding.
+    pub reserved: u32,
+}
+
+/// Records per [`TimingBatch`]: a process publishes its cycles in batches, so that the per-cycle
+/// record costs one IPC send per 64 cycles.
+pub const TIMING_BATCH: usize = 64;
+
+/// Processes → supervisor: a batch of consecutive [`CycleRecord`]s of one process.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ZeroCopySend)]
+#[type_name("quadrig::TimingBatch")]
+pub struct TimingBatch {
+    /// [`ProcessKind`] as u32.
+    pub process: u32,
+    /// OS process id.
+    pub pid: u32,
+    /// Sequence number of this batch from this process, from 0 (gaps: batches lost).
+    pub seq: u64,
+    /// Records used, at most [`TIMING_BATCH`].
+    pub len: u32,
+    /// Explicit padding.
+    pub reserved: u32,
+    /// The records, oldest first; the first `len` are valid.
+    pub records: [CycleRecord; TIMING_BATCH],
+}
+
+impl TimingBatch {
+    /// The valid records.
+    pub fn records(&self) -> &[CycleRecord] {
+        &self.records[..(self.len as usize).min(TIMING_BATCH)]
+    }
+}
+
 /// Commands of the supervisor to every process.
 pub mod command {
     /// Start cycling; realtime timers start at `RunControl::epoch_ns`.

@@ -11,7 +11,9 @@ use crate::config::{Mode, Scenario};
 use crate::error::{Result, RigError};
 use crate::exec::{now_ns, sleep_until_ns};
 use crate::ipc::{Inbox, Outbox, names};
-use crate::msg::{ProcessKind, ProcessStatus, RunControl, command, phase};
+use crate::msg::{
+    CycleRecord, ProcessKind, ProcessStatus, RunControl, TIMING_BATCH, TimingBatch, command, phase,
+};
 use crate::stats::CycleStats;
 
 /// Command line of the plant and loop processes; the supervisor fills it in.
@@ -53,6 +55,8 @@ pub struct Process {
     pub args: ProcessArgs,
     control: Inbox<RunControl>,
     status: Outbox<ProcessStatus>,
+    timing: Outbox<TimingBatch>,
+    timing_seq: Cell<u64>,
     stop: Cell<bool>,
     last_report_ns: Cell<u64>,
 }
@@ -93,15 +97,45 @@ impl Process {
         let node = crate::ipc::node(&args.iox_prefix, kind.name())?;
         let control = Inbox::open(&node, names::CONTROL, None, 16)?;
         let status = Outbox::open(&node, names::STATUS, None, false)?;
+        // Lockstep: no cycle's record is ever dropped (the process waits for the supervisor);
+        // realtime: a slow supervisor loses batches (counted from the gaps), never a deadline.
+        let lockstep = args.mode == Mode::Lockstep;
+        let timing = Outbox::open(&node, names::TIMING, None, lockstep)?;
         Ok(Self {
             node,
             kind,
             args,
             control,
             status,
+            timing,
+            timing_seq: Cell::new(0),
             stop: Cell::new(false),
             last_report_ns: Cell::new(0),
         })
+    }
+
+    /// Publishes `records` (consecutive cycles, oldest first) in batches of [`TIMING_BATCH`].
+    pub fn publish_timing(&self, records: &[CycleRecord]) -> Result<()> {
+        for chunk in records.chunks(TIMING_BATCH) {
+            let mut batch = TimingBatch {
+                process: self.kind as u32,
+                pid: std::process::id(),
+                seq: self.timing_seq.get(),
+                len: chunk.len() as u32,
+                reserved: 0,
+                records: [CycleRecord::default(); TIMING_BATCH],
+            };
+            batch.records[..chunk.len()].copy_from_slice(chunk);
+            self.timing.publish(batch)?;
+            self.timing_seq.set(self.timing_seq.get() + 1);
+        }
+        Ok(())
+    }
+
+    /// Connects the status and timing publishers to the supervisor now (after START).
+    pub fn connect_reports(&self) -> Result<()> {
+        self.status.connect()?;
+        self.timing.connect()
     }
 
     /// True once the supervisor has sent STOP (sticky).

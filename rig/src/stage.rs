@@ -30,7 +30,10 @@ use crate::ipc::{
     Inbox, LOOP_BUFFER, Outbox, PLANT_WAIT_FACTOR, Payload, Wake, names, next_due_state,
     open_notifier, wait_for,
 };
-use crate::msg::{AttitudeSetpoint, MotorCommand, ProcessKind, Stamp, VehicleState, state_flags};
+use crate::msg::{
+    AttitudeSetpoint, CycleRecord, MotorCommand, NO_TIME, ProcessKind, Stamp, TIMING_BATCH,
+    VehicleState, cycle_flags, state_flags,
+};
 use crate::process::Process;
 use crate::stats::{CycleStats, RealtimeCycle};
 
@@ -302,6 +305,46 @@ pub(crate) struct Cycles {
     stats: CycleStats,
     last_sim_ns: Option<u64>,
     load_permille: u16,
+    /// Simulated time of the state the current cycle works on \[ns\].
+    cycle_sim_ns: u64,
+    /// The per-cycle records, where they are kept ([`Cycles::traced`]).
+    trace: Option<Trace>,
+}
+
+/// The per-cycle records of a process not yet published, and what its statistics held after
+/// the previous cycle: a value recorded since belongs to this cycle.
+#[derive(Debug, Default)]
+struct Trace {
+    records: Vec<CycleRecord>,
+    marks: Marks,
+}
+
+/// Counters of [`CycleStats`] and [`Counts`] after a cycle.
+#[derive(Debug, Default, Clone, Copy)]
+struct Marks {
+    input_age: u64,
+    hop: u64,
+    hop_secondary: u64,
+    e2e: u64,
+    late_starts: u64,
+    skipped: u64,
+    failsafe: u64,
+    counts: Counts,
+}
+
+impl Marks {
+    fn of(stats: &CycleStats, counts: Counts) -> Self {
+        Self {
+            input_age: stats.input_age.recorded(),
+            hop: stats.hop.recorded(),
+            hop_secondary: stats.hop_secondary.recorded(),
+            e2e: stats.e2e.recorded(),
+            late_starts: stats.late_starts,
+            skipped: stats.skipped_cycles,
+            failsafe: stats.failsafe_cycles,
+            counts,
+        }
+    }
 }
 
 impl Cycles {
@@ -312,7 +355,26 @@ impl Cycles {
             stats: CycleStats::default(),
             last_sim_ns: None,
             load_permille: 0,
+            cycle_sim_ns: 0,
+            trace: None,
         }
+    }
+
+    /// As [`Cycles::new`], keeping a [`CycleRecord`] of every cycle for [`Cycles::take_records`].
+    pub(crate) fn traced(schedule: Schedule) -> Self {
+        Self {
+            trace: Some(Trace {
+                records: Vec::with_capacity(2 * TIMING_BATCH),
+                marks: Marks::default(),
+            }),
+            ..Self::new(schedule)
+        }
+    }
+
+    /// The records kept since the last call, once there are at least `min` of them.
+    pub(crate) fn take_records(&mut self, min: usize) -> Option<Vec<CycleRecord>> {
+        let trace = self.trace.as_mut()?;
+        (trace.records.len() >= min.max(1)).then(|| std::mem::take(&mut trace.records))
     }
 
     /// The statistics so far.
@@ -342,6 +404,7 @@ impl Cycles {
             .input_age
             .record(started_ns.saturating_sub(published));
         let dt_s = self.dt_s(state.sim_time_ns);
+        self.cycle_sim_ns = state.sim_time_ns;
         let cycle = Cycle {
             index,
             // the loops see what they sense (`[sensing]`); the recorder keeps the truth
@@ -370,10 +433,18 @@ impl Cycles {
     }
 
     /// The end of cycle `index` that started at `started_ns` and spent `waited_ns` handing the
-    /// core to a peer: the injected overrun, then the accounting.
-    pub(crate) fn end(&mut self, index: u64, tick: Option<Tick>, started_ns: u64, waited_ns: u64) {
+    /// core to a peer, with the stage's counters after it: the injected overrun, then the
+    /// accounting.
+    pub(crate) fn end(
+        &mut self,
+        index: u64,
+        tick: Option<Tick>,
+        (started_ns, waited_ns): (u64, u64),
+        counts: Counts,
+    ) {
         spin_for_ns(self.schedule.inject.overrun_ns(index));
-        self.account(tick, started_ns, waited_ns);
+        let ended_ns = self.account(tick, started_ns, waited_ns);
+        self.trace(index, tick, (started_ns, ended_ns, waited_ns), counts);
     }
 
     /// The plant's state `k` of a run of `steps` steps, as it is published now: built by the
@@ -419,8 +490,10 @@ impl Cycles {
         started_ns: u64,
         waited_ns: u64,
     ) {
-        source.step(k, k * self.schedule.period_ns, &mut self.stats);
-        self.end(k, tick, started_ns, waited_ns);
+        self.cycle_sim_ns = k * self.schedule.period_ns;
+        source.step(k, self.cycle_sim_ns, &mut self.stats);
+        let counts = source.counts();
+        self.end(k, tick, (started_ns, waited_ns), counts);
     }
 
     /// `dt` from the simulated time since the previous cycle, clamped around the design period.
@@ -438,14 +511,15 @@ impl Cycles {
 
     /// Records a cycle that started at `started_ns` and spent `waited_ns` waiting for (or
     /// handing the core to) a peer: that time counts against the deadline, not as compute.
-    fn account(&mut self, tick: Option<Tick>, started_ns: u64, waited_ns: u64) {
+    /// Returns when the cycle ended.
+    fn account(&mut self, tick: Option<Tick>, started_ns: u64, waited_ns: u64) -> u64 {
         let ended_ns = now_ns();
         let Some(t) = tick else {
             let compute = ended_ns
                 .saturating_sub(started_ns)
                 .saturating_sub(waited_ns);
             self.stats.record_lockstep(compute);
-            return;
+            return ended_ns;
         };
         let period_ns = self.schedule.period_ns;
         let busy = ended_ns.saturating_sub(t.woke_ns);
@@ -459,6 +533,85 @@ impl Cycles {
         };
         self.stats
             .record_realtime_cycle(&timing, period_ns, self.schedule.tolerance_ns);
+        ended_ns
+    }
+
+    /// Keeps the record of cycle `index` (and of the cycles the timer skipped before it) from
+    /// what the accounting and the stage recorded since the previous cycle.
+    fn trace(
+        &mut self,
+        index: u64,
+        tick: Option<Tick>,
+        (started_ns, ended_ns, waited_ns): (u64, u64, u64),
+        counts: Counts,
+    ) {
+        let Some(trace) = self.trace.as_mut() else {
+            return;
+        };
+        let stats = &self.stats;
+        let m = trace.marks;
+        let period_ns = self.schedule.period_ns;
+        let scheduled_ns = tick.map_or(started_ns, |t| t.scheduled_ns);
+        let skipped = stats.skipped_cycles - m.skipped;
+        for i in (1..=skipped).rev() {
+            trace.records.push(CycleRecord {
+                cycle: index.saturating_sub(i),
+                scheduled_ns: scheduled_ns.saturating_sub(i * period_ns),
+                input_age_ns: NO_TIME,
+                hop_ns: NO_TIME,
+                hop_secondary_ns: NO_TIME,
+                e2e_ns: NO_TIME,
+                flags: cycle_flags::SKIPPED,
+                ..CycleRecord::default()
+            });
+        }
+        let mut flags = 0;
+        let set = |flags: &mut u32, on: bool, bit: u32| *flags |= if on { bit } else { 0 };
+        set(
+            &mut flags,
+            stats.late_starts > m.late_starts,
+            cycle_flags::LATE_START,
+        );
+        set(
+            &mut flags,
+            tick.is_some() && ended_ns > scheduled_ns + period_ns,
+            cycle_flags::OVERRUN,
+        );
+        set(
+            &mut flags,
+            stats.failsafe_cycles > m.failsafe,
+            cycle_flags::FAILSAFE,
+        );
+        set(
+            &mut flags,
+            counts.fallbacks > m.counts.fallbacks,
+            cycle_flags::FALLBACK,
+        );
+        set(
+            &mut flags,
+            counts.non_finite > m.counts.non_finite,
+            cycle_flags::NON_FINITE,
+        );
+        trace.records.push(CycleRecord {
+            cycle: index,
+            sim_time_ns: self.cycle_sim_ns,
+            scheduled_ns,
+            started_ns,
+            compute_ns: ended_ns
+                .saturating_sub(started_ns)
+                .saturating_sub(waited_ns),
+            late_ns: started_ns.saturating_sub(scheduled_ns),
+            input_age_ns: stats.input_age.last_after(m.input_age).unwrap_or(NO_TIME),
+            hop_ns: stats.hop.last_after(m.hop).unwrap_or(NO_TIME),
+            hop_secondary_ns: stats
+                .hop_secondary
+                .last_after(m.hop_secondary)
+                .unwrap_or(NO_TIME),
+            e2e_ns: stats.e2e.last_after(m.e2e).unwrap_or(NO_TIME),
+            flags,
+            reserved: 0,
+        });
+        trace.marks = Marks::of(stats, counts);
     }
 }
 
@@ -476,7 +629,7 @@ impl<'p> Executor<'p> {
     pub fn new(proc: &'p Process, schedule: Schedule) -> Self {
         Self {
             proc,
-            cycles: Cycles::new(schedule),
+            cycles: Cycles::traced(schedule),
             late_answers: 0,
         }
     }
@@ -497,6 +650,7 @@ impl<'p> Executor<'p> {
             .proc
             .ready_and_wait_start(stage.variant(), START_TIMEOUT)?;
         // Everyone is up: connect the ports now rather than in the first cycles.
+        self.proc.connect_reports()?;
         ports.states.connect()?;
         if let Some(sp) = &ports.setpoints {
             sp.connect()?;
@@ -520,7 +674,26 @@ impl<'p> Executor<'p> {
         self.finish(result, stage.variant(), stage.counts(), sim_ns)
     }
 
-    fn finish(self, result: Result<()>, variant: u32, c: Counts, sim_ns: u64) -> Result<ExitCode> {
+    /// Publishes the kept cycle records once there are at least `min`.
+    fn publish_records(&mut self, min: usize) -> Result<()> {
+        match self.cycles.take_records(min) {
+            Some(records) => self.proc.publish_timing(&records),
+            None => Ok(()),
+        }
+    }
+
+    fn finish(
+        mut self,
+        mut result: Result<()>,
+        variant: u32,
+        c: Counts,
+        sim_ns: u64,
+    ) -> Result<ExitCode> {
+        // The last records before the final report, so the supervisor has them when it stops.
+        let published = self.publish_records(1);
+        if result.is_ok() {
+            result = published;
+        }
         let counts = (c.fallbacks + self.late_answers, c.non_finite);
         self.proc.finish(
             result.as_ref().err(),
@@ -647,7 +820,9 @@ impl<'p> Executor<'p> {
             ports.output.wake()?;
             handed_off_ns = now_ns().saturating_sub(wake_ns);
         }
-        self.cycles.end(index, tick, started_ns, handed_off_ns);
+        self.cycles
+            .end(index, tick, (started_ns, handed_off_ns), stage.counts());
+        self.publish_records(TIMING_BATCH)?;
         self.report(stage.variant(), stage.counts(), state.sim_time_ns)
     }
 
@@ -668,6 +843,7 @@ impl<'p> Executor<'p> {
             )?,
         };
         let start = self.proc.ready_and_wait_start(0, START_TIMEOUT)?;
+        self.proc.connect_reports()?;
         ports.states.connect()?;
         ports.commands.connect()?;
         let result = self.clock(source, &ports, steps, start.epoch_ns);
@@ -714,6 +890,7 @@ impl<'p> Executor<'p> {
             }
             self.cycles
                 .integrate(source, k, tick, started_ns, waited_ns);
+            self.publish_records(TIMING_BATCH)?;
             self.report(0, source.counts(), sim_ns)?;
         }
         Ok(steps * dt_ns)

@@ -8,12 +8,18 @@ use crate::msg::Percentiles;
 /// Highest value a histogram tracks \[ns\] (60 s); larger values saturate.
 const MAX_NS: u64 = 60_000_000_000;
 
-/// One HDR histogram of nanosecond values (3 significant digits).
+/// One HDR histogram of nanosecond values (3 significant digits), and the last value recorded
+/// (for the per-cycle records).
 ///
-/// `None` only if hdrhistogram rejected the constant bounds, which its documented preconditions
-/// (low ≥ 1, high ≥ 2·low, sigfig ≤ 5) rule out; recording is then a no-op instead of a panic.
+/// The histogram is `None` only if hdrhistogram rejected the constant bounds, which its
+/// documented preconditions (low ≥ 1, high ≥ 2·low, sigfig ≤ 5) rule out; recording then only
+/// keeps the last value instead of panicking.
 #[derive(Debug, Clone)]
-pub struct NsHistogram(Option<Histogram<u64>>);
+pub struct NsHistogram {
+    hist: Option<Histogram<u64>>,
+    recorded: u64,
+    last_ns: u64,
+}
 
 impl Default for NsHistogram {
     fn default() -> Self {
@@ -24,19 +30,35 @@ impl Default for NsHistogram {
 impl NsHistogram {
     /// An empty histogram.
     pub fn new() -> Self {
-        Self(Histogram::new_with_bounds(1, MAX_NS, 3).ok())
+        Self {
+            hist: Histogram::new_with_bounds(1, MAX_NS, 3).ok(),
+            recorded: 0,
+            last_ns: 0,
+        }
     }
 
     /// Records one value \[ns\], saturating at 60 s.
     pub fn record(&mut self, ns: u64) {
-        if let Some(h) = &mut self.0 {
+        self.recorded += 1;
+        self.last_ns = ns;
+        if let Some(h) = &mut self.hist {
             h.saturating_record(ns.min(MAX_NS));
         }
     }
 
+    /// The last value recorded, if any was after the first `mark` values \[ns\].
+    pub fn last_after(&self, mark: u64) -> Option<u64> {
+        (self.recorded > mark).then_some(self.last_ns)
+    }
+
+    /// How many values were recorded (the `mark` of [`NsHistogram::last_after`]).
+    pub fn recorded(&self) -> u64 {
+        self.recorded
+    }
+
     /// Number of values recorded.
     pub fn len(&self) -> u64 {
-        self.0.as_ref().map_or(0, Histogram::len)
+        self.hist.as_ref().map_or(0, Histogram::len)
     }
 
     /// True if nothing was recorded.
@@ -46,7 +68,7 @@ impl NsHistogram {
 
     /// p50 / p90 / p99 / p99.9 / max.
     pub fn percentiles(&self) -> Percentiles {
-        match &self.0 {
+        match &self.hist {
             Some(h) if !h.is_empty() => Percentiles {
                 count: h.len(),
                 p50_ns: h.value_at_quantile(0.50),
@@ -61,7 +83,7 @@ impl NsHistogram {
 
     /// Non-empty buckets as `(value_ns, count)`, for plots and JSON.
     pub fn buckets(&self) -> Vec<(u64, u64)> {
-        self.0
+        self.hist
             .as_ref()
             .map(|h| {
                 h.iter_recorded()

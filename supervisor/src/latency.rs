@@ -263,6 +263,7 @@ pub fn latency(rounds: u64, load: usize, rig_seconds: f64) -> Result<Value> {
             out: Some(dir.join(name)),
             iox_prefix: None,
             quiet: true,
+            live: None,
         })?;
         if !ok {
             bail!("the {name} rig run failed; see {}", run_dir.display());

@@ -273,6 +273,7 @@ fn warm_up(doc: &toml::Table, out: &Path) -> Result<()> {
         out: Some(dir.join("rig")),
         iox_prefix: None,
         quiet: true,
+        live: None,
     })?;
     if !ok {
         bail!("the warm-up lockstep run failed; see {}", run_dir.display());
@@ -326,6 +327,7 @@ pub fn lockstep(opts: &Options) -> Result<(Value, bool)> {
                 out: Some(dir.join("rig")),
                 iox_prefix: None,
                 quiet: true,
+                live: None,
             })?;
             let command_s = t0.elapsed().as_secs_f64();
             if !ok {

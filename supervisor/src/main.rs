@@ -4,6 +4,7 @@
 mod bench;
 mod experiment;
 mod feasibility;
+mod flight_record;
 #[cfg(test)]
 mod fuzz;
 mod latency;
@@ -54,6 +55,10 @@ enum Cmd {
         /// No progress line and no summary on stdout.
         #[arg(long)]
         quiet: bool,
+        /// Serve the run live to Foxglove over its WebSocket protocol (default address
+        /// 127.0.0.1:8765; overrides the scenario's `[live] address`).
+        #[arg(long, value_name = "HOST:PORT", num_args = 0..=1, default_missing_value = rig::config::LiveConfig::DEFAULT_ADDRESS)]
+        live: Option<String>,
     },
     /// Run a matrix of controller pairs × scenarios × Monte Carlo runs in lockstep and write
     /// results.csv, report.md (ours beside the paper's tables) and plots.
@@ -179,12 +184,14 @@ fn main() -> ExitCode {
             out,
             iox_prefix,
             quiet,
+            live,
         } => run::run(&run::RunOptions {
             scenario,
             mode,
             out,
             iox_prefix,
             quiet,
+            live,
         })
         .map(|(_, ok)| ok),
         Cmd::Experiment { file, out } => {

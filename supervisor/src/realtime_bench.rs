@@ -169,6 +169,7 @@ pub fn realtime(scenario: Option<&Path>, seconds: f64) -> Result<Value> {
         out: Some(dir.join("run")),
         iox_prefix: None,
         quiet: true,
+        live: None,
     });
     stop.store(true, Ordering::Relaxed);
     let ticks: Vec<(Ticks, bool)> = timers

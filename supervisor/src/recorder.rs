@@ -1,5 +1,6 @@
 //! The run recorder: joins the plant's states with the setpoints in force, streams
-//! `trajectory.csv` at the plant rate, and keeps the samples the tracking metrics need.
+//! `trajectory.csv` at the plant rate (and, where one is attached, the same rows into the
+//! run's [`FlightRecord`]), and keeps the samples the tracking metrics need.
 //!
 //! Row `k` holds state `k`, the reference at `t_k`, the setpoint in force at `t_k` (the newest
 //! one computed from a state at or before `k`), and the rotor command the plant applied over
@@ -17,6 +18,8 @@ use anyhow::{Context, Result};
 use rig::config::ReferenceConfig;
 use rig::metrics::TrackingSample;
 use rig::msg::{AttitudeSetpoint, NO_SEQ, VehicleState};
+
+use crate::flight_record::{FlightRecord, Row};
 
 /// CSV header of `trajectory.csv`.
 pub const HEADER: &str = "t_s,ref_x_m,ref_y_m,ref_z_m,ref_vx_m_s,ref_vy_m_s,ref_vz_m_s,\
@@ -46,6 +49,8 @@ pub struct Recorder {
     row: csv::StringRecord,
     /// One number being formatted, reused.
     num: String,
+    /// Where the rows also go: `run.mcap` and the live view.
+    pub flight: Option<FlightRecord>,
 }
 
 /// ZYX roll, pitch, yaw of a `[w, x, y, z]` quaternion \[rad\].
@@ -78,6 +83,7 @@ impl Recorder {
             last_state: None,
             row: csv::StringRecord::with_capacity(1024, HEADER.split(',').count()),
             num: String::with_capacity(32),
+            flight: None,
         })
     }
 
@@ -109,6 +115,9 @@ impl Recorder {
     /// Flushes what is written so far (so a crash of the supervisor loses little).
     pub fn flush(&mut self) -> Result<()> {
         self.out.flush()?;
+        if let Some(f) = &self.flight {
+            f.flush()?;
+        }
         Ok(())
     }
 
@@ -122,6 +131,17 @@ impl Recorder {
         let t = st.sim_time_ns as f64 * 1e-9;
         let r = self.reference.at(t);
         let (roll, pitch, yaw) = rpy(&st.attitude_wxyz);
+        let sp_rpy = self.in_force.map(|sp| rpy(&sp.attitude_wxyz));
+        if let Some(f) = &mut self.flight {
+            f.on_row(&Row {
+                t_s: t,
+                reference: &r,
+                state: st,
+                rpy: (roll, pitch, yaw),
+                command_rad_s: cmd,
+                setpoint: self.in_force.as_ref().zip(sp_rpy),
+            });
+        }
         let (row, num) = (&mut self.row, &mut self.num);
         row.clear();
         // Rust's shortest round-trip form (`Display`), as the file has always been written.
@@ -150,7 +170,7 @@ impl Recorder {
             Some(sp) => {
                 put(&sp.thrust_n);
                 sp.attitude_wxyz.iter().for_each(|v| put(v));
-                let (a, b, c) = rpy(&sp.attitude_wxyz);
+                let (a, b, c) = sp_rpy.unwrap_or_else(|| rpy(&sp.attitude_wxyz));
                 [a, b, c].iter().for_each(|v| put(v));
             }
             None => (0..8).for_each(|_| put(&f64::NAN)),

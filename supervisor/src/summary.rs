@@ -417,7 +417,7 @@ impl Timing {
 }
 
 /// `recorder`.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
 pub struct RecorderSummary {
     /// Rows of `trajectory.csv`.
     pub rows: u64,
@@ -425,6 +425,15 @@ pub struct RecorderSummary {
     pub dropped_states: u64,
     /// Rows with a non-finite value.
     pub non_finite_rows: u64,
+    /// Cycle records in `run.mcap`, per process.
+    #[serde(default)]
+    pub timing_records: std::collections::BTreeMap<String, u64>,
+    /// Batches of cycle records lost (realtime: the supervisor fell behind), from gaps.
+    #[serde(default)]
+    pub timing_batches_lost: u64,
+    /// The live Foxglove server's clients, if one ran.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub live: Option<crate::flight_record::LiveStats>,
 }
 
 /// `autopilot`: the simulator link to the autopilot (PX4) as the bridge counted it.

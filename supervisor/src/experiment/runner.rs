@@ -266,6 +266,7 @@ pub(super) fn run_cases(cases: &[Case], files: &[PathBuf]) -> Result<(Vec<CaseRe
             out: Some(c.dir.clone()),
             iox_prefix: None,
             quiet: true,
+            live: None,
         })
         .map(|(_, ok)| ok);
         let r = read_result(c, ran);

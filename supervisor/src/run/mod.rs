@@ -21,11 +21,12 @@ use anyhow::{Context, Result, anyhow, bail};
 
 use inner_loop::config::InnerConfig;
 use outer_loop::OuterConfig;
-use rig::config::{Mode, Scenario};
+use rig::config::{LiveConfig, Mode, Scenario};
 use rig::exec::pin_to_core;
 use rig::ipc::{Outbox, create_services, names, node, unique_prefix};
 use rig::msg::{ProcessKind, RunControl};
 
+use crate::flight_record::{FlightRecord, Setup};
 use record::Recording;
 use spawn::{KeepAwake, Spawner};
 use summarize::Ending;
@@ -50,6 +51,8 @@ pub struct RunOptions {
     pub iox_prefix: Option<String>,
     /// Suppress the progress line and the human summary.
     pub quiet: bool,
+    /// Serve the run live to Foxglove on this address (`host:port`); overrides `[live]`.
+    pub live: Option<String>,
 }
 
 /// Loads and fully validates a scenario: shared sections and both controller sections.
@@ -177,10 +180,41 @@ pub fn run(opts: &RunOptions) -> Result<(PathBuf, bool)> {
     std::fs::write(&config_path, resolved)
         .with_context(|| format!("writing {}", config_path.display()))?;
 
+    // Pinned before the live server starts, so that its threads stay on this core too.
+    let sup_core = match mode {
+        Mode::Lockstep => scenario.lockstep.supervisor_core,
+        Mode::Realtime => scenario.realtime.supervisor_core,
+    };
+    let pinned = pin_to_core(sup_core);
+    let live = match &opts.live {
+        Some(a) => Some(
+            LiveConfig { address: a.clone() }
+                .socket_addr()
+                .map_err(|e| anyhow!("--live {a}: allowed is {}", e.allowed))?,
+        ),
+        None => match &scenario.live {
+            Some(l) => Some(l.socket_addr().map_err(|e| anyhow!("{e}"))?),
+            None => None,
+        },
+    };
+    let flight = FlightRecord::create(&Setup {
+        path: &run_dir.join("run.mcap"),
+        mode,
+        name: &scenario.run.name,
+        config_text: &text,
+        duration_s: scenario.run.duration_s,
+        reference: &scenario.reference,
+        vehicle: &scenario.vehicle,
+        live,
+    })?;
+    if let (Some(addr), false) = (flight.live_address(), opts.quiet) {
+        println!("live: Foxglove WebSocket on ws://{addr}");
+    }
+
     let prefix = opts.iox_prefix.clone().unwrap_or_else(unique_prefix);
     let node = node(&prefix, "supervisor")?;
     let _services = create_services(&node, mode)?;
-    let mut rec = Recording::open(&node, &run_dir, scenario.reference.clone())?;
+    let mut rec = Recording::open(&node, &run_dir, scenario.reference.clone(), flight)?;
     let control = Outbox::<RunControl>::open(&node, names::CONTROL, None, false)?;
     watch::install_sigint();
 
@@ -222,11 +256,7 @@ pub fn run(opts: &RunOptions) -> Result<(PathBuf, bool)> {
         }
         _ => None,
     };
-    let sup_core = match mode {
-        Mode::Lockstep => scenario.lockstep.supervisor_core,
-        Mode::Realtime => scenario.realtime.supervisor_core,
-    };
-    if let Err(e) = pin_to_core(sup_core) {
+    if let Err(e) = pinned {
         st.notes.push(format!("supervisor not pinned: {e}"));
     }
 
@@ -300,6 +330,16 @@ pub fn run(opts: &RunOptions) -> Result<(PathBuf, bool)> {
             .push(format!("could not clean up dead iceoryx2 nodes: {e}")),
     }
 
+    if let Some(flight) = &mut rec.recorder.flight {
+        for note in &st.notes {
+            flight.event(false, "supervisor", note.clone());
+        }
+        match &st.failure {
+            Some((who, why)) => flight.event(true, who, format!("run failed: {why}")),
+            None => flight.event(false, "supervisor", "run finished".to_owned()),
+        }
+        flight.close()?;
+    }
     let summary = summarize::summarize(
         Ending {
             scenario: &scenario,

@@ -1,5 +1,6 @@
-//! What the supervisor takes in while a run is on: the processes' status reports, and the
-//! plant's states and the setpoints that go into `trajectory.csv`.
+//! What the supervisor takes in while a run is on: the processes' status reports and cycle
+//! records, and the plant's states and the setpoints that go into `trajectory.csv` and
+//! `run.mcap`.
 
 use std::path::Path;
 use std::time::{Duration, Instant};
@@ -8,10 +9,11 @@ use anyhow::Result;
 use iceoryx2::prelude::{Node, ipc};
 
 use rig::config::ReferenceConfig;
-use rig::ipc::{Inbox, RECORDER_BUFFER, names};
-use rig::msg::{AttitudeSetpoint, ProcessStatus, VehicleState, state_flags};
+use rig::ipc::{Inbox, RECORDER_BUFFER, TIMING_BUFFER, names};
+use rig::msg::{AttitudeSetpoint, ProcessStatus, TimingBatch, VehicleState, state_flags};
 
 use super::spawn::Proc;
+use crate::flight_record::FlightRecord;
 use crate::recorder::Recorder;
 
 /// How often the trajectory is flushed to disk while the run is on.
@@ -23,6 +25,7 @@ pub(super) struct Recording {
     states: Inbox<VehicleState>,
     setpoints: Inbox<AttitudeSetpoint>,
     statuses: Inbox<ProcessStatus>,
+    timing: Inbox<TimingBatch>,
     pending: Vec<VehicleState>,
     last_flush: Instant,
     /// The trajectory recorder.
@@ -32,19 +35,24 @@ pub(super) struct Recording {
 }
 
 impl Recording {
-    /// Opens the inboxes on `node` and creates `run_dir/trajectory.csv`.
+    /// Opens the inboxes on `node` and creates `run_dir/trajectory.csv`; the rows also go to
+    /// `flight`.
     pub fn open(
         node: &Node<ipc::Service>,
         run_dir: &Path,
         reference: ReferenceConfig,
+        flight: FlightRecord,
     ) -> Result<Self> {
+        let mut recorder = Recorder::create(&run_dir.join("trajectory.csv"), reference)?;
+        recorder.flight = Some(flight);
         Ok(Self {
             states: Inbox::open(node, names::STATE, None, RECORDER_BUFFER)?,
             setpoints: Inbox::open(node, names::SETPOINT, None, RECORDER_BUFFER)?,
             statuses: Inbox::open(node, names::STATUS, None, 256)?,
+            timing: Inbox::open(node, names::TIMING, None, TIMING_BUFFER)?,
             pending: Vec::with_capacity(RECORDER_BUFFER),
             last_flush: Instant::now(),
-            recorder: Recorder::create(&run_dir.join("trajectory.csv"), reference)?,
+            recorder,
             got_end: false,
         })
     }
@@ -61,6 +69,9 @@ impl Recording {
                 p.status = Some(*s);
             }
         })?;
+        if let Some(flight) = &mut self.recorder.flight {
+            self.timing.drain(|b, _| flight.on_timing(b))?;
+        }
         self.pending.clear();
         let pending = &mut self.pending;
         self.states.drain(|s, _| pending.push(*s))?;

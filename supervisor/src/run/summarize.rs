@@ -159,6 +159,7 @@ pub(super) struct Ending<'a> {
 pub(super) fn summarize(e: Ending, rec: &Recording, procs: &[Proc]) -> Summary {
     let s = e.scenario;
     let samples = &rec.recorder.samples;
+    let flight = rec.recorder.flight.as_ref();
     let mut timing = Timing::default();
     for p in procs {
         *timing.slot(p.kind) = Some(process_timing(p));
@@ -199,6 +200,14 @@ pub(super) fn summarize(e: Ending, rec: &Recording, procs: &[Proc]) -> Summary {
             rows: samples.len() as u64 + rec.recorder.non_finite_rows,
             dropped_states: rec.recorder.dropped_states,
             non_finite_rows: rec.recorder.non_finite_rows,
+            timing_records: flight.map_or_else(Default::default, |f| {
+                f.timing_records
+                    .iter()
+                    .map(|(k, v)| ((*k).to_owned(), *v))
+                    .collect()
+            }),
+            timing_batches_lost: flight.map_or(0, |f| f.timing_batches_lost),
+            live: flight.and_then(|f| f.live_stats),
         },
         autopilot: e.autopilot,
         notes: e.notes.to_vec(),

@@ -1,0 +1,298 @@
+//! `run.mcap` and the live view, checked from outside: every run's MCAP file read back by the
+//! reference MCAP reader (Python `mcap` + `mcap-protobuf-support`) and compared with
+//! `trajectory.csv`; a Foxglove WebSocket client written from the protocol's specification
+//! subscribing to a realtime run; a killed run's file still readable; a port in use refused
+//! before the run starts; a client that stalls never stops the run.
+#![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)] // a failure is a failed test
+
+use std::path::Path;
+use std::process::{Command, Stdio};
+use std::time::Duration;
+
+use e2e::{
+    f, pid_of, python_peer, recorded_rows, repo_root, rig, run_scenario, s, scenario, scratch,
+    signal, start, summary, wait_exit, wait_until,
+};
+
+/// Topics with one message per `trajectory.csv` row.
+const ROW_TOPICS: [&str; 8] = [
+    "/state",
+    "/reference",
+    "/error",
+    "/attitude_setpoint",
+    "/motors",
+    "/wind",
+    "/tf",
+    "/reference/pose",
+];
+
+/// `tests/py/mcap_check.py` on a run directory.
+fn mcap_check(python: &str, run: &Path) -> serde_json::Value {
+    let out = Command::new(python)
+        .arg(repo_root().join("tests/py/mcap_check.py"))
+        .arg(run)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "mcap_check.py failed:\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_slice(&out.stdout).unwrap()
+}
+
+/// A TCP port free on 127.0.0.1 right now.
+fn free_tcp_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port()
+}
+
+/// The checks every recorded run passes: each row channel holds the CSV's rows exactly, each
+/// process's timing channel one message per cycle it accounted, every channel's log times
+/// monotonic, the scenario in the metadata.
+fn assert_matches_the_run(m: &serde_json::Value, run: &Path) {
+    let rows = recorded_rows(run) as u64;
+    assert!(rows > 0);
+    assert_eq!(m["rows"].as_u64(), Some(rows));
+    assert_eq!(m["has_summary"], true, "no summary section: {m}");
+    assert_eq!(
+        m["mismatches"],
+        serde_json::json!({}),
+        "values differ from the CSV"
+    );
+    let ch = &m["channels"];
+    for topic in ROW_TOPICS {
+        assert_eq!(
+            ch[topic]["count"].as_u64(),
+            Some(rows),
+            "{topic}: {}",
+            ch[topic]
+        );
+    }
+    for (topic, schema) in [
+        ("/tf", "foxglove.FrameTransform"),
+        ("/reference/pose", "foxglove.PoseInFrame"),
+        ("/scene/vehicle", "foxglove.SceneUpdate"),
+        ("/scene/reference", "foxglove.SceneUpdate"),
+        ("/log", "foxglove.Log"),
+        ("/state", "vehiclestate.VehicleState"),
+        ("/timing/plant", "cycletiming.CycleTiming"),
+    ] {
+        assert_eq!(ch[topic]["schema"], schema, "{topic}");
+        assert_eq!(ch[topic]["encoding"], "protobuf", "{topic}");
+    }
+    for (topic, c) in ch.as_object().unwrap() {
+        assert_eq!(c["monotonic"], true, "{topic}: log times go back");
+    }
+    let sum = summary(run);
+    for process in ["plant", "inner-loop", "outer-loop"] {
+        let cycles = sum["timing"][process]["cycles"].as_u64().unwrap();
+        let topic = format!("/timing/{process}");
+        assert_eq!(ch[&topic]["count"].as_u64(), Some(cycles), "{topic}");
+        assert_eq!(
+            m["distinct_timing_cycles"][&topic].as_u64(),
+            Some(cycles),
+            "{topic}: a cycle recorded twice"
+        );
+    }
+    let meta = &m["metadata"]["scenario"];
+    assert!(meta["config"].as_str().unwrap().contains("[reference]"));
+    assert_eq!(meta["mode"], sum["mode"]);
+}
+
+#[test]
+fn a_lockstep_run_mcap_holds_every_row_and_cycle() {
+    let Some(py) = python_peer("mcap_protobuf") else {
+        return;
+    };
+    let dir = scratch("mcap-lockstep");
+    let text = scenario("helix-wind.toml", &[("run.duration_s", f(3.0))]);
+    let (r, run) = run_scenario(&dir, "run", &text, &[], Duration::from_secs(120));
+    assert!(r.output.status.success(), "{}", r.stderr());
+    let m = mcap_check(&py, &run);
+    assert_matches_the_run(&m, &run);
+    // Lockstep logs at simulated time: the last row at 3 s.
+    assert_eq!(
+        m["channels"]["/state"]["last_log_time"].as_u64(),
+        Some(3_000_000_000)
+    );
+    assert_eq!(m["compression"], serde_json::json!(["zstd"]));
+}
+
+#[test]
+fn a_live_client_receives_a_realtime_run_at_the_plant_rate() {
+    let Some(py) = python_peer("websockets") else {
+        return;
+    };
+    let dir = scratch("mcap-live");
+    let port = free_tcp_port();
+    let text = scenario("helix-calm.toml", &[("run.duration_s", f(6.0))]);
+    let file = dir.join("live.toml");
+    std::fs::write(&file, &text).unwrap();
+    let run = dir.join("live");
+    let addr = format!("127.0.0.1:{port}");
+    let mut child = Command::new(e2e::binary("rig"))
+        .args([
+            "run",
+            file.to_str().unwrap(),
+            "--mode",
+            "realtime",
+            "--quiet",
+        ])
+        .args(["--out", run.to_str().unwrap(), "--live", &addr])
+        .stdin(Stdio::null())
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let client = Command::new(&py)
+        .arg(repo_root().join("tests/py/foxglove_client.py"))
+        .args(["listen", &format!("ws://{addr}"), "3"])
+        .args(["/state", "/timing/plant"])
+        .output()
+        .unwrap();
+    let code = wait_exit(&mut child, Duration::from_secs(120));
+    assert!(
+        client.status.success(),
+        "client: {}",
+        String::from_utf8_lossy(&client.stderr)
+    );
+    assert_eq!(code, Some(0));
+    let got: serde_json::Value = serde_json::from_slice(&client.stdout).unwrap();
+    assert_eq!(got["server"], "quadrig");
+    assert_eq!(got["schemas"]["/state"], "vehiclestate.VehicleState");
+    // Every state of the span the client saw arrived: count against the log-time span at the
+    // plant's 1 kHz (log times are the states' stamps in wall-clock time).
+    let n = got["counts"]["/state"].as_f64().unwrap();
+    let span_s = (got["last_log_time"]["/state"].as_f64().unwrap()
+        - got["first_log_time"]["/state"].as_f64().unwrap())
+        * 1e-9;
+    assert!(n > 100.0, "{got}");
+    let expected = span_s * 1000.0 + 1.0;
+    assert!(
+        (n - expected).abs() <= 0.02 * expected,
+        "{n} states over {span_s} s: {got}"
+    );
+    assert!(got["counts"]["/timing/plant"].as_u64().unwrap() > 100);
+    let sum = summary(&run);
+    assert_eq!(sum["recorder"]["live"]["clients_connected"], 1, "{sum}");
+    // The realtime file: wall-clock log times (after 2020), everything else as in lockstep.
+    let Some(py) = python_peer("mcap_protobuf") else {
+        return;
+    };
+    let m = mcap_check(&py, &run);
+    assert_matches_the_run(&m, &run);
+    assert!(m["channels"]["/state"]["last_log_time"].as_u64().unwrap() > 1_577_836_800_000_000_000);
+}
+
+#[test]
+fn a_killed_run_still_leaves_a_readable_mcap() {
+    let Some(py) = python_peer("mcap_protobuf") else {
+        return;
+    };
+    let dir = scratch("mcap-kill");
+    let text = scenario("helix-calm.toml", &[("run.duration_s", f(600.0))]);
+    let (mut child, run) = start(&dir, "kill", &text);
+    wait_until("processes.json", Duration::from_secs(30), || {
+        run.join("processes.json").is_file()
+    });
+    wait_until("recorded rows", Duration::from_secs(60), || {
+        recorded_rows(&run) > 3000
+    });
+    signal(pid_of(&run, "plant"), "-KILL");
+    assert_ne!(wait_exit(&mut child, Duration::from_secs(60)), Some(0));
+    // The supervisor closes the file on the failure path: summary and index written, every
+    // row that reached the CSV in it, and the failure on /log.
+    let m = mcap_check(&py, &run);
+    assert_eq!(m["has_summary"], true);
+    let rows = recorded_rows(&run) as u64;
+    assert_eq!(m["channels"]["/state"]["count"].as_u64(), Some(rows));
+    assert_eq!(m["mismatches"], serde_json::json!({}));
+    assert!(m["channels"]["/log"]["count"].as_u64().unwrap() >= 1);
+}
+
+#[test]
+fn a_live_port_in_use_is_refused_before_the_run_starts() {
+    let dir = scratch("mcap-port");
+    let taken = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+    let port = taken.local_addr().unwrap().port();
+    let text = scenario("helix-calm.toml", &[("run.duration_s", f(1.0))]);
+    let addr = format!("127.0.0.1:{port}");
+    let (r, run) = run_scenario(
+        &dir,
+        "run",
+        &text,
+        &["--live", &addr],
+        Duration::from_secs(60),
+    );
+    assert!(!r.output.status.success());
+    let err = r.stderr();
+    assert!(err.contains(&addr) && err.contains("Foxglove"), "{err}");
+    assert!(
+        !run.join("processes.json").exists(),
+        "processes were started"
+    );
+    // The same from the scenario's `[live]`, and a malformed address is a config error.
+    let text = scenario(
+        "helix-calm.toml",
+        &[("run.duration_s", f(1.0)), ("live.address", s(&addr))],
+    );
+    let (r, _) = run_scenario(&dir, "scenario", &text, &[], Duration::from_secs(60));
+    assert!(!r.output.status.success());
+    assert!(r.stderr().contains(&addr), "{}", r.stderr());
+    let bad = scenario("helix-calm.toml", &[("live.address", s("localhost"))]);
+    std::fs::write(dir.join("bad.toml"), bad).unwrap();
+    let r = rig(
+        &["check", dir.join("bad.toml").to_str().unwrap()],
+        Duration::from_secs(30),
+    );
+    assert!(!r.output.status.success());
+    assert!(r.stderr().contains("live.address"), "{}", r.stderr());
+    drop(taken);
+}
+
+#[test]
+fn a_stalled_live_client_never_stops_the_run() {
+    let Some(py) = python_peer("websockets") else {
+        return;
+    };
+    let dir = scratch("mcap-stall");
+    let port = free_tcp_port();
+    let addr = format!("127.0.0.1:{port}");
+    // Lockstep: the recorder sees every state as fast as the rig makes them, so a client that
+    // reads nothing is far behind at once.
+    let text = scenario("helix-wind.toml", &[("run.duration_s", f(20.0))]);
+    let file = dir.join("stall.toml");
+    std::fs::write(&file, &text).unwrap();
+    let run = dir.join("stall");
+    let mut stalled = Command::new(&py)
+        .arg(repo_root().join("tests/py/foxglove_client.py"))
+        .args(["stall", &format!("ws://{addr}"), "60"])
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let r = rig(
+        &[
+            "run",
+            file.to_str().unwrap(),
+            "--quiet",
+            "--out",
+            run.to_str().unwrap(),
+            "--live",
+            &addr,
+        ],
+        Duration::from_secs(300),
+    );
+    let _ = stalled.kill();
+    let _ = stalled.wait();
+    assert!(r.output.status.success(), "{}", r.stderr());
+    let sum = summary(&run);
+    assert_eq!(sum["ok"], true);
+    assert_eq!(sum["recorder"]["rows"], 20_001);
+    assert_eq!(sum["recorder"]["dropped_states"], 0);
+    assert_eq!(sum["recorder"]["live"]["clients_connected"], 1, "{sum}");
+}
