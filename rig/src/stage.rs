@@ -961,3 +961,75 @@ fn drain_commands<S: Source>(
     })?;
     Ok(())
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const PERIOD_NS: u64 = 1_000_000;
+
+    fn realtime() -> Schedule {
+        Schedule {
+            mode: Mode::Realtime,
+            ratio: 1,
+            setpoint_ratio: 1,
+            period_ns: PERIOD_NS,
+            phase_ns: 0,
+            tolerance_ns: 200_000,
+            dt_s: 1e-3,
+            answer_timeout_ms: 100,
+            command_wait_ns: 0,
+            inject: Injector::default(),
+        }
+    }
+
+    #[test]
+    fn every_cycle_due_has_one_record_of_what_it_recorded() {
+        let mut c = Cycles::traced(realtime());
+        // A grid far ahead of the clock: no cycle can overrun while the test runs.
+        let t0 = now_ns() + 10_000_000_000;
+        let tick = |index: u64, late_ns: u64| Tick {
+            index,
+            scheduled_ns: t0 + index * PERIOD_NS,
+            woke_ns: t0 + index * PERIOD_NS + late_ns,
+        };
+        let counts = |fallbacks| Counts {
+            fallbacks,
+            non_finite: 0,
+        };
+        // cycle 0: on time, with a hop and an input age, and a fallback
+        c.stats.hop.record(5_000);
+        c.stats.input_age.record(7_000);
+        let t = tick(0, 1_000);
+        c.end(0, Some(t), (t.woke_ns, 0), counts(1));
+        // cycle 1: 300 µs late (tolerance 200 µs), nothing received, no new fallback
+        let t = tick(1, 300_000);
+        c.end(1, Some(t), (t.woke_ns, 0), counts(1));
+        // cycles 2 and 3 skipped by the timer; cycle 4 in failsafe
+        c.stats.failsafe_cycles += 1;
+        let t = tick(4, 1_000);
+        c.end(4, Some(t), (t.woke_ns, 0), counts(1));
+
+        let r = c.take_records(1).expect("records kept");
+        assert_eq!(
+            r.iter().map(|r| r.cycle).collect::<Vec<_>>(),
+            [0, 1, 2, 3, 4]
+        );
+        assert_eq!(r.len() as u64, c.stats().cycles, "one record per cycle due");
+        assert_eq!((r[0].hop_ns, r[0].input_age_ns), (5_000, 7_000));
+        assert_eq!(r[0].flags, cycle_flags::FALLBACK);
+        assert_eq!((r[1].hop_ns, r[1].e2e_ns), (NO_TIME, NO_TIME));
+        assert_eq!(r[1].flags, cycle_flags::LATE_START);
+        assert_eq!(r[1].late_ns, 300_000);
+        for s in &r[2..4] {
+            assert_eq!(s.flags, cycle_flags::SKIPPED);
+            assert_eq!(s.scheduled_ns, t0 + s.cycle * PERIOD_NS);
+        }
+        assert_eq!(r[4].flags, cycle_flags::FAILSAFE);
+        assert!(c.take_records(1).is_none(), "taken once");
+        // An untraced executor keeps nothing.
+        let mut plain = Cycles::new(realtime());
+        plain.end(0, Some(tick(0, 0)), (t0, 0), counts(0));
+        assert!(plain.take_records(1).is_none());
+    }
+}

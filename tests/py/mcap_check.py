@@ -3,7 +3,7 @@
 
 usage: mcap_check.py <run-dir>
 
-Output: channels (topic -> schema, encoding, count, monotonic log times), metadata names, the
+Output: channels (topic -> schema, encoding, fields, count, monotonic log times), metadata, the
 largest difference between every per-row channel's values and the CSV's, and the chunk sizes
 (compressed / uncompressed) from the file's summary.
 """
@@ -90,6 +90,7 @@ def main():
             c = channels.setdefault(channel.topic, {
                 "schema": schema.name, "encoding": channel.message_encoding,
                 "count": 0, "monotonic": True, "last_log_time": None,
+                "fields": [fd.name for fd in decoded.DESCRIPTOR.fields],
             })
             if c["last_log_time"] is not None and message.log_time < c["last_log_time"]:
                 c["monotonic"] = False

@@ -120,6 +120,44 @@ fn a_lockstep_run_mcap_holds_every_row_and_cycle() {
         Some(3_000_000_000)
     );
     assert_eq!(m["compression"], serde_json::json!(["zstd"]));
+    // The shipped Foxglove layout shows only what a run records.
+    let layout: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(repo_root().join("configs/foxglove-layout.json")).unwrap(),
+    )
+    .unwrap();
+    let mut shown = Vec::new();
+    for panel in layout["configById"].as_object().unwrap().values() {
+        for path in panel["paths"].as_array().into_iter().flatten() {
+            let (topic, field) = path["value"].as_str().unwrap().split_once('.').unwrap();
+            shown.push((topic.to_owned(), Some(field.to_owned())));
+        }
+        for topic in panel["topics"]
+            .as_object()
+            .into_iter()
+            .flatten()
+            .map(|(k, _)| k)
+        {
+            shown.push((topic.clone(), None));
+        }
+        if let Some(t) = panel["topicToRender"].as_str() {
+            shown.push((t.to_owned(), None));
+        }
+    }
+    assert!(shown.len() > 10);
+    for (topic, field) in shown {
+        let ch = &m["channels"][&topic];
+        assert!(
+            ch.is_object(),
+            "the layout shows {topic}, which no run records"
+        );
+        if let Some(field) = field {
+            let fields = ch["fields"].as_array().unwrap();
+            assert!(
+                fields.iter().any(|f| f == &field),
+                "the layout plots {topic}.{field}; the channel has {fields:?}"
+            );
+        }
+    }
 }
 
 #[test]
