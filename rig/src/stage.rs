@@ -548,6 +548,8 @@ impl Cycles {
         let Some(trace) = self.trace.as_mut() else {
             return;
         };
+        // A realtime cycle starts when its timer woke it, as the accounting has it.
+        let started_ns = tick.map_or(started_ns, |t| t.woke_ns);
         let stats = &self.stats;
         let m = trace.marks;
         let period_ns = self.schedule.period_ns;

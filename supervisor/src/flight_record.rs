@@ -32,12 +32,13 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering};
 
 use anyhow::{Context as _, Result, anyhow};
+use foxglove::WebSocketServerHandle;
 use foxglove::messages::{
     Color, CubePrimitive, CylinderPrimitive, FrameTransform, LinePrimitive, Log, Point3, Pose,
     PoseInFrame, Quaternion, SceneEntity, SceneUpdate, Timestamp, Vector3, line_primitive, log,
 };
+use foxglove::websocket::{Capability, ServerListener};
 use foxglove::{Channel, Context, McapWriter, McapWriterHandle, WebSocketServer};
-use foxglove::{WebSocketServerHandle, websocket::ServerListener};
 
 use rig::config::{Mode, ReferenceConfig};
 use rig::exec::now_ns;
@@ -51,8 +52,11 @@ use rig::vehicle::Vehicle;
 const SCENE_EVERY_NS: u64 = 1_000_000_000;
 /// Points of the reference path's line strip, at most.
 const PATH_POINTS: usize = 2000;
-/// Messages a live client may have queued before its oldest are dropped.
+/// Messages a live client may have queued before its oldest data messages are dropped.
 const LIVE_BACKLOG: usize = 4096;
+/// Log time between two broadcasts of the run's clock to live clients \[ns\] (the viewer's
+/// clock is the run's: simulated time in lockstep).
+const LIVE_CLOCK_EVERY_NS: u64 = 10_000_000;
 /// Frame of the vehicle's body.
 const BODY_FRAME: &str = "base_link";
 /// The world frame (ENU, z up).
@@ -237,6 +241,7 @@ struct Live {
     server: WebSocketServerHandle,
     clients: Arc<ClientCounter>,
     address: std::net::SocketAddr,
+    next_clock_ns: u64,
 }
 
 /// What the live server saw, for the summary.
@@ -244,7 +249,9 @@ struct Live {
 pub struct LiveStats {
     /// Clients that connected.
     pub clients_connected: u64,
-    /// Clients that went away (closed, or dropped by the server).
+    /// Clients whose connection closed during the run. A client that stops reading is cut off
+    /// by the server once its queue of control messages is full, but counted here only when
+    /// its connection closes.
     pub clients_disconnected: u64,
 }
 
@@ -328,10 +335,18 @@ impl FlightRecord {
             Some(addr) => Some(start_live(&ctx, addr)?),
             None => None,
         };
-        let mcap = McapWriter::new()
-            .context(&ctx)
-            .create_new_buffered_file(setup.path)
+        // LZ4, not the SDK's default zstd: on the 20 s helix the file is 1.2× larger (12.3 MB
+        // against 10.1 MB) and the recorder spends a tenth less CPU, on a core it shares with
+        // a rig process in realtime.
+        let opts =
+            foxglove::McapWriteOptions::default().compression(Some(foxglove::McapCompression::Lz4));
+        // Replaced if there, as `trajectory.csv` is (a run directory may be run again).
+        let file = File::create(setup.path)
             .with_context(|| format!("creating {}", setup.path.display()))?;
+        let mcap = McapWriter::with_options(opts)
+            .context(&ctx)
+            .create(BufWriter::new(file))
+            .with_context(|| format!("starting {}", setup.path.display()))?;
         let metadata = BTreeMap::from([
             ("name".to_owned(), setup.name.to_owned()),
             ("mode".to_owned(), setup.mode.name().to_owned()),
@@ -400,6 +415,12 @@ impl FlightRecord {
         let st = row.state;
         let t = self.clock.at(st.sim_time_ns, st.stamp.publish_ns);
         self.last_log_ns = self.last_log_ns.max(t);
+        if let Some(live) = &mut self.live
+            && t >= live.next_clock_ns
+        {
+            live.server.broadcast_time(t);
+            live.next_clock_ns = t + LIVE_CLOCK_EVERY_NS;
+        }
         if t >= self.next_scene_ns {
             let stamp = Some(timestamp(t));
             for e in &mut self.vehicle_scene.entities {
@@ -662,6 +683,7 @@ fn start_live(ctx: &Arc<Context>, addr: std::net::SocketAddr) -> Result<Live> {
         .name("quadrig")
         .bind(addr.ip().to_string(), addr.port())
         .message_backlog_size(LIVE_BACKLOG)
+        .capabilities([Capability::Time])
         .listener(clients.clone())
         .context(ctx)
         .start_blocking()
@@ -671,6 +693,7 @@ fn start_live(ctx: &Arc<Context>, addr: std::net::SocketAddr) -> Result<Live> {
         server,
         clients,
         address,
+        next_clock_ns: 0,
     })
 }
 

@@ -6,8 +6,8 @@
 //! The in-process run ([`in_process`]) builds the very stage types the process mains build, from
 //! the scenario text the processes read, and steps them with [`rig::inproc::lockstep`]: the
 //! executor's own per-cycle code in the order its lockstep waits impose. Its states and setpoints
-//! go to the supervisor's [`Recorder`], so `trajectory.csv` is written by the same code as a
-//! rig run's. The two files are compared byte for byte; every column is compared (a lockstep
+//! go to the supervisor's [`Recorder`], so `trajectory.csv` (and the rows of `run.mcap`) are
+//! written by the same code as a rig run's. The two files are compared byte for byte; every column is compared (a lockstep
 //! `trajectory.csv` carries no wall-clock value), and a difference is reported by row and column.
 //!
 //! The walls: the rig's is the run's `wall_s` as the supervisor measures it (from spawning the
@@ -38,6 +38,7 @@ use rig::exec::now_ns;
 use rig::inproc::{LockstepStats, Published, Schedules};
 use rig::msg::ProcessKind;
 
+use crate::flight_record::{FlightRecord, Setup};
 use crate::recorder::Recorder;
 use crate::summary::Summary;
 
@@ -90,6 +91,18 @@ pub fn in_process(text: &str, origin: &Path, out_dir: &Path) -> Result<InProcess
     let mut outer = OuterStage::new(&outer_s).context("building the outer controller")?;
     std::fs::create_dir_all(out_dir).with_context(|| format!("creating {}", out_dir.display()))?;
     let mut rec = Recorder::create(&out_dir.join("trajectory.csv"), full.reference.clone())?;
+    // The rows go to `run.mcap` as in a rig run (its cycle records do not: nothing traces the
+    // in-process cycles), so that both runs record the same.
+    rec.flight = Some(FlightRecord::create(&Setup {
+        path: &out_dir.join("run.mcap"),
+        mode: Mode::Lockstep,
+        name: &full.run.name,
+        config_text: text,
+        duration_s: full.run.duration_s,
+        reference: &full.reference,
+        vehicle: &full.vehicle,
+        live: None,
+    })?);
     let mut recorder_ns = 0;
     let stats = rig::inproc::lockstep(
         &mut plant,
@@ -113,6 +126,9 @@ pub fn in_process(text: &str, origin: &Path, out_dir: &Path) -> Result<InProcess
     )?;
     let t = now_ns();
     rec.finish()?;
+    if let Some(f) = &mut rec.flight {
+        f.close()?;
+    }
     recorder_ns += now_ns().saturating_sub(t);
     Ok(InProcessRun {
         wall_s: t0.elapsed().as_secs_f64(),

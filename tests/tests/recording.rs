@@ -112,6 +112,10 @@ fn a_lockstep_run_mcap_holds_every_row_and_cycle() {
     let text = scenario("helix-wind.toml", &[("run.duration_s", f(3.0))]);
     let (r, run) = run_scenario(&dir, "run", &text, &[], Duration::from_secs(120));
     assert!(r.output.status.success(), "{}", r.stderr());
+    // A run directory run again is replaced, run.mcap included.
+    let (r, again) = run_scenario(&dir, "run", &text, &[], Duration::from_secs(120));
+    assert!(r.output.status.success(), "{}", r.stderr());
+    assert_eq!(again, run);
     let m = mcap_check(&py, &run);
     assert_matches_the_run(&m, &run);
     // Lockstep logs at simulated time: the last row at 3 s.
@@ -119,7 +123,7 @@ fn a_lockstep_run_mcap_holds_every_row_and_cycle() {
         m["channels"]["/state"]["last_log_time"].as_u64(),
         Some(3_000_000_000)
     );
-    assert_eq!(m["compression"], serde_json::json!(["zstd"]));
+    assert_eq!(m["compression"], serde_json::json!(["lz4"]));
     // The shipped Foxglove layout shows only what a run records.
     let layout: serde_json::Value = serde_json::from_str(
         &std::fs::read_to_string(repo_root().join("configs/foxglove-layout.json")).unwrap(),
@@ -301,14 +305,14 @@ fn a_stalled_live_client_never_stops_the_run() {
     let port = free_tcp_port();
     let addr = format!("127.0.0.1:{port}");
     // Lockstep: the recorder sees every state as fast as the rig makes them, so a client that
-    // reads nothing is far behind at once.
+    // reads nothing is far behind at once (its TCP window closes within a second).
     let text = scenario("helix-wind.toml", &[("run.duration_s", f(20.0))]);
     let file = dir.join("stall.toml");
     std::fs::write(&file, &text).unwrap();
     let run = dir.join("stall");
     let mut stalled = Command::new(&py)
         .arg(repo_root().join("tests/py/foxglove_client.py"))
-        .args(["stall", &format!("ws://{addr}"), "60"])
+        .args(["stall", &format!("ws://{addr}"), "600"])
         .stdout(Stdio::null())
         .stderr(Stdio::null())
         .spawn()
