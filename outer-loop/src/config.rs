@@ -196,6 +196,28 @@ pub struct RolloutConfig {
     pub steps: usize,
     /// Weight λ of |Δu|² in the rollout fitness, >= 0 (units of the tracking cost).
     pub lambda: f64,
+    /// What the simulated vehicle is commanded after the first step (required: it decides
+    /// what the swarm optimises).
+    pub continuation: RolloutContinuation,
+    /// Acceptance margin m, [0, 1): the swarm's best Δu is applied only if its fitness is at
+    /// most (1 − m) times the fitness of Δu = 0, i.e. only if the rollout predicts a relative
+    /// improvement of at least m; otherwise no correction (see [`crate::psmc`], "Acceptance
+    /// margin"). 0: the best Δu is always applied.
+    pub min_relative_improvement: f64,
+}
+
+/// `[outer.pso.rollout] continuation`: the commands of a rollout's steps after the first,
+/// on which the candidate Δu is applied (see [`crate::psmc`], "Rollout fitness").
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum RolloutContinuation {
+    /// The MPC's plan as solved at this step, open loop: the candidate is scored as if the
+    /// MPC never re-planned.
+    OpenLoop,
+    /// The plan plus the MPC's own unconstrained feedback (`crate::mpc`, "Feedback gain") on
+    /// the deviation of the simulated state from the state the MPC predicted: a first-order
+    /// stand-in for the MPC re-planning at every step, as it does.
+    ClosedLoop,
 }
 
 fn check(key: &str, v: f64, lo: f64, hi: f64, lo_open: bool) -> Result<(), ConfigError> {
@@ -333,6 +355,15 @@ impl PsoConfig {
                 return Err(ConfigError::new("pso.rollout.steps", r.steps, "1 ..= 50"));
             }
             check("pso.rollout.lambda", r.lambda, 0.0, 1e6, false)?;
+            if !(r.min_relative_improvement.is_finite()
+                && (0.0..1.0).contains(&r.min_relative_improvement))
+            {
+                return Err(ConfigError::new(
+                    "pso.rollout.min_relative_improvement",
+                    r.min_relative_improvement,
+                    "[0, 1)",
+                ));
+            }
         }
         Ok(())
     }

@@ -36,6 +36,16 @@
 //!
 //! The unconstrained optimum is eq. (34); the constrained one comes from Clarabel.
 //!
+//! # Feedback gain (ours; the PSO's closed-loop rollout)
+//! Without active constraints the condensed optimum is linear in the initial error:
+//! with the prediction `e_i = M_i U + Φ_i e_0 + (reference terms)`, `Φ_i = A^i`, and the
+//! Hessian block `H = Σ_i M_iᵀ Q M_i + R I`, the optimum is
+//! `U* = −H⁻¹ Σ_i M_iᵀ Q (Φ_i e_0 + …)`, so the first move the MPC applies is
+//! `ũ_0 = −K e_0 + …` with `K` the first row of `H⁻¹ Σ_i M_iᵀ Q Φ_i` (per axis; over the
+//! lag model's 4 states where it has them). [`Mpc::feedback_gains`] returns it: the MPC's
+//! own re-planning, to first order, as a feedback law (used by `crate::psmc`'s closed-loop
+//! rollout). With `N_u = N_p` it is the first gain of the finite-horizon Riccati recursion.
+//!
 //! What does not change between steps is not rebuilt: the prediction matrices and the
 //! Hessian depend only on each axis's input gain and are kept until it changes (with
 //! specific-thrust inputs, never), and Clarabel's solver is built once and its data
@@ -143,8 +153,54 @@ pub struct MpcSolution {
     pub reference_inputs: Vec<[f64; 3]>,
     /// Predicted error states per axis at i = 1..Np.
     pub predicted_errors: Vec<[Vector3<f64>; 3]>,
+    /// Predicted achieved input deviation `ũ_act` of the inner-loop lag model per
+    /// horizontal axis [x, y] at i = 1..Np, in this MPC's input units (zeros without the
+    /// lag model; module docs, "Offset-free extension").
+    pub predicted_lag: Vec<[f64; 2]>,
     /// QP objective `½ xᵀ P x + qᵀ x` (without the constant term).
     pub objective: f64,
+}
+
+/// An MPC's input variables and the vehicle constants that convert them
+/// ([`Mpc::input_form`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct InputForm {
+    /// The input variables.
+    pub inputs: MpcInputs,
+    /// Mass, kg.
+    pub mass_kg: f64,
+    /// Thrust floor, N.
+    pub min_thrust_n: f64,
+}
+
+impl InputForm {
+    /// [`Mpc::thrust_inputs`] with the measured `cos_tilt` the paper's U1 refers to.
+    pub fn thrust_inputs(&self, u: &[f64; 3], cos_tilt: f64) -> [f64; 3] {
+        match self.inputs {
+            MpcInputs::ThrustDirection => *u,
+            MpcInputs::SpecificThrust => {
+                let norm = (u[0] * u[0] + u[1] * u[1] + u[2] * u[2]).sqrt();
+                if !(norm > 0.0 && u[2] > 0.0) {
+                    // not a thrust the vehicle can give: the floor of the QP excludes it,
+                    // so only a caller's own input gets here; no tilt, the floor thrust
+                    return [0.0, 0.0, self.min_thrust_n / cos_tilt];
+                }
+                [u[0] / norm, u[1] / norm, self.mass_kg * u[2] / cos_tilt]
+            }
+        }
+    }
+
+    /// The achieved horizontal input of the inner-loop lag model (module docs,
+    /// "Offset-free extension") for the body z axis `body_z` under the collective
+    /// `thrust_n`: the tilt components themselves with the paper's inputs, the horizontal
+    /// specific thrust `thrust_n z_B,xy / m` with specific-thrust inputs.
+    pub fn achieved(&self, thrust_n: f64, body_z: &Vector3<f64>) -> [f64; 2] {
+        let scale = match self.inputs {
+            MpcInputs::ThrustDirection => 1.0,
+            MpcInputs::SpecificThrust => thrust_n / self.mass_kg,
+        };
+        [scale * body_z.x, scale * body_z.y]
+    }
 }
 
 /// The condensed MPC (see the module docs). Construct once, call [`Mpc::solve`] each step.
@@ -179,6 +235,9 @@ struct Condensed {
     b: f64,
     m: Vec<DMatrix<f64>>,
     hessian: DMatrix<f64>,
+    /// The unconstrained first-move feedback gain `K` (module docs, "Feedback gain"), one
+    /// entry per error state; `None` if the Hessian block is not positive definite.
+    gain: Option<DVector<f64>>,
 }
 
 /// Clarabel's solver for the MPC's QP, kept between steps and updated in place
@@ -450,17 +509,16 @@ impl Mpc {
     /// thrust `f`, `(ux, uy) = f_xy / ‖f‖` and `U1 = m f_z / cos_tilt`, so that delivered at
     /// the commanded tilt the thrust is `m ‖f‖`.
     pub fn thrust_inputs(&self, u: &[f64; 3], lin: &Linearisation) -> [f64; 3] {
-        match self.inputs {
-            MpcInputs::ThrustDirection => *u,
-            MpcInputs::SpecificThrust => {
-                let norm = (u[0] * u[0] + u[1] * u[1] + u[2] * u[2]).sqrt();
-                if !(norm > 0.0 && u[2] > 0.0) {
-                    // not a thrust the vehicle can give: the floor of the QP excludes it,
-                    // so only a caller's own input gets here; no tilt, the floor thrust
-                    return [0.0, 0.0, self.min_thrust_n / lin.cos_tilt];
-                }
-                [u[0] / norm, u[1] / norm, self.mass_kg * u[2] / lin.cos_tilt]
-            }
+        self.input_form().thrust_inputs(u, lin.cos_tilt)
+    }
+
+    /// What turns this MPC's inputs into the paper's form and measures the lag model's
+    /// achieved input, detached from the MPC (a `Copy` value a rollout can carry).
+    pub fn input_form(&self) -> InputForm {
+        InputForm {
+            inputs: self.inputs,
+            mass_kg: self.mass_kg,
+            min_thrust_n: self.min_thrust_n,
         }
     }
 
@@ -600,11 +658,17 @@ impl Mpc {
         // the lag state is unweighted): written out instead of as matrix products, which
         // allocate per sample.
         let mut hessian = DMatrix::<f64>::zeros(nu, nu);
+        // Σ_i M_iᵀ Q Φ_i with Φ_i = A^i: how the optimum moves with the initial error
+        let mut phi = DMatrix::<f64>::identity(n, n);
+        let mut phi_next = phi.clone();
+        let mut sens = DMatrix::<f64>::zeros(nu, n);
         for i in 0..np {
             model.a.mul_to(&m, &mut next);
             let mut col = next.column_mut(i.min(nu - 1));
             col += &model.b;
             std::mem::swap(&mut m, &mut next);
+            model.a.mul_to(&phi, &mut phi_next);
+            std::mem::swap(&mut phi, &mut phi_next);
             for (r, &w) in self.q[a].iter().enumerate() {
                 if w == 0.0 {
                     continue;
@@ -613,6 +677,9 @@ impl Mpc {
                     let wm = w * m[(r, j)];
                     for k in j..nu {
                         hessian[(j, k)] += wm * m[(r, k)];
+                    }
+                    for s in 0..n {
+                        sens[(j, s)] += wm * phi[(r, s)];
                     }
                 }
             }
@@ -624,7 +691,42 @@ impl Mpc {
                 hessian[(k, j)] = hessian[(j, k)];
             }
         }
-        Condensed { b, m: ms, hessian }
+        // K = first row of H⁻¹ Σ M_iᵀ Q Φ_i (module docs, "Feedback gain")
+        let gain = hessian.clone().cholesky().map(|ch| {
+            let x = ch.solve(&sens);
+            DVector::from_iterator(n, (0..n).map(|s| x[(0, s)]))
+        });
+        Condensed {
+            b,
+            m: ms,
+            hessian,
+            gain,
+        }
+    }
+
+    /// The unconstrained first-move feedback gains `K_a` of the x, y and z error states at
+    /// the operating point `lin` (module docs, "Feedback gain"): without active constraints
+    /// the first planned move is `ũ_0 = −K_a e_0 + (terms of the reference and the
+    /// disturbance)`. Each row is `[p̃, ṽ, ∫p̃ dt, ũ_act]`, the last entry 0 on an axis
+    /// without the inner-loop lag state. `None` if `lin` is unusable or a Hessian block is
+    /// not positive definite (it is whenever the input weights are positive, as `validate`
+    /// requires).
+    pub fn feedback_gains(&mut self, lin: &Linearisation) -> Option<[[f64; 4]; 3]> {
+        if !(lin.thrust_n > 0.0 && lin.cos_tilt > 0.0) {
+            return None;
+        }
+        let b = self.input_gains(lin);
+        let mut out = [[0.0; 4]; 3];
+        for (a, row) in out.iter_mut().enumerate() {
+            if self.condensed[a].as_ref().is_none_or(|c| c.b != b[a]) {
+                self.condensed[a] = Some(self.condense(a, b[a]));
+            }
+            let gain = self.condensed[a].as_ref()?.gain.as_ref()?;
+            for (o, g) in row.iter_mut().zip(gain.iter()) {
+                *o = *g;
+            }
+        }
+        Some(out)
     }
 
     /// The affine parts `c_i`, i = 1..Np, of axis `a`'s prediction from its initial error
@@ -908,6 +1010,7 @@ impl Mpc {
             plan: Vec::new(),
             reference_inputs: Vec::new(),
             predicted_errors: Vec::new(),
+            predicted_lag: Vec::new(),
             objective: f64::NAN,
         };
         let mut cache = std::mem::take(&mut self.condensed);
@@ -973,6 +1076,7 @@ impl Mpc {
                 [u_ref[i][0] + d[0], u_ref[i][1] + d[1], u_ref[i][2] + d[2]]
             })
             .collect();
+        let mut predicted_lag = vec![[0.0; 2]; np];
         let predicted_errors = (0..np)
             .map(|i| {
                 let mut e = [Vector3::zeros(); 3];
@@ -981,6 +1085,9 @@ impl Mpc {
                     let ua = nalgebra::DVector::from_iterator(nu, (0..nu).map(|k| x[a * nu + k]));
                     let ei = &cond.m[i] * ua + &cs[i];
                     e[a] = Vector3::new(ei[0], ei[1], ei[2]);
+                    if a < 2 && ei.len() > 3 {
+                        predicted_lag[i][a] = ei[3];
+                    }
                 }
                 e
             })
@@ -992,6 +1099,7 @@ impl Mpc {
             plan,
             reference_inputs: u_ref,
             predicted_errors,
+            predicted_lag,
             objective: sol.obj_val,
         };
         if !self.reuse_solver {
@@ -1314,6 +1422,119 @@ mod tests {
                 assert!(
                     (got - ui).abs() < 1e-6,
                     "{inputs:?} axis {a} step {i}: {got} vs {ui}"
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn feedback_gain_is_the_first_riccati_gain_without_move_blocking() {
+        // GIVEN N_u = N_p (no move blocking), the paper's model and the lag model
+        // WHEN the MPC's feedback gains are formed from its condensed QP
+        // THEN each axis's gain equals the first gain of the backward Riccati recursion on the
+        // same model and weights to 1e-8 (relative).
+        for tau in [None, Some(0.05)] {
+            let np = 20;
+            let mut c = cfg(np, np);
+            c.attitude_time_constant_s = tau;
+            c.inputs = Some(MpcInputs::SpecificThrust);
+            let mut mpc = Mpc::new(&c, &WIDE, 80f64.to_radians(), 0.02);
+            let lin = Linearisation {
+                thrust_n: 9.8,
+                cos_tilt: 1.0,
+            };
+            let k = mpc.feedback_gains(&lin).unwrap();
+            for (a, ka) in k.iter().enumerate() {
+                let model = mpc.axis_model(a, 1.0);
+                let n = model.b.len();
+                let w = mpc.state_weights()[a];
+                let mut qd = DVector::<f64>::zeros(n);
+                qd.rows_mut(0, 3).copy_from(&DVector::from_column_slice(&w));
+                let q = DMatrix::from_diagonal(&qd);
+                let r = mpc.input_weights()[a];
+                // backward Riccati: P_Np = Q, K_i = (R + BᵀPB)⁻¹ BᵀPA, P_i = Q + AᵀP(A − BK)
+                let mut pm = q.clone();
+                let mut gain = nalgebra::RowDVector::<f64>::zeros(n);
+                for i in (0..np).rev() {
+                    let s = r + (model.b.transpose() * &pm * &model.b)[0];
+                    gain = (model.b.transpose() * &pm * &model.a) / s;
+                    let acl = &model.a - &model.b * &gain;
+                    let qi = if i == 0 {
+                        DMatrix::zeros(n, n)
+                    } else {
+                        q.clone()
+                    };
+                    pm = qi + model.a.transpose() * &pm * acl;
+                }
+                for s in 0..n {
+                    let (got, want) = (ka[s], gain[s]);
+                    assert!(
+                        (got - want).abs() <= 1e-8 * want.abs().max(1.0),
+                        "tau {tau:?} axis {a} state {s}: {got} vs {want}"
+                    );
+                }
+                assert!(ka[n..].iter().all(|&x| x == 0.0));
+            }
+        }
+    }
+
+    #[test]
+    fn feedback_gain_is_the_derivative_of_the_solved_first_move() {
+        // GIVEN the tuned set's shape (specific thrust, 50 ms lag, N_u < N_p) and constraints
+        // far from active
+        // WHEN the initial error of one state is perturbed by h and the QP solved again
+        // THEN the first move changes by −K h (central difference, 1e-4 relative).
+        let (np, nu) = (40, 8);
+        let mut c = cfg(np, nu);
+        c.attitude_time_constant_s = Some(0.05);
+        c.inputs = Some(MpcInputs::SpecificThrust);
+        let mut mpc = Mpc::new(&c, &WIDE, 80f64.to_radians(), 0.02);
+        let refs: Vec<_> = (0..=np).map(|i| helix(1.1 + 0.02 * i as f64)).collect();
+        let lin = Linearisation {
+            thrust_n: 10.0,
+            cos_tilt: 0.98,
+        };
+        let k = mpc.feedback_gains(&lin).unwrap();
+        let base = [
+            Vector3::new(0.02, -0.01, 0.0),
+            Vector3::new(-0.03, 0.02, 0.0),
+            Vector3::new(0.01, 0.0, 0.0),
+        ];
+        let tilt = [0.05, -0.03];
+        let mut first = |e0: [Vector3<f64>; 3], tilt: [f64; 2]| {
+            let sol = mpc.solve(&MpcProblem {
+                error0: e0,
+                reference: &refs,
+                lin,
+                disturbance_m_s2: Vector3::new(0.5, -0.2, 0.1),
+                tilt_inputs: tilt,
+            });
+            assert_eq!(sol.status, SolverStatus::Solved);
+            sol.delta_inputs[0]
+        };
+        let h = 0.02;
+        for a in 0..3 {
+            for s in 0..2 {
+                let (mut up, mut dn) = (base, base);
+                up[a][s] += h;
+                dn[a][s] -= h;
+                let d = (first(up, tilt)[a] - first(dn, tilt)[a]) / (2.0 * h);
+                let want = -k[a][s];
+                assert!(
+                    (d - want).abs() <= 1e-4 * want.abs().max(1.0),
+                    "axis {a} state {s}: {d} vs {want}"
+                );
+            }
+            if a < 2 {
+                // the lag state: the achieved input is lin.thrust_n / m times the tilt input
+                let (mut up, mut dn) = (tilt, tilt);
+                up[a] += h;
+                dn[a] -= h;
+                let d = (first(base, up)[a] - first(base, dn)[a]) / (2.0 * h * lin.thrust_n);
+                let want = -k[a][3];
+                assert!(
+                    (d - want).abs() <= 1e-4 * want.abs().max(1.0),
+                    "axis {a} lag: {d} vs {want}"
                 );
             }
         }

@@ -63,7 +63,7 @@
 //! and clamped to its limits, the thrust direction lags its command, and the xy input
 //! gain `U1/m` was frozen at the previous thrust. [`RolloutProblem`] simulates exactly that
 //! over `steps` outer periods — the command at k is `u_MPC,0 + Δu`, later steps follow the
-//! MPC plan — with the point mass of eq. (17) under the observer's estimated external
+//! MPC plan (open loop) or the plan and the MPC's feedback (closed loop, below) — with the point mass of eq. (17) under the observer's estimated external
 //! acceleration and the inner loop as the first-order lag of the MPC's model:
 //! ```text
 //!   z_{i+1} = normalise(z_i + (1 − e^{−Δt/τ}) (z_cmd,i − z_i)),  z̄ = normalise(z_i + z_{i+1})
@@ -73,12 +73,41 @@
 //! with the MPC's position and velocity weights. Where no limit is active this is nearly
 //! the MPC's own cost and Δu stays near zero; where the tilt or thrust saturates the
 //! fitness is non-smooth and not convex in Δu, and the swarm searches it.
+//!
+//! # Closed-loop rollout (ours; `continuation = "closed-loop"`)
+//! With `continuation = "open-loop"` the steps after the first follow the plan as solved
+//! at k: the candidate is scored as if the MPC never re-planned, and a correction that
+//! repairs 1 s of the plan's mismatch with the nonlinear model in one step scores well,
+//! although the MPC, re-planning at k+1, would repair it itself. The closed-loop
+//! continuation lets the simulated MPC re-plan, to first order: at step i >= 1 the command
+//! is the plan plus the MPC's own unconstrained feedback ([`Mpc::feedback_gains`], the
+//! first-move gain of its condensed QP, eq. 34, on its prediction model and weights) on the
+//! deviation of the simulated state from the state the MPC predicted for that step:
+//! ```text
+//!   u_i = u_MPC,i − K_a [p_i − p̂_i,  v_i − v̂_i,  Σ_{j<i} Δt (p_j − p̂_j),  ū_act,i − û_act,i]ᵀ
+//! ```
+//! per axis, in the MPC's input units (`ū_act` the achieved input of its lag model as the
+//! controller measures it, `U1 z_B,xy / m` for specific thrust), then through the same
+//! conversion, tilt clamp, thrust law and thrust clamp as the command at k. The first step
+//! is `u_MPC,0 + Δu` (the state at k is the MPC's own initial state, so the feedback is
+//! zero there). What the candidate buys is then what one step can do beyond the MPC's
+//! re-planning — the compensation of eq. (9), `u* = u_MPC + Δu_PSO`, scored by Algorithm 2's
+//! `‖y_pred − y_d‖_Q + λ|Δu|²` over the consequences of Δu, not by the open-loop plan's
+//! mismatch. The plan, the predicted states and the gains do not depend on the candidate
+//! and are computed once per step ([`ClosedLoop`]).
+//!
+//! # Acceptance margin (ours; `min_relative_improvement`)
+//! The rollout is a model, and the swarm's answer is the minimiser of a model's prediction:
+//! where the fitness is flat within the box the minimiser lies anywhere in it (often on its
+//! faces) for a predicted gain far below the model's own error. The best Δu is therefore
+//! applied only if `f(Δu) <= (1 − m) f(0)`; otherwise the MPC's input goes out unchanged
+//! (Δu = 0, which the swarm always evaluates: particle 0 of [`crate::pso`]).
 
 use nalgebra::Vector3;
 
-use crate::config::{MpcConfig, MpcInputs, ObserverConfig, PsoConfig};
+use crate::config::{MpcConfig, MpcInputs, ObserverConfig, PsoConfig, RolloutContinuation};
 use crate::kinematics::{ThrustLimits, attitude_from_inputs, clamp_tilt_inputs};
-use crate::mpc::{Linearisation, Mpc, MpcProblem};
+use crate::mpc::{InputForm, Linearisation, Mpc, MpcProblem};
 use crate::observer::DisturbanceObserver;
 use crate::pso::{Pso, PsoParams};
 use crate::types::{AttitudeTarget, OuterStatus, ReferenceSample, StepStats, VehicleModel};
@@ -128,21 +157,40 @@ impl Compensator {
 
 impl Compensator {
     /// Runs the swarm over `±bound` (warm-started at the last answer) on `fitness` and adds
-    /// the best Δu to `u` (eq. 37–38); the result goes into `stats`.
+    /// the best Δu to `u` (eq. 37–38); the result goes into `stats`. With
+    /// `min_relative_improvement` = m the best Δu is applied only if its fitness is at most
+    /// (1 − m) f(0) (module docs, "Acceptance margin"), otherwise Δu = 0.
     fn compensate(
         &mut self,
         u: &mut [f64; 3],
         stats: &mut StepStats,
-        fitness: impl FnMut(&[f64; 3]) -> f64,
+        min_relative_improvement: Option<f64>,
+        mut fitness: impl FnMut(&[f64; 3]) -> f64,
     ) {
         let hi = self.bound;
         let lo = hi.map(|x| -x);
         let warm = self.last_best;
-        let res = self.pso.optimise(&lo, &hi, Some(&warm), fitness);
+        let res = self.pso.optimise(&lo, &hi, Some(&warm), &mut fitness);
         self.last_best = res.best;
-        stats.pso_best_fitness = res.fitness;
-        stats.delta_u = res.best;
-        for (ua, da) in u.iter_mut().zip(res.best) {
+        let (best, best_fitness) = match min_relative_improvement {
+            Some(m) => {
+                let f0 = fitness(&[0.0; 3]);
+                let accept = if f0.is_finite() {
+                    res.fitness <= (1.0 - m) * f0
+                } else {
+                    res.fitness.is_finite()
+                };
+                if accept {
+                    (res.best, res.fitness)
+                } else {
+                    ([0.0; 3], f0)
+                }
+            }
+            None => (res.best, res.fitness),
+        };
+        stats.pso_best_fitness = best_fitness;
+        stats.delta_u = best;
+        for (ua, da) in u.iter_mut().zip(best) {
             *ua += da;
         }
     }
@@ -236,6 +284,64 @@ pub struct RolloutProblem<'a> {
     pub gravity_m_s2: f64,
     /// Thrust/tilt limits.
     pub limits: ThrustLimits,
+    /// The closed-loop continuation (module docs, "Closed-loop rollout"); `None`: the steps
+    /// after the first follow `plan` open loop.
+    pub closed_loop: Option<ClosedLoop<'a>>,
+}
+
+/// What the closed-loop continuation of a rollout needs (module docs, "Closed-loop
+/// rollout"): all of it independent of the candidate, computed once per step.
+#[derive(Debug, Clone, Copy)]
+pub struct ClosedLoop<'a> {
+    /// The MPC's plan in its own input units, from the input applied at k on.
+    pub plan: &'a [[f64; 3]],
+    /// The state the MPC predicted for steps k+1, k+2, …
+    pub predicted: &'a [PredictedState],
+    /// The MPC's unconstrained feedback gains per axis [x, y, z], each
+    /// `[p̃, ṽ, ∫p̃ dt, ũ_act]` ([`Mpc::feedback_gains`]).
+    pub gains: [[f64; 4]; 3],
+    /// The MPC's input form (conversion to `[ux, uy, U1]`, achieved input).
+    pub form: InputForm,
+}
+
+/// One step of the MPC's prediction in absolute terms (reference plus predicted error).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PredictedState {
+    /// Predicted position, m.
+    pub position_m: Vector3<f64>,
+    /// Predicted velocity, m/s.
+    pub velocity_m_s: Vector3<f64>,
+    /// Predicted achieved horizontal input of the lag model [x, y], the MPC's input units
+    /// (reference input plus predicted `ũ_act`; unused without the lag model).
+    pub achieved: [f64; 2],
+}
+
+/// The states an MPC solution `sol` predicts for steps 1 ..= N_p, in absolute terms (the
+/// reference samples `refs[1..]` plus the predicted errors; the achieved lag input as the
+/// reference input plus its predicted deviation), into `out` (cleared first). `lin` and `d`
+/// are the solve's operating point and disturbance estimate.
+pub fn predicted_states(
+    mpc: &Mpc,
+    sol: &crate::mpc::MpcSolution,
+    refs: &[ReferenceSample],
+    lin: &Linearisation,
+    d: &Vector3<f64>,
+    out: &mut Vec<PredictedState>,
+) {
+    out.clear();
+    for ((e, lag), r) in sol
+        .predicted_errors
+        .iter()
+        .zip(&sol.predicted_lag)
+        .zip(refs.iter().skip(1))
+    {
+        let ur = mpc.reference_input(r, lin, d);
+        out.push(PredictedState {
+            position_m: r.position_m + Vector3::new(e[0][0], e[1][0], e[2][0]),
+            velocity_m_s: r.velocity_m_s + Vector3::new(e[0][1], e[1][1], e[2][1]),
+            achieved: [ur[0] + lag[0], ur[1] + lag[1]],
+        });
+    }
 }
 
 /// At which tilt the planned vertical thrust is delivered (module docs, "Thrust").
@@ -296,6 +402,11 @@ fn command(
 impl RolloutProblem<'_> {
     /// The rollout fitness f(Δu) of the module docs.
     pub fn fitness(&self, du: &[f64; 3]) -> f64 {
+        self.simulate(du, |_, _| {})
+    }
+
+    /// [`Self::fitness`], calling `on_step(i, p)` with the simulated position after step i.
+    pub fn simulate(&self, du: &[f64; 3], mut on_step: impl FnMut(usize, &Vector3<f64>)) -> f64 {
         let dt = self.dt_s;
         let follow = match self.attitude_time_constant_s {
             Some(tau) => 1.0 - (-dt / tau).exp(),
@@ -304,17 +415,43 @@ impl RolloutProblem<'_> {
         let g = Vector3::new(0.0, 0.0, self.gravity_m_s2);
         let (mut p, mut v, mut z) = (self.position_m, self.velocity_m_s, self.body_z);
         let mut cost = 0.0;
-        let n = self
+        let mut n = self
             .steps
             .min(self.plan.len())
             .min(self.reference.len().saturating_sub(1));
+        if let Some(cl) = &self.closed_loop {
+            n = n.min(cl.plan.len()).min(cl.predicted.len() + 1);
+        }
+        // closed loop: integral of the position deviation, achieved input of the lag model
+        let mut dint = Vector3::<f64>::zeros();
+        let mut achieved = [0.0; 2];
         for i in 0..n {
-            let mut u = self.plan[i];
-            if i == 0 {
-                for (ua, da) in u.iter_mut().zip(du) {
-                    *ua += da;
+            let u = match (&self.closed_loop, i) {
+                (_, 0) => {
+                    let mut u = self.plan[0];
+                    for (ua, da) in u.iter_mut().zip(du) {
+                        *ua += da;
+                    }
+                    u
                 }
-            }
+                (Some(cl), _) => {
+                    let pr = &cl.predicted[i - 1];
+                    let dp = p - pr.position_m;
+                    let dv = v - pr.velocity_m_s;
+                    let mut f = cl.plan[i];
+                    for (a, (fa, k)) in f.iter_mut().zip(&cl.gains).enumerate() {
+                        let dlag = if a < 2 {
+                            achieved[a] - pr.achieved[a]
+                        } else {
+                            0.0
+                        };
+                        *fa -= k[0] * dp[a] + k[1] * dv[a] + k[2] * dint[a] + k[3] * dlag;
+                    }
+                    dint += dt * dp;
+                    cl.form.thrust_inputs(&f, self.cos_tilt)
+                }
+                (None, _) => self.plan[i],
+            };
             let (z_cmd, u1) = command(&u, self.cos_tilt, &z, self.thrust_law, &self.limits);
             let z_next = (z + follow * (z_cmd - z)).normalize();
             let zbar = (z + z_next).normalize();
@@ -322,6 +459,10 @@ impl RolloutProblem<'_> {
             p += dt * v + 0.5 * dt * dt * acc;
             v += dt * acc;
             z = z_next;
+            on_step(i, &p);
+            if let Some(cl) = &self.closed_loop {
+                achieved = cl.form.achieved(u1, &z);
+            }
             let r = &self.reference[i + 1];
             let (ep, ev) = (p - r.position_m, v - r.velocity_m_s);
             for a in 0..3 {
@@ -347,6 +488,9 @@ pub struct PsmcController {
     last_thrust_n: f64,
     plan: Vec<[f64; 3]>,
     plan_age: usize,
+    /// The states the last solved plan predicts, at 1 .. N_p steps after its solve (kept for
+    /// the closed-loop rollout only).
+    predicted: Vec<PredictedState>,
     previous: Option<Previous>,
     scratch_ref: Vec<ReferenceSample>,
     scratch_plan: Vec<[f64; 3]>,
@@ -375,6 +519,7 @@ impl PsmcController {
             last_thrust_n: model.hover_thrust_n(),
             plan: Vec::new(),
             plan_age: 0,
+            predicted: Vec::new(),
             previous: None,
             scratch_ref: Vec::new(),
             scratch_plan: Vec::new(),
@@ -471,8 +616,16 @@ impl PsmcController {
         let ur0 = self
             .mpc
             .thrust_inputs(&self.mpc.reference_input(&r0, &lin, &d), &lin);
+        let closed_loop = self
+            .compensator
+            .as_ref()
+            .and_then(|c| c.rollout.as_ref())
+            .is_some_and(|r| r.continuation == RolloutContinuation::ClosedLoop);
         let (u_mpc, status) =
             if sol.status == clarabel::solver::SolverStatus::Solved && !sol.plan.is_empty() {
+                if closed_loop {
+                    predicted_states(&self.mpc, &sol, refs, &lin, &d, &mut self.predicted);
+                }
                 self.plan = sol.plan;
                 self.plan_age = 0;
                 (self.mpc.thrust_inputs(&self.plan[0], &lin), OuterStatus::Ok)
@@ -505,6 +658,20 @@ impl PsmcController {
                 );
             }
             let qw = self.mpc.state_weights();
+            let age = self.plan_age;
+            let gains = if rollout.continuation == RolloutContinuation::ClosedLoop
+                && age < self.plan.len()
+            {
+                self.mpc.feedback_gains(&lin)
+            } else {
+                None
+            };
+            let closed_loop = gains.map(|gains| ClosedLoop {
+                plan: &self.plan[age..],
+                predicted: self.predicted.get(age..).unwrap_or(&[]),
+                gains,
+                form: self.mpc.input_form(),
+            });
             let problem = RolloutProblem {
                 position_m: *position_m,
                 velocity_m_s: *velocity_m_s,
@@ -522,8 +689,10 @@ impl PsmcController {
                 mass_kg: m,
                 gravity_m_s2: g,
                 limits: self.limits,
+                closed_loop,
             };
-            comp.compensate(&mut u, &mut stats, |du| problem.fitness(du));
+            let margin = Some(rollout.min_relative_improvement);
+            comp.compensate(&mut u, &mut stats, margin, |du| problem.fitness(du));
             self.scratch_plan = plan;
         } else if let Some(comp) = self.compensator.as_mut() {
             // gains of the [ux, uy, U1] form at the operating point (eq. 27, 29)
@@ -571,7 +740,7 @@ impl PsmcController {
                 max_speed_m_s: self.mpc.max_speed(),
                 limits: self.limits,
             };
-            comp.compensate(&mut u, &mut stats, |du| problem.fitness(du));
+            comp.compensate(&mut u, &mut stats, None, |du| problem.fitness(du));
         }
 
         // Vertical-thrust preserving rescale: the z subsystem (eq. 27) planned U1 for the
@@ -681,6 +850,7 @@ mod tests {
                 mass_kg: 1.0,
                 gravity_m_s2: 9.8,
                 limits,
+                closed_loop: None,
             };
             let hi = [0.15, 0.15, 1.5];
             let lo = hi.map(|x: f64| -x);
@@ -708,6 +878,297 @@ mod tests {
                 "case {case}: PSO {} vs grid {grid_min} (f(0) = {f0})",
                 res.fitness
             );
+        }
+    }
+
+    /// The brute-force check of the swarm: 41³ grid points over `lo ..= hi`; returns the grid
+    /// minimum and f(0).
+    fn grid_minimum(f: impl Fn(&[f64; 3]) -> f64, lo: &[f64; 3], hi: &[f64; 3]) -> (f64, f64) {
+        let n = 40;
+        let mut grid_min = f64::INFINITY;
+        for i in 0..=n {
+            for j in 0..=n {
+                for k in 0..=n {
+                    let du = [
+                        lo[0] + (hi[0] - lo[0]) * i as f64 / n as f64,
+                        lo[1] + (hi[1] - lo[1]) * j as f64 / n as f64,
+                        lo[2] + (hi[2] - lo[2]) * k as f64 / n as f64,
+                    ];
+                    grid_min = grid_min.min(f(&du));
+                }
+            }
+        }
+        (grid_min, f(&[0.0; 3]))
+    }
+
+    /// One step of the tuned set's PSMC as the controller builds it: the MPC (specific-thrust
+    /// inputs, 50 ms lag, the tuned weights, 24.5 N ceiling, 65° tilt; a 30-step horizon with
+    /// 8 moves to keep the test short) solved from a state off the helix, and everything its
+    /// rollout fitness needs.
+    struct ClosedCase {
+        refs: Vec<ReferenceSample>,
+        plan_paper: Vec<[f64; 3]>,
+        plan_mpc: Vec<[f64; 3]>,
+        predicted: Vec<PredictedState>,
+        gains: [[f64; 4]; 3],
+        form: InputForm,
+        position_m: Vector3<f64>,
+        velocity_m_s: Vector3<f64>,
+        body_z: Vector3<f64>,
+        lin: Linearisation,
+        rollout_disturbance: Vector3<f64>,
+        limits: ThrustLimits,
+        law: ThrustLaw,
+    }
+
+    impl ClosedCase {
+        /// `offset`: position and velocity off the helix at t0; `d_mpc` the MPC's estimate,
+        /// `d_rollout` the rollout's external acceleration.
+        fn new(
+            t0: f64,
+            offset: (Vector3<f64>, Vector3<f64>),
+            body_z: Vector3<f64>,
+            d_mpc: Vector3<f64>,
+            d_rollout: Vector3<f64>,
+        ) -> Self {
+            let dt = 0.02;
+            let cfg = MpcConfig {
+                prediction_horizon: 30,
+                control_horizon: 8,
+                q_z_diag: [1000.0, 4.0],
+                q_z_integral: 0.0,
+                r_z: 1.0,
+                q_xy_diag: [200.0, 200.0, 1.0, 1.0],
+                q_xy_integral: 0.0,
+                r_xy_diag: [0.0104, 0.0104],
+                integral_limit_m_s: 2.0,
+                max_speed_m_s: None,
+                attitude_time_constant_s: Some(0.05),
+                inputs: Some(MpcInputs::SpecificThrust),
+            };
+            let model = VehicleModel {
+                mass_kg: 1.0,
+                gravity_m_s2: 9.8,
+                min_thrust_n: 0.0,
+                max_thrust_n: 24.5,
+            };
+            let tilt = 65f64.to_radians();
+            let mut mpc = Mpc::new(&cfg, &model, tilt, dt);
+            let refs = reference(t0, 30, dt);
+            let position_m = refs[0].position_m + offset.0;
+            let velocity_m_s = refs[0].velocity_m_s + offset.1;
+            let body_z = body_z.normalize();
+            let lin = Linearisation {
+                thrust_n: 9.8 / body_z.z,
+                cos_tilt: body_z.z,
+            };
+            let (pe, ve) = (
+                position_m - refs[0].position_m,
+                velocity_m_s - refs[0].velocity_m_s,
+            );
+            let sol = mpc.solve(&MpcProblem {
+                error0: [0, 1, 2].map(|a| Vector3::new(pe[a], ve[a], 0.0)),
+                reference: &refs,
+                lin,
+                disturbance_m_s2: d_mpc,
+                tilt_inputs: [body_z.x, body_z.y],
+            });
+            assert_eq!(sol.status, clarabel::solver::SolverStatus::Solved);
+            let mut predicted = Vec::new();
+            predicted_states(&mpc, &sol, &refs, &lin, &d_mpc, &mut predicted);
+            let plan_paper = sol
+                .plan
+                .iter()
+                .map(|u| mpc.thrust_inputs(u, &lin))
+                .collect();
+            Self {
+                gains: mpc.feedback_gains(&lin).unwrap(),
+                form: mpc.input_form(),
+                law: ThrustLaw::for_mpc(&cfg, dt),
+                refs,
+                plan_paper,
+                plan_mpc: sol.plan,
+                predicted,
+                position_m,
+                velocity_m_s,
+                body_z,
+                lin,
+                rollout_disturbance: d_rollout,
+                limits: ThrustLimits {
+                    min_thrust_n: 0.0,
+                    max_thrust_n: 24.5,
+                    tilt_limit_rad: tilt,
+                },
+            }
+        }
+
+        fn problem(&self, closed: bool) -> RolloutProblem<'_> {
+            RolloutProblem {
+                position_m: self.position_m,
+                velocity_m_s: self.velocity_m_s,
+                body_z: self.body_z,
+                plan: &self.plan_paper,
+                reference: &self.refs,
+                disturbance_m_s2: self.rollout_disturbance,
+                cos_tilt: self.lin.cos_tilt,
+                attitude_time_constant_s: Some(0.05),
+                thrust_law: self.law,
+                weights: [[200.0, 1.0], [200.0, 1.0], [1000.0, 4.0]],
+                lambda: 20.0,
+                steps: 20,
+                dt_s: 0.02,
+                mass_kg: 1.0,
+                gravity_m_s2: 9.8,
+                limits: self.limits,
+                closed_loop: closed.then_some(ClosedLoop {
+                    plan: &self.plan_mpc,
+                    predicted: &self.predicted,
+                    gains: self.gains,
+                    form: self.form,
+                }),
+            }
+        }
+    }
+
+    /// The closed-loop cases: the 5 m start (the plan at the tilt limit), a wind step off the
+    /// helix with the estimate lagging the force, and a climb at the ceiling.
+    fn closed_cases() -> Vec<ClosedCase> {
+        vec![
+            ClosedCase::new(
+                0.0,
+                (
+                    Vector3::new(0.0, -5.0, 0.0),
+                    -reference(0.0, 0, 0.02)[0].velocity_m_s,
+                ),
+                Vector3::z(),
+                Vector3::zeros(),
+                Vector3::zeros(),
+            ),
+            ClosedCase::new(
+                3.0,
+                (Vector3::new(0.3, -0.4, 0.1), Vector3::new(-0.5, 0.2, 0.0)),
+                Vector3::new(0.3, -0.1, 1.0),
+                Vector3::new(-4.0, 3.0, -1.5),
+                Vector3::new(-5.0, 4.0, -2.0),
+            ),
+            ClosedCase::new(
+                1.0,
+                (Vector3::new(0.5, -1.5, -1.0), Vector3::new(0.0, 0.5, -0.5)),
+                Vector3::new(0.2, 0.4, 1.0),
+                Vector3::new(1.0, 0.0, -2.0),
+                Vector3::new(1.0, 0.0, -2.0),
+            ),
+        ]
+    }
+
+    /// GIVEN the tuned set's MPC solved at the closed-loop cases and its closed-loop rollout
+    /// fitness (the plan plus the MPC's own feedback gain on the deviation from its
+    /// prediction, 20 steps)
+    /// WHEN the swarm of the tuned set (10 particles, 8 iterations) minimises it over
+    /// ±(0.15, 0.15, 1.5 N)
+    /// THEN its answer is within 2 % of the improvement over Δu = 0 that a brute-force grid
+    /// (41³ points over the same box) finds, or better than the grid.
+    #[test]
+    fn pso_reaches_the_grid_minimum_of_the_closed_loop_rollout_fitness() {
+        let hi = [0.15, 0.15, 1.5];
+        let lo = hi.map(|x: f64| -x);
+        for (case, c) in closed_cases().iter().enumerate() {
+            let problem = c.problem(true);
+            let mut pso = paper_swarm(1);
+            let res = pso.optimise(&lo, &hi, None, |du| problem.fitness(du));
+            let (grid_min, f0) = grid_minimum(|du| problem.fitness(du), &lo, &hi);
+            let gain = f0 - grid_min;
+            assert!(gain > 0.0, "case {case}: the grid finds no improvement");
+            assert!(
+                res.fitness <= grid_min + 0.02 * gain,
+                "case {case}: PSO {} vs grid {grid_min} (f(0) = {f0})",
+                res.fitness
+            );
+        }
+    }
+
+    /// GIVEN the MPC's plan made with an estimate that lags the force (the rollout's external
+    /// acceleration is 1, 1 and 0.5 m/s² beyond the MPC's, the wind case off the helix)
+    /// WHEN the rollout continues after the first step with the MPC's re-planning (closed
+    /// loop) or with its plan as solved (open loop)
+    /// THEN the closed-loop rollout ends nearer the MPC's predicted position (the feedback
+    /// repairs the mismatch the plan does not know of), scores Δu = 0 better, and the
+    /// swarm's correction on it is smaller: what the open-loop fitness pays the correction
+    /// for, the re-planning does.
+    #[test]
+    fn closed_loop_rollout_repairs_a_mismatch_the_open_loop_plan_keeps() {
+        let c = &closed_cases()[1];
+        let (closed, open) = (c.problem(true), c.problem(false));
+        let end = |p: &RolloutProblem| {
+            let mut last = Vector3::zeros();
+            p.simulate(&[0.0; 3], |_, q| last = *q);
+            last
+        };
+        let want = c.predicted[19].position_m;
+        let (dc, dopen) = ((end(&closed) - want).norm(), (end(&open) - want).norm());
+        assert!(
+            dc < 0.75 * dopen,
+            "closed {dc} m, open {dopen} m off the prediction"
+        );
+        assert!(closed.fitness(&[0.0; 3]) < open.fitness(&[0.0; 3]));
+        let hi = [0.15, 0.15, 1.5];
+        let lo = hi.map(|x: f64| -x);
+        let norm = |p: &RolloutProblem| {
+            let r = paper_swarm(1).optimise(&lo, &hi, None, |du| p.fitness(du));
+            (r.best[0] / hi[0])
+                .hypot(r.best[1] / hi[1])
+                .hypot(r.best[2] / hi[2])
+        };
+        let (nc, no) = (norm(&closed), norm(&open));
+        assert!(
+            nc < no,
+            "closed-loop correction {nc} (of the bound) vs open loop {no}"
+        );
+    }
+
+    /// GIVEN a fitness whose best Δu in the box improves on Δu = 0 by 5 %
+    /// WHEN the compensator runs with an acceptance margin of 10 %, of 2 % and without one
+    /// THEN with 10 % no correction is applied (and the stats say so), with 2 % and without a
+    /// margin the swarm's answer is.
+    #[test]
+    fn acceptance_margin_applies_only_a_large_enough_predicted_improvement() {
+        let cfg = PsoConfig {
+            particles: 10,
+            iterations: 8,
+            inertia_start: 0.9,
+            inertia_end: 0.4,
+            c1: 0.8,
+            c2: 0.8,
+            lambda0: 0.7,
+            delta_u_bound: [0.05, 0.05, 0.5],
+            seed: 1,
+            rollout: None,
+        };
+        let centre = [0.02, -0.01, 0.2];
+        let c2: f64 = centre.iter().map(|c| c * c).sum();
+        // f(0) = 1, f(centre) = 0.95
+        let f = |du: &[f64; 3]| {
+            let d2: f64 = du.iter().zip(centre).map(|(d, c)| (d - c) * (d - c)).sum();
+            1.0 + (d2 - c2) * 0.05 / c2
+        };
+        for (margin, applied) in [(Some(0.1), false), (Some(0.02), true), (None, true)] {
+            let mut comp = Compensator::new(&cfg);
+            let mut u = [0.1, 0.2, 9.8];
+            let mut stats = StepStats {
+                qp_iterations: 0,
+                pso_best_fitness: f64::NAN,
+                delta_u: [0.0; 3],
+            };
+            comp.compensate(&mut u, &mut stats, margin, f);
+            let moved = (u[0] - 0.1).hypot(u[1] - 0.2).hypot(u[2] - 9.8);
+            if applied {
+                assert!(moved > 0.1, "{margin:?}: {u:?}");
+                assert!(stats.pso_best_fitness < 0.96, "{margin:?}: {stats:?}");
+            } else {
+                assert_eq!(u, [0.1, 0.2, 9.8], "{margin:?}");
+                assert_eq!(stats.delta_u, [0.0; 3]);
+                assert_eq!(stats.pso_best_fitness, 1.0);
+            }
         }
     }
 
@@ -745,6 +1206,7 @@ mod tests {
             mass_kg: 1.0,
             gravity_m_s2: 9.8,
             limits,
+            closed_loop: None,
         };
         let mut pso = paper_swarm(3);
         let res = pso.optimise(&[-0.15, -0.15, -1.5], &[0.15, 0.15, 1.5], None, |du| {

@@ -124,7 +124,8 @@ fn fly(
 
 /// Times the PSO stage alone, 1000 times, on the fitness the scenario configures: the
 /// rollout fitness (`[outer.pso.rollout]`: `steps` periods of a plan near hover, a few cm off
-/// the reference) or the eq. (35) one-step fitness of a representative helix step (MPC input
+/// the reference; with the closed-loop continuation the MPC's own feedback gains on a
+/// prediction along the reference) or the eq. (35) one-step fitness of a representative helix step (MPC input
 /// near hover, a measured mismatch of a few cm and cm/s).
 fn pso_alone(
     cfg: &outer_loop::config::PsoConfig,
@@ -132,7 +133,11 @@ fn pso_alone(
     s: &FullScenario,
 ) -> NsHistogram {
     use outer_loop::ThrustLimits;
-    use outer_loop::psmc::{CompensationProblem, RolloutProblem, ThrustLaw};
+    use outer_loop::config::{MpcInputs, RolloutContinuation};
+    use outer_loop::mpc::{Linearisation, Mpc};
+    use outer_loop::psmc::{
+        ClosedLoop, CompensationProblem, PredictedState, RolloutProblem, ThrustLaw,
+    };
     use outer_loop::pso::{Pso, PsoParams};
     let hover = s.vehicle.mass_kg * s.vehicle.gravity_m_s2;
     let dt = 1.0 / f64::from(s.rates.outer_hz);
@@ -185,6 +190,37 @@ fn pso_alone(
     let plan = vec![[0.02, -0.01, hover]; rollout.steps];
     let reference =
         vec![ReferenceSample::hold(Vector3::new(0.0, 0.0, 1.0), 0.0); rollout.steps + 1];
+    // the closed-loop continuation: the MPC's own gains, its plan in its input units (the
+    // same commands), and a prediction on the reference
+    let mut closed = None;
+    if rollout.continuation == RolloutContinuation::ClosedLoop
+        && let Some(mcfg) = mpc
+    {
+        let model = VehicleModel::of(&s.vehicle);
+        let mut m = Mpc::new(mcfg, &model, outer.tilt_limit_deg.to_radians(), dt);
+        let lin = Linearisation {
+            thrust_n: hover,
+            cos_tilt: 1.0,
+        };
+        if let Some(gains) = m.feedback_gains(&lin) {
+            let form = m.input_form();
+            let g = s.vehicle.gravity_m_s2;
+            let mpc_plan: Vec<[f64; 3]> = match form.inputs {
+                MpcInputs::SpecificThrust => plan.iter().map(|u| [u[0] * g, u[1] * g, g]).collect(),
+                MpcInputs::ThrustDirection => plan.clone(),
+            };
+            let predicted: Vec<PredictedState> = reference[1..]
+                .iter()
+                .zip(&mpc_plan)
+                .map(|(r, u)| PredictedState {
+                    position_m: r.position_m,
+                    velocity_m_s: r.velocity_m_s,
+                    achieved: [u[0], u[1]],
+                })
+                .collect();
+            closed = Some((mpc_plan, predicted, gains, form));
+        }
+    }
     let fitness = RolloutProblem {
         position_m: Vector3::new(0.03, -0.02, 1.01),
         velocity_m_s: Vector3::new(0.05, 0.02, 0.0),
@@ -208,6 +244,14 @@ fn pso_alone(
         mass_kg: s.vehicle.mass_kg,
         gravity_m_s2: s.vehicle.gravity_m_s2,
         limits: problem.limits,
+        closed_loop: closed
+            .as_ref()
+            .map(|(plan, predicted, gains, form)| ClosedLoop {
+                plan,
+                predicted,
+                gains: *gains,
+                form: *form,
+            }),
     };
     for _ in 0..1000 {
         let t0 = Instant::now();
