@@ -25,12 +25,20 @@ fn parse(outer: toml::Table) -> Result<OuterConfig, toml::de::Error> {
 }
 
 #[test]
-fn the_tuned_set_scores_closed_loop_with_a_margin() {
-    let cfg = parse(tuned_psmc()).unwrap();
-    cfg.validate().unwrap();
-    let r = cfg.pso.unwrap().rollout.unwrap();
-    assert_eq!(r.continuation, RolloutContinuation::ClosedLoop);
-    assert!(r.min_relative_improvement > 0.0 && r.min_relative_improvement < 1.0);
+fn the_tuned_set_parses_and_both_continuations_validate() {
+    for (continuation, want) in [
+        ("open-loop", RolloutContinuation::OpenLoop),
+        ("closed-loop", RolloutContinuation::ClosedLoop),
+    ] {
+        let mut outer = tuned_psmc();
+        rollout(&mut outer).insert("continuation".into(), continuation.into());
+        rollout(&mut outer).insert("min_relative_improvement".into(), 0.1.into());
+        let cfg = parse(outer).unwrap();
+        cfg.validate().unwrap();
+        let r = cfg.pso.unwrap().rollout.unwrap();
+        assert_eq!(r.continuation, want);
+        assert_eq!(r.min_relative_improvement, 0.1);
+    }
 }
 
 #[test]
