@@ -39,6 +39,13 @@ pub fn scratch(test: &str) -> PathBuf {
     dir
 }
 
+/// Removes a passed test's scratch directory: a run writes tens of MB (`trajectory.csv`,
+/// `run.mcap`), a Monte Carlo experiment hundreds. A failed test never gets here, so its
+/// directory stays for inspection.
+pub fn clean(dir: &Path) {
+    let _ = std::fs::remove_dir_all(dir);
+}
+
 /// The default scenario with `edits` applied: each `(dotted.key, value)` replaces or adds a key
 /// (tables are created as needed); a `None` value removes it.
 pub fn scenario(base: &str, edits: &[(&str, Option<toml::Value>)]) -> String {

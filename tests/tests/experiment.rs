@@ -226,6 +226,7 @@ fn short_experiment_writes_tables_plots_and_a_reproducible_csv() {
             "{fig}.svg"
         );
     }
+    e2e::clean(&dir);
 }
 
 #[test]

@@ -162,6 +162,7 @@ fn a_lockstep_run_mcap_holds_every_row_and_cycle() {
             );
         }
     }
+    e2e::clean(&dir);
 }
 
 #[test]
@@ -228,6 +229,7 @@ fn a_live_client_receives_a_realtime_run_at_the_plant_rate() {
     let m = mcap_check(&py, &run);
     assert_matches_the_run(&m, &run);
     assert!(m["channels"]["/state"]["last_log_time"].as_u64().unwrap() > 1_577_836_800_000_000_000);
+    e2e::clean(&dir);
 }
 
 #[test]
@@ -254,6 +256,7 @@ fn a_killed_run_still_leaves_a_readable_mcap() {
     assert_eq!(m["channels"]["/state"]["count"].as_u64(), Some(rows));
     assert_eq!(m["mismatches"], serde_json::json!({}));
     assert!(m["channels"]["/log"]["count"].as_u64().unwrap() >= 1);
+    e2e::clean(&dir);
 }
 
 #[test]
@@ -337,4 +340,5 @@ fn a_stalled_live_client_never_stops_the_run() {
     assert_eq!(sum["recorder"]["rows"], 20_001);
     assert_eq!(sum["recorder"]["dropped_states"], 0);
     assert_eq!(sum["recorder"]["live"]["clients_connected"], 1, "{sum}");
+    e2e::clean(&dir);
 }

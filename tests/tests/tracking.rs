@@ -82,6 +82,7 @@ inner = "lqr"
         assert!(rmse < 0.5, "{case}: RMSE after 5 s {rmse} m");
     }
     assert!(column(&text, "params").iter().all(|p| p == "tuned"));
+    e2e::clean(&dir);
 }
 
 #[test]
@@ -98,6 +99,7 @@ fn tuned_psmc_lqr_flies_the_figure_eight_in_wind() {
         let e = num(&s, &format!("/tracking/mae_after_5s_m/{axis}"));
         assert!(e < 0.02, "MAE after 5 s on {axis}: {e} m");
     }
+    e2e::clean(&dir);
 }
 
 #[test]
@@ -129,4 +131,5 @@ fn the_offset_free_mpc_flies_a_vehicle_heavier_than_it_is_told() {
         "PD's z error {} m: is the mismatch applied?",
         pd[2]
     );
+    e2e::clean(&dir);
 }
