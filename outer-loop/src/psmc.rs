@@ -856,21 +856,7 @@ mod tests {
             let lo = hi.map(|x: f64| -x);
             let mut pso = paper_swarm(1);
             let res = pso.optimise(&lo, &hi, None, |du| problem.fitness(du));
-            let n = 40;
-            let mut grid_min = f64::INFINITY;
-            for i in 0..=n {
-                for j in 0..=n {
-                    for k in 0..=n {
-                        let du = [
-                            lo[0] + (hi[0] - lo[0]) * i as f64 / n as f64,
-                            lo[1] + (hi[1] - lo[1]) * j as f64 / n as f64,
-                            lo[2] + (hi[2] - lo[2]) * k as f64 / n as f64,
-                        ];
-                        grid_min = grid_min.min(problem.fitness(&du));
-                    }
-                }
-            }
-            let f0 = problem.fitness(&[0.0; 3]);
+            let (grid_min, f0) = grid_minimum(|du| problem.fitness(du), &lo, &hi);
             let gain = f0 - grid_min;
             assert!(gain > 0.0, "case {case}: the grid finds no improvement");
             assert!(

@@ -279,6 +279,9 @@ pub struct FlightRecord {
     wind: Channel<schema::Wind>,
     tf: Channel<FrameTransform>,
     reference_pose: Channel<PoseInFrame>,
+    /// The last `/tf` and `/reference/pose` messages, reused row after row.
+    tf_msg: FrameTransform,
+    reference_pose_msg: PoseInFrame,
     scene_vehicle: Channel<SceneUpdate>,
     scene_reference: Channel<SceneUpdate>,
     log: Channel<Log>,
@@ -324,6 +327,28 @@ pub struct Setup<'a> {
     pub vehicle: &'a Vehicle,
     /// Serve the run live on this address.
     pub live: Option<std::net::SocketAddr>,
+}
+
+impl<'a> Setup<'a> {
+    /// The recording of scenario `s` (resolved text `config_text`) run in `mode` into `path`.
+    pub fn of<O, I>(
+        s: &'a rig::config::Scenario<O, I>,
+        config_text: &'a str,
+        path: &'a Path,
+        mode: Mode,
+        live: Option<std::net::SocketAddr>,
+    ) -> Self {
+        Self {
+            path,
+            mode,
+            name: &s.run.name,
+            config_text,
+            duration_s: s.run.duration_s,
+            reference: &s.reference,
+            vehicle: &s.vehicle,
+            live,
+        }
+    }
 }
 
 impl FlightRecord {
@@ -386,6 +411,15 @@ impl FlightRecord {
             wind: ch("/wind").build(),
             tf: ch("/tf").build(),
             reference_pose: ch("/reference/pose").build(),
+            tf_msg: FrameTransform {
+                parent_frame_id: WORLD_FRAME.into(),
+                child_frame_id: BODY_FRAME.into(),
+                ..FrameTransform::default()
+            },
+            reference_pose_msg: PoseInFrame {
+                frame_id: WORLD_FRAME.into(),
+                ..PoseInFrame::default()
+            },
             scene_vehicle: ch("/scene/vehicle").build(),
             scene_reference: ch("/scene/reference").build(),
             log: ch("/log").build(),
@@ -501,28 +535,19 @@ impl FlightRecord {
             t,
         );
         let [w, x, y, z] = st.attitude_wxyz;
-        let rotation = Some(Quaternion { x, y, z, w });
-        self.tf.log_with_time(
-            &FrameTransform {
-                timestamp: Some(timestamp(t)),
-                parent_frame_id: WORLD_FRAME.into(),
-                child_frame_id: BODY_FRAME.into(),
-                translation: Some(vector(st.position_m)),
-                rotation,
-            },
-            t,
-        );
-        self.reference_pose.log_with_time(
-            &PoseInFrame {
-                timestamp: Some(timestamp(t)),
-                frame_id: WORLD_FRAME.into(),
-                pose: Some(Pose {
-                    position: Some(vector(r.position_m)),
-                    orientation: Some(yaw_quaternion(r.yaw_rad)),
-                }),
-            },
-            t,
-        );
+        // Updated in place: the frame names are set once, not allocated per row.
+        let tf = &mut self.tf_msg;
+        tf.timestamp = Some(timestamp(t));
+        tf.translation = Some(vector(st.position_m));
+        tf.rotation = Some(Quaternion { x, y, z, w });
+        self.tf.log_with_time(tf, t);
+        let pose = &mut self.reference_pose_msg;
+        pose.timestamp = Some(timestamp(t));
+        pose.pose = Some(Pose {
+            position: Some(vector(r.position_m)),
+            orientation: Some(yaw_quaternion(r.yaw_rad)),
+        });
+        self.reference_pose.log_with_time(pose, t);
     }
 
     /// One batch of cycle records: each on its process's timing channel, and the misses,

@@ -257,14 +257,8 @@ pub fn latency(rounds: u64, load: usize, rig_seconds: f64) -> Result<Value> {
         std::fs::create_dir_all(&dir)?;
         let file = dir.join(format!("{name}.toml"));
         std::fs::write(&file, text)?;
-        let (run_dir, ok) = crate::run::run(&crate::run::RunOptions {
-            scenario: Some(file),
-            mode: Some(mode),
-            out: Some(dir.join(name)),
-            iox_prefix: None,
-            quiet: true,
-            live: None,
-        })?;
+        let (run_dir, ok) =
+            crate::run::run(&crate::run::RunOptions::quiet(file, mode, dir.join(name)))?;
         if !ok {
             bail!("the {name} rig run failed; see {}", run_dir.display());
         }

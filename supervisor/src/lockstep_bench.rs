@@ -93,16 +93,9 @@ pub fn in_process(text: &str, origin: &Path, out_dir: &Path) -> Result<InProcess
     let mut rec = Recorder::create(&out_dir.join("trajectory.csv"), full.reference.clone())?;
     // The rows go to `run.mcap` as in a rig run (its cycle records do not: nothing traces the
     // in-process cycles), so that both runs record the same.
-    rec.flight = Some(FlightRecord::create(&Setup {
-        path: &out_dir.join("run.mcap"),
-        mode: Mode::Lockstep,
-        name: &full.run.name,
-        config_text: text,
-        duration_s: full.run.duration_s,
-        reference: &full.reference,
-        vehicle: &full.vehicle,
-        live: None,
-    })?);
+    let mcap = out_dir.join("run.mcap");
+    let setup = Setup::of(&full, text, &mcap, Mode::Lockstep, None);
+    rec.flight = Some(FlightRecord::create(&setup)?);
     let mut recorder_ns = 0;
     let stats = rig::inproc::lockstep(
         &mut plant,
@@ -283,14 +276,11 @@ fn warm_up(doc: &toml::Table, out: &Path) -> Result<()> {
     let file = dir.join("scenario.toml");
     std::fs::write(&file, pair_text(doc, outer, inner, Some(0.2))?)
         .with_context(|| format!("writing {}", file.display()))?;
-    let (run_dir, ok) = crate::run::run(&crate::run::RunOptions {
-        scenario: Some(file),
-        mode: Some(Mode::Lockstep),
-        out: Some(dir.join("rig")),
-        iox_prefix: None,
-        quiet: true,
-        live: None,
-    })?;
+    let (run_dir, ok) = crate::run::run(&crate::run::RunOptions::quiet(
+        file,
+        Mode::Lockstep,
+        dir.join("rig"),
+    ))?;
     if !ok {
         bail!("the warm-up lockstep run failed; see {}", run_dir.display());
     }
@@ -337,14 +327,11 @@ pub fn lockstep(opts: &Options) -> Result<(Value, bool)> {
             let dir = pair_dir.join(format!("round-{round}"));
             let load = crate::realtime_bench::load_average();
             let t0 = Instant::now();
-            let (run_dir, ok) = crate::run::run(&crate::run::RunOptions {
-                scenario: Some(file.clone()),
-                mode: Some(Mode::Lockstep),
-                out: Some(dir.join("rig")),
-                iox_prefix: None,
-                quiet: true,
-                live: None,
-            })?;
+            let (run_dir, ok) = crate::run::run(&crate::run::RunOptions::quiet(
+                file.clone(),
+                Mode::Lockstep,
+                dir.join("rig"),
+            ))?;
             let command_s = t0.elapsed().as_secs_f64();
             if !ok {
                 bail!("the rig's lockstep run failed; see {}", run_dir.display());

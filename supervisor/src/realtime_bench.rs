@@ -163,14 +163,11 @@ pub fn realtime(scenario: Option<&Path>, seconds: f64) -> Result<Value> {
         .collect::<std::io::Result<_>>()
         .context("starting the baseline timers")?;
 
-    let run = crate::run::run(&crate::run::RunOptions {
-        scenario: Some(file),
-        mode: Some(Mode::Realtime),
-        out: Some(dir.join("run")),
-        iox_prefix: None,
-        quiet: true,
-        live: None,
-    });
+    let run = crate::run::run(&crate::run::RunOptions::quiet(
+        file,
+        Mode::Realtime,
+        dir.join("run"),
+    ));
     stop.store(true, Ordering::Relaxed);
     let ticks: Vec<(Ticks, bool)> = timers
         .into_iter()

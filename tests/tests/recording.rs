@@ -41,6 +41,14 @@ fn mcap_check(python: &str, run: &Path) -> serde_json::Value {
     serde_json::from_slice(&out.stdout).unwrap()
 }
 
+/// `tests/py/foxglove_client.py <args>` under `python`.
+fn foxglove_client(python: &str, args: &[&str]) -> Command {
+    let mut c = Command::new(python);
+    c.arg(repo_root().join("tests/py/foxglove_client.py"))
+        .args(args);
+    c
+}
+
 /// A TCP port free on 127.0.0.1 right now.
 fn free_tcp_port() -> u16 {
     std::net::TcpListener::bind("127.0.0.1:0")
@@ -191,10 +199,8 @@ fn a_live_client_receives_a_realtime_run_at_the_plant_rate() {
         .stderr(Stdio::piped())
         .spawn()
         .unwrap();
-    let client = Command::new(&py)
-        .arg(repo_root().join("tests/py/foxglove_client.py"))
-        .args(["listen", &format!("ws://{addr}"), "3"])
-        .args(["/state", "/timing/plant"])
+    let url = format!("ws://{addr}");
+    let client = foxglove_client(&py, &["listen", &url, "3", "/state", "/timing/plant"])
         .output()
         .unwrap();
     let code = wait_exit(&mut child, Duration::from_secs(120));
@@ -313,9 +319,8 @@ fn a_stalled_live_client_never_stops_the_run() {
     let file = dir.join("stall.toml");
     std::fs::write(&file, &text).unwrap();
     let run = dir.join("stall");
-    let mut stalled = Command::new(&py)
-        .arg(repo_root().join("tests/py/foxglove_client.py"))
-        .args(["stall", &format!("ws://{addr}"), "600"])
+    let url = format!("ws://{addr}");
+    let mut stalled = foxglove_client(&py, &["stall", &url, "600"])
         .stdout(Stdio::null())
         .stderr(Stdio::null())
         .spawn()

@@ -260,14 +260,11 @@ pub(super) fn run_cases(cases: &[Case], files: &[PathBuf]) -> Result<(Vec<CaseRe
     let mut interrupted = false;
     for (i, (c, file)) in cases.iter().zip(files).enumerate() {
         bar.set_message(c.name.clone());
-        let ran = run(&RunOptions {
-            scenario: Some(file.clone()),
-            mode: Some(Mode::Lockstep),
-            out: Some(c.dir.clone()),
-            iox_prefix: None,
-            quiet: true,
-            live: None,
-        })
+        let ran = run(&RunOptions::quiet(
+            file.clone(),
+            Mode::Lockstep,
+            c.dir.clone(),
+        ))
         .map(|(_, ok)| ok);
         let r = read_result(c, ran);
         let line = format!(

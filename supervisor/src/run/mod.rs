@@ -55,6 +55,21 @@ pub struct RunOptions {
     pub live: Option<String>,
 }
 
+impl RunOptions {
+    /// A run of `scenario` in `mode` into `out`, as the benchmarks and experiments start one:
+    /// a unique prefix, nothing printed, no live view.
+    pub fn quiet(scenario: PathBuf, mode: Mode, out: PathBuf) -> Self {
+        Self {
+            scenario: Some(scenario),
+            mode: Some(mode),
+            out: Some(out),
+            iox_prefix: None,
+            quiet: true,
+            live: None,
+        }
+    }
+}
+
 /// Loads and fully validates a scenario: shared sections and both controller sections.
 pub fn load_scenario(path: Option<&Path>) -> Result<(FullScenario, String, PathBuf)> {
     let (text, origin) = match path {
@@ -197,16 +212,8 @@ pub fn run(opts: &RunOptions) -> Result<(PathBuf, bool)> {
             None => None,
         },
     };
-    let flight = FlightRecord::create(&Setup {
-        path: &run_dir.join("run.mcap"),
-        mode,
-        name: &scenario.run.name,
-        config_text: &text,
-        duration_s: scenario.run.duration_s,
-        reference: &scenario.reference,
-        vehicle: &scenario.vehicle,
-        live,
-    })?;
+    let mcap = run_dir.join("run.mcap");
+    let flight = FlightRecord::create(&Setup::of(&scenario, &text, &mcap, mode, live))?;
     if let (Some(addr), false) = (flight.live_address(), opts.quiet) {
         println!("live: Foxglove WebSocket on ws://{addr}");
     }
