@@ -13,13 +13,15 @@
 use serde::{Deserialize, Serialize};
 
 use rig::config::{Mode, Scenario, Vehicle};
+use rig::msg::ProcessKind;
 
 use crate::error::{BridgeError, ConfigError, Result};
 use crate::hil::{ActuatorMap, CollectiveThrustMap};
 
 /// Which loops the bridge stands in for (issue: "modes").
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, strum::IntoStaticStr)]
 #[serde(rename_all = "kebab-case")]
+#[strum(serialize_all = "kebab-case")]
 pub enum BridgeMode {
     /// PX4 flies: the bridge is PX4's simulator; both rig loops are replaced.
     Px4Sim,
@@ -32,11 +34,25 @@ pub enum BridgeMode {
 impl BridgeMode {
     /// Name as in the config.
     pub fn name(self) -> &'static str {
+        self.into()
+    }
+
+    /// The processes a run in this mode starts: the bridge takes both loops' places in
+    /// px4-sim (PX4 flies), the outer loop's in offboard (the client is the outer loop), the
+    /// inner loop's in px4-inner (PX4 is the inner loop).
+    pub fn processes(self) -> &'static [ProcessKind] {
+        use ProcessKind::{Bridge, Inner, Outer, Plant};
         match self {
-            BridgeMode::Px4Sim => "px4-sim",
-            BridgeMode::Px4Inner => "px4-inner",
-            BridgeMode::Offboard => "offboard",
+            BridgeMode::Px4Sim => &[Plant, Bridge],
+            BridgeMode::Px4Inner => &[Plant, Outer, Bridge],
+            BridgeMode::Offboard => &[Plant, Inner, Bridge],
         }
+    }
+
+    /// Whether the mode runs in realtime only: an offboard client cannot follow the rig's
+    /// lockstep clock.
+    pub fn realtime_only(self) -> bool {
+        self == BridgeMode::Offboard
     }
 }
 
@@ -363,36 +379,31 @@ impl Default for TelemetryConfig {
 }
 
 /// A link of the bridge, as `[bridge.signing] links` names it.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+/// Its discriminant is the MAVLink signing link id our frames carry on it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, strum::IntoStaticStr)]
 #[serde(rename_all = "kebab-case")]
+#[strum(serialize_all = "kebab-case")]
+#[repr(u8)]
 pub enum LinkName {
     /// The simulator link (`[bridge.sim]`; PX4 SITL's simulator link does not sign, a HITL
     /// autopilot's MAVLink instance can).
-    Sim,
+    Sim = 0,
     /// The offboard link (`[bridge.offboard]`).
-    Offboard,
+    Offboard = 1,
     /// The ground-station link (`[bridge.telemetry]`).
-    Telemetry,
+    Telemetry = 2,
 }
 
 impl LinkName {
     /// Name as in the config and in `link-stats.json`.
     pub fn name(self) -> &'static str {
-        match self {
-            LinkName::Sim => "sim",
-            LinkName::Offboard => "offboard",
-            LinkName::Telemetry => "telemetry",
-        }
+        self.into()
     }
 
     /// The MAVLink signing link id our frames carry on this link (one per link, as the spec
     /// asks of a system with several).
     pub fn link_id(self) -> u8 {
-        match self {
-            LinkName::Sim => 0,
-            LinkName::Offboard => 1,
-            LinkName::Telemetry => 2,
-        }
+        self as u8
     }
 }
 

@@ -44,7 +44,7 @@
 
 use serde::Deserialize;
 
-use crate::InnerVariant;
+pub use crate::law::ControllerKind;
 
 /// A bad configuration value: which key, what it was, what is allowed.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -77,7 +77,7 @@ fn err(key: &str, value: impl std::fmt::Debug, allowed: &str) -> ConfigError {
     }
 }
 
-fn missing(key: &str, when: &str) -> ConfigError {
+pub(crate) fn missing(key: &str, when: &str) -> ConfigError {
     ConfigError {
         key: key.to_string(),
         value: "<missing>".to_string(),
@@ -103,20 +103,6 @@ fn check_all(key: &str, vs: &[f64], lo: f64, hi: f64) -> Result<(), ConfigError>
             &format!("every entry finite, in [{lo:e}, {hi:e}]"),
         ))
     }
-}
-
-/// Which attitude law runs.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum ControllerKind {
-    /// PD attitude control; needs `[inner.pd]`.
-    Pd,
-    /// LQR attitude control; needs `[inner.lqr]`.
-    Lqr,
-    /// Inner MPC; needs `[inner.mpc]`.
-    Mpc,
-    /// Geometric SO(3) attitude law (Lee, Leok, McClamroch 2010); needs `[inner.geometric]`.
-    Geometric,
 }
 
 /// The `[inner]` table.
@@ -180,8 +166,11 @@ pub enum LqrDesign {
 }
 
 /// Gain scheduling of the LQR state weight.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, Deserialize, strum::IntoStaticStr, strum::VariantArray,
+)]
 #[serde(rename_all = "lowercase")]
+#[strum(serialize_all = "lowercase")]
 pub enum Scheduling {
     /// Fixed `Q`.
     None,
@@ -193,8 +182,11 @@ pub enum Scheduling {
 }
 
 /// Control-rate relaxation of eq. (46)–(50).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, Deserialize, strum::IntoStaticStr, strum::VariantArray,
+)]
 #[serde(rename_all = "lowercase")]
+#[strum(serialize_all = "lowercase")]
 pub enum Relaxation {
     /// ε = 0.
     Off,
@@ -284,49 +276,8 @@ impl InnerConfig {
         if let Some(w) = self.yaw_weight {
             check_range("yaw_weight", w, f64::MIN_POSITIVE, 1.0)?;
         }
-        match self.controller {
-            ControllerKind::Pd => self
-                .pd
-                .as_ref()
-                .ok_or_else(|| missing("pd", "when controller = \"pd\""))?
-                .validate(),
-            ControllerKind::Lqr => self
-                .lqr
-                .as_ref()
-                .ok_or_else(|| missing("lqr", "when controller = \"lqr\""))?
-                .validate("lqr"),
-            ControllerKind::Mpc => self
-                .mpc
-                .as_ref()
-                .ok_or_else(|| missing("mpc", "when controller = \"mpc\""))?
-                .validate(),
-            ControllerKind::Geometric => self
-                .geometric
-                .as_ref()
-                .ok_or_else(|| missing("geometric", "when controller = \"geometric\""))?
-                .validate(),
-        }
-    }
-
-    /// The variant this configuration selects (see [`InnerVariant`]). Call after `validate`.
-    pub fn variant(&self) -> InnerVariant {
-        match self.controller {
-            ControllerKind::Pd => InnerVariant::Pd,
-            ControllerKind::Mpc => InnerVariant::Mpc,
-            ControllerKind::Geometric => InnerVariant::Geometric,
-            ControllerKind::Lqr => match &self.lqr {
-                None => InnerVariant::Lqr,
-                Some(l) => match (
-                    l.scheduling != Scheduling::None,
-                    l.relaxation != Relaxation::Off,
-                ) {
-                    (false, false) => InnerVariant::Lqr,
-                    (true, false) => InnerVariant::LqrScheduled,
-                    (false, true) => InnerVariant::LqrRelaxed,
-                    (true, true) => InnerVariant::LqrFull,
-                },
-            },
-        }
+        // the selected law's table: present and in range
+        self.controller.select(self).map(drop)
     }
 }
 
@@ -527,14 +478,20 @@ mod tests {
     fn pd_parses_and_validates() {
         let c: InnerConfig = toml::from_str(PD).unwrap();
         c.validate().unwrap();
-        assert_eq!(c.variant(), InnerVariant::Pd);
+        assert_eq!(
+            c.controller.select(&c).unwrap().variant,
+            crate::InnerVariant::Pd
+        );
     }
 
     #[test]
     fn lqr_full_parses_and_derives_variant() {
         let c: InnerConfig = toml::from_str(LQR_FULL).unwrap();
         c.validate().unwrap();
-        assert_eq!(c.variant(), InnerVariant::LqrFull);
+        assert_eq!(
+            c.controller.select(&c).unwrap().variant,
+            crate::InnerVariant::LqrFull
+        );
     }
 
     #[test]
@@ -577,7 +534,10 @@ mod tests {
     fn geometric_parses_validates_and_names_bad_keys() {
         let c: InnerConfig = toml::from_str(GEOMETRIC).unwrap();
         c.validate().unwrap();
-        assert_eq!(c.variant(), InnerVariant::Geometric);
+        assert_eq!(
+            c.controller.select(&c).unwrap().variant,
+            crate::InnerVariant::Geometric
+        );
         let s = GEOMETRIC.replace("[1.6, 1.6, 0.8]", "[1.6, 0.0, 0.8]");
         let e = toml::from_str::<InnerConfig>(&s)
             .unwrap()

@@ -1,27 +1,16 @@
 //! [`InnerController`]: the configured attitude law behind one `step`, with the NaN/Inf guard.
 
-use nalgebra::Vector3;
+use nalgebra::{UnitQuaternion, Vector3};
 
 use crate::attitude::{
     AxisErrors, attitude_error, level_with_heading, tilt_prioritised_setpoint, usable_quaternion,
     yaw_rate_feedforward,
 };
-use crate::config::{ControllerKind, InnerConfig};
-use crate::geometric::GeometricLaw;
-use crate::lqr::LqrLaw;
-use crate::mpc::MpcLaw;
-use crate::pd::PdLaw;
+use crate::config::InnerConfig;
+use crate::law::{AttitudeLaw, AttitudeProblem};
 use crate::{
     AttitudeModel, Error, InnerInput, InnerOutput, InnerStatus, InnerVariant, Result, Wrench,
 };
-
-#[derive(Debug)]
-enum Law {
-    Pd(PdLaw),
-    Lqr(LqrLaw),
-    Mpc(Box<MpcLaw>),
-    Geometric(GeometricLaw),
-}
 
 /// The inner loop: attitude error → body torque, thrust passed through.
 ///
@@ -39,7 +28,7 @@ enum Law {
 #[derive(Debug)]
 pub struct InnerController {
     variant: InnerVariant,
-    law: Law,
+    law: Box<dyn AttitudeLaw>,
     hover_thrust_n: f64,
     design_dt_s: f64,
     yaw_weight: Option<f64>,
@@ -58,32 +47,10 @@ impl InnerController {
                 allowed: "finite, in (0, 1] s",
             });
         }
-        let missing = |key: &str| crate::config::ConfigError {
-            key: key.to_string(),
-            value: "<missing>".to_string(),
-            allowed: "required for the selected controller".to_string(),
-        };
-        let law = match cfg.controller {
-            ControllerKind::Pd => {
-                Law::Pd(PdLaw::new(cfg.pd.as_ref().ok_or_else(|| missing("pd"))?))
-            }
-            ControllerKind::Lqr => Law::Lqr(LqrLaw::new(
-                cfg.lqr.as_ref().ok_or_else(|| missing("lqr"))?,
-                model,
-                dt_s,
-            )?),
-            ControllerKind::Mpc => Law::Mpc(Box::new(MpcLaw::new(
-                cfg.mpc.as_ref().ok_or_else(|| missing("mpc"))?,
-                model,
-                dt_s,
-            )?)),
-            ControllerKind::Geometric => Law::Geometric(GeometricLaw::new(
-                cfg.geometric.as_ref().ok_or_else(|| missing("geometric"))?,
-                &model.inertia_kg_m2,
-            )),
-        };
+        let selected = cfg.controller.select(cfg)?;
+        let law = (selected.build)(model, dt_s)?;
         Ok(Self {
-            variant: cfg.variant(),
+            variant: selected.variant,
             law,
             hover_thrust_n: cfg.hover_thrust_n,
             design_dt_s: dt_s,
@@ -122,35 +89,54 @@ impl InnerController {
             self.hover_thrust_n
         };
 
-        if let Law::Geometric(l) = &self.law {
-            return geometric_output(l, input, all_ok, q, q_sp, rates_ok, thrust_n);
-        }
-        let (torque, status) = match (all_ok, q, q_sp) {
+        let problem = match (all_ok, q, q_sp) {
             (true, Some(q), Some(q_sp)) => {
-                let q_sp = match self.yaw_weight {
+                let q_err_sp = match self.yaw_weight {
                     Some(w) => tilt_prioritised_setpoint(&q, &q_sp, w),
                     None => q_sp,
                 };
-                let err = AxisErrors {
-                    angle_rad: attitude_error(&q, &q_sp),
-                    rate_rad_s: input.body_rates_rad_s
-                        - yaw_rate_feedforward(&q, input.yaw_rate_sp_rad_s),
-                };
-                self.torque(&err, input.reference_speed_m_s, false)
+                AttitudeProblem {
+                    attitude: q,
+                    setpoint: q_sp,
+                    body_rates_rad_s: input.body_rates_rad_s,
+                    yaw_rate_sp_rad_s: input.yaw_rate_sp_rad_s,
+                    errors: AxisErrors {
+                        angle_rad: attitude_error(&q, &q_err_sp),
+                        rate_rad_s: input.body_rates_rad_s
+                            - yaw_rate_feedforward(&q, input.yaw_rate_sp_rad_s),
+                    },
+                    reference_speed_m_s: input.reference_speed_m_s,
+                    safe: false,
+                }
             }
             _ => {
-                let err = AxisErrors {
-                    angle_rad: q
-                        .map(|q| attitude_error(&q, &level_with_heading(&q)))
-                        .unwrap_or_else(Vector3::zeros),
-                    rate_rad_s: if rates_ok {
-                        input.body_rates_rad_s
-                    } else {
-                        Vector3::zeros()
-                    },
+                let rates = if rates_ok {
+                    input.body_rates_rad_s
+                } else {
+                    Vector3::zeros()
                 };
-                (self.torque(&err, 0.0, true).0, InnerStatus::NonFinite)
+                let attitude = q.unwrap_or_else(UnitQuaternion::identity);
+                AttitudeProblem {
+                    attitude,
+                    setpoint: level_with_heading(&attitude),
+                    body_rates_rad_s: rates,
+                    yaw_rate_sp_rad_s: 0.0,
+                    errors: AxisErrors {
+                        angle_rad: q
+                            .map(|q| attitude_error(&q, &level_with_heading(&q)))
+                            .unwrap_or_else(Vector3::zeros),
+                        rate_rad_s: rates,
+                    },
+                    reference_speed_m_s: 0.0,
+                    safe: true,
+                }
             }
+        };
+        let (torque, status) = self.law.torque(&problem);
+        let status = if problem.safe {
+            InnerStatus::NonFinite
+        } else {
+            status
         };
         let (torque, status) = if torque.iter().all(|v| v.is_finite()) {
             (torque, status)
@@ -164,69 +150,6 @@ impl InnerController {
             },
             status,
         }
-    }
-
-    fn torque(
-        &mut self,
-        err: &AxisErrors,
-        speed_m_s: f64,
-        safe: bool,
-    ) -> (Vector3<f64>, InnerStatus) {
-        match &mut self.law {
-            Law::Pd(l) => (l.torque(err), InnerStatus::Ok),
-            Law::Lqr(l) => (l.torque(err, speed_m_s), InnerStatus::Ok),
-            // handled in `step` by `geometric_output` (it needs R, R_d, Ω, not axis errors)
-            Law::Geometric(_) => (Vector3::zeros(), InnerStatus::Ok),
-            Law::Mpc(l) => {
-                if safe {
-                    (l.fallback_torque(err), InnerStatus::Ok)
-                } else {
-                    l.torque(err)
-                }
-            }
-        }
-    }
-}
-
-/// The geometric law's step with the same NaN/Inf guard as the others: on a bad input the
-/// setpoint is level at the measured heading with no yaw-rate feed-forward; an unusable
-/// measured attitude contributes no attitude error (`R = R_d`), unusable rates no rate term.
-fn geometric_output(
-    law: &GeometricLaw,
-    input: &InnerInput,
-    all_ok: bool,
-    q: Option<nalgebra::UnitQuaternion<f64>>,
-    q_sp: Option<nalgebra::UnitQuaternion<f64>>,
-    rates_ok: bool,
-    thrust_n: f64,
-) -> InnerOutput {
-    let (torque, status) = match (all_ok, q, q_sp) {
-        (true, Some(q), Some(q_sp)) => (
-            law.torque(&q, &q_sp, &input.body_rates_rad_s, input.yaw_rate_sp_rad_s),
-            InnerStatus::Ok,
-        ),
-        _ => {
-            let rates = if rates_ok {
-                input.body_rates_rad_s
-            } else {
-                Vector3::zeros()
-            };
-            let q = q.unwrap_or_else(nalgebra::UnitQuaternion::identity);
-            let torque = law.torque(&q, &level_with_heading(&q), &rates, 0.0);
-            (torque, InnerStatus::NonFinite)
-        }
-    };
-    let (torque, status) = if torque.iter().all(|v| v.is_finite()) {
-        (torque, status)
-    } else {
-        (Vector3::zeros(), InnerStatus::NonFinite)
-    };
-    InnerOutput {
-        wrench: Wrench {
-            thrust_n,
-            torque_nm: torque,
-        },
-        status,
     }
 }
 

@@ -30,7 +30,9 @@
 
 use nalgebra::{Matrix3, UnitQuaternion, Vector3};
 
+use crate::InnerStatus;
 use crate::config::GeometricConfig;
+use crate::law::{AttitudeLaw, AttitudeProblem};
 
 /// The geometric SO(3) law with its gains and the inertia of the gyroscopic term.
 #[derive(Debug, Clone, PartialEq)]
@@ -86,6 +88,20 @@ impl GeometricLaw {
         let jw = self.inertia_kg_m2.component_mul(body_rates_rad_s);
         -self.kr_nm_per_rad.component_mul(&e_r) - self.kw_nm_s_per_rad.component_mul(&e_w)
             + body_rates_rad_s.cross(&jw)
+    }
+}
+
+impl AttitudeLaw for GeometricLaw {
+    /// The SO(3) law on the attitude and setpoint themselves (the axis errors are not used).
+    fn torque(&mut self, p: &AttitudeProblem) -> (Vector3<f64>, InnerStatus) {
+        let torque = GeometricLaw::torque(
+            self,
+            &p.attitude,
+            &p.setpoint,
+            &p.body_rates_rad_s,
+            p.yaw_rate_sp_rad_s,
+        );
+        (torque, InnerStatus::Ok)
     }
 }
 

@@ -25,6 +25,7 @@ pub mod attitude;
 pub mod config;
 mod controller;
 pub mod geometric;
+pub mod law;
 pub mod lqr;
 pub mod mpc;
 pub mod pd;
@@ -32,6 +33,7 @@ pub mod riccati;
 pub mod stage;
 
 pub use controller::InnerController;
+pub use law::{AttitudeLaw, AttitudeProblem, ControllerKind, InnerVariant};
 
 use nalgebra::{UnitQuaternion, Vector3};
 
@@ -151,84 +153,4 @@ pub struct InnerOutput {
     pub wrench: Wrench,
     /// How it was produced.
     pub status: InnerStatus,
-}
-
-/// The inner-loop variant, derived from the configuration (see [`config::InnerConfig::variant`]).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
-pub enum InnerVariant {
-    /// PD attitude control (the paper's "PD Control" baseline).
-    Pd,
-    /// Fixed-gain LQR, eq. (42)–(45), (50) with ε = 0.
-    Lqr,
-    /// LQR with gain scheduling (by reference speed, section 3.3, or state energy, eq. (51)).
-    LqrScheduled,
-    /// LQR with control-rate relaxation, eq. (46)–(50).
-    LqrRelaxed,
-    /// LQR with both scheduling and relaxation (the paper's inner loop).
-    LqrFull,
-    /// Inner MPC (the paper's MPC–MPC baseline).
-    Mpc,
-    /// Geometric SO(3) attitude law (Lee, Leok, McClamroch 2010).
-    Geometric,
-}
-
-impl InnerVariant {
-    /// All variants, in `as_u32` order.
-    pub const ALL: [InnerVariant; 7] = [
-        InnerVariant::Pd,
-        InnerVariant::Lqr,
-        InnerVariant::LqrScheduled,
-        InnerVariant::LqrRelaxed,
-        InnerVariant::LqrFull,
-        InnerVariant::Mpc,
-        InnerVariant::Geometric,
-    ];
-
-    /// Stable numeric code for wire messages and reports (0..=6).
-    pub fn as_u32(self) -> u32 {
-        match self {
-            InnerVariant::Pd => 0,
-            InnerVariant::Lqr => 1,
-            InnerVariant::LqrScheduled => 2,
-            InnerVariant::LqrRelaxed => 3,
-            InnerVariant::LqrFull => 4,
-            InnerVariant::Mpc => 5,
-            InnerVariant::Geometric => 6,
-        }
-    }
-
-    /// Inverse of [`InnerVariant::as_u32`]; `None` for an unknown code.
-    pub fn from_u32(code: u32) -> Option<Self> {
-        Self::ALL.iter().copied().find(|v| v.as_u32() == code)
-    }
-
-    /// Short lowercase name for logs and reports.
-    pub fn name(self) -> &'static str {
-        match self {
-            InnerVariant::Pd => "pd",
-            InnerVariant::Lqr => "lqr",
-            InnerVariant::LqrScheduled => "lqr_scheduled",
-            InnerVariant::LqrRelaxed => "lqr_relaxed",
-            InnerVariant::LqrFull => "lqr_full",
-            InnerVariant::Mpc => "mpc",
-            InnerVariant::Geometric => "geometric",
-        }
-    }
-}
-
-#[cfg(test)]
-#[allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn variant_codes_round_trip() {
-        for (i, v) in InnerVariant::ALL.into_iter().enumerate() {
-            assert_eq!(v.as_u32(), i as u32);
-            assert_eq!(InnerVariant::from_u32(v.as_u32()), Some(v));
-        }
-        assert_eq!(InnerVariant::Geometric.as_u32(), 6);
-        assert_eq!(InnerVariant::Geometric.name(), "geometric");
-        assert_eq!(InnerVariant::from_u32(7), None);
-    }
 }

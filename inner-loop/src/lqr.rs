@@ -48,8 +48,9 @@ use nalgebra::{DMatrix, Matrix2, Vector2, Vector3};
 
 use crate::attitude::AxisErrors;
 use crate::config::{LqrConfig, LqrDesign, Relaxation, Scheduling};
+use crate::law::{AttitudeLaw, AttitudeProblem};
 use crate::riccati::{RiccatiOptions, solve_care, solve_dare, stability_margins};
-use crate::{AttitudeModel, Error, Result};
+use crate::{AttitudeModel, Error, InnerStatus, Result};
 
 /// Gains of one axis: `[k_angle (N m/rad), k_rate (N m s/rad)]`.
 pub type AxisGain = [f64; 2];
@@ -300,6 +301,15 @@ impl LqrLaw {
             worst = m.iter().copied().fold(worst, f64::max);
         }
         Some(worst)
+    }
+}
+
+impl AttitudeLaw for LqrLaw {
+    fn torque(&mut self, p: &AttitudeProblem) -> (Vector3<f64>, InnerStatus) {
+        (
+            LqrLaw::torque(self, &p.errors, p.reference_speed_m_s),
+            InnerStatus::Ok,
+        )
     }
 }
 

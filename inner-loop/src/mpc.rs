@@ -21,6 +21,7 @@ use nalgebra::{DMatrix, DVector, Vector3};
 
 use crate::attitude::AxisErrors;
 use crate::config::MpcConfig;
+use crate::law::{AttitudeLaw, AttitudeProblem};
 use crate::lqr::zoh_double_integrator;
 use crate::riccati::{RiccatiOptions, solve_dare};
 use crate::{AttitudeModel, Error, InnerStatus, Result};
@@ -199,6 +200,17 @@ impl MpcLaw {
         } else {
             self.fallbacks += 1;
             (self.fallback_torque(err), InnerStatus::SolverFallback)
+        }
+    }
+}
+
+impl AttitudeLaw for MpcLaw {
+    /// The QP's first torque; on the guard's safe path the fallback law, without a solve.
+    fn torque(&mut self, p: &AttitudeProblem) -> (Vector3<f64>, InnerStatus) {
+        if p.safe {
+            (self.fallback_torque(&p.errors), InnerStatus::Ok)
+        } else {
+            MpcLaw::torque(self, &p.errors)
         }
     }
 }

@@ -5,8 +5,10 @@
 
 use nalgebra::Vector3;
 
+use crate::InnerStatus;
 use crate::attitude::AxisErrors;
 use crate::config::PdConfig;
+use crate::law::{AttitudeLaw, AttitudeProblem};
 
 /// The PD law with its gains.
 #[derive(Debug, Clone, PartialEq)]
@@ -30,6 +32,12 @@ impl PdLaw {
     pub fn torque(&self, err: &AxisErrors) -> Vector3<f64> {
         self.kp_nm_per_rad.component_mul(&err.angle_rad)
             - self.kd_nm_s_per_rad.component_mul(&err.rate_rad_s)
+    }
+}
+
+impl AttitudeLaw for PdLaw {
+    fn torque(&mut self, p: &AttitudeProblem) -> (Vector3<f64>, InnerStatus) {
+        (PdLaw::torque(self, &p.errors), InnerStatus::Ok)
     }
 }
 

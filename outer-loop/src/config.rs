@@ -5,7 +5,7 @@
 
 use serde::Deserialize;
 
-use crate::types::OuterVariant;
+use crate::law::OuterVariant;
 
 /// A configuration value outside its allowed range (or a missing required table).
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -386,29 +386,8 @@ impl OuterConfig {
         if let Some(f) = self.thrust_limit_fraction {
             check("thrust_limit_fraction", f, 0.0, 1.0, true)?;
         }
-        let need = |name: &str, present: bool| {
-            if present {
-                Ok(())
-            } else {
-                Err(ConfigError::new(
-                    name,
-                    "missing",
-                    &format!(
-                        "a [outer.{name}] table, required for controller = {:?}",
-                        self.controller.name()
-                    ),
-                ))
-            }
-        };
-        match self.controller {
-            OuterVariant::Pd => need("pd", self.pd.is_some())?,
-            OuterVariant::Mpc => need("mpc", self.mpc.is_some())?,
-            OuterVariant::Psmc => {
-                need("mpc", self.mpc.is_some())?;
-                need("pso", self.pso.is_some())?;
-            }
-            OuterVariant::Geometric => need("geometric", self.geometric.is_some())?,
-        }
+        // the tables the chosen controller reads are present
+        self.controller.select(self).map(drop)?;
         if let Some(pd) = &self.pd {
             pd.validate()?;
         }

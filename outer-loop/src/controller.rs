@@ -1,23 +1,15 @@
-//! `OuterController`: the variant-dispatching outer loop the process calls once per period.
+//! `OuterController`: the configured position law behind one `step`, with the NaN/Inf guard
+//! and the counters every law shares.
 
 use nalgebra::Vector3;
 
 use crate::config::OuterConfig;
 use crate::error::{Error, Result};
-use crate::geometric::GeometricController;
 use crate::kinematics::{ThrustLimits, hover_target};
-use crate::pd::PdController;
-use crate::psmc::PsmcController;
+use crate::law::{LawContext, OuterVariant, PositionLaw};
 use crate::types::{
-    OuterInput, OuterOutput, OuterStatus, OuterVariant, ReferenceSample, StepStats, VehicleModel,
+    OuterInput, OuterOutput, OuterStatus, ReferenceSample, StepStats, VehicleModel,
 };
-
-#[derive(Debug)]
-enum Inner {
-    Pd(PdController),
-    Mpc(Box<PsmcController>),
-    Geometric(GeometricController),
-}
 
 /// The outer-loop position controller (PD, MPC, PSMC or geometric, chosen by config).
 ///
@@ -28,7 +20,7 @@ pub struct OuterController {
     model: VehicleModel,
     limits: ThrustLimits,
     dt_nominal_s: f64,
-    inner: Inner,
+    law: Box<dyn PositionLaw>,
     fallback_count: u64,
     non_finite_count: u64,
 }
@@ -56,40 +48,18 @@ impl OuterController {
             max_thrust_n: model.max_thrust_n,
             tilt_limit_rad: cfg.tilt_limit_rad(),
         };
-        let missing =
-            |k: &str| Error::Config(crate::config::ConfigError::new(k, "missing", "required"));
-        let inner = match cfg.controller {
-            OuterVariant::Pd => {
-                let pd = cfg.pd.as_ref().ok_or_else(|| missing("pd"))?;
-                Inner::Pd(PdController::new(pd, model, limits))
-            }
-            OuterVariant::Mpc | OuterVariant::Psmc => {
-                let mpc = cfg.mpc.as_ref().ok_or_else(|| missing("mpc"))?;
-                let pso = if cfg.controller == OuterVariant::Psmc {
-                    Some(cfg.pso.as_ref().ok_or_else(|| missing("pso"))?)
-                } else {
-                    None
-                };
-                Inner::Mpc(Box::new(PsmcController::new(
-                    mpc,
-                    pso,
-                    cfg.observer.as_ref(),
-                    model,
-                    limits,
-                    dt_s,
-                )))
-            }
-            OuterVariant::Geometric => {
-                let g = cfg.geometric.as_ref().ok_or_else(|| missing("geometric"))?;
-                Inner::Geometric(GeometricController::new(g, model, limits))
-            }
-        };
+        let build = cfg.controller.select(cfg).map_err(Error::Config)?;
+        let law = build(&LawContext {
+            model,
+            limits,
+            dt_s,
+        });
         Ok(Self {
             variant: cfg.controller,
             model: *model,
             limits,
             dt_nominal_s: dt_s,
-            inner,
+            law,
             fallback_count: 0,
             non_finite_count: 0,
         })
@@ -98,10 +68,7 @@ impl OuterController {
     /// Number of reference samples `step` needs: 1 for PD and geometric, N_p + 1 for
     /// MPC/PSMC.
     pub fn preview_len(&self) -> usize {
-        match &self.inner {
-            Inner::Pd(_) | Inner::Geometric(_) => 1,
-            Inner::Mpc(m) => m.preview_len(),
-        }
+        self.law.preview_len()
     }
 
     /// Which variant runs.
@@ -117,19 +84,13 @@ impl OuterController {
     /// The MPC stage of the MPC and PSMC variants (`None` for the others), e.g. to set its
     /// iteration budget with [`crate::mpc::Mpc::set_max_iterations`].
     pub fn mpc_mut(&mut self) -> Option<&mut crate::mpc::Mpc> {
-        match &mut self.inner {
-            Inner::Mpc(m) => Some(m.mpc_mut()),
-            _ => None,
-        }
+        self.law.mpc_mut()
     }
 
     /// The disturbance observer's estimate of the external acceleration, m/s², world frame
     /// (`None` for variants without an observer).
     pub fn disturbance_estimate(&self) -> Option<Vector3<f64>> {
-        match &self.inner {
-            Inner::Mpc(m) if m.has_observer() => Some(m.disturbance_estimate()),
-            _ => None,
-        }
+        self.law.disturbance_estimate()
     }
 
     /// Steps that returned [`OuterStatus::SolverFallback`] so far.
@@ -168,39 +129,11 @@ impl OuterController {
             return self.non_finite_output(input);
         }
         let yaw_rate = reference[0].yaw_rate_rad_s;
-        let (mut target, status, stats) = match &mut self.inner {
-            Inner::Pd(pd) => (
-                pd.step(&reference[0], &input.position_m, &input.velocity_m_s),
-                OuterStatus::Ok,
-                StepStats {
-                    pso_best_fitness: f64::NAN,
-                    ..StepStats::default()
-                },
-            ),
-            Inner::Geometric(g) => (
-                g.step(
-                    &reference[0],
-                    &input.position_m,
-                    &input.velocity_m_s,
-                    &input.attitude,
-                ),
-                OuterStatus::Ok,
-                StepStats {
-                    pso_best_fitness: f64::NAN,
-                    ..StepStats::default()
-                },
-            ),
-            Inner::Mpc(m) => {
-                let body_z = input.attitude * Vector3::z();
-                m.step(
-                    &input.position_m,
-                    &input.velocity_m_s,
-                    &body_z,
-                    reference,
-                    dt_s,
-                )
-            }
-        };
+        let OuterOutput {
+            mut target,
+            status,
+            stats,
+        } = self.law.step(input, dt_s);
         if status == OuterStatus::SolverFallback {
             self.fallback_count += 1;
         }

@@ -23,7 +23,8 @@ use nalgebra::{Matrix3, Rotation3, UnitQuaternion, Vector3};
 
 use crate::config::GeometricConfig;
 use crate::kinematics::{ThrustLimits, clamp_thrust_vector_tilt, hover_target};
-use crate::types::{AttitudeTarget, ReferenceSample, VehicleModel};
+use crate::law::PositionLaw;
+use crate::types::{AttitudeTarget, OuterInput, OuterOutput, ReferenceSample, VehicleModel};
 
 /// Stateless geometric position controller (Lee et al. 2010, translational part).
 #[derive(Debug, Clone)]
@@ -99,6 +100,18 @@ impl GeometricController {
             attitude: UnitQuaternion::from_rotation_matrix(&r_d),
             yaw_rate_rad_s: 0.0,
         }
+    }
+}
+
+impl PositionLaw for GeometricController {
+    fn step(&mut self, input: &OuterInput, _dt_s: f64) -> OuterOutput {
+        OuterOutput::ok(GeometricController::step(
+            self,
+            &input.reference[0],
+            &input.position_m,
+            &input.velocity_m_s,
+            &input.attitude,
+        ))
     }
 }
 

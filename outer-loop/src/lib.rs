@@ -19,6 +19,7 @@ mod controller;
 mod error;
 pub mod geometric;
 pub mod kinematics;
+pub mod law;
 pub mod mpc;
 pub mod observer;
 pub mod pd;
@@ -34,7 +35,7 @@ pub use kinematics::{
     ThrustLimits, attitude_from_inputs, attitude_from_thrust_vector, euler_from_inputs,
     inputs_from_euler,
 };
+pub use law::{LawContext, OuterVariant, PositionLaw};
 pub use types::{
-    AttitudeTarget, OuterInput, OuterOutput, OuterStatus, OuterVariant, ReferenceSample, StepStats,
-    VehicleModel,
+    AttitudeTarget, OuterInput, OuterOutput, OuterStatus, ReferenceSample, StepStats, VehicleModel,
 };

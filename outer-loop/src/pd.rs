@@ -6,7 +6,8 @@ use nalgebra::Vector3;
 
 use crate::config::PdConfig;
 use crate::kinematics::{ThrustLimits, attitude_from_thrust_vector};
-use crate::types::{AttitudeTarget, ReferenceSample, VehicleModel};
+use crate::law::PositionLaw;
+use crate::types::{AttitudeTarget, OuterInput, OuterOutput, ReferenceSample, VehicleModel};
 
 /// Stateless PD position controller.
 #[derive(Debug, Clone)]
@@ -52,6 +53,17 @@ impl PdController {
     ) -> AttitudeTarget {
         let f = self.thrust_vector(reference, position_m, velocity_m_s);
         attitude_from_thrust_vector(&f, reference.yaw_rad, &self.limits)
+    }
+}
+
+impl PositionLaw for PdController {
+    fn step(&mut self, input: &OuterInput, _dt_s: f64) -> OuterOutput {
+        OuterOutput::ok(PdController::step(
+            self,
+            &input.reference[0],
+            &input.position_m,
+            &input.velocity_m_s,
+        ))
     }
 }
 

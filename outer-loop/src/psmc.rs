@@ -107,10 +107,13 @@ use nalgebra::Vector3;
 
 use crate::config::{MpcConfig, MpcInputs, ObserverConfig, PsoConfig, RolloutContinuation};
 use crate::kinematics::{ThrustLimits, attitude_from_inputs, clamp_tilt_inputs};
+use crate::law::PositionLaw;
 use crate::mpc::{InputForm, Linearisation, Mpc, MpcProblem};
 use crate::observer::DisturbanceObserver;
 use crate::pso::{Pso, PsoParams};
-use crate::types::{AttitudeTarget, OuterStatus, ReferenceSample, StepStats, VehicleModel};
+use crate::types::{
+    AttitudeTarget, OuterInput, OuterOutput, OuterStatus, ReferenceSample, StepStats, VehicleModel,
+};
 
 /// Weight of the constraint penalty in the PSO fitness.
 pub const PSO_PENALTY_WEIGHT: f64 = 1.0e6;
@@ -766,6 +769,38 @@ impl PsmcController {
         });
         self.scratch_ref = scratch;
         (target, status, stats)
+    }
+}
+
+impl PositionLaw for PsmcController {
+    fn preview_len(&self) -> usize {
+        PsmcController::preview_len(self)
+    }
+
+    fn step(&mut self, input: &OuterInput, dt_s: f64) -> OuterOutput {
+        let body_z = input.attitude * Vector3::z();
+        let (target, status, stats) = PsmcController::step(
+            self,
+            &input.position_m,
+            &input.velocity_m_s,
+            &body_z,
+            input.reference,
+            dt_s,
+        );
+        OuterOutput {
+            target,
+            status,
+            stats,
+        }
+    }
+
+    fn mpc_mut(&mut self) -> Option<&mut Mpc> {
+        Some(PsmcController::mpc_mut(self))
+    }
+
+    fn disturbance_estimate(&self) -> Option<Vector3<f64>> {
+        self.has_observer()
+            .then(|| PsmcController::disturbance_estimate(self))
     }
 }
 

@@ -2,7 +2,6 @@
 //! inputs, attitude targets, step status and statistics.
 
 use nalgebra::{UnitQuaternion, Vector3};
-use serde::Deserialize;
 
 use crate::config::ConfigError;
 
@@ -188,68 +187,16 @@ pub struct OuterOutput {
     pub stats: StepStats,
 }
 
-/// Which position controller runs.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum OuterVariant {
-    /// PD on position/velocity error with acceleration feed-forward (baseline).
-    Pd,
-    /// MPC only (eq. 23–34, 37–38 with Δu = 0).
-    Mpc,
-    /// MPC + PSO compensation (PSMC, Algorithm 2).
-    Psmc,
-    /// Geometric tracking on SE(3), translational part (Lee, Leok, McClamroch 2010).
-    Geometric,
-}
-
-impl OuterVariant {
-    /// All variants, in `as_u32` order.
-    pub const ALL: [OuterVariant; 4] = [Self::Pd, Self::Mpc, Self::Psmc, Self::Geometric];
-
-    /// Stable numeric code for wire messages: Pd = 0, Mpc = 1, Psmc = 2, Geometric = 3.
-    pub fn as_u32(self) -> u32 {
-        match self {
-            Self::Pd => 0,
-            Self::Mpc => 1,
-            Self::Psmc => 2,
-            Self::Geometric => 3,
+impl OuterOutput {
+    /// A normal step of a law with no solver and no PSO.
+    pub fn ok(target: AttitudeTarget) -> Self {
+        Self {
+            target,
+            status: OuterStatus::Ok,
+            stats: StepStats {
+                pso_best_fitness: f64::NAN,
+                ..StepStats::default()
+            },
         }
-    }
-
-    /// Inverse of [`Self::as_u32`]; `None` for an unknown code.
-    pub fn from_u32(code: u32) -> Option<Self> {
-        Self::ALL.into_iter().find(|v| v.as_u32() == code)
-    }
-
-    /// The name used in config files: "pd", "mpc", "psmc", "geometric".
-    pub fn name(self) -> &'static str {
-        match self {
-            Self::Pd => "pd",
-            Self::Mpc => "mpc",
-            Self::Psmc => "psmc",
-            Self::Geometric => "geometric",
-        }
-    }
-}
-
-#[cfg(test)]
-#[allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn variant_codes_and_names_round_trip() {
-        for (i, v) in OuterVariant::ALL.into_iter().enumerate() {
-            assert_eq!(v.as_u32(), i as u32);
-            assert_eq!(OuterVariant::from_u32(v.as_u32()), Some(v));
-            #[derive(Deserialize)]
-            struct W {
-                c: OuterVariant,
-            }
-            let w: W = toml::from_str(&format!("c = \"{}\"", v.name())).unwrap();
-            assert_eq!(w.c, v);
-        }
-        assert_eq!(OuterVariant::from_u32(4), None);
-        assert_eq!(OuterVariant::Geometric.as_u32(), 3);
     }
 }

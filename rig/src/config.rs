@@ -19,8 +19,9 @@ pub use crate::sensing::SensingConfig;
 pub use crate::vehicle::Vehicle;
 
 /// Timing mode of a run.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, strum::IntoStaticStr)]
 #[serde(rename_all = "lowercase")]
+#[strum(serialize_all = "lowercase")]
 pub enum Mode {
     /// The plant is the clock: deterministic, as fast as the processes go.
     Lockstep,
@@ -31,10 +32,7 @@ pub enum Mode {
 impl Mode {
     /// Lower-case name, as in the config and on the command line.
     pub fn name(self) -> &'static str {
-        match self {
-            Mode::Lockstep => "lockstep",
-            Mode::Realtime => "realtime",
-        }
+        self.into()
     }
 }
 
@@ -975,7 +973,7 @@ fault = "nan-output"
     #[test]
     fn supervision_defaults_to_never() {
         let s = with("").unwrap();
-        for k in ProcessKind::ALL {
+        for &k in <ProcessKind as strum::VariantArray>::VARIANTS {
             assert_eq!(s.supervision.policy(k).restart, Restart::Never);
         }
     }

@@ -16,6 +16,8 @@ use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
+use iceoryx2::service::builder::event::EventCreateError;
+use iceoryx2::service::builder::publish_subscribe::PublishSubscribeCreateError;
 
 use crate::config::Mode;
 use crate::error::{Result, RigError, ipc, ipc_lazy};
@@ -123,7 +125,10 @@ pub fn create_services(node: &Node<ipc::Service>, mode: Mode) -> Result<ServiceH
                 .history_size(0)
                 .enable_safe_overflow(overflow)
                 .create()
-                .map_err(ipc(format!("creating service {}", $name)))?;
+                .map_err(|e| {
+                    let taken = e == PublishSubscribeCreateError::AlreadyExists;
+                    created(node, &format!("service {}", $name), taken, e)
+                })?;
             keep.push(Box::new(s));
         }};
     }
@@ -146,10 +151,33 @@ pub fn create_services(node: &Node<ipc::Service>, mode: Mode) -> Result<ServiceH
             .max_notifiers(4)
             .max_listeners(4)
             .create()
-            .map_err(ipc(format!("creating event {name}")))?;
+            .map_err(|e| {
+                let taken = e == EventCreateError::AlreadyExists;
+                created(node, &format!("event {name}"), taken, e)
+            })?;
         keep.push(Box::new(s));
     }
     Ok(keep)
+}
+
+/// The error of creating a run's service or event: one that already exists belongs to another
+/// run under the same prefix, which is what the message says.
+fn created(
+    node: &Node<ipc::Service>,
+    what: &str,
+    taken: bool,
+    e: impl std::fmt::Debug,
+) -> RigError {
+    let what = if taken {
+        format!(
+            "creating {what}: another run is using the iceoryx2 prefix `{}` (give this one \
+             another `--iox-prefix`, or none for a unique one)",
+            node.config().global.prefix
+        )
+    } else {
+        format!("creating {what}")
+    };
+    ipc(what)(e)
 }
 
 /// Payload types that travel over the rig's services.

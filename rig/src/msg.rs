@@ -202,7 +202,7 @@ impl MotorCommand {
 /// Outcome of one motor command ([`MotorCommand::status`]), whoever computed it: one code
 /// space for the inner loop and the bridge, so a code means one thing in every run.
 #[repr(u32)]
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, strum::FromRepr, strum::VariantArray)]
 pub enum CommandStatus {
     /// Computed from a setpoint in force (or, from the bridge, PX4's answer to this state).
     Ok = 0,
@@ -221,7 +221,7 @@ pub enum CommandStatus {
 /// Outcome of one attitude setpoint ([`AttitudeSetpoint::status`]), whoever computed it: the
 /// outer loop or the bridge in mode `offboard`.
 #[repr(u32)]
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, strum::FromRepr, strum::VariantArray)]
 pub enum SetpointStatus {
     /// The outer loop's controller stepped cleanly, or (offboard) the client's attitude target.
     Ok = 0,
@@ -238,12 +238,11 @@ pub enum SetpointStatus {
     PositionFallback = 6,
 }
 
-macro_rules! wire_enum {
-    ($t:ty, [$($v:ident),*]) => {
+/// The wire code of a `#[repr(u32)]` status enum: its discriminant, decoded by strum's
+/// `FromRepr` (`None` for a code no one writes).
+macro_rules! wire_code {
+    ($($t:ty),*) => {$(
         impl $t {
-            /// Every value, in code order.
-            pub const ALL: &'static [$t] = &[$(<$t>::$v),*];
-
             /// The wire code.
             pub fn code(self) -> u32 {
                 self as u32
@@ -251,78 +250,60 @@ macro_rules! wire_enum {
 
             /// Decodes a wire code (`None` for a code no one writes).
             pub fn from_code(code: u32) -> Option<Self> {
-                Self::ALL.iter().copied().find(|s| s.code() == code)
+                Self::from_repr(code)
             }
         }
-    };
+    )*};
 }
 
-wire_enum!(
-    CommandStatus,
-    [
-        Ok,
-        SolverFallback,
-        NonFinite,
-        NoSetpoint,
-        NoAnswer,
-        WaitingForPx4
-    ]
-);
-wire_enum!(
-    SetpointStatus,
-    [
-        Ok,
-        SolverFallback,
-        NonFinite,
-        Idle,
-        Position,
-        PositionFallback
-    ]
-);
+wire_code!(CommandStatus, SetpointStatus);
 
-/// Which process a [`ProcessStatus`] describes.
+/// Which process a [`ProcessStatus`] describes (`VARIANTS` in start order).
 /// In configs it is spelled as [`ProcessKind::name`].
 #[repr(u32)]
 #[derive(
-    Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, serde::Serialize, serde::Deserialize,
+    Debug,
+    Clone,
+    Copy,
+    PartialEq,
+    Eq,
+    Hash,
+    PartialOrd,
+    Ord,
+    serde::Serialize,
+    serde::Deserialize,
+    strum::IntoStaticStr,
+    strum::FromRepr,
+    strum::VariantArray,
 )]
 pub enum ProcessKind {
     /// The quadrotor simulation.
     #[serde(rename = "plant")]
+    #[strum(serialize = "plant")]
     Plant = 0,
     /// The attitude loop.
     #[serde(rename = "inner-loop")]
+    #[strum(serialize = "inner-loop")]
     Inner = 1,
     /// The position loop.
     #[serde(rename = "outer-loop")]
+    #[strum(serialize = "outer-loop")]
     Outer = 2,
     /// The MAVLink bridge (stands in for one or both loops).
     #[serde(rename = "bridge")]
+    #[strum(serialize = "bridge")]
     Bridge = 3,
 }
 
 impl ProcessKind {
-    /// All kinds, in start order.
-    pub const ALL: [ProcessKind; 4] = [
-        ProcessKind::Plant,
-        ProcessKind::Inner,
-        ProcessKind::Outer,
-        ProcessKind::Bridge,
-    ];
-
     /// Name of the process and of its binary.
     pub fn name(self) -> &'static str {
-        match self {
-            ProcessKind::Plant => "plant",
-            ProcessKind::Inner => "inner-loop",
-            ProcessKind::Outer => "outer-loop",
-            ProcessKind::Bridge => "bridge",
-        }
+        self.into()
     }
 
     /// Decode from the wire value.
     pub fn from_u32(v: u32) -> Option<Self> {
-        Self::ALL.into_iter().find(|k| *k as u32 == v)
+        Self::from_repr(v)
     }
 }
 
@@ -510,14 +491,15 @@ pub struct RunControl {
 mod tests {
     use super::*;
     use std::collections::HashSet;
+    use strum::VariantArray;
 
     #[test]
     fn every_command_status_has_its_own_code() {
         // GIVEN every outcome the inner loop and the bridge report
-        let codes: HashSet<u32> = CommandStatus::ALL.iter().map(|s| s.code()).collect();
+        let codes: HashSet<u32> = CommandStatus::VARIANTS.iter().map(|s| s.code()).collect();
         // THEN no two share a code, and each code decodes to its outcome
-        assert_eq!(codes.len(), CommandStatus::ALL.len());
-        for s in CommandStatus::ALL {
+        assert_eq!(codes.len(), CommandStatus::VARIANTS.len());
+        for s in CommandStatus::VARIANTS {
             assert_eq!(CommandStatus::from_code(s.code()), Some(*s));
         }
         // The bridge's "no answer" and "waiting for PX4" are not the inner loop's solver
@@ -535,9 +517,9 @@ mod tests {
 
     #[test]
     fn every_setpoint_status_has_its_own_code() {
-        let codes: HashSet<u32> = SetpointStatus::ALL.iter().map(|s| s.code()).collect();
-        assert_eq!(codes.len(), SetpointStatus::ALL.len());
-        for s in SetpointStatus::ALL {
+        let codes: HashSet<u32> = SetpointStatus::VARIANTS.iter().map(|s| s.code()).collect();
+        assert_eq!(codes.len(), SetpointStatus::VARIANTS.len());
+        for s in SetpointStatus::VARIANTS {
             assert_eq!(SetpointStatus::from_code(s.code()), Some(*s));
         }
     }

@@ -95,13 +95,15 @@ impl NsHistogram {
 }
 
 /// Why a realtime cycle missed its deadline.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, strum::IntoStaticStr)]
+#[strum(serialize_all = "kebab-case")]
 pub enum MissKind {
     /// It started later than the tolerance after its scheduled time.
     LateStart,
     /// Its work ended after its period.
     Overrun,
     /// Both.
+    #[strum(serialize = "late-start+overrun")]
     LateStartAndOverrun,
     /// It never ran: the process was more than a period behind and the timer skipped it.
     Skipped,
@@ -110,12 +112,7 @@ pub enum MissKind {
 impl MissKind {
     /// Name as in `misses.csv`.
     pub fn name(self) -> &'static str {
-        match self {
-            MissKind::LateStart => "late-start",
-            MissKind::Overrun => "overrun",
-            MissKind::LateStartAndOverrun => "late-start+overrun",
-            MissKind::Skipped => "skipped",
-        }
+        self.into()
     }
 }
 

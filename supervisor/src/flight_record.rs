@@ -47,6 +47,7 @@ use rig::msg::{
 };
 use rig::reference::ReferencePoint;
 use rig::vehicle::Vehicle;
+use strum::VariantArray as _;
 
 /// Log time between two publications of the static scene (model, path) \[ns\].
 const SCENE_EVERY_NS: u64 = 1_000_000_000;
@@ -387,9 +388,9 @@ impl FlightRecord {
         mcap.write_metadata("scenario", metadata)
             .context("writing the scenario to run.mcap")?;
         let ch = |topic: &str| ctx.channel_builder(topic);
-        let timing = ProcessKind::ALL
-            .into_iter()
-            .map(|kind| {
+        let timing = ProcessKind::VARIANTS
+            .iter()
+            .map(|&kind| {
                 let name = kind.name();
                 let channel = ch(&format!("/timing/{name}")).build();
                 let t = ProcessTiming {

@@ -122,6 +122,14 @@ pub fn rig(args: &[&str], watchdog: Duration) -> RigRun {
     }
 }
 
+/// An iceoryx2 prefix of its own for every run a test starts: the tests of one file run in
+/// parallel threads of one process, and may give their runs the same name.
+pub fn iox_prefix(run: &str) -> String {
+    static RUNS: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+    let n = RUNS.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+    format!("e2e_{run}_{}_{n}_", std::process::id())
+}
+
 /// Writes `text` as a scenario in `dir` and runs it into `dir/<run>`; returns the run and the
 /// run directory.
 pub fn run_scenario(
@@ -147,7 +155,7 @@ pub fn run_scenario_printing(
     let file = dir.join(format!("{run}.toml"));
     std::fs::write(&file, text).unwrap();
     let out = dir.join(run);
-    let prefix = format!("e2e_{run}_{}_", std::process::id());
+    let prefix = iox_prefix(run);
     let mut args = vec![
         "run",
         file.to_str().unwrap(),
@@ -204,7 +212,7 @@ pub fn start(dir: &Path, name: &str, text: &str) -> (Child, std::path::PathBuf) 
     let file = dir.join(format!("{name}.toml"));
     std::fs::write(&file, text).unwrap();
     let out = dir.join(name);
-    let prefix = format!("e2e_fault_{name}_{}_", std::process::id());
+    let prefix = iox_prefix(name);
     let child = Command::new(binary("rig"))
         .args([
             "run",

@@ -8,13 +8,8 @@ use e2e::{f, num, rig, run_scenario, s, scenario, scratch, summary};
 
 const WATCHDOG: Duration = Duration::from_secs(120);
 
-/// The tests of this file run one at a time: a run's iceoryx2 prefix is unique per process
-/// and start time, not per thread.
-static ONE_AT_A_TIME: std::sync::Mutex<()> = std::sync::Mutex::new(());
-
 #[test]
 fn pd_flies_the_helix_and_two_runs_are_byte_identical() {
-    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
     let dir = scratch("pd-helix");
     let text = scenario(
         "helix-calm.toml",
@@ -104,7 +99,6 @@ fn pd_flies_the_helix_and_two_runs_are_byte_identical() {
 
 /// A short PD–PD lockstep run with `inject` (a TOML array, may be empty); the run directory.
 fn short_pd_run(name: &str, inject: &str) -> std::path::PathBuf {
-    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
     let dir = scratch(name);
     let inject: toml::Table = format!("inject = [{inject}]").parse().unwrap();
     let text = scenario(
@@ -119,6 +113,20 @@ fn short_pd_run(name: &str, inject: &str) -> std::path::PathBuf {
     let (r, run) = run_scenario(&dir, "a", &text, &[], WATCHDOG);
     assert!(r.output.status.success(), "run failed:\n{}", r.stderr());
     run
+}
+
+#[test]
+fn runs_started_at_once_from_one_test_process_keep_their_services_apart() {
+    // GIVEN two lockstep runs started together from this process, both named "a" in their
+    // own scratch directories (as the tests of a file are when cargo runs them in parallel)
+    let runs =
+        ["together-1", "together-2"].map(|name| std::thread::spawn(move || short_pd_run(name, "")));
+    // THEN both fly to the end: each has its own iceoryx2 services (the prefix was the run's
+    // name and the test process's id, so the second run found the first one's services)
+    for r in runs {
+        let run = r.join().unwrap();
+        assert_eq!(num(&summary(&run), "/timing/plant/cycles"), 2000.0);
+    }
 }
 
 /// The count of values in histogram `name` of `process` in `histograms.json`.

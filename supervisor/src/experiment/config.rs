@@ -7,7 +7,11 @@ use std::path::{Path, PathBuf};
 use anyhow::{Context, Result, anyhow, bail};
 use serde::Deserialize;
 
+use inner_loop::ControllerKind;
+use inner_loop::config::{Relaxation, Scheduling};
+use outer_loop::OuterVariant;
 use rig::msg::ProcessKind;
+use strum::VariantArray;
 
 use crate::summary::Summary;
 
@@ -150,8 +154,8 @@ pub struct Effect {
     pub with: String,
 }
 
-/// The tracking metrics of one run (all from `summary.json`).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+/// The tracking metrics of one run (all from `summary.json`), in CSV order.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, strum::VariantArray)]
 pub enum Metric {
     /// Signed mean error, x \[m\].
     #[serde(rename = "mean_x")]
@@ -208,25 +212,7 @@ pub enum Metric {
 
 impl Metric {
     /// Every metric, in CSV order.
-    pub const ALL: [Metric; 17] = [
-        Metric::MeanX,
-        Metric::MeanY,
-        Metric::MeanZ,
-        Metric::MaeX,
-        Metric::MaeY,
-        Metric::MaeZ,
-        Metric::VarX,
-        Metric::VarY,
-        Metric::VarZ,
-        Metric::Rmse,
-        Metric::MaxErr,
-        Metric::Effort,
-        Metric::Mae5X,
-        Metric::Mae5Y,
-        Metric::Mae5Z,
-        Metric::Rmse5,
-        Metric::MaxErr5,
-    ];
+    pub const ALL: &'static [Metric] = Metric::VARIANTS;
 
     /// Column name in `results.csv` (with the unit).
     pub fn column(self) -> &'static str {
@@ -299,7 +285,7 @@ impl Metric {
     }
 
     pub(super) fn index(self) -> usize {
-        Metric::ALL.iter().position(|m| *m == self).unwrap_or(0)
+        self as usize
     }
 }
 
@@ -307,10 +293,11 @@ impl Metric {
 pub(super) const PROCESSES: [ProcessKind; 3] =
     [ProcessKind::Plant, ProcessKind::Inner, ProcessKind::Outer];
 
-pub(super) const OUTERS: [&str; 4] = ["pd", "mpc", "psmc", "geometric"];
-pub(super) const INNERS: [&str; 4] = ["pd", "lqr", "mpc", "geometric"];
-pub(super) const SCHEDULINGS: [&str; 3] = ["none", "speed", "energy"];
-pub(super) const RELAXATIONS: [&str; 3] = ["off", "paper", "exact"];
+/// The config spellings of every value of a configuration enum (the registered controllers,
+/// the LQR's options).
+fn names<T: VariantArray + Copy + Into<&'static str>>() -> Vec<&'static str> {
+    T::VARIANTS.iter().map(|&v| v.into()).collect()
+}
 
 /// File-name form of a label: lower-case letters and digits joined by `-`, `+` as "plus".
 pub(super) fn slug(s: &str) -> String {
@@ -414,23 +401,21 @@ impl ExperimentFile {
                     "a label (and file-name form) no other pair has",
                 );
             }
-            if !OUTERS.contains(&p.outer.as_str()) {
-                return bad(
-                    &format!("pairs[{i}].outer"),
-                    &format!("{:?}", p.outer),
-                    &format!("one of {OUTERS:?}"),
-                );
-            }
-            if !INNERS.contains(&p.inner.as_str()) {
-                return bad(
-                    &format!("pairs[{i}].inner"),
-                    &format!("{:?}", p.inner),
-                    &format!("one of {INNERS:?}"),
-                );
+            for (key, v, allowed) in [
+                ("outer", &p.outer, names::<OuterVariant>()),
+                ("inner", &p.inner, names::<ControllerKind>()),
+            ] {
+                if !allowed.contains(&v.as_str()) {
+                    return bad(
+                        &format!("pairs[{i}].{key}"),
+                        &format!("{v:?}"),
+                        &format!("one of {allowed:?}"),
+                    );
+                }
             }
             for (key, v, allowed) in [
-                ("lqr_scheduling", &p.lqr_scheduling, &SCHEDULINGS[..]),
-                ("lqr_relaxation", &p.lqr_relaxation, &RELAXATIONS[..]),
+                ("lqr_scheduling", &p.lqr_scheduling, names::<Scheduling>()),
+                ("lqr_relaxation", &p.lqr_relaxation, names::<Relaxation>()),
             ] {
                 if let Some(v) = v {
                     if p.inner != "lqr" {

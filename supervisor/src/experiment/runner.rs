@@ -175,7 +175,7 @@ pub(super) fn read_result(case: &Case, ran: Result<bool>) -> CaseResult {
     }
     if let Ok(s) = &summary {
         r.wall_s = s.wall_s;
-        for m in Metric::ALL {
+        for &m in Metric::ALL {
             r.values[m.index()] = m.value(s);
         }
         // A run no longer than 5 s has no after-5 s window (the summary writes zeros).

@@ -118,14 +118,13 @@ pub fn scenario_from_text(text: &str, origin: &Path) -> Result<FullScenario> {
             .map_err(|e| anyhow!("{}: [bridge]: {e}", origin.display()))?;
         cfg.validate_in(&s, s.run.mode)
             .map_err(|e| anyhow!("{}: {e}", origin.display()))?;
-        match cfg.mode {
-            bridge::config::BridgeMode::Px4Sim => {}
-            bridge::config::BridgeMode::Offboard if s.run.mode != Mode::Realtime => bail!(
-                "{}: key `run.mode` = \"{}\": allowed with bridge.mode = \"offboard\" is \"realtime\" (an offboard client cannot follow the rig's lockstep clock)",
+        if cfg.mode.realtime_only() && s.run.mode != Mode::Realtime {
+            bail!(
+                "{}: key `run.mode` = \"{}\": allowed with bridge.mode = \"{}\" is \"realtime\" (an offboard client cannot follow the rig's lockstep clock)",
                 origin.display(),
-                s.run.mode.name()
-            ),
-            bridge::config::BridgeMode::Offboard | bridge::config::BridgeMode::Px4Inner => {}
+                s.run.mode.name(),
+                cfg.mode.name()
+            );
         }
     }
     let hover = s.vehicle.mass_kg * s.vehicle.gravity_m_s2;
@@ -166,10 +165,14 @@ pub fn run(opts: &RunOptions) -> Result<(PathBuf, bool)> {
         }
         None => None,
     };
-    if bridge_mode == Some(bridge::config::BridgeMode::Offboard) && mode != Mode::Realtime {
+    if let Some(b) = bridge_mode
+        && b.realtime_only()
+        && mode != Mode::Realtime
+    {
         bail!(
-            "--mode {}: bridge.mode = \"offboard\" runs in realtime only (an offboard client cannot follow the rig's lockstep clock)",
-            mode.name()
+            "--mode {}: bridge.mode = \"{}\" runs in realtime only (an offboard client cannot follow the rig's lockstep clock)",
+            mode.name(),
+            b.name()
         );
     }
     let run_dir = match &opts.out {

@@ -21,18 +21,10 @@ use rig::msg::{ProcessKind, ProcessStatus, RunControl, command};
 use super::record::Recording;
 use crate::summary::RestartRecord;
 
-/// The processes a run starts. With a bridge in px4-sim mode, PX4 flies: the bridge takes both
-/// loops' places; in offboard mode an offboard client is the outer loop: the bridge takes the
-/// outer loop's; in px4-inner mode PX4 is the inner loop: the bridge takes the inner loop's.
+/// The processes a run starts: the three of the rig, or those of the bridge's mode.
 pub(super) fn kinds(bridge: Option<BridgeMode>) -> &'static [ProcessKind] {
     match bridge {
-        Some(BridgeMode::Offboard) => {
-            &[ProcessKind::Plant, ProcessKind::Inner, ProcessKind::Bridge]
-        }
-        Some(BridgeMode::Px4Inner) => {
-            &[ProcessKind::Plant, ProcessKind::Outer, ProcessKind::Bridge]
-        }
-        Some(BridgeMode::Px4Sim) => &[ProcessKind::Plant, ProcessKind::Bridge],
+        Some(mode) => mode.processes(),
         None => &[ProcessKind::Plant, ProcessKind::Inner, ProcessKind::Outer],
     }
 }

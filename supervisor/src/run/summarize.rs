@@ -22,6 +22,7 @@ use crate::summary::{
     AutopilotLink, Controllers, Failure, Pct, ProcessTiming, RatesHz, RecorderSummary, Summary,
     Timing, TrackingSummary,
 };
+use strum::VariantArray as _;
 
 /// The part of the bridge's `link-stats.json` read here.
 #[derive(Debug, Deserialize)]
@@ -279,7 +280,7 @@ pub(super) fn print_summary(s: &Summary, run_dir: &Path) {
         "MAE >5 s:  x {:.4}  y {:.4}  z {:.4} m",
         t.mae_after_5s_m.x, t.mae_after_5s_m.y, t.mae_after_5s_m.z,
     );
-    for kind in ProcessKind::ALL {
+    for &kind in ProcessKind::VARIANTS {
         // Only the processes that ran (in px4-sim the bridge stands in for the loops).
         let Some(p) = s.timing.get(kind) else {
             continue;

@@ -1,0 +1,244 @@
+//! The inner loop's attitude laws: what one implements ([`AttitudeLaw`]) and the one list of
+//! them ([`ControllerKind`] and its [`ControllerKind::select`]), the only place a new law is
+//! registered; [`InnerVariant`] names what ran on the wire and in reports.
+
+use nalgebra::{UnitQuaternion, Vector3};
+use serde::Deserialize;
+
+use crate::attitude::AxisErrors;
+use crate::config::{ConfigError, InnerConfig, Relaxation, Scheduling, missing};
+use crate::geometric::GeometricLaw;
+use crate::lqr::LqrLaw;
+use crate::mpc::MpcLaw;
+use crate::pd::PdLaw;
+use crate::{AttitudeModel, InnerStatus, Result};
+
+/// One step's attitude problem as [`crate::InnerController`] hands it to its law: every value
+/// finite. On the guard's safe path (`safe`) the setpoint is level at the measured heading,
+/// with no yaw-rate or speed, an unusable attitude is replaced by the identity and unusable
+/// rates by zeros.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct AttitudeProblem {
+    /// Measured attitude, body → world.
+    pub attitude: UnitQuaternion<f64>,
+    /// Commanded attitude as given (laws on SO(3) use it; `errors` uses the heading-weighted
+    /// one when `[inner] yaw_weight` is set).
+    pub setpoint: UnitQuaternion<f64>,
+    /// Measured body rates \[rad/s\].
+    pub body_rates_rad_s: Vector3<f64>,
+    /// Yaw-rate setpoint \[rad/s\].
+    pub yaw_rate_sp_rad_s: f64,
+    /// Per-axis angle error (eq. 44's state) and rate error net of the yaw-rate feed-forward.
+    pub errors: AxisErrors,
+    /// Reference speed \[m/s\] for speed scheduling.
+    pub reference_speed_m_s: f64,
+    /// The guard's safe path: a law with a fallback uses it.
+    pub safe: bool,
+}
+
+/// An attitude law behind [`crate::InnerController`]: body torque \[N m\] for one problem and
+/// how it was produced (the guard overrides the status on the safe path, and replaces a
+/// non-finite torque by zero).
+pub trait AttitudeLaw: std::fmt::Debug {
+    /// The torque of one step.
+    fn torque(&mut self, problem: &AttitudeProblem) -> (Vector3<f64>, InnerStatus);
+}
+
+/// How to build a selected law for the vehicle and the design period \[s\].
+pub type Build<'a> = Box<dyn FnOnce(&AttitudeModel, f64) -> Result<Box<dyn AttitudeLaw>> + 'a>;
+
+/// Which attitude law runs (`[inner] controller`).
+#[derive(
+    Debug,
+    Clone,
+    Copy,
+    PartialEq,
+    Eq,
+    Deserialize,
+    strum::IntoStaticStr,
+    strum::EnumString,
+    strum::VariantArray,
+)]
+#[serde(rename_all = "lowercase")]
+#[strum(serialize_all = "lowercase")]
+pub enum ControllerKind {
+    /// PD attitude control; needs `[inner.pd]`.
+    Pd,
+    /// LQR attitude control; needs `[inner.lqr]`.
+    Lqr,
+    /// Inner MPC; needs `[inner.mpc]`.
+    Mpc,
+    /// Geometric SO(3) attitude law (Lee, Leok, McClamroch 2010); needs `[inner.geometric]`.
+    Geometric,
+}
+
+impl ControllerKind {
+    /// The registry: the table of `cfg` each law reads (missing or out of range is the error),
+    /// the variant it reports, and how it is built.
+    pub fn select<'a>(
+        self,
+        cfg: &'a InnerConfig,
+    ) -> std::result::Result<Selected<'a>, ConfigError> {
+        let name = self.name();
+        Ok(match self {
+            Self::Pd => {
+                let pd = table(cfg.pd.as_ref(), "pd", name)?;
+                pd.validate()?;
+                Selected::new(InnerVariant::Pd, move |_, _| Ok(Box::new(PdLaw::new(pd))))
+            }
+            Self::Lqr => {
+                let lqr = table(cfg.lqr.as_ref(), "lqr", name)?;
+                lqr.validate("lqr")?;
+                let variant = match (
+                    lqr.scheduling != Scheduling::None,
+                    lqr.relaxation != Relaxation::Off,
+                ) {
+                    (false, false) => InnerVariant::Lqr,
+                    (true, false) => InnerVariant::LqrScheduled,
+                    (false, true) => InnerVariant::LqrRelaxed,
+                    (true, true) => InnerVariant::LqrFull,
+                };
+                Selected::new(variant, move |model, dt_s| {
+                    Ok(Box::new(LqrLaw::new(lqr, model, dt_s)?))
+                })
+            }
+            Self::Mpc => {
+                let mpc = table(cfg.mpc.as_ref(), "mpc", name)?;
+                mpc.validate()?;
+                Selected::new(InnerVariant::Mpc, move |model, dt_s| {
+                    Ok(Box::new(MpcLaw::new(mpc, model, dt_s)?))
+                })
+            }
+            Self::Geometric => {
+                let g = table(cfg.geometric.as_ref(), "geometric", name)?;
+                g.validate()?;
+                Selected::new(InnerVariant::Geometric, move |model, _| {
+                    Ok(Box::new(GeometricLaw::new(g, &model.inertia_kg_m2)))
+                })
+            }
+        })
+    }
+
+    /// The name used in config files: "pd", "lqr", "mpc", "geometric".
+    pub fn name(self) -> &'static str {
+        self.into()
+    }
+}
+
+/// A law chosen by [`ControllerKind::select`]: what it reports and how to build it.
+pub struct Selected<'a> {
+    /// The variant the law reports.
+    pub variant: InnerVariant,
+    /// Its constructor.
+    pub build: Build<'a>,
+}
+
+impl<'a> Selected<'a> {
+    fn new(
+        variant: InnerVariant,
+        build: impl FnOnce(&AttitudeModel, f64) -> Result<Box<dyn AttitudeLaw>> + 'a,
+    ) -> Self {
+        Self {
+            variant,
+            build: Box::new(build),
+        }
+    }
+}
+
+impl std::fmt::Debug for Selected<'_> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Selected")
+            .field("variant", &self.variant)
+            .finish_non_exhaustive()
+    }
+}
+
+/// The `[inner.<name>]` table a law needs, or the error that says it is missing.
+fn table<'a, T>(
+    t: Option<&'a T>,
+    name: &str,
+    controller: &str,
+) -> std::result::Result<&'a T, ConfigError> {
+    t.ok_or_else(|| missing(name, &format!("when controller = {controller:?}")))
+}
+
+/// The inner-loop variant that ran, on the wire (`MotorCommand::controller`) and in reports:
+/// the law, and for the LQR which of the paper's options it uses.
+#[derive(
+    Debug,
+    Clone,
+    Copy,
+    PartialEq,
+    Eq,
+    Hash,
+    strum::IntoStaticStr,
+    strum::FromRepr,
+    strum::VariantArray,
+)]
+#[strum(serialize_all = "snake_case")]
+#[repr(u32)]
+pub enum InnerVariant {
+    /// PD attitude control (the paper's "PD Control" baseline).
+    Pd = 0,
+    /// Fixed-gain LQR, eq. (42)–(45), (50) with ε = 0.
+    Lqr = 1,
+    /// LQR with gain scheduling (by reference speed, section 3.3, or state energy, eq. (51)).
+    LqrScheduled = 2,
+    /// LQR with control-rate relaxation, eq. (46)–(50).
+    LqrRelaxed = 3,
+    /// LQR with both scheduling and relaxation (the paper's inner loop).
+    LqrFull = 4,
+    /// Inner MPC (the paper's MPC–MPC baseline).
+    Mpc = 5,
+    /// Geometric SO(3) attitude law (Lee, Leok, McClamroch 2010).
+    Geometric = 6,
+}
+
+impl InnerVariant {
+    /// Stable numeric code for wire messages and reports: the discriminant.
+    pub fn as_u32(self) -> u32 {
+        self as u32
+    }
+
+    /// Inverse of [`InnerVariant::as_u32`]; `None` for an unknown code.
+    pub fn from_u32(code: u32) -> Option<Self> {
+        Self::from_repr(code)
+    }
+
+    /// Short lowercase name for logs and reports ("pd", "lqr_full", …).
+    pub fn name(self) -> &'static str {
+        self.into()
+    }
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
+mod tests {
+    use super::*;
+    use strum::VariantArray;
+
+    #[test]
+    fn variant_codes_round_trip() {
+        for (i, v) in InnerVariant::VARIANTS.iter().copied().enumerate() {
+            assert_eq!(v.as_u32(), i as u32);
+            assert_eq!(InnerVariant::from_u32(v.as_u32()), Some(v));
+        }
+        assert_eq!(InnerVariant::Geometric.as_u32(), 6);
+        assert_eq!(InnerVariant::Geometric.name(), "geometric");
+        assert_eq!(InnerVariant::LqrScheduled.name(), "lqr_scheduled");
+        assert_eq!(InnerVariant::from_u32(7), None);
+    }
+
+    #[test]
+    fn controller_names_are_the_config_spelling() {
+        for k in ControllerKind::VARIANTS.iter().copied() {
+            #[derive(Deserialize)]
+            struct W {
+                c: ControllerKind,
+            }
+            let w: W = toml::from_str(&format!("c = \"{}\"", k.name())).unwrap();
+            assert_eq!(w.c, k);
+            assert_eq!(k.name().parse::<ControllerKind>().unwrap(), k);
+        }
+    }
+}
