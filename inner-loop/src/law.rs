@@ -195,21 +195,13 @@ pub enum InnerVariant {
 }
 
 impl InnerVariant {
-    /// Stable numeric code for wire messages and reports: the discriminant.
-    pub fn as_u32(self) -> u32 {
-        self as u32
-    }
-
-    /// Inverse of [`InnerVariant::as_u32`]; `None` for an unknown code.
-    pub fn from_u32(code: u32) -> Option<Self> {
-        Self::from_repr(code)
-    }
-
     /// Short lowercase name for logs and reports ("pd", "lqr_full", …).
     pub fn name(self) -> &'static str {
         self.into()
     }
 }
+
+rig::wire_code!(InnerVariant);
 
 #[cfg(test)]
 #[allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
@@ -220,13 +212,13 @@ mod tests {
     #[test]
     fn variant_codes_round_trip() {
         for (i, v) in InnerVariant::VARIANTS.iter().copied().enumerate() {
-            assert_eq!(v.as_u32(), i as u32);
-            assert_eq!(InnerVariant::from_u32(v.as_u32()), Some(v));
+            assert_eq!(v.code(), i as u32);
+            assert_eq!(InnerVariant::from_code(v.code()), Some(v));
         }
-        assert_eq!(InnerVariant::Geometric.as_u32(), 6);
+        assert_eq!(InnerVariant::Geometric.code(), 6);
         assert_eq!(InnerVariant::Geometric.name(), "geometric");
         assert_eq!(InnerVariant::LqrScheduled.name(), "lqr_scheduled");
-        assert_eq!(InnerVariant::from_u32(7), None);
+        assert_eq!(InnerVariant::from_code(7), None);
     }
 
     #[test]

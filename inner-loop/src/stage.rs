@@ -63,7 +63,7 @@ impl Stage for InnerStage {
     type Output = MotorCommand;
 
     fn variant(&self) -> u32 {
-        self.ctrl.variant().as_u32()
+        self.ctrl.variant().code()
     }
 
     /// Puts a received setpoint in force, unless it carries a NaN or infinite value: then it

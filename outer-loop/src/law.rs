@@ -106,16 +106,6 @@ impl OuterVariant {
         })
     }
 
-    /// Stable numeric code for wire messages: the discriminant.
-    pub fn as_u32(self) -> u32 {
-        self as u32
-    }
-
-    /// Inverse of [`Self::as_u32`]; `None` for an unknown code.
-    pub fn from_u32(code: u32) -> Option<Self> {
-        Self::from_repr(code)
-    }
-
     /// The name used in config files: "pd", "mpc", "psmc", "geometric".
     pub fn name(self) -> &'static str {
         self.into()
@@ -133,6 +123,8 @@ fn table<'a, T>(t: Option<&'a T>, name: &str, controller: &str) -> Result<&'a T,
     })
 }
 
+rig::wire_code!(OuterVariant);
+
 #[cfg(test)]
 #[allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
 mod tests {
@@ -142,8 +134,8 @@ mod tests {
     #[test]
     fn variant_codes_and_names_round_trip() {
         for (i, v) in OuterVariant::VARIANTS.iter().copied().enumerate() {
-            assert_eq!(v.as_u32(), i as u32);
-            assert_eq!(OuterVariant::from_u32(v.as_u32()), Some(v));
+            assert_eq!(v.code(), i as u32);
+            assert_eq!(OuterVariant::from_code(v.code()), Some(v));
             // the config's spelling (serde) and the name (strum) agree
             #[derive(Deserialize)]
             struct W {
@@ -153,8 +145,8 @@ mod tests {
             assert_eq!(w.c, v);
             assert_eq!(v.name().parse::<OuterVariant>().unwrap(), v);
         }
-        assert_eq!(OuterVariant::from_u32(4), None);
-        assert_eq!(OuterVariant::Geometric.as_u32(), 3);
+        assert_eq!(OuterVariant::from_code(4), None);
+        assert_eq!(OuterVariant::Geometric.code(), 3);
         assert_eq!(OuterVariant::Psmc.name(), "psmc");
     }
 }

@@ -43,7 +43,7 @@ impl Stage for OuterStage {
     type Output = AttitudeSetpoint;
 
     fn variant(&self) -> u32 {
-        self.ctrl.variant().as_u32()
+        self.ctrl.variant().code()
     }
 
     fn step(&mut self, cycle: &Cycle, _stats: &mut CycleStats) -> Option<AttitudeSetpoint> {

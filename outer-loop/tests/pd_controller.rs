@@ -34,7 +34,7 @@ fn pd_config_parses_and_validates() {
     assert_eq!(c.variant(), OuterVariant::Pd);
     assert_eq!(c.preview_len(), 1);
     assert_eq!(
-        OuterVariant::from_u32(OuterVariant::Psmc.as_u32()),
+        OuterVariant::from_code(OuterVariant::Psmc.code()),
         Some(OuterVariant::Psmc)
     );
     assert_eq!(OuterVariant::Mpc.name(), "mpc");
@@ -98,7 +98,7 @@ kv_per_s = [3.2, 3.2, 4.0]
     let c = OuterController::new(&cfg, &MODEL, 0.02).unwrap();
     assert_eq!(c.variant(), OuterVariant::Geometric);
     assert_eq!(c.variant().name(), "geometric");
-    assert_eq!(c.variant().as_u32(), 3);
+    assert_eq!(c.variant().code(), 3);
     assert_eq!(c.preview_len(), 1);
     // unknown key, zero gain, missing table
     assert!(toml::from_str::<OuterConfig>(&s.replace("kv_per_s", "kd_per_s")).is_err());

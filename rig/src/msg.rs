@@ -147,7 +147,7 @@ pub struct AttitudeSetpoint {
     pub yaw_rate_rad_s: f64,
     /// Norm of the reference velocity at this time \[m/s\] (inner-loop gain scheduling).
     pub reference_speed_m_s: f64,
-    /// Which outer controller ran (`outer_loop::OuterVariant::as_u32`).
+    /// Which outer controller ran (`outer_loop::OuterVariant::code`).
     pub controller: u32,
     /// Outcome of this step: a [`SetpointStatus`] as u32.
     pub status: u32,
@@ -182,7 +182,7 @@ pub struct MotorCommand {
     /// Publish time of the plant state that setpoint was computed from \[ns\] (0 if none): the
     /// start of the state → outer → inner → plant path.
     pub setpoint_source_publish_ns: u64,
-    /// Which inner controller ran (`inner_loop::InnerVariant::as_u32`).
+    /// Which inner controller ran (`inner_loop::InnerVariant::code`).
     pub controller: u32,
     /// Outcome of this step: a [`CommandStatus`] as u32.
     pub status: u32,
@@ -238,12 +238,14 @@ pub enum SetpointStatus {
     PositionFallback = 6,
 }
 
-/// The wire code of a `#[repr(u32)]` status enum: its discriminant, decoded by strum's
-/// `FromRepr` (`None` for a code no one writes).
+/// `code()` and `from_code()` for `#[repr(u32)]` enums whose discriminant is their wire code
+/// (the type derives strum's `FromRepr`): the statuses here, the process kinds, the loops'
+/// controller variants.
+#[macro_export]
 macro_rules! wire_code {
     ($($t:ty),*) => {$(
         impl $t {
-            /// The wire code.
+            /// The wire code: the discriminant.
             pub fn code(self) -> u32 {
                 self as u32
             }
@@ -256,7 +258,7 @@ macro_rules! wire_code {
     )*};
 }
 
-wire_code!(CommandStatus, SetpointStatus);
+wire_code!(CommandStatus, SetpointStatus, ProcessKind);
 
 /// Which process a [`ProcessStatus`] describes (`VARIANTS` in start order).
 /// In configs it is spelled as [`ProcessKind::name`].
@@ -299,11 +301,6 @@ impl ProcessKind {
     /// Name of the process and of its binary.
     pub fn name(self) -> &'static str {
         self.into()
-    }
-
-    /// Decode from the wire value.
-    pub fn from_u32(v: u32) -> Option<Self> {
-        Self::from_repr(v)
     }
 }
 

@@ -118,7 +118,7 @@ impl Process {
     pub fn publish_timing(&self, records: &[CycleRecord]) -> Result<()> {
         for chunk in records.chunks(TIMING_BATCH) {
             let mut batch = TimingBatch {
-                process: self.kind as u32,
+                process: self.kind.code(),
                 pid: std::process::id(),
                 seq: self.timing_seq.get(),
                 len: chunk.len() as u32,
@@ -198,7 +198,7 @@ impl Process {
         let now = now_ns();
         self.last_report_ns.set(now);
         self.status.publish(ProcessStatus {
-            process: self.kind as u32,
+            process: self.kind.code(),
             phase,
             pid: std::process::id(),
             variant,

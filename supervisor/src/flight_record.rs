@@ -554,7 +554,7 @@ impl FlightRecord {
     /// One batch of cycle records: each on its process's timing channel, and the misses,
     /// failsafes and fallbacks among them on `/log`.
     pub fn on_timing(&mut self, batch: &TimingBatch) {
-        let Some(kind) = ProcessKind::from_u32(batch.process) else {
+        let Some(kind) = ProcessKind::from_code(batch.process) else {
             return;
         };
         let clock = self.clock;

@@ -64,7 +64,7 @@ impl Recording {
         self.statuses.drain(|s, _| {
             if let Some(p) = procs
                 .iter_mut()
-                .find(|p| p.kind as u32 == s.process && p.child.id() == s.pid)
+                .find(|p| p.kind.code() == s.process && p.child.id() == s.pid)
             {
                 p.status = Some(*s);
             }

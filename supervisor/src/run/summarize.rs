@@ -105,14 +105,14 @@ fn controllers(procs: &[Proc]) -> Controllers {
         match p.kind {
             ProcessKind::Outer => {
                 c.outer = Some(
-                    outer_loop::OuterVariant::from_u32(st.variant)
+                    outer_loop::OuterVariant::from_code(st.variant)
                         .map_or("unknown", |v| v.name())
                         .to_owned(),
                 );
             }
             ProcessKind::Inner => {
                 c.inner = Some(
-                    inner_loop::InnerVariant::from_u32(st.variant)
+                    inner_loop::InnerVariant::from_code(st.variant)
                         .map_or("unknown", |v| v.name())
                         .to_owned(),
                 );
