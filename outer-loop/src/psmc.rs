@@ -405,19 +405,41 @@ fn command(
 impl RolloutProblem<'_> {
     /// The rollout fitness f(Δu) of the module docs.
     pub fn fitness(&self, du: &[f64; 3]) -> f64 {
-        self.simulate(du, |_, _| {})
+        self.run(du, &[], |_, _| {})
     }
 
     /// [`Self::fitness`], calling `on_step(i, p)` with the simulated position after step i.
-    pub fn simulate(&self, du: &[f64; 3], mut on_step: impl FnMut(usize, &Vector3<f64>)) -> f64 {
-        let dt = self.dt_s;
-        let follow = match self.attitude_time_constant_s {
-            Some(tau) => 1.0 - (-dt / tau).exp(),
-            None => 1.0,
+    pub fn simulate(&self, du: &[f64; 3], on_step: impl FnMut(usize, &Vector3<f64>)) -> f64 {
+        self.run(du, &[], on_step)
+    }
+
+    /// The accelerations of steps 1, 2, … of the open-loop rollout of a candidate that leaves
+    /// the planned thrust direction alone (Δux = Δuy = 0, as the tuned set's thrust-only
+    /// compensation always does), into `out` (cleared first; left empty for a closed-loop
+    /// rollout). Such a candidate changes the collective of the first step only: the attitude
+    /// path, and with it every later command, is the same for all of them, so the swarm
+    /// computes it once instead of once per candidate (tilt clamp, square roots and
+    /// normalisations were most of a rollout's cost).
+    pub fn thrust_only_path(&self, out: &mut Vec<Vector3<f64>>) {
+        out.clear();
+        if self.closed_loop.is_none() {
+            self.attitude_path(out);
+        }
+    }
+
+    /// [`Self::fitness`] with the path of [`Self::thrust_only_path`] for the candidates it
+    /// holds for; the same value to the bit as [`Self::fitness`] (the same operations on the
+    /// same numbers, computed once).
+    pub fn fitness_on_path(&self, du: &[f64; 3], path: &[Vector3<f64>]) -> f64 {
+        let path = if du[0] == 0.0 && du[1] == 0.0 {
+            path
+        } else {
+            &[]
         };
-        let g = Vector3::new(0.0, 0.0, self.gravity_m_s2);
-        let (mut p, mut v, mut z) = (self.position_m, self.velocity_m_s, self.body_z);
-        let mut cost = 0.0;
+        self.run(du, path, |_, _| {})
+    }
+
+    fn steps_run(&self) -> usize {
         let mut n = self
             .steps
             .min(self.plan.len())
@@ -425,47 +447,100 @@ impl RolloutProblem<'_> {
         if let Some(cl) = &self.closed_loop {
             n = n.min(cl.plan.len()).min(cl.predicted.len() + 1);
         }
+        n
+    }
+
+    fn follow(&self) -> f64 {
+        match self.attitude_time_constant_s {
+            Some(tau) => 1.0 - (-self.dt_s / tau).exp(),
+            None => 1.0,
+        }
+    }
+
+    /// One simulated step from the command for `u` at body z axis `z`: the acceleration, the
+    /// next body z axis and the collective delivered.
+    fn step_acceleration(
+        &self,
+        u: &[f64; 3],
+        z: &Vector3<f64>,
+        follow: f64,
+    ) -> (Vector3<f64>, Vector3<f64>, f64) {
+        let g = Vector3::new(0.0, 0.0, self.gravity_m_s2);
+        let (z_cmd, u1) = command(u, self.cos_tilt, z, self.thrust_law, &self.limits);
+        let z_next = (z + follow * (z_cmd - z)).normalize();
+        let zbar = (z + z_next).normalize();
+        let acc = u1 / self.mass_kg * zbar - g + self.disturbance_m_s2;
+        (acc, z_next, u1)
+    }
+
+    /// The open-loop accelerations of steps 1 .. n for the planned first command.
+    fn attitude_path(&self, out: &mut Vec<Vector3<f64>>) {
+        let follow = self.follow();
+        let (_, mut z, _) = self.step_acceleration(&self.plan[0], &self.body_z, follow);
+        out.push(Vector3::zeros()); // step 0 is the candidate's own
+        for u in self.plan.iter().take(self.steps_run()).skip(1) {
+            let (acc, z_next, _) = self.step_acceleration(u, &z, follow);
+            out.push(acc);
+            z = z_next;
+        }
+    }
+
+    /// The rollout; steps 1 .. `path.len()` take their acceleration from `path` when it is
+    /// not empty.
+    fn run(
+        &self,
+        du: &[f64; 3],
+        path: &[Vector3<f64>],
+        mut on_step: impl FnMut(usize, &Vector3<f64>),
+    ) -> f64 {
+        let dt = self.dt_s;
+        let follow = self.follow();
+        let (mut p, mut v, mut z) = (self.position_m, self.velocity_m_s, self.body_z);
+        let mut cost = 0.0;
+        let n = self.steps_run();
         // closed loop: integral of the position deviation, achieved input of the lag model
         let mut dint = Vector3::<f64>::zeros();
         let mut achieved = [0.0; 2];
         for i in 0..n {
-            let u = match (&self.closed_loop, i) {
-                (_, 0) => {
-                    let mut u = self.plan[0];
-                    for (ua, da) in u.iter_mut().zip(du) {
-                        *ua += da;
+            let acc = if i > 0 && i < path.len() {
+                path[i]
+            } else {
+                let u = match (&self.closed_loop, i) {
+                    (_, 0) => {
+                        let mut u = self.plan[0];
+                        for (ua, da) in u.iter_mut().zip(du) {
+                            *ua += da;
+                        }
+                        u
                     }
-                    u
-                }
-                (Some(cl), _) => {
-                    let pr = &cl.predicted[i - 1];
-                    let dp = p - pr.position_m;
-                    let dv = v - pr.velocity_m_s;
-                    let mut f = cl.plan[i];
-                    for (a, (fa, k)) in f.iter_mut().zip(&cl.gains).enumerate() {
-                        let dlag = if a < 2 {
-                            achieved[a] - pr.achieved[a]
-                        } else {
-                            0.0
-                        };
-                        *fa -= k[0] * dp[a] + k[1] * dv[a] + k[2] * dint[a] + k[3] * dlag;
+                    (Some(cl), _) => {
+                        let pr = &cl.predicted[i - 1];
+                        let dp = p - pr.position_m;
+                        let dv = v - pr.velocity_m_s;
+                        let mut f = cl.plan[i];
+                        for (a, (fa, k)) in f.iter_mut().zip(&cl.gains).enumerate() {
+                            let dlag = if a < 2 {
+                                achieved[a] - pr.achieved[a]
+                            } else {
+                                0.0
+                            };
+                            *fa -= k[0] * dp[a] + k[1] * dv[a] + k[2] * dint[a] + k[3] * dlag;
+                        }
+                        dint += dt * dp;
+                        cl.form.thrust_inputs(&f, self.cos_tilt)
                     }
-                    dint += dt * dp;
-                    cl.form.thrust_inputs(&f, self.cos_tilt)
+                    (None, _) => self.plan[i],
+                };
+                let (acc, z_next, u1) = self.step_acceleration(&u, &z, follow);
+                if let Some(cl) = &self.closed_loop {
+                    achieved = cl.form.achieved(u1, &z_next);
                 }
-                (None, _) => self.plan[i],
+                z = z_next;
+                acc
             };
-            let (z_cmd, u1) = command(&u, self.cos_tilt, &z, self.thrust_law, &self.limits);
-            let z_next = (z + follow * (z_cmd - z)).normalize();
-            let zbar = (z + z_next).normalize();
-            let acc = u1 / self.mass_kg * zbar - g + self.disturbance_m_s2;
             p += dt * v + 0.5 * dt * dt * acc;
             v += dt * acc;
-            z = z_next;
             on_step(i, &p);
-            if let Some(cl) = &self.closed_loop {
-                achieved = cl.form.achieved(u1, &z);
-            }
             let r = &self.reference[i + 1];
             let (ep, ev) = (p - r.position_m, v - r.velocity_m_s);
             for a in 0..3 {
@@ -497,6 +572,7 @@ pub struct PsmcController {
     previous: Option<Previous>,
     scratch_ref: Vec<ReferenceSample>,
     scratch_plan: Vec<[f64; 3]>,
+    scratch_path: Vec<Vector3<f64>>,
 }
 
 impl PsmcController {
@@ -526,6 +602,7 @@ impl PsmcController {
             previous: None,
             scratch_ref: Vec::new(),
             scratch_plan: Vec::new(),
+            scratch_path: Vec::new(),
         }
     }
 
@@ -695,8 +772,13 @@ impl PsmcController {
                 closed_loop,
             };
             let margin = Some(rollout.min_relative_improvement);
-            comp.compensate(&mut u, &mut stats, margin, |du| problem.fitness(du));
+            let mut path = std::mem::take(&mut self.scratch_path);
+            problem.thrust_only_path(&mut path);
+            comp.compensate(&mut u, &mut stats, margin, |du| {
+                problem.fitness_on_path(du, &path)
+            });
             self.scratch_plan = plan;
+            self.scratch_path = path;
         } else if let Some(comp) = self.compensator.as_mut() {
             // gains of the [ux, uy, U1] form at the operating point (eq. 27, 29)
             let b = [lin.thrust_n / m, lin.thrust_n / m, lin.cos_tilt / m];
@@ -1105,6 +1187,40 @@ mod tests {
                 "case {case}: PSO {} vs grid {grid_min} (f(0) = {f0})",
                 res.fitness
             );
+        }
+    }
+
+    /// GIVEN the open-loop rollouts of the closed-loop cases (the tuned set's lagged tilt and
+    /// thrust law, and the paper's commanded tilt)
+    /// WHEN a thrust-only candidate is scored on the attitude path computed once
+    /// THEN its fitness is the full rollout's to the bit; a candidate that tilts, and a
+    /// closed-loop rollout, get no path.
+    #[test]
+    fn thrust_only_candidates_score_the_same_on_the_shared_attitude_path() {
+        let mut path = Vec::new();
+        for c in closed_cases() {
+            c.problem(true).thrust_only_path(&mut path);
+            assert!(path.is_empty(), "a closed-loop rollout has no shared path");
+            for law in [c.law, ThrustLaw::CommandedTilt] {
+                let problem = RolloutProblem {
+                    thrust_law: law,
+                    ..c.problem(false)
+                };
+                problem.thrust_only_path(&mut path);
+                assert_eq!(path.len(), 20);
+                for k in -15..=15 {
+                    let du = [0.0, -0.0, 0.1 * f64::from(k)];
+                    let (full, shared) =
+                        (problem.fitness(&du), problem.fitness_on_path(&du, &path));
+                    assert_eq!(full.to_bits(), shared.to_bits(), "{law:?} du {du:?}");
+                }
+                let tilting = [0.05, 0.0, 0.3];
+                assert_eq!(
+                    problem.fitness(&tilting).to_bits(),
+                    problem.fitness_on_path(&tilting, &path).to_bits()
+                );
+                assert_ne!(problem.fitness(&tilting), problem.fitness(&[0.0, 0.0, 0.3]));
+            }
         }
     }
 

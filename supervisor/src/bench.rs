@@ -253,9 +253,13 @@ fn pso_alone(
                 form: *form,
             }),
     };
+    // as the controller runs it: the attitude path shared by thrust-only candidates computed
+    // once per swarm run, inside the time
+    let mut path = Vec::new();
     for _ in 0..1000 {
         let t0 = Instant::now();
-        let r = pso.optimise(&lo, &hi, None, |du| fitness.fitness(du));
+        fitness.thrust_only_path(&mut path);
+        let r = pso.optimise(&lo, &hi, None, |du| fitness.fitness_on_path(du, &path));
         h.record(t0.elapsed().as_nanos() as u64);
         std::hint::black_box(r);
     }
