@@ -491,6 +491,17 @@ mod tests {
     use strum::VariantArray;
 
     #[test]
+    fn process_kinds_are_spelled_alike_in_configs_and_names_and_decode_from_their_code() {
+        for &k in ProcessKind::VARIANTS {
+            let json = serde_json::to_string(&k).unwrap();
+            assert_eq!(json, format!("\"{}\"", k.name()));
+            assert_eq!(ProcessKind::from_code(k.code()), Some(k));
+        }
+        assert_eq!(ProcessKind::Inner.name(), "inner-loop");
+        assert_eq!(ProcessKind::from_code(4), None);
+    }
+
+    #[test]
     fn every_command_status_has_its_own_code() {
         // GIVEN every outcome the inner loop and the bridge report
         let codes: HashSet<u32> = CommandStatus::VARIANTS.iter().map(|s| s.code()).collect();
