@@ -160,6 +160,14 @@ mod tests {
     use nalgebra::{Quaternion, UnitQuaternion};
     use proptest::prelude::*;
 
+    /// A controller (whatever law it holds) can be moved to another thread, as a process
+    /// embedding the library may want.
+    #[test]
+    fn controllers_are_send() {
+        fn send<T: Send>() {}
+        send::<InnerController>();
+    }
+
     fn pd_cfg() -> InnerConfig {
         toml::from_str(
             r#"

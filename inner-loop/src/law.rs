@@ -39,7 +39,7 @@ pub struct AttitudeProblem {
 /// An attitude law behind [`crate::InnerController`]: body torque \[N m\] for one problem and
 /// how it was produced (the guard overrides the status on the safe path, and replaces a
 /// non-finite torque by zero).
-pub trait AttitudeLaw: std::fmt::Debug {
+pub trait AttitudeLaw: std::fmt::Debug + Send {
     /// The torque of one step.
     fn torque(&mut self, problem: &AttitudeProblem) -> (Vector3<f64>, InnerStatus);
 }

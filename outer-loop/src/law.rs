@@ -16,7 +16,7 @@ use crate::types::{OuterInput, OuterOutput, VehicleModel};
 /// A position controller behind [`crate::OuterController`], which guards its input (every
 /// value finite, the reference preview non-empty) and fills in the target's yaw-rate
 /// feed-forward.
-pub trait PositionLaw: std::fmt::Debug {
+pub trait PositionLaw: std::fmt::Debug + Send {
     /// Reference samples a step reads: 1 (the current one) unless the law previews.
     fn preview_len(&self) -> usize {
         1
@@ -130,6 +130,14 @@ rig::wire_code!(OuterVariant);
 mod tests {
     use super::*;
     use strum::VariantArray;
+
+    /// A controller (whatever law it holds) can be moved to another thread, as a process
+    /// embedding the library may want.
+    #[test]
+    fn controllers_are_send() {
+        fn send<T: Send>() {}
+        send::<crate::OuterController>();
+    }
 
     #[test]
     fn variant_codes_and_names_round_trip() {
