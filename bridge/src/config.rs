@@ -948,6 +948,27 @@ mod tests {
     use super::*;
 
     #[test]
+    fn mode_and_link_names_are_their_config_spelling() {
+        for (mode, name) in [
+            (BridgeMode::Px4Sim, "px4-sim"),
+            (BridgeMode::Px4Inner, "px4-inner"),
+            (BridgeMode::Offboard, "offboard"),
+        ] {
+            assert_eq!(mode.name(), name);
+            assert_eq!(serde_json::to_string(&mode).unwrap(), format!("\"{name}\""));
+        }
+        for (link, name, id) in [
+            (LinkName::Sim, "sim", 0),
+            (LinkName::Offboard, "offboard", 1),
+            (LinkName::Telemetry, "telemetry", 2),
+        ] {
+            assert_eq!(link.name(), name);
+            assert_eq!(serde_json::to_string(&link).unwrap(), format!("\"{name}\""));
+            assert_eq!(link.link_id(), id);
+        }
+    }
+
+    #[test]
     fn minimal_config_gets_defaults() {
         let c = BridgeConfig::from_toml_str("mode = \"px4-sim\"").unwrap();
         assert_eq!(c.mode, BridgeMode::Px4Sim);

@@ -223,6 +223,19 @@ mod tests {
 
     #[test]
     fn controller_names_are_the_config_spelling() {
+        // and the LQR's options, which `rig experiment` checks by these names
+        #[derive(Deserialize)]
+        struct L {
+            s: Scheduling,
+            r: Relaxation,
+        }
+        for &s in Scheduling::VARIANTS {
+            for &r in Relaxation::VARIANTS {
+                let (sn, rn): (&str, &str) = (s.into(), r.into());
+                let l: L = toml::from_str(&format!("s = \"{sn}\"\nr = \"{rn}\"")).unwrap();
+                assert_eq!((l.s, l.r), (s, r));
+            }
+        }
         for k in ControllerKind::VARIANTS.iter().copied() {
             #[derive(Deserialize)]
             struct W {

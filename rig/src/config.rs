@@ -839,6 +839,14 @@ impl ConfigError {
 mod tests {
     use super::*;
 
+    #[test]
+    fn modes_are_named_as_in_the_config() {
+        for (mode, name) in [(Mode::Lockstep, "lockstep"), (Mode::Realtime, "realtime")] {
+            assert_eq!(mode.name(), name);
+            assert_eq!(serde_json::to_string(&mode).unwrap(), format!("\"{name}\""));
+        }
+    }
+
     type Any = Scenario<toml::Value, toml::Value>;
 
     fn shipped() -> String {

@@ -298,6 +298,21 @@ mod tests {
     use super::*;
 
     #[test]
+    fn miss_kinds_are_named_as_in_misses_csv() {
+        let names = [
+            MissKind::LateStart,
+            MissKind::Overrun,
+            MissKind::LateStartAndOverrun,
+            MissKind::Skipped,
+        ]
+        .map(MissKind::name);
+        assert_eq!(
+            names,
+            ["late-start", "overrun", "late-start+overrun", "skipped"]
+        );
+    }
+
+    #[test]
     fn percentiles_of_a_known_series() {
         let mut h = NsHistogram::new();
         for v in 1..=1000u64 {
