@@ -10,6 +10,11 @@ use e2e::{
     wait_until,
 };
 
+/// The two realtime rigs of this file fly one after the other: started in the same second on
+/// this machine's two cores, one run's outer loop once took 30 s from its realtime setup to its
+/// first READY (cause not found), and its supervisor gave up on it.
+static ONE_RIG_AT_A_TIME: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
 fn policies(duration_s: f64) -> String {
     let sup: toml::Table = r#"
         outer = { restart = "on-failure", max_restarts = 2 }
@@ -48,6 +53,7 @@ fn wait_replaced(run: &std::path::Path, process: &str, old: u32) {
 
 #[test]
 fn a_killed_controller_is_restarted_and_the_flight_goes_on() {
+    let _one = ONE_RIG_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
     let dir = scratch("restart");
     let (mut child, run) = start(&dir, "rs", &policies(8.0));
     wait_until("processes.json", Duration::from_secs(30), || {
@@ -88,6 +94,7 @@ fn a_killed_controller_is_restarted_and_the_flight_goes_on() {
 
 #[test]
 fn a_failure_past_max_restarts_ends_the_run() {
+    let _one = ONE_RIG_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
     let dir = scratch("restart-exhausted");
     let (mut child, run) = start(&dir, "rx", &policies(8.0));
     wait_until("processes.json", Duration::from_secs(30), || {
