@@ -6,8 +6,14 @@ use std::time::Duration;
 
 use e2e::{f, num, run_scenario, s, scenario, scratch, summary};
 
+/// The two realtime rigs of this file fly one after the other: two SCHED_FIFO rigs on this
+/// machine's two cores disturb each other's timing, which the bench's exact cycle counts do not
+/// allow for (its inner loop once counted 499 of 500 cycles beside the other run).
+static ONE_RIG_AT_A_TIME: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
 #[test]
 fn a_short_realtime_run_completes_and_reports_its_duration() {
+    let _one = ONE_RIG_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
     let dir = scratch("realtime");
     let text = scenario(
         "helix-calm.toml",
@@ -34,6 +40,7 @@ fn a_short_realtime_run_completes_and_reports_its_duration() {
 
 #[test]
 fn the_realtime_bench_counts_the_rig_and_a_bare_timer_over_the_same_window() {
+    let _one = ONE_RIG_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
     let dir = scratch("bench-realtime");
     let json = dir.join("bench-realtime.json");
     let r = e2e::rig(
