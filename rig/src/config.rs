@@ -88,7 +88,127 @@ pub struct Scenario<O, I> {
     /// same); absent: no server, the run is still recorded to `run.mcap`.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub live: Option<LiveConfig>,
+    /// Where the processes run (`[hosts]`); absent: every process on the supervisor's host.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub hosts: Option<HostsConfig>,
 }
+
+/// `[hosts]`: processes placed on other computers, reached over iceoryx2's link with a Zenoh
+/// carrier. A process not named under a `[[hosts.remote]]` runs on the supervisor's host.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct HostsConfig {
+    /// How long a named host's `rig node` has to answer before the run is refused \[ms\].
+    pub answer_timeout_ms: u64,
+    /// Silence after which the link to a host counts as lost (the Zenoh lease) \[ms\].
+    pub lease_ms: u64,
+    /// How often each end of the link looks for new local samples to send across \[µs\]
+    /// (samples from the far side wake it at once). Each look costs CPU on the supervisor's and
+    /// the node's core; a sample waits half of it on average.
+    pub link_poll_us: u64,
+    /// The remote hosts (one per run for now).
+    pub remote: Vec<RemoteHost>,
+}
+
+/// One `[[hosts.remote]]`: a computer running `rig node`, and the processes it runs.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RemoteHost {
+    /// The host's name, as its `rig node --name` says it.
+    pub name: String,
+    /// Zenoh endpoint its `rig node` listens on, `tcp/<address>:<port>`.
+    pub address: String,
+    /// The processes it runs: `plant`, `inner-loop`, `outer-loop`.
+    pub processes: Vec<ProcessKind>,
+}
+
+impl HostsConfig {
+    /// The remote host `kind` runs on, if any.
+    pub fn host_of(&self, kind: ProcessKind) -> Option<&RemoteHost> {
+        self.remote.iter().find(|h| h.processes.contains(&kind))
+    }
+
+    /// Checks the section (see the field docs).
+    pub fn validate(&self) -> std::result::Result<(), ConfigError> {
+        if !(100..=60_000).contains(&self.answer_timeout_ms) {
+            return Err(bad(
+                "hosts.answer_timeout_ms",
+                self.answer_timeout_ms,
+                "[100, 60000] ms",
+            ));
+        }
+        if !(100..=60_000).contains(&self.lease_ms) {
+            return Err(bad("hosts.lease_ms", self.lease_ms, "[100, 60000] ms"));
+        }
+        if !(50..=100_000).contains(&self.link_poll_us) {
+            return Err(bad(
+                "hosts.link_poll_us",
+                self.link_poll_us,
+                "[50, 100000] µs",
+            ));
+        }
+        if self.remote.len() != 1 {
+            return Err(bad(
+                "hosts.remote",
+                format!("{} hosts", self.remote.len()),
+                "exactly one remote host (a run across three or more computers is not supported yet)",
+            ));
+        }
+        for h in &self.remote {
+            let name_ok = !h.name.is_empty()
+                && h.name.len() <= 64
+                && h.name
+                    .chars()
+                    .all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_');
+            if !name_ok {
+                return Err(bad(
+                    "hosts.remote.name",
+                    format!("\"{}\"", h.name),
+                    "1 to 64 letters, digits, `-` or `_`",
+                ));
+            }
+            let addr_ok = h
+                .address
+                .strip_prefix("tcp/")
+                .and_then(|a| a.rsplit_once(':'))
+                .is_some_and(|(host, port)| !host.is_empty() && port.parse::<u16>().is_ok());
+            if !addr_ok {
+                return Err(bad(
+                    "hosts.remote.address",
+                    format!("\"{}\"", h.address),
+                    "a Zenoh TCP endpoint `tcp/<address>:<port>`",
+                ));
+            }
+            let mut seen = Vec::new();
+            for &k in &h.processes {
+                if k == ProcessKind::Bridge || seen.contains(&k) {
+                    return Err(bad(
+                        "hosts.remote.processes",
+                        format!(
+                            "{:?}",
+                            h.processes.iter().map(|k| k.name()).collect::<Vec<_>>()
+                        ),
+                        "distinct names of plant, inner-loop, outer-loop",
+                    ));
+                }
+                seen.push(k);
+            }
+            if seen.is_empty() {
+                return Err(bad(
+                    "hosts.remote.processes",
+                    "[]",
+                    "at least one of plant, inner-loop, outer-loop",
+                ));
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Why a lockstep run is refused across hosts (the error's "allowed" part).
+pub const LOCKSTEP_ACROSS_HOSTS: &str = "\"realtime\" with [hosts]: the link between hosts carries the \
+     samples but not the publishers' backpressure (its carrier drops when its inbox is full), \
+     and a lockstep run must lose none";
 
 /// `[live]`: the Foxglove WebSocket server of a run.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
@@ -505,6 +625,19 @@ impl<O, I> Scenario<O, I> {
     pub fn validate(&self) -> std::result::Result<(), ConfigError> {
         if let Some(live) = &self.live {
             live.socket_addr()?;
+        }
+        if let Some(hosts) = &self.hosts {
+            hosts.validate()?;
+            if self.bridge.is_some() {
+                return Err(bad(
+                    "hosts",
+                    "a [hosts] section",
+                    "no [hosts] with a [bridge] (the bridge reaches other computers over MAVLink)",
+                ));
+            }
+            if self.run.mode == Mode::Lockstep {
+                return Err(bad("run.mode", "\"lockstep\"", LOCKSTEP_ACROSS_HOSTS));
+            }
         }
         let r = &self.run;
         if !(r.duration_s.is_finite() && r.duration_s > 0.0 && r.duration_s <= 3600.0) {

@@ -7,10 +7,23 @@
 //! process would starve its neighbour. Lockstep processes block on iceoryx2 events instead
 //! (see [`crate::ipc`]).
 
+use std::sync::atomic::{AtomicI64, Ordering};
+
 use crate::error::{Result, RigError};
 
-/// Now on CLOCK_MONOTONIC \[ns\], the clock every stamp uses.
-pub fn now_ns() -> u64 {
+/// This host's CLOCK_MONOTONIC minus the supervisor's \[ns\]: 0 on the supervisor's host; on a
+/// remote host (`[hosts]`) what the supervisor measured when the run was set up. Process-wide
+/// because the run's clock is: every stamp and deadline of every process is on the
+/// supervisor's clock, and this is the one place that maps it to this host's.
+static CLOCK_OFFSET_NS: AtomicI64 = AtomicI64::new(0);
+
+/// Puts this process on the supervisor's clock (`offset_ns`: this host's CLOCK_MONOTONIC minus
+/// the supervisor's). Call once, before the first stamp.
+pub fn set_clock_offset_ns(offset_ns: i64) {
+    CLOCK_OFFSET_NS.store(offset_ns, Ordering::Relaxed);
+}
+
+fn raw_monotonic_ns() -> u64 {
     let mut ts = libc::timespec {
         tv_sec: 0,
         tv_nsec: 0,
@@ -18,6 +31,17 @@ pub fn now_ns() -> u64 {
     // SAFETY: `ts` is a valid, writable timespec; CLOCK_MONOTONIC always exists on Linux.
     unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts) };
     (ts.tv_sec as u64) * 1_000_000_000 + ts.tv_nsec as u64
+}
+
+/// This host's own CLOCK_MONOTONIC \[ns\], whatever the run's clock (for measuring the offset).
+pub fn host_monotonic_ns() -> u64 {
+    raw_monotonic_ns()
+}
+
+/// Now on the run's clock \[ns\]: CLOCK_MONOTONIC of the supervisor's host, the clock every
+/// stamp uses.
+pub fn now_ns() -> u64 {
+    raw_monotonic_ns().wrapping_sub(CLOCK_OFFSET_NS.load(Ordering::Relaxed) as u64)
 }
 
 /// Busy-waits `ns` on CLOCK_MONOTONIC: an injected overrun (`rig::config::Fault::Overrun`)
@@ -29,8 +53,9 @@ pub fn spin_for_ns(ns: u64) {
     }
 }
 
-/// Sleeps until the absolute CLOCK_MONOTONIC time `deadline_ns` (returns at once if it passed).
+/// Sleeps until `deadline_ns` on the run's clock (returns at once if it passed).
 pub fn sleep_until_ns(deadline_ns: u64) {
+    let deadline_ns = deadline_ns.wrapping_add(CLOCK_OFFSET_NS.load(Ordering::Relaxed) as u64);
     let ts = libc::timespec {
         tv_sec: (deadline_ns / 1_000_000_000) as libc::time_t,
         tv_nsec: (deadline_ns % 1_000_000_000) as libc::c_long,

@@ -31,6 +31,10 @@ pub struct ProcessArgs {
     /// Timing mode.
     #[arg(long, value_parser = parse_mode)]
     pub mode: Mode,
+    /// This host's CLOCK_MONOTONIC minus the supervisor's \[ns\] (a process on a remote host;
+    /// see [`crate::exec::set_clock_offset_ns`]).
+    #[arg(long, default_value_t = 0, allow_hyphen_values = true)]
+    pub clock_offset_ns: i64,
 }
 
 /// Parses `lockstep` / `realtime`.
@@ -94,6 +98,7 @@ pub const REPORT_INTERVAL_NS: u64 = 500_000_000;
 impl Process {
     /// Creates the node and opens the control and status services.
     pub fn connect(kind: ProcessKind, args: ProcessArgs) -> Result<Self> {
+        crate::exec::set_clock_offset_ns(args.clock_offset_ns);
         let node = crate::ipc::node(&args.iox_prefix, kind.name())?;
         let control = Inbox::open(&node, names::CONTROL, None, 16)?;
         let status = Outbox::open(&node, names::STATUS, None, false)?;

@@ -7,6 +7,7 @@ mod feasibility;
 mod flight_record;
 #[cfg(test)]
 mod fuzz;
+mod hosts;
 mod latency;
 mod lockstep_bench;
 mod params;
@@ -78,6 +79,26 @@ enum Cmd {
     Report {
         /// The run directory.
         run_dir: PathBuf,
+    },
+    /// Serve runs on this host for a supervisor elsewhere (`[[hosts.remote]]` of a scenario):
+    /// listens on a Zenoh endpoint, starts the processes the supervisor places here, and
+    /// follows it across the link.
+    Node {
+        /// This host's name, as the scenario's `[[hosts.remote]] name` gives it.
+        #[arg(long)]
+        name: String,
+        /// Zenoh endpoint to listen on, e.g. `tcp/0.0.0.0:7447`.
+        #[arg(long)]
+        listen: String,
+        /// Where the runs' files are kept.
+        #[arg(long, default_value = "runs-node")]
+        dir: PathBuf,
+        /// Silence after which the supervisor counts as lost \[ms\] (the Zenoh lease).
+        #[arg(long, default_value_t = 1000)]
+        lease_ms: u64,
+        /// Answer with this version string instead of ours (tests the supervisor's refusal).
+        #[arg(long, hide = true)]
+        claim_version: Option<String>,
     },
     /// Check a scenario file without running it.
     Check {
@@ -269,6 +290,20 @@ fn main() -> ExitCode {
             print!("{text}");
             true
         }),
+        Cmd::Node {
+            name,
+            listen,
+            dir,
+            lease_ms,
+            claim_version,
+        } => hosts::node::serve(&hosts::node::NodeOptions {
+            name,
+            listen,
+            dir,
+            lease_ms,
+            claim_version,
+        })
+        .map(|()| true),
         Cmd::Check { scenario } => run::load_scenario(Some(&scenario)).map(|(s, _, _)| {
             let (lines, warnings) = feasibility::demand(&s).report();
             for l in &lines {

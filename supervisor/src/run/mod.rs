@@ -10,11 +10,12 @@
 
 mod record;
 mod restart;
-mod spawn;
+pub(crate) mod spawn;
 mod summarize;
 mod watch;
 
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 use std::time::Instant;
 
 use anyhow::{Context, Result, anyhow, bail};
@@ -27,10 +28,14 @@ use rig::ipc::{Outbox, create_services, names, node, unique_prefix};
 use rig::msg::{ProcessKind, RunControl};
 
 use crate::flight_record::{FlightRecord, Setup};
+use crate::hosts::remote::Remote;
 use record::Recording;
 use spawn::{KeepAwake, Spawner};
 use summarize::Ending;
 use watch::{Ctx, RunState};
+
+/// How long the supervisor waits for a remote host's files after its processes exited.
+const REMOTE_FILES_TIMEOUT: std::time::Duration = std::time::Duration::from_secs(10);
 
 /// The scenario type with every section typed.
 pub type FullScenario = Scenario<OuterConfig, InnerConfig>;
@@ -175,6 +180,12 @@ pub fn run(opts: &RunOptions) -> Result<(PathBuf, bool)> {
             b.name()
         );
     }
+    if scenario.hosts.is_some() && mode == Mode::Lockstep {
+        bail!(
+            "--mode lockstep: allowed with [hosts] is {}",
+            rig::config::LOCKSTEP_ACROSS_HOSTS
+        );
+    }
     let run_dir = match &opts.out {
         Some(d) => d.clone(),
         None => PathBuf::from("runs").join(format!(
@@ -186,6 +197,15 @@ pub fn run(opts: &RunOptions) -> Result<(PathBuf, bool)> {
                 .map_or(0, |d| d.as_secs())
         )),
     };
+    // A remote host that does not answer, or runs another version, is refused here, before
+    // anything of the run exists.
+    let run_name = run_dir
+        .file_name()
+        .map_or_else(|| "run".to_owned(), |n| n.to_string_lossy().into_owned());
+    let mut remote = match &scenario.hosts {
+        Some(h) => Some(Remote::connect(h, &run_name)?),
+        None => None,
+    };
     std::fs::create_dir_all(run_dir.join("logs"))
         .with_context(|| format!("creating {}", run_dir.display()))?;
     let config_path = run_dir.join("config.toml");
@@ -195,7 +215,7 @@ pub fn run(opts: &RunOptions) -> Result<(PathBuf, bool)> {
         mode.name()
     );
     resolved.push_str(&text);
-    std::fs::write(&config_path, resolved)
+    std::fs::write(&config_path, &resolved)
         .with_context(|| format!("writing {}", config_path.display()))?;
 
     // Pinned before the live server starts, so that its threads stay on this core too.
@@ -226,6 +246,13 @@ pub fn run(opts: &RunOptions) -> Result<(PathBuf, bool)> {
     let _services = create_services(&node, mode)?;
     let mut rec = Recording::open(&node, &run_dir, scenario.reference.clone(), flight)?;
     let control = Outbox::<RunControl>::open(&node, names::CONTROL, None, false)?;
+    if let (Some(r), Some(h)) = (&mut remote, &scenario.hosts) {
+        // The link carries the plant's states: it runs at the plant's priority.
+        let fifo =
+            rig::exec::rate_monotonic_priority(scenario.realtime.fifo_priority, ProcessKind::Plant);
+        r.start(&prefix, &resolved, mode, h, Some(fifo))?;
+    }
+    let remote = remote.map(Arc::new);
     watch::install_sigint();
 
     let ctx = Ctx {
@@ -238,13 +265,15 @@ pub fn run(opts: &RunOptions) -> Result<(PathBuf, bool)> {
             run_dir: run_dir.clone(),
             prefix: prefix.clone(),
             mode,
+            clock_offset_ns: 0,
         },
         node: &node,
         control: &control,
+        remote: remote.as_ref(),
         quiet: opts.quiet,
     };
     let wall = Instant::now();
-    let (procs, failure) = ctx.spawner.start_all(ctx.kinds);
+    let (procs, failure) = ctx.spawner.start_all(ctx.kinds, remote.as_ref());
     let mut st = RunState {
         procs,
         failure,
@@ -285,6 +314,11 @@ pub fn run(opts: &RunOptions) -> Result<(PathBuf, bool)> {
 
     drop(awake);
     spawn::stop_and_reap(&control, &mut rec, &mut st.procs, &mut st.notes)?;
+    if let Some(r) = &remote {
+        st.notes
+            .extend(r.collect_files(&run_dir, REMOTE_FILES_TIMEOUT));
+        st.notes.push(r.describe());
+    }
     let bad_exit = st.procs.iter().find_map(|p| {
         let code = p.exit.filter(|c| !c.success())?;
         let who = p.kind.name();

@@ -10,7 +10,7 @@ use rig::config::{Mode, Restart};
 use rig::msg::phase;
 
 use super::record::Recording;
-use super::spawn::{Proc, tail};
+use super::spawn::{Handle, Proc, tail};
 use super::watch::{Ctx, RunState, send_start};
 use crate::summary::RestartRecord;
 
@@ -34,7 +34,7 @@ fn why_failed(p: &mut Proc) -> Result<Option<String>> {
                 } else {
                     "before finishing"
                 },
-                tail(&p.log, 8)
+                last_lines(p, 8)
             )));
         }
     }
@@ -42,10 +42,21 @@ fn why_failed(p: &mut Proc) -> Result<Option<String>> {
         return Ok(Some(format!(
             "{} reported a failure; last log lines:\n{}",
             p.kind.name(),
-            tail(&p.log, 4)
+            last_lines(p, 4)
         )));
     }
     Ok(None)
+}
+
+/// The last `n` lines of `p`'s log (a remote process's: as its host reported them).
+fn last_lines(p: &Proc, n: usize) -> String {
+    match p.child.remote() {
+        Some(host) => host
+            .exit_of(p.kind)
+            .map(|(_, t)| t)
+            .unwrap_or_else(|| format!("(the log is on host `{}`)", host.host.name)),
+        None => tail(&p.log, n),
+    }
 }
 
 /// Checks every child; restarts a failed one if its policy allows, else fails the run. Returns
@@ -63,6 +74,7 @@ pub(super) fn check_children(ctx: &Ctx, st: &mut RunState, rec: &Recording) -> R
         let p = &mut st.procs[i];
         let policy = ctx.scenario.supervision.policy(p.kind);
         let may_restart = ctx.mode == Mode::Realtime
+            && p.child.remote().is_none()
             && started
             && !got_end
             && policy.restart == Restart::OnFailure
@@ -101,7 +113,7 @@ pub(super) fn check_children(ctx: &Ctx, st: &mut RunState, rec: &Recording) -> R
                     new_pid: child.id(),
                     ready_after_ms: None,
                 });
-                p.child = child;
+                p.child = Handle::Local(child);
                 p.exit = None;
                 p.awaiting_start = Some(Instant::now());
                 restarted = true;

@@ -19,6 +19,7 @@ use rig::ipc::Outbox;
 use rig::msg::{ProcessKind, ProcessStatus, RunControl, command};
 
 use super::record::Recording;
+use crate::hosts::remote::Remote;
 use crate::summary::RestartRecord;
 
 /// The processes a run starts: the three of the rig, or those of the bridge's mode.
@@ -29,11 +30,84 @@ pub(super) fn kinds(bridge: Option<BridgeMode>) -> &'static [ProcessKind] {
     }
 }
 
-/// A started child process and what the supervisor knows of it.
+/// A process of the run: a child of the supervisor, or a process a remote host started.
+#[derive(Debug)]
+pub(crate) enum Handle {
+    /// A child of this supervisor.
+    Local(Child),
+    /// Started by the run's remote host; its exit comes as the host's report.
+    Remote {
+        /// Its process id on that host.
+        pid: u32,
+        /// Which process it is.
+        kind: ProcessKind,
+        /// The host.
+        host: Arc<Remote>,
+    },
+}
+
+impl Handle {
+    /// Its process id (on its host).
+    pub fn id(&self) -> u32 {
+        match self {
+            Self::Local(c) => c.id(),
+            Self::Remote { pid, .. } => *pid,
+        }
+    }
+
+    /// Its exit, if it has exited (a remote one: if its host reported it).
+    pub fn try_wait(&mut self) -> std::io::Result<Option<ExitStatus>> {
+        match self {
+            Self::Local(c) => c.try_wait(),
+            Self::Remote { kind, host, .. } => Ok(host.exit_of(*kind).map(|(s, _)| s)),
+        }
+    }
+
+    /// Kills it (a remote one: asks its host to).
+    pub fn kill(&mut self) -> std::io::Result<()> {
+        match self {
+            Self::Local(c) => c.kill(),
+            Self::Remote { kind, host, .. } => {
+                host.kill(*kind);
+                Ok(())
+            }
+        }
+    }
+
+    /// Waits for its exit (a remote one: up to [`STOP_GRACE`], while its host is reachable).
+    pub fn wait(&mut self) -> std::io::Result<ExitStatus> {
+        match self {
+            Self::Local(c) => c.wait(),
+            Self::Remote { kind, host, .. } => {
+                let deadline = Instant::now() + STOP_GRACE;
+                while Instant::now() < deadline && !host.lost() {
+                    if let Some((s, _)) = host.exit_of(*kind) {
+                        return Ok(s);
+                    }
+                    std::thread::sleep(Duration::from_millis(5));
+                }
+                Err(std::io::Error::other(format!(
+                    "no exit reported by host `{}`",
+                    host.host.name
+                )))
+            }
+        }
+    }
+
+    /// The remote host it runs on, if any.
+    pub fn remote(&self) -> Option<&Remote> {
+        match self {
+            Self::Local(_) => None,
+            Self::Remote { host, .. } => Some(host),
+        }
+    }
+}
+
+/// A started process and what the supervisor knows of it.
 #[derive(Debug)]
 pub(super) struct Proc {
     pub kind: ProcessKind,
-    pub child: Child,
+    pub child: Handle,
     pub log: PathBuf,
     pub exit: Option<ExitStatus>,
     pub status: Option<ProcessStatus>,
@@ -59,11 +133,13 @@ impl Proc {
 
 /// Starts the processes of one run, all with the same arguments.
 #[derive(Debug)]
-pub(super) struct Spawner {
+pub(crate) struct Spawner {
     pub config_path: PathBuf,
     pub run_dir: PathBuf,
     pub prefix: String,
     pub mode: Mode,
+    /// This host's CLOCK_MONOTONIC minus the supervisor's \[ns\] (0 on the supervisor's).
+    pub clock_offset_ns: i64,
 }
 
 impl Spawner {
@@ -92,6 +168,8 @@ impl Spawner {
             .arg(&self.prefix)
             .arg("--mode")
             .arg(self.mode.name())
+            .arg("--clock-offset-ns")
+            .arg(self.clock_offset_ns.to_string())
             .stdin(Stdio::null())
             .stdout(file.try_clone()?)
             .stderr(file)
@@ -101,12 +179,40 @@ impl Spawner {
         Ok((child, log))
     }
 
-    /// Starts every process of `kinds` in order. The first that cannot be started ends the
-    /// list; its name and the error are returned with the ones started.
-    pub fn start_all(&self, kinds: &[ProcessKind]) -> (Vec<Proc>, Option<(String, String)>) {
+    /// Starts every process of `kinds` in order; the ones `remote` runs were started by its
+    /// host (see [`Remote::start`]). The first that
+    /// cannot be started ends the list; its name and the error are returned with the ones
+    /// started.
+    pub(super) fn start_all(
+        &self,
+        kinds: &[ProcessKind],
+        remote: Option<&Arc<Remote>>,
+    ) -> (Vec<Proc>, Option<(String, String)>) {
         let mut procs = Vec::new();
         for &kind in kinds {
-            match self.spawn(kind, None) {
+            let log = self
+                .run_dir
+                .join("logs")
+                .join(format!("{}.log", kind.name()));
+            let started = match remote.and_then(|h| {
+                h.pids
+                    .iter()
+                    .find(|(k, _)| *k == kind)
+                    .map(|(_, pid)| (h, *pid))
+            }) {
+                Some((host, pid)) => Ok((
+                    Handle::Remote {
+                        pid,
+                        kind,
+                        host: host.clone(),
+                    },
+                    log,
+                )),
+                None => self
+                    .spawn(kind, None)
+                    .map(|(c, log)| (Handle::Local(c), log)),
+            };
+            match started {
                 Ok((child, log)) => procs.push(Proc {
                     kind,
                     child,
@@ -142,7 +248,7 @@ fn sibling_binary(name: &str) -> Result<PathBuf> {
 }
 
 /// The last `lines` lines of a log.
-pub(super) fn tail(path: &Path, lines: usize) -> String {
+pub(crate) fn tail(path: &Path, lines: usize) -> String {
     let text = std::fs::read_to_string(path).unwrap_or_default();
     let all: Vec<&str> = text.lines().collect();
     all[all.len().saturating_sub(lines)..].join("\n")
@@ -186,11 +292,13 @@ pub(super) fn stop_and_reap(
                 p.exit = p.child.try_wait()?;
             }
         }
-        if procs.iter().all(|p| p.exit.is_some()) {
+        if procs.iter().all(|p| p.exit.is_some() || gone(p)) {
+            note_gone(procs, notes);
             return Ok(());
         }
         if Instant::now() > deadline {
-            for p in procs.iter_mut().filter(|p| p.exit.is_none()) {
+            note_gone(procs, notes);
+            for p in procs.iter_mut().filter(|p| p.exit.is_none() && !gone(p)) {
                 let _ = p.child.kill();
                 p.exit = p.child.wait().ok();
                 notes.push(format!(
@@ -201,6 +309,24 @@ pub(super) fn stop_and_reap(
             return Ok(());
         }
         sleep_until_ns(now_ns() + 1_000_000);
+    }
+}
+
+/// A remote process whose host was lost: its end cannot be known here.
+fn gone(p: &Proc) -> bool {
+    p.child.remote().is_some_and(Remote::lost)
+}
+
+fn note_gone(procs: &[Proc], notes: &mut Vec<String>) {
+    for p in procs.iter().filter(|p| p.exit.is_none() && gone(p)) {
+        let note = format!(
+            "{} ran on host `{}`, which was lost: its end is not known here (its host stops it)",
+            p.kind.name(),
+            p.child.remote().map_or("?", |r| r.host.name.as_str())
+        );
+        if !notes.contains(&note) {
+            notes.push(note);
+        }
     }
 }
 

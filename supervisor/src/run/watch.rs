@@ -47,6 +47,8 @@ pub(super) struct Ctx<'a> {
     pub spawner: Spawner,
     pub node: &'a Node<ipc::Service>,
     pub control: &'a Outbox<RunControl>,
+    /// The run's remote host, if it has one.
+    pub remote: Option<&'a std::sync::Arc<crate::hosts::remote::Remote>>,
     /// No progress line.
     pub quiet: bool,
 }
@@ -116,6 +118,27 @@ pub(super) fn watch(ctx: &Ctx, st: &mut RunState, rec: &mut Recording) -> Result
             st.fail(("supervisor".into(), "interrupted (SIGINT)".into()));
         }
         rec.drain(&mut st.procs)?;
+        if let Some(r) = ctx.remote
+            && r.lost()
+        {
+            let names = r
+                .host
+                .processes
+                .iter()
+                .map(|k| k.name())
+                .collect::<Vec<_>>()
+                .join(", ");
+            st.fail((
+                names,
+                format!(
+                    "host `{}` ({}) lost at t = {:.3} s: the link was silent for the lease ({} ms; cut, or the host is gone)",
+                    r.host.name,
+                    r.host.address,
+                    rec.sim_s(),
+                    ctx.scenario.hosts.as_ref().map_or(0, |h| h.lease_ms)
+                ),
+            ));
+        }
         if super::restart::check_children(ctx, st, rec)? {
             write_pids(&ctx.run_dir, &st.procs)?;
         }
