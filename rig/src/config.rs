@@ -994,6 +994,80 @@ mod tests {
         Ok(s)
     }
 
+    fn hosts(mode: &str, poll_us: u64, remotes: &str) -> std::result::Result<Any, String> {
+        let text = shipped().replace("mode = \"lockstep\"", &format!("mode = \"{mode}\""));
+        let text = format!(
+            "{text}\n[hosts]\nanswer_timeout_ms = 5000\nlease_ms = 1000\nlink_poll_us = {poll_us}\n{remotes}"
+        );
+        let s: Any = parse(&text, Path::new("t.toml")).map_err(|e| e.to_string())?;
+        s.validate().map_err(|e| e.key)?;
+        Ok(s)
+    }
+
+    fn remote(name: &str, address: &str, processes: &str) -> String {
+        format!(
+            "[[hosts.remote]]\nname = \"{name}\"\naddress = \"{address}\"\nprocesses = {processes}\n"
+        )
+    }
+
+    #[test]
+    fn hosts_place_processes_and_bad_sections_name_their_key() {
+        let loops = r#"["inner-loop", "outer-loop"]"#;
+        let ok = hosts(
+            "realtime",
+            200,
+            &remote("flight", "tcp/10.0.0.2:7447", loops),
+        )
+        .unwrap();
+        let h = ok.hosts.unwrap();
+        assert_eq!(
+            h.host_of(ProcessKind::Inner).map(|h| h.name.as_str()),
+            Some("flight")
+        );
+        assert_eq!(h.host_of(ProcessKind::Plant), None);
+        let err = |mode, poll, remotes: String| hosts(mode, poll, &remotes).err();
+        let flight = |addr: &str, procs: &str| remote("flight", addr, procs);
+        assert_eq!(
+            err("lockstep", 200, flight("tcp/10.0.0.2:7447", loops)).as_deref(),
+            Some("run.mode")
+        );
+        assert_eq!(
+            err("realtime", 10, flight("tcp/10.0.0.2:7447", loops)).as_deref(),
+            Some("hosts.link_poll_us")
+        );
+        for addr in [
+            "10.0.0.2:7447",
+            "tcp/10.0.0.2",
+            "tcp/:7447",
+            "udp/10.0.0.2:7447",
+        ] {
+            assert_eq!(
+                err("realtime", 200, flight(addr, loops)).as_deref(),
+                Some("hosts.remote.address"),
+                "{addr}"
+            );
+        }
+        for procs in [r#"["inner-loop", "inner-loop"]"#, r#"["bridge"]"#, "[]"] {
+            assert_eq!(
+                err("realtime", 200, flight("tcp/10.0.0.2:7447", procs)).as_deref(),
+                Some("hosts.remote.processes"),
+                "{procs}"
+            );
+        }
+        assert_eq!(
+            err("realtime", 200, remote("a b", "tcp/10.0.0.2:7447", loops)).as_deref(),
+            Some("hosts.remote.name")
+        );
+        let two = flight("tcp/10.0.0.2:7447", loops)
+            + &remote("ground", "tcp/10.0.0.3:7447", r#"["plant"]"#);
+        assert_eq!(err("realtime", 200, two).as_deref(), Some("hosts.remote"));
+        assert!(
+            hosts("realtime", 200, "remote = []\n")
+                .err()
+                .is_some_and(|k| k == "hosts.remote")
+        );
+    }
+
     #[test]
     fn injections_parse_and_are_looked_up_per_process_and_cycle() {
         let s = with(

@@ -59,6 +59,9 @@ pub struct Summary {
     /// The autopilot behind the bridge (px4-sim, px4-inner): its simulator link over the run.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub autopilot: Option<AutopilotLink>,
+    /// The remote host of a run across hosts (`[hosts]`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub hosts: Option<HostLink>,
     /// Remarks of the supervisor (cleanup, pinning, files it could not read).
     pub notes: Vec<String>,
     /// Why the run failed; `null` if it did not.
@@ -434,6 +437,27 @@ pub struct RecorderSummary {
     /// The live Foxglove server's clients, if one ran.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub live: Option<crate::flight_record::LiveStats>,
+}
+
+/// `hosts`: the remote host of the run and its link, as the supervisor saw them.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct HostLink {
+    /// Its name.
+    pub name: String,
+    /// Its Zenoh endpoint.
+    pub address: String,
+    /// The processes it ran.
+    pub processes: Vec<String>,
+    /// Its CLOCK_MONOTONIC minus the supervisor's \[ns\] (0: the same clock).
+    pub clock_offset_ns: i64,
+    /// The shortest handshake round trip \[µs\].
+    pub handshake_rtt_us: f64,
+    /// The host was lost during the run.
+    pub lost: bool,
+    /// Wake-ups of the supervisor's end of the link.
+    pub link_wakeups: u64,
+    /// Failed `discover` / `propagate` calls there.
+    pub link_errors: u64,
 }
 
 /// `autopilot`: the simulator link to the autopilot (PX4) as the bridge counted it.

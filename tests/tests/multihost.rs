@@ -89,17 +89,21 @@ impl Namespaces {
         }
     }
 
-    /// `cmd` run inside namespace `ns` (with a private `/dev/shm` and `/tmp/iceoryx2` if
-    /// `private_shm`).
-    fn command(&self, ns: &str, private_shm: bool, program: &Path, args: &[&str]) -> Command {
+    /// `cmd` run inside namespace `ns`; a `remote` host's gets a private `/dev/shm` and
+    /// `/tmp/iceoryx2`, and a CLOCK_MONOTONIC 1000 s ahead (a time namespace: a computer that
+    /// booted earlier), so that the run must map the clocks.
+    fn command(&self, ns: &str, remote: bool, program: &Path, args: &[&str]) -> Command {
         let mut c = Command::new("ip");
         c.args(["netns", "exec", ns]);
-        if private_shm {
+        if remote {
             c.args([
                 "unshare",
                 "--mount",
                 "--propagation",
                 "private",
+                "--time",
+                "--monotonic",
+                "1000",
                 "sh",
                 "-c",
                 "mount -t tmpfs tmpfs /dev/shm && mkdir -p /tmp/iceoryx2 && \
@@ -279,8 +283,13 @@ fn multihost_calm_helix_across_namespaces_tracks_within_twice_the_local_run() {
             .unwrap();
     assert!(histograms["outer-loop"].is_object(), "{histograms}");
     assert!(histograms["inner-loop"].is_object(), "{histograms}");
-    let notes = remote["notes"].to_string();
-    assert!(notes.contains("host `flight`"), "{notes}");
+    // The node's clock is 1000 s ahead; the handshake measured it.
+    let offset_s = num(&remote, "/hosts/clock_offset_ns") * 1e-9;
+    assert!(
+        (offset_s - 1000.0).abs() < 1e-3,
+        "clock offset {offset_s} s"
+    );
+    assert_eq!(remote["hosts"]["lost"], false);
     drop(node);
     drop(ns);
     clean(&dir);

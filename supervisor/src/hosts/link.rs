@@ -2,9 +2,9 @@
 //! `Link` with a Zenoh carrier (`iceoryx2-link-tunnel`) on the run's prefix, relaying every
 //! `quadrig/` publish-subscribe and event service to the other end.
 //!
-//! The thread wakes when the far side sends (the carrier is reactive) and every
-//! `hosts.link_poll_us` to send what local publishers wrote (a local publisher does not wake
-//! it). Discovery of new services (about 0.7 ms a call here) runs every
+//! The thread wakes every `hosts.link_poll_us` on an absolute grid and moves what arrived
+//! from either side (a local publisher does not wake it, and the carrier's reactive wake-up
+//! comes through a wait set that rounds to milliseconds). Discovery of new services (about 0.7 ms a call here) runs every
 //! [`DISCOVERY_INTERVAL`] only, not on every wake: the run's services exist before the link
 //! starts, and a discovery on every wake tripled the hop's median across namespaces.
 
@@ -21,6 +21,15 @@ use iceoryx2_link_tunnel::Tunnel;
 
 /// How often the link looks for services that appeared or vanished.
 pub const DISCOVERY_INTERVAL: Duration = Duration::from_millis(250);
+
+/// The link thread's SCHED_FIFO priority in a realtime run whose processes run at
+/// `fifo_priority` and above (see [`rig::exec::rate_monotonic_priority`]): one below the
+/// lowest of them, so that it never delays a cycle's start (at the plant's priority, beside the
+/// plant on the supervisor's core, it tripled the plant's late starts), yet ahead of every
+/// ordinary thread. `None` when the rig itself runs without realtime priorities.
+pub fn priority(fifo_priority: i32) -> Option<i32> {
+    (fifo_priority > 0).then(|| (fifo_priority - 1).max(1))
+}
 
 /// What the link thread counted.
 #[derive(Debug, Default)]
@@ -61,8 +70,11 @@ impl LinkEnd {
                 .name("link".into())
                 .spawn(move || {
                     if let Some(p) = fifo_priority {
+                        // Said only when refused (the supervisor's stderr is the user's).
                         for note in rig::exec::setup_realtime(p).notes {
-                            eprintln!("link: realtime setup: {note}");
+                            if !note.ends_with(": ok") {
+                                eprintln!("link: realtime setup: {note}");
+                            }
                         }
                     }
                     run(
@@ -137,12 +149,9 @@ fn run(
         let listener = link
             .listener()
             .map_err(|e| anyhow!("the link's listener: {e:?}"))?;
-        let waitset = WaitSetBuilder::new()
-            .create::<ipc::Service>()
-            .map_err(|e| anyhow!("the link's wait set: {e:?}"))?;
-        Ok((link, listener, waitset))
+        Ok((link, listener))
     };
-    let (mut link, listener, waitset) = match setup() {
+    let (mut link, listener) = match setup() {
         Ok(x) => x,
         Err(e) => {
             let why = format!("{e:#}");
@@ -160,31 +169,29 @@ fn run(
         note("discover", &e);
     }
     let _ = ready.send(Ok(()));
-    let _far = waitset
-        .attach_notification(&listener)
-        .map_err(|e| anyhow!("attaching the link's listener: {e:?}"))?;
-    let _tick = waitset
-        .attach_interval(poll)
-        .map_err(|e| anyhow!("attaching the link's poll: {e:?}"))?;
+    // An absolute grid, as the rig's own timers: iceoryx2's wait set rounds its timeouts up
+    // to whole milliseconds (epoll), which made a 200 µs poll a 1 ms one.
+    let period_ns = poll.as_nanos() as u64;
+    let mut next = rig::exec::now_ns();
     let mut discovered = Instant::now();
-    waitset
-        .wait_and_process(|_| {
-            if stop.load(Ordering::Relaxed) {
-                return CallbackProgression::Stop;
+    while !stop.load(Ordering::Relaxed) {
+        let _ = listener.try_wait(|_| {});
+        counters.wakes.fetch_add(1, Ordering::Relaxed);
+        if discovered.elapsed() >= DISCOVERY_INTERVAL {
+            discovered = Instant::now();
+            if let Err(e) = link.discover() {
+                note("discover", &e);
             }
-            let _ = listener.try_wait(|_| {});
-            counters.wakes.fetch_add(1, Ordering::Relaxed);
-            if discovered.elapsed() >= DISCOVERY_INTERVAL {
-                discovered = Instant::now();
-                if let Err(e) = link.discover() {
-                    note("discover", &e);
-                }
-            }
-            if let Err(e) = link.propagate() {
-                note("propagate", &e);
-            }
-            CallbackProgression::Continue
-        })
-        .map_err(|e| anyhow!("the link's wait set: {e:?}"))?;
+        }
+        if let Err(e) = link.propagate() {
+            note("propagate", &e);
+        }
+        next += period_ns;
+        let now = rig::exec::now_ns();
+        if next < now {
+            next = now; // behind: no burst of catch-up cycles
+        }
+        rig::exec::sleep_until_ns(next);
+    }
     Ok(())
 }

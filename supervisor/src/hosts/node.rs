@@ -216,9 +216,9 @@ impl NodeRun {
         let node = rig::ipc::node(&prefix, "node")?;
         let services = create_services(&node, req.mode)?;
         let control = Outbox::<RunControl>::open(&node, names::CONTROL, None, false)?;
-        let fifo = (req.mode == rig::config::Mode::Realtime).then(|| {
-            rig::exec::rate_monotonic_priority(scenario.realtime.fifo_priority, ProcessKind::Plant)
-        });
+        let fifo = (req.mode == rig::config::Mode::Realtime)
+            .then(|| super::link::priority(scenario.realtime.fifo_priority))
+            .flatten();
         let link = LinkEnd::start(
             &prefix,
             session.clone(),

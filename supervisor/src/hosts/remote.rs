@@ -251,6 +251,26 @@ impl Remote {
             .map(|l| (l.counts().0, l.counts().1, l.last_error()))
     }
 
+    /// The host's part of `summary.json`.
+    pub fn summary(&self) -> crate::summary::HostLink {
+        let (link_wakeups, link_errors, _) = self.link_counts().unwrap_or((0, 0, None));
+        crate::summary::HostLink {
+            name: self.host.name.clone(),
+            address: self.host.address.clone(),
+            processes: self
+                .host
+                .processes
+                .iter()
+                .map(|k| k.name().to_owned())
+                .collect(),
+            clock_offset_ns: self.clock_offset_ns,
+            handshake_rtt_us: self.rtt_ns as f64 * 1e-3,
+            lost: self.lost(),
+            link_wakeups,
+            link_errors,
+        }
+    }
+
     /// One line for the run's notes: the host, its processes, the clock and the link.
     pub fn describe(&self) -> String {
         let procs: Vec<&str> = self.host.processes.iter().map(|k| k.name()).collect();
@@ -318,11 +338,10 @@ fn handshake(session: &zenoh::Session, host: &RemoteHost, timeout_ms: u64) -> Re
         version: super::version(),
     };
     let deadline = Instant::now() + Duration::from_millis(timeout_ms);
-    let mut best: Option<(u64, i64)> = None;
-    let mut answered = 0;
-    while answered < CLOCK_PINGS {
+    let mut samples = Vec::with_capacity(CLOCK_PINGS);
+    while samples.len() < CLOCK_PINGS {
         let left = deadline.saturating_duration_since(Instant::now());
-        if left.is_zero() && answered == 0 {
+        if left.is_zero() && samples.is_empty() {
             bail!(
                 "host `{}` ({}) did not answer within {timeout_ms} ms: is `rig node --name {}` running there, and reachable?",
                 host.name,
@@ -359,23 +378,57 @@ fn handshake(session: &zenoh::Session, host: &RemoteHost, timeout_ms: u64) -> Re
                         host.name
                     );
                 }
-                let rtt = t1 - t0;
-                let offset = now_ns as i64 - ((t0 + t1) / 2) as i64;
-                if best.is_none_or(|(r, _)| rtt < r) {
-                    best = Some((rtt, offset));
-                }
-                answered += 1;
+                samples.push((t0, now_ns, t1));
             }
             Some(other) => bail!("host `{}` answered hello with {other:?}", host.name),
             None => std::thread::sleep(Duration::from_millis(50)),
         }
     }
-    let (rtt, offset) = best.ok_or_else(|| anyhow!("no answer from host `{}`", host.name))?;
-    // An offset within half the round trip cannot be told from none (same clock).
-    let offset = if offset.unsigned_abs() <= rtt / 2 {
-        0
-    } else {
-        offset
-    };
-    Ok((offset, rtt))
+    clock_offset(&samples).ok_or_else(|| anyhow!("no answer from host `{}`", host.name))
+}
+
+/// The far clock minus ours and the round trip \[ns\] from handshakes `(sent, far clock at the
+/// answer, received)`: the one with the shortest round trip, whose answer is taken to be from
+/// its midpoint (as NTP does). An offset within half that round trip cannot be told from none,
+/// and is 0 (the same clock).
+fn clock_offset(samples: &[(u64, u64, u64)]) -> Option<(i64, u64)> {
+    let &(t0, far, t1) = samples.iter().min_by_key(|(t0, _, t1)| t1 - t0)?;
+    let rtt = t1 - t0;
+    let offset = far as i64 - (t0 + rtt / 2) as i64;
+    Some((
+        if offset.unsigned_abs() <= rtt / 2 {
+            0
+        } else {
+            offset
+        },
+        rtt,
+    ))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::clock_offset;
+
+    #[test]
+    fn the_clock_offset_comes_from_the_shortest_round_trip() {
+        // Far clock 1000 s ahead; the second exchange is the quickest (200 µs).
+        let ahead = 1_000_000_000_000u64;
+        let samples = [
+            (10_000_000, ahead + 10_900_000, 12_000_000),
+            (20_000_000, ahead + 20_100_000, 20_200_000),
+            (30_000_000, ahead + 30_050_000, 30_900_000),
+        ];
+        assert_eq!(clock_offset(&samples), Some((ahead as i64, 200_000)));
+        // Behind by 5 ms.
+        assert_eq!(
+            clock_offset(&[(20_000_000, 15_100_000, 20_200_000)]),
+            Some((-5_000_000, 200_000))
+        );
+        // Within half the round trip of ours: the same clock.
+        assert_eq!(
+            clock_offset(&[(20_000_000, 20_150_000, 20_200_000)]),
+            Some((0, 200_000))
+        );
+        assert_eq!(clock_offset(&[]), None);
+    }
 }

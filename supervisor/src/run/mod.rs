@@ -246,11 +246,14 @@ pub fn run(opts: &RunOptions) -> Result<(PathBuf, bool)> {
     let _services = create_services(&node, mode)?;
     let mut rec = Recording::open(&node, &run_dir, scenario.reference.clone(), flight)?;
     let control = Outbox::<RunControl>::open(&node, names::CONTROL, None, false)?;
+    // A host that refuses the run now fails it like a process that cannot be started: the
+    // run directory says why.
+    let mut remote_failure = None;
     if let (Some(r), Some(h)) = (&mut remote, &scenario.hosts) {
-        // The link carries the plant's states: it runs at the plant's priority.
-        let fifo =
-            rig::exec::rate_monotonic_priority(scenario.realtime.fifo_priority, ProcessKind::Plant);
-        r.start(&prefix, &resolved, mode, h, Some(fifo))?;
+        let fifo = crate::hosts::link::priority(scenario.realtime.fifo_priority);
+        if let Err(e) = r.start(&prefix, &resolved, mode, h, fifo) {
+            remote_failure = Some((format!("host `{}`", r.host.name), format!("{e:#}")));
+        }
     }
     let remote = remote.map(Arc::new);
     watch::install_sigint();
@@ -273,7 +276,10 @@ pub fn run(opts: &RunOptions) -> Result<(PathBuf, bool)> {
         quiet: opts.quiet,
     };
     let wall = Instant::now();
-    let (procs, failure) = ctx.spawner.start_all(ctx.kinds, remote.as_ref());
+    let (procs, failure) = match remote_failure {
+        Some(f) => (Vec::new(), Some(f)),
+        None => ctx.spawner.start_all(ctx.kinds, remote.as_ref()),
+    };
     let mut st = RunState {
         procs,
         failure,
@@ -397,6 +403,7 @@ pub fn run(opts: &RunOptions) -> Result<(PathBuf, bool)> {
             notes: &st.notes,
             epoch_ns,
             autopilot,
+            hosts: remote.as_ref().map(|r| r.summary()),
         },
         &rec,
         &st.procs,

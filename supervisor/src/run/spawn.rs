@@ -194,20 +194,18 @@ impl Spawner {
                 .run_dir
                 .join("logs")
                 .join(format!("{}.log", kind.name()));
-            let started = match remote.and_then(|h| {
-                h.pids
-                    .iter()
-                    .find(|(k, _)| *k == kind)
-                    .map(|(_, pid)| (h, *pid))
-            }) {
-                Some((host, pid)) => Ok((
-                    Handle::Remote {
-                        pid,
-                        kind,
-                        host: host.clone(),
-                    },
-                    log,
-                )),
+            let started = match remote.filter(|h| h.host.processes.contains(&kind)) {
+                Some(host) => match host.pids.iter().find(|(k, _)| *k == kind) {
+                    Some(&(_, pid)) => Ok((
+                        Handle::Remote {
+                            pid,
+                            kind,
+                            host: host.clone(),
+                        },
+                        log,
+                    )),
+                    None => Err(anyhow!("host `{}` did not start it", host.host.name)),
+                },
                 None => self
                     .spawn(kind, None)
                     .map(|(c, log)| (Handle::Local(c), log)),

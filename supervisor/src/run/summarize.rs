@@ -154,6 +154,7 @@ pub(super) struct Ending<'a> {
     pub notes: &'a [String],
     pub epoch_ns: u64,
     pub autopilot: Option<AutopilotLink>,
+    pub hosts: Option<crate::summary::HostLink>,
 }
 
 /// Builds the summary of a run.
@@ -211,6 +212,7 @@ pub(super) fn summarize(e: Ending, rec: &Recording, procs: &[Proc]) -> Summary {
             live: flight.and_then(|f| f.live_stats),
         },
         autopilot: e.autopilot,
+        hosts: e.hosts,
         notes: e.notes.to_vec(),
         failure: e.failure.map(|(who, why)| Failure {
             process: who.clone(),
