@@ -227,32 +227,7 @@ fn multihost_calm_helix_across_namespaces_tracks_within_twice_the_local_run() {
     );
     let local = summary(&local_out);
 
-    let node_dir = dir.join("node");
-    let node = NodeProc::start(
-        ns.command(
-            &ns.b,
-            true,
-            &binary("rig"),
-            &node_args("tcp/10.77.0.2:7447", node_dir.to_str().unwrap(), &[]),
-        ),
-        &dir,
-    );
-    let file = dir.join("remote.toml");
-    std::fs::write(&file, helix(seconds, Some("tcp/10.77.0.2:7447"))).unwrap();
-    let out = dir.join("remote");
-    let p = iox_prefix("remote");
-    let sup = ns
-        .command(
-            &ns.a,
-            false,
-            &binary("rig"),
-            &rig_run_args(file.to_str().unwrap(), out.to_str().unwrap(), &p),
-        )
-        .stdout(Stdio::null())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
-    let mut sup = sup;
+    let (node, mut sup, out) = start_across(&ns, &dir, "remote", seconds);
     let code = wait_exit(&mut sup, Duration::from_secs(180));
     let (_, err) = stderr_of(sup);
     assert_eq!(
@@ -295,13 +270,15 @@ fn multihost_calm_helix_across_namespaces_tracks_within_twice_the_local_run() {
     clean(&dir);
 }
 
-#[test]
-fn multihost_link_cut_mid_run_engages_the_failsafes_and_names_the_lost_host() {
-    let _one = ONE_RIG_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
-    let Some(ns) = Namespaces::create("c") else {
-        return;
-    };
-    let dir = scratch("multihost-cut");
+/// Starts a `rig node` in namespace `b` and a `seconds` long calm helix with both loops on it
+/// from namespace `a`, into `dir/<run>`; returns the node, the supervisor and the run
+/// directory.
+fn start_across(
+    ns: &Namespaces,
+    dir: &Path,
+    run: &str,
+    seconds: f64,
+) -> (NodeProc, Child, PathBuf) {
     let node_dir = dir.join("node");
     let node = NodeProc::start(
         ns.command(
@@ -310,13 +287,13 @@ fn multihost_link_cut_mid_run_engages_the_failsafes_and_names_the_lost_host() {
             &binary("rig"),
             &node_args("tcp/10.77.0.2:7447", node_dir.to_str().unwrap(), &[]),
         ),
-        &dir,
+        dir,
     );
-    let file = dir.join("cut.toml");
-    std::fs::write(&file, helix(30.0, Some("tcp/10.77.0.2:7447"))).unwrap();
-    let out = dir.join("cut");
-    let p = iox_prefix("cut");
-    let mut sup = ns
+    let file = dir.join(format!("{run}.toml"));
+    std::fs::write(&file, helix(seconds, Some("tcp/10.77.0.2:7447"))).unwrap();
+    let out = dir.join(run);
+    let p = iox_prefix(run);
+    let sup = ns
         .command(
             &ns.a,
             false,
@@ -327,6 +304,52 @@ fn multihost_link_cut_mid_run_engages_the_failsafes_and_names_the_lost_host() {
         .stderr(Stdio::piped())
         .spawn()
         .unwrap();
+    (node, sup, out)
+}
+
+#[test]
+fn multihost_a_remote_loop_that_dies_fails_the_run_naming_it_with_its_log() {
+    let _one = ONE_RIG_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let Some(ns) = Namespaces::create("k") else {
+        return;
+    };
+    let dir = scratch("multihost-kill");
+    let (node, mut sup, out) = start_across(&ns, &dir, "kill", 30.0);
+    e2e::wait_until("the run under way", Duration::from_secs(90), || {
+        e2e::recorded_rows(&out) > 2000
+    });
+    // processes.json has the remote processes' ids on their host (here: the same pid space).
+    e2e::signal(e2e::pid_of(&out, "outer-loop"), "-KILL");
+    let code = wait_exit(&mut sup, Duration::from_secs(60));
+    let (_, err) = stderr_of(sup);
+    assert_ne!(code, Some(0), "the run should fail when a remote loop dies");
+    let sum = summary(&out);
+    assert_eq!(sum["failure"]["process"], "outer-loop", "{err}");
+    let cause = sum["failure"]["cause"].as_str().unwrap();
+    // The node's report: the exit status and the last lines of the log it keeps.
+    assert!(
+        cause.contains("exited") && cause.contains("signal: 9"),
+        "{cause}"
+    );
+    assert!(cause.contains("outer-loop:"), "no log lines in: {cause}");
+    // The inner loop on the node stopped normally and its files came back.
+    e2e::wait_until("the node done", Duration::from_secs(30), || {
+        node.text().contains("done")
+    });
+    assert!(out.join("logs/inner-loop.log").is_file());
+    drop(node);
+    drop(ns);
+    clean(&dir);
+}
+
+#[test]
+fn multihost_link_cut_mid_run_engages_the_failsafes_and_names_the_lost_host() {
+    let _one = ONE_RIG_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let Some(ns) = Namespaces::create("c") else {
+        return;
+    };
+    let dir = scratch("multihost-cut");
+    let (node, mut sup, out) = start_across(&ns, &dir, "cut", 30.0);
     // Cut once the rig has flown a while.
     e2e::wait_until("the run under way", Duration::from_secs(90), || {
         e2e::recorded_rows(&out) > 2000

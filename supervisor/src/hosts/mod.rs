@@ -49,7 +49,7 @@ pub fn supervisor_alive_key(run: &str) -> String {
 /// A supervisor's question to a node.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub enum Request {
-    /// Who are you, and what is your clock? (`sent_ns`: the supervisor's clock.)
+    /// Who are you, which version do you run, and what does your clock say?
     Hello {
         /// The supervisor's [`version`].
         version: String,
