@@ -131,7 +131,7 @@ pub(super) fn watch(ctx: &Ctx, st: &mut RunState, rec: &mut Recording) -> Result
             st.fail((
                 names,
                 format!(
-                    "host `{}` ({}) lost at t = {:.3} s: the link was silent for the lease ({} ms; cut, or the host is gone)",
+                    "host `{}` ({}) lost at t = {:.3} s: the link to it broke, or was silent for longer than the lease ({} ms)",
                     r.host.name,
                     r.host.address,
                     rec.sim_s(),
