@@ -393,36 +393,39 @@ fn free_tcp_port() -> u16 {
     l.local_addr().unwrap().port()
 }
 
-#[test]
-fn multihost_a_host_that_never_answers_is_refused_in_time_and_named() {
-    let dir = scratch("multihost-silent");
-    let port = free_tcp_port();
-    let file = dir.join("silent.toml");
-    let text = helix(2.0, Some(&format!("tcp/127.0.0.1:{port}")))
-        .replace("answer_timeout_ms = 5000", "answer_timeout_ms = 1000");
+/// Runs scenario `text` as `dir/<run>` and returns its stderr, checking that the run was
+/// refused before it started (it failed, and nothing of it exists).
+fn refused(dir: &Path, run: &str, text: &str) -> String {
+    let file = dir.join(format!("{run}.toml"));
     std::fs::write(&file, text).unwrap();
-    let out = dir.join("silent");
-    let p = iox_prefix("silent");
+    let out = dir.join(run);
+    let p = iox_prefix(run);
     let r = e2e::rig(
         &rig_run_args(file.to_str().unwrap(), out.to_str().unwrap(), &p),
         Duration::from_secs(60),
     );
-    let err = r.stderr();
     assert!(!r.output.status.success());
+    assert!(!out.exists(), "the refused run left {}", out.display());
+    r.stderr()
+}
+
+#[test]
+fn multihost_a_host_that_never_answers_is_refused_in_time_and_named() {
+    let dir = scratch("multihost-silent");
+    let text = helix(2.0, Some(&format!("tcp/127.0.0.1:{}", free_tcp_port())))
+        .replace("answer_timeout_ms = 5000", "answer_timeout_ms = 1000");
+    let err = refused(&dir, "silent", &text);
     assert!(
         err.contains("host `flight`") && err.contains("did not answer within 1000 ms"),
         "{err}"
     );
-    // Refused before the run started: nothing of it exists.
-    assert!(!out.exists());
     clean(&dir);
 }
 
 #[test]
 fn multihost_a_node_of_another_version_is_refused_and_named() {
     let dir = scratch("multihost-version");
-    let port = free_tcp_port();
-    let listen = format!("tcp/127.0.0.1:{port}");
+    let listen = format!("tcp/127.0.0.1:{}", free_tcp_port());
     let node_dir = dir.join("node");
     let mut cmd = Command::new(binary("rig"));
     cmd.args(node_args(
@@ -431,21 +434,11 @@ fn multihost_a_node_of_another_version_is_refused_and_named() {
         &["--claim-version", "quadrig 0.0.1 (hosts protocol 0)"],
     ));
     let node = NodeProc::start(cmd, &dir);
-    let file = dir.join("version.toml");
-    std::fs::write(&file, helix(2.0, Some(&listen))).unwrap();
-    let out = dir.join("version");
-    let p = iox_prefix("version");
-    let r = e2e::rig(
-        &rig_run_args(file.to_str().unwrap(), out.to_str().unwrap(), &p),
-        Duration::from_secs(60),
-    );
-    let err = r.stderr();
-    assert!(!r.output.status.success());
+    let err = refused(&dir, "version", &helix(2.0, Some(&listen)));
     assert!(
         err.contains("host `flight`") && err.contains("runs quadrig 0.0.1"),
         "{err}"
     );
-    assert!(!out.exists());
     drop(node);
     clean(&dir);
 }

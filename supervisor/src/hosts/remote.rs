@@ -16,7 +16,7 @@ use zenoh::Wait;
 use zenoh::sample::SampleKind;
 
 use rig::config::{HostsConfig, Mode, RemoteHost};
-use rig::exec::{host_monotonic_ns, now_ns};
+use rig::exec::host_monotonic_ns;
 use rig::msg::ProcessKind;
 
 use super::link::LinkEnd;
@@ -30,8 +30,6 @@ const CLOCK_PINGS: usize = 16;
 pub struct HostState {
     /// The host's session is gone (its liveliness token was deleted).
     pub lost: AtomicBool,
-    /// When the loss was noticed, on the run's clock \[ns\].
-    pub lost_at_ns: std::sync::atomic::AtomicU64,
     /// Exits reported: process → (wait status, last log lines).
     pub exits: Mutex<BTreeMap<ProcessKind, (i32, String)>>,
     /// The files of the host's processes, once they are all done.
@@ -149,8 +147,8 @@ impl Remote {
                 .liveliness()
                 .declare_subscriber(super::node_alive_key(&host.name))
                 .callback(move |s| {
-                    if s.kind() == SampleKind::Delete && !state.lost.swap(true, Ordering::SeqCst) {
-                        state.lost_at_ns.store(now_ns(), Ordering::SeqCst);
+                    if s.kind() == SampleKind::Delete {
+                        state.lost.store(true, Ordering::SeqCst);
                     }
                 })
                 .wait()
