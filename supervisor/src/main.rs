@@ -312,6 +312,16 @@ fn main() -> ExitCode {
             for w in &warnings {
                 println!("{}: warning: {w}", scenario.display());
             }
+            for h in s.hosts.iter().flat_map(|h| &h.remote) {
+                let procs: Vec<&str> = h.processes.iter().map(|k| k.name()).collect();
+                println!(
+                    "{}: hosts: {} on `{}` ({}), the rest here",
+                    scenario.display(),
+                    procs.join(", "),
+                    h.name,
+                    h.address
+                );
+            }
             println!("{}: ok", scenario.display());
             true
         }),

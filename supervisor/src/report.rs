@@ -180,6 +180,18 @@ pub fn report(dir: &Path) -> Result<String> {
             }
         );
     }
+    if let Some(h) = &s.hosts {
+        let _ = writeln!(
+            o,
+            "host       `{}` ({}) ran {}; clock offset {} ns, handshake round trip {:.0} µs{}",
+            h.name,
+            h.address,
+            h.processes.join(", "),
+            h.clock_offset_ns,
+            h.handshake_rtt_us,
+            if h.lost { "; LOST during the run" } else { "" }
+        );
+    }
     let t = &s.tracking;
     let _ = writeln!(o, "\ntracking [m]            x          y          z");
     for (label, a) in [

@@ -265,6 +265,12 @@ fn multihost_calm_helix_across_namespaces_tracks_within_twice_the_local_run() {
         "clock offset {offset_s} s"
     );
     assert_eq!(remote["hosts"]["lost"], false);
+    let report = e2e::rig(&["report", out.to_str().unwrap()], Duration::from_secs(30));
+    let text = String::from_utf8_lossy(&report.output.stdout);
+    assert!(
+        text.contains("`flight` (tcp/10.77.0.2:7447) ran inner-loop, outer-loop"),
+        "{text}"
+    );
     drop(node);
     drop(ns);
     clean(&dir);
