@@ -96,6 +96,10 @@ enum Cmd {
         /// Silence after which the supervisor counts as lost \[ms\] (the Zenoh lease).
         #[arg(long, default_value_t = 1000)]
         lease_ms: u64,
+        /// SCHED_FIFO priority of the node's Zenoh threads, one below the rig's processes
+        /// (the default for the shipped `realtime.fifo_priority = 50`); 0: ordinary priority.
+        #[arg(long, default_value_t = 49)]
+        fifo_priority: i32,
         /// Answer with this version string instead of ours (tests the supervisor's refusal).
         #[arg(long, hide = true)]
         claim_version: Option<String>,
@@ -295,12 +299,14 @@ fn main() -> ExitCode {
             listen,
             dir,
             lease_ms,
+            fifo_priority,
             claim_version,
         } => hosts::node::serve(&hosts::node::NodeOptions {
             name,
             listen,
             dir,
             lease_ms,
+            fifo_priority,
             claim_version,
         })
         .map(|()| true),

@@ -166,12 +166,39 @@ pub fn zenoh_config(listen: &[&str], connect: &[&str], lease_ms: u64) -> Result<
     Ok(c)
 }
 
-/// Opens a Zenoh session.
-pub fn open_session(config: zenoh::Config) -> Result<zenoh::Session> {
+/// Opens a Zenoh session whose runtime threads run under SCHED_FIFO at `fifo_priority`, where
+/// permitted (a refusal is returned as a remark). Zenoh starts them from the opening thread,
+/// and a thread inherits its creator's policy, so the session is opened from a short-lived
+/// thread set up for it. Every sample across hosts passes through these threads: at ordinary
+/// priority, beside the rig's realtime processes, they doubled state-to-actuation across the
+/// link (README, "Measured on this machine").
+pub fn open_session(
+    config: zenoh::Config,
+    fifo_priority: Option<i32>,
+) -> Result<(zenoh::Session, Option<String>)> {
     use zenoh::Wait;
-    zenoh::open(config)
-        .wait()
-        .map_err(|e| anyhow!("opening the Zenoh session: {e}"))
+    std::thread::scope(|scope| {
+        scope
+            .spawn(|| {
+                let refused = fifo_priority.and_then(|p| {
+                    let param = libc::sched_param { sched_priority: p };
+                    // SAFETY: plain syscall on the calling thread with a valid parameter.
+                    let rc = unsafe { libc::sched_setscheduler(0, libc::SCHED_FIFO, &param) };
+                    (rc != 0).then(|| {
+                        format!(
+                            "Zenoh's threads at ordinary priority: SCHED_FIFO {p} refused ({})",
+                            std::io::Error::last_os_error()
+                        )
+                    })
+                });
+                zenoh::open(config)
+                    .wait()
+                    .map(|s| (s, refused))
+                    .map_err(|e| anyhow!("opening the Zenoh session: {e}"))
+            })
+            .join()
+            .map_err(|_| anyhow!("opening the Zenoh session: its thread panicked"))?
+    })
 }
 
 #[cfg(test)]

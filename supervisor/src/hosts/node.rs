@@ -41,6 +41,9 @@ pub struct NodeOptions {
     pub dir: PathBuf,
     /// The Zenoh lease \[ms\].
     pub lease_ms: u64,
+    /// SCHED_FIFO priority of the node's Zenoh threads (0: ordinary); as the rig's link, one
+    /// below its processes.
+    pub fifo_priority: i32,
     /// Answer with this version instead of ours (to test the supervisor's refusal).
     pub claim_version: Option<String>,
 }
@@ -60,11 +63,13 @@ pub fn serve(opts: &NodeOptions) -> Result<()> {
     }
     std::fs::create_dir_all(&opts.dir)
         .with_context(|| format!("creating {}", opts.dir.display()))?;
-    let session = super::open_session(super::zenoh_config(
-        &[opts.listen.as_str()],
-        &[],
-        opts.lease_ms,
-    )?)?;
+    let (session, refused) = super::open_session(
+        super::zenoh_config(&[opts.listen.as_str()], &[], opts.lease_ms)?,
+        (opts.fifo_priority > 0).then_some(opts.fifo_priority),
+    )?;
+    if let Some(why) = refused {
+        eprintln!("rig node: {why}");
+    }
     let _alive = session
         .liveliness()
         .declare_token(super::node_alive_key(&opts.name))

@@ -58,6 +58,8 @@ pub struct Remote {
     pub rtt_ns: u64,
     /// The host's processes and their process ids there, once started.
     pub pids: Vec<(ProcessKind, u32)>,
+    /// Remarks for the run's summary (a priority refused).
+    pub notes: Vec<String>,
     run: String,
     session: zenoh::Session,
     link: Option<LinkEnd>,
@@ -90,18 +92,17 @@ fn ask(
 impl Remote {
     /// Connects to the (one) remote host of `hosts` for run `run` and shakes hands: refused,
     /// with the host named, if it does not answer within `hosts.answer_timeout_ms` or runs
-    /// another version.
-    pub fn connect(hosts: &HostsConfig, run: &str) -> Result<Self> {
+    /// another version. Zenoh's threads run at `fifo_priority` (SCHED_FIFO) where given.
+    pub fn connect(hosts: &HostsConfig, run: &str, fifo_priority: Option<i32>) -> Result<Self> {
         let host = hosts
             .remote
             .first()
             .ok_or_else(|| anyhow!("[hosts] names no remote host"))?
             .clone();
-        let session = super::open_session(super::zenoh_config(
-            &[],
-            &[host.address.as_str()],
-            hosts.lease_ms,
-        )?)?;
+        let (session, refused) = super::open_session(
+            super::zenoh_config(&[], &[host.address.as_str()], hosts.lease_ms)?,
+            fifo_priority,
+        )?;
         let state = Arc::new(HostState::default());
         let token = session
             .liveliness()
@@ -161,6 +162,7 @@ impl Remote {
             clock_offset_ns,
             rtt_ns,
             pids: Vec::new(),
+            notes: refused.into_iter().collect(),
             run: run.to_owned(),
             session,
             link: None,

@@ -203,7 +203,13 @@ pub fn run(opts: &RunOptions) -> Result<(PathBuf, bool)> {
         .file_name()
         .map_or_else(|| "run".to_owned(), |n| n.to_string_lossy().into_owned());
     let mut remote = match &scenario.hosts {
-        Some(h) => Some(Remote::connect(h, &run_name)?),
+        Some(h) => {
+            let fifo = match mode {
+                Mode::Realtime => crate::hosts::link::priority(scenario.realtime.fifo_priority),
+                Mode::Lockstep => None,
+            };
+            Some(Remote::connect(h, &run_name, fifo)?)
+        }
         None => None,
     };
     std::fs::create_dir_all(run_dir.join("logs"))
@@ -321,6 +327,7 @@ pub fn run(opts: &RunOptions) -> Result<(PathBuf, bool)> {
     drop(awake);
     spawn::stop_and_reap(&control, &mut rec, &mut st.procs, &mut st.notes)?;
     if let Some(r) = &remote {
+        st.notes.extend(r.notes.iter().cloned());
         st.notes
             .extend(r.collect_files(&run_dir, REMOTE_FILES_TIMEOUT));
         st.notes.push(r.describe());
