@@ -102,9 +102,9 @@ pub struct HostsConfig {
     pub answer_timeout_ms: u64,
     /// Silence after which the link to a host counts as lost (the Zenoh lease) \[ms\].
     pub lease_ms: u64,
-    /// How often each end of the link looks for new local samples to send across \[µs\]
-    /// (samples from the far side wake it at once). Each look costs CPU on the supervisor's and
-    /// the node's core; a sample waits half of it on average.
+    /// How often each end of the link moves the samples that arrived on either side \[µs\].
+    /// Each look costs CPU on the supervisor's and the node's core; a sample waits half of it
+    /// on average at each end.
     pub link_poll_us: u64,
     /// The remote hosts (one per run for now).
     pub remote: Vec<RemoteHost>,
