@@ -4,9 +4,11 @@
 //!
 //! The thread wakes every `hosts.link_poll_us` on an absolute grid and moves what arrived
 //! from either side (a local publisher does not wake it, and the carrier's reactive wake-up
-//! comes through a wait set that rounds to milliseconds). Discovery of new services (about 0.7 ms a call here) runs every
-//! [`DISCOVERY_INTERVAL`] only, not on every wake: the run's services exist before the link
-//! starts, and a discovery on every wake tripled the hop's median across namespaces.
+//! comes through a wait set that rounds its timers to whole milliseconds). Discovery of new
+//! services (0.6–0.85 ms a call here) runs every [`DISCOVERY_INTERVAL`] only, not on every
+//! wake: the run's services exist before the link starts, and with a discovery on every wake
+//! a hop across namespaces took 1.3–1.6 ms at the median instead of 0.23 ms (measured when the
+//! link was surveyed, without the rig).
 
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
@@ -25,8 +27,8 @@ pub const DISCOVERY_INTERVAL: Duration = Duration::from_millis(250);
 /// The link thread's SCHED_FIFO priority in a realtime run whose processes run at
 /// `fifo_priority` and above (see [`rig::exec::rate_monotonic_priority`]): one below the
 /// lowest of them, so that it never delays a cycle's start (at the plant's priority, beside the
-/// plant on the supervisor's core, it tripled the plant's late starts), yet ahead of every
-/// ordinary thread. `None` when the rig itself runs without realtime priorities.
+/// plant on the supervisor's core, the plant missed 584–937 deadlines in a 20 s run, against
+/// 7–16 one below), yet ahead of every ordinary thread. `None` when the rig itself runs without realtime priorities.
 pub fn priority(fifo_priority: i32) -> Option<i32> {
     (fifo_priority > 0).then(|| (fifo_priority - 1).max(1))
 }
