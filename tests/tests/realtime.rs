@@ -69,7 +69,12 @@ fn the_realtime_bench_counts_the_rig_and_a_bare_timer_over_the_same_window() {
     ] {
         let rig = num(&doc, &format!("/processes/{p}/rig_cycles"));
         let bare = num(&doc, &format!("/processes/{p}/baseline_cycles"));
-        assert_eq!(rig, cycles, "{p}");
+        // Counted over the rig's window, whose ends a process sees a cycle early or late now
+        // and then (seen for the inner loop: 499 and 501 of 500).
+        assert!(
+            (rig - cycles).abs() <= 1.0,
+            "{p}: {rig} cycles, {cycles} planned"
+        );
         assert!(
             (bare - rig).abs() <= 1.0,
             "{p}: bare timer {bare} cycles, rig {rig}"
