@@ -83,27 +83,7 @@ enum Cmd {
     /// Serve runs on this host for a supervisor elsewhere (`[[hosts.remote]]` of a scenario):
     /// listens on a Zenoh endpoint, starts the processes the supervisor places here, and
     /// follows it across the link.
-    Node {
-        /// This host's name, as the scenario's `[[hosts.remote]] name` gives it.
-        #[arg(long)]
-        name: String,
-        /// Zenoh endpoint to listen on, e.g. `tcp/0.0.0.0:7447`.
-        #[arg(long)]
-        listen: String,
-        /// Where the runs' files are kept.
-        #[arg(long, default_value = "runs-node")]
-        dir: PathBuf,
-        /// Silence after which the supervisor counts as lost \[ms\] (the Zenoh lease).
-        #[arg(long, default_value_t = 1000)]
-        lease_ms: u64,
-        /// SCHED_FIFO priority of the node's Zenoh threads, one below the rig's processes
-        /// (the default for the shipped `realtime.fifo_priority = 50`); 0: ordinary priority.
-        #[arg(long, default_value_t = 49)]
-        fifo_priority: i32,
-        /// Answer with this version string instead of ours (tests the supervisor's refusal).
-        #[arg(long, hide = true)]
-        claim_version: Option<String>,
-    },
+    Node(hosts::node::NodeOptions),
     /// Check a scenario file without running it.
     Check {
         /// Scenario TOML.
@@ -294,22 +274,7 @@ fn main() -> ExitCode {
             print!("{text}");
             true
         }),
-        Cmd::Node {
-            name,
-            listen,
-            dir,
-            lease_ms,
-            fifo_priority,
-            claim_version,
-        } => hosts::node::serve(&hosts::node::NodeOptions {
-            name,
-            listen,
-            dir,
-            lease_ms,
-            fifo_priority,
-            claim_version,
-        })
-        .map(|()| true),
+        Cmd::Node(opts) => hosts::node::serve(&opts).map(|()| true),
         Cmd::Check { scenario } => run::load_scenario(Some(&scenario)).map(|(s, _, _)| {
             let (lines, warnings) = feasibility::demand(&s).report();
             for l in &lines {

@@ -30,21 +30,27 @@ use crate::run::spawn::{Spawner, tail};
 /// killed.
 const STOP_GRACE: Duration = Duration::from_secs(15);
 
-/// Options of `rig node`.
-#[derive(Debug, Clone)]
+/// Options of `rig node` (its command line).
+#[derive(Debug, Clone, clap::Args)]
 pub struct NodeOptions {
-    /// The host's name, as `[[hosts.remote]] name` gives it.
+    /// This host's name, as the scenario's `[[hosts.remote]] name` gives it.
+    #[arg(long)]
     pub name: String,
-    /// The Zenoh endpoint to listen on.
+    /// Zenoh endpoint to listen on, e.g. `tcp/0.0.0.0:7447`.
+    #[arg(long)]
     pub listen: String,
     /// Where the runs' files are kept.
+    #[arg(long, default_value = "runs-node")]
     pub dir: PathBuf,
-    /// The Zenoh lease \[ms\].
+    /// Silence in ms after which the supervisor counts as lost (the Zenoh lease).
+    #[arg(long, default_value_t = 1000)]
     pub lease_ms: u64,
-    /// SCHED_FIFO priority of the node's Zenoh threads (0: ordinary); as the rig's link, one
-    /// below its processes.
+    /// SCHED_FIFO priority of the node's Zenoh threads, one below the rig's processes (the
+    /// default for the shipped `realtime.fifo_priority = 50`); 0: ordinary priority.
+    #[arg(long, default_value_t = 49)]
     pub fifo_priority: i32,
-    /// Answer with this version instead of ours (to test the supervisor's refusal).
+    /// Answer with this version string instead of ours (tests the supervisor's refusal).
+    #[arg(long, hide = true)]
     pub claim_version: Option<String>,
 }
 
