@@ -46,11 +46,23 @@
 //! own re-planning, to first order, as a feedback law (used by `crate::psmc`'s closed-loop
 //! rollout). With `N_u = N_p` it is the first gain of the finite-horizon Riccati recursion.
 //!
-//! What does not change between steps is not rebuilt: the prediction matrices and the
-//! Hessian depend only on each axis's input gain and are kept until it changes (with
-//! specific-thrust inputs, never), and Clarabel's solver is built once and its data
-//! overwritten in place each step (the sparsity pattern and the cones are fixed; see
-//! [`Mpc::set_solver_reuse`] for the cold path).
+//! # What a step solves
+//! What does not change between steps is not rebuilt: the prediction matrices, the Hessian
+//! blocks and their Cholesky factors depend only on each axis's input gain and are kept until
+//! it changes (with specific-thrust inputs, never).
+//!
+//! Each step first tries the unconstrained optimum, `x = −P⁻¹ q` (eq. 34): `P` is block
+//! diagonal, one positive definite block per axis, so that is one solve with each kept factor,
+//! a few microseconds. If it satisfies every row and every cone (the speed slacks held at
+//! their bound 0), it *is* the QP's optimum: with all multipliers zero (the slack rows' equal
+//! to their linear cost, positive) it meets the KKT conditions of a convex problem exactly,
+//! which an interior-point solve only approaches to its tolerance. Tracking a reference the
+//! vehicle can fly, that is most steps; in a transient at the tilt limit or the thrust
+//! ceiling the check fails and Clarabel solves the QP, its solver built once and its data
+//! overwritten in place each step (the sparsity pattern and the cones are fixed). This is the
+//! first check of an active-set method, with the empty active set; Clarabel has no warm start
+//! to take from the previous step. [`Mpc::set_qp_method`] selects the kept solver at every
+//! step or a new one at every step (the cold path), as comparisons.
 //!
 //! # Offset-free extension (ours; the `tuned` parameter set)
 //! Two additions make the prediction match the vehicle it controls; both default off, so
@@ -102,7 +114,7 @@ use clarabel::algebra::CscMatrix;
 use clarabel::solver::{
     DefaultSettings, DefaultSettingsBuilder, DefaultSolver, IPSolver, SolverStatus, SupportedConeT,
 };
-use nalgebra::{DMatrix, DVector, Matrix3, Vector3};
+use nalgebra::{Cholesky, DMatrix, DVector, Dyn, Matrix3, Vector3};
 
 use crate::config::{MpcConfig, MpcInputs};
 use crate::types::{ReferenceSample, VehicleModel};
@@ -142,8 +154,10 @@ pub struct MpcProblem<'a> {
 pub struct MpcSolution {
     /// Clarabel's status; only `Solved` counts as a solution.
     pub status: SolverStatus,
-    /// Interior-point iterations.
+    /// Interior-point iterations (0 when the unconstrained optimum was feasible).
     pub iterations: u32,
+    /// How the QP was solved (for a solve that failed: the way asked for).
+    pub path: QpPath,
     /// Optimal input deviations ũ_c, c = 0..Nu−1, as [ũx, ũy, ũz] (−, −, N).
     pub delta_inputs: Vec<[f64; 3]>,
     /// Absolute inputs [ux, uy, U1] over the prediction horizon i = 0..Np−1 (eq. 37–38
@@ -159,6 +173,33 @@ pub struct MpcSolution {
     pub predicted_lag: Vec<[f64; 2]>,
     /// QP objective `½ xᵀ P x + qᵀ x` (without the constant term).
     pub objective: f64,
+}
+
+/// How [`Mpc::solve`] solves its QP (module docs, "What a step solves").
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default, serde::Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum QpMethod {
+    /// The unconstrained optimum where it meets every constraint (then it is the QP's
+    /// optimum), else Clarabel's kept solver: what the controller runs.
+    #[default]
+    UnconstrainedFirst,
+    /// Clarabel's kept solver at every step, its data updated in place.
+    Kept,
+    /// A new Clarabel solver at every step: the cold path the controller bench compares
+    /// against.
+    Cold,
+}
+
+/// How one step's QP was solved.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum QpPath {
+    /// The unconstrained optimum, which met every constraint (no interior-point iterations).
+    Unconstrained,
+    /// Clarabel's kept solver.
+    Kept,
+    /// A new Clarabel solver.
+    Cold,
 }
 
 /// An MPC's input variables and the vehicle constants that convert them
@@ -221,7 +262,7 @@ pub struct Mpc {
     inputs: MpcInputs,
     settings: DefaultSettings<f64>,
     condensed: [Option<Condensed>; 3],
-    reuse_solver: bool,
+    method: QpMethod,
     solver: SolverCache,
 }
 
@@ -230,11 +271,14 @@ pub struct Mpc {
 /// the Hessian block `Σ M_iᵀ Q M_i + R I` depend only on the axis's model, i.e. its input gain
 /// `b`. With specific-thrust inputs `b = 1` at every step and they are built once; with the
 /// paper's inputs `b` follows the thrust and they are rebuilt when it changes.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone)]
 struct Condensed {
     b: f64,
     m: Vec<DMatrix<f64>>,
     hessian: DMatrix<f64>,
+    /// The Hessian block's Cholesky factor (`None` if it is not positive definite): the
+    /// unconstrained optimum `−H⁻¹ f` of [`Mpc::unconstrained_optimum`].
+    factor: Option<Cholesky<f64, Dyn>>,
     /// The unconstrained first-move feedback gain `K` (module docs, "Feedback gain"), one
     /// entry per error state; `None` if the Hessian block is not positive definite.
     gain: Option<DVector<f64>>,
@@ -245,18 +289,24 @@ struct Condensed {
 /// every step), so that its setup (equilibration, KKT structure, symbolic factorisation) is
 /// done once. A clone starts without one and builds its own at its first solve.
 #[derive(Default)]
-struct SolverCache(Option<DefaultSolver<f64>>);
+struct SolverCache {
+    solver: Option<DefaultSolver<f64>>,
+    /// The model changed at a step the unconstrained optimum settled, so the kept solver's
+    /// `P` and `A` are a model behind: the next step that calls it updates them.
+    model_behind: bool,
+}
 
 impl Clone for SolverCache {
     fn clone(&self) -> Self {
-        Self(None)
+        Self::default()
     }
 }
 
 impl std::fmt::Debug for SolverCache {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.debug_struct("SolverCache")
-            .field("built", &self.0.is_some())
+            .field("built", &self.solver.is_some())
+            .field("model_behind", &self.model_behind)
             .finish()
     }
 }
@@ -440,7 +490,7 @@ impl Mpc {
             inputs: cfg.inputs.unwrap_or(MpcInputs::ThrustDirection),
             settings,
             condensed: [None, None, None],
-            reuse_solver: true,
+            method: QpMethod::UnconstrainedFirst,
             solver: SolverCache::default(),
         }
     }
@@ -692,7 +742,8 @@ impl Mpc {
             }
         }
         // K = first row of H⁻¹ Σ M_iᵀ Q Φ_i (module docs, "Feedback gain")
-        let gain = hessian.clone().cholesky().map(|ch| {
+        let factor = hessian.clone().cholesky();
+        let gain = factor.as_ref().map(|ch| {
             let x = ch.solve(&sens);
             DVector::from_iterator(n, (0..n).map(|s| x[(0, s)]))
         });
@@ -700,6 +751,7 @@ impl Mpc {
             b,
             m: ms,
             hessian,
+            factor,
             gain,
         }
     }
@@ -753,12 +805,16 @@ impl Mpc {
         out
     }
 
-    /// Keeps (`true`, the default) or drops Clarabel's solver between steps (the module docs,
-    /// "QP"); `false` builds a new one at every solve, the cold path the controller bench
-    /// compares against.
-    pub fn set_solver_reuse(&mut self, reuse: bool) {
-        self.reuse_solver = reuse;
+    /// How the QP is solved from the next step on ([`QpMethod`]; the default
+    /// [`QpMethod::UnconstrainedFirst`]). The others are the bench's and the tests' comparisons.
+    pub fn set_qp_method(&mut self, method: QpMethod) {
+        self.method = method;
         self.solver = SolverCache::default();
+    }
+
+    /// How the QP is solved.
+    pub fn qp_method(&self) -> QpMethod {
+        self.method
     }
 
     /// Sets Clarabel's interior-point iteration budget per solve (default 200; values
@@ -998,14 +1054,146 @@ impl Mpc {
         })
     }
 
+    /// The unconstrained minimiser of the QP (module docs, "What a step solves"), eq. (34).
+    /// `P` is block diagonal (one kept Hessian block per axis, the slack diagonal), so the minimiser
+    /// is one Cholesky solve per axis with the factor kept beside the block; the speed-limit
+    /// slacks, whose linear cost pushes them below zero, are held at their bound `s = 0`
+    /// (that row's multiplier is then their linear cost, positive). `None` if a Hessian block
+    /// has no factor.
+    fn unconstrained_minimiser(&self, built: &Built) -> Option<Vec<f64>> {
+        let nu = self.nu;
+        let mut x = vec![0.0; built.q.len()];
+        for (a, slot) in self.condensed.iter().enumerate() {
+            let factor = slot.as_ref()?.factor.as_ref()?;
+            // P_a = 2 H_a, q_a = 2 f_a: x_a = −H_a⁻¹ f_a
+            let f = DVector::from_iterator(nu, (0..nu).map(|k| -0.5 * built.q[a * nu + k]));
+            let xa = factor.solve(&f);
+            x[a * nu..(a + 1) * nu].copy_from_slice(xa.as_slice());
+        }
+        x.iter().all(|v| v.is_finite()).then_some(x)
+    }
+
+    /// Whether `x` meets every constraint of `built`: each row of the nonnegative block and
+    /// each second-order cone holds for the slack `h − G x`.
+    fn feasible(&self, built: &Built, x: &[f64]) -> bool {
+        let g = &built.g;
+        let mut slack = g.h.clone();
+        for ((&i, &j), &v) in g.i.iter().zip(&g.j).zip(&g.v) {
+            slack[i] -= v * x[j];
+        }
+        let mut row = 0;
+        self.cones(built.n_lin).into_iter().all(|cone| {
+            let (dim, inside) = match cone {
+                ConeBlock::Nonnegative { dim } => {
+                    (dim, slack[row..row + dim].iter().all(|s| *s >= 0.0))
+                }
+                ConeBlock::SecondOrder { dim } => {
+                    let s = &slack[row..row + dim];
+                    (
+                        dim,
+                        s[0] >= s[1..].iter().map(|v| v * v).sum::<f64>().sqrt(),
+                    )
+                }
+            };
+            row += dim;
+            inside
+        })
+    }
+
+    /// The unconstrained optimum of `built` and its objective, if it meets every constraint.
+    fn unconstrained_optimum(&self, built: &Built) -> Option<(Vec<f64>, f64)> {
+        let x = self.unconstrained_minimiser(built)?;
+        if !self.feasible(built, &x) {
+            return None;
+        }
+        let px = &built.p * DVector::from_column_slice(&x);
+        let objective = x
+            .iter()
+            .zip(px.iter().zip(&built.q))
+            .map(|(xi, (pxi, qi))| xi * (0.5 * pxi + qi))
+            .sum();
+        Some((x, objective))
+    }
+
+    /// `P` (upper triangle) and `A` of `built` in Clarabel's compressed-column form.
+    fn matrices(&self, built: &Built) -> (CscMatrix<f64>, CscMatrix<f64>) {
+        let n = built.q.len();
+        let g = &built.g;
+        let (pi, pj, pv) = self.p_upper_triplets(&built.p);
+        let pm = CscMatrix::new_from_triplets(n, n, pi, pj, pv);
+        let gm = CscMatrix::new_from_triplets(g.h.len(), n, g.i.clone(), g.j.clone(), g.v.clone());
+        (pm, gm)
+    }
+
+    /// Clarabel's optimum of `built`: the kept solver with its data overwritten in place, or
+    /// a new one (no solver yet, [`QpMethod::Cold`], or an update refused — it cannot be: the
+    /// pattern is the same every step). `Err` carries a status other than `Solved` (or a
+    /// non-finite optimum) and the iterations it took.
+    fn clarabel(&mut self, built: &Built) -> Result<(Vec<f64>, u32, f64), (SolverStatus, u32)> {
+        let g = &built.g;
+        let kept = self.method != QpMethod::Cold;
+        // P and A only when the model changed (with specific-thrust inputs: never) or for a
+        // new solver
+        let model_changed = built.model_changed || self.solver.model_behind;
+        let mut matrices =
+            (model_changed || !kept || self.solver.solver.is_none()).then(|| self.matrices(built));
+        let updated = kept
+            && self
+                .solver
+                .solver
+                .as_mut()
+                .is_some_and(|s| match &matrices {
+                    Some((pm, gm)) => {
+                        s.update_P(pm).is_ok()
+                            && s.update_q(&built.q).is_ok()
+                            && s.update_A(gm).is_ok()
+                            && s.update_b(&g.h).is_ok()
+                    }
+                    None => s.update_q(&built.q).is_ok() && s.update_b(&g.h).is_ok(),
+                });
+        if !updated {
+            let cones: Vec<SupportedConeT<f64>> = self
+                .cones(built.n_lin)
+                .into_iter()
+                .map(|c| match c {
+                    ConeBlock::Nonnegative { dim } => SupportedConeT::NonnegativeConeT(dim),
+                    ConeBlock::SecondOrder { dim } => SupportedConeT::SecondOrderConeT(dim),
+                })
+                .collect();
+            let (pm, gm) = matrices.take().unwrap_or_else(|| self.matrices(built));
+            self.solver.solver =
+                DefaultSolver::new(&pm, &built.q, &gm, &g.h, &cones, self.settings.clone()).ok();
+        }
+        self.solver.model_behind = false;
+        let Some(solver) = self.solver.solver.as_mut() else {
+            return Err((SolverStatus::NumericalError, 0));
+        };
+        solver.solve();
+        let sol = &solver.solution;
+        let out = if sol.status != SolverStatus::Solved || sol.x.iter().any(|v| !v.is_finite()) {
+            Err((sol.status, sol.iterations))
+        } else {
+            Ok((sol.x.clone(), sol.iterations, sol.obj_val))
+        };
+        if !kept {
+            self.solver.solver = None;
+        }
+        out
+    }
+
     /// Solves the MPC QP once. Needs `problem.reference.len() >= Np + 1` (the controller
     /// pads a short preview); with fewer samples the status is `Unsolved` and the plan
     /// empty.
     pub fn solve(&mut self, problem: &MpcProblem) -> MpcSolution {
         let (np, nu) = (self.np, self.nu);
-        let unsolved = |status| MpcSolution {
+        let asked = match self.method {
+            QpMethod::Cold => QpPath::Cold,
+            QpMethod::UnconstrainedFirst | QpMethod::Kept => QpPath::Kept,
+        };
+        let unsolved = |status, iterations| MpcSolution {
             status,
-            iterations: 0,
+            iterations,
+            path: asked,
             delta_inputs: Vec::new(),
             plan: Vec::new(),
             reference_inputs: Vec::new(),
@@ -1016,58 +1204,25 @@ impl Mpc {
         let mut cache = std::mem::take(&mut self.condensed);
         let built = self.build(problem, &mut cache);
         self.condensed = cache;
-        let Some(Built {
-            p,
-            q,
-            g,
-            n_lin,
-            offsets,
-            u_ref,
-            model_changed,
-        }) = built
-        else {
-            return unsolved(SolverStatus::Unsolved);
+        let Some(built) = built else {
+            return unsolved(SolverStatus::Unsolved, 0);
         };
-        let n = q.len();
-        let (pi, pj, pv) = self.p_upper_triplets(&p);
-        let pm = CscMatrix::new_from_triplets(n, n, pi, pj, pv);
-        let gm = CscMatrix::new_from_triplets(g.h.len(), n, g.i, g.j, g.v);
-        // the kept solver, its data overwritten in place; a new one when there is none, when
-        // reuse is off, or when an update is refused (it cannot be: same pattern every step)
-        // (P and A only when the model changed: with specific-thrust inputs they never do)
-        let updated = self.reuse_solver
-            && self.solver.0.as_mut().is_some_and(|s| {
-                (!model_changed || s.update_P(&pm).is_ok())
-                    && s.update_q(&q).is_ok()
-                    && (!model_changed || s.update_A(&gm).is_ok())
-                    && s.update_b(&g.h).is_ok()
-            });
-        if !updated {
-            let cones: Vec<SupportedConeT<f64>> = self
-                .cones(n_lin)
-                .into_iter()
-                .map(|c| match c {
-                    ConeBlock::Nonnegative { dim } => SupportedConeT::NonnegativeConeT(dim),
-                    ConeBlock::SecondOrder { dim } => SupportedConeT::SecondOrderConeT(dim),
-                })
-                .collect();
-            self.solver.0 =
-                DefaultSolver::new(&pm, &q, &gm, &g.h, &cones, self.settings.clone()).ok();
-        }
-        let Some(solver) = self.solver.0.as_mut() else {
-            return unsolved(SolverStatus::NumericalError);
+        let unconstrained = match self.method {
+            QpMethod::UnconstrainedFirst => self.unconstrained_optimum(&built),
+            QpMethod::Kept | QpMethod::Cold => None,
         };
-        solver.solve();
-        let sol = &solver.solution;
-        if sol.status != SolverStatus::Solved || sol.x.iter().any(|v| !v.is_finite()) {
-            let mut out = unsolved(sol.status);
-            out.iterations = sol.iterations;
-            if !self.reuse_solver {
-                self.solver.0 = None;
+        let (x, iterations, objective, path) = match unconstrained {
+            Some((x, objective)) => {
+                // the kept solver did not see this step's model
+                self.solver.model_behind |= built.model_changed;
+                (x, 0, objective, QpPath::Unconstrained)
             }
-            return out;
-        }
-        let x = &sol.x;
+            None => match self.clarabel(&built) {
+                Ok((x, iterations, objective)) => (x, iterations, objective, asked),
+                Err((status, iterations)) => return unsolved(status, iterations),
+            },
+        };
+        let Built { offsets, u_ref, .. } = built;
         let delta_inputs: Vec<[f64; 3]> =
             (0..nu).map(|c| [x[c], x[nu + c], x[2 * nu + c]]).collect();
         let plan = (0..np)
@@ -1092,20 +1247,17 @@ impl Mpc {
                 e
             })
             .collect();
-        let out = MpcSolution {
-            status: sol.status,
-            iterations: sol.iterations,
+        MpcSolution {
+            status: SolverStatus::Solved,
+            iterations,
+            path,
             delta_inputs,
             plan,
             reference_inputs: u_ref,
             predicted_errors,
             predicted_lag,
-            objective: sol.obj_val,
-        };
-        if !self.reuse_solver {
-            self.solver.0 = None;
+            objective,
         }
-        out
     }
 }
 
@@ -1548,26 +1700,43 @@ mod tests {
         max_thrust_n: 24.5,
     };
 
-    fn specific_thrust_plan(e0: [Vector3<f64>; 3]) -> (Mpc, MpcSolution) {
-        let np = 30;
-        let mut c = cfg(np, 8);
-        c.attitude_time_constant_s = Some(0.05);
-        c.inputs = Some(MpcInputs::SpecificThrust);
-        c.r_xy_diag = [0.0104, 0.0104];
-        let mut mpc = Mpc::new(&c, &CEILING, 65f64.to_radians(), 0.02);
-        let refs: Vec<_> = (0..=np).map(|i| helix(0.02 * i as f64)).collect();
-        let sol = mpc.solve(&MpcProblem {
+    /// The helix preview of the specific-thrust cases (30 samples of 20 ms after t = 0).
+    fn specific_thrust_preview() -> Vec<ReferenceSample> {
+        (0..=30).map(|i| helix(0.02 * i as f64)).collect()
+    }
+
+    /// The specific-thrust case at error `e0` on `preview`: hover thrust, level, a wind.
+    fn specific_thrust_problem(
+        e0: [Vector3<f64>; 3],
+        preview: &[ReferenceSample],
+    ) -> MpcProblem<'_> {
+        MpcProblem {
             error0: e0,
-            reference: &refs,
+            reference: preview,
             lin: Linearisation {
                 thrust_n: 9.8,
                 cos_tilt: 1.0,
             },
             disturbance_m_s2: Vector3::new(3.0, -2.0, 1.0),
             tilt_inputs: [0.0; 2],
-        });
+        }
+    }
+
+    /// The specific-thrust MPC with the rig's limits, its QP solved by `method`, at `e0`.
+    fn specific_thrust_solve(e0: [Vector3<f64>; 3], method: QpMethod) -> (Mpc, MpcSolution) {
+        let mut c = cfg(30, 8);
+        c.attitude_time_constant_s = Some(0.05);
+        c.inputs = Some(MpcInputs::SpecificThrust);
+        c.r_xy_diag = [0.0104, 0.0104];
+        let mut mpc = Mpc::new(&c, &CEILING, 65f64.to_radians(), 0.02);
+        mpc.set_qp_method(method);
+        let sol = mpc.solve(&specific_thrust_problem(e0, &specific_thrust_preview()));
         assert_eq!(sol.status, SolverStatus::Solved);
         (mpc, sol)
+    }
+
+    fn specific_thrust_plan(e0: [Vector3<f64>; 3]) -> (Mpc, MpcSolution) {
+        specific_thrust_solve(e0, QpMethod::default())
     }
 
     #[test]
@@ -1605,6 +1774,72 @@ mod tests {
             Vector3::new(-1.0, -0.5, 0.0),
         ];
         assert!(at(y_and_z_off).1, "the ceiling binds when climbing too");
+    }
+
+    #[test]
+    fn a_feasible_unconstrained_optimum_is_the_qps_optimum_and_clarabels() {
+        // GIVEN the specific-thrust MPC a few cm off the helix (no constraint near), and the
+        // 5 m start (the tilt cone binds)
+        let near = [
+            Vector3::new(0.03, -0.02, 0.0),
+            Vector3::new(-0.02, 0.01, 0.0),
+            Vector3::new(0.01, 0.0, 0.0),
+        ];
+        let far = [
+            Vector3::zeros(),
+            Vector3::new(-5.0, 0.0, 0.0),
+            Vector3::zeros(),
+        ];
+        // WHEN it solves each unconstrained-first and with a new Clarabel solver
+        let (mpc, fast) = specific_thrust_solve(near, QpMethod::UnconstrainedFirst);
+        let (_, cold) = specific_thrust_solve(near, QpMethod::Cold);
+        // THEN near the helix no interior-point iteration ran, the optimum is stationary
+        // (P x + q = 0 to rounding) and feasible, no worse than Clarabel's objective, and
+        // Clarabel's own optimum agrees with it to its tolerances
+        assert_eq!((fast.path, fast.iterations), (QpPath::Unconstrained, 0));
+        assert_eq!(cold.path, QpPath::Cold);
+        let qp = mpc
+            .qp_data(&specific_thrust_problem(near, &specific_thrust_preview()))
+            .unwrap();
+        let nu = mpc.nu;
+        let x: Vec<f64> = (0..3)
+            .flat_map(|a| fast.delta_inputs.iter().map(move |d| d[a]))
+            .collect();
+        let p_upper = qp.p_upper.to_dense();
+        let p_full = &p_upper + p_upper.transpose() - DMatrix::from_diagonal(&p_upper.diagonal());
+        let grad = &p_full * DVector::from_column_slice(&x) + DVector::from_column_slice(&qp.q);
+        let scale = qp.q.iter().fold(1.0f64, |m, v| m.max(v.abs()));
+        assert!(
+            grad.amax() <= 1e-12 * scale,
+            "stationarity {} of {scale}",
+            grad.amax()
+        );
+        assert_eq!(x.len(), 3 * nu);
+        assert!(fast.objective <= cold.objective + 1e-9 * cold.objective.abs());
+        assert!(
+            cold.objective - fast.objective <= 1e-7 * cold.objective.abs().max(1.0),
+            "{} vs {}",
+            fast.objective,
+            cold.objective
+        );
+        let dx = fast
+            .delta_inputs
+            .iter()
+            .zip(&cold.delta_inputs)
+            .flat_map(|(a, b)| (0..3).map(move |k| (a[k] - b[k]).abs()))
+            .fold(0.0, f64::max);
+        println!(
+            "exact objective {} vs Clarabel's {}, largest input difference {dx:.1e}",
+            fast.objective, cold.objective
+        );
+        assert!(dx <= 1e-9, "Clarabel's optimum {dx} from the exact one");
+        // AND in the start the unconstrained plan breaks the tilt cone, so Clarabel solves it,
+        // to the same plan as a new solver's
+        let (_, fast) = specific_thrust_solve(far, QpMethod::UnconstrainedFirst);
+        let (_, cold) = specific_thrust_solve(far, QpMethod::Cold);
+        assert_eq!(fast.path, QpPath::Kept);
+        assert!(fast.iterations > 0);
+        assert_eq!(fast.delta_inputs, cold.delta_inputs);
     }
 
     #[test]

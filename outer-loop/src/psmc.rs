@@ -689,6 +689,7 @@ impl PsmcController {
         });
         let mut stats = StepStats {
             qp_iterations: sol.iterations,
+            qp_path: (sol.status == clarabel::solver::SolverStatus::Solved).then_some(sol.path),
             pso_best_fitness: f64::NAN,
             delta_u: [0.0; 3],
         };
@@ -1293,6 +1294,7 @@ mod tests {
             let mut u = [0.1, 0.2, 9.8];
             let mut stats = StepStats {
                 qp_iterations: 0,
+                qp_path: None,
                 pso_best_fitness: f64::NAN,
                 delta_u: [0.0; 3],
             };

@@ -167,8 +167,11 @@ pub enum OuterStatus {
 /// Per-step diagnostics (no timing: the library never reads a clock).
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct StepStats {
-    /// Interior-point iterations of the QP this step (0 for PD or when not solved).
+    /// Interior-point iterations of the QP this step (0 for PD, when not solved, or when the
+    /// unconstrained optimum was feasible).
     pub qp_iterations: u32,
+    /// How the QP was solved this step (`None` without an MPC or when it was not solved).
+    pub qp_path: Option<crate::mpc::QpPath>,
     /// Best PSO fitness this step (eq. 35); NaN when PSO did not run.
     pub pso_best_fitness: f64,
     /// PSO compensation Δu = (Δux, Δuy, ΔU1) applied this step (eq. 36–38); zero without PSO.

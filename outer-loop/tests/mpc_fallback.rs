@@ -1,7 +1,8 @@
 //! The MPC's documented fallback (`OuterStatus::SolverFallback`): when the QP is not
 //! `Solved`, the previous plan shifted one step per failed solve is applied, within the
 //! thrust and tilt limits. The failure is forced with a one-iteration budget
-//! (`Mpc::set_max_iterations(1)`: Clarabel stops with `MaxIterations`).
+//! (`Mpc::set_max_iterations(1)`: Clarabel stops with `MaxIterations`) and Clarabel called at
+//! every step (`QpMethod::Kept`: no step is settled by the unconstrained optimum).
 #![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
 
 mod common;
@@ -9,6 +10,7 @@ mod common;
 use common::{DT, MODEL, PointMass, config, helix};
 use nalgebra::Vector3;
 use outer_loop::kinematics::{ThrustLimits, clamp_tilt_inputs, tilt_of};
+use outer_loop::mpc::QpMethod;
 use outer_loop::psmc::PsmcController;
 use outer_loop::{AttitudeTarget, OuterController, OuterInput, OuterStatus, ReferenceSample};
 
@@ -63,6 +65,7 @@ fn failed_solves_apply_the_previous_plan_shifted() {
     assert_eq!(plan.len(), ctl.mpc().prediction_horizon());
 
     // WHEN the solver gets a one-iteration budget for 5 steps
+    ctl.mpc_mut().set_qp_method(QpMethod::Kept);
     ctl.mpc_mut().set_max_iterations(1);
     for (k, planned) in plan.iter().enumerate().take(6).skip(1) {
         let refs = preview(t, n);
@@ -100,6 +103,7 @@ fn failure_before_any_plan_uses_the_reference_input_within_limits() {
     // GIVEN an MPC controller that never solved, and a one-iteration budget,
     // at the helix start (5 m error: the plan would saturate the tilt)
     let mut c = OuterController::new(&config("mpc", None), &MODEL, DT).unwrap();
+    c.mpc_mut().unwrap().set_qp_method(QpMethod::Kept);
     c.mpc_mut().unwrap().set_max_iterations(1);
     assert_eq!(c.mpc_mut().unwrap().max_iterations(), 1);
     let refs = preview(0.0, c.preview_len());

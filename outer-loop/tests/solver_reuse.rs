@@ -1,36 +1,78 @@
-//! The MPC's kept solver (Clarabel's data updated in place each step) against a new solver
-//! every step: over a closed-loop helix flight in wind, fed the same measurements, both
-//! controllers command the same thrust and attitude, with the paper's inputs and with the
-//! tuned set's specific-thrust inputs. (The kept solver against the independent ECOS
-//! reference, case after case, is in `mpc_reference.rs`.)
+//! The MPC's ways of solving its QP against a new Clarabel solver every step (the cold
+//! path): over a closed-loop helix flight in wind, fed the same measurements, the kept solver
+//! (data updated in place) and the default (the unconstrained optimum where it is feasible,
+//! else the kept solver) command the same thrust and attitude as the cold path, with the
+//! paper's inputs and with the tuned set's specific-thrust inputs. (The kept solver against
+//! the independent ECOS reference, case after case, is in `mpc_reference.rs`.)
 #![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
 
 mod common;
 
 use common::{DT, MODEL, PointMass, config, helix, tuned_mpc};
+use outer_loop::mpc::{QpMethod, QpPath};
 use outer_loop::{OuterConfig, OuterController, ReferenceSample};
 
-/// Flies the helix in wind with the kept solver and steps a cold twin on the same inputs;
-/// returns the largest differences in thrust (N) and attitude (rad) over the flight.
-fn kept_against_cold(cfg: &OuterConfig) -> (f64, f64) {
-    let mut kept = OuterController::new(cfg, &MODEL, DT).unwrap();
+/// What a flight with `method` differed from its cold twin by.
+struct Difference {
+    thrust_n: f64,
+    attitude_rad: f64,
+    /// Steps the unconstrained optimum settled, and steps Clarabel solved.
+    unconstrained: usize,
+    clarabel: usize,
+}
+
+impl Difference {
+    /// Both commands within `bound` (N, rad) of the cold twin's.
+    fn assert_within(&self, name: &str, bound: f64) {
+        assert!(
+            self.thrust_n <= bound,
+            "{name}: thrust differs by {} N",
+            self.thrust_n
+        );
+        assert!(
+            self.attitude_rad <= bound,
+            "{name}: attitude differs by {} rad",
+            self.attitude_rad
+        );
+    }
+}
+
+/// Flies the helix in wind with `method` and steps a cold twin on the same inputs.
+fn against_cold(cfg: &OuterConfig, method: QpMethod) -> Difference {
+    let mut ctl = OuterController::new(cfg, &MODEL, DT).unwrap();
+    ctl.mpc_mut().unwrap().set_qp_method(method);
     let mut cold = OuterController::new(cfg, &MODEL, DT).unwrap();
-    cold.mpc_mut().unwrap().set_solver_reuse(false);
+    cold.mpc_mut().unwrap().set_qp_method(QpMethod::Cold);
     let mut plant = PointMass::at_rest();
-    let n = kept.preview_len();
-    let (mut d_thrust, mut d_att): (f64, f64) = (0.0, 0.0);
+    let n = ctl.preview_len();
+    let mut d = Difference {
+        thrust_n: 0.0,
+        attitude_rad: 0.0,
+        unconstrained: 0,
+        clarabel: 0,
+    };
     for k in 0..(12.0 / DT) as usize {
         let t = k as f64 * DT;
         let refs: Vec<ReferenceSample> = (0..n).map(|i| helix(t + i as f64 * DT)).collect();
         let input = plant.input(&refs);
-        let a = kept.step(&input, DT);
+        let a = ctl.step(&input, DT);
         let b = cold.step(&input, DT);
         assert_eq!(a.status, b.status, "step {k}");
-        d_thrust = d_thrust.max((a.target.thrust_n - b.target.thrust_n).abs());
-        d_att = d_att.max(a.target.attitude.angle_to(&b.target.attitude));
+        assert_eq!(b.stats.qp_path, Some(QpPath::Cold), "step {k}");
+        match a.stats.qp_path {
+            Some(QpPath::Unconstrained) => d.unconstrained += 1,
+            Some(QpPath::Kept) => d.clarabel += 1,
+            other => panic!("step {k}: solved by {other:?} under {method:?}"),
+        }
+        d.thrust_n = d
+            .thrust_n
+            .max((a.target.thrust_n - b.target.thrust_n).abs());
+        d.attitude_rad = d
+            .attitude_rad
+            .max(a.target.attitude.angle_to(&b.target.attitude));
         plant.advance(t, DT, &a.target.attitude, a.target.thrust_n, true);
     }
-    (d_thrust, d_att)
+    d
 }
 
 #[test]
@@ -42,12 +84,55 @@ fn the_kept_solver_commands_what_a_new_solver_would() {
         ("specific thrust", tuned_mpc()),
     ] {
         // WHEN one MPC keeps its solver and the other builds a new one every step
-        let (d_thrust, d_att) = kept_against_cold(&cfg);
-        println!("{name}: largest difference thrust {d_thrust:.2e} N, attitude {d_att:.2e} rad");
+        let d = against_cold(&cfg, QpMethod::Kept);
+        println!(
+            "{name}: largest difference thrust {:.2e} N, attitude {:.2e} rad",
+            d.thrust_n, d.attitude_rad
+        );
         // THEN every step has the same status and the same commands to 1e-9 (measured: equal
         // to the last bit in thrust, 6e-17 rad in attitude; without equilibration, which the
         // MPC leaves off, a kept solver's data are exactly a new one's)
-        assert!(d_thrust <= 1e-9, "{name}: thrust differs by {d_thrust} N");
-        assert!(d_att <= 1e-9, "{name}: attitude differs by {d_att} rad");
+        assert_eq!(d.unconstrained, 0, "{name}");
+        d.assert_within(name, 1e-9);
+    }
+}
+
+#[test]
+fn the_unconstrained_optimum_where_feasible_commands_what_clarabel_would() {
+    // GIVEN the same flight: with the tuned set's inputs and weights, constraints active in
+    // the 5 m start and inactive once on the helix; with the paper's (R = 1 on a
+    // dimensionless tilt input) the unconstrained plan asks for 28 to 60 times the tilt limit
+    // at every step, so Clarabel solves every one
+    for (name, cfg, settled) in [
+        ("paper inputs", config("mpc", None), false),
+        ("specific thrust", tuned_mpc(), true),
+    ] {
+        // WHEN one MPC takes the unconstrained optimum where it is feasible and the other
+        // builds a new Clarabel solver every step
+        let d = against_cold(&cfg, QpMethod::UnconstrainedFirst);
+        println!(
+            "{name}: {} steps settled unconstrained, {} by clarabel; largest difference thrust {:.2e} N, attitude {:.2e} rad",
+            d.unconstrained, d.clarabel, d.thrust_n, d.attitude_rad
+        );
+        // THEN the ways expected were taken, and the commands agree to Clarabel's accuracy:
+        // measured, 5.8e-5 N and 1.8e-5 rad at the first step off the constraints (a cone just
+        // left, its slack small: an interior point stops short of the exact optimum there by
+        // its barrier term), carried on by the controllers' disturbance observers; problem by
+        // problem the two agree to 1e-9 (`mpc.rs`,
+        // `a_feasible_unconstrained_optimum_is_the_qps_optimum_and_clarabels`)
+        if settled {
+            assert!(
+                d.unconstrained > d.clarabel,
+                "{name}: {} unconstrained",
+                d.unconstrained
+            );
+            assert!(
+                d.clarabel > 0,
+                "{name}: the start never reached a constraint"
+            );
+        } else {
+            assert_eq!(d.unconstrained, 0, "{name}");
+        }
+        d.assert_within(name, 1e-4);
     }
 }

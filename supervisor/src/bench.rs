@@ -6,9 +6,12 @@
 //! whole scenario, and only its `step` (plus allocation for the inner loop) is timed. The PSO's
 //! share of a PSMC step is reported as the paired difference between the PSMC and the MPC
 //! variants on the same scenario (the library has no clock, by design), and beside it the PSO
-//! alone on a representative step. The MPC variants fly twice: with the solver kept and
-//! updated in place (what the rig runs) and with a new solver every step (the cold path);
-//! the ratio of their p99 is printed and written.
+//! alone on a representative step. The MPC variants fly three times, once per way of solving
+//! the QP (`outer_loop::mpc::QpMethod`): the unconstrained optimum where it is feasible, else
+//! the kept solver (what the rig runs); Clarabel's kept solver, its data updated in place, at
+//! every step; and a new solver every step (the cold path). The ratios of their p99 to the
+//! cold path's are printed and written, with the share of steps the unconstrained optimum
+//! settled.
 
 use std::time::Instant;
 
@@ -19,6 +22,7 @@ use serde_json::{Value, json};
 use inner_loop::allocation::Allocator;
 use inner_loop::config::{ControllerKind, InnerConfig};
 use inner_loop::{AttitudeModel, InnerController, InnerInput};
+use outer_loop::mpc::{QpMethod, QpPath};
 use outer_loop::{
     OuterConfig, OuterController, OuterInput, OuterVariant, ReferenceSample, VehicleModel,
 };
@@ -31,16 +35,17 @@ struct Flight {
     outer: NsHistogram,
     inner: NsHistogram,
     qp_iterations: Vec<u32>,
+    /// Outer steps whose QP the unconstrained optimum settled.
+    qp_unconstrained: usize,
     mae_after_5s: [f64; 3],
 }
 
-/// Flies scenario `s` with the given loops; `cold_solver`: the MPC builds a new Clarabel solver
-/// every step instead of updating its kept one (the cold path).
+/// Flies scenario `s` with the given loops, the MPC's QP solved by `method`.
 fn fly(
     s: &FullScenario,
     outer_cfg: &OuterConfig,
     inner_cfg: &InnerConfig,
-    cold_solver: bool,
+    method: QpMethod,
 ) -> Result<Flight> {
     let v = &s.vehicle;
     let i = &s.initial;
@@ -51,8 +56,8 @@ fn fly(
     let model = VehicleModel::of(v);
     let mut outer =
         OuterController::new(outer_cfg, &model, outer_dt).context("outer controller")?;
-    if cold_solver && let Some(mpc) = outer.mpc_mut() {
-        mpc.set_solver_reuse(false);
+    if let Some(mpc) = outer.mpc_mut() {
+        mpc.set_qp_method(method);
     }
     let mut inner = InnerController::new(inner_cfg, &AttitudeModel::of(v), inner_dt)
         .context("inner controller")?;
@@ -63,6 +68,7 @@ fn fly(
         outer: NsHistogram::new(),
         inner: NsHistogram::new(),
         qp_iterations: Vec::new(),
+        qp_unconstrained: 0,
         mae_after_5s: [0.0; 3],
     };
     let mut preview = Vec::new();
@@ -88,6 +94,9 @@ fn fly(
             let out = outer.step(&input, outer_dt);
             flight.outer.record(t0.elapsed().as_nanos() as u64);
             flight.qp_iterations.push(out.stats.qp_iterations);
+            if out.stats.qp_path == Some(QpPath::Unconstrained) {
+                flight.qp_unconstrained += 1;
+            }
             target = Some((out.target, s.reference.at(t).speed_m_s()));
         }
         if k % ri == 0
@@ -294,40 +303,52 @@ pub fn controllers(s: &FullScenario) -> Result<Value> {
     let mut inner_lqr = s.inner.clone();
     inner_lqr.controller = ControllerKind::Lqr;
     let mut p99 = std::collections::HashMap::new();
-    for (variant, cold) in [
-        (OuterVariant::Pd, false),
-        (OuterVariant::Geometric, false),
-        (OuterVariant::Mpc, false),
-        (OuterVariant::Mpc, true),
-        (OuterVariant::Psmc, false),
-        (OuterVariant::Psmc, true),
-    ] {
+    let mut flights = vec![(OuterVariant::Pd, None), (OuterVariant::Geometric, None)];
+    for variant in [OuterVariant::Mpc, OuterVariant::Psmc] {
+        for method in [QpMethod::UnconstrainedFirst, QpMethod::Kept, QpMethod::Cold] {
+            flights.push((variant, Some(method)));
+        }
+    }
+    for (variant, method) in flights {
         let mut cfg = s.outer.clone();
         cfg.controller = variant;
-        let f =
-            fly(s, &cfg, &inner_lqr, cold).with_context(|| format!("outer {}", variant.name()))?;
-        let (label, key) = if cold {
-            (
+        let f = fly(s, &cfg, &inner_lqr, method.unwrap_or_default())
+            .with_context(|| format!("outer {}", variant.name()))?;
+        // the rig's way keeps the plain name and key; the comparisons are suffixed
+        let (label, key) = match method {
+            Some(QpMethod::Kept) => (
+                format!("outer {} (kept solver)", variant.name()),
+                format!("outer_{}_kept", variant.name()),
+            ),
+            Some(QpMethod::Cold) => (
                 format!("outer {} (cold solver)", variant.name()),
                 format!("outer_{}_cold", variant.name()),
-            )
-        } else {
-            (
+            ),
+            Some(QpMethod::UnconstrainedFirst) | None => (
                 format!("outer {}", variant.name()),
                 format!("outer_{}", variant.name()),
-            )
+            ),
         };
         let mut v = row(&label, &f.outer);
         let p = v["p99_us"].as_f64().unwrap_or(f64::NAN);
         p99.insert(key.clone(), p);
         out.insert(format!("{key}_p99_us"), json!(p));
-        if matches!(variant, OuterVariant::Mpc | OuterVariant::Psmc) {
+        if method.is_some() {
             let mut it = f.qp_iterations.clone();
             it.sort_unstable();
             let (p50, max) = (
                 it.get(it.len() / 2).copied().unwrap_or(0),
                 it.last().copied().unwrap_or(0),
             );
+            if method == Some(QpMethod::UnconstrainedFirst) {
+                let share = f.qp_unconstrained as f64 / f.qp_iterations.len().max(1) as f64;
+                println!(
+                    "{:<26} unconstrained optimum feasible at {:.1} % of steps",
+                    "",
+                    100.0 * share
+                );
+                v["unconstrained_share"] = json!(share);
+            }
             println!("{:<26} clarabel iterations p50 {p50}, max {max}", "");
             v["clarabel_iterations"] = json!({ "p50": p50, "max": max });
         }
@@ -335,16 +356,18 @@ pub fn controllers(s: &FullScenario) -> Result<Value> {
         out.insert(key, v);
     }
     for name in ["mpc", "psmc"] {
-        let (kept, cold) = (
-            p99[&format!("outer_{name}")],
-            p99[&format!("outer_{name}_cold")],
-        );
-        let ratio = kept / cold;
-        println!(
-            "{:<26} p99 kept / cold solver = {ratio:.2}",
-            format!("  outer {name}")
-        );
-        out.insert(format!("outer_{name}_p99_kept_over_cold"), json!(ratio));
+        let cold = p99[&format!("outer_{name}_cold")];
+        for (way, key) in [
+            ("rig", format!("outer_{name}")),
+            ("kept", format!("outer_{name}_kept")),
+        ] {
+            let ratio = p99[&key] / cold;
+            println!(
+                "{:<26} p99 {way} / cold solver = {ratio:.2}",
+                format!("  outer {name}")
+            );
+            out.insert(format!("{key}_p99_over_cold"), json!(ratio));
+        }
     }
     if let Some(pso) = &s.outer.pso {
         let h = pso_alone(pso, &s.outer, s);
@@ -361,7 +384,7 @@ pub fn controllers(s: &FullScenario) -> Result<Value> {
     ] {
         let mut cfg = s.inner.clone();
         cfg.controller = kind;
-        let f = fly(s, &outer_pd, &cfg, false)?;
+        let f = fly(s, &outer_pd, &cfg, QpMethod::default())?;
         let name = inner_loop::InnerController::new(
             &cfg,
             &AttitudeModel::of(&s.vehicle),
