@@ -303,7 +303,8 @@ pub struct RealtimeConfig {
     /// does \[µs\], below the plant period minus the start tolerance. 0: the plant takes the
     /// newest command at its next tick, one plant period of state-to-actuation latency.
     /// A command later than the window is applied at the next tick and counted
-    /// (`timing.plant.fallbacks`).
+    /// (`timing.plant.fallbacks`). The window is counted from the step's scheduled time, not
+    /// from when it started: a step that woke late waits that much less.
     pub plant_command_wait_us: u64,
     /// Delay from the start command to the first cycle of every process \[ms\], [1, 5000].
     pub start_delay_ms: u64,

@@ -885,7 +885,10 @@ impl<'p> Executor<'p> {
             if end {
                 return Ok(sim_ns);
             }
-            self.take_commands(source, &ports.commands, k, inner_due, started_ns)?;
+            // the command window is on the grid: a cycle that started late waits less, so that
+            // one late wake-up does not make the next cycle late as well
+            let window_ns = tick.map_or(started_ns, |t| t.scheduled_ns);
+            self.take_commands(source, &ports.commands, k, inner_due, window_ns)?;
             let waited_ns = now_ns().saturating_sub(handoff_ns);
             if self.proc.stop_requested()? {
                 return Err(RigError::Stopped);
@@ -900,15 +903,15 @@ impl<'p> Executor<'p> {
 
     /// Takes the motor commands received so far; where the inner loop is due at `k`, waits
     /// for the one computed from state `k` (lockstep: until it comes; realtime: up to
-    /// `realtime.plant_command_wait_us` after the cycle started, a later one is applied at the
-    /// next step and counted).
+    /// `realtime.plant_command_wait_us` after `window_ns`, the cycle's scheduled start; a later
+    /// one is applied at the next step and counted).
     fn take_commands<S: Source>(
         &mut self,
         source: &mut S,
         commands: &Inbox<MotorCommand>,
         k: u64,
         inner_due: bool,
-        started_ns: u64,
+        window_ns: u64,
     ) -> Result<()> {
         let lockstep = self.cycles.schedule.lockstep();
         let wait_ns = self.cycles.schedule.command_wait_ns;
@@ -933,7 +936,7 @@ impl<'p> Executor<'p> {
                 },
             )?;
         } else {
-            let deadline = started_ns + wait_ns;
+            let deadline = window_ns + wait_ns;
             loop {
                 drain_commands(cycles, source, commands, k, &mut answered)?;
                 let now = now_ns();

@@ -6,11 +6,14 @@
 //! ([`rig::exec::CycleTimer`], `clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME)`), pinned to
 //! that process's core with its SCHED_FIFO priority and period, and does no work — what
 //! cyclictest measures, with the rig's own timer and lateness rule (a start later than
-//! `realtime.start_tolerance_us`). What the rig adds to what the machine gives a bare timer is
-//! the difference of the two late-start rates; the machine's steal time over the run
-//! (`/proc/stat`) says how much of it the hypervisor took. Written by hand rather than with
-//! cyclictest (rt-tests) because the baseline must use the rig's timer, periods, cores and
-//! priorities exactly, and run inside the same measurement window.
+//! `realtime.start_tolerance_us`), and its catch-up rule: the plant's baseline never skips a
+//! cycle, as the plant does not, so that a stall longer than a period costs both the same
+//! late starts; the loops' baselines skip, as the loops do. What the rig adds to what the
+//! machine gives a bare timer is the difference of the two late-start rates; the machine's
+//! steal time over the run (`/proc/stat`) says how much of it the hypervisor took. Written by
+//! hand rather than with cyclictest (rt-tests) because the baseline must use the rig's timer,
+//! periods, cores, priorities and catch-up rule exactly, and run inside the same measurement
+//! window.
 
 use std::path::Path;
 use std::sync::Arc;
@@ -86,11 +89,14 @@ pub(crate) fn load_average() -> Option<f64> {
 }
 
 /// A bare timer on `core` at `priority` with period `period_ns` until `stop`: its wake-ups,
-/// and whether the system refused part of the realtime setup.
+/// and whether the system refused part of the realtime setup. `catch_up`: the timer never
+/// skips, as the plant's (a stall longer than a period makes the cycles after it late too,
+/// and each counts); otherwise it skips what it missed, as the loops' timers do.
 fn bare_timer(
     core: usize,
     priority: i32,
     period_ns: u64,
+    catch_up: bool,
     stop: &AtomicBool,
 ) -> Result<(Ticks, bool)> {
     pin_to_core(core).with_context(|| format!("pinning a baseline timer to core {core}"))?;
@@ -99,7 +105,12 @@ fn bare_timer(
         .iter()
         .any(|n| n.contains("refused"));
     let mut ticks = Vec::new();
-    let mut timer = CycleTimer::new(now_ns() + period_ns, period_ns);
+    let start_ns = now_ns() + period_ns;
+    let mut timer = if catch_up {
+        CycleTimer::catching_up(start_ns, period_ns)
+    } else {
+        CycleTimer::new(start_ns, period_ns)
+    };
     let mut expected = 0;
     while !stop.load(Ordering::Relaxed) {
         let tick = timer.wait();
@@ -158,7 +169,10 @@ pub fn realtime(scenario: Option<&Path>, seconds: f64) -> Result<Value> {
             let priority = rate_monotonic_priority(rt.fifo_priority, kind);
             std::thread::Builder::new()
                 .name(format!("bare-timer-{}", kind.name()))
-                .spawn(move || bare_timer(core, priority, period, &stop))
+                .spawn(move || {
+                    let catch_up = kind == ProcessKind::Plant;
+                    bare_timer(core, priority, period, catch_up, &stop)
+                })
         })
         .collect::<std::io::Result<_>>()
         .context("starting the baseline timers")?;

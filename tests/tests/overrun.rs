@@ -1,7 +1,8 @@
 //! Injected overruns in a realtime run are found exactly where they were put: the inner loop
 //! made to overrun its 2 ms period at three known cycles, and the outer loop made to run so
-//! long that the timer skips its next cycle. Its own test binary, so that no other test of the
-//! suite competes for the cores while it runs.
+//! long that the timer skips its next cycle, and the plant made to start one step 0.9 ms late
+//! (which must not make the step after it late as well). Its own test binary, so that no other
+//! test of the suite competes for the cores while it runs.
 #![allow(clippy::unwrap_used)] // test helpers; a failed unwrap is a failed test
 
 use std::collections::BTreeMap;
@@ -37,6 +38,7 @@ fn injected_overruns_are_counted_exactly() {
             { process = "inner-loop", cycle = 600, fault = "overrun", busy_us = 2500 },
             { process = "inner-loop", cycle = 1000, fault = "overrun", busy_us = 2500 },
             { process = "outer-loop", cycle = 50, fault = "overrun", busy_us = 45000 },
+            { process = "plant", cycle = 1501, fault = "overrun", busy_us = 1900 },
         ]
     "#
     .parse()
@@ -86,6 +88,26 @@ fn injected_overruns_are_counted_exactly() {
         "{kind} {late_ns}"
     );
     assert!(num(&sum, "/timing/outer-loop/skipped_cycles") >= 1.0);
+
+    // Plant (1 ms period): step 1501 (no command due) busy for 1.9 ms ends about 0.9 ms into
+    // step 1502's period, so 1502 starts that late. 1502 is a step the inner loop is due at,
+    // and the plant's command window is counted from the step's scheduled time: already over,
+    // 1502 takes the newest command and ends at once, and 1503 starts on time (a window counted
+    // from 1502's late start would have kept it waiting 0.4 ms into 1503's period).
+    assert!(
+        m[&("plant".to_owned(), 1501)].0.contains("overrun"),
+        "{m:?}"
+    );
+    let (kind, late_ns) = &m[&("plant".to_owned(), 1502)];
+    assert!(
+        kind.starts_with("late-start") && *late_ns >= 500_000,
+        "plant 1502: {kind} {late_ns} ns"
+    );
+    assert!(
+        !m.contains_key(&("plant".to_owned(), 1503)),
+        "plant 1503 late after a late 1502: {:?}",
+        m.get(&("plant".to_owned(), 1503))
+    );
 
     // The summary counts what misses.csv lists, process by process.
     for p in ["plant", "inner-loop", "outer-loop"] {
