@@ -197,6 +197,7 @@ fn main() -> ExitCode {
             iox_prefix,
             quiet,
             live,
+            epoch: None,
         })
         .map(|(_, ok)| ok),
         Cmd::Experiment { file, out } => {

@@ -4,7 +4,9 @@
 //! While the scenario runs in realtime, one thread per rig process (plant, inner loop, outer
 //! loop) sleeps on the same absolute-deadline timer the processes use
 //! ([`rig::exec::CycleTimer`], `clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME)`), pinned to
-//! that process's core with its SCHED_FIFO priority and period, and does no work — what
+//! that process's core with its period and phase after the run's epoch (the same wake-up
+//! instants: a stall of the machine meets both alike) at one SCHED_FIFO priority above it
+//! (so that it never waits for the process's own work), and does no work — what
 //! cyclictest measures, with the rig's own timer and lateness rule (a start later than
 //! `realtime.start_tolerance_us`), and its catch-up rule: the plant's baseline never skips a
 //! cycle, as the plant does not, so that a stall longer than a period costs both the same
@@ -12,18 +14,18 @@
 //! machine gives a bare timer is the difference of the two late-start rates; the machine's
 //! steal time over the run (`/proc/stat`) says how much of it the hypervisor took. Written by
 //! hand rather than with cyclictest (rt-tests) because the baseline must use the rig's timer,
-//! periods, cores, priorities and catch-up rule exactly, and run inside the same measurement
+//! grids, cores, priorities and catch-up rule exactly, and run inside the same measurement
 //! window.
 
 use std::path::Path;
 use std::sync::Arc;
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 
 use anyhow::{Context, Result, bail};
 use serde_json::{Value, json};
 
 use rig::config::Mode;
-use rig::exec::{CycleTimer, now_ns, pin_to_core, rate_monotonic_priority, setup_realtime};
+use rig::exec::{CycleTimer, pin_to_core, rate_monotonic_priority, setup_realtime};
 use rig::msg::ProcessKind;
 
 use crate::summary::Summary;
@@ -88,24 +90,58 @@ pub(crate) fn load_average() -> Option<f64> {
         .ok()
 }
 
-/// A bare timer on `core` at `priority` with period `period_ns` until `stop`: its wake-ups,
-/// and whether the system refused part of the realtime setup. `catch_up`: the timer never
-/// skips, as the plant's (a stall longer than a period makes the cycles after it late too,
-/// and each counts); otherwise it skips what it missed, as the loops' timers do.
-fn bare_timer(
+/// The baseline timer's SCHED_FIFO priority beside a process at `process`: one above, so that
+/// at the instant both wake the bare timer takes the core first, for the microsecond it needs,
+/// and never waits for the process's work (at equal priority the outer loop's baseline waited
+/// for the MPC step whenever the outer loop woke first, and 18–82 % of its cycles were late).
+/// SCHED_OTHER stays SCHED_OTHER.
+fn baseline_priority(process: i32) -> i32 {
+    if process == 0 {
+        0
+    } else {
+        (process + 1).min(99)
+    }
+}
+
+/// The cycle grid of one rig process, which its baseline timer runs on.
+#[derive(Debug, Clone, Copy)]
+struct Grid {
     core: usize,
     priority: i32,
     period_ns: u64,
+    /// After the run's epoch, as the process's `realtime.*_phase_us`.
+    phase_ns: u64,
+    /// The timer never skips, as the plant's (a stall longer than a period makes the cycles
+    /// after it late too, and each counts); otherwise it skips what it missed, as the loops'.
     catch_up: bool,
-    stop: &AtomicBool,
-) -> Result<(Ticks, bool)> {
+}
+
+/// A bare timer on `grid` from the run's epoch (set in `epoch` once START is sent; until then
+/// it waits) until `stop`: its wake-ups, and whether the system refused part of the realtime
+/// setup. On the process's own grid it wakes at the same instants the process does, so a
+/// stall of the machine meets both alike.
+fn bare_timer(grid: Grid, epoch: &AtomicU64, stop: &AtomicBool) -> Result<(Ticks, bool)> {
+    let Grid {
+        core,
+        priority,
+        period_ns,
+        phase_ns,
+        catch_up,
+    } = grid;
     pin_to_core(core).with_context(|| format!("pinning a baseline timer to core {core}"))?;
     let refused = setup_realtime(priority)
         .notes
         .iter()
         .any(|n| n.contains("refused"));
     let mut ticks = Vec::new();
-    let start_ns = now_ns() + period_ns;
+    let epoch_ns = loop {
+        match epoch.load(Ordering::Acquire) {
+            0 if stop.load(Ordering::Relaxed) => return Ok((ticks, refused)),
+            0 => std::thread::sleep(std::time::Duration::from_millis(1)),
+            e => break e,
+        }
+    };
+    let start_ns = epoch_ns + phase_ns;
     let mut timer = if catch_up {
         CycleTimer::catching_up(start_ns, period_ns)
     } else {
@@ -159,29 +195,32 @@ pub fn realtime(scenario: Option<&Path>, seconds: f64) -> Result<Value> {
         1_000_000_000 / u64::from(s.rates.outer_hz),
     ];
     let cores = [rt.plant_core, rt.inner_core, rt.outer_core];
+    let phases = [0, rt.inner_phase_us * 1000, rt.outer_phase_us * 1000];
     let stop = Arc::new(AtomicBool::new(false));
+    let epoch = Arc::new(AtomicU64::new(0));
     let (load_before, ticks_before) = (load_average(), cpu_ticks());
-    let timers: Vec<_> = KINDS
-        .iter()
-        .zip(cores.iter().zip(periods))
-        .map(|(&kind, (&core, period))| {
-            let stop = Arc::clone(&stop);
-            let priority = rate_monotonic_priority(rt.fifo_priority, kind);
+    let timers: Vec<_> = (0..KINDS.len())
+        .map(|i| {
+            let (stop, epoch) = (Arc::clone(&stop), Arc::clone(&epoch));
+            let kind = KINDS[i];
+            let grid = Grid {
+                core: cores[i],
+                priority: baseline_priority(rate_monotonic_priority(rt.fifo_priority, kind)),
+                period_ns: periods[i],
+                phase_ns: phases[i],
+                catch_up: kind == ProcessKind::Plant,
+            };
             std::thread::Builder::new()
                 .name(format!("bare-timer-{}", kind.name()))
-                .spawn(move || {
-                    let catch_up = kind == ProcessKind::Plant;
-                    bare_timer(core, priority, period, catch_up, &stop)
-                })
+                .spawn(move || bare_timer(grid, &epoch, &stop))
         })
         .collect::<std::io::Result<_>>()
         .context("starting the baseline timers")?;
 
-    let run = crate::run::run(&crate::run::RunOptions::quiet(
-        file,
-        Mode::Realtime,
-        dir.join("run"),
-    ));
+    let run = crate::run::run(&crate::run::RunOptions {
+        epoch: Some(Arc::clone(&epoch)),
+        ..crate::run::RunOptions::quiet(file, Mode::Realtime, dir.join("run"))
+    });
     stop.store(true, Ordering::Relaxed);
     let ticks: Vec<(Ticks, bool)> = timers
         .into_iter()

@@ -16,6 +16,7 @@ mod watch;
 
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
+use std::sync::atomic::AtomicU64;
 use std::time::Instant;
 
 use anyhow::{Context, Result, anyhow, bail};
@@ -58,6 +59,9 @@ pub struct RunOptions {
     pub quiet: bool,
     /// Serve the run live to Foxglove on this address (`host:port`); overrides `[live]`.
     pub live: Option<String>,
+    /// Set to the realtime grid's epoch (ns, CLOCK_MONOTONIC) when START is sent: how
+    /// `rig bench realtime` puts its baseline timers on the processes' grids.
+    pub epoch: Option<Arc<AtomicU64>>,
 }
 
 impl RunOptions {
@@ -71,6 +75,7 @@ impl RunOptions {
             iox_prefix: None,
             quiet: true,
             live: None,
+            epoch: None,
         }
     }
 }
@@ -280,6 +285,7 @@ pub fn run(opts: &RunOptions) -> Result<(PathBuf, bool)> {
         control: &control,
         remote: remote.as_ref(),
         quiet: opts.quiet,
+        epoch: opts.epoch.as_ref(),
     };
     let wall = Instant::now();
     let (procs, failure) = match remote_failure {

@@ -4,7 +4,7 @@
 
 use std::io::IsTerminal;
 use std::path::PathBuf;
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::time::{Duration, Instant};
 
 use anyhow::Result;
@@ -51,6 +51,8 @@ pub(super) struct Ctx<'a> {
     pub remote: Option<&'a std::sync::Arc<crate::hosts::remote::Remote>>,
     /// No progress line.
     pub quiet: bool,
+    /// Where the epoch goes once START is sent ([`super::RunOptions::epoch`]).
+    pub epoch: Option<&'a std::sync::Arc<AtomicU64>>,
 }
 
 /// What the supervisor knows of the run as it goes: one value instead of loose flags.
@@ -153,6 +155,9 @@ pub(super) fn watch(ctx: &Ctx, st: &mut RunState, rec: &mut Recording) -> Result
                 let epoch_ns = now_ns() + ctx.scenario.realtime.start_delay_ms * 1_000_000;
                 send_start(ctx.control, epoch_ns)?;
                 st.epoch_ns = Some(epoch_ns);
+                if let Some(sink) = ctx.epoch {
+                    sink.store(epoch_ns, Ordering::Release);
+                }
                 st.started_at = Some(Instant::now());
             } else if Instant::now() > ready_deadline {
                 let missing = st.names_where(|p| !p.reached(phase::READY));
