@@ -812,11 +812,6 @@ impl Mpc {
         self.solver = SolverCache::default();
     }
 
-    /// How the QP is solved.
-    pub fn qp_method(&self) -> QpMethod {
-        self.method
-    }
-
     /// Sets Clarabel's interior-point iteration budget per solve (default 200; values
     /// below 1 are raised to 1). A solve that runs out returns `MaxIterations`, which the
     /// controller treats as a failed solve (see [`crate::OuterStatus::SolverFallback`]).
