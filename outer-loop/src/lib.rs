@@ -14,6 +14,7 @@
 //! Stages that a benchmark may time apart: [`mpc::Mpc::solve`] and [`pso::Pso::optimise`].
 #![warn(missing_docs)]
 
+pub mod active_set;
 pub mod config;
 mod controller;
 mod error;

@@ -34,7 +34,8 @@
 //!   `1e4 s + 1e3 s²` (exact penalty: equals the hard constraint whenever that is
 //!   feasible, and keeps the QP feasible when it is not) (6 Np + 3 rows).
 //!
-//! The unconstrained optimum is eq. (34); the constrained one comes from Clarabel.
+//! The unconstrained optimum is eq. (34); the constrained one comes from the active-set
+//! method or Clarabel ("What a step solves").
 //!
 //! # Feedback gain (ours; the PSO's closed-loop rollout)
 //! Without active constraints the condensed optimum is linear in the initial error:
@@ -57,12 +58,20 @@
 //! their bound 0), it *is* the QP's optimum: with all multipliers zero (the slack rows' equal
 //! to their linear cost, positive) it meets the KKT conditions of a convex problem exactly,
 //! which an interior-point solve only approaches to its tolerance. Tracking a reference the
-//! vehicle can fly, that is most steps; in a transient at the tilt limit or the thrust
-//! ceiling the check fails and Clarabel solves the QP, its solver built once and its data
-//! overwritten in place each step (the sparsity pattern and the cones are fixed). This is the
-//! first check of an active-set method, with the empty active set; Clarabel has no warm start
-//! to take from the previous step. [`Mpc::set_qp_method`] selects the kept solver at every
-//! step or a new one at every step (the cold path), as comparisons.
+//! vehicle can fly, that is most steps.
+//!
+//! In a transient at the tilt limit or the thrust ceiling (and, with the paper's inputs, at
+//! every step) the constraints that bind change little from one step to the next, and the
+//! active-set method of [`crate::active_set`] starts from the previous step's: its active set,
+//! multipliers and optimum, each one move on (the bound on move `c + 1` is this step's bound
+//! on move `c`; the last one-step move and the move held to the horizon's end stay). Newton's
+//! method on that set's KKT system settles in 2–10 iterations and returns the optimum only
+//! with its certificate (stationary, feasible, multipliers nonnegative). Where there is no
+//! step before to start from (the first step at a constraint) or it does not settle, Clarabel
+//! solves the QP, its solver built once and its data overwritten in place each step (the
+//! sparsity pattern and the cones are fixed), and its binding constraints and duals are the
+//! next step's start. [`Mpc::set_qp_method`] selects the kept solver at every step or a new
+//! one at every step (the cold path), as comparisons.
 //!
 //! # Offset-free extension (ours; the `tuned` parameter set)
 //! Two additions make the prediction match the vehicle it controls; both default off, so
@@ -116,6 +125,7 @@ use clarabel::solver::{
 };
 use nalgebra::{Cholesky, DMatrix, DVector, Dyn, Matrix3, Vector3};
 
+use crate::active_set::{ConicQp, Rows};
 use crate::config::{MpcConfig, MpcInputs};
 use crate::types::{ReferenceSample, VehicleModel};
 
@@ -152,9 +162,11 @@ pub struct MpcProblem<'a> {
 /// Result of one MPC solve.
 #[derive(Debug, Clone, PartialEq)]
 pub struct MpcSolution {
-    /// Clarabel's status; only `Solved` counts as a solution.
+    /// `Solved` for an optimum (of any [`QpPath`]), else Clarabel's status; only `Solved`
+    /// counts as a solution.
     pub status: SolverStatus,
-    /// Interior-point iterations (0 when the unconstrained optimum was feasible).
+    /// Interior-point iterations (0 when the unconstrained optimum or the active-set method
+    /// settled the QP).
     pub iterations: u32,
     /// How the QP was solved (for a solve that failed: the way asked for).
     pub path: QpPath,
@@ -180,9 +192,10 @@ pub struct MpcSolution {
 #[serde(rename_all = "snake_case")]
 pub enum QpMethod {
     /// The unconstrained optimum where it meets every constraint (then it is the QP's
-    /// optimum), else Clarabel's kept solver: what the controller runs.
+    /// optimum), else the active-set method of [`crate::active_set`] from the previous
+    /// step's active set, else Clarabel's kept solver: what the controller runs.
     #[default]
-    UnconstrainedFirst,
+    ActiveSet,
     /// Clarabel's kept solver at every step, its data updated in place.
     Kept,
     /// A new Clarabel solver at every step: the cold path the controller bench compares
@@ -196,6 +209,8 @@ pub enum QpMethod {
 pub enum QpPath {
     /// The unconstrained optimum, which met every constraint (no interior-point iterations).
     Unconstrained,
+    /// The active-set method, hot-started from the previous step's active set.
+    ActiveSet,
     /// Clarabel's kept solver.
     Kept,
     /// A new Clarabel solver.
@@ -264,6 +279,15 @@ pub struct Mpc {
     condensed: [Option<Condensed>; 3],
     method: QpMethod,
     solver: SolverCache,
+    /// The constraints that bound the previous step's optimum (one flag per constraint of
+    /// [`crate::active_set::ConicQp`]; empty before the first solve): where the active-set
+    /// method starts.
+    active: Vec<bool>,
+    /// The multipliers of the previous step's optimum, one per constraint (zero where it
+    /// does not bind).
+    multipliers: Vec<f64>,
+    /// The previous step's optimum: its absolute moves `u_r,c + ũ_c` and the speed slacks.
+    previous: Option<(Vec<[f64; 3]>, Vec<f64>)>,
 }
 
 /// What the condensed prediction `e_i = M_i U + c_i` (i = 1..Np, over the axis's error state
@@ -277,7 +301,7 @@ struct Condensed {
     m: Vec<DMatrix<f64>>,
     hessian: DMatrix<f64>,
     /// The Hessian block's Cholesky factor (`None` if it is not positive definite): the
-    /// unconstrained optimum `−H⁻¹ f` of [`Mpc::unconstrained_optimum`].
+    /// unconstrained optimum `−H⁻¹ f` of `Mpc::unconstrained_minimiser`.
     factor: Option<Cholesky<f64, Dyn>>,
     /// The unconstrained first-move feedback gain `K` (module docs, "Feedback gain"), one
     /// entry per error state; `None` if the Hessian block is not positive definite.
@@ -309,6 +333,15 @@ impl std::fmt::Debug for SolverCache {
             .field("model_behind", &self.model_behind)
             .finish()
     }
+}
+
+/// Clarabel's optimum of one step's QP.
+struct ClarabelOptimum {
+    x: Vec<f64>,
+    /// The dual: a row's multiplier, a cone's `μ (1, −u/‖u‖)`.
+    z: Vec<f64>,
+    iterations: u32,
+    objective: f64,
 }
 
 /// One axis's discrete error model `e⁺ = A e + B ũ + r_i` (module docs).
@@ -425,6 +458,15 @@ pub enum ConeBlock {
     },
 }
 
+impl ConeBlock {
+    /// Its number of rows.
+    pub fn dim(&self) -> usize {
+        match *self {
+            Self::Nonnegative { dim } | Self::SecondOrder { dim } => dim,
+        }
+    }
+}
+
 /// The MPC's conic QP in Clarabel's standard form:
 /// `minimise ½ xᵀ P x + qᵀ x  subject to  A x + s = b,  s ∈ K`,
 /// `K = ℝ₊^{n_lin} × SOC(3)^{N_u}` (specific thrust: `× SOC(4)^{N_u}`; [`Self::cones`] in
@@ -490,8 +532,11 @@ impl Mpc {
             inputs: cfg.inputs.unwrap_or(MpcInputs::ThrustDirection),
             settings,
             condensed: [None, None, None],
-            method: QpMethod::UnconstrainedFirst,
+            method: QpMethod::ActiveSet,
             solver: SolverCache::default(),
+            active: Vec::new(),
+            multipliers: Vec::new(),
+            previous: None,
         }
     }
 
@@ -806,7 +851,7 @@ impl Mpc {
     }
 
     /// How the QP is solved from the next step on ([`QpMethod`]; the default
-    /// [`QpMethod::UnconstrainedFirst`]). The others are the bench's and the tests' comparisons.
+    /// [`QpMethod::ActiveSet`]). The others are the bench's and the tests' comparisons.
     pub fn set_qp_method(&mut self, method: QpMethod) {
         self.method = method;
         self.solver = SolverCache::default();
@@ -1068,46 +1113,154 @@ impl Mpc {
         x.iter().all(|v| v.is_finite()).then_some(x)
     }
 
-    /// Whether `x` meets every constraint of `built`: each row of the nonnegative block and
-    /// each second-order cone holds for the slack `h − G x`.
-    fn feasible(&self, built: &Built, x: &[f64]) -> bool {
+    /// The optimum of `built` without Clarabel (module docs, "What a step solves"): the
+    /// unconstrained minimiser where it meets every constraint, else the active-set method
+    /// from the previous step's active set (or, with none, from the constraints the
+    /// unconstrained minimiser violates). Keeps the active set it finds for the next step.
+    /// `None` where neither settles.
+    fn without_clarabel(&mut self, built: &Built) -> Option<(Vec<f64>, f64, QpPath)> {
+        let x = self.unconstrained_minimiser(built)?;
         let g = &built.g;
-        let mut slack = g.h.clone();
-        for ((&i, &j), &v) in g.i.iter().zip(&g.j).zip(&g.v) {
-            slack[i] -= v * x[j];
+        let rows = Rows::from_sorted_triplets(&g.i, &g.j, &g.v, &g.h)?;
+        let cones = self.cones(built.n_lin);
+        let qp = ConicQp {
+            p: &built.p,
+            q: &built.q,
+            rows: &rows,
+            cones: &cones,
+        };
+        let violated = qp.violated(&x);
+        if !violated.iter().any(|&v| v) {
+            self.active = violated;
+            let objective = qp.objective(&x);
+            return Some((x, objective, QpPath::Unconstrained));
         }
-        let mut row = 0;
-        self.cones(built.n_lin).into_iter().all(|cone| {
-            let (dim, inside) = match cone {
-                ConeBlock::Nonnegative { dim } => {
-                    (dim, slack[row..row + dim].iter().all(|s| *s >= 0.0))
-                }
-                ConeBlock::SecondOrder { dim } => {
-                    let s = &slack[row..row + dim];
-                    (
-                        dim,
-                        s[0] >= s[1..].iter().map(|v| v * v).sum::<f64>().sqrt(),
-                    )
-                }
-            };
-            row += dim;
-            inside
-        })
+        // the previous step's active set, multipliers and optimum one move on; at the first
+        // constrained step of a transient the constraints the unconstrained minimiser violates
+        let shift = self.constraint_shift(built);
+        let (start, mu0) = if self.active.len() == violated.len()
+            && self.multipliers.len() == violated.len()
+            && self.active.iter().any(|&a| a)
+        {
+            (
+                shift.iter().map(|&i| self.active[i]).collect(),
+                shift.iter().map(|&i| self.multipliers[i]).collect(),
+            )
+        } else {
+            (violated, vec![0.0; shift.len()])
+        };
+        let x0 = self.shifted_previous(built).unwrap_or(x);
+        let sol = qp.solve(&start, &x0, &mu0)?;
+        self.active = sol.active;
+        self.multipliers = sol.multipliers;
+        Some((sol.x, sol.objective, QpPath::ActiveSet))
     }
 
-    /// The unconstrained optimum of `built` and its objective, if it meets every constraint.
-    fn unconstrained_optimum(&self, built: &Built) -> Option<(Vec<f64>, f64)> {
-        let x = self.unconstrained_minimiser(built)?;
-        if !self.feasible(built, &x) {
-            return None;
+    /// The previous step's optimum one move on, in this step's variables: the move planned for
+    /// `c + 1` is this step's move `c`, less this step's reference input; the last one-step
+    /// move is kept, and so is the last move (held to the horizon's end).
+    fn shifted_previous(&self, built: &Built) -> Option<Vec<f64>> {
+        let (moves, slacks) = self.previous.as_ref()?;
+        let nu = self.nu;
+        let mut x = vec![0.0; built.q.len()];
+        for c in 0..nu {
+            let m = moves.get(if c + 2 < nu { c + 1 } else { c })?;
+            for a in 0..3 {
+                x[a * nu + c] = m[a] - built.u_ref.get(c)?[a];
+            }
         }
-        let px = &built.p * DVector::from_column_slice(&x);
-        let objective = x
+        x[3 * nu..].copy_from_slice(slacks.get(..built.q.len() - 3 * nu)?);
+        Some(x)
+    }
+
+    /// For each constraint of `built` (rows of the orthant, then cones), the previous step's
+    /// constraint it continues one move on: the bound on move `c + 1` (or prediction step
+    /// `i + 1`) is this step's bound on `c` (`i`), the last one held; the slack bounds stay.
+    fn constraint_shift(&self, built: &Built) -> Vec<usize> {
+        let kinds = &built.g.kinds;
+        let mut kind_of: Vec<RowKind> = kinds[..built.n_lin].to_vec();
+        let mut row = built.n_lin;
+        for cone in self.cones(built.n_lin).into_iter().skip(1) {
+            kind_of.push(kinds[row]);
+            row += cone.dim();
+        }
+        // the constraints of each kind in order; a kind's group length (moves or steps)
+        let mut by_kind: Vec<(RowKind, Vec<usize>)> = Vec::new();
+        let mut ordinal = Vec::with_capacity(kind_of.len());
+        for (i, &k) in kind_of.iter().enumerate() {
+            let slot = match by_kind.iter().position(|(kk, _)| *kk == k) {
+                Some(p) => p,
+                None => {
+                    by_kind.push((k, Vec::new()));
+                    by_kind.len() - 1
+                }
+            };
+            ordinal.push((slot, by_kind[slot].1.len()));
+            by_kind[slot].1.push(i);
+        }
+        ordinal
             .iter()
-            .zip(px.iter().zip(&built.q))
-            .map(|(xi, (pxi, qi))| xi * (0.5 * pxi + qi))
-            .sum();
-        Some((x, objective))
+            .enumerate()
+            .map(|(i, &(slot, ord))| {
+                let (kind, members) = &by_kind[slot];
+                // how many of a group move on (the rest stay): all prediction steps but the
+                // last; all moves but the last two (the last one held to the horizon's end)
+                let (group, moving) = match kind {
+                    RowKind::SlackNonnegative => (1, 0),
+                    RowKind::SpeedUpper | RowKind::SpeedLower => {
+                        (self.np, self.np.saturating_sub(1))
+                    }
+                    RowKind::ThrustMax
+                    | RowKind::ThrustMin
+                    | RowKind::TiltCone
+                    | RowKind::ThrustCone => (self.nu, self.nu.saturating_sub(2)),
+                };
+                if ord % group.max(1) < moving {
+                    members.get(ord + 1).copied().unwrap_or(i)
+                } else {
+                    i
+                }
+            })
+            .collect()
+    }
+
+    /// The constraints that bind at Clarabel's optimum `x` of `built` (to its tolerance) and
+    /// their multipliers from its dual `z` (a row's entry, a cone's first), as the next step's
+    /// start.
+    fn binding(&self, built: &Built, x: &[f64], z: &[f64]) -> (Vec<bool>, Vec<f64>) {
+        let g = &built.g;
+        let Some(rows) = Rows::from_sorted_triplets(&g.i, &g.j, &g.v, &g.h) else {
+            return (Vec::new(), Vec::new());
+        };
+        let cones = self.cones(built.n_lin);
+        let qp = ConicQp {
+            p: &built.p,
+            q: &built.q,
+            rows: &rows,
+            cones: &cones,
+        };
+        let active = qp.near_boundary(x, 1e-6);
+        let mut multipliers = Vec::with_capacity(active.len());
+        let mut row = 0;
+        for cone in &cones {
+            match *cone {
+                ConeBlock::Nonnegative { dim } => {
+                    multipliers.extend_from_slice(z.get(row..row + dim).unwrap_or(&[]));
+                    row += dim;
+                }
+                ConeBlock::SecondOrder { dim } => {
+                    multipliers.push(z.get(row).copied().unwrap_or(0.0));
+                    row += dim;
+                }
+            }
+        }
+        for (m, &a) in multipliers.iter_mut().zip(&active) {
+            if !a {
+                *m = 0.0;
+            }
+        }
+        multipliers.resize(active.len(), 0.0);
+        (active, multipliers)
     }
 
     /// `P` (upper triangle) and `A` of `built` in Clarabel's compressed-column form.
@@ -1124,7 +1277,7 @@ impl Mpc {
     /// a new one (no solver yet, [`QpMethod::Cold`], or an update refused — it cannot be: the
     /// pattern is the same every step). `Err` carries a status other than `Solved` (or a
     /// non-finite optimum) and the iterations it took.
-    fn clarabel(&mut self, built: &Built) -> Result<(Vec<f64>, u32, f64), (SolverStatus, u32)> {
+    fn clarabel(&mut self, built: &Built) -> Result<ClarabelOptimum, (SolverStatus, u32)> {
         let g = &built.g;
         let kept = self.method != QpMethod::Cold;
         // P and A only when the model changed (with specific-thrust inputs: never) or for a
@@ -1168,7 +1321,12 @@ impl Mpc {
         let out = if sol.status != SolverStatus::Solved || sol.x.iter().any(|v| !v.is_finite()) {
             Err((sol.status, sol.iterations))
         } else {
-            Ok((sol.x.clone(), sol.iterations, sol.obj_val))
+            Ok(ClarabelOptimum {
+                x: sol.x.clone(),
+                z: sol.z.clone(),
+                iterations: sol.iterations,
+                objective: sol.obj_val,
+            })
         };
         if !kept {
             self.solver.solver = None;
@@ -1183,7 +1341,7 @@ impl Mpc {
         let (np, nu) = (self.np, self.nu);
         let asked = match self.method {
             QpMethod::Cold => QpPath::Cold,
-            QpMethod::UnconstrainedFirst | QpMethod::Kept => QpPath::Kept,
+            QpMethod::ActiveSet | QpMethod::Kept => QpPath::Kept,
         };
         let unsolved = |status, iterations| MpcSolution {
             status,
@@ -1202,24 +1360,35 @@ impl Mpc {
         let Some(built) = built else {
             return unsolved(SolverStatus::Unsolved, 0);
         };
-        let unconstrained = match self.method {
-            QpMethod::UnconstrainedFirst => self.unconstrained_optimum(&built),
+        let fast = match self.method {
+            QpMethod::ActiveSet => self.without_clarabel(&built),
             QpMethod::Kept | QpMethod::Cold => None,
         };
-        let (x, iterations, objective, path) = match unconstrained {
-            Some((x, objective)) => {
+        let (x, iterations, objective, path) = match fast {
+            Some((x, objective, path)) => {
                 // the kept solver did not see this step's model
                 self.solver.model_behind |= built.model_changed;
-                (x, 0, objective, QpPath::Unconstrained)
+                (x, 0, objective, path)
             }
             None => match self.clarabel(&built) {
-                Ok((x, iterations, objective)) => (x, iterations, objective, asked),
+                Ok(opt) => {
+                    (self.active, self.multipliers) = self.binding(&built, &opt.x, &opt.z);
+                    (opt.x, opt.iterations, opt.objective, asked)
+                }
                 Err((status, iterations)) => return unsolved(status, iterations),
             },
         };
         let Built { offsets, u_ref, .. } = built;
         let delta_inputs: Vec<[f64; 3]> =
             (0..nu).map(|c| [x[c], x[nu + c], x[2 * nu + c]]).collect();
+        self.previous = Some((
+            delta_inputs
+                .iter()
+                .zip(&u_ref)
+                .map(|(d, r)| [r[0] + d[0], r[1] + d[1], r[2] + d[2]])
+                .collect(),
+            x[3 * nu..].to_vec(),
+        ));
         let plan = (0..np)
             .map(|i| {
                 let d = delta_inputs[i.min(nu - 1)];
@@ -1786,7 +1955,7 @@ mod tests {
             Vector3::zeros(),
         ];
         // WHEN it solves each unconstrained-first and with a new Clarabel solver
-        let (mpc, fast) = specific_thrust_solve(near, QpMethod::UnconstrainedFirst);
+        let (mpc, fast) = specific_thrust_solve(near, QpMethod::ActiveSet);
         let (_, cold) = specific_thrust_solve(near, QpMethod::Cold);
         // THEN near the helix no interior-point iteration ran, the optimum is stationary
         // (P x + q = 0 to rounding) and feasible, no worse than Clarabel's objective, and
@@ -1828,13 +1997,99 @@ mod tests {
             fast.objective, cold.objective
         );
         assert!(dx <= 1e-9, "Clarabel's optimum {dx} from the exact one");
-        // AND in the start the unconstrained plan breaks the tilt cone, so Clarabel solves it,
-        // to the same plan as a new solver's
-        let (_, fast) = specific_thrust_solve(far, QpMethod::UnconstrainedFirst);
+        // AND in the start the unconstrained plan breaks the tilt cone: with no step before to
+        // start from, the active-set method starts from the cones it breaks (18 of 20, not a
+        // consistent set) and leaves the QP to Clarabel, which solves it to the same plan as a
+        // new solver's
+        let (_, fast) = specific_thrust_solve(far, QpMethod::ActiveSet);
         let (_, cold) = specific_thrust_solve(far, QpMethod::Cold);
         assert_eq!(fast.path, QpPath::Kept);
         assert!(fast.iterations > 0);
         assert_eq!(fast.delta_inputs, cold.delta_inputs);
+    }
+
+    /// Clarabel's optimum of `qp` at tight tolerances (gap and feasibility 1e-12): `x` and
+    /// the objective.
+    fn tight_clarabel(qp: &QpData) -> (Vec<f64>, f64) {
+        let n = qp.q.len();
+        let (p, a) = (&qp.p_upper, &qp.a);
+        let pm = CscMatrix::new_from_triplets(n, n, p.rows.clone(), p.cols.clone(), p.vals.clone());
+        let am = CscMatrix::new_from_triplets(
+            a.nrows,
+            n,
+            a.rows.clone(),
+            a.cols.clone(),
+            a.vals.clone(),
+        );
+        let cones: Vec<SupportedConeT<f64>> = qp
+            .cones
+            .iter()
+            .map(|c| match *c {
+                ConeBlock::Nonnegative { dim } => SupportedConeT::NonnegativeConeT(dim),
+                ConeBlock::SecondOrder { dim } => SupportedConeT::SecondOrderConeT(dim),
+            })
+            .collect();
+        let settings = DefaultSettingsBuilder::default()
+            .verbose(false)
+            .tol_gap_abs(1e-12)
+            .tol_gap_rel(1e-12)
+            .tol_feas(1e-12)
+            .tol_ktratio(1e-10)
+            .build()
+            .unwrap();
+        let mut solver = DefaultSolver::new(&pm, &qp.q, &am, &qp.b, &cones, settings).unwrap();
+        solver.solve();
+        assert!(matches!(
+            solver.solution.status,
+            SolverStatus::Solved | SolverStatus::AlmostSolved
+        ));
+        (solver.solution.x.clone(), solver.solution.obj_val)
+    }
+
+    #[test]
+    fn the_active_set_optimum_from_a_hot_start_is_clarabels_at_tight_tolerances() {
+        // GIVEN the specific-thrust MPC in the 5 m start (the tilt cones bind), solved once:
+        // by Clarabel, there being no step before to start from
+        let far = |dy: f64| {
+            [
+                Vector3::zeros(),
+                Vector3::new(dy, 0.0, 0.0),
+                Vector3::zeros(),
+            ]
+        };
+        let (mut mpc, first) = specific_thrust_solve(far(-5.0), QpMethod::ActiveSet);
+        assert_eq!(first.path, QpPath::Kept);
+        let preview = specific_thrust_preview();
+        let mut worst: f64 = 0.0;
+        // WHEN the next steps come 2 cm nearer each
+        for k in 1..=10 {
+            let problem = specific_thrust_problem(far(-5.0 + 0.02 * f64::from(k)), &preview);
+            let sol = mpc.solve(&problem);
+            // THEN the active set from the step before settles every one, with an objective
+            // no higher than Clarabel's at tight tolerances, and its plan is Clarabel's to
+            // 1e-4 (measured 7.9e-6: where the cones bind the cost is flat along some input
+            // directions and an interior point stops short there; `mpc_reference.rs` finds
+            // the same between Clarabel and ECOS)
+            assert_eq!(
+                (sol.path, sol.iterations),
+                (QpPath::ActiveSet, 0),
+                "step {k}"
+            );
+            let (x, objective) = tight_clarabel(&mpc.qp_data(&problem).unwrap());
+            let nu = mpc.nu;
+            for (c, d) in sol.delta_inputs.iter().enumerate() {
+                for (a, v) in d.iter().enumerate() {
+                    worst = worst.max((v - x[a * nu + c]).abs());
+                }
+            }
+            assert!(
+                sol.objective <= objective + 1e-12 * objective.abs(),
+                "step {k}: {} against Clarabel's {objective}",
+                sol.objective
+            );
+        }
+        println!("largest input difference to tight Clarabel {worst:.1e}");
+        assert!(worst <= 1e-4, "{worst}");
     }
 
     #[test]

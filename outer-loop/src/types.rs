@@ -168,7 +168,7 @@ pub enum OuterStatus {
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct StepStats {
     /// Interior-point iterations of the QP this step (0 for PD, when not solved, or when the
-    /// unconstrained optimum was feasible).
+    /// unconstrained optimum or the active-set method settled it).
     pub qp_iterations: u32,
     /// How the QP was solved this step (`None` without an MPC or when it was not solved).
     pub qp_path: Option<crate::mpc::QpPath>,

@@ -8,10 +8,10 @@
 //! variants on the same scenario (the library has no clock, by design), and beside it the PSO
 //! alone on a representative step. The MPC variants fly three times, once per way of solving
 //! the QP (`outer_loop::mpc::QpMethod`): the unconstrained optimum where it is feasible, else
-//! the kept solver (what the rig runs); Clarabel's kept solver, its data updated in place, at
-//! every step; and a new solver every step (the cold path). The ratios of their p99 to the
-//! cold path's are printed and written, with the share of steps the unconstrained optimum
-//! settled.
+//! the active-set method from the step before, else the kept solver (what the rig runs);
+//! Clarabel's kept solver, its data updated in place, at every step; and a new solver every
+//! step (the cold path). The ratios of their p99 to the cold path's are printed and written,
+//! with the shares of steps the unconstrained optimum and the active-set method settled.
 
 use std::time::Instant;
 
@@ -37,6 +37,8 @@ struct Flight {
     qp_iterations: Vec<u32>,
     /// Outer steps whose QP the unconstrained optimum settled.
     qp_unconstrained: usize,
+    /// Outer steps whose QP the active-set method settled.
+    qp_active_set: usize,
     mae_after_5s: [f64; 3],
 }
 
@@ -69,6 +71,7 @@ fn fly(
         inner: NsHistogram::new(),
         qp_iterations: Vec::new(),
         qp_unconstrained: 0,
+        qp_active_set: 0,
         mae_after_5s: [0.0; 3],
     };
     let mut preview = Vec::new();
@@ -94,8 +97,10 @@ fn fly(
             let out = outer.step(&input, outer_dt);
             flight.outer.record(t0.elapsed().as_nanos() as u64);
             flight.qp_iterations.push(out.stats.qp_iterations);
-            if out.stats.qp_path == Some(QpPath::Unconstrained) {
-                flight.qp_unconstrained += 1;
+            match out.stats.qp_path {
+                Some(QpPath::Unconstrained) => flight.qp_unconstrained += 1,
+                Some(QpPath::ActiveSet) => flight.qp_active_set += 1,
+                _ => {}
             }
             target = Some((out.target, s.reference.at(t).speed_m_s()));
         }
@@ -305,7 +310,7 @@ pub fn controllers(s: &FullScenario) -> Result<Value> {
     let mut p99 = std::collections::HashMap::new();
     let mut flights = vec![(OuterVariant::Pd, None), (OuterVariant::Geometric, None)];
     for variant in [OuterVariant::Mpc, OuterVariant::Psmc] {
-        for method in [QpMethod::UnconstrainedFirst, QpMethod::Kept, QpMethod::Cold] {
+        for method in [QpMethod::ActiveSet, QpMethod::Kept, QpMethod::Cold] {
             flights.push((variant, Some(method)));
         }
     }
@@ -324,7 +329,7 @@ pub fn controllers(s: &FullScenario) -> Result<Value> {
                 format!("outer {} (cold solver)", variant.name()),
                 format!("outer_{}_cold", variant.name()),
             ),
-            Some(QpMethod::UnconstrainedFirst) | None => (
+            Some(QpMethod::ActiveSet) | None => (
                 format!("outer {}", variant.name()),
                 format!("outer_{}", variant.name()),
             ),
@@ -340,14 +345,19 @@ pub fn controllers(s: &FullScenario) -> Result<Value> {
                 it.get(it.len() / 2).copied().unwrap_or(0),
                 it.last().copied().unwrap_or(0),
             );
-            if method == Some(QpMethod::UnconstrainedFirst) {
-                let share = f.qp_unconstrained as f64 / f.qp_iterations.len().max(1) as f64;
+            if method == Some(QpMethod::ActiveSet) {
+                let steps = f.qp_iterations.len().max(1) as f64;
+                let share = f.qp_unconstrained as f64 / steps;
+                let active = f.qp_active_set as f64 / steps;
                 println!(
-                    "{:<26} unconstrained optimum feasible at {:.1} % of steps",
+                    "{:<26} unconstrained optimum {:.1} %, active set {:.1} %, clarabel {:.1} % of steps",
                     "",
-                    100.0 * share
+                    100.0 * share,
+                    100.0 * active,
+                    100.0 * (1.0 - share - active)
                 );
                 v["unconstrained_share"] = json!(share);
+                v["active_set_share"] = json!(active);
             }
             println!("{:<26} clarabel iterations p50 {p50}, max {max}", "");
             v["clarabel_iterations"] = json!({ "p50": p50, "max": max });
