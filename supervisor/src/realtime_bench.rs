@@ -15,7 +15,8 @@
 //! steal time over the run (`/proc/stat`) says how much of it the hypervisor took. Written by
 //! hand rather than with cyclictest (rt-tests) because the baseline must use the rig's timer,
 //! grids, cores, priorities and catch-up rule exactly, and run inside the same measurement
-//! window.
+//! window. Cycle by cycle, the rig's late starts (`misses.csv`) whose baseline, due at the same
+//! instant, started on time are listed (`rig_late_alone`): what the rig adds, event by event.
 
 use std::path::Path;
 use std::sync::Arc;
@@ -114,6 +115,8 @@ struct Grid {
     /// The timer never skips, as the plant's (a stall longer than a period makes the cycles
     /// after it late too, and each counts); otherwise it skips what it missed, as the loops'.
     catch_up: bool,
+    /// Wake-ups to make room for before the first: the run's, with a margin.
+    capacity: usize,
 }
 
 /// A bare timer on `grid` from the run's epoch (set in `epoch` once START is sent; until then
@@ -127,13 +130,19 @@ fn bare_timer(grid: Grid, epoch: &AtomicU64, stop: &AtomicBool) -> Result<(Ticks
         period_ns,
         phase_ns,
         catch_up,
+        capacity,
     } = grid;
     pin_to_core(core).with_context(|| format!("pinning a baseline timer to core {core}"))?;
     let refused = setup_realtime(priority)
         .notes
         .iter()
         .any(|n| n.contains("refused"));
-    let mut ticks = Vec::new();
+    // Every page of the record written before the run: a record that grew during it would
+    // reallocate at each power of two of wake-ups, and the timer, a priority above the
+    // process beside it, would hold that process up while it copied (the plant's cycles
+    // 16384 and 32768 started 260-300 µs late behind it, its own wake-ups on time).
+    let mut ticks = vec![(0, 0, 0); capacity];
+    ticks.clear();
     let epoch_ns = loop {
         match epoch.load(Ordering::Acquire) {
             0 if stop.load(Ordering::Relaxed) => return Ok((ticks, refused)),
@@ -209,6 +218,8 @@ pub fn realtime(scenario: Option<&Path>, seconds: f64) -> Result<Value> {
                 period_ns: periods[i],
                 phase_ns: phases[i],
                 catch_up: kind == ProcessKind::Plant,
+                // the run and its start-up and shut-down, at this grid's rate
+                capacity: ((seconds + 30.0) * 1e9 / periods[i] as f64) as usize,
             };
             std::thread::Builder::new()
                 .name(format!("bare-timer-{}", kind.name()))
@@ -310,6 +321,50 @@ pub fn realtime(scenario: Option<&Path>, seconds: f64) -> Result<Value> {
         per_10k(rig_late, rig_cycles),
         per_10k(bare_late, bare_cycles),
     );
+    // cycle by cycle: the rig's late starts whose baseline, due at the same instant, was not
+    let misses = crate::report::read_misses(&run_dir.join("misses.csv")).unwrap_or_default();
+    let mut alone = serde_json::Map::new();
+    for (kind, (t, _)) in KINDS.iter().zip(&ticks) {
+        let late: std::collections::HashMap<u64, u64> =
+            t.iter().map(|&(at, late, _)| (at, late)).collect();
+        let events: Vec<Value> = misses
+            .iter()
+            .filter(|m| m.process == kind.name() && m.kind.starts_with("late-start"))
+            .filter_map(|m| {
+                let baseline = late.get(&m.scheduled_ns).copied();
+                (baseline.is_none_or(|b| b <= tolerance_ns)).then(|| {
+                    json!({
+                        "at_s": m.scheduled_ns.saturating_sub(window.0) as f64 * 1e-9,
+                        "rig_late_us": m.late_ns as f64 / 1000.0,
+                        "baseline_late_us": baseline.map(|b| b as f64 / 1000.0),
+                    })
+                })
+            })
+            .collect();
+        if !events.is_empty() {
+            let shown: Vec<String> = events
+                .iter()
+                .take(6)
+                .map(|e| {
+                    format!(
+                        "{:.3} s: {:.0} / {} us",
+                        e["at_s"].as_f64().unwrap_or(f64::NAN),
+                        e["rig_late_us"].as_f64().unwrap_or(f64::NAN),
+                        e["baseline_late_us"]
+                            .as_f64()
+                            .map_or("-".into(), |b| format!("{b:.0}"))
+                    )
+                })
+                .collect();
+            println!(
+                "{}: {} late starts the baseline did not have (rig / baseline lateness): {}",
+                kind.name(),
+                events.len(),
+                shown.join(", ")
+            );
+        }
+        alone.insert(kind.name().into(), Value::Array(events));
+    }
     println!(
         "all: rig {rig_rate:.2} late starts per 10 000 cycles, bare timer {bare_rate:.2}; steal {steal_percent:.2} % of CPU time; load average {} -> {}",
         load_before.map_or("?".into(), |l| format!("{l:.2}")),
@@ -322,6 +377,7 @@ pub fn realtime(scenario: Option<&Path>, seconds: f64) -> Result<Value> {
         "rig_late_starts_per_10k": rig_rate,
         "baseline_late_starts_per_10k": bare_rate,
         "processes": per_process,
+        "rig_late_alone": alone,
         "steal_percent": steal_percent,
         "load_average_before": load_before,
         "load_average_after": load_after,
