@@ -1120,9 +1120,7 @@ impl Mpc {
     /// `None` where neither settles.
     fn without_clarabel(&mut self, built: &Built) -> Option<(Vec<f64>, f64, QpPath)> {
         let x = self.unconstrained_minimiser(built)?;
-        let g = &built.g;
-        let rows = Rows::from_sorted_triplets(&g.i, &g.j, &g.v, &g.h)?;
-        let cones = self.cones(built.n_lin);
+        let (rows, cones) = self.rows_and_cones(built)?;
         let qp = ConicQp {
             p: &built.p,
             q: &built.q,
@@ -1154,6 +1152,14 @@ impl Mpc {
         self.active = sol.active;
         self.multipliers = sol.multipliers;
         Some((sol.x, sol.objective, QpPath::ActiveSet))
+    }
+
+    /// `built`'s constraints as the active-set method reads them: `G` by rows with `h`, and
+    /// the cones in row order.
+    fn rows_and_cones(&self, built: &Built) -> Option<(Rows, Vec<ConeBlock>)> {
+        let g = &built.g;
+        let rows = Rows::from_sorted_triplets(&g.i, &g.j, &g.v, &g.h)?;
+        Some((rows, self.cones(built.n_lin)))
     }
 
     /// The previous step's optimum one move on, in this step's variables: the move planned for
@@ -1228,11 +1234,9 @@ impl Mpc {
     /// their multipliers from its dual `z` (a row's entry, a cone's first), as the next step's
     /// start.
     fn binding(&self, built: &Built, x: &[f64], z: &[f64]) -> (Vec<bool>, Vec<f64>) {
-        let g = &built.g;
-        let Some(rows) = Rows::from_sorted_triplets(&g.i, &g.j, &g.v, &g.h) else {
+        let Some((rows, cones)) = self.rows_and_cones(built) else {
             return (Vec::new(), Vec::new());
         };
-        let cones = self.cones(built.n_lin);
         let qp = ConicQp {
             p: &built.p,
             q: &built.q,
