@@ -144,6 +144,8 @@ pub struct ActiveSetSolution {
 }
 
 impl ConicQp<'_> {
+    /// The constraints in order: each row of the orthant, then each cone (the order of the
+    /// flags and multipliers in [`ActiveSetSolution`]).
     fn constraints(&self) -> Vec<Constraint> {
         let mut out = Vec::new();
         let mut row = 0;
@@ -155,11 +157,6 @@ impl ConicQp<'_> {
             row += cone.dim();
         }
         out
-    }
-
-    /// Number of constraints (the length of [`ActiveSetSolution::active`]).
-    pub fn num_constraints(&self) -> usize {
-        self.constraints().len()
     }
 
     /// `½ xᵀ P x + qᵀ x`.
@@ -226,7 +223,8 @@ impl ConicQp<'_> {
         let mut working: Vec<usize> = (0..cons.len()).filter(|&i| start[i]).collect();
         let mut x = x0.to_vec();
         // where to go on if Newton fails on `working`: its predecessor (or, for the start,
-        // the empty set) with only the most violated of the constraints added
+        // the empty set) with only the most violated of the constraints added, from the
+        // predecessor's optimum
         let mut retreat: Option<(Vec<usize>, Vec<f64>)> =
             (!working.is_empty()).then(|| (Vec::new(), x0.to_vec()));
         // after a failure, one violated constraint is added at a time
@@ -236,7 +234,6 @@ impl ConicQp<'_> {
         let mut newton_iterations = 0;
         for _ in 0..MAX_ROUNDS {
             let mut mu: Vec<f64> = working.iter().map(|&i| all_mu[i]).collect();
-            let x_before = x.clone();
             match self.newton(&cons, &working, &mut x, &mut mu, q_scale, budget) {
                 Ok(its) => {
                     budget -= its;
@@ -303,7 +300,7 @@ impl ConicQp<'_> {
             let next = if cautious {
                 one
             } else {
-                retreat = (violated.len() > 1).then(|| (one, x_before.clone()));
+                retreat = (violated.len() > 1).then(|| (one, x.clone()));
                 with(&mut violated.iter().map(|&(i, _)| i))
             };
             for &(i, _) in &violated {
