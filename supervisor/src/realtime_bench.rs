@@ -322,7 +322,13 @@ pub fn realtime(scenario: Option<&Path>, seconds: f64) -> Result<Value> {
         per_10k(bare_late, bare_cycles),
     );
     // cycle by cycle: the rig's late starts whose baseline, due at the same instant, was not
-    let misses = crate::report::read_misses(&run_dir.join("misses.csv")).unwrap_or_default();
+    let misses = match crate::report::read_misses(&run_dir.join("misses.csv")) {
+        Ok(m) => m,
+        Err(e) => {
+            eprintln!("note: {e:#}: the rig's late starts are not paired cycle by cycle");
+            Vec::new()
+        }
+    };
     let mut alone = serde_json::Map::new();
     for (kind, (t, _)) in KINDS.iter().zip(&ticks) {
         let late: std::collections::HashMap<u64, u64> =
