@@ -192,6 +192,20 @@ impl ConicQp<'_> {
             .collect()
     }
 
+    /// The multipliers, one per constraint, of Clarabel's dual `z` for this QP: a row's entry,
+    /// a cone's first (`z = μ (1, −u/‖u‖)`). `None` if `z` is not one entry per row.
+    pub fn multipliers_from_dual(&self, z: &[f64]) -> Option<Vec<f64>> {
+        (z.len() == self.rows.h.len()).then(|| {
+            self.constraints()
+                .into_iter()
+                .map(|c| match c {
+                    Constraint::Row(r) => z[r],
+                    Constraint::Cone { first, .. } => z[first],
+                })
+                .collect()
+        })
+    }
+
     /// `c_i(x)` from the slack `s`, and the scale its tolerance is relative to.
     fn value(&self, c: Constraint, s: &[f64]) -> (f64, f64) {
         match c {
@@ -466,9 +480,7 @@ fn norm(v: &[f64]) -> f64 {
 mod tests {
     use super::*;
     use clarabel::algebra::CscMatrix;
-    use clarabel::solver::{
-        DefaultSettingsBuilder, DefaultSolver, IPSolver, SolverStatus, SupportedConeT,
-    };
+    use clarabel::solver::{DefaultSolver, IPSolver, SolverStatus, SupportedConeT};
 
     /// `min ½‖x − a‖²` over `x ∈ ℝ²` subject to `‖x‖ <= 1` (the cone `(1, x)`) and
     /// `x_1 <= bound` (a row).
@@ -638,19 +650,8 @@ mod tests {
         }
         let pm = CscMatrix::new_from_triplets(n, n, pi, pj, pv);
         let am = CscMatrix::new_from_triplets(h.len(), n, i.clone(), j.clone(), v.clone());
-        let settings = DefaultSettingsBuilder::default()
-            .verbose(false)
-            .tol_gap_abs(1e-12)
-            .tol_gap_rel(1e-12)
-            .tol_feas(1e-12)
-            .tol_ktratio(1e-10)
-            .build()
-            .unwrap();
-        let kc = [
-            SupportedConeT::NonnegativeConeT(2),
-            SupportedConeT::SecondOrderConeT(3),
-            SupportedConeT::SecondOrderConeT(4),
-        ];
+        let settings = crate::mpc::tight_clarabel_settings();
+        let kc: Vec<SupportedConeT<f64>> = cones.iter().copied().map(Into::into).collect();
         let mut solver = DefaultSolver::new(&pm, &q, &am, &h, &kc, settings).unwrap();
         solver.solve();
         assert!(matches!(
@@ -721,7 +722,7 @@ mod tests {
             // cone's z_0) at a point 0.05 off its optimum in every coordinate, and cold, from
             // the constraints the unconstrained minimiser violates
             let binding = qp.near_boundary(&r.x, 1e-7);
-            let mu0 = vec![r.z[0], r.z[1], r.z[2], r.z[5]];
+            let mu0 = qp.multipliers_from_dual(&r.z).unwrap();
             let near: Vec<f64> =
                 r.x.iter()
                     .enumerate()

@@ -458,6 +458,29 @@ pub enum ConeBlock {
     },
 }
 
+impl From<ConeBlock> for SupportedConeT<f64> {
+    fn from(c: ConeBlock) -> Self {
+        match c {
+            ConeBlock::Nonnegative { dim } => Self::NonnegativeConeT(dim),
+            ConeBlock::SecondOrder { dim } => Self::SecondOrderConeT(dim),
+        }
+    }
+}
+
+/// Clarabel's settings at tight tolerances (gap and feasibility 1e-12), for the tests that
+/// compare an exact optimum with Clarabel's.
+#[cfg(test)]
+pub(crate) fn tight_clarabel_settings() -> DefaultSettings<f64> {
+    DefaultSettings {
+        verbose: false,
+        tol_gap_abs: 1e-12,
+        tol_gap_rel: 1e-12,
+        tol_feas: 1e-12,
+        tol_ktratio: 1e-10,
+        ..DefaultSettings::default()
+    }
+}
+
 impl ConeBlock {
     /// Its number of rows.
     pub fn dim(&self) -> usize {
@@ -1244,26 +1267,13 @@ impl Mpc {
             cones: &cones,
         };
         let active = qp.near_boundary(x, 1e-6);
-        let mut multipliers = Vec::with_capacity(active.len());
-        let mut row = 0;
-        for cone in &cones {
-            match *cone {
-                ConeBlock::Nonnegative { dim } => {
-                    multipliers.extend_from_slice(z.get(row..row + dim).unwrap_or(&[]));
-                    row += dim;
-                }
-                ConeBlock::SecondOrder { dim } => {
-                    multipliers.push(z.get(row).copied().unwrap_or(0.0));
-                    row += dim;
-                }
-            }
-        }
+        let mut multipliers = qp.multipliers_from_dual(z).unwrap_or_default();
+        multipliers.resize(active.len(), 0.0);
         for (m, &a) in multipliers.iter_mut().zip(&active) {
             if !a {
                 *m = 0.0;
             }
         }
-        multipliers.resize(active.len(), 0.0);
         (active, multipliers)
     }
 
@@ -1307,10 +1317,7 @@ impl Mpc {
             let cones: Vec<SupportedConeT<f64>> = self
                 .cones(built.n_lin)
                 .into_iter()
-                .map(|c| match c {
-                    ConeBlock::Nonnegative { dim } => SupportedConeT::NonnegativeConeT(dim),
-                    ConeBlock::SecondOrder { dim } => SupportedConeT::SecondOrderConeT(dim),
-                })
+                .map(Into::into)
                 .collect();
             let (pm, gm) = matrices.take().unwrap_or_else(|| self.matrices(built));
             self.solver.solver =
@@ -2025,22 +2032,8 @@ mod tests {
             a.cols.clone(),
             a.vals.clone(),
         );
-        let cones: Vec<SupportedConeT<f64>> = qp
-            .cones
-            .iter()
-            .map(|c| match *c {
-                ConeBlock::Nonnegative { dim } => SupportedConeT::NonnegativeConeT(dim),
-                ConeBlock::SecondOrder { dim } => SupportedConeT::SecondOrderConeT(dim),
-            })
-            .collect();
-        let settings = DefaultSettingsBuilder::default()
-            .verbose(false)
-            .tol_gap_abs(1e-12)
-            .tol_gap_rel(1e-12)
-            .tol_feas(1e-12)
-            .tol_ktratio(1e-10)
-            .build()
-            .unwrap();
+        let cones: Vec<SupportedConeT<f64>> = qp.cones.iter().copied().map(Into::into).collect();
+        let settings = tight_clarabel_settings();
         let mut solver = DefaultSolver::new(&pm, &qp.q, &am, &qp.b, &cones, settings).unwrap();
         solver.solve();
         assert!(matches!(

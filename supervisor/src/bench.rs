@@ -35,10 +35,8 @@ struct Flight {
     outer: NsHistogram,
     inner: NsHistogram,
     qp_iterations: Vec<u32>,
-    /// Outer steps whose QP the unconstrained optimum settled.
-    qp_unconstrained: usize,
-    /// Outer steps whose QP the active-set method settled.
-    qp_active_set: usize,
+    /// Outer steps by the way their QP was solved (steps not solved are not counted).
+    qp_paths: std::collections::HashMap<QpPath, usize>,
     mae_after_5s: [f64; 3],
 }
 
@@ -70,8 +68,7 @@ fn fly(
         outer: NsHistogram::new(),
         inner: NsHistogram::new(),
         qp_iterations: Vec::new(),
-        qp_unconstrained: 0,
-        qp_active_set: 0,
+        qp_paths: std::collections::HashMap::new(),
         mae_after_5s: [0.0; 3],
     };
     let mut preview = Vec::new();
@@ -97,10 +94,8 @@ fn fly(
             let out = outer.step(&input, outer_dt);
             flight.outer.record(t0.elapsed().as_nanos() as u64);
             flight.qp_iterations.push(out.stats.qp_iterations);
-            match out.stats.qp_path {
-                Some(QpPath::Unconstrained) => flight.qp_unconstrained += 1,
-                Some(QpPath::ActiveSet) => flight.qp_active_set += 1,
-                _ => {}
+            if let Some(path) = out.stats.qp_path {
+                *flight.qp_paths.entry(path).or_default() += 1;
             }
             target = Some((out.target, s.reference.at(t).speed_m_s()));
         }
@@ -347,16 +342,16 @@ pub fn controllers(s: &FullScenario) -> Result<Value> {
             );
             if method == Some(QpMethod::ActiveSet) {
                 let steps = f.qp_iterations.len().max(1) as f64;
-                let share = f.qp_unconstrained as f64 / steps;
-                let active = f.qp_active_set as f64 / steps;
+                let share = |p| f.qp_paths.get(&p).copied().unwrap_or(0) as f64 / steps;
+                let (free, active) = (share(QpPath::Unconstrained), share(QpPath::ActiveSet));
                 println!(
                     "{:<26} unconstrained optimum {:.1} %, active set {:.1} %, clarabel {:.1} % of steps",
                     "",
-                    100.0 * share,
+                    100.0 * free,
                     100.0 * active,
-                    100.0 * (1.0 - share - active)
+                    100.0 * share(QpPath::Kept)
                 );
-                v["unconstrained_share"] = json!(share);
+                v["unconstrained_share"] = json!(free);
                 v["active_set_share"] = json!(active);
             }
             println!("{:<26} clarabel iterations p50 {p50}, max {max}", "");
