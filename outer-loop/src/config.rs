@@ -65,6 +65,10 @@ pub struct ObserverConfig {
     pub time_constant_s: f64,
     /// Bound on each axis of the estimated external acceleration, m/s², (0, 100].
     pub limit_m_s2: f64,
+    /// σ_a: the acceleration the model does not explain within a step, m/s², (0, 100]:
+    /// the process noise's scale against the measurement noise when the state is noisy
+    /// (unused on exact state, where `time_constant_s` alone sets the filter).
+    pub model_noise_m_s2: f64,
 }
 
 impl ObserverConfig {
@@ -76,7 +80,14 @@ impl ObserverConfig {
             10.0,
             false,
         )?;
-        check("observer.limit_m_s2", self.limit_m_s2, 0.0, 100.0, true)
+        check("observer.limit_m_s2", self.limit_m_s2, 0.0, 100.0, true)?;
+        check(
+            "observer.model_noise_m_s2",
+            self.model_noise_m_s2,
+            0.0,
+            100.0,
+            true,
+        )
     }
 }
 

@@ -8,7 +8,7 @@ use crate::error::{Error, Result};
 use crate::kinematics::{ThrustLimits, hover_target};
 use crate::law::{LawContext, OuterVariant, PositionLaw};
 use crate::types::{
-    OuterInput, OuterOutput, OuterStatus, ReferenceSample, StepStats, VehicleModel,
+    OuterInput, OuterOutput, OuterStatus, ReferenceSample, StateSensing, StepStats, VehicleModel,
 };
 
 /// The outer-loop position controller (PD, MPC, PSMC or geometric, chosen by config).
@@ -33,6 +33,18 @@ impl OuterController {
     /// Builds the controller. `dt_s` is the nominal outer-loop period (the spacing of the
     /// reference preview and of the MPC's prediction model), 1e-4 ..= 1 s.
     pub fn new(cfg: &OuterConfig, model: &VehicleModel, dt_s: f64) -> Result<Self> {
+        Self::sensed(cfg, model, dt_s, StateSensing::EXACT)
+    }
+
+    /// Builds the controller for a state measured with white noise `noise` (what the
+    /// scenario's `[sensing]` tells the loop); [`Self::new`] is exact state. The laws that
+    /// filter their input (the MPC's disturbance observer) design their filter for it.
+    pub fn sensed(
+        cfg: &OuterConfig,
+        model: &VehicleModel,
+        dt_s: f64,
+        noise: StateSensing,
+    ) -> Result<Self> {
         cfg.validate()?;
         // every variant commands at most the configured share of the rotors' thrust
         let model = &VehicleModel {
@@ -53,6 +65,7 @@ impl OuterController {
             model,
             limits,
             dt_s,
+            noise,
         });
         Ok(Self {
             variant: cfg.controller,

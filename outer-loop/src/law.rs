@@ -11,7 +11,7 @@ use crate::kinematics::ThrustLimits;
 use crate::mpc::Mpc;
 use crate::pd::PdController;
 use crate::psmc::PsmcController;
-use crate::types::{OuterInput, OuterOutput, VehicleModel};
+use crate::types::{OuterInput, OuterOutput, StateSensing, VehicleModel};
 
 /// A position controller behind [`crate::OuterController`], which guards its input (every
 /// value finite, the reference preview non-empty) and fills in the target's yaw-rate
@@ -45,6 +45,8 @@ pub struct LawContext<'a> {
     pub limits: ThrustLimits,
     /// Nominal period, s: the spacing of the reference preview.
     pub dt_s: f64,
+    /// The noise on the state the law is given (its `[sensing]`; zero: exact state).
+    pub noise: StateSensing,
 }
 
 /// How to build a selected law, its tables already found.
@@ -95,7 +97,8 @@ impl OuterVariant {
                 };
                 let observer = cfg.observer.as_ref();
                 Box::new(move |c| {
-                    let law = PsmcController::new(mpc, pso, observer, c.model, c.limits, c.dt_s);
+                    let law =
+                        PsmcController::new(mpc, pso, observer, c.noise, c.model, c.limits, c.dt_s);
                     Box::new(law)
                 })
             }

@@ -38,5 +38,6 @@ pub use kinematics::{
 };
 pub use law::{LawContext, OuterVariant, PositionLaw};
 pub use types::{
-    AttitudeTarget, OuterInput, OuterOutput, OuterStatus, ReferenceSample, StepStats, VehicleModel,
+    AttitudeTarget, OuterInput, OuterOutput, OuterStatus, ReferenceSample, StateSensing, StepStats,
+    VehicleModel,
 };

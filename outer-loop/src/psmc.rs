@@ -112,7 +112,8 @@ use crate::mpc::{InputForm, Linearisation, Mpc, MpcProblem};
 use crate::observer::DisturbanceObserver;
 use crate::pso::{Pso, PsoParams};
 use crate::types::{
-    AttitudeTarget, OuterInput, OuterOutput, OuterStatus, ReferenceSample, StepStats, VehicleModel,
+    AttitudeTarget, OuterInput, OuterOutput, OuterStatus, ReferenceSample, StateSensing, StepStats,
+    VehicleModel,
 };
 
 /// Weight of the constraint penalty in the PSO fitness.
@@ -576,11 +577,14 @@ pub struct PsmcController {
 }
 
 impl PsmcController {
-    /// MPC-only when `pso` is `None`, PSMC otherwise; offset-free when `observer` is given.
+    /// MPC-only when `pso` is `None`, PSMC otherwise; offset-free when `observer` is given,
+    /// which then also filters the measured state of noise `noise` (module
+    /// [`crate::observer`]).
     pub fn new(
         mpc_cfg: &MpcConfig,
         pso: Option<&PsoConfig>,
         observer: Option<&ObserverConfig>,
+        noise: StateSensing,
         model: &VehicleModel,
         limits: ThrustLimits,
         dt_s: f64,
@@ -589,7 +593,7 @@ impl PsmcController {
             mpc: Mpc::new(mpc_cfg, model, limits.tilt_limit_rad, dt_s),
             thrust_law: ThrustLaw::for_mpc(mpc_cfg, dt_s),
             compensator: pso.map(Compensator::new),
-            observer: observer.map(|o| DisturbanceObserver::new(o.time_constant_s, o.limit_m_s2)),
+            observer: observer.map(|o| DisturbanceObserver::new(o, noise)),
             model: *model,
             limits,
             dt_s,
@@ -673,12 +677,18 @@ impl PsmcController {
             ),
             cos_tilt: body_z.z.max(0.2),
         };
+        // the state to plan from: the observer's (the measurement itself on exact state)
+        let (position_m, velocity_m_s) = match self.observer.as_mut() {
+            Some(obs) => {
+                let f = obs.update(position_m, velocity_m_s, body_z, m, g, dt_s);
+                (f.position_m, f.velocity_m_s)
+            }
+            None => (*position_m, *velocity_m_s),
+        };
+        let (position_m, velocity_m_s) = (&position_m, &velocity_m_s);
         let p_err = position_m - r0.position_m;
         let v_err = velocity_m_s - r0.velocity_m_s;
         let error0 = [0, 1, 2].map(|a| Vector3::new(p_err[a], v_err[a], self.integral[a]));
-        if let Some(obs) = self.observer.as_mut() {
-            obs.update(velocity_m_s, body_z, m, g, dt_s);
-        }
         let d = self.disturbance_estimate();
         let sol = self.mpc.solve(&MpcProblem {
             error0,

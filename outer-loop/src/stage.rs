@@ -9,7 +9,10 @@ use rig::msg::{AttitudeSetpoint, SetpointStatus};
 use rig::stage::{Counts, Cycle, Stage};
 use rig::stats::CycleStats;
 
-use crate::{OuterConfig, OuterController, OuterInput, OuterStatus, ReferenceSample, VehicleModel};
+use crate::{
+    OuterConfig, OuterController, OuterInput, OuterStatus, ReferenceSample, StateSensing,
+    VehicleModel,
+};
 
 /// The outer loop's controller and reference.
 #[derive(Debug)]
@@ -27,7 +30,12 @@ impl OuterStage {
     /// The stage of scenario `s`.
     pub fn new(s: &Scenario<OuterConfig, toml::Value>) -> crate::Result<Self> {
         let dt_s = 1.0 / f64::from(s.rates.outer_hz);
-        let ctrl = OuterController::new(&s.outer, &VehicleModel::of(&s.vehicle), dt_s)?;
+        let ctrl = OuterController::sensed(
+            &s.outer,
+            &VehicleModel::of(&s.vehicle),
+            dt_s,
+            StateSensing::of(s.sensing.as_ref()),
+        )?;
         Ok(Self {
             ctrl,
             reference: s.reference.clone(),

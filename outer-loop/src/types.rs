@@ -77,6 +77,41 @@ impl VehicleModel {
     }
 }
 
+/// What the outer loop is told of the state it is given (its `[sensing]`): white noise σ
+/// per axis and the age of every sample. All zero is exact state, the rig's truth.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct StateSensing {
+    /// Position noise σ per axis, m.
+    pub position_m: f64,
+    /// Velocity noise σ per axis, m/s.
+    pub velocity_m_s: f64,
+    /// How old the state is when the loop gets it, s.
+    pub delay_s: f64,
+}
+
+impl StateSensing {
+    /// Exact state: no noise, no delay.
+    pub const EXACT: Self = Self {
+        position_m: 0.0,
+        velocity_m_s: 0.0,
+        delay_s: 0.0,
+    };
+
+    /// What the loops are told of the scenario's `[sensing]` (exact without one).
+    pub fn of(sensing: Option<&rig::config::SensingConfig>) -> Self {
+        sensing.map_or(Self::EXACT, |s| Self {
+            position_m: s.position_noise_m,
+            velocity_m_s: s.velocity_noise_m_s,
+            delay_s: s.delay_ms * 1e-3,
+        })
+    }
+
+    /// Whether the state has no noise (both σ zero; it may still be late).
+    pub fn is_noise_free(&self) -> bool {
+        self.position_m == 0.0 && self.velocity_m_s == 0.0
+    }
+}
+
 /// One sample of the reference trajectory (the paper's ξ̄_r of eq. 20 plus yaw).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct ReferenceSample {

@@ -12,7 +12,9 @@ use nalgebra::Vector3;
 use outer_loop::kinematics::{ThrustLimits, clamp_tilt_inputs, tilt_of};
 use outer_loop::mpc::QpMethod;
 use outer_loop::psmc::PsmcController;
-use outer_loop::{AttitudeTarget, OuterController, OuterInput, OuterStatus, ReferenceSample};
+use outer_loop::{
+    AttitudeTarget, OuterController, OuterInput, OuterStatus, ReferenceSample, StateSensing,
+};
 
 fn limits() -> ThrustLimits {
     ThrustLimits {
@@ -47,7 +49,15 @@ fn expected_target(u: [f64; 3], body_z: &Vector3<f64>) -> ([f64; 2], f64) {
 fn failed_solves_apply_the_previous_plan_shifted() {
     // GIVEN the MPC flying the helix from rest for 1 s with every solve successful
     let cfg = config("mpc", None);
-    let mut ctl = PsmcController::new(cfg.mpc.as_ref().unwrap(), None, None, &MODEL, limits(), DT);
+    let mut ctl = PsmcController::new(
+        cfg.mpc.as_ref().unwrap(),
+        None,
+        None,
+        StateSensing::EXACT,
+        &MODEL,
+        limits(),
+        DT,
+    );
     let n = ctl.preview_len();
     let mut plant = PointMass::at_rest();
     let mut t = 0.0;

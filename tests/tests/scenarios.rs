@@ -124,6 +124,60 @@ fn the_loops_fly_what_they_sense_and_the_record_keeps_the_truth() {
     assert!(a != c, "another seed, the same trajectory");
 }
 
+/// `[sensing]` at the levels a vehicle's sensors give (σ 2 cm, 5 cm/s, 5 mrad, 0.02 rad/s,
+/// 4 ms late), as edits.
+fn vehicle_sensing(seed: i64) -> Option<toml::Value> {
+    let mut t = toml::Table::new();
+    let zero = toml::Value::try_from([0.0, 0.0, 0.0]).unwrap();
+    t.insert("seed".into(), toml::Value::Integer(seed));
+    t.insert("delay_ms".into(), toml::Value::Float(4.0));
+    for (key, sigma, bias) in [
+        ("position_noise_m", 0.02, "position_bias_m"),
+        ("velocity_noise_m_s", 0.05, "velocity_bias_m_s"),
+        ("attitude_noise_rad", 0.005, "attitude_bias_rad"),
+        ("rate_noise_rad_s", 0.02, "rate_bias_rad_s"),
+    ] {
+        t.insert(key.into(), toml::Value::Float(sigma));
+        t.insert(bias.into(), zero.clone());
+    }
+    Some(toml::Value::Table(t))
+}
+
+/// GIVEN the tuned MPC–LQR on the calm figure-eight, its loops seeing a vehicle's noisy and
+/// late state (before the outer loop's observer was told the noise and the delay, this run
+/// erred 64 / 59 / 33 mm after 5 s, with one excursion of 1.15 m)
+/// THEN after 5 s it tracks within 1 cm per axis and never strays 5 cm, and PD–PD on the
+/// same sensing is no better in x and y.
+#[test]
+fn the_tuned_mpc_holds_centimetres_on_a_noisy_late_state() {
+    let dir = scratch("scenarios-noisy");
+    let fly = |outer: &str, inner: &str| {
+        let text = scenario(
+            "lemniscate-calm.toml",
+            &[
+                ("outer.controller", s(outer)),
+                ("inner.controller", s(inner)),
+                ("sensing", vehicle_sensing(1)),
+            ],
+        );
+        summary(&run(&dir, &format!("{outer}-{inner}"), &text))
+    };
+    let mpc = fly("mpc", "lqr");
+    let pd = fly("pd", "pd");
+    let max = num(&mpc, "/tracking/max_err_after_5s_m");
+    for axis in ["x", "y", "z"] {
+        let m = num(&mpc, &format!("/tracking/mae_after_5s_m/{axis}"));
+        let p = num(&pd, &format!("/tracking/mae_after_5s_m/{axis}"));
+        eprintln!("noisy sensing, MAE after 5 s {axis}: MPC-LQR {m:.4} m, PD-PD {p:.4} m");
+        assert!(m < 0.01, "{axis}: {m}");
+        if axis != "z" {
+            assert!(m < p, "{axis}: MPC-LQR {m} against PD-PD {p}");
+        }
+    }
+    eprintln!("noisy sensing, MPC-LQR largest error after 5 s {max:.4} m");
+    assert!(max < 0.05, "max {max}");
+}
+
 #[test]
 fn a_csv_track_next_to_the_scenario_is_flown_and_a_bad_one_is_refused_naming_line_and_column() {
     let dir = scratch("scenarios-csv");

@@ -1,0 +1,414 @@
+//! The error-state Kalman filter (Solà 2017; equation numbers are that report's).
+//!
+//! # State
+//! Nominal `x = (p, v, q, b_a, b_g)`: position and velocity in world ENU, attitude body FLU →
+//! world, the accelerometer and gyro biases in the body frame. Error
+//! `δx = (δp, δv, δθ, δb_a, δb_g)` (15), the attitude error local: `q_true = q ⊗ Exp(δθ)`.
+//!
+//! # Prediction (eq. 260, 269–271), on each IMU sample `(f̃, ω̃)` over `Δt`
+//! ```text
+//!   a = R (f̃ − b_a) + g        p ← p + v Δt + ½ a Δt²     v ← v + a Δt
+//!   q ← q ⊗ Exp((ω̃ − b_g) Δt)
+//!   F: δp += δv Δt;  δv += −R [f̃ − b_a]ₓ δθ Δt − R δb_a Δt
+//!      δθ ← Exp((ω̃ − b_g) Δt)ᵀ δθ − δb_g Δt
+//!   Q = diag(0, σ_a² Δt, σ_g² Δt, σ_ba² Δt, σ_bg² Δt)   (Kalibr densities)
+//! ```
+//!
+//! # Fusion at the measurement time
+//! PX4's EKF2 runs its filter on a delayed horizon and carries the estimate to now with an
+//! output predictor; this filter keeps the IMU history of the last `horizon_ms` instead,
+//! with the state and covariance after each sample. A fix measured at `t_m` is fused into
+//! the stored state of the last sample at or before `t_m` (at 1 kHz within 1 ms of it), and
+//! the samples after it are predicted again. The estimate is then exact for the delayed
+//! measurement, at the cost of re-predicting the fix's latency once per fix.
+//!
+//! Each update is one 3-row block (position, velocity or attitude), with the Joseph form
+//! (eq. 63) and the reset of eq. 285–287 after injection.
+
+use std::collections::VecDeque;
+
+use nalgebra::{Matrix3, SMatrix, UnitQuaternion, Vector3};
+use sensors::{FixSample, ImuSample};
+
+use crate::config::EstimatorConfig;
+
+type Mat15 = SMatrix<f64, 15, 15>;
+type Mat15x3 = SMatrix<f64, 15, 3>;
+
+/// The error state's blocks, by their first row.
+const P: usize = 0;
+const V: usize = 3;
+const TH: usize = 6;
+const BA: usize = 9;
+const BG: usize = 12;
+
+/// The nominal state.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Nominal {
+    /// Position, world ENU, m.
+    pub position_m: Vector3<f64>,
+    /// Velocity, world ENU, m/s.
+    pub velocity_m_s: Vector3<f64>,
+    /// Attitude, body FLU → world ENU.
+    pub attitude: UnitQuaternion<f64>,
+    /// Accelerometer bias, body, m/s².
+    pub accel_bias_m_s2: Vector3<f64>,
+    /// Gyro bias, body, rad/s.
+    pub gyro_bias_rad_s: Vector3<f64>,
+}
+
+/// The estimate at one instant: the nominal state, its error covariance and the latest
+/// bias-corrected body rate.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Estimate {
+    /// Time of the last IMU sample predicted to, ns.
+    pub time_ns: u64,
+    /// The state.
+    pub nominal: Nominal,
+    /// Covariance of the error state `(δp, δv, δθ, δb_a, δb_g)`.
+    pub covariance: Mat15,
+    /// Body rate of the last sample less the gyro bias, rad/s.
+    pub body_rates_rad_s: Vector3<f64>,
+}
+
+impl Estimate {
+    /// The normalised estimation error squared of position, velocity and attitude against
+    /// `truth` (position, velocity, attitude), each with its own 3×3 block: `eᵀ P⁻¹ e`
+    /// (Bar-Shalom's NEES; χ² with 3 degrees of freedom when the filter is consistent).
+    /// `None` where a block is singular.
+    pub fn nees(
+        &self,
+        position_m: &Vector3<f64>,
+        velocity_m_s: &Vector3<f64>,
+        attitude: &UnitQuaternion<f64>,
+    ) -> Option<[f64; 3]> {
+        let n = &self.nominal;
+        let errors = [
+            n.position_m - position_m,
+            n.velocity_m_s - velocity_m_s,
+            // q_true = q̂ ⊗ Exp(δθ)
+            (n.attitude.inverse() * attitude).scaled_axis(),
+        ];
+        let mut out = [0.0; 3];
+        for (i, (e, b)) in errors.iter().zip([P, V, TH]).enumerate() {
+            let block: Matrix3<f64> = self.covariance.fixed_view::<3, 3>(b, b).into_owned();
+            out[i] = (e.transpose() * block.try_inverse()? * e)[0];
+        }
+        Some(out)
+    }
+}
+
+/// What became of a fix.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum FuseStatus {
+    /// Fused at its measurement time.
+    Fused,
+    /// Measured before the filter's history (older than `horizon_ms`, or before its start).
+    TooOld,
+    /// Measured after the last IMU sample (it cannot have arrived yet): not fused.
+    FromTheFuture,
+    /// An innovation past the gate, or a non-finite value: refused, the filter unchanged.
+    Rejected,
+}
+
+/// One IMU step of the history: the sample, its step and the state after it.
+#[derive(Debug, Clone, Copy)]
+struct Entry {
+    imu: ImuSample,
+    dt_s: f64,
+    nominal: Nominal,
+    covariance: Mat15,
+}
+
+/// The filter.
+#[derive(Debug, Clone)]
+pub struct Eskf {
+    cfg: EstimatorConfig,
+    gravity: Vector3<f64>,
+    nominal: Nominal,
+    covariance: Mat15,
+    time_ns: Option<u64>,
+    body_rates_rad_s: Vector3<f64>,
+    history: VecDeque<Entry>,
+    horizon_ns: u64,
+}
+
+fn skew(v: &Vector3<f64>) -> Matrix3<f64> {
+    Matrix3::new(0.0, -v.z, v.y, v.z, 0.0, -v.x, -v.y, v.x, 0.0)
+}
+
+fn finite<const R: usize, const C: usize>(m: &SMatrix<f64, R, C>) -> bool {
+    m.iter().all(|x| x.is_finite())
+}
+
+impl Eskf {
+    /// A filter of `cfg` (already validated) under gravity `gravity_m_s2`, started at
+    /// `initial` with the configured initial uncertainty (the biases' from the IMU's turn-on
+    /// σ).
+    pub fn new(cfg: &EstimatorConfig, gravity_m_s2: f64, initial: Nominal) -> Self {
+        let mut diag = SMatrix::<f64, 15, 1>::zeros();
+        let sq = |x: f64| x * x;
+        for i in 0..3 {
+            diag[P + i] = sq(cfg.initial_position_sigma_m);
+            diag[V + i] = sq(cfg.initial_velocity_sigma_m_s);
+            diag[TH + i] = sq(cfg.initial_attitude_sigma_rad);
+            diag[BA + i] = sq(cfg.imu.accel_turn_on_bias_m_s2).max(1e-12);
+            diag[BG + i] = sq(cfg.imu.gyro_turn_on_bias_rad_s).max(1e-12);
+        }
+        Self {
+            cfg: *cfg,
+            gravity: Vector3::new(0.0, 0.0, -gravity_m_s2),
+            nominal: initial,
+            covariance: Mat15::from_diagonal(&diag),
+            time_ns: None,
+            body_rates_rad_s: Vector3::zeros(),
+            history: VecDeque::new(),
+            horizon_ns: (cfg.horizon_ms * 1e6) as u64,
+        }
+    }
+
+    /// The estimate now.
+    pub fn estimate(&self) -> Estimate {
+        Estimate {
+            time_ns: self.time_ns.unwrap_or(0),
+            nominal: self.nominal,
+            covariance: self.covariance,
+            body_rates_rad_s: self.body_rates_rad_s,
+        }
+    }
+
+    /// Predicts to the IMU sample `imu` (its time after the previous sample's; the first
+    /// sample only sets the time). A sample that is not later, or not finite, is skipped:
+    /// `false`.
+    pub fn predict(&mut self, imu: &ImuSample) -> bool {
+        let ok = finite(&imu.accel_m_s2) && finite(&imu.gyro_rad_s);
+        let Some(last) = self.time_ns else {
+            if ok {
+                self.time_ns = Some(imu.time_ns);
+                self.body_rates_rad_s = imu.gyro_rad_s - self.nominal.gyro_bias_rad_s;
+                // the start is a state a fix can be fused into
+                self.history.push_back(Entry {
+                    imu: *imu,
+                    dt_s: 0.0,
+                    nominal: self.nominal,
+                    covariance: self.covariance,
+                });
+            }
+            return ok;
+        };
+        if !ok || imu.time_ns <= last {
+            return false;
+        }
+        let dt_s = (imu.time_ns - last) as f64 * 1e-9;
+        let (nominal, covariance) = self.propagate(&self.nominal, &self.covariance, imu, dt_s);
+        if !(finite(&nominal.position_m) && finite(&nominal.velocity_m_s) && finite(&covariance)) {
+            return false;
+        }
+        self.nominal = nominal;
+        self.covariance = covariance;
+        self.time_ns = Some(imu.time_ns);
+        self.body_rates_rad_s = imu.gyro_rad_s - nominal.gyro_bias_rad_s;
+        self.history.push_back(Entry {
+            imu: *imu,
+            dt_s,
+            nominal,
+            covariance,
+        });
+        while self
+            .history
+            .front()
+            .is_some_and(|e| imu.time_ns - e.imu.time_ns > self.horizon_ns)
+        {
+            self.history.pop_front();
+        }
+        true
+    }
+
+    /// One prediction step of `(x, P)` over `dt_s` on `imu` (module docs).
+    fn propagate(&self, x: &Nominal, p: &Mat15, imu: &ImuSample, dt_s: f64) -> (Nominal, Mat15) {
+        let r = x.attitude.to_rotation_matrix().into_inner();
+        let f_b = imu.accel_m_s2 - x.accel_bias_m_s2;
+        let w_b = imu.gyro_rad_s - x.gyro_bias_rad_s;
+        let a = r * f_b + self.gravity;
+        let dq = UnitQuaternion::from_scaled_axis(w_b * dt_s);
+        let next = Nominal {
+            position_m: x.position_m + x.velocity_m_s * dt_s + 0.5 * a * dt_s * dt_s,
+            velocity_m_s: x.velocity_m_s + a * dt_s,
+            attitude: x.attitude * dq,
+            ..*x
+        };
+        let mut f = Mat15::identity();
+        let i3 = Matrix3::identity();
+        f.fixed_view_mut::<3, 3>(P, V).copy_from(&(i3 * dt_s));
+        f.fixed_view_mut::<3, 3>(V, TH)
+            .copy_from(&(-r * skew(&f_b) * dt_s));
+        f.fixed_view_mut::<3, 3>(V, BA).copy_from(&(-r * dt_s));
+        f.fixed_view_mut::<3, 3>(TH, TH)
+            .copy_from(&dq.to_rotation_matrix().into_inner().transpose());
+        f.fixed_view_mut::<3, 3>(TH, BG).copy_from(&(-i3 * dt_s));
+        let c = &self.cfg.imu;
+        let sq = |x: f64| x * x;
+        let mut q = SMatrix::<f64, 15, 1>::zeros();
+        for i in 0..3 {
+            q[V + i] = sq(c.accel_noise_density_m_s2_sqrt_hz) * dt_s;
+            q[TH + i] = sq(c.gyro_noise_density_rad_s_sqrt_hz) * dt_s;
+            q[BA + i] = sq(c.accel_bias_random_walk_m_s3_sqrt_hz) * dt_s;
+            q[BG + i] = sq(c.gyro_bias_random_walk_rad_s2_sqrt_hz) * dt_s;
+        }
+        let mut pn = f * p * f.transpose();
+        for i in 0..15 {
+            pn[(i, i)] += q[i];
+        }
+        (next, pn)
+    }
+
+    /// Fuses `fix` at the time it was measured: into the stored state of the last IMU
+    /// sample at or before then, the samples since predicted again.
+    pub fn fuse(&mut self, fix: &FixSample) -> FuseStatus {
+        let Some(now) = self.time_ns else {
+            return FuseStatus::TooOld;
+        };
+        if fix.measured_ns > now {
+            return FuseStatus::FromTheFuture;
+        }
+        // the state at the measurement: the current one when the fix is as new as the last
+        // sample (or there is no history yet), else the last entry at or before it
+        let newest = self.history.back().map_or(now, |e| e.imu.time_ns);
+        let at = if fix.measured_ns >= newest {
+            None
+        } else {
+            match self
+                .history
+                .iter()
+                .rposition(|e| e.imu.time_ns <= fix.measured_ns)
+            {
+                Some(i) => Some(i),
+                None => return FuseStatus::TooOld,
+            }
+        };
+        let (mut x, mut p) = match at {
+            None => (self.nominal, self.covariance),
+            Some(i) => (self.history[i].nominal, self.history[i].covariance),
+        };
+        if !Self::update(&mut x, &mut p, fix, self.cfg.innovation_gate_sigma) {
+            return FuseStatus::Rejected;
+        }
+        let from = match at {
+            Some(i) => {
+                self.history[i].nominal = x;
+                self.history[i].covariance = p;
+                i + 1
+            }
+            None => self.history.len(),
+        };
+        if from == self.history.len()
+            && let Some(last) = self.history.back_mut()
+        {
+            last.nominal = x;
+            last.covariance = p;
+        }
+        for j in from..self.history.len() {
+            let e = self.history[j];
+            let (xn, pn) = self.propagate(&x, &p, &e.imu, e.dt_s);
+            (x, p) = (xn, pn);
+            self.history[j].nominal = x;
+            self.history[j].covariance = p;
+        }
+        self.nominal = x;
+        self.covariance = p;
+        self.body_rates_rad_s = self.history.back().map_or(self.body_rates_rad_s, |e| {
+            e.imu.gyro_rad_s - x.gyro_bias_rad_s
+        });
+        FuseStatus::Fused
+    }
+
+    /// The fix's blocks (position, then velocity and attitude where it has them) fused
+    /// into `(x, p)` one after the other, each residual against the state as updated so
+    /// far; `false` (both unchanged) when any innovation is past the gate or anything is
+    /// not finite.
+    fn update(x: &mut Nominal, p: &mut Mat15, fix: &FixSample, gate: f64) -> bool {
+        let (mut xn, mut pn) = (*x, *p);
+        let sigma = fix.position_sigma_m;
+        let residual = fix.position_m - xn.position_m;
+        if !Self::update_block(
+            &mut xn,
+            &mut pn,
+            P,
+            &residual,
+            &sigma.component_mul(&sigma),
+            gate,
+        ) {
+            return false;
+        }
+        if let Some((v, s)) = fix.velocity {
+            let residual = v - xn.velocity_m_s;
+            let r = Vector3::repeat(s * s);
+            if !Self::update_block(&mut xn, &mut pn, V, &residual, &r, gate) {
+                return false;
+            }
+        }
+        if let Some((q, s)) = fix.attitude {
+            let residual = (xn.attitude.inverse() * q).scaled_axis();
+            let r = Vector3::repeat(s * s);
+            if !Self::update_block(&mut xn, &mut pn, TH, &residual, &r, gate) {
+                return false;
+            }
+        }
+        *x = xn;
+        *p = pn;
+        true
+    }
+
+    /// One 3-row update `H = [0 … I₃ … 0]` at block `b` with residual `residual` and
+    /// measurement variances `r_diag`, then injection and reset.
+    fn update_block(
+        x: &mut Nominal,
+        p: &mut Mat15,
+        b: usize,
+        residual: &Vector3<f64>,
+        r_diag: &Vector3<f64>,
+        gate: f64,
+    ) -> bool {
+        let r = Matrix3::from_diagonal(r_diag);
+        let s = p.fixed_view::<3, 3>(b, b) + r;
+        for i in 0..3 {
+            // written so that a NaN residual is refused too
+            let within = residual[i].abs() <= gate * s[(i, i)].sqrt();
+            if !within {
+                return false;
+            }
+        }
+        let Some(s_inv) = s.try_inverse() else {
+            return false;
+        };
+        let pht: Mat15x3 = p.fixed_view::<15, 3>(0, b).into_owned();
+        let k = pht * s_inv;
+        let dx = k * residual;
+        // Joseph form: (I − K H) P (I − K H)ᵀ + K R Kᵀ
+        let mut i_kh = Mat15::identity();
+        let mut kh = i_kh.fixed_view_mut::<15, 3>(0, b);
+        kh -= k;
+        let pn = i_kh * *p * i_kh.transpose() + k * r * k.transpose();
+        // injection (eq. 282–283)
+        let dth = Vector3::new(dx[TH], dx[TH + 1], dx[TH + 2]);
+        let xn = Nominal {
+            position_m: x.position_m + dx.fixed_rows::<3>(P),
+            velocity_m_s: x.velocity_m_s + dx.fixed_rows::<3>(V),
+            attitude: x.attitude * UnitQuaternion::from_scaled_axis(dth),
+            accel_bias_m_s2: x.accel_bias_m_s2 + dx.fixed_rows::<3>(BA),
+            gyro_bias_rad_s: x.gyro_bias_rad_s + dx.fixed_rows::<3>(BG),
+        };
+        // reset (eq. 285–287): G = diag(I, I, I − [½ δθ]ₓ, I, I)
+        let mut g = Mat15::identity();
+        g.fixed_view_mut::<3, 3>(TH, TH)
+            .copy_from(&(Matrix3::identity() - skew(&(0.5 * dth))));
+        let pn = g * pn * g.transpose();
+        let pn = 0.5 * (pn + pn.transpose());
+        if !(finite(&pn) && finite(&xn.position_m) && finite(&xn.velocity_m_s)) {
+            return false;
+        }
+        *x = xn;
+        *p = pn;
+        true
+    }
+}

@@ -1,0 +1,372 @@
+//! The filter flown on the rig's sensor models (as PX4's EKF2 tests fly theirs on a sensor
+//! simulator): at rest, at constant velocity, with a gyro bias to learn, consistency (NEES
+//! inside the χ² bounds over ten seeds), delayed fixes fused at their time, and bad input.
+#![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
+
+use estimator::{Eskf, EstimatorConfig, FuseStatus, Nominal};
+use nalgebra::{UnitQuaternion, Vector3};
+use sensors::noise::Gaussian;
+use sensors::{FixConfig, FixProfile, Imu, ImuConfig, PositionFix, Truth};
+
+const G: f64 = 9.8;
+const IMU_PERIOD_NS: u64 = 1_000_000; // 1 kHz, the plant's rate
+
+/// A trajectory: the truth at `t` seconds.
+type Path = fn(f64) -> Truth;
+
+fn truth_at(t: f64, p: Vector3<f64>, v: Vector3<f64>, a: Vector3<f64>, w: Vector3<f64>) -> Truth {
+    Truth {
+        time_ns: (t * 1e9).round() as u64,
+        position_m: p,
+        velocity_m_s: v,
+        accel_m_s2: a,
+        // a constant body rate about a fixed axis: q(t) = Exp(w t)
+        attitude: UnitQuaternion::from_scaled_axis(w * t),
+        body_rates_rad_s: w,
+    }
+}
+
+fn at_rest(t: f64) -> Truth {
+    let z = Vector3::zeros();
+    truth_at(t, Vector3::new(1.0, 2.0, 3.0), z, z, z)
+}
+
+fn constant_velocity(t: f64) -> Truth {
+    let v = Vector3::new(2.0, -1.0, 0.5);
+    truth_at(t, v * t, v, Vector3::zeros(), Vector3::zeros())
+}
+
+/// A circle of 3 m at 0.5 rad/s with a bobbing height, the body turning slowly about a
+/// tilted axis: every state is excited.
+fn circling(t: f64) -> Truth {
+    let (r, w) = (3.0, 0.5);
+    let (s, c) = (w * t).sin_cos();
+    let (sz, cz) = (0.8 * t).sin_cos();
+    truth_at(
+        t,
+        Vector3::new(r * c, r * s, 2.0 + 0.5 * sz),
+        Vector3::new(-r * w * s, r * w * c, 0.4 * cz),
+        Vector3::new(-r * w * w * c, -r * w * w * s, -0.32 * sz),
+        Vector3::new(0.05, -0.08, 0.2),
+    )
+}
+
+fn filter_config(imu: &ImuConfig) -> EstimatorConfig {
+    EstimatorConfig {
+        imu: *imu,
+        initial_position_sigma_m: 0.5,
+        initial_velocity_sigma_m_s: 0.5,
+        initial_attitude_sigma_rad: 0.02,
+        horizon_ms: 500.0,
+        innovation_gate_sigma: 1000.0,
+    }
+}
+
+/// What one flight recorded, one row per second of flight time.
+struct Flight {
+    /// NEES of position, velocity, attitude.
+    nees: Vec<[f64; 3]>,
+    /// Position error, m, and velocity error, m/s, per axis (absolute).
+    errors: Vec<(Vector3<f64>, Vector3<f64>)>,
+    filter: Eskf,
+    imu: Imu,
+    statuses: Vec<FuseStatus>,
+}
+
+/// Flies `path` for `seconds` with the IMU of `imu_cfg` and the fixes of `fix_cfg`, the
+/// filter started at the truth perturbed by its own initial σ (so that its covariance is
+/// right from the start). `edit` may change the IMU before the flight.
+fn fly(
+    path: Path,
+    seconds: f64,
+    imu_cfg: &ImuConfig,
+    fix_cfg: &FixConfig,
+    seed: u64,
+    edit: impl FnOnce(&mut Imu, &mut EstimatorConfig),
+) -> Flight {
+    let mut imu = Imu::new(imu_cfg, G, seed);
+    let mut fix = PositionFix::new(fix_cfg, seed + 1000);
+    let mut cfg = filter_config(imu_cfg);
+    edit(&mut imu, &mut cfg);
+    cfg.validate("estimator").unwrap();
+    let mut rng = Gaussian::new(seed + 2000);
+    let t0 = path(0.0);
+    let initial = Nominal {
+        position_m: t0.position_m + rng.vector(Vector3::repeat(cfg.initial_position_sigma_m)),
+        velocity_m_s: t0.velocity_m_s + rng.vector(Vector3::repeat(cfg.initial_velocity_sigma_m_s)),
+        attitude: t0.attitude
+            * UnitQuaternion::from_scaled_axis(
+                rng.vector(Vector3::repeat(cfg.initial_attitude_sigma_rad)),
+            ),
+        accel_bias_m_s2: Vector3::zeros(),
+        gyro_bias_rad_s: Vector3::zeros(),
+    };
+    let mut filter = Eskf::new(&cfg, G, initial);
+    let steps = (seconds * 1e9 / IMU_PERIOD_NS as f64) as u64;
+    let mut out = Flight {
+        nees: Vec::new(),
+        errors: Vec::new(),
+        filter: filter.clone(),
+        imu: imu.clone(),
+        statuses: Vec::new(),
+    };
+    for k in 0..=steps {
+        let t = (k * IMU_PERIOD_NS) as f64 * 1e-9;
+        let truth = path(t);
+        let sample = imu.sample(&truth, IMU_PERIOD_NS as f64 * 1e-9);
+        assert!(filter.predict(&sample) || k == 0);
+        if let Some(f) = fix.step(&truth) {
+            out.statuses.push(filter.fuse(&f));
+        }
+        if k > 0 && k % 1000 == 0 {
+            let e = filter.estimate();
+            out.nees.push(
+                e.nees(&truth.position_m, &truth.velocity_m_s, &truth.attitude)
+                    .unwrap(),
+            );
+            out.errors.push((
+                (e.nominal.position_m - truth.position_m).abs(),
+                (e.nominal.velocity_m_s - truth.velocity_m_s).abs(),
+            ));
+        }
+    }
+    out.filter = filter;
+    out.imu = imu;
+    out
+}
+
+/// Two-sided 95 % bounds of the mean of `samples` χ²(`dof`) variables (Wilson–Hilferty).
+fn chi2_mean_bounds(dof: f64, samples: usize) -> (f64, f64) {
+    let k = dof * samples as f64;
+    let q = |z: f64| k * (1.0 - 2.0 / (9.0 * k) + z * (2.0 / (9.0 * k)).sqrt()).powi(3);
+    (q(-1.96) / samples as f64, q(1.96) / samples as f64)
+}
+
+fn rms(v: impl Iterator<Item = f64>) -> f64 {
+    let (s, n) = v.fold((0.0, 0.0), |(s, n), x| (s + x * x, n + 1.0));
+    (s / n).sqrt()
+}
+
+/// GIVEN the filter at rest on the PX4 SITL IMU and the mocap profile
+/// THEN after 2 s its position is better than one fix (0.5 mm), every fix is fused, and
+/// its attitude is within a milliradian.
+#[test]
+fn at_rest_it_holds_better_than_a_fix() {
+    let mocap = FixConfig::profile(FixProfile::Mocap);
+    let f = fly(at_rest, 10.0, &ImuConfig::PX4_SITL, &mocap, 1, |_, _| {});
+    assert!(f.statuses.iter().all(|s| *s == FuseStatus::Fused));
+    let after: Vec<_> = f.errors[2..].iter().collect();
+    let pos = rms(after.iter().flat_map(|(p, _)| p.iter().copied()));
+    println!("at rest: position RMSE {pos:.2e} m against the fix's 5e-4");
+    assert!(pos < 5e-4, "{pos}");
+    let e = f.filter.estimate();
+    let att = (e.nominal.attitude.inverse() * at_rest(10.0).attitude).angle();
+    assert!(att < 1e-3, "attitude {att}");
+}
+
+/// GIVEN a constant velocity and the gnss profile (5 Hz, 100 ms late, velocity measured)
+/// THEN the velocity is known to a few cm/s and the position no worse than the fix's σ
+/// per axis: the filter follows the fix's correlated error (nothing can tell it apart)
+/// and removes the white part.
+#[test]
+fn at_constant_velocity_on_gnss() {
+    let gnss = FixConfig::profile(FixProfile::Gnss);
+    let sigma = gnss.position_sigma_m();
+    let mut pos = Vec::new();
+    let mut vel = Vec::new();
+    for seed in 0..5 {
+        let f = fly(
+            constant_velocity,
+            30.0,
+            &ImuConfig::PX4_SITL,
+            &gnss,
+            seed,
+            |_, _| {},
+        );
+        for (p, v) in &f.errors[5..] {
+            pos.push(p.component_div(&sigma));
+            vel.push(*v);
+        }
+    }
+    let pos_rel = rms(pos.iter().flat_map(|p| p.iter().copied()));
+    let vel_rms = rms(vel.iter().flat_map(|v| v.iter().copied()));
+    println!("constant velocity, gnss: position RMSE {pos_rel:.2} σ, velocity {vel_rms:.3} m/s");
+    assert!(pos_rel < 1.0, "position {pos_rel} of σ");
+    assert!(vel_rms < 0.05, "velocity {vel_rms}");
+}
+
+/// GIVEN a gyro bias of 0.02 / −0.015 / 0.01 rad/s the filter starts without
+/// THEN it has learned it to 1 mrad/s within 5 s (mocap pose), and the attitude it holds
+/// stays within 2 mrad.
+#[test]
+fn a_gyro_bias_is_learned_within_5_s() {
+    let bias = Vector3::new(0.02, -0.015, 0.01);
+    let mocap = FixConfig::profile(FixProfile::Mocap);
+    let imu_cfg = ImuConfig {
+        gyro_turn_on_bias_rad_s: 0.02,
+        ..ImuConfig::PX4_SITL
+    };
+    let f = fly(circling, 5.0, &imu_cfg, &mocap, 7, |imu, _| {
+        imu.set_biases(bias, imu.accel_bias_m_s2());
+    });
+    let e = f.filter.estimate();
+    let err = (e.nominal.gyro_bias_rad_s - f.imu.gyro_bias_rad_s()).norm();
+    println!("gyro bias error after 5 s: {err:.2e} rad/s");
+    assert!(err < 1e-3, "{err}");
+    let att = (e.nominal.attitude.inverse() * circling(5.0).attitude).angle();
+    assert!(att < 2e-3, "attitude {att}");
+}
+
+/// GIVEN ten seeds of the circling flight, fixes of 1 cm at 50 Hz arriving 20 ms late
+/// (position only: attitude and biases come from the motion)
+/// THEN the NEES of position, velocity and attitude averaged over the ten runs, at each
+/// second from 10 s to 30 s, is inside the two-sided 95 % χ² bounds of that average
+/// (Bar-Shalom's ensemble NEES, χ²(30) / 10) at 17 of the 21 times or more (80 %; those
+/// outside were all below, the conservative side), and so is its mean over those times.
+/// With `NEES_RUNS=40` the means were 2.83 / 2.90 / 2.84 (a filter 3–6 % conservative),
+/// with 19–21 of 21 times inside the bounds of 40 runs.
+#[test]
+fn consistent_over_ten_seeds() {
+    let fix = FixConfig {
+        rate_hz: 50.0,
+        latency_ms: 20.0,
+        white_noise_m: [0.01, 0.01],
+        correlated_noise_m: [0.0, 0.0],
+        correlation_time_s: 1.0,
+        velocity_noise_m_s: None,
+        attitude_noise_rad: None,
+    };
+    let runs: u64 = std::env::var("NEES_RUNS")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(10);
+    let flights: Vec<_> = (0..runs)
+        .map(|seed| {
+            fly(
+                circling,
+                30.0,
+                &ImuConfig::PX4_SITL,
+                &fix,
+                100 + seed,
+                |_, _| {},
+            )
+        })
+        .collect();
+    for f in &flights {
+        assert!(f.statuses.iter().all(|s| *s == FuseStatus::Fused));
+    }
+    let (lo, hi) = chi2_mean_bounds(3.0, runs as usize);
+    for (i, name) in ["position", "velocity", "attitude"].iter().enumerate() {
+        // f.nees[k] is second k + 1
+        let ensemble: Vec<f64> = (9..30)
+            .map(|k| flights.iter().map(|f| f.nees[k][i]).sum::<f64>() / runs as f64)
+            .collect();
+        let inside = ensemble.iter().filter(|e| (lo..=hi).contains(*e)).count();
+        let mean = ensemble.iter().sum::<f64>() / ensemble.len() as f64;
+        println!(
+            "ensemble NEES {name}: mean {mean:.3}, {inside} of {} times inside {lo:.3} .. {hi:.3}",
+            ensemble.len()
+        );
+        assert!(inside >= 17, "{name}: {ensemble:?}");
+        assert!((lo..=hi).contains(&mean), "{name}: {mean}");
+    }
+}
+
+/// GIVEN fixes 50 ms late in motion
+/// THEN fused at their measurement time they give a smaller error than the same fixes
+/// taken as if measured on arrival, and a fix older than the horizon is refused as too old.
+#[test]
+fn late_fixes_are_fused_at_their_time() {
+    let fix_cfg = FixConfig {
+        rate_hz: 50.0,
+        latency_ms: 50.0,
+        white_noise_m: [0.002, 0.002],
+        correlated_noise_m: [0.0, 0.0],
+        correlation_time_s: 1.0,
+        velocity_noise_m_s: None,
+        attitude_noise_rad: None,
+    };
+    let run = |at_measurement: bool| {
+        let mut imu = Imu::new(&ImuConfig::PX4_SITL, G, 5);
+        let mut fix = PositionFix::new(&fix_cfg, 6);
+        let t0 = circling(0.0);
+        let mut filter = Eskf::new(
+            &filter_config(&ImuConfig::PX4_SITL),
+            G,
+            Nominal {
+                position_m: t0.position_m,
+                velocity_m_s: t0.velocity_m_s,
+                attitude: t0.attitude,
+                accel_bias_m_s2: Vector3::zeros(),
+                gyro_bias_rad_s: Vector3::zeros(),
+            },
+        );
+        let mut err = Vec::new();
+        for k in 0..10_000u64 {
+            let truth = circling(k as f64 * 1e-3);
+            filter.predict(&imu.sample(&truth, 1e-3));
+            if let Some(mut f) = fix.step(&truth) {
+                if !at_measurement {
+                    f.measured_ns = f.arrival_ns;
+                }
+                assert_eq!(filter.fuse(&f), FuseStatus::Fused);
+            }
+            if k > 2000 {
+                err.push((filter.estimate().nominal.position_m - truth.position_m).norm());
+            }
+        }
+        (rms(err.into_iter()), filter)
+    };
+    let (at_time, mut filter) = run(true);
+    let (on_arrival, _) = run(false);
+    println!("position RMSE: fused at measurement {at_time:.4} m, on arrival {on_arrival:.4} m");
+    assert!(
+        at_time < 0.25 * on_arrival,
+        "{at_time} against {on_arrival}"
+    );
+    // a fix from before the 500 ms horizon
+    let old = sensors::FixSample {
+        measured_ns: 9_000_000_000,
+        arrival_ns: 9_999_000_000,
+        position_m: Vector3::zeros(),
+        position_sigma_m: Vector3::repeat(0.01),
+        velocity: None,
+        attitude: None,
+    };
+    assert_eq!(filter.fuse(&old), FuseStatus::TooOld);
+    let future = sensors::FixSample {
+        measured_ns: 20_000_000_000,
+        ..old
+    };
+    assert_eq!(filter.fuse(&future), FuseStatus::FromTheFuture);
+}
+
+/// An outlier past the gate and a NaN are refused and leave the estimate as it was; a NaN
+/// IMU sample is skipped.
+#[test]
+fn bad_input_is_refused() {
+    let mocap = FixConfig::profile(FixProfile::Mocap);
+    let mut f = fly(at_rest, 1.0, &ImuConfig::PX4_SITL, &mocap, 3, |_, cfg| {
+        cfg.innovation_gate_sigma = 5.0;
+    });
+    let before = f.filter.estimate();
+    let mut outlier = sensors::FixSample {
+        measured_ns: before.time_ns,
+        arrival_ns: before.time_ns,
+        position_m: at_rest(1.0).position_m + Vector3::new(0.5, 0.0, 0.0),
+        position_sigma_m: Vector3::repeat(5e-4),
+        velocity: None,
+        attitude: None,
+    };
+    assert_eq!(f.filter.fuse(&outlier), FuseStatus::Rejected);
+    outlier.position_m.x = f64::NAN;
+    assert_eq!(f.filter.fuse(&outlier), FuseStatus::Rejected);
+    assert_eq!(f.filter.estimate(), before);
+    let nan = sensors::ImuSample {
+        time_ns: before.time_ns + 1_000_000,
+        accel_m_s2: Vector3::new(f64::NAN, 0.0, 0.0),
+        gyro_rad_s: Vector3::zeros(),
+    };
+    assert!(!f.filter.predict(&nan));
+    assert_eq!(f.filter.estimate(), before);
+}
