@@ -32,16 +32,7 @@ impl EstimatorConfig {
     pub fn validate(&self, prefix: &str) -> Result<(), ConfigError> {
         self.imu.validate(&format!("{prefix}.imu"))?;
         let c = |key: &str, v: f64, lo: f64, hi: f64, lo_open: bool| {
-            let lo_ok = if lo_open { v > lo } else { v >= lo };
-            if v.is_finite() && lo_ok && v <= hi {
-                Ok(())
-            } else {
-                Err(ConfigError {
-                    key: format!("{prefix}.{key}"),
-                    value: v.to_string(),
-                    allowed: format!("{}{lo}, {hi}]", if lo_open { "(" } else { "[" }),
-                })
-            }
+            sensors::check(&format!("{prefix}.{key}"), v, lo, hi, lo_open)
         };
         c(
             "initial_position_sigma_m",

@@ -15,8 +15,9 @@ pub struct ConfigError {
 /// The library's result.
 pub type Result<T> = std::result::Result<T, ConfigError>;
 
-/// `Ok` when `v` is finite and in `[lo, hi]` (`(lo, hi]` with `lo_open`).
-pub(crate) fn check(key: &str, v: f64, lo: f64, hi: f64, lo_open: bool) -> Result<()> {
+/// `Ok` when `v` is finite and in `[lo, hi]` (`(lo, hi]` with `lo_open`), else the error
+/// naming `key`.
+pub fn check(key: &str, v: f64, lo: f64, hi: f64, lo_open: bool) -> Result<()> {
     let lo_ok = if lo_open { v > lo } else { v >= lo };
     if v.is_finite() && lo_ok && v <= hi {
         Ok(())

@@ -11,7 +11,7 @@ pub mod fix;
 pub mod imu;
 pub mod noise;
 
-pub use error::{ConfigError, Result};
+pub use error::{ConfigError, Result, check};
 pub use fix::{FixConfig, FixProfile, FixSample, PositionFix};
 pub use imu::{Imu, ImuConfig, ImuSample};
 
