@@ -69,6 +69,11 @@ pub struct ObserverConfig {
     /// the process noise's scale against the measurement noise when the state is noisy
     /// (unused on exact state, where `time_constant_s` alone sets the filter).
     pub model_noise_m_s2: f64,
+    /// κ: relative uncertainty of the thrust's effect (the model's mass and thrust
+    /// coefficient against the vehicle's), [0, 1]. With a noisy state a change `Δα` of the
+    /// commanded acceleration changes the unexplained force by about `κ Δα`, and the filter's
+    /// force process noise grows by that much for the step (unused on exact state).
+    pub thrust_gain_uncertainty: f64,
 }
 
 impl ObserverConfig {
@@ -87,6 +92,13 @@ impl ObserverConfig {
             0.0,
             100.0,
             true,
+        )?;
+        check(
+            "observer.thrust_gain_uncertainty",
+            self.thrust_gain_uncertainty,
+            0.0,
+            1.0,
+            false,
         )
     }
 }

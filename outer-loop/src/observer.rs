@@ -40,6 +40,16 @@
 //! about 1 m/s² at 50 Hz with the deadbeat filter), and the filter's position and velocity,
 //! not the raw measurements, are what the MPC plans from.
 //!
+//! Part of `d` is the model's own error on the thrust: with the vehicle's mass or thrust
+//! coefficient off by a fraction `δ`, the force it misses is `δ α`, and it moves whenever the
+//! command does, far faster than any wind. A random walk sized for the wind lags it, and in
+//! a 5 m transient at 1.2 times the model's mass the lagging force made the MPC swing the
+//! tilt by ±1 rad (0.43 m off the helix). The force's process noise therefore grows, for
+//! the step, by `(κ Δα_a)²`, `Δα` being the change of the known acceleration since the last
+//! step and `κ` (`thrust_gain_uncertainty`) the bound on `|δ|`: in steady flight it adds
+//! nothing, in a manoeuvre it lets the filter follow the thrust's error (an input-dependent
+//! process noise, as for multiplicative input uncertainty).
+//!
 //! # Late state: carried to now
 //! A state `τ` old (the `[sensing]` delay) is filtered at its own time, and what the MPC
 //! plans from is carried to now under the acceleration being applied, the thrust last
@@ -62,6 +72,10 @@ pub struct DisturbanceObserver {
     limit_m_s2: f64,
     /// σ_a of the module docs, m/s² (unused on exact state).
     model_noise_m_s2: f64,
+    /// κ of the module docs (unused on exact state).
+    thrust_gain_uncertainty: f64,
+    /// The known acceleration of the previous Kalman step, m/s² (for `Δα`).
+    last_alpha: Option<Vector3<f64>>,
     noise: StateSensing,
     estimate: Vector3<f64>,
     last: Option<Sample>,
@@ -100,6 +114,8 @@ impl DisturbanceObserver {
             time_constant_s: cfg.time_constant_s,
             limit_m_s2: cfg.limit_m_s2,
             model_noise_m_s2: cfg.model_noise_m_s2,
+            thrust_gain_uncertainty: cfg.thrust_gain_uncertainty,
+            last_alpha: None,
             noise,
             estimate: Vector3::zeros(),
             last: None,
@@ -218,10 +234,16 @@ impl DisturbanceObserver {
         let sa2 = self.model_noise_m_s2 * self.model_noise_m_s2;
         let q = sa2 * g * g.transpose()
             + Matrix3::from_diagonal(&Vector3::new(0.0, 0.0, sa2 * ell * ell / (1.0 - ell)));
+        // the force the model misses moves with the commanded acceleration (κ Δα)
+        let d_alpha = self
+            .last_alpha
+            .map_or(Vector3::zeros(), |last| alpha - last);
+        self.last_alpha = Some(alpha);
         for (a, axis) in axes.iter_mut().enumerate() {
             // predict (the known acceleration enters like d)
             let x = f * axis.x + g * alpha[a];
-            let p = f * axis.p * f.transpose() + q;
+            let mut p = f * axis.p * f.transpose() + q;
+            p[(2, 2)] += (self.thrust_gain_uncertainty * d_alpha[a]).powi(2);
             // update on (p, v)
             let y = Vector2::new(position_m[a], velocity_m_s[a]);
             let hp = p.fixed_view::<2, 3>(0, 0).into_owned();
@@ -273,7 +295,8 @@ mod tests {
         let cfg = ObserverConfig {
             time_constant_s: td,
             limit_m_s2: limit,
-            model_noise_m_s2: 0.2, // the tuned set's
+            model_noise_m_s2: 0.2,
+            thrust_gain_uncertainty: 0.08,
         };
         DisturbanceObserver::new(&cfg, noise)
     }

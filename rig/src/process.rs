@@ -3,6 +3,7 @@
 
 use std::cell::Cell;
 use std::path::PathBuf;
+use std::sync::atomic::{AtomicI32, Ordering};
 use std::time::Duration;
 
 use iceoryx2::prelude::*;
@@ -65,6 +66,37 @@ pub struct Process {
     last_report_ns: Cell<u64>,
 }
 
+/// Exit status of a process whose supervisor died (128 + SIGHUP, as a shell reports a process
+/// that signal ended). The supervisor spawns every process with `PR_SET_PDEATHSIG` = SIGHUP:
+/// on that signal the process stops as on the supervisor's STOP (the loops leave their
+/// cycles, the plant stops integrating), writes its run files, says so in its log, and exits
+/// with this status. SIGTERM stops it the same way, with status 1.
+pub const EXIT_SUPERVISOR_LOST: u8 = 129;
+
+/// The stop signal received (0: none), set by [`on_stop_signal`].
+static SIGNAL: AtomicI32 = AtomicI32::new(0);
+
+extern "C" fn on_stop_signal(sig: libc::c_int) {
+    SIGNAL.store(sig, Ordering::Relaxed);
+}
+
+/// Installs the handler of SIGHUP and SIGTERM.
+fn install_stop_signals() {
+    for sig in [libc::SIGHUP, libc::SIGTERM] {
+        // SAFETY: the handler only stores to an atomic, which is async-signal-safe.
+        unsafe { libc::signal(sig, on_stop_signal as *const () as libc::sighandler_t) };
+    }
+}
+
+/// Why a stop signal came, if one did.
+fn stop_signal() -> Option<&'static str> {
+    match SIGNAL.load(Ordering::Relaxed) {
+        0 => None,
+        libc::SIGHUP => Some("the supervisor was lost (SIGHUP)"),
+        _ => Some("terminated (SIGTERM)"),
+    }
+}
+
 /// Places the calling process in the role `role` (the process it is, or stands in for): pins
 /// it to that role's core for `mode` (lockstep: `[lockstep] core`; realtime: the role's core in
 /// `[realtime]`, the bridge standing in for the inner loop on `inner_core`) and, in realtime
@@ -98,6 +130,7 @@ pub const REPORT_INTERVAL_NS: u64 = 500_000_000;
 impl Process {
     /// Creates the node and opens the control and status services.
     pub fn connect(kind: ProcessKind, args: ProcessArgs) -> Result<Self> {
+        install_stop_signals();
         crate::exec::set_clock_offset_ns(args.clock_offset_ns);
         let node = crate::ipc::node(&args.iox_prefix, kind.name())?;
         let control = Inbox::open(&node, names::CONTROL, None, 16)?;
@@ -143,8 +176,19 @@ impl Process {
         self.timing.connect()
     }
 
-    /// True once the supervisor has sent STOP (sticky).
+    /// True once the supervisor has sent STOP, or a stop signal came (sticky; see
+    /// [`EXIT_SUPERVISOR_LOST`]).
     pub fn stop_requested(&self) -> Result<bool> {
+        if !self.stop.get()
+            && let Some(why) = stop_signal()
+        {
+            eprintln!(
+                "{}: {why} at {:.3} s monotonic: stopping",
+                self.kind.name(),
+                now_ns() as f64 * 1e-9
+            );
+            self.stop.set(true);
+        }
         if !self.stop.get() {
             self.control.drain(|c, _| {
                 if c.command == command::STOP {
@@ -270,8 +314,10 @@ impl Process {
         counts: (u64, u64),
         sim_time_ns: u64,
     ) -> Result<std::process::ExitCode> {
-        if let Some(e) = error {
-            eprintln!("{}: error: {e:#}", self.kind.name());
+        match (error, stop_signal()) {
+            (Some(_), Some(why)) => eprintln!("{}: stopped: {why}", self.kind.name()),
+            (Some(e), None) => eprintln!("{}: error: {e:#}", self.kind.name()),
+            (None, _) => {}
         }
         let ph = if error.is_none() {
             phase::FINISHED
@@ -283,7 +329,9 @@ impl Process {
         self.write_misses(stats)?;
         self.write_histograms(stats)?;
         self.linger(Duration::from_secs(10))?;
-        Ok(if error.is_none() {
+        Ok(if SIGNAL.load(Ordering::Relaxed) == libc::SIGHUP {
+            std::process::ExitCode::from(EXIT_SUPERVISOR_LOST)
+        } else if error.is_none() {
             std::process::ExitCode::SUCCESS
         } else {
             std::process::ExitCode::FAILURE

@@ -45,9 +45,11 @@ impl ReferencePoint {
     }
 }
 
-/// Yaw along a reference: a constant \[rad\], or `"along-velocity"` (the heading of the
-/// horizontal velocity, and while that is below 1 cm/s the heading of the horizontal
-/// acceleration, else 0).
+/// Yaw along a reference: a constant \[rad\], or `"along-velocity"`: the heading of the
+/// horizontal velocity. While that is below 1 cm/s, a reference that comes to rest
+/// (`waypoints`, `csv`) holds the heading it last flew (before it first moves: the heading it
+/// will fly), so that a stop asks for no turn; the endless kinds take the heading of the
+/// horizontal acceleration, else 0.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 #[serde(untagged)]
 pub enum Yaw {
@@ -188,6 +190,9 @@ pub enum ReferenceConfig {
         /// The solved trajectory, built once on first use.
         #[serde(skip)]
         solved: OnceLock<Option<MinSnap>>,
+        /// The headings held while it is slow, scanned once on first use.
+        #[serde(skip)]
+        held: OnceLock<HeldHeadings>,
     },
     /// A time-stamped file of positions (optionally velocities, accelerations, yaw),
     /// interpolated smoothly (`crate::track`); at rest at the first row before it and at the
@@ -200,6 +205,9 @@ pub enum ReferenceConfig {
         /// The file, read once on first use.
         #[serde(skip)]
         loaded: OnceLock<Result<Track, String>>,
+        /// The headings held while it is slow, scanned once on first use.
+        #[serde(skip)]
+        held: OnceLock<HeldHeadings>,
     },
 }
 
@@ -218,10 +226,13 @@ fn check_point(key: &str, p: &[f64; 3]) -> Result<(), ConfigError> {
     }
 }
 
+/// Below this horizontal speed² \[m²/s²\] (1 cm/s) the velocity has no heading.
+const SLOW_M2_S2: f64 = 1e-4;
+
 /// Horizontal heading of `v`, or of `a` while `v` is slow, and its rate.
 fn heading(v: [f64; 3], a: [f64; 3], j: [f64; 3]) -> (f64, f64) {
     let s2 = v[0] * v[0] + v[1] * v[1];
-    if s2 > 1e-4 {
+    if s2 > SLOW_M2_S2 {
         (v[1].atan2(v[0]), (v[0] * a[1] - v[1] * a[0]) / s2)
     } else if a[0] * a[0] + a[1] * a[1] > 1e-4 {
         let a2 = a[0] * a[0] + a[1] * a[1];
@@ -231,7 +242,60 @@ fn heading(v: [f64; 3], a: [f64; 3], j: [f64; 3]) -> (f64, f64) {
     }
 }
 
+/// The along-velocity heading a reference that comes to rest holds while it is slow: on a
+/// grid of [`HeldHeadings::STEP_S`], the heading of the last sample at or before each one
+/// where the reference moved (before the first: the first's). Scanned once, because a pure
+/// function of time cannot otherwise know which way a stopped reference last faced; the
+/// acceleration's heading would turn it about as it brakes.
+#[derive(Debug, Clone, Default)]
+pub struct HeldHeadings {
+    yaw_rad: Vec<f64>,
+}
+
+impl HeldHeadings {
+    /// Grid step of the scan \[s\].
+    const STEP_S: f64 = 0.01;
+
+    /// Scans the horizontal velocity `v(t)` over `[0, end_s]`.
+    fn scan(end_s: f64, v: impl Fn(f64) -> [f64; 3]) -> Self {
+        let n = (end_s.max(0.0) / Self::STEP_S).ceil() as usize + 1;
+        let mut held: Vec<Option<f64>> = Vec::with_capacity(n);
+        let mut last = None;
+        for i in 0..n {
+            let v = v(i as f64 * Self::STEP_S);
+            if v[0] * v[0] + v[1] * v[1] > SLOW_M2_S2 {
+                last = Some(v[1].atan2(v[0]));
+            }
+            held.push(last);
+        }
+        let first = held.iter().flatten().next().copied().unwrap_or(0.0);
+        Self {
+            yaw_rad: held.into_iter().map(|h| h.unwrap_or(first)).collect(),
+        }
+    }
+
+    /// The heading held at `t_s` \[rad\].
+    fn at(&self, t_s: f64) -> f64 {
+        let i = (t_s.max(0.0) / Self::STEP_S).floor() as usize;
+        self.yaw_rad
+            .get(i.min(self.yaw_rad.len().saturating_sub(1)))
+            .copied()
+            .unwrap_or(0.0)
+    }
+}
+
 impl ReferenceConfig {
+    /// The headings a reference that comes to rest holds while slow, scanned on first use
+    /// (`None` for the kinds that never stop, or before the reference can be built).
+    fn held(&self) -> Option<&HeldHeadings> {
+        let held = match self {
+            ReferenceConfig::Waypoints { held, .. } | ReferenceConfig::Csv { held, .. } => held,
+            _ => return None,
+        };
+        let end_s = self.end_s()?;
+        Some(held.get_or_init(|| HeldHeadings::scan(end_s, |t| self.kinematics(t).1)))
+    }
+
     /// Segment times of a `waypoints` reference: given, or from the velocity ramp.
     fn segment_times(
         waypoints_m: &[[f64; 3]],
@@ -501,7 +565,42 @@ impl ReferenceConfig {
 
     /// The reference at time `t_s`, with analytic derivatives.
     pub fn at(&self, t_s: f64) -> ReferencePoint {
-        // a file's own yaw column, which wins over `yaw_rad`
+        let (p, v, a, j, yaw, file_yaw) = self.kinematics(t_s);
+        let (yaw_rad, yaw_rate_rad_s) = match (file_yaw, yaw) {
+            (Some(fy), _) => fy,
+            (None, Yaw::Fixed(y)) => (y, 0.0),
+            (None, Yaw::Mode(YawMode::AlongVelocity)) => {
+                let slow = v[0] * v[0] + v[1] * v[1] <= SLOW_M2_S2;
+                match self.held() {
+                    Some(h) if slow => (h.at(t_s), 0.0),
+                    _ => heading(v, a, j),
+                }
+            }
+        };
+        ReferencePoint {
+            position_m: p,
+            velocity_m_s: v,
+            acceleration_m_s2: a,
+            jerk_m_s3: j,
+            yaw_rad,
+            yaw_rate_rad_s,
+        }
+    }
+
+    /// Position, velocity, acceleration and jerk at `t_s`, the yaw setting, and a file's own
+    /// yaw and yaw rate (which win over the setting).
+    #[allow(clippy::type_complexity)]
+    fn kinematics(
+        &self,
+        t_s: f64,
+    ) -> (
+        [f64; 3],
+        [f64; 3],
+        [f64; 3],
+        [f64; 3],
+        Yaw,
+        Option<(f64, f64)>,
+    ) {
         let mut file_yaw = None;
         let (p, v, a, j, yaw) = match self {
             ReferenceConfig::Helix {
@@ -601,19 +700,7 @@ impl ReferenceConfig {
                 _ => ([0.0; 3], [0.0; 3], [0.0; 3], [0.0; 3], *yaw_rad),
             },
         };
-        let (yaw_rad, yaw_rate_rad_s) = match (file_yaw, yaw) {
-            (Some(fy), _) => fy,
-            (None, Yaw::Fixed(y)) => (y, 0.0),
-            (None, Yaw::Mode(YawMode::AlongVelocity)) => heading(v, a, j),
-        };
-        ReferencePoint {
-            position_m: p,
-            velocity_m_s: v,
-            acceleration_m_s2: a,
-            jerk_m_s3: j,
-            yaw_rad,
-            yaw_rate_rad_s,
-        }
+        (p, v, a, j, yaw, file_yaw)
     }
 }
 
@@ -663,7 +750,35 @@ mod tests {
             acceleration_m_s2: Some(1.5),
             yaw_rad: yaw,
             solved: OnceLock::new(),
+            held: OnceLock::new(),
         }
+    }
+
+    #[test]
+    fn a_stopping_reference_faces_the_way_it_flew_and_never_turns_about() {
+        let r = waypoints(Yaw::Mode(YawMode::AlongVelocity));
+        r.validate().unwrap();
+        let end = r.end_s().expect("waypoints end");
+        let wrap = |d: f64| {
+            (d + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU) - std::f64::consts::PI
+        };
+        // No jump of the heading between 1 ms samples, from before the start to after the end:
+        // the acceleration's heading would turn it about as it brakes to the last waypoint.
+        let mut last = r.at(-1.0).yaw_rad;
+        let mut t = -1.0;
+        while t < end + 1.0 {
+            let y = r.at(t).yaw_rad;
+            assert!(wrap(y - last).abs() < 0.05, "t {t}: {last} -> {y}");
+            last = y;
+            t += 1e-3;
+        }
+        // At rest it holds the heading of its last move (the last leg runs towards −x, +y)…
+        let before_stop = r.at(end - 0.3);
+        let after = r.at(end + 5.0);
+        assert!(wrap(after.yaw_rad - before_stop.yaw_rad).abs() < 0.05);
+        assert_eq!(after.yaw_rate_rad_s, 0.0);
+        // …and before it first moves, the heading it will fly (the first leg runs along +x).
+        assert!(wrap(r.at(0.0).yaw_rad - r.at(0.3).yaw_rad).abs() < 0.05);
     }
 
     #[test]
@@ -809,6 +924,7 @@ mod tests {
             acceleration_m_s2: ramp.map(|r| r.1),
             yaw_rad: Yaw::Fixed(0.0),
             solved: OnceLock::new(),
+            held: OnceLock::new(),
         }
     }
 

@@ -131,6 +131,37 @@ impl Proc {
     }
 }
 
+/// Makes the child of `command` die with this process: it gets SIGHUP when the thread that
+/// spawned it ends (`PR_SET_PDEATHSIG`; every spawn happens on the run's main thread), and a
+/// child whose parent died before that was set up exits before its `exec`. A supervisor killed
+/// with SIGKILL (or by the OOM killer) so leaves no process flying; the child stops as on the
+/// supervisor's STOP and exits with 129 (`rig::process::EXIT_SUPERVISOR_LOST`).
+fn die_with_this_process(command: &mut Command) {
+    // SAFETY: the hook runs in the forked child before `exec` and calls only async-signal-safe
+    // functions (prctl, getppid); it allocates nothing.
+    let parent = std::process::id() as libc::pid_t;
+    unsafe {
+        command.pre_exec(move || {
+            if libc::prctl(
+                libc::PR_SET_PDEATHSIG,
+                libc::SIGHUP as libc::c_ulong,
+                0,
+                0,
+                0,
+            ) != 0
+            {
+                return Err(std::io::Error::last_os_error());
+            }
+            if libc::getppid() != parent {
+                return Err(std::io::Error::other(
+                    "the supervisor died while starting it",
+                ));
+            }
+            Ok(())
+        });
+    }
+}
+
 /// Starts the processes of one run, all with the same arguments.
 #[derive(Debug)]
 pub(crate) struct Spawner {
@@ -159,7 +190,9 @@ impl Spawner {
         if let Some(why) = restart {
             writeln!(file, "--- restarted by the supervisor after: {why}")?;
         }
-        let child = Command::new(&bin)
+        let mut command = Command::new(&bin);
+        die_with_this_process(&mut command);
+        let child = command
             .arg("--config")
             .arg(&self.config_path)
             .arg("--run-dir")

@@ -1,0 +1,65 @@
+//! Nothing outlives its run: when the supervisor is killed outright (SIGKILL, as the OOM
+//! killer does), every process of the run stops on its own, in lockstep and in realtime,
+//! writes its run files and says in its log that the supervisor was lost.
+#![allow(clippy::unwrap_used)] // test helpers; a failed unwrap is a failed test
+
+use std::path::Path;
+use std::time::Duration;
+
+use e2e::{f, pid_of, recorded_rows, s, scenario, scratch, signal, start, wait_exit, wait_until};
+
+const PROCESSES: [&str; 3] = ["plant", "inner-loop", "outer-loop"];
+
+/// The process `pid` has ended (gone, or a zombie its new parent has not reaped yet).
+fn ended(pid: u32) -> bool {
+    match std::fs::read_to_string(format!("/proc/{pid}/stat")) {
+        Err(_) => true,
+        // "pid (comm) state …": the state follows the last ')'
+        Ok(stat) => stat
+            .rsplit_once(')')
+            .is_some_and(|(_, rest)| rest.trim_start().starts_with(['Z', 'X'])),
+    }
+}
+
+fn kill_the_supervisor_of(mode: &str, dir: &Path) {
+    let text = scenario(
+        "helix-calm.toml",
+        &[("run.duration_s", f(120.0)), ("run.mode", s(mode))],
+    );
+    let (mut child, run) = start(dir, mode, &text);
+    wait_until("processes.json", Duration::from_secs(60), || {
+        run.join("processes.json").is_file()
+    });
+    wait_until("recorded rows", Duration::from_secs(60), || {
+        recorded_rows(&run) > 500
+    });
+    let pids = PROCESSES.map(|p| pid_of(&run, p));
+    signal(child.id(), "-KILL");
+    let _ = wait_exit(&mut child, Duration::from_secs(10));
+    // No bound on how fast: the watchdog only stops a test whose processes fly on.
+    wait_until(
+        "every process of the run to stop",
+        Duration::from_secs(30),
+        || pids.iter().all(|&p| ended(p)),
+    );
+    for p in PROCESSES {
+        let log = std::fs::read_to_string(run.join("logs").join(format!("{p}.log"))).unwrap();
+        assert!(
+            log.contains("the supervisor was lost"),
+            "{mode}: {p} did not say why it stopped:\n{log}"
+        );
+        // what a process writes when it stops is there
+        assert!(
+            run.join(format!("histograms-{p}.json")).is_file(),
+            "{mode}: {p} wrote no histograms"
+        );
+    }
+}
+
+#[test]
+fn the_run_stops_when_its_supervisor_is_killed() {
+    let dir = scratch("lifecycle-supervisor-killed");
+    for mode in ["lockstep", "realtime"] {
+        kill_the_supervisor_of(mode, &dir);
+    }
+}
