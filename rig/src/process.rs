@@ -70,7 +70,7 @@ pub struct Process {
 /// that signal ended). The supervisor spawns every process with `PR_SET_PDEATHSIG` = SIGHUP:
 /// on that signal the process stops as on the supervisor's STOP (the loops leave their
 /// cycles, the plant stops integrating), writes its run files, says so in its log, and exits
-/// with this status. SIGTERM stops it the same way, with status 1.
+/// with this status. SIGTERM stops it the same way, with status 143 (128 + SIGTERM).
 pub const EXIT_SUPERVISOR_LOST: u8 = 129;
 
 /// The stop signal received (0: none), set by [`on_stop_signal`].
@@ -329,8 +329,11 @@ impl Process {
         self.write_misses(stats)?;
         self.write_histograms(stats)?;
         self.linger(Duration::from_secs(10))?;
-        Ok(if SIGNAL.load(Ordering::Relaxed) == libc::SIGHUP {
+        let signal = SIGNAL.load(Ordering::Relaxed);
+        Ok(if signal == libc::SIGHUP {
             std::process::ExitCode::from(EXIT_SUPERVISOR_LOST)
+        } else if signal != 0 {
+            std::process::ExitCode::from(128 + signal as u8)
         } else if error.is_none() {
             std::process::ExitCode::SUCCESS
         } else {

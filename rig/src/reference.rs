@@ -243,10 +243,10 @@ fn heading(v: [f64; 3], a: [f64; 3], j: [f64; 3]) -> (f64, f64) {
 }
 
 /// The along-velocity heading a reference that comes to rest holds while it is slow: on a
-/// grid of [`HeldHeadings::STEP_S`], the heading of the last sample at or before each one
-/// where the reference moved (before the first: the first's). Scanned once, because a pure
-/// function of time cannot otherwise know which way a stopped reference last faced; the
-/// acceleration's heading would turn it about as it brakes.
+/// 10 ms grid, the heading of the last sample at or before each point where the reference
+/// moved (before the first: the first's). Scanned once, because a pure function of time
+/// cannot otherwise know which way a stopped reference last faced; the acceleration's heading
+/// would turn it about as it brakes.
 #[derive(Debug, Clone, Default)]
 pub struct HeldHeadings {
     yaw_rad: Vec<f64>,
@@ -772,7 +772,7 @@ mod tests {
             last = y;
             t += 1e-3;
         }
-        // At rest it holds the heading of its last move (the last leg runs towards −x, +y)…
+        // At rest it holds the heading of its last move (the last leg runs towards −x, −y)…
         let before_stop = r.at(end - 0.3);
         let after = r.at(end + 5.0);
         assert!(wrap(after.yaw_rad - before_stop.yaw_rad).abs() < 0.05);

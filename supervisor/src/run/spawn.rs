@@ -153,9 +153,8 @@ fn die_with_this_process(command: &mut Command) {
                 return Err(std::io::Error::last_os_error());
             }
             if libc::getppid() != parent {
-                return Err(std::io::Error::other(
-                    "the supervisor died while starting it",
-                ));
+                // the supervisor is gone (ESRCH: no such process), said without allocating
+                return Err(std::io::Error::from_raw_os_error(libc::ESRCH));
             }
             Ok(())
         });
