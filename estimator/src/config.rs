@@ -1,7 +1,7 @@
 //! `[estimator]`'s filter table: the IMU noise the filter assumes (its datasheet), the
 //! initial uncertainty, how far back a fix may be fused, and the innovation gate.
 
-use sensors::ImuConfig;
+use sensors::{FixConfig, ImuConfig};
 use serde::{Deserialize, Serialize};
 
 use crate::ConfigError;
@@ -28,6 +28,21 @@ pub struct EstimatorConfig {
 }
 
 impl EstimatorConfig {
+    /// The filter for an IMU `imu` and a fix `fix`: the IMU's own noise (its datasheet, the
+    /// Kalman filter's optimal process noise for it); the start known to the fix's σ (at least
+    /// 1 cm), at rest to 0.1 m/s and level to 0.05 rad (a vehicle on its pad); a history of the
+    /// fix's latency plus 100 ms; PX4 EKF2's 5 σ innovation gate (`EKF2_GPS_P_GATE`).
+    pub fn for_sensors(imu: &ImuConfig, fix: &FixConfig) -> Self {
+        Self {
+            imu: *imu,
+            initial_position_sigma_m: fix.position_sigma_m().max().max(0.01),
+            initial_velocity_sigma_m_s: 0.1,
+            initial_attitude_sigma_rad: 0.05,
+            horizon_ms: (fix.latency_ms + 100.0).min(2000.0),
+            innovation_gate_sigma: 5.0,
+        }
+    }
+
     /// Checks ranges; errors name the key under `prefix` (e.g. `"estimator"`).
     pub fn validate(&self, prefix: &str) -> Result<(), ConfigError> {
         self.imu.validate(&format!("{prefix}.imu"))?;

@@ -109,7 +109,16 @@ pub enum FuseStatus {
     FromTheFuture,
     /// An innovation past the gate, or a non-finite value: refused, the filter unchanged.
     Rejected,
+    /// The [`RESET_AFTER_REJECTED`]-th fix refused in a row: the filter is taken to have
+    /// diverged and is reset to the fix (position, and velocity and attitude where the fix has
+    /// them), with the fix's uncertainty and its history cleared.
+    Reset,
 }
+
+/// Fixes refused in a row after which the filter resets to the next (PX4 EKF2 resets its
+/// position to GNSS after its fusion times out; here counted in fixes, so that a 200 Hz
+/// motion-capture source resets after 25 ms and a 5 Hz receiver after 1 s).
+pub const RESET_AFTER_REJECTED: u32 = 5;
 
 /// One IMU step of the history: the sample, its step and the state after it.
 #[derive(Debug, Clone, Copy)]
@@ -131,6 +140,8 @@ pub struct Eskf {
     body_rates_rad_s: Vector3<f64>,
     history: VecDeque<Entry>,
     horizon_ns: u64,
+    /// Fixes refused since the last one fused.
+    rejected_in_a_row: u32,
 }
 
 fn skew(v: &Vector3<f64>) -> Matrix3<f64> {
@@ -164,6 +175,7 @@ impl Eskf {
             body_rates_rad_s: Vector3::zeros(),
             history: VecDeque::new(),
             horizon_ns: (cfg.horizon_ms * 1e6) as u64,
+            rejected_in_a_row: 0,
         }
     }
 
@@ -291,8 +303,13 @@ impl Eskf {
             Some(i) => (self.history[i].nominal, self.history[i].covariance),
         };
         if !Self::update(&mut x, &mut p, fix, self.cfg.innovation_gate_sigma) {
-            return FuseStatus::Rejected;
+            self.rejected_in_a_row += 1;
+            if self.rejected_in_a_row < RESET_AFTER_REJECTED {
+                return FuseStatus::Rejected;
+            }
+            return self.reset_to(fix, &x);
         }
+        self.rejected_in_a_row = 0;
         let from = match at {
             Some(i) => {
                 self.history[i].nominal = x;
@@ -320,6 +337,40 @@ impl Eskf {
             e.imu.gyro_rad_s - x.gyro_bias_rad_s
         });
         FuseStatus::Fused
+    }
+
+    /// Resets the filter to `fix`, `at_fix` being the state at its measurement time: the
+    /// current position moved by the fix's residual (and the velocity and attitude set to the
+    /// fix's where it has them), their covariance the fix's (the velocity's the initial one
+    /// without), every cross term dropped, the history cleared. A non-finite fix changes
+    /// nothing (`Rejected`).
+    fn reset_to(&mut self, fix: &FixSample, at_fix: &Nominal) -> FuseStatus {
+        let shift = fix.position_m - at_fix.position_m;
+        if !finite(&shift) || !finite(&fix.position_sigma_m) {
+            return FuseStatus::Rejected;
+        }
+        let sq = |x: f64| x * x;
+        let mut diag: SMatrix<f64, 15, 1> = self.covariance.diagonal();
+        self.nominal.position_m += shift;
+        for i in 0..3 {
+            diag[P + i] = sq(fix.position_sigma_m[i]);
+            diag[V + i] = sq(self.cfg.initial_velocity_sigma_m_s);
+        }
+        if let Some((v, s)) = fix.velocity.filter(|(v, s)| finite(v) && s.is_finite()) {
+            self.nominal.velocity_m_s = v;
+            diag.fixed_rows_mut::<3>(V).fill(sq(s));
+        }
+        if let Some((q, s)) = fix
+            .attitude
+            .filter(|(q, s)| finite(q.as_vector()) && s.is_finite())
+        {
+            self.nominal.attitude = q;
+            diag.fixed_rows_mut::<3>(TH).fill(sq(s));
+        }
+        self.covariance = Mat15::from_diagonal(&diag);
+        self.history.clear();
+        self.rejected_in_a_row = 0;
+        FuseStatus::Reset
     }
 
     /// The fix's blocks (position, then velocity and attitude where it has them) fused

@@ -7,6 +7,7 @@
 
 pub mod config;
 pub mod eskf;
+pub mod stage;
 
 pub use config::EstimatorConfig;
 pub use eskf::{Eskf, Estimate, FuseStatus, Nominal};

@@ -370,3 +370,62 @@ fn bad_input_is_refused() {
     assert!(!f.filter.predict(&nan));
     assert_eq!(f.filter.estimate(), before);
 }
+
+/// GIVEN a filter at rest on motion capture, and then the vehicle 2 m away (the fixes jump,
+/// as after a divergence the filter cannot see)
+/// WHEN the fixes keep coming
+/// THEN the first are refused by the gate, the fifth in a row resets the filter to the fix,
+/// and it fuses again from there, within the fix's accuracy.
+#[test]
+fn a_filter_that_refuses_every_fix_resets_to_them() {
+    let imu_cfg = ImuConfig::PX4_SITL;
+    let fix_cfg = FixConfig::profile(FixProfile::Mocap);
+    let mut cfg = filter_config(&imu_cfg);
+    cfg.innovation_gate_sigma = 5.0;
+    let mut filter = Eskf::new(&cfg, G, {
+        let t = at_rest(0.0);
+        Nominal {
+            position_m: t.position_m,
+            velocity_m_s: t.velocity_m_s,
+            attitude: t.attitude,
+            accel_bias_m_s2: Vector3::zeros(),
+            gyro_bias_rad_s: Vector3::zeros(),
+        }
+    });
+    let mut imu = Imu::new(&imu_cfg, G, 5);
+    let mut fix = PositionFix::new(&fix_cfg, 6);
+    let jump = Vector3::new(2.0, 0.0, 0.0);
+    let mut statuses = Vec::new();
+    for k in 0..=2000u64 {
+        let t = (k * IMU_PERIOD_NS) as f64 * 1e-9;
+        let truth = at_rest(t);
+        filter.predict(&imu.sample(&truth, IMU_PERIOD_NS as f64 * 1e-9));
+        if let Some(mut f) = fix.step(&truth) {
+            if t >= 1.0 {
+                f.position_m += jump;
+            }
+            statuses.push(filter.fuse(&f));
+        }
+    }
+    let first_refused = statuses
+        .iter()
+        .position(|s| *s == FuseStatus::Rejected)
+        .expect("the jump is refused");
+    assert_eq!(
+        &statuses[first_refused..first_refused + 5],
+        &[
+            FuseStatus::Rejected,
+            FuseStatus::Rejected,
+            FuseStatus::Rejected,
+            FuseStatus::Rejected,
+            FuseStatus::Reset
+        ]
+    );
+    assert!(
+        statuses[first_refused + 5..]
+            .iter()
+            .all(|s| *s == FuseStatus::Fused)
+    );
+    let err = filter.estimate().nominal.position_m - (at_rest(2.0).position_m + jump);
+    assert!(err.norm() < 3e-3, "{err}");
+}

@@ -12,7 +12,7 @@ use inner_loop::stage::InnerStage;
 use rig::config::Scenario;
 use rig::msg::ProcessKind::Inner;
 use rig::process::{Process, ProcessArgs, exit, load_and_place};
-use rig::stage::{Executor, LoopPorts, Schedule};
+use rig::stage::{Executor, LoopPorts, Schedule, states_topic};
 
 fn main() -> ExitCode {
     exit("inner-loop", run(ProcessArgs::parse()))
@@ -24,7 +24,7 @@ fn run(args: ProcessArgs) -> Result<ExitCode> {
     let proc = Process::connect(Inner, args).context("connecting to the rig")?;
     let (mode, ports) = (
         proc.args.mode,
-        LoopPorts::inner(&proc, proc.args.mode, true)?,
+        LoopPorts::inner(&proc, proc.args.mode, states_topic(&s), true)?,
     );
     Ok(Executor::new(&proc, Schedule::inner(&s, mode, Inner)).serve(&mut stage, &ports)?)
 }

@@ -12,7 +12,7 @@ use outer_loop::stage::OuterStage;
 use rig::config::Scenario;
 use rig::msg::ProcessKind::Outer;
 use rig::process::{Process, ProcessArgs, exit, load_and_place};
-use rig::stage::{Executor, LoopPorts, Schedule};
+use rig::stage::{Executor, LoopPorts, Schedule, states_topic};
 
 fn main() -> ExitCode {
     exit("outer-loop", run(ProcessArgs::parse()))
@@ -24,7 +24,7 @@ fn run(args: ProcessArgs) -> Result<ExitCode> {
     let proc = Process::connect(Outer, args).context("connecting to the rig")?;
     let (mode, ports) = (
         proc.args.mode,
-        LoopPorts::outer(&proc, proc.args.mode, true)?,
+        LoopPorts::outer(&proc, proc.args.mode, states_topic(&s), true)?,
     );
     Ok(Executor::new(&proc, Schedule::outer(&s, mode, Outer)).serve(&mut stage, &ports)?)
 }

@@ -13,6 +13,7 @@ use serde::{Deserialize, Serialize};
 
 pub use crate::atmosphere::{AirConfig, DragConfig, Gust, Turbulence};
 use crate::error::{ConfigError, Result, RigError};
+pub use crate::estimation::{EstimatorKind, EstimatorSection};
 use crate::msg::{AttitudeSetpoint, MotorCommand, ProcessKind, VehicleState};
 pub use crate::reference::ReferenceConfig;
 pub use crate::sensing::SensingConfig;
@@ -70,6 +71,10 @@ pub struct Scenario<O, I> {
     /// What the loops see instead of the truth (noise, bias, delay); absent: the truth.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub sensing: Option<SensingConfig>,
+    /// Which state the loops fly on: the truth, or the estimate of the `estimator` process
+    /// from the vehicle's sensors; absent: the truth.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub estimator: Option<EstimatorSection>,
     /// Failsafe thresholds for stale inputs.
     pub failsafe: FailsafeConfig,
     /// Outer (position) loop, typed by `outer_loop::config::OuterConfig`.
@@ -452,13 +457,14 @@ pub enum OnAutopilotLoss {
 }
 
 impl Supervision {
-    /// The policy of `kind` (the bridge is never restarted: its peer's session would be lost).
+    /// The policy of `kind` (the bridge is never restarted: its peer's session would be lost;
+    /// nor is the estimator: a new filter would start from nothing in flight).
     pub fn policy(&self, kind: ProcessKind) -> RestartPolicy {
         match kind {
             ProcessKind::Plant => self.plant,
             ProcessKind::Inner => self.inner,
             ProcessKind::Outer => self.outer,
-            ProcessKind::Bridge => RestartPolicy::default(),
+            ProcessKind::Bridge | ProcessKind::Estimator => RestartPolicy::default(),
         }
     }
 }
@@ -883,6 +889,23 @@ impl<O, I> Scenario<O, I> {
         }
         if let Some(sn) = &self.sensing {
             sn.validate(self.rates.plant_period_ns())?;
+        }
+        if let Some(e) = &self.estimator {
+            e.validate()?;
+            if e.kind == EstimatorKind::Eskf && self.bridge.is_some() {
+                return Err(bad(
+                    "estimator.kind",
+                    "\"eskf\"",
+                    "\"truth\" with [bridge] (the autopilot behind the bridge runs its own estimator)",
+                ));
+            }
+            if e.kind == EstimatorKind::Eskf && self.sensing.is_some() {
+                return Err(bad(
+                    "estimator.kind",
+                    "\"eskf\"",
+                    "\"truth\" with [sensing] (the filter flies on its own sensors: drop one of the two)",
+                ));
+            }
         }
         let sv = &self.supervision;
         if sv.plant.restart != Restart::Never {

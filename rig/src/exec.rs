@@ -178,7 +178,8 @@ pub fn pin_to_core(core: usize) -> Result<()> {
 }
 
 /// SCHED_FIFO priority of `kind` for the configured base priority, rate-monotonic: the faster
-/// the loop, the higher its priority (plant 1 kHz = base + 2, inner loop and bridge = base + 1,
+/// the loop, the higher its priority (plant and estimator 1 kHz = base + 2, inner loop and
+/// bridge = base + 1,
 /// outer loop = base), so a 0.5 ms MPC solve of the outer loop never delays an inner-loop
 /// cycle on the same core. A base of 0 keeps SCHED_OTHER for everyone.
 pub fn rate_monotonic_priority(base: i32, kind: crate::msg::ProcessKind) -> i32 {
@@ -187,7 +188,7 @@ pub fn rate_monotonic_priority(base: i32, kind: crate::msg::ProcessKind) -> i32 
         return 0;
     }
     let offset = match kind {
-        ProcessKind::Plant => 2,
+        ProcessKind::Plant | ProcessKind::Estimator => 2,
         ProcessKind::Inner | ProcessKind::Bridge => 1,
         ProcessKind::Outer => 0,
     };

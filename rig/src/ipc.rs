@@ -49,6 +49,11 @@ pub mod names {
     pub const WAKE_INNER_SETPOINT: &str = "quadrig/wake/inner/setpoint";
     /// Event: a new motor command (lockstep).
     pub const WAKE_PLANT_COMMAND: &str = "quadrig/wake/plant/command";
+    /// The estimator's estimate: plant states with the estimated kinematics in `sensed`, which
+    /// the loops read in place of [`STATE`] when the estimator runs.
+    pub const ESTIMATE: &str = "quadrig/estimate";
+    /// Wakes the estimator (lockstep: every plant step).
+    pub const WAKE_ESTIMATOR: &str = "quadrig/wake/estimator/state";
 }
 
 /// Subscriber queue depth of a controller process; must exceed the plant steps per outer cycle.
@@ -133,6 +138,7 @@ pub fn create_services(node: &Node<ipc::Service>, mode: Mode) -> Result<ServiceH
         }};
     }
     pubsub!(names::STATE, VehicleState);
+    pubsub!(names::ESTIMATE, VehicleState);
     pubsub!(names::SETPOINT, AttitudeSetpoint);
     pubsub!(names::MOTOR, MotorCommand);
     pubsub!(names::STATUS, ProcessStatus);
@@ -144,6 +150,7 @@ pub fn create_services(node: &Node<ipc::Service>, mode: Mode) -> Result<ServiceH
         names::WAKE_OUTER_STATE,
         names::WAKE_INNER_SETPOINT,
         names::WAKE_PLANT_COMMAND,
+        names::WAKE_ESTIMATOR,
     ] {
         let s = node
             .service_builder(&service_name(name)?)
@@ -416,8 +423,9 @@ pub const PLANT_WAIT_FACTOR: u64 = 2;
 pub const LOOP_WAIT_FACTOR: u64 = 3;
 
 /// Lockstep: waits for the next plant state a loop running every `ratio` plant steps must
-/// answer (the newest with `seq >= next_due` on its grid) and returns it with its receive time,
-/// or `None` when the plant ended the run. Fails with [`RigError::Timeout`] naming the plant.
+/// answer (the newest with `seq >= next_due` on its grid, or the last of the run, marked
+/// END_OF_RUN) and returns it with its receive time. Fails with [`RigError::Timeout`] naming
+/// the plant.
 ///
 /// Lockstep waits form a chain (a loop waits for the plant, the plant for the inner loop, the
 /// inner loop for the outer loop), and the innermost wait must expire first so that the
@@ -430,8 +438,8 @@ pub fn next_due_state(
     next_due: u64,
     answer_timeout_ms: u64,
     stop: impl FnMut() -> Result<bool>,
-) -> Result<Option<(VehicleState, u64)>> {
-    let (state, received) = wait_for(
+) -> Result<(VehicleState, u64)> {
+    wait_for(
         states,
         LOOP_WAIT_FACTOR * answer_timeout_ms,
         "plant",
@@ -447,6 +455,5 @@ pub fn next_due_state(
             })?;
             Ok(due)
         },
-    )?;
-    Ok((state.flags & state_flags::END_OF_RUN == 0).then_some((state, received)))
+    )
 }

@@ -5,6 +5,7 @@
 pub mod atmosphere;
 pub mod config;
 pub mod error;
+pub mod estimation;
 pub mod exec;
 pub mod inproc;
 pub mod ipc;

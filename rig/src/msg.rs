@@ -295,6 +295,11 @@ pub enum ProcessKind {
     #[serde(rename = "bridge")]
     #[strum(serialize = "bridge")]
     Bridge = 3,
+    /// The state estimator (`[estimator] kind = "eskf"`): the plant's sensors in, the estimate
+    /// the loops fly on out.
+    #[serde(rename = "estimator")]
+    #[strum(serialize = "estimator")]
+    Estimator = 4,
 }
 
 impl ProcessKind {
@@ -498,7 +503,7 @@ mod tests {
             assert_eq!(ProcessKind::from_code(k.code()), Some(k));
         }
         assert_eq!(ProcessKind::Inner.name(), "inner-loop");
-        assert_eq!(ProcessKind::from_code(4), None);
+        assert_eq!(ProcessKind::from_code(5), None);
     }
 
     #[test]

@@ -23,12 +23,12 @@ use std::path::Path;
 use std::process::ExitCode;
 use std::time::Duration;
 
-use crate::config::{Injector, Mode, Poison, Scenario};
+use crate::config::{EstimatorSection, Injector, Mode, Poison, Scenario};
 use crate::error::{Result, RigError};
 use crate::exec::{CycleTimer, Tick, now_ns, sleep_until_ns, spin_for_ns};
 use crate::ipc::{
-    Inbox, LOOP_BUFFER, Outbox, PLANT_WAIT_FACTOR, Payload, Wake, names, next_due_state,
-    open_notifier, wait_for,
+    Inbox, LOOP_BUFFER, LOOP_WAIT_FACTOR, Outbox, PLANT_WAIT_FACTOR, Payload, Wake, names,
+    next_due_state, open_notifier, wait_for,
 };
 use crate::msg::{
     AttitudeSetpoint, CycleRecord, MotorCommand, NO_TIME, ProcessKind, Stamp, TIMING_BATCH,
@@ -105,6 +105,13 @@ pub trait Stage {
     /// Realtime: a tick before the first plant state arrived.
     fn idle(&mut self) {}
 
+    /// The plant's last state (END_OF_RUN) arrived: what to publish in answer, if anything
+    /// (a stage whose output stands in for the plant's states forwards it, so that its readers
+    /// end too).
+    fn end_of_run(&mut self, _state: &VehicleState) -> Option<Self::Output> {
+        None
+    }
+
     /// Its counters.
     fn counts(&self) -> Counts;
 
@@ -157,6 +164,9 @@ pub struct Schedule {
     pub command_wait_ns: u64,
     /// Faults to inject.
     pub inject: Injector,
+    /// The plant: an estimator stands between it and the loops (it wakes the estimator on
+    /// every step instead of the loops on theirs).
+    pub estimator: bool,
 }
 
 impl Schedule {
@@ -172,6 +182,16 @@ impl Schedule {
             answer_timeout_ms: s.lockstep.answer_timeout_ms,
             command_wait_ns: 0,
             inject: Injector::for_process(&s.inject, kind),
+            estimator: false,
+        }
+    }
+
+    /// The estimator's: every plant step, halfway between the plant's publish and the inner
+    /// loop's phase.
+    pub fn estimator<O, I>(s: &Scenario<O, I>, mode: Mode) -> Self {
+        Self {
+            phase_ns: s.realtime.inner_phase_us * 500,
+            ..Self::on_grid(s, mode, ProcessKind::Estimator, s.rates.plant_hz)
         }
     }
 
@@ -205,6 +225,7 @@ impl Schedule {
         Self {
             ratio: s.rates.inner_ratio(),
             command_wait_ns,
+            estimator: EstimatorSection::runs(s.estimator.as_ref()),
             ..Self::on_grid(s, mode, ProcessKind::Plant, s.rates.plant_hz)
         }
     }
@@ -235,12 +256,74 @@ pub struct LoopPorts<T: Payload> {
     pub setpoints: Option<Inbox<AttitudeSetpoint>>,
     /// The output.
     pub output: Outbox<T>,
+    /// A stage whose output stands in for the plant's states: the loops it wakes.
+    pub relay: Option<Relay>,
+}
+
+/// The wakes of a stage that stands in for the plant's states (the estimator): each loop on
+/// the steps it is due, as the plant would wake it, and both at the end of the run.
+#[derive(Debug)]
+pub struct Relay {
+    inner: Wake,
+    outer: Wake,
+    inner_ratio: u64,
+    outer_ratio: u64,
+}
+
+impl Relay {
+    fn wake(&self, seq: u64, end: bool) -> Result<()> {
+        if end || seq.is_multiple_of(self.inner_ratio) {
+            self.inner.notify()?;
+        }
+        if end || seq.is_multiple_of(self.outer_ratio) {
+            self.outer.notify()?;
+        }
+        Ok(())
+    }
+}
+
+/// The service the loops read the vehicle's state from: the plant's, or the estimator's
+/// estimate when `[estimator]` runs the filter.
+pub fn states_topic<O, I>(s: &Scenario<O, I>) -> &'static str {
+    if EstimatorSection::runs(s.estimator.as_ref()) {
+        names::ESTIMATE
+    } else {
+        names::STATE
+    }
+}
+
+impl LoopPorts<VehicleState> {
+    /// The estimator's: every plant state in (woken on each), the estimate out on
+    /// [`names::ESTIMATE`], waking the loops as the plant would.
+    pub fn estimator<O, I>(proc: &Process, s: &Scenario<O, I>, mode: Mode) -> Result<Self> {
+        Ok(Self {
+            states: Inbox::open(
+                &proc.node,
+                names::STATE,
+                Some(names::WAKE_ESTIMATOR),
+                LOOP_BUFFER,
+            )?,
+            setpoints: None,
+            output: Outbox::open(&proc.node, names::ESTIMATE, None, mode == Mode::Lockstep)?,
+            relay: Some(Relay {
+                inner: open_notifier(&proc.node, names::WAKE_INNER_STATE)?,
+                outer: open_notifier(&proc.node, names::WAKE_OUTER_STATE)?,
+                inner_ratio: s.rates.inner_ratio(),
+                outer_ratio: s.rates.outer_ratio(),
+            }),
+        })
+    }
 }
 
 impl LoopPorts<MotorCommand> {
-    /// In the inner loop's place: states woken on inner ticks, setpoints if `with_setpoints`,
-    /// motor commands out waking the plant.
-    pub fn inner(proc: &Process, mode: Mode, with_setpoints: bool) -> Result<Self> {
+    /// In the inner loop's place: states (from `states`, [`states_topic`]) woken on inner
+    /// ticks, setpoints if `with_setpoints`, motor commands out waking the plant.
+    pub fn inner(
+        proc: &Process,
+        mode: Mode,
+        states: &'static str,
+        with_setpoints: bool,
+    ) -> Result<Self> {
         let setpoints = if with_setpoints {
             Some(Inbox::open(
                 &proc.node,
@@ -252,7 +335,7 @@ impl LoopPorts<MotorCommand> {
             None
         };
         Ok(Self {
-            states: states_inbox(proc, Some(names::WAKE_INNER_STATE))?,
+            states: states_inbox(proc, states, Some(names::WAKE_INNER_STATE))?,
             setpoints,
             output: Outbox::open(
                 &proc.node,
@@ -260,17 +343,18 @@ impl LoopPorts<MotorCommand> {
                 Some(names::WAKE_PLANT_COMMAND),
                 mode == Mode::Lockstep,
             )?,
+            relay: None,
         })
     }
 }
 
 impl LoopPorts<AttitudeSetpoint> {
-    /// In the outer loop's place: states (woken on outer ticks if `woken`), attitude
-    /// setpoints out waking the inner loop.
-    pub fn outer(proc: &Process, mode: Mode, woken: bool) -> Result<Self> {
+    /// In the outer loop's place: states (from `states`, [`states_topic`]; woken on outer
+    /// ticks if `woken`), attitude setpoints out waking the inner loop.
+    pub fn outer(proc: &Process, mode: Mode, states: &'static str, woken: bool) -> Result<Self> {
         let wake = woken.then_some(names::WAKE_OUTER_STATE);
         Ok(Self {
-            states: states_inbox(proc, wake)?,
+            states: states_inbox(proc, states, wake)?,
             setpoints: None,
             output: Outbox::open(
                 &proc.node,
@@ -278,12 +362,17 @@ impl LoopPorts<AttitudeSetpoint> {
                 Some(names::WAKE_INNER_SETPOINT),
                 mode == Mode::Lockstep,
             )?,
+            relay: None,
         })
     }
 }
 
-fn states_inbox(proc: &Process, wake: Option<&'static str>) -> Result<Inbox<VehicleState>> {
-    Inbox::open(&proc.node, names::STATE, wake, LOOP_BUFFER)
+fn states_inbox(
+    proc: &Process,
+    topic: &'static str,
+    wake: Option<&'static str>,
+) -> Result<Inbox<VehicleState>> {
+    Inbox::open(&proc.node, topic, wake, LOOP_BUFFER)
 }
 
 /// The plant's ports.
@@ -291,6 +380,7 @@ struct SourcePorts {
     states: Outbox<VehicleState>,
     wake_inner: Wake,
     wake_outer: Wake,
+    wake_estimator: Option<Wake>,
     commands: Inbox<MotorCommand>,
 }
 
@@ -718,18 +808,21 @@ impl<'p> Executor<'p> {
     }
 
     fn lockstep<S: Stage>(&mut self, stage: &mut S, ports: &LoopPorts<S::Output>) -> Result<()> {
+        if ports.relay.is_some() {
+            return self.lockstep_every_state(stage, ports);
+        }
         let ratio = self.cycles.schedule.ratio;
         let timeout_ms = self.cycles.schedule.answer_timeout_ms;
         let proc = self.proc;
         let mut next_due = 0u64;
         loop {
-            let Some((state, received)) =
+            let (state, received) =
                 next_due_state(&ports.states, ratio, next_due, timeout_ms, || {
                     proc.stop_requested()
-                })?
-            else {
-                return Ok(());
-            };
+                })?;
+            if state.flags & state_flags::END_OF_RUN != 0 {
+                return self.end_of_run(stage, ports, &state);
+            }
             let k = state.stamp.seq;
             next_due = k + 1;
             if let Some(inbox) = &ports.setpoints {
@@ -737,6 +830,49 @@ impl<'p> Executor<'p> {
                 self.take_setpoints(stage, inbox, due)?;
             }
             self.cycle(stage, ports, k / ratio, (state, received), None)?;
+        }
+    }
+
+    /// Lockstep for a stage whose output stands in for the plant's states (the estimator): it
+    /// answers every state, in order, however many the plant published since it last woke (the
+    /// plant waits only where a loop is due, so it may be a few steps ahead). Lockstep
+    /// publishers never drop, so none is missed and the run stays deterministic.
+    fn lockstep_every_state<S: Stage>(
+        &mut self,
+        stage: &mut S,
+        ports: &LoopPorts<S::Output>,
+    ) -> Result<()> {
+        let timeout_ms = self.cycles.schedule.answer_timeout_ms;
+        let proc = self.proc;
+        let mut next_due = 0u64;
+        let mut batch: Vec<(VehicleState, u64)> = Vec::with_capacity(LOOP_BUFFER);
+        loop {
+            let mut pending = std::mem::take(&mut batch);
+            wait_for(
+                &ports.states,
+                LOOP_WAIT_FACTOR * timeout_ms,
+                "plant",
+                format_args!("the next state"),
+                || proc.stop_requested(),
+                |inbox| {
+                    inbox.drain(|st, t| {
+                        if st.stamp.seq >= next_due {
+                            pending.push((*st, t));
+                        }
+                    })?;
+                    Ok((!pending.is_empty()).then_some(()))
+                },
+            )?;
+            for &(state, received) in &pending {
+                if state.flags & state_flags::END_OF_RUN != 0 {
+                    return self.end_of_run(stage, ports, &state);
+                }
+                let k = state.stamp.seq;
+                next_due = k + 1;
+                self.cycle(stage, ports, k, (state, received), None)?;
+            }
+            pending.clear();
+            batch = pending;
         }
     }
 
@@ -765,7 +901,7 @@ impl<'p> Executor<'p> {
                 continue;
             };
             if input.0.flags & state_flags::END_OF_RUN != 0 {
-                return Ok(());
+                return self.end_of_run(stage, ports, &input.0);
             }
             self.cycle(stage, ports, tick.index, input, Some(tick))?;
         }
@@ -803,6 +939,24 @@ impl<'p> Executor<'p> {
         )
     }
 
+    /// The plant's last state: publishes the stage's answer to it, if it has one, and wakes
+    /// its readers.
+    fn end_of_run<S: Stage>(
+        &mut self,
+        stage: &mut S,
+        ports: &LoopPorts<S::Output>,
+        state: &VehicleState,
+    ) -> Result<()> {
+        if let Some(out) = stage.end_of_run(state) {
+            ports.output.publish(out)?;
+            match &ports.relay {
+                Some(relay) => relay.wake(state.stamp.seq, true)?,
+                None => ports.output.wake()?,
+            }
+        }
+        Ok(())
+    }
+
     /// One step of a loop on `input` (state, receive time), then publish, inject, account and
     /// report.
     fn cycle<S: Stage>(
@@ -819,7 +973,10 @@ impl<'p> Executor<'p> {
             ports.output.publish(out)?;
             // Lockstep: the peer woken may run at once on this core; its time is not ours.
             let wake_ns = now_ns();
-            ports.output.wake()?;
+            match &ports.relay {
+                Some(relay) => relay.wake(state.stamp.seq, false)?,
+                None => ports.output.wake()?,
+            }
             handed_off_ns = now_ns().saturating_sub(wake_ns);
         }
         self.cycles
@@ -837,6 +994,11 @@ impl<'p> Executor<'p> {
             states: Outbox::open(node, names::STATE, None, lockstep)?,
             wake_inner: open_notifier(node, names::WAKE_INNER_STATE)?,
             wake_outer: open_notifier(node, names::WAKE_OUTER_STATE)?,
+            wake_estimator: if self.cycles.schedule.estimator {
+                Some(open_notifier(node, names::WAKE_ESTIMATOR)?)
+            } else {
+                None
+            },
             commands: Inbox::open(
                 node,
                 names::MOTOR,
@@ -876,11 +1038,16 @@ impl<'p> Executor<'p> {
             // The plant wakes each loop only on the steps where it is due.
             let end = k == steps;
             let inner_due = self.cycles.schedule.due(k);
-            if inner_due || end {
-                ports.wake_inner.notify()?;
-            }
-            if self.cycles.schedule.setpoint_due(k) || end {
-                ports.wake_outer.notify()?;
+            if let Some(estimator) = &ports.wake_estimator {
+                // the estimator wakes the loops with its estimate of this state
+                estimator.notify()?;
+            } else {
+                if inner_due || end {
+                    ports.wake_inner.notify()?;
+                }
+                if self.cycles.schedule.setpoint_due(k) || end {
+                    ports.wake_outer.notify()?;
+                }
             }
             if end {
                 return Ok(sim_ns);
@@ -985,6 +1152,7 @@ mod tests {
             answer_timeout_ms: 100,
             command_wait_ns: 0,
             inject: Injector::default(),
+            estimator: false,
         }
     }
 

@@ -82,6 +82,13 @@ pub fn in_process(text: &str, origin: &Path, out_dir: &Path) -> Result<InProcess
             origin.display()
         );
     }
+    if rig::config::EstimatorSection::runs(full.estimator.as_ref()) {
+        bail!(
+            "{}: [estimator]: the in-process lockstep run flies the plant, inner and outer loops \
+             only (its loops would fly on the truth)",
+            origin.display()
+        );
+    }
     // Typed as each process main types it.
     let inner_s: Scenario<toml::Value, InnerConfig> = rig::config::parse(text, origin)?;
     let outer_s: Scenario<OuterConfig, toml::Value> = rig::config::parse(text, origin)?;

@@ -13,13 +13,14 @@ use rig::msg::ProcessKind;
 
 use crate::summary::{Pct, Summary};
 
-const KINDS: [ProcessKind; 4] = [
+const KINDS: [ProcessKind; 5] = [
     ProcessKind::Plant,
+    ProcessKind::Estimator,
     ProcessKind::Inner,
     ProcessKind::Outer,
     ProcessKind::Bridge,
 ];
-const PROCESSES: [&str; 4] = ["plant", "inner-loop", "outer-loop", "bridge"];
+const PROCESSES: [&str; 5] = ["plant", "estimator", "inner-loop", "outer-loop", "bridge"];
 
 /// One deadline miss read back from `misses.csv` (header `rig::process::MISSES_CSV_HEADER`;
 /// the columns not named here are skipped).
@@ -212,6 +213,27 @@ pub fn report(dir: &Path) -> Result<String> {
         "  RMSE {:.4} m, max {:.4} m; after 5 s RMSE {:.4} m, max {:.4} m; effort {:.1} rad/s",
         t.rmse_m, t.max_err_m, t.rmse_after_5s_m, t.max_err_after_5s_m, t.control_effort_rad_s
     );
+    if let Some(e) = &s.estimation {
+        let f = |k: &str| e[k].as_f64().unwrap_or(f64::NAN);
+        let nees = |i: usize| e["mean_nees"][i].as_f64().unwrap_or(f64::NAN);
+        let fixes = |i: usize| e["fixes"][i].as_u64().unwrap_or(0);
+        let _ = writeln!(
+            o,
+            "\nestimation (against the truth): RMSE position {:.4} m, velocity {:.4} m/s, \
+             attitude {:.4} rad; mean NEES {:.1} / {:.1} / {:.1} (3 dof each); fixes fused {}, \
+             too old {}, early {}, rejected {}",
+            f("position_rmse_m"),
+            f("velocity_rmse_m_s"),
+            f("attitude_rmse_rad"),
+            nees(0),
+            nees(1),
+            nees(2),
+            fixes(0),
+            fixes(1),
+            fixes(2),
+            fixes(3),
+        );
+    }
     let _ = writeln!(o, "\ntiming [us]");
     for kind in KINDS {
         let Some(v) = s.timing.get(kind) else {

@@ -70,6 +70,11 @@ pub struct Summary {
     pub epoch_ns: u64,
     /// Restarts of processes over the run.
     pub restarts: usize,
+    /// The estimator's estimate against the truth (`[estimator] kind = "eskf"`): its
+    /// `estimation.json` (position, velocity and attitude RMSE, mean NEES of each, what became
+    /// of the fixes).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub estimation: Option<serde_json::Value>,
 }
 
 impl Summary {
@@ -389,6 +394,9 @@ pub struct Timing {
     /// The bridge.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub bridge: Option<ProcessTiming>,
+    /// The estimator.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub estimator: Option<ProcessTiming>,
     /// State published → motor command at the plant, through the inner loop \[µs\].
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub e2e_latency_us: Option<Pct>,
@@ -405,6 +413,7 @@ impl Timing {
             ProcessKind::Inner => &mut self.inner_loop,
             ProcessKind::Outer => &mut self.outer_loop,
             ProcessKind::Bridge => &mut self.bridge,
+            ProcessKind::Estimator => &mut self.estimator,
         }
     }
 
@@ -415,6 +424,7 @@ impl Timing {
             ProcessKind::Inner => self.inner_loop.as_ref(),
             ProcessKind::Outer => self.outer_loop.as_ref(),
             ProcessKind::Bridge => self.bridge.as_ref(),
+            ProcessKind::Estimator => self.estimator.as_ref(),
         }
     }
 }

@@ -19,6 +19,7 @@ use outer_loop::{
 };
 use rig::config::{Mode, Scenario};
 use rig::exec::now_ns;
+use rig::ipc::names;
 use rig::msg::{AttitudeSetpoint, ProcessKind, SetpointStatus};
 use rig::process::{Process, ProcessArgs};
 use rig::stage::{Counts, Cycle, Executor, LoopPorts, Schedule, Stage};
@@ -248,7 +249,7 @@ pub fn run(args: ProcessArgs, scenario: &BridgeScenario, cfg: &BridgeConfig) -> 
     let link = OffboardLink::open(cfg, map).context("opening the offboard link")?;
     let gcs = GcsLink::open(cfg).context("opening the telemetry link")?;
     let proc = Process::connect(ProcessKind::Bridge, args).context("connecting to the rig")?;
-    let ports = LoopPorts::outer(&proc, Mode::Realtime, false)?;
+    let ports = LoopPorts::outer(&proc, Mode::Realtime, names::STATE, false)?;
     let mut stage = OffboardStage {
         link,
         gcs,

@@ -16,6 +16,7 @@ use bridge::px4_inner::Px4Client;
 use bridge::sensors::Truth;
 use bridge::sim::{AccelEstimator, SimLink};
 use rig::config::Mode;
+use rig::ipc::names;
 use rig::msg::{AttitudeSetpoint, CommandStatus, MotorCommand, NO_SEQ, ProcessKind};
 use rig::process::{Process, ProcessArgs};
 use rig::stage::{Counts, Cycle, Executor, LoopPorts, Schedule, Stage};
@@ -189,7 +190,7 @@ pub fn run(args: ProcessArgs, scenario: &BridgeScenario, cfg: &BridgeConfig) -> 
     let mut sim = SimLink::open(cfg, v.gravity_m_s2, map).context("opening the simulator link")?;
     sim.set_lockstep(mode == Mode::Lockstep && cfg.sim.lockstep);
     let proc = Process::connect(ProcessKind::Bridge, args).context("connecting to the rig")?;
-    let ports = LoopPorts::inner(&proc, mode, px4_inner)?;
+    let ports = LoopPorts::inner(&proc, mode, names::STATE, px4_inner)?;
     eprintln!(
         "bridge: waiting for PX4 on {:?} (up to {} s)",
         cfg.sim_transport(),

@@ -273,7 +273,10 @@ pub fn run(opts: &RunOptions) -> Result<(PathBuf, bool)> {
         scenario: &scenario,
         mode,
         run_dir: run_dir.clone(),
-        kinds: spawn::kinds(bridge_mode),
+        kinds: spawn::kinds(
+            bridge_mode,
+            rig::config::EstimatorSection::runs(scenario.estimator.as_ref()),
+        ),
         spawner: Spawner {
             config_path,
             run_dir: run_dir.clone(),
@@ -369,7 +372,7 @@ pub fn run(opts: &RunOptions) -> Result<(PathBuf, bool)> {
             .iter()
             .map(|p| {
                 let hz = match p.kind {
-                    ProcessKind::Plant | ProcessKind::Bridge => r.plant_hz,
+                    ProcessKind::Plant | ProcessKind::Bridge | ProcessKind::Estimator => r.plant_hz,
                     ProcessKind::Inner => r.inner_hz,
                     ProcessKind::Outer => r.outer_hz,
                 };
@@ -421,6 +424,20 @@ pub fn run(opts: &RunOptions) -> Result<(PathBuf, bool)> {
         &rec,
         &st.procs,
     );
+    let mut summary = summary;
+    if st.procs.iter().any(|p| p.kind == ProcessKind::Estimator) {
+        let path = run_dir.join("estimation.json");
+        match std::fs::read_to_string(&path)
+            .map_err(anyhow::Error::from)
+            .and_then(|t| Ok(serde_json::from_str(&t)?))
+        {
+            Ok(v) => summary.estimation = Some(v),
+            Err(e) => summary.notes.push(format!(
+                "the estimator's {} is unreadable: {e}",
+                path.display()
+            )),
+        }
+    }
     summary.write(&run_dir)?;
     summarize::write_timing(&run_dir, &st.procs)?;
     if !opts.quiet {

@@ -22,11 +22,14 @@ use super::record::Recording;
 use crate::hosts::remote::Remote;
 use crate::summary::RestartRecord;
 
-/// The processes a run starts: the three of the rig, or those of the bridge's mode.
-pub(super) fn kinds(bridge: Option<BridgeMode>) -> &'static [ProcessKind] {
-    match bridge {
-        Some(mode) => mode.processes(),
-        None => &[ProcessKind::Plant, ProcessKind::Inner, ProcessKind::Outer],
+/// The processes a run starts: the three of the rig (and the estimator where it runs), or
+/// those of the bridge's mode.
+pub(super) fn kinds(bridge: Option<BridgeMode>, estimator: bool) -> &'static [ProcessKind] {
+    use ProcessKind::{Estimator, Inner, Outer, Plant};
+    match (bridge, estimator) {
+        (Some(mode), _) => mode.processes(),
+        (None, false) => &[Plant, Inner, Outer],
+        (None, true) => &[Plant, Estimator, Inner, Outer],
     }
 }
 

@@ -127,7 +127,7 @@ fn controllers(procs: &[Proc]) -> Controllers {
                 c.outer = px4();
                 c.inner = px4();
             }
-            ProcessKind::Plant => {}
+            ProcessKind::Plant | ProcessKind::Estimator => {}
         }
     }
     c
@@ -223,6 +223,7 @@ pub(super) fn summarize(e: Ending, rec: &Recording, procs: &[Proc]) -> Summary {
         }),
         epoch_ns: e.epoch_ns,
         restarts: procs.iter().map(|p| p.restarts.len()).sum(),
+        estimation: None,
     }
 }
 

@@ -1,0 +1,220 @@
+//! The estimator as a rig stage ([`rig::stage::Stage`]): every plant state in, the vehicle's
+//! sensors sampled from it, the filter stepped, the state with the estimate in place of the
+//! kinematics out (on [`rig::ipc::names::ESTIMATE`], which the loops read in place of the
+//! plant's states). The timing, the waits and the ports are the executor's in `rig`.
+//!
+//! The sensors are sampled here, from the truth of each plant state, and not in the plant:
+//! the plant's state carries everything they measure, the models are pure and seeded, and
+//! so the measurements are the same wherever they are computed. The accelerometer measures
+//! the mean acceleration over the step, `(v_k − v_{k−1}) / Δt`, and the gyro the mean rate, as
+//! a delta-velocity / delta-angle IMU does.
+
+use std::path::Path;
+
+use nalgebra::{Quaternion, UnitQuaternion, Vector3};
+use serde::Serialize;
+
+use rig::config::{EstimatorSection, Scenario};
+use rig::msg::{Sensed, VehicleState, state_flags};
+use rig::stage::{Counts, Cycle, Stage};
+use rig::stats::CycleStats;
+use sensors::{FixSample, Imu, PositionFix, Truth};
+
+use crate::{Eskf, EstimatorConfig, FuseStatus, Nominal};
+
+/// Seed offset of the position fix against the IMU (two streams from one `seed`).
+const FIX_SEED_OFFSET: u64 = 0x5EED_F1C5;
+
+/// The estimator of one run.
+#[derive(Debug)]
+pub struct EstimatorStage {
+    imu: Imu,
+    fix: PositionFix,
+    filter: Eskf,
+    /// Simulated time, velocity and body rates of the previous state.
+    last: Option<(u64, Vector3<f64>, Vector3<f64>)>,
+    counts: Counts,
+    score: Score,
+}
+
+/// How the estimate compared with the truth over the run (`estimation.json`).
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct Score {
+    /// Plant states the filter estimated.
+    pub samples: u64,
+    /// Position RMSE, m.
+    pub position_rmse_m: f64,
+    /// Velocity RMSE, m/s.
+    pub velocity_rmse_m_s: f64,
+    /// Attitude RMSE (angle of the error rotation), rad.
+    pub attitude_rmse_rad: f64,
+    /// Mean NEES of position, velocity and attitude (3 degrees of freedom each).
+    pub mean_nees: [f64; 3],
+    /// Fixes fused, too old, from the future, rejected, and resets of the filter to a fix.
+    pub fixes: [u64; 5],
+    #[serde(skip)]
+    sums: [f64; 6],
+    #[serde(skip)]
+    nees_samples: u64,
+}
+
+impl Score {
+    fn add(&mut self, est: &crate::Estimate, truth: &Truth) {
+        let n = &est.nominal;
+        let dp = (n.position_m - truth.position_m).norm_squared();
+        let dv = (n.velocity_m_s - truth.velocity_m_s).norm_squared();
+        let dq = (n.attitude.inverse() * truth.attitude).angle().powi(2);
+        self.samples += 1;
+        for (s, v) in self.sums.iter_mut().zip([dp, dv, dq]) {
+            *s += v;
+        }
+        if let Some(nees) = est.nees(&truth.position_m, &truth.velocity_m_s, &truth.attitude) {
+            self.nees_samples += 1;
+            for (s, v) in self.sums[3..].iter_mut().zip(nees) {
+                *s += v;
+            }
+        }
+        let k = self.samples as f64;
+        self.position_rmse_m = (self.sums[0] / k).sqrt();
+        self.velocity_rmse_m_s = (self.sums[1] / k).sqrt();
+        self.attitude_rmse_rad = (self.sums[2] / k).sqrt();
+        let m = self.nees_samples.max(1) as f64;
+        self.mean_nees = [self.sums[3] / m, self.sums[4] / m, self.sums[5] / m];
+    }
+
+    fn fix(&mut self, status: FuseStatus) {
+        let i = match status {
+            FuseStatus::Fused => 0,
+            FuseStatus::TooOld => 1,
+            FuseStatus::FromTheFuture => 2,
+            FuseStatus::Rejected => 3,
+            FuseStatus::Reset => 4,
+        };
+        self.fixes[i] += 1;
+    }
+}
+
+impl EstimatorStage {
+    /// The estimator of scenario `s` with its `[estimator]` (`None` without one).
+    pub fn new<O, I>(s: &Scenario<O, I>) -> Option<Self> {
+        let section: &EstimatorSection = s.estimator.as_ref()?;
+        let (imu_cfg, fix_cfg) = (section.imu_config(), section.fix_config());
+        let g = s.vehicle.gravity_m_s2;
+        let i = &s.initial;
+        let [roll, pitch, yaw] = i.attitude_rpy_deg.map(f64::to_radians);
+        // the vehicle starts where the scenario puts it: on its pad, known to the filter's σ
+        let start = Nominal {
+            position_m: Vector3::from(i.position_m),
+            velocity_m_s: Vector3::from(i.velocity_m_s),
+            attitude: UnitQuaternion::from_euler_angles(roll, pitch, yaw),
+            accel_bias_m_s2: Vector3::zeros(),
+            gyro_bias_rad_s: Vector3::zeros(),
+        };
+        Some(Self {
+            imu: Imu::new(&imu_cfg, g, section.seed),
+            fix: PositionFix::new(&fix_cfg, section.seed ^ FIX_SEED_OFFSET),
+            filter: Eskf::new(&EstimatorConfig::for_sensors(&imu_cfg, &fix_cfg), g, start),
+            last: None,
+            counts: Counts::default(),
+            score: Score::default(),
+        })
+    }
+
+    /// The comparison with the truth so far.
+    pub fn score(&self) -> &Score {
+        &self.score
+    }
+
+    /// One plant state: the sensors sampled from its truth, the filter stepped; returns the
+    /// state with the estimate as what the loops sense.
+    pub fn estimate(&mut self, state: &VehicleState) -> VehicleState {
+        let t_ns = state.sim_time_ns;
+        let v = Vector3::from(state.velocity_m_s);
+        let w = Vector3::from(state.body_rates_rad_s);
+        // what a delta-velocity / delta-angle IMU integrates over the step: the mean
+        // acceleration and (to second order) the mean rate
+        let (dt_s, accel, rate) = match self.last {
+            Some((t0, v0, w0)) if t_ns > t0 => {
+                let dt = (t_ns - t0) as f64 * 1e-9;
+                (dt, (v - v0) / dt, 0.5 * (w + w0))
+            }
+            _ => (0.0, Vector3::zeros(), w),
+        };
+        let [qw, qx, qy, qz] = state.attitude_wxyz;
+        let truth = Truth {
+            time_ns: t_ns,
+            position_m: Vector3::from(state.position_m),
+            velocity_m_s: v,
+            accel_m_s2: accel,
+            attitude: UnitQuaternion::from_quaternion(Quaternion::new(qw, qx, qy, qz)),
+            body_rates_rad_s: rate,
+        };
+        let finite = state
+            .position_m
+            .iter()
+            .chain(&state.velocity_m_s)
+            .chain(&state.attitude_wxyz)
+            .chain(&state.body_rates_rad_s)
+            .all(|x| x.is_finite());
+        if finite {
+            self.last = Some((t_ns, v, w));
+            // the first sample only starts the IMU's clock
+            let sample = self.imu.sample(&truth, dt_s.max(1e-6));
+            if !self.filter.predict(&sample) && dt_s > 0.0 {
+                self.counts.non_finite += 1;
+            }
+            let fix: Option<FixSample> = self.fix.step(&truth);
+            if let Some(fix) = fix {
+                let status = self.filter.fuse(&fix);
+                self.score.fix(status);
+                if !matches!(status, FuseStatus::Fused) {
+                    self.counts.fallbacks += 1;
+                }
+            }
+        } else {
+            // a state the plant could not compute: the filter goes on from what it had
+            self.counts.non_finite += 1;
+        }
+        let est = self.filter.estimate();
+        if finite {
+            self.score.add(&est, &truth);
+        }
+        let n = &est.nominal;
+        let q = n.attitude.quaternion();
+        VehicleState {
+            sensed: Sensed {
+                position_m: n.position_m.into(),
+                velocity_m_s: n.velocity_m_s.into(),
+                attitude_wxyz: [q.w, q.i, q.j, q.k],
+                body_rates_rad_s: est.body_rates_rad_s.into(),
+            },
+            flags: state.flags | state_flags::SENSED,
+            ..*state
+        }
+    }
+}
+
+impl Stage for EstimatorStage {
+    type Output = VehicleState;
+
+    fn variant(&self) -> u32 {
+        0
+    }
+
+    fn step(&mut self, cycle: &Cycle, _stats: &mut CycleStats) -> Option<VehicleState> {
+        Some(self.estimate(&cycle.state))
+    }
+
+    fn end_of_run(&mut self, state: &VehicleState) -> Option<VehicleState> {
+        Some(self.estimate(state))
+    }
+
+    fn counts(&self) -> Counts {
+        self.counts
+    }
+
+    fn stop(&mut self, run_dir: &Path) -> std::io::Result<()> {
+        let text = serde_json::to_string_pretty(&self.score).map_err(std::io::Error::other)?;
+        std::fs::write(run_dir.join("estimation.json"), text)
+    }
+}

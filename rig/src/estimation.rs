@@ -1,0 +1,82 @@
+//! `[estimator]` of a scenario: whether the loops fly on the truth or on the estimate of an
+//! error-state Kalman filter fed by the vehicle's sensors (the `estimator` process).
+//!
+//! ```toml
+//! [estimator]
+//! kind = "eskf"          # "truth" (as without the table) or "eskf"
+//! seed = 7               # of the sensors' noise
+//! fix = "mocap"          # the position fix's profile: "mocap" or "gnss"
+//! ```
+//!
+//! The sensors are the `sensors` library's: the PX4 SITL IMU sampled on every plant step, and
+//! the position fix of the profile (`sensors::FixConfig::profile`, each number cited there);
+//! `[estimator.fix_override]` replaces the profile's numbers and `[estimator.imu_override]` the
+//! IMU's. The filter assumes the sensors' own datasheet: its process noise is the IMU's, each
+//! fix is weighed by its own σ, which is the Kalman filter's optimal tuning for those sensors,
+//! not a free gain. What is left is stated by `estimator::EstimatorConfig::for_sensors`.
+
+use sensors::{FixConfig, FixProfile, ImuConfig};
+use serde::{Deserialize, Serialize};
+
+use crate::error::ConfigError;
+
+/// Which state the loops fly on.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum EstimatorKind {
+    /// The plant's truth (or `[sensing]`'s view of it): no estimator process.
+    Truth,
+    /// The error-state Kalman filter of the `estimator` crate, in its own process.
+    Eskf,
+}
+
+/// `[estimator]`
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EstimatorSection {
+    /// Truth or the filter.
+    pub kind: EstimatorKind,
+    /// Seed of the sensors' noise (the same seed, the same measurements).
+    pub seed: u64,
+    /// The position fix's profile.
+    pub fix: FixProfile,
+    /// The fix's numbers in place of the profile's.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub fix_override: Option<FixConfig>,
+    /// The IMU's numbers in place of PX4 SITL's.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub imu_override: Option<ImuConfig>,
+}
+
+impl EstimatorSection {
+    /// The filter runs (not the truth).
+    pub fn runs(section: Option<&Self>) -> bool {
+        section.is_some_and(|e| e.kind == EstimatorKind::Eskf)
+    }
+
+    /// The position fix flown.
+    pub fn fix_config(&self) -> FixConfig {
+        self.fix_override
+            .unwrap_or_else(|| FixConfig::profile(self.fix))
+    }
+
+    /// The IMU flown.
+    pub fn imu_config(&self) -> ImuConfig {
+        self.imu_override.unwrap_or(ImuConfig::PX4_SITL)
+    }
+
+    /// Checks the sensors' numbers.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        let named = |e: sensors::ConfigError| ConfigError {
+            key: e.key,
+            value: e.value,
+            allowed: e.allowed,
+        };
+        self.fix_config()
+            .validate("estimator.fix_override")
+            .map_err(named)?;
+        self.imu_config()
+            .validate("estimator.imu_override")
+            .map_err(named)
+    }
+}

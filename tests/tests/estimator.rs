@@ -1,0 +1,121 @@
+//! The estimator stage end to end: with `[estimator] kind = "eskf"` the loops fly on the
+//! estimate of the `estimator` process (IMU and motion-capture fixes sampled from the plant's
+//! truth), lockstep stays byte-identical on repeat, the tuned pair tracks within a millimetre
+//! of its truth run, the estimate beats the fix, and a killed estimator fails the run naming it.
+#![allow(clippy::unwrap_used)] // test helpers; a failed unwrap is a failed test
+
+use std::time::Duration;
+
+use e2e::{
+    f, num, pid_of, recorded_rows, run_scenario, s, scenario, scratch, signal, start, summary,
+    wait_exit, wait_until,
+};
+
+const WATCHDOG: Duration = Duration::from_secs(600);
+
+fn with_estimator(extra: &[(&str, Option<toml::Value>)]) -> String {
+    let mut edits = vec![
+        ("run.duration_s", f(10.0)),
+        ("estimator.kind", s("eskf")),
+        ("estimator.seed", Some(toml::Value::Integer(3))),
+        ("estimator.fix", s("mocap")),
+    ];
+    edits.extend_from_slice(extra);
+    scenario("helix-calm.toml", &edits)
+}
+
+#[test]
+fn the_loops_fly_on_the_estimate_as_on_the_truth_and_repeat_bit_for_bit() {
+    let dir = scratch("estimator-lockstep");
+    let truth = scenario("helix-calm.toml", &[("run.duration_s", f(10.0))]);
+    let (r, truth_run) = run_scenario(&dir, "truth", &truth, &[], WATCHDOG);
+    assert!(r.output.status.success(), "{}", r.stderr());
+    let text = with_estimator(&[]);
+    let mut runs = Vec::new();
+    for name in ["eskf-a", "eskf-b"] {
+        let (r, run) = run_scenario(&dir, name, &text, &[], WATCHDOG);
+        assert!(r.output.status.success(), "{name}: {}", r.stderr());
+        runs.push(run);
+    }
+    let csv = |run: &std::path::Path| std::fs::read(run.join("trajectory.csv")).unwrap();
+    assert!(csv(&runs[0]) == csv(&runs[1]), "two lockstep runs differ");
+
+    let (t, e) = (summary(&truth_run), summary(&runs[0]));
+    assert!(
+        e["timing"]["estimator"].is_object(),
+        "no estimator timing: {e}"
+    );
+    for axis in ["x", "y", "z"] {
+        let key = format!("/tracking/mae_after_5s_m/{axis}");
+        let (on_truth, on_estimate) = (num(&t, &key), num(&e, &key));
+        assert!(
+            on_estimate <= on_truth + 1e-3,
+            "{axis}: {on_estimate} m on the estimate against {on_truth} m on the truth"
+        );
+    }
+    // the estimate is better than a single fix (mocap: 0.5 mm per axis)
+    let fix_sigma = sensors::FixConfig::profile(sensors::FixProfile::Mocap)
+        .position_sigma_m()
+        .x;
+    let rmse = num(&e, "/estimation/position_rmse_m");
+    assert!(
+        rmse < fix_sigma,
+        "position RMSE {rmse} m against the fix's {fix_sigma} m"
+    );
+    assert!(
+        num(&e, "/estimation/fixes/0") > 1000.0,
+        "{}",
+        e["estimation"]
+    );
+}
+
+#[test]
+fn a_killed_estimator_fails_the_run_naming_it() {
+    let dir = scratch("estimator-kill");
+    let text = with_estimator(&[("run.duration_s", f(600.0)), ("run.mode", s("realtime"))]);
+    let (mut child, run) = start(&dir, "kill", &text);
+    wait_until("processes.json", Duration::from_secs(60), || {
+        run.join("processes.json").is_file()
+    });
+    wait_until("recorded rows", Duration::from_secs(60), || {
+        recorded_rows(&run) > 1000
+    });
+    signal(pid_of(&run, "estimator"), "-KILL");
+    let code = wait_exit(&mut child, Duration::from_secs(60));
+    assert_ne!(code, Some(0), "rig exited 0 after the estimator was killed");
+    let sum = summary(&run);
+    assert_eq!(sum["failure"]["process"], "estimator", "{sum}");
+    assert!(recorded_rows(&run) > 1000, "trajectory lost");
+}
+
+#[test]
+fn the_estimator_refuses_to_fly_beside_sensing() {
+    let dir = scratch("estimator-refusals");
+    let text = with_estimator(&[
+        ("sensing.seed", Some(toml::Value::Integer(1))),
+        ("sensing.delay_ms", f(0.0)),
+        ("sensing.position_noise_m", f(0.01)),
+        (
+            "sensing.position_bias_m",
+            Some(toml::Value::try_from([0.0; 3]).unwrap()),
+        ),
+        ("sensing.velocity_noise_m_s", f(0.0)),
+        (
+            "sensing.velocity_bias_m_s",
+            Some(toml::Value::try_from([0.0; 3]).unwrap()),
+        ),
+        ("sensing.attitude_noise_rad", f(0.0)),
+        (
+            "sensing.attitude_bias_rad",
+            Some(toml::Value::try_from([0.0; 3]).unwrap()),
+        ),
+        ("sensing.rate_noise_rad_s", f(0.0)),
+        (
+            "sensing.rate_bias_rad_s",
+            Some(toml::Value::try_from([0.0; 3]).unwrap()),
+        ),
+    ]);
+    let (r, _) = run_scenario(&dir, "both", &text, &[], Duration::from_secs(60));
+    assert!(!r.output.status.success());
+    assert!(r.stderr().contains("estimator.kind"), "{}", r.stderr());
+}
