@@ -12,6 +12,9 @@
 //!   lockstep it waits for the due state (and, where it reads setpoints, for the setpoint the
 //!   outer loop computes from that state when the outer loop is due too); in realtime it wakes
 //!   on its timer and takes the newest inputs.
+//! - a **relay** (a [`Stage`] whose ports carry a [`Relay`]): the estimator, whose output stands
+//!   in for the plant's states. It answers every state in order and wakes each loop on the
+//!   steps it is due, as the plant does when no estimator runs.
 //! - the **clock** ([`Source`], run by [`Executor::serve_source`]): the plant publishes state
 //!   `k`, wakes the loops due at `k`, waits for the inner loop's answer where it is due (lockstep:
 //!   always; realtime: within `realtime.plant_command_wait_us`) and integrates one step.

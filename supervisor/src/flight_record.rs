@@ -19,7 +19,8 @@
 //!
 //! Channels: one message per `trajectory.csv` row on `/state`, `/reference`, `/error`,
 //! `/attitude_setpoint`, `/motors`, `/wind`, `/tf` (world → `base_link`) and
-//! `/reference/pose`; the quad's model (`/scene/vehicle`) and the reference path
+//! `/reference/pose`, and where the loops fly on a sensed state (`[sensing]`, the estimator)
+//! what they were given on `/sensed/pose`; the quad's model (`/scene/vehicle`) and the reference path
 //! (`/scene/reference`) once per second of log time, so a client that joins late or seeks
 //! sees them; one message per cycle on `/timing/<process>`; deadline misses, failsafes,
 //! fallbacks and the run's outcome on `/log`; the scenario as MCAP metadata.
@@ -44,6 +45,7 @@ use rig::config::{Mode, ReferenceConfig};
 use rig::exec::now_ns;
 use rig::msg::{
     AttitudeSetpoint, CycleRecord, NO_TIME, ProcessKind, TimingBatch, VehicleState, cycle_flags,
+    state_flags,
 };
 use rig::reference::ReferencePoint;
 use rig::vehicle::Vehicle;
@@ -280,9 +282,11 @@ pub struct FlightRecord {
     wind: Channel<schema::Wind>,
     tf: Channel<FrameTransform>,
     reference_pose: Channel<PoseInFrame>,
-    /// The last `/tf` and `/reference/pose` messages, reused row after row.
+    sensed_pose: Channel<PoseInFrame>,
+    /// The last `/tf`, `/reference/pose` and `/sensed/pose` messages, reused row after row.
     tf_msg: FrameTransform,
     reference_pose_msg: PoseInFrame,
+    sensed_pose_msg: PoseInFrame,
     scene_vehicle: Channel<SceneUpdate>,
     scene_reference: Channel<SceneUpdate>,
     log: Channel<Log>,
@@ -412,12 +416,17 @@ impl FlightRecord {
             wind: ch("/wind").build(),
             tf: ch("/tf").build(),
             reference_pose: ch("/reference/pose").build(),
+            sensed_pose: ch("/sensed/pose").build(),
             tf_msg: FrameTransform {
                 parent_frame_id: WORLD_FRAME.into(),
                 child_frame_id: BODY_FRAME.into(),
                 ..FrameTransform::default()
             },
             reference_pose_msg: PoseInFrame {
+                frame_id: WORLD_FRAME.into(),
+                ..PoseInFrame::default()
+            },
+            sensed_pose_msg: PoseInFrame {
                 frame_id: WORLD_FRAME.into(),
                 ..PoseInFrame::default()
             },
@@ -549,6 +558,17 @@ impl FlightRecord {
             orientation: Some(yaw_quaternion(r.yaw_rad)),
         });
         self.reference_pose.log_with_time(pose, t);
+        if st.flags & state_flags::SENSED != 0 {
+            let s = &st.sensed;
+            let [w, x, y, z] = s.attitude_wxyz;
+            let pose = &mut self.sensed_pose_msg;
+            pose.timestamp = Some(timestamp(t));
+            pose.pose = Some(Pose {
+                position: Some(vector(s.position_m)),
+                orientation: Some(Quaternion { x, y, z, w }),
+            });
+            self.sensed_pose.log_with_time(pose, t);
+        }
     }
 
     /// One batch of cycle records: each on its process's timing channel, and the misses,

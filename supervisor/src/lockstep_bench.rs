@@ -97,7 +97,11 @@ pub fn in_process(text: &str, origin: &Path, out_dir: &Path) -> Result<InProcess
     let mut inner = InnerStage::new(&inner_s).context("building the inner loop")?;
     let mut outer = OuterStage::new(&outer_s).context("building the outer controller")?;
     std::fs::create_dir_all(out_dir).with_context(|| format!("creating {}", out_dir.display()))?;
-    let mut rec = Recorder::create(&out_dir.join("trajectory.csv"), full.reference.clone())?;
+    let mut rec = Recorder::create(
+        &out_dir.join("trajectory.csv"),
+        full.reference.clone(),
+        full.sensing.is_some(),
+    )?;
     // The rows go to `run.mcap` as in a rig run (its cycle records do not: nothing traces the
     // in-process cycles), so that both runs record the same.
     let mcap = out_dir.join("run.mcap");

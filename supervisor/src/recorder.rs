@@ -28,6 +28,12 @@ rotor1_rad_s,rotor2_rad_s,rotor3_rad_s,rotor4_rad_s,cmd1_rad_s,cmd2_rad_s,cmd3_r
 sp_thrust_n,sp_qw,sp_qx,sp_qy,sp_qz,sp_roll_rad,sp_pitch_rad,sp_yaw_rad,\
 wind_x_n,wind_y_n,wind_z_n,state_seq,setpoint_source_seq";
 
+/// The columns a run whose loops fly on a sensed state adds at the end of [`HEADER`] (the
+/// `[sensing]` view of the truth, or the estimator's estimate): what the loops were given,
+/// beside the truth.
+pub const SENSED_HEADER: &str = "sensed_x_m,sensed_y_m,sensed_z_m,sensed_vx_m_s,sensed_vy_m_s,\
+sensed_vz_m_s,sensed_roll_rad,sensed_pitch_rad,sensed_yaw_rad";
+
 /// Streams the trajectory and collects the tracking samples.
 #[derive(Debug)]
 pub struct Recorder {
@@ -51,6 +57,8 @@ pub struct Recorder {
     num: String,
     /// Where the rows also go: `run.mcap` and the live view.
     pub flight: Option<FlightRecord>,
+    /// The rows carry [`SENSED_HEADER`]'s columns.
+    sensed: bool,
 }
 
 /// ZYX roll, pitch, yaw of a `[w, x, y, z]` quaternion \[rad\].
@@ -63,14 +71,20 @@ fn rpy(q: &[f64; 4]) -> (f64, f64, f64) {
 }
 
 impl Recorder {
-    /// Creates `path` and writes the header.
-    pub fn create(path: &Path, reference: ReferenceConfig) -> Result<Self> {
+    /// Creates `path` and writes the header; with `sensed`, the loops fly on a sensed state
+    /// and the rows add what they were given ([`SENSED_HEADER`]).
+    pub fn create(path: &Path, reference: ReferenceConfig, sensed: bool) -> Result<Self> {
         let file = File::create(path).with_context(|| format!("creating {}", path.display()))?;
         let mut out = csv::WriterBuilder::new()
             .terminator(csv::Terminator::Any(b'\n'))
             .from_writer(file);
-        out.write_record(HEADER.split(','))
-            .with_context(|| format!("writing {}", path.display()))?;
+        let extra = if sensed { SENSED_HEADER } else { "" };
+        out.write_record(
+            HEADER
+                .split(',')
+                .chain(extra.split(',').filter(|c| !c.is_empty())),
+        )
+        .with_context(|| format!("writing {}", path.display()))?;
         Ok(Self {
             out,
             reference,
@@ -81,9 +95,10 @@ impl Recorder {
             dropped_states: 0,
             non_finite_rows: 0,
             last_state: None,
-            row: csv::StringRecord::with_capacity(1024, HEADER.split(',').count()),
+            row: csv::StringRecord::with_capacity(1024, HEADER.split(',').count() + 9),
             num: String::with_capacity(32),
             flight: None,
+            sensed,
         })
     }
 
@@ -178,6 +193,15 @@ impl Recorder {
         st.wind_force_n.iter().for_each(|v| put(v));
         put(&st.stamp.seq);
         put(&self.in_force.map_or(-1, |sp| sp.stamp.source_seq as i64));
+        if self.sensed {
+            let s = &st.sensed;
+            let (a, b, c) = rpy(&s.attitude_wxyz);
+            s.position_m
+                .iter()
+                .chain(&s.velocity_m_s)
+                .chain(&[a, b, c])
+                .for_each(|v| put(v));
+        }
         self.out.write_record(&self.row)?;
         let e = [0, 1, 2].map(|i| st.position_m[i] - r.position_m[i]);
         if !e.iter().chain(cmd).all(|v| v.is_finite()) {

@@ -67,6 +67,23 @@ fn the_loops_fly_on_the_estimate_as_on_the_truth_and_repeat_bit_for_bit() {
         "{}",
         e["estimation"]
     );
+    // the estimate is recorded beside the truth
+    let text = String::from_utf8(csv(&runs[0])).unwrap();
+    let mut lines = text.lines();
+    let header: Vec<&str> = lines.next().unwrap().split(',').collect();
+    let col = |name: &str| header.iter().position(|h| *h == name).expect(name);
+    let (x, sx, t) = (col("x_m"), col("sensed_x_m"), col("t_s"));
+    let mut worst: f64 = 0.0;
+    for line in lines {
+        let v: Vec<f64> = line.split(',').map(|f| f.parse().unwrap()).collect();
+        if v[t] >= 1.0 {
+            worst = worst.max((v[sx] - v[x]).abs());
+        }
+    }
+    assert!(
+        worst > 0.0 && worst < 5e-3,
+        "estimate off the truth by {worst} m"
+    );
 }
 
 #[test]

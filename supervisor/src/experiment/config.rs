@@ -56,6 +56,10 @@ pub struct ScenarioEntry {
     pub name: String,
     /// Base scenario file, relative to the experiment file's directory.
     pub base: PathBuf,
+    /// Keys of the base replaced or added for this entry, dotted (`"estimator.fix" =
+    /// "gnss"`); the scenario so made is validated like any other.
+    #[serde(default)]
+    pub set: BTreeMap<String, toml::Value>,
 }
 
 /// `[\[pairs\]]`: one outer/inner controller combination.
@@ -87,7 +91,8 @@ pub struct MonteCarlo {
     /// Seed of the generator, any u64.
     pub seed: u64,
     /// What is drawn: only "wind-phases" (each of `wind.phase_rad` uniform in [0, 2π); a
-    /// scenario with `[air] turbulence` flies run `k` with seed `seed + k`).
+    /// scenario with `[air] turbulence`, `[sensing]` or `[estimator]` flies run `k` with each
+    /// of their seeds `seed + k`).
     pub draw: String,
 }
 
@@ -498,8 +503,11 @@ impl ExperimentFile {
     }
 }
 
+/// The scenario tables whose `seed` a Monte Carlo run `k` sets to `monte_carlo.seed + k`.
+pub(super) const SEEDED: [&str; 2] = ["sensing", "estimator"];
+
 /// Loads and validates an experiment file and its base scenarios; returns the experiment and
-/// each scenario's base table.
+/// each scenario's base table (with its entry's `set` applied).
 pub fn load(file: &Path) -> Result<(ExperimentFile, Vec<(PathBuf, toml::Table)>)> {
     let text =
         std::fs::read_to_string(file).with_context(|| format!("reading {}", file.display()))?;
@@ -517,20 +525,25 @@ pub fn load(file: &Path) -> Result<(ExperimentFile, Vec<(PathBuf, toml::Table)>)
                 path.display()
             )
         })?;
-        let table: toml::Table = text
+        let mut table: toml::Table = text
             .parse()
             .with_context(|| format!("parsing {}", path.display()))?;
+        for (key, value) in &s.set {
+            super::runner::set(&mut table, key, value.clone())
+                .with_context(|| format!("{}: key `scenarios[{i}].set.{key}`", file.display()))?;
+        }
         if exp.monte_carlo.is_some() {
             let wind = table
                 .get("wind")
                 .and_then(|w| w.get("enabled"))
                 .and_then(toml::Value::as_bool);
             let turbulence = table.get("air").and_then(|a| a.get("turbulence")).is_some();
-            if wind != Some(true) && !turbulence {
+            let seeded = SEEDED.iter().any(|t| table.contains_key(*t));
+            if wind != Some(true) && !turbulence && !seeded {
                 bail!(
-                    "{}: key `monte_carlo` draws wind phases and turbulence seeds, but scenario \
-                     `{}` ({}) has wind.enabled = false and no air.turbulence: allowed is a \
-                     scenario with wind or turbulence",
+                    "{}: key `monte_carlo` draws wind phases and noise seeds, but scenario \
+                     `{}` ({}) has wind.enabled = false, no air.turbulence, no [sensing] and no \
+                     [estimator]: allowed is a scenario with one of them",
                     file.display(),
                     s.name,
                     path.display()
@@ -562,6 +575,7 @@ pub fn load(file: &Path) -> Result<(ExperimentFile, Vec<(PathBuf, toml::Table)>)
             scenarios.push(ScenarioEntry {
                 name: format!("{}-{}", s.name, slug(p)),
                 base: s.base.clone(),
+                set: s.set.clone(),
             });
             exp.scenario_params.push(p.clone());
             expanded.push((path.clone(), t));
@@ -569,4 +583,42 @@ pub fn load(file: &Path) -> Result<(ExperimentFile, Vec<(PathBuf, toml::Table)>)
     }
     exp.scenarios = scenarios;
     Ok((exp, expanded))
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
+mod tests {
+    use super::*;
+
+    /// Every shipped experiment loads, its scenarios' `set` applied to their bases.
+    #[test]
+    fn every_shipped_experiment_loads_with_its_edits() {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/experiments");
+        let mut files: Vec<PathBuf> = std::fs::read_dir(&dir)
+            .unwrap()
+            .map(|e| e.unwrap().path())
+            .filter(|p| p.extension().is_some_and(|x| x == "toml"))
+            .collect();
+        files.sort();
+        assert!(files.len() >= 5, "{files:?}");
+        for f in &files {
+            let (exp, bases) = load(f).unwrap_or_else(|e| panic!("{}: {e:#}", f.display()));
+            assert_eq!(bases.len(), exp.scenarios.len(), "{}", f.display());
+        }
+        let (exp, bases) = load(&dir.join("sensing.toml")).unwrap();
+        let at = |name: &str| {
+            let i = exp
+                .scenarios
+                .iter()
+                .position(|s| s.name.starts_with(name))
+                .expect(name);
+            &bases[i].1
+        };
+        assert_eq!(at("helix-gnss")["estimator"]["fix"].as_str(), Some("gnss"));
+        assert_eq!(
+            at("eight-noise")["sensing"]["position_noise_m"].as_float(),
+            Some(0.02)
+        );
+        assert!(!at("helix-truth").contains_key("estimator"));
+    }
 }

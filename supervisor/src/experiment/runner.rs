@@ -94,17 +94,20 @@ pub(super) fn case_text(
             "wind.phase_rad",
             toml::Value::Array(ph.iter().map(|p| toml::Value::Float(*p)).collect()),
         )?;
-        // turbulence too: run k flies the Dryden gusts of seed `monte_carlo.seed + k`
-        if let Some(mc) = &exp.monte_carlo
-            && base.get("air").and_then(|a| a.get("turbulence")).is_some()
-        {
+        // and the seeded noise: run k flies the Dryden gusts, the sensing noise and the
+        // sensors of seed `monte_carlo.seed + k`
+        if let Some(mc) = &exp.monte_carlo {
             // (TOML integers are i64: the seed is kept within them)
             let seed = mc.seed.wrapping_add(case.run as u64) & (i64::MAX as u64);
-            set(
-                &mut doc,
-                "air.turbulence.seed",
-                toml::Value::Integer(seed as i64),
-            )?;
+            let seed = toml::Value::Integer(seed as i64);
+            if base.get("air").and_then(|a| a.get("turbulence")).is_some() {
+                set(&mut doc, "air.turbulence.seed", seed.clone())?;
+            }
+            for table in super::config::SEEDED {
+                if base.contains_key(table) {
+                    set(&mut doc, &format!("{table}.seed"), seed.clone())?;
+                }
+            }
         }
     }
     let mut text = format!(

@@ -255,7 +255,15 @@ pub fn run(opts: &RunOptions) -> Result<(PathBuf, bool)> {
     let prefix = opts.iox_prefix.clone().unwrap_or_else(unique_prefix);
     let node = node(&prefix, "supervisor")?;
     let _services = create_services(&node, mode)?;
-    let mut rec = Recording::open(&node, &run_dir, scenario.reference.clone(), flight)?;
+    let sensed = scenario.sensing.is_some()
+        || rig::config::EstimatorSection::runs(scenario.estimator.as_ref());
+    let mut rec = Recording::open(
+        &node,
+        &run_dir,
+        scenario.reference.clone(),
+        flight,
+        (rig::stage::states_topic(&scenario), sensed),
+    )?;
     let control = Outbox::<RunControl>::open(&node, names::CONTROL, None, false)?;
     // A host that refuses the run now fails it like a process that cannot be started: the
     // run directory says why.

@@ -36,17 +36,20 @@ pub(super) struct Recording {
 
 impl Recording {
     /// Opens the inboxes on `node` and creates `run_dir/trajectory.csv`; the rows also go to
-    /// `flight`.
+    /// `flight`. The states come from `states` ([`rig::stage::states_topic`]: where the
+    /// estimator runs, its estimate, which carries the truth beside it); with `sensed` the
+    /// rows add what the loops were given.
     pub fn open(
         node: &Node<ipc::Service>,
         run_dir: &Path,
         reference: ReferenceConfig,
         flight: FlightRecord,
+        (states, sensed): (&'static str, bool),
     ) -> Result<Self> {
-        let mut recorder = Recorder::create(&run_dir.join("trajectory.csv"), reference)?;
+        let mut recorder = Recorder::create(&run_dir.join("trajectory.csv"), reference, sensed)?;
         recorder.flight = Some(flight);
         Ok(Self {
-            states: Inbox::open(node, names::STATE, None, RECORDER_BUFFER)?,
+            states: Inbox::open(node, states, None, RECORDER_BUFFER)?,
             setpoints: Inbox::open(node, names::SETPOINT, None, RECORDER_BUFFER)?,
             statuses: Inbox::open(node, names::STATUS, None, 256)?,
             timing: Inbox::open(node, names::TIMING, None, TIMING_BUFFER)?,
