@@ -2,6 +2,7 @@
 //! over iceoryx2, runs scenarios, and writes run directories.
 
 mod bench;
+mod estimator_bench;
 mod experiment;
 mod feasibility;
 mod flight_record;
@@ -146,6 +147,15 @@ enum BenchCmd {
         #[arg(long, default_value = "runs/bench-realtime.json")]
         json: PathBuf,
     },
+    /// What the estimator stage costs per IMU sample (in-process), mocap and gnss.
+    Estimator {
+        /// Simulated seconds of flight per profile.
+        #[arg(long, default_value_t = 60.0)]
+        seconds: f64,
+        /// Where the table is also written as JSON.
+        #[arg(long, default_value = "runs/bench-estimator.json")]
+        json: PathBuf,
+    },
     /// What MAVLink 2 signing costs per frame: encode and parse, unsigned against signed.
     Signing {
         /// Timed batches (of 64 frames) per row.
@@ -246,6 +256,13 @@ fn main() -> ExitCode {
             })?;
             write_bench_json(&json, &table)?;
             Ok(identical)
+        })(),
+        Cmd::Bench {
+            what: BenchCmd::Estimator { seconds, json },
+        } => (|| {
+            let table = estimator_bench::estimator(seconds)?;
+            write_bench_json(&json, &table)?;
+            Ok(true)
         })(),
         Cmd::Bench {
             what: BenchCmd::Signing { batches, json },

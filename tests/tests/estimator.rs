@@ -136,3 +136,29 @@ fn the_estimator_refuses_to_fly_beside_sensing() {
     assert!(!r.output.status.success());
     assert!(r.stderr().contains("estimator.kind"), "{}", r.stderr());
 }
+
+#[test]
+fn the_estimator_bench_flies_both_profiles_and_writes_its_table() {
+    let dir = scratch("estimator-bench");
+    let json = dir.join("bench-estimator.json");
+    let r = e2e::rig(
+        &[
+            "bench",
+            "estimator",
+            "--seconds",
+            "2",
+            "--json",
+            json.to_str().unwrap(),
+        ],
+        WATCHDOG,
+    );
+    assert!(r.output.status.success(), "{}", r.stderr());
+    let v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    for fix in ["mocap", "gnss"] {
+        assert_eq!(num(&v, &format!("/{fix}/samples")), 2001.0, "{v}");
+        assert!(num(&v, &format!("/{fix}/with_fix/samples")) > 0.0, "{v}");
+    }
+    // the bench's flight is estimated, not just timed: mocap to better than its 0.5 mm fix
+    assert!(num(&v, "/mocap/position_rmse_m") < 5e-4, "{v}");
+}
