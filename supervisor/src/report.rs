@@ -22,6 +22,59 @@ const KINDS: [ProcessKind; 5] = [
 ];
 const PROCESSES: [&str; 5] = ["plant", "estimator", "inner-loop", "outer-loop", "bridge"];
 
+/// The report of a run directory without `summary.json`: a run whose supervisor died (the
+/// processes say so in their logs, `rig::process::EXIT_SUPERVISOR_LOST`) or that is still on.
+/// What each process said when it stopped, and how far the recording got.
+fn report_without_summary(dir: &Path) -> String {
+    let mut o = String::new();
+    let _ = writeln!(o, "run        {}", dir.display());
+    let mut lost = Vec::new();
+    for p in PROCESSES {
+        let Ok(log) = std::fs::read_to_string(dir.join("logs").join(format!("{p}.log"))) else {
+            continue;
+        };
+        if let Some(line) = log.lines().find(|l| l.contains("the supervisor was lost")) {
+            lost.push(line.to_owned());
+        }
+    }
+    if lost.is_empty() {
+        let _ = writeln!(
+            o,
+            "result     NO SUMMARY: the run has not finished, or its supervisor died before its \
+             processes started (no process log says why)"
+        );
+    } else {
+        let _ = writeln!(
+            o,
+            "result     NO SUMMARY: the supervisor was lost; its processes stopped on their own:"
+        );
+        for line in lost {
+            let _ = writeln!(o, "  {line}");
+        }
+    }
+    // how far the recording got: the last row's time
+    if let Ok(text) = std::fs::read_to_string(dir.join("trajectory.csv")) {
+        let rows = text.lines().count().saturating_sub(1);
+        let last_t = text
+            .lines()
+            .skip(1)
+            .filter_map(|l| l.split(',').next()?.parse::<f64>().ok())
+            .last();
+        match last_t {
+            Some(t) => {
+                let _ = writeln!(
+                    o,
+                    "recorded   trajectory.csv: {rows} rows, up to t = {t:.3} s"
+                );
+            }
+            None => {
+                let _ = writeln!(o, "recorded   trajectory.csv: no rows");
+            }
+        }
+    }
+    o
+}
+
 /// One deadline miss read back from `misses.csv` (header `rig::process::MISSES_CSV_HEADER`;
 /// the columns not named here are skipped).
 #[derive(Debug, Clone, PartialEq, Deserialize)]
@@ -135,6 +188,9 @@ fn some(p: Option<&Pct>) -> Option<&Pct> {
 
 /// Builds the report text of the run in `dir`.
 pub fn report(dir: &Path) -> Result<String> {
+    if !dir.join("summary.json").is_file() && dir.join("logs").is_dir() {
+        return Ok(report_without_summary(dir));
+    }
     let s = Summary::read(dir)?;
     let realtime = s.mode == Mode::Realtime;
     let mut o = String::new();

@@ -54,6 +54,14 @@ fn kill_the_supervisor_of(mode: &str, dir: &Path) {
             "{mode}: {p} wrote no histograms"
         );
     }
+    // `rig report` on the run says what happened
+    let r = e2e::rig(&["report", run.to_str().unwrap()], Duration::from_secs(60));
+    assert!(r.output.status.success(), "{}", r.stderr());
+    let text = String::from_utf8_lossy(&r.output.stdout);
+    assert!(
+        text.contains("the supervisor was lost") && text.contains("rows, up to t ="),
+        "{mode}: {text}"
+    );
 }
 
 #[test]
