@@ -106,9 +106,11 @@ pub fn place<O, I>(name: &str, role: ProcessKind, s: &Scenario<O, I>, mode: Mode
     let rt = &s.realtime;
     crate::exec::pin_to_core(match (mode, role) {
         (Mode::Lockstep, _) => s.lockstep.core,
-        // the estimator runs at the plant's rate, between it and the loops
-        (Mode::Realtime, ProcessKind::Plant | ProcessKind::Estimator) => rt.plant_core,
-        (Mode::Realtime, ProcessKind::Inner | ProcessKind::Bridge) => rt.inner_core,
+        (Mode::Realtime, ProcessKind::Plant) => rt.plant_core,
+        // the estimator runs just before the inner loop, on its core, at a higher priority
+        (Mode::Realtime, ProcessKind::Inner | ProcessKind::Bridge | ProcessKind::Estimator) => {
+            rt.inner_core
+        }
         (Mode::Realtime, ProcessKind::Outer) => rt.outer_core,
     })?;
     if mode == Mode::Realtime {
