@@ -414,7 +414,7 @@ pub fn run(opts: &RunOptions) -> Result<(PathBuf, bool)> {
         }
         flight.close()?;
     }
-    let summary = summarize::summarize(
+    let mut summary = summarize::summarize(
         Ending {
             scenario: &scenario,
             mode,
@@ -432,7 +432,6 @@ pub fn run(opts: &RunOptions) -> Result<(PathBuf, bool)> {
         &rec,
         &st.procs,
     );
-    let mut summary = summary;
     if st.procs.iter().any(|p| p.kind == ProcessKind::Estimator) {
         let path = run_dir.join("estimation.json");
         match std::fs::read_to_string(&path)
