@@ -263,8 +263,8 @@ pub struct LoopPorts<T: Payload> {
     pub relay: Option<Relay>,
 }
 
-/// The wakes of a stage that stands in for the plant's states (the estimator): each loop on
-/// the steps it is due, as the plant would wake it, and both at the end of the run.
+/// The wakes of whoever publishes the states the loops read (the plant, or the estimator in
+/// its place): each loop on the steps it is due, and both at the end of the run.
 #[derive(Debug)]
 pub struct Relay {
     inner: Wake,
@@ -378,12 +378,21 @@ fn states_inbox(
     Inbox::open(&proc.node, topic, wake, LOOP_BUFFER)
 }
 
+/// Whom the plant wakes after publishing a state.
+#[derive(Debug)]
+enum SourceWake {
+    /// The loops, each on the steps it is due.
+    Loops(Box<Relay>),
+    /// The estimator, on every step (it wakes the loops with its estimate).
+    Estimator(Box<Wake>),
+}
+
 /// The plant's ports.
 struct SourcePorts {
     states: Outbox<VehicleState>,
-    wake_inner: Wake,
-    wake_outer: Wake,
-    wake_estimator: Option<Wake>,
+    /// The loops, each woken on the steps it is due (no estimator), or the estimator, woken on
+    /// every step (it wakes the loops with its estimate).
+    wake: SourceWake,
     commands: Inbox<MotorCommand>,
 }
 
@@ -995,12 +1004,15 @@ impl<'p> Executor<'p> {
         let lockstep = self.cycles.schedule.lockstep();
         let ports = SourcePorts {
             states: Outbox::open(node, names::STATE, None, lockstep)?,
-            wake_inner: open_notifier(node, names::WAKE_INNER_STATE)?,
-            wake_outer: open_notifier(node, names::WAKE_OUTER_STATE)?,
-            wake_estimator: if self.cycles.schedule.estimator {
-                Some(open_notifier(node, names::WAKE_ESTIMATOR)?)
+            wake: if self.cycles.schedule.estimator {
+                SourceWake::Estimator(Box::new(open_notifier(node, names::WAKE_ESTIMATOR)?))
             } else {
-                None
+                SourceWake::Loops(Box::new(Relay {
+                    inner: open_notifier(node, names::WAKE_INNER_STATE)?,
+                    outer: open_notifier(node, names::WAKE_OUTER_STATE)?,
+                    inner_ratio: self.cycles.schedule.ratio,
+                    outer_ratio: self.cycles.schedule.setpoint_ratio,
+                }))
             },
             commands: Inbox::open(
                 node,
@@ -1041,16 +1053,10 @@ impl<'p> Executor<'p> {
             // The plant wakes each loop only on the steps where it is due.
             let end = k == steps;
             let inner_due = self.cycles.schedule.due(k);
-            if let Some(estimator) = &ports.wake_estimator {
+            match &ports.wake {
+                SourceWake::Loops(loops) => loops.wake(k, end)?,
                 // the estimator wakes the loops with its estimate of this state
-                estimator.notify()?;
-            } else {
-                if inner_due || end {
-                    ports.wake_inner.notify()?;
-                }
-                if self.cycles.schedule.setpoint_due(k) || end {
-                    ports.wake_outer.notify()?;
-                }
+                SourceWake::Estimator(estimator) => estimator.notify()?,
             }
             if end {
                 return Ok(sim_ns);
