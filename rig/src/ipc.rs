@@ -64,9 +64,13 @@ pub const RECORDER_BUFFER: usize = 8192;
 /// [`crate::msg::TIMING_BATCH`] cycles (a batch is 6 KiB: this queue is 3 MiB per publisher).
 pub const TIMING_BUFFER: usize = 512;
 
-/// A fresh, valid iceoryx2 prefix for one run: `qr<pid>_<ns>_`.
+/// A fresh, valid iceoryx2 prefix for one run: `qr<pid>_<ns>_<n>_`, `n` counting the
+/// prefixes this process made (runs started at once from several threads, as an experiment's
+/// jobs are, never share one).
 pub fn unique_prefix() -> String {
-    format!("qr{}_{}_", std::process::id(), now_ns())
+    static MADE: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+    let n = MADE.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+    format!("qr{}_{}_{n}_", std::process::id(), now_ns())
 }
 
 /// Creates a node whose services live under `prefix`.

@@ -178,7 +178,7 @@ mod tests {
         let path = Path::new(env!("CARGO_MANIFEST_DIR"))
             .join("../configs")
             .join(name);
-        crate::run::load_scenario(Some(&path)).unwrap().0
+        crate::run::load_scenario(Some(&path), &[]).unwrap().0
     }
 
     #[test]

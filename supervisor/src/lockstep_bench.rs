@@ -307,7 +307,7 @@ pub fn lockstep(opts: &Options) -> Result<(Value, bool)> {
     if let Some(s) = opts.seconds.filter(|s| !(s.is_finite() && *s > 0.0)) {
         bail!("--seconds = {s}: allowed is a positive number of seconds");
     }
-    let (_, text, origin) = crate::run::load_scenario(opts.scenario.as_deref())?;
+    let (_, text, origin) = crate::run::load_scenario(opts.scenario.as_deref(), &[])?;
     let doc: toml::Table = text
         .parse()
         .with_context(|| format!("{}: re-reading the scenario", origin.display()))?;
@@ -330,7 +330,7 @@ pub fn lockstep(opts: &Options) -> Result<(Value, bool)> {
         std::fs::write(&file, pair_text(&doc, outer, inner, opts.seconds)?)
             .with_context(|| format!("writing {}", file.display()))?;
         // The text the rig's processes read (`run::run` resolves the file the same way).
-        let (_, pair_scenario, _) = crate::run::load_scenario(Some(&file))?;
+        let (_, pair_scenario, _) = crate::run::load_scenario(Some(&file), &[])?;
         let mut rounds = Vec::new();
         let (mut ratios, mut walls_rig, mut walls_in) = (Vec::new(), Vec::new(), Vec::new());
         let mut identical = true;

@@ -11,6 +11,7 @@ mod fuzz;
 mod hosts;
 mod latency;
 mod lockstep_bench;
+mod overrides;
 mod params;
 mod plots;
 mod realtime_bench;
@@ -61,16 +62,15 @@ enum Cmd {
         /// 127.0.0.1:8765; overrides the scenario's `[live] address`).
         #[arg(long, value_name = "HOST:PORT", num_args = 0..=1, default_missing_value = rig::config::LiveConfig::DEFAULT_ADDRESS)]
         live: Option<String>,
+        /// Override a key of the scenario, e.g. `--set wind.enabled=true --set
+        /// outer.controller=psmc` (repeatable; dotted keys; the value typed as TOML, a bare
+        /// word as a string). Recorded in the run's config.toml.
+        #[arg(long = "set", value_name = "KEY=VALUE", value_parser = overrides::Set::parse)]
+        set: Vec<overrides::Set>,
     },
     /// Run a matrix of controller pairs × scenarios × Monte Carlo runs in lockstep and write
     /// results.csv, report.md (ours beside the paper's tables) and plots.
-    Experiment {
-        /// Experiment TOML (see configs/experiments/).
-        file: PathBuf,
-        /// Report directory to write (default: `runs/<name>-<unix time>`).
-        #[arg(long)]
-        out: Option<PathBuf>,
-    },
+    Experiment(ExperimentArgs),
     /// Benchmarks.
     Bench {
         #[command(subcommand)]
@@ -89,6 +89,48 @@ enum Cmd {
     Check {
         /// Scenario TOML.
         scenario: PathBuf,
+        /// Override a key of the scenario, as `rig run --set`.
+        #[arg(long = "set", value_name = "KEY=VALUE", value_parser = overrides::Set::parse)]
+        set: Vec<overrides::Set>,
+        /// Print the scenario as the processes would read it (parameter set and overrides
+        /// laid on).
+        #[arg(long)]
+        print: bool,
+    },
+}
+
+#[derive(Debug, clap::Args)]
+#[command(args_conflicts_with_subcommands = true, subcommand_negates_reqs = true)]
+struct ExperimentArgs {
+    #[command(subcommand)]
+    merge: Option<ExperimentCmd>,
+    /// Experiment TOML (see configs/experiments/).
+    #[arg(required = true)]
+    file: Option<PathBuf>,
+    /// Report directory to write (default: `runs/<name>-<unix time>`).
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// Cases run at once, each on its own core (default: the cores this process may use).
+    /// The results do not depend on it.
+    #[arg(long, value_parser = clap::value_parser!(u32).range(1..=256))]
+    jobs: Option<u32>,
+    /// Run only shard K of N (cases K, K+N, K+2N, … in the matrix's order), for a cluster's
+    /// job array; `rig experiment merge` joins the shards' directories.
+    #[arg(long, value_name = "K/N", value_parser = experiment::Shard::parse)]
+    shard: Option<experiment::Shard>,
+}
+
+#[derive(Debug, Subcommand)]
+enum ExperimentCmd {
+    /// Join the directories of every shard of one experiment (`--shard K/N`) into one report
+    /// directory, as if it had run on one machine.
+    Merge {
+        /// The shards' report directories, in any order.
+        #[arg(required = true)]
+        dirs: Vec<PathBuf>,
+        /// Report directory to write (default: `runs/<name>-<unix time>`).
+        #[arg(long)]
+        out: Option<PathBuf>,
     },
 }
 
@@ -200,6 +242,7 @@ fn main() -> ExitCode {
             iox_prefix,
             quiet,
             live,
+            set,
         } => run::run(&run::RunOptions {
             scenario,
             mode,
@@ -208,11 +251,28 @@ fn main() -> ExitCode {
             quiet,
             live,
             epoch: None,
+            set,
         })
         .map(|(_, ok)| ok),
-        Cmd::Experiment { file, out } => {
-            experiment::experiment(&experiment::ExperimentOptions { file, out })
-        }
+        Cmd::Experiment(ExperimentArgs {
+            merge: Some(ExperimentCmd::Merge { dirs, out }),
+            ..
+        }) => experiment::merge(&dirs, out.as_deref()),
+        Cmd::Experiment(ExperimentArgs {
+            file,
+            out,
+            jobs,
+            shard,
+            merge: None,
+        }) => (|| {
+            let file = file.context("an experiment file is required")?;
+            experiment::experiment(&experiment::ExperimentOptions {
+                file,
+                out,
+                jobs: jobs.map(|j| j as usize),
+                shard,
+            })
+        })(),
         Cmd::Bench {
             what:
                 BenchCmd::Latency {
@@ -283,7 +343,7 @@ fn main() -> ExitCode {
         Cmd::Bench {
             what: BenchCmd::Controllers { scenario, json },
         } => (|| {
-            let (s, _, _) = run::load_scenario(scenario.as_deref())?;
+            let (s, _, _) = run::load_scenario(scenario.as_deref(), &[])?;
             let table = bench::controllers(&s)?;
             write_bench_json(&json, &table)?;
             Ok(true)
@@ -293,7 +353,15 @@ fn main() -> ExitCode {
             true
         }),
         Cmd::Node(opts) => hosts::node::serve(&opts).map(|()| true),
-        Cmd::Check { scenario } => run::load_scenario(Some(&scenario)).map(|(s, _, _)| {
+        Cmd::Check {
+            scenario,
+            set,
+            print,
+        } => run::load_scenario(Some(&scenario), &set).map(|(s, text, _)| {
+            if print {
+                print!("{text}");
+                return true;
+            }
             let (lines, warnings) = feasibility::demand(&s).report();
             for l in &lines {
                 println!("{}: {l}", scenario.display());

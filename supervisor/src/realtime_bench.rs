@@ -183,7 +183,7 @@ pub fn realtime(scenario: Option<&Path>, seconds: f64) -> Result<Value> {
     if !(seconds.is_finite() && seconds > 0.0) {
         bail!("--seconds = {seconds}: allowed is a positive number of seconds");
     }
-    let (s, text, origin) = crate::run::load_scenario(scenario)?;
+    let (s, text, origin) = crate::run::load_scenario(scenario, &[])?;
     let mut doc: toml::Table = text
         .parse()
         .with_context(|| format!("{}: re-reading the scenario", origin.display()))?;

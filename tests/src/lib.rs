@@ -88,6 +88,11 @@ impl RigRun {
     pub fn stderr(&self) -> String {
         String::from_utf8_lossy(&self.output.stderr).into_owned()
     }
+
+    /// stdout as text.
+    pub fn stdout(&self) -> String {
+        String::from_utf8_lossy(&self.output.stdout).into_owned()
+    }
 }
 
 /// Runs `rig <args>` and kills it if it is still running after `watchdog` (a hang is a

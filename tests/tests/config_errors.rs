@@ -182,3 +182,46 @@ fn bridge_errors_that_need_the_rest_of_the_scenario_are_refused_by_check() {
         );
     }
 }
+
+#[test]
+fn set_overrides_are_typed_and_checked_like_the_file() {
+    let file = e2e::repo_root().join("configs").join("helix-calm.toml");
+    let file = file.to_str().unwrap();
+    let t = Duration::from_secs(30);
+    // an override lands, typed, in the scenario the processes read
+    let r = rig(
+        &[
+            "check",
+            file,
+            "--print",
+            "--set",
+            "wind.enabled=true",
+            "--set",
+            "outer.controller=psmc",
+            "--set",
+            "run.duration_s=7",
+        ],
+        t,
+    );
+    assert!(r.output.status.success(), "{}", r.stderr());
+    let printed: toml::Table = r.stdout().parse().unwrap();
+    assert_eq!(printed["wind"]["enabled"].as_bool(), Some(true));
+    assert_eq!(printed["outer"]["controller"].as_str(), Some("psmc"));
+    assert_eq!(printed["run"]["duration_s"].as_integer(), Some(7));
+    // an unknown key is named, with the override that brought it
+    let r = rig(&["check", file, "--set", "vehicle.mass_lb=2"], t);
+    assert!(!r.output.status.success());
+    assert!(
+        r.stderr().contains("mass_lb") && r.stderr().contains("--set vehicle.mass_lb = 2"),
+        "{}",
+        r.stderr()
+    );
+    // a value out of range is refused as in the file, with its range
+    let r = rig(&["check", file, "--set", "run.duration_s=-1"], t);
+    assert!(!r.output.status.success());
+    assert!(r.stderr().contains("duration_s"), "{}", r.stderr());
+    // a malformed override is refused before anything is read
+    let r = rig(&["check", file, "--set", "wind.enabled"], t);
+    assert!(!r.output.status.success());
+    assert!(r.stderr().contains("expected key=value"), "{}", r.stderr());
+}

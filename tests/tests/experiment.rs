@@ -1,10 +1,11 @@
 //! End to end, `rig experiment`: a short matrix (two pairs, one seeded Monte Carlo run, 3 s of
 //! the wind helix) through the real processes writes every report table row, every figure as
 //! PNG and SVG, and a `results.csv` that parses with one row per case; the same seed gives the
-//! same numbers; a bad experiment key is named in the error.
+//! same numbers, whether the cases run one at a time, two at once, or as two shards merged;
+//! a bad experiment key is named in the error.
 #![allow(clippy::unwrap_used, clippy::panic)] // test code: a failed unwrap is a failed test
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::time::Duration;
 
 use e2e::{repo_root, scratch};
@@ -96,17 +97,91 @@ fn parse_csv(text: &str) -> Vec<Vec<String>> {
     rows
 }
 
-fn run_experiment(dir: &Path, name: &str) -> std::path::PathBuf {
-    let file = dir.join(format!("{name}.toml"));
-    std::fs::write(&file, experiment_text("pd")).unwrap();
-    let out = dir.join(name);
-    let r = e2e::run_experiment(&file, &out, WATCHDOG);
+/// Runs `rig experiment <dir>/<file>.toml --out <dir>/<out> <extra…>` and asserts it
+/// succeeded.
+fn run_experiment(dir: &Path, file: &str, out: &str, extra: &[&str]) -> PathBuf {
+    let path = dir.join(format!("{file}.toml"));
+    std::fs::write(&path, experiment_text("pd")).unwrap();
+    let out = dir.join(out);
+    let mut args = vec![
+        "experiment",
+        path.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ];
+    args.extend_from_slice(extra);
+    let r = e2e::rig(&args, WATCHDOG);
     assert!(
         r.output.status.success(),
-        "rig experiment failed:\n{}",
+        "rig {args:?} failed:\n{}",
         r.stderr()
     );
     out
+}
+
+/// `report.md` without what depends on the machine's speed: the wall time and the compute
+/// tables.
+fn report_without_timing(dir: &Path) -> Vec<String> {
+    let report = std::fs::read_to_string(dir.join("report.md")).unwrap();
+    let mut compute = false;
+    report
+        .lines()
+        .filter(|line| {
+            if line.starts_with('#') {
+                compute = *line == "### Compute time";
+            }
+            !compute && !line.contains(" s wall")
+        })
+        .map(str::to_owned)
+        .collect()
+}
+
+/// The reports of `a` and `b` agree but for timing; else the first line that differs.
+fn same_reports(a: &Path, b: &Path) {
+    let (x, y) = (report_without_timing(a), report_without_timing(b));
+    assert!(x.len() > 20, "report of {} too short", a.display());
+    if let Some((l, r)) = x.iter().zip(&y).find(|(l, r)| l != r) {
+        panic!("reports differ:\n{l}\n{r}");
+    }
+    assert_eq!(x.len(), y.len(), "reports differ in length");
+}
+
+/// Every file of every case directory and of `plots/` of `a` is in `b`, byte for byte.
+fn same_cases_and_plots(a: &Path, b: &Path) {
+    let mut n = 0;
+    for sub in ["cases", "plots"] {
+        for entry in std::fs::read_dir(a.join(sub)).unwrap() {
+            let entry = entry.unwrap();
+            let files: Vec<PathBuf> = if entry.file_type().unwrap().is_dir() {
+                ["trajectory.csv", "summary.json"]
+                    .iter()
+                    .map(|f| Path::new(&entry.file_name()).join(f))
+                    .collect()
+            } else {
+                vec![PathBuf::from(entry.file_name())]
+            };
+            for f in files {
+                let (x, y) = (a.join(sub).join(&f), b.join(sub).join(&f));
+                let bytes = std::fs::read(&x).unwrap();
+                if f.ends_with("summary.json") {
+                    // the summary holds wall and compute times: its tracking block must agree
+                    let (sx, sy) = (
+                        e2e::summary(x.parent().unwrap()),
+                        e2e::summary(y.parent().unwrap()),
+                    );
+                    assert_eq!(sx["tracking"], sy["tracking"], "{}", y.display());
+                } else {
+                    assert!(
+                        bytes == std::fs::read(&y).unwrap(),
+                        "{} differs",
+                        y.display()
+                    );
+                }
+                n += 1;
+            }
+        }
+    }
+    assert!(n > 10, "compared only {n} files");
 }
 
 /// The metric columns (everything from `mean_x_m` to `max_err_after_5s_m`) of every row.
@@ -124,9 +199,9 @@ fn metric_columns(rows: &[Vec<String>]) -> Vec<Vec<String>> {
 fn short_experiment_writes_tables_plots_and_a_reproducible_csv() {
     let dir = scratch("experiment");
     // GIVEN a two-pair, one-run, 3 s experiment on the wind helix
-    // WHEN it runs twice with the same seed
-    let first = run_experiment(&dir, "first");
-    let second = run_experiment(&dir, "second");
+    // WHEN it runs twice with the same seed, one case at a time and two at once
+    let first = run_experiment(&dir, "exp", "first", &["--jobs", "1"]);
+    let second = run_experiment(&dir, "exp", "second", &["--jobs", "2"]);
 
     // THEN results.csv parses: a header and one row per case, every row as wide as the header
     let text = std::fs::read_to_string(first.join("results.csv")).unwrap();
@@ -185,9 +260,11 @@ fn short_experiment_writes_tables_plots_and_a_reproducible_csv() {
         rows[2][col("wind_phase_x_rad")]
     );
 
-    // AND the same seed gives the same numbers
+    // AND the same seed gives the same numbers, and two jobs at once the same trajectories
     let again = parse_csv(&std::fs::read_to_string(second.join("results.csv")).unwrap());
     assert_eq!(metric_columns(&rows), metric_columns(&again));
+    same_cases_and_plots(&first, &second);
+    same_reports(&first, &second);
 
     // AND report.md has every table row: ours, beside the paper's, orderings, effects
     let report = std::fs::read_to_string(first.join("report.md")).unwrap();
@@ -226,6 +303,59 @@ fn short_experiment_writes_tables_plots_and_a_reproducible_csv() {
             "{fig}.svg"
         );
     }
+    e2e::clean(&dir);
+}
+
+#[test]
+fn two_shards_merged_are_the_one_machine_run() {
+    let dir = scratch("experiment-shards");
+    // GIVEN the short experiment run on one machine, and as two shards (as two machines of a
+    // job array would, each with its own output directory)
+    let whole = run_experiment(&dir, "exp", "whole", &["--jobs", "1"]);
+    let one = run_experiment(&dir, "exp", "one", &["--shard", "1/2", "--jobs", "1"]);
+    let two = run_experiment(&dir, "exp", "two", &["--shard", "2/2", "--jobs", "1"]);
+    // each shard ran only its cases
+    let rows = |d: &Path| parse_csv(&std::fs::read_to_string(d.join("results.csv")).unwrap());
+    assert_eq!(rows(&one).len(), 3);
+    assert_eq!(rows(&two).len(), 3);
+
+    // WHEN a shard is missing, or one is given twice, the merge says which
+    let merged = dir.join("merged");
+    let (one_s, two_s, merged_s) = (
+        one.to_str().unwrap(),
+        two.to_str().unwrap(),
+        merged.to_str().unwrap(),
+    );
+    let r = e2e::rig(&["experiment", "merge", one_s, "--out", merged_s], WATCHDOG);
+    assert!(!r.output.status.success());
+    assert!(
+        r.stderr().contains("shard 2/2") && r.stderr().contains("missing"),
+        "{}",
+        r.stderr()
+    );
+    let r = e2e::rig(
+        &["experiment", "merge", one_s, one_s, "--out", merged_s],
+        WATCHDOG,
+    );
+    assert!(r.stderr().contains("given twice"), "{}", r.stderr());
+
+    // WHEN both are merged (in either order)
+    let r = e2e::rig(
+        &["experiment", "merge", two_s, one_s, "--out", merged_s],
+        WATCHDOG,
+    );
+    assert!(r.output.status.success(), "merge failed:\n{}", r.stderr());
+
+    // THEN results.csv, report.md, the plots and every case are the one-machine run's
+    let (a, b) = (rows(&whole), rows(&merged));
+    assert_eq!(a.len(), b.len());
+    assert_eq!(metric_columns(&a), metric_columns(&b));
+    let col = |name: &str| a[0].iter().position(|h| h == name).unwrap();
+    for (x, y) in a.iter().zip(&b) {
+        assert_eq!(x[..=col("ok")], y[..=col("ok")]);
+    }
+    same_cases_and_plots(&whole, &merged);
+    same_reports(&whole, &merged);
     e2e::clean(&dir);
 }
 

@@ -529,7 +529,7 @@ pub fn load(file: &Path) -> Result<(ExperimentFile, Vec<(PathBuf, toml::Table)>)
             .parse()
             .with_context(|| format!("parsing {}", path.display()))?;
         for (key, value) in &s.set {
-            super::runner::set(&mut table, key, value.clone())
+            crate::overrides::set(&mut table, key, value.clone())
                 .with_context(|| format!("{}: key `scenarios[{i}].set.{key}`", file.display()))?;
         }
         if exp.monte_carlo.is_some() {
@@ -571,7 +571,7 @@ pub fn load(file: &Path) -> Result<(ExperimentFile, Vec<(PathBuf, toml::Table)>)
                     .display()
                     .to_string()
             };
-            super::runner::set(&mut t, "run.params", toml::Value::String(set))?;
+            crate::overrides::set(&mut t, "run.params", toml::Value::String(set))?;
             scenarios.push(ScenarioEntry {
                 name: format!("{}-{}", s.name, slug(p)),
                 base: s.base.clone(),

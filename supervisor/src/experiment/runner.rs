@@ -4,7 +4,7 @@
 use std::io::IsTerminal;
 use std::path::{Path, PathBuf};
 
-use anyhow::{Context, Result, anyhow, bail};
+use anyhow::{Context, Result, anyhow};
 use rand::{RngExt, SeedableRng};
 use rand_pcg::Pcg64;
 
@@ -13,6 +13,7 @@ use rig::msg::ProcessKind;
 
 use super::config::{ExperimentFile, Metric, MonteCarlo, PROCESSES};
 use super::report::fmt_num;
+use crate::overrides::{Set, set};
 use crate::run::{RunOptions, load_scenario, run};
 use crate::summary::Summary;
 
@@ -45,23 +46,6 @@ pub fn draw_phases(mc: &MonteCarlo) -> Vec<[f64; 3]> {
             ]
         })
         .collect()
-}
-
-pub(super) fn set(doc: &mut toml::Table, dotted: &str, value: toml::Value) -> Result<()> {
-    let parts: Vec<&str> = dotted.split('.').collect();
-    let Some((last, path)) = parts.split_last() else {
-        bail!("empty key");
-    };
-    let mut t = doc;
-    for p in path {
-        t = t
-            .entry((*p).to_owned())
-            .or_insert_with(|| toml::Value::Table(toml::Table::new()))
-            .as_table_mut()
-            .ok_or_else(|| anyhow!("`{p}` in `{dotted}` is not a table"))?;
-    }
-    t.insert((*last).to_owned(), value);
-    Ok(())
 }
 
 /// The scenario text of one case.
@@ -203,13 +187,8 @@ pub(super) fn read_result(case: &Case, ran: Result<bool>) -> CaseResult {
     r
 }
 
-/// Every case of the matrix, its scenario file written and validated before anything runs:
-/// the cases and their scenario files.
-pub(super) fn write_cases(
-    exp: &ExperimentFile,
-    bases: &[(PathBuf, toml::Table)],
-    out: &Path,
-) -> Result<(Vec<Case>, Vec<PathBuf>)> {
+/// Every case of the matrix, in its order: scenario, then Monte Carlo run, then pair.
+pub(super) fn plan(exp: &ExperimentFile, out: &Path) -> Vec<Case> {
     let phases: Vec<Option<[f64; 3]>> = match &exp.monte_carlo {
         Some(mc) => draw_phases(mc).into_iter().map(Some).collect(),
         None => vec![None],
@@ -230,23 +209,59 @@ pub(super) fn write_cases(
             }
         }
     }
+    cases
+}
+
+/// Writes the scenario file of every case into its run directory and validates it before
+/// anything runs: the files, in the cases' order.
+pub(super) fn write_cases(
+    exp: &ExperimentFile,
+    bases: &[(PathBuf, toml::Table)],
+    cases: &[Case],
+) -> Result<Vec<PathBuf>> {
     let mut files = Vec::new();
-    for c in &cases {
+    for c in cases {
         let (base_path, base) = &bases[c.scenario];
         let text = case_text(base, exp, c, base_path)?;
         std::fs::create_dir_all(&c.dir).with_context(|| format!("creating {}", c.dir.display()))?;
         let file = c.dir.join("scenario.toml");
         std::fs::write(&file, text).with_context(|| format!("writing {}", file.display()))?;
-        load_scenario(Some(&file)).with_context(|| format!("case {}", c.name))?;
+        load_scenario(Some(&file), &[]).with_context(|| format!("case {}", c.name))?;
         files.push(file);
     }
-
-    Ok((cases, files))
+    Ok(files)
 }
 
-/// Runs the cases in order (stopping after one interrupted by SIGINT): their results, and
-/// whether the experiment was interrupted.
-pub(super) fn run_cases(cases: &[Case], files: &[PathBuf]) -> Result<(Vec<CaseResult>, bool)> {
+/// The cores a job may use: slot `j` of `jobs` gets the `j`-th share of the cores this
+/// process may run on (one each on a two-core machine with two jobs), or, with more jobs
+/// than cores, core `j mod cores`. `None`: one job, which keeps the scenario's own cores.
+fn job_core(slot: usize, jobs: usize) -> Option<usize> {
+    if jobs <= 1 {
+        return None;
+    }
+    let cores = core_affinity::get_core_ids()?;
+    let n = cores.len().max(1);
+    let per = (n / jobs).max(1);
+    cores.get((slot * per) % n).map(|c| c.id)
+}
+
+/// How many cases run at once by default: the cores this process may use.
+pub(super) fn default_jobs() -> usize {
+    std::thread::available_parallelism().map_or(1, std::num::NonZeroUsize::get)
+}
+
+/// Runs the cases, `jobs` at once (each job's processes and recorder on its own core, set as
+/// the case's `lockstep.core` and `lockstep.supervisor_core`: lockstep trajectories do not
+/// depend on where they run), stopping after a case interrupted by SIGINT: the results in the
+/// cases' order (those that ran), and whether the experiment was interrupted.
+pub(super) fn run_cases(
+    cases: &[Case],
+    files: &[PathBuf],
+    jobs: usize,
+) -> Result<(Vec<CaseResult>, bool)> {
+    use std::sync::Mutex;
+    use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+
     let tty = std::io::stderr().is_terminal();
     let bar = if tty {
         indicatif::ProgressBar::new(cases.len() as u64)
@@ -259,41 +274,90 @@ pub(super) fn run_cases(cases: &[Case], files: &[PathBuf]) -> Result<(Vec<CaseRe
         )
         .map_err(|e| anyhow!("progress bar template: {e}"))?,
     );
-    let mut results = Vec::new();
-    let mut interrupted = false;
-    for (i, (c, file)) in cases.iter().zip(files).enumerate() {
-        bar.set_message(c.name.clone());
-        let ran = run(&RunOptions::quiet(
-            file.clone(),
-            Mode::Lockstep,
-            c.dir.clone(),
-        ))
-        .map(|(_, ok)| ok);
-        let r = read_result(c, ran);
-        let line = format!(
-            "[{}/{}] {} {} ({:.2} s wall, RMSE {} m)",
-            i + 1,
-            cases.len(),
-            c.name,
-            if r.ok { "ok" } else { "FAILED" },
-            r.wall_s,
-            fmt_num(r.get(Metric::Rmse))
-        );
-        if tty {
-            bar.println(line);
-        } else {
-            eprintln!("{line}");
+    let jobs = jobs.clamp(1, cases.len().max(1));
+    let (next, done, interrupted) = (
+        AtomicUsize::new(0),
+        AtomicUsize::new(0),
+        AtomicBool::new(false),
+    );
+    let results: Mutex<Vec<Option<CaseResult>>> = Mutex::new(vec![None; cases.len()]);
+    let job = |slot: usize| {
+        let pin = job_core(slot, jobs).map(|core| {
+            let v = toml::Value::Integer(core as i64);
+            vec![
+                Set {
+                    key: "lockstep.core".into(),
+                    value: v.clone(),
+                },
+                Set {
+                    key: "lockstep.supervisor_core".into(),
+                    value: v,
+                },
+            ]
+        });
+        while !interrupted.load(Ordering::Relaxed) {
+            let i = next.fetch_add(1, Ordering::Relaxed);
+            let (Some(c), Some(file)) = (cases.get(i), files.get(i)) else {
+                break;
+            };
+            if tty && jobs == 1 {
+                bar.set_message(c.name.clone());
+            }
+            let ran = run(&RunOptions {
+                set: pin.clone().unwrap_or_default(),
+                ..RunOptions::quiet(file.clone(), Mode::Lockstep, c.dir.clone())
+            })
+            .map(|(_, ok)| ok);
+            let r = read_result(c, ran);
+            let line = format!(
+                "[{}/{}] {} {} ({:.2} s wall, RMSE {} m)",
+                done.fetch_add(1, Ordering::Relaxed) + 1,
+                cases.len(),
+                c.name,
+                if r.ok { "ok" } else { "FAILED" },
+                r.wall_s,
+                fmt_num(r.get(Metric::Rmse))
+            );
+            if tty {
+                bar.println(line);
+            } else {
+                eprintln!("{line}");
+            }
+            bar.inc(1);
+            if r.failure
+                .as_deref()
+                .is_some_and(|f| f.contains("interrupted (SIGINT)"))
+            {
+                interrupted.store(true, Ordering::Relaxed);
+            }
+            results
+                .lock()
+                .unwrap_or_else(std::sync::PoisonError::into_inner)[i] = Some(r);
         }
-        bar.inc(1);
-        interrupted = r
-            .failure
-            .as_deref()
-            .is_some_and(|f| f.contains("interrupted (SIGINT)"));
-        results.push(r);
-        if interrupted {
-            break;
-        }
-    }
+    };
+    std::thread::scope(|s| {
+        let job = &job;
+        let handles: Vec<_> = (0..jobs)
+            .map(|slot| {
+                std::thread::Builder::new()
+                    .name(format!("experiment-job-{slot}"))
+                    .spawn_scoped(s, move || job(slot))
+            })
+            .collect();
+        handles
+            .into_iter()
+            .map(|h| match h {
+                Ok(h) => h.join().map_err(|_| anyhow!("an experiment job panicked")),
+                Err(e) => Err(anyhow!("starting an experiment job: {e}")),
+            })
+            .collect::<Result<Vec<()>>>()
+    })?;
     bar.finish_and_clear();
-    Ok((results, interrupted))
+    let results = results
+        .into_inner()
+        .unwrap_or_else(std::sync::PoisonError::into_inner)
+        .into_iter()
+        .flatten()
+        .collect();
+    Ok((results, interrupted.into_inner()))
 }

@@ -30,6 +30,7 @@ use rig::msg::{ProcessKind, RunControl};
 
 use crate::flight_record::{FlightRecord, Setup};
 use crate::hosts::remote::Remote;
+use crate::overrides::Set;
 use record::Recording;
 use spawn::{KeepAwake, Spawner};
 use summarize::Ending;
@@ -62,6 +63,8 @@ pub struct RunOptions {
     /// Set to the realtime grid's epoch (ns, CLOCK_MONOTONIC) when START is sent: how
     /// `rig bench realtime` puts its baseline timers on the processes' grids.
     pub epoch: Option<Arc<AtomicU64>>,
+    /// Keys of the scenario overridden (`--set`), in order.
+    pub set: Vec<Set>,
 }
 
 impl RunOptions {
@@ -76,12 +79,14 @@ impl RunOptions {
             quiet: true,
             live: None,
             epoch: None,
+            set: Vec::new(),
         }
     }
 }
 
-/// Loads and fully validates a scenario: shared sections and both controller sections.
-pub fn load_scenario(path: Option<&Path>) -> Result<(FullScenario, String, PathBuf)> {
+/// Loads and fully validates a scenario, `sets` laid on its keys first: shared sections and
+/// both controller sections.
+pub fn load_scenario(path: Option<&Path>, sets: &[Set]) -> Result<(FullScenario, String, PathBuf)> {
     let (text, origin) = match path {
         Some(p) => (
             std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?,
@@ -92,8 +97,19 @@ pub fn load_scenario(path: Option<&Path>) -> Result<(FullScenario, String, PathB
             PathBuf::from("<embedded configs/helix-calm.toml>"),
         ),
     };
+    let text =
+        crate::overrides::apply(&text, sets).with_context(|| format!("{}", origin.display()))?;
     let text = crate::params::resolve(&text, &origin)?;
-    let s = scenario_from_text(&text, &origin)?;
+    let s = scenario_from_text(&text, &origin).map_err(|e| match sets {
+        [] => e,
+        _ => e.context(format!(
+            "with {}",
+            sets.iter()
+                .map(|s| format!("--set {s}"))
+                .collect::<Vec<_>>()
+                .join(" ")
+        )),
+    })?;
     Ok((s, text, origin))
 }
 
@@ -150,7 +166,7 @@ pub fn scenario_from_text(text: &str, origin: &Path) -> Result<FullScenario> {
 
 /// Runs a scenario; returns the run directory and whether it succeeded.
 pub fn run(opts: &RunOptions) -> Result<(PathBuf, bool)> {
-    let (scenario, text, origin) = load_scenario(opts.scenario.as_deref())?;
+    let (scenario, text, origin) = load_scenario(opts.scenario.as_deref(), &opts.set)?;
     let mode = opts.mode.unwrap_or(scenario.run.mode);
     let bridge_mode = match &scenario.bridge {
         Some(b) => {
@@ -225,6 +241,9 @@ pub fn run(opts: &RunOptions) -> Result<(PathBuf, bool)> {
         origin.display(),
         mode.name()
     );
+    for s in &opts.set {
+        resolved.push_str(&format!("# --set {s}\n"));
+    }
     resolved.push_str(&text);
     std::fs::write(&config_path, &resolved)
         .with_context(|| format!("writing {}", config_path.display()))?;
