@@ -10,7 +10,7 @@
 //!
 //! proptest rather than cargo-fuzz, so that it runs on the stable toolchain in the normal test
 //! suite (`QUADRIG_FUZZ_CASES`, default 2000); `QUADRIG_FUZZ_CASES=1000000` runs a campaign
-//! (README, "Fuzzing").
+//! (`docs/fuzzing.md`).
 #![allow(clippy::unwrap_used)] // test code
 
 use bridge::config::ActuatorLaw;

@@ -8,7 +8,7 @@ use serde::{Deserialize, Serialize};
 
 pub use crate::mixer::RotorGeometry;
 
-/// `[vehicle]`: paper Table 1 plus the parameters the paper leaves open (see README).
+/// `[vehicle]`: paper Table 1 plus the parameters the paper leaves open (see `docs/scenarios.md`).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Vehicle {

@@ -5,7 +5,7 @@
 //!
 //! proptest rather than cargo-fuzz: it runs on the stable toolchain in the normal test suite
 //! (`QUADRIG_FUZZ_CASES`, default 2000), and the same target runs a campaign of a million
-//! inputs with `QUADRIG_FUZZ_CASES=1000000` (README, "Fuzzing").
+//! inputs with `QUADRIG_FUZZ_CASES=1000000` (`docs/fuzzing.md`).
 
 use std::path::Path;
 

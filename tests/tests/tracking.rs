@@ -2,7 +2,7 @@
 //! helix in the Table 3 wind at every Monte Carlo phase of the paper's Table 5 experiment (the
 //! same seeded draws), and tuned PSMC–LQR flies a second trajectory, the figure-eight in the
 //! same wind, with the same parameters. (Tuned PSMC–LQR is not asserted at every phase: at one
-//! of the ten it loses the helix, 12.4 m after 5 s, measured; see the README, "Tracking".)
+//! of the ten it loses the helix, 12.4 m after 5 s, measured: `docs/measurements.md`, "Tracking".)
 #![allow(clippy::unwrap_used, clippy::panic)] // test code: a failed unwrap is a failed test
 
 use std::time::Duration;

@@ -171,7 +171,7 @@ pub fn zenoh_config(listen: &[&str], connect: &[&str], lease_ms: u64) -> Result<
 /// and a thread inherits its creator's policy, so the session is opened from a short-lived
 /// thread set up for it. Every sample across hosts passes through these threads: at ordinary
 /// priority, beside the rig's realtime processes, they doubled state-to-actuation across the
-/// link (README, "Measured on this machine").
+/// link (`docs/measurements.md`, "Across hosts").
 pub fn open_session(
     config: zenoh::Config,
     fifo_priority: Option<i32>,
