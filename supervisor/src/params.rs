@@ -69,6 +69,15 @@ fn anchor_files(text: &str, origin: &Path) -> Result<String> {
     let Ok(mut doc) = text.parse::<toml::Table>() else {
         return Ok(text.to_owned());
     };
+    if !anchor_table(&mut doc, origin)? {
+        return Ok(text.to_owned());
+    }
+    toml::to_string(&doc).context("writing the resolved scenario")
+}
+
+/// [`anchor_files`] on a parsed scenario: whether a path was changed. An experiment anchors
+/// its base scenarios with it, so that a case, written elsewhere, reads the base's files.
+pub fn anchor_table(doc: &mut toml::Table, origin: &Path) -> Result<bool> {
     // a bare file name's folder is the working directory ("" is not a path to make absolute)
     let dir = origin
         .parent()
@@ -95,10 +104,7 @@ fn anchor_files(text: &str, origin: &Path) -> Result<String> {
             changed = true;
         }
     }
-    if !changed {
-        return Ok(text.to_owned());
-    }
-    toml::to_string(&doc).context("writing the resolved scenario")
+    Ok(changed)
 }
 
 /// Resolves `[run] params` in a scenario's text: the returned text has the set's `[outer]`

@@ -211,6 +211,20 @@ fn a_csv_track_next_to_the_scenario_is_flown_and_a_bad_one_is_refused_naming_lin
     let max_after = num(&sum, "/tracking/max_err_after_5s_m");
     eprintln!("csv circle: max error after 5 s {max_after:.4} m");
     assert!(max_after < 0.08, "max error after 5 s {max_after} m");
+    // an experiment on that scenario finds the track beside the scenario, not beside the
+    // case's copy of it in the report directory
+    std::fs::create_dir_all(dir.join("experiments")).unwrap();
+    std::fs::write(dir.join("circle.toml"), &text).unwrap();
+    let exp = dir.join("experiments").join("circle.toml");
+    std::fs::write(
+        &exp,
+        "name = \"circle\"\nduration_s = 6.0\nparams = [\"tuned\"]\n\
+         [[scenarios]]\nname = \"csv\"\nbase = \"../circle.toml\"\n\
+         [[pairs]]\nlabel = \"PD\"\nouter = \"pd\"\ninner = \"pd\"\n",
+    )
+    .unwrap();
+    let r = e2e::run_experiment(&exp, &dir.join("circle-experiment"), Duration::from_secs(120));
+    assert!(r.output.status.success(), "{}", r.stderr());
     // a row out of order: refused before anything starts, naming the line and the column
     let bad = csv.replacen("\n1.5,", "\n0.2,", 1);
     std::fs::write(dir.join("bad.csv"), bad).unwrap();

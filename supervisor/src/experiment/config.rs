@@ -528,6 +528,8 @@ pub fn load(file: &Path) -> Result<(ExperimentFile, Vec<(PathBuf, toml::Table)>)
         let mut table: toml::Table = text
             .parse()
             .with_context(|| format!("parsing {}", path.display()))?;
+        // the cases are written in the report directory: the base's own files stay its
+        crate::params::anchor_table(&mut table, &path)?;
         for (key, value) in &s.set {
             crate::overrides::set(&mut table, key, value.clone())
                 .with_context(|| format!("{}: key `scenarios[{i}].set.{key}`", file.display()))?;
