@@ -73,11 +73,17 @@ pub fn unique_prefix() -> String {
     format!("qr{}_{}_{n}_", std::process::id(), now_ns())
 }
 
-/// Creates a node whose services live under `prefix`.
-pub fn node(prefix: &str, name: &str) -> Result<Node<ipc::Service>> {
+/// The iceoryx2 configuration of a run: the defaults under `prefix`.
+fn config_for(prefix: &str) -> Result<Config> {
     let mut config = Config::default();
     config.global.prefix =
         FileName::new(prefix.as_bytes()).map_err(ipc(format!("prefix `{prefix}`")))?;
+    Ok(config)
+}
+
+/// Creates a node whose services live under `prefix`.
+pub fn node(prefix: &str, name: &str) -> Result<Node<ipc::Service>> {
+    let config = config_for(prefix)?;
     let node_name = NodeName::new(name).map_err(ipc(format!("node name `{name}`")))?;
     NodeBuilder::new()
         .name(&node_name)
@@ -105,6 +111,84 @@ pub fn remove_dead_nodes(node: &Node<ipc::Service>) -> Result<usize> {
             .map_err(ipc("removing a dead node's resources"))?;
     }
     Ok(n)
+}
+
+/// What [`release_prefix`] found under a run's prefix and removed.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Released {
+    /// Dead nodes (of killed processes) whose resources were removed.
+    pub dead_nodes: usize,
+    /// Nodes still alive (or not inspectable): while there are any, the prefix is kept.
+    pub alive_nodes: usize,
+    /// The prefix's node counter segment was removed.
+    pub counter_removed: bool,
+}
+
+/// Gives a finished run's prefix back: removes what its dead nodes left (as
+/// [`remove_dead_nodes`]) and, once no node of the prefix is alive, the one segment iceoryx2
+/// keeps per prefix for ever (the counter it draws node ids from,
+/// `<prefix>…_node.<version>.global_mgmt` in `/dev/shm`), which would otherwise stay behind
+/// after every run, a clean one included, since every run has its own prefix. Only this
+/// prefix's resources are touched, through iceoryx2's own removal; runs under other prefixes
+/// are not disturbed.
+pub fn release_prefix(prefix: &str) -> Result<Released> {
+    let config = config_for(prefix)?;
+    let (mut dead, mut alive_nodes) = (Vec::new(), 0);
+    Node::<ipc::Service>::list(&config, |state| {
+        match state {
+            NodeState::Dead(view) => dead.push(view),
+            _ => alive_nodes += 1,
+        }
+        CallbackProgression::Continue
+    })
+    .map_err(ipc("listing nodes"))?;
+    let dead_nodes = dead.len();
+    for view in dead {
+        view.try_remove_stale_resources()
+            .map_err(ipc("removing a dead node's resources"))?;
+    }
+    let counter_removed = if alive_nodes == 0 {
+        // The removal is iceoryx2's own (exposed, undocumented, in its `testing` module: 0.10
+        // has no other way to give a prefix back; the version is pinned in Cargo.toml).
+        // SAFETY: its contract is that no process uses the prefix any more: every node under
+        // it is gone (listed above), and a run's prefix is never reused; a node created under
+        // it afterwards would only make a fresh counter.
+        unsafe { iceoryx2::testing::remove_global_mgmt_segment::<ipc::Service>(&config) }
+            .map_err(ipc("removing the prefix's node counter"))?
+    } else {
+        false
+    };
+    Ok(Released {
+        dead_nodes,
+        alive_nodes,
+        counter_removed,
+    })
+}
+
+/// The prefixes of runs whose supervisor is gone: every `qr<pid>_…` prefix (as
+/// [`unique_prefix`] makes them) with a node counter segment in `/dev/shm` and no process
+/// `pid`. (Only the names are read here; [`release_prefix`] removes what each left.)
+pub fn orphaned_prefixes() -> Vec<String> {
+    let Ok(dir) = std::fs::read_dir("/dev/shm") else {
+        return Vec::new();
+    };
+    let mut out: Vec<String> = dir
+        .filter_map(|e| e.ok()?.file_name().into_string().ok())
+        .filter_map(|name| {
+            // `<prefix><40 hex digits of the segment's type>_node.<version>.global_mgmt`
+            let head = name.strip_suffix(".global_mgmt")?;
+            let (head, _) = head.rsplit_once("_node.")?;
+            let prefix = head.get(..head.len().checked_sub(40)?)?;
+            let pid: i32 = prefix.strip_prefix("qr")?.split('_').next()?.parse().ok()?;
+            // SAFETY: kill with signal 0 only checks whether the process exists.
+            let gone = unsafe { libc::kill(pid, 0) } != 0
+                && std::io::Error::last_os_error().raw_os_error() == Some(libc::ESRCH);
+            gone.then(|| prefix.to_owned())
+        })
+        .collect();
+    out.sort();
+    out.dedup();
+    out
 }
 
 fn service_name(name: &str) -> Result<ServiceName> {

@@ -85,6 +85,13 @@ enum Cmd {
     /// listens on a Zenoh endpoint, starts the processes the supervisor places here, and
     /// follows it across the link.
     Node(hosts::node::NodeOptions),
+    /// Remove what runs whose supervisor died left in shared memory (iceoryx2's own cleanup of
+    /// their dead nodes and prefixes; `rig run` does it too before it starts).
+    Clean {
+        /// Give back these prefixes (of runs started with `--iox-prefix`) instead; a prefix
+        /// still in use by a live process is kept.
+        prefixes: Vec<String>,
+    },
     /// Check a scenario file without running it.
     Check {
         /// Scenario TOML.
@@ -352,6 +359,28 @@ fn main() -> ExitCode {
             print!("{text}");
             true
         }),
+        Cmd::Clean { prefixes } if prefixes.is_empty() => {
+            let n = run::clean_orphans();
+            println!("rig clean: gave back the shared memory of {n} dead run(s)");
+            Ok(true)
+        }
+        Cmd::Clean { prefixes } => (|| {
+            let mut all = true;
+            for p in &prefixes {
+                let r = rig::ipc::release_prefix(p).with_context(|| format!("prefix {p}"))?;
+                all &= r.alive_nodes == 0;
+                println!(
+                    "rig clean: {p}: {} dead node(s) removed, {}",
+                    r.dead_nodes,
+                    if r.alive_nodes > 0 {
+                        format!("kept: {} node(s) alive", r.alive_nodes)
+                    } else {
+                        "given back".to_owned()
+                    }
+                );
+            }
+            Ok(all)
+        })(),
         Cmd::Node(opts) => hosts::node::serve(&opts).map(|()| true),
         Cmd::Check {
             scenario,

@@ -223,7 +223,11 @@ fn a_csv_track_next_to_the_scenario_is_flown_and_a_bad_one_is_refused_naming_lin
          [[pairs]]\nlabel = \"PD\"\nouter = \"pd\"\ninner = \"pd\"\n",
     )
     .unwrap();
-    let r = e2e::run_experiment(&exp, &dir.join("circle-experiment"), Duration::from_secs(120));
+    let r = e2e::run_experiment(
+        &exp,
+        &dir.join("circle-experiment"),
+        Duration::from_secs(120),
+    );
     assert!(r.output.status.success(), "{}", r.stderr());
     // a row out of order: refused before anything starts, naming the line and the column
     let bad = csv.replacen("\n1.5,", "\n0.2,", 1);

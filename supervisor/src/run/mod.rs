@@ -164,6 +164,28 @@ pub fn scenario_from_text(text: &str, origin: &Path) -> Result<FullScenario> {
     Ok(s)
 }
 
+/// A run's iceoryx2 prefix, given back ([`rig::ipc::release_prefix`]) when dropped: after the
+/// supervisor's own node and ports, and the children reaped, nothing of the run stays in
+/// `/dev/shm`. (A prefix still in use, by a child that would not stop, is kept.)
+struct PrefixLease(String);
+
+impl Drop for PrefixLease {
+    fn drop(&mut self) {
+        if let Err(e) = rig::ipc::release_prefix(&self.0) {
+            eprintln!("rig: iceoryx2 prefix {} not given back: {e}", self.0);
+        }
+    }
+}
+
+/// Gives back the prefixes of runs whose supervisor died (`rig clean`, and before every run):
+/// how many.
+pub fn clean_orphans() -> usize {
+    rig::ipc::orphaned_prefixes()
+        .iter()
+        .filter(|p| rig::ipc::release_prefix(p).is_ok_and(|r| r.counter_removed))
+        .count()
+}
+
 /// Runs a scenario; returns the run directory and whether it succeeded.
 pub fn run(opts: &RunOptions) -> Result<(PathBuf, bool)> {
     let (scenario, text, origin) = load_scenario(opts.scenario.as_deref(), &opts.set)?;
@@ -272,6 +294,9 @@ pub fn run(opts: &RunOptions) -> Result<(PathBuf, bool)> {
     }
 
     let prefix = opts.iox_prefix.clone().unwrap_or_else(unique_prefix);
+    // declared before the node: given back once every handle below is dropped, on any return
+    let _lease = PrefixLease(prefix.clone());
+    let orphans = clean_orphans();
     let node = node(&prefix, "supervisor")?;
     let _services = create_services(&node, mode)?;
     let sensed = scenario.sensing.is_some()
@@ -325,7 +350,12 @@ pub fn run(opts: &RunOptions) -> Result<(PathBuf, bool)> {
     let mut st = RunState {
         procs,
         failure,
-        notes: Vec::new(),
+        notes: match orphans {
+            0 => Vec::new(),
+            n => vec![format!(
+                "gave back the shared memory of {n} earlier run(s) whose supervisor died"
+            )],
+        },
         epoch_ns: None,
         end_seen: None,
         started_at: None,
