@@ -249,27 +249,34 @@ impl Eskf {
             attitude: x.attitude * dq,
             ..*x
         };
-        let mut f = Mat15::identity();
-        let i3 = Matrix3::identity();
-        f.fixed_view_mut::<3, 3>(P, V).copy_from(&(i3 * dt_s));
-        f.fixed_view_mut::<3, 3>(V, TH)
-            .copy_from(&(-r * skew(&f_b) * dt_s));
-        f.fixed_view_mut::<3, 3>(V, BA).copy_from(&(-r * dt_s));
-        f.fixed_view_mut::<3, 3>(TH, TH)
-            .copy_from(&dq.to_rotation_matrix().into_inner().transpose());
-        f.fixed_view_mut::<3, 3>(TH, BG).copy_from(&(-i3 * dt_s));
+        // F P Fᵀ by blocks: F is the identity but for five 3×3 blocks, so F P touches three
+        // block rows and (F P) Fᵀ three block columns (a fifth of the dense product's flops)
+        let a_th = -r * skew(&f_b) * dt_s; // F[V, TH]
+        let a_ba = -r * dt_s; // F[V, BA]
+        let r_th = dq.to_rotation_matrix().into_inner().transpose(); // F[TH, TH]
+        let mut fp = *p;
+        let row = |b: usize| p.fixed_rows::<3>(b);
+        fp.fixed_rows_mut::<3>(P)
+            .copy_from(&(row(P) + row(V) * dt_s));
+        fp.fixed_rows_mut::<3>(V)
+            .copy_from(&(row(V) + a_th * row(TH) + a_ba * row(BA)));
+        fp.fixed_rows_mut::<3>(TH)
+            .copy_from(&(r_th * row(TH) - row(BG) * dt_s));
+        let mut pn = fp;
+        let col = |b: usize| fp.fixed_columns::<3>(b);
+        pn.fixed_columns_mut::<3>(P)
+            .copy_from(&(col(P) + col(V) * dt_s));
+        pn.fixed_columns_mut::<3>(V)
+            .copy_from(&(col(V) + col(TH) * a_th.transpose() + col(BA) * a_ba.transpose()));
+        pn.fixed_columns_mut::<3>(TH)
+            .copy_from(&(col(TH) * r_th.transpose() - col(BG) * dt_s));
         let c = &self.cfg.imu;
         let sq = |x: f64| x * x;
-        let mut q = SMatrix::<f64, 15, 1>::zeros();
         for i in 0..3 {
-            q[V + i] = sq(c.accel_noise_density_m_s2_sqrt_hz) * dt_s;
-            q[TH + i] = sq(c.gyro_noise_density_rad_s_sqrt_hz) * dt_s;
-            q[BA + i] = sq(c.accel_bias_random_walk_m_s3_sqrt_hz) * dt_s;
-            q[BG + i] = sq(c.gyro_bias_random_walk_rad_s2_sqrt_hz) * dt_s;
-        }
-        let mut pn = f * p * f.transpose();
-        for i in 0..15 {
-            pn[(i, i)] += q[i];
+            pn[(V + i, V + i)] += sq(c.accel_noise_density_m_s2_sqrt_hz) * dt_s;
+            pn[(TH + i, TH + i)] += sq(c.gyro_noise_density_rad_s_sqrt_hz) * dt_s;
+            pn[(BA + i, BA + i)] += sq(c.accel_bias_random_walk_m_s3_sqrt_hz) * dt_s;
+            pn[(BG + i, BG + i)] += sq(c.gyro_bias_random_walk_rad_s2_sqrt_hz) * dt_s;
         }
         (next, pn)
     }
@@ -432,14 +439,13 @@ impl Eskf {
         let Some(s_inv) = s.try_inverse() else {
             return false;
         };
-        let pht: Mat15x3 = p.fixed_view::<15, 3>(0, b).into_owned();
+        let pht: Mat15x3 = p.fixed_columns::<3>(b).into_owned();
         let k = pht * s_inv;
         let dx = k * residual;
-        // Joseph form: (I − K H) P (I − K H)ᵀ + K R Kᵀ
-        let mut i_kh = Mat15::identity();
-        let mut kh = i_kh.fixed_view_mut::<15, 3>(0, b);
-        kh -= k;
-        let pn = i_kh * *p * i_kh.transpose() + k * r * k.transpose();
+        // Joseph form (I − K H) P (I − K H)ᵀ + K R Kᵀ, with H selecting block b:
+        // (I − K H) P = P − K P[b, :], and M (I − K H)ᵀ = M − M[:, b] Kᵀ
+        let a = *p - k * p.fixed_rows::<3>(b);
+        let pn = a - a.fixed_columns::<3>(b) * k.transpose() + k * r * k.transpose();
         // injection (eq. 282–283)
         let dth = Vector3::new(dx[TH], dx[TH + 1], dx[TH + 2]);
         let xn = Nominal {
@@ -449,11 +455,14 @@ impl Eskf {
             accel_bias_m_s2: x.accel_bias_m_s2 + dx.fixed_rows::<3>(BA),
             gyro_bias_rad_s: x.gyro_bias_rad_s + dx.fixed_rows::<3>(BG),
         };
-        // reset (eq. 285–287): G = diag(I, I, I − [½ δθ]ₓ, I, I)
-        let mut g = Mat15::identity();
-        g.fixed_view_mut::<3, 3>(TH, TH)
-            .copy_from(&(Matrix3::identity() - skew(&(0.5 * dth))));
-        let pn = g * pn * g.transpose();
+        // reset (eq. 285–287): G = diag(I, I, I − [½ δθ]ₓ, I, I), so G P Gᵀ changes the
+        // attitude's block row and column only
+        let g = Matrix3::identity() - skew(&(0.5 * dth));
+        let mut pn = pn;
+        let rows = g * pn.fixed_rows::<3>(TH);
+        pn.fixed_rows_mut::<3>(TH).copy_from(&rows);
+        let cols = pn.fixed_columns::<3>(TH) * g.transpose();
+        pn.fixed_columns_mut::<3>(TH).copy_from(&cols);
         let pn = 0.5 * (pn + pn.transpose());
         if !(finite(&pn) && finite(&xn.position_m) && finite(&xn.velocity_m_s)) {
             return false;
