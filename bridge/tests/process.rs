@@ -1,7 +1,7 @@
 //! End to end: the `bridge` binary in mode `px4-sim`, lockstep, on a real iceoryx2 run (this
 //! test creates the services like the supervisor and plays the plant), with the pymavlink PX4
-//! peer on the simulator link. Skipped without `QUADRIG_PYTHON`, except under CI (`CI` set),
-//! where a missing interpreter fails the test.
+//! peer on the simulator link. Without pymavlink ([`e2e::python_peer`]) the
+//! test fails, saying how to get it.
 #![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
 
 use std::path::PathBuf;
@@ -46,17 +46,7 @@ fn state(k: u64, flags: u32) -> VehicleState {
 
 #[test]
 fn bridge_process_px4_sim_lockstep() {
-    let py = match std::env::var("QUADRIG_PYTHON") {
-        Ok(p) if !p.is_empty() => p,
-        _ => {
-            assert!(
-                std::env::var_os("CI").is_none(),
-                "CI is set but QUADRIG_PYTHON is not: the bridge process test must run in CI"
-            );
-            eprintln!("skipped: set QUADRIG_PYTHON to a Python with pymavlink (CI does)");
-            return;
-        }
-    };
+    let py = e2e::python_peer("pymavlink");
     let root = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
     let port = std::net::TcpListener::bind("127.0.0.1:0")
         .unwrap()

@@ -4,8 +4,8 @@
 //! reconnect), and one where a pymavlink offboard client feeds the rig-as-vehicle link bad input
 //! between its commands.
 //!
-//! The interpreter comes from `QUADRIG_PYTHON` (a venv with `pymavlink`); without it each test
-//! prints that it is skipped and passes, unless `CI` is set: then it fails.
+//! The interpreter is [`e2e::python_peer`]'s (`QUADRIG_PYTHON`, else the test command's
+//! `.ci/venv`); without pymavlink each test fails, saying how to get it.
 #![allow(
     clippy::unwrap_used,
     clippy::expect_used,
@@ -28,18 +28,8 @@ use bridge::sim::SimLink;
 use nalgebra::UnitQuaternion;
 use serde_json::{Value, json};
 
-fn python() -> Option<String> {
-    match std::env::var("QUADRIG_PYTHON") {
-        Ok(p) if !p.is_empty() => Some(p),
-        _ => {
-            assert!(
-                std::env::var_os("CI").is_none(),
-                "CI is set but QUADRIG_PYTHON is not: the pymavlink tests must run in CI"
-            );
-            eprintln!("skipped: set QUADRIG_PYTHON to a Python with pymavlink (CI does)");
-            None
-        }
-    }
+fn python() -> String {
+    e2e::python_peer("pymavlink")
 }
 
 fn script(name: &str) -> PathBuf {
@@ -514,13 +504,13 @@ fn codec_agrees_with_pymavlink(py: &str, signing: Option<Signing>) {
 
 #[test]
 fn bytes_agree_with_pymavlink_both_ways() {
-    let Some(py) = python() else { return };
+    let py = python();
     codec_agrees_with_pymavlink(&py, None);
 }
 
 #[test]
 fn signed_bytes_agree_with_pymavlink_both_ways() {
-    let Some(py) = python() else { return };
+    let py = python();
     let key = SecretKey::new(std::array::from_fn(|i| (i as u8).wrapping_mul(37) ^ 0xA5));
     // 2026-12-18 in 10 µs units since 2015, as pymavlink's setup_signing would start
     codec_agrees_with_pymavlink(&py, Some((key, 7, 37_899_936_000_000)));
@@ -626,7 +616,7 @@ fn finish(mut reap: Reap) -> (bool, Value, String) {
 
 #[test]
 fn px4_peer_lockstep_frames_units_and_order() {
-    let Some(py) = python() else { return };
+    let py = python();
     let steps = 2000;
     let (mut sim, reap) = start_peer(&py, steps, false);
     let m = map();
@@ -679,7 +669,7 @@ fn px4_peer_lockstep_frames_units_and_order() {
 
 #[test]
 fn px4_peer_bad_input_is_counted_and_link_recovers() {
-    let Some(py) = python() else { return };
+    let py = python();
     let steps = 60;
     let (mut sim, reap) = start_peer(&py, steps, true);
     let mut k = 0u64;
@@ -710,7 +700,7 @@ fn px4_peer_bad_input_is_counted_and_link_recovers() {
 
 #[test]
 fn offboard_client_bad_input_is_counted_and_answered() {
-    let Some(py) = python() else { return };
+    let py = python();
     let listen = std::net::UdpSocket::bind("127.0.0.1:0")
         .unwrap()
         .local_addr()

@@ -12,8 +12,8 @@
 //! specific-thrust inputs, the tilt cone and the thrust-ceiling cone; the set of active
 //! constraint kinds ECOS finds must be the one each case is built for.
 //!
-//! With `QUADRIG_PYTHON` set to an interpreter that has numpy, scipy, cvxpy and ecos, the
-//! script is also run live on freshly exported cases; with `QUADRIG_UPDATE_REFERENCE=1` as
+//! The script is also run live on freshly exported cases, by [`e2e::python_peer`]'s
+//! interpreter (numpy, scipy, cvxpy and ecos; without them it fails); with `QUADRIG_UPDATE_REFERENCE=1` as
 //! well, its output replaces the committed reference.
 #![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
 
@@ -538,11 +538,8 @@ fn mpc_matches_committed_ecos_reference() {
 }
 
 #[test]
-fn mpc_matches_live_ecos_reference_when_python_is_given() {
-    let Ok(python) = std::env::var("QUADRIG_PYTHON") else {
-        println!("QUADRIG_PYTHON not set: used the committed MPC reference values only");
-        return;
-    };
+fn mpc_matches_live_ecos_reference() {
+    let python = e2e::python_peer("cvxpy");
     let tmp = Path::new(env!("CARGO_TARGET_TMPDIR"));
     let tag = std::process::id();
     let cases_path = tmp.join(format!("quadrig-mpc-cases-{tag}.json"));

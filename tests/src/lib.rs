@@ -283,31 +283,37 @@ pub fn recorded_rows(run: &Path) -> usize {
         .map_or(0, |t| t.lines().count().saturating_sub(1))
 }
 
-/// The Python interpreter of the peer tests (`QUADRIG_PYTHON`), checked to import `module`;
-/// `None` (the test says so and passes) when it is not set, except under CI (`CI` set), where
-/// a missing peer fails the test.
-pub fn python_peer(module: &str) -> Option<String> {
-    match std::env::var("QUADRIG_PYTHON") {
-        Ok(p) if !p.is_empty() => {
-            let ok = Command::new(&p)
-                .args(["-c", &format!("import {module}")])
-                .status()
-                .is_ok_and(|s| s.success());
-            assert!(
-                ok,
-                "QUADRIG_PYTHON = {p} cannot import {module}: install .ci/requirements.txt"
-            );
-            Some(p)
-        }
+/// The Python interpreter of the peer tests, checked to import `module`: `QUADRIG_PYTHON`,
+/// else the venv the test command makes (`scripts/test` installs `.ci/requirements.txt`
+/// into `.ci/venv`). Without either, or when it lacks `module`, the test fails and says how
+/// to get one: a peer test never passes without its peer.
+pub fn python_peer(module: &str) -> String {
+    let venv = repo_root()
+        .join(".ci")
+        .join("venv")
+        .join("bin")
+        .join("python");
+    let python = match std::env::var("QUADRIG_PYTHON") {
+        Ok(p) if !p.is_empty() => p,
         _ => {
             assert!(
-                std::env::var_os("CI").is_none(),
-                "CI is set but QUADRIG_PYTHON is not: the {module} peer tests must run in CI"
+                venv.is_file(),
+                "the {module} peer test needs Python: run the README's test command \
+                 (scripts/test, which installs .ci/requirements.txt into .ci/venv), or set \
+                 QUADRIG_PYTHON to an interpreter that has it"
             );
-            println!("QUADRIG_PYTHON not set: the {module} peer test did not run");
-            None
+            venv.display().to_string()
         }
-    }
+    };
+    let ok = Command::new(&python)
+        .args(["-c", &format!("import {module}")])
+        .status()
+        .is_ok_and(|s| s.success());
+    assert!(
+        ok,
+        "{python} cannot import {module}: install .ci/requirements.txt (scripts/test does)"
+    );
+    python
 }
 
 /// A UDP port free on 127.0.0.1 right now.

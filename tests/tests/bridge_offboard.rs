@@ -6,8 +6,8 @@
 //! HOLD (offboard stopped: the inner loop's failsafe), OFFBOARD again, descend, land, disarm. Checked here from the run's own
 //! records (trajectory.csv, link-stats.json) and from a ground-station socket of the test.
 //!
-//! Needs `QUADRIG_PYTHON` with `mavsdk-grpc` (CI sets it, from `.ci/requirements.txt`): with `CI`
-//! set and no interpreter the test fails; without `CI` it says so and passes.
+//! Needs `mavsdk-grpc` ([`e2e::python_peer`], from `.ci/requirements.txt`): without it the test
+//! fails, saying how to get it.
 #![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
 
 use std::net::{TcpListener, UdpSocket};
@@ -72,9 +72,7 @@ fn segment(rows: &[Vec<f64>], sp: usize, value: f64) -> Option<(usize, usize)> {
 
 #[test]
 fn mavsdk_flies_attitude_setpoints_through_the_bridge() {
-    let Some(py) = python_peer("mavsdk_grpc") else {
-        return;
-    };
+    let py = python_peer("mavsdk_grpc");
     // Distinct ports per test: the vehicle's socket, MAVSDK's, the ground station's, gRPC.
     let (vehicle_port, client_port) = (free_udp_port(), free_udp_port());
     let gcs = UdpSocket::bind("127.0.0.1:0").unwrap();

@@ -3,8 +3,7 @@
 //! the offboard link; the bridge streams our outer loop's attitude setpoints to it, arms it and
 //! switches it to OFFBOARD; the stand-in's attitude controller flies the plant so that our PD
 //! outer loop takes the vehicle from the ground to a 1.5 m hover and holds it. Needs
-//! `QUADRIG_PYTHON` with pymavlink (CI sets it; with `CI` set and no interpreter the test
-//! fails); without it the test says so and passes.
+//! pymavlink ([`e2e::python_peer`]): without it the test fails, saying how to get it.
 #![allow(clippy::unwrap_used)] // test helpers; a failed unwrap is a failed test
 
 use std::net::TcpListener;
@@ -114,9 +113,7 @@ fn fly(
 
 #[test]
 fn px4_as_the_inner_loop_flies_our_outer_loops_setpoints() {
-    let Some(python) = python_peer("pymavlink") else {
-        return;
-    };
+    let python = python_peer("pymavlink");
     let duration_s = 10.0;
     let (p, stats, worst) = fly(&python, "px4inner", duration_s, None);
     // Lockstep: every IMU sample (250 Hz) answered.
@@ -163,9 +160,7 @@ fn px4_as_the_inner_loop_flies_our_outer_loops_setpoints() {
 
 #[test]
 fn the_bridge_puts_px4_back_into_offboard_when_it_leaves() {
-    let Some(python) = python_peer("pymavlink") else {
-        return;
-    };
+    let python = python_peer("pymavlink");
     // The stand-in drops to HOLD at 4 s (it hovers level at m g there); the bridge sees it in the
     // next HEARTBEAT (1 Hz), counts it and asks for OFFBOARD again.
     let (p, stats, worst) = fly(&python, "px4kick", 10.0, Some(4.0));

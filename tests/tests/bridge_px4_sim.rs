@@ -4,8 +4,7 @@
 //! and holds 1 m; the bridge killed mid-flight fails the run cleanly; and an autopilot that
 //! closes its link mid-run fails the run (summary, report, exit status) unless the scenario's
 //! `supervision.autopilot.on_loss = "reconnect"` lets it come back. Needs
-//! `QUADRIG_PYTHON` with pymavlink (CI sets it; with `CI` set and no interpreter the tests
-//! fail); without it the tests say so and pass.
+//! pymavlink ([`e2e::python_peer`]): without it the tests fail, saying how to get it.
 #![allow(clippy::unwrap_used)] // test helpers; a failed unwrap is a failed test
 
 use std::net::TcpListener;
@@ -68,9 +67,7 @@ fn px4_sim_keyed(
 
 #[test]
 fn a_killed_bridge_fails_the_run_cleanly() {
-    let Some(python) = python_peer("pymavlink") else {
-        return;
-    };
+    let python = python_peer("pymavlink");
     let (text, mut peer) = px4_sim(&python, 600.0, &[]);
     let dir = scratch("bridge-kill");
     let (mut child, run) = start(&dir, "bk", &text);
@@ -101,9 +98,7 @@ fn a_killed_bridge_fails_the_run_cleanly() {
 
 #[test]
 fn a_mavlink_autopilot_flies_the_plant_through_the_bridge() {
-    let Some(python) = python_peer("pymavlink") else {
-        return;
-    };
+    let python = python_peer("pymavlink");
     let (text, peer) = px4_sim(&python, 6.0, &[]);
     let dir = scratch("bridge-px4-sim");
     // not `--quiet`: the printed summary is checked below
@@ -171,9 +166,7 @@ fn report(run: &Path) -> String {
 
 #[test]
 fn an_autopilot_that_goes_away_fails_the_run() {
-    let Some(python) = python_peer("pymavlink") else {
-        return;
-    };
+    let python = python_peer("pymavlink");
     // GIVEN an autopilot that closes its simulator link at 2 s of a 4 s run
     let (text, peer) = px4_sim(&python, 4.0, &["2.0"]);
     let text = text + "actuator_timeout_ms = 500\n";
@@ -197,9 +190,7 @@ fn an_autopilot_that_goes_away_fails_the_run() {
 
 #[test]
 fn an_autopilot_that_comes_back_is_allowed_by_a_reconnect_policy() {
-    let Some(python) = python_peer("pymavlink") else {
-        return;
-    };
+    let python = python_peer("pymavlink");
     // GIVEN a reconnect policy and an autopilot that drops its link at 2 s and connects again
     let (text, peer) = px4_sim(&python, 4.0, &["2.0", "reconnect"]);
     let text =
@@ -225,9 +216,7 @@ fn an_autopilot_that_comes_back_is_allowed_by_a_reconnect_policy() {
 #[test]
 fn a_signing_autopilot_flies_over_a_signed_simulator_link() {
     use std::os::unix::fs::PermissionsExt;
-    let Some(python) = python_peer("pymavlink") else {
-        return;
-    };
+    let python = python_peer("pymavlink");
     let dir = scratch("bridge-px4-sim-signed");
     let hex = "a5".repeat(32);
     let key_file = dir.join("sim.key");

@@ -9,8 +9,7 @@
 //! dropped and counted by kind. And `rig check` refuses a missing, short or world-readable key
 //! file, naming the key.
 //!
-//! Needs `QUADRIG_PYTHON` with `pymavlink` (CI sets it): with `CI` set and no interpreter the
-//! test fails; without `CI` it says so and passes.
+//! Needs pymavlink ([`e2e::python_peer`]): without it the test fails, saying how to get it.
 #![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
 
 use std::os::unix::fs::PermissionsExt;
@@ -38,9 +37,7 @@ fn write_key(path: &std::path::Path, bytes: &[u8], mode: u32) {
 
 #[test]
 fn only_the_signed_pilot_flies_and_every_other_frame_is_dropped_and_counted() {
-    let Some(py) = python_peer("pymavlink") else {
-        return;
-    };
+    let py = python_peer("pymavlink");
     let dir = scratch("bridge-signing");
     write_key(
         &dir.join("bench.key"),

@@ -5,8 +5,7 @@
 //! last altitude must be the hover height. Also reports the bridge's HIL_SENSOR output latency
 //! (state published → datagram sent) in lockstep from `link-stats.json`.
 //!
-//! Needs `QUADRIG_PYTHON` with pymavlink: with `CI` set and no interpreter the test fails;
-//! without `CI` it says so and passes.
+//! Needs pymavlink ([`e2e::python_peer`]): without it the test fails, saying how to get it.
 #![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
 
 use std::net::{TcpListener, UdpSocket};
@@ -28,17 +27,7 @@ struct Heard {
 
 #[test]
 fn ground_station_gets_telemetry_in_px4_sim_mode() {
-    let python = match std::env::var("QUADRIG_PYTHON") {
-        Ok(p) if !p.is_empty() => p,
-        _ => {
-            assert!(
-                std::env::var_os("CI").is_none(),
-                "CI is set but QUADRIG_PYTHON is not: the pymavlink peer test must run in CI"
-            );
-            println!("QUADRIG_PYTHON not set: the telemetry test did not run");
-            return;
-        }
-    };
+    let python = e2e::python_peer("pymavlink");
     let port = TcpListener::bind("127.0.0.1:0")
         .unwrap()
         .local_addr()

@@ -113,9 +113,7 @@ fn assert_matches_the_run(m: &serde_json::Value, run: &Path) {
 
 #[test]
 fn a_lockstep_run_mcap_holds_every_row_and_cycle() {
-    let Some(py) = python_peer("mcap_protobuf") else {
-        return;
-    };
+    let py = python_peer("mcap_protobuf");
     let dir = scratch("mcap-lockstep");
     let text = scenario("helix-wind.toml", &[("run.duration_s", f(3.0))]);
     let (r, run) = run_scenario(&dir, "run", &text, &[], Duration::from_secs(120));
@@ -175,9 +173,7 @@ fn a_lockstep_run_mcap_holds_every_row_and_cycle() {
 
 #[test]
 fn a_live_client_receives_a_realtime_run_at_the_plant_rate() {
-    let Some(py) = python_peer("websockets") else {
-        return;
-    };
+    let py = python_peer("websockets");
     let dir = scratch("mcap-live");
     let port = free_tcp_port();
     let text = scenario("helix-calm.toml", &[("run.duration_s", f(6.0))]);
@@ -229,9 +225,7 @@ fn a_live_client_receives_a_realtime_run_at_the_plant_rate() {
     let sum = summary(&run);
     assert_eq!(sum["recorder"]["live"]["clients_connected"], 1, "{sum}");
     // The realtime file: wall-clock log times (after 2020), everything else as in lockstep.
-    let Some(py) = python_peer("mcap_protobuf") else {
-        return;
-    };
+    let py = python_peer("mcap_protobuf");
     let m = mcap_check(&py, &run);
     assert_matches_the_run(&m, &run);
     assert!(m["channels"]["/state"]["last_log_time"].as_u64().unwrap() > 1_577_836_800_000_000_000);
@@ -240,9 +234,7 @@ fn a_live_client_receives_a_realtime_run_at_the_plant_rate() {
 
 #[test]
 fn a_killed_run_still_leaves_a_readable_mcap() {
-    let Some(py) = python_peer("mcap_protobuf") else {
-        return;
-    };
+    let py = python_peer("mcap_protobuf");
     let dir = scratch("mcap-kill");
     let text = scenario("helix-calm.toml", &[("run.duration_s", f(600.0))]);
     let (mut child, run) = start(&dir, "kill", &text);
@@ -307,9 +299,7 @@ fn a_live_port_in_use_is_refused_before_the_run_starts() {
 
 #[test]
 fn a_stalled_live_client_never_stops_the_run() {
-    let Some(py) = python_peer("websockets") else {
-        return;
-    };
+    let py = python_peer("websockets");
     let dir = scratch("mcap-stall");
     let port = free_tcp_port();
     let addr = format!("127.0.0.1:{port}");
