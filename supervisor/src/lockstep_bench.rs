@@ -317,8 +317,8 @@ pub fn lockstep(opts: &Options) -> Result<(Value, bool)> {
     warm_up(&doc, &out)?;
     let load_before = crate::realtime_bench::load_average();
     println!(
-        "{:<9} {:>5} {:>12} {:>12} {:>7} {:>11}  trajectory",
-        "pair", "round", "rig wall [s]", "in-proc [s]", "ratio", "startup [s]"
+        "{:<9} {:>5} {:>12} {:>12} {:>7} {:>11} {:>10}  trajectory",
+        "pair", "round", "rig wall [s]", "in-proc [s]", "ratio", "startup [s]", "wall/compute"
     );
     let mut pairs = serde_json::Map::new();
     let mut all_identical = true;
@@ -333,6 +333,7 @@ pub fn lockstep(opts: &Options) -> Result<(Value, bool)> {
         let (_, pair_scenario, _) = crate::run::load_scenario(Some(&file), &[])?;
         let mut rounds = Vec::new();
         let (mut ratios, mut walls_rig, mut walls_in) = (Vec::new(), Vec::new(), Vec::new());
+        let mut over_compute = Vec::new();
         let mut identical = true;
         for round in 1..=opts.rounds {
             let dir = pair_dir.join(format!("round-{round}"));
@@ -358,14 +359,22 @@ pub fn lockstep(opts: &Options) -> Result<(Value, bool)> {
             );
             identical &= cmp.identical;
             let ratio = summary.wall_s / ip.wall_s;
+            let rig_compute = rig_compute_s(&run_dir)?;
+            // what the rig's wall is against the work its stages do: the rest is transport,
+            // waiting and recording
+            let compute_total: f64 = rig_compute
+                .as_object()
+                .map_or(0.0, |m| m.values().filter_map(Value::as_f64).sum());
+            let wall_over_compute = summary.wall_s / compute_total;
             println!(
-                "{name:<9} {round:>5} {:>12.3} {:>12.3} {ratio:>7.2} {:>11.3}  {}",
+                "{name:<9} {round:>5} {:>12.3} {:>12.3} {ratio:>7.2} {:>11.3} {wall_over_compute:>10.2}  {}",
                 summary.wall_s,
                 ip.wall_s,
                 summary.startup_s,
                 cmp.describe()
             );
             ratios.push(ratio);
+            over_compute.push(wall_over_compute);
             walls_rig.push(summary.wall_s);
             walls_in.push(ip.wall_s);
             let s = &ip.stats;
@@ -380,8 +389,9 @@ pub fn lockstep(opts: &Options) -> Result<(Value, bool)> {
                 "trajectory": cmp.describe(),
                 "rows": cmp.rows.0,
                 "in_process_recorder_s": ip.recorder_s,
+                "wall_over_compute": wall_over_compute,
                 "compute_s": {
-                    "rig": rig_compute_s(&run_dir)?,
+                    "rig": rig_compute,
                     "in_process": {
                         "plant": total_s(&s.plant.compute.buckets()),
                         "inner-loop": total_s(&s.inner.compute.buckets()),
@@ -405,6 +415,7 @@ pub fn lockstep(opts: &Options) -> Result<(Value, bool)> {
                 "identical": identical,
                 "wall_rig_s": median(&walls_rig),
                 "wall_in_process_s": median(&walls_in),
+                "wall_over_compute": median(&over_compute),
                 "rounds": rounds,
             }),
         );
@@ -434,6 +445,7 @@ pub fn lockstep(opts: &Options) -> Result<(Value, bool)> {
             "rounds": opts.rounds,
             "wall_rig": "summary.json wall_s: spawn of the processes to every process finished",
             "wall_in_process": "parsing the scenario text to the last trajectory row written",
+            "wall_over_compute": "the rig's wall over the sum of its processes' step compute",
             "pairs": pairs,
             "load_average": { "before": load_before, "after": load_after },
             "out": out,

@@ -11,6 +11,7 @@ mod fuzz;
 mod hosts;
 mod latency;
 mod lockstep_bench;
+mod number;
 mod overrides;
 mod params;
 mod plots;

@@ -9,8 +9,8 @@
 //! exact and the file is byte-identical across runs (no wall-clock value is written).
 
 use std::collections::VecDeque;
-use std::fmt::Write as _;
 use std::fs::File;
+use std::io::{BufWriter, Write as _};
 use std::path::Path;
 
 use anyhow::{Context, Result};
@@ -20,6 +20,7 @@ use rig::metrics::TrackingSample;
 use rig::msg::{AttitudeSetpoint, NO_SEQ, VehicleState};
 
 use crate::flight_record::{FlightRecord, Row};
+use crate::number::{push_f64, push_int};
 
 /// CSV header of `trajectory.csv`.
 pub const HEADER: &str = "t_s,ref_x_m,ref_y_m,ref_z_m,ref_vx_m_s,ref_vy_m_s,ref_vz_m_s,\
@@ -37,7 +38,7 @@ sensed_vz_m_s,sensed_roll_rad,sensed_pitch_rad,sensed_yaw_rad";
 /// Streams the trajectory and collects the tracking samples.
 #[derive(Debug)]
 pub struct Recorder {
-    out: csv::Writer<File>,
+    out: BufWriter<File>,
     reference: ReferenceConfig,
     pending: Option<VehicleState>,
     setpoints: VecDeque<AttitudeSetpoint>,
@@ -51,10 +52,8 @@ pub struct Recorder {
     pub non_finite_rows: u64,
     /// Newest state seen.
     pub last_state: Option<VehicleState>,
-    /// The row being built, reused.
-    row: csv::StringRecord,
-    /// One number being formatted, reused.
-    num: String,
+    /// The row being built, reused: numbers only, so no field is ever quoted.
+    row: Vec<u8>,
     /// Where the rows also go: `run.mcap` and the live view.
     pub flight: Option<FlightRecord>,
     /// The rows carry [`SENSED_HEADER`]'s columns.
@@ -75,16 +74,13 @@ impl Recorder {
     /// and the rows add what they were given ([`SENSED_HEADER`]).
     pub fn create(path: &Path, reference: ReferenceConfig, sensed: bool) -> Result<Self> {
         let file = File::create(path).with_context(|| format!("creating {}", path.display()))?;
-        let mut out = csv::WriterBuilder::new()
-            .terminator(csv::Terminator::Any(b'\n'))
-            .from_writer(file);
-        let extra = if sensed { SENSED_HEADER } else { "" };
-        out.write_record(
-            HEADER
-                .split(',')
-                .chain(extra.split(',').filter(|c| !c.is_empty())),
-        )
-        .with_context(|| format!("writing {}", path.display()))?;
+        let mut out = BufWriter::with_capacity(1 << 16, file);
+        let header = match sensed {
+            true => format!("{HEADER},{SENSED_HEADER}\n"),
+            false => format!("{HEADER}\n"),
+        };
+        out.write_all(header.as_bytes())
+            .with_context(|| format!("writing {}", path.display()))?;
         Ok(Self {
             out,
             reference,
@@ -95,8 +91,7 @@ impl Recorder {
             dropped_states: 0,
             non_finite_rows: 0,
             last_state: None,
-            row: csv::StringRecord::with_capacity(1024, HEADER.split(',').count() + 9),
-            num: String::with_capacity(32),
+            row: Vec::with_capacity(1024),
             flight: None,
             sensed,
         })
@@ -157,52 +152,56 @@ impl Recorder {
                 setpoint: self.in_force.as_ref().zip(sp_rpy),
             });
         }
-        let (row, num) = (&mut self.row, &mut self.num);
+        let row = &mut self.row;
         row.clear();
-        // Rust's shortest round-trip form (`Display`), as the file has always been written.
-        let mut put = |v: &dyn std::fmt::Display| {
-            num.clear();
-            let _ = write!(num, "{v}");
-            row.push_field(num);
+        // Rust's shortest round-trip form (`Display`), as the file has always been written,
+        // through Ryū (crate::number): the formatting was the recorder's largest cost
+        let mut put = |v: &f64| {
+            push_f64(row, *v);
+            row.push(b',');
         };
         put(&t);
         r.position_m
             .iter()
             .chain(&r.velocity_m_s)
-            .for_each(|v| put(v));
+            .for_each(&mut put);
         st.position_m
             .iter()
             .chain(&st.velocity_m_s)
             .chain(&st.attitude_wxyz)
-            .for_each(|v| put(v));
+            .for_each(&mut put);
         [roll, pitch, yaw]
             .iter()
             .chain(&st.body_rates_rad_s)
             .chain(&st.rotor_speed_rad_s)
-            .for_each(|v| put(v));
-        cmd.iter().for_each(|v| put(v));
+            .for_each(&mut put);
+        cmd.iter().for_each(&mut put);
         match &self.in_force {
             Some(sp) => {
                 put(&sp.thrust_n);
-                sp.attitude_wxyz.iter().for_each(|v| put(v));
+                sp.attitude_wxyz.iter().for_each(&mut put);
                 let (a, b, c) = sp_rpy.unwrap_or_else(|| rpy(&sp.attitude_wxyz));
-                [a, b, c].iter().for_each(|v| put(v));
+                [a, b, c].iter().for_each(&mut put);
             }
             None => (0..8).for_each(|_| put(&f64::NAN)),
         }
-        st.wind_force_n.iter().for_each(|v| put(v));
-        put(&st.stamp.seq);
-        put(&self.in_force.map_or(-1, |sp| sp.stamp.source_seq as i64));
+        st.wind_force_n.iter().for_each(&mut put);
+        push_int(row, st.stamp.seq);
+        row.push(b',');
+        push_int(
+            row,
+            self.in_force.map_or(-1, |sp| sp.stamp.source_seq as i64),
+        );
         if self.sensed {
             let s = &st.sensed;
             let (a, b, c) = rpy(&s.attitude_wxyz);
-            s.position_m
-                .iter()
-                .chain(&s.velocity_m_s)
-                .chain(&[a, b, c])
-                .for_each(|v| put(v));
+            for v in s.position_m.iter().chain(&s.velocity_m_s).chain(&[a, b, c]) {
+                row.push(b',');
+                push_f64(row, *v);
+            }
         }
-        self.out.write_record(&self.row)?;
+        row.push(b'\n');
+        self.out.write_all(&self.row)?;
         let e = [0, 1, 2].map(|i| st.position_m[i] - r.position_m[i]);
         if !e.iter().chain(cmd).all(|v| v.is_finite()) {
             self.non_finite_rows += 1;
