@@ -281,6 +281,9 @@ fn short_experiment_writes_tables_plots_and_a_reproducible_csv() {
         "#### Controller ordering",
         "#### Where ours disagree with the paper",
         "the comparison with the paper uses the **MAE**",
+        // the scenario's own reference and start, not a fixed text
+        "Reference `helix`; at t = 0 it is at (0, 5.000, 0) m and the vehicle at (0, 0, 0) m, \
+         5.000 m apart.",
     ] {
         assert!(report.contains(row), "no {row:?} in:\n{report}");
     }

@@ -39,6 +39,29 @@ pub(super) fn fmt_stat(s: Stat, runs: usize) -> String {
     }
 }
 
+/// What scenario `si` flies and from where, read from the scenario file of its first case: the
+/// reference's kind, where it and the vehicle are at t = 0, and how far apart.
+fn reference_and_start(results: &[CaseResult], si: usize) -> Option<String> {
+    let case = results.iter().find(|r| r.case.scenario == si)?;
+    let (s, _, _) =
+        crate::run::load_scenario(Some(&case.case.dir.join("scenario.toml")), &[]).ok()?;
+    let kind = serde_json::to_value(&s.reference)
+        .ok()?
+        .get("kind")?
+        .as_str()?
+        .to_owned();
+    let r = s.reference.at(0.0).position_m;
+    let v = s.initial.position_m;
+    let d = (0..3).map(|i| (r[i] - v[i]).powi(2)).sum::<f64>().sqrt();
+    let p = |x: [f64; 3]| format!("({}, {}, {})", fmt_num(x[0]), fmt_num(x[1]), fmt_num(x[2]));
+    Some(format!(
+        "Reference `{kind}`; at t = 0 it is at {} m and the vehicle at {} m, {} m apart.",
+        p(r),
+        p(v),
+        fmt_num(d)
+    ))
+}
+
 pub(super) struct ReportCtx<'a> {
     exp: &'a ExperimentFile,
     results: &'a [CaseResult],
@@ -567,8 +590,8 @@ pub fn report_md(
         "\nThe paper's \"Mean Error\" (Tables 2, 4) does not say whether it is signed or \
          absolute. We report the signed mean, the MAE and the variance per axis side by side; \
          the comparison with the paper uses the **MAE**. Errors are position − reference over \
-         the whole run, which the start 5 m off the helix (reference at (0, 5, 0), vehicle at \
-         the origin) dominates; the after-5 s columns leave that transient out.\n"
+         the whole run, which the start's offset from the reference dominates (each scenario \
+         below says its own); the after-5 s columns leave that transient out.\n"
     );
 
     let failed: Vec<&CaseResult> = results.iter().filter(|r| !r.ok).collect();
@@ -592,6 +615,9 @@ pub fn report_md(
 
     for (si, s) in exp.scenarios.iter().enumerate() {
         let _ = writeln!(out, "## Scenario `{}`\n", s.name);
+        if let Some(line) = reference_and_start(results, si) {
+            let _ = writeln!(out, "{line}\n");
+        }
         let _ = writeln!(out, "### Our numbers\n");
         ctx.ours_table(&mut out, si);
         if let Some(paper) = &exp.paper {
