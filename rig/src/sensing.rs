@@ -31,19 +31,23 @@ pub struct SensingConfig {
     pub delay_ms: f64,
     /// Position noise σ per axis \[m\], [0, 10].
     pub position_noise_m: f64,
-    /// Position bias \[m\], each in [-10, 10].
+    /// Position bias \[m\], each in [-10, 10]; absent: none.
+    #[serde(default)]
     pub position_bias_m: [f64; 3],
     /// Velocity noise σ per axis \[m/s\], [0, 10].
     pub velocity_noise_m_s: f64,
-    /// Velocity bias \[m/s\], each in [-10, 10].
+    /// Velocity bias \[m/s\], each in [-10, 10]; absent: none.
+    #[serde(default)]
     pub velocity_bias_m_s: [f64; 3],
     /// Attitude noise: σ of a small rotation about each body axis \[rad\], [0, 0.5].
     pub attitude_noise_rad: f64,
-    /// Attitude bias: a fixed small rotation (roll, pitch, yaw) \[rad\], each in [-0.5, 0.5].
+    /// Attitude bias: a fixed small rotation (roll, pitch, yaw) \[rad\], each in [-0.5, 0.5]; absent: none.
+    #[serde(default)]
     pub attitude_bias_rad: [f64; 3],
     /// Body-rate noise σ per axis \[rad/s\], [0, 10].
     pub rate_noise_rad_s: f64,
-    /// Body-rate bias \[rad/s\], each in [-10, 10].
+    /// Body-rate bias \[rad/s\], each in [-10, 10]; absent: none.
+    #[serde(default)]
     pub rate_bias_rad_s: [f64; 3],
 }
 

@@ -20,6 +20,12 @@ use outer_loop::{OuterController, OuterInput, ReferenceSample, VehicleModel};
 use crate::run::{DEFAULT_SCENARIO, scenario_from_text};
 
 const WIND: &str = include_str!("../../configs/helix-wind.toml");
+
+/// Where the fuzzed text is taken to lie: beside the shipped scenarios, so that `extends`
+/// finds what they extend.
+fn origin() -> std::path::PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/fuzz.toml")
+}
 const BRIDGE: &str = "\n[bridge]\nmode = \"px4-sim\"\n[bridge.sim]\nlockstep = true\n";
 
 /// Values a mutation may put where a value was: edge cases of every TOML type.
@@ -137,7 +143,7 @@ fn apply(text: &str, edits: &[Edit]) -> String {
 /// Everything a run builds from an accepted scenario, and one step of each stage. Errors are
 /// fine (they are reported before a run starts); only a panic fails the property.
 fn build_and_step(text: &str) {
-    let Ok(s) = scenario_from_text(text, Path::new("fuzz.toml")) else {
+    let Ok(s) = scenario_from_text(text, &origin()) else {
         return;
     };
     let v = &s.vehicle;
@@ -213,7 +219,7 @@ fn fuzz_scenario_text() {
         &(0..bases.len(), prop::collection::vec(edit(), 1..4)),
         |(b, edits)| {
             let text = apply(&bases[b], &edits);
-            if scenario_from_text(&text, Path::new("fuzz.toml")).is_ok() {
+            if scenario_from_text(&text, &origin()).is_ok() {
                 accepted.set(accepted.get() + 1);
             }
             build_and_step(&text);

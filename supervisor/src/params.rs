@@ -58,8 +58,94 @@ fn merge(base: &mut toml::Table, over: toml::Table) {
 /// [`resolve_params`]) and a relative `bridge.signing.key_file` or `reference.file`, made
 /// absolute against `origin`'s folder so that every process reads the same file.
 pub fn resolve(text: &str, origin: &Path) -> Result<String> {
-    let text = resolve_params(text, origin)?;
+    let text = extends_text(text, origin)?;
+    let text = resolve_params(&text, origin)?;
     anchor_files(&text, origin)
+}
+
+/// The most files an `extends` chain may name; a longer one is taken for a cycle.
+const MAX_EXTENDS: usize = 8;
+
+/// [`resolve_extends`] on a scenario's text; text without the key, or that is not TOML, is
+/// returned unchanged (the typed parser then reports the error with its position).
+fn extends_text(text: &str, origin: &Path) -> Result<String> {
+    let Ok(mut doc) = text.parse::<toml::Table>() else {
+        return Ok(text.to_owned());
+    };
+    if !doc.contains_key("extends") {
+        return Ok(text.to_owned());
+    }
+    resolve_extends(&mut doc, origin)?;
+    toml::to_string(&doc).context("writing the resolved scenario")
+}
+
+/// Resolves a scenario's `extends = "<file>"`: the scenario it names (relative to `origin`'s
+/// folder; its own `extends`, relative files and all, resolved against its own folder) with
+/// this scenario's keys laid over it, table by table (a value or an array replaces the
+/// base's); the key itself removed. A scenario then states only what differs.
+pub fn resolve_extends(doc: &mut toml::Table, origin: &Path) -> Result<()> {
+    extend(doc, origin, 0)
+}
+
+fn extend(doc: &mut toml::Table, origin: &Path, depth: usize) -> Result<()> {
+    let Some(value) = doc.remove("extends") else {
+        return Ok(());
+    };
+    let toml::Value::String(name) = value else {
+        bail!(
+            "{}: key `extends` = {value}: allowed is the path of the scenario it extends (a string)",
+            origin.display()
+        );
+    };
+    if depth >= MAX_EXTENDS {
+        bail!(
+            "{}: key `extends` = {name:?}: allowed is a chain of at most {MAX_EXTENDS} files \
+             (is it a cycle?)",
+            origin.display()
+        );
+    }
+    let dir = origin
+        .parent()
+        .filter(|d| !d.as_os_str().is_empty())
+        .unwrap_or(Path::new("."));
+    let path = dir.join(&name);
+    let text = std::fs::read_to_string(&path).with_context(|| {
+        format!(
+            "{}: key `extends` = {name:?}: reading {}",
+            origin.display(),
+            path.display()
+        )
+    })?;
+    let mut base: toml::Table = text.parse().with_context(|| {
+        format!(
+            "{}: key `extends`: parsing {}",
+            origin.display(),
+            path.display()
+        )
+    })?;
+    anchor_table(&mut base, &path)?;
+    extend(&mut base, &path, depth + 1)?;
+    lay_over(&mut base, std::mem::take(doc));
+    *doc = base;
+    Ok(())
+}
+
+/// [`merge`] for `extends`, where a table of another `kind` (a lemniscate over a helix, a
+/// hover over a circle) replaces the base's whole: its keys are another variant's.
+fn lay_over(base: &mut toml::Table, over: toml::Table) {
+    for (k, v) in over {
+        match (base.get_mut(&k), v) {
+            (Some(toml::Value::Table(b)), toml::Value::Table(o))
+                if b.get("kind")
+                    .is_none_or(|kind| o.get("kind").is_none_or(|x| x == kind)) =>
+            {
+                lay_over(b, o);
+            }
+            (_, v) => {
+                base.insert(k, v);
+            }
+        }
+    }
 }
 
 /// `bridge.signing.key_file` and `reference.file`, if relative, joined to `origin`'s folder

@@ -51,6 +51,10 @@ pub fn clean(dir: &Path) {
 pub fn scenario(base: &str, edits: &[(&str, Option<toml::Value>)]) -> String {
     let text = std::fs::read_to_string(repo_root().join("configs").join(base)).unwrap();
     let mut doc: toml::Table = text.parse().unwrap();
+    // the text is written elsewhere: what it extends stays the shipped file
+    if let Some(toml::Value::String(e)) = doc.get_mut("extends") {
+        *e = repo_root().join("configs").join(&*e).display().to_string();
+    }
     for (key, value) in edits {
         let parts: Vec<&str> = key.split('.').collect();
         let (last, path) = parts.split_last().unwrap();

@@ -225,3 +225,58 @@ fn set_overrides_are_typed_and_checked_like_the_file() {
     assert!(!r.output.status.success());
     assert!(r.stderr().contains("expected key=value"), "{}", r.stderr());
 }
+
+#[test]
+fn a_scenario_extends_another_and_states_only_what_differs() {
+    let dir = scratch("config-extends");
+    let t = Duration::from_secs(30);
+    let base = e2e::repo_root().join("configs").join("helix-calm.toml");
+    std::fs::write(
+        dir.join("base.toml"),
+        format!(
+            "extends = {:?}\n[wind]\nenabled = true\n",
+            base.display().to_string()
+        ),
+    )
+    .unwrap();
+    // a reference of another kind replaces the base's whole table; other tables merge
+    std::fs::write(
+        dir.join("child.toml"),
+        "extends = \"base.toml\"\n[run]\nname = \"child\"\n\
+         [reference]\nkind = \"hover\"\nposition_m = [0.0, 0.0, 1.0]\nyaw_rad = 0.0\n",
+    )
+    .unwrap();
+    let child = dir.join("child.toml");
+    let r = rig(&["check", child.to_str().unwrap(), "--print"], t);
+    assert!(r.output.status.success(), "{}", r.stderr());
+    let merged: toml::Table = r.stdout().parse().unwrap();
+    assert!(!merged.contains_key("extends"));
+    assert_eq!(merged["run"]["name"].as_str(), Some("child"));
+    assert_eq!(merged["run"]["duration_s"].as_float(), Some(20.0)); // helix-calm's
+    assert_eq!(merged["wind"]["enabled"].as_bool(), Some(true)); // base.toml's
+    assert_eq!(merged["reference"]["kind"].as_str(), Some("hover"));
+    assert!(
+        !merged["reference"]
+            .as_table()
+            .unwrap()
+            .contains_key("radius_m")
+    );
+    // a cycle, and a missing file, are refused naming the key
+    std::fs::write(dir.join("a.toml"), "extends = \"b.toml\"\n").unwrap();
+    std::fs::write(dir.join("b.toml"), "extends = \"a.toml\"\n").unwrap();
+    let r = rig(&["check", dir.join("a.toml").to_str().unwrap()], t);
+    assert!(!r.output.status.success());
+    assert!(
+        r.stderr().contains("key `extends`") && r.stderr().contains("cycle"),
+        "{}",
+        r.stderr()
+    );
+    std::fs::write(dir.join("lost.toml"), "extends = \"nowhere.toml\"\n").unwrap();
+    let r = rig(&["check", dir.join("lost.toml").to_str().unwrap()], t);
+    assert!(!r.output.status.success());
+    assert!(
+        r.stderr().contains("key `extends` = \"nowhere.toml\"") && r.stderr().contains("reading"),
+        "{}",
+        r.stderr()
+    );
+}

@@ -528,7 +528,9 @@ pub fn load(file: &Path) -> Result<(ExperimentFile, Vec<(PathBuf, toml::Table)>)
         let mut table: toml::Table = text
             .parse()
             .with_context(|| format!("parsing {}", path.display()))?;
-        // the cases are written in the report directory: the base's own files stay its
+        // the cases are written in the report directory: what the base extends, and its own
+        // files, stay its
+        crate::params::resolve_extends(&mut table, &path)?;
         crate::params::anchor_table(&mut table, &path)?;
         for (key, value) in &s.set {
             crate::overrides::set(&mut table, key, value.clone())
