@@ -181,12 +181,19 @@ impl EstimatorStage {
         }
         let n = &est.nominal;
         let q = n.attitude.quaternion();
+        // the estimate goes out with its uncertainty: the covariance's diagonal, as σ
+        let sigma = |first: usize| {
+            [0, 1, 2].map(|i| est.covariance[(first + i, first + i)].max(0.0).sqrt())
+        };
         VehicleState {
             sensed: Sensed {
                 position_m: n.position_m.into(),
                 velocity_m_s: n.velocity_m_s.into(),
                 attitude_wxyz: [q.w, q.i, q.j, q.k],
                 body_rates_rad_s: est.body_rates_rad_s.into(),
+                position_sigma_m: sigma(0),
+                velocity_sigma_m_s: sigma(3),
+                attitude_sigma_rad: sigma(6),
             },
             flags: state.flags | state_flags::SENSED,
             ..*state

@@ -68,6 +68,10 @@ impl Sensing {
             velocity_m_s: v.into(),
             attitude_wxyz: [qs.w, qs.i, qs.j, qs.k],
             body_rates_rad_s: w.into(),
+            // the noise's σ (the bias is what a sensor does not know of itself)
+            position_sigma_m: [c.position_noise_m; 3],
+            velocity_sigma_m_s: [c.velocity_noise_m_s; 3],
+            attitude_sigma_rad: [c.attitude_noise_rad; 3],
         }
     }
 }
@@ -97,6 +101,7 @@ mod tests {
             velocity_m_s: [1.0, 0.0, 0.0],
             attitude_wxyz: [1.0, 0.0, 0.0, 0.0],
             body_rates_rad_s: [0.0; 3],
+            ..Sensed::default()
         }
     }
 

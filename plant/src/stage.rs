@@ -82,6 +82,7 @@ impl Source for PlantStage {
             velocity_m_s: st.velocity_m_s.into(),
             attitude_wxyz: [q.w, q.i, q.j, q.k],
             body_rates_rad_s: st.body_rates_rad_s.into(),
+            ..Sensed::default()
         };
         let sensed = match &mut self.sensing {
             Some(model) => {

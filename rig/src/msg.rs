@@ -64,6 +64,14 @@ pub struct Sensed {
     pub attitude_wxyz: [f64; 4],
     /// Body rates \[rad/s\].
     pub body_rates_rad_s: [f64; 3],
+    /// How uncertain the position is: σ per axis \[m\], the estimator's covariance diagonal,
+    /// or the noise `[sensing]` adds (zero on the truth).
+    pub position_sigma_m: [f64; 3],
+    /// How uncertain the velocity is: σ per axis \[m/s\], as `position_sigma_m`.
+    pub velocity_sigma_m_s: [f64; 3],
+    /// How uncertain the attitude is: σ of the small rotation about each body axis that takes
+    /// `attitude_wxyz` to the true attitude \[rad\], as `position_sigma_m`.
+    pub attitude_sigma_rad: [f64; 3],
 }
 
 /// The plant's truth state, published once per plant step.
@@ -127,6 +135,9 @@ impl VehicleState {
             velocity_m_s: [f64::NAN; 3],
             attitude_wxyz: [f64::NAN; 4],
             body_rates_rad_s: [f64::NAN; 3],
+            position_sigma_m: [f64::NAN; 3],
+            velocity_sigma_m_s: [f64::NAN; 3],
+            attitude_sigma_rad: [f64::NAN; 3],
         };
         self
     }

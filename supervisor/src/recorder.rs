@@ -31,9 +31,13 @@ wind_x_n,wind_y_n,wind_z_n,state_seq,setpoint_source_seq";
 
 /// The columns a run whose loops fly on a sensed state adds at the end of [`HEADER`] (the
 /// `[sensing]` view of the truth, or the estimator's estimate): what the loops were given,
-/// beside the truth.
+/// beside the truth, and how uncertain it was (σ per axis: the estimator's covariance, or the
+/// noise `[sensing]` adds).
 pub const SENSED_HEADER: &str = "sensed_x_m,sensed_y_m,sensed_z_m,sensed_vx_m_s,sensed_vy_m_s,\
-sensed_vz_m_s,sensed_roll_rad,sensed_pitch_rad,sensed_yaw_rad";
+sensed_vz_m_s,sensed_roll_rad,sensed_pitch_rad,sensed_yaw_rad,\
+sensed_sigma_x_m,sensed_sigma_y_m,sensed_sigma_z_m,\
+sensed_sigma_vx_m_s,sensed_sigma_vy_m_s,sensed_sigma_vz_m_s,\
+sensed_sigma_att_x_rad,sensed_sigma_att_y_rad,sensed_sigma_att_z_rad";
 
 /// Streams the trajectory and collects the tracking samples.
 #[derive(Debug)]
@@ -58,6 +62,37 @@ pub struct Recorder {
     pub flight: Option<FlightRecord>,
     /// The rows carry [`SENSED_HEADER`]'s columns.
     sensed: bool,
+    /// `trajectory.csv`'s path (to cut a half-written row after a failed write).
+    path: std::path::PathBuf,
+    /// The first write that failed (a full disk): from then on rows are no longer written,
+    /// but every sample still goes to the metrics.
+    pub broken: Option<String>,
+}
+
+/// Cuts `path` after its last newline (a row half written when the disk filled up).
+fn cut_after_last_row(path: &Path) -> std::io::Result<()> {
+    use std::io::{Read as _, Seek as _, SeekFrom};
+    let mut f = std::fs::OpenOptions::new()
+        .read(true)
+        .write(true)
+        .open(path)?;
+    let meta = f.metadata()?;
+    if !meta.is_file() {
+        return Ok(()); // a device (such as /dev/full) has no rows to cut
+    }
+    let len = meta.len();
+    let from = len.saturating_sub(1 << 16);
+    f.seek(SeekFrom::Start(from))?;
+    let mut tail = Vec::new();
+    (&mut f).take(1 << 16).read_to_end(&mut tail)?;
+    let keep = tail
+        .iter()
+        .rposition(|&b| b == b'\n')
+        .map_or(from, |i| from + i as u64 + 1);
+    if keep < len {
+        f.set_len(keep)?;
+    }
+    Ok(())
 }
 
 /// ZYX roll, pitch, yaw of a `[w, x, y, z]` quaternion \[rad\].
@@ -94,6 +129,8 @@ impl Recorder {
             row: Vec::with_capacity(1024),
             flight: None,
             sensed,
+            path: path.to_path_buf(),
+            broken: None,
         })
     }
 
@@ -118,17 +155,32 @@ impl Recorder {
         if let Some(last) = self.pending.take() {
             self.write_row(&last, &last.applied_command_rad_s)?;
         }
-        self.out.flush()?;
+        self.flush_csv();
         Ok(())
     }
 
     /// Flushes what is written so far (so a crash of the supervisor loses little).
     pub fn flush(&mut self) -> Result<()> {
-        self.out.flush()?;
+        self.flush_csv();
         if let Some(f) = &self.flight {
             f.flush()?;
         }
         Ok(())
+    }
+
+    fn flush_csv(&mut self) {
+        if self.broken.is_none()
+            && let Err(e) = self.out.flush()
+        {
+            self.fail(&e);
+        }
+    }
+
+    /// A write of `trajectory.csv` failed: no row is written again, and the file is cut
+    /// after its last whole row, so that what was recorded stays readable.
+    fn fail(&mut self, e: &std::io::Error) {
+        self.broken = Some(format!("writing {}: {e}", self.path.display()));
+        let _ = cut_after_last_row(&self.path);
     }
 
     fn write_row(&mut self, st: &VehicleState, cmd: &[f64; 4]) -> Result<()> {
@@ -195,13 +247,25 @@ impl Recorder {
         if self.sensed {
             let s = &st.sensed;
             let (a, b, c) = rpy(&s.attitude_wxyz);
-            for v in s.position_m.iter().chain(&s.velocity_m_s).chain(&[a, b, c]) {
+            for v in s
+                .position_m
+                .iter()
+                .chain(&s.velocity_m_s)
+                .chain(&[a, b, c])
+                .chain(&s.position_sigma_m)
+                .chain(&s.velocity_sigma_m_s)
+                .chain(&s.attitude_sigma_rad)
+            {
                 row.push(b',');
                 push_f64(row, *v);
             }
         }
         row.push(b'\n');
-        self.out.write_all(&self.row)?;
+        if self.broken.is_none()
+            && let Err(e) = self.out.write_all(&self.row)
+        {
+            self.fail(&e);
+        }
         let e = [0, 1, 2].map(|i| st.position_m[i] - r.position_m[i]);
         if !e.iter().chain(cmd).all(|v| v.is_finite()) {
             self.non_finite_rows += 1;

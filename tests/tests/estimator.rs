@@ -84,6 +84,26 @@ fn the_loops_fly_on_the_estimate_as_on_the_truth_and_repeat_bit_for_bit() {
         worst > 0.0 && worst < 5e-3,
         "estimate off the truth by {worst} m"
     );
+    // and with its covariance: the error within 3 σ nearly always (a Gaussian's 99.7 %)
+    for axis in ["x", "y", "z"] {
+        let (x, sx, sig) = (
+            col(&format!("{axis}_m")),
+            col(&format!("sensed_{axis}_m")),
+            col(&format!("sensed_sigma_{axis}_m")),
+        );
+        let (mut within, mut rows) = (0usize, 0usize);
+        for line in text.lines().skip(1) {
+            let v: Vec<f64> = line.split(',').map(|f| f.parse().unwrap()).collect();
+            if v[t] < 1.0 {
+                continue;
+            }
+            assert!(v[sig] > 0.0 && v[sig] < 0.01, "{axis}: σ {} m", v[sig]);
+            rows += 1;
+            within += usize::from((v[sx] - v[x]).abs() <= 3.0 * v[sig]);
+        }
+        let share = within as f64 / rows as f64;
+        assert!(share > 0.95, "{axis}: {share} of the errors within 3 σ");
+    }
 }
 
 #[test]

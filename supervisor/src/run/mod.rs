@@ -410,8 +410,22 @@ pub fn run(opts: &RunOptions) -> Result<(PathBuf, bool)> {
         st.fail(fault);
     }
     rec.recorder.finish()?;
-    st.notes
-        .extend(crate::report::merge_timing_files(&run_dir)?);
+    if let Some(why) = &rec.recorder.broken
+        && st.failure.is_none()
+    {
+        st.fail((
+            "supervisor".into(),
+            format!("recording failed at the end: {why}"),
+        ));
+    }
+    // From here on a failed write (a full disk) is said, never the end of the report: what
+    // can still be written is.
+    match crate::report::merge_timing_files(&run_dir) {
+        Ok(notes) => st.notes.extend(notes),
+        Err(e) => st
+            .notes
+            .push(format!("the processes' timing files not merged: {e:#}")),
+    }
     let autopilot = summarize::autopilot_link(
         &run_dir,
         bridge_mode,
@@ -461,7 +475,9 @@ pub fn run(opts: &RunOptions) -> Result<(PathBuf, bool)> {
             Some((who, why)) => flight.event(true, who, format!("run failed: {why}")),
             None => flight.event(false, "supervisor", "run finished".to_owned()),
         }
-        flight.close()?;
+        if let Err(e) = flight.close() {
+            st.notes.push(format!("run.mcap not closed: {e:#}"));
+        }
     }
     let mut summary = summarize::summarize(
         Ending {
@@ -494,13 +510,15 @@ pub fn run(opts: &RunOptions) -> Result<(PathBuf, bool)> {
             )),
         }
     }
-    summary.write(&run_dir)?;
-    summarize::write_timing(&run_dir, &st.procs)?;
-    if !opts.quiet {
+    let written = summary
+        .write(&run_dir)
+        .and_then(|()| summarize::write_timing(&run_dir, &st.procs));
+    if !opts.quiet && written.is_ok() {
         summarize::print_summary(&summary, &run_dir);
     }
     if let Some((who, why)) = &st.failure {
         eprintln!("rig: run failed in {who}: {why}");
     }
+    written.with_context(|| format!("writing the summary of the run to {}", run_dir.display()))?;
     Ok((run_dir, st.failure.is_none()))
 }

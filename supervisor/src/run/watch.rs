@@ -120,6 +120,13 @@ pub(super) fn watch(ctx: &Ctx, st: &mut RunState, rec: &mut Recording) -> Result
             st.fail(("supervisor".into(), "interrupted (SIGINT)".into()));
         }
         rec.drain(&mut st.procs)?;
+        if let Some(why) = &rec.recorder.broken {
+            // a full disk: the run ends here, the processes stopped, what was recorded kept
+            st.fail((
+                "supervisor".into(),
+                format!("recording failed at t = {:.3} s: {why}", rec.sim_s()),
+            ));
+        }
         if let Some(r) = ctx.remote
             && r.lost()
         {
