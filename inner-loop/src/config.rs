@@ -7,7 +7,6 @@
 //! ```toml
 //! [inner]
 //! controller = "lqr"              # "pd" | "lqr" | "mpc" | "geometric"
-//! hover_thrust_n = 9.8            # thrust used when the commanded thrust is NaN/Inf
 //!
 //! [inner.pd]                      # required when controller = "pd"
 //! kp_nm_per_rad = [1.6, 1.6, 1.0]     # roll, pitch, yaw
@@ -42,9 +41,11 @@
 //! kw_nm_s_per_rad = [0.12, 0.12, 0.12] # k_Ω
 //! ```
 
-use serde::Deserialize;
-
-pub use crate::law::ControllerKind;
+pub use crate::geometric::GeometricConfig;
+pub use crate::law::{ControllerKind, InnerConfig, LawTable};
+pub use crate::lqr::{LqrConfig, LqrDesign, Relaxation, Scheduling};
+pub use crate::mpc::MpcConfig;
+pub use crate::pd::PdConfig;
 
 /// A bad configuration value: which key, what it was, what is allowed.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -69,7 +70,7 @@ impl std::fmt::Display for ConfigError {
 
 impl std::error::Error for ConfigError {}
 
-fn err(key: &str, value: impl std::fmt::Debug, allowed: &str) -> ConfigError {
+pub(crate) fn err(key: &str, value: impl std::fmt::Debug, allowed: &str) -> ConfigError {
     ConfigError {
         key: key.to_string(),
         value: format!("{value:?}"),
@@ -85,7 +86,7 @@ pub(crate) fn missing(key: &str, when: &str) -> ConfigError {
     }
 }
 
-fn check_range(key: &str, v: f64, lo: f64, hi: f64) -> Result<(), ConfigError> {
+pub(crate) fn check_range(key: &str, v: f64, lo: f64, hi: f64) -> Result<(), ConfigError> {
     if v.is_finite() && v >= lo && v <= hi {
         Ok(())
     } else {
@@ -93,7 +94,7 @@ fn check_range(key: &str, v: f64, lo: f64, hi: f64) -> Result<(), ConfigError> {
     }
 }
 
-fn check_all(key: &str, vs: &[f64], lo: f64, hi: f64) -> Result<(), ConfigError> {
+pub(crate) fn check_all(key: &str, vs: &[f64], lo: f64, hi: f64) -> Result<(), ConfigError> {
     if vs.iter().all(|v| v.is_finite() && *v >= lo && *v <= hi) {
         Ok(())
     } else {
@@ -105,208 +106,7 @@ fn check_all(key: &str, vs: &[f64], lo: f64, hi: f64) -> Result<(), ConfigError>
     }
 }
 
-/// The `[inner]` table.
-#[derive(Debug, Clone, PartialEq, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct InnerConfig {
-    /// Which law runs: `"pd"`, `"lqr"`, `"mpc"` or `"geometric"`.
-    pub controller: ControllerKind,
-    /// Collective thrust \[N\] commanded when the outer loop's thrust setpoint is NaN/Inf
-    /// (normally `m g`; 9.8 for the paper's 1 kg vehicle). Range (0, 1e4].
-    pub hover_thrust_n: f64,
-    /// `[inner.pd]`, required when `controller = "pd"`.
-    pub pd: Option<PdConfig>,
-    /// `[inner.lqr]`, required when `controller = "lqr"`.
-    pub lqr: Option<LqrConfig>,
-    /// `[inner.mpc]`, required when `controller = "mpc"`.
-    pub mpc: Option<MpcConfig>,
-    /// `[inner.geometric]`, required when `controller = "geometric"`.
-    pub geometric: Option<GeometricConfig>,
-    /// What the allocator gives up first when the rotors saturate:
-    /// `"thrust-first"` or `"attitude-first"` (see [`crate::allocation`]). Absent:
-    /// `"thrust-first"`, the rig's original policy.
-    pub allocation: Option<crate::allocation::Priority>,
-    /// Weight of the heading in the attitude error, (0, 1]: the tilt-prioritised error of
-    /// [`crate::attitude::tilt_prioritised_setpoint`] (PX4's `MC_YAW_WEIGHT`) for the PD, LQR
-    /// and MPC laws. Absent: the full quaternion error (the paper's eq. 44 state, weight 1).
-    /// The geometric law keeps its SO(3) error.
-    pub yaw_weight: Option<f64>,
-}
-
-/// `[inner.geometric]`: gains of the geometric SO(3) law,
-/// `M = −k_R∘e_R − k_Ω∘e_Ω + Ω × JΩ` (see [`crate::geometric`]).
-#[derive(Debug, Clone, PartialEq, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct GeometricConfig {
-    /// Attitude gains k_R \[N m / rad\], body x, y, z. Range (0, 1e3].
-    pub kr_nm_per_rad: [f64; 3],
-    /// Rate gains k_Ω \[N m s / rad\], body x, y, z. Range (0, 1e3].
-    pub kw_nm_s_per_rad: [f64; 3],
-}
-
-/// `[inner.pd]`: gains of the PD baseline, `τ = kp ∘ e − kd ∘ (ω − ω_sp)`.
-#[derive(Debug, Clone, PartialEq, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct PdConfig {
-    /// Proportional gains \[N m / rad\], roll, pitch, yaw. Range [0, 1e3].
-    pub kp_nm_per_rad: [f64; 3],
-    /// Derivative gains \[N m s / rad\], roll, pitch, yaw. Range [0, 1e3].
-    pub kd_nm_s_per_rad: [f64; 3],
-}
-
-/// Whether LQR gains come from the discrete or the continuous Riccati equation.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum LqrDesign {
-    /// Discrete LQR: DARE on the exact zero-order-hold model at the controller's `dt`, with the
-    /// continuous cost sampled as `Q dt`, `R dt`, `N dt` (recommended at 500 Hz).
-    Discrete,
-    /// Continuous LQR: CARE of eq. (49) on eq. (45), gains applied unchanged at any `dt`.
-    Continuous,
-}
-
-/// Gain scheduling of the LQR state weight.
-#[derive(
-    Debug, Clone, Copy, PartialEq, Eq, Deserialize, strum::IntoStaticStr, strum::VariantArray,
-)]
-#[serde(rename_all = "lowercase")]
-#[strum(serialize_all = "lowercase")]
-pub enum Scheduling {
-    /// Fixed `Q`.
-    None,
-    /// `Q` scaled by reference speed (section 3.3): ×1 below `speed_low_m_s`, ×`speed_q_factor`
-    /// above `speed_high_m_s`, linear in between.
-    Speed,
-    /// `Q_k = Q0 (1 + ρ‖x_r‖²)` (eq. 51), with the factor capped at `energy_q_factor_max`.
-    Energy,
-}
-
-/// Control-rate relaxation of eq. (46)–(50).
-#[derive(
-    Debug, Clone, Copy, PartialEq, Eq, Deserialize, strum::IntoStaticStr, strum::VariantArray,
-)]
-#[serde(rename_all = "lowercase")]
-#[strum(serialize_all = "lowercase")]
-pub enum Relaxation {
-    /// ε = 0.
-    Off,
-    /// The paper's eq. (49)–(50): `Q + εA'A`, `R + εB'B`, cross term `2ε x'A'B u` dropped.
-    Paper,
-    /// Eq. (48) kept whole: the cross term `N = εA'B` enters the Riccati equation and gain.
-    Exact,
-}
-
-/// `[inner.lqr]`: weights and options of the LQR inner loop.
-///
-/// # How the paper's 4-entry `Q` maps onto three channels
-///
-/// Eq. (42) splits the attitude into three double integrators (roll, pitch, yaw), each with
-/// state `[angle error, rate error]`. The paper's `Q = diag(200, 200, 2, 2)` (section 5.1) has
-/// four entries; we read them as `[q_roll_angle, q_pitch_angle, q_roll_rate, q_pitch_rate]`,
-/// consistent with section 3.3 ("[10, 200] for attitude states and [1, 20] for angular
-/// rates"). The paper holds yaw at zero and does not state its weight, so the yaw channel has
-/// its own explicit key `q_yaw_diag = [q_yaw_angle, q_yaw_rate]`.
-#[derive(Debug, Clone, PartialEq, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct LqrConfig {
-    /// `"discrete"` or `"continuous"`, see [`LqrDesign`].
-    pub design: LqrDesign,
-    /// `[q_roll_angle (1/rad²), q_pitch_angle (1/rad²), q_roll_rate (s²/rad²),
-    /// q_pitch_rate (s²/rad²)]`. Range: angles (0, 1e6], rates [0, 1e6].
-    pub q_diag: [f64; 4],
-    /// `[q_yaw_angle, q_yaw_rate]`, same units and ranges as `q_diag`.
-    pub q_yaw_diag: [f64; 2],
-    /// Torque weights `[r_roll, r_pitch, r_yaw]` \[1/(N m)²\]. Range (0, 1e6].
-    pub r_diag: [f64; 3],
-    /// `"none"`, `"speed"` or `"energy"`, see [`Scheduling`].
-    pub scheduling: Scheduling,
-    /// `"off"`, `"paper"` or `"exact"`, see [`Relaxation`].
-    pub relaxation: Relaxation,
-    /// Relaxation factor ε \[s²\] of eq. (46); required unless `relaxation = "off"`. Range [0, 1].
-    pub relaxation_epsilon: Option<f64>,
-    /// Speed below which `Q` is unscaled \[m/s\]; required for `"speed"`. Range [0, 100].
-    pub speed_low_m_s: Option<f64>,
-    /// Speed above which `Q` is scaled by `speed_q_factor` \[m/s\]; `> speed_low_m_s`, ≤ 100.
-    pub speed_high_m_s: Option<f64>,
-    /// Scale of `Q` at high speed (paper: 1.4); required for `"speed"`. Range [0.1, 100].
-    pub speed_q_factor: Option<f64>,
-    /// `ρ` of eq. (51) [1/rad², rates counted as rad/s]; required for `"energy"`. Range [0, 1e4].
-    pub energy_rho: Option<f64>,
-    /// Cap on the eq. (51) factor `1 + ρ‖x‖²`; required for `"energy"`. Range [1, 100].
-    pub energy_q_factor_max: Option<f64>,
-    /// Number of precomputed gains over the factor range, interpolated linearly in between;
-    /// required unless `scheduling = "none"`. Range [2, 1000].
-    pub schedule_grid_points: Option<usize>,
-    /// Largest body rate the law steers toward, per axis \[rad/s\] (roll, pitch, yaw), in
-    /// (0, 100]: the law written as a rate loop, `τ = −k_rate (ω̃ − clamp((k_angle / k_rate) e,
-    /// ±limit))`, the LQR itself while the rate it asks for is within the limit (see
-    /// [`crate::lqr`]). Absent: no limit (the paper's law).
-    pub rate_limit_rad_s: Option<[f64; 3]>,
-}
-
-/// `[inner.mpc]`: the inner MPC of the MPC–MPC baseline (per-axis double integrator).
-#[derive(Debug, Clone, PartialEq, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct MpcConfig {
-    /// Prediction (= control) horizon in inner-loop steps. Range [1, 50].
-    pub horizon_steps: usize,
-    /// Stage weights, same meaning and units as [`LqrConfig::q_diag`].
-    pub q_diag: [f64; 4],
-    /// Yaw stage weights, same meaning as [`LqrConfig::q_yaw_diag`].
-    pub q_yaw_diag: [f64; 2],
-    /// Torque weights \[1/(N m)²\], roll, pitch, yaw. Range (0, 1e6].
-    pub r_diag: [f64; 3],
-    /// Symmetric torque bound `|τ_i| ≤ limit_i` \[N m\], roll, pitch, yaw. Range (0, 100].
-    pub torque_limit_nm: [f64; 3],
-    /// Clarabel iteration limit per solve. Range [1, 1000].
-    pub max_iter: u32,
-    /// Clarabel wall-time limit per solve \[ms\]; a solve that hits it falls back. Range (0, 100].
-    pub time_limit_ms: f64,
-}
-
-impl InnerConfig {
-    /// Checks every key that the selected controller uses; the first bad one is reported.
-    pub fn validate(&self) -> Result<(), ConfigError> {
-        check_range(
-            "hover_thrust_n",
-            self.hover_thrust_n,
-            f64::MIN_POSITIVE,
-            1e4,
-        )?;
-        if let Some(w) = self.yaw_weight {
-            check_range("yaw_weight", w, f64::MIN_POSITIVE, 1.0)?;
-        }
-        // the selected law's table: present and in range
-        self.controller.select(self).map(drop)
-    }
-}
-
-impl PdConfig {
-    /// Checks the PD gains.
-    pub fn validate(&self) -> Result<(), ConfigError> {
-        check_all("pd.kp_nm_per_rad", &self.kp_nm_per_rad, 0.0, 1e3)?;
-        check_all("pd.kd_nm_s_per_rad", &self.kd_nm_s_per_rad, 0.0, 1e3)
-    }
-}
-
-impl GeometricConfig {
-    /// Checks the geometric gains (Lee et al. require them positive).
-    pub fn validate(&self) -> Result<(), ConfigError> {
-        check_all(
-            "geometric.kr_nm_per_rad",
-            &self.kr_nm_per_rad,
-            f64::MIN_POSITIVE,
-            1e3,
-        )?;
-        check_all(
-            "geometric.kw_nm_s_per_rad",
-            &self.kw_nm_s_per_rad,
-            f64::MIN_POSITIVE,
-            1e3,
-        )
-    }
-}
-
+/// Checks the weights of a quadratic attitude cost (the LQR's and the MPC's) under `prefix`.
 pub(crate) fn validate_weights(
     prefix: &str,
     q: &[f64; 4],
@@ -344,103 +144,59 @@ pub(crate) fn validate_weights(
     check_all(&format!("{prefix}.r_diag"), r, f64::MIN_POSITIVE, 1e6)
 }
 
-impl LqrConfig {
-    /// Checks the LQR keys; `prefix` is the dotted path of this table (`"lqr"`).
-    pub fn validate(&self, prefix: &str) -> Result<(), ConfigError> {
-        validate_weights(prefix, &self.q_diag, &self.q_yaw_diag, &self.r_diag)?;
-        let k = |name: &str| format!("{prefix}.{name}");
-        if self.relaxation != Relaxation::Off {
-            let e = self
-                .relaxation_epsilon
-                .ok_or_else(|| missing(&k("relaxation_epsilon"), "unless relaxation = \"off\""))?;
-            check_range(&k("relaxation_epsilon"), e, 0.0, 1.0)?;
+/// Declares [`InnerConfig`] with the tables the registry of [`crate::law`] names, each an
+/// optional field checked by [`LawTable::validate`] whenever it is present.
+macro_rules! inner_config {
+    ($($table:ident: $ty:ty,)*) => {
+        /// The `[inner]` table.
+        #[derive(Debug, Clone, PartialEq, serde::Deserialize)]
+        #[serde(deny_unknown_fields)]
+        pub struct InnerConfig {
+            /// Which law runs: one of [`ControllerKind`]'s names (`"pd"`, `"lqr"`, …).
+            pub controller: ControllerKind,
+            $(
+                #[doc = concat!("`[inner.", stringify!($table), "]`: see [`", stringify!($ty),
+                    "`]; required when `controller = \"", stringify!($table), "\"`.")]
+                pub $table: Option<$ty>,
+            )*
+            /// What the allocator gives up first when the rotors saturate:
+            /// `"thrust-first"` or `"attitude-first"` (see [`crate::allocation`]). Absent:
+            /// `"thrust-first"`, the rig's original policy.
+            pub allocation: Option<crate::allocation::Priority>,
+            /// Weight of the heading in the attitude error, (0, 1]: the tilt-prioritised error
+            /// of [`crate::attitude::tilt_prioritised_setpoint`] (PX4's `MC_YAW_WEIGHT`) for
+            /// the PD, LQR and MPC laws. Absent: the full quaternion error (the paper's eq. 44
+            /// state, weight 1). The geometric law keeps its SO(3) error.
+            pub yaw_weight: Option<f64>,
         }
-        if let Some(l) = &self.rate_limit_rad_s {
-            for v in l {
-                check_range(&k("rate_limit_rad_s"), *v, f64::MIN_POSITIVE, 100.0)?;
-            }
-        }
-        if self.scheduling != Scheduling::None {
-            let n = self.schedule_grid_points.ok_or_else(|| {
-                missing(&k("schedule_grid_points"), "unless scheduling = \"none\"")
-            })?;
-            if !(2..=1000).contains(&n) {
-                return Err(err(&k("schedule_grid_points"), n, "integer in [2, 1000]"));
-            }
-        }
-        match self.scheduling {
-            Scheduling::None => {}
-            Scheduling::Speed => {
-                let when = "when scheduling = \"speed\"";
-                let lo = self
-                    .speed_low_m_s
-                    .ok_or_else(|| missing(&k("speed_low_m_s"), when))?;
-                let hi = self
-                    .speed_high_m_s
-                    .ok_or_else(|| missing(&k("speed_high_m_s"), when))?;
-                let f = self
-                    .speed_q_factor
-                    .ok_or_else(|| missing(&k("speed_q_factor"), when))?;
-                check_range(&k("speed_low_m_s"), lo, 0.0, 100.0)?;
-                if !(hi.is_finite() && hi > lo && hi <= 100.0) {
-                    return Err(err(
-                        &k("speed_high_m_s"),
-                        hi,
-                        &format!("finite, in ({lo}, 100] (above speed_low_m_s)"),
-                    ));
-                }
-                check_range(&k("speed_q_factor"), f, 0.1, 100.0)?;
-            }
-            Scheduling::Energy => {
-                let when = "when scheduling = \"energy\"";
-                let rho = self
-                    .energy_rho
-                    .ok_or_else(|| missing(&k("energy_rho"), when))?;
-                let fmax = self
-                    .energy_q_factor_max
-                    .ok_or_else(|| missing(&k("energy_q_factor_max"), when))?;
-                check_range(&k("energy_rho"), rho, 0.0, 1e4)?;
-                check_range(&k("energy_q_factor_max"), fmax, 1.0, 100.0)?;
-            }
-        }
-        Ok(())
-    }
 
-    /// The relaxation factor in effect (0 when `relaxation = "off"`).
-    pub fn epsilon(&self) -> f64 {
-        match self.relaxation {
-            Relaxation::Off => 0.0,
-            _ => self.relaxation_epsilon.unwrap_or(0.0),
+        impl InnerConfig {
+            /// The names of the law tables, in the registry's order.
+            pub const TABLES: &[&str] = &[$(stringify!($table)),*];
+
+            /// Checks each law table that is present, in the registry's order.
+            pub(crate) fn validate_tables(&self) -> std::result::Result<(), ConfigError> {
+                $(
+                    if let Some(t) = &self.$table {
+                        LawTable::validate(t)?;
+                    }
+                )*
+                Ok(())
+            }
         }
-    }
+    };
 }
+pub(crate) use inner_config;
 
-impl MpcConfig {
-    /// Checks the MPC keys.
+impl InnerConfig {
+    /// Checks every key: the tables the selected law reads are present, and every law table
+    /// that is given is in range; the first bad key is reported.
     pub fn validate(&self) -> Result<(), ConfigError> {
-        if !(1..=50).contains(&self.horizon_steps) {
-            return Err(err(
-                "mpc.horizon_steps",
-                self.horizon_steps,
-                "integer in [1, 50]",
-            ));
+        if let Some(w) = self.yaw_weight {
+            check_range("yaw_weight", w, f64::MIN_POSITIVE, 1.0)?;
         }
-        validate_weights("mpc", &self.q_diag, &self.q_yaw_diag, &self.r_diag)?;
-        check_all(
-            "mpc.torque_limit_nm",
-            &self.torque_limit_nm,
-            f64::MIN_POSITIVE,
-            100.0,
-        )?;
-        if !(1..=1000).contains(&self.max_iter) {
-            return Err(err("mpc.max_iter", self.max_iter, "integer in [1, 1000]"));
-        }
-        check_range(
-            "mpc.time_limit_ms",
-            self.time_limit_ms,
-            f64::MIN_POSITIVE,
-            100.0,
-        )
+        self.controller.select(self).map(drop)?;
+        self.validate_tables()
     }
 }
 
@@ -451,7 +207,6 @@ mod tests {
 
     const PD: &str = r#"
         controller = "pd"
-        hover_thrust_n = 9.8
         [pd]
         kp_nm_per_rad = [1.6, 1.6, 1.0]
         kd_nm_s_per_rad = [0.11, 0.11, 0.1]
@@ -459,7 +214,6 @@ mod tests {
 
     const LQR_FULL: &str = r#"
         controller = "lqr"
-        hover_thrust_n = 9.8
         [lqr]
         design = "discrete"
         q_diag = [200.0, 200.0, 2.0, 2.0]
@@ -524,7 +278,6 @@ mod tests {
 
     const GEOMETRIC: &str = r#"
         controller = "geometric"
-        hover_thrust_n = 9.8
         [geometric]
         kr_nm_per_rad = [1.6, 1.6, 0.8]
         kw_nm_s_per_rad = [0.12, 0.12, 0.12]

@@ -52,7 +52,7 @@ impl InnerController {
         Ok(Self {
             variant: selected.variant,
             law,
-            hover_thrust_n: cfg.hover_thrust_n,
+            hover_thrust_n: model.hover_thrust_n,
             design_dt_s: dt_s,
             yaw_weight: cfg.yaw_weight,
         })
@@ -172,7 +172,6 @@ mod tests {
         toml::from_str(
             r#"
             controller = "pd"
-            hover_thrust_n = 9.8
             [pd]
             kp_nm_per_rad = [1.6, 1.6, 1.0]
             kd_nm_s_per_rad = [0.11, 0.11, 0.1]
@@ -207,6 +206,7 @@ mod tests {
         assert!(InnerController::new(&pd_cfg(), &AttitudeModel::paper(), 0.0).is_err());
         let m = AttitudeModel {
             inertia_kg_m2: Vector3::new(1e-3, -1.0, 1e-3),
+            hover_thrust_n: 9.8,
         };
         assert!(InnerController::new(&pd_cfg(), &m, 0.002).is_err());
     }
@@ -241,7 +241,6 @@ mod tests {
         toml::from_str(
             r#"
             controller = "geometric"
-            hover_thrust_n = 9.8
             [geometric]
             kr_nm_per_rad = [1.6, 1.6, 0.8]
             kw_nm_s_per_rad = [0.12, 0.12, 0.12]

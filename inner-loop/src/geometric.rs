@@ -29,10 +29,53 @@
 //! (Lee et al. prove exponential stability for attitude errors with `Ψ < 2`, i.e. below 180°).
 
 use nalgebra::{Matrix3, UnitQuaternion, Vector3};
+use serde::Deserialize;
 
 use crate::InnerStatus;
-use crate::config::GeometricConfig;
-use crate::law::{AttitudeLaw, AttitudeProblem};
+use crate::config::{ConfigError, InnerConfig, check_all};
+use crate::law::{
+    AttitudeLaw, AttitudeProblem, ControllerKind, InnerVariant, LawTable, Selected, table,
+};
+
+/// `[inner.geometric]`: gains of the geometric SO(3) law,
+/// `M = −k_R∘e_R − k_Ω∘e_Ω + Ω × JΩ` (see [`crate::geometric`]).
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct GeometricConfig {
+    /// Attitude gains k_R \[N m / rad\], body x, y, z. Range (0, 1e3].
+    pub kr_nm_per_rad: [f64; 3],
+    /// Rate gains k_Ω \[N m s / rad\], body x, y, z. Range (0, 1e3].
+    pub kw_nm_s_per_rad: [f64; 3],
+}
+
+impl LawTable for GeometricConfig {
+    /// Checks the geometric gains (Lee et al. require them positive).
+    fn validate(&self) -> std::result::Result<(), ConfigError> {
+        check_all(
+            "geometric.kr_nm_per_rad",
+            &self.kr_nm_per_rad,
+            f64::MIN_POSITIVE,
+            1e3,
+        )?;
+        check_all(
+            "geometric.kw_nm_s_per_rad",
+            &self.kw_nm_s_per_rad,
+            f64::MIN_POSITIVE,
+            1e3,
+        )
+    }
+}
+
+/// The registration of `"geometric"` ([`crate::law`]): reads `[inner.geometric]`.
+pub fn select(
+    cfg: &InnerConfig,
+    k: ControllerKind,
+) -> std::result::Result<Selected<'_>, ConfigError> {
+    let g = table(&cfg.geometric, "geometric", k)?;
+    Ok(Selected::new(InnerVariant::Geometric, move |model, _| {
+        Ok(Box::new(GeometricLaw::new(g, &model.inertia_kg_m2)))
+    }))
+}
 
 /// The geometric SO(3) law with its gains and the inertia of the gyroscopic term.
 #[derive(Debug, Clone, PartialEq)]

@@ -1,16 +1,15 @@
-//! The inner loop's attitude laws: what one implements ([`AttitudeLaw`]) and the one list of
-//! them ([`ControllerKind`] and its [`ControllerKind::select`]), the only place a new law is
-//! registered; [`InnerVariant`] names what ran on the wire and in reports.
+//! The inner loop's attitude laws: what one implements ([`AttitudeLaw`], [`LawTable`]) and
+//! the one list of them (the `registry!` below, which declares [`ControllerKind`], its
+//! [`ControllerKind::select`] and the law tables of [`InnerConfig`]), the only place a new law
+//! is registered; [`InnerVariant`] names what ran on the wire and in reports.
 
 use nalgebra::{UnitQuaternion, Vector3};
 use serde::Deserialize;
 
 use crate::attitude::AxisErrors;
-use crate::config::{ConfigError, InnerConfig, Relaxation, Scheduling, missing};
-use crate::geometric::GeometricLaw;
-use crate::lqr::LqrLaw;
-use crate::mpc::MpcLaw;
-use crate::pd::PdLaw;
+use crate::config::{ConfigError, missing};
+#[cfg(test)]
+use crate::config::{Relaxation, Scheduling};
 use crate::{AttitudeModel, InnerStatus, Result};
 
 /// One step's attitude problem as [`crate::InnerController`] hands it to its law: every value
@@ -47,78 +46,125 @@ pub trait AttitudeLaw: std::fmt::Debug + Send {
 /// How to build a selected law for the vehicle and the design period \[s\].
 pub type Build<'a> = Box<dyn FnOnce(&AttitudeModel, f64) -> Result<Box<dyn AttitudeLaw>> + 'a>;
 
-/// Which attitude law runs (`[inner] controller`).
-#[derive(
-    Debug,
-    Clone,
-    Copy,
-    PartialEq,
-    Eq,
-    Deserialize,
-    strum::IntoStaticStr,
-    strum::EnumString,
-    strum::VariantArray,
-)]
-#[serde(rename_all = "lowercase")]
-#[strum(serialize_all = "lowercase")]
-pub enum ControllerKind {
+/// A registered law's selection: the table of `cfg` it reads (missing is the error, as
+/// [`table`] words it), the variant it reports, and how it is built.
+pub type Select =
+    for<'a> fn(&'a InnerConfig, ControllerKind) -> std::result::Result<Selected<'a>, ConfigError>;
+
+/// A law's `[inner.<name>]` table, declared in the law's file: [`InnerConfig::validate`]
+/// checks it whenever it is present, naming keys `<name>.<key>`.
+pub trait LawTable {
+    /// Every range of the table.
+    fn validate(&self) -> std::result::Result<(), ConfigError>;
+}
+
+/// Declares the registry: [`ControllerKind`] (names, docs), its [`ControllerKind::select`],
+/// the [`InnerVariant`]s each law reports (names, wire codes) and the law tables of
+/// [`InnerConfig`], from one entry per law:
+/// `Kind => select_fn, reports { Variant = code, … }, tables { name: Type, … };`.
+macro_rules! registry {
+    ($(
+        $(#[$doc:meta])*
+        $kind:ident => $select:path,
+            reports { $( $(#[$vdoc:meta])* $reported:ident = $code:literal ),* $(,)? }
+            $(, tables { $($table:ident: $ty:ty),* $(,)? })?;
+    )*) => {
+        /// The inner-loop variant that ran, on the wire (`MotorCommand::controller`) and in
+        /// reports: the law, and for the LQR which of the paper's options it uses.
+        #[derive(
+            Debug,
+            Clone,
+            Copy,
+            PartialEq,
+            Eq,
+            Hash,
+            strum::IntoStaticStr,
+            strum::FromRepr,
+            strum::VariantArray,
+        )]
+        #[strum(serialize_all = "snake_case")]
+        #[repr(u32)]
+        pub enum InnerVariant {
+            $($( $(#[$vdoc])* $reported = $code, )*)*
+        }
+
+        /// Which attitude law runs (`[inner] controller`).
+        #[derive(
+            Debug,
+            Clone,
+            Copy,
+            PartialEq,
+            Eq,
+            Deserialize,
+            strum::IntoStaticStr,
+            strum::EnumString,
+            strum::VariantArray,
+        )]
+        #[serde(rename_all = "lowercase")]
+        #[strum(serialize_all = "lowercase")]
+        pub enum ControllerKind {
+            $( $(#[$doc])* $kind, )*
+        }
+
+        impl ControllerKind {
+            /// The law's selection: the table of `cfg` it reads, the variant it reports, and
+            /// how it is built.
+            pub fn select(
+                self,
+                cfg: &InnerConfig,
+            ) -> std::result::Result<Selected<'_>, ConfigError> {
+                let select: Select = match self {
+                    $( Self::$kind => $select, )*
+                };
+                select(cfg, self)
+            }
+        }
+
+        crate::config::inner_config! { $($( $($table: $ty,)* )?)* }
+    };
+}
+
+// The registry: one entry per attitude law. A new one is its own file (the law, its table
+// and the table's checks, its `select`) plus its entry here.
+registry! {
     /// PD attitude control; needs `[inner.pd]`.
-    Pd,
+    Pd => crate::pd::select,
+        reports {
+            /// PD attitude control (the paper's "PD Control" baseline).
+            Pd = 0,
+        },
+        tables { pd: crate::pd::PdConfig };
     /// LQR attitude control; needs `[inner.lqr]`.
-    Lqr,
+    Lqr => crate::lqr::select,
+        reports {
+            /// Fixed-gain LQR, eq. (42)–(45), (50) with ε = 0.
+            Lqr = 1,
+            /// LQR with gain scheduling (by reference speed, section 3.3, or state energy,
+            /// eq. (51)).
+            LqrScheduled = 2,
+            /// LQR with control-rate relaxation, eq. (46)–(50).
+            LqrRelaxed = 3,
+            /// LQR with both scheduling and relaxation (the paper's inner loop).
+            LqrFull = 4,
+        },
+        tables { lqr: crate::lqr::LqrConfig };
     /// Inner MPC; needs `[inner.mpc]`.
-    Mpc,
+    Mpc => crate::mpc::select,
+        reports {
+            /// Inner MPC (the paper's MPC–MPC baseline).
+            Mpc = 5,
+        },
+        tables { mpc: crate::mpc::MpcConfig };
     /// Geometric SO(3) attitude law (Lee, Leok, McClamroch 2010); needs `[inner.geometric]`.
-    Geometric,
+    Geometric => crate::geometric::select,
+        reports {
+            /// Geometric SO(3) attitude law (Lee, Leok, McClamroch 2010).
+            Geometric = 6,
+        },
+        tables { geometric: crate::geometric::GeometricConfig };
 }
 
 impl ControllerKind {
-    /// The registry: the table of `cfg` each law reads (missing or out of range is the error),
-    /// the variant it reports, and how it is built.
-    pub fn select<'a>(
-        self,
-        cfg: &'a InnerConfig,
-    ) -> std::result::Result<Selected<'a>, ConfigError> {
-        let name = self.name();
-        Ok(match self {
-            Self::Pd => {
-                let pd = table(cfg.pd.as_ref(), "pd", name)?;
-                pd.validate()?;
-                Selected::new(InnerVariant::Pd, move |_, _| Ok(Box::new(PdLaw::new(pd))))
-            }
-            Self::Lqr => {
-                let lqr = table(cfg.lqr.as_ref(), "lqr", name)?;
-                lqr.validate("lqr")?;
-                let variant = match (
-                    lqr.scheduling != Scheduling::None,
-                    lqr.relaxation != Relaxation::Off,
-                ) {
-                    (false, false) => InnerVariant::Lqr,
-                    (true, false) => InnerVariant::LqrScheduled,
-                    (false, true) => InnerVariant::LqrRelaxed,
-                    (true, true) => InnerVariant::LqrFull,
-                };
-                Selected::new(variant, move |model, dt_s| {
-                    Ok(Box::new(LqrLaw::new(lqr, model, dt_s)?))
-                })
-            }
-            Self::Mpc => {
-                let mpc = table(cfg.mpc.as_ref(), "mpc", name)?;
-                mpc.validate()?;
-                Selected::new(InnerVariant::Mpc, move |model, dt_s| {
-                    Ok(Box::new(MpcLaw::new(mpc, model, dt_s)?))
-                })
-            }
-            Self::Geometric => {
-                let g = table(cfg.geometric.as_ref(), "geometric", name)?;
-                g.validate()?;
-                Selected::new(InnerVariant::Geometric, move |model, _| {
-                    Ok(Box::new(GeometricLaw::new(g, &model.inertia_kg_m2)))
-                })
-            }
-        })
-    }
-
     /// The name used in config files: "pd", "lqr", "mpc", "geometric".
     pub fn name(self) -> &'static str {
         self.into()
@@ -134,7 +180,8 @@ pub struct Selected<'a> {
 }
 
 impl<'a> Selected<'a> {
-    fn new(
+    /// A law that reports `variant`, built by `build`.
+    pub fn new(
         variant: InnerVariant,
         build: impl FnOnce(&AttitudeModel, f64) -> Result<Box<dyn AttitudeLaw>> + 'a,
     ) -> Self {
@@ -154,44 +201,13 @@ impl std::fmt::Debug for Selected<'_> {
 }
 
 /// The `[inner.<name>]` table a law needs, or the error that says it is missing.
-fn table<'a, T>(
-    t: Option<&'a T>,
+pub fn table<'a, T>(
+    t: &'a Option<T>,
     name: &str,
-    controller: &str,
+    controller: ControllerKind,
 ) -> std::result::Result<&'a T, ConfigError> {
-    t.ok_or_else(|| missing(name, &format!("when controller = {controller:?}")))
-}
-
-/// The inner-loop variant that ran, on the wire (`MotorCommand::controller`) and in reports:
-/// the law, and for the LQR which of the paper's options it uses.
-#[derive(
-    Debug,
-    Clone,
-    Copy,
-    PartialEq,
-    Eq,
-    Hash,
-    strum::IntoStaticStr,
-    strum::FromRepr,
-    strum::VariantArray,
-)]
-#[strum(serialize_all = "snake_case")]
-#[repr(u32)]
-pub enum InnerVariant {
-    /// PD attitude control (the paper's "PD Control" baseline).
-    Pd = 0,
-    /// Fixed-gain LQR, eq. (42)–(45), (50) with ε = 0.
-    Lqr = 1,
-    /// LQR with gain scheduling (by reference speed, section 3.3, or state energy, eq. (51)).
-    LqrScheduled = 2,
-    /// LQR with control-rate relaxation, eq. (46)–(50).
-    LqrRelaxed = 3,
-    /// LQR with both scheduling and relaxation (the paper's inner loop).
-    LqrFull = 4,
-    /// Inner MPC (the paper's MPC–MPC baseline).
-    Mpc = 5,
-    /// Geometric SO(3) attitude law (Lee, Leok, McClamroch 2010).
-    Geometric = 6,
+    t.as_ref()
+        .ok_or_else(|| missing(name, &format!("when controller = {:?}", controller.name())))
 }
 
 impl InnerVariant {

@@ -77,6 +77,9 @@ pub type Result<T> = std::result::Result<T, Error>;
 pub struct AttitudeModel {
     /// Principal moments of inertia `[Ixx, Iyy, Izz]` \[kg m²\] (paper Table 1: 4e-3, 4e-3, 8.4e-3).
     pub inertia_kg_m2: Vector3<f64>,
+    /// The vehicle's weight `m g` \[N\]: the collective thrust commanded when the outer
+    /// loop's thrust setpoint is unusable (NaN/Inf).
+    pub hover_thrust_n: f64,
 }
 
 impl AttitudeModel {
@@ -84,26 +87,35 @@ impl AttitudeModel {
     pub fn of(v: &rig::vehicle::Vehicle) -> Self {
         Self {
             inertia_kg_m2: v.inertia(),
+            hover_thrust_n: v.hover_thrust_n(),
         }
     }
 
-    /// The paper's vehicle (Table 1): `Ixx = Iyy = 4e-3`, `Izz = 8.4e-3` kg m².
+    /// The paper's vehicle (Table 1): `Ixx = Iyy = 4e-3`, `Izz = 8.4e-3` kg m², 1 kg at
+    /// g = 9.8 m/s².
     pub fn paper() -> Self {
         Self {
             inertia_kg_m2: Vector3::new(4.0e-3, 4.0e-3, 8.4e-3),
+            hover_thrust_n: 9.8,
         }
     }
 
     pub(crate) fn validate(&self) -> Result<()> {
-        if self.inertia_kg_m2.iter().all(|i| i.is_finite() && *i > 0.0) {
-            Ok(())
-        } else {
-            Err(Error::InvalidArgument {
+        if !self.inertia_kg_m2.iter().all(|i| i.is_finite() && *i > 0.0) {
+            return Err(Error::InvalidArgument {
                 what: "AttitudeModel.inertia_kg_m2",
                 value: format!("{:?}", self.inertia_kg_m2.as_slice()),
                 allowed: "finite and > 0 on every axis",
-            })
+            });
         }
+        if !(self.hover_thrust_n.is_finite() && self.hover_thrust_n > 0.0) {
+            return Err(Error::InvalidArgument {
+                what: "AttitudeModel.hover_thrust_n",
+                value: format!("{}", self.hover_thrust_n),
+                allowed: "finite and > 0",
+            });
+        }
+        Ok(())
     }
 }
 

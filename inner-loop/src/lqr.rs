@@ -45,12 +45,203 @@
 //! (or with `N`), gains applied unchanged.
 
 use nalgebra::{DMatrix, Matrix2, Vector2, Vector3};
+use serde::Deserialize;
 
 use crate::attitude::AxisErrors;
-use crate::config::{LqrConfig, LqrDesign, Relaxation, Scheduling};
-use crate::law::{AttitudeLaw, AttitudeProblem};
+use crate::config::{ConfigError, InnerConfig, check_range, err, missing, validate_weights};
+use crate::law::{
+    AttitudeLaw, AttitudeProblem, ControllerKind, InnerVariant, LawTable, Selected, table,
+};
 use crate::riccati::{RiccatiOptions, solve_care, solve_dare, stability_margins};
 use crate::{AttitudeModel, Error, InnerStatus, Result};
+
+/// Whether LQR gains come from the discrete or the continuous Riccati equation.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum LqrDesign {
+    /// Discrete LQR: DARE on the exact zero-order-hold model at the controller's `dt`, with the
+    /// continuous cost sampled as `Q dt`, `R dt`, `N dt` (recommended at 500 Hz).
+    Discrete,
+    /// Continuous LQR: CARE of eq. (49) on eq. (45), gains applied unchanged at any `dt`.
+    Continuous,
+}
+
+/// Gain scheduling of the LQR state weight.
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, Deserialize, strum::IntoStaticStr, strum::VariantArray,
+)]
+#[serde(rename_all = "lowercase")]
+#[strum(serialize_all = "lowercase")]
+pub enum Scheduling {
+    /// Fixed `Q`.
+    None,
+    /// `Q` scaled by reference speed (section 3.3): ×1 below `speed_low_m_s`, ×`speed_q_factor`
+    /// above `speed_high_m_s`, linear in between.
+    Speed,
+    /// `Q_k = Q0 (1 + ρ‖x_r‖²)` (eq. 51), with the factor capped at `energy_q_factor_max`.
+    Energy,
+}
+
+/// Control-rate relaxation of eq. (46)–(50).
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, Deserialize, strum::IntoStaticStr, strum::VariantArray,
+)]
+#[serde(rename_all = "lowercase")]
+#[strum(serialize_all = "lowercase")]
+pub enum Relaxation {
+    /// ε = 0.
+    Off,
+    /// The paper's eq. (49)–(50): `Q + εA'A`, `R + εB'B`, cross term `2ε x'A'B u` dropped.
+    Paper,
+    /// Eq. (48) kept whole: the cross term `N = εA'B` enters the Riccati equation and gain.
+    Exact,
+}
+
+/// `[inner.lqr]`: weights and options of the LQR inner loop.
+///
+/// # How the paper's 4-entry `Q` maps onto three channels
+///
+/// Eq. (42) splits the attitude into three double integrators (roll, pitch, yaw), each with
+/// state `[angle error, rate error]`. The paper's `Q = diag(200, 200, 2, 2)` (section 5.1) has
+/// four entries; we read them as `[q_roll_angle, q_pitch_angle, q_roll_rate, q_pitch_rate]`,
+/// consistent with section 3.3 ("[10, 200] for attitude states and [1, 20] for angular
+/// rates"). The paper holds yaw at zero and does not state its weight, so the yaw channel has
+/// its own explicit key `q_yaw_diag = [q_yaw_angle, q_yaw_rate]`.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LqrConfig {
+    /// `"discrete"` or `"continuous"`, see [`LqrDesign`].
+    pub design: LqrDesign,
+    /// `[q_roll_angle (1/rad²), q_pitch_angle (1/rad²), q_roll_rate (s²/rad²),
+    /// q_pitch_rate (s²/rad²)]`. Range: angles (0, 1e6], rates [0, 1e6].
+    pub q_diag: [f64; 4],
+    /// `[q_yaw_angle, q_yaw_rate]`, same units and ranges as `q_diag`.
+    pub q_yaw_diag: [f64; 2],
+    /// Torque weights `[r_roll, r_pitch, r_yaw]` \[1/(N m)²\]. Range (0, 1e6].
+    pub r_diag: [f64; 3],
+    /// `"none"`, `"speed"` or `"energy"`, see [`Scheduling`].
+    pub scheduling: Scheduling,
+    /// `"off"`, `"paper"` or `"exact"`, see [`Relaxation`].
+    pub relaxation: Relaxation,
+    /// Relaxation factor ε \[s²\] of eq. (46); required unless `relaxation = "off"`. Range [0, 1].
+    pub relaxation_epsilon: Option<f64>,
+    /// Speed below which `Q` is unscaled \[m/s\]; required for `"speed"`. Range [0, 100].
+    pub speed_low_m_s: Option<f64>,
+    /// Speed above which `Q` is scaled by `speed_q_factor` \[m/s\]; `> speed_low_m_s`, ≤ 100.
+    pub speed_high_m_s: Option<f64>,
+    /// Scale of `Q` at high speed (paper: 1.4); required for `"speed"`. Range [0.1, 100].
+    pub speed_q_factor: Option<f64>,
+    /// `ρ` of eq. (51) [1/rad², rates counted as rad/s]; required for `"energy"`. Range [0, 1e4].
+    pub energy_rho: Option<f64>,
+    /// Cap on the eq. (51) factor `1 + ρ‖x‖²`; required for `"energy"`. Range [1, 100].
+    pub energy_q_factor_max: Option<f64>,
+    /// Number of precomputed gains over the factor range, interpolated linearly in between;
+    /// required unless `scheduling = "none"`. Range [2, 1000].
+    pub schedule_grid_points: Option<usize>,
+    /// Largest body rate the law steers toward, per axis \[rad/s\] (roll, pitch, yaw), in
+    /// (0, 100]: the law written as a rate loop, `τ = −k_rate (ω̃ − clamp((k_angle / k_rate) e,
+    /// ±limit))`, the LQR itself while the rate it asks for is within the limit (see
+    /// [`crate::lqr`]). Absent: no limit (the paper's law).
+    pub rate_limit_rad_s: Option<[f64; 3]>,
+}
+
+impl LqrConfig {
+    /// Checks the LQR keys; `prefix` is the dotted path of this table (`"lqr"`).
+    pub fn validate_at(&self, prefix: &str) -> std::result::Result<(), ConfigError> {
+        validate_weights(prefix, &self.q_diag, &self.q_yaw_diag, &self.r_diag)?;
+        let k = |name: &str| format!("{prefix}.{name}");
+        if self.relaxation != Relaxation::Off {
+            let e = self
+                .relaxation_epsilon
+                .ok_or_else(|| missing(&k("relaxation_epsilon"), "unless relaxation = \"off\""))?;
+            check_range(&k("relaxation_epsilon"), e, 0.0, 1.0)?;
+        }
+        if let Some(l) = &self.rate_limit_rad_s {
+            for v in l {
+                check_range(&k("rate_limit_rad_s"), *v, f64::MIN_POSITIVE, 100.0)?;
+            }
+        }
+        if self.scheduling != Scheduling::None {
+            let n = self.schedule_grid_points.ok_or_else(|| {
+                missing(&k("schedule_grid_points"), "unless scheduling = \"none\"")
+            })?;
+            if !(2..=1000).contains(&n) {
+                return Err(err(&k("schedule_grid_points"), n, "integer in [2, 1000]"));
+            }
+        }
+        match self.scheduling {
+            Scheduling::None => {}
+            Scheduling::Speed => {
+                let when = "when scheduling = \"speed\"";
+                let lo = self
+                    .speed_low_m_s
+                    .ok_or_else(|| missing(&k("speed_low_m_s"), when))?;
+                let hi = self
+                    .speed_high_m_s
+                    .ok_or_else(|| missing(&k("speed_high_m_s"), when))?;
+                let f = self
+                    .speed_q_factor
+                    .ok_or_else(|| missing(&k("speed_q_factor"), when))?;
+                check_range(&k("speed_low_m_s"), lo, 0.0, 100.0)?;
+                if !(hi.is_finite() && hi > lo && hi <= 100.0) {
+                    return Err(err(
+                        &k("speed_high_m_s"),
+                        hi,
+                        &format!("finite, in ({lo}, 100] (above speed_low_m_s)"),
+                    ));
+                }
+                check_range(&k("speed_q_factor"), f, 0.1, 100.0)?;
+            }
+            Scheduling::Energy => {
+                let when = "when scheduling = \"energy\"";
+                let rho = self
+                    .energy_rho
+                    .ok_or_else(|| missing(&k("energy_rho"), when))?;
+                let fmax = self
+                    .energy_q_factor_max
+                    .ok_or_else(|| missing(&k("energy_q_factor_max"), when))?;
+                check_range(&k("energy_rho"), rho, 0.0, 1e4)?;
+                check_range(&k("energy_q_factor_max"), fmax, 1.0, 100.0)?;
+            }
+        }
+        Ok(())
+    }
+
+    /// The relaxation factor in effect (0 when `relaxation = "off"`).
+    pub fn epsilon(&self) -> f64 {
+        match self.relaxation {
+            Relaxation::Off => 0.0,
+            _ => self.relaxation_epsilon.unwrap_or(0.0),
+        }
+    }
+}
+
+impl LawTable for LqrConfig {
+    fn validate(&self) -> std::result::Result<(), ConfigError> {
+        self.validate_at("lqr")
+    }
+}
+
+/// The registration of `"lqr"` ([`crate::law`]): reads `[inner.lqr]`; the variant it reports
+/// says which of the paper's options (scheduling, relaxation) are on.
+pub fn select(
+    cfg: &InnerConfig,
+    k: ControllerKind,
+) -> std::result::Result<Selected<'_>, ConfigError> {
+    let lqr = table(&cfg.lqr, "lqr", k)?;
+    let variant = match (
+        lqr.scheduling != Scheduling::None,
+        lqr.relaxation != Relaxation::Off,
+    ) {
+        (false, false) => InnerVariant::Lqr,
+        (true, false) => InnerVariant::LqrScheduled,
+        (false, true) => InnerVariant::LqrRelaxed,
+        (true, true) => InnerVariant::LqrFull,
+    };
+    Ok(Selected::new(variant, move |model, dt_s| {
+        Ok(Box::new(LqrLaw::new(lqr, model, dt_s)?))
+    }))
+}
 
 /// Gains of one axis: `[k_angle (N m/rad), k_rate (N m s/rad)]`.
 pub type AxisGain = [f64; 2];
@@ -127,7 +318,7 @@ pub fn axis_gain(
 impl LqrLaw {
     /// Designs the gain table for a validated `[inner.lqr]`, the model and the period `dt_s`.
     pub fn new(cfg: &LqrConfig, model: &AttitudeModel, dt_s: f64) -> Result<Self> {
-        cfg.validate("lqr")?;
+        cfg.validate_at("lqr")?;
         let eps = cfg.epsilon();
         let keep_cross = cfg.relaxation == Relaxation::Exact;
         let missing = |key: &'static str| Error::InvalidArgument {
@@ -386,7 +577,10 @@ mod tests {
         );
         // AND a limit that is not positive is refused naming the key
         c.rate_limit_rad_s = Some([4.0, 0.0, 2.0]);
-        assert_eq!(c.validate("lqr").unwrap_err().key, "lqr.rate_limit_rad_s");
+        assert_eq!(
+            c.validate_at("lqr").unwrap_err().key,
+            "lqr.rate_limit_rad_s"
+        );
     }
 
     #[test]

@@ -18,13 +18,76 @@ use clarabel::solver::{
     DefaultSettingsBuilder, DefaultSolver, IPSolver, NonnegativeConeT, SolverStatus,
 };
 use nalgebra::{DMatrix, DVector, Vector3};
+use serde::Deserialize;
 
 use crate::attitude::AxisErrors;
-use crate::config::MpcConfig;
-use crate::law::{AttitudeLaw, AttitudeProblem};
+use crate::config::{ConfigError, InnerConfig, check_all, check_range, err, validate_weights};
+use crate::law::{
+    AttitudeLaw, AttitudeProblem, ControllerKind, InnerVariant, LawTable, Selected, table,
+};
 use crate::lqr::zoh_double_integrator;
 use crate::riccati::{RiccatiOptions, solve_dare};
 use crate::{AttitudeModel, Error, InnerStatus, Result};
+
+/// `[inner.mpc]`: the inner MPC of the MPC–MPC baseline (per-axis double integrator).
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct MpcConfig {
+    /// Prediction (= control) horizon in inner-loop steps. Range [1, 50].
+    pub horizon_steps: usize,
+    /// Stage weights, same meaning and units as [`crate::lqr::LqrConfig::q_diag`].
+    pub q_diag: [f64; 4],
+    /// Yaw stage weights, same meaning as [`crate::lqr::LqrConfig::q_yaw_diag`].
+    pub q_yaw_diag: [f64; 2],
+    /// Torque weights \[1/(N m)²\], roll, pitch, yaw. Range (0, 1e6].
+    pub r_diag: [f64; 3],
+    /// Symmetric torque bound `|τ_i| ≤ limit_i` \[N m\], roll, pitch, yaw. Range (0, 100].
+    pub torque_limit_nm: [f64; 3],
+    /// Clarabel iteration limit per solve. Range [1, 1000].
+    pub max_iter: u32,
+    /// Clarabel wall-time limit per solve \[ms\]; a solve that hits it falls back. Range (0, 100].
+    pub time_limit_ms: f64,
+}
+
+impl LawTable for MpcConfig {
+    /// Checks the MPC keys.
+    fn validate(&self) -> std::result::Result<(), ConfigError> {
+        if !(1..=50).contains(&self.horizon_steps) {
+            return Err(err(
+                "mpc.horizon_steps",
+                self.horizon_steps,
+                "integer in [1, 50]",
+            ));
+        }
+        validate_weights("mpc", &self.q_diag, &self.q_yaw_diag, &self.r_diag)?;
+        check_all(
+            "mpc.torque_limit_nm",
+            &self.torque_limit_nm,
+            f64::MIN_POSITIVE,
+            100.0,
+        )?;
+        if !(1..=1000).contains(&self.max_iter) {
+            return Err(err("mpc.max_iter", self.max_iter, "integer in [1, 1000]"));
+        }
+        check_range(
+            "mpc.time_limit_ms",
+            self.time_limit_ms,
+            f64::MIN_POSITIVE,
+            100.0,
+        )
+    }
+}
+
+/// The registration of `"mpc"` ([`crate::law`]): reads `[inner.mpc]`.
+pub fn select(
+    cfg: &InnerConfig,
+    k: ControllerKind,
+) -> std::result::Result<Selected<'_>, ConfigError> {
+    let mpc = table(&cfg.mpc, "mpc", k)?;
+    Ok(Selected::new(InnerVariant::Mpc, move |model, dt_s| {
+        Ok(Box::new(MpcLaw::new(mpc, model, dt_s)?))
+    }))
+}
 
 /// The inner MPC law.
 pub struct MpcLaw {

@@ -4,11 +4,43 @@
 //! [`crate::attitude`] and `∘` the element-wise product.
 
 use nalgebra::Vector3;
+use serde::Deserialize;
 
 use crate::InnerStatus;
 use crate::attitude::AxisErrors;
-use crate::config::PdConfig;
-use crate::law::{AttitudeLaw, AttitudeProblem};
+use crate::config::{ConfigError, InnerConfig, check_all};
+use crate::law::{
+    AttitudeLaw, AttitudeProblem, ControllerKind, InnerVariant, LawTable, Selected, table,
+};
+
+/// `[inner.pd]`: gains of the PD baseline, `τ = kp ∘ e − kd ∘ (ω − ω_sp)`.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PdConfig {
+    /// Proportional gains \[N m / rad\], roll, pitch, yaw. Range [0, 1e3].
+    pub kp_nm_per_rad: [f64; 3],
+    /// Derivative gains \[N m s / rad\], roll, pitch, yaw. Range [0, 1e3].
+    pub kd_nm_s_per_rad: [f64; 3],
+}
+
+impl LawTable for PdConfig {
+    /// Checks the PD gains.
+    fn validate(&self) -> std::result::Result<(), ConfigError> {
+        check_all("pd.kp_nm_per_rad", &self.kp_nm_per_rad, 0.0, 1e3)?;
+        check_all("pd.kd_nm_s_per_rad", &self.kd_nm_s_per_rad, 0.0, 1e3)
+    }
+}
+
+/// The registration of `"pd"` ([`crate::law`]): reads `[inner.pd]`.
+pub fn select(
+    cfg: &InnerConfig,
+    k: ControllerKind,
+) -> std::result::Result<Selected<'_>, ConfigError> {
+    let pd = table(&cfg.pd, "pd", k)?;
+    Ok(Selected::new(InnerVariant::Pd, move |_, _| {
+        Ok(Box::new(PdLaw::new(pd)))
+    }))
+}
 
 /// The PD law with its gains.
 #[derive(Debug, Clone, PartialEq)]

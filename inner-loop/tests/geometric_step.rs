@@ -19,7 +19,6 @@ fn config() -> InnerConfig {
     toml::from_str(
         r#"
         controller = "geometric"
-        hover_thrust_n = 9.8
         [geometric]
         kr_nm_per_rad = [1.6, 1.6, 0.8]
         kw_nm_s_per_rad = [0.12, 0.12, 0.12]

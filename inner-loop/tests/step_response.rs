@@ -22,7 +22,6 @@ fn config(variant: &str) -> InnerConfig {
         format!(
             r#"
             controller = "lqr"
-            hover_thrust_n = 9.8
             [lqr]
             design = "discrete"
             q_diag = [200.0, 200.0, 2.0, 2.0]
@@ -43,7 +42,6 @@ fn config(variant: &str) -> InnerConfig {
     let text = match variant {
         "pd" => r#"
             controller = "pd"
-            hover_thrust_n = 9.8
             [pd]
             kp_nm_per_rad = [1.6, 1.6, 1.0]
             kd_nm_s_per_rad = [0.11, 0.11, 0.1]
@@ -56,7 +54,6 @@ fn config(variant: &str) -> InnerConfig {
         "lqr_full" => lqr("speed", "paper"),
         "mpc" => r#"
             controller = "mpc"
-            hover_thrust_n = 9.8
             [mpc]
             horizon_steps = 10
             q_diag = [200.0, 200.0, 2.0, 2.0]
@@ -69,7 +66,6 @@ fn config(variant: &str) -> InnerConfig {
         .to_string(),
         "geometric" => r#"
             controller = "geometric"
-            hover_thrust_n = 9.8
             [geometric]
             kr_nm_per_rad = [1.6, 1.6, 0.8]
             kw_nm_s_per_rad = [0.12, 0.12, 0.12]

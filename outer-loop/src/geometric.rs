@@ -20,11 +20,41 @@
 //! The attitude half of the paper is `inner_loop`'s geometric variant.
 
 use nalgebra::{Matrix3, Rotation3, UnitQuaternion, Vector3};
+use serde::Deserialize;
 
-use crate::config::GeometricConfig;
+use crate::config::{ConfigError, OuterConfig, check_arr};
 use crate::kinematics::{ThrustLimits, clamp_thrust_vector_tilt, hover_target};
-use crate::law::PositionLaw;
+use crate::law::{Build, LawTable, OuterVariant, PositionLaw, table};
 use crate::types::{AttitudeTarget, OuterInput, OuterOutput, ReferenceSample, VehicleModel};
+
+/// `[outer.geometric]`: the translational law of Lee, Leok and McClamroch (2010),
+/// `F = m (−kx∘e_x − kv∘e_v + g e3 + ẍ_d)` with `e_x = p − p_ref`, `e_v = v − v_ref`, per
+/// world axis x, y, z (see [`crate::geometric`]). Gains are in acceleration units (Lee's
+/// `kx / m`, `kv / m`), so they do not change with the mass.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct GeometricConfig {
+    /// Position gains kx, 1/s², per axis [x, y, z], each in (0, 1000].
+    pub kx_per_s2: [f64; 3],
+    /// Velocity gains kv, 1/s, per axis [x, y, z], each in (0, 1000].
+    pub kv_per_s: [f64; 3],
+}
+
+impl LawTable for GeometricConfig {
+    fn validate(&self) -> Result<(), ConfigError> {
+        // Lee et al. require positive gains (their Proposition 1).
+        check_arr("geometric.kx_per_s2", &self.kx_per_s2, 0.0, 1000.0, true)?;
+        check_arr("geometric.kv_per_s", &self.kv_per_s, 0.0, 1000.0, true)
+    }
+}
+
+/// The registration of `"geometric"` ([`crate::law`]): reads `[outer.geometric]`.
+pub fn select(cfg: &OuterConfig, v: OuterVariant) -> Result<Build<'_>, ConfigError> {
+    let g = table(&cfg.geometric, "geometric", v)?;
+    Ok(Box::new(move |c| {
+        Box::new(GeometricController::new(g, c.model, c.limits))
+    }))
+}
 
 /// Stateless geometric position controller (Lee et al. 2010, translational part).
 #[derive(Debug, Clone)]

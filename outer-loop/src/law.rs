@@ -1,16 +1,14 @@
-//! The outer loop's controllers: what one implements ([`PositionLaw`]) and the one list of them
-//! ([`OuterVariant`] and its [`OuterVariant::select`]), the only place a new controller is
-//! registered.
+//! The outer loop's controllers: what one implements ([`PositionLaw`], [`LawTable`]) and the
+//! one list of them (the `registry!` below, which declares [`OuterVariant`], its
+//! [`OuterVariant::select`] and the law tables of [`OuterConfig`]), the only place a new
+//! controller is registered.
 
 use nalgebra::Vector3;
 use serde::Deserialize;
 
-use crate::config::{ConfigError, OuterConfig};
-use crate::geometric::GeometricController;
+use crate::config::ConfigError;
 use crate::kinematics::ThrustLimits;
 use crate::mpc::Mpc;
-use crate::pd::PdController;
-use crate::psmc::PsmcController;
 use crate::types::{OuterInput, OuterOutput, StateSensing, VehicleModel};
 
 /// A position controller behind [`crate::OuterController`], which guards its input (every
@@ -52,63 +50,79 @@ pub struct LawContext<'a> {
 /// How to build a selected law, its tables already found.
 pub type Build<'a> = Box<dyn FnOnce(&LawContext) -> Box<dyn PositionLaw> + 'a>;
 
-/// Which position controller runs (`[outer] controller`), with its stable wire code.
-#[derive(
-    Debug,
-    Clone,
-    Copy,
-    PartialEq,
-    Eq,
-    Deserialize,
-    strum::IntoStaticStr,
-    strum::EnumString,
-    strum::FromRepr,
-    strum::VariantArray,
-)]
-#[serde(rename_all = "lowercase")]
-#[strum(serialize_all = "lowercase")]
-#[repr(u32)]
-pub enum OuterVariant {
+/// A registered law's selection: the tables of `cfg` it reads (a missing one is the error, as
+/// [`table`] words it; so is a rule between its tables) and how it is built from them.
+pub type Select = for<'a> fn(&'a OuterConfig, OuterVariant) -> Result<Build<'a>, ConfigError>;
+
+/// A law's `[outer.<name>]` table, declared in the law's file: [`OuterConfig::validate`]
+/// checks it whenever it is present, naming keys `<name>.<key>`.
+pub trait LawTable {
+    /// Every range of the table.
+    fn validate(&self) -> Result<(), ConfigError>;
+}
+
+/// Declares the registry: [`OuterVariant`] (names, wire codes, docs), its
+/// [`OuterVariant::select`], and the law tables of [`OuterConfig`], from one line per law:
+/// `Variant = code => select_fn, tables { name: Type, … };` (a table is declared once, by the
+/// first law that reads it; others read it too).
+macro_rules! registry {
+    ($(
+        $(#[$doc:meta])*
+        $variant:ident = $code:literal => $select:path $(, tables { $($table:ident: $ty:ty),* $(,)? })?;
+    )*) => {
+        /// Which position controller runs (`[outer] controller`), with its stable wire code.
+        #[derive(
+            Debug,
+            Clone,
+            Copy,
+            PartialEq,
+            Eq,
+            Deserialize,
+            strum::IntoStaticStr,
+            strum::EnumString,
+            strum::FromRepr,
+            strum::VariantArray,
+        )]
+        #[serde(rename_all = "lowercase")]
+        #[strum(serialize_all = "lowercase")]
+        #[repr(u32)]
+        pub enum OuterVariant {
+            $( $(#[$doc])* $variant = $code, )*
+        }
+
+        impl OuterVariant {
+            /// The law's selection: the tables of `cfg` it reads and how it is built.
+            pub fn select(self, cfg: &OuterConfig) -> Result<Build<'_>, ConfigError> {
+                let select: Select = match self {
+                    $( Self::$variant => $select, )*
+                };
+                select(cfg, self)
+            }
+        }
+
+        crate::config::outer_config! { $($( $($table: $ty,)* )?)* }
+    };
+}
+
+// The registry: one line per position controller. A new one is its own file (the law, its
+// table and the table's checks, its `select`) plus one line here.
+registry! {
     /// PD on position/velocity error with acceleration feed-forward (baseline).
-    Pd = 0,
+    Pd = 0 => crate::pd::select, tables { pd: crate::pd::PdConfig };
     /// MPC only (eq. 23–34, 37–38 with Δu = 0).
-    Mpc = 1,
+    Mpc = 1 => crate::psmc::select, tables {
+        mpc: crate::mpc::MpcConfig,
+        observer: crate::observer::ObserverConfig,
+    };
     /// MPC + PSO compensation (PSMC, Algorithm 2).
-    Psmc = 2,
+    Psmc = 2 => crate::psmc::select, tables { pso: crate::pso::PsoConfig };
     /// Geometric tracking on SE(3), translational part (Lee, Leok, McClamroch 2010).
-    Geometric = 3,
+    Geometric = 3 => crate::geometric::select, tables {
+        geometric: crate::geometric::GeometricConfig,
+    };
 }
 
 impl OuterVariant {
-    /// The registry: the tables of `cfg` each controller reads (a missing one is the error,
-    /// named as `validate` names it) and how it is built from them.
-    pub fn select<'a>(self, cfg: &'a OuterConfig) -> Result<Build<'a>, ConfigError> {
-        let name = self.name();
-        Ok(match self {
-            Self::Pd => {
-                let pd = table(cfg.pd.as_ref(), "pd", name)?;
-                Box::new(move |c| Box::new(PdController::new(pd, c.model, c.limits)))
-            }
-            Self::Mpc | Self::Psmc => {
-                let mpc = table(cfg.mpc.as_ref(), "mpc", name)?;
-                let pso = match self {
-                    Self::Psmc => Some(table(cfg.pso.as_ref(), "pso", name)?),
-                    _ => None,
-                };
-                let observer = cfg.observer.as_ref();
-                Box::new(move |c| {
-                    let law =
-                        PsmcController::new(mpc, pso, observer, c.noise, c.model, c.limits, c.dt_s);
-                    Box::new(law)
-                })
-            }
-            Self::Geometric => {
-                let g = table(cfg.geometric.as_ref(), "geometric", name)?;
-                Box::new(move |c| Box::new(GeometricController::new(g, c.model, c.limits)))
-            }
-        })
-    }
-
     /// The name used in config files: "pd", "mpc", "psmc", "geometric".
     pub fn name(self) -> &'static str {
         self.into()
@@ -116,12 +130,19 @@ impl OuterVariant {
 }
 
 /// The `[outer.<name>]` table a controller needs, or the error that says it is missing.
-fn table<'a, T>(t: Option<&'a T>, name: &str, controller: &str) -> Result<&'a T, ConfigError> {
-    t.ok_or_else(|| {
+pub fn table<'a, T>(
+    t: &'a Option<T>,
+    name: &str,
+    controller: OuterVariant,
+) -> Result<&'a T, ConfigError> {
+    t.as_ref().ok_or_else(|| {
         ConfigError::new(
             name,
             "missing",
-            &format!("a [outer.{name}] table, required for controller = {controller:?}"),
+            &format!(
+                "a [outer.{name}] table, required for controller = {:?}",
+                controller.name()
+            ),
         )
     })
 }

@@ -124,10 +124,122 @@ use clarabel::solver::{
     DefaultSettings, DefaultSettingsBuilder, DefaultSolver, IPSolver, SolverStatus, SupportedConeT,
 };
 use nalgebra::{Cholesky, DMatrix, DVector, Dyn, Matrix3, Vector3};
+use serde::Deserialize;
 
 use crate::active_set::{ConicQp, Rows};
-use crate::config::{MpcConfig, MpcInputs};
+use crate::config::{ConfigError, check, check_arr};
+use crate::law::LawTable;
 use crate::types::{ReferenceSample, VehicleModel};
+
+/// `[outer.mpc]`: the linear MPC of eq. (23)–(34).
+///
+/// Per axis the state of eq. (23) is `[p̃, ṽ, ∫p̃ dt]` (position error m, velocity error m/s,
+/// integral of the position error m·s). The paper's `Qz = diag(40, 1)` has two entries for
+/// three states and `Qxy = diag(40, 40, 1, 1)` four for six; we read them as weights on
+/// (position, velocity) error — `q_z_diag = [z̃, ż̃]`, `q_xy_diag = [x̃, ỹ, ẋ̃, ẏ̃]` — and give
+/// the integral states their own weights `q_z_integral`, `q_xy_integral` (0 disables
+/// integral action: the integral state then has no influence on the optimum).
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct MpcConfig {
+    /// Prediction horizon N_p in steps of the outer-loop dt, 1 ..= 100.
+    pub prediction_horizon: usize,
+    /// Control horizon N_u (free input moves; the last is held to N_p), 1 ..= N_p.
+    pub control_horizon: usize,
+    /// z-subsystem state weights [z̃ (1/m²), ż̃ (s²/m²)], each >= 0, position > 0.
+    pub q_z_diag: [f64; 2],
+    /// Weight of the z integral state ∫z̃ dt (1/(m s)²), >= 0.
+    pub q_z_integral: f64,
+    /// z input weight, > 0: on Ũ1 = U1 − U1r (1/N²) with the paper's inputs, on the vertical
+    /// specific thrust (1/(m/s²)²) with `inputs = "specific-thrust"`.
+    pub r_z: f64,
+    /// xy state weights [x̃, ỹ (1/m²), ẋ̃, ẏ̃ (s²/m²)], each >= 0, positions > 0.
+    pub q_xy_diag: [f64; 4],
+    /// Weight of the x and y integral states (1/(m s)²), >= 0.
+    pub q_xy_integral: f64,
+    /// xy input weights on ũx, ũy, each > 0: dimensionless inputs (eq. 18–19) with the
+    /// paper's inputs, 1/(m/s²)² with `inputs = "specific-thrust"` (see [`MpcInputs`]).
+    pub r_xy_diag: [f64; 2],
+    /// Anti-windup bound on each integral state |∫p̃ dt|, m·s, >= 0.
+    pub integral_limit_m_s: f64,
+    /// Optional per-axis speed limit |v_i| <= max_speed_m_s over the prediction horizon,
+    /// m/s, > 0. Imposed as an exact-penalty soft constraint (the QP stays feasible).
+    pub max_speed_m_s: Option<f64>,
+    /// Time constant τ of the closed inner (attitude) loop as the prediction model sees it,
+    /// s, [0.001, 1]: the horizontal thrust direction follows its command as a first-order
+    /// lag, `u̇_act = (u_cmd − u_act) / τ` (module docs of [`crate::mpc`]). Absent: the
+    /// paper's model, in which the commanded attitude is reached at once.
+    pub attitude_time_constant_s: Option<f64>,
+    /// What the MPC plans (see [`MpcInputs`]). Absent: the paper's inputs, eq. (27)/(29).
+    pub inputs: Option<MpcInputs>,
+}
+
+/// The MPC's input variables (module docs of [`crate::mpc`], "Specific-thrust inputs").
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum MpcInputs {
+    /// The paper's (eq. 18–19, 27, 29): the horizontal components (ux, uy) of the thrust
+    /// direction and the collective thrust U1, the model linearised at the previous thrust
+    /// and the measured tilt.
+    ThrustDirection,
+    /// The thrust vector per unit mass `f = T z_B / m` (m/s²), world frame: the translational
+    /// model is then linear and exact (`a = f − g e3 + d`), the tilt limit a cone
+    /// `|f_xy| <= tan(tilt_limit) f_z` and the thrust ceiling a cone `|f| <= T_max / m`.
+    SpecificThrust,
+}
+
+impl LawTable for MpcConfig {
+    fn validate(&self) -> Result<(), ConfigError> {
+        if !(1..=100).contains(&self.prediction_horizon) {
+            return Err(ConfigError::new(
+                "mpc.prediction_horizon",
+                self.prediction_horizon,
+                "1 ..= 100",
+            ));
+        }
+        if !(1..=self.prediction_horizon).contains(&self.control_horizon) {
+            return Err(ConfigError::new(
+                "mpc.control_horizon",
+                self.control_horizon,
+                "1 ..= prediction_horizon",
+            ));
+        }
+        check_arr("mpc.q_z_diag", &self.q_z_diag, 0.0, 1e6, false)?;
+        check("mpc.q_z_diag", self.q_z_diag[0], 0.0, 1e6, true).map_err(|_| {
+            ConfigError::new(
+                "mpc.q_z_diag",
+                self.q_z_diag,
+                "position weight (first) in (0, 1e6], velocity in [0, 1e6]",
+            )
+        })?;
+        check("mpc.q_z_integral", self.q_z_integral, 0.0, 1e6, false)?;
+        check("mpc.r_z", self.r_z, 0.0, 1e6, true)?;
+        check_arr("mpc.q_xy_diag", &self.q_xy_diag, 0.0, 1e6, false)?;
+        if !(self.q_xy_diag[0] > 0.0 && self.q_xy_diag[1] > 0.0) {
+            return Err(ConfigError::new(
+                "mpc.q_xy_diag",
+                self.q_xy_diag,
+                "position weights (first two) in (0, 1e6], velocity in [0, 1e6]",
+            ));
+        }
+        check("mpc.q_xy_integral", self.q_xy_integral, 0.0, 1e6, false)?;
+        check_arr("mpc.r_xy_diag", &self.r_xy_diag, 0.0, 1e6, true)?;
+        check(
+            "mpc.integral_limit_m_s",
+            self.integral_limit_m_s,
+            0.0,
+            1e3,
+            false,
+        )?;
+        if let Some(v) = self.max_speed_m_s {
+            check("mpc.max_speed_m_s", v, 0.0, 100.0, true)?;
+        }
+        if let Some(v) = self.attitude_time_constant_s {
+            check("mpc.attitude_time_constant_s", v, 0.001, 1.0, false)?;
+        }
+        Ok(())
+    }
+}
 
 /// Linear penalty on the speed-limit slack (exact-penalty weight).
 pub const SPEED_SLACK_LINEAR: f64 = 1.0e4;

@@ -58,9 +58,58 @@
 //! 4 ms old state at 3.6 m/s puts the vehicle 14 mm ahead of the reference it holds.
 
 use nalgebra::{Matrix2, Matrix3, Vector2, Vector3};
+use serde::Deserialize;
 
-use crate::config::ObserverConfig;
+use crate::config::{ConfigError, check};
+use crate::law::LawTable;
 use crate::types::StateSensing;
+
+/// `[outer.observer]`: the disturbance observer of [`crate::observer`].
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ObserverConfig {
+    /// Time constant T_d of the estimate's error decay, s, [0.01, 10]; a force that varies
+    /// is followed with a lag of about T_d.
+    pub time_constant_s: f64,
+    /// Bound on each axis of the estimated external acceleration, m/s², (0, 100].
+    pub limit_m_s2: f64,
+    /// σ_a: the acceleration the model does not explain within a step, m/s², (0, 100]:
+    /// the process noise's scale against the measurement noise when the state is noisy
+    /// (unused on exact state, where `time_constant_s` alone sets the filter).
+    pub model_noise_m_s2: f64,
+    /// κ: relative uncertainty of the thrust's effect (the model's mass and thrust
+    /// coefficient against the vehicle's), [0, 1]. With a noisy state a change `Δα` of the
+    /// commanded acceleration changes the unexplained force by about `κ Δα`, and the filter's
+    /// force process noise grows by that much for the step (unused on exact state).
+    pub thrust_gain_uncertainty: f64,
+}
+
+impl LawTable for ObserverConfig {
+    fn validate(&self) -> Result<(), ConfigError> {
+        check(
+            "observer.time_constant_s",
+            self.time_constant_s,
+            0.01,
+            10.0,
+            false,
+        )?;
+        check("observer.limit_m_s2", self.limit_m_s2, 0.0, 100.0, true)?;
+        check(
+            "observer.model_noise_m_s2",
+            self.model_noise_m_s2,
+            0.0,
+            100.0,
+            true,
+        )?;
+        check(
+            "observer.thrust_gain_uncertainty",
+            self.thrust_gain_uncertainty,
+            0.0,
+            1.0,
+            false,
+        )
+    }
+}
 
 /// The smallest measurement σ the Kalman filter assumes, m or m/s.
 const SIGMA_FLOOR: f64 = 1e-4;

@@ -3,11 +3,37 @@
 //! shared tilt/thrust clamps and eq. (39) via [`crate::attitude_from_thrust_vector`].
 
 use nalgebra::Vector3;
+use serde::Deserialize;
 
-use crate::config::PdConfig;
+use crate::config::{ConfigError, OuterConfig, check_arr};
 use crate::kinematics::{ThrustLimits, attitude_from_thrust_vector};
-use crate::law::PositionLaw;
+use crate::law::{Build, LawTable, OuterVariant, PositionLaw, table};
 use crate::types::{AttitudeTarget, OuterInput, OuterOutput, ReferenceSample, VehicleModel};
+
+/// `[outer.pd]`: `a_cmd = a_ref + kp∘(p_ref − p) + kd∘(v_ref − v)` per world axis x, y, z.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PdConfig {
+    /// Position gains, 1/s², per axis [x, y, z], each in [0, 1000].
+    pub kp_per_s2: [f64; 3],
+    /// Velocity gains, 1/s, per axis [x, y, z], each in [0, 1000].
+    pub kd_per_s: [f64; 3],
+}
+
+impl LawTable for PdConfig {
+    fn validate(&self) -> Result<(), ConfigError> {
+        check_arr("pd.kp_per_s2", &self.kp_per_s2, 0.0, 1000.0, false)?;
+        check_arr("pd.kd_per_s", &self.kd_per_s, 0.0, 1000.0, false)
+    }
+}
+
+/// The registration of `"pd"` ([`crate::law`]): reads `[outer.pd]`.
+pub fn select(cfg: &OuterConfig, v: OuterVariant) -> Result<Build<'_>, ConfigError> {
+    let pd = table(&cfg.pd, "pd", v)?;
+    Ok(Box::new(move |c| {
+        Box::new(PdController::new(pd, c.model, c.limits))
+    }))
+}
 
 /// Stateless PD position controller.
 #[derive(Debug, Clone)]

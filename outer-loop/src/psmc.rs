@@ -105,9 +105,11 @@
 
 use nalgebra::Vector3;
 
-use crate::config::{MpcConfig, MpcInputs, ObserverConfig, PsoConfig, RolloutContinuation};
+use crate::config::{
+    ConfigError, MpcConfig, MpcInputs, ObserverConfig, OuterConfig, PsoConfig, RolloutContinuation,
+};
 use crate::kinematics::{ThrustLimits, attitude_from_inputs, clamp_tilt_inputs};
-use crate::law::PositionLaw;
+use crate::law::{Build, OuterVariant, PositionLaw, table};
 use crate::mpc::{InputForm, Linearisation, Mpc, MpcProblem};
 use crate::observer::DisturbanceObserver;
 use crate::pso::{Pso, PsoParams};
@@ -574,6 +576,31 @@ pub struct PsmcController {
     scratch_ref: Vec<ReferenceSample>,
     scratch_plan: Vec<[f64; 3]>,
     scratch_path: Vec<Vector3<f64>>,
+}
+
+/// The registration of `"mpc"` and `"psmc"` ([`crate::law`]): both read `[outer.mpc]` and,
+/// if present, `[outer.observer]`; `"psmc"` also `[outer.pso]`, whose rollout may not look
+/// further than the MPC's horizon.
+pub fn select(cfg: &OuterConfig, v: OuterVariant) -> Result<Build<'_>, ConfigError> {
+    let mpc = table(&cfg.mpc, "mpc", v)?;
+    let pso = match v {
+        OuterVariant::Psmc => Some(table(&cfg.pso, "pso", v)?),
+        _ => None,
+    };
+    if let Some(r) = pso.and_then(|p| p.rollout.as_ref())
+        && r.steps > mpc.prediction_horizon
+    {
+        return Err(ConfigError::new(
+            "pso.rollout.steps",
+            r.steps,
+            "at most mpc.prediction_horizon",
+        ));
+    }
+    let observer = cfg.observer.as_ref();
+    Ok(Box::new(move |c| {
+        let law = PsmcController::new(mpc, pso, observer, c.noise, c.model, c.limits, c.dt_s);
+        Box::new(law)
+    }))
 }
 
 impl PsmcController {

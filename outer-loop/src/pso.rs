@@ -13,6 +13,128 @@
 
 use rand::{RngExt, SeedableRng};
 use rand_pcg::Pcg64;
+use serde::Deserialize;
+
+use crate::config::{ConfigError, check};
+use crate::law::LawTable;
+
+/// `[outer.pso]`: the PSO compensator of Algorithm 1 / eq. (13)–(16), (35)–(38).
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PsoConfig {
+    /// Swarm size N, 1 ..= 1000 (paper: 10).
+    pub particles: usize,
+    /// Iterations n_max, 1 ..= 1000 (paper: 8).
+    pub iterations: usize,
+    /// Inertia weight at the first iteration ω_max, [0, 2] (paper: 0.9).
+    pub inertia_start: f64,
+    /// Inertia weight at the last iteration ω_min, [0, inertia_start] (paper: 0.4).
+    pub inertia_end: f64,
+    /// Cognitive factor c1, [0, 4] (paper: 0.8).
+    pub c1: f64,
+    /// Social factor c2, [0, 4] (paper: 0.8).
+    pub c2: f64,
+    /// λ0 of the compensation weight λ = λ0 (1 + |ė|), >= 0 (paper: 0.7).
+    pub lambda0: f64,
+    /// Symmetric bound on the compensation |Δu| per input [Δux (-), Δuy (-), ΔU1 (N)];
+    /// ux, uy in [0, 1], U1 in [0, 100].
+    pub delta_u_bound: [f64; 3],
+    /// Seed of the swarm's random generator (Pcg64), any u64.
+    pub seed: u64,
+    /// `[outer.pso.rollout]`: score each candidate by a rollout of the nonlinear model
+    /// (see [`crate::psmc`]). Absent: the one-step fitness, our reading of eq. (35).
+    pub rollout: Option<RolloutConfig>,
+}
+
+/// `[outer.pso.rollout]`: the rollout fitness of [`crate::psmc::RolloutProblem`].
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RolloutConfig {
+    /// Outer-loop steps simulated per candidate, 1 ..= 50 (at most the MPC's N_p).
+    pub steps: usize,
+    /// Weight λ of |Δu|² in the rollout fitness, >= 0 (units of the tracking cost).
+    pub lambda: f64,
+    /// What the simulated vehicle is commanded after the first step (required: it decides
+    /// what the swarm optimises).
+    pub continuation: RolloutContinuation,
+    /// Acceptance margin m, [0, 1): the swarm's best Δu is applied only if its fitness is at
+    /// most (1 − m) times the fitness of Δu = 0, i.e. only if the rollout predicts a relative
+    /// improvement of at least m; otherwise no correction (see [`crate::psmc`], "Acceptance
+    /// margin"). 0: the best Δu is always applied.
+    pub min_relative_improvement: f64,
+}
+
+/// `[outer.pso.rollout] continuation`: the commands of a rollout's steps after the first,
+/// on which the candidate Δu is applied (see [`crate::psmc`], "Rollout fitness").
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum RolloutContinuation {
+    /// The MPC's plan as solved at this step, open loop: the candidate is scored as if the
+    /// MPC never re-planned.
+    OpenLoop,
+    /// The plan plus the MPC's own unconstrained feedback (`crate::mpc`, "Feedback gain") on
+    /// the deviation of the simulated state from the state the MPC predicted: a first-order
+    /// stand-in for the MPC re-planning at every step, as it does.
+    ClosedLoop,
+}
+
+impl LawTable for PsoConfig {
+    fn validate(&self) -> Result<(), ConfigError> {
+        if !(1..=1000).contains(&self.particles) {
+            return Err(ConfigError::new(
+                "pso.particles",
+                self.particles,
+                "1 ..= 1000",
+            ));
+        }
+        if !(1..=1000).contains(&self.iterations) {
+            return Err(ConfigError::new(
+                "pso.iterations",
+                self.iterations,
+                "1 ..= 1000",
+            ));
+        }
+        check("pso.inertia_start", self.inertia_start, 0.0, 2.0, false)?;
+        check(
+            "pso.inertia_end",
+            self.inertia_end,
+            0.0,
+            self.inertia_start,
+            false,
+        )?;
+        check("pso.c1", self.c1, 0.0, 4.0, false)?;
+        check("pso.c2", self.c2, 0.0, 4.0, false)?;
+        check("pso.lambda0", self.lambda0, 0.0, 1e6, false)?;
+        let b = self.delta_u_bound;
+        // Each element on its own: `f64::min` would pass a NaN through (found by the fuzzer).
+        if check("pso.delta_u_bound", b[0], 0.0, 1.0, false).is_err()
+            || check("pso.delta_u_bound", b[1], 0.0, 1.0, false).is_err()
+            || check("pso.delta_u_bound", b[2], 0.0, 100.0, false).is_err()
+        {
+            return Err(ConfigError::new(
+                "pso.delta_u_bound",
+                b,
+                "[ux in [0, 1], uy in [0, 1], U1 in [0, 100] N]",
+            ));
+        }
+        if let Some(r) = &self.rollout {
+            if !(1..=50).contains(&r.steps) {
+                return Err(ConfigError::new("pso.rollout.steps", r.steps, "1 ..= 50"));
+            }
+            check("pso.rollout.lambda", r.lambda, 0.0, 1e6, false)?;
+            if !(r.min_relative_improvement.is_finite()
+                && (0.0..1.0).contains(&r.min_relative_improvement))
+            {
+                return Err(ConfigError::new(
+                    "pso.rollout.min_relative_improvement",
+                    r.min_relative_improvement,
+                    "[0, 1)",
+                ));
+            }
+        }
+        Ok(())
+    }
+}
 
 /// Swarm parameters (Algorithm 1 inputs).
 #[derive(Debug, Clone, Copy, PartialEq)]

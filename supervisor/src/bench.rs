@@ -18,6 +18,7 @@ use std::time::Instant;
 use anyhow::{Context, Result};
 use nalgebra::Vector3;
 use serde_json::{Value, json};
+use strum::VariantArray;
 
 use inner_loop::allocation::Allocator;
 use inner_loop::config::{ControllerKind, InnerConfig};
@@ -303,15 +304,36 @@ pub fn controllers(s: &FullScenario) -> Result<Value> {
     let mut inner_lqr = s.inner.clone();
     inner_lqr.controller = ControllerKind::Lqr;
     let mut p99 = std::collections::HashMap::new();
-    let mut flights = vec![(OuterVariant::Pd, None), (OuterVariant::Geometric, None)];
-    for variant in [OuterVariant::Mpc, OuterVariant::Psmc] {
-        for method in [QpMethod::ActiveSet, QpMethod::Kept, QpMethod::Cold] {
-            flights.push((variant, Some(method)));
-        }
-    }
-    for (variant, method) in flights {
+    // Every registered controller; those that run an MPC once per way of solving its QP.
+    let model = VehicleModel::of(&s.vehicle);
+    let outer_dt = 1.0 / f64::from(s.rates.outer_hz);
+    let mut flights = Vec::new();
+    let mut with_mpc = Vec::new();
+    for &variant in OuterVariant::VARIANTS {
         let mut cfg = s.outer.clone();
         cfg.controller = variant;
+        match OuterController::new(&cfg, &model, outer_dt) {
+            Ok(mut c) => {
+                if c.mpc_mut().is_some() {
+                    with_mpc.push(variant.name());
+                    for method in [QpMethod::ActiveSet, QpMethod::Kept, QpMethod::Cold] {
+                        flights.push((cfg.clone(), Some(method)));
+                    }
+                } else {
+                    flights.push((cfg, None));
+                }
+            }
+            Err(e) => {
+                println!("{:<26} not flown: {e}", format!("outer {}", variant.name()));
+                out.insert(
+                    format!("outer_{}", variant.name()),
+                    json!({ "not_flown": e.to_string() }),
+                );
+            }
+        }
+    }
+    for (cfg, method) in flights {
+        let variant = cfg.controller;
         let f = fly(s, &cfg, &inner_lqr, method.unwrap_or_default())
             .with_context(|| format!("outer {}", variant.name()))?;
         // the rig's way keeps the plain name and key; the comparisons are suffixed
@@ -360,7 +382,7 @@ pub fn controllers(s: &FullScenario) -> Result<Value> {
         v["mae_after_5s_m"] = json!(f.mae_after_5s);
         out.insert(key, v);
     }
-    for name in ["mpc", "psmc"] {
+    for name in with_mpc {
         let cold = p99[&format!("outer_{name}_cold")];
         for (way, key) in [
             ("rig", format!("outer_{name}")),
@@ -381,22 +403,26 @@ pub fn controllers(s: &FullScenario) -> Result<Value> {
     // Inner variants, each with the PD outer loop.
     let mut outer_pd = s.outer.clone();
     outer_pd.controller = OuterVariant::Pd;
-    for kind in [
-        ControllerKind::Pd,
-        ControllerKind::Geometric,
-        ControllerKind::Lqr,
-        ControllerKind::Mpc,
-    ] {
+    for &kind in ControllerKind::VARIANTS {
         let mut cfg = s.inner.clone();
         cfg.controller = kind;
-        let f = fly(s, &outer_pd, &cfg, QpMethod::default())?;
-        let name = inner_loop::InnerController::new(
+        let built = inner_loop::InnerController::new(
             &cfg,
             &AttitudeModel::of(&s.vehicle),
             1.0 / f64::from(s.rates.inner_hz),
-        )?
-        .variant()
-        .name();
+        );
+        let name = match built {
+            Ok(c) => c.variant().name(),
+            Err(e) => {
+                println!("{:<26} not flown: {e}", format!("inner {}", kind.name()));
+                out.insert(
+                    format!("inner_{}", kind.name()),
+                    json!({ "not_flown": e.to_string() }),
+                );
+                continue;
+            }
+        };
+        let f = fly(s, &outer_pd, &cfg, QpMethod::default())?;
         let mut v = row(&format!("inner {name} (+ allocation)"), &f.inner);
         v["mae_after_5s_m"] = json!(f.mae_after_5s);
         out.insert(format!("inner_{name}"), v);

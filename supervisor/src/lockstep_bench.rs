@@ -459,6 +459,93 @@ pub fn lockstep(opts: &Options) -> Result<(Value, bool)> {
 mod tests {
     use super::*;
 
+    /// Every registered controller, outer and inner, is built from both shipped parameter sets
+    /// and flies the calm helix's first 3 s through the real stages, the pair's other loop the
+    /// scenario's: no non-finite output, no fallback, and over the last second closer to the
+    /// reference than half the 5 m it started from (the paper set's MPC closes the gap to about
+    /// 1.2 m by then, the tuned sets to millimetres). A new controller is covered by registering
+    /// it.
+    #[test]
+    fn every_registered_controller_flies_from_both_shipped_sets() {
+        use strum::VariantArray;
+        let mut flown = Vec::new();
+        for params in ["paper", "tuned"] {
+            let outers = outer_loop::OuterVariant::VARIANTS
+                .iter()
+                .map(|v| ("outer", v.name()));
+            let inners = inner_loop::ControllerKind::VARIANTS
+                .iter()
+                .map(|k| ("inner", k.name()));
+            for (section, name) in outers.chain(inners) {
+                let sets: Vec<crate::overrides::Set> = [
+                    format!("run.params=\"{params}\""),
+                    format!("{section}.controller=\"{name}\""),
+                    "run.duration_s=3.0".to_owned(),
+                ]
+                .iter()
+                .map(|a| crate::overrides::Set::parse(a).unwrap())
+                .collect();
+                let what = format!("{section} {name}, {params} set");
+                let (full, text, origin) = crate::run::load_scenario(None, &sets)
+                    .unwrap_or_else(|e| panic!("{what}: {e:#}"));
+                let inner_s: Scenario<toml::Value, InnerConfig> =
+                    rig::config::parse(&text, &origin).unwrap();
+                let outer_s: Scenario<OuterConfig, toml::Value> =
+                    rig::config::parse(&text, &origin).unwrap();
+                let mut plant = PlantStage::new(&full).unwrap();
+                let mut inner = InnerStage::new(&inner_s).unwrap_or_else(|e| panic!("{what}: {e}"));
+                let mut outer = OuterStage::new(&outer_s).unwrap_or_else(|e| panic!("{what}: {e}"));
+                let steps = full.plant_steps();
+                let (mut start_m, mut worst_m, mut finite) = (f64::NAN, 0.0_f64, true);
+                rig::inproc::lockstep(
+                    &mut plant,
+                    &mut outer,
+                    &mut inner,
+                    Schedules::lockstep(&full),
+                    steps,
+                    |msg| {
+                        match msg {
+                            Published::State(st) => {
+                                let t = st.sim_time_ns as f64 * 1e-9;
+                                let r = full.reference.at(t).position_m;
+                                let e = (0..3).map(|i| (st.position_m[i] - r[i]).powi(2));
+                                let e = e.sum::<f64>().sqrt();
+                                if st.sim_time_ns == 0 {
+                                    start_m = e;
+                                }
+                                if t >= 2.0 {
+                                    worst_m = worst_m.max(e);
+                                }
+                            }
+                            Published::Setpoint(sp) => {
+                                finite &= sp.thrust_n.is_finite()
+                                    && sp.attitude_wxyz.iter().all(|q| q.is_finite());
+                            }
+                            Published::Command(c) => {
+                                finite &= c.rotor_speed_rad_s.iter().all(|w| w.is_finite());
+                            }
+                        }
+                        Ok::<(), anyhow::Error>(())
+                    },
+                )
+                .unwrap_or_else(|e| panic!("{what}: {e:#}"));
+                use rig::stage::Stage;
+                let (o, i) = (outer.counts(), inner.counts());
+                assert!(finite, "{what}: a non-finite setpoint or command");
+                assert_eq!(o.non_finite + i.non_finite, 0, "{what}");
+                assert_eq!(o.fallbacks + i.fallbacks, 0, "{what}");
+                assert!(
+                    worst_m < 0.5 * start_m,
+                    "{what}: {worst_m} m from the reference over the last second, {start_m} m at the start"
+                );
+                flown.push(what);
+            }
+        }
+        let registered =
+            outer_loop::OuterVariant::VARIANTS.len() + inner_loop::ControllerKind::VARIANTS.len();
+        assert_eq!(flown.len(), 2 * registered);
+    }
+
     #[test]
     fn a_comparison_names_the_first_differing_row_and_columns() {
         let a = "t_s,x_m,y_m\n0,1,2\n0.001,1,2\n";

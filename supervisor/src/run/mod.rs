@@ -153,14 +153,6 @@ pub fn scenario_from_text(text: &str, origin: &Path) -> Result<FullScenario> {
             );
         }
     }
-    let hover = s.vehicle.mass_kg * s.vehicle.gravity_m_s2;
-    if (s.inner.hover_thrust_n - hover).abs() > 1e-6 * hover {
-        bail!(
-            "{}: key `inner.hover_thrust_n` = {}: allowed is the vehicle's weight m g = {hover} N",
-            origin.display(),
-            s.inner.hover_thrust_n
-        );
-    }
     Ok(s)
 }
 
