@@ -5,7 +5,7 @@
 use nalgebra::{Quaternion, UnitQuaternion, Vector3};
 
 use rig::config::Scenario;
-use rig::msg::{AttitudeSetpoint, CommandStatus, MotorCommand, NO_SEQ};
+use rig::msg::{AttitudeSetpoint, CommandStatus, MotorCommand, NO_SEQ, Stamp};
 use rig::stage::{Counts, Cycle, Stage};
 use rig::stats::CycleStats;
 
@@ -27,7 +27,6 @@ pub struct InnerStage {
     hover_thrust_n: f64,
     setpoint: Option<AttitudeSetpoint>,
     counts: Counts,
-    seq: u64,
     /// Plant step \[ns\], to date a setpoint by the state it was computed from.
     plant_dt_ns: u64,
     /// A setpoint computed from a state older than this is stale \[ns of simulated time\].
@@ -52,7 +51,6 @@ impl InnerStage {
             hover_thrust_n: v.hover_thrust_n(),
             setpoint: None,
             counts: Counts::default(),
-            seq: 0,
             plant_dt_ns: s.rates.plant_period_ns(),
             setpoint_timeout_ns: s.failsafe.setpoint_timeout_ms * 1_000_000,
         })
@@ -131,17 +129,15 @@ impl Stage for InnerStage {
         self.counts.non_finite += u64::from(out.status == InnerStatus::NonFinite);
         let alloc = self.alloc.allocate(&out.wrench);
         let w = out.wrench;
-        let stamp = cycle.stamp(self.seq);
-        self.seq += 1;
         Some(MotorCommand {
-            stamp,
+            stamp: Stamp::UNSEALED,
             rotor_speed_rad_s: alloc.rotor_speed_rad_s,
             wrench: [w.thrust_n, w.torque_nm.x, w.torque_nm.y, w.torque_nm.z],
             setpoint_seq: sp_seq,
             setpoint_source_publish_ns: sp.map_or(0, |sp| sp.stamp.source_publish_ns),
             controller: self.variant(),
             status: status.code(),
-            compute_ns: stamp.publish_ns.saturating_sub(cycle.started_ns),
+            compute_ns: 0,
         })
     }
 

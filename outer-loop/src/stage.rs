@@ -5,7 +5,7 @@
 use nalgebra::{Quaternion, UnitQuaternion, Vector3};
 
 use rig::config::{ReferenceConfig, Scenario};
-use rig::msg::{AttitudeSetpoint, SetpointStatus};
+use rig::msg::{AttitudeSetpoint, SetpointStatus, Stamp};
 use rig::stage::{Counts, Cycle, Stage};
 use rig::stats::CycleStats;
 
@@ -23,7 +23,6 @@ pub struct OuterStage {
     /// Design period \[s\]: the spacing of the preview samples.
     dt_s: f64,
     counts: Counts,
-    seq: u64,
 }
 
 impl OuterStage {
@@ -42,7 +41,6 @@ impl OuterStage {
             preview: Vec::new(),
             dt_s,
             counts: Counts::default(),
-            seq: 0,
         })
     }
 }
@@ -83,17 +81,15 @@ impl Stage for OuterStage {
         self.counts.fallbacks += u64::from(out.status == OuterStatus::SolverFallback);
         self.counts.non_finite += u64::from(out.status == OuterStatus::NonFinite);
         let tq = out.target.attitude.quaternion();
-        let stamp = cycle.stamp(self.seq);
-        self.seq += 1;
         Some(AttitudeSetpoint {
-            stamp,
+            stamp: Stamp::UNSEALED,
             thrust_n: out.target.thrust_n,
             attitude_wxyz: [tq.w, tq.i, tq.j, tq.k],
             yaw_rate_rad_s: out.target.yaw_rate_rad_s,
             reference_speed_m_s: self.reference.at(t0).speed_m_s(),
             controller: self.variant(),
             status: status.code(),
-            compute_ns: stamp.publish_ns.saturating_sub(cycle.started_ns),
+            compute_ns: 0,
         })
     }
 

@@ -29,6 +29,15 @@ pub struct Stamp {
 }
 
 impl Stamp {
+    /// The stamp of a stage's output before the executor seals it
+    /// ([`crate::stage::Envelope`]).
+    pub const UNSEALED: Self = Self {
+        seq: NO_SEQ,
+        publish_ns: 0,
+        source_seq: NO_SEQ,
+        source_publish_ns: 0,
+    };
+
     /// A stamp for a message computed from nothing yet.
     pub const fn unsourced(seq: u64, publish_ns: u64) -> Self {
         Self {

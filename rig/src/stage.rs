@@ -1,7 +1,8 @@
-//! The one cycle every process runs, written once. A stage provides only its step; the
-//! executor owns the rest: lockstep waits, the realtime timer, `dt` from the simulation stamps
-//! and its clamp, hop / input-age / compute statistics (compute without the waits), fault
-//! injection, publish and wake, status reports and the finish.
+//! The one cycle every process runs, written once. A stage provides only its step, and its
+//! step only the payload; the executor owns the rest: lockstep waits, the realtime timer, `dt`
+//! from the simulation stamps and its clamp, the output's envelope ([`Envelope`]: sequence
+//! number, stamps, compute time), hop / input-age / compute statistics (compute without the
+//! waits), fault injection, publish and wake, status reports and the finish.
 //!
 //! Two shapes, after PX4's `ModuleBase` + `ScheduledWorkItem` (a module writes only its
 //! `Run()`) and copper-rs's `CuTask` (`process(input, output)`; the runtime schedules and
@@ -90,10 +91,38 @@ impl Cycle {
     }
 }
 
+/// The envelope of a stage's output, which the executor fills in ([`Cycles`]' step): a stage
+/// returns only its payload, with a default stamp and compute time.
+pub trait Envelope {
+    /// Seals the message computed in `cycle` as the `seq`-th output of its stage: its stamp
+    /// (sequence, publish time now, the state it answers) and, where it carries one, its
+    /// compute time since the cycle started.
+    fn seal(&mut self, cycle: &Cycle, seq: u64);
+}
+
+impl Envelope for AttitudeSetpoint {
+    fn seal(&mut self, cycle: &Cycle, seq: u64) {
+        self.stamp = cycle.stamp(seq);
+        self.compute_ns = self.stamp.publish_ns.saturating_sub(cycle.started_ns);
+    }
+}
+
+impl Envelope for MotorCommand {
+    fn seal(&mut self, cycle: &Cycle, seq: u64) {
+        self.stamp = cycle.stamp(seq);
+        self.compute_ns = self.stamp.publish_ns.saturating_sub(cycle.started_ns);
+    }
+}
+
+/// A relay's output stands in for the plant's state: it keeps the plant's stamp.
+impl Envelope for VehicleState {
+    fn seal(&mut self, _cycle: &Cycle, _seq: u64) {}
+}
+
 /// A loop: it answers plant states with one output per cycle.
 pub trait Stage {
     /// What it publishes.
-    type Output: Payload + Poison;
+    type Output: Payload + Poison + Envelope;
 
     /// The controller code it reports in its status.
     fn variant(&self) -> u32;
@@ -411,6 +440,8 @@ pub(crate) struct Cycles {
     cycle_sim_ns: u64,
     /// The per-cycle records, where they are kept ([`Cycles::traced`]).
     trace: Option<Trace>,
+    /// Outputs sealed so far: the sequence number of the next.
+    sealed: u64,
 }
 
 /// The per-cycle records of a process not yet published, and what its statistics held after
@@ -459,6 +490,7 @@ impl Cycles {
             load_permille: 0,
             cycle_sim_ns: 0,
             trace: None,
+            sealed: 0,
         }
     }
 
@@ -491,7 +523,8 @@ impl Cycles {
 
     /// A loop's step `index` on `state` received at `received_ns`: records the hop and the
     /// input age, builds the [`Cycle`] and runs the stage. Returns when the step started and
-    /// the output as it is to be published (poisoned where a `nan-output` fault is injected).
+    /// the output as it is to be published: sealed ([`Envelope`]), then poisoned where a
+    /// `nan-output` fault is injected.
     pub(crate) fn step<S: Stage>(
         &mut self,
         stage: &mut S,
@@ -516,9 +549,12 @@ impl Cycles {
             dt_s,
             load_permille: self.load_permille,
         };
-        let out = stage.step(&cycle, &mut self.stats);
-        let inject = &self.schedule.inject;
-        (started_ns, out.map(|o| inject.output(index, o)))
+        let out = stage.step(&cycle, &mut self.stats).map(|mut o| {
+            o.seal(&cycle, self.sealed);
+            self.sealed += 1;
+            self.schedule.inject.output(index, o)
+        });
+        (started_ns, out)
     }
 
     /// Hands a setpoint received at `received_ns` to `stage` and records its hop.

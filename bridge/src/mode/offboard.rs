@@ -20,7 +20,7 @@ use outer_loop::{
 use rig::config::{Mode, Scenario};
 use rig::exec::now_ns;
 use rig::ipc::names;
-use rig::msg::{AttitudeSetpoint, ProcessKind, SetpointStatus};
+use rig::msg::{AttitudeSetpoint, ProcessKind, SetpointStatus, Stamp};
 use rig::process::{Process, ProcessArgs};
 use rig::stage::{Counts, Cycle, Executor, LoopPorts, Schedule, Stage};
 use rig::stats::{CycleStats, NsHistogram};
@@ -32,7 +32,6 @@ struct OffboardStage {
     link: OffboardLink,
     gcs: Option<GcsLink>,
     map: ThrustMap,
-    seq: u64,
     /// Cycles in HOLD (nothing published: the inner loop's failsafe flies).
     hold_cycles: u64,
     /// Cycles that published the idle setpoint.
@@ -119,17 +118,16 @@ impl Stage for OffboardStage {
             Output::Position(t) => Vector3::from(t.velocity_m_s).norm(),
             _ => 0.0,
         };
-        let stamp = cycle.stamp(self.seq);
-        self.seq += 1;
+
         Some(AttitudeSetpoint {
-            stamp,
+            stamp: Stamp::UNSEALED,
             thrust_n,
             attitude_wxyz,
             yaw_rate_rad_s,
             reference_speed_m_s,
             controller: controller_id::OFFBOARD,
             status: status.code(),
-            compute_ns: stamp.publish_ns.saturating_sub(started),
+            compute_ns: 0,
         })
     }
 
@@ -254,7 +252,6 @@ pub fn run(args: ProcessArgs, scenario: &BridgeScenario, cfg: &BridgeConfig) -> 
         link,
         gcs,
         map,
-        seq: 0,
         hold_cycles: 0,
         idle_cycles: 0,
         target_cycles: 0,

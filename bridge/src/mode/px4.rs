@@ -17,7 +17,7 @@ use bridge::sensors::Truth;
 use bridge::sim::{AccelEstimator, SimLink};
 use rig::config::Mode;
 use rig::ipc::names;
-use rig::msg::{AttitudeSetpoint, CommandStatus, MotorCommand, NO_SEQ, ProcessKind};
+use rig::msg::{AttitudeSetpoint, CommandStatus, MotorCommand, NO_SEQ, ProcessKind, Stamp};
 use rig::process::{Process, ProcessArgs};
 use rig::stage::{Counts, Cycle, Executor, LoopPorts, Schedule, Stage};
 use rig::stats::{CycleStats, NsHistogram};
@@ -30,7 +30,6 @@ struct Px4Stage {
     gcs: Option<GcsLink>,
     accel: AccelEstimator,
     fallbacks: u64,
-    seq: u64,
     /// HIL_SENSOR output latency.
     latency: OutLatency,
     /// `controller` of the commands and the status (`PX4` or `PX4_INNER`).
@@ -113,17 +112,16 @@ impl Stage for Px4Stage {
         } else {
             CommandStatus::WaitingForPx4
         };
-        let stamp = cycle.stamp(self.seq);
-        self.seq += 1;
+
         Some(MotorCommand {
-            stamp,
+            stamp: Stamp::UNSEALED,
             rotor_speed_rad_s: self.sim.rotor_speeds(),
             wrench: [f64::NAN; 4],
             setpoint_seq: setpoint_meta.0,
             setpoint_source_publish_ns: setpoint_meta.1,
             controller: self.controller,
             status: status.code(),
-            compute_ns: stamp.publish_ns.saturating_sub(cycle.started_ns),
+            compute_ns: 0,
         })
     }
 
@@ -230,7 +228,6 @@ pub fn run(args: ProcessArgs, scenario: &BridgeScenario, cfg: &BridgeConfig) -> 
         gcs,
         accel: AccelEstimator::default(),
         fallbacks: 0,
-        seq: 0,
         latency: OutLatency::default(),
         controller,
         sink,
