@@ -464,20 +464,14 @@ pub struct BridgeConfig {
     pub signing: Option<SigningConfig>,
 }
 
+/// The error for `key` below `[bridge]`.
 fn bad(key: &str, value: impl std::fmt::Display, allowed: &str) -> ConfigError {
-    ConfigError {
-        key: key.to_owned(),
-        value: value.to_string(),
-        allowed: allowed.to_owned(),
-    }
+    rig::check::bad(key, value, allowed).under("bridge")
 }
 
+/// `v` of `key` below `[bridge]` is finite and in `[lo, hi]`.
 fn range(key: &str, v: f64, lo: f64, hi: f64) -> std::result::Result<(), ConfigError> {
-    if v.is_finite() && v >= lo && v <= hi {
-        Ok(())
-    } else {
-        Err(bad(key, v, &format!("a finite value in [{lo}, {hi}]")))
-    }
+    rig::check::in_range(key, v, lo, hi, false).map_err(|e| e.under("bridge"))
 }
 
 fn check_transport(key: &str, t: &Transport) -> std::result::Result<(), ConfigError> {
@@ -528,10 +522,9 @@ impl BridgeConfig {
             .map_err(|e: toml::de::Error| BridgeError::ConfigParse(e.to_string()))?;
         c.validate()?;
         if let Some(sg) = &mut c.signing {
-            sg.key = Some(crate::signing::SecretKey::from_file(
-                &sg.key_file,
-                "signing.key_file",
-            )?);
+            let key = crate::signing::SecretKey::from_file(&sg.key_file, "signing.key_file")
+                .map_err(|e| e.under("bridge"))?;
+            sg.key = Some(key);
         }
         Ok(c)
     }
@@ -1130,7 +1123,7 @@ mod scenario_tests {
         assert_eq!(s.rates.inner_hz, 500);
         // WHEN checked against the scenario THEN it is refused, naming the key
         let e = b.validate_in(&s, Mode::Lockstep).unwrap_err();
-        assert_eq!(e.key, "sim.imu_rate_hz");
+        assert_eq!(e.key, "bridge.sim.imu_rate_hz");
         // and 250 Hz is accepted
         let (s, b) = scenario("[bridge]\nmode = \"px4-sim\"\n[bridge.sim]\nimu_rate_hz = 250\n");
         b.validate_in(&s, Mode::Lockstep).unwrap();
@@ -1141,7 +1134,7 @@ mod scenario_tests {
         let extra = "[bridge]\nmode = \"px4-inner\"\n[bridge.sim]\nactuator_timeout_ms = 600000\n";
         let (s, b) = scenario(extra);
         let e = b.validate_in(&s, Mode::Lockstep).unwrap_err();
-        assert_eq!(e.key, "sim.actuator_timeout_ms");
+        assert_eq!(e.key, "bridge.sim.actuator_timeout_ms");
         // The budget binds in lockstep only.
         b.validate_in(&s, Mode::Realtime).unwrap();
     }
@@ -1154,7 +1147,7 @@ mod scenario_tests {
             s_max() + 1.0
         ));
         let e = b.validate_in(&s, Mode::Lockstep).unwrap_err();
-        assert_eq!(e.key, "actuator.max_rotor_speed_rad_s");
+        assert_eq!(e.key, "bridge.actuator.max_rotor_speed_rad_s");
     }
 
     fn s_max() -> f64 {
@@ -1170,7 +1163,7 @@ mod scenario_tests {
         let (mut s, b) = scenario(extra);
         s.rates.outer_hz = 50;
         let e = b.validate_in(&s, Mode::Realtime).unwrap_err();
-        assert_eq!(e.key, "offboard.telemetry_rate_hz");
+        assert_eq!(e.key, "bridge.offboard.telemetry_rate_hz");
         s.rates.outer_hz = 100;
         b.validate_in(&s, Mode::Realtime).unwrap();
     }

@@ -1,16 +1,8 @@
 //! The bridge library's error type.
 
-/// A configuration value outside what is allowed.
-#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
-#[error("key `bridge.{key}` = {value}: allowed is {allowed}")]
-pub struct ConfigError {
-    /// Dotted key below `[bridge]`.
-    pub key: String,
-    /// The offending value.
-    pub value: String,
-    /// What would be accepted.
-    pub allowed: String,
-}
+/// A configuration value outside what is allowed: the rig's one configuration error, its key
+/// the whole dotted path (`bridge.sim.imu_rate_hz`).
+pub use rig::ConfigError;
 
 /// Errors of the bridge library.
 #[derive(Debug, thiserror::Error)]

@@ -57,11 +57,7 @@ impl SecretKey {
     /// config key that names the file) and the path, never the key's bytes.
     pub fn from_file(path: &Path, key: &str) -> Result<Self, ConfigError> {
         use std::os::unix::fs::PermissionsExt;
-        let refuse = |why: String| ConfigError {
-            key: key.to_owned(),
-            value: format!("{:?}", path.display().to_string()),
-            allowed: why,
-        };
+        let refuse = |why: String| ConfigError::new(key, path.display().to_string(), &why);
         let meta =
             std::fs::metadata(path).map_err(|e| refuse(format!("a readable key file ({e})")))?;
         let mode = meta.permissions().mode() & 0o777;

@@ -47,64 +47,10 @@ pub use crate::lqr::{LqrConfig, LqrDesign, Relaxation, Scheduling};
 pub use crate::mpc::MpcConfig;
 pub use crate::pd::PdConfig;
 
-/// A bad configuration value: which key, what it was, what is allowed.
-#[derive(Debug, Clone, PartialEq, Eq)]
-pub struct ConfigError {
-    /// Dotted path relative to the `[inner]` table, e.g. `lqr.q_diag`.
-    pub key: String,
-    /// The offending value as written (or `<missing>`).
-    pub value: String,
-    /// The allowed range or set.
-    pub allowed: String,
-}
-
-impl std::fmt::Display for ConfigError {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        write!(
-            f,
-            "inner.{} = {} is invalid (allowed: {})",
-            self.key, self.value, self.allowed
-        )
-    }
-}
-
-impl std::error::Error for ConfigError {}
-
-pub(crate) fn err(key: &str, value: impl std::fmt::Debug, allowed: &str) -> ConfigError {
-    ConfigError {
-        key: key.to_string(),
-        value: format!("{value:?}"),
-        allowed: allowed.to_string(),
-    }
-}
-
-pub(crate) fn missing(key: &str, when: &str) -> ConfigError {
-    ConfigError {
-        key: key.to_string(),
-        value: "<missing>".to_string(),
-        allowed: format!("required {when}"),
-    }
-}
-
-pub(crate) fn check_range(key: &str, v: f64, lo: f64, hi: f64) -> Result<(), ConfigError> {
-    if v.is_finite() && v >= lo && v <= hi {
-        Ok(())
-    } else {
-        Err(err(key, v, &format!("finite, in [{lo:e}, {hi:e}]")))
-    }
-}
-
-pub(crate) fn check_all(key: &str, vs: &[f64], lo: f64, hi: f64) -> Result<(), ConfigError> {
-    if vs.iter().all(|v| v.is_finite() && *v >= lo && *v <= hi) {
-        Ok(())
-    } else {
-        Err(err(
-            key,
-            vs,
-            &format!("every entry finite, in [{lo:e}, {hi:e}]"),
-        ))
-    }
-}
+/// A bad configuration value (the rig's one configuration error): which key, relative to
+/// `[inner]` (e.g. `lqr.q_diag`), what it was, what is allowed.
+pub use rig::ConfigError;
+pub(crate) use rig::check::{all_in_range, in_range, missing};
 
 /// Checks the weights of a quadratic attitude cost (the LQR's and the MPC's) under `prefix`.
 pub(crate) fn validate_weights(
@@ -128,20 +74,20 @@ pub(crate) fn validate_weights(
             && q[2] <= 1e6
             && q[3] <= 1e6)
     {
-        return Err(err(
+        return Err(ConfigError::new(
             &qk,
             q,
             "angle weights (entries 1, 2) in (0, 1e6], rate weights (3, 4) in [0, 1e6]",
         ));
     }
     if !(q_yaw[0] > 0.0 && q_yaw[0] <= 1e6 && q_yaw[1] >= 0.0 && q_yaw[1] <= 1e6) {
-        return Err(err(
+        return Err(ConfigError::new(
             &qyk,
             q_yaw,
             "angle weight in (0, 1e6], rate weight in [0, 1e6]",
         ));
     }
-    check_all(&format!("{prefix}.r_diag"), r, f64::MIN_POSITIVE, 1e6)
+    all_in_range(&format!("{prefix}.r_diag"), r, 0.0, 1e6, true)
 }
 
 /// Declares [`InnerConfig`] with the tables the registry of [`crate::law`] names, each an
@@ -193,7 +139,7 @@ impl InnerConfig {
     /// that is given is in range; the first bad key is reported.
     pub fn validate(&self) -> Result<(), ConfigError> {
         if let Some(w) = self.yaw_weight {
-            check_range("yaw_weight", w, f64::MIN_POSITIVE, 1.0)?;
+            in_range("yaw_weight", w, 0.0, 1.0, true)?;
         }
         self.controller.select(self).map(drop)?;
         self.validate_tables()
@@ -266,7 +212,14 @@ mod tests {
         let c: InnerConfig = toml::from_str(&s).unwrap();
         let e = c.validate().unwrap_err();
         assert_eq!(e.key, "lqr.r_diag");
-        assert!(e.to_string().contains("inner.lqr.r_diag"));
+        // the controller's error names it within [inner]
+        let built = crate::InnerController::new(&c, &crate::AttitudeModel::paper(), 0.002);
+        assert!(
+            built
+                .unwrap_err()
+                .to_string()
+                .contains("key `inner.lqr.r_diag`")
+        );
     }
 
     #[test]
@@ -297,7 +250,11 @@ mod tests {
             .validate()
             .unwrap_err();
         assert_eq!(e.key, "geometric.kr_nm_per_rad");
-        assert!(e.to_string().contains("inner.geometric.kr_nm_per_rad"));
+        assert!(
+            e.under("inner")
+                .to_string()
+                .contains("key `inner.geometric.kr_nm_per_rad`")
+        );
         let s = GEOMETRIC.replace("[0.12, 0.12, 0.12]", "[0.12, 0.12, -1.0]");
         let e = toml::from_str::<InnerConfig>(&s)
             .unwrap()

@@ -38,7 +38,7 @@ impl InnerController {
     /// Builds the controller from a configuration (validated here), the vehicle model and the
     /// inner-loop period `dt_s` \[s\] the gains are designed for.
     pub fn new(cfg: &InnerConfig, model: &AttitudeModel, dt_s: f64) -> Result<Self> {
-        cfg.validate()?;
+        cfg.validate().map_err(|e| e.under("inner"))?;
         model.validate()?;
         if !(dt_s.is_finite() && dt_s > 0.0 && dt_s <= 1.0) {
             return Err(Error::InvalidArgument {

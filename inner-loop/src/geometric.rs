@@ -32,7 +32,7 @@ use nalgebra::{Matrix3, UnitQuaternion, Vector3};
 use serde::Deserialize;
 
 use crate::InnerStatus;
-use crate::config::{ConfigError, InnerConfig, check_all};
+use crate::config::{ConfigError, InnerConfig, all_in_range};
 use crate::law::{
     AttitudeLaw, AttitudeProblem, ControllerKind, InnerVariant, LawTable, Selected, table,
 };
@@ -51,17 +51,19 @@ pub struct GeometricConfig {
 impl LawTable for GeometricConfig {
     /// Checks the geometric gains (Lee et al. require them positive).
     fn validate(&self) -> std::result::Result<(), ConfigError> {
-        check_all(
+        all_in_range(
             "geometric.kr_nm_per_rad",
             &self.kr_nm_per_rad,
-            f64::MIN_POSITIVE,
+            0.0,
             1e3,
+            true,
         )?;
-        check_all(
+        all_in_range(
             "geometric.kw_nm_s_per_rad",
             &self.kw_nm_s_per_rad,
-            f64::MIN_POSITIVE,
+            0.0,
             1e3,
+            true,
         )
     }
 }

@@ -43,8 +43,8 @@ use nalgebra::{UnitQuaternion, Vector3};
 /// they are reported as an [`InnerStatus`] in [`InnerOutput`].
 #[derive(Debug, thiserror::Error)]
 pub enum Error {
-    /// A configuration value is missing or out of range.
-    #[error(transparent)]
+    /// A configuration value is missing or out of range (its key relative to `[inner]`).
+    #[error("invalid inner-loop config: {0}")]
     Config(#[from] config::ConfigError),
     /// A constructor argument outside the configuration (model, dt, geometry) is invalid.
     #[error("invalid {what}: {value} (allowed: {allowed})")]

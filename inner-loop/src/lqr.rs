@@ -48,7 +48,7 @@ use nalgebra::{DMatrix, Matrix2, Vector2, Vector3};
 use serde::Deserialize;
 
 use crate::attitude::AxisErrors;
-use crate::config::{ConfigError, InnerConfig, check_range, err, missing, validate_weights};
+use crate::config::{ConfigError, InnerConfig, in_range, missing, validate_weights};
 use crate::law::{
     AttitudeLaw, AttitudeProblem, ControllerKind, InnerVariant, LawTable, Selected, table,
 };
@@ -154,11 +154,11 @@ impl LqrConfig {
             let e = self
                 .relaxation_epsilon
                 .ok_or_else(|| missing(&k("relaxation_epsilon"), "unless relaxation = \"off\""))?;
-            check_range(&k("relaxation_epsilon"), e, 0.0, 1.0)?;
+            in_range(&k("relaxation_epsilon"), e, 0.0, 1.0, false)?;
         }
         if let Some(l) = &self.rate_limit_rad_s {
             for v in l {
-                check_range(&k("rate_limit_rad_s"), *v, f64::MIN_POSITIVE, 100.0)?;
+                in_range(&k("rate_limit_rad_s"), *v, 0.0, 100.0, true)?;
             }
         }
         if self.scheduling != Scheduling::None {
@@ -166,7 +166,11 @@ impl LqrConfig {
                 missing(&k("schedule_grid_points"), "unless scheduling = \"none\"")
             })?;
             if !(2..=1000).contains(&n) {
-                return Err(err(&k("schedule_grid_points"), n, "integer in [2, 1000]"));
+                return Err(ConfigError::new(
+                    &k("schedule_grid_points"),
+                    n,
+                    "integer in [2, 1000]",
+                ));
             }
         }
         match self.scheduling {
@@ -182,15 +186,15 @@ impl LqrConfig {
                 let f = self
                     .speed_q_factor
                     .ok_or_else(|| missing(&k("speed_q_factor"), when))?;
-                check_range(&k("speed_low_m_s"), lo, 0.0, 100.0)?;
+                in_range(&k("speed_low_m_s"), lo, 0.0, 100.0, false)?;
                 if !(hi.is_finite() && hi > lo && hi <= 100.0) {
-                    return Err(err(
+                    return Err(ConfigError::new(
                         &k("speed_high_m_s"),
                         hi,
                         &format!("finite, in ({lo}, 100] (above speed_low_m_s)"),
                     ));
                 }
-                check_range(&k("speed_q_factor"), f, 0.1, 100.0)?;
+                in_range(&k("speed_q_factor"), f, 0.1, 100.0, false)?;
             }
             Scheduling::Energy => {
                 let when = "when scheduling = \"energy\"";
@@ -200,8 +204,8 @@ impl LqrConfig {
                 let fmax = self
                     .energy_q_factor_max
                     .ok_or_else(|| missing(&k("energy_q_factor_max"), when))?;
-                check_range(&k("energy_rho"), rho, 0.0, 1e4)?;
-                check_range(&k("energy_q_factor_max"), fmax, 1.0, 100.0)?;
+                in_range(&k("energy_rho"), rho, 0.0, 1e4, false)?;
+                in_range(&k("energy_q_factor_max"), fmax, 1.0, 100.0, false)?;
             }
         }
         Ok(())

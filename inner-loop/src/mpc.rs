@@ -21,7 +21,7 @@ use nalgebra::{DMatrix, DVector, Vector3};
 use serde::Deserialize;
 
 use crate::attitude::AxisErrors;
-use crate::config::{ConfigError, InnerConfig, check_all, check_range, err, validate_weights};
+use crate::config::{ConfigError, InnerConfig, all_in_range, in_range, validate_weights};
 use crate::law::{
     AttitudeLaw, AttitudeProblem, ControllerKind, InnerVariant, LawTable, Selected, table,
 };
@@ -53,28 +53,28 @@ impl LawTable for MpcConfig {
     /// Checks the MPC keys.
     fn validate(&self) -> std::result::Result<(), ConfigError> {
         if !(1..=50).contains(&self.horizon_steps) {
-            return Err(err(
+            return Err(ConfigError::new(
                 "mpc.horizon_steps",
                 self.horizon_steps,
                 "integer in [1, 50]",
             ));
         }
         validate_weights("mpc", &self.q_diag, &self.q_yaw_diag, &self.r_diag)?;
-        check_all(
+        all_in_range(
             "mpc.torque_limit_nm",
             &self.torque_limit_nm,
-            f64::MIN_POSITIVE,
+            0.0,
             100.0,
+            true,
         )?;
         if !(1..=1000).contains(&self.max_iter) {
-            return Err(err("mpc.max_iter", self.max_iter, "integer in [1, 1000]"));
+            return Err(ConfigError::new(
+                "mpc.max_iter",
+                self.max_iter,
+                "integer in [1, 1000]",
+            ));
         }
-        check_range(
-            "mpc.time_limit_ms",
-            self.time_limit_ms,
-            f64::MIN_POSITIVE,
-            100.0,
-        )
+        in_range("mpc.time_limit_ms", self.time_limit_ms, 0.0, 100.0, true)
     }
 }
 

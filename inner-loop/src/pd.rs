@@ -8,7 +8,7 @@ use serde::Deserialize;
 
 use crate::InnerStatus;
 use crate::attitude::AxisErrors;
-use crate::config::{ConfigError, InnerConfig, check_all};
+use crate::config::{ConfigError, InnerConfig, all_in_range};
 use crate::law::{
     AttitudeLaw, AttitudeProblem, ControllerKind, InnerVariant, LawTable, Selected, table,
 };
@@ -26,8 +26,8 @@ pub struct PdConfig {
 impl LawTable for PdConfig {
     /// Checks the PD gains.
     fn validate(&self) -> std::result::Result<(), ConfigError> {
-        check_all("pd.kp_nm_per_rad", &self.kp_nm_per_rad, 0.0, 1e3)?;
-        check_all("pd.kd_nm_s_per_rad", &self.kd_nm_s_per_rad, 0.0, 1e3)
+        all_in_range("pd.kp_nm_per_rad", &self.kp_nm_per_rad, 0.0, 1e3, false)?;
+        all_in_range("pd.kd_nm_s_per_rad", &self.kd_nm_s_per_rad, 0.0, 1e3, false)
     }
 }
 

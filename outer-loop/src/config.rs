@@ -13,28 +13,10 @@ pub use crate::observer::ObserverConfig;
 pub use crate::pd::PdConfig;
 pub use crate::pso::{PsoConfig, RolloutConfig, RolloutContinuation};
 
-/// A configuration value outside its allowed range (or a missing required table).
-#[derive(Debug, Clone, PartialEq, thiserror::Error)]
-#[error("`{key}` = {value}: allowed {allowed}")]
-pub struct ConfigError {
-    /// Dotted key relative to `[outer]`, e.g. `mpc.q_xy_diag`.
-    pub key: String,
-    /// The offending value as written.
-    pub value: String,
-    /// The allowed range or condition.
-    pub allowed: String,
-}
-
-impl ConfigError {
-    /// Builds an error from a key, any debug-printable value and the allowed range.
-    pub fn new(key: &str, value: impl std::fmt::Debug, allowed: &str) -> Self {
-        Self {
-            key: key.to_owned(),
-            value: format!("{value:?}"),
-            allowed: allowed.to_owned(),
-        }
-    }
-}
+/// A configuration value outside its allowed range (or a missing required table): the rig's
+/// one configuration error, its key relative to `[outer]` (e.g. `mpc.q_xy_diag`).
+pub use rig::ConfigError;
+pub(crate) use rig::check::{all_in_range, in_range};
 
 /// Declares [`OuterConfig`] with the tables the registry of [`crate::law`] names, each an
 /// optional field checked by [`LawTable::validate`] whenever it is present.
@@ -78,35 +60,6 @@ macro_rules! outer_config {
 }
 pub(crate) use outer_config;
 
-pub(crate) fn check(key: &str, v: f64, lo: f64, hi: f64, lo_open: bool) -> Result<(), ConfigError> {
-    let lo_ok = if lo_open { v > lo } else { v >= lo };
-    if v.is_finite() && lo_ok && v <= hi {
-        Ok(())
-    } else {
-        let allowed = format!("{}{lo}, {hi}]", if lo_open { "(" } else { "[" });
-        Err(ConfigError::new(key, v, &allowed))
-    }
-}
-
-pub(crate) fn check_arr(
-    key: &str,
-    v: &[f64],
-    lo: f64,
-    hi: f64,
-    lo_open: bool,
-) -> Result<(), ConfigError> {
-    for &x in v {
-        if check(key, x, lo, hi, lo_open).is_err() {
-            let allowed = format!(
-                "every entry in {}{lo}, {hi}]",
-                if lo_open { "(" } else { "[" }
-            );
-            return Err(ConfigError::new(key, v, &allowed));
-        }
-    }
-    Ok(())
-}
-
 impl OuterConfig {
     /// Tilt limit in radians.
     pub fn tilt_limit_rad(&self) -> f64 {
@@ -120,9 +73,9 @@ impl OuterConfig {
 
     /// Checks every range and that the tables the chosen controller needs are present.
     pub fn validate(&self) -> Result<(), ConfigError> {
-        check("tilt_limit_deg", self.tilt_limit_deg, 0.0, 80.0, true)?;
+        in_range("tilt_limit_deg", self.tilt_limit_deg, 0.0, 80.0, true)?;
         if let Some(f) = self.thrust_limit_fraction {
-            check("thrust_limit_fraction", f, 0.0, 1.0, true)?;
+            in_range("thrust_limit_fraction", f, 0.0, 1.0, true)?;
         }
         // the tables the chosen controller reads are present, and how they fit together
         self.controller.select(self).map(drop)?;

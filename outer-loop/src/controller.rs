@@ -45,7 +45,7 @@ impl OuterController {
         dt_s: f64,
         noise: StateSensing,
     ) -> Result<Self> {
-        cfg.validate()?;
+        cfg.validate().map_err(|e| e.under("outer"))?;
         // every variant commands at most the configured share of the rotors' thrust
         let model = &VehicleModel {
             max_thrust_n: cfg.max_thrust_n(model.max_thrust_n),

@@ -22,7 +22,7 @@
 use nalgebra::{Matrix3, Rotation3, UnitQuaternion, Vector3};
 use serde::Deserialize;
 
-use crate::config::{ConfigError, OuterConfig, check_arr};
+use crate::config::{ConfigError, OuterConfig, all_in_range};
 use crate::kinematics::{ThrustLimits, clamp_thrust_vector_tilt, hover_target};
 use crate::law::{Build, LawTable, OuterVariant, PositionLaw, table};
 use crate::types::{AttitudeTarget, OuterInput, OuterOutput, ReferenceSample, VehicleModel};
@@ -43,8 +43,8 @@ pub struct GeometricConfig {
 impl LawTable for GeometricConfig {
     fn validate(&self) -> Result<(), ConfigError> {
         // Lee et al. require positive gains (their Proposition 1).
-        check_arr("geometric.kx_per_s2", &self.kx_per_s2, 0.0, 1000.0, true)?;
-        check_arr("geometric.kv_per_s", &self.kv_per_s, 0.0, 1000.0, true)
+        all_in_range("geometric.kx_per_s2", &self.kx_per_s2, 0.0, 1000.0, true)?;
+        all_in_range("geometric.kv_per_s", &self.kv_per_s, 0.0, 1000.0, true)
     }
 }
 

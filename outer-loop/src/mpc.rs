@@ -127,7 +127,7 @@ use nalgebra::{Cholesky, DMatrix, DVector, Dyn, Matrix3, Vector3};
 use serde::Deserialize;
 
 use crate::active_set::{ConicQp, Rows};
-use crate::config::{ConfigError, check, check_arr};
+use crate::config::{ConfigError, all_in_range, in_range};
 use crate::law::LawTable;
 use crate::types::{ReferenceSample, VehicleModel};
 
@@ -204,17 +204,17 @@ impl LawTable for MpcConfig {
                 "1 ..= prediction_horizon",
             ));
         }
-        check_arr("mpc.q_z_diag", &self.q_z_diag, 0.0, 1e6, false)?;
-        check("mpc.q_z_diag", self.q_z_diag[0], 0.0, 1e6, true).map_err(|_| {
+        all_in_range("mpc.q_z_diag", &self.q_z_diag, 0.0, 1e6, false)?;
+        in_range("mpc.q_z_diag", self.q_z_diag[0], 0.0, 1e6, true).map_err(|_| {
             ConfigError::new(
                 "mpc.q_z_diag",
                 self.q_z_diag,
                 "position weight (first) in (0, 1e6], velocity in [0, 1e6]",
             )
         })?;
-        check("mpc.q_z_integral", self.q_z_integral, 0.0, 1e6, false)?;
-        check("mpc.r_z", self.r_z, 0.0, 1e6, true)?;
-        check_arr("mpc.q_xy_diag", &self.q_xy_diag, 0.0, 1e6, false)?;
+        in_range("mpc.q_z_integral", self.q_z_integral, 0.0, 1e6, false)?;
+        in_range("mpc.r_z", self.r_z, 0.0, 1e6, true)?;
+        all_in_range("mpc.q_xy_diag", &self.q_xy_diag, 0.0, 1e6, false)?;
         if !(self.q_xy_diag[0] > 0.0 && self.q_xy_diag[1] > 0.0) {
             return Err(ConfigError::new(
                 "mpc.q_xy_diag",
@@ -222,9 +222,9 @@ impl LawTable for MpcConfig {
                 "position weights (first two) in (0, 1e6], velocity in [0, 1e6]",
             ));
         }
-        check("mpc.q_xy_integral", self.q_xy_integral, 0.0, 1e6, false)?;
-        check_arr("mpc.r_xy_diag", &self.r_xy_diag, 0.0, 1e6, true)?;
-        check(
+        in_range("mpc.q_xy_integral", self.q_xy_integral, 0.0, 1e6, false)?;
+        all_in_range("mpc.r_xy_diag", &self.r_xy_diag, 0.0, 1e6, true)?;
+        in_range(
             "mpc.integral_limit_m_s",
             self.integral_limit_m_s,
             0.0,
@@ -232,10 +232,10 @@ impl LawTable for MpcConfig {
             false,
         )?;
         if let Some(v) = self.max_speed_m_s {
-            check("mpc.max_speed_m_s", v, 0.0, 100.0, true)?;
+            in_range("mpc.max_speed_m_s", v, 0.0, 100.0, true)?;
         }
         if let Some(v) = self.attitude_time_constant_s {
-            check("mpc.attitude_time_constant_s", v, 0.001, 1.0, false)?;
+            in_range("mpc.attitude_time_constant_s", v, 0.001, 1.0, false)?;
         }
         Ok(())
     }

@@ -60,7 +60,7 @@
 use nalgebra::{Matrix2, Matrix3, Vector2, Vector3};
 use serde::Deserialize;
 
-use crate::config::{ConfigError, check};
+use crate::config::{ConfigError, in_range};
 use crate::law::LawTable;
 use crate::types::StateSensing;
 
@@ -86,22 +86,22 @@ pub struct ObserverConfig {
 
 impl LawTable for ObserverConfig {
     fn validate(&self) -> Result<(), ConfigError> {
-        check(
+        in_range(
             "observer.time_constant_s",
             self.time_constant_s,
             0.01,
             10.0,
             false,
         )?;
-        check("observer.limit_m_s2", self.limit_m_s2, 0.0, 100.0, true)?;
-        check(
+        in_range("observer.limit_m_s2", self.limit_m_s2, 0.0, 100.0, true)?;
+        in_range(
             "observer.model_noise_m_s2",
             self.model_noise_m_s2,
             0.0,
             100.0,
             true,
         )?;
-        check(
+        in_range(
             "observer.thrust_gain_uncertainty",
             self.thrust_gain_uncertainty,
             0.0,

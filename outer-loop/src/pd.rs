@@ -5,7 +5,7 @@
 use nalgebra::Vector3;
 use serde::Deserialize;
 
-use crate::config::{ConfigError, OuterConfig, check_arr};
+use crate::config::{ConfigError, OuterConfig, all_in_range};
 use crate::kinematics::{ThrustLimits, attitude_from_thrust_vector};
 use crate::law::{Build, LawTable, OuterVariant, PositionLaw, table};
 use crate::types::{AttitudeTarget, OuterInput, OuterOutput, ReferenceSample, VehicleModel};
@@ -22,8 +22,8 @@ pub struct PdConfig {
 
 impl LawTable for PdConfig {
     fn validate(&self) -> Result<(), ConfigError> {
-        check_arr("pd.kp_per_s2", &self.kp_per_s2, 0.0, 1000.0, false)?;
-        check_arr("pd.kd_per_s", &self.kd_per_s, 0.0, 1000.0, false)
+        all_in_range("pd.kp_per_s2", &self.kp_per_s2, 0.0, 1000.0, false)?;
+        all_in_range("pd.kd_per_s", &self.kd_per_s, 0.0, 1000.0, false)
     }
 }
 

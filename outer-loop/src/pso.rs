@@ -15,7 +15,7 @@ use rand::{RngExt, SeedableRng};
 use rand_pcg::Pcg64;
 use serde::Deserialize;
 
-use crate::config::{ConfigError, check};
+use crate::config::{ConfigError, in_range};
 use crate::law::LawTable;
 
 /// `[outer.pso]`: the PSO compensator of Algorithm 1 / eq. (13)–(16), (35)–(38).
@@ -94,22 +94,22 @@ impl LawTable for PsoConfig {
                 "1 ..= 1000",
             ));
         }
-        check("pso.inertia_start", self.inertia_start, 0.0, 2.0, false)?;
-        check(
+        in_range("pso.inertia_start", self.inertia_start, 0.0, 2.0, false)?;
+        in_range(
             "pso.inertia_end",
             self.inertia_end,
             0.0,
             self.inertia_start,
             false,
         )?;
-        check("pso.c1", self.c1, 0.0, 4.0, false)?;
-        check("pso.c2", self.c2, 0.0, 4.0, false)?;
-        check("pso.lambda0", self.lambda0, 0.0, 1e6, false)?;
+        in_range("pso.c1", self.c1, 0.0, 4.0, false)?;
+        in_range("pso.c2", self.c2, 0.0, 4.0, false)?;
+        in_range("pso.lambda0", self.lambda0, 0.0, 1e6, false)?;
         let b = self.delta_u_bound;
         // Each element on its own: `f64::min` would pass a NaN through (found by the fuzzer).
-        if check("pso.delta_u_bound", b[0], 0.0, 1.0, false).is_err()
-            || check("pso.delta_u_bound", b[1], 0.0, 1.0, false).is_err()
-            || check("pso.delta_u_bound", b[2], 0.0, 100.0, false).is_err()
+        if in_range("pso.delta_u_bound", b[0], 0.0, 1.0, false).is_err()
+            || in_range("pso.delta_u_bound", b[1], 0.0, 1.0, false).is_err()
+            || in_range("pso.delta_u_bound", b[2], 0.0, 100.0, false).is_err()
         {
             return Err(ConfigError::new(
                 "pso.delta_u_bound",
@@ -121,7 +121,7 @@ impl LawTable for PsoConfig {
             if !(1..=50).contains(&r.steps) {
                 return Err(ConfigError::new("pso.rollout.steps", r.steps, "1 ..= 50"));
             }
-            check("pso.rollout.lambda", r.lambda, 0.0, 1e6, false)?;
+            in_range("pso.rollout.lambda", r.lambda, 0.0, 1e6, false)?;
             if !(r.min_relative_improvement.is_finite()
                 && (0.0..1.0).contains(&r.min_relative_improvement))
             {

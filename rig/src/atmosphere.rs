@@ -16,7 +16,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::config::{bad, finite_in};
+use crate::check::{bad, finite_in};
 use crate::error::ConfigError;
 
 /// One discrete gust: `v(t) = peak/2 · (1 − cos(2π (t − start) / duration))` on

@@ -12,6 +12,7 @@ use serde::de::DeserializeOwned;
 use serde::{Deserialize, Serialize};
 
 pub use crate::atmosphere::{AirConfig, DragConfig, Gust, Turbulence};
+use crate::check::{bad, finite_in, positive};
 use crate::error::{ConfigError, Result, RigError};
 pub use crate::estimation::{EstimatorKind, EstimatorSection};
 use crate::msg::{AttitudeSetpoint, MotorCommand, ProcessKind, VehicleState};
@@ -594,36 +595,6 @@ impl Injector {
         } else {
             msg
         }
-    }
-}
-
-pub(crate) fn bad(key: &str, value: impl std::fmt::Display, allowed: &str) -> ConfigError {
-    ConfigError {
-        key: key.to_owned(),
-        value: value.to_string(),
-        allowed: allowed.to_owned(),
-    }
-}
-
-pub(crate) fn finite_in(
-    key: &str,
-    v: f64,
-    lo: f64,
-    hi: f64,
-    allowed: &str,
-) -> std::result::Result<(), ConfigError> {
-    if v.is_finite() && v >= lo && v <= hi {
-        Ok(())
-    } else {
-        Err(bad(key, v, allowed))
-    }
-}
-
-pub(crate) fn positive(key: &str, v: f64) -> std::result::Result<(), ConfigError> {
-    if v.is_finite() && v > 0.0 {
-        Ok(())
-    } else {
-        Err(bad(key, v, "a finite value > 0"))
     }
 }
 

@@ -14,6 +14,25 @@ pub struct ConfigError {
     pub allowed: String,
 }
 
+impl ConfigError {
+    /// The error for `key`, its value shown by `Debug` (arrays as `[1.0, 2.0]`), and what is
+    /// allowed.
+    pub fn new(key: &str, value: impl std::fmt::Debug, allowed: &str) -> Self {
+        Self {
+            key: key.to_owned(),
+            value: format!("{value:?}"),
+            allowed: allowed.to_owned(),
+        }
+    }
+
+    /// The same error with its key inside `table` (`mpc.r_z` under `outer`: `outer.mpc.r_z`).
+    #[must_use]
+    pub fn under(mut self, table: &str) -> Self {
+        self.key = format!("{table}.{}", self.key);
+        self
+    }
+}
+
 /// Errors of the rig library.
 #[derive(Debug, thiserror::Error)]
 pub enum RigError {

@@ -3,6 +3,7 @@
 #![warn(missing_docs)]
 
 pub mod atmosphere;
+pub mod check;
 pub mod config;
 pub mod error;
 pub mod estimation;

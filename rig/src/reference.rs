@@ -15,7 +15,7 @@ use std::sync::OnceLock;
 
 use serde::{Deserialize, Serialize};
 
-use crate::config::{bad, finite_in, positive};
+use crate::check::{bad, finite_in, positive};
 use crate::error::ConfigError;
 use crate::minsnap::MinSnap;
 use crate::track::Track;

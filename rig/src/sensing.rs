@@ -18,7 +18,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::config::{bad, finite_in};
+use crate::check::{bad, finite_in};
 use crate::error::ConfigError;
 
 /// `[sensing]`

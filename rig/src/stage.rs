@@ -91,7 +91,7 @@ impl Cycle {
     }
 }
 
-/// The envelope of a stage's output, which the executor fills in ([`Cycles`]' step): a stage
+/// The envelope of a stage's output, which the executor fills in before it publishes it: a stage
 /// returns only its payload, with a default stamp and compute time.
 pub trait Envelope {
     /// Seals the message computed in `cycle` as the `seq`-th output of its stage: its stamp

@@ -121,24 +121,12 @@ pub fn scenario_from_text(text: &str, origin: &Path) -> Result<FullScenario> {
     let text = crate::params::resolve(text, &origin)?;
     let s: FullScenario = rig::config::parse(&text, &origin)?;
     s.validate().map_err(|e| e.in_file(&origin))?;
-    s.outer.validate().map_err(|e| {
-        anyhow!(
-            "{}: key `outer.{}` = {}: allowed is {}",
-            origin.display(),
-            e.key,
-            e.value,
-            e.allowed
-        )
-    })?;
-    s.inner.validate().map_err(|e| {
-        anyhow!(
-            "{}: key `inner.{}` = {}: allowed is {}",
-            origin.display(),
-            e.key,
-            e.value,
-            e.allowed
-        )
-    })?;
+    s.outer
+        .validate()
+        .map_err(|e| e.under("outer").in_file(&origin))?;
+    s.inner
+        .validate()
+        .map_err(|e| e.under("inner").in_file(&origin))?;
     if let Some(b) = &s.bridge {
         let cfg = bridge::config::BridgeConfig::from_value(b.clone())
             .map_err(|e| anyhow!("{}: [bridge]: {e}", origin.display()))?;
