@@ -239,7 +239,7 @@ mod tests {
 
     #[test]
     fn controller_names_are_the_config_spelling() {
-        // and the LQR's options, which `rig experiment` checks by these names
+        // and the LQR's options, as an experiment pair sets them (`"inner.lqr.scheduling"`)
         #[derive(Deserialize)]
         struct L {
             s: Scheduling,

@@ -601,6 +601,19 @@ impl Injector {
 impl<O, I> Scenario<O, I> {
     /// Checks the shared sections: ranges, rate divisibility and physical consistency.
     pub fn validate(&self) -> std::result::Result<(), ConfigError> {
+        self.validate_hosts()?;
+        self.validate_timing()?;
+        self.validate_vehicle()?;
+        self.reference.validate()?;
+        self.validate_failsafe()?;
+        self.validate_air()?;
+        self.validate_sensing()?;
+        self.validate_faults()?;
+        Ok(())
+    }
+
+    /// `[live]` and `[hosts]`: the addresses, and what a run across hosts cannot be.
+    fn validate_hosts(&self) -> std::result::Result<(), ConfigError> {
         if let Some(live) = &self.live {
             live.socket_addr()?;
         }
@@ -617,6 +630,12 @@ impl<O, I> Scenario<O, I> {
                 return Err(bad("run.mode", "\"lockstep\"", LOCKSTEP_ACROSS_HOSTS));
             }
         }
+        Ok(())
+    }
+
+    /// `[run]`, `[rates]`, `[realtime]` and `[lockstep]`: the duration and the rates a whole
+    /// number of steps of one another, the realtime phases and waits within their periods.
+    fn validate_timing(&self) -> std::result::Result<(), ConfigError> {
         let r = &self.run;
         if !(r.duration_s.is_finite() && r.duration_s > 0.0 && r.duration_s <= 3600.0) {
             return Err(bad("run.duration_s", r.duration_s, "(0, 3600] s"));
@@ -711,6 +730,12 @@ impl<O, I> Scenario<O, I> {
                 "[10, 600000] ms",
             ));
         }
+        Ok(())
+    }
+
+    /// `[vehicle]` and `[initial]`: a vehicle that can hover, starting from a finite state on or
+    /// above the ground.
+    fn validate_vehicle(&self) -> std::result::Result<(), ConfigError> {
         let v = &self.vehicle;
         finite_in(
             "vehicle.mass_kg",
@@ -803,7 +828,11 @@ impl<O, I> Scenario<O, I> {
             v.max_rotor_speed_rad_s,
             "within [vehicle.min_rotor_speed_rad_s, vehicle.max_rotor_speed_rad_s]",
         )?;
-        self.reference.validate()?;
+        Ok(())
+    }
+
+    /// `[failsafe]`: the staleness timeouts.
+    fn validate_failsafe(&self) -> std::result::Result<(), ConfigError> {
         let fs = &self.failsafe;
         if !(1..=10_000).contains(&fs.setpoint_timeout_ms) {
             return Err(bad(
@@ -819,6 +848,11 @@ impl<O, I> Scenario<O, I> {
                 "[1, 10000] ms",
             ));
         }
+        Ok(())
+    }
+
+    /// `[wind]`, `[mismatch]`, `[air]` and `[drag]`: the disturbances and the model errors.
+    fn validate_air(&self) -> std::result::Result<(), ConfigError> {
         let w = &self.wind;
         for i in 0..3 {
             finite_in(
@@ -858,6 +892,11 @@ impl<O, I> Scenario<O, I> {
         if let Some(d) = &self.drag {
             d.validate()?;
         }
+        Ok(())
+    }
+
+    /// `[sensing]` and `[estimator]`: what the loops fly on, one source of noise at a time.
+    fn validate_sensing(&self) -> std::result::Result<(), ConfigError> {
         if let Some(sn) = &self.sensing {
             sn.validate(self.rates.plant_period_ns())?;
         }
@@ -878,6 +917,11 @@ impl<O, I> Scenario<O, I> {
                 ));
             }
         }
+        Ok(())
+    }
+
+    /// `[supervision]` and `[[inject]]`: the restart policies and the injected faults.
+    fn validate_faults(&self) -> std::result::Result<(), ConfigError> {
         let sv = &self.supervision;
         if sv.plant.restart != Restart::Never {
             return Err(bad(

@@ -41,8 +41,7 @@ inner = "pd"
 label = "PSMC–LQR"
 outer = "psmc"
 inner = "lqr"
-lqr_scheduling = "speed"
-lqr_relaxation = "paper"
+set = {{ "inner.lqr.scheduling" = "speed", "inner.lqr.relaxation" = "paper" }}
 
 [paper]
 table = "Table 4 (wind)"

@@ -8,7 +8,6 @@ use anyhow::{Context, Result, anyhow, bail};
 use serde::Deserialize;
 
 use inner_loop::ControllerKind;
-use inner_loop::config::{Relaxation, Scheduling};
 use outer_loop::OuterVariant;
 use rig::msg::ProcessKind;
 use strum::VariantArray;
@@ -72,12 +71,19 @@ pub struct PairEntry {
     pub outer: String,
     /// `inner.controller`: "pd" | "lqr" | "mpc" | "geometric".
     pub inner: String,
-    /// `inner.lqr.scheduling` override ("none" | "speed" | "energy"); only with inner = "lqr".
+    /// Keys of the pair's controllers replaced for this pair, dotted below `[outer]` or
+    /// `[inner]`: a law's own options, for an ablation (`"inner.lqr.scheduling" = "none"`).
+    /// Each case's scenario so made is validated like any other before anything runs.
     #[serde(default)]
-    pub lqr_scheduling: Option<String>,
-    /// `inner.lqr.relaxation` override ("off" | "paper" | "exact"); only with inner = "lqr".
-    #[serde(default)]
-    pub lqr_relaxation: Option<String>,
+    pub set: BTreeMap<String, toml::Value>,
+}
+
+impl PairEntry {
+    /// The pair's overrides as one line, `key = value, …` (empty without any).
+    pub fn overrides(&self) -> String {
+        let kv: Vec<String> = self.set.iter().map(|(k, v)| format!("{k} = {v}")).collect();
+        kv.join(", ")
+    }
 }
 
 /// `[monte_carlo]`
@@ -418,25 +424,17 @@ impl ExperimentFile {
                     );
                 }
             }
-            for (key, v, allowed) in [
-                ("lqr_scheduling", &p.lqr_scheduling, names::<Scheduling>()),
-                ("lqr_relaxation", &p.lqr_relaxation, names::<Relaxation>()),
-            ] {
-                if let Some(v) = v {
-                    if p.inner != "lqr" {
-                        return bad(
-                            &format!("pairs[{i}].{key}"),
-                            &format!("{v:?}"),
-                            "only with inner = \"lqr\"",
-                        );
-                    }
-                    if !allowed.contains(&v.as_str()) {
-                        return bad(
-                            &format!("pairs[{i}].{key}"),
-                            &format!("{v:?}"),
-                            &format!("one of {allowed:?}"),
-                        );
-                    }
+            for key in p.set.keys() {
+                let controller = |t: &str| format!("{t}.controller");
+                if !(key.starts_with("outer.") || key.starts_with("inner."))
+                    || [controller("outer"), controller("inner")].contains(key)
+                {
+                    return bad(
+                        &format!("pairs[{i}].set"),
+                        &format!("{key:?}"),
+                        "a key below [outer] or [inner] other than controller (the pair's \
+                         outer and inner name those)",
+                    );
                 }
             }
         }
@@ -624,5 +622,35 @@ mod tests {
             Some(0.02)
         );
         assert!(!at("helix-truth").contains_key("estimator"));
+    }
+
+    /// A pair sets its controllers' options (the paper's ablation), and only those.
+    #[test]
+    fn a_pair_sets_keys_of_its_controllers_only() {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/experiments");
+        let (exp, _) = load(&dir.join("paper-table5.toml")).unwrap();
+        let p = exp
+            .pairs
+            .iter()
+            .find(|p| p.label == "PSMC–LQR (full)")
+            .unwrap();
+        assert_eq!(
+            p.overrides(),
+            "inner.lqr.relaxation = \"paper\", inner.lqr.scheduling = \"speed\""
+        );
+        for (key, ok) in [
+            ("inner.lqr.scheduling", true),
+            ("outer.mpc.r_z", true),
+            ("inner.controller", false),
+            ("wind.enabled", false),
+        ] {
+            let mut bad = exp.clone();
+            bad.pairs[0].set = BTreeMap::from([(key.to_owned(), toml::Value::Boolean(true))]);
+            let r = bad.validate();
+            assert_eq!(r.is_ok(), ok, "{key}: {r:?}");
+            if let Err(e) = r {
+                assert!(e.contains("pairs[0].set") && e.contains(key), "{e}");
+            }
+        }
     }
 }

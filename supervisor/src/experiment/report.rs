@@ -557,17 +557,13 @@ pub fn report_md(
         let _ = writeln!(out, "- scenario `{}`: `{}`", s.name, s.base.display());
     }
     for p in &exp.pairs {
-        let mut lqr = String::new();
-        if p.lqr_scheduling.is_some() || p.lqr_relaxation.is_some() {
-            lqr = format!(
-                ", LQR scheduling {} / relaxation {}",
-                p.lqr_scheduling.as_deref().unwrap_or("(base file's)"),
-                p.lqr_relaxation.as_deref().unwrap_or("(base file's)")
-            );
-        }
+        let set = match p.overrides() {
+            o if o.is_empty() => o,
+            o => format!(", with `{o}`"),
+        };
         let _ = writeln!(
             out,
-            "- pair **{}**: outer `{}`, inner `{}`{lqr}",
+            "- pair **{}**: outer `{}`, inner `{}`{set}",
             p.label, p.outer, p.inner
         );
     }
@@ -653,8 +649,7 @@ pub fn results_csv(exp: &ExperimentFile, results: &[CaseResult]) -> Result<Strin
         "pair",
         "outer",
         "inner",
-        "lqr_scheduling",
-        "lqr_relaxation",
+        "set",
         "run",
         "rng_seed",
         "wind_phase_x_rad",
@@ -694,8 +689,7 @@ pub fn results_csv(exp: &ExperimentFile, results: &[CaseResult]) -> Result<Strin
             pair.label.clone(),
             pair.outer.clone(),
             pair.inner.clone(),
-            pair.lqr_scheduling.clone().unwrap_or_default(),
-            pair.lqr_relaxation.clone().unwrap_or_default(),
+            pair.overrides(),
             r.case.run.to_string(),
             seed.clone(),
         ];

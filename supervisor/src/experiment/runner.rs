@@ -66,11 +66,8 @@ pub(super) fn case_text(
     )?;
     set(&mut doc, "outer.controller", s(&pair.outer))?;
     set(&mut doc, "inner.controller", s(&pair.inner))?;
-    if let Some(v) = &pair.lqr_scheduling {
-        set(&mut doc, "inner.lqr.scheduling", s(v))?;
-    }
-    if let Some(v) = &pair.lqr_relaxation {
-        set(&mut doc, "inner.lqr.relaxation", s(v))?;
+    for (key, v) in &pair.set {
+        set(&mut doc, key, v.clone())?;
     }
     if let Some(ph) = case.phases {
         set(
