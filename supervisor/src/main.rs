@@ -85,7 +85,7 @@ enum Cmd {
     /// Serve runs on this host for a supervisor elsewhere (`[[hosts.remote]]` of a scenario):
     /// listens on a Zenoh endpoint, starts the processes the supervisor places here, and
     /// follows it across the link.
-    Node(hosts::node::NodeOptions),
+    Node(hosts::NodeOptions),
     /// Remove what runs whose supervisor died left in shared memory (iceoryx2's own cleanup of
     /// their dead nodes and prefixes; `rig run` does it too before it starts).
     Clean {

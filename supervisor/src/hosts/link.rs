@@ -24,15 +24,6 @@ use iceoryx2_link_tunnel::Tunnel;
 /// How often the link looks for services that appeared or vanished.
 pub const DISCOVERY_INTERVAL: Duration = Duration::from_millis(250);
 
-/// The link thread's SCHED_FIFO priority in a realtime run whose processes run at
-/// `fifo_priority` and above (see [`rig::exec::rate_monotonic_priority`]): one below the
-/// lowest of them, so that it never delays a cycle's start (at the plant's priority, beside the
-/// plant on the supervisor's core, the plant missed 584–937 deadlines in a 20 s run, against
-/// 7–16 one below), yet ahead of every ordinary thread. `None` when the rig itself runs without realtime priorities.
-pub fn priority(fifo_priority: i32) -> Option<i32> {
-    (fifo_priority > 0).then(|| (fifo_priority - 1).max(1))
-}
-
 /// What the link thread counted.
 #[derive(Debug, Default)]
 pub struct LinkCounters {

@@ -9,17 +9,63 @@
 //! vanishes when its session is lost (after the lease), which is how each side learns that the
 //! other is gone.
 
+#![cfg_attr(not(feature = "hosts"), allow(dead_code))] // the protocol serves node and remote
+
+#[cfg(feature = "hosts")]
 pub mod link;
+#[cfg(feature = "hosts")]
 pub mod node;
+#[cfg(feature = "hosts")]
 pub mod remote;
+#[cfg(not(feature = "hosts"))]
+mod without;
+#[cfg(not(feature = "hosts"))]
+pub use without::{node, remote};
 
 use std::collections::BTreeMap;
+use std::path::PathBuf;
 
 use anyhow::{Result, anyhow};
 use serde::{Deserialize, Serialize};
 
 use rig::config::Mode;
 use rig::msg::ProcessKind;
+
+/// The link thread's SCHED_FIFO priority in a realtime run whose processes run at
+/// `fifo_priority` and above (see [`rig::exec::rate_monotonic_priority`]): one below the
+/// lowest of them, so that it never delays a cycle's start (at the plant's priority, beside the
+/// plant on the supervisor's core, the plant missed 584–937 deadlines in a 20 s run, against
+/// 7–16 one below), yet ahead of every ordinary thread. `None` when the rig itself runs without realtime priorities.
+pub fn priority(fifo_priority: i32) -> Option<i32> {
+    (fifo_priority > 0).then(|| (fifo_priority - 1).max(1))
+}
+
+/// How to build a rig that runs across hosts (what a build without the `hosts` feature says).
+pub const BUILD_WITH_HOSTS: &str = "cargo build --release --features supervisor/hosts";
+
+/// Options of `rig node` (its command line).
+#[derive(Debug, Clone, clap::Args)]
+pub struct NodeOptions {
+    /// This host's name, as the scenario's `[[hosts.remote]] name` gives it.
+    #[arg(long)]
+    pub name: String,
+    /// Zenoh endpoint to listen on, e.g. `tcp/0.0.0.0:7447`.
+    #[arg(long)]
+    pub listen: String,
+    /// Where the runs' files are kept.
+    #[arg(long, default_value = "runs-node")]
+    pub dir: PathBuf,
+    /// Silence in ms after which the supervisor counts as lost (the Zenoh lease).
+    #[arg(long, default_value_t = 1000)]
+    pub lease_ms: u64,
+    /// SCHED_FIFO priority of the node's Zenoh threads, one below the rig's processes (the
+    /// default for the shipped `realtime.fifo_priority = 50`); 0: ordinary priority.
+    #[arg(long, default_value_t = 49)]
+    pub fifo_priority: i32,
+    /// Answer with this version string instead of ours (tests the supervisor's refusal).
+    #[arg(long, hide = true)]
+    pub claim_version: Option<String>,
+}
 
 /// What a node and a supervisor must agree on: the rig's version and this protocol's.
 pub fn version() -> String {
@@ -147,6 +193,7 @@ pub fn decode<T: for<'de> Deserialize<'de>>(bytes: &[u8], what: &str) -> Result<
     serde_json::from_slice(bytes).map_err(|e| anyhow!("a malformed {what} over the link: {e}"))
 }
 
+#[cfg(feature = "hosts")]
 /// The Zenoh configuration of a rig's session: peer mode, no scouting (only the endpoints
 /// named are reached, so runs on one network stay apart), and a lease of `lease_ms` after
 /// which a silent peer counts as gone.
@@ -166,6 +213,7 @@ pub fn zenoh_config(listen: &[&str], connect: &[&str], lease_ms: u64) -> Result<
     Ok(c)
 }
 
+#[cfg(feature = "hosts")]
 /// Opens a Zenoh session whose runtime threads run under SCHED_FIFO at `fifo_priority`, where
 /// permitted (a refusal is returned as a remark). Zenoh starts them from the opening thread,
 /// and a thread inherits its creator's policy, so the session is opened from a short-lived
@@ -221,6 +269,7 @@ mod tests {
         Ok(())
     }
 
+    #[cfg(feature = "hosts")]
     #[test]
     fn the_session_config_names_only_the_given_endpoints() -> Result<()> {
         let c = zenoh_config(&["tcp/127.0.0.1:7447"], &[], 1000)?;

@@ -23,36 +23,12 @@ use rig::ipc::{Outbox, ServiceHandles, create_services, names, unique_prefix};
 use rig::msg::{ProcessKind, RunControl, command};
 
 use super::link::LinkEnd;
-use super::{Reply, Report, Request, RunRequest, decode, encode};
+use super::{NodeOptions, Reply, Report, Request, RunRequest, decode, encode};
 use crate::run::spawn::{Spawner, tail};
 
 /// How long the node's processes have after its STOP (the supervisor lost) before they are
 /// killed.
 const STOP_GRACE: Duration = Duration::from_secs(15);
-
-/// Options of `rig node` (its command line).
-#[derive(Debug, Clone, clap::Args)]
-pub struct NodeOptions {
-    /// This host's name, as the scenario's `[[hosts.remote]] name` gives it.
-    #[arg(long)]
-    pub name: String,
-    /// Zenoh endpoint to listen on, e.g. `tcp/0.0.0.0:7447`.
-    #[arg(long)]
-    pub listen: String,
-    /// Where the runs' files are kept.
-    #[arg(long, default_value = "runs-node")]
-    pub dir: PathBuf,
-    /// Silence in ms after which the supervisor counts as lost (the Zenoh lease).
-    #[arg(long, default_value_t = 1000)]
-    pub lease_ms: u64,
-    /// SCHED_FIFO priority of the node's Zenoh threads, one below the rig's processes (the
-    /// default for the shipped `realtime.fifo_priority = 50`); 0: ordinary priority.
-    #[arg(long, default_value_t = 49)]
-    pub fifo_priority: i32,
-    /// Answer with this version string instead of ours (tests the supervisor's refusal).
-    #[arg(long, hide = true)]
-    pub claim_version: Option<String>,
-}
 
 static INTERRUPTED: AtomicBool = AtomicBool::new(false);
 
@@ -228,7 +204,7 @@ impl NodeRun {
         let services = create_services(&node, req.mode)?;
         let control = Outbox::<RunControl>::open(&node, names::CONTROL, None, false)?;
         let fifo = (req.mode == rig::config::Mode::Realtime)
-            .then(|| super::link::priority(scenario.realtime.fifo_priority))
+            .then(|| super::priority(scenario.realtime.fifo_priority))
             .flatten();
         let link = LinkEnd::start(
             &prefix,

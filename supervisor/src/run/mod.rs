@@ -126,6 +126,13 @@ pub fn scenario_from_text(text: &str, origin: &Path) -> Result<FullScenario> {
     let text = crate::params::resolve(text, &origin)?;
     let s: FullScenario = rig::config::parse(&text, &origin)?;
     s.validate().map_err(|e| e.in_file(&origin))?;
+    if s.hosts.is_some() && !cfg!(feature = "hosts") {
+        bail!(
+            "{}: [hosts]: this rig was built without runs across hosts; build it with `{}`",
+            origin.display(),
+            crate::hosts::BUILD_WITH_HOSTS
+        );
+    }
     s.outer
         .validate()
         .map_err(|e| e.under("outer").in_file(&origin))?;
@@ -219,7 +226,7 @@ pub fn run(opts: &RunOptions) -> Result<(PathBuf, bool)> {
     // run directory says why.
     let mut remote_failure = None;
     if let (Some(r), Some(h)) = (&mut remote, &scenario.hosts) {
-        let fifo = crate::hosts::link::priority(scenario.realtime.fifo_priority);
+        let fifo = crate::hosts::priority(scenario.realtime.fifo_priority);
         if let Err(e) = r.start(&prefix, &resolved, mode, h, fifo) {
             remote_failure = Some((format!("host `{}`", r.host.name), format!("{e:#}")));
         }

@@ -92,7 +92,7 @@ pub(super) fn prepare(opts: &RunOptions) -> Result<Prepared> {
     let remote = match &scenario.hosts {
         Some(h) => {
             let fifo = match mode {
-                Mode::Realtime => crate::hosts::link::priority(scenario.realtime.fifo_priority),
+                Mode::Realtime => crate::hosts::priority(scenario.realtime.fifo_priority),
                 Mode::Lockstep => None,
             };
             Some(Remote::connect(h, &run_name, fifo)?)
