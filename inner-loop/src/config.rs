@@ -117,9 +117,6 @@ macro_rules! inner_config {
         }
 
         impl InnerConfig {
-            /// The names of the law tables, in the registry's order.
-            pub const TABLES: &[&str] = &[$(stringify!($table)),*];
-
             /// Checks each law table that is present, in the registry's order.
             pub(crate) fn validate_tables(&self) -> std::result::Result<(), ConfigError> {
                 $(

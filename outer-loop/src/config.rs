@@ -43,9 +43,6 @@ macro_rules! outer_config {
         }
 
         impl OuterConfig {
-            /// The names of the law tables, in the registry's order.
-            pub const TABLES: &[&str] = &[$(stringify!($table)),*];
-
             /// Checks each law table that is present, in the registry's order.
             pub(crate) fn validate_tables(&self) -> Result<(), ConfigError> {
                 $(

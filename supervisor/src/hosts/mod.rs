@@ -8,6 +8,9 @@
 //! processes wrote on `quadrig/node/<name>/report` ([`Report`]). A host's liveliness token
 //! vanishes when its session is lost (after the lease), which is how each side learns that the
 //! other is gone.
+//!
+//! Zenoh and the link are built with the supervisor's `hosts` feature only; without it
+//! `without` stands in for `node` and `remote`, refusing with the command to build them.
 
 #![cfg_attr(not(feature = "hosts"), allow(dead_code))] // the protocol serves node and remote
 
