@@ -170,6 +170,11 @@ fn node_args<'a>(listen: &'a str, dir: &'a str, extra: &[&'a str]) -> Vec<&'a st
     v
 }
 
+/// How long a node has to answer the handshake and the run \[ms\]: generous, since a shared
+/// two-core machine under a test suite's load has taken more than 5 s to start a node's
+/// processes (the tests are about what the run does once started, not how fast it starts).
+const ANSWER_MS: u64 = 30_000;
+
 /// The calm helix in realtime, `seconds` long, with both loops on host `flight` at `address`
 /// (`None`: all local).
 fn helix(seconds: f64, address: Option<&str>) -> String {
@@ -180,10 +185,22 @@ fn helix(seconds: f64, address: Option<&str>) -> String {
     match address {
         None => text,
         Some(a) => format!(
-            "{text}\n[hosts]\nanswer_timeout_ms = 5000\nlease_ms = 1000\nlink_poll_us = 200\n\n\
+            "{text}\n[hosts]\nanswer_timeout_ms = {ANSWER_MS}\nlease_ms = 1000\nlink_poll_us = 200\n\n\
              [[hosts.remote]]\nname = \"flight\"\naddress = \"{a}\"\nprocesses = [\"inner-loop\", \"outer-loop\"]\n"
         ),
     }
+}
+
+/// Waits (bounded) until the run across hosts has flown 2 000 plant steps; a supervisor that
+/// ended before is the failure, with its summary's cause.
+fn under_way(sup: &mut Child, out: &Path) {
+    e2e::wait_until("the run under way", Duration::from_secs(90), || {
+        if let Ok(Some(code)) = sup.try_wait() {
+            let cause = std::fs::read_to_string(out.join("summary.json")).unwrap_or_default();
+            panic!("the run ended ({code}) before it got under way: {cause}");
+        }
+        e2e::recorded_rows(out) > 2000
+    });
 }
 
 fn rig_run_args<'a>(file: &'a str, out: &'a str, prefix: &'a str) -> Vec<&'a str> {
@@ -321,9 +338,7 @@ fn multihost_a_remote_loop_that_dies_fails_the_run_naming_it_with_its_log() {
     };
     let dir = scratch("multihost-kill");
     let (node, mut sup, out) = start_across(&ns, &dir, "kill", 30.0);
-    e2e::wait_until("the run under way", Duration::from_secs(90), || {
-        e2e::recorded_rows(&out) > 2000
-    });
+    under_way(&mut sup, &out);
     // processes.json has the remote processes' ids on their host (here: the same pid space).
     e2e::signal(e2e::pid_of(&out, "outer-loop"), "-KILL");
     let code = wait_exit(&mut sup, Duration::from_secs(60));
@@ -357,9 +372,7 @@ fn multihost_link_cut_mid_run_engages_the_failsafes_and_names_the_lost_host() {
     let dir = scratch("multihost-cut");
     let (node, mut sup, out) = start_across(&ns, &dir, "cut", 30.0);
     // Cut once the rig has flown a while.
-    e2e::wait_until("the run under way", Duration::from_secs(90), || {
-        e2e::recorded_rows(&out) > 2000
-    });
+    under_way(&mut sup, &out);
     let cut_at = Instant::now();
     ns.cut();
     let code = wait_exit(&mut sup, Duration::from_secs(60));
@@ -418,8 +431,10 @@ fn refused(dir: &Path, run: &str, text: &str) -> String {
 #[test]
 fn multihost_a_host_that_never_answers_is_refused_in_time_and_named() {
     let dir = scratch("multihost-silent");
-    let text = helix(2.0, Some(&format!("tcp/127.0.0.1:{}", free_tcp_port())))
-        .replace("answer_timeout_ms = 5000", "answer_timeout_ms = 1000");
+    let text = helix(2.0, Some(&format!("tcp/127.0.0.1:{}", free_tcp_port()))).replace(
+        &format!("answer_timeout_ms = {ANSWER_MS}"),
+        "answer_timeout_ms = 1000",
+    );
     let err = refused(&dir, "silent", &text);
     assert!(
         err.contains("host `flight`") && err.contains("did not answer within 1000 ms"),
