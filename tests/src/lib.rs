@@ -31,17 +31,43 @@ pub fn binary(name: &str) -> PathBuf {
     bin
 }
 
-/// A fresh scratch directory for one test.
-pub fn scratch(test: &str) -> PathBuf {
+/// A test's scratch directory, removed when the test passes: a run writes tens of MB
+/// (`trajectory.csv`, `run.mcap`), a Monte Carlo experiment hundreds, and a test suite's worth
+/// left about 800 MB in the temporary directory. Dropped while the test panics (it failed), it
+/// stays for inspection.
+#[derive(Debug)]
+pub struct Scratch(PathBuf);
+
+impl std::ops::Deref for Scratch {
+    type Target = Path;
+    fn deref(&self) -> &Path {
+        &self.0
+    }
+}
+
+impl AsRef<Path> for Scratch {
+    fn as_ref(&self) -> &Path {
+        &self.0
+    }
+}
+
+impl Drop for Scratch {
+    fn drop(&mut self) {
+        if !std::thread::panicking() {
+            let _ = std::fs::remove_dir_all(&self.0);
+        }
+    }
+}
+
+/// A fresh scratch directory for one test (see [`Scratch`]).
+pub fn scratch(test: &str) -> Scratch {
     let dir = std::env::temp_dir().join(format!("quadrig-e2e-{test}-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).unwrap();
-    dir
+    Scratch(dir)
 }
 
-/// Removes a passed test's scratch directory: a run writes tens of MB (`trajectory.csv`,
-/// `run.mcap`), a Monte Carlo experiment hundreds. A failed test never gets here, so its
-/// directory stays for inspection.
+/// Removes a passed test's scratch directory now (a [`Scratch`] also goes when dropped).
 pub fn clean(dir: &Path) {
     let _ = std::fs::remove_dir_all(dir);
 }

@@ -21,7 +21,7 @@ fn two_rigs_in_parallel_do_not_see_each_others_data() {
     let (b, wind_alone) = run_scenario(&dir, "wind-alone", &wind, &[], watchdog);
     assert!(b.output.status.success(), "{}", b.stderr());
     // Together, on the same cores at the same time.
-    let (d1, d2) = (dir.clone(), dir.clone());
+    let (d1, d2) = (dir.to_path_buf(), dir.to_path_buf());
     let (c1, w1) = (calm.clone(), wind.clone());
     let t1 = std::thread::spawn(move || run_scenario(&d1, "calm-together", &c1, &[], watchdog));
     let t2 = std::thread::spawn(move || run_scenario(&d2, "wind-together", &w1, &[], watchdog));
