@@ -6,7 +6,7 @@
 use std::path::Path;
 use std::time::Duration;
 
-use e2e::{f, num, run_scenario, s, scenario, scratch, summary};
+use e2e::{Scratch, f, num, run_scenario, s, scenario, scratch, summary};
 
 const WATCHDOG: Duration = Duration::from_secs(180);
 
@@ -46,7 +46,9 @@ fn assert_setpoints_within_limits(run: &Path, max_thrust_n: f64, tilt_limit_deg:
     assert!(checked > 1000);
 }
 
-fn fly(name: &str, outer: &str, inner: &str) -> (serde_json::Value, std::path::PathBuf) {
+/// Flies the paper set's calm helix with the pair; its summary, its run directory, and the
+/// scratch directory that holds it (removed when the test passes and drops it).
+fn fly(name: &str, outer: &str, inner: &str) -> (serde_json::Value, std::path::PathBuf, Scratch) {
     let dir = scratch(name);
     let text = scenario(
         "helix-calm.toml",
@@ -60,12 +62,12 @@ fn fly(name: &str, outer: &str, inner: &str) -> (serde_json::Value, std::path::P
     );
     let (r, run) = run_scenario(&dir, name, &text, &[], WATCHDOG);
     assert!(r.output.status.success(), "{name} failed:\n{}", r.stderr());
-    (summary(&run), run)
+    (summary(&run), run, dir)
 }
 
 #[test]
 fn lqr_inner_with_pd_outer_flies_the_calm_helix() {
-    let (sum, run) = fly("lqr-pd", "pd", "lqr");
+    let (sum, run, _dir) = fly("lqr-pd", "pd", "lqr");
     assert_eq!(sum["controllers"]["inner"], "lqr_full");
     // 20 s run on this rig: 0.023 m in x and y after 5 s.
     for axis in ["x", "y"] {
@@ -79,7 +81,7 @@ fn lqr_inner_with_pd_outer_flies_the_calm_helix() {
 
 #[test]
 fn psmc_outer_with_pd_inner_flies_the_calm_helix() {
-    let (sum, run) = fly("psmc-pd", "psmc", "pd");
+    let (sum, run, _dir) = fly("psmc-pd", "psmc", "pd");
     assert_eq!(sum["controllers"]["outer"], "psmc");
     // 20 s run on this rig: x 0.025, y 0.036 m after 5 s.
     for axis in ["x", "y"] {
@@ -94,7 +96,7 @@ fn psmc_outer_with_pd_inner_flies_the_calm_helix() {
 
 #[test]
 fn psmc_lqr_flies_the_calm_helix_deterministically() {
-    let (sum, run) = fly("psmc-lqr", "psmc", "lqr");
+    let (sum, run, _dir) = fly("psmc-lqr", "psmc", "lqr");
     assert_eq!(sum["controllers"]["outer"], "psmc");
     assert_eq!(sum["controllers"]["inner"], "lqr_full");
     for axis in ["x", "y"] {
@@ -104,7 +106,7 @@ fn psmc_lqr_flies_the_calm_helix_deterministically() {
     assert!(num(&sum, "/tracking/mae_after_5s_m/z") < 0.02);
     assert_setpoints_within_limits(&run, 27.2, 40.0);
     // The seeded swarm makes the whole pair reproducible across processes.
-    let (_, again) = fly("psmc-lqr-2", "psmc", "lqr");
+    let (_, again, _again_dir) = fly("psmc-lqr-2", "psmc", "lqr");
     let a = std::fs::read(run.join("trajectory.csv")).unwrap();
     let b = std::fs::read(again.join("trajectory.csv")).unwrap();
     assert!(a == b, "two PSMC–LQR lockstep runs differ");

@@ -97,8 +97,9 @@ fn pd_flies_the_helix_and_two_runs_are_byte_identical() {
     }
 }
 
-/// A short PD–PD lockstep run with `inject` (a TOML array, may be empty); the run directory.
-fn short_pd_run(name: &str, inject: &str) -> std::path::PathBuf {
+/// A short PD–PD lockstep run with `inject` (a TOML array, may be empty); the run directory,
+/// and the scratch directory that holds it (removed when the test passes and drops it).
+fn short_pd_run(name: &str, inject: &str) -> (std::path::PathBuf, e2e::Scratch) {
     let dir = scratch(name);
     let inject: toml::Table = format!("inject = [{inject}]").parse().unwrap();
     let text = scenario(
@@ -112,7 +113,7 @@ fn short_pd_run(name: &str, inject: &str) -> std::path::PathBuf {
     );
     let (r, run) = run_scenario(&dir, "a", &text, &[], WATCHDOG);
     assert!(r.output.status.success(), "run failed:\n{}", r.stderr());
-    run
+    (run, dir)
 }
 
 #[test]
@@ -124,7 +125,7 @@ fn runs_started_at_once_from_one_test_process_keep_their_services_apart() {
     // THEN both fly to the end: each has its own iceoryx2 services (the prefix was the run's
     // name and the test process's id, so the second run found the first one's services)
     for r in runs {
-        let run = r.join().unwrap();
+        let (run, _dir) = r.join().unwrap();
         assert_eq!(num(&summary(&run), "/timing/plant/cycles"), 2000.0);
     }
 }
@@ -142,7 +143,7 @@ fn histogram_count(run: &std::path::Path, process: &str, name: &str) -> u64 {
 fn lockstep_setpoint_hops_are_recorded() {
     // GIVEN a 2 s lockstep run: the outer loop publishes 100 setpoints (50 Hz), the inner
     // loop receives every one of them
-    let run = short_pd_run("setpoint-hop", "");
+    let (run, _dir) = short_pd_run("setpoint-hop", "");
     // THEN the inner loop's setpoint hop histogram holds one sample per setpoint received
     // (it used to be swapped out and back around every step, so it stayed empty)
     let n = histogram_count(&run, "inner-loop", "setpoint_hop");
@@ -152,7 +153,7 @@ fn lockstep_setpoint_hops_are_recorded() {
 #[test]
 fn the_plant_compute_time_excludes_its_wait_for_the_inner_loop() {
     // GIVEN three inner-loop cycles made 40 ms long while the plant waits for their commands
-    let run = short_pd_run(
+    let (run, _dir) = short_pd_run(
         "plant-compute",
         r#"{ process = "inner-loop", cycle = 100, fault = "overrun", busy_us = 40000 },
            { process = "inner-loop", cycle = 300, fault = "overrun", busy_us = 40000 },
