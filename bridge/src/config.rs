@@ -14,6 +14,7 @@ use serde::{Deserialize, Serialize};
 
 use rig::config::{Mode, Scenario, Vehicle};
 use rig::msg::ProcessKind;
+use sensors::{BaroConfig, FixConfig, FixProfile, ImuConfig, MagConfig};
 
 use crate::error::{BridgeError, ConfigError, Result};
 use crate::hil::{ActuatorMap, CollectiveThrustMap};
@@ -159,45 +160,26 @@ impl Default for GeodeticOrigin {
     }
 }
 
-/// `[bridge.sensors]`: noise (1σ, white Gaussian per sample) and constant bias per sensor,
-/// in the sensor's body frame (FRD) where a vector. The RNG is Pcg64 seeded with `seed`.
+/// `[bridge.sensors]`: the sensors whose samples HIL_SENSOR and HIL_GPS carry, as the
+/// `sensors` library models them (each table in the rig's frames, body FLU, world ENU; the
+/// bridge converts to PX4's). Each sensor draws from its own stream of `seed`. Absent, a table
+/// is PX4's own SITL sensor (`ImuConfig::PX4_SITL`, `MagConfig::PX4_SITL`,
+/// `BaroConfig::PX4_SITL`) and the `gnss` fix profile (`FixConfig::profile`); a table given
+/// is given whole.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct SensorConfig {
-    /// RNG seed, any u64; the same seed gives the same noise.
+    /// Seed of the sensors' noise, any u64; the same seed gives the same samples.
     pub seed: u64,
-    /// Accelerometer noise \[m/s²\], [0, 10].
-    pub accel_noise_m_s2: f64,
-    /// Accelerometer bias \[m/s²\], FRD.
-    pub accel_bias_m_s2: [f64; 3],
-    /// Gyro noise \[rad/s\], [0, 1].
-    pub gyro_noise_rad_s: f64,
-    /// Gyro bias \[rad/s\], FRD.
-    pub gyro_bias_rad_s: [f64; 3],
-    /// Magnetometer noise \[gauss\], [0, 1].
-    pub mag_noise_gauss: f64,
-    /// Magnetometer bias \[gauss\], FRD.
-    pub mag_bias_gauss: [f64; 3],
-    /// Earth field strength \[gauss\], (0, 1]; default Zürich (WMM ≈ 0.48 G).
-    pub mag_strength_gauss: f64,
-    /// Declination \[deg\] (east of north positive), [-180, 180].
-    pub mag_declination_deg: f64,
-    /// Inclination \[deg\] (down positive), [-90, 90].
-    pub mag_inclination_deg: f64,
-    /// Barometer noise \[Pa\], [0, 1000].
-    pub baro_noise_pa: f64,
-    /// Barometer bias \[Pa\].
-    pub baro_bias_pa: f64,
-    /// GPS horizontal position noise \[m\], [0, 100].
-    pub gps_horizontal_noise_m: f64,
-    /// GPS vertical position noise \[m\], [0, 100].
-    pub gps_vertical_noise_m: f64,
-    /// GPS velocity noise \[m/s\], [0, 10].
-    pub gps_velocity_noise_m_s: f64,
-    /// Reported horizontal accuracy `eph` \[m\], (0, 100].
-    pub gps_eph_m: f64,
-    /// Reported vertical accuracy `epv` \[m\], (0, 100].
-    pub gps_epv_m: f64,
+    /// The accelerometer and gyro (Kalibr noise model).
+    pub imu: ImuConfig,
+    /// The magnetometer and the Earth's field.
+    pub mag: MagConfig,
+    /// The barometer.
+    pub baro: BaroConfig,
+    /// The GNSS receiver: its rate, latency and error; it must measure velocity (PX4 fuses
+    /// it), and HIL_GPS reports the fix's σ as `eph`/`epv`. Rate [1, 50] Hz.
+    pub gps: FixConfig,
     /// Reported satellites, [6, 40] (PX4 needs ≥ 6 for a usable fix).
     pub gps_satellites: u8,
 }
@@ -206,22 +188,10 @@ impl Default for SensorConfig {
     fn default() -> Self {
         Self {
             seed: 1,
-            accel_noise_m_s2: 0.02,
-            accel_bias_m_s2: [0.0; 3],
-            gyro_noise_rad_s: 0.002,
-            gyro_bias_rad_s: [0.0; 3],
-            mag_noise_gauss: 0.002,
-            mag_bias_gauss: [0.0; 3],
-            mag_strength_gauss: 0.4796,
-            mag_declination_deg: 3.1,
-            mag_inclination_deg: 63.4,
-            baro_noise_pa: 1.0,
-            baro_bias_pa: 0.0,
-            gps_horizontal_noise_m: 0.1,
-            gps_vertical_noise_m: 0.2,
-            gps_velocity_noise_m_s: 0.05,
-            gps_eph_m: 0.3,
-            gps_epv_m: 0.4,
+            imu: ImuConfig::PX4_SITL,
+            mag: MagConfig::PX4_SITL,
+            baro: BaroConfig::PX4_SITL,
+            gps: FixConfig::profile(FixProfile::Gnss),
             gps_satellites: 10,
         }
     }
@@ -245,8 +215,6 @@ pub struct SimConfig {
     pub mag_rate_hz: u32,
     /// Fresh barometer data \[Hz\], ≤ `imu_rate_hz`.
     pub baro_rate_hz: u32,
-    /// HIL_GPS rate \[Hz\], [1, 50].
-    pub gps_rate_hz: u32,
     /// HIL_STATE_QUATERNION (truth) rate \[Hz\], [0, imu_rate_hz]; 0 disables it.
     pub state_rate_hz: u32,
     /// Lockstep: wait at most this long for PX4's answer \[ms\], [1, 600000].
@@ -268,7 +236,6 @@ impl Default for SimConfig {
             imu_rate_hz: 250,
             mag_rate_hz: 125,
             baro_rate_hz: 50,
-            gps_rate_hz: 5,
             state_rate_hz: 50,
             actuator_timeout_ms: 5000,
             connect_timeout_ms: 120_000,
@@ -578,9 +545,6 @@ impl BridgeConfig {
                 return Err(bad(k, v, "(0, sim.imu_rate_hz] Hz"));
             }
         }
-        if !(1..=50).contains(&s.gps_rate_hz) || s.gps_rate_hz > s.imu_rate_hz {
-            return Err(bad("sim.gps_rate_hz", s.gps_rate_hz, "[1, 50] Hz"));
-        }
         if s.state_rate_hz > s.imu_rate_hz {
             return Err(bad(
                 "sim.state_rate_hz",
@@ -722,60 +686,22 @@ impl BridgeConfig {
         range("origin.lon_deg", g.lon_deg, -180.0, 180.0)?;
         range("origin.alt_m", g.alt_m, -500.0, 9000.0)?;
         let n = &self.sensors;
-        range("sensors.accel_noise_m_s2", n.accel_noise_m_s2, 0.0, 10.0)?;
-        range("sensors.gyro_noise_rad_s", n.gyro_noise_rad_s, 0.0, 1.0)?;
-        range("sensors.mag_noise_gauss", n.mag_noise_gauss, 0.0, 1.0)?;
-        range(
-            "sensors.mag_strength_gauss",
-            n.mag_strength_gauss,
-            1e-6,
-            1.0,
-        )?;
-        range(
-            "sensors.mag_declination_deg",
-            n.mag_declination_deg,
-            -180.0,
-            180.0,
-        )?;
-        range(
-            "sensors.mag_inclination_deg",
-            n.mag_inclination_deg,
-            -90.0,
-            90.0,
-        )?;
-        range("sensors.baro_noise_pa", n.baro_noise_pa, 0.0, 1000.0)?;
-        range("sensors.baro_bias_pa", n.baro_bias_pa, -1e4, 1e4)?;
-        range(
-            "sensors.gps_horizontal_noise_m",
-            n.gps_horizontal_noise_m,
-            0.0,
-            100.0,
-        )?;
-        range(
-            "sensors.gps_vertical_noise_m",
-            n.gps_vertical_noise_m,
-            0.0,
-            100.0,
-        )?;
-        range(
-            "sensors.gps_velocity_noise_m_s",
-            n.gps_velocity_noise_m_s,
-            0.0,
-            10.0,
-        )?;
-        range("sensors.gps_eph_m", n.gps_eph_m, 0.01, 100.0)?;
-        range("sensors.gps_epv_m", n.gps_epv_m, 0.01, 100.0)?;
+        n.imu.validate("sensors.imu")?;
+        n.mag.validate("sensors.mag")?;
+        n.baro.validate("sensors.baro")?;
+        n.gps.validate("sensors.gps")?;
+        if !(1.0..=50.0).contains(&n.gps.rate_hz) {
+            return Err(bad("sensors.gps.rate_hz", n.gps.rate_hz, "[1, 50] Hz"));
+        }
+        if n.gps.velocity_noise_m_s.is_none() {
+            return Err(bad(
+                "sensors.gps.velocity_noise_m_s",
+                "absent",
+                "a σ in [0, 10] m/s (HIL_GPS carries the velocity PX4 fuses)",
+            ));
+        }
         if !(6..=40).contains(&n.gps_satellites) {
             return Err(bad("sensors.gps_satellites", n.gps_satellites, "[6, 40]"));
-        }
-        for (k, b, lim) in [
-            ("sensors.accel_bias_m_s2", n.accel_bias_m_s2, 50.0),
-            ("sensors.gyro_bias_rad_s", n.gyro_bias_rad_s, 5.0),
-            ("sensors.mag_bias_gauss", n.mag_bias_gauss, 5.0),
-        ] {
-            for (i, v) in b.iter().enumerate() {
-                range(&format!("{k}[{i}]"), *v, -lim, lim)?;
-            }
         }
         Ok(())
     }
@@ -1060,11 +986,19 @@ lon_deg = 20.0
 alt_m = 5.0
 [sensors]
 seed = 7
-accel_bias_m_s2 = [0.1, 0.0, 0.0]
+baro = { noise_pa = 0.5, bias_pa = 10.0, drift_pa_s = 0.0 }
+gps = { rate_hz = 10.0, latency_ms = 50.0, white_noise_m = [0.3, 0.5], correlated_noise_m = [0.5, 0.8], correlation_time_s = 60.0, velocity_noise_m_s = 0.05 }
 "#;
         let c = BridgeConfig::from_toml_str(text).unwrap();
         assert_eq!(c.actuator.law, ActuatorLaw::Linear);
         assert_eq!(c.sensors.seed, 7);
+        assert_eq!(c.sensors.baro.bias_pa, 10.0);
+        assert_eq!(c.sensors.gps.latency_ms, 50.0);
+        assert_eq!(
+            c.sensors.imu,
+            sensors::ImuConfig::PX4_SITL,
+            "an absent table is PX4's"
+        );
     }
 
     #[test]
@@ -1073,8 +1007,10 @@ accel_bias_m_s2 = [0.1, 0.0, 0.0]
         assert!(BridgeConfig::from_toml_str("mode = \"fly\"").is_err());
         assert!(BridgeConfig::from_toml_str("mode = \"px4-sim\"\n[sim]\nimu_rate_hz = 5").is_err());
         assert!(
-            BridgeConfig::from_toml_str("mode = \"px4-sim\"\n[sensors]\ngyro_noise_rad_s = -1.0")
-                .is_err()
+            BridgeConfig::from_toml_str(
+                "mode = \"px4-sim\"\n[sensors]\nbaro = { noise_pa = -1.0, bias_pa = 0.0, drift_pa_s = 0.0 }"
+            )
+            .is_err()
         );
         assert!(
             BridgeConfig::from_toml_str(

@@ -14,7 +14,7 @@ use mavlink::dialects::common::{
 };
 use plant::mixer::PX4_TO_RIG;
 
-use crate::config::{ActuatorLaw, GeodeticOrigin, SensorConfig};
+use crate::config::{ActuatorLaw, GeodeticOrigin};
 use crate::frames::{enu_to_ned, flu_to_frd, quat_from_wxyz, quat_to_wxyz, world_to_body};
 use crate::sensors::{BaroSample, GpsSample, ImuSample, MagSample, Truth, ned_to_geodetic};
 
@@ -67,8 +67,9 @@ pub fn hil_sensor(
     })
 }
 
-/// HIL_GPS at `time_us`: 3D fix with the configured satellites and accuracies.
-pub fn hil_gps(time_us: u64, gps: &GpsSample, cfg: &SensorConfig) -> MavMessage {
+/// HIL_GPS of a fix, stamped with the time it was measured: a 3D fix with `satellites` and the
+/// fix's own accuracies.
+pub fn hil_gps(gps: &GpsSample, satellites: u8) -> MavMessage {
     let [vn, ve, vd] = gps.vel_ned_m_s;
     let ground = vn.hypot(ve);
     let cog = if ground > 0.05 {
@@ -78,19 +79,19 @@ pub fn hil_gps(time_us: u64, gps: &GpsSample, cfg: &SensorConfig) -> MavMessage 
     };
     let cm = |v: f64| (v * 100.0).round() as i16;
     MavMessage::HIL_GPS(HIL_GPS_DATA {
-        time_usec: time_us,
+        time_usec: gps.measured_us,
         lat: (gps.lat_deg * 1e7).round() as i32,
         lon: (gps.lon_deg * 1e7).round() as i32,
         alt: (gps.alt_m * 1000.0).round() as i32,
-        eph: (cfg.gps_eph_m * 100.0).round() as u16,
-        epv: (cfg.gps_epv_m * 100.0).round() as u16,
+        eph: (gps.eph_m * 100.0).round() as u16,
+        epv: (gps.epv_m * 100.0).round() as u16,
         vel: (ground * 100.0).round() as u16,
         vn: cm(vn),
         ve: cm(ve),
         vd: cm(vd),
         cog,
         fix_type: 3,
-        satellites_visible: cfg.gps_satellites,
+        satellites_visible: satellites,
         id: 0,
         yaw: 0,
     })
@@ -346,19 +347,23 @@ mod tests {
     #[test]
     fn gps_units() {
         let g = GpsSample {
+            measured_us: 9,
             lat_deg: 47.0,
             lon_deg: 8.5,
             alt_m: 500.25,
             vel_ned_m_s: [0.0, 1.0, -0.5],
+            eph_m: 0.3,
+            epv_m: 0.4,
         };
-        let MavMessage::HIL_GPS(d) = hil_gps(9, &g, &SensorConfig::default()) else {
+        let MavMessage::HIL_GPS(d) = hil_gps(&g, 10) else {
             unreachable!()
         };
+        assert_eq!(d.time_usec, 9);
         assert_eq!((d.lat, d.lon, d.alt), (470_000_000, 85_000_000, 500_250));
         assert_eq!((d.vn, d.ve, d.vd, d.vel), (0, 100, -50, 100));
         assert_eq!(d.cog, 9000);
         assert_eq!(d.fix_type, 3);
-        assert!(d.satellites_visible >= 6);
+        assert_eq!(d.satellites_visible, 10);
         assert_eq!((d.eph, d.epv), (30, 40));
     }
 

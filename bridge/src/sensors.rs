@@ -1,17 +1,16 @@
-//! Sensor models fed from the plant's truth: IMU (specific force incl. gravity, rates), a
-//! fixed-field magnetometer, an ISA barometer and a GPS about a geodetic origin, each with a
-//! constant bias and white Gaussian noise from one seeded Pcg64 (same seed, same samples).
+//! The vehicle's sensors as PX4 reads them: the `sensors` library's IMU, magnetometer,
+//! barometer and GNSS fix, sampled from the rig's truth and turned into PX4's frames and
+//! units (body FRD, world NED, geodetic WGS84, hPa, °C). The models are the ones the
+//! estimator process samples (`[bridge.sensors]` holds the same tables as `[estimator]`'s
+//! overrides): this file only converts.
 //!
-//! Pure: no clock, no I/O. Inputs are rig frames (world ENU z-up, body FLU); outputs are what
-//! PX4 expects (body FRD, world NED, geodetic WGS84).
+//! Pure: no clock, no I/O.
 
 use nalgebra::{UnitQuaternion, Vector3};
-use rand::{RngExt, SeedableRng};
-use rand_distr::StandardNormal;
-use rand_pcg::Pcg64;
+use sensors::{Barometer, Imu, Magnetometer, PositionFix, Stream};
 
 use crate::config::{GeodeticOrigin, SensorConfig};
-use crate::frames::{enu_to_ned, flu_to_frd, quat_from_wxyz, world_to_body};
+use crate::frames::{enu_to_ned, flu_to_frd, quat_from_wxyz};
 
 /// Truth the sensors sample, in rig frames.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -60,6 +59,8 @@ pub struct BaroSample {
 /// GPS fix.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct GpsSample {
+    /// When the fix was measured \[µs\] (it arrives the fix's latency later).
+    pub measured_us: u64,
     /// Latitude \[deg\].
     pub lat_deg: f64,
     /// Longitude \[deg\].
@@ -68,29 +69,10 @@ pub struct GpsSample {
     pub alt_m: f64,
     /// Velocity, NED \[m/s\].
     pub vel_ned_m_s: [f64; 3],
-}
-
-/// ISA sea-level pressure \[Pa\].
-pub const ISA_P0_PA: f64 = 101_325.0;
-/// ISA sea-level temperature \[K\].
-pub const ISA_T0_K: f64 = 288.15;
-/// ISA troposphere lapse rate \[K/m\].
-pub const ISA_LAPSE_K_M: f64 = 0.0065;
-const ISA_EXPONENT: f64 = 5.255_877; // g0 M / (R L)
-
-/// ISA troposphere pressure at altitude `h` AMSL \[Pa\].
-pub fn isa_pressure_pa(h_m: f64) -> f64 {
-    ISA_P0_PA * (1.0 - ISA_LAPSE_K_M * h_m / ISA_T0_K).powf(ISA_EXPONENT)
-}
-
-/// Inverse of [`isa_pressure_pa`] \[m\].
-pub fn isa_altitude_m(p_pa: f64) -> f64 {
-    ISA_T0_K / ISA_LAPSE_K_M * (1.0 - (p_pa / ISA_P0_PA).powf(1.0 / ISA_EXPONENT))
-}
-
-/// ISA temperature at altitude `h` \[K\].
-pub fn isa_temperature_k(h_m: f64) -> f64 {
-    ISA_T0_K - ISA_LAPSE_K_M * h_m
+    /// Horizontal accuracy (1σ) the receiver reports \[m\].
+    pub eph_m: f64,
+    /// Vertical accuracy (1σ) the receiver reports \[m\].
+    pub epv_m: f64,
 }
 
 const WGS84_A: f64 = 6_378_137.0;
@@ -132,36 +114,41 @@ fn radii(origin: &GeodeticOrigin) -> (f64, f64) {
     (rn + origin.alt_m, re + origin.alt_m)
 }
 
-/// The Earth's field in NED \[gauss\] from strength, declination and inclination.
-pub fn field_ned(strength_gauss: f64, declination_deg: f64, inclination_deg: f64) -> [f64; 3] {
-    let (d, i) = (declination_deg.to_radians(), inclination_deg.to_radians());
-    let h = strength_gauss * i.cos();
-    [h * d.cos(), h * d.sin(), strength_gauss * i.sin()]
+impl Truth {
+    /// The same instant as the sensor library takes it (an invalid quaternion reads as level).
+    pub fn to_library(&self) -> sensors::Truth {
+        sensors::Truth {
+            time_ns: self.time_us.saturating_mul(1000),
+            position_m: Vector3::from(self.position_m),
+            velocity_m_s: Vector3::from(self.velocity_m_s),
+            accel_m_s2: Vector3::from(self.accel_m_s2),
+            attitude: quat_from_wxyz(self.attitude_wxyz).unwrap_or_else(UnitQuaternion::identity),
+            body_rates_rad_s: Vector3::from(self.body_rates_rad_s),
+        }
+    }
 }
 
-/// All four sensors of the vehicle, sharing one seeded generator.
+/// The four sensors of the vehicle, each on its own noise stream of `[bridge.sensors] seed`.
 #[derive(Debug, Clone)]
 pub struct SensorModel {
     cfg: SensorConfig,
     origin: GeodeticOrigin,
-    gravity_m_s2: f64,
-    mag_ned: [f64; 3],
-    rng: Pcg64,
+    imu: Imu,
+    mag: Magnetometer,
+    baro: Barometer,
+    gps: PositionFix,
 }
 
 impl SensorModel {
-    /// Models with the given noise/bias, origin and local gravity \[m/s²\].
+    /// The sensors of `cfg` at `origin`, under local gravity `gravity_m_s2`.
     pub fn new(cfg: &SensorConfig, origin: &GeodeticOrigin, gravity_m_s2: f64) -> Self {
         Self {
-            mag_ned: field_ned(
-                cfg.mag_strength_gauss,
-                cfg.mag_declination_deg,
-                cfg.mag_inclination_deg,
-            ),
-            rng: Pcg64::seed_from_u64(cfg.seed),
+            imu: Imu::new(&cfg.imu, gravity_m_s2, Stream::Imu.seed(cfg.seed)),
+            mag: Magnetometer::new(&cfg.mag, Stream::Mag.seed(cfg.seed)),
+            baro: Barometer::new(&cfg.baro, origin.alt_m, Stream::Baro.seed(cfg.seed)),
+            gps: PositionFix::new(&cfg.gps, Stream::Fix.seed(cfg.seed)),
             cfg: cfg.clone(),
             origin: origin.clone(),
-            gravity_m_s2,
         }
     }
 
@@ -170,115 +157,91 @@ impl SensorModel {
         &self.origin
     }
 
-    /// One standard normal sample.
-    fn normal(&mut self) -> f64 {
-        self.rng.sample(StandardNormal)
-    }
-
-    fn noisy3(&mut self, v: [f64; 3], sigma: f64, bias: [f64; 3]) -> [f64; 3] {
-        let mut out = v;
-        for (o, b) in out.iter_mut().zip(bias) {
-            *o += b + if sigma > 0.0 {
-                sigma * self.normal()
-            } else {
-                0.0
-            };
-        }
-        out
-    }
-
-    fn attitude(t: &Truth) -> UnitQuaternion<f64> {
-        quat_from_wxyz(t.attitude_wxyz).unwrap_or_else(UnitQuaternion::identity)
-    }
-
-    /// IMU: specific force `R⊤ (a − g)` and rates, in FRD, with bias and noise.
-    pub fn imu(&mut self, t: &Truth) -> ImuSample {
-        let q = Self::attitude(t);
-        let f_world = [
-            t.accel_m_s2[0],
-            t.accel_m_s2[1],
-            t.accel_m_s2[2] + self.gravity_m_s2,
-        ];
-        let f_frd = flu_to_frd(world_to_body(&q, f_world));
-        let w_frd = flu_to_frd(t.body_rates_rad_s);
-        let (c, a_bias, g_bias) = (
-            self.cfg.clone(),
-            self.cfg.accel_bias_m_s2,
-            self.cfg.gyro_bias_rad_s,
-        );
-        ImuSample {
-            accel_frd_m_s2: self.noisy3(f_frd, c.accel_noise_m_s2, a_bias),
-            gyro_frd_rad_s: self.noisy3(w_frd, c.gyro_noise_rad_s, g_bias),
-        }
-    }
-
-    /// Magnetometer: the fixed NED field rotated into FRD, with bias and noise.
-    pub fn mag(&mut self, t: &Truth) -> MagSample {
-        let q_px4 = crate::frames::attitude_rig_to_px4(&Self::attitude(t));
-        let b = (q_px4.inverse() * Vector3::from(self.mag_ned)).into();
-        let (s, bias) = (self.cfg.mag_noise_gauss, self.cfg.mag_bias_gauss);
-        MagSample {
-            field_frd_gauss: self.noisy3(b, s, bias),
-        }
-    }
-
-    /// Barometer: ISA pressure at the altitude AMSL, with bias and noise; its pressure
-    /// altitude and the ISA temperature.
-    pub fn baro(&mut self, t: &Truth) -> BaroSample {
-        let h = self.origin.alt_m + t.position_m[2];
-        let mut p = isa_pressure_pa(h) + self.cfg.baro_bias_pa;
-        if self.cfg.baro_noise_pa > 0.0 {
-            p += self.cfg.baro_noise_pa * self.normal();
-        }
-        BaroSample {
-            pressure_hpa: p / 100.0,
-            pressure_alt_m: isa_altitude_m(p),
-            temperature_c: isa_temperature_k(h) - 273.15,
-        }
-    }
-
-    /// GPS: geodetic position and NED velocity, with noise.
-    pub fn gps(&mut self, t: &Truth) -> GpsSample {
-        let mut ned = enu_to_ned(t.position_m);
-        let (h, v) = (
-            self.cfg.gps_horizontal_noise_m,
-            self.cfg.gps_vertical_noise_m,
-        );
-        for (i, sigma) in [h, h, v].into_iter().enumerate() {
-            if sigma > 0.0 {
-                ned[i] += sigma * self.normal();
-            }
-        }
-        let vel = enu_to_ned(t.velocity_m_s);
-        let vel = self.noisy3(vel, self.cfg.gps_velocity_noise_m_s, [0.0; 3]);
-        let (lat_deg, lon_deg, alt_m) = ned_to_geodetic(&self.origin, ned);
-        GpsSample {
-            lat_deg,
-            lon_deg,
-            alt_m,
-            vel_ned_m_s: vel,
-        }
-    }
-
     /// The sensor configuration.
     pub fn config(&self) -> &SensorConfig {
         &self.cfg
     }
-}
 
+    /// IMU sample of `t`, `dt_s` after the previous one: specific force and rates in FRD.
+    pub fn imu(&mut self, t: &Truth, dt_s: f64) -> ImuSample {
+        let s = self.imu.sample(&t.to_library(), dt_s);
+        ImuSample {
+            accel_frd_m_s2: flu_to_frd(s.accel_m_s2.into()),
+            gyro_frd_rad_s: flu_to_frd(s.gyro_rad_s.into()),
+        }
+    }
+
+    /// Magnetometer sample of `t`, `dt_s` after the previous one, in FRD.
+    pub fn mag(&mut self, t: &Truth, dt_s: f64) -> MagSample {
+        let s = self.mag.sample(&t.to_library(), dt_s);
+        MagSample {
+            field_frd_gauss: flu_to_frd(s.field_gauss.into()),
+        }
+    }
+
+    /// Barometer sample of `t`: pressure in hPa, its ISA altitude and the ISA temperature.
+    pub fn baro(&mut self, t: &Truth) -> BaroSample {
+        let s = self.baro.sample(&t.to_library());
+        BaroSample {
+            pressure_hpa: s.pressure_pa / 100.0,
+            pressure_alt_m: s.pressure_altitude_m,
+            temperature_c: s.temperature_k - 273.15,
+        }
+    }
+
+    /// Feeds `t` to the GNSS receiver (call it at every rig step) and returns the fix that
+    /// arrives now, if one does: geodetic position, NED velocity and the accuracy the fix
+    /// reports. A fix without velocity reads as still (the configuration refuses one).
+    pub fn gps(&mut self, t: &Truth) -> Option<GpsSample> {
+        let f = self.gps.step(&t.to_library())?;
+        let (lat_deg, lon_deg, alt_m) =
+            ned_to_geodetic(&self.origin, enu_to_ned(f.position_m.into()));
+        let vel = f.velocity.map_or(Vector3::zeros(), |(v, _)| v);
+        Some(GpsSample {
+            measured_us: f.measured_ns / 1000,
+            lat_deg,
+            lon_deg,
+            alt_m,
+            vel_ned_m_s: enu_to_ned(vel.into()),
+            eph_m: f.position_sigma_m.x,
+            epv_m: f.position_sigma_m.z,
+        })
+    }
+}
 #[cfg(test)]
+#[allow(clippy::unwrap_used)]
 mod tests {
     use super::*;
+    use sensors::{BaroConfig, FixConfig, ImuConfig, MagConfig};
 
     fn quiet() -> SensorConfig {
         SensorConfig {
-            accel_noise_m_s2: 0.0,
-            gyro_noise_rad_s: 0.0,
-            mag_noise_gauss: 0.0,
-            baro_noise_pa: 0.0,
-            gps_horizontal_noise_m: 0.0,
-            gps_vertical_noise_m: 0.0,
-            gps_velocity_noise_m_s: 0.0,
+            imu: ImuConfig {
+                gyro_noise_density_rad_s_sqrt_hz: 0.0,
+                gyro_bias_random_walk_rad_s2_sqrt_hz: 0.0,
+                gyro_turn_on_bias_rad_s: 0.0,
+                accel_noise_density_m_s2_sqrt_hz: 0.0,
+                accel_bias_random_walk_m_s3_sqrt_hz: 0.0,
+                accel_turn_on_bias_m_s2: 0.0,
+            },
+            mag: MagConfig {
+                noise_density_gauss_sqrt_hz: 0.0,
+                bias_random_walk_gauss_s_sqrt_hz: 0.0,
+                ..MagConfig::PX4_SITL
+            },
+            baro: BaroConfig {
+                noise_pa: 0.0,
+                ..BaroConfig::PX4_SITL
+            },
+            gps: FixConfig {
+                rate_hz: 10.0,
+                latency_ms: 0.0,
+                white_noise_m: [0.0; 2],
+                correlated_noise_m: [0.0; 2],
+                correlation_time_s: 1.0,
+                velocity_noise_m_s: Some(0.0),
+                attitude_noise_rad: None,
+            },
             ..SensorConfig::default()
         }
     }
@@ -294,22 +257,24 @@ mod tests {
         }
     }
 
+    fn model(c: &SensorConfig) -> SensorModel {
+        SensorModel::new(c, &GeodeticOrigin::default(), 9.8)
+    }
+
     #[test]
     fn level_at_rest_reads_minus_g_on_frd_z() {
-        let mut m = SensorModel::new(&quiet(), &GeodeticOrigin::default(), 9.8);
-        let s = m.imu(&at_rest());
+        let s = model(&quiet()).imu(&at_rest(), 0.004);
         assert!(s.accel_frd_m_s2[0].abs() < 1e-12 && s.accel_frd_m_s2[1].abs() < 1e-12);
         assert!((s.accel_frd_m_s2[2] + 9.8).abs() < 1e-12);
     }
 
     #[test]
     fn free_fall_reads_zero() {
-        let mut m = SensorModel::new(&quiet(), &GeodeticOrigin::default(), 9.8);
         let t = Truth {
             accel_m_s2: [0.0, 0.0, -9.8],
             ..at_rest()
         };
-        let s = m.imu(&t);
+        let s = model(&quiet()).imu(&t, 0.004);
         assert!(s.accel_frd_m_s2.iter().all(|a| a.abs() < 1e-12));
     }
 
@@ -317,11 +282,13 @@ mod tests {
     fn rolled_90_deg_gravity_on_frd_y() {
         // Rolled +90° about FLU x: the left axis (FLU +y) now points world up.
         let q = UnitQuaternion::from_euler_angles(std::f64::consts::FRAC_PI_2, 0.0, 0.0);
-        let mut m = SensorModel::new(&quiet(), &GeodeticOrigin::default(), 9.8);
-        let s = m.imu(&Truth {
-            attitude_wxyz: crate::frames::quat_to_wxyz(&q),
-            ..at_rest()
-        });
+        let s = model(&quiet()).imu(
+            &Truth {
+                attitude_wxyz: crate::frames::quat_to_wxyz(&q),
+                ..at_rest()
+            },
+            0.004,
+        );
         // Body FLU +y points world up: the specific force (0,0,g) is body FLU +y = FRD −y.
         assert!(
             (s.accel_frd_m_s2[1] + 9.8).abs() < 1e-9,
@@ -332,48 +299,42 @@ mod tests {
 
     #[test]
     fn gyro_maps_flu_to_frd() {
-        let mut m = SensorModel::new(&quiet(), &GeodeticOrigin::default(), 9.8);
-        let s = m.imu(&Truth {
-            body_rates_rad_s: [0.1, 0.2, 0.3],
-            ..at_rest()
-        });
+        let s = model(&quiet()).imu(
+            &Truth {
+                body_rates_rad_s: [0.1, 0.2, 0.3],
+                ..at_rest()
+            },
+            0.004,
+        );
         assert_eq!(s.gyro_frd_rad_s, [0.1, -0.2, -0.3]);
     }
 
+    /// Nose north and level, the FRD magnetometer reads the NED field: north part ahead,
+    /// east part to the right, down part down.
     #[test]
     fn mag_nose_north_level_reads_the_ned_field() {
         let c = quiet();
-        let mut m = SensorModel::new(&c, &GeodeticOrigin::default(), 9.8);
         let q = UnitQuaternion::from_euler_angles(0.0, 0.0, std::f64::consts::FRAC_PI_2);
-        let s = m.mag(&Truth {
-            attitude_wxyz: crate::frames::quat_to_wxyz(&q),
-            ..at_rest()
-        });
-        let f = field_ned(
-            c.mag_strength_gauss,
-            c.mag_declination_deg,
-            c.mag_inclination_deg,
+        let s = model(&c).mag(
+            &Truth {
+                attitude_wxyz: crate::frames::quat_to_wxyz(&q),
+                ..at_rest()
+            },
+            0.01,
         );
+        let f = enu_to_ned(c.mag.field_world_gauss().into());
         for (got, want) in s.field_frd_gauss.iter().zip(f) {
-            assert!((got - want).abs() < 1e-12);
+            assert!((got - want).abs() < 1e-12, "{s:?} against {f:?}");
         }
-        let n: f64 = s.field_frd_gauss.iter().map(|x| x * x).sum::<f64>().sqrt();
-        assert!((n - c.mag_strength_gauss).abs() < 1e-12);
-    }
-
-    #[test]
-    fn isa_known_values() {
-        assert!((isa_pressure_pa(0.0) - 101_325.0).abs() < 1e-9);
-        // ISA table: 1000 m → 89 874.6 Pa, 488 m → ~95 508 Pa.
-        assert!((isa_pressure_pa(1000.0) - 89_874.6).abs() < 1.0);
-        assert!((isa_altitude_m(isa_pressure_pa(488.0)) - 488.0).abs() < 1e-6);
-        assert!((isa_temperature_k(1000.0) - 281.65).abs() < 1e-9);
+        assert!(
+            f[0] > 0.0 && f[1] > 0.0 && f[2] > 0.0,
+            "Zürich: north, east, down"
+        );
     }
 
     #[test]
     fn baro_altitude_follows_height() {
-        let mut m = SensorModel::new(&quiet(), &GeodeticOrigin::default(), 9.8);
-        let b = m.baro(&Truth {
+        let b = model(&quiet()).baro(&Truth {
             position_m: [0.0, 0.0, 10.0],
             ..at_rest()
         });
@@ -384,13 +345,15 @@ mod tests {
     #[test]
     fn gps_east_is_longitude_north_is_latitude() {
         let o = GeodeticOrigin::default();
-        let mut m = SensorModel::new(&quiet(), &o, 9.8);
+        let mut m = model(&quiet());
         // Rig x = east 100 m, y = north 50 m, z = up 3 m.
-        let g = m.gps(&Truth {
-            position_m: [100.0, 50.0, 3.0],
-            velocity_m_s: [1.0, 2.0, 3.0],
-            ..at_rest()
-        });
+        let g = m
+            .gps(&Truth {
+                position_m: [100.0, 50.0, 3.0],
+                velocity_m_s: [1.0, 2.0, 3.0],
+                ..at_rest()
+            })
+            .unwrap();
         assert!(g.lon_deg > o.lon_deg && g.lat_deg > o.lat_deg);
         assert!((g.alt_m - (o.alt_m + 3.0)).abs() < 1e-9);
         assert_eq!(g.vel_ned_m_s, [2.0, 1.0, -3.0]);
@@ -405,30 +368,60 @@ mod tests {
         assert!((lat1 - o.lat_deg - 1.0).abs() < 2e-3);
     }
 
+    /// The default receiver is the `gnss` profile: a fix every 200 ms, each arriving 100 ms
+    /// after it was measured, reporting the profile's σ as its accuracy.
     #[test]
-    fn noise_is_seeded_and_has_the_configured_sigma_and_bias() {
+    fn the_default_gps_is_the_gnss_profile() {
+        let mut m = model(&SensorConfig::default());
+        let fixes: Vec<_> = (0..1000u64)
+            .filter_map(|k| {
+                m.gps(&Truth {
+                    time_us: k * 1000,
+                    ..at_rest()
+                })
+                .map(|g| (k * 1000, g))
+            })
+            .collect();
+        assert_eq!(fixes.len(), 5, "measured at 0, 0.2, …, 0.8 s");
+        for (arrived_us, g) in &fixes {
+            assert_eq!(arrived_us - g.measured_us, 100_000);
+        }
+        let sigma = FixConfig::profile(sensors::FixProfile::Gnss).position_sigma_m();
+        assert_eq!((fixes[0].1.eph_m, fixes[0].1.epv_m), (sigma.x, sigma.z));
+    }
+
+    /// The same seed gives the same samples; the IMU's white noise has its density's σ.
+    #[test]
+    fn noise_is_seeded_and_has_the_configured_sigma() {
         let c = SensorConfig {
             seed: 42,
-            accel_noise_m_s2: 0.5,
-            accel_bias_m_s2: [0.2, 0.0, 0.0],
+            imu: ImuConfig {
+                accel_turn_on_bias_m_s2: 0.0,
+                accel_bias_random_walk_m_s3_sqrt_hz: 0.0,
+                ..ImuConfig::PX4_SITL
+            },
             ..SensorConfig::default()
         };
+        let dt = 0.004;
         let run = |c: &SensorConfig| {
-            let mut m = SensorModel::new(c, &GeodeticOrigin::default(), 9.8);
+            let mut m = model(c);
             (0..20_000)
-                .map(|_| m.imu(&at_rest()).accel_frd_m_s2[0])
+                .map(|_| m.imu(&at_rest(), dt).accel_frd_m_s2[0])
                 .collect::<Vec<_>>()
         };
         let a = run(&c);
         assert_eq!(a, run(&c), "same seed, same samples");
-        let other = run(&SensorConfig {
-            seed: 43,
-            ..c.clone()
-        });
-        assert_ne!(a, other);
+        assert_ne!(
+            a,
+            run(&SensorConfig {
+                seed: 43,
+                ..c.clone()
+            })
+        );
         let mean = a.iter().sum::<f64>() / a.len() as f64;
-        let var = a.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / a.len() as f64;
-        assert!((mean - 0.2).abs() < 0.02, "mean {mean}");
-        assert!((var.sqrt() - 0.5).abs() < 0.02, "sigma {}", var.sqrt());
+        let sd = (a.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / a.len() as f64).sqrt();
+        let want = c.imu.accel_noise_density_m_s2_sqrt_hz / dt.sqrt();
+        assert!(mean.abs() < 0.01, "mean {mean}");
+        assert!((sd / want - 1.0).abs() < 0.03, "σ {sd} against {want}");
     }
 }

@@ -74,6 +74,11 @@ impl Schedule {
         }
     }
 
+    /// The step between two ticks \[s\] (what a sensor sampled on this grid integrates over).
+    fn period_s(&self) -> f64 {
+        self.period_us as f64 * 1e-6
+    }
+
     fn due(&mut self, t_us: u64) -> bool {
         if self.period_us == u64::MAX || t_us < self.next_us {
             return false;
@@ -97,7 +102,6 @@ pub struct SimLink {
     imu: Schedule,
     mag: Schedule,
     baro: Schedule,
-    gps: Schedule,
     state: Schedule,
     last_mag: MagSample,
     last_baro: BaroSample,
@@ -143,7 +147,6 @@ impl SimLink {
             imu: Schedule::new(s.imu_rate_hz),
             mag: Schedule::new(s.mag_rate_hz),
             baro: Schedule::new(s.baro_rate_hz),
-            gps: Schedule::new(s.gps_rate_hz),
             state: Schedule::new(s.state_rate_hz),
             last_mag: MagSample {
                 field_frd_gauss: [0.0; 3],
@@ -189,17 +192,22 @@ impl SimLink {
         &self.map
     }
 
-    /// Sends what is due at `truth.time_us`: HIL_SENSOR (IMU always, mag/baro groups when due),
-    /// HIL_GPS and HIL_STATE_QUATERNION when due. Returns whether a HIL_SENSOR went out.
+    /// Sends what is due at `truth.time_us` (call it at every rig step): HIL_GPS when a fix
+    /// arrives; on the IMU's ticks HIL_SENSOR (IMU always, mag/baro groups when due) and
+    /// HIL_STATE_QUATERNION when due. Returns whether a HIL_SENSOR went out.
     pub fn send_sensors(&mut self, truth: &Truth) -> bool {
         let t = truth.time_us;
+        if let Some(g) = self.sensors.gps(truth) {
+            let satellites = self.sensors.config().gps_satellites;
+            self.conn.send(&hil::hil_gps(&g, satellites));
+        }
         if !self.imu.due(t) {
             return false;
         }
-        let imu = self.sensors.imu(truth);
+        let imu = self.sensors.imu(truth, self.imu.period_s());
         let mut flags = fields::ACCEL | fields::GYRO;
         if self.mag.due(t) {
-            self.last_mag = self.sensors.mag(truth);
+            self.last_mag = self.sensors.mag(truth, self.mag.period_s());
             flags |= fields::MAG;
         }
         if self.baro.due(t) {
@@ -215,10 +223,6 @@ impl SimLink {
         ));
         if sent {
             self.last_sensor_sent_ns = rig::exec::now_ns();
-        }
-        if self.gps.due(t) {
-            let g = self.sensors.gps(truth);
-            self.conn.send(&hil::hil_gps(t, &g, self.sensors.config()));
         }
         if self.state.due(t) {
             let origin = self.sensors.origin().clone();

@@ -82,8 +82,11 @@ fn corpus() -> Vec<(MavMessage, Value)> {
         lon_deg: 8.5456,
         alt_m: 490.5,
         vel_ned_m_s: [1.0, -2.0, 0.5],
+        measured_us: 200_000,
+        eph_m: 0.3,
+        epv_m: 0.4,
     };
-    let m = hil_gps(200_000, &g, &bridge::config::SensorConfig::default());
+    let m = hil_gps(&g, 10);
     if let MavMessage::HIL_GPS(d) = &m {
         v.push((m.clone(), json!({"time_usec": d.time_usec, "fix_type": d.fix_type, "lat": d.lat, "lon": d.lon, "alt": d.alt,
             "eph": d.eph, "epv": d.epv, "vel": d.vel, "vn": d.vn, "ve": d.ve, "vd": d.vd, "cog": d.cog,
@@ -553,14 +556,31 @@ const QUIET: &str = r#"
 mode = "px4-sim"
 [sim]
 actuator_timeout_ms = 1000
-[sensors]
-accel_noise_m_s2 = 0.0
-gyro_noise_rad_s = 0.0
-mag_noise_gauss = 0.0
-baro_noise_pa = 0.0
-gps_horizontal_noise_m = 0.0
-gps_vertical_noise_m = 0.0
-gps_velocity_noise_m_s = 0.0
+[sensors.imu]
+gyro_noise_density_rad_s_sqrt_hz = 0.0
+gyro_bias_random_walk_rad_s2_sqrt_hz = 0.0
+gyro_turn_on_bias_rad_s = 0.0
+accel_noise_density_m_s2_sqrt_hz = 0.0
+accel_bias_random_walk_m_s3_sqrt_hz = 0.0
+accel_turn_on_bias_m_s2 = 0.0
+[sensors.mag]
+strength_gauss = 0.4796
+declination_deg = 3.1
+inclination_deg = 63.4
+noise_density_gauss_sqrt_hz = 0.0
+bias_random_walk_gauss_s_sqrt_hz = 0.0
+bias_gauss = [0.0, 0.0, 0.0]
+[sensors.baro]
+noise_pa = 0.0
+bias_pa = 0.0
+drift_pa_s = 0.0
+[sensors.gps]
+rate_hz = 5.0
+latency_ms = 0.0
+white_noise_m = [0.0, 0.0]
+correlated_noise_m = [0.0, 0.0]
+correlation_time_s = 1.0
+velocity_noise_m_s = 0.0
 "#;
 
 fn map() -> ActuatorMap {

@@ -18,12 +18,9 @@ use rig::config::{EstimatorSection, Scenario};
 use rig::msg::{Sensed, VehicleState, state_flags};
 use rig::stage::{Counts, Cycle, Stage};
 use rig::stats::CycleStats;
-use sensors::{FixSample, Imu, PositionFix, Truth};
+use sensors::{FixSample, Imu, PositionFix, Stream, Truth};
 
 use crate::{Eskf, EstimatorConfig, FuseStatus, Nominal};
-
-/// Seed offset of the position fix against the IMU (two streams from one `seed`).
-const FIX_SEED_OFFSET: u64 = 0x5EED_F1C5;
 
 /// The estimator of one run.
 #[derive(Debug)]
@@ -111,8 +108,8 @@ impl EstimatorStage {
             gyro_bias_rad_s: Vector3::zeros(),
         };
         Some(Self {
-            imu: Imu::new(&imu_cfg, g, section.seed),
-            fix: PositionFix::new(&fix_cfg, section.seed ^ FIX_SEED_OFFSET),
+            imu: Imu::new(&imu_cfg, g, Stream::Imu.seed(section.seed)),
+            fix: PositionFix::new(&fix_cfg, Stream::Fix.seed(section.seed)),
             filter: Eskf::new(&EstimatorConfig::for_sensors(&imu_cfg, &fix_cfg), g, start),
             last: None,
             counts: Counts::default(),

@@ -20,9 +20,7 @@
 //! distribution, so the statistics hold from t = 0. Seeded: the same seed gives the same air.
 
 use nalgebra::{Matrix2, Matrix4, Vector2, Vector3};
-use rand::{RngExt, SeedableRng};
-use rand_distr::StandardNormal;
-use rand_pcg::Pcg64;
+use sensors::noise::Gaussian;
 
 use rig::config::{AirConfig, DragConfig, Gust, Turbulence};
 
@@ -50,7 +48,7 @@ fn chol2(p: &Matrix2<f64>) -> Matrix2<f64> {
 impl Shaper {
     /// The filter of one axis: `second_order` false for `u`, true for `v` and `w`; intensity
     /// `sigma`, scale length `l`, airspeed `v`, sampling period `dt`.
-    fn new(second_order: bool, sigma: f64, l: f64, v: f64, dt: f64, rng: &mut Pcg64) -> Self {
+    fn new(second_order: bool, sigma: f64, l: f64, v: f64, dt: f64, rng: &mut Gaussian) -> Self {
         let tau = l / v;
         // ẋ = A x + B n with n unit white noise; y = C x (any gain: rescaled below).
         let (a, b, c) = if second_order {
@@ -87,8 +85,7 @@ impl Shaper {
         }
         let var = (c.transpose() * p * c)[(0, 0)];
         let gain = if var > 0.0 { sigma / var.sqrt() } else { 0.0 };
-        let start =
-            chol2(&p) * Vector2::new(rng.sample(StandardNormal), rng.sample(StandardNormal));
+        let start = chol2(&p) * Vector2::new(rng.sample(), rng.sample());
         Self {
             ad,
             noise: chol2(&qd),
@@ -102,8 +99,8 @@ impl Shaper {
         self.c.dot(&self.x)
     }
 
-    fn advance(&mut self, rng: &mut Pcg64) {
-        let n = Vector2::new(rng.sample(StandardNormal), rng.sample(StandardNormal));
+    fn advance(&mut self, rng: &mut Gaussian) {
+        let n = Vector2::new(rng.sample(), rng.sample());
         self.x = self.ad * self.x + self.noise * n;
     }
 }
@@ -114,7 +111,7 @@ pub struct Dryden {
     axes: [Shaper; 3],
     /// Unit vector of the mean wind's horizontal direction (the `u` axis).
     along: Vector3<f64>,
-    rng: Pcg64,
+    rng: Gaussian,
 }
 
 impl Dryden {
@@ -128,7 +125,7 @@ impl Dryden {
         dt_s: f64,
         seed: u64,
     ) -> Self {
-        let mut rng = Pcg64::seed_from_u64(seed);
+        let mut rng = Gaussian::new(seed);
         let axes = [
             Shaper::new(false, sigma[0], l[0], v, dt_s, &mut rng),
             Shaper::new(true, sigma[1], l[1], v, dt_s, &mut rng),

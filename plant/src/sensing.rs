@@ -5,12 +5,10 @@
 use std::collections::VecDeque;
 
 use nalgebra::{Quaternion, UnitQuaternion, Vector3};
-use rand::{RngExt, SeedableRng};
-use rand_distr::StandardNormal;
-use rand_pcg::Pcg64;
 
 use rig::config::SensingConfig;
 use rig::msg::Sensed;
+use sensors::noise::Gaussian;
 
 /// The sensing model of one run.
 #[derive(Debug, Clone)]
@@ -18,7 +16,7 @@ pub struct Sensing {
     cfg: SensingConfig,
     delay: usize,
     history: VecDeque<Sensed>,
-    rng: Pcg64,
+    rng: Gaussian,
 }
 
 impl Sensing {
@@ -28,15 +26,14 @@ impl Sensing {
             cfg: *cfg,
             delay: cfg.delay_steps(plant_period_ns),
             history: VecDeque::new(),
-            rng: Pcg64::seed_from_u64(cfg.seed),
+            rng: Gaussian::new(cfg.seed),
         }
     }
 
+    /// White noise of σ `sigma` on each axis (the sensor library's source, as the
+    /// estimator's sensors draw theirs).
     fn noise3(&mut self, sigma: f64) -> Vector3<f64> {
-        if sigma == 0.0 {
-            return Vector3::zeros();
-        }
-        Vector3::from_fn(|_, _| sigma * self.rng.sample::<f64, _>(StandardNormal))
+        self.rng.vector(Vector3::repeat(sigma))
     }
 
     /// What the loops see at this step, given this step's truth: the truth of `delay` steps

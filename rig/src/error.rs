@@ -33,6 +33,18 @@ impl ConfigError {
     }
 }
 
+/// The sensor library's range errors are configuration errors of the scenario (its
+/// `[estimator]` and `[bridge.sensors]` tables hold the sensors' numbers).
+impl From<sensors::ConfigError> for ConfigError {
+    fn from(e: sensors::ConfigError) -> Self {
+        Self {
+            key: e.key,
+            value: e.value,
+            allowed: e.allowed,
+        }
+    }
+}
+
 /// Errors of the rig library.
 #[derive(Debug, thiserror::Error)]
 pub enum RigError {

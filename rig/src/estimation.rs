@@ -67,16 +67,7 @@ impl EstimatorSection {
 
     /// Checks the sensors' numbers.
     pub fn validate(&self) -> Result<(), ConfigError> {
-        let named = |e: sensors::ConfigError| ConfigError {
-            key: e.key,
-            value: e.value,
-            allowed: e.allowed,
-        };
-        self.fix_config()
-            .validate("estimator.fix_override")
-            .map_err(named)?;
-        self.imu_config()
-            .validate("estimator.imu_override")
-            .map_err(named)
+        self.fix_config().validate("estimator.fix_override")?;
+        Ok(self.imu_config().validate("estimator.imu_override")?)
     }
 }

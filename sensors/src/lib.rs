@@ -1,19 +1,26 @@
 //! Sensor models fed from the plant's truth, seeded and pure (no clock, no I/O): an IMU
-//! with the Kalibr noise model and position fixes in profiles (`mocap`, `gnss`), each with
-//! its rate, latency and error process. Frames are the rig's: world ENU (z up), body FLU.
+//! with the Kalibr noise model, a magnetometer, a barometer and position fixes in profiles
+//! (`mocap`, `gnss`), each with its rate, latency and error process. Frames are the rig's:
+//! world ENU (z up), body FLU.
 //!
-//! The estimator's tests fly the filter on these models (as PX4's EKF2 tests fly theirs on
-//! `sensor_simulator/`).
+//! One model serves every consumer: the estimator process samples the IMU and the fix, and
+//! the MAVLink bridge's HIL_SENSOR and HIL_GPS carry the IMU, magnetometer, barometer and a
+//! fix, converted to PX4's frames. The estimator's tests fly the filter on these models (as
+//! PX4's EKF2 tests fly theirs on `sensor_simulator/`).
 #![warn(missing_docs)]
 
+pub mod baro;
 pub mod error;
 pub mod fix;
 pub mod imu;
+pub mod mag;
 pub mod noise;
 
+pub use baro::{BaroConfig, BaroSample, Barometer};
 pub use error::{ConfigError, Result, check};
 pub use fix::{FixConfig, FixProfile, FixSample, PositionFix};
 pub use imu::{Imu, ImuConfig, ImuSample};
+pub use mag::{MagConfig, MagSample, Magnetometer};
 
 use nalgebra::{UnitQuaternion, Vector3};
 
@@ -32,4 +39,30 @@ pub struct Truth {
     pub attitude: UnitQuaternion<f64>,
     /// Body rates, FLU, rad/s.
     pub body_rates_rad_s: Vector3<f64>,
+}
+
+/// The sensors of one vehicle, each drawing its noise from its own stream of one seed.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Stream {
+    /// The IMU: the seed itself.
+    Imu,
+    /// The position fix.
+    Fix,
+    /// The magnetometer.
+    Mag,
+    /// The barometer.
+    Baro,
+}
+
+impl Stream {
+    /// The seed of this sensor's noise in a vehicle seeded with `seed` (the same seed, the
+    /// same measurements; different sensors, independent noise).
+    pub fn seed(self, seed: u64) -> u64 {
+        seed ^ match self {
+            Self::Imu => 0,
+            Self::Fix => 0x5EED_F1C5,
+            Self::Mag => 0x5EED_3A60,
+            Self::Baro => 0x5EED_BA50,
+        }
+    }
 }
