@@ -1,6 +1,7 @@
 //! `[estimator]`'s filter table: the IMU noise the filter assumes (its datasheet), the
 //! initial uncertainty, how far back a fix may be fused, and the innovation gate.
 
+use nalgebra::Vector3;
 use sensors::{FixConfig, ImuConfig};
 use serde::{Deserialize, Serialize};
 
@@ -25,22 +26,42 @@ pub struct EstimatorConfig {
     /// A fix whose innovation on any axis exceeds this many σ of its prediction is refused
     /// (PX4 EKF2's `EKF2_GPS_P_GATE` is 5), (0, 1000].
     pub innovation_gate_sigma: f64,
+    /// Stationary σ of the fix's correlated error, m, `[horizontal, vertical]`, each in
+    /// [0, 100]: the filter carries that error as a state, and weighs a fix by the rest of
+    /// the σ it reports. Zero: the fix's error is taken as white.
+    pub fix_correlated_sigma_m: [f64; 2],
+    /// Correlation time of that error, s, (0, 100000].
+    pub fix_correlation_time_s: f64,
 }
 
 impl EstimatorConfig {
     /// The filter for an IMU `imu` and a fix `fix`: the IMU's own noise (its datasheet, the
-    /// Kalman filter's optimal process noise for it); the start known to the fix's σ (at least
-    /// 1 cm), at rest to 0.1 m/s and level to 0.05 rad (a vehicle on its pad); a history of the
-    /// fix's latency plus 100 ms; PX4 EKF2's 5 σ innovation gate (`EKF2_GPS_P_GATE`).
+    /// Kalman filter's optimal process noise for it); the start known to 1 cm, at rest to
+    /// 0.1 m/s and level to 0.05 rad (a vehicle on its pad); a history of the
+    /// fix's latency plus 100 ms; PX4 EKF2's 5 σ innovation gate (`EKF2_GPS_P_GATE`); the
+    /// fix's correlated error as its datasheet gives it.
+    ///
+    /// The start is the pad the scenario's `[initial]` puts the vehicle on, known to 1 cm:
+    /// the frame the reference is flown in is laid out from it, as PX4 lays out its local
+    /// frame where its estimator starts. A receiver's error at the start is then the filter's
+    /// to learn (its correlated-error state), not an offset of the whole flight.
     pub fn for_sensors(imu: &ImuConfig, fix: &FixConfig) -> Self {
         Self {
             imu: *imu,
-            initial_position_sigma_m: fix.position_sigma_m().max().max(0.01),
+            initial_position_sigma_m: 0.01,
             initial_velocity_sigma_m_s: 0.1,
             initial_attitude_sigma_rad: 0.05,
             horizon_ms: (fix.latency_ms + 100.0).min(2000.0),
             innovation_gate_sigma: 5.0,
+            fix_correlated_sigma_m: fix.correlated_noise_m,
+            fix_correlation_time_s: fix.correlation_time_s,
         }
+    }
+
+    /// [`Self::fix_correlated_sigma_m`] per world axis.
+    pub fn fix_correlated_sigma_m(&self) -> Vector3<f64> {
+        let [h, v] = self.fix_correlated_sigma_m;
+        Vector3::new(h, h, v)
     }
 
     /// Checks ranges; errors name the key under `prefix` (e.g. `"estimator"`).
@@ -76,6 +97,16 @@ impl EstimatorConfig {
             self.innovation_gate_sigma,
             0.0,
             1000.0,
+            true,
+        )?;
+        for v in self.fix_correlated_sigma_m {
+            c("fix_correlated_sigma_m", v, 0.0, 100.0, false)?;
+        }
+        c(
+            "fix_correlation_time_s",
+            self.fix_correlation_time_s,
+            0.0,
+            1e5,
             true,
         )
     }

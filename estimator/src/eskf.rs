@@ -1,9 +1,10 @@
 //! The error-state Kalman filter (Solà 2017; equation numbers are that report's).
 //!
 //! # State
-//! Nominal `x = (p, v, q, b_a, b_g)`: position and velocity in world ENU, attitude body FLU →
-//! world, the accelerometer and gyro biases in the body frame. Error
-//! `δx = (δp, δv, δθ, δb_a, δb_g)` (15), the attitude error local: `q_true = q ⊗ Exp(δθ)`.
+//! Nominal `x = (p, v, q, b_a, b_g, e_f)`: position and velocity in world ENU, attitude body
+//! FLU → world, the accelerometer and gyro biases in the body frame, and the fix's correlated
+//! error in the world frame. Error `δx = (δp, δv, δθ, δb_a, δb_g, δe_f)` (18), the attitude
+//! error local: `q_true = q ⊗ Exp(δθ)`.
 //!
 //! # Prediction (eq. 260, 269–271), on each IMU sample `(f̃, ω̃)` over `Δt`
 //! ```text
@@ -11,8 +12,18 @@
 //!   q ← q ⊗ Exp((ω̃ − b_g) Δt)
 //!   F: δp += δv Δt;  δv += −R [f̃ − b_a]ₓ δθ Δt − R δb_a Δt
 //!      δθ ← Exp((ω̃ − b_g) Δt)ᵀ δθ − δb_g Δt
-//!   Q = diag(0, σ_a² Δt, σ_g² Δt, σ_ba² Δt, σ_bg² Δt)   (Kalibr densities)
+//!   e_f ← φ e_f,  φ = exp(−Δt / τ_f)     δe_f ← φ δe_f
+//!   Q = diag(0, σ_a² Δt, σ_g² Δt, σ_ba² Δt, σ_bg² Δt, σ_f² (1 − φ²))   (Kalibr densities)
 //! ```
+//!
+//! # The fix's correlated error
+//! A GNSS receiver's error is mostly a first-order Gauss–Markov process of σ_f over τ_f
+//! (about a metre over a minute), which white measurement noise does not describe: a filter
+//! that takes it for white grows confident in a position that is off by that error. The
+//! filter carries it as the state `e_f`, measures `p + e_f` and weighs a fix by its white
+//! part alone, `σ² − σ_f²` of the σ it reports (PX4's EKF2 instead lets its GNSS position
+//! drift with the error). A fix without a correlated error (`σ_f = 0`, motion capture) keeps
+//! `e_f` at zero with no uncertainty: its updates are those of a 15-state filter.
 //!
 //! # Fusion at the measurement time
 //! PX4's EKF2 runs its filter on a delayed horizon and carries the estimate to now with an
@@ -32,8 +43,10 @@ use sensors::{FixSample, ImuSample};
 
 use crate::config::EstimatorConfig;
 
-type Mat15 = SMatrix<f64, 15, 15>;
-type Mat15x3 = SMatrix<f64, 15, 3>;
+/// Size of the error state.
+const N: usize = 18;
+type MatN = SMatrix<f64, N, N>;
+type MatNx3 = SMatrix<f64, N, 3>;
 
 /// The error state's blocks, by their first row.
 const P: usize = 0;
@@ -41,6 +54,7 @@ const V: usize = 3;
 const TH: usize = 6;
 const BA: usize = 9;
 const BG: usize = 12;
+const EF: usize = 15;
 
 /// The nominal state.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -55,6 +69,8 @@ pub struct Nominal {
     pub accel_bias_m_s2: Vector3<f64>,
     /// Gyro bias, body, rad/s.
     pub gyro_bias_rad_s: Vector3<f64>,
+    /// The fix's correlated error, world ENU, m (zero for a fix without one).
+    pub fix_error_m: Vector3<f64>,
 }
 
 /// The estimate at one instant: the nominal state, its error covariance and the latest
@@ -65,8 +81,8 @@ pub struct Estimate {
     pub time_ns: u64,
     /// The state.
     pub nominal: Nominal,
-    /// Covariance of the error state `(δp, δv, δθ, δb_a, δb_g)`.
-    pub covariance: Mat15,
+    /// Covariance of the error state `(δp, δv, δθ, δb_a, δb_g, δe_f)`.
+    pub covariance: MatN,
     /// Body rate of the last sample less the gyro bias, rad/s.
     pub body_rates_rad_s: Vector3<f64>,
 }
@@ -126,16 +142,25 @@ struct Entry {
     imu: ImuSample,
     dt_s: f64,
     nominal: Nominal,
-    covariance: Mat15,
+    covariance: MatN,
+}
+
+/// What the prediction and the update assume: the configuration, gravity, and whether the
+/// fix has a correlated error (without one, `e_f` and its covariance stay zero and their
+/// blocks are skipped).
+#[derive(Debug, Clone, Copy)]
+struct Model {
+    cfg: EstimatorConfig,
+    gravity: Vector3<f64>,
+    correlated: bool,
 }
 
 /// The filter.
 #[derive(Debug, Clone)]
 pub struct Eskf {
-    cfg: EstimatorConfig,
-    gravity: Vector3<f64>,
+    model: Model,
     nominal: Nominal,
-    covariance: Mat15,
+    covariance: MatN,
     time_ns: Option<u64>,
     body_rates_rad_s: Vector3<f64>,
     history: VecDeque<Entry>,
@@ -152,12 +177,73 @@ fn finite<const R: usize, const C: usize>(m: &SMatrix<f64, R, C>) -> bool {
     m.iter().all(|x| x.is_finite())
 }
 
+impl Model {
+    /// One prediction step of `(x, P)` over `dt_s` on `imu`, in place (module docs).
+    fn propagate(&self, x: &mut Nominal, p: &mut MatN, imu: &ImuSample, dt_s: f64) {
+        let r = x.attitude.to_rotation_matrix().into_inner();
+        let f_b = imu.accel_m_s2 - x.accel_bias_m_s2;
+        let w_b = imu.gyro_rad_s - x.gyro_bias_rad_s;
+        let a = r * f_b + self.gravity;
+        let dq = UnitQuaternion::from_scaled_axis(w_b * dt_s);
+        let phi = (-dt_s / self.cfg.fix_correlation_time_s).exp(); // F[EF, EF] / I
+        *x = Nominal {
+            position_m: x.position_m + x.velocity_m_s * dt_s + 0.5 * a * dt_s * dt_s,
+            velocity_m_s: x.velocity_m_s + a * dt_s,
+            attitude: x.attitude * dq,
+            fix_error_m: phi * x.fix_error_m,
+            ..*x
+        };
+        // F P Fᵀ by blocks: F is the identity but for six 3×3 blocks, so F P changes four
+        // block rows and (F P) Fᵀ four block columns (a fifth of the dense product's flops);
+        // each set is computed from the matrix before it is written
+        let a_th = -r * skew(&f_b) * dt_s; // F[V, TH]
+        let a_ba = -r * dt_s; // F[V, BA]
+        let r_th = dq.to_rotation_matrix().into_inner().transpose(); // F[TH, TH]
+        let row = |p: &MatN, b: usize| p.fixed_rows::<3>(b).into_owned();
+        let rows = [
+            row(p, P) + row(p, V) * dt_s,
+            row(p, V) + a_th * row(p, TH) + a_ba * row(p, BA),
+            r_th * row(p, TH) - row(p, BG) * dt_s,
+        ];
+        for (b, r) in [P, V, TH].into_iter().zip(&rows) {
+            p.fixed_rows_mut::<3>(b).copy_from(r);
+        }
+        if self.correlated {
+            let r = row(p, EF) * phi;
+            p.fixed_rows_mut::<3>(EF).copy_from(&r);
+        }
+        let col = |p: &MatN, b: usize| p.fixed_columns::<3>(b).into_owned();
+        let cols = [
+            col(p, P) + col(p, V) * dt_s,
+            col(p, V) + col(p, TH) * a_th.transpose() + col(p, BA) * a_ba.transpose(),
+            col(p, TH) * r_th.transpose() - col(p, BG) * dt_s,
+        ];
+        for (b, c) in [P, V, TH].into_iter().zip(&cols) {
+            p.fixed_columns_mut::<3>(b).copy_from(c);
+        }
+        if self.correlated {
+            let c = col(p, EF) * phi;
+            p.fixed_columns_mut::<3>(EF).copy_from(&c);
+        }
+        let c = &self.cfg.imu;
+        let fix_sigma = self.cfg.fix_correlated_sigma_m();
+        let sq = |x: f64| x * x;
+        for i in 0..3 {
+            p[(V + i, V + i)] += sq(c.accel_noise_density_m_s2_sqrt_hz) * dt_s;
+            p[(TH + i, TH + i)] += sq(c.gyro_noise_density_rad_s_sqrt_hz) * dt_s;
+            p[(BA + i, BA + i)] += sq(c.accel_bias_random_walk_m_s3_sqrt_hz) * dt_s;
+            p[(BG + i, BG + i)] += sq(c.gyro_bias_random_walk_rad_s2_sqrt_hz) * dt_s;
+            p[(EF + i, EF + i)] += sq(fix_sigma[i]) * (1.0 - phi * phi);
+        }
+    }
+}
+
 impl Eskf {
     /// A filter of `cfg` (already validated) under gravity `gravity_m_s2`, started at
     /// `initial` with the configured initial uncertainty (the biases' from the IMU's turn-on
     /// σ).
     pub fn new(cfg: &EstimatorConfig, gravity_m_s2: f64, initial: Nominal) -> Self {
-        let mut diag = SMatrix::<f64, 15, 1>::zeros();
+        let mut diag = SMatrix::<f64, N, 1>::zeros();
         let sq = |x: f64| x * x;
         for i in 0..3 {
             diag[P + i] = sq(cfg.initial_position_sigma_m);
@@ -165,12 +251,16 @@ impl Eskf {
             diag[TH + i] = sq(cfg.initial_attitude_sigma_rad);
             diag[BA + i] = sq(cfg.imu.accel_turn_on_bias_m_s2).max(1e-12);
             diag[BG + i] = sq(cfg.imu.gyro_turn_on_bias_rad_s).max(1e-12);
+            diag[EF + i] = sq(cfg.fix_correlated_sigma_m()[i]);
         }
         Self {
-            cfg: *cfg,
-            gravity: Vector3::new(0.0, 0.0, -gravity_m_s2),
+            model: Model {
+                cfg: *cfg,
+                gravity: Vector3::new(0.0, 0.0, -gravity_m_s2),
+                correlated: cfg.fix_correlated_sigma_m.iter().any(|s| *s > 0.0),
+            },
             nominal: initial,
-            covariance: Mat15::from_diagonal(&diag),
+            covariance: MatN::from_diagonal(&diag),
             time_ns: None,
             body_rates_rad_s: Vector3::zeros(),
             history: VecDeque::new(),
@@ -212,20 +302,30 @@ impl Eskf {
             return false;
         }
         let dt_s = (imu.time_ns - last) as f64 * 1e-9;
-        let (nominal, covariance) = self.propagate(&self.nominal, &self.covariance, imu, dt_s);
-        if !(finite(&nominal.position_m) && finite(&nominal.velocity_m_s) && finite(&covariance)) {
-            return false;
-        }
-        self.nominal = nominal;
-        self.covariance = covariance;
-        self.time_ns = Some(imu.time_ns);
-        self.body_rates_rad_s = imu.gyro_rad_s - nominal.gyro_bias_rad_s;
+        // predicted in place in the history's new entry (the covariance is 2.6 kB: each copy
+        // of it is a measurable part of a step)
         self.history.push_back(Entry {
             imu: *imu,
             dt_s,
-            nominal,
-            covariance,
+            nominal: self.nominal,
+            covariance: self.covariance,
         });
+        let Some(e) = self.history.back_mut() else {
+            return false;
+        };
+        self.model
+            .propagate(&mut e.nominal, &mut e.covariance, imu, dt_s);
+        if !(finite(&e.nominal.position_m)
+            && finite(&e.nominal.velocity_m_s)
+            && finite(&e.covariance))
+        {
+            self.history.pop_back();
+            return false;
+        }
+        self.nominal = e.nominal;
+        self.covariance = e.covariance;
+        self.time_ns = Some(imu.time_ns);
+        self.body_rates_rad_s = imu.gyro_rad_s - self.nominal.gyro_bias_rad_s;
         while self
             .history
             .front()
@@ -234,51 +334,6 @@ impl Eskf {
             self.history.pop_front();
         }
         true
-    }
-
-    /// One prediction step of `(x, P)` over `dt_s` on `imu` (module docs).
-    fn propagate(&self, x: &Nominal, p: &Mat15, imu: &ImuSample, dt_s: f64) -> (Nominal, Mat15) {
-        let r = x.attitude.to_rotation_matrix().into_inner();
-        let f_b = imu.accel_m_s2 - x.accel_bias_m_s2;
-        let w_b = imu.gyro_rad_s - x.gyro_bias_rad_s;
-        let a = r * f_b + self.gravity;
-        let dq = UnitQuaternion::from_scaled_axis(w_b * dt_s);
-        let next = Nominal {
-            position_m: x.position_m + x.velocity_m_s * dt_s + 0.5 * a * dt_s * dt_s,
-            velocity_m_s: x.velocity_m_s + a * dt_s,
-            attitude: x.attitude * dq,
-            ..*x
-        };
-        // F P Fᵀ by blocks: F is the identity but for five 3×3 blocks, so F P touches three
-        // block rows and (F P) Fᵀ three block columns (a fifth of the dense product's flops)
-        let a_th = -r * skew(&f_b) * dt_s; // F[V, TH]
-        let a_ba = -r * dt_s; // F[V, BA]
-        let r_th = dq.to_rotation_matrix().into_inner().transpose(); // F[TH, TH]
-        let mut fp = *p;
-        let row = |b: usize| p.fixed_rows::<3>(b);
-        fp.fixed_rows_mut::<3>(P)
-            .copy_from(&(row(P) + row(V) * dt_s));
-        fp.fixed_rows_mut::<3>(V)
-            .copy_from(&(row(V) + a_th * row(TH) + a_ba * row(BA)));
-        fp.fixed_rows_mut::<3>(TH)
-            .copy_from(&(r_th * row(TH) - row(BG) * dt_s));
-        let mut pn = fp;
-        let col = |b: usize| fp.fixed_columns::<3>(b);
-        pn.fixed_columns_mut::<3>(P)
-            .copy_from(&(col(P) + col(V) * dt_s));
-        pn.fixed_columns_mut::<3>(V)
-            .copy_from(&(col(V) + col(TH) * a_th.transpose() + col(BA) * a_ba.transpose()));
-        pn.fixed_columns_mut::<3>(TH)
-            .copy_from(&(col(TH) * r_th.transpose() - col(BG) * dt_s));
-        let c = &self.cfg.imu;
-        let sq = |x: f64| x * x;
-        for i in 0..3 {
-            pn[(V + i, V + i)] += sq(c.accel_noise_density_m_s2_sqrt_hz) * dt_s;
-            pn[(TH + i, TH + i)] += sq(c.gyro_noise_density_rad_s_sqrt_hz) * dt_s;
-            pn[(BA + i, BA + i)] += sq(c.accel_bias_random_walk_m_s3_sqrt_hz) * dt_s;
-            pn[(BG + i, BG + i)] += sq(c.gyro_bias_random_walk_rad_s2_sqrt_hz) * dt_s;
-        }
-        (next, pn)
     }
 
     /// Fuses `fix` at the time it was measured: into the stored state of the last IMU
@@ -309,7 +364,7 @@ impl Eskf {
             None => (self.nominal, self.covariance),
             Some(i) => (self.history[i].nominal, self.history[i].covariance),
         };
-        if !Self::update(&mut x, &mut p, fix, self.cfg.innovation_gate_sigma) {
+        if !self.update(&mut x, &mut p, fix) {
             self.rejected_in_a_row += 1;
             if self.rejected_in_a_row < RESET_AFTER_REJECTED {
                 return FuseStatus::Rejected;
@@ -331,12 +386,10 @@ impl Eskf {
             last.nominal = x;
             last.covariance = p;
         }
-        for j in from..self.history.len() {
-            let e = self.history[j];
-            let (xn, pn) = self.propagate(&x, &p, &e.imu, e.dt_s);
-            (x, p) = (xn, pn);
-            self.history[j].nominal = x;
-            self.history[j].covariance = p;
+        for e in self.history.range_mut(from..) {
+            self.model.propagate(&mut x, &mut p, &e.imu, e.dt_s);
+            e.nominal = x;
+            e.covariance = p;
         }
         self.nominal = x;
         self.covariance = p;
@@ -352,16 +405,16 @@ impl Eskf {
     /// without), every cross term dropped, the history cleared. A non-finite fix changes
     /// nothing (`Rejected`).
     fn reset_to(&mut self, fix: &FixSample, at_fix: &Nominal) -> FuseStatus {
-        let shift = fix.position_m - at_fix.position_m;
+        let shift = fix.position_m - at_fix.position_m - at_fix.fix_error_m;
         if !finite(&shift) || !finite(&fix.position_sigma_m) {
             return FuseStatus::Rejected;
         }
         let sq = |x: f64| x * x;
-        let mut diag: SMatrix<f64, 15, 1> = self.covariance.diagonal();
+        let mut diag: SMatrix<f64, N, 1> = self.covariance.diagonal();
         self.nominal.position_m += shift;
         for i in 0..3 {
             diag[P + i] = sq(fix.position_sigma_m[i]);
-            diag[V + i] = sq(self.cfg.initial_velocity_sigma_m_s);
+            diag[V + i] = sq(self.model.cfg.initial_velocity_sigma_m_s);
         }
         if let Some((v, s)) = fix.velocity.filter(|(v, s)| finite(v) && s.is_finite()) {
             self.nominal.velocity_m_s = v;
@@ -374,7 +427,7 @@ impl Eskf {
             self.nominal.attitude = q;
             diag.fixed_rows_mut::<3>(TH).fill(sq(s));
         }
-        self.covariance = Mat15::from_diagonal(&diag);
+        self.covariance = MatN::from_diagonal(&diag);
         self.history.clear();
         self.rejected_in_a_row = 0;
         FuseStatus::Reset
@@ -383,32 +436,35 @@ impl Eskf {
     /// The fix's blocks (position, then velocity and attitude where it has them) fused
     /// into `(x, p)` one after the other, each residual against the state as updated so
     /// far; `false` (both unchanged) when any innovation is past the gate or anything is
-    /// not finite.
-    fn update(x: &mut Nominal, p: &mut Mat15, fix: &FixSample, gate: f64) -> bool {
+    /// not finite. The position measures `p + e_f`, weighed by the white part of the fix's
+    /// σ (module docs; at least 0.1 mm).
+    fn update(&self, x: &mut Nominal, p: &mut MatN, fix: &FixSample) -> bool {
+        let gate = self.model.cfg.innovation_gate_sigma;
         let (mut xn, mut pn) = (*x, *p);
         let sigma = fix.position_sigma_m;
-        let residual = fix.position_m - xn.position_m;
-        if !Self::update_block(
-            &mut xn,
-            &mut pn,
-            P,
-            &residual,
-            &sigma.component_mul(&sigma),
-            gate,
-        ) {
+        let correlated = self.model.cfg.fix_correlated_sigma_m();
+        let r = (sigma.component_mul(&sigma) - correlated.component_mul(&correlated))
+            .map(|v| v.max(1e-8));
+        let residual = fix.position_m - xn.position_m - xn.fix_error_m;
+        let blocks: &[usize] = if self.model.correlated {
+            &[P, EF]
+        } else {
+            &[P]
+        };
+        if !Self::update_block(&mut xn, &mut pn, blocks, &residual, &r, gate) {
             return false;
         }
         if let Some((v, s)) = fix.velocity {
             let residual = v - xn.velocity_m_s;
             let r = Vector3::repeat(s * s);
-            if !Self::update_block(&mut xn, &mut pn, V, &residual, &r, gate) {
+            if !Self::update_block(&mut xn, &mut pn, &[V], &residual, &r, gate) {
                 return false;
             }
         }
         if let Some((q, s)) = fix.attitude {
             let residual = (xn.attitude.inverse() * q).scaled_axis();
             let r = Vector3::repeat(s * s);
-            if !Self::update_block(&mut xn, &mut pn, TH, &residual, &r, gate) {
+            if !Self::update_block(&mut xn, &mut pn, &[TH], &residual, &r, gate) {
                 return false;
             }
         }
@@ -417,18 +473,28 @@ impl Eskf {
         true
     }
 
-    /// One 3-row update `H = [0 … I₃ … 0]` at block `b` with residual `residual` and
+    /// One 3-row update with `H` an identity at each block of `blocks` (`[P]`: the
+    /// position; `[P, EF]`: the position plus the fix's error), residual `residual` and
     /// measurement variances `r_diag`, then injection and reset.
     fn update_block(
         x: &mut Nominal,
-        p: &mut Mat15,
-        b: usize,
+        p: &mut MatN,
+        blocks: &[usize],
         residual: &Vector3<f64>,
         r_diag: &Vector3<f64>,
         gate: f64,
     ) -> bool {
         let r = Matrix3::from_diagonal(r_diag);
-        let s = p.fixed_view::<3, 3>(b, b) + r;
+        // P Hᵀ, the sum of the blocks' columns; H P Hᵀ, the sum of their rows of it
+        let pht: MatNx3 = blocks
+            .iter()
+            .map(|&b| p.fixed_columns::<3>(b).into_owned())
+            .sum();
+        let s = blocks
+            .iter()
+            .map(|&b| pht.fixed_rows::<3>(b).into_owned())
+            .sum::<Matrix3<f64>>()
+            + r;
         for i in 0..3 {
             // written so that a NaN residual is refused too
             let within = residual[i].abs() <= gate * s[(i, i)].sqrt();
@@ -439,13 +505,16 @@ impl Eskf {
         let Some(s_inv) = s.try_inverse() else {
             return false;
         };
-        let pht: Mat15x3 = p.fixed_columns::<3>(b).into_owned();
         let k = pht * s_inv;
         let dx = k * residual;
-        // Joseph form (I − K H) P (I − K H)ᵀ + K R Kᵀ, with H selecting block b:
-        // (I − K H) P = P − K P[b, :], and M (I − K H)ᵀ = M − M[:, b] Kᵀ
-        let a = *p - k * p.fixed_rows::<3>(b);
-        let pn = a - a.fixed_columns::<3>(b) * k.transpose() + k * r * k.transpose();
+        // Joseph form (I − K H) P (I − K H)ᵀ + K R Kᵀ, with H P = (P Hᵀ)ᵀ:
+        // (I − K H) P = P − K (P Hᵀ)ᵀ, and A (I − K H)ᵀ = A − (A Hᵀ) Kᵀ
+        let a = *p - k * pht.transpose();
+        let aht: MatNx3 = blocks
+            .iter()
+            .map(|&b| a.fixed_columns::<3>(b).into_owned())
+            .sum();
+        let pn = a - aht * k.transpose() + k * r * k.transpose();
         // injection (eq. 282–283)
         let dth = Vector3::new(dx[TH], dx[TH + 1], dx[TH + 2]);
         let xn = Nominal {
@@ -454,6 +523,7 @@ impl Eskf {
             attitude: x.attitude * UnitQuaternion::from_scaled_axis(dth),
             accel_bias_m_s2: x.accel_bias_m_s2 + dx.fixed_rows::<3>(BA),
             gyro_bias_rad_s: x.gyro_bias_rad_s + dx.fixed_rows::<3>(BG),
+            fix_error_m: x.fix_error_m + dx.fixed_rows::<3>(EF),
         };
         // reset (eq. 285–287): G = diag(I, I, I − [½ δθ]ₓ, I, I), so G P Gᵀ changes the
         // attitude's block row and column only

@@ -106,6 +106,7 @@ impl EstimatorStage {
             attitude: UnitQuaternion::from_euler_angles(roll, pitch, yaw),
             accel_bias_m_s2: Vector3::zeros(),
             gyro_bias_rad_s: Vector3::zeros(),
+            fix_error_m: Vector3::zeros(),
         };
         Some(Self {
             imu: Imu::new(&imu_cfg, g, Stream::Imu.seed(section.seed)),

@@ -51,7 +51,9 @@ fn circling(t: f64) -> Truth {
     )
 }
 
-fn filter_config(imu: &ImuConfig) -> EstimatorConfig {
+/// The filter these tests fly: the sensors' own noise, a start known to 0.5 m, 0.5 m/s and
+/// 20 mrad, no gate.
+fn filter_config(imu: &ImuConfig, fix: &FixConfig) -> EstimatorConfig {
     EstimatorConfig {
         imu: *imu,
         initial_position_sigma_m: 0.5,
@@ -59,6 +61,8 @@ fn filter_config(imu: &ImuConfig) -> EstimatorConfig {
         initial_attitude_sigma_rad: 0.02,
         horizon_ms: 500.0,
         innovation_gate_sigma: 1000.0,
+        fix_correlated_sigma_m: fix.correlated_noise_m,
+        fix_correlation_time_s: fix.correlation_time_s,
     }
 }
 
@@ -86,7 +90,7 @@ fn fly(
 ) -> Flight {
     let mut imu = Imu::new(imu_cfg, G, seed);
     let mut fix = PositionFix::new(fix_cfg, seed + 1000);
-    let mut cfg = filter_config(imu_cfg);
+    let mut cfg = filter_config(imu_cfg, fix_cfg);
     edit(&mut imu, &mut cfg);
     cfg.validate("estimator").unwrap();
     let mut rng = Gaussian::new(seed + 2000);
@@ -100,6 +104,7 @@ fn fly(
             ),
         accel_bias_m_s2: Vector3::zeros(),
         gyro_bias_rad_s: Vector3::zeros(),
+        fix_error_m: Vector3::zeros(),
     };
     let mut filter = Eskf::new(&cfg, G, initial);
     let steps = (seconds * 1e9 / IMU_PERIOD_NS as f64) as u64;
@@ -164,10 +169,11 @@ fn at_rest_it_holds_better_than_a_fix() {
     assert!(att < 1e-3, "attitude {att}");
 }
 
-/// GIVEN a constant velocity and the gnss profile (5 Hz, 100 ms late, velocity measured)
-/// THEN the velocity is known to a few cm/s and the position no worse than the fix's σ
-/// per axis: the filter follows the fix's correlated error (nothing can tell it apart)
-/// and removes the white part.
+/// GIVEN a constant velocity and the gnss profile (5 Hz, 100 ms late, velocity measured),
+/// the start known to 0.5 m only
+/// THEN the velocity is known to a few cm/s and the position better than the fix's σ per
+/// axis: the filter cannot tell its start's error from the fix's correlated error at first,
+/// and separates them as the IMU carries the position between fixes.
 #[test]
 fn at_constant_velocity_on_gnss() {
     let gnss = FixConfig::profile(FixProfile::Gnss);
@@ -272,6 +278,61 @@ fn consistent_over_ten_seeds() {
     }
 }
 
+/// GIVEN ten seeds of the circling flight on the gnss profile (1.0 m horizontal / 1.5 m
+/// vertical of error correlated over 60 s, 0.1 m white, 5 Hz, 100 ms late), the filter
+/// started on its pad, known to 1 cm (as `EstimatorConfig::for_sensors` starts it)
+/// THEN the ensemble NEES of position, velocity and attitude averaged over 5–30 s is inside
+/// the 95 % χ² bounds of that average (the correlated error is a state: the filter knows
+/// what it cannot see, where one that took it for white was 26–50 times over), and the
+/// position RMSE is below the fix's σ on every axis.
+#[test]
+fn consistent_on_gnss_with_its_correlated_error() {
+    let gnss = FixConfig::profile(FixProfile::Gnss);
+    let runs = 10u64;
+    let flights: Vec<_> = (0..runs)
+        .map(|seed| {
+            fly(
+                circling,
+                30.0,
+                &ImuConfig::PX4_SITL,
+                &gnss,
+                300 + seed,
+                |_, cfg| {
+                    cfg.initial_position_sigma_m = 0.01;
+                },
+            )
+        })
+        .collect();
+    for f in &flights {
+        assert!(f.statuses.iter().all(|s| *s == FuseStatus::Fused));
+    }
+    let times = 4..30; // seconds 5 … 30
+    // successive seconds of one run are correlated: the bounds are those of the ensemble of
+    // ten runs (χ²(30) / 10), as in `consistent_over_ten_seeds`
+    let (lo, hi) = chi2_mean_bounds(3.0, runs as usize);
+    for (i, name) in ["position", "velocity", "attitude"].iter().enumerate() {
+        let all: Vec<f64> = flights
+            .iter()
+            .flat_map(|f| f.nees[times.clone()].iter().map(move |n| n[i]))
+            .collect();
+        let mean = all.iter().sum::<f64>() / all.len() as f64;
+        println!("gnss NEES {name}: mean {mean:.3}, 95 % bounds {lo:.3} .. {hi:.3}");
+        assert!((lo..=hi).contains(&mean), "{name}: {mean}");
+    }
+    let sigma = gnss.position_sigma_m();
+    let rmse = Vector3::from_fn(|axis, _| {
+        rms(flights
+            .iter()
+            .flat_map(|f| f.errors[times.clone()].iter().map(move |(p, _)| p[axis])))
+    });
+    let ratio = rmse.component_div(&sigma);
+    println!(
+        "gnss position RMSE {:.3} / {:.3} / {:.3} m, {:.2} / {:.2} / {:.2} of the fix's σ",
+        rmse.x, rmse.y, rmse.z, ratio.x, ratio.y, ratio.z
+    );
+    assert!(ratio.max() < 1.0, "{ratio}");
+}
+
 /// GIVEN fixes 50 ms late in motion
 /// THEN fused at their measurement time they give a smaller error than the same fixes
 /// taken as if measured on arrival, and a fix older than the horizon is refused as too old.
@@ -291,7 +352,7 @@ fn late_fixes_are_fused_at_their_time() {
         let mut fix = PositionFix::new(&fix_cfg, 6);
         let t0 = circling(0.0);
         let mut filter = Eskf::new(
-            &filter_config(&ImuConfig::PX4_SITL),
+            &filter_config(&ImuConfig::PX4_SITL, &fix_cfg),
             G,
             Nominal {
                 position_m: t0.position_m,
@@ -299,6 +360,7 @@ fn late_fixes_are_fused_at_their_time() {
                 attitude: t0.attitude,
                 accel_bias_m_s2: Vector3::zeros(),
                 gyro_bias_rad_s: Vector3::zeros(),
+                fix_error_m: Vector3::zeros(),
             },
         );
         let mut err = Vec::new();
@@ -380,7 +442,7 @@ fn bad_input_is_refused() {
 fn a_filter_that_refuses_every_fix_resets_to_them() {
     let imu_cfg = ImuConfig::PX4_SITL;
     let fix_cfg = FixConfig::profile(FixProfile::Mocap);
-    let mut cfg = filter_config(&imu_cfg);
+    let mut cfg = filter_config(&imu_cfg, &fix_cfg);
     cfg.innovation_gate_sigma = 5.0;
     let mut filter = Eskf::new(&cfg, G, {
         let t = at_rest(0.0);
@@ -390,6 +452,7 @@ fn a_filter_that_refuses_every_fix_resets_to_them() {
             attitude: t.attitude,
             accel_bias_m_s2: Vector3::zeros(),
             gyro_bias_rad_s: Vector3::zeros(),
+            fix_error_m: Vector3::zeros(),
         }
     });
     let mut imu = Imu::new(&imu_cfg, G, 5);

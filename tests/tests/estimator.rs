@@ -1,7 +1,8 @@
 //! The estimator stage end to end: with `[estimator] kind = "eskf"` the loops fly on the
 //! estimate of the `estimator` process (IMU and motion-capture fixes sampled from the plant's
 //! truth), lockstep stays byte-identical on repeat, the tuned pair tracks within a millimetre
-//! of its truth run, the estimate beats the fix, and a killed estimator fails the run naming it.
+//! of its truth run, the estimate beats the fix (mocap and gnss) and knows its error, and a
+//! killed estimator fails the run naming it.
 #![allow(clippy::unwrap_used)] // test helpers; a failed unwrap is a failed test
 
 use std::time::Duration;
@@ -103,6 +104,37 @@ fn the_loops_fly_on_the_estimate_as_on_the_truth_and_repeat_bit_for_bit() {
         }
         let share = within as f64 / rows as f64;
         assert!(share > 0.95, "{axis}: {share} of the errors within 3 σ");
+    }
+}
+
+/// GIVEN the calm helix flown on the gnss profile (a 1.0 m horizontal / 1.5 m vertical
+/// error correlated over 60 s, 5 Hz, 100 ms late), the vehicle on its pad at the start
+/// THEN every fix is fused, the estimate's position RMSE is below the fix's σ on its
+/// smallest axis, and its mean NEES of position and velocity is that of a consistent filter
+/// (under 6 for 3 degrees of freedom; taking the correlated error for white gave 78–149).
+#[test]
+fn on_gnss_the_estimate_beats_the_fix_and_knows_its_error() {
+    let dir = scratch("estimator-gnss");
+    let text = with_estimator(&[("run.duration_s", f(20.0)), ("estimator.fix", s("gnss"))]);
+    let (r, run) = run_scenario(&dir, "gnss", &text, &[], WATCHDOG);
+    assert!(r.output.status.success(), "{}", r.stderr());
+    let e = summary(&run);
+    let est = &e["estimation"];
+    assert!(num(&e, "/estimation/fixes/0") >= 99.0, "{est}");
+    for i in 1..5 {
+        assert_eq!(num(&e, &format!("/estimation/fixes/{i}")), 0.0, "{est}");
+    }
+    let fix_sigma = sensors::FixConfig::profile(sensors::FixProfile::Gnss)
+        .position_sigma_m()
+        .min();
+    let rmse = num(&e, "/estimation/position_rmse_m");
+    assert!(
+        rmse < fix_sigma,
+        "position RMSE {rmse} m against the fix's {fix_sigma} m"
+    );
+    for (i, name) in ["position", "velocity"].iter().enumerate() {
+        let nees = num(&e, &format!("/estimation/mean_nees/{i}"));
+        assert!(nees > 0.5 && nees < 6.0, "{name} NEES {nees}: {est}");
     }
 }
 
