@@ -293,6 +293,8 @@ impl SimLink {
                 Some(_) => {
                     self.lockstep_steps += 1;
                     out.fresh = true;
+                    // a later loss of the link paces from its own start
+                    self.pacing_start = None;
                 }
                 None => {
                     self.conn.stats.timeouts += 1;
@@ -307,8 +309,10 @@ impl SimLink {
                     }
                 }
             }
-        } else if sensor_sent && self.lockstep {
-            // PX4 not answering yet: pace sensor time at most at wall-clock speed.
+        } else if self.lockstep && (sensor_sent || !self.conn.connected()) {
+            // PX4 not answering yet, or its link down (a board unplugged, waiting to be
+            // reopened): pace sensor time at most at wall-clock speed, so that a board gone
+            // for half a second is half a second of flight without it, as on a vehicle.
             let (t0, s0) = *self
                 .pacing_start
                 .get_or_insert((Instant::now(), truth.time_us));

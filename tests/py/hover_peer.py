@@ -1,26 +1,33 @@
 """A stand-in for PX4 on the simulator link, with an attitude and altitude controller of its
-own: connects to the bridge's TCP server, reads HIL_SENSOR (gyro, FRD) and
+own: connects to the bridge's TCP server (or is the far end of its serial port), reads
+HIL_SENSOR (gyro, FRD) and
 HIL_STATE_QUATERNION (attitude NED/FRD, velocity, altitude), and answers every HIL_SENSOR with
 one HIL_ACTUATOR_CONTROLS (strict lockstep, PX4 quad-X motor order) that holds the vehicle
 level at 1 m above its start. Written against pymavlink only, independently of the rig.
 
-Usage: hover_peer.py PORT [CLOSE_AT_S [reconnect]]
+Usage: hover_peer.py PORT|pty:PATH [CLOSE_AT_S [reconnect]]
+With pty:PATH the peer is a flight controller on USB serial, the far end of the bridge's serial
+port (peer_link.py).
 With HOVER_PEER_KEY (64 hex digits) in the environment the peer signs its frames with that
 MAVLink 2 key and accepts only frames signed with it (pymavlink's own signing; a frame that
 fails is counted as `bad_data`).
 Prints one JSON summary line; exits 0 when the bridge closes. With CLOSE_AT_S the peer closes
 its link at the first HIL_SENSOR at or after that simulated time (an autopilot that goes away);
-with `reconnect` it connects again at once and flies on.
+with `reconnect` it connects again at once and flies on (on pty: the board unplugged, its
+device gone for 0.2 s, then plugged in again as a new device behind the same PATH).
+The summary counts what the peer sent and read (frames_tx, bytes_tx, bytes_rx), to set
+against the bridge's link-stats.json.
 """
 import json
 import math
 import os
-import socket
 import sys
 import time
 
 os.environ["MAVLINK20"] = "1"
 from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
+
+from peer_link import connect  # noqa: E402
 
 # The rig's default vehicle (configs/helix-calm.toml).
 MASS, G = 1.0, 9.8
@@ -54,17 +61,6 @@ def mix(thrust, tr, tp, ty):
     return [max(0.0, min(1.0, ti / (B * W_MAX * W_MAX))) for ti in t]
 
 
-def connect(port):
-    for _ in range(500):
-        try:
-            s = socket.create_connection(("127.0.0.1", port), timeout=30)
-            s.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-            return s
-        except OSError:
-            time.sleep(0.02)
-    raise SystemExit("cannot connect to 127.0.0.1:%d" % port)
-
-
 def new_mav():
     mav = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)
     key = os.environ.get("HOVER_PEER_KEY")
@@ -79,11 +75,11 @@ def new_mav():
 
 
 def main():
-    port = int(sys.argv[1])
+    where = sys.argv[1]
     close_at_us = float(sys.argv[2]) * 1e6 if len(sys.argv) > 2 else None
     reconnect = len(sys.argv) > 3 and sys.argv[3] == "reconnect"
     closed = 0
-    sock = connect(port)
+    link = connect(where)
     mav = new_mav()
     att = None           # (roll, pitch, yaw) NED/FRD
     alt0 = None
@@ -91,13 +87,16 @@ def main():
     yaw_hold = None
     answered = 0
     counts = {}
+    sent = {"frames_tx": 0, "bytes_tx": 0, "bytes_rx": 0}
+
+    def summary():
+        return json.dumps(dict({"answered": answered, "counts": counts, "closed": closed}, **sent))
+
     while True:
-        try:
-            data = sock.recv(65536)
-        except OSError:
-            break
+        data = link.recv()
         if not data:
             break
+        sent["bytes_rx"] += len(data)
         for m in mav.parse_buffer(data) or []:
             t = m.get_type()
             counts[t] = counts.get(t, 0) + 1
@@ -113,11 +112,11 @@ def main():
             elif t == "HIL_SENSOR" and close_at_us is not None and m.time_usec >= close_at_us:
                 close_at_us = None
                 closed += 1
-                sock.close()
+                link.close()
                 if not reconnect:
-                    print(json.dumps({"answered": answered, "counts": counts, "closed": closed}))
+                    print(summary())
                     return
-                sock = connect(port)
+                link.reopen()
                 mav = new_mav()
                 break
             elif t == "HIL_SENSOR":
@@ -135,9 +134,12 @@ def main():
                     u = mix(thrust, tr, tp, ty)
                 msg = mavlink2.MAVLink_hil_actuator_controls_message(
                     m.time_usec, u + [0.0] * 12, ARMED, 0)
-                sock.sendall(msg.pack(mav))
+                frame = msg.pack(mav)
+                link.send(frame)
+                sent["frames_tx"] += 1
+                sent["bytes_tx"] += len(frame)
                 answered += 1
-    print(json.dumps({"answered": answered, "counts": counts, "closed": closed}))
+    print(summary())
 
 
 main()

@@ -1,8 +1,8 @@
 """A stand-in for PX4 as the rig's inner loop (bridge mode px4-inner), on both of PX4's links.
 Written against pymavlink only, independently of the rig.
 
-Simulator link (TCP client): reads HIL_SENSOR (gyro, FRD) and HIL_STATE_QUATERNION (attitude
-NED/FRD) and answers every HIL_SENSOR with one HIL_ACTUATOR_CONTROLS (strict lockstep, PX4
+Simulator link (TCP client, or the far end of the bridge's serial port: peer_link.py): reads
+HIL_SENSOR (gyro, FRD) and HIL_STATE_QUATERNION (attitude NED/FRD) and answers every HIL_SENSOR with one HIL_ACTUATOR_CONTROLS (strict lockstep, PX4
 quad-X motor order, the MAV_MODE_FLAG_SAFETY_ARMED bit as armed).
 
 Offboard link (UDP): plays the vehicle (system 1, component 1). HEARTBEAT every second of
@@ -20,7 +20,7 @@ the ground this does not lift off). Armed in OFFBOARD it tracks the newest SET_A
 the attitude (body FRD), the yaw-rate feed-forward, and the collective thrust
 T = T_min + t (T_max - T_min) of the normalised thrust t, mixed onto the four motors.
 
-Usage: px4_inner_peer.py SIM_PORT OFFBOARD_BIND_PORT BRIDGE_PORT [KICK_S]
+Usage: px4_inner_peer.py SIM_PORT|pty:PATH OFFBOARD_BIND_PORT BRIDGE_PORT [KICK_S]
 With KICK_S, at that simulated time it leaves OFFBOARD for HOLD once (as an operator or a
 failsafe would), to check that the bridge notices and switches it back.
 Prints one JSON summary line; exits 0 when the bridge closes the simulator link.
@@ -30,10 +30,11 @@ import math
 import os
 import socket
 import sys
-import time
 
 os.environ["MAVLINK20"] = "1"
 from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
+
+from peer_link import connect  # noqa: E402
 
 # The rig's default vehicle (configs/helix-calm.toml).
 MASS, G = 1.0, 9.8
@@ -73,17 +74,6 @@ def mix(thrust, tr, tp, ty):
         thrust / 4 - tr / (4 * ARM) - tp / (4 * ARM) - ty / (4 * k),
     ]
     return [max(0.0, min(1.0, ti / (B * W_MAX * W_MAX))) for ti in t]
-
-
-def connect(port):
-    for _ in range(500):
-        try:
-            s = socket.create_connection(("127.0.0.1", port), timeout=60)
-            s.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-            return s
-        except OSError:
-            time.sleep(0.02)
-    raise SystemExit("cannot connect to 127.0.0.1:%d" % port)
 
 
 class Vehicle:
@@ -205,22 +195,20 @@ class Vehicle:
 
 
 def main():
-    sim_port, bind_port, bridge_port = (int(a) for a in sys.argv[1:4])
+    sim = sys.argv[1]
+    bind_port, bridge_port = (int(a) for a in sys.argv[2:4])
     kick_us = int(float(sys.argv[4]) * 1e6) if len(sys.argv) > 4 else None
     udp = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     udp.bind(("127.0.0.1", bind_port))
     udp.setblocking(False)
     veh = Vehicle(udp, ("127.0.0.1", bridge_port))
-    sock = connect(sim_port)
+    link = connect(sim)
     mav = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)
     q_att = None  # NED/FRD
     answered = armed_answers = 0
     outer_ticks = fresh_at_outer_tick = 0
     while True:
-        try:
-            data = sock.recv(65536)
-        except OSError:
-            break
+        data = link.recv()
         if not data:
             break
         for m in mav.parse_buffer(data) or []:
@@ -263,7 +251,7 @@ def main():
                 armed_answers += int(veh.armed)
                 msg = mavlink2.MAVLink_hil_actuator_controls_message(
                     m.time_usec, u + [0.0] * 12, mode, 0)
-                sock.sendall(msg.pack(mav))
+                link.send(msg.pack(mav))
                 answered += 1
     out = dict(veh.s)
     out.update({"answered": answered, "armed_answers": armed_answers,

@@ -2,7 +2,8 @@
 //! (`tests/py/px4_inner_peer.py`) answers the simulator link in lockstep and plays the vehicle on
 //! the offboard link; the bridge streams our outer loop's attitude setpoints to it, arms it and
 //! switches it to OFFBOARD; the stand-in's attitude controller flies the plant so that our PD
-//! outer loop takes the vehicle from the ground to a 1.5 m hover and holds it. Needs
+//! outer loop takes the vehicle from the ground to a 1.5 m hover and holds it, over TCP and over
+//! USB serial (a pseudo-terminal). Needs
 //! pymavlink ([`e2e::python_peer`]): without it the test fails, saying how to get it.
 #![allow(clippy::unwrap_used)] // test helpers; a failed unwrap is a failed test
 
@@ -20,20 +21,47 @@ fn hover_point() -> Option<toml::Value> {
     ))
 }
 
+/// How the stand-in's simulator link is carried.
+#[derive(Clone, Copy)]
+enum SimLink {
+    /// TCP on the loopback, as PX4 SITL's simulator_mavlink.
+    Tcp,
+    /// USB serial: the stand-in behind a pseudo-terminal at 921 600 baud (PX4's
+    /// `SER_TEL*_BAUD` for a companion; a CDC ACM port ignores it).
+    Serial,
+}
+
 /// One lockstep px4-inner run of `duration_s` with the stand-in (told to leave OFFBOARD at
-/// `kick_s`, if given). Returns the stand-in's summary, the link statistics and the worst
-/// vertical and horizontal hover errors over the last 3 s.
+/// `kick_s`, if given) on `sim_link`. Returns the stand-in's summary, the link statistics
+/// and the worst vertical and horizontal hover errors over the last 3 s.
 fn fly(
     python: &str,
     name: &str,
     duration_s: f64,
     kick_s: Option<f64>,
+    sim_link: SimLink,
 ) -> (serde_json::Value, serde_json::Value, (f64, f64)) {
-    let sim_port = TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port();
+    let dir = scratch(&format!("bridge-{name}"));
+    let (link, peer_end) = match sim_link {
+        SimLink::Tcp => {
+            let port = TcpListener::bind("127.0.0.1:0")
+                .unwrap()
+                .local_addr()
+                .unwrap()
+                .port();
+            (
+                format!("{{ kind = \"tcp-server\", bind = \"127.0.0.1:{port}\" }}"),
+                port.to_string(),
+            )
+        }
+        SimLink::Serial => {
+            let device = dir.join("ttyPX4").display().to_string();
+            (
+                format!("{{ kind = \"serial\", device = {device:?}, baud = 921600 }}"),
+                format!("pty:{device}"),
+            )
+        }
+    };
     let (bridge_port, px4_port) = (free_udp_port(), free_udp_port());
     let mut text = scenario(
         "helix-calm.toml",
@@ -52,18 +80,18 @@ fn fly(
         ],
     );
     text.push_str(&format!(
-        "\n[bridge.sim]\nlockstep = true\nlink = {{ kind = \"tcp-server\", bind = \"127.0.0.1:{sim_port}\" }}\n\
+        "\n[bridge.sim]\nlockstep = true\nlink = {link}\n\
          [bridge.offboard]\nlink = {{ kind = \"udp\", bind = \"127.0.0.1:{bridge_port}\", peer = \"127.0.0.1:{px4_port}\" }}\n"
     ));
     let peer = Command::new(python)
         .arg(repo_root().join("tests/py/px4_inner_peer.py"))
-        .args([sim_port, px4_port, bridge_port].map(|p| p.to_string()))
+        .arg(peer_end)
+        .args([px4_port, bridge_port].map(|p| p.to_string()))
         .args(kick_s.map(|k| k.to_string()))
         .stdout(Stdio::piped())
         .stderr(Stdio::piped())
         .spawn()
         .unwrap();
-    let dir = scratch(&format!("bridge-{name}"));
     let (r, run) = run_scenario(&dir, name, &text, &[], Duration::from_secs(240));
     let peer_out = peer.wait_with_output().unwrap();
     assert!(r.output.status.success(), "rig failed:\n{}", r.stderr());
@@ -115,7 +143,7 @@ fn fly(
 fn px4_as_the_inner_loop_flies_our_outer_loops_setpoints() {
     let python = python_peer("pymavlink");
     let duration_s = 10.0;
-    let (p, stats, worst) = fly(&python, "px4inner", duration_s, None);
+    let (p, stats, worst) = fly(&python, "px4inner", duration_s, None, SimLink::Tcp);
     // Lockstep: every IMU sample (250 Hz) answered.
     assert!(p["answered"].as_u64().unwrap() >= 2450, "{p}");
     // A setpoint stream (50 Hz for the configured 1 s) before it was asked to arm.
@@ -163,7 +191,7 @@ fn the_bridge_puts_px4_back_into_offboard_when_it_leaves() {
     let python = python_peer("pymavlink");
     // The stand-in drops to HOLD at 4 s (it hovers level at m g there); the bridge sees it in the
     // next HEARTBEAT (1 Hz), counts it and asks for OFFBOARD again.
-    let (p, stats, worst) = fly(&python, "px4kick", 10.0, Some(4.0));
+    let (p, stats, worst) = fly(&python, "px4kick", 10.0, Some(4.0), SimLink::Tcp);
     assert!(
         (4.0..4.01).contains(&p["kicked_s"].as_f64().unwrap()),
         "{p}"
@@ -188,6 +216,26 @@ fn the_bridge_puts_px4_back_into_offboard_when_it_leaves() {
     assert_eq!(stats["px4_offboard"]["errors"], 0, "{stats}");
     assert_eq!(stats["sim"]["errors"], 0, "{stats}");
     // Flown back to the hover point.
+    assert!(worst.0 < 0.15, "max |z - 1.5| = {} m", worst.0);
+    assert!(worst.1 < 0.3, "max horizontal error = {} m", worst.1);
+}
+
+/// GIVEN PX4 as the inner loop on a flight controller whose simulator link is USB serial
+/// (the stand-in behind a pseudo-terminal), its offboard link on UDP
+/// THEN it flies our outer loop's setpoints to the hover as over TCP, both links without an
+/// error and every IMU sample answered.
+#[test]
+fn px4_as_the_inner_loop_on_usb_serial() {
+    let python = python_peer("pymavlink");
+    let (p, stats, worst) = fly(&python, "px4inner-serial", 6.0, None, SimLink::Serial);
+    assert!(p["answered"].as_u64().unwrap() >= 1450, "{p}");
+    assert_eq!(p["final_offboard"], true, "{p}");
+    assert_eq!(stats["sim"]["errors"], 0, "{stats}");
+    assert_eq!(stats["px4_offboard"]["errors"], 0, "{stats}");
+    assert!(
+        stats["sim"]["lockstep_steps"].as_u64().unwrap() >= 1450,
+        "{stats}"
+    );
     assert!(worst.0 < 0.15, "max |z - 1.5| = {} m", worst.0);
     assert!(worst.1 < 0.3, "max horizontal error = {} m", worst.1);
 }

@@ -3,9 +3,10 @@
 //! and flies the rig's plant in lockstep, replacing both of our loops; the vehicle climbs to
 //! and holds 1 m; the bridge killed mid-flight fails the run cleanly; and an autopilot that
 //! closes its link mid-run fails the run (summary, report, exit status) unless the scenario's
-//! `supervision.autopilot.on_loss = "reconnect"` lets it come back. Needs
+//! `supervision.autopilot.on_loss = "reconnect"` lets it come back; and the same over USB
+//! serial, the stand-in behind a pseudo-terminal, unplugged and plugged back in. Needs
 //! pymavlink ([`e2e::python_peer`]): without it the tests fail, saying how to get it.
-#![allow(clippy::unwrap_used)] // test helpers; a failed unwrap is a failed test
+#![allow(clippy::unwrap_used, clippy::panic)] // test helpers; a failed unwrap is a failed test
 
 use std::net::TcpListener;
 use std::path::Path;
@@ -273,4 +274,165 @@ fn a_signing_autopilot_flies_over_a_signed_simulator_link() {
             "simulator link {name}: state published -> HIL_SENSOR sent p50 {p50} us, p99 {p99} us"
         );
     }
+}
+
+/// Baud rate of the serial tests: PX4's `SER_TEL*_BAUD` for a companion link (a USB CDC ACM
+/// port ignores it; a pseudo-terminal accepts it as a board does).
+const SERIAL_BAUD: u32 = 921_600;
+
+/// A px4-sim scenario of `duration_s` whose simulator link is the serial port `device`, and
+/// the hover peer started as the board behind it (`pty:device`, with `peer_args` after it).
+fn px4_sim_serial(
+    python: &str,
+    device: &Path,
+    duration_s: f64,
+    peer_args: &[&str],
+) -> (String, std::process::Child) {
+    let mut text = scenario(
+        "helix-calm.toml",
+        &[
+            ("run.duration_s", f(duration_s)),
+            ("bridge.mode", s("px4-sim")),
+        ],
+    );
+    text.push_str(&format!(
+        "\n[bridge.sim]\nlockstep = true\nlink = {{ kind = \"serial\", device = {:?}, baud = {SERIAL_BAUD} }}\n",
+        device.display().to_string()
+    ));
+    let peer = Command::new(python)
+        .arg(repo_root().join("tests/py/hover_peer.py"))
+        .arg(format!("pty:{}", device.display()))
+        .args(peer_args)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    (text, peer)
+}
+
+/// The peer's JSON summary line.
+fn peer_summary(out: &std::process::Output) -> serde_json::Value {
+    serde_json::from_str(String::from_utf8_lossy(&out.stdout).trim()).unwrap_or_else(|e| {
+        panic!(
+            "peer summary ({e}): {}\n{}",
+            String::from_utf8_lossy(&out.stdout),
+            String::from_utf8_lossy(&out.stderr)
+        )
+    })
+}
+
+/// GIVEN a flight controller on USB serial (the hover peer behind a pseudo-terminal, its
+/// device linked where the scenario's `link = { kind = "serial" }` names it, at 921 600 baud)
+/// THEN it flies the plant in lockstep as over TCP: every IMU sample answered, the vehicle at
+/// 1 m, and the bridge's `link-stats.json` shows no error and no frame or byte lost on the way
+/// from the board (its counts against the peer's own).
+#[test]
+fn a_flight_controller_on_usb_serial_flies_the_plant() {
+    let python = python_peer("pymavlink");
+    let dir = scratch("bridge-px4-serial");
+    let device = dir.join("ttyPX4");
+    let (text, peer) = px4_sim_serial(&python, &device, 6.0, &[]);
+    let (r, run) = run_scenario(&dir, "serial", &text, &[], Duration::from_secs(180));
+    let out = peer.wait_with_output().unwrap();
+    assert!(r.output.status.success(), "rig failed:\n{}", r.stderr());
+    assert!(
+        out.status.success(),
+        "peer failed:\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let peer = peer_summary(&out);
+    assert!(peer["answered"].as_u64().unwrap() >= 1400, "{peer}");
+    let stats: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run.join("link-stats.json")).unwrap())
+            .unwrap();
+    let sim = &stats["sim"];
+    assert_eq!(sim["errors"], 0, "{stats}");
+    assert!(sim["lockstep_steps"].as_u64().unwrap() >= 1400, "{stats}");
+    let link = &sim["link"];
+    let (frames_lost, bytes_lost) = (
+        peer["frames_tx"].as_i64().unwrap() - link["frames_rx"].as_i64().unwrap(),
+        peer["bytes_tx"].as_i64().unwrap() - link["bytes_rx"].as_i64().unwrap(),
+    );
+    eprintln!(
+        "serial at {SERIAL_BAUD} baud: board -> bridge {} frames, {} bytes, lost {frames_lost} \
+         frames / {bytes_lost} bytes; bridge -> board {} bytes sent, {} read",
+        link["frames_rx"], link["bytes_rx"], link["bytes_tx"], peer["bytes_rx"]
+    );
+    // the board's last answer may cross the bridge's end of run; nothing else goes missing
+    assert!((0..=1).contains(&frames_lost), "{peer} against {stats}");
+    assert!(
+        bytes_lost >= 0 && bytes_lost <= 64 * frames_lost,
+        "{peer} against {stats}"
+    );
+    assert_eq!(link["garbage_bytes"], 0, "{stats}");
+    assert_eq!(link["crc_errors"], 0, "{stats}");
+    let sum = summary(&run);
+    assert_eq!(sum["ok"], true, "{}", sum["failure"]);
+    let csv = std::fs::read_to_string(run.join("trajectory.csv")).unwrap();
+    let header: Vec<&str> = csv.lines().next().unwrap().split(',').collect();
+    let last: Vec<f64> = csv
+        .lines()
+        .last()
+        .unwrap()
+        .split(',')
+        .map(|v| v.parse().unwrap())
+        .collect();
+    let z = last[header.iter().position(|h| *h == "z_m").unwrap()];
+    assert!((z - 1.0).abs() < 0.15, "z = {z} m");
+}
+
+/// GIVEN the board on USB serial unplugged at 2 s of a 4 s run (its device gone)
+/// THEN the run fails in the bridge, the summary and the bridge's log naming the simulator
+/// link; plugged back in 0.2 s later (a new device behind the same path) under
+/// `on_loss = "reconnect"`, the bridge reopens the port, the board flies on, and the run is ok
+/// with the loss on record. The bridge always reopens a lost port, as QGroundControl
+/// reconnects to a board plugged in again; the scenario's policy decides whether a run with a
+/// loss passes.
+#[test]
+fn a_usb_flight_controller_unplugged_fails_the_run_unless_it_comes_back_under_reconnect() {
+    let python = python_peer("pymavlink");
+    let dir = scratch("bridge-px4-serial-unplug");
+    // unplugged for good
+    let device = dir.join("ttyPX4-gone");
+    let (text, peer) = px4_sim_serial(&python, &device, 4.0, &["2.0"]);
+    let text = text + "actuator_timeout_ms = 500\n";
+    let (r, run) = run_scenario(&dir, "gone", &text, &[], Duration::from_secs(180));
+    let out = peer.wait_with_output().unwrap();
+    assert!(out.status.success(), "peer failed");
+    assert!(!r.output.status.success(), "rig exited 0:\n{}", r.stderr());
+    let sum = summary(&run);
+    assert_eq!(sum["failure"]["process"], "bridge", "{}", sum["failure"]);
+    let cause = sum["failure"]["cause"].as_str().unwrap();
+    assert!(
+        cause.contains("autopilot was lost") && cause.contains("simulator link"),
+        "{cause}"
+    );
+    let log = std::fs::read_to_string(run.join("logs").join("bridge.log")).unwrap();
+    assert!(log.contains("sim: peer lost"), "{log}");
+    // unplugged and plugged back in
+    let device = dir.join("ttyPX4-back");
+    let (text, peer) = px4_sim_serial(&python, &device, 4.0, &["2.0", "reconnect"]);
+    let text =
+        text + "actuator_timeout_ms = 500\n[supervision.autopilot]\non_loss = \"reconnect\"\n";
+    let (r, run) = run_scenario(&dir, "back", &text, &[], Duration::from_secs(180));
+    let out = peer.wait_with_output().unwrap();
+    assert!(out.status.success(), "peer failed");
+    assert!(r.output.status.success(), "rig failed:\n{}", r.stderr());
+    let sum = summary(&run);
+    assert_eq!(sum["autopilot"]["lost"], true, "{}", sum["autopilot"]);
+    assert_eq!(
+        sum["autopilot"]["connected_at_end"], true,
+        "{}",
+        sum["autopilot"]
+    );
+    let stats: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run.join("link-stats.json")).unwrap())
+            .unwrap();
+    assert!(
+        stats["sim"]["link"]["connects"].as_u64().unwrap() >= 2,
+        "{stats}"
+    );
+    let peer = peer_summary(&out);
+    assert_eq!(peer["closed"], 1, "{peer}");
+    assert!(peer["answered"].as_u64().unwrap() > 500, "{peer}");
 }
