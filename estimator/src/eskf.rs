@@ -21,9 +21,10 @@
 //! (about a metre over a minute), which white measurement noise does not describe: a filter
 //! that takes it for white grows confident in a position that is off by that error. The
 //! filter carries it as the state `e_f`, measures `p + e_f` and weighs a fix by its white
-//! part alone, `σ² − σ_f²` of the σ it reports (PX4's EKF2 instead lets its GNSS position
-//! drift with the error). A fix without a correlated error (`σ_f = 0`, motion capture) keeps
-//! `e_f` at zero with no uncertainty: its updates are those of a 15-state filter.
+//! part alone, `σ² − σ_f²` of the σ it reports (PX4's EKF2 has no such state: it weighs
+//! each GNSS fix by the accuracy it reports, and its position follows the receiver's drift).
+//! A fix without a correlated error (`σ_f = 0`, motion capture) keeps `e_f` at zero with no
+//! uncertainty: its updates are those of a 15-state filter.
 //!
 //! # Fusion at the measurement time
 //! PX4's EKF2 runs its filter on a delayed horizon and carries the estimate to now with an

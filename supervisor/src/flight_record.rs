@@ -53,6 +53,8 @@ use strum::VariantArray as _;
 
 /// Log time between two publications of the static scene (model, path) \[ns\].
 const SCENE_EVERY_NS: u64 = 1_000_000_000;
+/// Target uncompressed size of one `run.mcap` chunk, bytes ([`FlightRecord::create`]).
+const MCAP_CHUNK_BYTES: u64 = 256 * 1024;
 /// Points of the reference path's line strip, at most.
 const PATH_POINTS: usize = 2000;
 /// Messages a live client may have queued before its oldest data messages are dropped.
@@ -368,8 +370,13 @@ impl FlightRecord {
         // LZ4, not the SDK's default zstd: on the 20 s helix the file is 1.2× larger (12.3 MB
         // against 10.1 MB) and the recorder spends a tenth less CPU, on a core it shares with
         // a rig process in realtime.
-        let opts =
-            foxglove::McapWriteOptions::default().compression(Some(foxglove::McapCompression::Lz4));
+        // Chunks of 256 KiB uncompressed (about a quarter of a second of the recording), not
+        // the writer's 1 MiB: a chunk is written as it fills and its length set when it ends,
+        // so a run cut short (a full disk, a killed supervisor) leaves every chunk before the
+        // last readable. With 1 MiB, a run directory on a 1 MiB tmpfs kept no readable message.
+        let opts = foxglove::McapWriteOptions::default()
+            .compression(Some(foxglove::McapCompression::Lz4))
+            .chunk_size(Some(MCAP_CHUNK_BYTES));
         // Replaced if there, as `trajectory.csv` is (a run directory may be run again).
         let file = File::create(setup.path)
             .with_context(|| format!("creating {}", setup.path.display()))?;

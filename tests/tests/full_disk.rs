@@ -1,6 +1,7 @@
 //! A full disk ends the run cleanly: the first failed write of `trajectory.csv` fails the run
 //! naming it ("No space left on device"), every process is stopped, nothing hangs, and what was
-//! written before stays readable (the CSV cut after its last whole row). Two ways to fill it:
+//! written before stays readable (the CSV cut after its last whole row, `run.mcap` up to its
+//! last whole chunk, read by the reference MCAP reader). Two ways to fill it:
 //! `trajectory.csv` on `/dev/full` (no privilege needed), and the whole run directory on a
 //! 1 MiB tmpfs in a mount namespace (`unshare`; where the machine does not permit one the test
 //! says so, and under `QUADRIG_REQUIRE_NETNS`, which the test command sets, fails).
@@ -10,7 +11,7 @@ use std::path::Path;
 use std::process::{Command, Stdio};
 use std::time::Duration;
 
-use e2e::{binary, f, iox_prefix, pid_of, rig, scenario, scratch, summary};
+use e2e::{binary, f, iox_prefix, pid_of, python_peer, repo_root, rig, scenario, scratch, summary};
 
 const WATCHDOG: Duration = Duration::from_secs(120);
 
@@ -138,6 +139,28 @@ fn a_run_directory_that_fills_up_keeps_what_it_wrote() {
         last_t < 20.0,
         "the run did not stop when the disk filled ({last_t} s)"
     );
+    // and the recording up to its last whole chunk: messages the reference reader reads from
+    // the start, none newer than the CSV's last row, then the chunk the disk cut
+    let python = python_peer("mcap");
+    let read = Command::new(&python)
+        .arg(repo_root().join("tests/py/mcap_prefix.py"))
+        .arg(copy.join("run.mcap"))
+        .output()
+        .unwrap();
+    assert!(
+        read.status.success(),
+        "{}",
+        String::from_utf8_lossy(&read.stderr)
+    );
+    let m: serde_json::Value = serde_json::from_slice(&read.stdout).unwrap();
+    assert!(m["messages"].as_u64().unwrap() > 1000, "{m}");
+    assert!(m["topics"]["/state"].as_u64().unwrap() > 100, "{m}");
+    let last_ns = m["last_log_time_ns"].as_f64().unwrap();
+    assert!(
+        last_ns <= last_t * 1e9 + 1e6,
+        "{m} against the CSV's {last_t} s"
+    );
+    assert!(!m["error"].is_null(), "a cut file read as whole: {m}");
     // and every process was stopped
     assert!(all_stopped(&copy));
     e2e::clean(&dir);
