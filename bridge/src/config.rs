@@ -20,7 +20,17 @@ use crate::error::{BridgeError, ConfigError, Result};
 use crate::hil::{ActuatorMap, CollectiveThrustMap};
 
 /// Which loops the bridge stands in for (issue: "modes").
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, strum::IntoStaticStr)]
+#[derive(
+    Debug,
+    Clone,
+    Copy,
+    PartialEq,
+    Eq,
+    Serialize,
+    Deserialize,
+    strum::IntoStaticStr,
+    schemars::JsonSchema,
+)]
 #[serde(rename_all = "kebab-case")]
 #[strum(serialize_all = "kebab-case")]
 pub enum BridgeMode {
@@ -58,7 +68,7 @@ impl BridgeMode {
 }
 
 /// A byte transport for MAVLink.
-#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(tag = "kind", rename_all = "kebab-case", deny_unknown_fields)]
 pub enum Transport {
     /// Listen for one TCP client at a time (`host:port`); a new client replaces a lost one.
@@ -92,7 +102,9 @@ pub enum Transport {
 }
 
 /// Whose datagrams a UDP link reads.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(
+    Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize, schemars::JsonSchema,
+)]
 #[serde(rename_all = "kebab-case")]
 pub enum Senders {
     /// One sender: the configured `peer`, or else the first that is heard; datagrams from
@@ -105,7 +117,7 @@ pub enum Senders {
 }
 
 /// Rotor speed law from PX4's normalised motor output `u ∈ [0, 1]`.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(rename_all = "kebab-case")]
 pub enum ActuatorLaw {
     /// `ω = ω_min + u (ω_max − ω_min)`: speed linear in `u` (PX4 `THR_MDL_FAC = 1`).
@@ -116,7 +128,7 @@ pub enum ActuatorLaw {
 }
 
 /// `[bridge.actuator]`
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields, default)]
 pub struct ActuatorConfig {
     /// Output → speed law; default `thrust-linear`.
@@ -139,7 +151,7 @@ impl Default for ActuatorConfig {
 
 /// `[bridge.origin]`: geodetic position of the rig's world origin (default: PX4's SITL home,
 /// Zürich).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields, default)]
 pub struct GeodeticOrigin {
     /// Latitude \[deg\], [-89, 89].
@@ -166,7 +178,7 @@ impl Default for GeodeticOrigin {
 /// is PX4's own SITL sensor (`ImuConfig::PX4_SITL`, `MagConfig::PX4_SITL`,
 /// `BaroConfig::PX4_SITL`) and the `gnss` fix profile (`FixConfig::profile`); a table given
 /// is given whole.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields, default)]
 pub struct SensorConfig {
     /// Seed of the sensors' noise, any u64; the same seed gives the same samples.
@@ -198,7 +210,7 @@ impl Default for SensorConfig {
 }
 
 /// `[bridge.sim]`: the simulator link PX4 connects to (modes `px4-sim`, `px4-inner`).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields, default)]
 pub struct SimConfig {
     /// Transport; absent: TCP server on `127.0.0.1:4560 + instance`.
@@ -250,7 +262,7 @@ impl Default for SimConfig {
 ///
 /// Mode `offboard` follows PX4's ports for instance `n`: the vehicle listens on `14580 + n` and
 /// sends to the offboard client on `14540 + n` (MAVSDK's `udpin://0.0.0.0:14540`).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields, default)]
 pub struct OffboardConfig {
     /// Transport; absent: `px4-inner` binds `127.0.0.1:14540 + instance` and sends to
@@ -317,7 +329,7 @@ impl Default for OffboardConfig {
 
 /// `[bridge.telemetry]`: a ground-station stream (QGroundControl) in every mode, off unless
 /// `enabled = true`. Scheduled on simulated time: in lockstep it runs as fast as the rig.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields, default)]
 pub struct TelemetryConfig {
     /// Send telemetry at all (default `false`).
@@ -347,7 +359,17 @@ impl Default for TelemetryConfig {
 
 /// A link of the bridge, as `[bridge.signing] links` names it.
 /// Its discriminant is the MAVLink signing link id our frames carry on it.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, strum::IntoStaticStr)]
+#[derive(
+    Debug,
+    Clone,
+    Copy,
+    PartialEq,
+    Eq,
+    Serialize,
+    Deserialize,
+    strum::IntoStaticStr,
+    schemars::JsonSchema,
+)]
 #[serde(rename_all = "kebab-case")]
 #[strum(serialize_all = "kebab-case")]
 #[repr(u8)]
@@ -384,7 +406,7 @@ impl LinkName {
 /// key_file = "keys/bench.key"   # 32 bytes or 64 hex digits; chmod 600
 /// links = ["offboard"]
 /// ```
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct SigningConfig {
     /// The file holding the 32-byte secret key (never the key itself in the scenario): 32 raw
@@ -400,7 +422,7 @@ pub struct SigningConfig {
 }
 
 /// `[bridge]`
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct BridgeConfig {
     /// Which loops are substituted.

@@ -43,7 +43,7 @@ pub struct Allocation {
 }
 
 /// What [`Allocator::allocate`] keeps first when the rotors saturate (module docs).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Deserialize, schemars::JsonSchema)]
 #[serde(rename_all = "kebab-case")]
 pub enum Priority {
     /// Collective thrust, then roll/pitch, then yaw.

@@ -95,7 +95,7 @@ pub(crate) fn validate_weights(
 macro_rules! inner_config {
     ($($table:ident: $ty:ty,)*) => {
         /// The `[inner]` table.
-        #[derive(Debug, Clone, PartialEq, serde::Deserialize)]
+        #[derive(Debug, Clone, PartialEq, serde::Deserialize, schemars::JsonSchema)]
         #[serde(deny_unknown_fields)]
         pub struct InnerConfig {
             /// Which law runs: one of [`ControllerKind`]'s names (`"pd"`, `"lqr"`, …).

@@ -39,7 +39,7 @@ use crate::law::{
 
 /// `[inner.geometric]`: gains of the geometric SO(3) law,
 /// `M = −k_R∘e_R − k_Ω∘e_Ω + Ω × JΩ` (see [`crate::geometric`]).
-#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct GeometricConfig {
     /// Attitude gains k_R \[N m / rad\], body x, y, z. Range (0, 1e3].

@@ -96,6 +96,7 @@ macro_rules! registry {
             PartialEq,
             Eq,
             Deserialize,
+            schemars::JsonSchema,
             strum::IntoStaticStr,
             strum::EnumString,
             strum::VariantArray,

@@ -56,7 +56,7 @@ use crate::riccati::{RiccatiOptions, solve_care, solve_dare, stability_margins};
 use crate::{AttitudeModel, Error, InnerStatus, Result};
 
 /// Whether LQR gains come from the discrete or the continuous Riccati equation.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, schemars::JsonSchema)]
 #[serde(rename_all = "lowercase")]
 pub enum LqrDesign {
     /// Discrete LQR: DARE on the exact zero-order-hold model at the controller's `dt`, with the
@@ -68,7 +68,15 @@ pub enum LqrDesign {
 
 /// Gain scheduling of the LQR state weight.
 #[derive(
-    Debug, Clone, Copy, PartialEq, Eq, Deserialize, strum::IntoStaticStr, strum::VariantArray,
+    Debug,
+    Clone,
+    Copy,
+    PartialEq,
+    Eq,
+    Deserialize,
+    strum::IntoStaticStr,
+    strum::VariantArray,
+    schemars::JsonSchema,
 )]
 #[serde(rename_all = "lowercase")]
 #[strum(serialize_all = "lowercase")]
@@ -84,7 +92,15 @@ pub enum Scheduling {
 
 /// Control-rate relaxation of eq. (46)–(50).
 #[derive(
-    Debug, Clone, Copy, PartialEq, Eq, Deserialize, strum::IntoStaticStr, strum::VariantArray,
+    Debug,
+    Clone,
+    Copy,
+    PartialEq,
+    Eq,
+    Deserialize,
+    strum::IntoStaticStr,
+    strum::VariantArray,
+    schemars::JsonSchema,
 )]
 #[serde(rename_all = "lowercase")]
 #[strum(serialize_all = "lowercase")]
@@ -107,7 +123,7 @@ pub enum Relaxation {
 /// consistent with section 3.3 ("[10, 200] for attitude states and [1, 20] for angular
 /// rates"). The paper holds yaw at zero and does not state its weight, so the yaw channel has
 /// its own explicit key `q_yaw_diag = [q_yaw_angle, q_yaw_rate]`.
-#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct LqrConfig {
     /// `"discrete"` or `"continuous"`, see [`LqrDesign`].

@@ -30,7 +30,7 @@ use crate::riccati::{RiccatiOptions, solve_dare};
 use crate::{AttitudeModel, Error, InnerStatus, Result};
 
 /// `[inner.mpc]`: the inner MPC of the MPC–MPC baseline (per-axis double integrator).
-#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct MpcConfig {
     /// Prediction (= control) horizon in inner-loop steps. Range [1, 50].

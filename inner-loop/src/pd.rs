@@ -14,7 +14,7 @@ use crate::law::{
 };
 
 /// `[inner.pd]`: gains of the PD baseline, `τ = kp ∘ e − kd ∘ (ω − ω_sp)`.
-#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct PdConfig {
     /// Proportional gains \[N m / rad\], roll, pitch, yaw. Range [0, 1e3].

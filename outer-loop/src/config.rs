@@ -23,7 +23,7 @@ pub(crate) use rig::check::{all_in_range, in_range};
 macro_rules! outer_config {
     ($($table:ident: $ty:ty,)*) => {
         /// The `[outer]` table.
-        #[derive(Debug, Clone, PartialEq, serde::Deserialize)]
+        #[derive(Debug, Clone, PartialEq, serde::Deserialize, schemars::JsonSchema)]
         #[serde(deny_unknown_fields)]
         pub struct OuterConfig {
             /// Which controller runs: one of [`OuterVariant`]'s names (`"pd"`, `"psmc"`, …).

@@ -31,7 +31,7 @@ use crate::types::{AttitudeTarget, OuterInput, OuterOutput, ReferenceSample, Veh
 /// `F = m (−kx∘e_x − kv∘e_v + g e3 + ẍ_d)` with `e_x = p − p_ref`, `e_v = v − v_ref`, per
 /// world axis x, y, z (see [`crate::geometric`]). Gains are in acceleration units (Lee's
 /// `kx / m`, `kv / m`), so they do not change with the mass.
-#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct GeometricConfig {
     /// Position gains kx, 1/s², per axis [x, y, z], each in (0, 1000].

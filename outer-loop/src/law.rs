@@ -82,6 +82,7 @@ macro_rules! registry {
             strum::EnumString,
             strum::FromRepr,
             strum::VariantArray,
+            schemars::JsonSchema,
         )]
         #[serde(rename_all = "lowercase")]
         #[strum(serialize_all = "lowercase")]

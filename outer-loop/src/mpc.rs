@@ -139,7 +139,7 @@ use crate::types::{ReferenceSample, VehicleModel};
 /// (position, velocity) error — `q_z_diag = [z̃, ż̃]`, `q_xy_diag = [x̃, ỹ, ẋ̃, ẏ̃]` — and give
 /// the integral states their own weights `q_z_integral`, `q_xy_integral` (0 disables
 /// integral action: the integral state then has no influence on the optimum).
-#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct MpcConfig {
     /// Prediction horizon N_p in steps of the outer-loop dt, 1 ..= 100.
@@ -175,7 +175,7 @@ pub struct MpcConfig {
 }
 
 /// The MPC's input variables (module docs of [`crate::mpc`], "Specific-thrust inputs").
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, schemars::JsonSchema)]
 #[serde(rename_all = "kebab-case")]
 pub enum MpcInputs {
     /// The paper's (eq. 18–19, 27, 29): the horizontal components (ux, uy) of the thrust

@@ -65,7 +65,7 @@ use crate::law::LawTable;
 use crate::types::StateSensing;
 
 /// `[outer.observer]`: the disturbance observer of [`crate::observer`].
-#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct ObserverConfig {
     /// Time constant T_d of the estimate's error decay, s, [0.01, 10]; a force that varies

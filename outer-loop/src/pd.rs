@@ -11,7 +11,7 @@ use crate::law::{Build, LawTable, OuterVariant, PositionLaw, table};
 use crate::types::{AttitudeTarget, OuterInput, OuterOutput, ReferenceSample, VehicleModel};
 
 /// `[outer.pd]`: `a_cmd = a_ref + kp∘(p_ref − p) + kd∘(v_ref − v)` per world axis x, y, z.
-#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct PdConfig {
     /// Position gains, 1/s², per axis [x, y, z], each in [0, 1000].

@@ -19,7 +19,7 @@ use crate::config::{ConfigError, in_range};
 use crate::law::LawTable;
 
 /// `[outer.pso]`: the PSO compensator of Algorithm 1 / eq. (13)–(16), (35)–(38).
-#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct PsoConfig {
     /// Swarm size N, 1 ..= 1000 (paper: 10).
@@ -47,7 +47,7 @@ pub struct PsoConfig {
 }
 
 /// `[outer.pso.rollout]`: the rollout fitness of [`crate::psmc::RolloutProblem`].
-#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct RolloutConfig {
     /// Outer-loop steps simulated per candidate, 1 ..= 50 (at most the MPC's N_p).
@@ -66,7 +66,7 @@ pub struct RolloutConfig {
 
 /// `[outer.pso.rollout] continuation`: the commands of a rollout's steps after the first,
 /// on which the candidate Δu is applied (see [`crate::psmc`], "Rollout fitness").
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, schemars::JsonSchema)]
 #[serde(rename_all = "kebab-case")]
 pub enum RolloutContinuation {
     /// The MPC's plan as solved at this step, open loop: the candidate is scored as if the

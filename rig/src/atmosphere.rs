@@ -21,7 +21,7 @@ use crate::error::ConfigError;
 
 /// One discrete gust: `v(t) = peak/2 · (1 − cos(2π (t − start) / duration))` on
 /// `[start, start + duration]` (the 1-cosine gust of MIL-F-8785C), zero elsewhere.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct Gust {
     /// Start \[s\], ≥ 0.
@@ -33,7 +33,7 @@ pub struct Gust {
 }
 
 /// Continuous turbulence on top of the mean wind.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(tag = "kind", rename_all = "lowercase", deny_unknown_fields)]
 pub enum Turbulence {
     /// Dryden turbulence (MIL-F-8785C / MIL-HDBK-1797 shaping filters): longitudinal `u`
@@ -50,7 +50,7 @@ pub enum Turbulence {
 }
 
 /// `[air]`: the air velocity around the vehicle, world frame.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct AirConfig {
     /// Mean wind \[m/s\], each in [-50, 50].
@@ -66,7 +66,7 @@ pub struct AirConfig {
 
 /// `[drag]`: aerodynamic drag on the air-relative velocity `v_r = v − v_air`:
 /// `F = −R D Rᵀ v_r − c_b ‖v_r‖ v_r` with `D = diag(rotor_n_s_m)` in body axes.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct DragConfig {
     /// Linear (rotor, induced) drag coefficients along body x, y, z \[N s/m\], each in

@@ -21,7 +21,17 @@ pub use crate::sensing::SensingConfig;
 pub use crate::vehicle::Vehicle;
 
 /// Timing mode of a run.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, strum::IntoStaticStr)]
+#[derive(
+    Debug,
+    Clone,
+    Copy,
+    PartialEq,
+    Eq,
+    Serialize,
+    Deserialize,
+    strum::IntoStaticStr,
+    schemars::JsonSchema,
+)]
 #[serde(rename_all = "lowercase")]
 #[strum(serialize_all = "lowercase")]
 pub enum Mode {
@@ -39,7 +49,7 @@ impl Mode {
 }
 
 /// A whole scenario file. `O` and `I` are the `[outer]` and `[inner]` section types.
-#[derive(Debug, Clone, Serialize, Deserialize)]
+#[derive(Debug, Clone, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct Scenario<O, I> {
     /// What to run and for how long.
@@ -83,6 +93,8 @@ pub struct Scenario<O, I> {
     /// Inner (attitude) loop, typed by `inner_loop::config::InnerConfig`.
     pub inner: I,
     /// MAVLink bridge, typed by `bridge::config::BridgeConfig`; absent: no bridge, our loops fly.
+    /// (Its schema is the bridge's, put in by `rig schema`.)
+    #[schemars(skip)]
     pub bridge: Option<toml::Value>,
     /// What the supervisor does when a process fails; absent: every process `never`.
     #[serde(default)]
@@ -101,7 +113,7 @@ pub struct Scenario<O, I> {
 
 /// `[hosts]`: processes placed on other computers, reached over iceoryx2's link with a Zenoh
 /// carrier. A process not named under a `[[hosts.remote]]` runs on the supervisor's host.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct HostsConfig {
     /// How long a named host's `rig node` has to answer before the run is refused \[ms\].
@@ -117,7 +129,7 @@ pub struct HostsConfig {
 }
 
 /// One `[[hosts.remote]]`: a computer running `rig node`, and the processes it runs.
-#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct RemoteHost {
     /// The host's name, as its `rig node --name` says it.
@@ -217,7 +229,7 @@ pub const LOCKSTEP_ACROSS_HOSTS: &str = "\"realtime\" with [hosts]: the link bet
      and a lockstep run must lose none";
 
 /// `[live]`: the Foxglove WebSocket server of a run.
-#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct LiveConfig {
     /// Address the server listens on, `host:port` (port 0: any free port, printed at the
@@ -242,7 +254,7 @@ impl LiveConfig {
 }
 
 /// `[run]`
-#[derive(Debug, Clone, Serialize, Deserialize)]
+#[derive(Debug, Clone, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct RunConfig {
     /// Scenario name, used in run directory names.
@@ -260,7 +272,7 @@ pub struct RunConfig {
 }
 
 /// `[rates]`: every rate must divide the plant rate.
-#[derive(Debug, Clone, Serialize, Deserialize)]
+#[derive(Debug, Clone, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct Rates {
     /// Plant integration rate \[Hz\], [100, 10000].
@@ -287,7 +299,7 @@ impl Rates {
 }
 
 /// `[realtime]`: cores, phases and the miss tolerance for realtime runs.
-#[derive(Debug, Clone, Serialize, Deserialize)]
+#[derive(Debug, Clone, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct RealtimeConfig {
     /// Core the plant is pinned to (index into the cores core_affinity reports).
@@ -326,7 +338,7 @@ pub struct RealtimeConfig {
 }
 
 /// `[lockstep]`
-#[derive(Debug, Clone, Serialize, Deserialize)]
+#[derive(Debug, Clone, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct LockstepConfig {
     /// Core every process is pinned to in lockstep mode: the processes take turns, and a
@@ -341,7 +353,7 @@ pub struct LockstepConfig {
 }
 
 /// `[initial]`
-#[derive(Debug, Clone, Serialize, Deserialize)]
+#[derive(Debug, Clone, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct InitialState {
     /// Position \[m\]; z ≥ 0 (the ground is z = 0).
@@ -357,7 +369,7 @@ pub struct InitialState {
 /// `[failsafe]`: what the loops and the plant do when their input goes stale. Ages are in
 /// simulated time (in realtime mode, simulated time is wall time), so lockstep runs stay
 /// deterministic.
-#[derive(Debug, Clone, Serialize, Deserialize)]
+#[derive(Debug, Clone, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct FailsafeConfig {
     /// The inner loop holds a level attitude at hover thrust when the newest attitude setpoint
@@ -369,7 +381,7 @@ pub struct FailsafeConfig {
 }
 
 /// `[wind]`: `F_i(t) = A_i sin(2π f_i t + φ_i)` in the world frame (paper Table 3).
-#[derive(Debug, Clone, Serialize, Deserialize)]
+#[derive(Debug, Clone, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct WindConfig {
     /// Apply the wind forces.
@@ -386,7 +398,7 @@ pub struct WindConfig {
 /// are told), each in [0.5, 2]. The plant's mass is `vehicle.mass_kg × mass_scale`, its inertia
 /// `vehicle.inertia_kg_m2 × inertia_scale` (each axis), its rotors' thrust coefficient
 /// `vehicle.thrust_coeff_n_s2 × thrust_coeff_scale`.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct ModelMismatch {
     /// Plant mass over `vehicle.mass_kg`.
@@ -417,7 +429,7 @@ impl ModelMismatch {
 /// outer = { restart = "on-failure", max_restarts = 3 }
 /// autopilot = { on_loss = "reconnect" }
 /// ```
-#[derive(Debug, Clone, Default, Serialize, Deserialize)]
+#[derive(Debug, Clone, Default, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct Supervision {
     /// The plant. It is the rig's clock: only `never` is allowed (a new plant would start
@@ -436,7 +448,9 @@ pub struct Supervision {
 }
 
 /// `[supervision.autopilot]`
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(
+    Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize, schemars::JsonSchema,
+)]
 #[serde(deny_unknown_fields)]
 pub struct AutopilotPolicy {
     /// What a lost simulator link (the autopilot closed it, or stopped answering in lockstep)
@@ -446,7 +460,9 @@ pub struct AutopilotPolicy {
 }
 
 /// See [`AutopilotPolicy::on_loss`].
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(
+    Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize, schemars::JsonSchema,
+)]
 #[serde(rename_all = "kebab-case")]
 pub enum OnAutopilotLoss {
     /// Any loss fails the run.
@@ -471,7 +487,9 @@ impl Supervision {
 }
 
 /// When the supervisor restarts a failed process.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(
+    Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize, schemars::JsonSchema,
+)]
 #[serde(deny_unknown_fields)]
 pub struct RestartPolicy {
     /// `never`: a failure ends the run; `on-failure`: restart the process.
@@ -482,7 +500,9 @@ pub struct RestartPolicy {
 }
 
 /// See [`RestartPolicy::restart`].
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(
+    Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize, schemars::JsonSchema,
+)]
 #[serde(rename_all = "kebab-case")]
 pub enum Restart {
     /// A failure ends the run.
@@ -506,7 +526,7 @@ pub enum Restart {
 /// `overrun` busy-waits `busy_us` after the cycle's work, so the cycle ends late; `nan-output`
 /// publishes the cycle's output (the plant's state, the inner loop's motor command, the outer
 /// loop's setpoint) with NaN in every float, to drive the receivers' non-finite fallbacks.
-#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct Injection {
     /// Which process.
@@ -521,7 +541,7 @@ pub struct Injection {
 }
 
 /// See [`Injection::fault`].
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(rename_all = "kebab-case")]
 pub enum Fault {
     /// The cycle's work takes `busy_us` longer.

@@ -21,7 +21,7 @@ use serde::{Deserialize, Serialize};
 use crate::error::ConfigError;
 
 /// Which state the loops fly on.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(rename_all = "lowercase")]
 pub enum EstimatorKind {
     /// The plant's truth (or `[sensing]`'s view of it): no estimator process.
@@ -31,7 +31,7 @@ pub enum EstimatorKind {
 }
 
 /// `[estimator]`
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct EstimatorSection {
     /// Truth or the filter.

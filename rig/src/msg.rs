@@ -294,6 +294,7 @@ wire_code!(CommandStatus, SetpointStatus, ProcessKind);
     Ord,
     serde::Serialize,
     serde::Deserialize,
+    schemars::JsonSchema,
     strum::IntoStaticStr,
     strum::FromRepr,
     strum::VariantArray,

@@ -50,7 +50,7 @@ impl ReferencePoint {
 /// (`waypoints`, `csv`) holds the heading it last flew (before it first moves: the heading it
 /// will fly), so that a stop asks for no turn; the endless kinds take the heading of the
 /// horizontal acceleration, else 0.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, schemars::JsonSchema)]
 #[serde(untagged)]
 pub enum Yaw {
     /// A constant yaw \[rad\], [-10, 10].
@@ -90,7 +90,7 @@ impl<'de> Deserialize<'de> for Yaw {
 }
 
 /// See [`Yaw`].
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(rename_all = "kebab-case")]
 pub enum YawMode {
     /// Face along the horizontal velocity.
@@ -98,7 +98,7 @@ pub enum YawMode {
 }
 
 /// One set-point of a `step` reference.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct StepPoint {
     /// From this time on \[s\], ≥ 0, increasing along the list.
@@ -108,7 +108,7 @@ pub struct StepPoint {
 }
 
 /// `[reference]`: the trajectory to track.
-#[derive(Debug, Clone, Serialize, Deserialize)]
+#[derive(Debug, Clone, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(tag = "kind", rename_all = "lowercase", deny_unknown_fields)]
 pub enum ReferenceConfig {
     /// The paper's helix: `x = r sin(ωt)`, `y = r cos(ωt)`, `z = z0 + c t`.

@@ -22,7 +22,7 @@ use crate::check::{bad, finite_in};
 use crate::error::ConfigError;
 
 /// `[sensing]`
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct SensingConfig {
     /// Seed of the noise (the same seed, the same noise).

@@ -9,7 +9,7 @@ use serde::{Deserialize, Serialize};
 pub use crate::mixer::RotorGeometry;
 
 /// `[vehicle]`: paper Table 1 plus the parameters the paper leaves open (see `docs/scenarios.md`).
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct Vehicle {
     /// Mass \[kg\], (0, 100].

@@ -34,7 +34,7 @@ pub fn isa_temperature_k(h_m: f64) -> f64 {
 }
 
 /// `[…sensors.baro]`: the barometer's errors.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct BaroConfig {
     /// White noise σ per sample, Pa, [0, 1000].

@@ -22,7 +22,7 @@ use crate::error::{Result, check};
 use crate::noise::{GaussMarkov, Gaussian};
 
 /// The shipped fix profiles.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(rename_all = "lowercase")]
 pub enum FixProfile {
     /// A motion-capture system.
@@ -32,7 +32,7 @@ pub enum FixProfile {
 }
 
 /// `[sensors.fix]`: one position-fix source.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct FixConfig {
     /// Fix rate, Hz, (0, 1000].

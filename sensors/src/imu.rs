@@ -16,7 +16,7 @@ use crate::error::{Result, check};
 use crate::noise::Gaussian;
 
 /// `[sensors.imu]`: the Kalibr noise parameters of an IMU.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct ImuConfig {
     /// Gyro white-noise density σ_g, rad/s/√Hz, [0, 1].

@@ -18,7 +18,7 @@ use crate::error::{Result, check};
 use crate::noise::Gaussian;
 
 /// `[…sensors.mag]`: the Earth's field and the magnetometer's noise.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct MagConfig {
     /// Field strength, gauss, (0, 1].

@@ -19,6 +19,7 @@ mod realtime_bench;
 mod recorder;
 mod report;
 mod run;
+mod schema;
 mod signing_bench;
 mod summary;
 
@@ -92,6 +93,13 @@ enum Cmd {
         /// Give back these prefixes (of runs started with `--iox-prefix`) instead; a prefix
         /// still in use by a live process is kept.
         prefixes: Vec<String>,
+    },
+    /// Write the JSON Schema of a scenario file (for a TOML editor to validate and complete
+    /// against), or with `--keys` the key reference docs/keys.md is.
+    Schema {
+        /// The key reference (Markdown) instead of the schema.
+        #[arg(long)]
+        keys: bool,
     },
     /// Check a scenario file without running it.
     Check {
@@ -383,6 +391,22 @@ fn main() -> ExitCode {
             Ok(all)
         })(),
         Cmd::Node(opts) => hosts::node::serve(&opts).map(|()| true),
+        Cmd::Schema { keys } => (|| {
+            let schema = schema::scenario_schema();
+            let text = if keys {
+                schema::keys_markdown(&schema)
+            } else {
+                serde_json::to_string_pretty(&schema)? + "\n"
+            };
+            use std::io::Write as _;
+            match std::io::stdout().lock().write_all(text.as_bytes()) {
+                // a reader that stopped early (`| head`) is not an error of ours
+                Err(e) if e.kind() != std::io::ErrorKind::BrokenPipe => {
+                    Err(anyhow::Error::new(e).context("writing the schema"))
+                }
+                _ => Ok(true),
+            }
+        })(),
         Cmd::Check {
             scenario,
             set,
