@@ -109,6 +109,56 @@ pub struct Scenario<O, I> {
     /// Where the processes run (`[hosts]`); absent: every process on the supervisor's host.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub hosts: Option<HostsConfig>,
+    /// How much of each plant step the run directory keeps (`[record]`); absent: every step.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub record: Option<RecordConfig>,
+}
+
+/// `[record]`: the rates of the recorded outputs, for long runs. The tracking metrics, the
+/// timing and `estimation` are computed on every plant step whatever these say.
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, schemars::JsonSchema,
+)]
+#[serde(deny_unknown_fields)]
+pub struct RecordConfig {
+    /// Rows of `trajectory.csv` per simulated second \[Hz\], a divisor of `rates.plant_hz`;
+    /// absent: a row per plant step.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub csv_rate_hz: Option<u32>,
+    /// Messages per simulated second of `run.mcap`'s per-step channels (state, reference,
+    /// command, setpoint, …) and of the live view, which is the same stream \[Hz\], a divisor of
+    /// `rates.plant_hz`; absent: every plant step. The static scene and the cycle records are
+    /// kept whole.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub mcap_rate_hz: Option<u32>,
+}
+
+impl RecordConfig {
+    /// Plant steps per recorded row for `rate_hz` (absent: 1) at `plant_hz`.
+    pub fn every(rate_hz: Option<u32>, plant_hz: u32) -> u64 {
+        rate_hz.map_or(1, |r| u64::from(plant_hz / r.max(1)))
+    }
+
+    /// Each rate a divisor of `plant_hz`.
+    pub fn validate(&self, plant_hz: u32) -> std::result::Result<(), ConfigError> {
+        for (key, rate) in [
+            ("record.csv_rate_hz", self.csv_rate_hz),
+            ("record.mcap_rate_hz", self.mcap_rate_hz),
+        ] {
+            if let Some(r) = rate
+                && (r == 0 || r > plant_hz || !plant_hz.is_multiple_of(r))
+            {
+                return Err(bad(
+                    key,
+                    r,
+                    &format!(
+                        "a divisor of rates.plant_hz = {plant_hz} (a row every whole number of plant steps)"
+                    ),
+                ));
+            }
+        }
+        Ok(())
+    }
 }
 
 /// `[hosts]`: processes placed on other computers, reached over iceoryx2's link with a Zenoh
@@ -629,6 +679,9 @@ impl<O, I> Scenario<O, I> {
         self.validate_air()?;
         self.validate_sensing()?;
         self.validate_faults()?;
+        if let Some(r) = &self.record {
+            r.validate(self.rates.plant_hz)?;
+        }
         Ok(())
     }
 

@@ -102,6 +102,8 @@ pub fn in_process(text: &str, origin: &Path, out_dir: &Path) -> Result<InProcess
         full.reference.clone(),
         full.sensing.is_some(),
     )?;
+    let (csv_every, mcap_every) = Recorder::decimation_of(&full);
+    rec.decimate(csv_every, mcap_every);
     // The rows go to `run.mcap` as in a rig run (its cycle records do not: nothing traces the
     // in-process cycles), so that both runs record the same.
     let mcap = out_dir.join("run.mcap");

@@ -67,6 +67,10 @@ pub struct Recorder {
     /// The first write that failed (a full disk): from then on rows are no longer written,
     /// but every sample still goes to the metrics.
     pub broken: Option<String>,
+    /// Plant steps per CSV row and per row of `run.mcap`'s per-step channels (`[record]`).
+    every: (u64, u64),
+    /// Steps taken so far (recorded or not).
+    steps: u64,
 }
 
 /// Cuts `path` after its last newline (a row half written when the disk filled up).
@@ -131,7 +135,25 @@ impl Recorder {
             sensed,
             path: path.to_path_buf(),
             broken: None,
+            every: (1, 1),
+            steps: 0,
         })
+    }
+
+    /// Records one step in `csv_every` to `trajectory.csv` and one in `mcap_every` to
+    /// `run.mcap` (and the live view), starting with the first; the metrics keep every step.
+    pub fn decimate(&mut self, csv_every: u64, mcap_every: u64) {
+        self.every = (csv_every.max(1), mcap_every.max(1));
+    }
+
+    /// The decimation of `s`'s `[record]` (none without one).
+    pub fn decimation_of<O, I>(s: &rig::config::Scenario<O, I>) -> (u64, u64) {
+        let r = s.record.unwrap_or_default();
+        let plant_hz = s.rates.plant_hz;
+        (
+            rig::config::RecordConfig::every(r.csv_rate_hz, plant_hz),
+            rig::config::RecordConfig::every(r.mcap_rate_hz, plant_hz),
+        )
     }
 
     /// Queues a received setpoint (they arrive in order).
@@ -194,7 +216,12 @@ impl Recorder {
         let r = self.reference.at(t);
         let (roll, pitch, yaw) = rpy(&st.attitude_wxyz);
         let sp_rpy = self.in_force.map(|sp| rpy(&sp.attitude_wxyz));
-        if let Some(f) = &mut self.flight {
+        let step = self.steps;
+        self.steps += 1;
+        let (csv_every, mcap_every) = self.every;
+        if step.is_multiple_of(mcap_every)
+            && let Some(f) = &mut self.flight
+        {
             f.on_row(&Row {
                 t_s: t,
                 reference: &r,
@@ -261,7 +288,8 @@ impl Recorder {
             }
         }
         row.push(b'\n');
-        if self.broken.is_none()
+        if step.is_multiple_of(csv_every)
+            && self.broken.is_none()
             && let Err(e) = self.out.write_all(&self.row)
         {
             self.fail(&e);

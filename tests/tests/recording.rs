@@ -337,3 +337,67 @@ fn a_stalled_live_client_never_stops_the_run() {
     assert_eq!(sum["recorder"]["live"]["clients_connected"], 1, "{sum}");
     e2e::clean(&dir);
 }
+
+/// `tests/py/mcap_prefix.py` on a file: what the reference reader reads of it.
+fn mcap_prefix(python: &str, file: &Path) -> serde_json::Value {
+    let out = Command::new(python)
+        .arg(repo_root().join("tests/py/mcap_prefix.py"))
+        .arg(file)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "mcap_prefix.py failed:\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_slice(&out.stdout).unwrap()
+}
+
+/// GIVEN the same lockstep run whole and with `[record] csv_rate_hz = 100, mcap_rate_hz = 50`
+/// (the plant at 1 kHz)
+/// THEN the decimated CSV is every tenth row of the whole one, byte for byte, starting with
+/// the first; `run.mcap`'s per-step channels hold every twentieth step and its cycle records
+/// all of them; and the tracking metrics, computed on every step, are the same.
+#[test]
+fn record_rates_decimate_the_files_and_not_the_metrics() {
+    let python = python_peer("mcap");
+    let dir = scratch("record-rates");
+    let base = [("run.duration_s", f(3.0))];
+    let whole = scenario("helix-calm.toml", &base);
+    let (r, full) = run_scenario(&dir, "whole", &whole, &[], Duration::from_secs(300));
+    assert!(r.output.status.success(), "{}", r.stderr());
+    let mut edits = base.to_vec();
+    edits.push(("record.csv_rate_hz", Some(toml::Value::Integer(100))));
+    edits.push(("record.mcap_rate_hz", Some(toml::Value::Integer(50))));
+    let text = scenario("helix-calm.toml", &edits);
+    let (r, thin) = run_scenario(&dir, "thin", &text, &[], Duration::from_secs(300));
+    assert!(r.output.status.success(), "{}", r.stderr());
+
+    let csv = |run: &Path| std::fs::read_to_string(run.join("trajectory.csv")).unwrap();
+    let (a, b) = (csv(&full), csv(&thin));
+    let mut whole_lines = a.lines();
+    let mut thin_lines = b.lines();
+    assert_eq!(whole_lines.next(), thin_lines.next(), "headers differ");
+    let every_tenth: Vec<&str> = whole_lines.step_by(10).collect();
+    let thin_rows: Vec<&str> = thin_lines.collect();
+    assert_eq!(thin_rows.len(), 301, "3 s at 100 Hz and the start");
+    assert!(
+        thin_rows == every_tenth,
+        "the decimated rows are not the whole run's"
+    );
+
+    let m = mcap_prefix(&python, &thin.join("run.mcap"));
+    assert!(m["error"].is_null(), "{m}");
+    for topic in ROW_TOPICS {
+        assert_eq!(m["topics"][topic], 151, "{topic}: {m}");
+    }
+    assert_eq!(m["topics"]["/timing/plant"], 3000, "{m}");
+    let w = mcap_prefix(&python, &full.join("run.mcap"));
+    assert_eq!(w["topics"]["/state"], 3001, "{w}");
+
+    let (sa, sb) = (summary(&full), summary(&thin));
+    assert_eq!(
+        sa["tracking"], sb["tracking"],
+        "the metrics follow the record rates"
+    );
+}

@@ -220,6 +220,7 @@ pub fn run(opts: &RunOptions) -> Result<(PathBuf, bool)> {
             rig::stage::states_topic(&scenario),
             scenario.sensing.is_some() || estimator,
         ),
+        crate::recorder::Recorder::decimation_of(&scenario),
     )?;
     let control = Outbox::<RunControl>::open(&node, names::CONTROL, None, false)?;
     // A host that refuses the run now fails it like a process that cannot be started: the

@@ -38,16 +38,19 @@ impl Recording {
     /// Opens the inboxes on `node` and creates `run_dir/trajectory.csv`; the rows also go to
     /// `flight`. The states come from `states` ([`rig::stage::states_topic`]: where the
     /// estimator runs, its estimate, which carries the truth beside it); with `sensed` the
-    /// rows add what the loops were given.
+    /// rows add what the loops were given; `every` is the decimation of the CSV and of
+    /// `run.mcap` (`[record]`, [`Recorder::decimate`]).
     pub fn open(
         node: &Node<ipc::Service>,
         run_dir: &Path,
         reference: ReferenceConfig,
         flight: FlightRecord,
         (states, sensed): (&'static str, bool),
+        (csv_every, mcap_every): (u64, u64),
     ) -> Result<Self> {
         let mut recorder = Recorder::create(&run_dir.join("trajectory.csv"), reference, sensed)?;
         recorder.flight = Some(flight);
+        recorder.decimate(csv_every, mcap_every);
         Ok(Self {
             states: Inbox::open(node, states, None, RECORDER_BUFFER)?,
             setpoints: Inbox::open(node, names::SETPOINT, None, RECORDER_BUFFER)?,
