@@ -56,48 +56,75 @@ pub struct Tracking {
 
 /// Statistics of the samples with `t_s >= from_s`.
 pub fn tracking(samples: &[TrackingSample], from_s: f64) -> Tracking {
-    let window: Vec<&TrackingSample> = samples.iter().filter(|s| s.t_s >= from_s).collect();
-    let n = window.len();
-    if n == 0 {
-        return Tracking::default();
+    let mut acc = TrackingAccumulator::from(from_s);
+    for s in samples {
+        acc.add(s);
     }
-    let nf = n as f64;
-    let mut mean = [0.0; 3];
-    let mut mae = [0.0; 3];
-    let mut sq_norm = 0.0;
-    let mut max_norm: f64 = 0.0;
-    let mut effort = 0.0;
-    for s in &window {
+    acc.tracking()
+}
+
+/// The statistics of [`tracking`], taken sample by sample in constant memory, so that a run
+/// of any length keeps none of its samples: sums for the mean, the absolute error, the RMSE
+/// and the effort, and Welford's update for the variance (one pass, as stable as two).
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct TrackingAccumulator {
+    from_s: f64,
+    n: usize,
+    sum: [f64; 3],
+    abs: [f64; 3],
+    /// Running mean and sum of squared deviations (Welford).
+    running_mean: [f64; 3],
+    m2: [f64; 3],
+    sq_norm: f64,
+    max_norm: f64,
+    effort: f64,
+}
+
+impl TrackingAccumulator {
+    /// An accumulator of the samples at `t_s >= from_s`.
+    pub fn from(from_s: f64) -> Self {
+        Self {
+            from_s,
+            ..Self::default()
+        }
+    }
+
+    /// Takes one sample (ignored before the window).
+    pub fn add(&mut self, s: &TrackingSample) {
+        if s.t_s < self.from_s {
+            return;
+        }
+        self.n += 1;
+        let n = self.n as f64;
         for i in 0..3 {
-            mean[i] += s.error_m[i];
-            mae[i] += s.error_m[i].abs();
+            let e = s.error_m[i];
+            self.sum[i] += e;
+            self.abs[i] += e.abs();
+            let delta = e - self.running_mean[i];
+            self.running_mean[i] += delta / n;
+            self.m2[i] += delta * (e - self.running_mean[i]);
         }
         let e2: f64 = s.error_m.iter().map(|e| e * e).sum();
-        sq_norm += e2;
-        max_norm = max_norm.max(e2.sqrt());
-        effort += s.command_rad_s.iter().map(|u| u.abs()).sum::<f64>();
+        self.sq_norm += e2;
+        self.max_norm = self.max_norm.max(e2.sqrt());
+        self.effort += s.command_rad_s.iter().map(|u| u.abs()).sum::<f64>();
     }
-    for i in 0..3 {
-        mean[i] /= nf;
-        mae[i] /= nf;
-    }
-    let mut var = [0.0; 3];
-    for s in &window {
-        for i in 0..3 {
-            var[i] += (s.error_m[i] - mean[i]).powi(2);
+
+    /// The statistics so far (all zero before any sample).
+    pub fn tracking(&self) -> Tracking {
+        if self.n == 0 {
+            return Tracking::default();
         }
-    }
-    for v in &mut var {
-        *v /= nf;
-    }
-    Tracking {
-        samples: n,
-        mean_m: Axes::from(mean),
-        mae_m: Axes::from(mae),
-        variance_m2: Axes::from(var),
-        rmse_m: (sq_norm / nf).sqrt(),
-        max_err_m: max_norm,
-        control_effort_rad_s: effort / nf,
+        let nf = self.n as f64;
+        Tracking {
+            samples: self.n,
+            mean_m: Axes::from(self.sum.map(|v| v / nf)),
+            mae_m: Axes::from(self.abs.map(|v| v / nf)),
+            variance_m2: Axes::from(self.m2.map(|v| v / nf)),
+            rmse_m: (self.sq_norm / nf).sqrt(),
+            max_err_m: self.max_norm,
+            control_effort_rad_s: self.effort / nf,
+        }
     }
 }
 
@@ -136,5 +163,38 @@ mod tests {
         let late = tracking(&samples, 1.0);
         assert_eq!(late.samples, 2);
         assert!((late.mae_m.y - 1.0).abs() < 1e-15);
+    }
+
+    /// The one-pass variance is the two-pass one, on a long run with a large offset (the
+    /// case where a naive E[e²] − E[e]² loses its digits).
+    #[test]
+    fn the_running_variance_is_the_two_pass_variance() {
+        let samples: Vec<TrackingSample> = (0..200_000)
+            .map(|k| {
+                let t = k as f64 * 1e-3;
+                TrackingSample {
+                    t_s: t,
+                    error_m: [5.0 + 1e-3 * (7.0 * t).sin(), 1e-4 * t, -2.0],
+                    command_rad_s: [300.0; 4],
+                }
+            })
+            .collect();
+        let m = tracking(&samples, 5.0);
+        let window: Vec<_> = samples.iter().filter(|s| s.t_s >= 5.0).collect();
+        let n = window.len() as f64;
+        for i in 0..3 {
+            let mean = window.iter().map(|s| s.error_m[i]).sum::<f64>() / n;
+            let var = window
+                .iter()
+                .map(|s| (s.error_m[i] - mean).powi(2))
+                .sum::<f64>()
+                / n;
+            let got = [m.variance_m2.x, m.variance_m2.y, m.variance_m2.z][i];
+            assert!(
+                (got - var).abs() <= 1e-9 * var.max(1e-300),
+                "axis {i}: {got} against {var}"
+            );
+        }
+        assert_eq!(m.samples, window.len());
     }
 }

@@ -1,6 +1,7 @@
 //! The run recorder: joins the plant's states with the setpoints in force, streams
 //! `trajectory.csv` at the plant rate (and, where one is attached, the same rows into the
-//! run's [`FlightRecord`]), and keeps the samples the tracking metrics need.
+//! run's [`FlightRecord`]; `[record]` may thin both), and takes every step into the tracking
+//! metrics, in constant memory.
 //!
 //! Row `k` holds state `k`, the reference at `t_k`, the setpoint in force at `t_k` (the newest
 //! one computed from a state at or before `k`), and the rotor command the plant applied over
@@ -16,7 +17,7 @@ use std::path::Path;
 use anyhow::{Context, Result};
 
 use rig::config::ReferenceConfig;
-use rig::metrics::TrackingSample;
+use rig::metrics::{TrackingAccumulator, TrackingSample};
 use rig::msg::{AttitudeSetpoint, NO_SEQ, VehicleState};
 
 use crate::flight_record::{FlightRecord, Row};
@@ -39,7 +40,7 @@ sensed_sigma_x_m,sensed_sigma_y_m,sensed_sigma_z_m,\
 sensed_sigma_vx_m_s,sensed_sigma_vy_m_s,sensed_sigma_vz_m_s,\
 sensed_sigma_att_x_rad,sensed_sigma_att_y_rad,sensed_sigma_att_z_rad";
 
-/// Streams the trajectory and collects the tracking samples.
+/// Streams the trajectory and takes the tracking metrics.
 #[derive(Debug)]
 pub struct Recorder {
     out: BufWriter<File>,
@@ -47,8 +48,9 @@ pub struct Recorder {
     pending: Option<VehicleState>,
     setpoints: VecDeque<AttitudeSetpoint>,
     in_force: Option<AttitudeSetpoint>,
-    /// Samples for the metrics, one per row.
-    pub samples: Vec<TrackingSample>,
+    /// The metrics over the whole run and after 5 s, taken at every plant step (no sample is
+    /// kept: a long run's memory does not grow with it).
+    pub tracking: [TrackingAccumulator; 2],
     /// States lost between received ones (realtime overflow), from sequence gaps.
     pub dropped_states: u64,
     /// Rows whose state or command had a NaN or infinite value: written as received, left
@@ -126,7 +128,10 @@ impl Recorder {
             pending: None,
             setpoints: VecDeque::new(),
             in_force: None,
-            samples: Vec::new(),
+            tracking: [
+                TrackingAccumulator::from(0.0),
+                TrackingAccumulator::from(5.0),
+            ],
             dropped_states: 0,
             non_finite_rows: 0,
             last_state: None,
@@ -299,11 +304,14 @@ impl Recorder {
             self.non_finite_rows += 1;
             return Ok(());
         }
-        self.samples.push(TrackingSample {
+        let sample = TrackingSample {
             t_s: t,
             error_m: e,
             command_rad_s: *cmd,
-        });
+        };
+        for acc in &mut self.tracking {
+            acc.add(&sample);
+        }
         Ok(())
     }
 }

@@ -432,7 +432,8 @@ impl Timing {
 /// `recorder`.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
 pub struct RecorderSummary {
-    /// Rows of `trajectory.csv`.
+    /// Plant steps recorded: the rows of `trajectory.csv` (one in `plant_hz / csv_rate_hz` of
+    /// them with a `[record]` rate).
     pub rows: u64,
     /// States lost (sequence gaps).
     pub dropped_states: u64,

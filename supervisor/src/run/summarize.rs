@@ -11,7 +11,6 @@ use serde::{Deserialize, Serialize};
 use bridge::config::BridgeMode;
 use bridge::link::LinkStats;
 use rig::config::{Mode, OnAutopilotLoss};
-use rig::metrics::tracking;
 use rig::msg::ProcessKind;
 
 use super::FullScenario;
@@ -160,7 +159,7 @@ pub(super) struct Ending<'a> {
 /// Builds the summary of a run.
 pub(super) fn summarize(e: Ending, rec: &Recording, procs: &[Proc]) -> Summary {
     let s = e.scenario;
-    let samples = &rec.recorder.samples;
+    let [all, late] = rec.recorder.tracking.map(|a| a.tracking());
     let flight = rec.recorder.flight.as_ref();
     let mut timing = Timing::default();
     for p in procs {
@@ -196,10 +195,10 @@ pub(super) fn summarize(e: Ending, rec: &Recording, procs: &[Proc]) -> Summary {
         },
         controllers: controllers(procs),
         wind: s.wind.enabled,
-        tracking: TrackingSummary::new(&tracking(samples, 0.0), &tracking(samples, 5.0)),
+        tracking: TrackingSummary::new(&all, &late),
         timing,
         recorder: RecorderSummary {
-            rows: samples.len() as u64 + rec.recorder.non_finite_rows,
+            rows: all.samples as u64 + rec.recorder.non_finite_rows,
             dropped_states: rec.recorder.dropped_states,
             non_finite_rows: rec.recorder.non_finite_rows,
             timing_records: flight.map_or_else(Default::default, |f| {
