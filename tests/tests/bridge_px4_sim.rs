@@ -129,16 +129,7 @@ fn a_mavlink_autopilot_flies_the_plant_through_the_bridge() {
         "{peer_summary}"
     );
     // Final state: level at 1 m above the start, not drifted away.
-    let csv = std::fs::read_to_string(run.join("trajectory.csv")).unwrap();
-    let header: Vec<&str> = csv.lines().next().unwrap().split(',').collect();
-    let last: Vec<f64> = csv
-        .lines()
-        .last()
-        .unwrap()
-        .split(',')
-        .map(|v| v.parse().unwrap())
-        .collect();
-    let col = |n: &str| last[header.iter().position(|h| *h == n).unwrap()];
+    let col = final_row(&run);
     assert!((col("z_m") - 1.0).abs() < 0.15, "z = {} m", col("z_m"));
     assert!(
         col("x_m").abs() < 0.5 && col("y_m").abs() < 0.5,
@@ -156,6 +147,26 @@ fn a_mavlink_autopilot_flies_the_plant_through_the_bridge() {
         stats["sim"]["lockstep_steps"].as_u64().unwrap() >= 1400,
         "{stats}"
     );
+}
+
+/// The last row of a run's `trajectory.csv`, by column name.
+fn final_row(run: &Path) -> impl Fn(&str) -> f64 {
+    let csv = std::fs::read_to_string(run.join("trajectory.csv")).unwrap();
+    let header: Vec<String> = csv
+        .lines()
+        .next()
+        .unwrap()
+        .split(',')
+        .map(str::to_owned)
+        .collect();
+    let last: Vec<f64> = csv
+        .lines()
+        .last()
+        .unwrap()
+        .split(',')
+        .map(|v| v.parse().unwrap())
+        .collect();
+    move |name| last[header.iter().position(|h| h == name).unwrap()]
 }
 
 /// `rig report` of a run directory.
@@ -368,16 +379,7 @@ fn a_flight_controller_on_usb_serial_flies_the_plant() {
     assert_eq!(link["crc_errors"], 0, "{stats}");
     let sum = summary(&run);
     assert_eq!(sum["ok"], true, "{}", sum["failure"]);
-    let csv = std::fs::read_to_string(run.join("trajectory.csv")).unwrap();
-    let header: Vec<&str> = csv.lines().next().unwrap().split(',').collect();
-    let last: Vec<f64> = csv
-        .lines()
-        .last()
-        .unwrap()
-        .split(',')
-        .map(|v| v.parse().unwrap())
-        .collect();
-    let z = last[header.iter().position(|h| *h == "z_m").unwrap()];
+    let z = final_row(&run)("z_m");
     assert!((z - 1.0).abs() < 0.15, "z = {z} m");
 }
 
