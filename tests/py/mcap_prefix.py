@@ -4,8 +4,8 @@ MCAP reader's stream reader, record by record from the start; prints one JSON ob
 usage: mcap_prefix.py <run.mcap>
 
 Output: messages (read before the first record that does not parse), last_log_time_ns (the
-newest of them), topics (message count per topic) and error (what ended the reading, null
-when the file ends as an MCAP should).
+newest of them), topics (message count per topic), topic_last_ns (the newest log time per
+topic) and error (what ended the reading, null when the file ends as an MCAP should).
 """
 
 import json
@@ -16,8 +16,9 @@ from mcap.stream_reader import StreamReader
 
 
 def main():
-    topics, channels = {}, {}
-    out = {"messages": 0, "last_log_time_ns": None, "topics": topics, "error": None}
+    topics, channels, last_ns = {}, {}, {}
+    out = {"messages": 0, "last_log_time_ns": None, "topics": topics, "topic_last_ns": last_ns,
+           "error": None}
     with open(sys.argv[1], "rb") as f:
         try:
             for r in StreamReader(f).records:
@@ -29,6 +30,7 @@ def main():
                     out["last_log_time_ns"] = r.log_time if last is None else max(last, r.log_time)
                     topic = channels.get(r.channel_id, "?")
                     topics[topic] = topics.get(topic, 0) + 1
+                    last_ns[topic] = max(last_ns.get(topic, r.log_time), r.log_time)
         except Exception as e:  # noqa: BLE001 - what ended the reading is the output
             out["error"] = "%s: %s" % (type(e).__name__, e)
     print(json.dumps(out))

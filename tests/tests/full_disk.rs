@@ -140,7 +140,8 @@ fn a_run_directory_that_fills_up_keeps_what_it_wrote() {
         "the run did not stop when the disk filled ({last_t} s)"
     );
     // and the recording up to its last whole chunk: messages the reference reader reads from
-    // the start, none newer than the CSV's last row, then the chunk the disk cut
+    // the start, the vehicle's state within half a second (two chunks) of the CSV's last row
+    // (either file may be ahead: each loses what it had buffered), then the chunk the disk cut
     let python = python_peer("mcap");
     let read = Command::new(&python)
         .arg(repo_root().join("tests/py/mcap_prefix.py"))
@@ -155,10 +156,10 @@ fn a_run_directory_that_fills_up_keeps_what_it_wrote() {
     let m: serde_json::Value = serde_json::from_slice(&read.stdout).unwrap();
     assert!(m["messages"].as_u64().unwrap() > 1000, "{m}");
     assert!(m["topics"]["/state"].as_u64().unwrap() > 100, "{m}");
-    let last_ns = m["last_log_time_ns"].as_f64().unwrap();
+    let state_s = m["topic_last_ns"]["/state"].as_f64().unwrap() * 1e-9;
     assert!(
-        last_ns <= last_t * 1e9 + 1e6,
-        "{m} against the CSV's {last_t} s"
+        (state_s - last_t).abs() < 0.5,
+        "{m}: /state to {state_s} s against the CSV's {last_t} s"
     );
     assert!(!m["error"].is_null(), "a cut file read as whole: {m}");
     // and every process was stopped
