@@ -209,6 +209,45 @@ impl Default for SensorConfig {
     }
 }
 
+impl SensorConfig {
+    /// PX4's sensors without noise, bias or latency: every sample is the truth (the Earth's
+    /// field as PX4's SITL home's, a fix at 5 Hz measured when it arrives), to check frames and
+    /// units against what was sent.
+    pub fn noise_free() -> Self {
+        Self {
+            imu: ImuConfig {
+                gyro_noise_density_rad_s_sqrt_hz: 0.0,
+                gyro_bias_random_walk_rad_s2_sqrt_hz: 0.0,
+                gyro_turn_on_bias_rad_s: 0.0,
+                accel_noise_density_m_s2_sqrt_hz: 0.0,
+                accel_bias_random_walk_m_s3_sqrt_hz: 0.0,
+                accel_turn_on_bias_m_s2: 0.0,
+            },
+            mag: MagConfig {
+                noise_density_gauss_sqrt_hz: 0.0,
+                bias_random_walk_gauss_s_sqrt_hz: 0.0,
+                bias_gauss: [0.0; 3],
+                ..MagConfig::PX4_SITL
+            },
+            baro: BaroConfig {
+                noise_pa: 0.0,
+                bias_pa: 0.0,
+                drift_pa_s: 0.0,
+            },
+            gps: FixConfig {
+                rate_hz: 5.0,
+                latency_ms: 0.0,
+                white_noise_m: [0.0, 0.0],
+                correlated_noise_m: [0.0, 0.0],
+                correlation_time_s: 1.0,
+                velocity_noise_m_s: Some(0.0),
+                attitude_noise_rad: None,
+            },
+            ..Self::default()
+        }
+    }
+}
+
 /// `[bridge.sim]`: the simulator link PX4 connects to (modes `px4-sim`, `px4-inner`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields, default)]

@@ -44,34 +44,18 @@ fn state(k: u64, flags: u32) -> VehicleState {
     }
 }
 
-/// Noise-free sensors, so the peer can check each value against the truth it was sent.
-const QUIET_SENSORS: &str = r#"
-[bridge.sensors.imu]
-gyro_noise_density_rad_s_sqrt_hz = 0.0
-gyro_bias_random_walk_rad_s2_sqrt_hz = 0.0
-gyro_turn_on_bias_rad_s = 0.0
-accel_noise_density_m_s2_sqrt_hz = 0.0
-accel_bias_random_walk_m_s3_sqrt_hz = 0.0
-accel_turn_on_bias_m_s2 = 0.0
-[bridge.sensors.mag]
-strength_gauss = 0.4796
-declination_deg = 3.1
-inclination_deg = 63.4
-noise_density_gauss_sqrt_hz = 0.0
-bias_random_walk_gauss_s_sqrt_hz = 0.0
-bias_gauss = [0.0, 0.0, 0.0]
-[bridge.sensors.baro]
-noise_pa = 0.0
-bias_pa = 0.0
-drift_pa_s = 0.0
-[bridge.sensors.gps]
-rate_hz = 5.0
-latency_ms = 0.0
-white_noise_m = [0.0, 0.0]
-correlated_noise_m = [0.0, 0.0]
-correlation_time_s = 1.0
-velocity_noise_m_s = 0.0
-"#;
+/// `[bridge.sensors]` without noise, so the peer can check each value against the truth it
+/// was sent.
+fn quiet_sensors() -> String {
+    let mut sensors = toml::Table::new();
+    sensors.insert(
+        "sensors".into(),
+        toml::Value::try_from(bridge::config::SensorConfig::noise_free()).unwrap(),
+    );
+    let mut doc = toml::Table::new();
+    doc.insert("bridge".into(), toml::Value::Table(sensors));
+    toml::to_string(&doc).unwrap()
+}
 
 #[test]
 fn bridge_process_px4_sim_lockstep() {
@@ -86,7 +70,8 @@ fn bridge_process_px4_sim_lockstep() {
     std::fs::create_dir_all(&run_dir).unwrap();
     let mut text = std::fs::read_to_string(root.join("../configs/helix-calm.toml")).unwrap();
     text.push_str(&format!(
-        "\n[bridge]\nmode = \"px4-sim\"\n[bridge.sim]\nlink = {{ kind = \"tcp-server\", bind = \"127.0.0.1:{port}\" }}\nactuator_timeout_ms = 2000\n{QUIET_SENSORS}"
+        "\n[bridge]\nmode = \"px4-sim\"\n[bridge.sim]\nlink = {{ kind = \"tcp-server\", bind = \"127.0.0.1:{port}\" }}\nactuator_timeout_ms = 2000\n{}",
+        quiet_sensors()
     ));
     let scenario = run_dir.join("scenario.toml");
     std::fs::write(&scenario, text).unwrap();

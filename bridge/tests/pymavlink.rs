@@ -556,31 +556,6 @@ const QUIET: &str = r#"
 mode = "px4-sim"
 [sim]
 actuator_timeout_ms = 1000
-[sensors.imu]
-gyro_noise_density_rad_s_sqrt_hz = 0.0
-gyro_bias_random_walk_rad_s2_sqrt_hz = 0.0
-gyro_turn_on_bias_rad_s = 0.0
-accel_noise_density_m_s2_sqrt_hz = 0.0
-accel_bias_random_walk_m_s3_sqrt_hz = 0.0
-accel_turn_on_bias_m_s2 = 0.0
-[sensors.mag]
-strength_gauss = 0.4796
-declination_deg = 3.1
-inclination_deg = 63.4
-noise_density_gauss_sqrt_hz = 0.0
-bias_random_walk_gauss_s_sqrt_hz = 0.0
-bias_gauss = [0.0, 0.0, 0.0]
-[sensors.baro]
-noise_pa = 0.0
-bias_pa = 0.0
-drift_pa_s = 0.0
-[sensors.gps]
-rate_hz = 5.0
-latency_ms = 0.0
-white_noise_m = [0.0, 0.0]
-correlated_noise_m = [0.0, 0.0]
-correlation_time_s = 1.0
-velocity_noise_m_s = 0.0
 "#;
 
 fn map() -> ActuatorMap {
@@ -592,7 +567,9 @@ fn map() -> ActuatorMap {
 }
 
 fn start_peer(py: &str, steps: usize, bad: bool) -> (SimLink, Reap) {
-    let cfg = BridgeConfig::from_toml_str(QUIET).unwrap();
+    let mut cfg = BridgeConfig::from_toml_str(QUIET).unwrap();
+    // noise-free, so the peer can check each value against the truth it was sent
+    cfg.sensors = bridge::config::SensorConfig::noise_free();
     let mut sim = SimLink::with_transport(
         &cfg,
         &Transport::TcpServer {

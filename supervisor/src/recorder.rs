@@ -236,68 +236,70 @@ impl Recorder {
                 setpoint: self.in_force.as_ref().zip(sp_rpy),
             });
         }
-        let row = &mut self.row;
-        row.clear();
-        // Rust's shortest round-trip form (`Display`), as the file has always been written,
-        // through Ryū (crate::number): the formatting was the recorder's largest cost
-        let mut put = |v: &f64| {
-            push_f64(row, *v);
-            row.push(b',');
-        };
-        put(&t);
-        r.position_m
-            .iter()
-            .chain(&r.velocity_m_s)
-            .for_each(&mut put);
-        st.position_m
-            .iter()
-            .chain(&st.velocity_m_s)
-            .chain(&st.attitude_wxyz)
-            .for_each(&mut put);
-        [roll, pitch, yaw]
-            .iter()
-            .chain(&st.body_rates_rad_s)
-            .chain(&st.rotor_speed_rad_s)
-            .for_each(&mut put);
-        cmd.iter().for_each(&mut put);
-        match &self.in_force {
-            Some(sp) => {
-                put(&sp.thrust_n);
-                sp.attitude_wxyz.iter().for_each(&mut put);
-                let (a, b, c) = sp_rpy.unwrap_or_else(|| rpy(&sp.attitude_wxyz));
-                [a, b, c].iter().for_each(&mut put);
-            }
-            None => (0..8).for_each(|_| put(&f64::NAN)),
-        }
-        st.wind_force_n.iter().for_each(&mut put);
-        push_int(row, st.stamp.seq);
-        row.push(b',');
-        push_int(
-            row,
-            self.in_force.map_or(-1, |sp| sp.stamp.source_seq as i64),
-        );
-        if self.sensed {
-            let s = &st.sensed;
-            let (a, b, c) = rpy(&s.attitude_wxyz);
-            for v in s
-                .position_m
-                .iter()
-                .chain(&s.velocity_m_s)
-                .chain(&[a, b, c])
-                .chain(&s.position_sigma_m)
-                .chain(&s.velocity_sigma_m_s)
-                .chain(&s.attitude_sigma_rad)
-            {
-                row.push(b',');
+        // the row is formatted only when it is written (formatting is the recorder's cost)
+        if step.is_multiple_of(csv_every) {
+            let row = &mut self.row;
+            row.clear();
+            // Rust's shortest round-trip form (`Display`), as the file has always been written,
+            // through Ryū (crate::number): the formatting was the recorder's largest cost
+            let mut put = |v: &f64| {
                 push_f64(row, *v);
+                row.push(b',');
+            };
+            put(&t);
+            r.position_m
+                .iter()
+                .chain(&r.velocity_m_s)
+                .for_each(&mut put);
+            st.position_m
+                .iter()
+                .chain(&st.velocity_m_s)
+                .chain(&st.attitude_wxyz)
+                .for_each(&mut put);
+            [roll, pitch, yaw]
+                .iter()
+                .chain(&st.body_rates_rad_s)
+                .chain(&st.rotor_speed_rad_s)
+                .for_each(&mut put);
+            cmd.iter().for_each(&mut put);
+            match &self.in_force {
+                Some(sp) => {
+                    put(&sp.thrust_n);
+                    sp.attitude_wxyz.iter().for_each(&mut put);
+                    let (a, b, c) = sp_rpy.unwrap_or_else(|| rpy(&sp.attitude_wxyz));
+                    [a, b, c].iter().for_each(&mut put);
+                }
+                None => (0..8).for_each(|_| put(&f64::NAN)),
             }
-        }
-        row.push(b'\n');
-        if step.is_multiple_of(csv_every)
-            && self.broken.is_none()
-            && let Err(e) = self.out.write_all(&self.row)
-        {
-            self.fail(&e);
+            st.wind_force_n.iter().for_each(&mut put);
+            push_int(row, st.stamp.seq);
+            row.push(b',');
+            push_int(
+                row,
+                self.in_force.map_or(-1, |sp| sp.stamp.source_seq as i64),
+            );
+            if self.sensed {
+                let s = &st.sensed;
+                let (a, b, c) = rpy(&s.attitude_wxyz);
+                for v in s
+                    .position_m
+                    .iter()
+                    .chain(&s.velocity_m_s)
+                    .chain(&[a, b, c])
+                    .chain(&s.position_sigma_m)
+                    .chain(&s.velocity_sigma_m_s)
+                    .chain(&s.attitude_sigma_rad)
+                {
+                    row.push(b',');
+                    push_f64(row, *v);
+                }
+            }
+            row.push(b'\n');
+            if self.broken.is_none()
+                && let Err(e) = self.out.write_all(&self.row)
+            {
+                self.fail(&e);
+            }
         }
         let e = [0, 1, 2].map(|i| st.position_m[i] - r.position_m[i]);
         if !e.iter().chain(cmd).all(|v| v.is_finite()) {
