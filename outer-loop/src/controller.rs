@@ -121,6 +121,17 @@ impl OuterController {
         self.limits
     }
 
+    /// A state the loop received at `time_s` (simulated, s): call it for every state, in
+    /// order, the one [`Self::step`] is then called on included. The laws that filter their
+    /// input (the MPC's observer on a noisy state) measure them all, not only the one they
+    /// step on; without these calls they step on their input alone. Non-finite states are
+    /// ignored (the step guards its own input).
+    pub fn observe(&mut self, position_m: &Vector3<f64>, velocity_m_s: &Vector3<f64>, time_s: f64) {
+        if finite_v(position_m) && finite_v(velocity_m_s) && time_s.is_finite() {
+            self.law.observe(position_m, velocity_m_s, time_s);
+        }
+    }
+
     /// One outer-loop step. `dt_s` is the time since the previous step (used for the
     /// integral states and the PSO's mismatch measurement); a non-finite or non-positive
     /// `dt_s` is replaced by the nominal period.

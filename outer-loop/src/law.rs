@@ -23,6 +23,11 @@ pub trait PositionLaw: std::fmt::Debug + Send {
     /// One step on checked input; `dt_s` is the time since the previous step, positive.
     fn step(&mut self, input: &OuterInput, dt_s: f64) -> OuterOutput;
 
+    /// A state received at `time_s` (simulated, s), finite: every one between two steps, the
+    /// one the next step is on included (the loop is given states faster than it steps). A
+    /// law that filters its input reads them; the others step on their input alone.
+    fn observe(&mut self, _position_m: &Vector3<f64>, _velocity_m_s: &Vector3<f64>, _time_s: f64) {}
+
     /// The MPC the law runs, if any (e.g. to set its iteration budget).
     fn mpc_mut(&mut self) -> Option<&mut Mpc> {
         None

@@ -50,12 +50,27 @@
 //! nothing, in a manoeuvre it lets the filter follow the thrust's error (an input-dependent
 //! process noise, as for multiplicative input uncertainty).
 //!
+//! # Every state, not one in twenty
+//! The loop is given a state at the plant's rate (1 kHz) and steps at its own (50 Hz). With
+//! a noisy state the observer measures the mean of the states received since its last step
+//! ([`DisturbanceObserver::observe`]), as a sensor driver averages the samples of its
+//! period for a slower consumer (an integrate-and-dump decimation filter), instead of the
+//! one it steps on. The `[sensing]` noise is white, so the mean of `n` samples has
+//! `σ / √n`: 4.5 mm and 1.1 cm/s instead of 2 cm and 5 cm/s at 20 samples. On a path whose
+//! acceleration varies slowly against the period, the mean of the samples is the state at
+//! their mean time (the error is `½ a var(t)`, 0.03 mm at 2 m/s² over 20 ms), so the filter
+//! steps from one window's mean time to the next and the window's age is carried to now
+//! with the delay below. With no state observed (a caller that only steps) the step's own
+//! input is the measurement, as before. On exact state the observer keeps the state it
+//! steps on: the mean would only make it older.
+//!
 //! # Late state: carried to now
-//! A state `τ` old (the `[sensing]` delay) is filtered at its own time, and what the MPC
-//! plans from is carried to now under the acceleration being applied, the thrust last
-//! commanded along the measured axis plus the estimated force (PX4 EKF2's output predictor
-//! does the same from its delayed horizon): `p + τ v + ½ τ² a`, `v + τ a`. Without it a
-//! 4 ms old state at 3.6 m/s puts the vehicle 14 mm ahead of the reference it holds.
+//! A state `τ` old (the `[sensing]` delay, plus the window's age) is filtered at its own
+//! time, and what the MPC plans from is carried to now under the acceleration being
+//! applied, the thrust last commanded along the measured axis plus the estimated force (PX4
+//! EKF2's output predictor does the same from its delayed horizon): `p + τ v + ½ τ² a`,
+//! `v + τ a`. Without it a 4 ms old state at 3.6 m/s puts the vehicle 14 mm ahead of the
+//! reference it holds.
 
 use nalgebra::{Matrix2, Matrix3, Vector2, Vector3};
 use serde::Deserialize;
@@ -130,6 +145,47 @@ pub struct DisturbanceObserver {
     last: Option<Sample>,
     /// The Kalman filter per world axis, with noisy measurements only.
     axes: Option<[AxisFilter; 3]>,
+    /// The states observed since the last update (noisy measurements only).
+    window: Window,
+    /// Age of the last update's measurement at its step, s (the window's mean time before
+    /// the state the step was on).
+    last_age_s: f64,
+}
+
+/// Sums of the states observed between two updates.
+#[derive(Debug, Clone, Copy, Default)]
+struct Window {
+    position_m: Vector3<f64>,
+    velocity_m_s: Vector3<f64>,
+    time_s: f64,
+    last_time_s: f64,
+    n: u32,
+}
+
+/// A measurement the Kalman filter takes: a mean of `n` states, `age_s` older than the
+/// state the step is on.
+#[derive(Debug, Clone, Copy)]
+struct Measurement {
+    position_m: Vector3<f64>,
+    velocity_m_s: Vector3<f64>,
+    n: u32,
+    age_s: f64,
+}
+
+impl Window {
+    /// The mean of the window (`None` if empty), and the window emptied.
+    fn take(&mut self) -> Option<Measurement> {
+        let w = std::mem::take(self);
+        (w.n > 0).then(|| {
+            let n = f64::from(w.n);
+            Measurement {
+                position_m: w.position_m / n,
+                velocity_m_s: w.velocity_m_s / n,
+                n: w.n,
+                age_s: (w.last_time_s - w.time_s / n).max(0.0),
+            }
+        })
+    }
 }
 
 /// What one step of the observer needs from the previous one.
@@ -169,7 +225,28 @@ impl DisturbanceObserver {
             estimate: Vector3::zeros(),
             last: None,
             axes: None,
+            window: Window::default(),
+            last_age_s: 0.0,
         }
+    }
+
+    /// A state the loop received at `time_s` (simulated, s): every one between two updates,
+    /// the one the next update is on included, in order. With a noisy state the next update
+    /// measures their mean (module docs, "Every state, not one in twenty"); on exact state,
+    /// or for a non-finite state, nothing happens.
+    pub fn observe(&mut self, position_m: &Vector3<f64>, velocity_m_s: &Vector3<f64>, time_s: f64) {
+        let finite = |v: &Vector3<f64>| v.iter().all(|x| x.is_finite());
+        if self.noise.is_noise_free()
+            || !(finite(position_m) && finite(velocity_m_s) && time_s.is_finite())
+        {
+            return;
+        }
+        let w = &mut self.window;
+        w.position_m += position_m;
+        w.velocity_m_s += velocity_m_s;
+        w.time_s += time_s;
+        w.last_time_s = time_s;
+        w.n += 1;
     }
 
     /// The current estimate of the external acceleration, world frame, m/s².
@@ -179,7 +256,9 @@ impl DisturbanceObserver {
 
     /// Updates the estimate with the state measured now (`position_m`, `velocity_m_s`,
     /// `body_z`), `dt_s` after the previous call, and returns the position and velocity to
-    /// plan from. Call [`Self::commanded`] with the thrust commanded now before the next
+    /// plan from. With a noisy state and states observed since the last call
+    /// ([`Self::observe`]), their mean is the measurement instead of `position_m` and
+    /// `velocity_m_s`. Call [`Self::commanded`] with the thrust commanded now before the next
     /// update. The first call only stores. Non-finite inputs leave the estimate unchanged
     /// (and are returned as they came: the controller guards its input).
     pub fn update(
@@ -200,6 +279,7 @@ impl DisturbanceObserver {
             prev.thrust_n / mass_kg * zbar - Vector3::new(0.0, 0.0, gravity_m_s2)
         });
         let finite = |v: &Vector3<f64>| v.iter().all(|x| x.is_finite());
+        let mut age_s = 0.0;
         let at_measurement = if self.noise.is_noise_free() {
             if let (Some(prev), Some(alpha)) = (self.last, alpha) {
                 let v_pred = prev.velocity_m_s + dt_s * (alpha + self.estimate);
@@ -210,12 +290,27 @@ impl DisturbanceObserver {
             }
             measured
         } else {
-            self.kalman(position_m, velocity_m_s, alpha, dt_s)
-                .unwrap_or(measured)
+            let y = self.window.take().unwrap_or(Measurement {
+                position_m: *position_m,
+                velocity_m_s: *velocity_m_s,
+                n: 1,
+                age_s: 0.0,
+            });
+            // from the last measurement's mean time to this one's
+            let dt_y = dt_s + self.last_age_s - y.age_s;
+            let dt_y = if dt_y > 0.0 { dt_y } else { dt_s };
+            match self.kalman(&y, alpha, dt_y) {
+                Some(f) => {
+                    self.last_age_s = y.age_s;
+                    age_s = y.age_s;
+                    f
+                }
+                None => measured,
+            }
         };
         // carried from the measurement's time to now under the acceleration being applied
         // (the thrust last commanded, along the measured axis, and the estimated force)
-        let tau = self.noise.delay_s;
+        let tau = self.noise.delay_s + age_s;
         let out = match self.last.filter(|_| tau > 0.0) {
             Some(prev) if prev.thrust_n.is_finite() => {
                 let a = prev.thrust_n / mass_kg * body_z - Vector3::new(0.0, 0.0, gravity_m_s2)
@@ -243,25 +338,26 @@ impl DisturbanceObserver {
     }
 
     /// One Kalman step on all three axes (predict over `dt_s` with `alpha`, update on the
-    /// measurement); the first call, or one without a usable prediction, initialises the
-    /// filters at the measurement. `None` (nothing changed) for a non-finite measurement
-    /// or result.
+    /// measurement `y`, a mean of `y.n` white-noise states); the first call, or one without a
+    /// usable prediction, initialises the filters at the measurement. `None` (nothing
+    /// changed) for a non-finite measurement or result.
     fn kalman(
         &mut self,
-        position_m: &Vector3<f64>,
-        velocity_m_s: &Vector3<f64>,
+        y: &Measurement,
         alpha: Option<Vector3<f64>>,
         dt_s: f64,
     ) -> Option<Filtered> {
+        let (position_m, velocity_m_s) = (&y.position_m, &y.velocity_m_s);
         let finite = |v: &Vector3<f64>| v.iter().all(|x| x.is_finite());
         if !(finite(position_m) && finite(velocity_m_s)) {
             return None;
         }
         // no measurement is exact to better than 0.1 mm (or 0.1 mm/s): the floor keeps the
         // innovation's covariance well conditioned when one of the two is given as exact
+        let mean = f64::from(y.n.max(1)).sqrt();
         let (sp, sv) = (
-            self.noise.position_m.max(SIGMA_FLOOR),
-            self.noise.velocity_m_s.max(SIGMA_FLOOR),
+            (self.noise.position_m / mean).max(SIGMA_FLOOR),
+            (self.noise.velocity_m_s / mean).max(SIGMA_FLOOR),
         );
         let r = Matrix2::new(sp * sp, 0.0, 0.0, sv * sv);
         let Some((mut axes, alpha)) = self.axes.zip(alpha.filter(finite)) else {
@@ -481,6 +577,84 @@ mod tests {
         println!("filtered position {ep:.4} m, velocity {ev:.4} m/s (measured 0.035, 0.087)");
         assert!(ep < 0.5 * 3f64.sqrt() * 0.02, "position {ep}");
         assert!(ev < 0.5 * 3f64.sqrt() * 0.05, "velocity {ev}");
+    }
+
+    /// Flies a point mass under `force` and hover thrust for `steps` outer periods of 20 ms,
+    /// its state sampled at 1 kHz with white noise `noise` (seeded) and `delay_s` late, the
+    /// observer shown every sample (`every`) or only the one it steps on. Returns the RMS
+    /// error of the filtered position and velocity, per axis, over the last half.
+    fn fly_sampled(
+        noise: StateSensing,
+        force: Vector3<f64>,
+        steps: usize,
+        every: bool,
+    ) -> [f64; 2] {
+        let (m, g, dt, per) = (1.0, 9.8, 0.02, 20);
+        let h = dt / f64::from(per);
+        let mut obs = observer(0.05, 15.0, noise);
+        let mut rng = Pcg64::seed_from_u64(5);
+        let mut white = |s: f64| {
+            Vector3::from_fn(|_, _| s * Distribution::<f64>::sample(&StandardNormal, &mut rng))
+        };
+        let truth = |t: f64| {
+            let v0 = Vector3::new(1.0, -0.5, 0.2);
+            (v0 * t + 0.5 * t * t * force, v0 + t * force)
+        };
+        let (mut ep, mut ev, mut n) = (0.0, 0.0, 0.0);
+        for k in 0..steps {
+            let mut last = (Vector3::zeros(), Vector3::zeros());
+            for j in 0..per {
+                let t = (k * per as usize + j as usize) as f64 * h;
+                let (p, v) = truth(t - noise.delay_s);
+                last = (p + white(noise.position_m), v + white(noise.velocity_m_s));
+                if every {
+                    obs.observe(&last.0, &last.1, t);
+                }
+            }
+            let f = obs.update(&last.0, &last.1, &Vector3::z(), m, g, dt);
+            obs.commanded(m * g);
+            if k >= steps / 2 {
+                let (p, v) = truth((k * per as usize + per as usize - 1) as f64 * h);
+                ep += (f.position_m - p).norm_squared();
+                ev += (f.velocity_m_s - v).norm_squared();
+                n += 3.0;
+            }
+        }
+        [(ep / n).sqrt(), (ev / n).sqrt()]
+    }
+
+    /// GIVEN the rig's noisy sensing (σ 2 cm, 5 cm/s, 4 ms late) at 1 kHz and an observer
+    /// stepping at 50 Hz under a constant force
+    /// WHEN it is shown every state, not only the one it steps on
+    /// THEN its position and velocity errors fall at least twofold (the mean of 20 white
+    /// samples has σ / √20), and what it returns is still the state of now.
+    #[test]
+    fn shown_every_state_it_filters_the_mean() {
+        let force = Vector3::new(2.0, -1.0, 0.5);
+        let noise = StateSensing {
+            delay_s: 0.004,
+            ..noisy()
+        };
+        let one = fly_sampled(noise, force, 1000, false);
+        let all = fly_sampled(noise, force, 1000, true);
+        println!(
+            "position {:.2} -> {:.2} mm, velocity {:.2} -> {:.2} mm/s (one state in 20 -> all)",
+            one[0] * 1e3,
+            all[0] * 1e3,
+            one[1] * 1e3,
+            all[1] * 1e3
+        );
+        assert!(all[0] < 0.5 * one[0], "position {all:?} against {one:?}");
+        assert!(all[1] < 0.5 * one[1], "velocity {all:?} against {one:?}");
+        // on exact state the states shown change nothing: it steps on the last one
+        let exact = StateSensing {
+            delay_s: 0.004,
+            ..StateSensing::EXACT
+        };
+        let a = fly_sampled(exact, force, 100, false);
+        let b = fly_sampled(exact, force, 100, true);
+        assert_eq!(a, b);
+        assert!(a[0] < 1e-9 && a[1] < 1e-9, "{a:?}");
     }
 
     /// GIVEN noise so small that it is nearly exact state

@@ -914,6 +914,12 @@ impl PositionLaw for PsmcController {
         }
     }
 
+    fn observe(&mut self, position_m: &Vector3<f64>, velocity_m_s: &Vector3<f64>, time_s: f64) {
+        if let Some(obs) = self.observer.as_mut() {
+            obs.observe(position_m, velocity_m_s, time_s);
+        }
+    }
+
     fn mpc_mut(&mut self) -> Option<&mut Mpc> {
         Some(PsmcController::mpc_mut(self))
     }

@@ -5,7 +5,7 @@
 use nalgebra::{Quaternion, UnitQuaternion, Vector3};
 
 use rig::config::{ReferenceConfig, Scenario};
-use rig::msg::{AttitudeSetpoint, SetpointStatus, Stamp};
+use rig::msg::{AttitudeSetpoint, SetpointStatus, Stamp, VehicleState};
 use rig::stage::{Counts, Cycle, Stage};
 use rig::stats::CycleStats;
 
@@ -91,6 +91,14 @@ impl Stage for OuterStage {
             status: status.code(),
             compute_ns: 0,
         })
+    }
+
+    fn observe(&mut self, state: &VehicleState) {
+        self.ctrl.observe(
+            &Vector3::from(state.position_m),
+            &Vector3::from(state.velocity_m_s),
+            state.sim_time_ns as f64 * 1e-9,
+        );
     }
 
     fn counts(&self) -> Counts {

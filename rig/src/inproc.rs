@@ -113,6 +113,8 @@ where
             break;
         }
         let handoff_ns = now_ns();
+        oc.observe(outer, &state);
+        ic.observe(inner, &state);
         if oc.schedule.due(k) {
             let index = k / oc.schedule.ratio;
             let (started, out) = oc.step(outer, index, state, now_ns());

@@ -452,13 +452,6 @@ impl<T: Payload> Inbox<T> {
         Ok(n)
     }
 
-    /// Takes every queued sample and returns the newest with its receive time.
-    pub fn latest(&self) -> Result<Option<(T, u64)>> {
-        let mut last = None;
-        self.drain(|s, t| last = Some((*s, t)))?;
-        Ok(last)
-    }
-
     /// Blocks until the wake event fires or `timeout` passes; drains the event's notifications.
     /// Returns at once for an inbox without an event.
     pub fn wait(&self, timeout: Duration) -> Result<()> {
@@ -511,7 +504,7 @@ pub const PLANT_WAIT_FACTOR: u64 = 2;
 pub const LOOP_WAIT_FACTOR: u64 = 3;
 
 /// Lockstep: waits for the next plant state a loop running every `ratio` plant steps must
-/// answer (the newest with `seq >= next_due` on its grid, or the last of the run, marked
+/// answer (the first with `seq >= next_due` on its grid, or the last of the run, marked
 /// END_OF_RUN) and returns it with its receive time. Fails with [`RigError::Timeout`] naming
 /// the plant.
 ///
@@ -520,12 +513,17 @@ pub const LOOP_WAIT_FACTOR: u64 = 3;
 /// process that hangs is the one named: the inner loop waits `answer_timeout_ms` for the outer
 /// loop, the plant [`PLANT_WAIT_FACTOR`] times that for the inner loop, and a loop
 /// [`LOOP_WAIT_FACTOR`] times that for the plant.
+///
+/// `observe` sees every state from `next_due` up to the due one, in order (the states the
+/// loop is not due on included). In lockstep the plant publishes nothing past a state a
+/// loop is due on before that loop answered it, so a wait ends at its due state.
 pub fn next_due_state(
     states: &Inbox<VehicleState>,
     ratio: u64,
     next_due: u64,
     answer_timeout_ms: u64,
     stop: impl FnMut() -> Result<bool>,
+    mut observe: impl FnMut(&VehicleState),
 ) -> Result<(VehicleState, u64)> {
     wait_for(
         states,
@@ -537,8 +535,11 @@ pub fn next_due_state(
             let mut due = None;
             inbox.drain(|st, t| {
                 let end = st.flags & state_flags::END_OF_RUN != 0;
-                if st.stamp.seq >= next_due && (st.stamp.seq % ratio == 0 || end) {
-                    due = Some((*st, t));
+                if st.stamp.seq >= next_due && due.is_none() {
+                    observe(st);
+                    if st.stamp.seq.is_multiple_of(ratio) || end {
+                        due = Some((*st, t));
+                    }
                 }
             })?;
             Ok(due)

@@ -131,6 +131,12 @@ pub trait Stage {
     /// only the stage knows (failsafe cycles).
     fn step(&mut self, cycle: &Cycle, stats: &mut CycleStats) -> Option<Self::Output>;
 
+    /// A state received, as the stage sees it ([`VehicleState::as_sensed`]): every one, in
+    /// order, whether the stage is due on it or not, just before the step on a due one. A
+    /// stage slower than the plant that filters its input reads the states between its steps
+    /// here (the outer loop's observer on a noisy state); the others ignore them.
+    fn observe(&mut self, _state: &VehicleState) {}
+
     /// Takes an attitude setpoint received at `received_ns` (stages with setpoint ports).
     fn take_setpoint(&mut self, _sp: &AttitudeSetpoint, _received_ns: u64) {}
 
@@ -557,6 +563,11 @@ impl Cycles {
         (started_ns, out)
     }
 
+    /// Shows `stage` a state it received ([`Stage::observe`]), as it sees it.
+    pub(crate) fn observe<S: Stage>(&mut self, stage: &mut S, state: &VehicleState) {
+        stage.observe(&state.as_sensed());
+    }
+
     /// Hands a setpoint received at `received_ns` to `stage` and records its hop.
     pub(crate) fn take_setpoint<S: Stage>(
         &mut self,
@@ -864,10 +875,15 @@ impl<'p> Executor<'p> {
         let proc = self.proc;
         let mut next_due = 0u64;
         loop {
-            let (state, received) =
-                next_due_state(&ports.states, ratio, next_due, timeout_ms, || {
-                    proc.stop_requested()
-                })?;
+            let cycles = &mut self.cycles;
+            let (state, received) = next_due_state(
+                &ports.states,
+                ratio,
+                next_due,
+                timeout_ms,
+                || proc.stop_requested(),
+                |st| cycles.observe(stage, st),
+            )?;
             if state.flags & state_flags::END_OF_RUN != 0 {
                 return self.end_of_run(stage, ports, &state);
             }
@@ -938,9 +954,11 @@ impl<'p> Executor<'p> {
             if self.proc.stop_requested()? {
                 return Ok(());
             }
-            if let Some(latest) = ports.states.latest()? {
-                state = Some(latest);
-            }
+            let cycles = &mut self.cycles;
+            ports.states.drain(|st, t| {
+                cycles.observe(stage, st);
+                state = Some((*st, t));
+            })?;
             if let Some(inbox) = &ports.setpoints {
                 self.take_setpoints(stage, inbox, None)?;
             }

@@ -94,3 +94,23 @@ fn injected_faults_reach_the_same_cycles_in_one_process() {
     text = toml::to_string(&doc).unwrap();
     bench_and_compare(&dir, &text);
 }
+
+/// GIVEN a noisy, late state (the MPC's observer then measures every state it is shown between
+/// its steps, not only the one it steps on)
+/// THEN the processes show it the same states as the one-process run: the trajectories are
+/// byte-identical.
+#[test]
+fn the_states_between_the_outer_loops_steps_reach_it_alike_in_one_process() {
+    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let dir = scratch("inproc-sensing");
+    let sensing: toml::Value = toml::from_str(
+        "seed = 3\ndelay_ms = 4.0\nposition_noise_m = 0.02\nvelocity_noise_m_s = 0.05\n\
+         attitude_noise_rad = 0.005\nrate_noise_rad_s = 0.02\n",
+    )
+    .unwrap();
+    let text = scenario(
+        "helix-calm.toml",
+        &[("run.duration_s", f(2.0)), ("sensing", Some(sensing))],
+    );
+    bench_and_compare(&dir, &text);
+}

@@ -147,7 +147,8 @@ fn vehicle_sensing(seed: i64) -> Option<toml::Value> {
 /// late state (before the outer loop's observer was told the noise and the delay, this run
 /// erred 64 / 59 / 33 mm after 5 s, with one excursion of 1.15 m)
 /// THEN after 5 s it tracks within 1 cm per axis and never strays 5 cm, and PD–PD on the
-/// same sensing is no better in x and y.
+/// same sensing is no better on any axis (z was, 3.6–4.8 mm against 5–6, until the observer
+/// measured every state it is given and not one in twenty).
 #[test]
 fn the_tuned_mpc_holds_centimetres_on_a_noisy_late_state() {
     let dir = scratch("scenarios-noisy");
@@ -170,9 +171,7 @@ fn the_tuned_mpc_holds_centimetres_on_a_noisy_late_state() {
         let p = num(&pd, &format!("/tracking/mae_after_5s_m/{axis}"));
         eprintln!("noisy sensing, MAE after 5 s {axis}: MPC-LQR {m:.4} m, PD-PD {p:.4} m");
         assert!(m < 0.01, "{axis}: {m}");
-        if axis != "z" {
-            assert!(m < p, "{axis}: MPC-LQR {m} against PD-PD {p}");
-        }
+        assert!(m < p, "{axis}: MPC-LQR {m} against PD-PD {p}");
     }
     eprintln!("noisy sensing, MPC-LQR largest error after 5 s {max:.4} m");
     assert!(max < 0.05, "max {max}");
