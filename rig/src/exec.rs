@@ -104,7 +104,16 @@ pub struct CycleTimer {
     start_ns: u64,
     period_ns: u64,
     next: u64,
-    skip: bool,
+    late: Late,
+}
+
+/// What a [`CycleTimer`] does with the grid points it is late for.
+#[derive(Debug, Clone, Copy)]
+enum Late {
+    /// Skips them all: the next tick is the grid point just passed.
+    Skip,
+    /// Runs up to `slip` of them back to back; beyond that, skips whole multiples of `slip`.
+    CatchUp { slip: u64 },
 }
 
 impl CycleTimer {
@@ -114,16 +123,26 @@ impl CycleTimer {
             start_ns,
             period_ns: period_ns.max(1),
             next: 0,
-            skip: true,
+            late: Late::Skip,
         }
     }
 
-    /// A timer that never skips: a late cycle is due at once, so the cycles catch up back to
-    /// back. For the plant, whose step `k` must stay at `k · period` of wall time (its state
-    /// is simulated time, and a skipped step would leave it behind for the rest of the run).
-    pub fn catching_up(start_ns: u64, period_ns: u64) -> Self {
+    /// A timer that catches up: a late cycle is due at once, so the cycles run back to back,
+    /// as many as `slip_periods` of them. For the plant, whose step `k` stays at `k · period`
+    /// of wall time while it can (its state is simulated time). Behind by more, it skips
+    /// whole multiples of `slip_periods` until at most that many are left, and the index
+    /// jumps as a skipping timer's does: the simulated time falls behind wall time by the
+    /// skipped periods, as if the simulated world had paused. A stall of the whole machine is
+    /// then flown as one, not as the loops falling silent: caught up entirely, every step of
+    /// the stall would be integrated on the last command, before the loops could answer any
+    /// of them, and past the command timeout the plant would cut the motors. With
+    /// `slip_periods` the loops' common period in plant periods, every loop keeps its phase
+    /// against the plant's grid. At least 1.
+    pub fn catching_up(start_ns: u64, period_ns: u64, slip_periods: u64) -> Self {
         Self {
-            skip: false,
+            late: Late::CatchUp {
+                slip: slip_periods.max(1),
+            },
             ..Self::new(start_ns, period_ns)
         }
     }
@@ -134,13 +153,21 @@ impl CycleTimer {
     }
 
     /// Sleeps until the next due cycle and returns it. If the process is more than one whole
-    /// period late, the cycles in between are skipped rather than run back to back.
+    /// period late, the cycles in between are skipped rather than run back to back (a
+    /// [`Self::catching_up`] timer runs some of them first).
     pub fn wait(&mut self) -> Tick {
         let now = now_ns();
-        if self.skip && now > self.start_ns {
+        if now > self.start_ns {
+            // the grid point just passed
             let behind = (now - self.start_ns) / self.period_ns;
-            if behind > self.next {
-                self.next = behind;
+            match self.late {
+                Late::Skip => self.next = self.next.max(behind),
+                Late::CatchUp { slip } => {
+                    let late = behind.saturating_sub(self.next);
+                    if late > slip {
+                        self.next += (late - slip).div_ceil(slip) * slip;
+                    }
+                }
             }
         }
         let scheduled_ns = self.start_ns + self.next * self.period_ns;
@@ -272,7 +299,7 @@ mod tests {
     #[test]
     fn a_catching_up_timer_runs_late_cycles_back_to_back() {
         let start = now_ns() + 1_000_000;
-        let mut t = CycleTimer::catching_up(start, 1_000_000);
+        let mut t = CycleTimer::catching_up(start, 1_000_000, 20);
         assert_eq!(t.wait().index, 0);
         sleep_until_ns(start + 3_500_000);
         for k in 1..=3 {
@@ -284,5 +311,28 @@ mod tests {
         let on_time = t.wait();
         assert_eq!(on_time.index, 4);
         assert!(on_time.woke_ns >= start + 4_000_000);
+    }
+
+    /// GIVEN a catching-up timer of 1 ms periods slipping by 20 (the outer loop's period)
+    /// WHEN it wakes 35.5 periods late
+    /// THEN it skips 20 of them (the index jumps, as a skipping timer's) and runs the other
+    /// 15 back to back, then is on time.
+    #[test]
+    fn a_catching_up_timer_slips_a_long_stall_by_whole_periods_of_its_loops() {
+        let start = now_ns() + 1_000_000;
+        let mut t = CycleTimer::catching_up(start, 1_000_000, 20);
+        assert_eq!(t.wait().index, 0);
+        sleep_until_ns(start + 35_500_000);
+        let first = t.wait();
+        assert_eq!(first.index, 21, "1 + 20 skipped");
+        assert_eq!(first.scheduled_ns, start + 21_000_000);
+        for k in 22..=35 {
+            let tick = t.wait();
+            assert_eq!(tick.index, k);
+            assert!(tick.woke_ns < start + 36_000_000 || k == 35, "back to back");
+        }
+        let on_time = t.wait();
+        assert_eq!(on_time.index, 36);
+        assert!(on_time.woke_ns >= start + 36_000_000);
     }
 }

@@ -1094,7 +1094,10 @@ impl<'p> Executor<'p> {
     ) -> Result<u64> {
         let dt_ns = self.cycles.schedule.period_ns;
         let lockstep = self.cycles.schedule.lockstep();
-        let mut timer = CycleTimer::catching_up(epoch_ns, dt_ns);
+        // a stall of more than the loops' common period (the outer loop's: a whole number of
+        // inner periods) slips the simulated clock by whole such periods
+        let mut timer =
+            CycleTimer::catching_up(epoch_ns, dt_ns, self.cycles.schedule.setpoint_ratio);
         for k in 0..=steps {
             let tick = (!lockstep).then(|| timer.wait());
             let started_ns = tick.map_or_else(now_ns, |t| t.woke_ns);

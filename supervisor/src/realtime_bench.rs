@@ -112,9 +112,10 @@ struct Grid {
     period_ns: u64,
     /// After the run's epoch, as the process's `realtime.*_phase_us`.
     phase_ns: u64,
-    /// The timer never skips, as the plant's (a stall longer than a period makes the cycles
-    /// after it late too, and each counts); otherwise it skips what it missed, as the loops'.
-    catch_up: bool,
+    /// The timer catches up, as the plant's, slipping a stall longer than this many periods
+    /// by whole such periods (a stall makes the cycles it caught up late too, and each
+    /// counts); `None`: it skips what it missed, as the loops'.
+    catch_up: Option<u64>,
     /// Wake-ups to make room for before the first: the run's, with a margin.
     capacity: usize,
 }
@@ -151,10 +152,9 @@ fn bare_timer(grid: Grid, epoch: &AtomicU64, stop: &AtomicBool) -> Result<(Ticks
         }
     };
     let start_ns = epoch_ns + phase_ns;
-    let mut timer = if catch_up {
-        CycleTimer::catching_up(start_ns, period_ns)
-    } else {
-        CycleTimer::new(start_ns, period_ns)
+    let mut timer = match catch_up {
+        Some(slip) => CycleTimer::catching_up(start_ns, period_ns, slip),
+        None => CycleTimer::new(start_ns, period_ns),
     };
     let mut expected = 0;
     while !stop.load(Ordering::Relaxed) {
@@ -217,7 +217,7 @@ pub fn realtime(scenario: Option<&Path>, seconds: f64) -> Result<Value> {
                 priority: baseline_priority(rate_monotonic_priority(rt.fifo_priority, kind)),
                 period_ns: periods[i],
                 phase_ns: phases[i],
-                catch_up: kind == ProcessKind::Plant,
+                catch_up: (kind == ProcessKind::Plant).then(|| s.rates.outer_ratio()),
                 // the run and its start-up and shut-down, at this grid's rate
                 capacity: ((seconds + 30.0) * 1e9 / periods[i] as f64) as usize,
             };
