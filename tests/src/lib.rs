@@ -297,6 +297,17 @@ pub fn pid_of(run: &Path, process: &str) -> u32 {
     v[process].as_u64().unwrap() as u32
 }
 
+/// The process `pid` has ended (gone, or a zombie its new parent has not reaped yet).
+pub fn ended(pid: u32) -> bool {
+    match std::fs::read_to_string(format!("/proc/{pid}/stat")) {
+        Err(_) => true,
+        // "pid (comm) state …": the state follows the last ')'
+        Ok(stat) => stat
+            .rsplit_once(')')
+            .is_some_and(|(_, rest)| rest.trim_start().starts_with(['Z', 'X'])),
+    }
+}
+
 /// Sends a signal (`-KILL`, `-STOP`) with kill(1).
 pub fn signal(pid: u32, sig: &str) {
     let ok = Command::new("kill")

@@ -7,20 +7,11 @@
 use std::path::Path;
 use std::time::Duration;
 
-use e2e::{f, pid_of, recorded_rows, s, scenario, scratch, signal, start, wait_exit, wait_until};
+use e2e::{
+    ended, f, pid_of, recorded_rows, s, scenario, scratch, signal, start, wait_exit, wait_until,
+};
 
 const PROCESSES: [&str; 3] = ["plant", "inner-loop", "outer-loop"];
-
-/// The process `pid` has ended (gone, or a zombie its new parent has not reaped yet).
-fn ended(pid: u32) -> bool {
-    match std::fs::read_to_string(format!("/proc/{pid}/stat")) {
-        Err(_) => true,
-        // "pid (comm) state …": the state follows the last ')'
-        Ok(stat) => stat
-            .rsplit_once(')')
-            .is_some_and(|(_, rest)| rest.trim_start().starts_with(['Z', 'X'])),
-    }
-}
 
 /// The iceoryx2 prefix of this test process's runs named `name` that has a node counter in
 /// `/dev/shm` (the e2e helpers make `e2e_<name>_<pid>_<n>_`).

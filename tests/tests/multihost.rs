@@ -406,6 +406,48 @@ fn multihost_link_cut_mid_run_engages_the_failsafes_and_names_the_lost_host() {
     clean(&dir);
 }
 
+/// GIVEN a realtime run with both loops on a node, under way
+/// WHEN the supervisor is killed (SIGKILL: nothing of it says goodbye)
+/// THEN the node finds the supervisor's host silent and stops its processes itself: both
+/// loops on it exit, as the plant beside the supervisor does (its SIGHUP).
+#[test]
+fn multihost_a_killed_supervisor_stops_the_nodes_processes() {
+    let _one = ONE_RIG_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let Some(ns) = Namespaces::create("s") else {
+        return;
+    };
+    let dir = scratch("multihost-supervisor-killed");
+    let (node, mut sup, out) = start_across(&ns, &dir, "killed", 30.0);
+    under_way(&mut sup, &out);
+    // one pid space on this machine: the node's processes are visible here
+    let pids = ["plant", "inner-loop", "outer-loop"].map(|p| (p, e2e::pid_of(&out, p)));
+    assert!(pids.iter().all(|&(_, pid)| !e2e::ended(pid)), "{pids:?}");
+    let killed_at = Instant::now();
+    sup.kill().unwrap();
+    let _ = sup.wait();
+    // when each ended (the plant's zombie is reaped by init, the loops' by their node)
+    let mut ended: Vec<(&str, Duration)> = Vec::new();
+    e2e::wait_until(
+        "every process of the run ended",
+        Duration::from_secs(30),
+        || {
+            for &(p, pid) in &pids {
+                if e2e::ended(pid) && !ended.iter().any(|(q, _)| *q == p) {
+                    ended.push((p, killed_at.elapsed()));
+                }
+            }
+            ended.len() == pids.len()
+        },
+    );
+    eprintln!("ended after the supervisor was killed: {ended:?}");
+    e2e::wait_until("the node done", Duration::from_secs(30), || {
+        node.text().contains("the supervisor was lost") && node.text().contains("done")
+    });
+    drop(node);
+    drop(ns);
+    clean(&dir);
+}
+
 /// A free TCP port on loopback (nothing listens there once this returns).
 fn free_tcp_port() -> u16 {
     let l = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
