@@ -243,6 +243,8 @@ impl ServerListener for ClientCounter {
 
 /// The live server of a run.
 struct Live {
+    /// Accepts on the run's address (dropped after `server` has stopped).
+    _front: crate::legacy_ws::Front,
     server: WebSocketServerHandle,
     clients: Arc<ClientCounter>,
     address: std::net::SocketAddr,
@@ -730,22 +732,28 @@ impl Drop for FlightRecord {
     }
 }
 
+/// The live server: the SDK's on a free loopback port, behind the front door on `addr` that
+/// also serves the legacy subprotocol ([`crate::legacy_ws`]).
 fn start_live(ctx: &Arc<Context>, addr: std::net::SocketAddr) -> Result<Live> {
     let clients = Arc::new(ClientCounter::default());
+    let loopback = std::net::Ipv4Addr::LOCALHOST;
     let server = WebSocketServer::new()
         .name("quadrig")
-        .bind(addr.ip().to_string(), addr.port())
+        .bind(loopback.to_string(), 0)
         .message_backlog_size(LIVE_BACKLOG)
         .capabilities([Capability::Time])
         .listener(clients.clone())
         .context(ctx)
         .start_blocking()
+        .map_err(|e| anyhow!("--live: cannot start the Foxglove server: {e}"))?;
+    let backend = std::net::SocketAddr::new(loopback.into(), server.port());
+    let front = crate::legacy_ws::Front::start(addr, backend)
         .map_err(|e| anyhow!("--live: cannot serve Foxglove on {addr}: {e}"))?;
-    let address = std::net::SocketAddr::new(addr.ip(), server.port());
     Ok(Live {
+        address: front.address(),
+        _front: front,
         server,
         clients,
-        address,
         next_clock_ns: 0,
     })
 }

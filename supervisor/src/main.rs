@@ -10,6 +10,7 @@ mod flight_record;
 mod fuzz;
 mod hosts;
 mod latency;
+mod legacy_ws;
 mod lockstep_bench;
 mod number;
 mod overrides;

@@ -324,6 +324,28 @@ pub fn recorded_rows(run: &Path) -> usize {
         .map_or(0, |t| t.lines().count().saturating_sub(1))
 }
 
+/// The Node.js of the JavaScript peer tests (`tests/js`), checked to have that directory's
+/// packages (`scripts/test` runs `npm ci` there). Without either the test fails and says how to
+/// get them: a peer test never passes without its peer.
+pub fn node_peer() -> String {
+    let node = std::env::var("QUADRIG_NODE").unwrap_or_else(|_| "node".into());
+    let ok = Command::new(&node)
+        .arg("--version")
+        .output()
+        .is_ok_and(|o| o.status.success());
+    assert!(
+        ok,
+        "the JavaScript peer tests need Node.js (`{node}`): run the README's test command \
+         (scripts/test installs it), or set QUADRIG_NODE"
+    );
+    let modules = repo_root().join("tests/js/node_modules/@foxglove/ws-protocol");
+    assert!(
+        modules.is_dir(),
+        "tests/js has no packages: run `npm ci` there (scripts/test does)"
+    );
+    node
+}
+
 /// The Python interpreter of the peer tests, checked to import `module`: `QUADRIG_PYTHON`,
 /// else the venv the test command makes (`scripts/test` installs `.ci/requirements.txt`
 /// into `.ci/venv`). Without either, or when it lacks `module`, the test fails and says how

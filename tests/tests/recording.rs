@@ -257,6 +257,68 @@ fn a_killed_run_still_leaves_a_readable_mcap() {
     e2e::clean(&dir);
 }
 
+/// GIVEN a realtime run served live
+/// WHEN the Foxglove protocol's own reference client (`@foxglove/ws-protocol`, as Lichtblick and
+/// older Foxglove Studio releases use it) connects with the legacy subprotocol
+/// `foxglove.websocket.v1`
+/// THEN it is accepted under that name (it got HTTP 400 before), and it receives the server's
+/// name, the channels' schemas and every state at the plant rate, as a current client does.
+#[test]
+fn a_legacy_live_client_is_served_as_a_current_one() {
+    let node = e2e::node_peer();
+    let dir = scratch("mcap-live-legacy");
+    let port = free_tcp_port();
+    let text = scenario("helix-calm.toml", &[("run.duration_s", f(6.0))]);
+    let file = dir.join("live.toml");
+    std::fs::write(&file, &text).unwrap();
+    let run = dir.join("live");
+    let addr = format!("127.0.0.1:{port}");
+    let mut child = Command::new(e2e::binary("rig"))
+        .args([
+            "run",
+            file.to_str().unwrap(),
+            "--mode",
+            "realtime",
+            "--quiet",
+        ])
+        .args(["--out", run.to_str().unwrap(), "--live", &addr])
+        .stdin(Stdio::null())
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let client = Command::new(&node)
+        .arg(repo_root().join("tests/js/foxglove_legacy_client.mjs"))
+        .args([&format!("ws://{addr}"), "3", "/state", "/timing/plant"])
+        .output()
+        .unwrap();
+    let code = wait_exit(&mut child, Duration::from_secs(120));
+    assert!(
+        client.status.success(),
+        "client: {}",
+        String::from_utf8_lossy(&client.stderr)
+    );
+    assert_eq!(code, Some(0));
+    let got: serde_json::Value = serde_json::from_slice(&client.stdout).unwrap();
+    assert_eq!(got["subprotocol"], "foxglove.websocket.v1", "{got}");
+    assert_eq!(got["server"], "quadrig", "{got}");
+    assert_eq!(got["schemas"]["/state"], "vehiclestate.VehicleState");
+    let n = got["counts"]["/state"].as_f64().unwrap();
+    let span_s = (got["last_log_time"]["/state"].as_f64().unwrap()
+        - got["first_log_time"]["/state"].as_f64().unwrap())
+        * 1e-9;
+    assert!(n > 100.0, "{got}");
+    let expected = span_s * 1000.0 + 1.0;
+    assert!(
+        (n - expected).abs() <= 0.02 * expected,
+        "{n} states over {span_s} s: {got}"
+    );
+    assert!(got["counts"]["/timing/plant"].as_u64().unwrap() > 100);
+    let sum = summary(&run);
+    assert_eq!(sum["recorder"]["live"]["clients_connected"], 1, "{sum}");
+    e2e::clean(&dir);
+}
+
 #[test]
 fn a_live_port_in_use_is_refused_before_the_run_starts() {
     let dir = scratch("mcap-port");
