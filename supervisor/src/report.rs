@@ -217,6 +217,13 @@ pub fn report(dir: &Path) -> Result<String> {
                 "FAILED     in {} at t = {:.3} s: {}",
                 fail.process, fail.sim_time_s, fail.cause
             );
+            if let Some(stopped) = fail.stopped_after_s {
+                let _ = writeln!(
+                    o,
+                    "           every process stopped {:.1} ms after the supervisor saw it",
+                    stopped * 1e3
+                );
+            }
         }
         None => {
             let _ = writeln!(o, "result     ok");

@@ -503,6 +503,10 @@ pub struct Failure {
     pub detected_after_start_s: f64,
     /// When the supervisor saw it \[ms since the Unix epoch\].
     pub detected_unix_ms: u64,
+    /// Wall time from then until every process on this computer had stopped and been
+    /// reaped \[s\] (`None`: not known, as in files written before it was kept).
+    #[serde(default)]
+    pub stopped_after_s: Option<f64>,
 }
 
 #[cfg(test)]

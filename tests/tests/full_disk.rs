@@ -17,13 +17,9 @@ const WATCHDOG: Duration = Duration::from_secs(120);
 
 /// Every process named in `processes.json` of `run` has ended.
 fn all_stopped(run: &Path) -> bool {
-    ["plant", "inner-loop", "outer-loop"].iter().all(|p| {
-        let pid = pid_of(run, p);
-        std::fs::read_to_string(format!("/proc/{pid}/stat")).map_or(true, |s| {
-            s.rsplit_once(')')
-                .is_some_and(|(_, r)| r.trim_start().starts_with(['Z', 'X']))
-        })
-    })
+    ["plant", "inner-loop", "outer-loop"]
+        .iter()
+        .all(|p| e2e::ended(pid_of(run, p)))
 }
 
 #[test]
@@ -60,6 +56,14 @@ fn a_csv_on_a_full_device_fails_the_run_naming_it_and_stops_everything() {
     assert!(cause.contains("No space left on device"), "{s}");
     assert!(s["duration_s"].as_f64().unwrap() < 20.0, "{s}");
     assert!(all_stopped(&run));
+    // and how long stopping every process took after the failed write was seen (printed, not
+    // bounded: a shared machine's timing is not the test's)
+    let stopped = s["failure"]["stopped_after_s"].as_f64().unwrap();
+    eprintln!(
+        "every process stopped {:.1} ms after the failed write",
+        stopped * 1e3
+    );
+    assert!(stopped >= 0.0, "{s}");
     e2e::clean(&dir);
 }
 

@@ -60,6 +60,7 @@ pub(super) fn collect(
 ) -> Result<Option<AutopilotLink>> {
     let run_dir = &ctx.run_dir;
     spawn::stop_and_reap(ctx.control, rec, &mut st.procs, &mut st.notes)?;
+    st.stopped_at = Some(Instant::now());
     if let Some(r) = ctx.remote {
         st.notes.extend(r.notes.iter().cloned());
         st.notes
@@ -172,6 +173,9 @@ pub(super) fn conclude(
             startup_s: walls.startup_s,
             detected_s: walls.detected_s,
             detected_unix_ms: walls.detected_unix_ms,
+            stopped_s: st
+                .stopped_at
+                .map(|t| t.duration_since(st.wall).as_secs_f64()),
             failure: st.failure.as_ref(),
             notes: &st.notes,
             epoch_ns: st.epoch_ns.unwrap_or(0),

@@ -271,6 +271,7 @@ pub fn run(opts: &RunOptions) -> Result<(PathBuf, bool)> {
         end_seen: None,
         started_at: None,
         finished_at: None,
+        stopped_at: None,
         wall,
     };
     spawn::write_pids(&run_dir, &st.procs)?;

@@ -149,6 +149,8 @@ pub(super) struct Ending<'a> {
     /// Wall time when the failure (if any) was seen \[s\].
     pub detected_s: f64,
     pub detected_unix_ms: u64,
+    /// Wall time when every local process had been stopped and reaped \[s\].
+    pub stopped_s: Option<f64>,
     pub failure: Option<&'a Fault>,
     pub notes: &'a [String],
     pub epoch_ns: u64,
@@ -219,6 +221,7 @@ pub(super) fn summarize(e: Ending, rec: &Recording, procs: &[Proc]) -> Summary {
             sim_time_s: sim_s,
             detected_after_start_s: e.detected_s,
             detected_unix_ms: e.detected_unix_ms,
+            stopped_after_s: e.stopped_s.map(|s| (s - e.detected_s).max(0.0)),
         }),
         epoch_ns: e.epoch_ns,
         restarts: procs.iter().map(|p| p.restarts.len()).sum(),

@@ -71,6 +71,8 @@ pub(super) struct RunState {
     pub started_at: Option<Instant>,
     /// When every process had finished after the end of the run.
     pub finished_at: Option<Instant>,
+    /// When every local process had been stopped and reaped, however the run ended.
+    pub stopped_at: Option<Instant>,
     /// When the processes were spawned.
     pub wall: Instant,
 }
