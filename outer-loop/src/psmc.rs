@@ -554,6 +554,26 @@ impl RolloutProblem<'_> {
     }
 }
 
+/// Where a step is, for the compensation after the MPC's solve.
+#[derive(Debug, Clone, Copy)]
+struct StepPoint<'a> {
+    /// The reference preview, padded to the MPC's horizon.
+    refs: &'a [ReferenceSample],
+    lin: Linearisation,
+    disturbance_m_s2: Vector3<f64>,
+    /// The state planned from (the observer's, or the measurement).
+    position_m: &'a Vector3<f64>,
+    velocity_m_s: &'a Vector3<f64>,
+    body_z: &'a Vector3<f64>,
+    p_err: Vector3<f64>,
+    v_err: Vector3<f64>,
+    /// The MPC's input and the reference input, in the `[ux, uy, U1]` form.
+    u_mpc: [f64; 3],
+    ur0: [f64; 3],
+    /// Time since the previous step \[s\].
+    dt_s: f64,
+}
+
 /// MPC (and optionally PSO) controller state.
 #[derive(Debug, Clone)]
 pub struct PsmcController {
@@ -758,112 +778,23 @@ impl PsmcController {
                 (u, OuterStatus::SolverFallback)
             };
         let mut u = u_mpc;
-
-        if let Some(comp) = self.compensator.as_mut()
-            && let Some(rollout) = comp.rollout.clone()
-        {
-            // the plan from the input applied now on (shifted while solves fail)
-            let mut plan = std::mem::take(&mut self.scratch_plan);
-            plan.clear();
-            if self.plan.is_empty() {
-                plan.push(u_mpc);
-            } else {
-                let from = self.plan_age.min(self.plan.len() - 1);
-                plan.extend(
-                    self.plan[from..]
-                        .iter()
-                        .map(|p| self.mpc.thrust_inputs(p, &lin)),
-                );
-            }
-            let qw = self.mpc.state_weights();
-            let age = self.plan_age;
-            let gains = if rollout.continuation == RolloutContinuation::ClosedLoop
-                && age < self.plan.len()
-            {
-                self.mpc.feedback_gains(&lin)
-            } else {
-                None
-            };
-            let closed_loop = gains.map(|gains| ClosedLoop {
-                plan: &self.plan[age..],
-                predicted: self.predicted.get(age..).unwrap_or(&[]),
-                gains,
-                form: self.mpc.input_form(),
-            });
-            let problem = RolloutProblem {
-                position_m: *position_m,
-                velocity_m_s: *velocity_m_s,
-                body_z: *body_z,
-                plan: &plan,
-                reference: refs,
-                disturbance_m_s2: d,
-                cos_tilt: lin.cos_tilt,
-                attitude_time_constant_s: self.mpc.attitude_time_constant(),
-                thrust_law: self.thrust_law,
-                weights: [0, 1, 2].map(|a| [qw[a][0], qw[a][1]]),
-                lambda: rollout.lambda,
-                steps: rollout.steps,
-                dt_s: self.dt_s,
-                mass_kg: m,
-                gravity_m_s2: g,
-                limits: self.limits,
-                closed_loop,
-            };
-            let margin = Some(rollout.min_relative_improvement);
-            let mut path = std::mem::take(&mut self.scratch_path);
-            problem.thrust_only_path(&mut path);
-            comp.compensate(&mut u, &mut stats, margin, |du| {
-                problem.fitness_on_path(du, &path)
-            });
-            self.scratch_plan = plan;
-            self.scratch_path = path;
-        } else if let Some(comp) = self.compensator.as_mut() {
-            // gains of the [ux, uy, U1] form at the operating point (eq. 27, 29)
-            let b = [lin.thrust_n / m, lin.thrust_n / m, lin.cos_tilt / m];
-            let dt = self.dt_s;
-            let mut predicted_error = [[0.0; 2]; 3];
-            let mut weights = [[0.0; 2]; 3];
-            let qw = self.mpc.state_weights();
-            for a in 0..3 {
-                let d = self.mpc.reference_residual(&refs[0], &refs[1], a);
-                let du = u_mpc[a] - ur0[a];
-                predicted_error[a] = [
-                    p_err[a] + dt * v_err[a] + d[0],
-                    v_err[a] + dt * b[a] * du + d[1],
-                ];
-                weights[a] = [qw[a][0], qw[a][1]];
-            }
-            let mut mismatch = [[0.0; 2]; 3];
-            if let Some(prev) = self.previous {
-                let zbar = (prev.body_z + body_z).normalize();
-                let acc = prev.thrust_n / m * zbar - Vector3::new(0.0, 0.0, g);
-                let p_hat = prev.position_m + dt_s * prev.velocity_m_s;
-                let v_hat = prev.velocity_m_s + dt_s * acc;
-                let mp = position_m - p_hat;
-                let mv = (velocity_m_s - v_hat) * (dt / dt_s);
-                for a in 0..3 {
-                    if mp[a].is_finite() && mv[a].is_finite() {
-                        mismatch[a] = [mp[a], mv[a]];
-                    }
-                }
-            }
-            let problem = CompensationProblem {
-                predicted_error,
-                mismatch,
-                velocity_gain: [dt * b[0], dt * b[1], dt * b[2]],
-                weights,
-                reference_velocity_m_s: [
-                    refs[1].velocity_m_s.x,
-                    refs[1].velocity_m_s.y,
-                    refs[1].velocity_m_s.z,
-                ],
-                u_mpc,
-                lambda: comp.lambda0 * (1.0 + v_err.norm()),
-                dt_s: dt,
-                max_speed_m_s: self.mpc.max_speed(),
-                limits: self.limits,
-            };
-            comp.compensate(&mut u, &mut stats, None, |du| problem.fitness(du));
+        let at = StepPoint {
+            refs,
+            lin,
+            disturbance_m_s2: d,
+            position_m,
+            velocity_m_s,
+            body_z,
+            p_err,
+            v_err,
+            u_mpc,
+            ur0,
+            dt_s,
+        };
+        let rollout = self.compensator.as_ref().and_then(|c| c.rollout.clone());
+        match rollout {
+            Some(rollout) => self.compensate_on_rollout(&at, &rollout, &mut u, &mut stats),
+            None => self.compensate_one_step(&at, &mut u, &mut stats),
         }
 
         // Vertical-thrust preserving rescale: the z subsystem (eq. 27) planned U1 for the
@@ -889,6 +820,153 @@ impl PsmcController {
         });
         self.scratch_ref = scratch;
         (target, status, stats)
+    }
+
+    /// PSO compensation of `u` on the rollout fitness (Alg. 2 with the nonlinear rollout of
+    /// the module docs): the plan from the input applied now on, open or closed loop.
+    fn compensate_on_rollout(
+        &mut self,
+        at: &StepPoint<'_>,
+        rollout: &crate::config::RolloutConfig,
+        u: &mut [f64; 3],
+        stats: &mut StepStats,
+    ) {
+        let Some(comp) = self.compensator.as_mut() else {
+            return;
+        };
+        let StepPoint {
+            refs,
+            lin,
+            disturbance_m_s2: d,
+            position_m,
+            velocity_m_s,
+            body_z,
+            u_mpc,
+            ..
+        } = *at;
+        let m = self.model.mass_kg;
+        let g = self.model.gravity_m_s2;
+        // the plan from the input applied now on (shifted while solves fail)
+        let mut plan = std::mem::take(&mut self.scratch_plan);
+        plan.clear();
+        if self.plan.is_empty() {
+            plan.push(u_mpc);
+        } else {
+            let from = self.plan_age.min(self.plan.len() - 1);
+            plan.extend(
+                self.plan[from..]
+                    .iter()
+                    .map(|p| self.mpc.thrust_inputs(p, &lin)),
+            );
+        }
+        let qw = self.mpc.state_weights();
+        let age = self.plan_age;
+        let gains =
+            if rollout.continuation == RolloutContinuation::ClosedLoop && age < self.plan.len() {
+                self.mpc.feedback_gains(&lin)
+            } else {
+                None
+            };
+        let closed_loop = gains.map(|gains| ClosedLoop {
+            plan: &self.plan[age..],
+            predicted: self.predicted.get(age..).unwrap_or(&[]),
+            gains,
+            form: self.mpc.input_form(),
+        });
+        let problem = RolloutProblem {
+            position_m: *position_m,
+            velocity_m_s: *velocity_m_s,
+            body_z: *body_z,
+            plan: &plan,
+            reference: refs,
+            disturbance_m_s2: d,
+            cos_tilt: lin.cos_tilt,
+            attitude_time_constant_s: self.mpc.attitude_time_constant(),
+            thrust_law: self.thrust_law,
+            weights: [0, 1, 2].map(|a| [qw[a][0], qw[a][1]]),
+            lambda: rollout.lambda,
+            steps: rollout.steps,
+            dt_s: self.dt_s,
+            mass_kg: m,
+            gravity_m_s2: g,
+            limits: self.limits,
+            closed_loop,
+        };
+        let margin = Some(rollout.min_relative_improvement);
+        let mut path = std::mem::take(&mut self.scratch_path);
+        problem.thrust_only_path(&mut path);
+        comp.compensate(u, stats, margin, |du| problem.fitness_on_path(du, &path));
+        self.scratch_plan = plan;
+        self.scratch_path = path;
+    }
+
+    /// PSO compensation of `u` on the one-step fitness of eq. (35) (Alg. 1–2 as the paper
+    /// gives them), with the mismatch of the last step's prediction (eq. 36–38).
+    fn compensate_one_step(&mut self, at: &StepPoint<'_>, u: &mut [f64; 3], stats: &mut StepStats) {
+        let Some(comp) = self.compensator.as_mut() else {
+            return;
+        };
+        let StepPoint {
+            refs,
+            lin,
+            position_m,
+            velocity_m_s,
+            body_z,
+            p_err,
+            v_err,
+            u_mpc,
+            ur0,
+            dt_s,
+            ..
+        } = *at;
+        let m = self.model.mass_kg;
+        let g = self.model.gravity_m_s2;
+        // gains of the [ux, uy, U1] form at the operating point (eq. 27, 29)
+        let b = [lin.thrust_n / m, lin.thrust_n / m, lin.cos_tilt / m];
+        let dt = self.dt_s;
+        let mut predicted_error = [[0.0; 2]; 3];
+        let mut weights = [[0.0; 2]; 3];
+        let qw = self.mpc.state_weights();
+        for a in 0..3 {
+            let d = self.mpc.reference_residual(&refs[0], &refs[1], a);
+            let du = u_mpc[a] - ur0[a];
+            predicted_error[a] = [
+                p_err[a] + dt * v_err[a] + d[0],
+                v_err[a] + dt * b[a] * du + d[1],
+            ];
+            weights[a] = [qw[a][0], qw[a][1]];
+        }
+        let mut mismatch = [[0.0; 2]; 3];
+        if let Some(prev) = self.previous {
+            let zbar = (prev.body_z + body_z).normalize();
+            let acc = prev.thrust_n / m * zbar - Vector3::new(0.0, 0.0, g);
+            let p_hat = prev.position_m + dt_s * prev.velocity_m_s;
+            let v_hat = prev.velocity_m_s + dt_s * acc;
+            let mp = position_m - p_hat;
+            let mv = (velocity_m_s - v_hat) * (dt / dt_s);
+            for a in 0..3 {
+                if mp[a].is_finite() && mv[a].is_finite() {
+                    mismatch[a] = [mp[a], mv[a]];
+                }
+            }
+        }
+        let problem = CompensationProblem {
+            predicted_error,
+            mismatch,
+            velocity_gain: [dt * b[0], dt * b[1], dt * b[2]],
+            weights,
+            reference_velocity_m_s: [
+                refs[1].velocity_m_s.x,
+                refs[1].velocity_m_s.y,
+                refs[1].velocity_m_s.z,
+            ],
+            u_mpc,
+            lambda: comp.lambda0 * (1.0 + v_err.norm()),
+            dt_s: dt,
+            max_speed_m_s: self.mpc.max_speed(),
+            limits: self.limits,
+        };
+        comp.compensate(u, stats, None, |du| problem.fitness(du));
     }
 }
 
