@@ -192,8 +192,20 @@ pub fn report(dir: &Path) -> Result<String> {
         return Ok(report_without_summary(dir));
     }
     let s = Summary::read(dir)?;
-    let realtime = s.mode == Mode::Realtime;
     let mut o = String::new();
+    outcome(&mut o, dir, &s);
+    tracking(&mut o, &s.tracking);
+    if let Some(e) = &s.estimation {
+        estimation(&mut o, e);
+    }
+    timing(&mut o, &s);
+    misses(&mut o, dir, &s)?;
+    Ok(o)
+}
+
+/// The run, its scenario, its time and how it ended (and the autopilot's and the remote
+/// host's links).
+fn outcome(o: &mut String, dir: &Path, s: &Summary) {
     let name = |c: &Option<String>| c.clone().unwrap_or_else(|| "?".to_owned());
     let _ = writeln!(o, "run        {}", dir.display());
     let _ = writeln!(
@@ -256,7 +268,10 @@ pub fn report(dir: &Path) -> Result<String> {
             if h.lost { "; LOST during the run" } else { "" }
         );
     }
-    let t = &s.tracking;
+}
+
+/// The tracking errors (computed on the truth).
+fn tracking(o: &mut String, t: &crate::summary::TrackingSummary) {
     let _ = writeln!(o, "\ntracking [m]            x          y          z");
     for (label, a) in [
         ("mean (signed)", &t.mean_m),
@@ -276,27 +291,34 @@ pub fn report(dir: &Path) -> Result<String> {
         "  RMSE {:.4} m, max {:.4} m; after 5 s RMSE {:.4} m, max {:.4} m; effort {:.1} rad/s",
         t.rmse_m, t.max_err_m, t.rmse_after_5s_m, t.max_err_after_5s_m, t.control_effort_rad_s
     );
-    if let Some(e) = &s.estimation {
-        let f = |k: &str| e[k].as_f64().unwrap_or(f64::NAN);
-        let nees = |i: usize| e["mean_nees"][i].as_f64().unwrap_or(f64::NAN);
-        let fixes = |i: usize| e["fixes"][i].as_u64().unwrap_or(0);
-        let _ = writeln!(
-            o,
-            "\nestimation (against the truth): RMSE position {:.4} m, velocity {:.4} m/s, \
-             attitude {:.4} rad; mean NEES {:.1} / {:.1} / {:.1} (3 dof each); fixes fused {}, \
-             too old {}, early {}, rejected {}",
-            f("position_rmse_m"),
-            f("velocity_rmse_m_s"),
-            f("attitude_rmse_rad"),
-            nees(0),
-            nees(1),
-            nees(2),
-            fixes(0),
-            fixes(1),
-            fixes(2),
-            fixes(3),
-        );
-    }
+}
+
+/// The estimator against the truth.
+fn estimation(o: &mut String, e: &serde_json::Value) {
+    let f = |k: &str| e[k].as_f64().unwrap_or(f64::NAN);
+    let nees = |i: usize| e["mean_nees"][i].as_f64().unwrap_or(f64::NAN);
+    let fixes = |i: usize| e["fixes"][i].as_u64().unwrap_or(0);
+    let _ = writeln!(
+        o,
+        "\nestimation (against the truth): RMSE position {:.4} m, velocity {:.4} m/s, \
+         attitude {:.4} rad; mean NEES {:.1} / {:.1} / {:.1} (3 dof each); fixes fused {}, \
+         too old {}, early {}, rejected {}",
+        f("position_rmse_m"),
+        f("velocity_rmse_m_s"),
+        f("attitude_rmse_rad"),
+        nees(0),
+        nees(1),
+        nees(2),
+        fixes(0),
+        fixes(1),
+        fixes(2),
+        fixes(3),
+    );
+}
+
+/// Each process's cycles, misses and latencies, and the paths through the loops.
+fn timing(o: &mut String, s: &Summary) {
+    let realtime = s.mode == Mode::Realtime;
     let _ = writeln!(o, "\ntiming [us]");
     for kind in KINDS {
         let Some(v) = s.timing.get(kind) else {
@@ -357,6 +379,10 @@ pub fn report(dir: &Path) -> Result<String> {
             let _ = writeln!(o, "  {label:<30} {}", pct(v));
         }
     }
+}
+
+/// The deadline misses of `misses.csv`, per process, with a timeline of the run.
+fn misses(o: &mut String, dir: &Path, s: &Summary) -> Result<()> {
     let _ = writeln!(o, "\ndeadline misses");
     let file = dir.join("misses.csv");
     let rows = if file.is_file() {
@@ -423,7 +449,7 @@ pub fn report(dir: &Path) -> Result<String> {
     if rows.is_empty() {
         let _ = writeln!(o, "  none");
     }
-    Ok(o)
+    Ok(())
 }
 
 #[cfg(test)]
