@@ -183,14 +183,36 @@ impl ReportCtx<'_> {
             .filter(|(_, p)| paper.values.contains_key(&p.label))
             .map(|(i, _)| i)
             .collect();
-        let paper_val = |pi: usize, ci: usize| -> f64 {
-            paper
-                .values
-                .get(&self.exp.pairs[pi].label)
-                .and_then(|v| v.get(ci))
-                .copied()
-                .unwrap_or(f64::NAN)
-        };
+        self.paper_intro(out, paper);
+        self.paper_table(out, scenario, paper);
+        let mut disagreements = self.paper_orderings(out, scenario, paper, &pairs_with);
+        self.paper_effects(out, scenario, paper, &mut disagreements);
+        let _ = writeln!(out, "#### Where ours disagree with the paper\n");
+        if disagreements.is_empty() {
+            let _ = writeln!(
+                out,
+                "Nothing beyond what the tables show: the best pair per quantity matches.\n"
+            );
+        } else {
+            for d in disagreements {
+                let _ = writeln!(out, "- {d}");
+            }
+            out.push('\n');
+        }
+    }
+
+    /// The paper's value `ci` for pair `pi` (NaN where the paper has none).
+    fn paper_val(&self, paper: &PaperTable, pi: usize, ci: usize) -> f64 {
+        paper
+            .values
+            .get(&self.exp.pairs[pi].label)
+            .and_then(|v| v.get(ci))
+            .copied()
+            .unwrap_or(f64::NAN)
+    }
+
+    /// The section's heading and what is comparable.
+    fn paper_intro(&self, out: &mut String, paper: &PaperTable) {
         let _ = writeln!(out, "### {} — ours beside the paper's\n", paper.table);
         match paper.compare {
             Compare::Values => {
@@ -216,6 +238,11 @@ impl ReportCtx<'_> {
             );
         }
         out.push('\n');
+    }
+
+    /// Ours beside the paper's, by metric or by pair as the paper's table is laid out, and the
+    /// table's note.
+    fn paper_table(&self, out: &mut String, scenario: usize, paper: &PaperTable) {
         match paper.rows {
             TableRows::Metrics => {
                 let _ = write!(out, "| metric (ours) |");
@@ -243,7 +270,11 @@ impl ReportCtx<'_> {
                     for (pi, p) in self.exp.pairs.iter().enumerate() {
                         let ours = fmt_stat(self.stat(scenario, pi, c.metric), self.runs);
                         if paper.values.contains_key(&p.label) {
-                            let _ = write!(out, " {ours} | {} |", fmt_num(paper_val(pi, ci)));
+                            let _ = write!(
+                                out,
+                                " {ours} | {} |",
+                                fmt_num(self.paper_val(paper, pi, ci))
+                            );
                         } else {
                             let _ = write!(out, " {ours} |");
                         }
@@ -274,7 +305,7 @@ impl ReportCtx<'_> {
                             out,
                             " {} | {} |",
                             fmt_stat(self.stat(scenario, pi, c.metric), self.runs),
-                            fmt_num(paper_val(pi, ci))
+                            fmt_num(self.paper_val(paper, pi, ci))
                         );
                     }
                     out.push('\n');
@@ -285,8 +316,17 @@ impl ReportCtx<'_> {
         if let Some(note) = &paper.note {
             let _ = writeln!(out, "Note: {}\n", note.trim());
         }
+    }
 
-        // Orderings.
+    /// The controller orderings, ours against the paper's, per quantity; returns what
+    /// disagrees (the best pair, and values off by more than 3× where values compare).
+    fn paper_orderings(
+        &self,
+        out: &mut String,
+        scenario: usize,
+        paper: &PaperTable,
+        pairs_with: &[usize],
+    ) -> Vec<String> {
         let _ = writeln!(
             out,
             "#### Controller ordering (best first; only the pairs the paper reports)\n\n\
@@ -304,7 +344,7 @@ impl ReportCtx<'_> {
                 .collect();
             let theirs: Vec<(usize, f64)> = pairs_with
                 .iter()
-                .map(|&pi| (pi, paper_val(pi, ci)))
+                .map(|&pi| (pi, self.paper_val(paper, pi, ci)))
                 .collect();
             let (ro, rp) = (ranking(&ours), ranking(&theirs));
             let (a, n) = pairwise_agreement(&ro, &rp);
@@ -339,9 +379,9 @@ impl ReportCtx<'_> {
                 }
             }
             if paper.compare == Compare::Values {
-                for &pi in &pairs_with {
+                for &pi in pairs_with {
                     let o = self.stat(scenario, pi, c.metric).mean;
-                    let p = paper_val(pi, ci);
+                    let p = self.paper_val(paper, pi, ci);
                     if o.is_finite() && p != 0.0 {
                         let ratio = o.abs() / p.abs();
                         if !(1.0 / 3.0..=3.0).contains(&ratio) {
@@ -383,7 +423,18 @@ impl ReportCtx<'_> {
             );
         }
 
-        // Effects.
+        disagreements
+    }
+
+    /// The effects of single changes (the experiment's `effects`), ours against the paper's;
+    /// adds to `disagreements` what is absent, negligible or the other way.
+    fn paper_effects(
+        &self,
+        out: &mut String,
+        scenario: usize,
+        paper: &PaperTable,
+        disagreements: &mut Vec<String>,
+    ) {
         if !self.exp.effects.is_empty() {
             let _ = writeln!(
                 out,
@@ -406,7 +457,7 @@ impl ReportCtx<'_> {
                         self.stat(scenario, w, c.metric),
                     );
                     let ours = rel(ob.mean, ow.mean);
-                    let theirs = rel(paper_val(b, ci), paper_val(w, ci));
+                    let theirs = rel(self.paper_val(paper, b, ci), self.paper_val(paper, w, ci));
                     let noise = self.paired_noise(scenario, b, w, c.metric);
                     let _ = writeln!(
                         out,
@@ -465,19 +516,6 @@ impl ReportCtx<'_> {
                         absent.join("; ")
                     ));
                 }
-            }
-            out.push('\n');
-        }
-
-        let _ = writeln!(out, "#### Where ours disagree with the paper\n");
-        if disagreements.is_empty() {
-            let _ = writeln!(
-                out,
-                "Nothing beyond what the tables show: the best pair per quantity matches.\n"
-            );
-        } else {
-            for d in disagreements {
-                let _ = writeln!(out, "- {d}");
             }
             out.push('\n');
         }
