@@ -290,153 +290,19 @@ fn main() -> ExitCode {
                 shard,
             })
         })(),
-        Cmd::Bench {
-            what:
-                BenchCmd::Latency {
-                    rounds,
-                    load,
-                    rig_seconds,
-                    json,
-                },
-        } => (|| {
-            let table = latency::latency(rounds, load, rig_seconds)?;
-            write_bench_json(&json.unwrap_or_else(latency::default_json), &table)?;
-            Ok(true)
-        })(),
-        Cmd::Bench {
-            what:
-                BenchCmd::Realtime {
-                    scenario,
-                    seconds,
-                    json,
-                },
-        } => (|| {
-            let table = realtime_bench::realtime(scenario.as_deref(), seconds)?;
-            write_bench_json(&json, &table)?;
-            Ok(true)
-        })(),
-        Cmd::Bench {
-            what:
-                BenchCmd::Lockstep {
-                    scenario,
-                    rounds,
-                    seconds,
-                    out,
-                    json,
-                },
-        } => (|| {
-            let (table, identical) = lockstep_bench::lockstep(&lockstep_bench::Options {
-                scenario,
-                rounds,
-                seconds,
-                out,
-            })?;
-            write_bench_json(&json, &table)?;
-            Ok(identical)
-        })(),
-        Cmd::Bench {
-            what: BenchCmd::Estimator { seconds, json },
-        } => (|| {
-            let table = estimator_bench::estimator(seconds)?;
-            write_bench_json(&json, &table)?;
-            Ok(true)
-        })(),
-        Cmd::Bench {
-            what: BenchCmd::Signing { batches, json },
-        } => (|| {
-            let table = signing_bench::signing(batches)?;
-            write_bench_json(&json, &table)?;
-            Ok(true)
-        })(),
-        Cmd::Bench {
-            what:
-                BenchCmd::Pong {
-                    prefix,
-                    core,
-                    rounds,
-                    event,
-                },
-        } => latency::pong(&prefix, event, core, rounds).map(|()| true),
-        Cmd::Bench {
-            what: BenchCmd::Controllers { scenario, json },
-        } => (|| {
-            let (s, _, _) = run::load_scenario(scenario.as_deref(), &[])?;
-            let table = bench::controllers(&s)?;
-            write_bench_json(&json, &table)?;
-            Ok(true)
-        })(),
+        Cmd::Bench { what } => bench(what),
         Cmd::Report { run_dir } => report::report(&run_dir).map(|text| {
             print!("{text}");
             true
         }),
-        Cmd::Clean { prefixes } if prefixes.is_empty() => {
-            let n = run::clean_orphans();
-            println!("rig clean: gave back the shared memory of {n} dead run(s)");
-            Ok(true)
-        }
-        Cmd::Clean { prefixes } => (|| {
-            let mut all = true;
-            for p in &prefixes {
-                let r = rig::ipc::release_prefix(p).with_context(|| format!("prefix {p}"))?;
-                all &= r.alive_nodes == 0;
-                println!(
-                    "rig clean: {p}: {} dead node(s) removed, {}",
-                    r.dead_nodes,
-                    if r.alive_nodes > 0 {
-                        format!("kept: {} node(s) alive", r.alive_nodes)
-                    } else {
-                        "given back".to_owned()
-                    }
-                );
-            }
-            Ok(all)
-        })(),
+        Cmd::Clean { prefixes } => clean(&prefixes),
         Cmd::Node(opts) => hosts::node::serve(&opts).map(|()| true),
-        Cmd::Schema { keys } => (|| {
-            let schema = schema::scenario_schema();
-            let text = if keys {
-                schema::keys_markdown(&schema)
-            } else {
-                serde_json::to_string_pretty(&schema)? + "\n"
-            };
-            use std::io::Write as _;
-            match std::io::stdout().lock().write_all(text.as_bytes()) {
-                // a reader that stopped early (`| head`) is not an error of ours
-                Err(e) if e.kind() != std::io::ErrorKind::BrokenPipe => {
-                    Err(anyhow::Error::new(e).context("writing the schema"))
-                }
-                _ => Ok(true),
-            }
-        })(),
+        Cmd::Schema { keys } => print_schema(keys),
         Cmd::Check {
             scenario,
             set,
             print,
-        } => run::load_scenario(Some(&scenario), &set).map(|(s, text, _)| {
-            if print {
-                print!("{text}");
-                return true;
-            }
-            let (lines, warnings) = feasibility::demand(&s).report();
-            for l in &lines {
-                println!("{}: {l}", scenario.display());
-            }
-            for w in &warnings {
-                println!("{}: warning: {w}", scenario.display());
-            }
-            for h in s.hosts.iter().flat_map(|h| &h.remote) {
-                let procs: Vec<&str> = h.processes.iter().map(|k| k.name()).collect();
-                println!(
-                    "{}: hosts: {} on `{}` ({}), the rest here",
-                    scenario.display(),
-                    procs.join(", "),
-                    h.name,
-                    h.address
-                );
-            }
-            println!("{}: ok", scenario.display());
-            true
-        }),
+        } => check(&scenario, &set, print),
     };
     match result {
         Ok(true) => ExitCode::SUCCESS,
@@ -446,4 +312,140 @@ fn main() -> ExitCode {
             ExitCode::from(2)
         }
     }
+}
+
+/// `rig bench <what>`: runs the bench and writes its JSON; `false` where the bench found its
+/// check failed (the lockstep trajectories not identical).
+fn bench(what: BenchCmd) -> anyhow::Result<bool> {
+    match what {
+        BenchCmd::Latency {
+            rounds,
+            load,
+            rig_seconds,
+            json,
+        } => {
+            let table = latency::latency(rounds, load, rig_seconds)?;
+            write_bench_json(&json.unwrap_or_else(latency::default_json), &table)?;
+            Ok(true)
+        }
+        BenchCmd::Realtime {
+            scenario,
+            seconds,
+            json,
+        } => {
+            let table = realtime_bench::realtime(scenario.as_deref(), seconds)?;
+            write_bench_json(&json, &table)?;
+            Ok(true)
+        }
+        BenchCmd::Lockstep {
+            scenario,
+            rounds,
+            seconds,
+            out,
+            json,
+        } => {
+            let (table, identical) = lockstep_bench::lockstep(&lockstep_bench::Options {
+                scenario,
+                rounds,
+                seconds,
+                out,
+            })?;
+            write_bench_json(&json, &table)?;
+            Ok(identical)
+        }
+        BenchCmd::Estimator { seconds, json } => {
+            let table = estimator_bench::estimator(seconds)?;
+            write_bench_json(&json, &table)?;
+            Ok(true)
+        }
+        BenchCmd::Signing { batches, json } => {
+            let table = signing_bench::signing(batches)?;
+            write_bench_json(&json, &table)?;
+            Ok(true)
+        }
+        BenchCmd::Pong {
+            prefix,
+            core,
+            rounds,
+            event,
+        } => latency::pong(&prefix, event, core, rounds).map(|()| true),
+        BenchCmd::Controllers { scenario, json } => {
+            let (s, _, _) = run::load_scenario(scenario.as_deref(), &[])?;
+            let table = bench::controllers(&s)?;
+            write_bench_json(&json, &table)?;
+            Ok(true)
+        }
+    }
+}
+
+/// `rig clean [PREFIX…]`: gives back the shared memory of dead runs (every one without
+/// prefixes); `false` where a prefix still has live nodes.
+fn clean(prefixes: &[String]) -> anyhow::Result<bool> {
+    if prefixes.is_empty() {
+        let n = run::clean_orphans();
+        println!("rig clean: gave back the shared memory of {n} dead run(s)");
+        return Ok(true);
+    }
+    let mut all = true;
+    for p in prefixes {
+        let r = rig::ipc::release_prefix(p).with_context(|| format!("prefix {p}"))?;
+        all &= r.alive_nodes == 0;
+        println!(
+            "rig clean: {p}: {} dead node(s) removed, {}",
+            r.dead_nodes,
+            if r.alive_nodes > 0 {
+                format!("kept: {} node(s) alive", r.alive_nodes)
+            } else {
+                "given back".to_owned()
+            }
+        );
+    }
+    Ok(all)
+}
+
+/// `rig schema [--keys]`: the scenario's JSON Schema, or its keys as Markdown.
+fn print_schema(keys: bool) -> anyhow::Result<bool> {
+    let schema = schema::scenario_schema();
+    let text = if keys {
+        schema::keys_markdown(&schema)
+    } else {
+        serde_json::to_string_pretty(&schema)? + "\n"
+    };
+    use std::io::Write as _;
+    match std::io::stdout().lock().write_all(text.as_bytes()) {
+        // a reader that stopped early (`| head`) is not an error of ours
+        Err(e) if e.kind() != std::io::ErrorKind::BrokenPipe => {
+            Err(anyhow::Error::new(e).context("writing the schema"))
+        }
+        _ => Ok(true),
+    }
+}
+
+/// `rig check SCENARIO`: loads and validates it, prints what it demands of the machine (or,
+/// with `--print`, the merged scenario).
+fn check(scenario: &std::path::Path, set: &[overrides::Set], print: bool) -> anyhow::Result<bool> {
+    let (s, text, _) = run::load_scenario(Some(scenario), set)?;
+    if print {
+        print!("{text}");
+        return Ok(true);
+    }
+    let (lines, warnings) = feasibility::demand(&s).report();
+    for l in &lines {
+        println!("{}: {l}", scenario.display());
+    }
+    for w in &warnings {
+        println!("{}: warning: {w}", scenario.display());
+    }
+    for h in s.hosts.iter().flat_map(|h| &h.remote) {
+        let procs: Vec<&str> = h.processes.iter().map(|k| k.name()).collect();
+        println!(
+            "{}: hosts: {} on `{}` ({}), the rest here",
+            scenario.display(),
+            procs.join(", "),
+            h.name,
+            h.address
+        );
+    }
+    println!("{}: ok", scenario.display());
+    Ok(true)
 }
