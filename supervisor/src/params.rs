@@ -161,7 +161,7 @@ fn anchor_files(text: &str, origin: &Path) -> Result<String> {
     toml::to_string(&doc).context("writing the resolved scenario")
 }
 
-/// [`anchor_files`] on a parsed scenario: whether a path was changed. An experiment anchors
+/// `anchor_files` on a parsed scenario: whether a path was changed. An experiment anchors
 /// its base scenarios with it, so that a case, written elsewhere, reads the base's files.
 pub fn anchor_table(doc: &mut toml::Table, origin: &Path) -> Result<bool> {
     // a bare file name's folder is the working directory ("" is not a path to make absolute)

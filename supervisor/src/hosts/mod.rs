@@ -1,5 +1,5 @@
 //! Runs across computers (`[hosts]`): the supervisor's host and each `rig node` join one Zenoh
-//! session network; iceoryx2's link ([`link`]) relays the run's services over it, and the same
+//! session network; iceoryx2's link (`link`) relays the run's services over it, and the same
 //! sessions carry the node's handshake, its reports and the hosts' liveliness ([`remote`] on
 //! the supervisor's side, [`node`] on the node's).
 //!

@@ -3,13 +3,13 @@
 //! the processes, and writes the run directory. A failure of any process stops the rest, keeps
 //! what was recorded, and is written to `summary.json` under `failure`.
 //!
-//! [`run`] goes through its phases in order: [`prepare`] loads and checks the scenario and
+//! [`run`] goes through its phases in order: `prepare` loads and checks the scenario and
 //! makes the run directory; then the supervisor's node, the recording and the processes start
-//! ([`spawn`] starts, stops and reaps them); [`watch`] is the supervisor's loop while the run
-//! is on, with its state in one [`watch::RunState`] ([`restart`] handles a failed process,
-//! [`record`] takes in states, setpoints and status reports); [`collect`] stops the processes
+//! (`spawn` starts, stops and reaps them); `watch` is the supervisor's loop while the run
+//! is on, with its state in one `watch::RunState` (`restart` handles a failed process,
+//! `record` takes in states, setpoints and status reports); `collect` stops the processes
 //! and gathers what they wrote, and concludes with `summary.json` and `timing.json`
-//! ([`summarize`]).
+//! (`summarize`).
 
 mod collect;
 mod prepare;

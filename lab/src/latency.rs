@@ -229,7 +229,7 @@ pub fn latency(rounds: u64, load: usize, rig_seconds: f64) -> Result<Value> {
     ] {
         // The PD pair: the hop then measures the transport and the scheduling, not an MPC solve
         // that happens to run on the same core first.
-        let mut doc: toml::Table = crate::run::DEFAULT_SCENARIO.parse()?;
+        let mut doc: toml::Table = supervisor::run::DEFAULT_SCENARIO.parse()?;
         let set = |doc: &mut toml::Table, table: &str, key: &str, v: toml::Value| {
             if let Some(t) = doc.get_mut(table).and_then(toml::Value::as_table_mut) {
                 t.insert(key.to_owned(), v);
@@ -257,8 +257,11 @@ pub fn latency(rounds: u64, load: usize, rig_seconds: f64) -> Result<Value> {
         std::fs::create_dir_all(&dir)?;
         let file = dir.join(format!("{name}.toml"));
         std::fs::write(&file, text)?;
-        let (run_dir, ok) =
-            crate::run::run(&crate::run::RunOptions::quiet(file, mode, dir.join(name)))?;
+        let (run_dir, ok) = supervisor::run::run(&supervisor::run::RunOptions::quiet(
+            file,
+            mode,
+            dir.join(name),
+        ))?;
         if !ok {
             bail!("the {name} rig run failed; see {}", run_dir.display());
         }

@@ -29,7 +29,7 @@ use rig::config::Mode;
 use rig::exec::{CycleTimer, pin_to_core, rate_monotonic_priority, setup_realtime};
 use rig::msg::ProcessKind;
 
-use crate::summary::Summary;
+use supervisor::summary::Summary;
 
 /// The processes a baseline timer stands beside.
 const KINDS: [ProcessKind; 3] = [ProcessKind::Plant, ProcessKind::Inner, ProcessKind::Outer];
@@ -183,7 +183,7 @@ pub fn realtime(scenario: Option<&Path>, seconds: f64) -> Result<Value> {
     if !(seconds.is_finite() && seconds > 0.0) {
         bail!("--seconds = {seconds}: allowed is a positive number of seconds");
     }
-    let (s, text, origin) = crate::run::load_scenario(scenario, &[])?;
+    let (s, text, origin) = supervisor::run::load_scenario(scenario, &[])?;
     let mut doc: toml::Table = text
         .parse()
         .with_context(|| format!("{}: re-reading the scenario", origin.display()))?;
@@ -228,9 +228,9 @@ pub fn realtime(scenario: Option<&Path>, seconds: f64) -> Result<Value> {
         .collect::<std::io::Result<_>>()
         .context("starting the baseline timers")?;
 
-    let run = crate::run::run(&crate::run::RunOptions {
+    let run = supervisor::run::run(&supervisor::run::RunOptions {
         epoch: Some(Arc::clone(&epoch)),
-        ..crate::run::RunOptions::quiet(file, Mode::Realtime, dir.join("run"))
+        ..supervisor::run::RunOptions::quiet(file, Mode::Realtime, dir.join("run"))
     });
     stop.store(true, Ordering::Relaxed);
     let ticks: Vec<(Ticks, bool)> = timers
@@ -322,7 +322,7 @@ pub fn realtime(scenario: Option<&Path>, seconds: f64) -> Result<Value> {
         per_10k(bare_late, bare_cycles),
     );
     // cycle by cycle: the rig's late starts whose baseline, due at the same instant, was not
-    let misses = match crate::report::read_misses(&run_dir.join("misses.csv")) {
+    let misses = match supervisor::report::read_misses(&run_dir.join("misses.csv")) {
         Ok(m) => m,
         Err(e) => {
             eprintln!("note: {e:#}: the rig's late starts are not paired cycle by cycle");

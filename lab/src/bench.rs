@@ -29,7 +29,7 @@ use outer_loop::{
 };
 use rig::stats::NsHistogram;
 
-use crate::run::FullScenario;
+use supervisor::run::FullScenario;
 
 /// Timings of one closed-loop flight.
 struct Flight {

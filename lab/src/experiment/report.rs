@@ -44,7 +44,7 @@ pub(super) fn fmt_stat(s: Stat, runs: usize) -> String {
 fn reference_and_start(results: &[CaseResult], si: usize) -> Option<String> {
     let case = results.iter().find(|r| r.case.scenario == si)?;
     let (s, _, _) =
-        crate::run::load_scenario(Some(&case.case.dir.join("scenario.toml")), &[]).ok()?;
+        supervisor::run::load_scenario(Some(&case.case.dir.join("scenario.toml")), &[]).ok()?;
     let kind = serde_json::to_value(&s.reference)
         .ok()?
         .get("kind")?

@@ -38,9 +38,9 @@ use rig::exec::now_ns;
 use rig::inproc::{LockstepStats, Published, Schedules};
 use rig::msg::ProcessKind;
 
-use crate::flight_record::{FlightRecord, Setup};
-use crate::recorder::Recorder;
-use crate::summary::Summary;
+use supervisor::flight_record::{FlightRecord, Setup};
+use supervisor::recorder::Recorder;
+use supervisor::summary::Summary;
 
 /// The pairs flown: name, outer controller, inner controller, and the target for the
 /// ratio wall(rig) / wall(in-process).
@@ -75,7 +75,7 @@ pub struct InProcessRun {
 /// in lockstep in this process and writes `out_dir/trajectory.csv`.
 pub fn in_process(text: &str, origin: &Path, out_dir: &Path) -> Result<InProcessRun> {
     let t0 = Instant::now();
-    let full = crate::run::scenario_from_text(text, origin)?;
+    let full = supervisor::run::scenario_from_text(text, origin)?;
     if full.bridge.is_some() {
         bail!(
             "{}: [bridge]: the in-process lockstep run flies the plant, inner and outer loops only",
@@ -289,7 +289,7 @@ fn warm_up(doc: &toml::Table, out: &Path) -> Result<()> {
     let file = dir.join("scenario.toml");
     std::fs::write(&file, pair_text(doc, outer, inner, Some(0.2))?)
         .with_context(|| format!("writing {}", file.display()))?;
-    let (run_dir, ok) = crate::run::run(&crate::run::RunOptions::quiet(
+    let (run_dir, ok) = supervisor::run::run(&supervisor::run::RunOptions::quiet(
         file,
         Mode::Lockstep,
         dir.join("rig"),
@@ -309,7 +309,7 @@ pub fn lockstep(opts: &Options) -> Result<(Value, bool)> {
     if let Some(s) = opts.seconds.filter(|s| !(s.is_finite() && *s > 0.0)) {
         bail!("--seconds = {s}: allowed is a positive number of seconds");
     }
-    let (_, text, origin) = crate::run::load_scenario(opts.scenario.as_deref(), &[])?;
+    let (_, text, origin) = supervisor::run::load_scenario(opts.scenario.as_deref(), &[])?;
     let doc: toml::Table = text
         .parse()
         .with_context(|| format!("{}: re-reading the scenario", origin.display()))?;
@@ -332,7 +332,7 @@ pub fn lockstep(opts: &Options) -> Result<(Value, bool)> {
         std::fs::write(&file, pair_text(&doc, outer, inner, opts.seconds)?)
             .with_context(|| format!("writing {}", file.display()))?;
         // The text the rig's processes read (`run::run` resolves the file the same way).
-        let (_, pair_scenario, _) = crate::run::load_scenario(Some(&file), &[])?;
+        let (_, pair_scenario, _) = supervisor::run::load_scenario(Some(&file), &[])?;
         let mut rounds = Vec::new();
         let (mut ratios, mut walls_rig, mut walls_in) = (Vec::new(), Vec::new(), Vec::new());
         let mut over_compute = Vec::new();
@@ -341,7 +341,7 @@ pub fn lockstep(opts: &Options) -> Result<(Value, bool)> {
             let dir = pair_dir.join(format!("round-{round}"));
             let load = crate::realtime_bench::load_average();
             let t0 = Instant::now();
-            let (run_dir, ok) = crate::run::run(&crate::run::RunOptions::quiet(
+            let (run_dir, ok) = supervisor::run::run(&supervisor::run::RunOptions::quiet(
                 file.clone(),
                 Mode::Lockstep,
                 dir.join("rig"),
@@ -479,16 +479,16 @@ mod tests {
                 .iter()
                 .map(|k| ("inner", k.name()));
             for (section, name) in outers.chain(inners) {
-                let sets: Vec<crate::overrides::Set> = [
+                let sets: Vec<supervisor::overrides::Set> = [
                     format!("run.params=\"{params}\""),
                     format!("{section}.controller=\"{name}\""),
                     "run.duration_s=3.0".to_owned(),
                 ]
                 .iter()
-                .map(|a| crate::overrides::Set::parse(a).unwrap())
+                .map(|a| supervisor::overrides::Set::parse(a).unwrap())
                 .collect();
                 let what = format!("{section} {name}, {params} set");
-                let (full, text, origin) = crate::run::load_scenario(None, &sets)
+                let (full, text, origin) = supervisor::run::load_scenario(None, &sets)
                     .unwrap_or_else(|e| panic!("{what}: {e:#}"));
                 let inner_s: Scenario<toml::Value, InnerConfig> =
                     rig::config::parse(&text, &origin).unwrap();

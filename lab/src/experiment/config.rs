@@ -12,7 +12,7 @@ use outer_loop::OuterVariant;
 use rig::msg::ProcessKind;
 use strum::VariantArray;
 
-use crate::summary::Summary;
+use supervisor::summary::Summary;
 
 /// A whole experiment file.
 #[derive(Debug, Clone, Deserialize)]
@@ -528,10 +528,10 @@ pub fn load(file: &Path) -> Result<(ExperimentFile, Vec<(PathBuf, toml::Table)>)
             .with_context(|| format!("parsing {}", path.display()))?;
         // the cases are written in the report directory: what the base extends, and its own
         // files, stay its
-        crate::params::resolve_extends(&mut table, &path)?;
-        crate::params::anchor_table(&mut table, &path)?;
+        supervisor::params::resolve_extends(&mut table, &path)?;
+        supervisor::params::anchor_table(&mut table, &path)?;
         for (key, value) in &s.set {
-            crate::overrides::set(&mut table, key, value.clone())
+            supervisor::overrides::set(&mut table, key, value.clone())
                 .with_context(|| format!("{}: key `scenarios[{i}].set.{key}`", file.display()))?;
         }
         if exp.monte_carlo.is_some() {
@@ -561,7 +561,7 @@ pub fn load(file: &Path) -> Result<(ExperimentFile, Vec<(PathBuf, toml::Table)>)
     for (s, (path, table)) in exp.scenarios.iter().zip(bases) {
         for p in &exp.params {
             let mut t = table.clone();
-            let set = if crate::params::SHIPPED.contains(&p.as_str()) {
+            let set = if supervisor::params::SHIPPED.contains(&p.as_str()) {
                 p.clone()
             } else {
                 // a file: relative to the experiment file, as `base` is
@@ -573,7 +573,7 @@ pub fn load(file: &Path) -> Result<(ExperimentFile, Vec<(PathBuf, toml::Table)>)
                     .display()
                     .to_string()
             };
-            crate::overrides::set(&mut t, "run.params", toml::Value::String(set))?;
+            supervisor::overrides::set(&mut t, "run.params", toml::Value::String(set))?;
             scenarios.push(ScenarioEntry {
                 name: format!("{}-{}", s.name, slug(p)),
                 base: s.base.clone(),

@@ -1,28 +1,11 @@
-//! `rig`: the quadrig supervisor. Starts the plant and the control loops as separate processes
-//! over iceoryx2, runs scenarios, and writes run directories.
+//! `rig`: the quadrig command. Starts the plant and the control loops as separate processes
+//! over iceoryx2, runs scenarios and writes run directories (the supervisor), and runs
+//! experiments and benches on them (the lab).
 
-mod bench;
-mod estimator_bench;
-mod experiment;
-mod feasibility;
-mod flight_record;
-#[cfg(test)]
-mod fuzz;
-mod hosts;
-mod latency;
-mod legacy_ws;
-mod lockstep_bench;
-mod number;
-mod overrides;
-mod params;
-mod plots;
-mod realtime_bench;
-mod recorder;
-mod report;
-mod run;
-mod schema;
-mod signing_bench;
-mod summary;
+use lab::{
+    bench, estimator_bench, experiment, latency, lockstep_bench, realtime_bench, signing_bench,
+};
+use supervisor::{feasibility, hosts, overrides, report, run, schema};
 
 use std::path::PathBuf;
 use std::process::ExitCode;

@@ -11,9 +11,9 @@
 //! `monte_carlo.seed`, the same for every pair (common random numbers), so a seed fixes every
 //! number in `results.csv` except wall and compute times.
 //!
-//! [`config`] is the experiment file and its validation, [`runner`] writes and runs the cases
-//! and reads their summaries, [`statistics`] aggregates over Monte Carlo runs and ranks the
-//! pairs, [`report`] writes `results.csv` and `report.md`.
+//! `config` is the experiment file and its validation, `runner` writes and runs the cases
+//! and reads their summaries, `statistics` aggregates over Monte Carlo runs and ranks the
+//! pairs, `report` writes `results.csv` and `report.md`.
 
 mod config;
 mod report;
@@ -26,7 +26,7 @@ use std::time::Instant;
 use anyhow::{Context, Result, anyhow, bail};
 use serde::{Deserialize, Serialize};
 
-use crate::plots;
+use crate::figures;
 use config::ExperimentFile;
 pub use config::load;
 use report::{report_md, results_csv};
@@ -214,7 +214,7 @@ pub fn merge(dirs: &[PathBuf], out: Option<&Path>) -> Result<bool> {
         let from = dir.join("cases").join(&c.name);
         let ran = if from.join("summary.json").is_file() {
             link_tree(&from, &c.dir)?;
-            crate::summary::Summary::read(&c.dir).map(|s| s.ok)
+            supervisor::summary::Summary::read(&c.dir).map(|s| s.ok)
         } else {
             Err(anyhow!(
                 "case {} has no summary.json in {} (did its shard finish?)",
@@ -283,7 +283,7 @@ fn write_report(
                 )
             })
             .collect();
-        for (what, res) in plots::scenario_plots(&plot_dir, &s.name, &traces) {
+        for (what, res) in figures::scenario_plots(&plot_dir, &s.name, &traces) {
             match res {
                 Ok(paths) => {
                     let names: Vec<String> = paths

@@ -13,9 +13,9 @@ use rig::msg::ProcessKind;
 
 use super::config::{ExperimentFile, Metric, MonteCarlo, PROCESSES};
 use super::report::fmt_num;
-use crate::overrides::{Set, set};
-use crate::run::{RunOptions, load_scenario, run};
-use crate::summary::Summary;
+use supervisor::overrides::{Set, set};
+use supervisor::run::{RunOptions, load_scenario, run};
+use supervisor::summary::Summary;
 
 /// One run of the matrix.
 #[derive(Debug, Clone)]

@@ -55,7 +55,7 @@ fn time(batches: usize, mut op: impl FnMut(u64)) -> NsHistogram {
     h
 }
 
-/// The signing benchmark: `batches` batches of [`BATCH`] frames per row.
+/// The signing benchmark: `batches` batches of `BATCH` frames per row.
 pub fn signing(batches: usize) -> Result<Value> {
     let key = SecretKey::new([0x5A; 32]);
     let now = bridge::signing::timestamp_from_unix_us(1_797_000_000_000_000);

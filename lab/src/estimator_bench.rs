@@ -61,7 +61,7 @@ fn state(k: u64, dt_ns: u64) -> VehicleState {
 
 /// The benchmark: `seconds` of flight at the embedded scenario's plant rate, per profile.
 pub fn estimator(seconds: f64) -> Result<Value> {
-    let (mut s, _, _) = crate::run::load_scenario(None, &[])?;
+    let (mut s, _, _) = supervisor::run::load_scenario(None, &[])?;
     let dt_ns = s.rates.plant_period_ns();
     let steps = (seconds * 1e9 / dt_ns as f64) as u64;
     // the filter starts where the flight does
