@@ -18,9 +18,10 @@
 //! window. Cycle by cycle, the rig's late starts (`misses.csv`) whose baseline, due at the same
 //! instant, started on time are listed (`rig_late_alone`): what the rig adds, event by event.
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::thread::JoinHandle;
 
 use anyhow::{Context, Result, bail};
 use serde_json::{Value, json};
@@ -29,6 +30,7 @@ use rig::config::Mode;
 use rig::exec::{CycleTimer, pin_to_core, rate_monotonic_priority, setup_realtime};
 use rig::msg::ProcessKind;
 
+use supervisor::run::FullScenario;
 use supervisor::summary::Summary;
 
 /// The processes a baseline timer stands beside.
@@ -36,6 +38,9 @@ const KINDS: [ProcessKind; 3] = [ProcessKind::Plant, ProcessKind::Inner, Process
 
 /// One bare timer's wake-ups: (scheduled ns, start lateness ns, cycles skipped before it).
 type Ticks = Vec<(u64, u64, u64)>;
+
+/// A bare timer's thread: its wake-ups, and whether SCHED_FIFO was refused it.
+type Timer = JoinHandle<Result<(Ticks, bool)>>;
 
 /// What one bare timer saw over the rig's window.
 #[derive(Debug, Clone, Copy, Default)]
@@ -183,51 +188,12 @@ pub fn realtime(scenario: Option<&Path>, seconds: f64) -> Result<Value> {
     if !(seconds.is_finite() && seconds > 0.0) {
         bail!("--seconds = {seconds}: allowed is a positive number of seconds");
     }
-    let (s, text, origin) = supervisor::run::load_scenario(scenario, &[])?;
-    let mut doc: toml::Table = text
-        .parse()
-        .with_context(|| format!("{}: re-reading the scenario", origin.display()))?;
-    if let Some(run) = doc.get_mut("run").and_then(toml::Value::as_table_mut) {
-        run.insert("duration_s".into(), toml::Value::Float(seconds));
-    }
-    let dir = std::env::temp_dir().join(format!("quadrig-bench-realtime-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
-    let file = dir.join("scenario.toml");
-    std::fs::write(&file, toml::to_string(&doc)?)
-        .with_context(|| format!("writing {}", file.display()))?;
-
-    let rt = &s.realtime;
-    let tolerance_ns = rt.start_tolerance_us * 1000;
-    let periods = [
-        s.rates.plant_period_ns(),
-        1_000_000_000 / u64::from(s.rates.inner_hz),
-        1_000_000_000 / u64::from(s.rates.outer_hz),
-    ];
-    let cores = [rt.plant_core, rt.inner_core, rt.outer_core];
-    let phases = [0, rt.inner_phase_us * 1000, rt.outer_phase_us * 1000];
+    let (s, file, dir) = bench_scenario(scenario, seconds)?;
+    let tolerance_ns = s.realtime.start_tolerance_us * 1000;
     let stop = Arc::new(AtomicBool::new(false));
     let epoch = Arc::new(AtomicU64::new(0));
     let (load_before, ticks_before) = (load_average(), cpu_ticks());
-    let timers: Vec<_> = (0..KINDS.len())
-        .map(|i| {
-            let (stop, epoch) = (Arc::clone(&stop), Arc::clone(&epoch));
-            let kind = KINDS[i];
-            let grid = Grid {
-                core: cores[i],
-                priority: baseline_priority(rate_monotonic_priority(rt.fifo_priority, kind)),
-                period_ns: periods[i],
-                phase_ns: phases[i],
-                catch_up: (kind == ProcessKind::Plant).then(|| s.rates.outer_ratio()),
-                // the run and its start-up and shut-down, at this grid's rate
-                capacity: ((seconds + 30.0) * 1e9 / periods[i] as f64) as usize,
-            };
-            std::thread::Builder::new()
-                .name(format!("bare-timer-{}", kind.name()))
-                .spawn(move || bare_timer(grid, &epoch, &stop))
-        })
-        .collect::<std::io::Result<_>>()
-        .context("starting the baseline timers")?;
-
+    let timers = start_timers(&s, seconds, &epoch, &stop)?;
     let run = supervisor::run::run(&supervisor::run::RunOptions {
         epoch: Some(Arc::clone(&epoch)),
         ..supervisor::run::RunOptions::quiet(file, Mode::Realtime, dir.join("run"))
@@ -251,22 +217,101 @@ pub fn realtime(scenario: Option<&Path>, seconds: f64) -> Result<Value> {
         }
         _ => f64::NAN,
     };
-    let summary: Summary = serde_json::from_str(
-        &std::fs::read_to_string(run_dir.join("summary.json"))
-            .with_context(|| format!("reading {}/summary.json", run_dir.display()))?,
-    )
-    .context("parsing the run's summary.json")?;
+    let summary = Summary::read(&run_dir)?;
     // the bare timers over the rig's own window: its grid from the epoch, for the duration
     // (the rig's start-up, which the processes do not time, is left out of both)
     let window = (
         summary.epoch_ns,
         summary.epoch_ns + (summary.duration_s * 1e9) as u64,
     );
-    let counts: Vec<TimerCount> = ticks
-        .iter()
-        .map(|(t, _)| TimerCount::within(t, window.0, window.1, tolerance_ns))
-        .collect();
+    let (rig_rate, bare_rate, per_process) = per_process(&summary, &ticks, window, tolerance_ns)?;
+    let alone = late_alone(&run_dir, &ticks, window, tolerance_ns);
+    println!(
+        "all: rig {rig_rate:.2} late starts per 10 000 cycles, bare timer {bare_rate:.2}; steal {steal_percent:.2} % of CPU time; load average {} -> {}",
+        load_before.map_or("?".into(), |l| format!("{l:.2}")),
+        load_after.map_or("?".into(), |l| format!("{l:.2}")),
+    );
+    Ok(json!({
+        "scenario": summary.scenario,
+        "seconds": seconds,
+        "start_tolerance_us": s.realtime.start_tolerance_us,
+        "rig_late_starts_per_10k": rig_rate,
+        "baseline_late_starts_per_10k": bare_rate,
+        "processes": per_process,
+        "rig_late_alone": alone,
+        "steal_percent": steal_percent,
+        "load_average_before": load_before,
+        "load_average_after": load_after,
+        "run_dir": run_dir,
+    }))
+}
 
+/// The bench's scenario: `scenario` (or the default) for `seconds`, written into a directory
+/// of its own in the temporary directory; returns the scenario, its file and that directory.
+fn bench_scenario(
+    scenario: Option<&Path>,
+    seconds: f64,
+) -> Result<(FullScenario, PathBuf, PathBuf)> {
+    let (s, text, origin) = supervisor::run::load_scenario(scenario, &[])?;
+    let mut doc: toml::Table = text
+        .parse()
+        .with_context(|| format!("{}: re-reading the scenario", origin.display()))?;
+    if let Some(run) = doc.get_mut("run").and_then(toml::Value::as_table_mut) {
+        run.insert("duration_s".into(), toml::Value::Float(seconds));
+    }
+    let dir = std::env::temp_dir().join(format!("quadrig-bench-realtime-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+    let file = dir.join("scenario.toml");
+    std::fs::write(&file, toml::to_string(&doc)?)
+        .with_context(|| format!("writing {}", file.display()))?;
+    Ok((s, file, dir))
+}
+
+/// One bare timer per rig process on its grid (core, period, phase, priority and catch-up
+/// rule), sized for a run of `seconds`, counting from `epoch` until `stop`.
+fn start_timers(
+    s: &FullScenario,
+    seconds: f64,
+    epoch: &Arc<AtomicU64>,
+    stop: &Arc<AtomicBool>,
+) -> Result<Vec<Timer>> {
+    let rt = &s.realtime;
+    let periods = [
+        s.rates.plant_period_ns(),
+        1_000_000_000 / u64::from(s.rates.inner_hz),
+        1_000_000_000 / u64::from(s.rates.outer_hz),
+    ];
+    let cores = [rt.plant_core, rt.inner_core, rt.outer_core];
+    let phases = [0, rt.inner_phase_us * 1000, rt.outer_phase_us * 1000];
+    (0..KINDS.len())
+        .map(|i| {
+            let (stop, epoch) = (Arc::clone(stop), Arc::clone(epoch));
+            let kind = KINDS[i];
+            let grid = Grid {
+                core: cores[i],
+                priority: baseline_priority(rate_monotonic_priority(rt.fifo_priority, kind)),
+                period_ns: periods[i],
+                phase_ns: phases[i],
+                catch_up: (kind == ProcessKind::Plant).then(|| s.rates.outer_ratio()),
+                // the run and its start-up and shut-down, at this grid's rate
+                capacity: ((seconds + 30.0) * 1e9 / periods[i] as f64) as usize,
+            };
+            std::thread::Builder::new()
+                .name(format!("bare-timer-{}", kind.name()))
+                .spawn(move || bare_timer(grid, &epoch, &stop))
+        })
+        .collect::<std::io::Result<_>>()
+        .context("starting the baseline timers")
+}
+
+/// The rig's late starts per process against its bare timer's over `window`, printed as a
+/// table; returns the rates of all processes together (rig, bare timer) and the table as JSON.
+fn per_process(
+    summary: &Summary,
+    ticks: &[(Ticks, bool)],
+    window: (u64, u64),
+    tolerance_ns: u64,
+) -> Result<(f64, f64, serde_json::Map<String, Value>)> {
     println!(
         "{:<12} {:>9} {:>12} {:>9} {:>12} {:>14} {:>14}",
         "process",
@@ -278,8 +323,9 @@ pub fn realtime(scenario: Option<&Path>, seconds: f64) -> Result<Value> {
         "bare max [us]"
     );
     let (mut rig_late, mut rig_cycles, mut bare_late, mut bare_cycles) = (0, 0, 0, 0);
-    let mut per_process = serde_json::Map::new();
-    for ((kind, c), (_, refused)) in KINDS.iter().zip(&counts).zip(&ticks) {
+    let mut table = serde_json::Map::new();
+    for (kind, (t, refused)) in KINDS.iter().zip(ticks) {
+        let c = TimerCount::within(t, window.0, window.1, tolerance_ns);
         let Some(p) = summary.timing.get(*kind) else {
             bail!("the run's summary has no timing for {}", kind.name());
         };
@@ -301,7 +347,7 @@ pub fn realtime(scenario: Option<&Path>, seconds: f64) -> Result<Value> {
             p.skipped_cycles,
             c.max_late_ns as f64 / 1000.0
         );
-        per_process.insert(
+        table.insert(
             kind.name().into(),
             json!({
                 "rig_cycles": p.cycles,
@@ -317,11 +363,21 @@ pub fn realtime(scenario: Option<&Path>, seconds: f64) -> Result<Value> {
             }),
         );
     }
-    let (rig_rate, bare_rate) = (
+    Ok((
         per_10k(rig_late, rig_cycles),
         per_10k(bare_late, bare_cycles),
-    );
-    // cycle by cycle: the rig's late starts whose baseline, due at the same instant, was not
+        table,
+    ))
+}
+
+/// Cycle by cycle, per process: the rig's late starts (`misses.csv` of `run_dir`) whose
+/// baseline, due at the same instant, was not late; the first few are printed.
+fn late_alone(
+    run_dir: &Path,
+    ticks: &[(Ticks, bool)],
+    window: (u64, u64),
+    tolerance_ns: u64,
+) -> serde_json::Map<String, Value> {
     let misses = match supervisor::report::read_misses(&run_dir.join("misses.csv")) {
         Ok(m) => m,
         Err(e) => {
@@ -330,7 +386,7 @@ pub fn realtime(scenario: Option<&Path>, seconds: f64) -> Result<Value> {
         }
     };
     let mut alone = serde_json::Map::new();
-    for (kind, (t, _)) in KINDS.iter().zip(&ticks) {
+    for (kind, (t, _)) in KINDS.iter().zip(ticks) {
         let late: std::collections::HashMap<u64, u64> =
             t.iter().map(|&(at, late, _)| (at, late)).collect();
         let events: Vec<Value> = misses
@@ -371,22 +427,5 @@ pub fn realtime(scenario: Option<&Path>, seconds: f64) -> Result<Value> {
         }
         alone.insert(kind.name().into(), Value::Array(events));
     }
-    println!(
-        "all: rig {rig_rate:.2} late starts per 10 000 cycles, bare timer {bare_rate:.2}; steal {steal_percent:.2} % of CPU time; load average {} -> {}",
-        load_before.map_or("?".into(), |l| format!("{l:.2}")),
-        load_after.map_or("?".into(), |l| format!("{l:.2}")),
-    );
-    Ok(json!({
-        "scenario": summary.scenario,
-        "seconds": seconds,
-        "start_tolerance_us": rt.start_tolerance_us,
-        "rig_late_starts_per_10k": rig_rate,
-        "baseline_late_starts_per_10k": bare_rate,
-        "processes": per_process,
-        "rig_late_alone": alone,
-        "steal_percent": steal_percent,
-        "load_average_before": load_before,
-        "load_average_after": load_after,
-        "run_dir": run_dir,
-    }))
+    alone
 }
