@@ -11,7 +11,7 @@ use rig::stats::CycleStats;
 
 use crate::{
     OuterConfig, OuterController, OuterInput, OuterStatus, ReferenceSample, StateSensing,
-    VehicleModel,
+    StepStats, VehicleModel,
 };
 
 /// The outer loop's controller and reference.
@@ -23,6 +23,8 @@ pub struct OuterStage {
     /// Design period \[s\]: the spacing of the preview samples.
     dt_s: f64,
     counts: Counts,
+    /// The diagnostics of the last step.
+    last: StepStats,
 }
 
 impl OuterStage {
@@ -41,7 +43,18 @@ impl OuterStage {
             preview: Vec::new(),
             dt_s,
             counts: Counts::default(),
+            last: StepStats::default(),
         })
+    }
+
+    /// Its controller: to choose how an MPC solves its QP (a bench's comparison).
+    pub fn controller_mut(&mut self) -> &mut OuterController {
+        &mut self.ctrl
+    }
+
+    /// The diagnostics of the last step (the QP's iterations and path, the PSO's fitness).
+    pub fn last_step(&self) -> &StepStats {
+        &self.last
     }
 }
 
@@ -78,6 +91,7 @@ impl Stage for OuterStage {
             OuterStatus::SolverFallback => SetpointStatus::SolverFallback,
             OuterStatus::NonFinite => SetpointStatus::NonFinite,
         };
+        self.last = out.stats;
         self.counts.fallbacks += u64::from(out.status == OuterStatus::SolverFallback);
         self.counts.non_finite += u64::from(out.status == OuterStatus::NonFinite);
         let tq = out.target.attitude.quaternion();

@@ -669,6 +669,36 @@ impl Injector {
 }
 
 impl<O, I> Scenario<O, I> {
+    /// The same scenario with `outer` and `inner` as its loops' sections, every other section
+    /// as it is: a stage built from it flies those loops (a bench that flies each controller
+    /// through the real stages).
+    pub fn with_loops<O2, I2>(&self, outer: O2, inner: I2) -> Scenario<O2, I2> {
+        Scenario {
+            run: self.run.clone(),
+            rates: self.rates.clone(),
+            realtime: self.realtime.clone(),
+            lockstep: self.lockstep.clone(),
+            vehicle: self.vehicle,
+            initial: self.initial.clone(),
+            reference: self.reference.clone(),
+            wind: self.wind.clone(),
+            mismatch: self.mismatch,
+            air: self.air.clone(),
+            drag: self.drag,
+            sensing: self.sensing,
+            estimator: self.estimator,
+            failsafe: self.failsafe.clone(),
+            bridge: self.bridge.clone(),
+            supervision: self.supervision.clone(),
+            inject: self.inject.clone(),
+            live: self.live.clone(),
+            hosts: self.hosts.clone(),
+            record: self.record,
+            outer,
+            inner,
+        }
+    }
+
     /// Checks the shared sections: ranges, rate divisibility and physical consistency.
     pub fn validate(&self) -> std::result::Result<(), ConfigError> {
         self.validate_hosts()?;
