@@ -579,11 +579,24 @@ impl BridgeConfig {
         Self::from_value(toml::Value::Table(value))
     }
 
-    /// Checks ranges and consistency.
+    /// Checks ranges and consistency, section by section; the first error found is returned.
     pub fn validate(&self) -> std::result::Result<(), ConfigError> {
         if self.instance > 99 {
             return Err(bad("instance", self.instance, "[0, 99]"));
         }
+        self.validate_sim()?;
+        self.validate_offboard()?;
+        self.validate_offboard_for_mode()?;
+        self.validate_telemetry()?;
+        self.validate_signing()?;
+        self.validate_actuator()?;
+        self.validate_origin()?;
+        self.validate_sensors()
+    }
+
+    /// Checks `[bridge.sim]`: its link (a stream, not UDP), the sensor and state rates against
+    /// `sim.imu_rate_hz`, and the actuator and connect timeouts.
+    fn validate_sim(&self) -> std::result::Result<(), ConfigError> {
         let s = &self.sim;
         if let Some(t) = &s.link {
             check_transport("sim.link", t)?;
@@ -627,6 +640,12 @@ impl BridgeConfig {
                 "[0, 3600000] ms",
             ));
         }
+        Ok(())
+    }
+
+    /// Checks `[bridge.offboard]` on its own: its link's addresses, the setpoint, heartbeat and
+    /// telemetry rates, the timeouts and the vehicle's system and component ids.
+    fn validate_offboard(&self) -> std::result::Result<(), ConfigError> {
         let o = &self.offboard;
         if let Some(t) = &o.link {
             check_transport("offboard.link", t)?;
@@ -680,6 +699,14 @@ impl BridgeConfig {
         if o.vehicle_component_id == 0 {
             return Err(bad("offboard.vehicle_component_id", 0, "[1, 255]"));
         }
+        Ok(())
+    }
+
+    /// Checks what `[bridge.offboard]` needs in the modes that open it to offboard clients: a
+    /// datagram link (offboard, px4-inner) and, in px4-inner, a system id other than the
+    /// vehicle's.
+    fn validate_offboard_for_mode(&self) -> std::result::Result<(), ConfigError> {
+        let o = &self.offboard;
         if matches!(self.mode, BridgeMode::Offboard | BridgeMode::Px4Inner)
             && matches!(
                 o.link,
@@ -699,6 +726,11 @@ impl BridgeConfig {
                 "different from offboard.vehicle_system_id (PX4 ignores commands from its own id)",
             ));
         }
+        Ok(())
+    }
+
+    /// Checks `[bridge.telemetry]`: its link's addresses and its rate.
+    fn validate_telemetry(&self) -> std::result::Result<(), ConfigError> {
         let t = &self.telemetry;
         if let Some(l) = &t.link {
             check_transport("telemetry.link", l)?;
@@ -706,6 +738,12 @@ impl BridgeConfig {
         if !(1..=100).contains(&t.rate_hz) {
             return Err(bad("telemetry.rate_hz", t.rate_hz, "[1, 100] Hz"));
         }
+        Ok(())
+    }
+
+    /// Checks `[bridge.signing]`, if present: a key file is named, and `signing.links` names
+    /// one or more links, each one this mode opens.
+    fn validate_signing(&self) -> std::result::Result<(), ConfigError> {
         if let Some(sg) = &self.signing {
             if sg.key_file.as_os_str().is_empty() {
                 return Err(bad("signing.key_file", "\"\"", "the path of a key file"));
@@ -726,6 +764,13 @@ impl BridgeConfig {
                 ));
             }
         }
+        Ok(())
+    }
+
+    /// Checks `[bridge.actuator]`: the rotor speeds given are in [0, 1e5] rad/s and, if both
+    /// are given, the maximum is above the minimum (the vehicle's defaults are checked in
+    /// [`BridgeConfig::validate_in`]).
+    fn validate_actuator(&self) -> std::result::Result<(), ConfigError> {
         let a = &self.actuator;
         if let Some(v) = a.min_rotor_speed_rad_s {
             range("actuator.min_rotor_speed_rad_s", v, 0.0, 1e5)?;
@@ -742,10 +787,20 @@ impl BridgeConfig {
                 "> actuator.min_rotor_speed_rad_s",
             ));
         }
+        Ok(())
+    }
+
+    /// Checks `[bridge.origin]`: latitude, longitude and altitude in range.
+    fn validate_origin(&self) -> std::result::Result<(), ConfigError> {
         let g = &self.origin;
         range("origin.lat_deg", g.lat_deg, -89.0, 89.0)?;
         range("origin.lon_deg", g.lon_deg, -180.0, 180.0)?;
-        range("origin.alt_m", g.alt_m, -500.0, 9000.0)?;
+        range("origin.alt_m", g.alt_m, -500.0, 9000.0)
+    }
+
+    /// Checks `[bridge.sensors]`: each sensor model, then the GPS rate, the GPS velocity noise
+    /// (required) and the satellite count.
+    fn validate_sensors(&self) -> std::result::Result<(), ConfigError> {
         let n = &self.sensors;
         n.imu.validate("sensors.imu")?;
         n.mag.validate("sensors.mag")?;

@@ -189,127 +189,227 @@ impl FrameParser {
     /// The next complete message, counting whatever bad input precedes it.
     pub fn next(&mut self, stats: &mut LinkStats) -> Option<Received> {
         loop {
-            // Skip to a start marker.
-            let start = self.buf.iter().position(|&b| b == STX_V2 || b == STX_V1);
-            match start {
-                None => {
-                    stats.garbage_bytes += self.buf.len() as u64;
-                    self.buf.clear();
-                    return None;
-                }
-                Some(0) => {}
-                Some(n) => {
-                    stats.garbage_bytes += n as u64;
-                    self.buf.drain(..n);
-                }
-            }
-            let v2 = self.buf[0] == STX_V2;
-            let header_len = if v2 { V2_HEADER } else { V1_HEADER };
-            if self.buf.len() < header_len {
+            if !self.skip_to_start_marker(stats) {
                 return None;
             }
-            let len = usize::from(self.buf[1]);
-            let (signed, id) = if v2 {
-                let incompat = self.buf[2];
-                if incompat & !FLAG_SIGNED != 0 {
+            let frame = match self.cut() {
+                Cut::Incomplete => return None,
+                Cut::Unreadable => {
                     // Unknown incompatibility flag: not a frame we can read; resync.
                     stats.garbage_bytes += 1;
                     self.buf.drain(..1);
                     continue;
                 }
-                let id = u32::from(self.buf[7])
-                    | (u32::from(self.buf[8]) << 8)
-                    | (u32::from(self.buf[9]) << 16);
-                (incompat & FLAG_SIGNED != 0, id)
-            } else {
-                (false, u32::from(self.buf[5]))
+                Cut::Frame(frame) => frame,
             };
-            let total = header_len + len + 2 + if signed { SIGNATURE_LEN } else { 0 };
-            if self.buf.len() < total {
-                return None;
-            }
-            let body_end = header_len + len;
-            let got = u16::from_le_bytes([self.buf[body_end], self.buf[body_end + 1]]);
-            if !known(id) {
-                // Without CRC_EXTRA the checksum cannot be checked. Trust the length only if a
-                // start marker (or the end of the input so far) follows the frame: then it is an
-                // unknown message, skipped whole. Otherwise it is a corrupt or truncated header
-                // (counted with the CRC errors) and we resync one byte on, so a good frame
-                // behind it is never swallowed.
-                let framed = self.buf.len() == total
-                    || matches!(self.buf.get(total), Some(&STX_V2) | Some(&STX_V1));
-                if framed {
-                    stats.unknown_ids += 1;
-                    self.buf.drain(..total);
-                } else {
-                    stats.crc_errors += 1;
-                    self.buf.drain(..1);
-                }
+            if !known(frame.id) {
+                self.skip_unknown(&frame, stats);
                 continue;
             }
-            let want = crc(&self.buf[1..body_end], MavMessage::extra_crc(id));
-            if got != want {
+            if !self.crc_matches(&frame) {
                 stats.crc_errors += 1;
                 self.buf.drain(..1);
                 continue;
             }
-            if let Some(v) = &mut self.verifier
-                && let Err(why) = v.check(&self.buf[..total], self.clock)
-            {
-                match why {
-                    Rejection::Unsigned => stats.unsigned_dropped += 1,
-                    Rejection::BadSignature => stats.bad_signatures += 1,
-                    Rejection::Replayed => stats.replayed_frames += 1,
-                }
-                let (system_id, component_id) = if v2 {
-                    (self.buf[5], self.buf[6])
-                } else {
-                    (self.buf[3], self.buf[4])
-                };
-                self.refused = Some(Refused {
-                    why,
-                    system_id,
-                    component_id,
-                });
-                self.buf.drain(..total);
+            if self.refuse_by_signature(&frame, stats) {
                 continue;
             }
-            let version = if v2 {
-                MavlinkVersion::V2
-            } else {
-                MavlinkVersion::V1
-            };
-            let header = if v2 {
-                MavHeader {
-                    sequence: self.buf[4],
-                    system_id: u32::from(self.buf[5]),
-                    component_id: self.buf[6],
-                }
-            } else {
-                MavHeader {
-                    sequence: self.buf[2],
-                    system_id: u32::from(self.buf[3]),
-                    component_id: self.buf[4],
-                }
-            };
-            let parsed = MavMessage::parse(version, id, &self.buf[header_len..body_end]);
-            self.buf.drain(..total);
-            match parsed {
-                Ok(msg) => {
-                    stats.frames_rx += 1;
-                    stats.v1_frames += u64::from(!v2);
-                    stats.signed_frames += u64::from(signed);
-                    return Some(Received {
-                        header,
-                        msg,
-                        version,
-                    });
-                }
-                Err(mavlink::error::ParserError::UnknownMessage { .. }) => stats.unknown_ids += 1,
-                Err(_) => stats.parse_errors += 1,
+            if let Some(received) = self.decode(&frame, stats) {
+                return Some(received);
             }
         }
     }
+
+    /// Drops (and counts as garbage) the bytes before the first start marker; false if there
+    /// is none, the buffer then emptied.
+    fn skip_to_start_marker(&mut self, stats: &mut LinkStats) -> bool {
+        // Skip to a start marker.
+        let start = self.buf.iter().position(|&b| b == STX_V2 || b == STX_V1);
+        match start {
+            None => {
+                stats.garbage_bytes += self.buf.len() as u64;
+                self.buf.clear();
+                return false;
+            }
+            Some(0) => {}
+            Some(n) => {
+                stats.garbage_bytes += n as u64;
+                self.buf.drain(..n);
+            }
+        }
+        true
+    }
+
+    /// Reads the header of the frame at the start of the buffer (which holds a start marker
+    /// there) and tells where the frame ends, if all of it is in the buffer.
+    fn cut(&self) -> Cut {
+        let v2 = self.buf[0] == STX_V2;
+        let header_len = if v2 { V2_HEADER } else { V1_HEADER };
+        if self.buf.len() < header_len {
+            return Cut::Incomplete;
+        }
+        let len = usize::from(self.buf[1]);
+        let (signed, id) = if v2 {
+            let incompat = self.buf[2];
+            if incompat & !FLAG_SIGNED != 0 {
+                return Cut::Unreadable;
+            }
+            let id = u32::from(self.buf[7])
+                | (u32::from(self.buf[8]) << 8)
+                | (u32::from(self.buf[9]) << 16);
+            (incompat & FLAG_SIGNED != 0, id)
+        } else {
+            (false, u32::from(self.buf[5]))
+        };
+        let total = header_len + len + 2 + if signed { SIGNATURE_LEN } else { 0 };
+        if self.buf.len() < total {
+            return Cut::Incomplete;
+        }
+        Cut::Frame(Frame {
+            v2,
+            signed,
+            id,
+            header_len,
+            body_end: header_len + len,
+            total,
+        })
+    }
+
+    /// Drops `frame`, whose message id is outside the common dialect: whole and counted as an
+    /// unknown id if a start marker or the end of the input follows it, else only its first
+    /// byte, counted as a CRC error.
+    fn skip_unknown(&mut self, frame: &Frame, stats: &mut LinkStats) {
+        let total = frame.total;
+        // Without CRC_EXTRA the checksum cannot be checked. Trust the length only if a
+        // start marker (or the end of the input so far) follows the frame: then it is an
+        // unknown message, skipped whole. Otherwise it is a corrupt or truncated header
+        // (counted with the CRC errors) and we resync one byte on, so a good frame
+        // behind it is never swallowed.
+        let framed =
+            self.buf.len() == total || matches!(self.buf.get(total), Some(&STX_V2) | Some(&STX_V1));
+        if framed {
+            stats.unknown_ids += 1;
+            self.buf.drain(..total);
+        } else {
+            stats.crc_errors += 1;
+            self.buf.drain(..1);
+        }
+    }
+
+    /// Does the checksum `frame` carries match its bytes (its message id known)?
+    fn crc_matches(&self, frame: &Frame) -> bool {
+        let body_end = frame.body_end;
+        let got = u16::from_le_bytes([self.buf[body_end], self.buf[body_end + 1]]);
+        let want = crc(&self.buf[1..body_end], MavMessage::extra_crc(frame.id));
+        got == want
+    }
+
+    /// With a key: checks the signature of `frame` (which advances its signing stream) and,
+    /// if it is refused, counts why, keeps it for [`FrameParser::take_refused`], drops the
+    /// frame and returns true. Without a key: false.
+    fn refuse_by_signature(&mut self, frame: &Frame, stats: &mut LinkStats) -> bool {
+        let Some(v) = &mut self.verifier else {
+            return false;
+        };
+        let Err(why) = v.check(&self.buf[..frame.total], self.clock) else {
+            return false;
+        };
+        match why {
+            Rejection::Unsigned => stats.unsigned_dropped += 1,
+            Rejection::BadSignature => stats.bad_signatures += 1,
+            Rejection::Replayed => stats.replayed_frames += 1,
+        }
+        let (system_id, component_id) = if frame.v2 {
+            (self.buf[5], self.buf[6])
+        } else {
+            (self.buf[3], self.buf[4])
+        };
+        self.refused = Some(Refused {
+            why,
+            system_id,
+            component_id,
+        });
+        self.buf.drain(..frame.total);
+        true
+    }
+
+    /// Drops `frame` (checksum and signature good) from the buffer and decodes its payload:
+    /// the message, counted as received, or `None` with the unknown id or parse error counted.
+    fn decode(&mut self, frame: &Frame, stats: &mut LinkStats) -> Option<Received> {
+        let v2 = frame.v2;
+        let version = if v2 {
+            MavlinkVersion::V2
+        } else {
+            MavlinkVersion::V1
+        };
+        let header = if v2 {
+            MavHeader {
+                sequence: self.buf[4],
+                system_id: u32::from(self.buf[5]),
+                component_id: self.buf[6],
+            }
+        } else {
+            MavHeader {
+                sequence: self.buf[2],
+                system_id: u32::from(self.buf[3]),
+                component_id: self.buf[4],
+            }
+        };
+        let parsed = MavMessage::parse(
+            version,
+            frame.id,
+            &self.buf[frame.header_len..frame.body_end],
+        );
+        self.buf.drain(..frame.total);
+        match parsed {
+            Ok(msg) => {
+                stats.frames_rx += 1;
+                stats.v1_frames += u64::from(!v2);
+                stats.signed_frames += u64::from(frame.signed);
+                Some(Received {
+                    header,
+                    msg,
+                    version,
+                })
+            }
+            Err(mavlink::error::ParserError::UnknownMessage { .. }) => {
+                stats.unknown_ids += 1;
+                None
+            }
+            Err(_) => {
+                stats.parse_errors += 1;
+                None
+            }
+        }
+    }
+}
+
+/// Where a frame at the start of a [`FrameParser`]'s buffer ends, as its header tells.
+#[derive(Debug, Clone, Copy)]
+struct Frame {
+    /// MAVLink 2 (else 1).
+    v2: bool,
+    /// Has a signature (MAVLink 2 only).
+    signed: bool,
+    /// Message id.
+    id: u32,
+    /// Bytes before the payload.
+    header_len: usize,
+    /// Offset of the checksum (the end of the payload).
+    body_end: usize,
+    /// Bytes in the whole frame, checksum and signature included.
+    total: usize,
+}
+
+/// What the bytes from a start marker on are, by their header.
+#[derive(Debug, Clone, Copy)]
+enum Cut {
+    /// Not all of the frame is in the buffer yet.
+    Incomplete,
+    /// A MAVLink 2 header with an unknown incompatibility flag.
+    Unreadable,
+    /// A whole frame.
+    Frame(Frame),
 }
 
 /// MAVLink 2 encoder for one sender (system, component) with its own sequence counter.
