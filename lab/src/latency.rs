@@ -6,7 +6,7 @@
 //! The ping-pong peer is this same executable (`rig bench pong`, hidden), so both ends are
 //! separate processes exactly like the rig's.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -165,32 +165,54 @@ fn pct(h: &NsHistogram) -> Value {
     json!({ "p50_us": p.p50_ns as f64 / 1e3, "p99_us": p.p99_ns as f64 / 1e3, "max_us": p.max_ns as f64 / 1e3, "count": p.count })
 }
 
-/// Runs the whole latency benchmark; prints a table and returns it as JSON.
-pub fn latency(rounds: u64, load: usize, rig_seconds: f64) -> Result<Value> {
-    let stop = Arc::new(AtomicBool::new(false));
-    let mut load_threads = Vec::new();
-    for _ in 0..load {
-        let stop = stop.clone();
-        load_threads.push(std::thread::spawn(move || {
-            let mut x = 0u64;
-            while !stop.load(Ordering::Relaxed) {
-                x = std::hint::black_box(x.wrapping_mul(6364136223846793005).wrapping_add(1));
-            }
-        }));
+/// Busy threads beside the benchmark (`--load N`), spinning until stopped.
+struct BackgroundLoad {
+    /// Set to stop the threads.
+    stop: Arc<AtomicBool>,
+    /// The threads.
+    threads: Vec<std::thread::JoinHandle<()>>,
+}
+
+impl BackgroundLoad {
+    /// Starts `load` busy threads.
+    fn start(load: usize) -> Self {
+        let stop = Arc::new(AtomicBool::new(false));
+        let mut threads = Vec::new();
+        for _ in 0..load {
+            let stop = stop.clone();
+            threads.push(std::thread::spawn(move || {
+                let mut x = 0u64;
+                while !stop.load(Ordering::Relaxed) {
+                    x = std::hint::black_box(x.wrapping_mul(6364136223846793005).wrapping_add(1));
+                }
+            }));
+        }
+        Self { stop, threads }
     }
-    let mut out = serde_json::Map::new();
+
+    /// Stops the threads and waits for them.
+    fn stop(self) {
+        self.stop.store(true, Ordering::Relaxed);
+        for t in self.threads {
+            let _ = t.join();
+        }
+    }
+}
+
+/// Prints one row of the table: `label` and the p50, p99 and max \[us\] of `v`.
+fn print_row(label: &str, v: &Value) {
     println!(
-        "{:<36} {:>10} {:>10} {:>10}",
-        "one-way hop [us]", "p50", "p99", "max"
+        "{label:<36} {:>10.1} {:>10.1} {:>10.1}",
+        v["p50_us"].as_f64().unwrap_or(f64::NAN),
+        v["p99_us"].as_f64().unwrap_or(f64::NAN),
+        v["max_us"].as_f64().unwrap_or(f64::NAN)
     );
-    let line = |label: &str, v: &Value| {
-        println!(
-            "{label:<36} {:>10.1} {:>10.1} {:>10.1}",
-            v["p50_us"].as_f64().unwrap_or(f64::NAN),
-            v["p99_us"].as_f64().unwrap_or(f64::NAN),
-            v["max_us"].as_f64().unwrap_or(f64::NAN)
-        );
-    };
+}
+
+/// Runs the raw iceoryx2 ping-pongs (busy-poll cross-core, event same core, event cross-core)
+/// of `rounds` each; prints each one's hop and returns their hops and round trips by key.
+fn raw_ping_pongs(rounds: u64) -> Result<serde_json::Map<String, Value>> {
+    let mut out = serde_json::Map::new();
     for (label, key, event, a, b) in [
         (
             "raw iceoryx2, busy-poll, cross-core",
@@ -216,44 +238,53 @@ pub fn latency(rounds: u64, load: usize, rig_seconds: f64) -> Result<Value> {
     ] {
         let (rtt, hop) = ping_pong(event, a, b, rounds)?;
         let v = json!({ "hop": pct(&hop), "round_trip": pct(&rtt) });
-        line(label, &v["hop"]);
+        print_row(label, &v["hop"]);
         out.insert(key.into(), v);
     }
-    // The rig itself: a lockstep run (event wake-ups, one core) for the hop, and a realtime
-    // run for state-to-actuation.
+    Ok(out)
+}
+
+/// The default scenario as a TOML text, flown by the PD pair for `rig_seconds`.
+fn pd_scenario(rig_seconds: f64) -> Result<String> {
+    // The PD pair: the hop then measures the transport and the scheduling, not an MPC solve
+    // that happens to run on the same core first.
+    let mut doc: toml::Table = supervisor::run::DEFAULT_SCENARIO.parse()?;
+    let set = |doc: &mut toml::Table, table: &str, key: &str, v: toml::Value| {
+        if let Some(t) = doc.get_mut(table).and_then(toml::Value::as_table_mut) {
+            t.insert(key.to_owned(), v);
+        }
+    };
+    set(
+        &mut doc,
+        "run",
+        "duration_s",
+        toml::Value::Float(rig_seconds),
+    );
+    set(
+        &mut doc,
+        "outer",
+        "controller",
+        toml::Value::String("pd".into()),
+    );
+    set(
+        &mut doc,
+        "inner",
+        "controller",
+        toml::Value::String("pd".into()),
+    );
+    Ok(toml::to_string(&doc)?)
+}
+
+/// Flies the PD pair for `rig_seconds` through the rig in lockstep and in realtime mode; prints
+/// each run's rows (and the realtime run's deadline misses) and returns the runs by mode.
+fn rig_runs(rig_seconds: f64) -> Result<Value> {
     let dir = std::env::temp_dir().join(format!("quadrig-bench-latency-{}", std::process::id()));
     let mut rig_hops = serde_json::Map::new();
     for (mode, name) in [
         (rig::config::Mode::Lockstep, "lockstep"),
         (rig::config::Mode::Realtime, "realtime"),
     ] {
-        // The PD pair: the hop then measures the transport and the scheduling, not an MPC solve
-        // that happens to run on the same core first.
-        let mut doc: toml::Table = supervisor::run::DEFAULT_SCENARIO.parse()?;
-        let set = |doc: &mut toml::Table, table: &str, key: &str, v: toml::Value| {
-            if let Some(t) = doc.get_mut(table).and_then(toml::Value::as_table_mut) {
-                t.insert(key.to_owned(), v);
-            }
-        };
-        set(
-            &mut doc,
-            "run",
-            "duration_s",
-            toml::Value::Float(rig_seconds),
-        );
-        set(
-            &mut doc,
-            "outer",
-            "controller",
-            toml::Value::String("pd".into()),
-        );
-        set(
-            &mut doc,
-            "inner",
-            "controller",
-            toml::Value::String("pd".into()),
-        );
-        let text = toml::to_string(&doc)?;
+        let text = pd_scenario(rig_seconds)?;
         std::fs::create_dir_all(&dir)?;
         let file = dir.join(format!("{name}.toml"));
         std::fs::write(&file, text)?;
@@ -265,21 +296,8 @@ pub fn latency(rounds: u64, load: usize, rig_seconds: f64) -> Result<Value> {
         if !ok {
             bail!("the {name} rig run failed; see {}", run_dir.display());
         }
-        let s: Value =
-            serde_json::from_str(&std::fs::read_to_string(run_dir.join("summary.json"))?)?;
-        let us = |v: &Value| json!({ "p50_us": v["p50"], "p99_us": v["p99"], "max_us": v["max"] });
-        let hop = us(&s["timing"]["inner-loop"]["hop_latency_us"]);
-        line(&format!("rig state → inner-loop hop, {name}"), &hop);
-        let e2e = us(&s["timing"]["e2e_latency_us"]);
-        line(&format!("rig state → actuation, {name}"), &e2e);
-        let misses: u64 = ["plant", "inner-loop", "outer-loop"]
-            .iter()
-            .map(|p| s["timing"][p]["deadline_misses"].as_u64().unwrap_or(0))
-            .sum();
-        rig_hops.insert(
-            name.into(),
-            json!({ "state_to_inner_hop": hop, "state_to_actuation": e2e, "deadline_misses": misses, "run_dir": run_dir }),
-        );
+        let (latencies, misses) = rig_latencies(&run_dir, name)?;
+        rig_hops.insert(name.into(), latencies);
         if mode == rig::config::Mode::Realtime {
             println!(
                 "{:<36} {misses} over {rig_seconds} s",
@@ -287,12 +305,32 @@ pub fn latency(rounds: u64, load: usize, rig_seconds: f64) -> Result<Value> {
             );
         }
     }
-    out.insert("rig".into(), Value::Object(rig_hops));
-    out.insert("background_load_threads".into(), json!(load));
-    stop.store(true, Ordering::Relaxed);
-    for t in load_threads {
-        let _ = t.join();
-    }
+    Ok(Value::Object(rig_hops))
+}
+
+/// Reads the `summary.json` of the rig run in `run_dir` (mode `name`) and prints its state →
+/// inner-loop hop and state → actuation rows; returns the run's JSON entry (those latencies,
+/// the deadline misses of its processes, its folder) and the deadline misses.
+fn rig_latencies(run_dir: &Path, name: &str) -> Result<(Value, u64)> {
+    let s: Value = serde_json::from_str(&std::fs::read_to_string(run_dir.join("summary.json"))?)?;
+    let us = |v: &Value| json!({ "p50_us": v["p50"], "p99_us": v["p99"], "max_us": v["max"] });
+    let hop = us(&s["timing"]["inner-loop"]["hop_latency_us"]);
+    print_row(&format!("rig state → inner-loop hop, {name}"), &hop);
+    let e2e = us(&s["timing"]["e2e_latency_us"]);
+    print_row(&format!("rig state → actuation, {name}"), &e2e);
+    let misses: u64 = ["plant", "inner-loop", "outer-loop"]
+        .iter()
+        .map(|p| s["timing"][p]["deadline_misses"].as_u64().unwrap_or(0))
+        .sum();
+    Ok((
+        json!({ "state_to_inner_hop": hop, "state_to_actuation": e2e, "deadline_misses": misses, "run_dir": run_dir }),
+        misses,
+    ))
+}
+
+/// Prints the rig's lockstep hop p99 over the raw same-core event hop p99, from the
+/// benchmark's JSON `out`.
+fn print_ratio(out: &serde_json::Map<String, Value>) {
     let raw = out["raw_event_same_core"]["hop"]["p99_us"]
         .as_f64()
         .unwrap_or(f64::NAN);
@@ -303,6 +341,22 @@ pub fn latency(rounds: u64, load: usize, rig_seconds: f64) -> Result<Value> {
         "rig hop p99 / raw same-core event hop p99 = {:.2}",
         rig_hop / raw
     );
+}
+
+/// Runs the whole latency benchmark; prints a table and returns it as JSON.
+pub fn latency(rounds: u64, load: usize, rig_seconds: f64) -> Result<Value> {
+    let background = BackgroundLoad::start(load);
+    println!(
+        "{:<36} {:>10} {:>10} {:>10}",
+        "one-way hop [us]", "p50", "p99", "max"
+    );
+    let mut out = raw_ping_pongs(rounds)?;
+    // The rig itself: a lockstep run (event wake-ups, one core) for the hop, and a realtime
+    // run for state-to-actuation.
+    out.insert("rig".into(), rig_runs(rig_seconds)?);
+    out.insert("background_load_threads".into(), json!(load));
+    background.stop();
+    print_ratio(&out);
     Ok(Value::Object(out))
 }
 

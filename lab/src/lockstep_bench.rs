@@ -300,129 +300,236 @@ fn warm_up(doc: &toml::Table, out: &Path) -> Result<()> {
     Ok(())
 }
 
-/// Runs the benchmark (after an untimed warm-up run); prints the table and returns it as JSON, and whether every pair's
-/// trajectories were identical in every round.
-pub fn lockstep(opts: &Options) -> Result<(Value, bool)> {
+/// Checks the options: at least one round, and a positive duration if one is given.
+fn check_options(opts: &Options) -> Result<()> {
     if opts.rounds == 0 {
         bail!("--rounds 0: allowed is at least one round");
     }
     if let Some(s) = opts.seconds.filter(|s| !(s.is_finite() && *s > 0.0)) {
         bail!("--seconds = {s}: allowed is a positive number of seconds");
     }
+    Ok(())
+}
+
+/// The base scenario of the benchmark (`opts.scenario` or the embedded one): where it comes
+/// from and its table.
+fn base_scenario(opts: &Options) -> Result<(PathBuf, toml::Table)> {
     let (_, text, origin) = supervisor::run::load_scenario(opts.scenario.as_deref(), &[])?;
     let doc: toml::Table = text
         .parse()
         .with_context(|| format!("{}: re-reading the scenario", origin.display()))?;
-    let out = opts.out.clone().unwrap_or_else(|| {
-        std::env::temp_dir().join(format!("quadrig-bench-lockstep-{}", std::process::id()))
-    });
-    warm_up(&doc, &out)?;
-    let load_before = crate::realtime_bench::load_average();
+    Ok((origin, doc))
+}
+
+/// Prints the header of the per-round table.
+fn print_header() {
     println!(
         "{:<9} {:>5} {:>12} {:>12} {:>7} {:>11} {:>10}  trajectory",
         "pair", "round", "rig wall [s]", "in-proc [s]", "ratio", "startup [s]", "wall/compute"
     );
-    let mut pairs = serde_json::Map::new();
-    let mut all_identical = true;
-    for (name, outer, inner, target) in PAIRS {
-        let pair_dir = out.join(name);
-        std::fs::create_dir_all(&pair_dir)
-            .with_context(|| format!("creating {}", pair_dir.display()))?;
-        let file = pair_dir.join("scenario.toml");
-        std::fs::write(&file, pair_text(&doc, outer, inner, opts.seconds)?)
-            .with_context(|| format!("writing {}", file.display()))?;
-        // The text the rig's processes read (`run::run` resolves the file the same way).
-        let (_, pair_scenario, _) = supervisor::run::load_scenario(Some(&file), &[])?;
-        let mut rounds = Vec::new();
-        let (mut ratios, mut walls_rig, mut walls_in) = (Vec::new(), Vec::new(), Vec::new());
-        let mut over_compute = Vec::new();
-        let mut identical = true;
-        for round in 1..=opts.rounds {
-            let dir = pair_dir.join(format!("round-{round}"));
-            let load = crate::realtime_bench::load_average();
-            let t0 = Instant::now();
-            let (run_dir, ok) = supervisor::run::run(&supervisor::run::RunOptions::quiet(
-                file.clone(),
-                Mode::Lockstep,
-                dir.join("rig"),
-            ))?;
-            let command_s = t0.elapsed().as_secs_f64();
-            if !ok {
-                bail!("the rig's lockstep run failed; see {}", run_dir.display());
-            }
-            let summary = Summary::read(&run_dir)?;
-            let ip = in_process(&pair_scenario, &file, &dir.join("in-process"))?;
-            let read = |p: PathBuf| {
-                std::fs::read_to_string(&p).with_context(|| format!("reading {}", p.display()))
-            };
-            let cmp = compare(
-                &read(run_dir.join("trajectory.csv"))?,
-                &read(dir.join("in-process").join("trajectory.csv"))?,
-            );
-            identical &= cmp.identical;
-            let ratio = summary.wall_s / ip.wall_s;
-            let rig_compute = rig_compute_s(&run_dir)?;
-            // what the rig's wall is against the work its stages do: the rest is transport,
-            // waiting and recording
-            let compute_total: f64 = rig_compute
-                .as_object()
-                .map_or(0.0, |m| m.values().filter_map(Value::as_f64).sum());
-            let wall_over_compute = summary.wall_s / compute_total;
-            println!(
-                "{name:<9} {round:>5} {:>12.3} {:>12.3} {ratio:>7.2} {:>11.3} {wall_over_compute:>10.2}  {}",
-                summary.wall_s,
-                ip.wall_s,
-                summary.startup_s,
-                cmp.describe()
-            );
-            ratios.push(ratio);
-            over_compute.push(wall_over_compute);
-            walls_rig.push(summary.wall_s);
-            walls_in.push(ip.wall_s);
-            let s = &ip.stats;
-            rounds.push(json!({
-                "wall_rig_s": summary.wall_s,
-                "wall_in_process_s": ip.wall_s,
-                "ratio": ratio,
-                "rig_startup_s": summary.startup_s,
-                "ratio_after_startup": (summary.wall_s - summary.startup_s) / ip.wall_s,
-                "rig_command_s": command_s,
-                "identical": cmp.identical,
-                "trajectory": cmp.describe(),
-                "rows": cmp.rows.0,
-                "in_process_recorder_s": ip.recorder_s,
-                "wall_over_compute": wall_over_compute,
-                "compute_s": {
-                    "rig": rig_compute,
-                    "in_process": {
-                        "plant": total_s(&s.plant.compute.buckets()),
-                        "inner-loop": total_s(&s.inner.compute.buckets()),
-                        "outer-loop": total_s(&s.outer.compute.buckets()),
-                    },
-                },
-                "load_average": load,
-                "run_dir": run_dir,
-            }));
-        }
-        all_identical &= identical;
-        let ratio = median(&ratios);
-        pairs.insert(
-            name.into(),
-            json!({
-                "outer": outer,
-                "inner": inner,
-                "ratio": ratio,
-                "target_ratio": target,
-                "meets_target": ratio <= target,
-                "identical": identical,
-                "wall_rig_s": median(&walls_rig),
-                "wall_in_process_s": median(&walls_in),
-                "wall_over_compute": median(&over_compute),
-                "rounds": rounds,
-            }),
-        );
+}
+
+/// One pair's scenario, written to its folder.
+#[derive(Debug)]
+struct PairScenario {
+    /// The pair's folder.
+    dir: PathBuf,
+    /// Its `scenario.toml`.
+    file: PathBuf,
+    /// The text the rig's processes read from `file`.
+    text: String,
+}
+
+/// Writes the scenario of the pair flying `outer` and `inner` (for `seconds`, if given) to
+/// `out/name/scenario.toml` and reads it back as the rig's processes will.
+fn write_pair_scenario(
+    doc: &toml::Table,
+    out: &Path,
+    (name, outer, inner): (&str, &str, &str),
+    seconds: Option<f64>,
+) -> Result<PairScenario> {
+    let dir = out.join(name);
+    std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+    let file = dir.join("scenario.toml");
+    std::fs::write(&file, pair_text(doc, outer, inner, seconds)?)
+        .with_context(|| format!("writing {}", file.display()))?;
+    // The text the rig's processes read (`run::run` resolves the file the same way).
+    let (_, text, _) = supervisor::run::load_scenario(Some(&file), &[])?;
+    Ok(PairScenario { dir, file, text })
+}
+
+/// What one round ran: the rig's lockstep run and the in-process run of the same scenario.
+#[derive(Debug)]
+struct RoundRun {
+    /// The rig run's folder.
+    run_dir: PathBuf,
+    /// The load average before the round.
+    load: Option<f64>,
+    /// The wall of the rig run as this process sees it (`run::run` from call to return) \[s\].
+    command_s: f64,
+    /// The rig run's `summary.json`.
+    summary: Summary,
+    /// The in-process run.
+    ip: InProcessRun,
+    /// The two runs' `trajectory.csv` compared.
+    cmp: Comparison,
+}
+
+/// Runs round `round` of a pair: the rig's lockstep run, then the in-process run, and compares
+/// their trajectories.
+fn run_round(pair: &PairScenario, round: usize) -> Result<RoundRun> {
+    let dir = pair.dir.join(format!("round-{round}"));
+    let load = crate::realtime_bench::load_average();
+    let t0 = Instant::now();
+    let (run_dir, ok) = supervisor::run::run(&supervisor::run::RunOptions::quiet(
+        pair.file.clone(),
+        Mode::Lockstep,
+        dir.join("rig"),
+    ))?;
+    let command_s = t0.elapsed().as_secs_f64();
+    if !ok {
+        bail!("the rig's lockstep run failed; see {}", run_dir.display());
     }
-    let load_after = crate::realtime_bench::load_average();
+    let summary = Summary::read(&run_dir)?;
+    let ip = in_process(&pair.text, &pair.file, &dir.join("in-process"))?;
+    let read = |p: PathBuf| {
+        std::fs::read_to_string(&p).with_context(|| format!("reading {}", p.display()))
+    };
+    let cmp = compare(
+        &read(run_dir.join("trajectory.csv"))?,
+        &read(dir.join("in-process").join("trajectory.csv"))?,
+    );
+    Ok(RoundRun {
+        run_dir,
+        load,
+        command_s,
+        summary,
+        ip,
+        cmp,
+    })
+}
+
+/// One round's row of the pair's JSON and the numbers the pair's medians are taken of.
+#[derive(Debug)]
+struct RoundResult {
+    /// The round's JSON.
+    json: Value,
+    /// Whether the trajectories were byte-identical.
+    identical: bool,
+    /// wall(rig) / wall(in-process).
+    ratio: f64,
+    /// The rig's wall over its processes' total compute.
+    wall_over_compute: f64,
+    /// The rig's wall \[s\].
+    wall_rig_s: f64,
+    /// The in-process wall \[s\].
+    wall_in_process_s: f64,
+}
+
+/// Adds the rig's compute (from its histograms) to what round `round` of pair `name` ran,
+/// prints the round's row of the table and returns its result.
+fn round_result(name: &str, round: usize, r: RoundRun) -> Result<RoundResult> {
+    let RoundRun {
+        run_dir,
+        load,
+        command_s,
+        summary,
+        ip,
+        cmp,
+    } = r;
+    let ratio = summary.wall_s / ip.wall_s;
+    let rig_compute = rig_compute_s(&run_dir)?;
+    // what the rig's wall is against the work its stages do: the rest is transport,
+    // waiting and recording
+    let compute_total: f64 = rig_compute
+        .as_object()
+        .map_or(0.0, |m| m.values().filter_map(Value::as_f64).sum());
+    let wall_over_compute = summary.wall_s / compute_total;
+    println!(
+        "{name:<9} {round:>5} {:>12.3} {:>12.3} {ratio:>7.2} {:>11.3} {wall_over_compute:>10.2}  {}",
+        summary.wall_s,
+        ip.wall_s,
+        summary.startup_s,
+        cmp.describe()
+    );
+    let s = &ip.stats;
+    let json = json!({
+        "wall_rig_s": summary.wall_s,
+        "wall_in_process_s": ip.wall_s,
+        "ratio": ratio,
+        "rig_startup_s": summary.startup_s,
+        "ratio_after_startup": (summary.wall_s - summary.startup_s) / ip.wall_s,
+        "rig_command_s": command_s,
+        "identical": cmp.identical,
+        "trajectory": cmp.describe(),
+        "rows": cmp.rows.0,
+        "in_process_recorder_s": ip.recorder_s,
+        "wall_over_compute": wall_over_compute,
+        "compute_s": {
+            "rig": rig_compute,
+            "in_process": {
+                "plant": total_s(&s.plant.compute.buckets()),
+                "inner-loop": total_s(&s.inner.compute.buckets()),
+                "outer-loop": total_s(&s.outer.compute.buckets()),
+            },
+        },
+        "load_average": load,
+        "run_dir": run_dir,
+    });
+    Ok(RoundResult {
+        json,
+        identical: cmp.identical,
+        ratio,
+        wall_over_compute,
+        wall_rig_s: summary.wall_s,
+        wall_in_process_s: ip.wall_s,
+    })
+}
+
+/// Flies every round of one pair of [`PAIRS`] (name, outer, inner, target ratio), printing a
+/// row per round; returns the pair's JSON (medians and rounds) and whether its trajectories
+/// were identical in every round.
+fn run_pair(
+    doc: &toml::Table,
+    out: &Path,
+    opts: &Options,
+    (name, outer, inner, target): (&str, &str, &str, f64),
+) -> Result<(Value, bool)> {
+    let pair = write_pair_scenario(doc, out, (name, outer, inner), opts.seconds)?;
+    let mut rounds = Vec::new();
+    let (mut ratios, mut walls_rig, mut walls_in) = (Vec::new(), Vec::new(), Vec::new());
+    let mut over_compute = Vec::new();
+    let mut identical = true;
+    for round in 1..=opts.rounds {
+        let r = round_result(name, round, run_round(&pair, round)?)?;
+        identical &= r.identical;
+        ratios.push(r.ratio);
+        over_compute.push(r.wall_over_compute);
+        walls_rig.push(r.wall_rig_s);
+        walls_in.push(r.wall_in_process_s);
+        rounds.push(r.json);
+    }
+    let ratio = median(&ratios);
+    Ok((
+        json!({
+            "outer": outer,
+            "inner": inner,
+            "ratio": ratio,
+            "target_ratio": target,
+            "meets_target": ratio <= target,
+            "identical": identical,
+            "wall_rig_s": median(&walls_rig),
+            "wall_in_process_s": median(&walls_in),
+            "wall_over_compute": median(&over_compute),
+            "rounds": rounds,
+        }),
+        identical,
+    ))
+}
+
+/// Prints each pair's median ratio against its target and whether its trajectories were
+/// identical, from the pairs' JSON.
+fn print_pairs(pairs: &serde_json::Map<String, Value>) {
     for (name, p) in PAIRS.iter().filter_map(|(n, ..)| Some((n, pairs.get(*n)?))) {
         println!(
             "{name}: median ratio {:.2} (target at most {}), trajectories {}",
@@ -435,6 +542,28 @@ pub fn lockstep(opts: &Options) -> Result<(Value, bool)> {
             }
         );
     }
+}
+
+/// Runs the benchmark (after an untimed warm-up run); prints the table and returns it as JSON, and whether every pair's
+/// trajectories were identical in every round.
+pub fn lockstep(opts: &Options) -> Result<(Value, bool)> {
+    check_options(opts)?;
+    let (origin, doc) = base_scenario(opts)?;
+    let out = opts.out.clone().unwrap_or_else(|| {
+        std::env::temp_dir().join(format!("quadrig-bench-lockstep-{}", std::process::id()))
+    });
+    warm_up(&doc, &out)?;
+    let load_before = crate::realtime_bench::load_average();
+    print_header();
+    let mut pairs = serde_json::Map::new();
+    let mut all_identical = true;
+    for pair in PAIRS {
+        let (p, identical) = run_pair(&doc, &out, opts, pair)?;
+        all_identical &= identical;
+        pairs.insert(pair.0.into(), p);
+    }
+    let load_after = crate::realtime_bench::load_average();
+    print_pairs(&pairs);
     println!(
         "load average {} -> {}; runs in {}",
         load_before.map_or("?".into(), |l| format!("{l:.2}")),

@@ -335,6 +335,11 @@ impl PairEntry {
     }
 }
 
+/// The error for key `key` set to `value`, which is not allowed: names what is (`allowed`).
+fn bad(key: &str, value: &dyn std::fmt::Display, allowed: &str) -> std::result::Result<(), String> {
+    Err(format!("key `{key}` = {value}: allowed is {allowed}"))
+}
+
 impl ExperimentFile {
     /// Parses an experiment file.
     pub fn parse(text: &str, origin: &Path) -> Result<Self> {
@@ -343,9 +348,21 @@ impl ExperimentFile {
 
     /// Checks the keys the types cannot: ranges, names, and that the paper's rows name pairs.
     pub fn validate(&self) -> std::result::Result<(), String> {
-        let bad = |key: &str, value: &dyn std::fmt::Display, allowed: &str| {
-            Err(format!("key `{key}` = {value}: allowed is {allowed}"))
-        };
+        self.validate_params()?;
+        self.validate_name_and_duration()?;
+        self.validate_scenarios()?;
+        self.validate_pairs()?;
+        if let Some(mc) = &self.monte_carlo {
+            Self::validate_monte_carlo(mc)?;
+        }
+        if let Some(p) = &self.paper {
+            self.validate_paper(p)?;
+        }
+        self.validate_effects()
+    }
+
+    /// Checks `params`: at least one set, each a set name or file path, each once.
+    fn validate_params(&self) -> std::result::Result<(), String> {
         if self.params.is_empty() {
             return bad(
                 "params",
@@ -362,6 +379,11 @@ impl ExperimentFile {
                 );
             }
         }
+        Ok(())
+    }
+
+    /// Checks `name` (a non-empty name of `[a-z0-9-]`) and `duration_s` (in (0, 3600] s).
+    fn validate_name_and_duration(&self) -> std::result::Result<(), String> {
         if self.name.is_empty() || slug(&self.name) != self.name {
             return bad(
                 "name",
@@ -372,6 +394,11 @@ impl ExperimentFile {
         if !(self.duration_s.is_finite() && self.duration_s > 0.0 && self.duration_s <= 3600.0) {
             return bad("duration_s", &self.duration_s, "(0, 3600] s");
         }
+        Ok(())
+    }
+
+    /// Checks `[[scenarios]]`: at least one, each named in `[a-z0-9-]` by a name no other has.
+    fn validate_scenarios(&self) -> std::result::Result<(), String> {
         if self.scenarios.is_empty() {
             return bad("scenarios", &"[]", "at least one [[scenarios]] entry");
         }
@@ -391,6 +418,12 @@ impl ExperimentFile {
                 );
             }
         }
+        Ok(())
+    }
+
+    /// Checks `[[pairs]]`: at least one, each with a label (and file-name form) no other pair
+    /// has, then each pair's controllers and `set` keys.
+    fn validate_pairs(&self) -> std::result::Result<(), String> {
         if self.pairs.is_empty() {
             return bad("pairs", &"[]", "at least one [[pairs]] entry");
         }
@@ -412,75 +445,94 @@ impl ExperimentFile {
                     "a label (and file-name form) no other pair has",
                 );
             }
-            for (key, v, allowed) in [
-                ("outer", &p.outer, names::<OuterVariant>()),
-                ("inner", &p.inner, names::<ControllerKind>()),
-            ] {
-                if !allowed.contains(&v.as_str()) {
-                    return bad(
-                        &format!("pairs[{i}].{key}"),
-                        &format!("{v:?}"),
-                        &format!("one of {allowed:?}"),
-                    );
-                }
-            }
-            for key in p.set.keys() {
-                let controller = |t: &str| format!("{t}.controller");
-                if !(key.starts_with("outer.") || key.starts_with("inner."))
-                    || [controller("outer"), controller("inner")].contains(key)
-                {
-                    return bad(
-                        &format!("pairs[{i}].set"),
-                        &format!("{key:?}"),
-                        "a key below [outer] or [inner] other than controller (the pair's \
-                         outer and inner name those)",
-                    );
-                }
-            }
+            Self::validate_pair_controllers(i, p)?;
         }
-        if let Some(mc) = &self.monte_carlo {
-            if !(1..=1000).contains(&mc.runs) {
-                return bad("monte_carlo.runs", &mc.runs, "[1, 1000]");
-            }
-            if mc.rng != "pcg64" {
+        Ok(())
+    }
+
+    /// Checks pair `i`'s `outer` and `inner` (registered controllers) and its `set` keys (below
+    /// `[outer]` or `[inner]`, other than `controller`).
+    fn validate_pair_controllers(i: usize, p: &PairEntry) -> std::result::Result<(), String> {
+        for (key, v, allowed) in [
+            ("outer", &p.outer, names::<OuterVariant>()),
+            ("inner", &p.inner, names::<ControllerKind>()),
+        ] {
+            if !allowed.contains(&v.as_str()) {
                 return bad(
-                    "monte_carlo.rng",
-                    &format!("{:?}", mc.rng),
-                    "\"pcg64\" (rand_pcg::Pcg64)",
-                );
-            }
-            if mc.draw != "wind-phases" {
-                return bad(
-                    "monte_carlo.draw",
-                    &format!("{:?}", mc.draw),
-                    "\"wind-phases\"",
+                    &format!("pairs[{i}].{key}"),
+                    &format!("{v:?}"),
+                    &format!("one of {allowed:?}"),
                 );
             }
         }
-        if let Some(p) = &self.paper {
-            if p.columns.is_empty() {
-                return bad("paper.columns", &"[]", "at least one column");
-            }
-            for (label, v) in &p.values {
-                if !self.pairs.iter().any(|q| &q.label == label) {
-                    return bad(
-                        &format!("paper.values.{label:?}"),
-                        &"…",
-                        "a key that is the label of one of the [[pairs]]",
-                    );
-                }
-                if v.len() != p.columns.len() || v.iter().any(|x| !x.is_finite()) {
-                    return bad(
-                        &format!("paper.values.{label:?}"),
-                        &format!("{v:?}"),
-                        &format!(
-                            "{} finite numbers, one per paper.columns entry",
-                            p.columns.len()
-                        ),
-                    );
-                }
+        for key in p.set.keys() {
+            let controller = |t: &str| format!("{t}.controller");
+            if !(key.starts_with("outer.") || key.starts_with("inner."))
+                || [controller("outer"), controller("inner")].contains(key)
+            {
+                return bad(
+                    &format!("pairs[{i}].set"),
+                    &format!("{key:?}"),
+                    "a key below [outer] or [inner] other than controller (the pair's \
+                     outer and inner name those)",
+                );
             }
         }
+        Ok(())
+    }
+
+    /// Checks `[monte_carlo]`: `runs` in [1, 1000], `rng` "pcg64", `draw` "wind-phases".
+    fn validate_monte_carlo(mc: &MonteCarlo) -> std::result::Result<(), String> {
+        if !(1..=1000).contains(&mc.runs) {
+            return bad("monte_carlo.runs", &mc.runs, "[1, 1000]");
+        }
+        if mc.rng != "pcg64" {
+            return bad(
+                "monte_carlo.rng",
+                &format!("{:?}", mc.rng),
+                "\"pcg64\" (rand_pcg::Pcg64)",
+            );
+        }
+        if mc.draw != "wind-phases" {
+            return bad(
+                "monte_carlo.draw",
+                &format!("{:?}", mc.draw),
+                "\"wind-phases\"",
+            );
+        }
+        Ok(())
+    }
+
+    /// Checks `[paper]`: at least one column, and each row of `values` keyed by a pair's label
+    /// with one finite number per column.
+    fn validate_paper(&self, p: &PaperTable) -> std::result::Result<(), String> {
+        if p.columns.is_empty() {
+            return bad("paper.columns", &"[]", "at least one column");
+        }
+        for (label, v) in &p.values {
+            if !self.pairs.iter().any(|q| &q.label == label) {
+                return bad(
+                    &format!("paper.values.{label:?}"),
+                    &"…",
+                    "a key that is the label of one of the [[pairs]]",
+                );
+            }
+            if v.len() != p.columns.len() || v.iter().any(|x| !x.is_finite()) {
+                return bad(
+                    &format!("paper.values.{label:?}"),
+                    &format!("{v:?}"),
+                    &format!(
+                        "{} finite numbers, one per paper.columns entry",
+                        p.columns.len()
+                    ),
+                );
+            }
+        }
+        Ok(())
+    }
+
+    /// Checks `[[effects]]`: each `base` and `with` is the label of one of the pairs.
+    fn validate_effects(&self) -> std::result::Result<(), String> {
         for (i, e) in self.effects.iter().enumerate() {
             for (key, label) in [("base", &e.base), ("with", &e.with)] {
                 if !self.pairs.iter().any(|q| &q.label == label) {

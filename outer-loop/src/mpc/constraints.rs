@@ -163,7 +163,7 @@ impl Mpc {
         problem: &MpcProblem,
         cache: &mut [Option<Condensed>; 3],
     ) -> Option<Built> {
-        let (np, nu) = (self.np, self.nu);
+        let np = self.np;
         let reference = problem.reference;
         let lin = problem.lin;
         if reference.len() < np + 1 || !(lin.thrust_n > 0.0 && lin.cos_tilt > 0.0) {
@@ -207,12 +207,32 @@ impl Mpc {
         let mut u_ref = u_ref;
         u_ref.truncate(np);
 
-        // ---- cost: P = 2 (Σ Mᵀ Q M + R I), q = 2 Σ Mᵀ Q c per axis block
-        let speed = self.max_speed_m_s;
+        let (p, q) = self.cost(cache, &offsets)?;
+        let (g, n_lin) = self.constraint_rows(cache, &offsets, reference, &u_ref)?;
+        Some(Built {
+            p,
+            q,
+            g,
+            n_lin,
+            offsets,
+            u_ref,
+            model_changed,
+        })
+    }
+
+    /// The QP's cost of module docs eq. (30)/(34): `P = 2 (Σ Mᵀ Q M + R I)` and
+    /// `q = 2 Σ Mᵀ Q c` per axis block, with the speed slacks' weights; `None` where an axis
+    /// has no condensed model.
+    fn cost(
+        &self,
+        cache: &[Option<Condensed>; 3],
+        offsets: &[Vec<DVector<f64>>; 3],
+    ) -> Option<(DMatrix<f64>, Vec<f64>)> {
+        let nu = self.nu;
         let n = self.num_variables();
         let mut p = DMatrix::<f64>::zeros(n, n);
         let mut q = vec![0.0; n];
-        for (a, (slot, cs)) in cache.iter().zip(&offsets).enumerate() {
+        for (a, (slot, cs)) in cache.iter().zip(offsets).enumerate() {
             let cond = slot.as_ref()?;
             // Σ_i M_iᵀ Q c_i row by row, as the Hessian block (Q diagonal, lag unweighted)
             let off = a * nu;
@@ -234,14 +254,26 @@ impl Mpc {
                 q[off + j] = 2.0 * f[j];
             }
         }
-        if speed.is_some() {
+        if self.max_speed_m_s.is_some() {
             for a in 0..3 {
                 p[(3 * nu + a, 3 * nu + a)] = 2.0 * SPEED_SLACK_QUADRATIC;
                 q[3 * nu + a] = SPEED_SLACK_LINEAR;
             }
         }
+        Some((p, q))
+    }
 
-        // ---- constraints G x + s = h, s in the cones, as triplets
+    /// The constraint rows `G x + s = h`, `s` in the cones, as triplets in the module docs'
+    /// order (thrust, speed with its slacks, tilt cones, thrust-ceiling cones), and the number
+    /// of linear rows before the cones; `None` where an axis has no condensed model.
+    fn constraint_rows(
+        &self,
+        cache: &[Option<Condensed>; 3],
+        offsets: &[Vec<DVector<f64>>; 3],
+        reference: &[ReferenceSample],
+        u_ref: &[[f64; 3]],
+    ) -> Option<(Triplets, usize)> {
+        let nu = self.nu;
         let mut g = Triplets::default();
         let m = self.mass_kg;
         for (c, ur) in u_ref.iter().enumerate().take(nu) {
@@ -260,9 +292,9 @@ impl Mpc {
                 }
             }
         }
-        if let Some(vmax) = speed {
+        if let Some(vmax) = self.max_speed_m_s {
             let mut coefs = Vec::with_capacity(nu + 1);
-            for (a, (slot, cs)) in cache.iter().zip(&offsets).enumerate() {
+            for (a, (slot, cs)) in cache.iter().zip(offsets).enumerate() {
                 let cond = slot.as_ref()?;
                 let js = 3 * nu + a;
                 for (i, (mi, ci)) in cond.m.iter().zip(cs).enumerate() {
@@ -303,15 +335,7 @@ impl Mpc {
                 }
             }
         }
-        Some(Built {
-            p,
-            q,
-            g,
-            n_lin,
-            offsets,
-            u_ref,
-            model_changed,
-        })
+        Some((g, n_lin))
     }
 
     /// The upper triangle of `p` on the QP's fixed sparsity pattern (the axis blocks and the
