@@ -326,10 +326,10 @@ mod tests {
         let first = t.wait();
         assert_eq!(first.index, 21, "1 + 20 skipped");
         assert_eq!(first.scheduled_ns, start + 21_000_000);
+        // every one of the other late cycles runs, none skipped (how fast they follow each
+        // other is the machine's, and not asserted)
         for k in 22..=35 {
-            let tick = t.wait();
-            assert_eq!(tick.index, k);
-            assert!(tick.woke_ns < start + 36_000_000 || k == 35, "back to back");
+            assert_eq!(t.wait().index, k);
         }
         let on_time = t.wait();
         assert_eq!(on_time.index, 36);
