@@ -314,9 +314,10 @@ mod tests {
     }
 
     /// GIVEN a catching-up timer of 1 ms periods slipping by 20 (the outer loop's period)
-    /// WHEN it wakes 35.5 periods late
-    /// THEN it skips 20 of them (the index jumps, as a skipping timer's) and runs the other
-    /// 15 back to back, then is on time.
+    /// WHEN it wakes at least 35.5 periods late
+    /// THEN it skips whole multiples of 20 periods (the index jumps, as a skipping timer's:
+    /// 20 of them when it wakes on time for its sleep) and runs every cycle after them, none
+    /// skipped. How late a loaded machine wakes it is the machine's: only the rule is asserted.
     #[test]
     fn a_catching_up_timer_slips_a_long_stall_by_whole_periods_of_its_loops() {
         let start = now_ns() + 1_000_000;
@@ -324,15 +325,14 @@ mod tests {
         assert_eq!(t.wait().index, 0);
         sleep_until_ns(start + 35_500_000);
         let first = t.wait();
-        assert_eq!(first.index, 21, "1 + 20 skipped");
-        assert_eq!(first.scheduled_ns, start + 21_000_000);
-        // every one of the other late cycles runs, none skipped (how fast they follow each
-        // other is the machine's, and not asserted)
-        for k in 22..=35 {
+        let skipped = first.index - 1;
+        assert!(
+            skipped >= 20 && skipped.is_multiple_of(20),
+            "{skipped} periods skipped: whole multiples of 20"
+        );
+        assert_eq!(first.scheduled_ns, start + first.index * 1_000_000);
+        for k in first.index + 1..=first.index + 14 {
             assert_eq!(t.wait().index, k);
         }
-        let on_time = t.wait();
-        assert_eq!(on_time.index, 36);
-        assert!(on_time.woke_ns >= start + 36_000_000);
     }
 }

@@ -374,104 +374,37 @@ impl ReferenceConfig {
                 climb_rate_m_s,
                 start_height_m,
                 yaw_rad,
-            } => {
-                positive("reference.radius_m", *radius_m)?;
-                finite_in(
-                    "reference.angular_rate_rad_s",
-                    *angular_rate_rad_s,
-                    -100.0,
-                    100.0,
-                    "[-100, 100] rad/s",
-                )?;
-                finite_in(
-                    "reference.climb_rate_m_s",
-                    *climb_rate_m_s,
-                    -100.0,
-                    100.0,
-                    "[-100, 100] m/s",
-                )?;
-                finite_in(
-                    "reference.start_height_m",
-                    *start_height_m,
-                    0.0,
-                    1e4,
-                    "[0, 10000] m",
-                )?;
-                check_yaw(yaw_rad)
-            }
+            } => Self::validate_helix(
+                *radius_m,
+                *angular_rate_rad_s,
+                *climb_rate_m_s,
+                *start_height_m,
+                yaw_rad,
+            ),
             ReferenceConfig::Hover {
                 position_m,
                 yaw_rad,
-            } => {
-                check_point("reference.position_m", position_m)?;
-                finite_in("reference.yaw_rad", *yaw_rad, -10.0, 10.0, "[-10, 10] rad")
-            }
-            ReferenceConfig::Step { steps, yaw_rad } => {
-                if steps.is_empty() {
-                    return Err(bad("reference.steps", "[]", "at least one set-point"));
-                }
-                let mut last = -1.0;
-                for (i, s) in steps.iter().enumerate() {
-                    if !(s.t_s.is_finite() && s.t_s >= 0.0 && s.t_s > last) {
-                        return Err(bad(
-                            &format!("reference.steps[{i}].t_s"),
-                            s.t_s,
-                            "finite, ≥ 0 and greater than the set-point before it",
-                        ));
-                    }
-                    last = s.t_s;
-                    check_point(&format!("reference.steps[{i}].position_m"), &s.position_m)?;
-                }
-                finite_in("reference.yaw_rad", *yaw_rad, -10.0, 10.0, "[-10, 10] rad")
-            }
+            } => Self::validate_hover(position_m, *yaw_rad),
+            ReferenceConfig::Step { steps, yaw_rad } => Self::validate_step(steps, *yaw_rad),
             ReferenceConfig::Circle {
                 center_m,
                 radius_m,
                 angular_rate_rad_s,
                 phase_rad,
                 yaw_rad,
-            } => {
-                check_point("reference.center_m", center_m)?;
-                positive("reference.radius_m", *radius_m)?;
-                finite_in("reference.radius_m", *radius_m, 0.0, 1e4, "(0, 10000] m")?;
-                if !(angular_rate_rad_s.is_finite()
-                    && *angular_rate_rad_s != 0.0
-                    && angular_rate_rad_s.abs() <= 100.0)
-                {
-                    return Err(bad(
-                        "reference.angular_rate_rad_s",
-                        angular_rate_rad_s,
-                        "nonzero, in [-100, 100] rad/s",
-                    ));
-                }
-                finite_in(
-                    "reference.phase_rad",
-                    *phase_rad,
-                    -10.0,
-                    10.0,
-                    "[-10, 10] rad",
-                )?;
-                check_yaw(yaw_rad)
-            }
+            } => Self::validate_circle(
+                center_m,
+                *radius_m,
+                *angular_rate_rad_s,
+                *phase_rad,
+                yaw_rad,
+            ),
             ReferenceConfig::Lemniscate {
                 half_width_m,
                 period_s,
                 height_m,
                 yaw_rad,
-            } => {
-                positive("reference.half_width_m", *half_width_m)?;
-                finite_in(
-                    "reference.half_width_m",
-                    *half_width_m,
-                    0.0,
-                    1e4,
-                    "(0, 10000] m",
-                )?;
-                positive("reference.period_s", *period_s)?;
-                finite_in("reference.period_s", *period_s, 0.0, 3600.0, "(0, 3600] s")?;
-                finite_in("reference.height_m", *height_m, 0.0, 1e4, "[0, 10000] m")?;
-                check_yaw(yaw_rad)
-            }
+            } => Self::validate_lemniscate(*half_width_m, *period_s, *height_m, yaw_rad),
             ReferenceConfig::Waypoints {
                 waypoints_m,
                 segment_times_s,
@@ -479,38 +412,167 @@ impl ReferenceConfig {
                 acceleration_m_s2,
                 yaw_rad,
                 ..
-            } => {
-                if waypoints_m.len() < 2 {
-                    return Err(bad(
-                        "reference.waypoints_m",
-                        format!("{} waypoint(s)", waypoints_m.len()),
-                        "at least two waypoints",
-                    ));
-                }
-                for (i, w) in waypoints_m.iter().enumerate() {
-                    check_point(&format!("reference.waypoints_m[{i}]"), w)?;
-                }
-                let times = Self::segment_times(
-                    waypoints_m,
-                    segment_times_s,
-                    (*speed_m_s, *acceleration_m_s2),
-                )?;
-                MinSnap::solve(waypoints_m, &times).map_err(|e| {
-                    bad("reference.waypoints_m", "these waypoints", &format!("{e}"))
-                })?;
-                check_yaw(yaw_rad)
-            }
-            ReferenceConfig::Csv { file, yaw_rad, .. } => {
-                if let Some(Err(e)) = self.track() {
-                    return Err(bad(
-                        "reference.file",
-                        format!("{:?}", file.display().to_string()),
-                        &format!("a readable track file: {e}"),
-                    ));
-                }
-                check_yaw(yaw_rad)
-            }
+            } => Self::validate_waypoints(
+                waypoints_m,
+                segment_times_s,
+                (*speed_m_s, *acceleration_m_s2),
+                yaw_rad,
+            ),
+            ReferenceConfig::Csv { file, yaw_rad, .. } => self.validate_csv(file, yaw_rad),
         }
+    }
+
+    /// Checks a `helix`: radius > 0, angular rate in [-100, 100] rad/s, climb rate in
+    /// [-100, 100] m/s, start height in [0, 10000] m, then the yaw.
+    fn validate_helix(
+        radius_m: f64,
+        angular_rate_rad_s: f64,
+        climb_rate_m_s: f64,
+        start_height_m: f64,
+        yaw_rad: &Yaw,
+    ) -> Result<(), ConfigError> {
+        positive("reference.radius_m", radius_m)?;
+        finite_in(
+            "reference.angular_rate_rad_s",
+            angular_rate_rad_s,
+            -100.0,
+            100.0,
+            "[-100, 100] rad/s",
+        )?;
+        finite_in(
+            "reference.climb_rate_m_s",
+            climb_rate_m_s,
+            -100.0,
+            100.0,
+            "[-100, 100] m/s",
+        )?;
+        finite_in(
+            "reference.start_height_m",
+            start_height_m,
+            0.0,
+            1e4,
+            "[0, 10000] m",
+        )?;
+        check_yaw(yaw_rad)
+    }
+
+    /// Checks a `hover`: the position (finite, z ≥ 0), then the yaw in [-10, 10] rad.
+    fn validate_hover(position_m: &[f64; 3], yaw_rad: f64) -> Result<(), ConfigError> {
+        check_point("reference.position_m", position_m)?;
+        finite_in("reference.yaw_rad", yaw_rad, -10.0, 10.0, "[-10, 10] rad")
+    }
+
+    /// Checks a `step`: at least one set-point; each one's time (finite, ≥ 0, greater than
+    /// the one before) then its position, in list order; then the yaw in [-10, 10] rad.
+    fn validate_step(steps: &[StepPoint], yaw_rad: f64) -> Result<(), ConfigError> {
+        if steps.is_empty() {
+            return Err(bad("reference.steps", "[]", "at least one set-point"));
+        }
+        let mut last = -1.0;
+        for (i, s) in steps.iter().enumerate() {
+            if !(s.t_s.is_finite() && s.t_s >= 0.0 && s.t_s > last) {
+                return Err(bad(
+                    &format!("reference.steps[{i}].t_s"),
+                    s.t_s,
+                    "finite, ≥ 0 and greater than the set-point before it",
+                ));
+            }
+            last = s.t_s;
+            check_point(&format!("reference.steps[{i}].position_m"), &s.position_m)?;
+        }
+        finite_in("reference.yaw_rad", yaw_rad, -10.0, 10.0, "[-10, 10] rad")
+    }
+
+    /// Checks a `circle`: the centre (finite, z ≥ 0), radius in (0, 10000] m, angular rate
+    /// nonzero in [-100, 100] rad/s, phase in [-10, 10] rad, then the yaw.
+    fn validate_circle(
+        center_m: &[f64; 3],
+        radius_m: f64,
+        angular_rate_rad_s: f64,
+        phase_rad: f64,
+        yaw_rad: &Yaw,
+    ) -> Result<(), ConfigError> {
+        check_point("reference.center_m", center_m)?;
+        positive("reference.radius_m", radius_m)?;
+        finite_in("reference.radius_m", radius_m, 0.0, 1e4, "(0, 10000] m")?;
+        if !(angular_rate_rad_s.is_finite()
+            && angular_rate_rad_s != 0.0
+            && angular_rate_rad_s.abs() <= 100.0)
+        {
+            return Err(bad(
+                "reference.angular_rate_rad_s",
+                angular_rate_rad_s,
+                "nonzero, in [-100, 100] rad/s",
+            ));
+        }
+        finite_in(
+            "reference.phase_rad",
+            phase_rad,
+            -10.0,
+            10.0,
+            "[-10, 10] rad",
+        )?;
+        check_yaw(yaw_rad)
+    }
+
+    /// Checks a `lemniscate`: half-width in (0, 10000] m, period in (0, 3600] s, height in
+    /// [0, 10000] m, then the yaw.
+    fn validate_lemniscate(
+        half_width_m: f64,
+        period_s: f64,
+        height_m: f64,
+        yaw_rad: &Yaw,
+    ) -> Result<(), ConfigError> {
+        positive("reference.half_width_m", half_width_m)?;
+        finite_in(
+            "reference.half_width_m",
+            half_width_m,
+            0.0,
+            1e4,
+            "(0, 10000] m",
+        )?;
+        positive("reference.period_s", period_s)?;
+        finite_in("reference.period_s", period_s, 0.0, 3600.0, "(0, 3600] s")?;
+        finite_in("reference.height_m", height_m, 0.0, 1e4, "[0, 10000] m")?;
+        check_yaw(yaw_rad)
+    }
+
+    /// Checks a `waypoints` reference: at least two waypoints, each finite with z ≥ 0; the
+    /// segment times (given, or from the velocity ramp `(speed_m_s, acceleration_m_s2)`); that
+    /// the minimum-snap trajectory through them can be solved; then the yaw.
+    fn validate_waypoints(
+        waypoints_m: &[[f64; 3]],
+        segment_times_s: &Option<Vec<f64>>,
+        ramp: (Option<f64>, Option<f64>),
+        yaw_rad: &Yaw,
+    ) -> Result<(), ConfigError> {
+        if waypoints_m.len() < 2 {
+            return Err(bad(
+                "reference.waypoints_m",
+                format!("{} waypoint(s)", waypoints_m.len()),
+                "at least two waypoints",
+            ));
+        }
+        for (i, w) in waypoints_m.iter().enumerate() {
+            check_point(&format!("reference.waypoints_m[{i}]"), w)?;
+        }
+        let times = Self::segment_times(waypoints_m, segment_times_s, ramp)?;
+        MinSnap::solve(waypoints_m, &times)
+            .map_err(|e| bad("reference.waypoints_m", "these waypoints", &format!("{e}")))?;
+        check_yaw(yaw_rad)
+    }
+
+    /// Checks a `csv` reference: that its `file` reads as a track (read on first use and
+    /// kept), then the yaw.
+    fn validate_csv(&self, file: &std::path::Path, yaw_rad: &Yaw) -> Result<(), ConfigError> {
+        if let Some(Err(e)) = self.track() {
+            return Err(bad(
+                "reference.file",
+                format!("{:?}", file.display().to_string()),
+                &format!("a readable track file: {e}"),
+            ));
+        }
+        check_yaw(yaw_rad)
     }
 
     /// The file of a `csv` reference, read on first use.
