@@ -34,8 +34,9 @@
 //! the samples after it are predicted again. The estimate is then exact for the delayed
 //! measurement, at the cost of re-predicting the fix's latency once per fix.
 //!
-//! Each update is one 3-row block (position, velocity or attitude), with the Joseph form
-//! (eq. 63) and the reset of eq. 285–287 after injection.
+//! Each update is one 3-row block (position, velocity or attitude), `P ← (I − K H) P` made
+//! symmetric (with the optimal gain, the Joseph form of eq. 63 at a third of its cost; PX4's
+//! EKF2 updates so) and the reset of eq. 285–287 after injection.
 
 use std::collections::VecDeque;
 
@@ -508,14 +509,11 @@ impl Eskf {
         };
         let k = pht * s_inv;
         let dx = k * residual;
-        // Joseph form (I − K H) P (I − K H)ᵀ + K R Kᵀ, with H P = (P Hᵀ)ᵀ:
-        // (I − K H) P = P − K (P Hᵀ)ᵀ, and A (I − K H)ᵀ = A − (A Hᵀ) Kᵀ
-        let a = *p - k * pht.transpose();
-        let aht: MatNx3 = blocks
-            .iter()
-            .map(|&b| a.fixed_columns::<3>(b).into_owned())
-            .sum();
-        let pn = a - aht * k.transpose() + k * r * k.transpose();
+        // (I − K H) P = P − K (P Hᵀ)ᵀ, made symmetric below, as PX4's EKF2 updates its
+        // covariance: with the optimal gain it equals the Joseph form (I − K H) P (I − K H)ᵀ
+        // + K R Kᵀ, at a third of its cost (the Joseph form guards against a gain that is
+        // not optimal, which this one is by construction)
+        let pn = *p - k * pht.transpose();
         // injection (eq. 282–283)
         let dth = Vector3::new(dx[TH], dx[TH + 1], dx[TH + 2]);
         let xn = Nominal {
