@@ -33,7 +33,7 @@ use outer_loop::mpc::{InputForm, Linearisation, Mpc, QpMethod, QpPath};
 use outer_loop::psmc::{
     ClosedLoop, CompensationProblem, PredictedState, RolloutProblem, ThrustLaw,
 };
-use outer_loop::pso::{Pso, PsoParams};
+use outer_loop::pso::Pso;
 use outer_loop::stage::OuterStage;
 use outer_loop::{OuterConfig, OuterController, OuterVariant, ReferenceSample, VehicleModel};
 use plant::stage::PlantStage;
@@ -159,17 +159,7 @@ fn pso_alone(
     let hover = s.vehicle.mass_kg * s.vehicle.gravity_m_s2;
     let dt = 1.0 / f64::from(s.rates.outer_hz);
     let problem = one_step_problem(cfg, outer, s);
-    let mut pso = Pso::<3>::new(
-        PsoParams {
-            particles: cfg.particles,
-            iterations: cfg.iterations,
-            inertia_start: cfg.inertia_start,
-            inertia_end: cfg.inertia_end,
-            c1: cfg.c1,
-            c2: cfg.c2,
-        },
-        cfg.seed,
-    );
+    let mut pso = Pso::<3>::new(cfg.params(), cfg.seed);
     let hi = cfg.delta_u_bound;
     let lo = hi.map(|b| -b);
     let mut h = NsHistogram::new();

@@ -112,7 +112,7 @@ use crate::kinematics::{ThrustLimits, attitude_from_inputs, clamp_tilt_inputs};
 use crate::law::{Build, OuterVariant, PositionLaw, table};
 use crate::mpc::{InputForm, Linearisation, Mpc, MpcProblem};
 use crate::observer::DisturbanceObserver;
-use crate::pso::{Pso, PsoParams};
+use crate::pso::Pso;
 use crate::types::{
     AttitudeTarget, OuterInput, OuterOutput, OuterStatus, ReferenceSample, StateSensing, StepStats,
     VehicleModel,
@@ -143,14 +143,7 @@ pub struct Compensator {
 impl Compensator {
     /// From a validated `[outer.pso]` table.
     pub fn new(cfg: &PsoConfig) -> Self {
-        let params = PsoParams {
-            particles: cfg.particles,
-            iterations: cfg.iterations,
-            inertia_start: cfg.inertia_start,
-            inertia_end: cfg.inertia_end,
-            c1: cfg.c1,
-            c2: cfg.c2,
-        };
+        let params = cfg.params();
         Self {
             pso: Pso::new(params, cfg.seed),
             bound: cfg.delta_u_bound,

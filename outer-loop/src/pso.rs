@@ -78,6 +78,20 @@ pub enum RolloutContinuation {
     ClosedLoop,
 }
 
+impl PsoConfig {
+    /// The swarm's parameters (Algorithm 1) of this table.
+    pub fn params(&self) -> PsoParams {
+        PsoParams {
+            particles: self.particles,
+            iterations: self.iterations,
+            inertia_start: self.inertia_start,
+            inertia_end: self.inertia_end,
+            c1: self.c1,
+            c2: self.c2,
+        }
+    }
+}
+
 impl LawTable for PsoConfig {
     fn validate(&self) -> Result<(), ConfigError> {
         if !(1..=1000).contains(&self.particles) {
