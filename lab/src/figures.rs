@@ -9,7 +9,7 @@ use anyhow::{Context, Result, anyhow, bail};
 use plotters::coord::Shift;
 use plotters::prelude::*;
 
-use supervisor::plots::{Figure, color, pe, range, render};
+use supervisor::plots::{Figure, color, legend, pe, range, render};
 
 /// At most this many points per curve (the 1 kHz trajectory is decimated).
 const MAX_POINTS: usize = 2000;
@@ -166,14 +166,7 @@ impl Figure for Helix3d<'_> {
                     PathElement::new(vec![(x, y), (x + 24, y)], c.stroke_width(2))
                 });
         }
-        chart
-            .configure_series_labels()
-            .label_font(("sans-serif", 16))
-            .border_style(BLACK)
-            .background_style(WHITE.mix(0.9))
-            .position(SeriesLabelPosition::UpperLeft)
-            .draw()
-            .map_err(pe)?;
+        legend(&mut chart, 16, SeriesLabelPosition::UpperLeft)?;
         Ok(())
     }
 }
@@ -271,14 +264,7 @@ impl Figure for Axes3<'_> {
                     });
             }
             if axis == 0 {
-                chart
-                    .configure_series_labels()
-                    .label_font(("sans-serif", 15))
-                    .border_style(BLACK)
-                    .background_style(WHITE.mix(0.9))
-                    .position(SeriesLabelPosition::UpperRight)
-                    .draw()
-                    .map_err(pe)?;
+                legend(&mut chart, 15, SeriesLabelPosition::UpperRight)?;
             }
         }
         Ok(())
@@ -346,14 +332,7 @@ impl Figure for Motors<'_> {
                     });
             }
             if i == 0 {
-                chart
-                    .configure_series_labels()
-                    .label_font(("sans-serif", 14))
-                    .border_style(BLACK)
-                    .background_style(WHITE.mix(0.9))
-                    .position(SeriesLabelPosition::UpperRight)
-                    .draw()
-                    .map_err(pe)?;
+                legend(&mut chart, 14, SeriesLabelPosition::UpperRight)?;
             }
         }
         Ok(())

@@ -12,7 +12,7 @@ use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 
 use anyhow::{Context, Result, anyhow};
-use plotters::coord::Shift;
+use plotters::coord::{CoordTranslate, Shift};
 use plotters::prelude::*;
 
 /// Where a sans-serif TrueType font is looked for, after `$QUADRIG_FONT`.
@@ -118,6 +118,24 @@ pub fn range(values: impl Iterator<Item = f64>) -> std::ops::Range<f64> {
     (lo - pad)..(hi + pad)
 }
 
+/// Draws the series' legend of `chart` at `position`, its labels `font_px` high, on a
+/// white box with a black border (every figure's).
+pub fn legend<'a, DB: DrawingBackend + 'a, CT: CoordTranslate>(
+    chart: &mut ChartContext<'a, DB, CT>,
+    font_px: u32,
+    position: SeriesLabelPosition,
+) -> Result<()> {
+    chart
+        .configure_series_labels()
+        .label_font(("sans-serif", font_px))
+        .border_style(BLACK)
+        .background_style(WHITE.mix(0.9))
+        .position(position)
+        .draw()
+        .map_err(pe)?;
+    Ok(())
+}
+
 /// The `i`-th line colour.
 pub fn color(i: usize) -> RGBColor {
     COLORS[i % COLORS.len()]
@@ -220,14 +238,7 @@ impl Figure for Histograms {
                         PathElement::new(vec![(x, y), (x + 24, y)], c.stroke_width(2))
                     });
             }
-            chart
-                .configure_series_labels()
-                .label_font(("sans-serif", 14))
-                .border_style(BLACK)
-                .background_style(WHITE.mix(0.9))
-                .position(SeriesLabelPosition::UpperRight)
-                .draw()
-                .map_err(pe)?;
+            legend(&mut chart, 14, SeriesLabelPosition::UpperRight)?;
         }
         Ok(())
     }
@@ -306,14 +317,7 @@ impl Figure for MissTimeline {
                     .label(*kind)
                     .legend(move |(x, y)| Circle::new((x + 12, y), 3, c.filled()));
             }
-            chart
-                .configure_series_labels()
-                .label_font(("sans-serif", 14))
-                .border_style(BLACK)
-                .background_style(WHITE.mix(0.9))
-                .position(SeriesLabelPosition::UpperRight)
-                .draw()
-                .map_err(pe)?;
+            legend(&mut chart, 14, SeriesLabelPosition::UpperRight)?;
         }
         Ok(())
     }
