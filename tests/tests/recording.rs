@@ -5,7 +5,7 @@
 //! before the run starts; a client that stalls never stops the run.
 #![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)] // a failure is a failed test
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 use std::time::Duration;
 
@@ -171,10 +171,14 @@ fn a_lockstep_run_mcap_holds_every_row_and_cycle() {
     e2e::clean(&dir);
 }
 
-#[test]
-fn a_live_client_receives_a_realtime_run_at_the_plant_rate() {
-    let py = python_peer("websockets");
-    let dir = scratch("mcap-live");
+/// A 6 s realtime run of the calm helix served live on a free port, with `client(url)` run
+/// against it to its end: the scratch directory, the run directory and what the client
+/// printed. Both the client and the run must succeed.
+fn live_run(
+    name: &str,
+    client: impl FnOnce(&str) -> Command,
+) -> (e2e::Scratch, PathBuf, serde_json::Value) {
+    let dir = scratch(name);
     let port = free_tcp_port();
     let text = scenario("helix-calm.toml", &[("run.duration_s", f(6.0))]);
     let file = dir.join("live.toml");
@@ -195,10 +199,7 @@ fn a_live_client_receives_a_realtime_run_at_the_plant_rate() {
         .stderr(Stdio::piped())
         .spawn()
         .unwrap();
-    let url = format!("ws://{addr}");
-    let client = foxglove_client(&py, &["listen", &url, "3", "/state", "/timing/plant"])
-        .output()
-        .unwrap();
+    let client = client(&format!("ws://{addr}")).output().unwrap();
     let code = wait_exit(&mut child, Duration::from_secs(120));
     assert!(
         client.status.success(),
@@ -207,10 +208,15 @@ fn a_live_client_receives_a_realtime_run_at_the_plant_rate() {
     );
     assert_eq!(code, Some(0));
     let got: serde_json::Value = serde_json::from_slice(&client.stdout).unwrap();
-    assert_eq!(got["server"], "quadrig");
+    (dir, run, got)
+}
+
+/// What a live client of `run` printed (`got`): the server's name, the state's schema, and
+/// every state of the span it saw, at the plant's 1 kHz (log times are the states' stamps in
+/// wall-clock time); the run counted the client.
+fn assert_every_state_arrived(got: &serde_json::Value, run: &Path) {
+    assert_eq!(got["server"], "quadrig", "{got}");
     assert_eq!(got["schemas"]["/state"], "vehiclestate.VehicleState");
-    // Every state of the span the client saw arrived: count against the log-time span at the
-    // plant's 1 kHz (log times are the states' stamps in wall-clock time).
     let n = got["counts"]["/state"].as_f64().unwrap();
     let span_s = (got["last_log_time"]["/state"].as_f64().unwrap()
         - got["first_log_time"]["/state"].as_f64().unwrap())
@@ -222,8 +228,17 @@ fn a_live_client_receives_a_realtime_run_at_the_plant_rate() {
         "{n} states over {span_s} s: {got}"
     );
     assert!(got["counts"]["/timing/plant"].as_u64().unwrap() > 100);
-    let sum = summary(&run);
+    let sum = summary(run);
     assert_eq!(sum["recorder"]["live"]["clients_connected"], 1, "{sum}");
+}
+
+#[test]
+fn a_live_client_receives_a_realtime_run_at_the_plant_rate() {
+    let py = python_peer("websockets");
+    let (dir, run, got) = live_run("mcap-live", |url| {
+        foxglove_client(&py, &["listen", url, "3", "/state", "/timing/plant"])
+    });
+    assert_every_state_arrived(&got, &run);
     // The realtime file: wall-clock log times (after 2020), everything else as in lockstep.
     let py = python_peer("mcap_protobuf");
     let m = mcap_check(&py, &run);
@@ -266,56 +281,14 @@ fn a_killed_run_still_leaves_a_readable_mcap() {
 #[test]
 fn a_legacy_live_client_is_served_as_a_current_one() {
     let node = e2e::node_peer();
-    let dir = scratch("mcap-live-legacy");
-    let port = free_tcp_port();
-    let text = scenario("helix-calm.toml", &[("run.duration_s", f(6.0))]);
-    let file = dir.join("live.toml");
-    std::fs::write(&file, &text).unwrap();
-    let run = dir.join("live");
-    let addr = format!("127.0.0.1:{port}");
-    let mut child = Command::new(e2e::binary("rig"))
-        .args([
-            "run",
-            file.to_str().unwrap(),
-            "--mode",
-            "realtime",
-            "--quiet",
-        ])
-        .args(["--out", run.to_str().unwrap(), "--live", &addr])
-        .stdin(Stdio::null())
-        .stdout(Stdio::null())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
-    let client = Command::new(&node)
-        .arg(repo_root().join("tests/js/foxglove_legacy_client.mjs"))
-        .args([&format!("ws://{addr}"), "3", "/state", "/timing/plant"])
-        .output()
-        .unwrap();
-    let code = wait_exit(&mut child, Duration::from_secs(120));
-    assert!(
-        client.status.success(),
-        "client: {}",
-        String::from_utf8_lossy(&client.stderr)
-    );
-    assert_eq!(code, Some(0));
-    let got: serde_json::Value = serde_json::from_slice(&client.stdout).unwrap();
+    let (dir, run, got) = live_run("mcap-live-legacy", |url| {
+        let mut c = Command::new(&node);
+        c.arg(repo_root().join("tests/js/foxglove_legacy_client.mjs"))
+            .args([url, "3", "/state", "/timing/plant"]);
+        c
+    });
     assert_eq!(got["subprotocol"], "foxglove.websocket.v1", "{got}");
-    assert_eq!(got["server"], "quadrig", "{got}");
-    assert_eq!(got["schemas"]["/state"], "vehiclestate.VehicleState");
-    let n = got["counts"]["/state"].as_f64().unwrap();
-    let span_s = (got["last_log_time"]["/state"].as_f64().unwrap()
-        - got["first_log_time"]["/state"].as_f64().unwrap())
-        * 1e-9;
-    assert!(n > 100.0, "{got}");
-    let expected = span_s * 1000.0 + 1.0;
-    assert!(
-        (n - expected).abs() <= 0.02 * expected,
-        "{n} states over {span_s} s: {got}"
-    );
-    assert!(got["counts"]["/timing/plant"].as_u64().unwrap() > 100);
-    let sum = summary(&run);
-    assert_eq!(sum["recorder"]["live"]["clients_connected"], 1, "{sum}");
+    assert_every_state_arrived(&got, &run);
     e2e::clean(&dir);
 }
 
