@@ -244,7 +244,7 @@ fn multihost_calm_helix_across_namespaces_tracks_within_twice_the_local_run() {
     );
     let local = summary(&local_out);
 
-    let (node, mut sup, out) = start_across(&ns, &dir, "remote", seconds);
+    let (node, mut sup, out, _) = start_across(&ns, &dir, "remote", seconds);
     let code = wait_exit(&mut sup, Duration::from_secs(180));
     let (_, err) = stderr_of(sup);
     assert_eq!(
@@ -294,14 +294,14 @@ fn multihost_calm_helix_across_namespaces_tracks_within_twice_the_local_run() {
 }
 
 /// Starts a `rig node` in namespace `b` and a `seconds` long calm helix with both loops on it
-/// from namespace `a`, into `dir/<run>`; returns the node, the supervisor and the run
-/// directory.
+/// from namespace `a`, into `dir/<run>`; returns the node, the supervisor, the run directory
+/// and the run's iceoryx2 prefix.
 fn start_across(
     ns: &Namespaces,
     dir: &Path,
     run: &str,
     seconds: f64,
-) -> (NodeProc, Child, PathBuf) {
+) -> (NodeProc, Child, PathBuf, String) {
     let node_dir = dir.join("node");
     let node = NodeProc::start(
         ns.command(
@@ -327,7 +327,7 @@ fn start_across(
         .stderr(Stdio::piped())
         .spawn()
         .unwrap();
-    (node, sup, out)
+    (node, sup, out, p)
 }
 
 #[test]
@@ -337,7 +337,7 @@ fn multihost_a_remote_loop_that_dies_fails_the_run_naming_it_with_its_log() {
         return;
     };
     let dir = scratch("multihost-kill");
-    let (node, mut sup, out) = start_across(&ns, &dir, "kill", 30.0);
+    let (node, mut sup, out, _) = start_across(&ns, &dir, "kill", 30.0);
     under_way(&mut sup, &out);
     // processes.json has the remote processes' ids on their host (here: the same pid space).
     e2e::signal(e2e::pid_of(&out, "outer-loop"), "-KILL");
@@ -370,7 +370,7 @@ fn multihost_link_cut_mid_run_engages_the_failsafes_and_names_the_lost_host() {
         return;
     };
     let dir = scratch("multihost-cut");
-    let (node, mut sup, out) = start_across(&ns, &dir, "cut", 30.0);
+    let (node, mut sup, out, _) = start_across(&ns, &dir, "cut", 30.0);
     // Cut once the rig has flown a while.
     under_way(&mut sup, &out);
     let cut_at = Instant::now();
@@ -417,7 +417,7 @@ fn multihost_a_killed_supervisor_stops_the_nodes_processes() {
         return;
     };
     let dir = scratch("multihost-supervisor-killed");
-    let (node, mut sup, out) = start_across(&ns, &dir, "killed", 30.0);
+    let (node, mut sup, out, prefix) = start_across(&ns, &dir, "killed", 30.0);
     under_way(&mut sup, &out);
     // one pid space on this machine: the node's processes are visible here
     let pids = ["plant", "inner-loop", "outer-loop"].map(|p| (p, e2e::pid_of(&out, p)));
@@ -445,6 +445,10 @@ fn multihost_a_killed_supervisor_stops_the_nodes_processes() {
     });
     drop(node);
     drop(ns);
+    // what the killed supervisor's run left in shared memory (its prefix is the test's own,
+    // so `rig clean` without one does not take it for a dead run's) is given back
+    let r = e2e::rig(&["clean", &prefix], Duration::from_secs(60));
+    assert!(r.output.status.success(), "{}", r.stderr());
     clean(&dir);
 }
 

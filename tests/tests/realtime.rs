@@ -2,6 +2,7 @@
 //! duration and cycles. No timing bound is asserted (CI machines are shared and noisy).
 #![allow(clippy::unwrap_used)] // test helpers; a failed unwrap is a failed test
 
+use std::path::Path;
 use std::time::Duration;
 
 use e2e::{f, num, run_scenario, s, scenario, scratch, summary};
@@ -81,4 +82,8 @@ fn the_realtime_bench_counts_the_rig_and_a_bare_timer_over_the_same_window() {
         );
     }
     assert!(doc["steal_percent"].is_number(), "{}", doc["steal_percent"]);
+    // the bench keeps its run for the user to read (it prints where); the test does not
+    if let Some(bench_dir) = doc["run_dir"].as_str().and_then(|d| Path::new(d).parent()) {
+        e2e::clean(bench_dir);
+    }
 }
