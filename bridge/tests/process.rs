@@ -66,8 +66,7 @@ fn bridge_process_px4_sim_lockstep() {
         .local_addr()
         .unwrap()
         .port();
-    let run_dir = std::env::temp_dir().join(format!("bridge-e2e-{}", std::process::id()));
-    std::fs::create_dir_all(&run_dir).unwrap();
+    let run_dir = e2e::scratch("bridge-px4-sim");
     let mut text = std::fs::read_to_string(root.join("../configs/helix-calm.toml")).unwrap();
     text.push_str(&format!(
         "\n[bridge]\nmode = \"px4-sim\"\n[bridge.sim]\nlink = {{ kind = \"tcp-server\", bind = \"127.0.0.1:{port}\" }}\nactuator_timeout_ms = 2000\n{}",
