@@ -449,12 +449,7 @@ fn codec_agrees_with_pymavlink(py: &str, signing: Option<Signing>) {
         }
         spec.push(entry);
     }
-    let dir = std::env::temp_dir().join(format!(
-        "bridge-codec-{}-{}",
-        std::process::id(),
-        signing.is_some()
-    ));
-    std::fs::create_dir_all(&dir).unwrap();
+    let dir = e2e::scratch(&format!("bridge-codec-{}", signing.is_some()));
     let path = dir.join("spec.json");
     std::fs::File::create(&path)
         .unwrap()
