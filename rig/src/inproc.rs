@@ -107,7 +107,7 @@ where
     let mut commands: Vec<MotorCommand> = Vec::new();
     for k in 0..=steps {
         let started_ns = now_ns();
-        let state = pc.source_state(plant, k, steps);
+        let state = pc.source_state(plant, (k, None), steps);
         publish(Published::State(&state))?;
         if k == steps {
             break;

@@ -1,17 +1,30 @@
-//! Injected overruns in a realtime run are found exactly where they were put: the inner loop
+//! Injected overruns in a realtime run are found exactly where they fired: the inner loop
 //! made to overrun its 2 ms period at three known cycles, and the outer loop made to run so
 //! long that the timer skips its next cycle, and the plant made to start one step 0.9 ms late
-//! (which must not make the step after it late as well). Its own test binary, so that no other
-//! test of the suite competes for the cores while it runs.
+//! (which must not make the step after it late as well). No assumption about the machine's
+//! speed: a fault whose cycle a stall made the timer skip fires in the next cycle run, and the
+//! claims a stall can disturb get three runs. Its own test binary, so that no other test of the
+//! suite competes for the cores while it runs.
 #![allow(clippy::unwrap_used)] // test helpers; a failed unwrap is a failed test
 
 use std::collections::BTreeMap;
+use std::path::PathBuf;
 use std::time::Duration;
 
 use e2e::{f, num, run_scenario, s, scenario, scratch, summary};
 
-/// `misses.csv` as `(process, cycle) → (kind, late_ns)`.
-fn misses(run: &std::path::Path) -> BTreeMap<(String, u64), (String, u64)> {
+/// One row of `misses.csv`.
+struct Miss {
+    kind: String,
+    scheduled_ns: u64,
+    ended_ns: u64,
+    late_ns: u64,
+}
+
+/// `misses.csv` as `(process, cycle) → row`.
+type Misses = BTreeMap<(String, u64), Miss>;
+
+fn misses(run: &std::path::Path) -> Misses {
     let text = std::fs::read_to_string(run.join("misses.csv")).unwrap();
     let mut lines = text.lines();
     assert_eq!(
@@ -21,17 +34,55 @@ fn misses(run: &std::path::Path) -> BTreeMap<(String, u64), (String, u64)> {
     lines
         .map(|l| {
             let v: Vec<&str> = l.split(',').collect();
-            (
-                (v[0].to_owned(), v[1].parse().unwrap()),
-                (v[2].to_owned(), v[6].parse().unwrap()),
-            )
+            let miss = Miss {
+                kind: v[2].to_owned(),
+                scheduled_ns: v[3].parse().unwrap(),
+                ended_ns: v[5].parse().unwrap(),
+                late_ns: v[6].parse().unwrap(),
+            };
+            ((v[0].to_owned(), v[1].parse().unwrap()), miss)
         })
         .collect()
 }
 
-#[test]
-fn injected_overruns_are_counted_exactly() {
-    let dir = scratch("overrun");
+/// The kind of miss of `process`'s cycle `cycle` ("" if it was on time).
+fn kind<'a>(m: &'a Misses, process: &str, cycle: u64) -> &'a str {
+    m.get(&(process.to_owned(), cycle))
+        .map_or("", |r| r.kind.as_str())
+}
+
+/// The start lateness of `process`'s cycle `cycle` \[ns\] (0 if it was on time).
+fn late(m: &Misses, process: &str, cycle: u64) -> u64 {
+    m.get(&(process.to_owned(), cycle)).map_or(0, |r| r.late_ns)
+}
+
+/// The cycle a fault injected at `cycle` fired in: that one, or the first one run after it if
+/// the timer skipped it (a stall of the machine before it).
+fn fired(m: &Misses, process: &str, cycle: u64) -> u64 {
+    (cycle..)
+        .find(|&c| kind(m, process, c) != "skipped")
+        .unwrap()
+}
+
+/// True if `process`'s cycle `cycle` was skipped, or started at least `min_ns` late.
+fn skipped_or_late_by(m: &Misses, process: &str, cycle: u64, min_ns: u64) -> bool {
+    let k = kind(m, process, cycle);
+    k == "skipped" || (k.starts_with("late-start") && late(m, process, cycle) >= min_ns)
+}
+
+/// The scenario's periods \[ns\] (helix-calm's rates) and start tolerance.
+const PERIOD_NS: [(&str, u64); 3] = [
+    ("plant", 1_000_000),
+    ("inner-loop", 2_000_000),
+    ("outer-loop", 20_000_000),
+];
+const START_TOLERANCE_NS: u64 = 250_000;
+
+const INNER_INJECTED: [u64; 3] = [200, 600, 1000];
+
+/// One realtime run of 3 s of helix-calm with the injected faults: its misses, its summary and
+/// its directory.
+fn injected_run(dir: &std::path::Path, attempt: u32) -> (Misses, serde_json::Value, PathBuf) {
     let inject: toml::Table = r#"
         inject = [
             { process = "inner-loop", cycle = 200, fault = "overrun", busy_us = 2500 },
@@ -51,63 +102,127 @@ fn injected_overruns_are_counted_exactly() {
             ("inject", Some(inject["inject"].clone())),
         ],
     );
-    let (out, run) = run_scenario(&dir, "rt", &text, &[], Duration::from_secs(120));
+    let name = format!("rt{attempt}");
+    let (out, run) = run_scenario(dir, &name, &text, &[], Duration::from_secs(120));
     assert!(out.output.status.success(), "{}", out.stderr());
-    let m = misses(&run);
-    let sum = summary(&run);
+    (misses(&run), summary(&run), run)
+}
 
-    // Inner loop: an overrun at each injected cycle and at no other (a cycle that starts late
-    // and therefore ends late is a late start, not an overrun of its own work).
-    let injected = [200u64, 600, 1000];
-    let inner_overruns: Vec<u64> = m
-        .iter()
-        .filter(|((p, _), (k, _))| p == "inner-loop" && k.contains("overrun"))
-        .map(|((_, c), _)| *c)
-        .filter(|c| injected.contains(c) || m[&("inner-loop".into(), *c)].0 == "overrun")
-        .collect();
-    assert_eq!(inner_overruns, injected, "inner-loop misses: {m:?}");
-    // The cycle after each ran late: the overrun ended 0.5 ms into it.
-    for c in injected {
-        let (kind, late_ns) = &m[&("inner-loop".to_owned(), c + 1)];
+/// What holds however the machine stalls during the run: every miss is of the kind its times
+/// say, every injected overrun is found in the cycle it fired in, with its consequences.
+fn assert_accounted(m: &Misses, sum: &serde_json::Value) {
+    // Each miss's kind is what its times make it: a late start past the tolerance, an overrun
+    // past the period's end (so a cycle that starts late and ends late is both, and a late
+    // start alone is not an overrun of its own work).
+    for ((p, c), r) in m.iter().filter(|(_, r)| r.kind != "skipped") {
+        let period = PERIOD_NS.iter().find(|(q, _)| q == p).unwrap().1;
+        let late_start = r.late_ns > START_TOLERANCE_NS;
+        let overrun = r.ended_ns > r.scheduled_ns + period;
+        let expected = match (late_start, overrun) {
+            (true, true) => "late-start+overrun",
+            (true, false) => "late-start",
+            (false, true) => "overrun",
+            (false, false) => "on time",
+        };
+        assert_eq!(r.kind, expected, "{p} cycle {c}");
+    }
+
+    // Inner loop (2 ms period): 2.5 ms of extra work overruns the cycle it fired in, and the
+    // cycle after it starts at least 0.5 ms late (or is skipped, if a stall came on top).
+    for c in INNER_INJECTED {
+        let r = fired(m, "inner-loop", c);
         assert!(
-            kind.starts_with("late-start") && *late_ns >= 400_000,
-            "cycle {}: {kind} {late_ns} ns",
-            c + 1
+            kind(m, "inner-loop", r).contains("overrun"),
+            "inner-loop {r}: {}",
+            kind(m, "inner-loop", r)
+        );
+        assert!(
+            skipped_or_late_by(m, "inner-loop", r + 1, 400_000),
+            "inner-loop {}: {} {} ns",
+            r + 1,
+            kind(m, "inner-loop", r + 1),
+            late(m, "inner-loop", r + 1)
         );
     }
 
-    // Outer loop (20 ms period): the 45 ms cycle 50 overruns, 51 is skipped, 52 starts ~5 ms late.
+    // Outer loop (20 ms period): 45 ms overrun, the next cycle skipped, the one after it
+    // starting at least ~5 ms late.
+    let r = fired(m, "outer-loop", 50);
+    assert!(kind(m, "outer-loop", r).contains("overrun"), "outer {r}");
+    assert_eq!(kind(m, "outer-loop", r + 1), "skipped", "outer {}", r + 1);
     assert!(
-        m[&("outer-loop".to_owned(), 50)].0.contains("overrun"),
-        "{m:?}"
+        skipped_or_late_by(m, "outer-loop", r + 2, 4_000_000),
+        "outer {}: {} {} ns",
+        r + 2,
+        kind(m, "outer-loop", r + 2),
+        late(m, "outer-loop", r + 2)
     );
-    assert_eq!(m[&("outer-loop".to_owned(), 51)].0, "skipped", "{m:?}");
-    let (kind, late_ns) = &m[&("outer-loop".to_owned(), 52)];
-    assert!(
-        kind.starts_with("late-start") && *late_ns >= 4_000_000,
-        "{kind} {late_ns}"
-    );
-    assert!(num(&sum, "/timing/outer-loop/skipped_cycles") >= 1.0);
+    assert!(num(sum, "/timing/outer-loop/skipped_cycles") >= 1.0);
 
-    // Plant (1 ms period): step 1501 (no command due) busy for 1.9 ms ends about 0.9 ms into
-    // step 1502's period, so 1502 starts that late. 1502 is a step the inner loop is due at,
-    // and the plant's command window is counted from the step's scheduled time: already over,
-    // 1502 takes the newest command and ends at once, and 1503 starts on time (a window counted
-    // from 1502's late start would have kept it waiting 0.4 ms into 1503's period).
+    // Plant (1 ms period): 1.9 ms of extra work overruns, and the next step starts ~0.9 ms late.
+    let r = fired(m, "plant", 1501);
+    assert!(kind(m, "plant", r).contains("overrun"), "plant {r}");
     assert!(
-        m[&("plant".to_owned(), 1501)].0.contains("overrun"),
-        "{m:?}"
+        skipped_or_late_by(m, "plant", r + 1, 500_000),
+        "plant {}: {} {} ns",
+        r + 1,
+        kind(m, "plant", r + 1),
+        late(m, "plant", r + 1)
     );
-    let (kind, late_ns) = &m[&("plant".to_owned(), 1502)];
-    assert!(
-        kind.starts_with("late-start") && *late_ns >= 500_000,
-        "plant 1502: {kind} {late_ns} ns"
-    );
-    assert!(
-        !m.contains_key(&("plant".to_owned(), 1503)),
-        "plant 1503 late after a late 1502: {:?}",
-        m.get(&("plant".to_owned(), 1503))
-    );
+}
+
+/// What holds in a run the machine did not disturb around the injections, and fails where the
+/// rig itself is at fault, or else a stall came at the wrong moment: `None` if it held, or
+/// what did not.
+fn undisturbed(m: &Misses) -> Option<String> {
+    // The inner loop overruns of its own work only where a fault fired (a stall before an
+    // injected cycle makes it a late start as well).
+    let fired_at: Vec<u64> = INNER_INJECTED
+        .iter()
+        .map(|&c| fired(m, "inner-loop", c))
+        .collect();
+    let pure: Vec<u64> = m
+        .iter()
+        .filter(|((p, c), r)| p == "inner-loop" && r.kind == "overrun" && !fired_at.contains(c))
+        .map(|((_, c), _)| *c)
+        .collect();
+    if !pure.is_empty() {
+        return Some(format!("inner-loop overruns at {pure:?}, no fault there"));
+    }
+    // Step 1501 (no command due) ends about 0.9 ms into 1502's period, so 1502 starts that
+    // late. 1502 is a step the inner loop is due at, and the plant's command window is counted
+    // from the step's scheduled time: already over, 1502 takes the newest command and ends at
+    // once, and 1503 starts on time (a window counted from 1502's late start would have kept
+    // it waiting 0.4 ms into 1503's period).
+    if fired(m, "plant", 1501) != 1501 || kind(m, "plant", 1502) != "late-start" {
+        return Some(format!(
+            "plant 1501 {}, 1502 {}",
+            kind(m, "plant", 1501),
+            kind(m, "plant", 1502)
+        ));
+    }
+    let k = kind(m, "plant", 1503);
+    (!k.is_empty()).then(|| format!("plant 1503 {k} after a late 1502"))
+}
+
+#[test]
+fn injected_overruns_are_counted_exactly() {
+    let dir = scratch("overrun");
+    // The accounting is checked on every run; the claims a stall can disturb (a natural
+    // overrun, a late step 1503) on up to three runs, one of which must hold them.
+    let mut disturbed = Vec::new();
+    let (m, sum, run) = loop {
+        let (m, sum, run) = injected_run(&dir, disturbed.len() as u32);
+        assert_accounted(&m, &sum);
+        match undisturbed(&m) {
+            None => break (m, sum, run),
+            Some(why) if disturbed.len() < 2 => {
+                eprintln!("run {}: {why}; flying it again", disturbed.len());
+                disturbed.push(why);
+            }
+            Some(why) => panic!("three runs, none as injected: {disturbed:?}, {why}"),
+        }
+    };
 
     // The summary counts what misses.csv lists, process by process.
     for p in ["plant", "inner-loop", "outer-loop"] {

@@ -583,7 +583,8 @@ pub enum Restart {
 pub struct Injection {
     /// Which process.
     pub process: ProcessKind,
-    /// Cycle index of that process.
+    /// Cycle index of that process; where the realtime timer skips it, the fault happens in
+    /// the first cycle run after it ([`Injector`]).
     pub cycle: u64,
     /// What happens.
     pub fault: Fault,
@@ -626,42 +627,61 @@ impl Poison for MotorCommand {
     }
 }
 
-/// The faults of one process, looked up per cycle.
+/// The faults of one process, each fired once: in its cycle, or, where the realtime timer
+/// skipped that cycle, in the first cycle run after it (a drill that is not flown because the
+/// machine stalled over its cycle would be a fault that silently never happened). A fault
+/// whose cycle is before the first cycle this process runs (a restarted process joining the
+/// grid later) belongs to the process it replaced and does not fire.
 #[derive(Debug, Clone, Default)]
 pub struct Injector {
-    faults: Vec<(u64, Fault, u64)>,
+    /// The faults not fired yet: cycle, fault, extra busy time \[ns\].
+    pending: Vec<(u64, Fault, u64)>,
+    /// The first cycle run.
+    first: Option<u64>,
 }
 
 impl Injector {
     /// The injections of `scenario` that concern `kind`.
     pub fn for_process(injections: &[Injection], kind: ProcessKind) -> Self {
         Self {
-            faults: injections
+            pending: injections
                 .iter()
                 .filter(|i| i.process == kind)
                 .map(|i| (i.cycle, i.fault, i.busy_us.unwrap_or(0) * 1000))
                 .collect(),
+            first: None,
         }
     }
 
+    /// Fires the pending faults of kind `fault` due by cycle `cycle`; returns what they sum to
+    /// (extra busy time) and whether there was one.
+    fn fire(&mut self, cycle: u64, fault: Fault) -> (u64, bool) {
+        let first = *self.first.get_or_insert(cycle);
+        let mut busy_ns = 0;
+        let mut fired = false;
+        self.pending.retain(|&(c, f, ns)| {
+            let due = f == fault && c <= cycle;
+            if due && c >= first {
+                busy_ns += ns;
+                fired = true;
+            }
+            !due
+        });
+        (busy_ns, fired)
+    }
+
     /// Extra busy time in cycle `cycle` \[ns\] (0: none).
-    pub fn overrun_ns(&self, cycle: u64) -> u64 {
-        self.faults
-            .iter()
-            .filter(|(c, f, _)| *c == cycle && *f == Fault::Overrun)
-            .map(|(_, _, ns)| ns)
-            .sum()
+    pub fn overrun_ns(&mut self, cycle: u64) -> u64 {
+        self.fire(cycle, Fault::Overrun).0
     }
 
     /// True if cycle `cycle`'s output is to be published with NaN fields.
-    pub fn nan_output(&self, cycle: u64) -> bool {
-        self.faults
-            .iter()
-            .any(|(c, f, _)| *c == cycle && *f == Fault::NanOutput)
+    pub fn nan_output(&mut self, cycle: u64) -> bool {
+        self.fire(cycle, Fault::NanOutput).1
     }
 
-    /// `msg` as cycle `cycle` publishes it: poisoned if a `nan-output` fault is injected there.
-    pub fn output<T: Poison>(&self, cycle: u64, msg: T) -> T {
+    /// `msg` as cycle `cycle` publishes it: poisoned if a `nan-output` fault is due.
+    pub fn output<T: Poison>(&mut self, cycle: u64, msg: T) -> T {
         if self.nan_output(cycle) {
             msg.poisoned()
         } else {
@@ -855,13 +875,20 @@ fault = "nan-output"
 "#,
         )
         .unwrap();
-        let inner = Injector::for_process(&s.inject, ProcessKind::Inner);
+        let mut inner = Injector::for_process(&s.inject, ProcessKind::Inner);
+        assert_eq!(inner.overrun_ns(6), 0);
         assert_eq!(inner.overrun_ns(7), 30_000);
-        assert_eq!(inner.overrun_ns(8), 0);
+        assert_eq!(inner.overrun_ns(7), 0, "a fault fires once");
         assert!(!inner.nan_output(9));
-        let plant = Injector::for_process(&s.inject, ProcessKind::Plant);
-        assert!(plant.nan_output(9) && !plant.nan_output(7));
+        let mut plant = Injector::for_process(&s.inject, ProcessKind::Plant);
+        assert!(!plant.nan_output(7));
         assert_eq!(plant.overrun_ns(7), 0);
+        // a cycle the timer skipped: the fault fires in the first cycle run after it
+        assert!(plant.nan_output(11) && !plant.nan_output(12));
+        // a process that starts after a fault's cycle (a restart) does not fire it
+        let mut late = Injector::for_process(&s.inject, ProcessKind::Inner);
+        assert_eq!(late.overrun_ns(8), 0);
+        assert_eq!(late.overrun_ns(9), 0);
     }
 
     #[test]

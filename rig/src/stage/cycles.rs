@@ -58,6 +58,13 @@ impl Marks {
     }
 }
 
+/// The cycle an injected fault is looked up by: the timer's grid index in realtime (the one
+/// `misses.csv` names; the plant's step index falls behind it where a stall slipped the
+/// simulated clock), the step's own index in lockstep.
+fn fault_cycle(index: u64, tick: Option<Tick>) -> u64 {
+    tick.map_or(index, |t| t.index)
+}
+
 impl Cycles {
     /// No cycle run yet on `schedule`.
     pub(crate) fn new(schedule: Schedule) -> Self {
@@ -163,18 +170,18 @@ impl Cycles {
         (started_ns, waited_ns): (u64, u64),
         counts: Counts,
     ) {
-        spin_for_ns(self.schedule.inject.overrun_ns(index));
+        spin_for_ns(self.schedule.inject.overrun_ns(fault_cycle(index, tick)));
         let ended_ns = self.account(tick, started_ns, waited_ns);
         self.trace(index, tick, (started_ns, ended_ns, waited_ns), counts);
     }
 
-    /// The plant's state `k` of a run of `steps` steps, as it is published now: built by the
-    /// source at `k` plant periods, the last one marked END_OF_RUN, stamped, poisoned where a
-    /// `nan-output` fault is injected.
+    /// The plant's state `k` of a run of `steps` steps, as it is published now in the cycle of
+    /// `tick` (realtime): built by the source at `k` plant periods, the last one marked
+    /// END_OF_RUN, stamped, poisoned where a `nan-output` fault is injected.
     pub(crate) fn source_state<S: Source>(
         &mut self,
         source: &mut S,
-        k: u64,
+        (k, tick): (u64, Option<Tick>),
         steps: u64,
     ) -> VehicleState {
         let mut state = source.state(k * self.schedule.period_ns);
@@ -188,7 +195,7 @@ impl Cycles {
             source_seq: k,
             source_publish_ns: publish_ns,
         };
-        self.schedule.inject.output(k, state)
+        self.schedule.inject.output(fault_cycle(k, tick), state)
     }
 
     /// Hands a motor command received at `received_ns` to the plant.

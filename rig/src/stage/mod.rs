@@ -628,7 +628,7 @@ impl<'p> Executor<'p> {
             let tick = (!lockstep).then(|| timer.wait());
             let started_ns = tick.map_or_else(now_ns, |t| t.woke_ns);
             let sim_ns = k * dt_ns;
-            let state = self.cycles.source_state(source, k, steps);
+            let state = self.cycles.source_state(source, (k, tick), steps);
             ports.states.publish(state)?;
             // From here until the commands are taken the plant hands the core to the loops it
             // wakes and waits for their answer: not its compute time.
