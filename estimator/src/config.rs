@@ -1,5 +1,5 @@
 //! `[estimator]`'s filter table: the IMU noise the filter assumes (its datasheet), the
-//! initial uncertainty, how far back a fix may be fused, and the innovation gate.
+//! initial uncertainty, how far back a fix may be fused (the delayed horizon), and the innovation gate.
 
 use nalgebra::Vector3;
 use sensors::{FixConfig, ImuConfig};
@@ -21,7 +21,9 @@ pub struct EstimatorConfig {
     /// Initial attitude σ per axis, rad, (0, 3.2].
     pub initial_attitude_sigma_rad: f64,
     /// How old a fix may be when it arrives and still be fused at its measurement time, ms,
-    /// [1, 2000]: the filter keeps this much IMU history.
+    /// [0, 2000]: the filter's delayed horizon runs this far behind the newest IMU sample
+    /// (each fix predicts the covariance from the horizon to its measurement time: the
+    /// smaller the margin over the fix's latency, the less a fix costs).
     pub horizon_ms: f64,
     /// A fix whose innovation on any axis exceeds this many σ of its prediction is refused
     /// (PX4 EKF2's `EKF2_GPS_P_GATE` is 5), (0, 1000].
@@ -37,8 +39,10 @@ pub struct EstimatorConfig {
 impl EstimatorConfig {
     /// The filter for an IMU `imu` and a fix `fix`: the IMU's own noise (its datasheet, the
     /// Kalman filter's optimal process noise for it); the start known to 1 cm, at rest to
-    /// 0.1 m/s and level to 0.05 rad (a vehicle on its pad); a history of the
-    /// fix's latency plus 100 ms; PX4 EKF2's 5 σ innovation gate (`EKF2_GPS_P_GATE`); the
+    /// 0.1 m/s and level to 0.05 rad (a vehicle on its pad); a delayed horizon of the fix's
+    /// latency plus 1 ms (a fix released one 1 kHz sample late, as after a realtime cycle the
+    /// timer skipped, is still fused at its time, for one more covariance prediction per
+    /// fix); PX4 EKF2's 5 σ innovation gate (`EKF2_GPS_P_GATE`); the
     /// fix's correlated error as its datasheet gives it.
     ///
     /// The start is the pad the scenario's `[initial]` puts the vehicle on, known to 1 cm:
@@ -51,7 +55,7 @@ impl EstimatorConfig {
             initial_position_sigma_m: 0.01,
             initial_velocity_sigma_m_s: 0.1,
             initial_attitude_sigma_rad: 0.05,
-            horizon_ms: (fix.latency_ms + 100.0).min(2000.0),
+            horizon_ms: (fix.latency_ms + 1.0).min(2000.0),
             innovation_gate_sigma: 5.0,
             fix_correlated_sigma_m: fix.correlated_noise_m,
             fix_correlation_time_s: fix.correlation_time_s,
@@ -91,7 +95,7 @@ impl EstimatorConfig {
             3.2,
             true,
         )?;
-        c("horizon_ms", self.horizon_ms, 1.0, 2000.0, false)?;
+        c("horizon_ms", self.horizon_ms, 0.0, 2000.0, false)?;
         c(
             "innovation_gate_sigma",
             self.innovation_gate_sigma,

@@ -26,13 +26,20 @@
 //! A fix without a correlated error (`σ_f = 0`, motion capture) keeps `e_f` at zero with no
 //! uncertainty: its updates are those of a 15-state filter.
 //!
-//! # Fusion at the measurement time
-//! PX4's EKF2 runs its filter on a delayed horizon and carries the estimate to now with an
-//! output predictor; this filter keeps the IMU history of the last `horizon_ms` instead,
-//! with the state and covariance after each sample. A fix measured at `t_m` is fused into
-//! the stored state of the last sample at or before `t_m` (at 1 kHz within 1 ms of it), and
-//! the samples after it are predicted again. The estimate is then exact for the delayed
-//! measurement, at the cost of re-predicting the fix's latency once per fix.
+//! # Fusion at the measurement time: a delayed horizon and an output predictor
+//! As PX4's EKF2 does, the filter runs on a delayed horizon, `horizon_ms` behind the newest
+//! IMU sample (the fix's latency and a little more): its state and covariance are those of
+//! the sample there, and the samples since wait in a buffer. A fix measured at `t_m` moves
+//! the horizon to the last sample at or before `t_m` (the filter predicts the buffered
+//! samples up to there) and is fused into that state: at the time it was measured, not when
+//! it arrived. The output predictor carries the delayed nominal state to the newest sample
+//! on the buffered samples, nominal only: it propagates each new sample once, and after a
+//! fix predicts the buffer again from the corrected delayed state. Every covariance
+//! prediction is done once, when the horizon passes its sample, where keeping a state and
+//! covariance per sample would predict the covariance of a fix's latency again on every fix.
+//! The estimate is then the same as re-predicting the state and covariance since the fix
+//! (the same operations on the same values), and the covariance published is the delayed
+//! horizon's, as EKF2's is. A fix measured before the horizon is refused as too old.
 //!
 //! Each update is one 3-row block (position, velocity or attitude), `P ← (I − K H) P` made
 //! symmetric (with the optimal gain, the Joseph form of eq. 63 at a third of its cost; PX4's
@@ -83,7 +90,8 @@ pub struct Estimate {
     pub time_ns: u64,
     /// The state.
     pub nominal: Nominal,
-    /// Covariance of the error state `(δp, δv, δθ, δb_a, δb_g, δe_f)`.
+    /// Covariance of the error state `(δp, δv, δθ, δb_a, δb_g, δe_f)` at the delayed
+    /// horizon (module docs): up to `horizon_ms` older than the state.
     pub covariance: MatN,
     /// Body rate of the last sample less the gyro bias, rad/s.
     pub body_rates_rad_s: Vector3<f64>,
@@ -121,7 +129,8 @@ impl Estimate {
 pub enum FuseStatus {
     /// Fused at its measurement time.
     Fused,
-    /// Measured before the filter's history (older than `horizon_ms`, or before its start).
+    /// Measured before the delayed horizon (more than `horizon_ms` before the newest sample,
+    /// or before the horizon a newer fix moved it to, or before the filter's start).
     TooOld,
     /// Measured after the last IMU sample (it cannot have arrived yet): not fused.
     FromTheFuture,
@@ -129,7 +138,7 @@ pub enum FuseStatus {
     Rejected,
     /// The [`RESET_AFTER_REJECTED`]-th fix refused in a row: the filter is taken to have
     /// diverged and is reset to the fix (position, and velocity and attitude where the fix has
-    /// them), with the fix's uncertainty and its history cleared.
+    /// them), with the fix's uncertainty.
     Reset,
 }
 
@@ -137,15 +146,6 @@ pub enum FuseStatus {
 /// position to GNSS after its fusion times out; here counted in fixes, so that a 200 Hz
 /// motion-capture source resets after 25 ms and a 5 Hz receiver after 1 s).
 pub const RESET_AFTER_REJECTED: u32 = 5;
-
-/// One IMU step of the history: the sample, its step and the state after it.
-#[derive(Debug, Clone, Copy)]
-struct Entry {
-    imu: ImuSample,
-    dt_s: f64,
-    nominal: Nominal,
-    covariance: MatN,
-}
 
 /// What the prediction and the update assume: the configuration, gravity, and whether the
 /// fix has a correlated error (without one, `e_f` and its covariance stay zero and their
@@ -161,11 +161,20 @@ struct Model {
 #[derive(Debug, Clone)]
 pub struct Eskf {
     model: Model,
-    nominal: Nominal,
+    /// The nominal state at the delayed horizon.
+    delayed: Nominal,
+    /// The error state's covariance at the delayed horizon.
     covariance: MatN,
+    /// Time of the delayed horizon: of the last sample predicted to there, ns.
+    delayed_ns: Option<u64>,
+    /// The samples after the delayed horizon, oldest first, each with its step, s.
+    buffer: VecDeque<(ImuSample, f64)>,
+    /// The output predictor: the delayed nominal state carried to the newest sample.
+    output: Nominal,
+    /// Time of the newest sample, ns.
     time_ns: Option<u64>,
-    body_rates_rad_s: Vector3<f64>,
-    history: VecDeque<Entry>,
+    /// The newest sample's gyro, rad/s.
+    last_gyro_rad_s: Vector3<f64>,
     horizon_ns: u64,
     /// Fixes refused since the last one fused.
     rejected_in_a_row: u32,
@@ -176,12 +185,59 @@ fn skew(v: &Vector3<f64>) -> Matrix3<f64> {
 }
 
 fn finite<const R: usize, const C: usize>(m: &SMatrix<f64, R, C>) -> bool {
-    m.iter().all(|x| x.is_finite())
+    m.as_slice().iter().all(|x| x.is_finite())
+}
+
+/// The prediction's error-state Jacobian `F` by its blocks (module docs): the identity but
+/// for `F[P, V] = I Δt`, `F[V, TH]`, `F[V, BA]`, `F[TH, TH]`, `F[TH, BG] = −I Δt` and
+/// `F[EF, EF] = φ I`. The 3×3 blocks are kept as plain row-major arrays: applied to each of
+/// the covariance's 36 columns a prediction, nalgebra's generic small products cost several
+/// times the arithmetic.
+struct Jacobian {
+    dt_s: f64,
+    a_th: [[f64; 3]; 3],
+    a_ba: [[f64; 3]; 3],
+    r_th: [[f64; 3]; 3],
+    phi: f64,
+    /// Whether the fix's error is a state (else its block stays as it is: zero).
+    correlated: bool,
+}
+
+/// A 3×3 matrix as rows.
+fn rows(m: &Matrix3<f64>) -> [[f64; 3]; 3] {
+    [0, 1, 2].map(|i| [m[(i, 0)], m[(i, 1)], m[(i, 2)]])
+}
+
+impl Jacobian {
+    /// `out = F c` for one column `c` of the error state.
+    fn apply(&self, c: &[f64; N], out: &mut [f64]) {
+        out.copy_from_slice(c);
+        for i in 0..3 {
+            out[P + i] = c[P + i] + c[V + i] * self.dt_s;
+            let (mut v, mut th) = (c[V + i], -c[BG + i] * self.dt_s);
+            for k in 0..3 {
+                v += self.a_th[i][k] * c[TH + k] + self.a_ba[i][k] * c[BA + k];
+                th += self.r_th[i][k] * c[TH + k];
+            }
+            out[V + i] = v;
+            out[TH + i] = th;
+            if self.correlated {
+                out[EF + i] = c[EF + i] * self.phi;
+            }
+        }
+    }
 }
 
 impl Model {
-    /// One prediction step of `(x, P)` over `dt_s` on `imu`, in place (module docs).
-    fn propagate(&self, x: &mut Nominal, p: &mut MatN, imu: &ImuSample, dt_s: f64) {
+    /// The nominal part of a prediction step over `dt_s` on `imu`, in place (module docs);
+    /// returns what the covariance's step takes from it: `R`, `f̃ − b_a`, `Exp((ω̃ − b_g) Δt)`
+    /// and `φ`. The output predictor's step, and the first half of [`Model::propagate`].
+    fn propagate_nominal(
+        &self,
+        x: &mut Nominal,
+        imu: &ImuSample,
+        dt_s: f64,
+    ) -> (Matrix3<f64>, Vector3<f64>, UnitQuaternion<f64>, f64) {
         let r = x.attitude.to_rotation_matrix().into_inner();
         let f_b = imu.accel_m_s2 - x.accel_bias_m_s2;
         let w_b = imu.gyro_rad_s - x.gyro_bias_rad_s;
@@ -195,37 +251,35 @@ impl Model {
             fix_error_m: phi * x.fix_error_m,
             ..*x
         };
-        // F P Fᵀ by blocks: F is the identity but for six 3×3 blocks, so F P changes four
-        // block rows and (F P) Fᵀ four block columns (a fifth of the dense product's flops);
-        // each set is computed from the matrix before it is written
-        let a_th = -r * skew(&f_b) * dt_s; // F[V, TH]
-        let a_ba = -r * dt_s; // F[V, BA]
-        let r_th = dq.to_rotation_matrix().into_inner().transpose(); // F[TH, TH]
-        let row = |p: &MatN, b: usize| p.fixed_rows::<3>(b).into_owned();
-        let rows = [
-            row(p, P) + row(p, V) * dt_s,
-            row(p, V) + a_th * row(p, TH) + a_ba * row(p, BA),
-            r_th * row(p, TH) - row(p, BG) * dt_s,
-        ];
-        for (b, r) in [P, V, TH].into_iter().zip(&rows) {
-            p.fixed_rows_mut::<3>(b).copy_from(r);
+        (r, f_b, dq, phi)
+    }
+
+    /// One prediction step of `(x, P)` over `dt_s` on `imu`, in place (module docs).
+    fn propagate(&self, x: &mut Nominal, p: &mut MatN, imu: &ImuSample, dt_s: f64) {
+        let (r, f_b, dq, phi) = self.propagate_nominal(x, imu, dt_s);
+        let f = Jacobian {
+            dt_s,
+            a_th: rows(&(-r * skew(&f_b) * dt_s)),
+            a_ba: rows(&(-r * dt_s)),
+            r_th: rows(&dq.to_rotation_matrix().into_inner().transpose()),
+            phi,
+            correlated: self.correlated,
+        };
+        // F P Fᵀ as F (F P)ᵀ (P is symmetric), F applied to one column at a time: F is the
+        // identity but for six 3×3 blocks, so a column costs 45 multiplications (a twentieth
+        // of a dense product's)
+        let mut fp = [0.0; N * N]; // F P, column-major
+        let mut col = [0.0; N];
+        for (j, out) in fp.chunks_exact_mut(N).enumerate() {
+            col.copy_from_slice(&p.as_slice()[j * N..(j + 1) * N]);
+            f.apply(&col, out);
         }
-        if self.correlated {
-            let r = row(p, EF) * phi;
-            p.fixed_rows_mut::<3>(EF).copy_from(&r);
-        }
-        let col = |p: &MatN, b: usize| p.fixed_columns::<3>(b).into_owned();
-        let cols = [
-            col(p, P) + col(p, V) * dt_s,
-            col(p, V) + col(p, TH) * a_th.transpose() + col(p, BA) * a_ba.transpose(),
-            col(p, TH) * r_th.transpose() - col(p, BG) * dt_s,
-        ];
-        for (b, c) in [P, V, TH].into_iter().zip(&cols) {
-            p.fixed_columns_mut::<3>(b).copy_from(c);
-        }
-        if self.correlated {
-            let c = col(p, EF) * phi;
-            p.fixed_columns_mut::<3>(EF).copy_from(&c);
+        for (j, out) in p.as_mut_slice().chunks_exact_mut(N).enumerate() {
+            // column j of (F P)ᵀ: row j of F P
+            for (k, c) in col.iter_mut().enumerate() {
+                *c = fp[k * N + j];
+            }
+            f.apply(&col, out);
         }
         let c = &self.cfg.imu;
         let fix_sigma = self.cfg.fix_correlated_sigma_m();
@@ -237,6 +291,28 @@ impl Model {
             p[(BG + i, BG + i)] += sq(c.gyro_bias_random_walk_rad_s2_sqrt_hz) * dt_s;
             p[(EF + i, EF + i)] += sq(fix_sigma[i]) * (1.0 - phi * phi);
         }
+    }
+}
+
+impl Model {
+    /// `(x, p)` predicted in place on `samples` (each with its step); a sample whose
+    /// prediction is not finite is passed without it. True if one was.
+    fn predict_on<'a>(
+        &self,
+        x: &mut Nominal,
+        p: &mut MatN,
+        samples: impl Iterator<Item = &'a (ImuSample, f64)>,
+    ) -> bool {
+        let mut dropped = false;
+        for (imu, dt_s) in samples {
+            let before = (*x, *p);
+            self.propagate(x, p, imu, *dt_s);
+            if !(finite(&x.position_m) && finite(&x.velocity_m_s) && finite(p)) {
+                (*x, *p) = before;
+                dropped = true;
+            }
+        }
+        dropped
     }
 }
 
@@ -261,42 +337,50 @@ impl Eskf {
                 gravity: Vector3::new(0.0, 0.0, -gravity_m_s2),
                 correlated: cfg.fix_correlated_sigma_m.iter().any(|s| *s > 0.0),
             },
-            nominal: initial,
+            delayed: initial,
             covariance: MatN::from_diagonal(&diag),
+            delayed_ns: None,
+            buffer: VecDeque::new(),
+            output: initial,
             time_ns: None,
-            body_rates_rad_s: Vector3::zeros(),
-            history: VecDeque::new(),
+            last_gyro_rad_s: Vector3::zeros(),
             horizon_ns: (cfg.horizon_ms * 1e6) as u64,
             rejected_in_a_row: 0,
         }
     }
 
-    /// The estimate now.
+    /// The estimate now: the output predictor's state, the delayed horizon's covariance.
     pub fn estimate(&self) -> Estimate {
         Estimate {
             time_ns: self.time_ns.unwrap_or(0),
-            nominal: self.nominal,
+            nominal: self.output,
             covariance: self.covariance,
-            body_rates_rad_s: self.body_rates_rad_s,
+            body_rates_rad_s: self.last_gyro_rad_s - self.output.gyro_bias_rad_s,
+        }
+    }
+
+    /// The filter's own estimate, at the delayed horizon: its state and covariance there,
+    /// the pair a consistency test (NEES) scores against the truth of its `time_ns`.
+    pub fn delayed(&self) -> Estimate {
+        Estimate {
+            time_ns: self.delayed_ns.unwrap_or(0),
+            nominal: self.delayed,
+            covariance: self.covariance,
+            body_rates_rad_s: self.last_gyro_rad_s - self.delayed.gyro_bias_rad_s,
         }
     }
 
     /// Predicts to the IMU sample `imu` (its time after the previous sample's; the first
-    /// sample only sets the time). A sample that is not later, or not finite, is skipped:
-    /// `false`.
+    /// sample only sets the time): the output predictor to it, the delayed horizon to
+    /// `horizon_ms` before it. A sample that is not later, or not finite, is skipped: `false`.
     pub fn predict(&mut self, imu: &ImuSample) -> bool {
         let ok = finite(&imu.accel_m_s2) && finite(&imu.gyro_rad_s);
         let Some(last) = self.time_ns else {
             if ok {
-                self.time_ns = Some(imu.time_ns);
-                self.body_rates_rad_s = imu.gyro_rad_s - self.nominal.gyro_bias_rad_s;
                 // the start is a state a fix can be fused into
-                self.history.push_back(Entry {
-                    imu: *imu,
-                    dt_s: 0.0,
-                    nominal: self.nominal,
-                    covariance: self.covariance,
-                });
+                self.time_ns = Some(imu.time_ns);
+                self.delayed_ns = Some(imu.time_ns);
+                self.last_gyro_rad_s = imu.gyro_rad_s;
             }
             return ok;
         };
@@ -304,133 +388,131 @@ impl Eskf {
             return false;
         }
         let dt_s = (imu.time_ns - last) as f64 * 1e-9;
-        // predicted in place in the history's new entry (the covariance is 2.6 kB: each copy
-        // of it is a measurable part of a step)
-        self.history.push_back(Entry {
-            imu: *imu,
-            dt_s,
-            nominal: self.nominal,
-            covariance: self.covariance,
-        });
-        let Some(e) = self.history.back_mut() else {
-            return false;
-        };
-        self.model
-            .propagate(&mut e.nominal, &mut e.covariance, imu, dt_s);
-        if !(finite(&e.nominal.position_m)
-            && finite(&e.nominal.velocity_m_s)
-            && finite(&e.covariance))
-        {
-            self.history.pop_back();
+        let mut out = self.output;
+        self.model.propagate_nominal(&mut out, imu, dt_s);
+        if !(finite(&out.position_m) && finite(&out.velocity_m_s)) {
             return false;
         }
-        self.nominal = e.nominal;
-        self.covariance = e.covariance;
+        self.output = out;
         self.time_ns = Some(imu.time_ns);
-        self.body_rates_rad_s = imu.gyro_rad_s - self.nominal.gyro_bias_rad_s;
-        while self
-            .history
-            .front()
-            .is_some_and(|e| imu.time_ns - e.imu.time_ns > self.horizon_ns)
-        {
-            self.history.pop_front();
-        }
+        self.last_gyro_rad_s = imu.gyro_rad_s;
+        self.buffer.push_back((*imu, dt_s));
+        self.advance_to(imu.time_ns.saturating_sub(self.horizon_ns));
         true
     }
 
-    /// Fuses `fix` at the time it was measured: into the stored state of the last IMU
-    /// sample at or before then, the samples since predicted again.
+    /// Moves the delayed horizon to the last buffered sample at or before `t_ns`, predicting
+    /// the state and covariance on each sample it passes.
+    fn advance_to(&mut self, t_ns: u64) {
+        let n = self.due_by(t_ns);
+        let samples = self.buffer.range(..n);
+        let dropped = self
+            .model
+            .predict_on(&mut self.delayed, &mut self.covariance, samples);
+        self.pass(n);
+        if dropped {
+            // the output predictor had the sample the horizon could not predict
+            self.carry_output();
+        }
+    }
+
+    /// How many buffered samples are at or before `t_ns`.
+    fn due_by(&self, t_ns: u64) -> usize {
+        self.buffer
+            .iter()
+            .take_while(|(imu, _)| imu.time_ns <= t_ns)
+            .count()
+    }
+
+    /// Makes `(x, p)`, predicted on the first `n` buffered samples, the delayed horizon's
+    /// state; those samples leave the buffer.
+    fn commit(&mut self, n: usize, x: Nominal, p: MatN) {
+        self.pass(n);
+        self.delayed = x;
+        self.covariance = p;
+    }
+
+    /// The first `n` buffered samples leave the buffer: the horizon is at the last of them.
+    fn pass(&mut self, n: usize) {
+        if let Some((imu, _)) = self.buffer.drain(..n).next_back() {
+            self.delayed_ns = Some(imu.time_ns);
+        }
+    }
+
+    /// The output predictor from the delayed state over the buffered samples (after the
+    /// delayed state changed other than by a prediction: a fix, a reset).
+    fn carry_output(&mut self) {
+        let mut out = self.delayed;
+        for (imu, dt_s) in &self.buffer {
+            self.model.propagate_nominal(&mut out, imu, *dt_s);
+        }
+        self.output = out;
+    }
+
+    /// Fuses `fix` at the time it was measured: into the state of the last IMU sample at or
+    /// before then, the delayed horizon moved there, and the output predictor carried again.
     pub fn fuse(&mut self, fix: &FixSample) -> FuseStatus {
-        let Some(now) = self.time_ns else {
+        let (Some(now), Some(delayed_ns)) = (self.time_ns, self.delayed_ns) else {
             return FuseStatus::TooOld;
         };
         if fix.measured_ns > now {
             return FuseStatus::FromTheFuture;
         }
-        // the state at the measurement: the current one when the fix is as new as the last
-        // sample (or there is no history yet), else the last entry at or before it
-        let newest = self.history.back().map_or(now, |e| e.imu.time_ns);
-        let at = if fix.measured_ns >= newest {
-            None
-        } else {
-            match self
-                .history
-                .iter()
-                .rposition(|e| e.imu.time_ns <= fix.measured_ns)
-            {
-                Some(i) => Some(i),
-                None => return FuseStatus::TooOld,
-            }
-        };
-        let (mut x, mut p) = match at {
-            None => (self.nominal, self.covariance),
-            Some(i) => (self.history[i].nominal, self.history[i].covariance),
-        };
+        if fix.measured_ns < delayed_ns {
+            return FuseStatus::TooOld;
+        }
+        // the state at the measurement, committed only if the fix is fused (a refused fix
+        // leaves the filter as it was, its horizon too)
+        let n = self.due_by(fix.measured_ns);
+        let (mut x, mut p) = (self.delayed, self.covariance);
+        self.model
+            .predict_on(&mut x, &mut p, self.buffer.range(..n));
+        let at_fix = (x, p);
         if !self.update(&mut x, &mut p, fix) {
             self.rejected_in_a_row += 1;
             if self.rejected_in_a_row < RESET_AFTER_REJECTED {
                 return FuseStatus::Rejected;
             }
-            return self.reset_to(fix, &x);
+            self.commit(n, at_fix.0, at_fix.1);
+            return self.reset_to(fix);
         }
         self.rejected_in_a_row = 0;
-        let from = match at {
-            Some(i) => {
-                self.history[i].nominal = x;
-                self.history[i].covariance = p;
-                i + 1
-            }
-            None => self.history.len(),
-        };
-        if from == self.history.len()
-            && let Some(last) = self.history.back_mut()
-        {
-            last.nominal = x;
-            last.covariance = p;
-        }
-        for e in self.history.range_mut(from..) {
-            self.model.propagate(&mut x, &mut p, &e.imu, e.dt_s);
-            e.nominal = x;
-            e.covariance = p;
-        }
-        self.nominal = x;
-        self.covariance = p;
-        self.body_rates_rad_s = self.history.back().map_or(self.body_rates_rad_s, |e| {
-            e.imu.gyro_rad_s - x.gyro_bias_rad_s
-        });
+        self.commit(n, x, p);
+        self.carry_output();
         FuseStatus::Fused
     }
 
-    /// Resets the filter to `fix`, `at_fix` being the state at its measurement time: the
-    /// current position moved by the fix's residual (and the velocity and attitude set to the
-    /// fix's where it has them), their covariance the fix's (the velocity's the initial one
-    /// without), every cross term dropped, the history cleared. A non-finite fix changes
-    /// nothing (`Rejected`).
-    fn reset_to(&mut self, fix: &FixSample, at_fix: &Nominal) -> FuseStatus {
+    /// Resets the filter to `fix`, at the delayed horizon (its measurement time): the
+    /// position moved by the fix's residual (and the velocity and attitude set to the fix's
+    /// where it has them), their covariance the fix's (the velocity's the initial one
+    /// without), every cross term dropped, the output predictor carried again. A non-finite
+    /// fix changes nothing (`Rejected`).
+    fn reset_to(&mut self, fix: &FixSample) -> FuseStatus {
+        let at_fix = &self.delayed;
         let shift = fix.position_m - at_fix.position_m - at_fix.fix_error_m;
         if !finite(&shift) || !finite(&fix.position_sigma_m) {
             return FuseStatus::Rejected;
         }
         let sq = |x: f64| x * x;
         let mut diag: SMatrix<f64, N, 1> = self.covariance.diagonal();
-        self.nominal.position_m += shift;
+        self.delayed.position_m += shift;
         for i in 0..3 {
             diag[P + i] = sq(fix.position_sigma_m[i]);
             diag[V + i] = sq(self.model.cfg.initial_velocity_sigma_m_s);
         }
         if let Some((v, s)) = fix.velocity.filter(|(v, s)| finite(v) && s.is_finite()) {
-            self.nominal.velocity_m_s = v;
+            self.delayed.velocity_m_s = v;
             diag.fixed_rows_mut::<3>(V).fill(sq(s));
         }
         if let Some((q, s)) = fix
             .attitude
             .filter(|(q, s)| finite(q.as_vector()) && s.is_finite())
         {
-            self.nominal.attitude = q;
+            self.delayed.attitude = q;
             diag.fixed_rows_mut::<3>(TH).fill(sq(s));
         }
         self.covariance = MatN::from_diagonal(&diag);
-        self.history.clear();
+        self.carry_output();
         self.rejected_in_a_row = 0;
         FuseStatus::Reset
     }
@@ -539,5 +621,86 @@ impl Eskf {
         *x = xn;
         *p = pn;
         true
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The prediction's covariance by columns equals the dense `F P Fᵀ + Q`, with `F` built
+    /// whole from the module docs' blocks.
+    #[test]
+    fn the_covariance_prediction_is_f_p_ft_plus_q() {
+        for correlated in [false, true] {
+            let mut cfg = EstimatorConfig::for_sensors(
+                &sensors::ImuConfig::PX4_SITL,
+                &sensors::FixConfig::profile(sensors::FixProfile::Gnss),
+            );
+            if !correlated {
+                cfg.fix_correlated_sigma_m = [0.0, 0.0];
+            }
+            let filter = Eskf::new(&cfg, 9.81, start());
+            let (model, x0) = (filter.model, filter.delayed);
+            // a symmetric positive definite P, its fix block zero without a correlated error
+            let a = MatN::from_fn(|i, j| ((i * 7 + j * 3) % 11) as f64 * 0.01 - 0.05);
+            let mut p0 = a * a.transpose() + MatN::identity() * 0.1;
+            if !correlated {
+                p0.fixed_rows_mut::<3>(EF).fill(0.0);
+                p0.fixed_columns_mut::<3>(EF).fill(0.0);
+            }
+            let imu = ImuSample {
+                time_ns: 1_000_000,
+                accel_m_s2: Vector3::new(0.4, -0.3, 9.9),
+                gyro_rad_s: Vector3::new(0.2, -0.5, 0.9),
+            };
+            let dt = 1e-3;
+            let (mut x, mut p) = (x0, p0);
+            model.propagate(&mut x, &mut p, &imu, dt);
+
+            let r = x0.attitude.to_rotation_matrix().into_inner();
+            let f_b = imu.accel_m_s2 - x0.accel_bias_m_s2;
+            let w_b = imu.gyro_rad_s - x0.gyro_bias_rad_s;
+            let dq = UnitQuaternion::from_scaled_axis(w_b * dt);
+            let phi = (-dt / cfg.fix_correlation_time_s).exp();
+            let mut f = MatN::identity();
+            let i3 = Matrix3::identity();
+            f.fixed_view_mut::<3, 3>(P, V).copy_from(&(i3 * dt));
+            f.fixed_view_mut::<3, 3>(V, TH)
+                .copy_from(&(-r * skew(&f_b) * dt));
+            f.fixed_view_mut::<3, 3>(V, BA).copy_from(&(-r * dt));
+            f.fixed_view_mut::<3, 3>(TH, TH)
+                .copy_from(&dq.to_rotation_matrix().into_inner().transpose());
+            f.fixed_view_mut::<3, 3>(TH, BG).copy_from(&(-i3 * dt));
+            if correlated {
+                f.fixed_view_mut::<3, 3>(EF, EF).copy_from(&(i3 * phi));
+            }
+            let mut q = MatN::zeros();
+            let c = &cfg.imu;
+            let sq = |v: f64| v * v;
+            let fix_sigma = cfg.fix_correlated_sigma_m();
+            for i in 0..3 {
+                q[(V + i, V + i)] = sq(c.accel_noise_density_m_s2_sqrt_hz) * dt;
+                q[(TH + i, TH + i)] = sq(c.gyro_noise_density_rad_s_sqrt_hz) * dt;
+                q[(BA + i, BA + i)] = sq(c.accel_bias_random_walk_m_s3_sqrt_hz) * dt;
+                q[(BG + i, BG + i)] = sq(c.gyro_bias_random_walk_rad_s2_sqrt_hz) * dt;
+                q[(EF + i, EF + i)] = sq(fix_sigma[i]) * (1.0 - phi * phi);
+            }
+            let dense = f * p0 * f.transpose() + q;
+            let err = (p - dense).abs().max();
+            assert!(err < 1e-15, "correlated {correlated}: {err:e}");
+        }
+    }
+
+    /// A state in flight: tilted, moving, with biases.
+    fn start() -> Nominal {
+        Nominal {
+            position_m: Vector3::new(1.0, 2.0, 3.0),
+            velocity_m_s: Vector3::new(0.3, -0.2, 0.1),
+            attitude: UnitQuaternion::from_euler_angles(0.1, -0.2, 0.7),
+            accel_bias_m_s2: Vector3::new(0.01, -0.02, 0.03),
+            gyro_bias_rad_s: Vector3::new(-0.001, 0.002, 0.003),
+            fix_error_m: Vector3::zeros(),
+        }
     }
 }

@@ -9,6 +9,7 @@
 //! the mean acceleration over the step, `(v_k − v_{k−1}) / Δt`, and the gyro the mean rate, as
 //! a delta-velocity / delta-angle IMU does.
 
+use std::collections::VecDeque;
 use std::path::Path;
 
 use nalgebra::{Quaternion, UnitQuaternion, Vector3};
@@ -32,6 +33,9 @@ pub struct EstimatorStage {
     last: Option<(u64, Vector3<f64>, Vector3<f64>)>,
     counts: Counts,
     score: Score,
+    /// The truths since the filter's delayed horizon, oldest first: its NEES is scored
+    /// against the truth of the horizon's time.
+    truths: VecDeque<Truth>,
 }
 
 /// How the estimate compared with the truth over the run (`estimation.json`).
@@ -56,6 +60,7 @@ pub struct Score {
 }
 
 impl Score {
+    /// Scores the estimate the loops get against the truth of its time.
     fn add(&mut self, est: &crate::Estimate, truth: &Truth) {
         let n = &est.nominal;
         let dp = (n.position_m - truth.position_m).norm_squared();
@@ -65,16 +70,21 @@ impl Score {
         for (s, v) in self.sums.iter_mut().zip([dp, dv, dq]) {
             *s += v;
         }
-        if let Some(nees) = est.nees(&truth.position_m, &truth.velocity_m_s, &truth.attitude) {
+        let k = self.samples as f64;
+        self.position_rmse_m = (self.sums[0] / k).sqrt();
+        self.velocity_rmse_m_s = (self.sums[1] / k).sqrt();
+        self.attitude_rmse_rad = (self.sums[2] / k).sqrt();
+    }
+
+    /// Scores the filter's consistency: its estimate at the delayed horizon (state and
+    /// covariance) against the truth of that time.
+    fn add_nees(&mut self, delayed: &crate::Estimate, truth: &Truth) {
+        if let Some(nees) = delayed.nees(&truth.position_m, &truth.velocity_m_s, &truth.attitude) {
             self.nees_samples += 1;
             for (s, v) in self.sums[3..].iter_mut().zip(nees) {
                 *s += v;
             }
         }
-        let k = self.samples as f64;
-        self.position_rmse_m = (self.sums[0] / k).sqrt();
-        self.velocity_rmse_m_s = (self.sums[1] / k).sqrt();
-        self.attitude_rmse_rad = (self.sums[2] / k).sqrt();
         let m = self.nees_samples.max(1) as f64;
         self.mean_nees = [self.sums[3] / m, self.sums[4] / m, self.sums[5] / m];
     }
@@ -115,7 +125,24 @@ impl EstimatorStage {
             last: None,
             counts: Counts::default(),
             score: Score::default(),
+            truths: VecDeque::new(),
         })
+    }
+
+    /// Keeps `truth` and scores the filter's delayed estimate against the truth of its time.
+    fn score_consistency(&mut self, truth: Truth) {
+        self.truths.push_back(truth);
+        let delayed = self.filter.delayed();
+        while self
+            .truths
+            .front()
+            .is_some_and(|t| t.time_ns < delayed.time_ns)
+        {
+            self.truths.pop_front();
+        }
+        if let Some(t) = self.truths.front().filter(|t| t.time_ns == delayed.time_ns) {
+            self.score.add_nees(&delayed, t);
+        }
     }
 
     /// The comparison with the truth so far.
@@ -176,6 +203,7 @@ impl EstimatorStage {
         let est = self.filter.estimate();
         if finite {
             self.score.add(&est, &truth);
+            self.score_consistency(truth);
         }
         let n = &est.nominal;
         let q = n.attitude.quaternion();

@@ -124,11 +124,14 @@ fn fly(
             out.statuses.push(filter.fuse(&f));
         }
         if k > 0 && k % 1000 == 0 {
-            let e = filter.estimate();
+            // the filter's consistency at its delayed horizon, against the truth then
+            let d = filter.delayed();
+            let then = path(d.time_ns as f64 * 1e-9);
             out.nees.push(
-                e.nees(&truth.position_m, &truth.velocity_m_s, &truth.attitude)
+                d.nees(&then.position_m, &then.velocity_m_s, &then.attitude)
                     .unwrap(),
             );
+            let e = filter.estimate();
             out.errors.push((
                 (e.nominal.position_m - truth.position_m).abs(),
                 (e.nominal.velocity_m_s - truth.velocity_m_s).abs(),
