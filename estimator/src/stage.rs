@@ -129,7 +129,8 @@ impl EstimatorStage {
         })
     }
 
-    /// Keeps `truth` and scores the filter's delayed estimate against the truth of its time.
+    /// Keeps `truth` and scores the filter's delayed estimate against the truth of its time,
+    /// once per time the horizon reaches (it stays on a fix's time for a sample).
     fn score_consistency(&mut self, truth: Truth) {
         self.truths.push_back(truth);
         let delayed = self.filter.delayed();
@@ -140,8 +141,13 @@ impl EstimatorStage {
         {
             self.truths.pop_front();
         }
-        if let Some(t) = self.truths.front().filter(|t| t.time_ns == delayed.time_ns) {
-            self.score.add_nees(&delayed, t);
+        if self
+            .truths
+            .front()
+            .is_some_and(|t| t.time_ns == delayed.time_ns)
+            && let Some(t) = self.truths.pop_front()
+        {
+            self.score.add_nees(&delayed, &t);
         }
     }
 
