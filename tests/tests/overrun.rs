@@ -64,10 +64,21 @@ fn fired(m: &Misses, process: &str, cycle: u64) -> u64 {
         .unwrap()
 }
 
-/// True if `process`'s cycle `cycle` was skipped, or started at least `min_ns` late.
-fn skipped_or_late_by(m: &Misses, process: &str, cycle: u64, min_ns: u64) -> bool {
-    let k = kind(m, process, cycle);
-    k == "skipped" || (k.starts_with("late-start") && late(m, process, cycle) >= min_ns)
+/// The cycle a fault injected at `process`'s cycle `cycle` fired in, asserted to have overrun.
+fn overran(m: &Misses, process: &str, cycle: u64) -> u64 {
+    let r = fired(m, process, cycle);
+    let k = kind(m, process, r);
+    assert!(k.contains("overrun"), "{process} {r}: {k}");
+    r
+}
+
+/// Asserts that `process`'s cycle `cycle` was skipped, or started at least `min_ns` late.
+fn assert_skipped_or_late_by(m: &Misses, process: &str, cycle: u64, min_ns: u64) {
+    let (k, l) = (kind(m, process, cycle), late(m, process, cycle));
+    assert!(
+        k == "skipped" || (k.starts_with("late-start") && l >= min_ns),
+        "{process} {cycle}: {k} {l} ns"
+    );
 }
 
 /// The scenario's periods \[ns\] (helix-calm's rates) and start tolerance.
@@ -130,45 +141,20 @@ fn assert_accounted(m: &Misses, sum: &serde_json::Value) {
     // Inner loop (2 ms period): 2.5 ms of extra work overruns the cycle it fired in, and the
     // cycle after it starts at least 0.5 ms late (or is skipped, if a stall came on top).
     for c in INNER_INJECTED {
-        let r = fired(m, "inner-loop", c);
-        assert!(
-            kind(m, "inner-loop", r).contains("overrun"),
-            "inner-loop {r}: {}",
-            kind(m, "inner-loop", r)
-        );
-        assert!(
-            skipped_or_late_by(m, "inner-loop", r + 1, 400_000),
-            "inner-loop {}: {} {} ns",
-            r + 1,
-            kind(m, "inner-loop", r + 1),
-            late(m, "inner-loop", r + 1)
-        );
+        let r = overran(m, "inner-loop", c);
+        assert_skipped_or_late_by(m, "inner-loop", r + 1, 400_000);
     }
 
     // Outer loop (20 ms period): 45 ms overrun, the next cycle skipped, the one after it
     // starting at least ~5 ms late.
-    let r = fired(m, "outer-loop", 50);
-    assert!(kind(m, "outer-loop", r).contains("overrun"), "outer {r}");
+    let r = overran(m, "outer-loop", 50);
     assert_eq!(kind(m, "outer-loop", r + 1), "skipped", "outer {}", r + 1);
-    assert!(
-        skipped_or_late_by(m, "outer-loop", r + 2, 4_000_000),
-        "outer {}: {} {} ns",
-        r + 2,
-        kind(m, "outer-loop", r + 2),
-        late(m, "outer-loop", r + 2)
-    );
+    assert_skipped_or_late_by(m, "outer-loop", r + 2, 4_000_000);
     assert!(num(sum, "/timing/outer-loop/skipped_cycles") >= 1.0);
 
     // Plant (1 ms period): 1.9 ms of extra work overruns, and the next step starts ~0.9 ms late.
-    let r = fired(m, "plant", 1501);
-    assert!(kind(m, "plant", r).contains("overrun"), "plant {r}");
-    assert!(
-        skipped_or_late_by(m, "plant", r + 1, 500_000),
-        "plant {}: {} {} ns",
-        r + 1,
-        kind(m, "plant", r + 1),
-        late(m, "plant", r + 1)
-    );
+    let r = overran(m, "plant", 1501);
+    assert_skipped_or_late_by(m, "plant", r + 1, 500_000);
 }
 
 /// What holds in a run the machine did not disturb around the injections, and fails where the
