@@ -1,11 +1,13 @@
 """Reads a run's run.mcap with the reference MCAP reader (the `mcap` package, protobuf decoded by
 `mcap-protobuf-support`) and compares it with the run's trajectory.csv; prints one JSON object.
 
-usage: mcap_check.py <run-dir>
+usage: mcap_check.py <run-dir> [--between TOPIC FIRST_NS LAST_NS]
 
 Output: channels (topic -> schema, encoding, fields, count, monotonic log times), metadata, the
 largest difference between every per-row channel's values and the CSV's, and the chunk sizes
-(compressed / uncompressed) from the file's summary.
+(compressed / uncompressed) from the file's summary. With `--between`, also `between`: how many
+messages of TOPIC have a log time in [FIRST_NS, LAST_NS] (what a live client seeing that span
+should have received).
 """
 
 import csv
@@ -27,6 +29,12 @@ def same(a, b):
 
 def main():
     run = Path(sys.argv[1])
+    between = None
+    if len(sys.argv) == 6 and sys.argv[2] == "--between":
+        between = (sys.argv[3], int(sys.argv[4]), int(sys.argv[5]))
+    elif len(sys.argv) != 2:
+        sys.exit(__doc__)
+    in_window = 0
     with open(run / "trajectory.csv", newline="") as f:
         rows = [{k: float(v) for k, v in r.items()} for r in csv.DictReader(f)]
 
@@ -96,6 +104,8 @@ def main():
                 c["monotonic"] = False
             c["last_log_time"] = message.log_time
             c["count"] += 1
+            if between and channel.topic == between[0] and between[1] <= message.log_time <= between[2]:
+                in_window += 1
             if channel.topic.startswith("/timing/"):
                 timing_cycles.setdefault(channel.topic, set()).add(decoded.cycle)
             k = row_index.get(channel.topic, 0)
@@ -122,6 +132,7 @@ def main():
         "uncompressed_bytes": sum(c.uncompressed_size for c in chunks),
         "compression": sorted({c.compression for c in chunks}),
         "has_summary": summary is not None,
+        "between": in_window if between else None,
     }))
 
 

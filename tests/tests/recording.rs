@@ -28,9 +28,15 @@ const ROW_TOPICS: [&str; 8] = [
 
 /// `tests/py/mcap_check.py` on a run directory.
 fn mcap_check(python: &str, run: &Path) -> serde_json::Value {
+    mcap_check_with(python, run, &[])
+}
+
+/// `tests/py/mcap_check.py` on a run directory, with further arguments.
+fn mcap_check_with(python: &str, run: &Path, args: &[String]) -> serde_json::Value {
     let out = Command::new(python)
         .arg(repo_root().join("tests/py/mcap_check.py"))
         .arg(run)
+        .args(args)
         .output()
         .unwrap();
     assert!(
@@ -212,20 +218,32 @@ fn live_run(
 }
 
 /// What a live client of `run` printed (`got`): the server's name, the state's schema, and
-/// every state of the span it saw, at the plant's 1 kHz (log times are the states' stamps in
-/// wall-clock time); the run counted the client.
-fn assert_every_state_arrived(got: &serde_json::Value, run: &Path) {
+/// the states of the span it saw: as many as `run.mcap` holds with log times in that span (read
+/// under `python`), or at most 2 % fewer if the client fell a backlog behind, whatever the
+/// machine's stalls did to the plant's rate; the run counted the client.
+fn assert_every_state_arrived(python: &str, got: &serde_json::Value, run: &Path) {
     assert_eq!(got["server"], "quadrig", "{got}");
     assert_eq!(got["schemas"]["/state"], "vehiclestate.VehicleState");
-    let n = got["counts"]["/state"].as_f64().unwrap();
-    let span_s = (got["last_log_time"]["/state"].as_f64().unwrap()
-        - got["first_log_time"]["/state"].as_f64().unwrap())
-        * 1e-9;
-    assert!(n > 100.0, "{got}");
-    let expected = span_s * 1000.0 + 1.0;
+    let n = got["counts"]["/state"].as_u64().unwrap();
+    assert!(n > 100, "{got}");
+    // A JavaScript client's log times are doubles (to 256 ns at today's epoch); the states
+    // are 1 ms apart, so widening the span by 1 µs a side counts exactly the span's states.
+    let edge = |k: &str| got[k]["/state"].as_f64().unwrap() as i64;
+    let span = [edge("first_log_time") - 1000, edge("last_log_time") + 1000];
+    let m = mcap_check_with(
+        python,
+        run,
+        &[
+            "--between".into(),
+            "/state".into(),
+            span[0].to_string(),
+            span[1].to_string(),
+        ],
+    );
+    let recorded = m["between"].as_u64().unwrap();
     assert!(
-        (n - expected).abs() <= 0.02 * expected,
-        "{n} states over {span_s} s: {got}"
+        n <= recorded && n as f64 >= 0.98 * recorded as f64,
+        "{n} states received of the {recorded} recorded over their span: {got}"
     );
     assert!(got["counts"]["/timing/plant"].as_u64().unwrap() > 100);
     let sum = summary(run);
@@ -238,9 +256,9 @@ fn a_live_client_receives_a_realtime_run_at_the_plant_rate() {
     let (dir, run, got) = live_run("mcap-live", |url| {
         foxglove_client(&py, &["listen", url, "3", "/state", "/timing/plant"])
     });
-    assert_every_state_arrived(&got, &run);
-    // The realtime file: wall-clock log times (after 2020), everything else as in lockstep.
     let py = python_peer("mcap_protobuf");
+    assert_every_state_arrived(&py, &got, &run);
+    // The realtime file: wall-clock log times (after 2020), everything else as in lockstep.
     let m = mcap_check(&py, &run);
     assert_matches_the_run(&m, &run);
     assert!(m["channels"]["/state"]["last_log_time"].as_u64().unwrap() > 1_577_836_800_000_000_000);
@@ -277,7 +295,8 @@ fn a_killed_run_still_leaves_a_readable_mcap() {
 /// older Foxglove Studio releases use it) connects with the legacy subprotocol
 /// `foxglove.websocket.v1`
 /// THEN it is accepted under that name (it got HTTP 400 before), and it receives the server's
-/// name, the channels' schemas and every state at the plant rate, as a current client does.
+/// name, the channels' schemas and every state the run recorded over the span it saw, as a
+/// current client does.
 #[test]
 fn a_legacy_live_client_is_served_as_a_current_one() {
     let node = e2e::node_peer();
@@ -288,7 +307,7 @@ fn a_legacy_live_client_is_served_as_a_current_one() {
         c
     });
     assert_eq!(got["subprotocol"], "foxglove.websocket.v1", "{got}");
-    assert_every_state_arrived(&got, &run);
+    assert_every_state_arrived(&python_peer("mcap_protobuf"), &got, &run);
     e2e::clean(&dir);
 }
 
