@@ -218,6 +218,9 @@ enum BenchCmd {
         rounds: u64,
         #[arg(long)]
         event: bool,
+        /// The wake board's descriptor (a board ping-pong).
+        #[arg(long)]
+        wake_fd: Option<i32>,
     },
 }
 
@@ -351,7 +354,15 @@ fn bench(what: BenchCmd) -> anyhow::Result<bool> {
             core,
             rounds,
             event,
-        } => latency::pong(&prefix, event, core, rounds).map(|()| true),
+            wake_fd,
+        } => {
+            let wakeup = match (wake_fd, event) {
+                (Some(_), _) => latency::Wakeup::Board,
+                (None, true) => latency::Wakeup::Event,
+                (None, false) => latency::Wakeup::Poll,
+            };
+            latency::pong(&prefix, (wakeup, wake_fd), core, rounds).map(|()| true)
+        }
         BenchCmd::Controllers { scenario, json } => {
             let (s, _, _) = run::load_scenario(scenario.as_deref(), &[])?;
             let table = bench::controllers(&s)?;

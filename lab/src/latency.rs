@@ -1,15 +1,18 @@
 //! `rig bench latency`: the rig's own hop against a raw iceoryx2 ping-pong of the same payload
 //! (busy-poll and event wake-up, same core and across cores), and the rig's state-to-actuation
 //! latency in realtime mode, measured in one invocation on this machine. `--load N` runs N
-//! busy threads beside it to show what a busy neighbour does.
+//! busy threads beside it to show what a busy neighbour does. The same ping-pong also runs
+//! through a wake board's futex words ([`rig::wake`], what a lockstep run's processes wait
+//! on), on the same core, beside iceoryx2's event.
 //!
 //! The ping-pong peer is this same executable (`rig bench pong`, hidden), so both ends are
 //! separate processes exactly like the rig's.
 
+use std::os::unix::process::CommandExt as _;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 use std::sync::Arc;
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU32, Ordering};
 use std::time::Duration;
 
 use anyhow::{Context, Result, bail};
@@ -20,11 +23,85 @@ use rig::exec::{now_ns, pin_to_core};
 use rig::ipc::{Inbox, Outbox, ServiceHandles, node, unique_prefix};
 use rig::msg::{Stamp, VehicleState};
 use rig::stats::NsHistogram;
+use rig::wake::{SlotId, WakeBoard};
 
 const PING: &str = "bench/ping";
 const PONG: &str = "bench/pong";
 const PING_EV: &str = "bench/ping/wake";
 const PONG_EV: &str = "bench/pong/wake";
+
+/// How the two ends of a ping-pong wake each other.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Wakeup {
+    /// Neither sleeps: each polls its inbox.
+    Poll,
+    /// iceoryx2's event next to each topic.
+    Event,
+    /// A wake board's futex words.
+    Board,
+}
+
+/// One end's wake-ups: what it notifies after a publish and waits on before a receive.
+enum End {
+    Poll,
+    Event,
+    Board {
+        board: WakeBoard,
+        notify: SlotId,
+        wait: SlotId,
+        seen: AtomicU32,
+    },
+}
+
+impl End {
+    /// The end whose board (if any) is `board`, notifying `notify` and waiting on `wait`.
+    fn new(wakeup: Wakeup, board: Option<WakeBoard>, notify: &str, wait: &str) -> Result<Self> {
+        Ok(match (wakeup, board) {
+            (Wakeup::Poll, _) => End::Poll,
+            (Wakeup::Event, _) => End::Event,
+            (Wakeup::Board, Some(board)) => {
+                let slot = |e| WakeBoard::slot_of(e).context("a wake board event");
+                let (notify, wait) = (slot(notify)?, slot(wait)?);
+                let seen = AtomicU32::new(board.seen_now(wait));
+                End::Board {
+                    board,
+                    notify,
+                    wait,
+                    seen,
+                }
+            }
+            (Wakeup::Board, None) => bail!("a wake board ping-pong without its board"),
+        })
+    }
+
+    fn event(&self) -> bool {
+        matches!(self, End::Event)
+    }
+
+    fn notify(&self, outbox: &Outbox<VehicleState>) -> Result<()> {
+        match self {
+            End::Poll => {}
+            End::Event => outbox.wake()?,
+            End::Board { board, notify, .. } => board.notify(*notify)?,
+        }
+        Ok(())
+    }
+
+    fn wait(&self, inbox: &Inbox<VehicleState>, timeout: Duration) -> Result<()> {
+        match self {
+            End::Poll => {}
+            End::Event => inbox.wait(timeout)?,
+            End::Board {
+                board, wait, seen, ..
+            } => board.wait(*wait, seen, timeout)?,
+        }
+        Ok(())
+    }
+}
+
+/// The board slots a ping and its pong notify: the lockstep run's state and command wake-ups.
+const PING_SLOT: &str = rig::ipc::names::WAKE_INNER_STATE;
+const PONG_SLOT: &str = rig::ipc::names::WAKE_PLANT_COMMAND;
 
 fn payload(seq: u64) -> VehicleState {
     VehicleState {
@@ -73,18 +150,28 @@ fn create(prefix: &str) -> Result<(Node<ipc::Service>, ServiceHandles)> {
     Ok((n, keep))
 }
 
-/// The echo side: returns every ping, stamped with its receive time in `source_publish_ns`.
-pub fn pong(prefix: &str, event: bool, core: usize, rounds: u64) -> Result<()> {
+/// The echo side: returns every ping, stamped with its receive time in `source_publish_ns`;
+/// a board's ping-pong maps the board of descriptor `wake_fd`.
+pub fn pong(
+    prefix: &str,
+    (wakeup, wake_fd): (Wakeup, Option<i32>),
+    core: usize,
+    rounds: u64,
+) -> Result<()> {
     pin_to_core(core)?;
+    let board = match (wakeup, wake_fd) {
+        (Wakeup::Board, Some(fd)) => Some(WakeBoard::from_fd(fd)?),
+        _ => None,
+    };
+    let end = End::new(wakeup, board, PONG_SLOT, PING_SLOT)?;
+    let event = end.event();
     let n = node(prefix, "pong")?;
     let inbox = Inbox::<VehicleState>::open(&n, PING, event.then_some(PING_EV), 16)?;
     let outbox = Outbox::<VehicleState>::open(&n, PONG, event.then_some(PONG_EV), false)?;
     let deadline = now_ns() + 60_000_000_000;
     let mut done = 0;
     while done < rounds && now_ns() < deadline {
-        if event {
-            inbox.wait(Duration::from_millis(100))?;
-        }
+        end.wait(&inbox, Duration::from_millis(100))?;
         let mut got = Vec::new();
         inbox.drain(|s, t| {
             let mut r = *s;
@@ -93,7 +180,7 @@ pub fn pong(prefix: &str, event: bool, core: usize, rounds: u64) -> Result<()> {
         })?;
         for r in got {
             outbox.publish(r)?;
-            outbox.wake()?;
+            end.notify(&outbox)?;
             done += 1;
         }
     }
@@ -102,7 +189,7 @@ pub fn pong(prefix: &str, event: bool, core: usize, rounds: u64) -> Result<()> {
 
 /// Round trips and one-way hops of one configuration.
 fn ping_pong(
-    event: bool,
+    wakeup: Wakeup,
     ping_core: usize,
     pong_core: usize,
     rounds: u64,
@@ -110,7 +197,24 @@ fn ping_pong(
     let prefix = unique_prefix();
     let (n, _keep) = create(&prefix)?;
     let exe = std::env::current_exe()?;
-    let mut child = Command::new(exe)
+    let mut command = Command::new(exe);
+    let board = match wakeup {
+        Wakeup::Board => {
+            let b = WakeBoard::create()?;
+            let fd = b.raw_fd();
+            // SAFETY: the hook runs in the forked child before `exec` and makes one fcntl call
+            // (async-signal-safe); it allocates nothing.
+            unsafe {
+                command.pre_exec(move || WakeBoard::inherit_in_child(fd));
+            }
+            Some(b)
+        }
+        _ => None,
+    };
+    let wake_arg = board.as_ref().map(|b| format!("--wake-fd={}", b.raw_fd()));
+    let end = End::new(wakeup, board, PING_SLOT, PONG_SLOT)?;
+    let event = end.event();
+    let mut child = command
         .args([
             "bench",
             "pong",
@@ -122,6 +226,7 @@ fn ping_pong(
             &rounds.to_string(),
         ])
         .args(if event { vec!["--event"] } else { vec![] })
+        .args(wake_arg)
         .stdin(Stdio::null())
         .spawn()
         .context("starting the pong peer")?;
@@ -133,12 +238,10 @@ fn ping_pong(
     for seq in 0..rounds {
         let sent = payload(seq);
         outbox.publish(sent)?;
-        outbox.wake()?;
+        end.notify(&outbox)?;
         let give_up = now_ns() + 1_000_000_000;
         loop {
-            if event {
-                inbox.wait(Duration::from_millis(100))?;
-            }
+            end.wait(&inbox, Duration::from_millis(100))?;
             let mut back = None;
             inbox.drain(|s, t| {
                 if s.stamp.seq == seq {
@@ -210,33 +313,41 @@ fn print_row(label: &str, v: &Value) {
 }
 
 /// Runs the raw iceoryx2 ping-pongs (busy-poll cross-core, event same core, event cross-core)
-/// of `rounds` each; prints each one's hop and returns their hops and round trips by key.
+/// and the wake board's (same core) of `rounds` each; prints each one's hop and returns their
+/// hops and round trips by key.
 fn raw_ping_pongs(rounds: u64) -> Result<serde_json::Map<String, Value>> {
     let mut out = serde_json::Map::new();
-    for (label, key, event, a, b) in [
+    for (label, key, wakeup, a, b) in [
         (
             "raw iceoryx2, busy-poll, cross-core",
             "raw_poll_cross_core",
-            false,
+            Wakeup::Poll,
             0,
             1,
         ),
         (
             "raw iceoryx2, event, same core",
             "raw_event_same_core",
-            true,
+            Wakeup::Event,
             0,
             0,
         ),
         (
             "raw iceoryx2, event, cross-core",
             "raw_event_cross_core",
-            true,
+            Wakeup::Event,
             0,
             1,
         ),
+        (
+            "wake board (futex), same core",
+            "board_same_core",
+            Wakeup::Board,
+            0,
+            0,
+        ),
     ] {
-        let (rtt, hop) = ping_pong(event, a, b, rounds)?;
+        let (rtt, hop) = ping_pong(wakeup, a, b, rounds)?;
         let v = json!({ "hop": pct(&hop), "round_trip": pct(&rtt) });
         print_row(label, &v["hop"]);
         out.insert(key.into(), v);

@@ -7,8 +7,11 @@
 //!
 //! Wake-ups: pub/sub wakes nobody, so every topic a lockstep process blocks on has an event
 //! service next to it. The plant notifies the inner loop only on inner ticks and the outer loop
-//! only on outer ticks, so no process wakes for a state it does not need.
+//! only on outer ticks, so no process wakes for a state it does not need. Where the supervisor
+//! gave a process a wake board ([`crate::wake`]: the processes of one host), its wake-ups go
+//! through the board's futex words instead of the events.
 
+use std::sync::atomic::AtomicU32;
 use std::time::Duration;
 
 use iceoryx2::port::listener::Listener;
@@ -26,6 +29,7 @@ use crate::msg::{
     AttitudeSetpoint, MotorCommand, ProcessStatus, RunControl, TimingBatch, VehicleState,
     state_flags,
 };
+use crate::wake::{SlotId, WakeBoard};
 
 /// Service names, in one place.
 pub mod names {
@@ -353,25 +357,47 @@ impl<T: Payload> Outbox<T> {
     }
 }
 
-/// A notifier on one of the rig's wake-up events.
+/// A notifier on one of the rig's wake-up events: through this process's wake board where it
+/// has one ([`crate::wake`]), else through iceoryx2's event.
 #[derive(Debug)]
 pub struct Wake {
-    notifier: Notifier<ipc::Service>,
+    via: WakeVia,
     name: &'static str,
+}
+
+#[derive(Debug)]
+enum WakeVia {
+    Board(&'static WakeBoard, SlotId),
+    Event(Box<Notifier<ipc::Service>>),
 }
 
 impl Wake {
     /// Wakes the listeners of this event.
     pub fn notify(&self) -> Result<()> {
-        self.notifier
-            .notify()
-            .map_err(ipc_lazy(|| format!("notify on {}", self.name)))?;
-        Ok(())
+        match &self.via {
+            WakeVia::Board(b, slot) => b.notify(*slot),
+            WakeVia::Event(n) => {
+                n.notify()
+                    .map_err(ipc_lazy(|| format!("notify on {}", self.name)))?;
+                Ok(())
+            }
+        }
     }
+}
+
+/// This process's board and the slot of `name` on it, if it has one that carries the event.
+fn board_slot(name: &str) -> Option<(&'static WakeBoard, SlotId)> {
+    Some((crate::wake::board()?, WakeBoard::slot_of(name)?))
 }
 
 /// Opens a notifier on an event service.
 pub fn open_notifier(node: &Node<ipc::Service>, name: &'static str) -> Result<Wake> {
+    if let Some((b, slot)) = board_slot(name) {
+        return Ok(Wake {
+            via: WakeVia::Board(b, slot),
+            name,
+        });
+    }
     let notifier = node
         .service_builder(&service_name(name)?)
         .event()
@@ -380,14 +406,25 @@ pub fn open_notifier(node: &Node<ipc::Service>, name: &'static str) -> Result<Wa
         .notifier_builder()
         .create()
         .map_err(ipc(format!("notifier on {name}")))?;
-    Ok(Wake { notifier, name })
+    Ok(Wake {
+        via: WakeVia::Event(Box::new(notifier)),
+        name,
+    })
+}
+
+/// What wakes an inbox in lockstep: its slot on this process's wake board (with the counter it
+/// has seen), or iceoryx2's event.
+#[derive(Debug)]
+enum Listen {
+    Board(&'static WakeBoard, SlotId, AtomicU32),
+    Event(Box<Listener<ipc::Service>>),
 }
 
 /// A subscriber, optionally with the event that wakes it in lockstep mode.
 #[derive(Debug)]
 pub struct Inbox<T: Payload> {
     subscriber: Subscriber<ipc::Service, T, ()>,
-    wake: Option<Listener<ipc::Service>>,
+    wake: Option<Listen>,
     topic: &'static str,
 }
 
@@ -410,15 +447,18 @@ impl<T: Payload> Inbox<T> {
             .create()
             .map_err(ipc(format!("subscriber on {topic}")))?;
         let wake = match wake {
-            Some(name) => Some(
-                node.service_builder(&service_name(name)?)
-                    .event()
-                    .open()
-                    .map_err(ipc(format!("opening event {name}")))?
-                    .listener_builder()
-                    .create()
-                    .map_err(ipc(format!("listener on {name}")))?,
-            ),
+            Some(name) => Some(match board_slot(name) {
+                Some((b, slot)) => Listen::Board(b, slot, AtomicU32::new(b.seen_now(slot))),
+                None => Listen::Event(Box::new(
+                    node.service_builder(&service_name(name)?)
+                        .event()
+                        .open()
+                        .map_err(ipc(format!("opening event {name}")))?
+                        .listener_builder()
+                        .create()
+                        .map_err(ipc(format!("listener on {name}")))?,
+                )),
+            }),
             None => None,
         };
         Ok(Self {
@@ -455,11 +495,15 @@ impl<T: Payload> Inbox<T> {
     /// Blocks until the wake event fires or `timeout` passes; drains the event's notifications.
     /// Returns at once for an inbox without an event.
     pub fn wait(&self, timeout: Duration) -> Result<()> {
-        if let Some(l) = &self.wake {
-            l.timed_wait(|_| {}, timeout)
-                .map_err(ipc_lazy(|| format!("wait for {}", self.topic)))?;
+        match &self.wake {
+            Some(Listen::Board(b, slot, seen)) => b.wait(*slot, seen, timeout),
+            Some(Listen::Event(l)) => {
+                l.timed_wait(|_| {}, timeout)
+                    .map_err(ipc_lazy(|| format!("wait for {}", self.topic)))?;
+                Ok(())
+            }
+            None => Ok(()),
         }
-        Ok(())
     }
 }
 

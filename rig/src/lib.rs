@@ -21,5 +21,6 @@ pub mod stage;
 pub mod stats;
 pub mod track;
 pub mod vehicle;
+pub mod wake;
 
 pub use error::{ConfigError, Result, RigError};

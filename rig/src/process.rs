@@ -36,6 +36,11 @@ pub struct ProcessArgs {
     /// see [`crate::exec::set_clock_offset_ns`]).
     #[arg(long, default_value_t = 0, allow_hyphen_values = true)]
     pub clock_offset_ns: i64,
+    /// Descriptor of the run's wake board, which the supervisor gives the processes it starts
+    /// on its own host ([`crate::wake`]); absent, lockstep wake-ups go through iceoryx2's
+    /// events.
+    #[arg(long)]
+    pub wake_fd: Option<i32>,
 }
 
 /// Parses `lockstep` / `realtime`.
@@ -135,6 +140,9 @@ impl Process {
     pub fn connect(kind: ProcessKind, args: ProcessArgs) -> Result<Self> {
         install_stop_signals();
         crate::exec::set_clock_offset_ns(args.clock_offset_ns);
+        if let Some(fd) = args.wake_fd {
+            crate::wake::use_board(fd)?;
+        }
         let node = crate::ipc::node(&args.iox_prefix, kind.name())?;
         let control = Inbox::open(&node, names::CONTROL, None, 16)?;
         let status = Outbox::open(&node, names::STATUS, None, false)?;

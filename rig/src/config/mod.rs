@@ -394,7 +394,8 @@ pub struct RealtimeConfig {
 #[serde(deny_unknown_fields)]
 pub struct LockstepConfig {
     /// Core every process is pinned to in lockstep mode: the processes take turns, and a
-    /// wake-up on the same core costs ~10 µs here against ~90 µs across cores (DESIGN.md).
+    /// wake-up on the same core is a context switch (~6 µs here, through the run's wake board)
+    /// against ~90 µs across cores, where an idle vCPU must wake first (DESIGN.md).
     pub core: usize,
     /// Core the supervisor (recorder) is pinned to in lockstep mode. Another core than
     /// `core`: the recorder drains and writes the states every millisecond, and on the rig's

@@ -233,6 +233,8 @@ impl NodeRun {
             prefix,
             mode: req.mode,
             clock_offset_ns: req.clock_offset_ns,
+            // the supervisor's processes are on another host: wake-ups go over the link
+            wake: None,
         };
         let mut children = Vec::new();
         for &kind in &req.processes {

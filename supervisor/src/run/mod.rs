@@ -246,6 +246,11 @@ pub fn run(opts: &RunOptions) -> Result<(PathBuf, bool)> {
             prefix,
             mode,
             clock_offset_ns: 0,
+            // processes on another host are woken over the link, through iceoryx2's events
+            wake: match (mode, &remote) {
+                (Mode::Lockstep, None) => Some(rig::wake::WakeBoard::create()?),
+                _ => None,
+            },
         },
         node: &node,
         control: &control,

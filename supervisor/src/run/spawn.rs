@@ -173,6 +173,9 @@ pub(crate) struct Spawner {
     pub mode: Mode,
     /// This host's CLOCK_MONOTONIC minus the supervisor's \[ns\] (0 on the supervisor's).
     pub clock_offset_ns: i64,
+    /// The run's wake board, given to every process started (a lockstep run whose processes
+    /// all run on this host; see [`rig::wake`]).
+    pub wake: Option<rig::wake::WakeBoard>,
 }
 
 impl Spawner {
@@ -194,6 +197,15 @@ impl Spawner {
         }
         let mut command = Command::new(&bin);
         die_with_this_process(&mut command);
+        if let Some(board) = &self.wake {
+            let fd = board.raw_fd();
+            command.arg("--wake-fd").arg(fd.to_string());
+            // SAFETY: the hook runs in the forked child before `exec` and makes one fcntl call
+            // (async-signal-safe); it allocates nothing.
+            unsafe {
+                command.pre_exec(move || rig::wake::WakeBoard::inherit_in_child(fd));
+            }
+        }
         let child = command
             .arg("--config")
             .arg(&self.config_path)
