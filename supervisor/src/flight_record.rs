@@ -1,13 +1,16 @@
 //! The run in Foxglove: every recorded row, every cycle's timing and the run's events as
 //! `run.mcap`, and with `--live` the same channels served over Foxglove's WebSocket protocol.
 //!
-//! Built on the Foxglove SDK (`foxglove` crate) rather than the bare `mcap` writer: one
-//! [`foxglove::Context`] feeds both sinks (the file and the server) from the same `log` call,
-//! Foxglove's well-known schemas (`FrameTransform`, `SceneUpdate`, `PoseInFrame`, `Log`) come
-//! typed, our own rows are protobuf through its `Encode` derive, and the server's queue per
-//! client is lossy: a client that stalls loses its oldest messages and never blocks the
-//! recorder. The server runs on the SDK's own tokio threads inside the supervisor, which is
-//! pinned off the rig's cores before the server starts (the threads inherit the pinning).
+//! Messages are typed by the Foxglove SDK (`foxglove` crate): Foxglove's well-known schemas
+//! (`FrameTransform`, `SceneUpdate`, `PoseInFrame`, `Log`) and our own rows, protobuf through
+//! its `Encode` derive. Each message is encoded once and written to `run.mcap` by the bare
+//! `mcap` writer: the SDK's sink fan-out (its channel's sink lookup, a lock and a map per
+//! message) cost 0.67 µs of the 1.8 µs a message took, more than a third of the recording,
+//! whose rows are most of the supervisor's work. With `--live`, the same message also goes to
+//! the SDK's channel of the live server, whose queue per client is lossy: a client that stalls
+//! loses its oldest messages and never blocks the recorder. The server runs on the SDK's own
+//! tokio threads inside the supervisor, which is pinned off the rig's cores before the server
+//! starts (the threads inherit the pinning).
 //!
 //! Log time: lockstep runs log at simulated time (nanoseconds from the run's start), so a
 //! lockstep file says what happened in the simulation, not when the machine got to it;
@@ -27,7 +30,7 @@
 
 use std::collections::BTreeMap;
 use std::fs::File;
-use std::io::BufWriter;
+use std::io::{BufWriter, Write as _};
 use std::path::Path;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -39,7 +42,7 @@ use foxglove::messages::{
     PoseInFrame, Quaternion, SceneEntity, SceneUpdate, Timestamp, Vector3, line_primitive, log,
 };
 use foxglove::websocket::{Capability, ServerListener};
-use foxglove::{Channel, Context, McapWriter, McapWriterHandle, WebSocketServer};
+use foxglove::{Channel, Context, Encode, WebSocketServer};
 
 use rig::config::{Mode, ReferenceConfig};
 use rig::exec::now_ns;
@@ -264,36 +267,117 @@ pub struct LiveStats {
 
 /// One process's timing channel and what its last cycle was in.
 struct ProcessTiming {
-    channel: Channel<schema::CycleTiming>,
+    channel: Topic<schema::CycleTiming>,
     name: &'static str,
     next_seq: Option<u64>,
     failsafe_since: Option<u64>,
     fallback_since: Option<u64>,
 }
 
+/// One channel of the recording: its topic, its id in `run.mcap` from its first message on,
+/// and where the run is served live, its channel on the live server.
+struct Topic<T: Encode> {
+    topic: String,
+    id: Option<u16>,
+    sequence: u32,
+    live: Option<Channel<T>>,
+}
+
+impl<T: Encode> Topic<T> {
+    /// The channel `topic`, served live on `ctx` if there is one.
+    fn new(topic: &str, ctx: Option<&Arc<Context>>) -> Self {
+        Self {
+            topic: topic.to_owned(),
+            id: None,
+            sequence: 0,
+            live: ctx.map(|c| c.channel_builder(topic).build()),
+        }
+    }
+}
+
+/// `run.mcap` as it is written: the bare `mcap` writer, the buffer each message is encoded
+/// into, and the first write that failed (from which on nothing more is written, so that the
+/// file stays readable up to its last whole chunk).
+struct McapOut {
+    writer: Option<mcap::Writer<BufWriter<File>>>,
+    buf: Vec<u8>,
+    failed: Option<String>,
+}
+
+impl McapOut {
+    /// Writes `msg` on `topic` at log time `t` (its publish time too), and serves it live.
+    fn put<T: Encode>(&mut self, topic: &mut Topic<T>, msg: &T, t: u64) {
+        if let Some(live) = &topic.live {
+            live.log_with_time(msg, t);
+        }
+        if self.failed.is_some() {
+            return;
+        }
+        let Some(w) = &mut self.writer else {
+            return;
+        };
+        if let Err(e) = Self::write(w, &mut self.buf, topic, msg, t) {
+            self.failed = Some(format!("writing run.mcap ({}): {e:#}", topic.topic));
+        }
+    }
+
+    fn write<T: Encode>(
+        w: &mut mcap::Writer<BufWriter<File>>,
+        buf: &mut Vec<u8>,
+        topic: &mut Topic<T>,
+        msg: &T,
+        t: u64,
+    ) -> Result<()> {
+        let id = match topic.id {
+            Some(id) => id,
+            None => {
+                let schema = match T::get_schema() {
+                    Some(s) => w.add_schema(&s.name, &s.encoding, &s.data)?,
+                    None => 0,
+                };
+                let encoding = T::get_message_encoding();
+                let id = w.add_channel(schema, &topic.topic, &encoding, &BTreeMap::new())?;
+                *topic.id.insert(id)
+            }
+        };
+        buf.clear();
+        msg.encode(buf)
+            .map_err(|e| anyhow!("encoding a message: {e}"))?;
+        topic.sequence += 1;
+        let header = mcap::records::MessageHeader {
+            channel_id: id,
+            sequence: topic.sequence,
+            log_time: t,
+            publish_time: t,
+        };
+        w.write_to_known_channel(&header, buf)?;
+        Ok(())
+    }
+}
+
 /// The Foxglove channels and sinks of one run.
 pub struct FlightRecord {
-    /// Held for the channels: dropping the context disconnects them from the sinks.
-    _ctx: Arc<Context>,
-    mcap: Option<McapWriterHandle<BufWriter<File>>>,
+    /// The live server's channels, where the run is served live.
+    _ctx: Option<Arc<Context>>,
+    mcap: McapOut,
     live: Option<Live>,
     clock: LogClock,
-    state: Channel<schema::VehicleState>,
-    reference: Channel<schema::Reference>,
-    error: Channel<schema::TrackingError>,
-    setpoint: Channel<schema::AttitudeSetpoint>,
-    motors: Channel<schema::Motors>,
-    wind: Channel<schema::Wind>,
-    tf: Channel<FrameTransform>,
-    reference_pose: Channel<PoseInFrame>,
-    sensed_pose: Channel<PoseInFrame>,
+    state: Topic<schema::VehicleState>,
+    reference: Topic<schema::Reference>,
+    error: Topic<schema::TrackingError>,
+    setpoint: Topic<schema::AttitudeSetpoint>,
+    motors: Topic<schema::Motors>,
+    wind: Topic<schema::Wind>,
+    tf: Topic<FrameTransform>,
+    reference_pose: Topic<PoseInFrame>,
+    sensed_pose: Topic<PoseInFrame>,
     /// The last `/tf`, `/reference/pose` and `/sensed/pose` messages, reused row after row.
     tf_msg: FrameTransform,
     reference_pose_msg: PoseInFrame,
     sensed_pose_msg: PoseInFrame,
-    scene_vehicle: Channel<SceneUpdate>,
-    scene_reference: Channel<SceneUpdate>,
-    log: Channel<Log>,
+    scene_vehicle: Topic<SceneUpdate>,
+    scene_reference: Topic<SceneUpdate>,
+    log: Topic<Log>,
     timing: Vec<(ProcessKind, ProcessTiming)>,
     vehicle_scene: SceneUpdate,
     reference_scene: SceneUpdate,
@@ -364,10 +448,10 @@ impl FlightRecord {
     /// Creates `run.mcap`, writes the scenario's metadata and, if asked, starts the live server
     /// (a port in use is an error here, before any process starts).
     pub fn create(setup: &Setup<'_>) -> Result<Self> {
-        let ctx = Context::new();
-        let live = match setup.live {
-            Some(addr) => Some(start_live(&ctx, addr)?),
-            None => None,
+        let ctx = setup.live.map(|_| Context::new());
+        let live = match (setup.live, &ctx) {
+            (Some(addr), Some(ctx)) => Some(start_live(ctx, addr)?),
+            _ => None,
         };
         // LZ4, not the SDK's default zstd: on the 20 s helix the file is 1.2× larger (12.3 MB
         // against 10.1 MB) and the recorder spends a tenth less CPU, on a core it shares with
@@ -376,14 +460,13 @@ impl FlightRecord {
         // the writer's 1 MiB: a chunk is written as it fills and its length set when it ends,
         // so a run cut short (a full disk, a killed supervisor) leaves every chunk before the
         // last readable. With 1 MiB, a run directory on a 1 MiB tmpfs kept no readable message.
-        let opts = foxglove::McapWriteOptions::default()
-            .compression(Some(foxglove::McapCompression::Lz4))
+        let opts = mcap::WriteOptions::default()
+            .compression(Some(mcap::Compression::Lz4))
             .chunk_size(Some(MCAP_CHUNK_BYTES));
         // Replaced if there, as `trajectory.csv` is (a run directory may be run again).
         let file = File::create(setup.path)
             .with_context(|| format!("creating {}", setup.path.display()))?;
-        let mcap = McapWriter::with_options(opts)
-            .context(&ctx)
+        let mut mcap = opts
             .create(BufWriter::new(file))
             .with_context(|| format!("starting {}", setup.path.display()))?;
         let metadata = BTreeMap::from([
@@ -398,14 +481,19 @@ impl FlightRecord {
                 },
             ),
         ]);
-        mcap.write_metadata("scenario", metadata)
-            .context("writing the scenario to run.mcap")?;
-        let ch = |topic: &str| ctx.channel_builder(topic);
+        mcap.write_metadata(&mcap::records::Metadata {
+            name: "scenario".into(),
+            metadata,
+        })
+        .context("writing the scenario to run.mcap")?;
+        fn ch<T: Encode>(topic: &str, ctx: &Option<Arc<Context>>) -> Topic<T> {
+            Topic::new(topic, ctx.as_ref())
+        }
         let timing = ProcessKind::VARIANTS
             .iter()
             .map(|&kind| {
                 let name = kind.name();
-                let channel = ch(&format!("/timing/{name}")).build();
+                let channel = ch(&format!("/timing/{name}"), &ctx);
                 let t = ProcessTiming {
                     channel,
                     name,
@@ -417,15 +505,15 @@ impl FlightRecord {
             })
             .collect();
         Ok(Self {
-            state: ch("/state").build(),
-            reference: ch("/reference").build(),
-            error: ch("/error").build(),
-            setpoint: ch("/attitude_setpoint").build(),
-            motors: ch("/motors").build(),
-            wind: ch("/wind").build(),
-            tf: ch("/tf").build(),
-            reference_pose: ch("/reference/pose").build(),
-            sensed_pose: ch("/sensed/pose").build(),
+            state: ch("/state", &ctx),
+            reference: ch("/reference", &ctx),
+            error: ch("/error", &ctx),
+            setpoint: ch("/attitude_setpoint", &ctx),
+            motors: ch("/motors", &ctx),
+            wind: ch("/wind", &ctx),
+            tf: ch("/tf", &ctx),
+            reference_pose: ch("/reference/pose", &ctx),
+            sensed_pose: ch("/sensed/pose", &ctx),
             tf_msg: FrameTransform {
                 parent_frame_id: WORLD_FRAME.into(),
                 child_frame_id: BODY_FRAME.into(),
@@ -439,9 +527,9 @@ impl FlightRecord {
                 frame_id: WORLD_FRAME.into(),
                 ..PoseInFrame::default()
             },
-            scene_vehicle: ch("/scene/vehicle").build(),
-            scene_reference: ch("/scene/reference").build(),
-            log: ch("/log").build(),
+            scene_vehicle: ch("/scene/vehicle", &ctx),
+            scene_reference: ch("/scene/reference", &ctx),
+            log: ch("/log", &ctx),
             timing,
             vehicle_scene: vehicle_scene(setup.vehicle),
             reference_scene: reference_scene(setup.reference, setup.duration_s),
@@ -452,7 +540,11 @@ impl FlightRecord {
             timing_records: BTreeMap::new(),
             live_stats: None,
             clock: LogClock::for_mode(setup.mode),
-            mcap: Some(mcap),
+            mcap: McapOut {
+                writer: Some(mcap),
+                buf: Vec::with_capacity(1024),
+                failed: None,
+            },
             live,
             _ctx: ctx,
         })
@@ -482,13 +574,16 @@ impl FlightRecord {
             for e in &mut self.reference_scene.entities {
                 e.timestamp = stamp;
             }
-            self.scene_vehicle.log_with_time(&self.vehicle_scene, t);
-            self.scene_reference.log_with_time(&self.reference_scene, t);
+            self.mcap
+                .put(&mut self.scene_vehicle, &self.vehicle_scene, t);
+            self.mcap
+                .put(&mut self.scene_reference, &self.reference_scene, t);
             self.next_scene_ns = t + SCENE_EVERY_NS;
         }
         let t_s = row.t_s;
         let rpy = |(roll, pitch, yaw): (f64, f64, f64)| schema::Rpy { roll, pitch, yaw };
-        self.state.log_with_time(
+        self.mcap.put(
+            &mut self.state,
             &schema::VehicleState {
                 t_s,
                 state_seq: st.stamp.seq,
@@ -501,7 +596,8 @@ impl FlightRecord {
             t,
         );
         let r = row.reference;
-        self.reference.log_with_time(
+        self.mcap.put(
+            &mut self.reference,
             &schema::Reference {
                 t_s,
                 position_m: r.position_m.into(),
@@ -510,7 +606,8 @@ impl FlightRecord {
             t,
         );
         let e = [0, 1, 2].map(|i| st.position_m[i] - r.position_m[i]);
-        self.error.log_with_time(
+        self.mcap.put(
+            &mut self.error,
             &schema::TrackingError {
                 t_s,
                 x: e[0],
@@ -537,8 +634,9 @@ impl FlightRecord {
                 source_seq: -1,
             },
         };
-        self.setpoint.log_with_time(&sp, t);
-        self.motors.log_with_time(
+        self.mcap.put(&mut self.setpoint, &sp, t);
+        self.mcap.put(
+            &mut self.motors,
             &schema::Motors {
                 t_s,
                 command_rad_s: *row.command_rad_s,
@@ -546,7 +644,8 @@ impl FlightRecord {
             },
             t,
         );
-        self.wind.log_with_time(
+        self.mcap.put(
+            &mut self.wind,
             &schema::Wind {
                 t_s,
                 force_n: st.wind_force_n.into(),
@@ -559,14 +658,14 @@ impl FlightRecord {
         tf.timestamp = Some(timestamp(t));
         tf.translation = Some(vector(st.position_m));
         tf.rotation = Some(Quaternion { x, y, z, w });
-        self.tf.log_with_time(tf, t);
+        self.mcap.put(&mut self.tf, tf, t);
         let pose = &mut self.reference_pose_msg;
         pose.timestamp = Some(timestamp(t));
         pose.pose = Some(Pose {
             position: Some(vector(r.position_m)),
             orientation: Some(yaw_quaternion(r.yaw_rad)),
         });
-        self.reference_pose.log_with_time(pose, t);
+        self.mcap.put(&mut self.reference_pose, pose, t);
         if st.flags & state_flags::SENSED != 0 {
             let s = &st.sensed;
             let [w, x, y, z] = s.attitude_wxyz;
@@ -576,7 +675,7 @@ impl FlightRecord {
                 position: Some(vector(s.position_m)),
                 orientation: Some(Quaternion { x, y, z, w }),
             });
-            self.sensed_pose.log_with_time(pose, t);
+            self.mcap.put(&mut self.sensed_pose, pose, t);
         }
     }
 
@@ -600,7 +699,7 @@ impl FlightRecord {
         let mut events = Vec::new();
         for r in batch.records() {
             let t = clock.at(r.sim_time_ns, r.scheduled_ns);
-            pt.channel.log_with_time(&timing_msg(r), t);
+            self.mcap.put(&mut pt.channel, &timing_msg(r), t);
             let has = |bit: u32| r.flags & bit != 0;
             if has(cycle_flags::LATE_START | cycle_flags::OVERRUN | cycle_flags::SKIPPED) {
                 let what = miss_name(r.flags);
@@ -684,7 +783,8 @@ impl FlightRecord {
         self.last_log_ns = self.last_log_ns.max(t);
         self.last_event_ns = self.last_event_ns.max(t);
         let logged = self.last_event_ns;
-        self.log.log_with_time(
+        self.mcap.put(
+            &mut self.log,
             &Log {
                 timestamp: Some(timestamp(t)),
                 level: level as i32,
@@ -697,10 +797,25 @@ impl FlightRecord {
         );
     }
 
+    /// The first write of `run.mcap` that failed, if one did (nothing is written after it).
+    pub fn failed(&self) -> Option<&str> {
+        self.mcap.failed.as_deref()
+    }
+
     /// Ends the current chunk and flushes the file (a crash of the supervisor loses little).
-    pub fn flush(&self) -> Result<()> {
-        match &self.mcap {
-            Some(m) => m.flush().context("flushing run.mcap"),
+    pub fn flush(&mut self) -> Result<()> {
+        let out = &mut self.mcap;
+        if let Some(why) = &out.failed {
+            return Err(anyhow!("{why}"));
+        }
+        match &mut out.writer {
+            Some(w) => {
+                let r = w.flush().context("flushing run.mcap");
+                if let Err(e) = &r {
+                    out.failed = Some(format!("{e:#}"));
+                }
+                r
+            }
             None => Ok(()),
         }
     }
@@ -716,9 +831,17 @@ impl FlightRecord {
             // Stops accepting and closes the clients; the handle returned only waits for it.
             drop(l.server.stop());
         }
-        match self.mcap.take() {
-            Some(m) => m.close().map(drop).context("closing run.mcap"),
-            None => Ok(()),
+        let Some(mut w) = self.mcap.writer.take() else {
+            return Ok(());
+        };
+        let finished = w
+            .finish()
+            .map_err(anyhow::Error::from)
+            .and_then(|_| Ok(w.into_inner().flush()?))
+            .context("closing run.mcap");
+        match &self.mcap.failed {
+            Some(why) => Err(anyhow!("{why}")),
+            None => finished,
         }
     }
 }

@@ -189,10 +189,17 @@ impl Recorder {
     /// Flushes what is written so far (so a crash of the supervisor loses little).
     pub fn flush(&mut self) -> Result<()> {
         self.flush_csv();
-        if let Some(f) = &self.flight {
+        if let Some(f) = &mut self.flight {
             f.flush()?;
         }
         Ok(())
+    }
+
+    /// The first write of `trajectory.csv` or `run.mcap` that failed, if one did.
+    pub fn failed(&self) -> Option<&str> {
+        self.broken
+            .as_deref()
+            .or_else(|| self.flight.as_ref().and_then(FlightRecord::failed))
     }
 
     fn flush_csv(&mut self) {

@@ -79,7 +79,7 @@ pub(super) fn collect(
         st.fail(fault);
     }
     rec.recorder.finish()?;
-    if let Some(why) = &rec.recorder.broken
+    if let Some(why) = rec.recorder.failed()
         && st.failure.is_none()
     {
         st.fail((

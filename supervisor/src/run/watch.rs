@@ -122,7 +122,7 @@ pub(super) fn watch(ctx: &Ctx, st: &mut RunState, rec: &mut Recording) -> Result
             st.fail(("supervisor".into(), "interrupted (SIGINT)".into()));
         }
         rec.drain(&mut st.procs)?;
-        if let Some(why) = &rec.recorder.broken {
+        if let Some(why) = rec.recorder.failed() {
             // a full disk: the run ends here, the processes stopped, what was recorded kept
             st.fail((
                 "supervisor".into(),
