@@ -7,10 +7,10 @@
 //! `mcap` writer: the SDK's sink fan-out (its channel's sink lookup, a lock and a map per
 //! message) cost 0.67 µs of the 1.8 µs a message took, more than a third of the recording,
 //! whose rows are most of the supervisor's work. With `--live`, the same message also goes to
-//! the SDK's channel of the live server, whose queue per client is lossy: a client that stalls
-//! loses its oldest messages and never blocks the recorder. The server runs on the SDK's own
-//! tokio threads inside the supervisor, which is pinned off the rig's cores before the server
-//! starts (the threads inherit the pinning).
+//! the SDK's channel of the live server (which encodes it for its clients), whose queue per
+//! client is lossy: a client that stalls loses its oldest messages and never blocks the
+//! recorder. The server runs on the SDK's own tokio threads inside the supervisor, which is
+//! pinned off the rig's cores before the server starts (the threads inherit the pinning).
 //!
 //! Log time: lockstep runs log at simulated time (nanoseconds from the run's start), so a
 //! lockstep file says what happened in the simulation, not when the machine got to it;
@@ -296,8 +296,8 @@ impl<T: Encode> Topic<T> {
 }
 
 /// `run.mcap` as it is written: the bare `mcap` writer, the buffer each message is encoded
-/// into, and the first write that failed (from which on nothing more is written, so that the
-/// file stays readable up to its last whole chunk).
+/// into, and the first write that failed (from which on no message is written, so that the
+/// file stays readable up to its last whole chunk; closing still tries to finish it).
 struct McapOut {
     writer: Option<mcap::Writer<BufWriter<File>>>,
     buf: Vec<u8>,
