@@ -28,6 +28,12 @@ pub fn push_f64(out: &mut Vec<u8>, v: f64) {
     }
     let mut buf = ryu::Buffer::new();
     let s = buf.format_finite(v).as_bytes();
+    if !s.contains(&b'e') {
+        // Ryū's form without an exponent is Display's but for a whole number's `.0`: most of a
+        // flight's numbers take this path, past the digits' reshuffling below
+        out.extend_from_slice(s.strip_suffix(b".0").unwrap_or(s));
+        return;
+    }
     let (negative, s) = match s.split_first() {
         Some((b'-', rest)) => (true, rest),
         _ => (false, s),
