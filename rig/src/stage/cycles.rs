@@ -58,10 +58,11 @@ impl Marks {
     }
 }
 
-/// The cycle an injected fault is looked up by: the timer's grid index in realtime (the one
-/// `misses.csv` names; the plant's step index falls behind it where a stall slipped the
-/// simulated clock), the step's own index in lockstep.
-fn fault_cycle(index: u64, tick: Option<Tick>) -> u64 {
+/// The cycle a step is known by, in its record and when an injected fault is looked up: the
+/// timer's grid index in realtime (the one `misses.csv` names; the plant's step index falls
+/// behind it where a stall slipped the simulated clock, and the cycles the timer skipped are
+/// counted on the grid), the step's own index in lockstep.
+fn grid_cycle(index: u64, tick: Option<Tick>) -> u64 {
     tick.map_or(index, |t| t.index)
 }
 
@@ -170,9 +171,10 @@ impl Cycles {
         (started_ns, waited_ns): (u64, u64),
         counts: Counts,
     ) {
-        spin_for_ns(self.schedule.inject.overrun_ns(fault_cycle(index, tick)));
+        let cycle = grid_cycle(index, tick);
+        spin_for_ns(self.schedule.inject.overrun_ns(cycle));
         let ended_ns = self.account(tick, started_ns, waited_ns);
-        self.trace(index, tick, (started_ns, ended_ns, waited_ns), counts);
+        self.trace(cycle, tick, (started_ns, ended_ns, waited_ns), counts);
     }
 
     /// The plant's state `k` of a run of `steps` steps, as it is published now in the cycle of
@@ -195,7 +197,7 @@ impl Cycles {
             source_seq: k,
             source_publish_ns: publish_ns,
         };
-        self.schedule.inject.output(fault_cycle(k, tick), state)
+        self.schedule.inject.output(grid_cycle(k, tick), state)
     }
 
     /// Hands a motor command received at `received_ns` to the plant.
@@ -264,8 +266,8 @@ impl Cycles {
         ended_ns
     }
 
-    /// Keeps the record of cycle `index` (and of the cycles the timer skipped before it) from
-    /// what the accounting and the stage recorded since the previous cycle.
+    /// Keeps the record of cycle `index` ([`grid_cycle`]; and of the cycles the timer skipped
+    /// before it) from what the accounting and the stage recorded since the previous cycle.
     pub(super) fn trace(
         &mut self,
         index: u64,
@@ -342,5 +344,46 @@ impl Cycles {
             reserved: 0,
         });
         trace.marks = Marks::of(stats, counts);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// GIVEN a realtime plant whose step index fell behind the timer's grid (a stall made the
+    /// timer jump, which slips the simulated clock)
+    /// THEN each cycle is recorded once, by its grid index, and the cycles the timer skipped
+    /// are recorded between (before, they took the step index, which named cycles again).
+    #[test]
+    fn a_step_behind_the_grid_is_recorded_once_by_its_grid_cycle() {
+        let mut c = Cycles::traced(Schedule {
+            mode: Mode::Realtime,
+            ratio: 1,
+            setpoint_ratio: 1,
+            period_ns: 1_000_000,
+            phase_ns: 0,
+            tolerance_ns: 200_000,
+            dt_s: 1e-3,
+            answer_timeout_ms: 100,
+            command_wait_ns: 0,
+            inject: Injector::default(),
+            estimator: false,
+        });
+        let start = now_ns();
+        for (step, grid) in [(0, 0), (1, 1), (2, 2), (3, 3), (4, 24), (5, 25)] {
+            let scheduled_ns = start + grid * 1_000_000;
+            let tick = Tick {
+                index: grid,
+                scheduled_ns,
+                woke_ns: scheduled_ns,
+            };
+            c.end(step, Some(tick), (scheduled_ns, 0), Counts::default());
+        }
+        let records = c.take_records(1).unwrap_or_default();
+        let cycles: Vec<u64> = records.iter().map(|r| r.cycle).collect();
+        assert_eq!(cycles, (0..=25).collect::<Vec<_>>());
+        let skipped = |r: &&CycleRecord| r.flags & cycle_flags::SKIPPED != 0;
+        assert_eq!(records.iter().filter(skipped).count(), 20);
     }
 }
