@@ -5,8 +5,9 @@
 //! plant's state to the inner loop, its command back), all on one core. iceoryx2's event on
 //! Linux is a Unix datagram socket: a wait is seven system calls (the socket switched to
 //! blocking and back, its timeout set, the receive and a draining receive) and a wake-up one
-//! send, about 9 µs a hop at the median on the project's 2-vCPU VM. A futex is one system call
-//! on each side, and the hop is then the context switch itself (about 3.8 µs there).
+//! send: 13.7–15.6 µs a hop at the median on the project's 2-vCPU VM (`rig bench latency`). A
+//! futex is one system call on each side, and the hop is then the context switch itself
+//! (5.7–5.8 µs in the same runs).
 //! iceoryx2's other event, the semaphore, polls when it waits with a timeout, which on a shared
 //! core takes the peer's time; no crate offers a futex event across processes, so it is
 //! written here, on `libc`.
