@@ -219,10 +219,14 @@ pub fn realtime(scenario: Option<&Path>, seconds: f64) -> Result<Value> {
     };
     let summary = Summary::read(&run_dir)?;
     // the bare timers over the rig's own window: its grid from the epoch, for the duration
-    // (the rig's start-up, which the processes do not time, is left out of both)
+    // and the plant periods its timer skipped (a stall slips the simulated clock: the plant
+    // runs every step, later), the rig's start-up, which the processes do not time, left out
+    let plant_slip_ns = summary.timing.plant.as_ref().map_or(0, |p| {
+        p.skipped_cycles * 1_000_000_000 / u64::from(summary.rates_hz.plant.max(1))
+    });
     let window = (
         summary.epoch_ns,
-        summary.epoch_ns + (summary.duration_s * 1e9) as u64,
+        summary.epoch_ns + (summary.duration_s * 1e9) as u64 + plant_slip_ns,
     );
     let (rig_rate, bare_rate, per_process) = per_process(&summary, &ticks, window, tolerance_ns)?;
     let alone = late_alone(&run_dir, &ticks, window, tolerance_ns);

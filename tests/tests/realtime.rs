@@ -62,7 +62,9 @@ fn the_realtime_bench_counts_the_rig_and_a_bare_timer_over_the_same_window() {
         let v = doc[key].as_f64().unwrap_or(f64::NAN);
         assert!(v.is_finite() && v >= 0.0, "{key} = {}", doc[key]);
     }
-    // one bare timer per rig process, over the rig's own second: as many cycles as it ran
+    // one bare timer per rig process, over the rig's own second and the plant periods a stall
+    // slipped it by: as many cycles as it ran, the plant every planned step
+    let slip = num(&doc, "/processes/plant/rig_skipped_cycles");
     for (p, cycles) in [
         ("plant", 1000.0),
         ("inner-loop", 500.0),
@@ -72,9 +74,10 @@ fn the_realtime_bench_counts_the_rig_and_a_bare_timer_over_the_same_window() {
         let bare = num(&doc, &format!("/processes/{p}/baseline_cycles"));
         // Counted over the rig's window, whose ends a process sees a cycle early or late now
         // and then (seen for the inner loop: 499 and 501 of 500).
+        let extra = slip * cycles / 1000.0;
         assert!(
-            (rig - cycles).abs() <= 1.0,
-            "{p}: {rig} cycles, {cycles} planned"
+            (rig - cycles - extra).abs() <= 1.0 + extra.fract(),
+            "{p}: {rig} cycles, {cycles} planned and {extra} the plant's slip adds"
         );
         assert!(
             (bare - rig).abs() <= 1.0,
