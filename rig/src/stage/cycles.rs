@@ -357,19 +357,7 @@ mod tests {
     /// are recorded between (before, they took the step index, which named cycles again).
     #[test]
     fn a_step_behind_the_grid_is_recorded_once_by_its_grid_cycle() {
-        let mut c = Cycles::traced(Schedule {
-            mode: Mode::Realtime,
-            ratio: 1,
-            setpoint_ratio: 1,
-            period_ns: 1_000_000,
-            phase_ns: 0,
-            tolerance_ns: 200_000,
-            dt_s: 1e-3,
-            answer_timeout_ms: 100,
-            command_wait_ns: 0,
-            inject: Injector::default(),
-            estimator: false,
-        });
+        let mut c = Cycles::traced(crate::stage::tests::realtime());
         let start = now_ns();
         for (step, grid) in [(0, 0), (1, 1), (2, 2), (3, 3), (4, 24), (5, 25)] {
             let scheduled_ns = start + grid * 1_000_000;

@@ -732,7 +732,8 @@ mod tests {
 
     const PERIOD_NS: u64 = 1_000_000;
 
-    fn realtime() -> Schedule {
+    /// A realtime schedule of 1 ms cycles (also `cycles.rs`'s tests').
+    pub(super) fn realtime() -> Schedule {
         Schedule {
             mode: Mode::Realtime,
             ratio: 1,
