@@ -3,10 +3,10 @@
 //!
 //! Messages are typed by the Foxglove SDK (`foxglove` crate): Foxglove's well-known schemas
 //! (`FrameTransform`, `SceneUpdate`, `PoseInFrame`, `Log`) and our own rows, protobuf through
-//! its `Encode` derive. Each message is encoded once and written to `run.mcap` by the bare
-//! `mcap` writer: the SDK's sink fan-out (its channel's sink lookup, a lock and a map per
-//! message) cost 0.67 µs of the 1.8 µs a message took, more than a third of the recording,
-//! whose rows are most of the supervisor's work. With `--live`, the same message also goes to
+//! its `Encode` derive. Each message is encoded once and written to `run.mcap` by
+//! [`crate::mcap_file`], not through the SDK's sinks: their fan-out (its channel's sink lookup,
+//! a lock and a map per message) cost 0.67 µs of the 1.8 µs a message took, more than a third
+//! of the recording, whose rows are most of the supervisor's work. With `--live`, the same message also goes to
 //! the SDK's channel of the live server (which encodes it for its clients), whose queue per
 //! client is lossy: a client that stalls loses its oldest messages and never blocks the
 //! recorder. The server runs on the SDK's own tokio threads inside the supervisor, which is
@@ -30,7 +30,7 @@
 
 use std::collections::BTreeMap;
 use std::fs::File;
-use std::io::{BufWriter, Write as _};
+use std::io::BufWriter;
 use std::path::Path;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -44,6 +44,8 @@ use foxglove::messages::{
 use foxglove::websocket::{Capability, ServerListener};
 use foxglove::{Channel, Context, Encode, WebSocketServer};
 
+use crate::mcap_file::McapFile;
+
 use rig::config::{Mode, ReferenceConfig};
 use rig::exec::now_ns;
 use rig::msg::{
@@ -56,8 +58,11 @@ use strum::VariantArray as _;
 
 /// Log time between two publications of the static scene (model, path) \[ns\].
 const SCENE_EVERY_NS: u64 = 1_000_000_000;
-/// Target uncompressed size of one `run.mcap` chunk, bytes ([`FlightRecord::create`]).
-const MCAP_CHUNK_BYTES: u64 = 256 * 1024;
+/// Target uncompressed size of one `run.mcap` chunk \[bytes\]: 256 KiB (about a quarter of
+/// a second of the recording), not the 1 MiB of Foxglove's writers: a chunk is
+/// written once full, so a run cut short (a full disk, a killed supervisor) loses at most the
+/// last 256 KiB. With 1 MiB, a run directory on a 1 MiB tmpfs kept no readable message.
+const MCAP_CHUNK_BYTES: usize = 256 * 1024;
 /// Points of the reference path's line strip, at most.
 const PATH_POINTS: usize = 2000;
 /// Messages a live client may have queued before its oldest data messages are dropped.
@@ -74,9 +79,11 @@ const WORLD_FRAME: &str = "world";
 /// (`<name lower-cased>.<name>`).
 mod schema {
     use foxglove::Encode;
+    use foxglove::bytes::BufMut;
+    use foxglove::prost_types::{DescriptorProto, FileDescriptorProto, field_descriptor_proto};
 
     /// A vector with named axes, as Foxglove plots address it (`/wind.force_n.x`).
-    #[derive(Debug, Clone, Copy, Encode)]
+    #[derive(Debug, Clone, Copy, PartialEq)]
     pub struct Vec3 {
         pub x: f64,
         pub y: f64,
@@ -90,12 +97,75 @@ mod schema {
     }
 
     /// Roll, pitch, yaw \[rad\].
-    #[derive(Debug, Clone, Copy, Encode)]
+    #[derive(Debug, Clone, Copy, PartialEq)]
     pub struct Rpy {
         pub roll: f64,
         pub pitch: f64,
         pub yaw: f64,
     }
+
+    /// What Foxglove's derive makes of [`Vec3`] and [`Rpy`] (same names, same fields), for
+    /// their schema. Their encoding is written by hand ([`three_doubles!`]): the derive encodes
+    /// a nested message into a buffer of its own, allocated and grown for each field of each
+    /// message, which cost a fifth of a PD–PD run's recording (callgrind).
+    pub(super) mod derived {
+        use foxglove::Encode;
+
+        #[derive(Debug, Clone, Copy, Encode)]
+        pub struct Vec3 {
+            pub x: f64,
+            pub y: f64,
+            pub z: f64,
+        }
+
+        #[derive(Debug, Clone, Copy, Encode)]
+        pub struct Rpy {
+            pub roll: f64,
+            pub pitch: f64,
+            pub yaw: f64,
+        }
+    }
+
+    /// A nested message of three doubles, fields 1 to 3, as protobuf writes it: each field
+    /// a tag (`number << 3 | 1`, fixed 64-bit) and its little-endian bytes, 27 bytes in all.
+    /// The schema is the derived twin's, and a test holds the bytes equal to its encoding.
+    macro_rules! three_doubles {
+        ($t:ident: $a:ident, $b:ident, $c:ident) => {
+            impl foxglove::protobuf::ProtobufField for $t {
+                fn field_type() -> field_descriptor_proto::Type {
+                    <derived::$t as foxglove::protobuf::ProtobufField>::field_type()
+                }
+                fn wire_type() -> u32 {
+                    <derived::$t as foxglove::protobuf::ProtobufField>::wire_type()
+                }
+                fn write(&self, buf: &mut impl BufMut) {
+                    buf.put_u8(27);
+                    for (number, v) in [(1u8, self.$a), (2, self.$b), (3, self.$c)] {
+                        buf.put_u8(number << 3 | 1);
+                        buf.put_f64_le(v);
+                    }
+                }
+                /// The fields' length without the length prefix, as the derive counts it.
+                fn encoded_len(&self) -> usize {
+                    27
+                }
+                fn type_name() -> Option<String> {
+                    <derived::$t as foxglove::protobuf::ProtobufField>::type_name()
+                }
+                fn message_descriptor() -> Option<DescriptorProto> {
+                    <derived::$t as foxglove::protobuf::ProtobufField>::message_descriptor()
+                }
+                fn file_descriptor() -> Option<FileDescriptorProto> {
+                    <derived::$t as foxglove::protobuf::ProtobufField>::file_descriptor()
+                }
+                fn file_descriptors() -> Vec<FileDescriptorProto> {
+                    <derived::$t as foxglove::protobuf::ProtobufField>::file_descriptors()
+                }
+            }
+        };
+    }
+    three_doubles!(Vec3: x, y, z);
+    three_doubles!(Rpy: roll, pitch, yaw);
 
     /// `/state`: the vehicle's true state of one row.
     #[derive(Debug, Encode)]
@@ -295,11 +365,11 @@ impl<T: Encode> Topic<T> {
     }
 }
 
-/// `run.mcap` as it is written: the bare `mcap` writer, the buffer each message is encoded
-/// into, and the first write that failed (from which on no message is written, so that the
-/// file stays readable up to its last whole chunk; closing still tries to finish it).
+/// `run.mcap` as it is written: its writer, the buffer each message is encoded into, and the
+/// first write that failed (from which on no message is written, so that the file stays
+/// readable up to its last whole chunk; closing still tries to finish it).
 struct McapOut {
-    writer: Option<mcap::Writer<BufWriter<File>>>,
+    writer: Option<McapFile<BufWriter<File>>>,
     buf: Vec<u8>,
     failed: Option<String>,
 }
@@ -322,7 +392,7 @@ impl McapOut {
     }
 
     fn write<T: Encode>(
-        w: &mut mcap::Writer<BufWriter<File>>,
+        w: &mut McapFile<BufWriter<File>>,
         buf: &mut Vec<u8>,
         topic: &mut Topic<T>,
         msg: &T,
@@ -336,21 +406,16 @@ impl McapOut {
                     None => 0,
                 };
                 let encoding = T::get_message_encoding();
-                let id = w.add_channel(schema, &topic.topic, &encoding, &BTreeMap::new())?;
-                *topic.id.insert(id)
+                *topic
+                    .id
+                    .insert(w.add_channel(schema, &topic.topic, &encoding)?)
             }
         };
         buf.clear();
         msg.encode(buf)
             .map_err(|e| anyhow!("encoding a message: {e}"))?;
         topic.sequence += 1;
-        let header = mcap::records::MessageHeader {
-            channel_id: id,
-            sequence: topic.sequence,
-            log_time: t,
-            publish_time: t,
-        };
-        w.write_to_known_channel(&header, buf)?;
+        w.write(id, topic.sequence, t, t, buf)?;
         Ok(())
     }
 }
@@ -453,21 +518,11 @@ impl FlightRecord {
             (Some(addr), Some(ctx)) => Some(start_live(ctx, addr)?),
             _ => None,
         };
-        // LZ4, not the SDK's default zstd: on the 20 s helix the file is 1.2× larger (12.3 MB
-        // against 10.1 MB) and the recorder spends a tenth less CPU, on a core it shares with
-        // a rig process in realtime.
-        // Chunks of 256 KiB uncompressed (about a quarter of a second of the recording), not
-        // the writer's 1 MiB: a chunk is written as it fills and its length set when it ends,
-        // so a run cut short (a full disk, a killed supervisor) leaves every chunk before the
-        // last readable. With 1 MiB, a run directory on a 1 MiB tmpfs kept no readable message.
-        let opts = mcap::WriteOptions::default()
-            .compression(Some(mcap::Compression::Lz4))
-            .chunk_size(Some(MCAP_CHUNK_BYTES));
         // Replaced if there, as `trajectory.csv` is (a run directory may be run again).
         let file = File::create(setup.path)
             .with_context(|| format!("creating {}", setup.path.display()))?;
-        let mut mcap = opts
-            .create(BufWriter::new(file))
+        let library = concat!("quadrig ", env!("CARGO_PKG_VERSION"));
+        let mut mcap = McapFile::new(BufWriter::new(file), library, MCAP_CHUNK_BYTES)
             .with_context(|| format!("starting {}", setup.path.display()))?;
         let metadata = BTreeMap::from([
             ("name".to_owned(), setup.name.to_owned()),
@@ -481,11 +536,8 @@ impl FlightRecord {
                 },
             ),
         ]);
-        mcap.write_metadata(&mcap::records::Metadata {
-            name: "scenario".into(),
-            metadata,
-        })
-        .context("writing the scenario to run.mcap")?;
+        mcap.metadata("scenario", &metadata)
+            .context("writing the scenario to run.mcap")?;
         fn ch<T: Encode>(topic: &str, ctx: &Option<Arc<Context>>) -> Topic<T> {
             Topic::new(topic, ctx.as_ref())
         }
@@ -834,11 +886,7 @@ impl FlightRecord {
         let Some(mut w) = self.mcap.writer.take() else {
             return Ok(());
         };
-        let finished = w
-            .finish()
-            .map_err(anyhow::Error::from)
-            .and_then(|_| Ok(w.into_inner().flush()?))
-            .context("closing run.mcap");
+        let finished = w.finish().context("closing run.mcap");
         match &self.mcap.failed {
             Some(why) => Err(anyhow!("{why}")),
             None => finished,
@@ -1039,6 +1087,52 @@ fn reference_scene(reference: &ReferenceConfig, duration_s: f64) -> SceneUpdate 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use proptest::prelude::*;
+
+    /// A row of the nested types encoded by hand ([`schema`]) and its twin of the derive's.
+    mod by_hand {
+        #[derive(foxglove::Encode)]
+        pub struct Row {
+            pub t: f64,
+            pub v: super::schema::Vec3,
+            pub a: [f64; 2],
+            pub r: super::schema::Rpy,
+        }
+    }
+    mod by_derive {
+        #[derive(foxglove::Encode)]
+        pub struct Row {
+            pub t: f64,
+            pub v: super::schema::derived::Vec3,
+            pub a: [f64; 2],
+            pub r: super::schema::derived::Rpy,
+        }
+    }
+
+    proptest! {
+        #[test]
+        fn nested_messages_encoded_by_hand_are_the_derives_bytes_and_schema(
+            t in any::<f64>(), v in any::<[f64; 3]>(), a in any::<[f64; 2]>(), r in any::<[f64; 3]>(),
+        ) {
+            let [x, y, z] = v;
+            let [roll, pitch, yaw] = r;
+            let hand = by_hand::Row {
+                t, a, v: schema::Vec3 { x, y, z }, r: schema::Rpy { roll, pitch, yaw },
+            };
+            let derived = by_derive::Row {
+                t, a,
+                v: schema::derived::Vec3 { x, y, z },
+                r: schema::derived::Rpy { roll, pitch, yaw },
+            };
+            let (mut h, mut d) = (Vec::new(), Vec::new());
+            hand.encode(&mut h).expect("a Vec grows");
+            derived.encode(&mut d).expect("a Vec grows");
+            prop_assert_eq!(h, d);
+            prop_assert_eq!(Encode::encoded_len(&hand), Encode::encoded_len(&derived));
+            let (hs, ds) = (by_hand::Row::get_schema(), by_derive::Row::get_schema());
+            prop_assert_eq!(hs.map(|s| (s.name, s.data)), ds.map(|s| (s.name, s.data)));
+        }
+    }
 
     #[test]
     fn realtime_log_times_follow_the_monotonic_clock_in_wall_time() {

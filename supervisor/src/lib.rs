@@ -11,6 +11,7 @@ pub mod flight_record;
 mod fuzz;
 pub mod hosts;
 pub mod legacy_ws;
+pub mod mcap_file;
 pub mod number;
 pub mod overrides;
 pub mod params;
