@@ -6,11 +6,12 @@
 //! its `Encode` derive. Each message is encoded once and written to `run.mcap` by
 //! [`crate::mcap_file`], not through the SDK's sinks: their fan-out (its channel's sink lookup,
 //! a lock and a map per message) cost 0.67 µs of the 1.8 µs a message took, more than a third
-//! of the recording, whose rows are most of the supervisor's work. With `--live`, the same message also goes to
-//! the SDK's channel of the live server (which encodes it for its clients), whose queue per
-//! client is lossy: a client that stalls loses its oldest messages and never blocks the
-//! recorder. The server runs on the SDK's own tokio threads inside the supervisor, which is
-//! pinned off the rig's cores before the server starts (the threads inherit the pinning).
+//! of the recording, whose rows are most of the supervisor's work. With `--live`, the same
+//! message also goes to the SDK's channel of the live server (which encodes it for its
+//! clients), whose queue per client is lossy: a client that stalls loses its oldest messages
+//! and never blocks the recorder. The server runs on the SDK's own tokio threads inside the
+//! supervisor, which is pinned off the rig's cores before the server starts (the threads
+//! inherit the pinning).
 //!
 //! Log time: lockstep runs log at simulated time (nanoseconds from the run's start), so a
 //! lockstep file says what happened in the simulation, not when the machine got to it;
@@ -83,7 +84,7 @@ mod schema {
     use foxglove::prost_types::{DescriptorProto, FileDescriptorProto, field_descriptor_proto};
 
     /// A vector with named axes, as Foxglove plots address it (`/wind.force_n.x`).
-    #[derive(Debug, Clone, Copy, PartialEq)]
+    #[derive(Debug, Clone, Copy)]
     pub struct Vec3 {
         pub x: f64,
         pub y: f64,
@@ -97,7 +98,7 @@ mod schema {
     }
 
     /// Roll, pitch, yaw \[rad\].
-    #[derive(Debug, Clone, Copy, PartialEq)]
+    #[derive(Debug, Clone, Copy)]
     pub struct Rpy {
         pub roll: f64,
         pub pitch: f64,

@@ -1,15 +1,15 @@
 //! `run.mcap`'s writer: an indexed, chunked MCAP file (<https://mcap.dev/spec>) whose chunks
 //! are built in memory and compressed with LZ4 in one call each.
 //!
-//! Written here, not taken from the `mcap` crate's `Writer`, for what the crate's costs: of a
+//! Written here, not taken from the `mcap` crate's `Writer`, for what that writer costs: of a
 //! PD–PD run's supervisor (1.81 G instructions for the 20 s helix, callgrind), 58 % went through
 //! `Writer::write_to_known_channel` and only 13 points of it were LZ4 compressing. The rest was
 //! the way a record reaches the compressor: field by field (`binrw`), each write a streaming
 //! LZ4 call (`LZ4F_compressUpdate`, with a content checksum besides the chunk's CRC) behind a
 //! CRC update, for 190 000 messages of about 80 bytes. Here a message is one append to the
 //! open chunk's buffer and one index entry; a full chunk is CRC-checked and compressed whole.
-//! The crate still reads what this writes back, CRCs checked, in the tests below; the e2e tests
-//! read every run's file with Python's `mcap` reader.
+//! The crate still reads what this writes back, CRCs checked, in the tests below; the end-to-end
+//! tests read the runs' files with Python's `mcap` reader.
 //!
 //! What the file holds, in order: the header; metadata records; chunks (the schemas and
 //! channels, each where it is first used, and the messages), each followed by one message
