@@ -77,13 +77,25 @@ pub fn unique_prefix() -> String {
     format!("qr{}_{}_{n}_", std::process::id(), now_ns())
 }
 
-/// The iceoryx2 configuration of a run: the defaults under `prefix`.
+/// The iceoryx2 configuration of a run: the defaults under `prefix`, with iceoryx2's files
+/// under [`ROOT_PATH`].
 fn config_for(prefix: &str) -> Result<Config> {
     let mut config = Config::default();
     config.global.prefix =
         FileName::new(prefix.as_bytes()).map_err(ipc(format!("prefix `{prefix}`")))?;
+    let root = Path::new(ROOT_PATH.as_bytes()).map_err(ipc(format!("path `{ROOT_PATH}`")))?;
+    config.global.set_root_path(&root);
     Ok(config)
 }
+
+/// Where iceoryx2 keeps its files (node details, services' static configs, port and service
+/// tags): in shared memory beside its segments, not its default `/tmp/iceoryx2/`. iceoryx2
+/// writes each of them with an `fsync`, 95 in a run of three processes; where `/tmp` is a disk
+/// (as on Debian and Ubuntu) each is a journal commit, with the run's own files in it. On
+/// tmpfs an `fsync` is free: the calm helix's whole `rig run` took 0.84× as long (start-up
+/// 0.036 s against 0.044). The files live as long as the run's segments, which is all they
+/// are for.
+pub const ROOT_PATH: &str = "/dev/shm/quadrig-iceoryx2/";
 
 /// Creates a node whose services live under `prefix`.
 pub fn node(prefix: &str, name: &str) -> Result<Node<ipc::Service>> {

@@ -27,8 +27,8 @@ fn shm_prefix_of_this_test(name: &str) -> Option<String> {
         })
 }
 
-/// Every file of iceoryx2 (in `/dev/shm` and its folder in the temporary directory) whose name
-/// carries `prefix`.
+/// Every file of iceoryx2 (in `/dev/shm`, which holds its folder, and its default folder in the
+/// temporary directory) whose name carries `prefix`.
 fn iceoryx2_files(prefix: &str) -> Vec<String> {
     fn walk(dir: &Path, prefix: &str, out: &mut Vec<String>) {
         let Ok(entries) = std::fs::read_dir(dir) else {

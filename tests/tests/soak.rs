@@ -1,7 +1,8 @@
 //! Soak: hundreds of back-to-back short lockstep runs in one supervisor (an experiment of 300
 //! cases of 0.2 s, two at a time) leave nothing behind and do not grow: no file of their
-//! iceoryx2 prefixes in `/dev/shm` or iceoryx2's folder, no new file in the temporary
-//! directory, and the supervisor's open files and resident memory as they were early on.
+//! iceoryx2 prefixes in `/dev/shm` (where iceoryx2's folder is) or iceoryx2's default folder,
+//! no new file in the temporary directory, and the supervisor's open files and resident memory
+//! as they were early on.
 #![allow(clippy::unwrap_used, clippy::panic)] // test code: a failed unwrap is a failed test
 
 use std::collections::BTreeSet;
