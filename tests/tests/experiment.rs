@@ -2,7 +2,8 @@
 //! the wind helix) through the real processes writes every report table row, every figure as
 //! PNG and SVG, and a `results.csv` that parses with one row per case; the same seed gives the
 //! same numbers, whether the cases run one at a time, two at once, or as two shards merged;
-//! a bad experiment key is named in the error.
+//! a bad experiment key is named in the error; an experiment whose disk would fill stops before
+//! the case there is no room for, with the report of the cases it ran.
 #![allow(clippy::unwrap_used, clippy::panic)] // test code: a failed unwrap is a failed test
 
 use std::path::{Path, PathBuf};
@@ -374,4 +375,68 @@ fn a_bad_experiment_key_is_named() {
         "{err}"
     );
     assert!(!dir.join("out").join("results.csv").exists());
+}
+
+#[test]
+fn an_experiment_stops_before_a_case_the_disk_has_no_room_for() {
+    let dir = scratch("experiment-disk");
+    let permitted = std::process::Command::new("unshare")
+        .args(["-rm", "true"])
+        .stderr(std::process::Stdio::null())
+        .status()
+        .is_ok_and(|s| s.success());
+    if !permitted {
+        assert!(
+            std::env::var_os("QUADRIG_REQUIRE_NETNS").is_none(),
+            "mount namespaces are required here (QUADRIG_REQUIRE_NETNS), but `unshare -rm` fails"
+        );
+        eprintln!("skipped: this machine does not permit mount namespaces");
+        return;
+    }
+    // GIVEN the four cases of the short matrix (about 4.4 MB each) and a report directory on a
+    // 16 MiB tmpfs, seen only by this experiment; what it left there is copied out after
+    let file = dir.join("short.toml");
+    std::fs::write(&file, experiment_text("pd")).unwrap();
+    let (out, copy) = (dir.join("out"), dir.join("copy"));
+    std::fs::create_dir_all(&out).unwrap();
+    std::fs::create_dir_all(&copy).unwrap();
+    let script = format!(
+        "mount -t tmpfs -o size=16m tmpfs {out} || exit 99; {rig} experiment {file} --out {out} \
+         --jobs 1; s=$?; cp -a {out}/. {copy}/; exit $s",
+        out = out.display(),
+        rig = e2e::binary("rig").display(),
+        file = file.display(),
+        copy = copy.display(),
+    );
+    let mut child = std::process::Command::new("unshare")
+        .args(["-rm", "sh", "-c", &script])
+        .stdin(std::process::Stdio::null())
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let t0 = std::time::Instant::now();
+    while child.try_wait().unwrap().is_none() {
+        assert!(t0.elapsed() < WATCHDOG, "the experiment hangs");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let r = child.wait_with_output().unwrap();
+    let err = String::from_utf8_lossy(&r.stderr);
+    // THEN it says before the disk is short that the cases will not fit, stops before the
+    // case there is no room for, and fails; every case it ran succeeded, none ran out of
+    // space, and the report of those cases was written
+    assert_eq!(r.status.code(), Some(1), "{err}");
+    assert!(err.contains("cases left need about"), "{err}");
+    assert!(
+        err.contains("experiment stopped: the disk holding"),
+        "{err}"
+    );
+    assert!(!err.contains("No space left on device"), "{err}");
+    let rows = parse_csv(&std::fs::read_to_string(copy.join("results.csv")).unwrap());
+    let ok = rows[0].iter().position(|c| c == "ok").unwrap();
+    let ran = &rows[1..];
+    assert!(!ran.is_empty() && ran.len() < 4, "{} cases ran", ran.len());
+    assert!(ran.iter().all(|r| r[ok] == "true"), "{rows:?}");
+    assert!(copy.join("report.md").exists());
+    e2e::clean(&dir);
 }

@@ -12,10 +12,12 @@
 //! number in `results.csv` except wall and compute times.
 //!
 //! `config` is the experiment file and its validation, `runner` writes and runs the cases
-//! and reads their summaries, `statistics` aggregates over Monte Carlo runs and ranks the
-//! pairs, `report` writes `results.csv` and `report.md`.
+//! and reads their summaries, `disk` keeps a case from starting without room for it,
+//! `statistics` aggregates over Monte Carlo runs and ranks the pairs, `report` writes
+//! `results.csv` and `report.md`.
 
 mod config;
+mod disk;
 mod report;
 mod runner;
 mod statistics;
@@ -127,7 +129,7 @@ pub fn experiment(opts: &ExperimentOptions) -> Result<bool> {
     }
     let files = runner::write_cases(&exp, &bases, &cases)?;
     let jobs = opts.jobs.unwrap_or_else(runner::default_jobs);
-    let (results, interrupted) = runner::run_cases(&cases, &files, jobs)?;
+    let (results, stopped) = runner::run_cases(&cases, &files, jobs)?;
     let ok = write_report(&exp, &opts.file, &out, &results, started)?;
     let what = match opts.shard {
         Some(s) => format!("shard {}/{} of experiment {}", s.index, s.count, exp.name),
@@ -139,8 +141,8 @@ pub fn experiment(opts: &ExperimentOptions) -> Result<bool> {
         started.elapsed().as_secs_f64(),
         out.join("report.md").display()
     );
-    if interrupted {
-        eprintln!("rig: experiment interrupted; the report covers the cases run so far");
+    if let Some(why) = stopped {
+        eprintln!("rig: experiment stopped: {why}; the report covers the cases run so far");
     }
     Ok(ok == cases.len())
 }

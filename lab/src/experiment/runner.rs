@@ -12,6 +12,7 @@ use rig::config::Mode;
 use rig::msg::ProcessKind;
 
 use super::config::{ExperimentFile, Metric, MonteCarlo, PROCESSES};
+use super::disk;
 use super::report::fmt_num;
 use supervisor::overrides::{Set, set};
 use supervisor::run::{RunOptions, load_scenario, run};
@@ -249,13 +250,14 @@ pub(super) fn default_jobs() -> usize {
 
 /// Runs the cases, `jobs` at once (each job's processes and recorder on its own core, set as
 /// the case's `lockstep.core` and `lockstep.supervisor_core`: lockstep trajectories do not
-/// depend on where they run), stopping after a case interrupted by SIGINT: the results in the
-/// cases' order (those that ran), and whether the experiment was interrupted.
+/// depend on where they run), stopping after a case interrupted by SIGINT, or before one the
+/// disk has no room for ([`disk::Room`]): the results in the cases' order (those that ran),
+/// and why the experiment stopped early, if it did.
 pub(super) fn run_cases(
     cases: &[Case],
     files: &[PathBuf],
     jobs: usize,
-) -> Result<(Vec<CaseResult>, bool)> {
+) -> Result<(Vec<CaseResult>, Option<String>)> {
     use std::sync::Mutex;
     use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 
@@ -278,6 +280,16 @@ pub(super) fn run_cases(
         AtomicBool::new(false),
     );
     let results: Mutex<Vec<Option<CaseResult>>> = Mutex::new(vec![None; cases.len()]);
+    let stopped: Mutex<Option<String>> = Mutex::new(None);
+    let stop = |why: String| {
+        interrupted.store(true, Ordering::Relaxed);
+        stopped
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner)
+            .get_or_insert(why);
+    };
+    let room = disk::Room::default();
+    let out = cases.first().and_then(|c| c.dir.parent());
     let job = |slot: usize| {
         let pin = job_core(slot, jobs).map(|core| {
             let v = toml::Value::Integer(core as i64);
@@ -293,6 +305,10 @@ pub(super) fn run_cases(
             ]
         });
         while !interrupted.load(Ordering::Relaxed) {
+            if let Some(why) = out.and_then(|o| room.short(o, jobs)) {
+                stop(why);
+                break;
+            }
             let i = next.fetch_add(1, Ordering::Relaxed);
             let (Some(c), Some(file)) = (cases.get(i), files.get(i)) else {
                 break;
@@ -306,6 +322,7 @@ pub(super) fn run_cases(
             })
             .map(|(_, ok)| ok);
             let r = read_result(c, ran);
+            room.ran(&c.dir, cases.len().saturating_sub(i + 1));
             let line = format!(
                 "[{}/{}] {} {} ({:.2} s wall, RMSE {} m)",
                 done.fetch_add(1, Ordering::Relaxed) + 1,
@@ -325,7 +342,7 @@ pub(super) fn run_cases(
                 .as_deref()
                 .is_some_and(|f| f.contains("interrupted (SIGINT)"))
             {
-                interrupted.store(true, Ordering::Relaxed);
+                stop("interrupted (SIGINT)".into());
             }
             results
                 .lock()
@@ -356,5 +373,10 @@ pub(super) fn run_cases(
         .into_iter()
         .flatten()
         .collect();
-    Ok((results, interrupted.into_inner()))
+    Ok((
+        results,
+        stopped
+            .into_inner()
+            .unwrap_or_else(std::sync::PoisonError::into_inner),
+    ))
 }
