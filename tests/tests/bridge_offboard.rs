@@ -128,6 +128,9 @@ fn mavsdk_flies_attitude_setpoints_through_the_bridge() {
         .arg(repo_root().join("tests/py/offboard_peer.py"))
         .arg(client_port.to_string())
         .arg(grpc_port.to_string())
+        // `mavsdk_server` keeps its component metadata in a folder of the temporary
+        // directory and leaves it there: in the test's folder, it goes with it
+        .env("TMPDIR", &*dir)
         .stdout(Stdio::piped())
         .stderr(Stdio::piped())
         .spawn()
