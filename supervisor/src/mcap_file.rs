@@ -144,7 +144,7 @@ pub struct McapFile<W: Write> {
     chunk_bytes: usize,
     /// The open chunk's records, uncompressed.
     chunk: Vec<u8>,
-    /// Log times of the open chunk's first and last message, in order of time.
+    /// The earliest and latest log time of the open chunk's messages.
     chunk_bounds: Option<(u64, u64)>,
     /// Per channel (by id), the open chunk's messages: log time, offset in `chunk`.
     chunk_messages: Vec<Vec<(u64, u64)>>,
@@ -254,7 +254,7 @@ impl<W: Write> McapFile<W> {
     }
 
     /// A message on `channel` (an id from [`Self::add_channel`]) into the open chunk, which is
-    /// written once full.
+    /// written once full. After [`Self::finish`], an error.
     pub fn write(
         &mut self,
         channel: u16,
@@ -263,6 +263,9 @@ impl<W: Write> McapFile<W> {
         publish_time: u64,
         data: &[u8],
     ) -> io::Result<()> {
+        if self.finished {
+            return Err(io::Error::other("a message after the file was finished"));
+        }
         let c = usize::from(channel);
         let (Some(index), Some(count)) = (
             self.chunk_messages.get_mut(c),
@@ -683,9 +686,15 @@ mod tests {
     }
 
     #[test]
-    fn a_message_on_an_unknown_channel_or_schema_is_an_error() {
+    fn a_message_on_an_unknown_channel_or_schema_or_after_the_end_is_an_error() {
         let mut f = McapFile::new(Vec::new(), "test", 256).expect("in memory");
         assert!(f.write(0, 0, 0, 0, b"").is_err());
         assert!(f.add_channel(1, "/a", "protobuf").is_err());
+        let ch = f.add_channel(0, "/a", "json").expect("new");
+        f.finish().expect("in memory");
+        assert!(
+            f.write(ch, 0, 0, 0, b"").is_err(),
+            "a message after the footer"
+        );
     }
 }
