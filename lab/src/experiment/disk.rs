@@ -1,5 +1,5 @@
 //! Room on the disk for an experiment's cases. A case's run directory is tens of megabytes
-//! (36 MB for the 20 s helix at the default recording), so a few hundred cases fill a disk,
+//! (27 MB for the 20 s helix at the default recording), so a few hundred cases fill a disk,
 //! and a case that fills it fails, as would every case after it. Instead, once a case has
 //! shown how much one takes, no case starts without room for itself, the cases the other jobs
 //! are running and one more for the report and its figures: the experiment stops as SIGINT
