@@ -387,3 +387,44 @@ pub fn free_udp_port() -> u16 {
         .unwrap()
         .port()
 }
+
+/// Whether this machine lets a test make a mount namespace (`unshare -rm`). Where it does not,
+/// the test says so and should return, except under `QUADRIG_REQUIRE_NETNS` (which the test
+/// command sets), where that fails the test.
+pub fn mount_namespace_permitted() -> bool {
+    let ok = Command::new("unshare")
+        .args(["-rm", "true"])
+        .stderr(Stdio::null())
+        .status()
+        .is_ok_and(|s| s.success());
+    if !ok {
+        assert!(
+            std::env::var_os("QUADRIG_REQUIRE_NETNS").is_none(),
+            "mount namespaces are required here (QUADRIG_REQUIRE_NETNS), but `unshare -rm` fails"
+        );
+        eprintln!("skipped: this machine does not permit mount namespaces");
+    }
+    ok
+}
+
+/// Runs `script` with `sh` in a mount namespace of its own (`unshare -rm`: its mounts are seen
+/// by it alone and go with it), stdout dropped and stderr kept, and fails the test if it runs
+/// longer than `watchdog` (`what` hangs).
+pub fn in_mount_namespace(script: &str, watchdog: Duration, what: &str) -> Output {
+    let mut child = Command::new("unshare")
+        .args(["-rm", "sh", "-c", script])
+        .stdin(Stdio::null())
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let t0 = Instant::now();
+    while child.try_wait().unwrap().is_none() {
+        if t0.elapsed() > watchdog {
+            let _ = child.kill();
+            panic!("{what} hangs (watchdog {watchdog:?})");
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    child.wait_with_output().unwrap()
+}

@@ -380,17 +380,7 @@ fn a_bad_experiment_key_is_named() {
 #[test]
 fn an_experiment_stops_before_a_case_the_disk_has_no_room_for() {
     let dir = scratch("experiment-disk");
-    let permitted = std::process::Command::new("unshare")
-        .args(["-rm", "true"])
-        .stderr(std::process::Stdio::null())
-        .status()
-        .is_ok_and(|s| s.success());
-    if !permitted {
-        assert!(
-            std::env::var_os("QUADRIG_REQUIRE_NETNS").is_none(),
-            "mount namespaces are required here (QUADRIG_REQUIRE_NETNS), but `unshare -rm` fails"
-        );
-        eprintln!("skipped: this machine does not permit mount namespaces");
+    if !e2e::mount_namespace_permitted() {
         return;
     }
     // GIVEN the four cases of the short matrix (about 4.4 MB each) and a report directory on a
@@ -408,19 +398,7 @@ fn an_experiment_stops_before_a_case_the_disk_has_no_room_for() {
         file = file.display(),
         copy = copy.display(),
     );
-    let mut child = std::process::Command::new("unshare")
-        .args(["-rm", "sh", "-c", &script])
-        .stdin(std::process::Stdio::null())
-        .stdout(std::process::Stdio::null())
-        .stderr(std::process::Stdio::piped())
-        .spawn()
-        .unwrap();
-    let t0 = std::time::Instant::now();
-    while child.try_wait().unwrap().is_none() {
-        assert!(t0.elapsed() < WATCHDOG, "the experiment hangs");
-        std::thread::sleep(Duration::from_millis(20));
-    }
-    let r = child.wait_with_output().unwrap();
+    let r = e2e::in_mount_namespace(&script, WATCHDOG, "an experiment on a full disk");
     let err = String::from_utf8_lossy(&r.stderr);
     // THEN it says before the disk is short that the cases will not fit, stops before the
     // case there is no room for, and fails; every case it ran succeeded, none ran out of

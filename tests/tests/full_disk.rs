@@ -8,7 +8,7 @@
 #![allow(clippy::unwrap_used, clippy::panic)] // test code: a failed unwrap is a failed test
 
 use std::path::Path;
-use std::process::{Command, Stdio};
+use std::process::Command;
 use std::time::Duration;
 
 use e2e::{binary, f, iox_prefix, pid_of, python_peer, repo_root, rig, scenario, scratch, summary};
@@ -75,17 +75,7 @@ fn a_run_directory_that_fills_up_keeps_what_it_wrote() {
     let text = scenario("helix-calm.toml", &[("run.duration_s", f(20.0))]);
     let file = dir.join("tmpfs.toml");
     std::fs::write(&file, text).unwrap();
-    let permitted = Command::new("unshare")
-        .args(["-rm", "true"])
-        .stderr(Stdio::null())
-        .status()
-        .is_ok_and(|s| s.success());
-    if !permitted {
-        assert!(
-            std::env::var_os("QUADRIG_REQUIRE_NETNS").is_none(),
-            "mount namespaces are required here (QUADRIG_REQUIRE_NETNS), but `unshare -rm` fails"
-        );
-        eprintln!("skipped: this machine does not permit mount namespaces");
+    if !e2e::mount_namespace_permitted() {
         return;
     }
     // the run directory on a 1 MiB tmpfs, seen only by this run's supervisor and processes;
@@ -101,22 +91,7 @@ fn a_run_directory_that_fills_up_keeps_what_it_wrote() {
         prefix = iox_prefix("tmpfs"),
         copy = copy.display(),
     );
-    let mut child = Command::new("unshare")
-        .args(["-rm", "sh", "-c", &script])
-        .stdin(Stdio::null())
-        .stdout(Stdio::null())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
-    let t0 = std::time::Instant::now();
-    while child.try_wait().unwrap().is_none() {
-        assert!(
-            t0.elapsed() < WATCHDOG,
-            "a full run directory hangs the run"
-        );
-        std::thread::sleep(Duration::from_millis(20));
-    }
-    let out = child.wait_with_output().unwrap();
+    let out = e2e::in_mount_namespace(&script, WATCHDOG, "a full run directory");
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success());
     assert!(err.contains("No space left on device"), "{err}");
