@@ -118,11 +118,15 @@ struct Schema {
     data: Vec<u8>,
 }
 
-/// A channel as the summary repeats it.
+/// A channel as the summary repeats it, with its messages so far and those in the open chunk.
 struct Channel {
     schema_id: u16,
     topic: String,
     message_encoding: String,
+    /// Messages written on it.
+    count: u64,
+    /// The open chunk's messages on it: log time, offset in the chunk's records.
+    in_chunk: Vec<(u64, u64)>,
 }
 
 /// One written chunk, for its chunk index.
@@ -146,15 +150,12 @@ pub struct McapFile<W: Write> {
     chunk: Vec<u8>,
     /// The earliest and latest log time of the open chunk's messages.
     chunk_bounds: Option<(u64, u64)>,
-    /// Per channel (by id), the open chunk's messages: log time, offset in `chunk`.
-    chunk_messages: Vec<Vec<(u64, u64)>>,
     /// Compressed chunk and record scratch, reused.
     compressed: Vec<u8>,
     scratch: Vec<u8>,
     schemas: Vec<Schema>,
+    /// By id.
     channels: Vec<Channel>,
-    /// Messages per channel (by id).
-    message_counts: Vec<u64>,
     bounds: Option<(u64, u64)>,
     chunks: Vec<ChunkIndex>,
     /// Metadata records: offset, length, name.
@@ -185,12 +186,10 @@ impl<W: Write> McapFile<W> {
             chunk_bytes,
             chunk: Vec::with_capacity(chunk_bytes + 64 * 1024),
             chunk_bounds: None,
-            chunk_messages: Vec::new(),
             compressed: Vec::new(),
             scratch: Vec::new(),
             schemas: Vec::new(),
             channels: Vec::new(),
-            message_counts: Vec::new(),
             bounds: None,
             chunks: Vec::new(),
             metadata: Vec::new(),
@@ -245,11 +244,11 @@ impl<W: Write> McapFile<W> {
             schema_id,
             topic: topic.to_owned(),
             message_encoding: message_encoding.to_owned(),
+            count: 0,
+            in_chunk: Vec::new(),
         };
         channel_record(&mut self.chunk, id, &channel);
         self.channels.push(channel);
-        self.chunk_messages.push(Vec::new());
-        self.message_counts.push(0);
         Ok(id)
     }
 
@@ -266,17 +265,13 @@ impl<W: Write> McapFile<W> {
         if self.finished {
             return Err(io::Error::other("a message after the file was finished"));
         }
-        let c = usize::from(channel);
-        let (Some(index), Some(count)) = (
-            self.chunk_messages.get_mut(c),
-            self.message_counts.get_mut(c),
-        ) else {
+        let Some(c) = self.channels.get_mut(usize::from(channel)) else {
             return Err(io::Error::other(format!(
                 "message on unknown channel {channel}"
             )));
         };
-        index.push((log_time, self.chunk.len() as u64));
-        *count += 1;
+        c.in_chunk.push((log_time, self.chunk.len() as u64));
+        c.count += 1;
         widen(&mut self.chunk_bounds, log_time);
         let r = &mut self.chunk;
         r.u8(op::MESSAGE);
@@ -395,7 +390,7 @@ impl<W: Write> McapFile<W> {
     fn statistics(&self, s: &mut Vec<u8>) {
         let (start, end) = self.bounds.unwrap_or((0, 0));
         s.record(op::STATISTICS, |r| {
-            r.u64(self.message_counts.iter().sum());
+            r.u64(self.channels.iter().map(|c| c.count).sum());
             r.u16(self.schemas.len() as u16);
             r.u32(self.channels.len() as u32);
             r.u32(0); // attachments
@@ -404,10 +399,10 @@ impl<W: Write> McapFile<W> {
             r.u64(start);
             r.u64(end);
             r.sized(|r| {
-                for (id, &n) in self.message_counts.iter().enumerate() {
-                    if n > 0 {
+                for (id, c) in self.channels.iter().enumerate() {
+                    if c.count > 0 {
                         r.u16(id as u16);
-                        r.u64(n);
+                        r.u64(c.count);
                     }
                 }
             });
@@ -458,7 +453,8 @@ impl<W: Write> McapFile<W> {
         let mut message_indexes = Vec::new();
         let r = &mut self.scratch;
         r.clear();
-        for (id, entries) in self.chunk_messages.iter_mut().enumerate() {
+        for (id, c) in self.channels.iter_mut().enumerate() {
+            let entries = &mut c.in_chunk;
             if entries.is_empty() {
                 continue;
             }
