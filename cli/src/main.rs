@@ -110,8 +110,8 @@ struct ExperimentArgs {
     /// Report directory to write (default: `runs/<name>-<unix time>`).
     #[arg(long)]
     out: Option<PathBuf>,
-    /// Cases run at once, each on its own core (default: the cores this process may use).
-    /// The results do not depend on it.
+    /// Cases run at once, each on its own core, and figures drawn at once for the report
+    /// (default: the cores this process may use). The results do not depend on it.
     #[arg(long, value_parser = clap::value_parser!(u32).range(1..=256))]
     jobs: Option<u32>,
     /// Run only shard K of N (cases K, K+N, K+2N, … in the matrix's order), for a cluster's

@@ -11,6 +11,8 @@ use plotters::prelude::*;
 
 use supervisor::plots::{Figure, color, legend, pe, range, render};
 
+use crate::parallel;
+
 /// At most this many points per curve (the 1 kHz trajectory is decimated).
 const MAX_POINTS: usize = 2000;
 
@@ -339,12 +341,14 @@ impl Figure for Motors<'_> {
     }
 }
 
-/// Every figure of one scenario from `(label, trajectory.csv)` of each pair. Returns, per
-/// figure, its description and the files written or why it failed.
+/// Every figure of one scenario from `(label, trajectory.csv)` of each pair, the runs read and
+/// the figures drawn on up to `jobs` threads. Returns, per figure, its description and the
+/// files written or why it failed.
 pub fn scenario_plots(
     dir: &Path,
     scenario: &str,
     runs: &[(String, PathBuf)],
+    jobs: usize,
 ) -> Vec<(String, Result<Vec<PathBuf>>)> {
     let names = [
         ("helix3d", "3-D helix, every pair (Figs. 3, 7)"),
@@ -358,7 +362,9 @@ pub fn scenario_plots(
             bail!("no successful run to plot");
         }
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-        runs.iter().map(|(l, p)| read_trace(l, p)).collect()
+        parallel::map(jobs, runs, |(l, p)| read_trace(l, p))?
+            .into_iter()
+            .collect()
     })();
     let traces = match traces {
         Ok(t) => t,
@@ -370,49 +376,50 @@ pub fn scenario_plots(
                 .collect();
         }
     };
-    let stem = |n: &str| dir.join(format!("{scenario}-{n}"));
-    vec![
-        (
-            describe(names[0].1),
-            render(
+    let traces = &traces;
+    let draw = |&(name, _): &(&str, &str)| {
+        let stem = dir.join(format!("{scenario}-{name}"));
+        match name {
+            "helix3d" => render(
                 &Helix3d {
                     title: format!("{scenario}: helix tracking (x, y horizontal; z up) [m]"),
-                    traces: &traces,
+                    traces,
                 },
-                &stem(names[0].0),
+                &stem,
             ),
-        ),
-        (
-            describe(names[1].1),
-            render(
+            "tracking" | "errors" => render(
                 &Axes3 {
-                    title: format!("{scenario}: position and reference"),
-                    traces: &traces,
-                    errors: false,
+                    title: if name == "errors" {
+                        format!("{scenario}: tracking error")
+                    } else {
+                        format!("{scenario}: position and reference")
+                    },
+                    traces,
+                    errors: name == "errors",
                 },
-                &stem(names[1].0),
+                &stem,
             ),
-        ),
-        (
-            describe(names[2].1),
-            render(
-                &Axes3 {
-                    title: format!("{scenario}: tracking error"),
-                    traces: &traces,
-                    errors: true,
-                },
-                &stem(names[2].0),
-            ),
-        ),
-        (
-            describe(names[3].1),
-            render(
+            _ => render(
                 &Motors {
                     title: format!("{scenario}: rotor speeds"),
-                    traces: &traces,
+                    traces,
                 },
-                &stem(names[3].0),
+                &stem,
             ),
-        ),
-    ]
+        }
+    };
+    match parallel::map(jobs, &names, draw) {
+        Ok(drawn) => names
+            .iter()
+            .zip(drawn)
+            .map(|((_, d), r)| (describe(d), r))
+            .collect(),
+        Err(e) => {
+            let msg = format!("{e:#}");
+            names
+                .iter()
+                .map(|(_, d)| (describe(d), Err(anyhow!("{msg}"))))
+                .collect()
+        }
+    }
 }

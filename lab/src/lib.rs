@@ -9,5 +9,6 @@ pub mod experiment;
 pub mod figures;
 pub mod latency;
 pub mod lockstep_bench;
+pub mod parallel;
 pub mod realtime_bench;
 pub mod signing_bench;

@@ -130,7 +130,7 @@ pub fn experiment(opts: &ExperimentOptions) -> Result<bool> {
     let files = runner::write_cases(&exp, &bases, &cases)?;
     let jobs = opts.jobs.unwrap_or_else(runner::default_jobs);
     let (results, stopped) = runner::run_cases(&cases, &files, jobs)?;
-    let ok = write_report(&exp, &opts.file, &out, &results, started)?;
+    let ok = write_report(&exp, &opts.file, &out, &results, started, jobs)?;
     let what = match opts.shard {
         Some(s) => format!("shard {}/{} of experiment {}", s.index, s.count, exp.name),
         None => format!("experiment {}", exp.name),
@@ -226,7 +226,7 @@ pub fn merge(dirs: &[PathBuf], out: Option<&Path>) -> Result<bool> {
         };
         results.push(runner::read_result(c, ran));
     }
-    let ok = write_report(&exp, &file, &out, &results, started)?;
+    let ok = write_report(&exp, &file, &out, &results, started, runner::default_jobs())?;
     println!(
         "experiment {}: {count} shards merged, {ok}/{} cases ok; report {}",
         exp.name,
@@ -258,14 +258,15 @@ fn link_tree(from: &Path, to: &Path) -> Result<()> {
     Ok(())
 }
 
-/// `results.csv`, the plots and `report.md` of `results` into `out`: the number of cases
-/// that succeeded.
+/// `results.csv`, the plots (drawn `jobs` at a time) and `report.md` of `results` into `out`:
+/// the number of cases that succeeded.
 fn write_report(
     exp: &ExperimentFile,
     file: &Path,
     out: &Path,
     results: &[CaseResult],
     started: Instant,
+    jobs: usize,
 ) -> Result<usize> {
     let csv_path = out.join("results.csv");
     std::fs::write(&csv_path, results_csv(exp, results)?)
@@ -285,7 +286,7 @@ fn write_report(
                 )
             })
             .collect();
-        for (what, res) in figures::scenario_plots(&plot_dir, &s.name, &traces) {
+        for (what, res) in figures::scenario_plots(&plot_dir, &s.name, &traces, jobs) {
             match res {
                 Ok(paths) => {
                     let names: Vec<String> = paths
