@@ -430,6 +430,9 @@ impl<W: Write> McapFile<W> {
             // and readers do the same).
             .checksum(lz4::ContentChecksum::NoChecksum)
             .block_checksum(lz4::liblz4::BlockChecksum::NoBlockChecksum)
+            // Independent blocks: a linked block keeps the last 64 KiB as the next one's
+            // dictionary, a copy per block (a tenth of the compressing) for a chunk no smaller.
+            .block_mode(lz4::BlockMode::Independent)
             .build(std::mem::take(&mut self.compressed))?;
         enc.write_all(&self.chunk)?;
         let (compressed, done) = enc.finish();

@@ -28,7 +28,11 @@ pub fn push_f64(out: &mut Vec<u8>, v: f64) {
     }
     let mut buf = ryu::Buffer::new();
     let s = buf.format_finite(v).as_bytes();
-    if !s.contains(&b'e') {
+    // Ryū writes an exponent only where its shortest digits put the point: below 1e-5, or
+    // from 1e16 on. A number well inside that range is not searched for the `e` (the search
+    // was a tenth of the formatting).
+    let a = v.abs();
+    if (2e-5..1e15).contains(&a) || a == 0.0 || !s.contains(&b'e') {
         // Ryū's form without an exponent is Display's but for a whole number's `.0`: most of a
         // flight's numbers take this path, past the digits' reshuffling below
         out.extend_from_slice(s.strip_suffix(b".0").unwrap_or(s));
@@ -189,6 +193,19 @@ mod tests {
 
         #[test]
         fn flight_magnitudes_read_as_display_writes_them(v in -1e4f64..1e4) {
+            prop_assert_eq!(show(v), format!("{v}"));
+        }
+
+        /// Around the magnitudes where Ryū turns to an exponent (1e-5, 1e16) and where
+        /// `push_f64` stops looking for one (2e-5..1e15), log-uniform.
+        #[test]
+        fn magnitudes_at_the_exponent_bounds_read_as_display_writes_them(
+            decade in prop::sample::select(vec![-6.0, -5.0, -4.7, 14.0, 15.0, 16.0]),
+            within in 0.0f64..1.0,
+            negative in any::<bool>(),
+        ) {
+            let v = 10f64.powf(decade + within);
+            let v = if negative { -v } else { v };
             prop_assert_eq!(show(v), format!("{v}"));
         }
     }
