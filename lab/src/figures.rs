@@ -341,6 +341,35 @@ impl Figure for Motors<'_> {
     }
 }
 
+/// The figures of a scenario.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Kind {
+    Helix3d,
+    Tracking,
+    Errors,
+    Motors,
+}
+
+/// Each figure: what it is, its files' name, what the report calls it.
+const FIGURES: [(Kind, &str, &str); 4] = [
+    (
+        Kind::Helix3d,
+        "helix3d",
+        "3-D helix, every pair (Figs. 3, 7)",
+    ),
+    (
+        Kind::Tracking,
+        "tracking",
+        "x, y, z against the reference (Figs. 4, 8)",
+    ),
+    (
+        Kind::Errors,
+        "errors",
+        "tracking errors per axis (Figs. 5, 9)",
+    ),
+    (Kind::Motors, "motors", "rotor speeds (Figs. 6, 10)"),
+];
+
 /// Every figure of one scenario from `(label, trajectory.csv)` of each pair, the runs read and
 /// the figures drawn on up to `jobs` threads. Returns, per figure, its description and the
 /// files written or why it failed.
@@ -350,13 +379,14 @@ pub fn scenario_plots(
     runs: &[(String, PathBuf)],
     jobs: usize,
 ) -> Vec<(String, Result<Vec<PathBuf>>)> {
-    let names = [
-        ("helix3d", "3-D helix, every pair (Figs. 3, 7)"),
-        ("tracking", "x, y, z against the reference (Figs. 4, 8)"),
-        ("errors", "tracking errors per axis (Figs. 5, 9)"),
-        ("motors", "rotor speeds (Figs. 6, 10)"),
-    ];
     let describe = |d: &str| format!("`{scenario}` {d}");
+    let every_one_failed = |e: anyhow::Error| {
+        let msg = format!("{e:#}");
+        FIGURES
+            .iter()
+            .map(|(_, _, d)| (describe(d), Err(anyhow!("{msg}"))))
+            .collect()
+    };
     let traces: Result<Vec<Trace>> = (|| {
         if runs.is_empty() {
             bail!("no successful run to plot");
@@ -368,38 +398,32 @@ pub fn scenario_plots(
     })();
     let traces = match traces {
         Ok(t) => t,
-        Err(e) => {
-            let msg = format!("{e:#}");
-            return names
-                .iter()
-                .map(|(_, d)| (describe(d), Err(anyhow!("{msg}"))))
-                .collect();
-        }
+        Err(e) => return every_one_failed(e),
     };
     let traces = &traces;
-    let draw = |&(name, _): &(&str, &str)| {
+    let draw = |&(kind, name, _): &(Kind, &str, &str)| {
         let stem = dir.join(format!("{scenario}-{name}"));
-        match name {
-            "helix3d" => render(
+        match kind {
+            Kind::Helix3d => render(
                 &Helix3d {
                     title: format!("{scenario}: helix tracking (x, y horizontal; z up) [m]"),
                     traces,
                 },
                 &stem,
             ),
-            "tracking" | "errors" => render(
+            Kind::Tracking | Kind::Errors => render(
                 &Axes3 {
-                    title: if name == "errors" {
+                    title: if kind == Kind::Errors {
                         format!("{scenario}: tracking error")
                     } else {
                         format!("{scenario}: position and reference")
                     },
                     traces,
-                    errors: name == "errors",
+                    errors: kind == Kind::Errors,
                 },
                 &stem,
             ),
-            _ => render(
+            Kind::Motors => render(
                 &Motors {
                     title: format!("{scenario}: rotor speeds"),
                     traces,
@@ -408,18 +432,12 @@ pub fn scenario_plots(
             ),
         }
     };
-    match parallel::map(jobs, &names, draw) {
-        Ok(drawn) => names
+    match parallel::map(jobs, &FIGURES, draw) {
+        Ok(drawn) => FIGURES
             .iter()
             .zip(drawn)
-            .map(|((_, d), r)| (describe(d), r))
+            .map(|((_, _, d), r)| (describe(d), r))
             .collect(),
-        Err(e) => {
-            let msg = format!("{e:#}");
-            names
-                .iter()
-                .map(|(_, d)| (describe(d), Err(anyhow!("{msg}"))))
-                .collect()
-        }
+        Err(e) => every_one_failed(e),
     }
 }
