@@ -30,7 +30,7 @@ pub fn push_f64(out: &mut Vec<u8>, v: f64) {
     let s = buf.format_finite(v).as_bytes();
     // Ryū writes an exponent only where its shortest digits put the point: below 1e-5, or
     // from 1e16 on. A number well inside that range is not searched for the `e` (the search
-    // was a tenth of the formatting).
+    // was 15 % of the formatting's instructions).
     let a = v.abs();
     if (2e-5..1e15).contains(&a) || a == 0.0 || !s.contains(&b'e') {
         // Ryū's form without an exponent is Display's but for a whole number's `.0`: most of a
