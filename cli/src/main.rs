@@ -3,7 +3,8 @@
 //! experiments and benches on them (the lab).
 
 use lab::{
-    bench, estimator_bench, experiment, latency, lockstep_bench, realtime_bench, signing_bench,
+    bench, estimator_bench, experiment, jobs_bench, latency, lockstep_bench, realtime_bench,
+    signing_bench,
 };
 use supervisor::{feasibility, hosts, overrides, report, run, schema};
 
@@ -161,6 +162,25 @@ enum BenchCmd {
         out: Option<PathBuf>,
         /// Where the table is also written as JSON.
         #[arg(long, default_value = "runs/bench-lockstep.json")]
+        json: PathBuf,
+    },
+    /// An experiment at `--jobs 1` against `--jobs N`, round by round: the walls, their ratio,
+    /// the cores each kept busy. Fails if a case's trajectory differs between the two.
+    Jobs {
+        /// The experiment file (e.g. configs/experiments/paper-table2.toml).
+        experiment: PathBuf,
+        /// The jobs compared with one.
+        #[arg(long, default_value_t = 2, value_parser = clap::value_parser!(u32).range(2..=256))]
+        jobs: u32,
+        /// Rounds (each: `--jobs 1`, then `--jobs N`; the ratio reported is the median).
+        #[arg(long, default_value_t = 3, value_parser = clap::value_parser!(u32).range(1..))]
+        rounds: u32,
+        /// Where the experiments go, kept (default: a new folder in the system's temporary
+        /// directory, each round's removed once compared).
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// Where the table is also written as JSON.
+        #[arg(long, default_value = "runs/bench-jobs.json")]
         json: PathBuf,
     },
     /// The rig's hop against raw iceoryx2 ping-pong, and state-to-actuation in realtime.
@@ -334,6 +354,22 @@ fn bench(what: BenchCmd) -> anyhow::Result<bool> {
                 scenario,
                 rounds,
                 seconds,
+                out,
+            })?;
+            write_bench_json(&json, &table)?;
+            Ok(identical)
+        }
+        BenchCmd::Jobs {
+            experiment,
+            jobs,
+            rounds,
+            out,
+            json,
+        } => {
+            let (table, identical) = jobs_bench::jobs(&jobs_bench::Options {
+                file: experiment,
+                jobs: jobs as usize,
+                rounds: rounds as usize,
                 out,
             })?;
             write_bench_json(&json, &table)?;

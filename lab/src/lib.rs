@@ -7,6 +7,7 @@ pub mod bench;
 pub mod estimator_bench;
 pub mod experiment;
 pub mod figures;
+pub mod jobs_bench;
 pub mod latency;
 pub mod lockstep_bench;
 pub mod parallel;

@@ -250,7 +250,7 @@ fn rig_compute_s(run_dir: &Path) -> Result<Value> {
 }
 
 /// The median of `v` (NaN if empty).
-fn median(v: &[f64]) -> f64 {
+pub(crate) fn median(v: &[f64]) -> f64 {
     let mut s = v.to_vec();
     s.sort_by(f64::total_cmp);
     match s.len() {

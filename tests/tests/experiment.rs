@@ -3,7 +3,8 @@
 //! PNG and SVG, and a `results.csv` that parses with one row per case; the same seed gives the
 //! same numbers, whether the cases run one at a time, two at once, or as two shards merged;
 //! a bad experiment key is named in the error; an experiment whose disk would fill stops before
-//! the case there is no room for, with the report of the cases it ran.
+//! the case there is no room for, with the report of the cases it ran; `rig bench jobs` times
+//! the matrix at one job and two and finds every case the same.
 #![allow(clippy::unwrap_used, clippy::panic)] // test code: a failed unwrap is a failed test
 
 use std::path::{Path, PathBuf};
@@ -417,4 +418,55 @@ fn an_experiment_stops_before_a_case_the_disk_has_no_room_for() {
     assert!(ran.iter().all(|r| r[ok] == "true"), "{rows:?}");
     assert!(copy.join("report.md").exists());
     e2e::clean(&dir);
+}
+
+#[test]
+fn the_jobs_bench_times_one_job_against_two_and_finds_every_case_the_same() {
+    let dir = scratch("bench-jobs");
+    // GIVEN the short matrix (four cases)
+    let file = dir.join("exp.toml");
+    std::fs::write(&file, experiment_text("pd")).unwrap();
+    let (out, json) = (dir.join("bench"), dir.join("bench-jobs.json"));
+    // WHEN `rig bench jobs` runs one round, its experiments kept
+    let args = [
+        "bench",
+        "jobs",
+        file.to_str().unwrap(),
+        "--rounds",
+        "1",
+        "--out",
+        out.to_str().unwrap(),
+        "--json",
+        json.to_str().unwrap(),
+    ];
+    let r = e2e::rig(&args, WATCHDOG);
+    assert!(
+        r.output.status.success(),
+        "rig {args:?} failed:\n{}",
+        r.stderr()
+    );
+    // THEN the table has the round: both walls and CPU times, every case compared and the same
+    let t: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    assert_eq!(t["identical"], true, "{t:#}");
+    assert_eq!(t["jobs"], 2);
+    let round = &t["rounds"][0];
+    assert_eq!(round["cases"], 2 * PAIRS.len() as u64, "{t:#}");
+    assert_eq!(round["cases_differing"].as_array().unwrap().len(), 0);
+    for side in ["jobs_1", "jobs_n"] {
+        for key in ["wall_s", "cpu_s", "cores_busy"] {
+            let v = round[side][key].as_f64().unwrap();
+            assert!(v.is_finite() && v > 0.0, "{side}.{key} = {v}");
+        }
+        assert_eq!(round[side]["every_case_ok"], true);
+    }
+    let ratio = round["ratio"].as_f64().unwrap();
+    let walls =
+        round["jobs_1"]["wall_s"].as_f64().unwrap() / round["jobs_n"]["wall_s"].as_f64().unwrap();
+    assert!((ratio - walls).abs() < 1e-12, "{ratio} against {walls}");
+    assert_eq!(t["median_ratio"].as_f64().unwrap(), ratio);
+    // AND the two experiments it compared are kept where it was told
+    for d in ["round1-jobs1", "round1-jobs2"] {
+        assert!(out.join(d).join("results.csv").is_file(), "{d}");
+    }
 }
