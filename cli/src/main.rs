@@ -172,7 +172,8 @@ enum BenchCmd {
         /// The jobs compared with one.
         #[arg(long, default_value_t = 2, value_parser = clap::value_parser!(u32).range(2..=256))]
         jobs: u32,
-        /// Rounds (each: `--jobs 1`, then `--jobs N`; the ratio reported is the median).
+        /// Rounds (each runs `--jobs 1` and `--jobs N`, in turns which first; the ratio reported is
+        /// the median).
         #[arg(long, default_value_t = 3, value_parser = clap::value_parser!(u32).range(1..))]
         rounds: u32,
         /// Where the experiments go, kept (default: a new folder in the system's temporary

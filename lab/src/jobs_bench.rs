@@ -1,7 +1,8 @@
-//! `rig bench jobs`: an experiment at `--jobs 1` against `--jobs N`, one after the other, round
-//! by round: the two walls and their ratio, the cores each kept busy, and whether every case
-//! flew the same in both (its `trajectory.csv` byte for byte). A difference fails the bench;
-//! the speed is reported, never judged (the machine's noise is larger than a round).
+//! `rig bench jobs`: an experiment at `--jobs 1` against `--jobs N`, one after the other (1
+//! first in odd rounds, N first in even ones), round by round: the two walls and their ratio,
+//! the cores each kept busy, and whether every case flew the same in both (its
+//! `trajectory.csv` byte for byte). A difference fails the bench; the speed is reported, never
+//! judged (the machine's noise is larger than a round).
 //!
 //! Each side is the whole of `rig experiment` (the cases, then the report) run in this process
 //! through [`experiment::experiment`]. Its wall is timed around that call; its CPU is this
@@ -130,8 +131,15 @@ pub fn jobs(opts: &Options) -> Result<(Value, bool)> {
     let mut lines = Vec::new();
     for r in 1..=opts.rounds {
         let dirs = [1, n].map(|j| out.join(format!("round{r}-jobs{j}")));
-        let one = run(&opts.file, 1, &dirs[0])?;
-        let many = run(&opts.file, n, &dirs[1])?;
+        // the order turns each round (1 then N, N then 1, …): a machine whose speed drifts
+        // over the rounds favours neither
+        let (one, many) = if r % 2 == 1 {
+            let one = run(&opts.file, 1, &dirs[0])?;
+            (one, run(&opts.file, n, &dirs[1])?)
+        } else {
+            let many = run(&opts.file, n, &dirs[1])?;
+            (run(&opts.file, 1, &dirs[0])?, many)
+        };
         let (differ, cases) = differing_cases(&dirs[0], &dirs[1])?;
         identical &= differ.is_empty() && one.ok && many.ok;
         let ratio = one.wall_s / many.wall_s;
