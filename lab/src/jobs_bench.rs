@@ -179,6 +179,10 @@ pub fn jobs(opts: &Options) -> Result<(Value, bool)> {
             }
         }
     }
+    if !keep {
+        // empty now: only ever the bench's own folder (`remove_dir` removes no content)
+        let _ = std::fs::remove_dir(&out);
+    }
     let m = median(&ratios);
     let target = (n == 2 && cores == 2).then_some(TARGET_TWO_JOBS_ON_TWO_CORES);
     println!(
