@@ -229,6 +229,13 @@ pub fn num(v: &serde_json::Value, pointer: &str) -> f64 {
         .unwrap_or_else(|| panic!("no number at {pointer} in {v}"))
 }
 
+/// The plant steps a run flew: its cycles due less the ones its timer skipped. In realtime a
+/// stall of the machine slips the plant's grid by whole loop periods (its skipped cycles, still
+/// counted among the cycles due), and the run still flies every step of its duration.
+pub fn plant_steps(sum: &serde_json::Value) -> f64 {
+    num(sum, "/timing/plant/cycles") - num(sum, "/timing/plant/skipped_cycles")
+}
+
 /// TOML value helpers.
 pub fn f(v: f64) -> Option<toml::Value> {
     Some(toml::Value::Float(v))

@@ -5,7 +5,7 @@
 use std::path::Path;
 use std::time::Duration;
 
-use e2e::{f, num, run_scenario, s, scenario, scratch, summary};
+use e2e::{f, num, plant_steps, run_scenario, s, scenario, scratch, summary};
 
 /// The two realtime rigs of this file fly one after the other: two SCHED_FIFO rigs on this
 /// machine's two cores disturb each other's timing, which the bench's exact cycle counts do not
@@ -31,7 +31,9 @@ fn a_short_realtime_run_completes_and_reports_its_duration() {
     assert_eq!(num(&sum, "/duration_s"), 1.0);
     // Wall time can only be longer than the simulated second on a real clock.
     assert!(num(&sum, "/wall_s") >= 1.0);
-    assert_eq!(num(&sum, "/timing/plant/cycles"), 1000.0);
+    // Every step of the second was flown, however far a stall of the machine slipped the grid
+    // (CI: a stall gave the plant 1 020 cycles due, 20 of them skipped, for its 1 000 steps).
+    assert_eq!(plant_steps(&sum), 1000.0, "{}", sum["timing"]["plant"]);
     assert!(num(&sum, "/timing/inner-loop/cycles") > 0.0);
     assert!(num(&sum, "/timing/outer-loop/cycles") > 0.0);
     assert!(sum["timing"]["plant"]["deadline_misses"].is_u64());

@@ -6,8 +6,8 @@
 use std::time::Duration;
 
 use e2e::{
-    f, num, pid_of, recorded_rows, s, scenario, scratch, signal, start, summary, wait_exit,
-    wait_until,
+    f, num, pid_of, plant_steps, recorded_rows, s, scenario, scratch, signal, start, summary,
+    wait_exit, wait_until,
 };
 
 /// The two realtime rigs of this file fly one after the other: started in the same second on
@@ -81,7 +81,7 @@ fn a_killed_controller_is_restarted_and_the_flight_goes_on() {
     // in realtime are counted as dropped, not lost silently), and the helix was tracked again
     // after the restarts: the error after 5 s (the last restart was at ~3.5 s) is that of an
     // undisturbed flight.
-    assert_eq!(num(&sum, "/timing/plant/cycles"), 8000.0);
+    assert_eq!(plant_steps(&sum), 8000.0, "{}", sum["timing"]["plant"]);
     assert_eq!(
         num(&sum, "/recorder/rows") + num(&sum, "/recorder/dropped_states"),
         8001.0
