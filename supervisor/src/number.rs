@@ -1,9 +1,10 @@
 //! Numbers for `trajectory.csv`, written byte for byte as Rust's `Display` writes them
 //! (shortest round-trip digits, never an exponent), at a fraction of `core::fmt`'s cost.
 //!
-//! Written by hand over Ryū because no crate prints Display's form: Ryū (and every fast
-//! formatter) switches to an exponent for small and large magnitudes (`1e-7`), Display never
-//! does (`0.0000001`). The digits are Ryū's, the same shortest, closest digits Display's
+//! Written by hand over Żmij (the `zmij` crate, a Schubfach formatter that took 45 % of Ryū's
+//! instructions on a flight's numbers) because no crate prints Display's form: Żmij (and every
+//! fast formatter) switches to an exponent for small and large magnitudes (`1e-7`), Display
+//! never does (`0.0000001`). The digits are Żmij's, the same shortest, closest digits Display's
 //! Grisu/Dragon4 finds, except where two shortest candidates are equally close (the value is
 //! exactly halfway, as 785 462 089 410 522.25 between `…522.2` and `…522.3`): the two break that
 //! tie differently, so a value that can be such a tie is written by `core::fmt` itself. A
@@ -26,14 +27,14 @@ pub fn push_f64(out: &mut Vec<u8>, v: f64) {
         let _ = write!(out, "{v}");
         return;
     }
-    let mut buf = ryu::Buffer::new();
+    let mut buf = zmij::Buffer::new();
     let s = buf.format_finite(v).as_bytes();
-    // Ryū writes an exponent only where its shortest digits put the point: below 1e-5, or
+    // Żmij writes an exponent only where its shortest digits put the point: below 1e-5, or
     // from 1e16 on. A number well inside that range is not searched for the `e` (the search
     // was 15 % of the formatting's instructions).
     let a = v.abs();
     if (2e-5..1e15).contains(&a) || a == 0.0 || !s.contains(&b'e') {
-        // Ryū's form without an exponent is Display's but for a whole number's `.0`: most of a
+        // Żmij's form without an exponent is Display's but for a whole number's `.0`: most of a
         // flight's numbers take this path, past the digits' reshuffling below
         out.extend_from_slice(s.strip_suffix(b".0").unwrap_or(s));
         return;
@@ -42,7 +43,7 @@ pub fn push_f64(out: &mut Vec<u8>, v: f64) {
         Some((b'-', rest)) => (true, rest),
         _ => (false, s),
     };
-    // Ryū writes `d.ddd`, `ddd.d`, `0.000ddd` or `d.ddde±x`: gather the digits and the
+    // Żmij writes `d.ddd`, `ddd.d`, `0.000ddd` or `d.ddde±x`: gather the digits and the
     // decimal point's position among them.
     let (mantissa, exponent) = match s.iter().position(|&c| c == b'e') {
         Some(i) => (&s[..i], parse_exponent(&s[i + 1..])),
@@ -116,12 +117,21 @@ fn may_be_a_tie(v: f64) -> bool {
     if -e > 26 {
         return false; // 5^27 > 10^18: the expansion is longer than any tie's
     }
+    // A tie lies halfway between two neighbours with one decimal fewer than its `-e`, so
+    // 10^(e+1) apart, both within the half ulp around it: the ulp, 2^(E−52) for a normal `v` of
+    // binary exponent E, is at least 10^(e+1). Where it is not (0.5, 0.25, a flight's
+    // few-bit numbers), no tie: `10 (E − 52) ≥ 34 (e + 1)` is that bound with log2 10 < 3.4.
+    let ulp_exp = exp_bits.max(1) - 1075;
+    if 10 * ulp_exp < 34 * (e + 1) {
+        return false;
+    }
     u128::from(m) * 5u128.pow((-e) as u32) < 1_000_000_000_000_000_000
 }
 
 fn parse_exponent(s: &[u8]) -> i32 {
     let (sign, s) = match s.split_first() {
         Some((b'-', rest)) => (-1, rest),
+        Some((b'+', rest)) => (1, rest),
         _ => (1, s),
     };
     sign * s
@@ -196,7 +206,21 @@ mod tests {
             prop_assert_eq!(show(v), format!("{v}"));
         }
 
-        /// Around the magnitudes where Ryū turns to an exponent (1e-5, 1e16) and where
+        /// Numbers of few bits, `m 2^-k`: the ones whose exact expansion is short, among them
+        /// every tie (Display and the fast formatter round a tie apart).
+        #[test]
+        fn few_bit_numbers_and_ties_read_as_display_writes_them(
+            k in 1i32..=26,
+            m in 1u64..(1 << 53),
+            negative in any::<bool>(),
+        ) {
+            let m = (m >> (k as u32 * 53 / 27).min(52)) | 1;
+            let v = m as f64 * 2f64.powi(-k);
+            let v = if negative { -v } else { v };
+            prop_assert_eq!(show(v), format!("{v}"));
+        }
+
+        /// Around the magnitudes where Żmij turns to an exponent (1e-5, 1e16) and where
         /// `push_f64` stops looking for one (2e-5..1e15), log-uniform.
         #[test]
         fn magnitudes_at_the_exponent_bounds_read_as_display_writes_them(

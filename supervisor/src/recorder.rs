@@ -248,7 +248,7 @@ impl Recorder {
             let row = &mut self.row;
             row.clear();
             // Rust's shortest round-trip form (`Display`), as the file has always been written,
-            // through Ryū (crate::number): the formatting was the recorder's largest cost
+            // through Żmij (crate::number): the formatting was the recorder's largest cost
             let mut put = |v: &f64| {
                 push_f64(row, *v);
                 row.push(b',');
