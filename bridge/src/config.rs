@@ -167,7 +167,7 @@ impl Default for GeodeticOrigin {
         Self {
             lat_deg: 47.397742,
             lon_deg: 8.545594,
-            alt_m: 488.0,
+            alt_m: sensors::baro::PX4_SITL_HOME_ALTITUDE_M,
         }
     }
 }

@@ -1,8 +1,10 @@
 //! `[estimator]`'s filter table: the IMU noise the filter assumes (its datasheet), the
-//! initial uncertainty, how far back a fix may be fused (the delayed horizon), and the innovation gate.
+//! initial uncertainty, how far back a fix may be fused (the delayed horizon), the innovation
+//! gate, and the barometer it fuses, if any.
 
 use nalgebra::Vector3;
-use sensors::{FixConfig, ImuConfig};
+use sensors::baro::{isa_altitude_m, isa_pressure_pa};
+use sensors::{BaroConfig, FixConfig, ImuConfig};
 use serde::{Deserialize, Serialize};
 
 use crate::ConfigError;
@@ -34,6 +36,46 @@ pub struct EstimatorConfig {
     pub fix_correlated_sigma_m: [f64; 2],
     /// Correlation time of that error, s, (0, 100000].
     pub fix_correlation_time_s: f64,
+    /// The barometer the filter fuses; absent: none.
+    pub baro: Option<BaroFilter>,
+}
+
+/// What the filter assumes of its barometer. It measures the pressure altitude, which is the
+/// height above the world's origin plus an offset: the origin's pressure altitude and the
+/// sensor's bias, a state the filter learns from the first sample on.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct BaroFilter {
+    /// σ of one sample's pressure altitude, m, (0, 100].
+    pub noise_m: f64,
+    /// Random walk of the offset, m/√s, (0, 10].
+    pub offset_random_walk_m_sqrt_s: f64,
+}
+
+/// The horizon over which a barometer's drift is allowed for by the offset's random walk, s:
+/// a walk of density `d √T` reaches, at 1 σ, the drift `d` has moved the offset after `T`.
+pub const BARO_DRIFT_HORIZON_S: f64 = 60.0;
+
+/// The offset's least random walk, m/√s: 4.5 mm at 1 σ over a 20 s flight, so that a filter
+/// fed a barometer that does not drift still takes a sample's news of its offset.
+pub const BARO_MIN_WALK_M_SQRT_S: f64 = 1e-3;
+
+impl BaroFilter {
+    /// The filter's view of the barometer `baro` at a site `site_altitude_m` above mean sea
+    /// level: its pressure noise as altitude there, and an offset walk that allows for its
+    /// drift over [`BARO_DRIFT_HORIZON_S`] (at least [`BARO_MIN_WALK_M_SQRT_S`]).
+    pub fn for_sensor(baro: &BaroConfig, site_altitude_m: f64) -> Self {
+        let p0 = isa_pressure_pa(site_altitude_m);
+        // metres per pascal at the site (the ISA's dh/dp, by a one-pascal difference)
+        let m_per_pa = isa_altitude_m(p0 - 1.0) - site_altitude_m;
+        Self {
+            noise_m: (baro.noise_pa * m_per_pa).max(1e-4),
+            offset_random_walk_m_sqrt_s: (baro.drift_pa_s.abs()
+                * m_per_pa
+                * BARO_DRIFT_HORIZON_S.sqrt())
+            .max(BARO_MIN_WALK_M_SQRT_S),
+        }
+    }
 }
 
 impl EstimatorConfig {
@@ -43,13 +85,14 @@ impl EstimatorConfig {
     /// latency plus 1 ms (a fix released one 1 kHz sample late, as after a realtime cycle the
     /// timer skipped, is still fused at its time, for one more covariance prediction per
     /// fix); PX4 EKF2's 5 σ innovation gate (`EKF2_GPS_P_GATE`); the
-    /// fix's correlated error as its datasheet gives it.
+    /// fix's correlated error as its datasheet gives it; the barometer, where one is fused,
+    /// as [`BaroFilter::for_sensor`] sees it.
     ///
     /// The start is the pad the scenario's `[initial]` puts the vehicle on, known to 1 cm:
     /// the frame the reference is flown in is laid out from it, as PX4 lays out its local
     /// frame where its estimator starts. A receiver's error at the start is then the filter's
     /// to learn (its correlated-error state), not an offset of the whole flight.
-    pub fn for_sensors(imu: &ImuConfig, fix: &FixConfig) -> Self {
+    pub fn for_sensors(imu: &ImuConfig, fix: &FixConfig, baro: Option<BaroFilter>) -> Self {
         Self {
             imu: *imu,
             initial_position_sigma_m: 0.01,
@@ -59,6 +102,7 @@ impl EstimatorConfig {
             innovation_gate_sigma: 5.0,
             fix_correlated_sigma_m: fix.correlated_noise_m,
             fix_correlation_time_s: fix.correlation_time_s,
+            baro,
         }
     }
 
@@ -112,6 +156,17 @@ impl EstimatorConfig {
             0.0,
             1e5,
             true,
-        )
+        )?;
+        if let Some(b) = &self.baro {
+            c("baro.noise_m", b.noise_m, 0.0, 100.0, true)?;
+            c(
+                "baro.offset_random_walk_m_sqrt_s",
+                b.offset_random_walk_m_sqrt_s,
+                0.0,
+                10.0,
+                true,
+            )?;
+        }
+        Ok(())
     }
 }

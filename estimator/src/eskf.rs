@@ -1,10 +1,11 @@
 //! The error-state Kalman filter (Solà 2017; equation numbers are that report's).
 //!
 //! # State
-//! Nominal `x = (p, v, q, b_a, b_g, e_f)`: position and velocity in world ENU, attitude body
-//! FLU → world, the accelerometer and gyro biases in the body frame, and the fix's correlated
-//! error in the world frame. Error `δx = (δp, δv, δθ, δb_a, δb_g, δe_f)` (18), the attitude
-//! error local: `q_true = q ⊗ Exp(δθ)`.
+//! Nominal `x = (p, v, q, b_a, b_g, e_f, o_b)`: position and velocity in world ENU, attitude
+//! body FLU → world, the accelerometer and gyro biases in the body frame, the fix's correlated
+//! error in the world frame, and the barometer's offset. Error
+//! `δx = (δp, δv, δθ, δb_a, δb_g, δe_f, δo_b)` (19), the attitude error local:
+//! `q_true = q ⊗ Exp(δθ)`.
 //!
 //! # Prediction (eq. 260, 269–271), on each IMU sample `(f̃, ω̃)` over `Δt`
 //! ```text
@@ -13,8 +14,19 @@
 //!   F: δp += δv Δt;  δv += −R [f̃ − b_a]ₓ δθ Δt − R δb_a Δt
 //!      δθ ← Exp((ω̃ − b_g) Δt)ᵀ δθ − δb_g Δt
 //!   e_f ← φ e_f,  φ = exp(−Δt / τ_f)     δe_f ← φ δe_f
-//!   Q = diag(0, σ_a² Δt, σ_g² Δt, σ_ba² Δt, σ_bg² Δt, σ_f² (1 − φ²))   (Kalibr densities)
+//!   Q = diag(0, σ_a² Δt, σ_g² Δt, σ_ba² Δt, σ_bg² Δt, σ_f² (1 − φ²), σ_o² Δt)   (Kalibr densities)
 //! ```
+//!
+//! # The barometer
+//! A barometer measures the pressure altitude `h̃ = p_z + o_b + n`: the height above the
+//! world's origin plus an offset, the origin's pressure altitude and the sensor's bias, which
+//! walks at `σ_o` (`BaroFilter`). Nothing else tells the offset, so the first sample sets it,
+//! `o_b = h̃ − p_z`, with the covariance that relation implies (`δo_b = −δp_z − n`: the
+//! height's row negated, its variance plus the sample's), as PX4's EKF2 starts its baro bias
+//! from its height at the first sample; a reset of the filter to a fix starts it again. From
+//! then on the barometer pins the height between fixes, and against a GNSS height it tells the
+//! receiver's vertical correlated error apart. Without a barometer `o_b` and its covariance
+//! stay zero.
 //!
 //! # The fix's correlated error
 //! A GNSS receiver's error is mostly a first-order Gauss–Markov process of σ_f over τ_f
@@ -37,6 +49,9 @@
 //! fix predicts the buffer again from the corrected delayed state. Every covariance
 //! prediction is done once, when the horizon passes its sample, where keeping a state and
 //! covariance per sample would predict the covariance of a fix's latency again on every fix.
+//! A barometer sample, which has no latency, waits in a queue of its own until the horizon
+//! reaches its time (by the IMU's samples or by a fix measured after it), as EKF2 buffers every
+//! sensor and fuses each on the delayed horizon.
 //! The estimate is then the same as re-predicting the state and covariance since the fix
 //! (the same operations on the same values), and the covariance published is the delayed
 //! horizon's, as EKF2's is. A fix measured before the horizon is refused as too old.
@@ -48,12 +63,12 @@
 use std::collections::VecDeque;
 
 use nalgebra::{Matrix3, SMatrix, UnitQuaternion, Vector3};
-use sensors::{FixSample, ImuSample};
+use sensors::{BaroSample, FixSample, ImuSample};
 
-use crate::config::EstimatorConfig;
+use crate::config::{BaroFilter, EstimatorConfig};
 
 /// Size of the error state.
-const N: usize = 18;
+const N: usize = 19;
 type MatN = SMatrix<f64, N, N>;
 type MatNx3 = SMatrix<f64, N, 3>;
 
@@ -64,6 +79,10 @@ const TH: usize = 6;
 const BA: usize = 9;
 const BG: usize = 12;
 const EF: usize = 15;
+/// The barometer's offset (one row).
+const OB: usize = 18;
+/// The height's row.
+const Z: usize = P + 2;
 
 /// The nominal state.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -80,6 +99,9 @@ pub struct Nominal {
     pub gyro_bias_rad_s: Vector3<f64>,
     /// The fix's correlated error, world ENU, m (zero for a fix without one).
     pub fix_error_m: Vector3<f64>,
+    /// The barometer's offset: the pressure altitude it reads at the world's origin, m (zero
+    /// without a barometer, or before its first sample).
+    pub baro_offset_m: f64,
 }
 
 /// The estimate at one instant: the nominal state, its error covariance and the latest
@@ -90,7 +112,7 @@ pub struct Estimate {
     pub time_ns: u64,
     /// The state.
     pub nominal: Nominal,
-    /// Covariance of the error state `(δp, δv, δθ, δb_a, δb_g, δe_f)` at the delayed
+    /// Covariance of the error state `(δp, δv, δθ, δb_a, δb_g, δe_f, δo_b)` at the delayed
     /// horizon (module docs): up to `horizon_ms` older than the state.
     pub covariance: MatN,
     /// Body rate of the last sample less the gyro bias, rad/s.
@@ -142,6 +164,18 @@ pub enum FuseStatus {
     Reset,
 }
 
+/// What became of the barometer's samples.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct BaroCounts {
+    /// Fused (the first one included, which sets the offset).
+    pub fused: u64,
+    /// An innovation past the gate, or a non-finite value: refused, the filter unchanged.
+    pub rejected: u64,
+    /// Measured before the delayed horizon, after the newest IMU sample, or before the
+    /// filter's start: not fused.
+    pub not_fused: u64,
+}
+
 /// Fixes refused in a row after which the filter resets to the next (PX4 EKF2 resets its
 /// position to GNSS after its fusion times out; here counted in fixes, so that a 200 Hz
 /// motion-capture source resets after 25 ms and a 5 Hz receiver after 1 s).
@@ -178,6 +212,11 @@ pub struct Eskf {
     horizon_ns: u64,
     /// Fixes refused since the last one fused.
     rejected_in_a_row: u32,
+    /// Barometer samples after the delayed horizon, oldest first.
+    baro_queue: VecDeque<BaroSample>,
+    /// Whether the barometer's offset is set (by its first sample since the start or a reset).
+    baro_started: bool,
+    baro_counts: BaroCounts,
 }
 
 fn skew(v: &Vector3<f64>) -> Matrix3<f64> {
@@ -291,6 +330,9 @@ impl Model {
             p[(BG + i, BG + i)] += sq(c.gyro_bias_random_walk_rad_s2_sqrt_hz) * dt_s;
             p[(EF + i, EF + i)] += sq(fix_sigma[i]) * (1.0 - phi * phi);
         }
+        if let Some(b) = &self.cfg.baro {
+            p[(OB, OB)] += sq(b.offset_random_walk_m_sqrt_s) * dt_s;
+        }
     }
 }
 
@@ -346,7 +388,15 @@ impl Eskf {
             last_gyro_rad_s: Vector3::zeros(),
             horizon_ns: (cfg.horizon_ms * 1e6) as u64,
             rejected_in_a_row: 0,
+            baro_queue: VecDeque::new(),
+            baro_started: false,
+            baro_counts: BaroCounts::default(),
         }
+    }
+
+    /// What became of the barometer's samples so far.
+    pub fn baro_counts(&self) -> BaroCounts {
+        self.baro_counts
     }
 
     /// The estimate now: the output predictor's state, the delayed horizon's covariance.
@@ -402,18 +452,110 @@ impl Eskf {
     }
 
     /// Moves the delayed horizon to the last buffered sample at or before `t_ns`, predicting
-    /// the state and covariance on each sample it passes.
+    /// the state and covariance on each sample it passes and fusing the barometer's samples
+    /// on the way.
     fn advance_to(&mut self, t_ns: u64) {
+        let fused = self.fuse_baro_until(t_ns);
+        let dropped = self.predict_horizon_to(t_ns);
+        if fused || dropped {
+            // the delayed state changed other than by a prediction, or the output predictor
+            // had a sample the horizon could not predict
+            self.carry_output();
+        }
+    }
+
+    /// The horizon predicted to the last buffered sample at or before `t_ns`; true if a
+    /// sample's prediction was not finite (and passed without it).
+    fn predict_horizon_to(&mut self, t_ns: u64) -> bool {
         let n = self.due_by(t_ns);
         let samples = self.buffer.range(..n);
         let dropped = self
             .model
             .predict_on(&mut self.delayed, &mut self.covariance, samples);
         self.pass(n);
-        if dropped {
-            // the output predictor had the sample the horizon could not predict
-            self.carry_output();
+        dropped
+    }
+
+    /// Queues a barometer sample, fused when the delayed horizon reaches its time. Without a
+    /// barometer in the configuration, or measured before the horizon or after the newest IMU
+    /// sample, it is counted as not fused.
+    pub fn push_baro(&mut self, sample: &BaroSample) {
+        let within = match (self.time_ns, self.delayed_ns) {
+            (Some(now), Some(delayed)) => (delayed..=now).contains(&sample.time_ns),
+            _ => false,
+        };
+        let after_queue = self
+            .baro_queue
+            .back()
+            .is_none_or(|b| b.time_ns <= sample.time_ns);
+        if self.model.cfg.baro.is_some() && within && after_queue {
+            self.baro_queue.push_back(*sample);
+        } else {
+            self.baro_counts.not_fused += 1;
         }
+    }
+
+    /// Fuses the queued barometer samples measured at or before `t_ns`, each at its time (the
+    /// horizon predicted there first); true if any changed the delayed state.
+    fn fuse_baro_until(&mut self, t_ns: u64) -> bool {
+        let Some(cfg) = self.model.cfg.baro else {
+            return false;
+        };
+        let mut changed = false;
+        while let Some(b) = self.baro_queue.front().copied() {
+            if b.time_ns > t_ns {
+                break;
+            }
+            self.baro_queue.pop_front();
+            let dropped = self.predict_horizon_to(b.time_ns);
+            let fused = self.fuse_baro(&b, &cfg);
+            changed |= dropped || fused;
+        }
+        changed
+    }
+
+    /// One barometer sample fused into the delayed state (module docs): the first one sets
+    /// the offset, the others update the height and the offset; true if fused.
+    fn fuse_baro(&mut self, b: &BaroSample, cfg: &BaroFilter) -> bool {
+        let r = cfg.noise_m * cfg.noise_m;
+        let h = b.pressure_altitude_m;
+        if !h.is_finite() {
+            self.baro_counts.rejected += 1;
+            return false;
+        }
+        let p = &mut self.covariance;
+        if !self.baro_started {
+            self.delayed.baro_offset_m = h - self.delayed.position_m.z;
+            // δo_b = −δp_z − n: the height's row and column negated, its variance plus R
+            let row = -p.row(Z).into_owned();
+            p.set_row(OB, &row);
+            p.set_column(OB, &row.transpose());
+            p[(OB, OB)] = p[(Z, Z)] + r;
+            self.baro_started = true;
+            self.baro_counts.fused += 1;
+            return true;
+        }
+        let residual = h - self.delayed.position_m.z - self.delayed.baro_offset_m;
+        // H = e_z + e_ob: P Hᵀ the sum of the two columns, H P Hᵀ the sum of its two rows
+        let pht: SMatrix<f64, N, 1> = p.column(Z) + p.column(OB);
+        let s = pht[Z] + pht[OB] + r;
+        let gate = self.model.cfg.innovation_gate_sigma;
+        // written so that a NaN is refused too
+        if !(s > 0.0 && residual.abs() <= gate * s.sqrt()) {
+            self.baro_counts.rejected += 1;
+            return false;
+        }
+        let k = pht / s;
+        let pn = *p - k * pht.transpose();
+        let (mut x, mut pn) = (self.delayed, pn);
+        if !inject(&mut x, &mut pn, &(k * residual)) {
+            self.baro_counts.rejected += 1;
+            return false;
+        }
+        self.delayed = x;
+        self.covariance = pn;
+        self.baro_counts.fused += 1;
+        true
     }
 
     /// How many buffered samples are at or before `t_ns`.
@@ -461,8 +603,21 @@ impl Eskf {
         if fix.measured_ns < delayed_ns {
             return FuseStatus::TooOld;
         }
-        // the state at the measurement, committed only if the fix is fused (a refused fix
-        // leaves the filter as it was, its horizon too)
+        // the barometer's samples measured before the fix first, each at its time; the
+        // output predictor is carried once, after the fix (or here, if the fix changed
+        // nothing)
+        let baro_fused = self.fuse_baro_until(fix.measured_ns);
+        let status = self.fuse_at_horizon(fix);
+        if baro_fused && !matches!(status, FuseStatus::Fused | FuseStatus::Reset) {
+            self.carry_output();
+        }
+        status
+    }
+
+    /// [`Self::fuse`] of a fix measured within the buffer: the state at the measurement,
+    /// committed only if the fix is fused (a refused fix leaves the filter as it was, its
+    /// horizon too), and the output predictor carried if it is.
+    fn fuse_at_horizon(&mut self, fix: &FixSample) -> FuseStatus {
         let n = self.due_by(fix.measured_ns);
         let (mut x, mut p) = (self.delayed, self.covariance);
         self.model
@@ -511,6 +666,10 @@ impl Eskf {
             self.delayed.attitude = q;
             diag.fixed_rows_mut::<3>(TH).fill(sq(s));
         }
+        // the barometer's offset is set again by its next sample, against the new height
+        diag[OB] = 0.0;
+        self.delayed.baro_offset_m = 0.0;
+        self.baro_started = false;
         self.covariance = MatN::from_diagonal(&diag);
         self.carry_output();
         self.rejected_in_a_row = 0;
@@ -595,33 +754,40 @@ impl Eskf {
         // covariance: with the optimal gain it equals the Joseph form (I − K H) P (I − K H)ᵀ
         // + K R Kᵀ, at a third of its cost (the Joseph form guards against a gain that is
         // not optimal, which this one is by construction)
-        let pn = *p - k * pht.transpose();
-        // injection (eq. 282–283)
-        let dth = Vector3::new(dx[TH], dx[TH + 1], dx[TH + 2]);
-        let xn = Nominal {
-            position_m: x.position_m + dx.fixed_rows::<3>(P),
-            velocity_m_s: x.velocity_m_s + dx.fixed_rows::<3>(V),
-            attitude: x.attitude * UnitQuaternion::from_scaled_axis(dth),
-            accel_bias_m_s2: x.accel_bias_m_s2 + dx.fixed_rows::<3>(BA),
-            gyro_bias_rad_s: x.gyro_bias_rad_s + dx.fixed_rows::<3>(BG),
-            fix_error_m: x.fix_error_m + dx.fixed_rows::<3>(EF),
-        };
-        // reset (eq. 285–287): G = diag(I, I, I − [½ δθ]ₓ, I, I), so G P Gᵀ changes the
-        // attitude's block row and column only
-        let g = Matrix3::identity() - skew(&(0.5 * dth));
-        let mut pn = pn;
-        let rows = g * pn.fixed_rows::<3>(TH);
-        pn.fixed_rows_mut::<3>(TH).copy_from(&rows);
-        let cols = pn.fixed_columns::<3>(TH) * g.transpose();
-        pn.fixed_columns_mut::<3>(TH).copy_from(&cols);
-        let pn = 0.5 * (pn + pn.transpose());
-        if !(finite(&pn) && finite(&xn.position_m) && finite(&xn.velocity_m_s)) {
+        let mut pn = *p - k * pht.transpose();
+        let mut xn = *x;
+        if !inject(&mut xn, &mut pn, &dx) {
             return false;
         }
         *x = xn;
         *p = pn;
         true
     }
+}
+
+/// The error `dx` injected into `x` (eq. 282–283) and the updated covariance `p` reset
+/// (eq. 285–287) and made symmetric, in place; `false` (the two then unusable) if anything is
+/// not finite.
+fn inject(x: &mut Nominal, p: &mut MatN, dx: &SMatrix<f64, N, 1>) -> bool {
+    let dth = Vector3::new(dx[TH], dx[TH + 1], dx[TH + 2]);
+    *x = Nominal {
+        position_m: x.position_m + dx.fixed_rows::<3>(P),
+        velocity_m_s: x.velocity_m_s + dx.fixed_rows::<3>(V),
+        attitude: x.attitude * UnitQuaternion::from_scaled_axis(dth),
+        accel_bias_m_s2: x.accel_bias_m_s2 + dx.fixed_rows::<3>(BA),
+        gyro_bias_rad_s: x.gyro_bias_rad_s + dx.fixed_rows::<3>(BG),
+        fix_error_m: x.fix_error_m + dx.fixed_rows::<3>(EF),
+        baro_offset_m: x.baro_offset_m + dx[OB],
+    };
+    // reset (eq. 285–287): G = diag(I, I, I − [½ δθ]ₓ, I, I, I, 1), so G P Gᵀ changes the
+    // attitude's block row and column only
+    let g = Matrix3::identity() - skew(&(0.5 * dth));
+    let rows = g * p.fixed_rows::<3>(TH);
+    p.fixed_rows_mut::<3>(TH).copy_from(&rows);
+    let cols = p.fixed_columns::<3>(TH) * g.transpose();
+    p.fixed_columns_mut::<3>(TH).copy_from(&cols);
+    *p = 0.5 * (*p + p.transpose());
+    finite(p) && finite(&x.position_m) && finite(&x.velocity_m_s) && x.baro_offset_m.is_finite()
 }
 
 #[cfg(test)]
@@ -636,6 +802,10 @@ mod tests {
             let mut cfg = EstimatorConfig::for_sensors(
                 &sensors::ImuConfig::PX4_SITL,
                 &sensors::FixConfig::profile(sensors::FixProfile::Gnss),
+                Some(BaroFilter::for_sensor(
+                    &sensors::BaroConfig::PX4_SITL,
+                    sensors::baro::PX4_SITL_HOME_ALTITUDE_M,
+                )),
             );
             if !correlated {
                 cfg.fix_correlated_sigma_m = [0.0, 0.0];
@@ -686,6 +856,7 @@ mod tests {
                 q[(BG + i, BG + i)] = sq(c.gyro_bias_random_walk_rad_s2_sqrt_hz) * dt;
                 q[(EF + i, EF + i)] = sq(fix_sigma[i]) * (1.0 - phi * phi);
             }
+            q[(OB, OB)] = sq(cfg.baro.map_or(0.0, |b| b.offset_random_walk_m_sqrt_s)) * dt;
             let dense = f * p0 * f.transpose() + q;
             let err = (p - dense).abs().max();
             assert!(err < 1e-15, "correlated {correlated}: {err:e}");
@@ -701,6 +872,7 @@ mod tests {
             accel_bias_m_s2: Vector3::new(0.01, -0.02, 0.03),
             gyro_bias_rad_s: Vector3::new(-0.001, 0.002, 0.003),
             fix_error_m: Vector3::zeros(),
+            baro_offset_m: 0.0,
         }
     }
 }

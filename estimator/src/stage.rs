@@ -16,11 +16,14 @@ use nalgebra::{Quaternion, UnitQuaternion, Vector3};
 use serde::Serialize;
 
 use rig::config::{EstimatorSection, Scenario};
+use rig::estimation::BARO_RATE_HZ;
 use rig::msg::{Sensed, VehicleState, state_flags};
 use rig::stage::{Counts, Cycle, Stage};
 use rig::stats::CycleStats;
-use sensors::{FixSample, Imu, PositionFix, Stream, Truth};
+use sensors::baro::PX4_SITL_HOME_ALTITUDE_M;
+use sensors::{Barometer, FixSample, Imu, PositionFix, Stream, Truth};
 
+use crate::config::BaroFilter;
 use crate::{Eskf, EstimatorConfig, FuseStatus, Nominal};
 
 /// The estimator of one run.
@@ -28,6 +31,8 @@ use crate::{Eskf, EstimatorConfig, FuseStatus, Nominal};
 pub struct EstimatorStage {
     imu: Imu,
     fix: PositionFix,
+    /// The barometer and the time of its next sample, ns, if the filter fuses one.
+    baro: Option<(Barometer, u64)>,
     filter: Eskf,
     /// Simulated time, velocity and body rates of the previous state.
     last: Option<(u64, Vector3<f64>, Vector3<f64>)>,
@@ -53,6 +58,8 @@ pub struct Score {
     pub mean_nees: [f64; 3],
     /// Fixes fused, too old, from the future, rejected, and resets of the filter to a fix.
     pub fixes: [u64; 5],
+    /// Barometer samples fused, rejected, and not fused (before the horizon or the start).
+    pub baro_samples: [u64; 3],
     #[serde(skip)]
     sums: [f64; 6],
     #[serde(skip)]
@@ -106,6 +113,7 @@ impl EstimatorStage {
     pub fn new<O, I>(s: &Scenario<O, I>) -> Option<Self> {
         let section: &EstimatorSection = s.estimator.as_ref()?;
         let (imu_cfg, fix_cfg) = (section.imu_config(), section.fix_config());
+        let baro_cfg = section.baro_config();
         let g = s.vehicle.gravity_m_s2;
         let i = &s.initial;
         let [roll, pitch, yaw] = i.attitude_rpy_deg.map(f64::to_radians);
@@ -117,11 +125,19 @@ impl EstimatorStage {
             accel_bias_m_s2: Vector3::zeros(),
             gyro_bias_rad_s: Vector3::zeros(),
             fix_error_m: Vector3::zeros(),
+            baro_offset_m: 0.0,
         };
+        let baro_filter = baro_cfg.map(|b| BaroFilter::for_sensor(&b, PX4_SITL_HOME_ALTITUDE_M));
+        let baro = baro_cfg.map(|b| {
+            let seed = Stream::Baro.seed(section.seed);
+            (Barometer::new(&b, PX4_SITL_HOME_ALTITUDE_M, seed), 0)
+        });
+        let filter_cfg = EstimatorConfig::for_sensors(&imu_cfg, &fix_cfg, baro_filter);
         Some(Self {
             imu: Imu::new(&imu_cfg, g, Stream::Imu.seed(section.seed)),
             fix: PositionFix::new(&fix_cfg, Stream::Fix.seed(section.seed)),
-            filter: Eskf::new(&EstimatorConfig::for_sensors(&imu_cfg, &fix_cfg), g, start),
+            baro,
+            filter: Eskf::new(&filter_cfg, g, start),
             last: None,
             counts: Counts::default(),
             score: Score::default(),
@@ -202,6 +218,16 @@ impl EstimatorStage {
                     self.counts.fallbacks += 1;
                 }
             }
+            // the barometer on its own grid, BARO_RATE_HZ from the first state on
+            if let Some((baro, next_ns)) = &mut self.baro
+                && t_ns >= *next_ns
+            {
+                self.filter.push_baro(&baro.sample(&truth));
+                let period_ns = 1_000_000_000 / u64::from(BARO_RATE_HZ);
+                *next_ns = (t_ns / period_ns + 1) * period_ns;
+            }
+            let c = self.filter.baro_counts();
+            self.score.baro_samples = [c.fused, c.rejected, c.not_fused];
         } else {
             // a state the plant could not compute: the filter goes on from what it had
             self.counts.non_finite += 1;

@@ -1,15 +1,22 @@
 //! The filter flown on the rig's sensor models (as PX4's EKF2 tests fly theirs on a sensor
 //! simulator): at rest, at constant velocity, with a gyro bias to learn, consistency (NEES
-//! inside the χ² bounds over ten seeds), delayed fixes fused at their time, and bad input.
+//! inside the χ² bounds over ten seeds), delayed fixes fused at their time, a barometer that
+//! pins the height and has its offset learned, and bad input.
 #![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
 
+use estimator::config::BaroFilter;
+use estimator::eskf::BaroCounts;
 use estimator::{Eskf, EstimatorConfig, FuseStatus, Nominal};
 use nalgebra::{UnitQuaternion, Vector3};
+use sensors::baro::{PX4_SITL_HOME_ALTITUDE_M, isa_altitude_m, isa_pressure_pa};
 use sensors::noise::Gaussian;
-use sensors::{FixConfig, FixProfile, Imu, ImuConfig, PositionFix, Truth};
+use sensors::{
+    BaroConfig, BaroSample, Barometer, FixConfig, FixProfile, Imu, ImuConfig, PositionFix, Truth,
+};
 
 const G: f64 = 9.8;
 const IMU_PERIOD_NS: u64 = 1_000_000; // 1 kHz, the plant's rate
+const BARO_EVERY: u64 = 20; // IMU samples per barometer sample: 50 Hz, PX4 SITL's
 
 /// A trajectory: the truth at `t` seconds.
 type Path = fn(f64) -> Truth;
@@ -63,6 +70,7 @@ fn filter_config(imu: &ImuConfig, fix: &FixConfig) -> EstimatorConfig {
         innovation_gate_sigma: 1000.0,
         fix_correlated_sigma_m: fix.correlated_noise_m,
         fix_correlation_time_s: fix.correlation_time_s,
+        baro: None,
     }
 }
 
@@ -88,9 +96,25 @@ fn fly(
     seed: u64,
     edit: impl FnOnce(&mut Imu, &mut EstimatorConfig),
 ) -> Flight {
+    fly_with_baro(path, seconds, imu_cfg, fix_cfg, None, seed, edit)
+}
+
+/// [`fly`], and with `baro` a barometer at PX4 SITL's home sampled at 50 Hz, which the filter
+/// fuses as [`BaroFilter::for_sensor`] sees it.
+fn fly_with_baro(
+    path: Path,
+    seconds: f64,
+    imu_cfg: &ImuConfig,
+    fix_cfg: &FixConfig,
+    baro: Option<&BaroConfig>,
+    seed: u64,
+    edit: impl FnOnce(&mut Imu, &mut EstimatorConfig),
+) -> Flight {
     let mut imu = Imu::new(imu_cfg, G, seed);
     let mut fix = PositionFix::new(fix_cfg, seed + 1000);
+    let mut barometer = baro.map(|b| Barometer::new(b, PX4_SITL_HOME_ALTITUDE_M, seed + 3000));
     let mut cfg = filter_config(imu_cfg, fix_cfg);
+    cfg.baro = baro.map(|b| BaroFilter::for_sensor(b, PX4_SITL_HOME_ALTITUDE_M));
     edit(&mut imu, &mut cfg);
     cfg.validate("estimator").unwrap();
     let mut rng = Gaussian::new(seed + 2000);
@@ -105,6 +129,7 @@ fn fly(
         accel_bias_m_s2: Vector3::zeros(),
         gyro_bias_rad_s: Vector3::zeros(),
         fix_error_m: Vector3::zeros(),
+        baro_offset_m: 0.0,
     };
     let mut filter = Eskf::new(&cfg, G, initial);
     let steps = (seconds * 1e9 / IMU_PERIOD_NS as f64) as u64;
@@ -122,6 +147,9 @@ fn fly(
         assert!(filter.predict(&sample) || k == 0);
         if let Some(f) = fix.step(&truth) {
             out.statuses.push(filter.fuse(&f));
+        }
+        if let Some(b) = barometer.as_mut().filter(|_| k % BARO_EVERY == 0) {
+            filter.push_baro(&b.sample(&truth));
         }
         if k > 0 && k % 1000 == 0 {
             // the filter's consistency at its delayed horizon, against the truth then
@@ -336,6 +364,170 @@ fn consistent_on_gnss_with_its_correlated_error() {
     assert!(ratio.max() < 1.0, "{ratio}");
 }
 
+/// GIVEN the ten gnss flights of `consistent_on_gnss_with_its_correlated_error`, flown again
+/// with PX4 SITL's barometer (1 Pa, about 8 cm of altitude per sample, at 50 Hz)
+/// THEN every barometer sample but the last horizon's is fused, the filter stays consistent
+/// (ensemble NEES inside the 95 % χ² bounds), and the height's RMSE is under half of what the
+/// fix alone gives (the barometer pins the height between fixes and tells the receiver's
+/// vertical correlated error apart), the horizontal unchanged within 10 %.
+#[test]
+fn a_barometer_pins_the_height_on_gnss() {
+    let gnss = FixConfig::profile(FixProfile::Gnss);
+    let runs = 10u64;
+    let times = 4..30; // seconds 5 … 30
+    let flights = |baro: Option<&BaroConfig>| -> Vec<Flight> {
+        (0..runs)
+            .map(|seed| {
+                fly_with_baro(
+                    circling,
+                    30.0,
+                    &ImuConfig::PX4_SITL,
+                    &gnss,
+                    baro,
+                    300 + seed,
+                    |_, cfg| {
+                        cfg.initial_position_sigma_m = 0.01;
+                    },
+                )
+            })
+            .collect()
+    };
+    let rmse = |flights: &[Flight]| {
+        Vector3::from_fn(|axis, _| {
+            rms(flights
+                .iter()
+                .flat_map(|f| f.errors[times.clone()].iter().map(move |(p, _)| p[axis])))
+        })
+    };
+    let (alone, with) = (flights(None), flights(Some(&BaroConfig::PX4_SITL)));
+    for f in &with {
+        let c = f.filter.baro_counts();
+        // 1 501 samples at 50 Hz over 30 s, the first included; those within the last
+        // horizon (500 ms: 25) wait in the queue
+        assert_eq!(c.rejected + c.not_fused, 0, "{c:?}");
+        assert!(c.fused >= 1501 - 25, "{c:?}");
+        assert!(f.statuses.iter().all(|s| *s == FuseStatus::Fused));
+    }
+    let (lo, hi) = chi2_mean_bounds(3.0, runs as usize);
+    for (i, name) in ["position", "velocity", "attitude"].iter().enumerate() {
+        let all: Vec<f64> = with
+            .iter()
+            .flat_map(|f| f.nees[times.clone()].iter().map(move |n| n[i]))
+            .collect();
+        let mean = all.iter().sum::<f64>() / all.len() as f64;
+        println!("gnss + baro NEES {name}: mean {mean:.3}, 95 % bounds {lo:.3} .. {hi:.3}");
+        assert!((lo..=hi).contains(&mean), "{name}: {mean}");
+    }
+    let (a, w) = (rmse(&alone), rmse(&with));
+    println!(
+        "gnss position RMSE x / y / z: alone {:.3} / {:.3} / {:.3} m, with the barometer {:.3} / {:.3} / {:.3} m",
+        a.x, a.y, a.z, w.x, w.y, w.z
+    );
+    assert!(w.z < 0.5 * a.z, "height: {} m against {} m", w.z, a.z);
+    for axis in 0..2 {
+        assert!((w[axis] / a[axis] - 1.0).abs() < 0.1, "{w} against {a}");
+    }
+}
+
+/// GIVEN a barometer biased by 50 Pa (about 4 m of pressure altitude), on the mocap profile
+/// THEN the offset the filter learns is the origin's pressure altitude through that bias, to
+/// within 3 σ of its own covariance and a centimetre.
+#[test]
+fn a_barometer_s_offset_is_learned() {
+    let mocap = FixConfig::profile(FixProfile::Mocap);
+    let biased = BaroConfig {
+        bias_pa: 50.0,
+        ..BaroConfig::PX4_SITL
+    };
+    let f = fly_with_baro(
+        circling,
+        10.0,
+        &ImuConfig::PX4_SITL,
+        &mocap,
+        Some(&biased),
+        11,
+        |_, _| {},
+    );
+    let e = f.filter.delayed();
+    let z = circling(e.time_ns as f64 * 1e-9).position_m.z;
+    let truth = isa_altitude_m(isa_pressure_pa(PX4_SITL_HOME_ALTITUDE_M + z) + 50.0) - z;
+    let sigma = e.covariance[(18, 18)].sqrt();
+    let err = (e.nominal.baro_offset_m - truth).abs();
+    println!(
+        "baro offset {:.4} m against {truth:.4} m, σ {sigma:.4} m",
+        e.nominal.baro_offset_m
+    );
+    assert!(
+        (truth - PX4_SITL_HOME_ALTITUDE_M + 4.2).abs() < 0.2,
+        "{truth}"
+    );
+    assert!(err < 3.0 * sigma + 0.01, "{err} m off, σ {sigma} m");
+}
+
+/// GIVEN barometer samples the filter cannot fuse: not a number, measured before its start
+/// or after its newest IMU sample, or to a filter without a barometer
+/// THEN each is counted, none changes the estimate, and a good sample after them is fused.
+#[test]
+fn bad_barometer_samples_are_refused() {
+    let mocap = FixConfig::profile(FixProfile::Mocap);
+    let mut cfg = filter_config(&ImuConfig::PX4_SITL, &mocap);
+    cfg.baro = Some(BaroFilter::for_sensor(
+        &BaroConfig::PX4_SITL,
+        PX4_SITL_HOME_ALTITUDE_M,
+    ));
+    let start = Nominal {
+        position_m: Vector3::new(1.0, 2.0, 3.0),
+        velocity_m_s: Vector3::zeros(),
+        attitude: UnitQuaternion::identity(),
+        accel_bias_m_s2: Vector3::zeros(),
+        gyro_bias_rad_s: Vector3::zeros(),
+        fix_error_m: Vector3::zeros(),
+        baro_offset_m: 0.0,
+    };
+    let sample = |time_ns: u64, h: f64| BaroSample {
+        time_ns,
+        pressure_pa: isa_pressure_pa(h),
+        pressure_altitude_m: h,
+        temperature_k: 288.0,
+    };
+    let mut filter = Eskf::new(&cfg, G, start);
+    filter.push_baro(&sample(0, 491.0)); // before the first IMU sample: no start yet
+    let mut imu = Imu::new(&ImuConfig::PX4_SITL, G, 1);
+    for k in 0..=600u64 {
+        let t = (k * IMU_PERIOD_NS) as f64 * 1e-9;
+        assert!(filter.predict(&imu.sample(&at_rest(t), 1e-3)) || k == 0);
+        if k == 100 {
+            filter.push_baro(&sample(100 * IMU_PERIOD_NS, f64::NAN));
+            filter.push_baro(&sample(101 * IMU_PERIOD_NS, 491.0)); // from the future
+            filter.push_baro(&sample(0, 491.0)); // before the horizon
+        }
+    }
+    let before = filter.estimate();
+    assert_eq!(
+        filter.baro_counts(),
+        BaroCounts {
+            fused: 0,
+            rejected: 1,
+            not_fused: 3
+        }
+    );
+    assert_eq!(before.nominal.baro_offset_m, 0.0);
+    filter.push_baro(&sample(600 * IMU_PERIOD_NS, 491.0));
+    for k in 601..=1200u64 {
+        let t = (k * IMU_PERIOD_NS) as f64 * 1e-9;
+        filter.predict(&imu.sample(&at_rest(t), 1e-3));
+    }
+    assert_eq!(filter.baro_counts().fused, 1);
+    // the first sample sets the offset against the height then (3 m): 488 m
+    let offset = filter.estimate().nominal.baro_offset_m;
+    assert!((offset - 488.0).abs() < 0.05, "{offset}");
+
+    let mut without = Eskf::new(&filter_config(&ImuConfig::PX4_SITL, &mocap), G, start);
+    without.predict(&imu.sample(&at_rest(0.0), 1e-3));
+    without.push_baro(&sample(0, 491.0));
+    assert_eq!(without.baro_counts().not_fused, 1);
+}
+
 /// GIVEN fixes 50 ms late in motion
 /// THEN fused at their measurement time they give a smaller error than the same fixes
 /// taken as if measured on arrival, and a fix older than the horizon is refused as too old.
@@ -364,6 +556,7 @@ fn late_fixes_are_fused_at_their_time() {
                 accel_bias_m_s2: Vector3::zeros(),
                 gyro_bias_rad_s: Vector3::zeros(),
                 fix_error_m: Vector3::zeros(),
+                baro_offset_m: 0.0,
             },
         );
         let mut err = Vec::new();
@@ -456,6 +649,7 @@ fn a_filter_that_refuses_every_fix_resets_to_them() {
             accel_bias_m_s2: Vector3::zeros(),
             gyro_bias_rad_s: Vector3::zeros(),
             fix_error_m: Vector3::zeros(),
+            baro_offset_m: 0.0,
         }
     });
     let mut imu = Imu::new(&imu_cfg, G, 5);

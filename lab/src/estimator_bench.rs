@@ -87,6 +87,8 @@ pub fn estimator(seconds: f64) -> Result<Value> {
             fix,
             fix_override: None,
             imu_override: None,
+            baro: true,
+            baro_override: None,
         });
         let mut stage =
             EstimatorStage::new(&s).ok_or_else(|| anyhow!("the scenario has no [estimator]"))?;

@@ -6,16 +6,19 @@
 //! kind = "eskf"          # "truth" (as without the table) or "eskf"
 //! seed = 7               # of the sensors' noise
 //! fix = "mocap"          # the position fix's profile: "mocap" or "gnss"
+//! baro = true            # the filter fuses the barometer (absent: true)
 //! ```
 //!
-//! The sensors are the `sensors` library's: the PX4 SITL IMU sampled on every plant step, and
-//! the position fix of the profile (`sensors::FixConfig::profile`, each number cited there);
-//! `[estimator.fix_override]` replaces the profile's numbers and `[estimator.imu_override]` the
-//! IMU's. The filter assumes the sensors' own datasheet: its process noise is the IMU's, each
-//! fix is weighed by its own σ, which is the Kalman filter's optimal tuning for those sensors,
-//! not a free gain. What is left is stated by `estimator::EstimatorConfig::for_sensors`.
+//! The sensors are the `sensors` library's: the PX4 SITL IMU sampled on every plant step, the
+//! position fix of the profile (`sensors::FixConfig::profile`, each number cited there), and
+//! PX4 SITL's barometer at its 50 Hz, at PX4 SITL's home altitude;
+//! `[estimator.fix_override]` replaces the profile's numbers, `[estimator.imu_override]` the
+//! IMU's and `[estimator.baro_override]` the barometer's. The filter assumes the sensors' own
+//! datasheet: its process noise is the IMU's, each fix and barometer sample is weighed by its
+//! own σ, which is the Kalman filter's optimal tuning for those sensors, not a free gain. What
+//! is left is stated by `estimator::EstimatorConfig::for_sensors`.
 
-use sensors::{FixConfig, FixProfile, ImuConfig};
+use sensors::{BaroConfig, FixConfig, FixProfile, ImuConfig};
 use serde::{Deserialize, Serialize};
 
 use crate::error::ConfigError;
@@ -46,6 +49,21 @@ pub struct EstimatorSection {
     /// The IMU's numbers in place of PX4 SITL's.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub imu_override: Option<ImuConfig>,
+    /// Whether the filter fuses the barometer, as PX4's EKF2 does by default
+    /// (`EKF2_BARO_CTRL` = 1); absent: true. False: the IMU and the fix alone.
+    #[serde(default = "fused")]
+    pub baro: bool,
+    /// The barometer's numbers in place of PX4 SITL's.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub baro_override: Option<BaroConfig>,
+}
+
+/// The barometer's samples per second \[Hz\]: PX4 SITL's (its simulator's barometer, and the
+/// bridge's `sim.baro_rate_hz`).
+pub const BARO_RATE_HZ: u32 = 50;
+
+fn fused() -> bool {
+    true
 }
 
 impl EstimatorSection {
@@ -65,9 +83,18 @@ impl EstimatorSection {
         self.imu_override.unwrap_or(ImuConfig::PX4_SITL)
     }
 
+    /// The barometer the filter fuses, if it does.
+    pub fn baro_config(&self) -> Option<BaroConfig> {
+        self.baro
+            .then(|| self.baro_override.unwrap_or(BaroConfig::PX4_SITL))
+    }
+
     /// Checks the sensors' numbers.
     pub fn validate(&self) -> Result<(), ConfigError> {
         self.fix_config().validate("estimator.fix_override")?;
+        if let Some(b) = &self.baro_override {
+            b.validate("estimator.baro_override")?;
+        }
         Ok(self.imu_config().validate("estimator.imu_override")?)
     }
 }

@@ -9,6 +9,10 @@ use crate::Truth;
 use crate::error::{Result, check};
 use crate::noise::Gaussian;
 
+/// PX4's SITL home (Zürich) above mean sea level, m: the site of the estimator's barometer
+/// and the bridge's default origin.
+pub const PX4_SITL_HOME_ALTITUDE_M: f64 = 488.0;
+
 /// ISA sea-level pressure, Pa.
 pub const ISA_P0_PA: f64 = 101_325.0;
 /// ISA sea-level temperature, K.

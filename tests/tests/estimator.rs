@@ -1,8 +1,8 @@
 //! The estimator stage end to end: with `[estimator] kind = "eskf"` the loops fly on the
 //! estimate of the `estimator` process (IMU and motion-capture fixes sampled from the plant's
 //! truth), lockstep stays byte-identical on repeat, the tuned pair tracks within a millimetre
-//! of its truth run, the estimate beats the fix (mocap and gnss) and knows its error, and a
-//! killed estimator fails the run naming it.
+//! of its truth run, the estimate beats the fix (mocap and gnss) and knows its error, the
+//! barometer pins its height, and a killed estimator fails the run naming it.
 #![allow(clippy::unwrap_used)] // test helpers; a failed unwrap is a failed test
 
 use std::time::Duration;
@@ -136,6 +136,42 @@ fn on_gnss_the_estimate_beats_the_fix_and_knows_its_error() {
         let nees = num(&e, &format!("/estimation/mean_nees/{i}"));
         assert!(nees > 0.5 && nees < 6.0, "{name} NEES {nees}: {est}");
     }
+    // the barometer (fused by default) at 50 Hz: every sample but the last horizon's fused,
+    // and the height it pins, against the same flight on the IMU and the fix alone
+    assert!(num(&e, "/estimation/baro_samples/0") >= 990.0, "{est}");
+    assert_eq!(num(&e, "/estimation/baro_samples/1"), 0.0, "{est}");
+    let text = with_estimator(&[
+        ("run.duration_s", f(20.0)),
+        ("estimator.fix", s("gnss")),
+        ("estimator.baro", Some(toml::Value::Boolean(false))),
+    ]);
+    let (r, alone) = run_scenario(&dir, "gnss-alone", &text, &[], WATCHDOG);
+    assert!(r.output.status.success(), "{}", r.stderr());
+    assert_eq!(num(&summary(&alone), "/estimation/baro_samples/0"), 0.0);
+    let (with, without) = (height_rmse_after_5s(&run), height_rmse_after_5s(&alone));
+    assert!(
+        with < 0.6 * without,
+        "height estimate RMSE {with} m with the barometer, {without} m without"
+    );
+}
+
+/// RMSE of the height the loops were given (`sensed_z_m`) against the truth after 5 s, m.
+fn height_rmse_after_5s(run: &std::path::Path) -> f64 {
+    let text = std::fs::read_to_string(run.join("trajectory.csv")).unwrap();
+    let mut lines = text.lines();
+    let header: Vec<&str> = lines.next().unwrap().split(',').collect();
+    let col = |name: &str| header.iter().position(|h| *h == name).unwrap();
+    let (t, z, sz) = (col("t_s"), col("z_m"), col("sensed_z_m"));
+    let (mut sum, mut n) = (0.0, 0.0);
+    for line in lines {
+        let v: Vec<&str> = line.split(',').collect();
+        let num = |i: usize| v[i].parse::<f64>().unwrap();
+        if num(t) >= 5.0 {
+            sum += (num(sz) - num(z)).powi(2);
+            n += 1.0;
+        }
+    }
+    (sum / n).sqrt()
 }
 
 #[test]
