@@ -1,10 +1,10 @@
 //! `[estimator]`'s filter table: the IMU noise the filter assumes (its datasheet), the
 //! initial uncertainty, how far back a fix may be fused (the delayed horizon), the innovation
-//! gate, and the barometer it fuses, if any.
+//! gate, and the barometer and magnetometer it fuses, if any.
 
 use nalgebra::Vector3;
 use sensors::baro::{isa_altitude_m, isa_pressure_pa};
-use sensors::{BaroConfig, FixConfig, ImuConfig};
+use sensors::{BaroConfig, FixConfig, ImuConfig, MagConfig};
 use serde::{Deserialize, Serialize};
 
 use crate::ConfigError;
@@ -38,6 +38,35 @@ pub struct EstimatorConfig {
     pub fix_correlation_time_s: f64,
     /// The barometer the filter fuses; absent: none.
     pub baro: Option<BaroFilter>,
+    /// The magnetometer the filter fuses; absent: none.
+    pub mag: Option<MagFilter>,
+}
+
+/// What the filter assumes of its magnetometer: the Earth's field at the site, known (as
+/// EKF2 takes it from the World Magnetic Model at its position), and the sensor calibrated
+/// (its hard-iron bias removed, as PX4 applies its `CAL_MAG*` offsets before EKF2), so that it
+/// measures `m̃ = Rᵀ m_w + n`.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct MagFilter {
+    /// The field, world ENU, gauss.
+    pub field_world_gauss: [f64; 3],
+    /// σ of one sample per axis, gauss, (0, 1].
+    pub noise_gauss: f64,
+}
+
+impl MagFilter {
+    /// The filter's view of the magnetometer `mag` sampled at `rate_hz`: its field, and its
+    /// white noise per sample (`σ_m √f`) with, in quadrature, what its bias walks over
+    /// [`AID_DRIFT_HORIZON_S`] (`σ_bm √T`), which the filter does not estimate.
+    pub fn for_sensor(mag: &MagConfig, rate_hz: f64) -> Self {
+        let white = mag.noise_density_gauss_sqrt_hz * rate_hz.sqrt();
+        let walk = mag.bias_random_walk_gauss_s_sqrt_hz * AID_DRIFT_HORIZON_S.sqrt();
+        Self {
+            field_world_gauss: mag.field_world_gauss().into(),
+            noise_gauss: white.hypot(walk).max(1e-6),
+        }
+    }
 }
 
 /// What the filter assumes of its barometer. It measures the pressure altitude, which is the
@@ -52,9 +81,10 @@ pub struct BaroFilter {
     pub offset_random_walk_m_sqrt_s: f64,
 }
 
-/// The horizon over which a barometer's drift is allowed for by the offset's random walk, s:
-/// a walk of density `d √T` reaches, at 1 σ, the drift `d` has moved the offset after `T`.
-pub const BARO_DRIFT_HORIZON_S: f64 = 60.0;
+/// The horizon over which an aiding sensor's drift is allowed for, s: the barometer's offset
+/// walks at a density `d √T` that reaches, at 1 σ, the drift `d` has moved it after `T`; the
+/// magnetometer's noise covers what its bias walks over `T`.
+pub const AID_DRIFT_HORIZON_S: f64 = 60.0;
 
 /// The offset's least random walk, m/√s: 4.5 mm at 1 σ over a 20 s flight, so that a filter
 /// fed a barometer that does not drift still takes a sample's news of its offset.
@@ -63,7 +93,7 @@ pub const BARO_MIN_WALK_M_SQRT_S: f64 = 1e-3;
 impl BaroFilter {
     /// The filter's view of the barometer `baro` at a site `site_altitude_m` above mean sea
     /// level: its pressure noise as altitude there, and an offset walk that allows for its
-    /// drift over [`BARO_DRIFT_HORIZON_S`] (at least [`BARO_MIN_WALK_M_SQRT_S`]).
+    /// drift over [`AID_DRIFT_HORIZON_S`] (at least [`BARO_MIN_WALK_M_SQRT_S`]).
     pub fn for_sensor(baro: &BaroConfig, site_altitude_m: f64) -> Self {
         let p0 = isa_pressure_pa(site_altitude_m);
         // metres per pascal at the site (the ISA's dh/dp, by a one-pascal difference)
@@ -72,7 +102,7 @@ impl BaroFilter {
             noise_m: (baro.noise_pa * m_per_pa).max(1e-4),
             offset_random_walk_m_sqrt_s: (baro.drift_pa_s.abs()
                 * m_per_pa
-                * BARO_DRIFT_HORIZON_S.sqrt())
+                * AID_DRIFT_HORIZON_S.sqrt())
             .max(BARO_MIN_WALK_M_SQRT_S),
         }
     }
@@ -85,14 +115,20 @@ impl EstimatorConfig {
     /// latency plus 1 ms (a fix released one 1 kHz sample late, as after a realtime cycle the
     /// timer skipped, is still fused at its time, for one more covariance prediction per
     /// fix); PX4 EKF2's 5 σ innovation gate (`EKF2_GPS_P_GATE`); the
-    /// fix's correlated error as its datasheet gives it; the barometer, where one is fused,
-    /// as [`BaroFilter::for_sensor`] sees it.
+    /// fix's correlated error as its datasheet gives it; the barometer and magnetometer,
+    /// where they are fused, as [`BaroFilter::for_sensor`] and [`MagFilter::for_sensor`] see
+    /// them.
     ///
     /// The start is the pad the scenario's `[initial]` puts the vehicle on, known to 1 cm:
     /// the frame the reference is flown in is laid out from it, as PX4 lays out its local
     /// frame where its estimator starts. A receiver's error at the start is then the filter's
     /// to learn (its correlated-error state), not an offset of the whole flight.
-    pub fn for_sensors(imu: &ImuConfig, fix: &FixConfig, baro: Option<BaroFilter>) -> Self {
+    pub fn for_sensors(
+        imu: &ImuConfig,
+        fix: &FixConfig,
+        baro: Option<BaroFilter>,
+        mag: Option<MagFilter>,
+    ) -> Self {
         Self {
             imu: *imu,
             initial_position_sigma_m: 0.01,
@@ -103,6 +139,7 @@ impl EstimatorConfig {
             fix_correlated_sigma_m: fix.correlated_noise_m,
             fix_correlation_time_s: fix.correlation_time_s,
             baro,
+            mag,
         }
     }
 
@@ -166,6 +203,12 @@ impl EstimatorConfig {
                 10.0,
                 true,
             )?;
+        }
+        if let Some(m) = &self.mag {
+            c("mag.noise_gauss", m.noise_gauss, 0.0, 1.0, true)?;
+            for v in m.field_world_gauss {
+                c("mag.field_world_gauss", v, -1.0, 1.0, false)?;
+            }
         }
         Ok(())
     }

@@ -28,6 +28,14 @@
 //! receiver's vertical correlated error apart. Without a barometer `o_b` and its covariance
 //! stay zero.
 //!
+//! # The magnetometer
+//! A calibrated magnetometer measures the known field `m_w` in the body frame,
+//! `m̃ = Rᵀ m_w + n`. With `R = R̂ Exp(δθ)`, `m̃ ≈ m̂ + [m̂]ₓ δθ` where `m̂ = R̂ᵀ m_w`: one 3-row
+//! update on the attitude (`H_θ = [m̂]ₓ`), which gives the filter its yaw where the motion does
+//! not (at rest, in a straight line), as EKF2's 3-axis fusion does. The field is not a state
+//! (EKF2 estimates it and a body bias; here both are known, the field from the site's model,
+//! the bias from calibration).
+//!
 //! # The fix's correlated error
 //! A GNSS receiver's error is mostly a first-order Gauss–Markov process of σ_f over τ_f
 //! (about a metre over a minute), which white measurement noise does not describe: a filter
@@ -49,9 +57,9 @@
 //! fix predicts the buffer again from the corrected delayed state. Every covariance
 //! prediction is done once, when the horizon passes its sample, where keeping a state and
 //! covariance per sample would predict the covariance of a fix's latency again on every fix.
-//! A barometer sample, which has no latency, waits in a queue of its own until the horizon
-//! reaches its time (by the IMU's samples or by a fix measured after it), as EKF2 buffers every
-//! sensor and fuses each on the delayed horizon.
+//! A barometer or magnetometer sample, which has no latency, waits in a queue of its own until
+//! the horizon reaches its time (by the IMU's samples or by a fix measured after it), as EKF2
+//! buffers every sensor and fuses each on the delayed horizon.
 //! The estimate is then the same as re-predicting the state and covariance since the fix
 //! (the same operations on the same values), and the covariance published is the delayed
 //! horizon's, as EKF2's is. A fix measured before the horizon is refused as too old.
@@ -63,9 +71,9 @@
 use std::collections::VecDeque;
 
 use nalgebra::{Matrix3, SMatrix, UnitQuaternion, Vector3};
-use sensors::{BaroSample, FixSample, ImuSample};
+use sensors::{BaroSample, FixSample, ImuSample, MagSample};
 
-use crate::config::{BaroFilter, EstimatorConfig};
+use crate::config::{BaroFilter, EstimatorConfig, MagFilter};
 
 /// Size of the error state.
 const N: usize = 19;
@@ -164,10 +172,10 @@ pub enum FuseStatus {
     Reset,
 }
 
-/// What became of the barometer's samples.
+/// What became of an aiding sensor's samples (the barometer's, the magnetometer's).
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
-pub struct BaroCounts {
-    /// Fused (the first one included, which sets the offset).
+pub struct AidCounts {
+    /// Fused (the barometer's first one included, which sets its offset).
     pub fused: u64,
     /// An innovation past the gate, or a non-finite value: refused, the filter unchanged.
     pub rejected: u64,
@@ -212,11 +220,28 @@ pub struct Eskf {
     horizon_ns: u64,
     /// Fixes refused since the last one fused.
     rejected_in_a_row: u32,
-    /// Barometer samples after the delayed horizon, oldest first.
-    baro_queue: VecDeque<BaroSample>,
+    /// Barometer and magnetometer samples after the delayed horizon, oldest first.
+    aids: VecDeque<Aid>,
     /// Whether the barometer's offset is set (by its first sample since the start or a reset).
     baro_started: bool,
-    baro_counts: BaroCounts,
+    baro_counts: AidCounts,
+    mag_counts: AidCounts,
+}
+
+/// A sample of a sensor without latency, queued until the delayed horizon reaches it.
+#[derive(Debug, Clone, Copy)]
+enum Aid {
+    Baro(BaroSample),
+    Mag(MagSample),
+}
+
+impl Aid {
+    fn time_ns(&self) -> u64 {
+        match self {
+            Self::Baro(b) => b.time_ns,
+            Self::Mag(m) => m.time_ns,
+        }
+    }
 }
 
 fn skew(v: &Vector3<f64>) -> Matrix3<f64> {
@@ -388,15 +413,21 @@ impl Eskf {
             last_gyro_rad_s: Vector3::zeros(),
             horizon_ns: (cfg.horizon_ms * 1e6) as u64,
             rejected_in_a_row: 0,
-            baro_queue: VecDeque::new(),
+            aids: VecDeque::new(),
             baro_started: false,
-            baro_counts: BaroCounts::default(),
+            baro_counts: AidCounts::default(),
+            mag_counts: AidCounts::default(),
         }
     }
 
     /// What became of the barometer's samples so far.
-    pub fn baro_counts(&self) -> BaroCounts {
+    pub fn baro_counts(&self) -> AidCounts {
         self.baro_counts
+    }
+
+    /// What became of the magnetometer's samples so far.
+    pub fn mag_counts(&self) -> AidCounts {
+        self.mag_counts
     }
 
     /// The estimate now: the output predictor's state, the delayed horizon's covariance.
@@ -452,10 +483,10 @@ impl Eskf {
     }
 
     /// Moves the delayed horizon to the last buffered sample at or before `t_ns`, predicting
-    /// the state and covariance on each sample it passes and fusing the barometer's samples
-    /// on the way.
+    /// the state and covariance on each sample it passes and fusing the barometer's and the
+    /// magnetometer's samples on the way.
     fn advance_to(&mut self, t_ns: u64) {
-        let fused = self.fuse_baro_until(t_ns);
+        let fused = self.fuse_aids_until(t_ns);
         let dropped = self.predict_horizon_to(t_ns);
         if fused || dropped {
             // the delayed state changed other than by a prediction, or the output predictor
@@ -477,41 +508,88 @@ impl Eskf {
     }
 
     /// Queues a barometer sample, fused when the delayed horizon reaches its time. Without a
-    /// barometer in the configuration, or measured before the horizon or after the newest IMU
-    /// sample, it is counted as not fused.
+    /// barometer in the configuration, or measured before the horizon, after the newest IMU
+    /// sample or before a sample queued already, it is counted as not fused.
     pub fn push_baro(&mut self, sample: &BaroSample) {
-        let within = match (self.time_ns, self.delayed_ns) {
-            (Some(now), Some(delayed)) => (delayed..=now).contains(&sample.time_ns),
-            _ => false,
-        };
-        let after_queue = self
-            .baro_queue
-            .back()
-            .is_none_or(|b| b.time_ns <= sample.time_ns);
-        if self.model.cfg.baro.is_some() && within && after_queue {
-            self.baro_queue.push_back(*sample);
-        } else {
+        let fused = self.model.cfg.baro.is_some();
+        if !self.queue(Aid::Baro(*sample), fused) {
             self.baro_counts.not_fused += 1;
         }
     }
 
-    /// Fuses the queued barometer samples measured at or before `t_ns`, each at its time (the
-    /// horizon predicted there first); true if any changed the delayed state.
-    fn fuse_baro_until(&mut self, t_ns: u64) -> bool {
-        let Some(cfg) = self.model.cfg.baro else {
-            return false;
+    /// Queues a magnetometer sample, as [`Self::push_baro`] a barometer's.
+    pub fn push_mag(&mut self, sample: &MagSample) {
+        let fused = self.model.cfg.mag.is_some();
+        if !self.queue(Aid::Mag(*sample), fused) {
+            self.mag_counts.not_fused += 1;
+        }
+    }
+
+    /// Queues `aid` if the filter `fuses` its sensor and it is measured within the buffer,
+    /// at or after the queue's newest sample.
+    fn queue(&mut self, aid: Aid, fuses: bool) -> bool {
+        let t = aid.time_ns();
+        let within = match (self.time_ns, self.delayed_ns) {
+            (Some(now), Some(delayed)) => (delayed..=now).contains(&t),
+            _ => false,
         };
+        let in_order = self.aids.back().is_none_or(|a| a.time_ns() <= t);
+        let queued = fuses && within && in_order;
+        if queued {
+            self.aids.push_back(aid);
+        }
+        queued
+    }
+
+    /// Fuses the queued samples measured at or before `t_ns`, each at its time (the horizon
+    /// predicted there first); true if any changed the delayed state.
+    fn fuse_aids_until(&mut self, t_ns: u64) -> bool {
         let mut changed = false;
-        while let Some(b) = self.baro_queue.front().copied() {
-            if b.time_ns > t_ns {
+        while let Some(aid) = self.aids.front().copied() {
+            if aid.time_ns() > t_ns {
                 break;
             }
-            self.baro_queue.pop_front();
-            let dropped = self.predict_horizon_to(b.time_ns);
-            let fused = self.fuse_baro(&b, &cfg);
+            self.aids.pop_front();
+            let dropped = self.predict_horizon_to(aid.time_ns());
+            let fused = match (aid, self.model.cfg.baro, self.model.cfg.mag) {
+                (Aid::Baro(b), Some(cfg), _) => self.fuse_baro(&b, &cfg),
+                (Aid::Mag(m), _, Some(cfg)) => self.fuse_mag(&m, &cfg),
+                // queued only where the filter fuses the sensor
+                _ => false,
+            };
             changed |= dropped || fused;
         }
         changed
+    }
+
+    /// One magnetometer sample fused into the delayed state (module docs); true if fused.
+    fn fuse_mag(&mut self, m: &MagSample, cfg: &MagFilter) -> bool {
+        let x = self.delayed;
+        let predicted = x.attitude.inverse() * Vector3::from(cfg.field_world_gauss);
+        let residual = m.field_gauss - predicted;
+        let h = skew(&predicted); // ∂m̃/∂δθ
+        let p = &self.covariance;
+        // P Hᵀ: H is zero but for its attitude block
+        let pht: MatNx3 = p.fixed_columns::<3>(TH) * h.transpose();
+        let s = h * pht.fixed_rows::<3>(TH)
+            + Matrix3::from_diagonal_element(cfg.noise_gauss * cfg.noise_gauss);
+        let gate = self.model.cfg.innovation_gate_sigma;
+        // written so that a NaN residual is refused too
+        let within = (0..3).all(|i| residual[i].abs() <= gate * s[(i, i)].sqrt());
+        let Some(s_inv) = s.try_inverse().filter(|_| within) else {
+            self.mag_counts.rejected += 1;
+            return false;
+        };
+        let k = pht * s_inv;
+        let (mut xn, mut pn) = (x, p - k * pht.transpose());
+        if !inject(&mut xn, &mut pn, &(k * residual)) {
+            self.mag_counts.rejected += 1;
+            return false;
+        }
+        self.delayed = xn;
+        self.covariance = pn;
+        self.mag_counts.fused += 1;
+        true
     }
 
     /// One barometer sample fused into the delayed state (module docs): the first one sets
@@ -603,12 +681,12 @@ impl Eskf {
         if fix.measured_ns < delayed_ns {
             return FuseStatus::TooOld;
         }
-        // the barometer's samples measured before the fix first, each at its time; the
-        // output predictor is carried once, after the fix (or here, if the fix changed
-        // nothing)
-        let baro_fused = self.fuse_baro_until(fix.measured_ns);
+        // the barometer's and magnetometer's samples measured before the fix first, each at
+        // its time; the output predictor is carried once, after the fix (or here, if the fix
+        // changed nothing)
+        let aids_fused = self.fuse_aids_until(fix.measured_ns);
         let status = self.fuse_at_horizon(fix);
-        if baro_fused && !matches!(status, FuseStatus::Fused | FuseStatus::Reset) {
+        if aids_fused && !matches!(status, FuseStatus::Fused | FuseStatus::Reset) {
             self.carry_output();
         }
         status
@@ -806,6 +884,7 @@ mod tests {
                     &sensors::BaroConfig::PX4_SITL,
                     sensors::baro::PX4_SITL_HOME_ALTITUDE_M,
                 )),
+                Some(MagFilter::for_sensor(&sensors::MagConfig::PX4_SITL, 50.0)),
             );
             if !correlated {
                 cfg.fix_correlated_sigma_m = [0.0, 0.0];

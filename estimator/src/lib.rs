@@ -2,8 +2,8 @@
 //! kinematics for the error-state Kalman filter*, 2017, §5 and §6) over position, velocity,
 //! attitude, the accelerometer and gyro biases, the fix's correlated error and the
 //! barometer's offset. It predicts on every IMU sample and fuses position fixes (and, where
-//! the source gives them, velocity and attitude) and barometer samples at the time they were
-//! measured, not when they arrived. Pure: no clock, no I/O.
+//! the source gives them, velocity and attitude), barometer and magnetometer samples at the
+//! time they were measured, not when they arrived. Pure: no clock, no I/O.
 #![warn(missing_docs)]
 
 pub mod config;

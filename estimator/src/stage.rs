@@ -16,14 +16,14 @@ use nalgebra::{Quaternion, UnitQuaternion, Vector3};
 use serde::Serialize;
 
 use rig::config::{EstimatorSection, Scenario};
-use rig::estimation::BARO_RATE_HZ;
+use rig::estimation::{BARO_RATE_HZ, MAG_RATE_HZ};
 use rig::msg::{Sensed, VehicleState, state_flags};
 use rig::stage::{Counts, Cycle, Stage};
 use rig::stats::CycleStats;
 use sensors::baro::PX4_SITL_HOME_ALTITUDE_M;
-use sensors::{Barometer, FixSample, Imu, PositionFix, Stream, Truth};
+use sensors::{Barometer, FixSample, Imu, Magnetometer, PositionFix, Stream, Truth};
 
-use crate::config::BaroFilter;
+use crate::config::{BaroFilter, MagFilter};
 use crate::{Eskf, EstimatorConfig, FuseStatus, Nominal};
 
 /// The estimator of one run.
@@ -33,6 +33,9 @@ pub struct EstimatorStage {
     fix: PositionFix,
     /// The barometer and the time of its next sample, ns, if the filter fuses one.
     baro: Option<(Barometer, u64)>,
+    /// The magnetometer, its calibration (the hard-iron bias it reads, body FLU, gauss) and the
+    /// time of its next sample, ns, if the filter fuses one.
+    mag: Option<(Magnetometer, Vector3<f64>, u64)>,
     filter: Eskf,
     /// Simulated time, velocity and body rates of the previous state.
     last: Option<(u64, Vector3<f64>, Vector3<f64>)>,
@@ -60,6 +63,8 @@ pub struct Score {
     pub fixes: [u64; 5],
     /// Barometer samples fused, rejected, and not fused (before the horizon or the start).
     pub baro_samples: [u64; 3],
+    /// Magnetometer samples fused, rejected, and not fused.
+    pub mag_samples: [u64; 3],
     #[serde(skip)]
     sums: [f64; 6],
     #[serde(skip)]
@@ -113,7 +118,7 @@ impl EstimatorStage {
     pub fn new<O, I>(s: &Scenario<O, I>) -> Option<Self> {
         let section: &EstimatorSection = s.estimator.as_ref()?;
         let (imu_cfg, fix_cfg) = (section.imu_config(), section.fix_config());
-        let baro_cfg = section.baro_config();
+        let (baro_cfg, mag_cfg) = (section.baro_config(), section.mag_config());
         let g = s.vehicle.gravity_m_s2;
         let i = &s.initial;
         let [roll, pitch, yaw] = i.attitude_rpy_deg.map(f64::to_radians);
@@ -132,11 +137,17 @@ impl EstimatorStage {
             let seed = Stream::Baro.seed(section.seed);
             (Barometer::new(&b, PX4_SITL_HOME_ALTITUDE_M, seed), 0)
         });
-        let filter_cfg = EstimatorConfig::for_sensors(&imu_cfg, &fix_cfg, baro_filter);
+        let mag_filter = mag_cfg.map(|m| MagFilter::for_sensor(&m, f64::from(MAG_RATE_HZ)));
+        let mag = mag_cfg.map(|m| {
+            let seed = Stream::Mag.seed(section.seed);
+            (Magnetometer::new(&m, seed), Vector3::from(m.bias_gauss), 0)
+        });
+        let filter_cfg = EstimatorConfig::for_sensors(&imu_cfg, &fix_cfg, baro_filter, mag_filter);
         Some(Self {
             imu: Imu::new(&imu_cfg, g, Stream::Imu.seed(section.seed)),
             fix: PositionFix::new(&fix_cfg, Stream::Fix.seed(section.seed)),
             baro,
+            mag,
             filter: Eskf::new(&filter_cfg, g, start),
             last: None,
             counts: Counts::default(),
@@ -226,8 +237,20 @@ impl EstimatorStage {
                 let period_ns = 1_000_000_000 / u64::from(BARO_RATE_HZ);
                 *next_ns = (t_ns / period_ns + 1) * period_ns;
             }
+            // the magnetometer on its own, calibrated: its hard-iron bias taken off
+            if let Some((mag, calibration, next_ns)) = &mut self.mag
+                && t_ns >= *next_ns
+            {
+                let period_ns = 1_000_000_000 / u64::from(MAG_RATE_HZ);
+                let mut m = mag.sample(&truth, period_ns as f64 * 1e-9);
+                m.field_gauss -= *calibration;
+                self.filter.push_mag(&m);
+                *next_ns = (t_ns / period_ns + 1) * period_ns;
+            }
             let c = self.filter.baro_counts();
             self.score.baro_samples = [c.fused, c.rejected, c.not_fused];
+            let c = self.filter.mag_counts();
+            self.score.mag_samples = [c.fused, c.rejected, c.not_fused];
         } else {
             // a state the plant could not compute: the filter goes on from what it had
             self.counts.non_finite += 1;

@@ -1,22 +1,25 @@
 //! The filter flown on the rig's sensor models (as PX4's EKF2 tests fly theirs on a sensor
 //! simulator): at rest, at constant velocity, with a gyro bias to learn, consistency (NEES
 //! inside the χ² bounds over ten seeds), delayed fixes fused at their time, a barometer that
-//! pins the height and has its offset learned, and bad input.
+//! pins the height and has its offset learned, a magnetometer that holds the yaw at rest,
+//! and bad input.
 #![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
 
-use estimator::config::BaroFilter;
-use estimator::eskf::BaroCounts;
+use estimator::config::{BaroFilter, MagFilter};
+use estimator::eskf::AidCounts;
 use estimator::{Eskf, EstimatorConfig, FuseStatus, Nominal};
 use nalgebra::{UnitQuaternion, Vector3};
 use sensors::baro::{PX4_SITL_HOME_ALTITUDE_M, isa_altitude_m, isa_pressure_pa};
 use sensors::noise::Gaussian;
 use sensors::{
-    BaroConfig, BaroSample, Barometer, FixConfig, FixProfile, Imu, ImuConfig, PositionFix, Truth,
+    BaroConfig, BaroSample, Barometer, FixConfig, FixProfile, Imu, ImuConfig, MagConfig, MagSample,
+    Magnetometer, PositionFix, Truth,
 };
 
 const G: f64 = 9.8;
 const IMU_PERIOD_NS: u64 = 1_000_000; // 1 kHz, the plant's rate
 const BARO_EVERY: u64 = 20; // IMU samples per barometer sample: 50 Hz, PX4 SITL's
+const MAG_EVERY: u64 = 20; // IMU samples per magnetometer sample: 50 Hz, the stage's
 
 /// A trajectory: the truth at `t` seconds.
 type Path = fn(f64) -> Truth;
@@ -71,6 +74,7 @@ fn filter_config(imu: &ImuConfig, fix: &FixConfig) -> EstimatorConfig {
         fix_correlated_sigma_m: fix.correlated_noise_m,
         fix_correlation_time_s: fix.correlation_time_s,
         baro: None,
+        mag: None,
     }
 }
 
@@ -96,25 +100,41 @@ fn fly(
     seed: u64,
     edit: impl FnOnce(&mut Imu, &mut EstimatorConfig),
 ) -> Flight {
-    fly_with_baro(path, seconds, imu_cfg, fix_cfg, None, seed, edit)
+    fly_with_aids(path, seconds, imu_cfg, fix_cfg, Aids::default(), seed, edit)
 }
 
-/// [`fly`], and with `baro` a barometer at PX4 SITL's home sampled at 50 Hz, which the filter
-/// fuses as [`BaroFilter::for_sensor`] sees it.
-fn fly_with_baro(
+/// The aiding sensors of a flight.
+#[derive(Clone, Copy, Default)]
+struct Aids<'a> {
+    baro: Option<&'a BaroConfig>,
+    mag: Option<&'a MagConfig>,
+}
+
+/// [`fly`], and with `aids` a barometer at PX4 SITL's home at 50 Hz and a magnetometer
+/// (calibrated: no hard-iron bias) at 50 Hz, which the filter fuses as
+/// [`BaroFilter::for_sensor`] and [`MagFilter::for_sensor`] see them.
+fn fly_with_aids(
     path: Path,
     seconds: f64,
     imu_cfg: &ImuConfig,
     fix_cfg: &FixConfig,
-    baro: Option<&BaroConfig>,
+    aids: Aids,
     seed: u64,
     edit: impl FnOnce(&mut Imu, &mut EstimatorConfig),
 ) -> Flight {
     let mut imu = Imu::new(imu_cfg, G, seed);
     let mut fix = PositionFix::new(fix_cfg, seed + 1000);
-    let mut barometer = baro.map(|b| Barometer::new(b, PX4_SITL_HOME_ALTITUDE_M, seed + 3000));
+    let mut barometer = aids
+        .baro
+        .map(|b| Barometer::new(b, PX4_SITL_HOME_ALTITUDE_M, seed + 3000));
+    let mut magnetometer = aids.mag.map(|m| Magnetometer::new(m, seed + 4000));
     let mut cfg = filter_config(imu_cfg, fix_cfg);
-    cfg.baro = baro.map(|b| BaroFilter::for_sensor(b, PX4_SITL_HOME_ALTITUDE_M));
+    cfg.baro = aids
+        .baro
+        .map(|b| BaroFilter::for_sensor(b, PX4_SITL_HOME_ALTITUDE_M));
+    cfg.mag = aids
+        .mag
+        .map(|m| MagFilter::for_sensor(m, 1e9 / (MAG_EVERY * IMU_PERIOD_NS) as f64));
     edit(&mut imu, &mut cfg);
     cfg.validate("estimator").unwrap();
     let mut rng = Gaussian::new(seed + 2000);
@@ -151,6 +171,9 @@ fn fly_with_baro(
         if let Some(b) = barometer.as_mut().filter(|_| k % BARO_EVERY == 0) {
             filter.push_baro(&b.sample(&truth));
         }
+        if let Some(m) = magnetometer.as_mut().filter(|_| k % MAG_EVERY == 0) {
+            filter.push_mag(&m.sample(&truth, (MAG_EVERY * IMU_PERIOD_NS) as f64 * 1e-9));
+        }
         if k > 0 && k % 1000 == 0 {
             // the filter's consistency at its delayed horizon, against the truth then
             let d = filter.delayed();
@@ -176,6 +199,23 @@ fn chi2_mean_bounds(dof: f64, samples: usize) -> (f64, f64) {
     let k = dof * samples as f64;
     let q = |z: f64| k * (1.0 - 2.0 / (9.0 * k) + z * (2.0 / (9.0 * k)).sqrt()).powi(3);
     (q(-1.96) / samples as f64, q(1.96) / samples as f64)
+}
+
+/// Asserts that the NEES of position, velocity and attitude, averaged over `flights` and the
+/// seconds `times` (`nees[k]` is second k + 1), is inside the two-sided 95 % χ² bounds of an
+/// ensemble of that many runs: successive seconds of one run are correlated, so the bounds
+/// are those of the ensemble (χ²(3 n) / n), as in `consistent_over_ten_seeds`.
+fn assert_mean_nees_consistent(flights: &[Flight], times: std::ops::Range<usize>, what: &str) {
+    let (lo, hi) = chi2_mean_bounds(3.0, flights.len());
+    for (i, name) in ["position", "velocity", "attitude"].iter().enumerate() {
+        let all: Vec<f64> = flights
+            .iter()
+            .flat_map(|f| f.nees[times.clone()].iter().map(move |n| n[i]))
+            .collect();
+        let mean = all.iter().sum::<f64>() / all.len() as f64;
+        println!("{what} NEES {name}: mean {mean:.3}, 95 % bounds {lo:.3} .. {hi:.3}");
+        assert!((lo..=hi).contains(&mean), "{what}, {name}: {mean}");
+    }
 }
 
 fn rms(v: impl Iterator<Item = f64>) -> f64 {
@@ -338,18 +378,7 @@ fn consistent_on_gnss_with_its_correlated_error() {
         assert!(f.statuses.iter().all(|s| *s == FuseStatus::Fused));
     }
     let times = 4..30; // seconds 5 … 30
-    // successive seconds of one run are correlated: the bounds are those of the ensemble of
-    // ten runs (χ²(30) / 10), as in `consistent_over_ten_seeds`
-    let (lo, hi) = chi2_mean_bounds(3.0, runs as usize);
-    for (i, name) in ["position", "velocity", "attitude"].iter().enumerate() {
-        let all: Vec<f64> = flights
-            .iter()
-            .flat_map(|f| f.nees[times.clone()].iter().map(move |n| n[i]))
-            .collect();
-        let mean = all.iter().sum::<f64>() / all.len() as f64;
-        println!("gnss NEES {name}: mean {mean:.3}, 95 % bounds {lo:.3} .. {hi:.3}");
-        assert!((lo..=hi).contains(&mean), "{name}: {mean}");
-    }
+    assert_mean_nees_consistent(&flights, times.clone(), "gnss");
     let sigma = gnss.position_sigma_m();
     let rmse = Vector3::from_fn(|axis, _| {
         rms(flights
@@ -378,12 +407,12 @@ fn a_barometer_pins_the_height_on_gnss() {
     let flights = |baro: Option<&BaroConfig>| -> Vec<Flight> {
         (0..runs)
             .map(|seed| {
-                fly_with_baro(
+                fly_with_aids(
                     circling,
                     30.0,
                     &ImuConfig::PX4_SITL,
                     &gnss,
-                    baro,
+                    Aids { baro, mag: None },
                     300 + seed,
                     |_, cfg| {
                         cfg.initial_position_sigma_m = 0.01;
@@ -408,16 +437,7 @@ fn a_barometer_pins_the_height_on_gnss() {
         assert!(c.fused >= 1501 - 25, "{c:?}");
         assert!(f.statuses.iter().all(|s| *s == FuseStatus::Fused));
     }
-    let (lo, hi) = chi2_mean_bounds(3.0, runs as usize);
-    for (i, name) in ["position", "velocity", "attitude"].iter().enumerate() {
-        let all: Vec<f64> = with
-            .iter()
-            .flat_map(|f| f.nees[times.clone()].iter().map(move |n| n[i]))
-            .collect();
-        let mean = all.iter().sum::<f64>() / all.len() as f64;
-        println!("gnss + baro NEES {name}: mean {mean:.3}, 95 % bounds {lo:.3} .. {hi:.3}");
-        assert!((lo..=hi).contains(&mean), "{name}: {mean}");
-    }
+    assert_mean_nees_consistent(&with, times.clone(), "gnss + baro");
     let (a, w) = (rmse(&alone), rmse(&with));
     println!(
         "gnss position RMSE x / y / z: alone {:.3} / {:.3} / {:.3} m, with the barometer {:.3} / {:.3} / {:.3} m",
@@ -439,12 +459,15 @@ fn a_barometer_s_offset_is_learned() {
         bias_pa: 50.0,
         ..BaroConfig::PX4_SITL
     };
-    let f = fly_with_baro(
+    let f = fly_with_aids(
         circling,
         10.0,
         &ImuConfig::PX4_SITL,
         &mocap,
-        Some(&biased),
+        Aids {
+            baro: Some(&biased),
+            mag: None,
+        },
         11,
         |_, _| {},
     );
@@ -464,9 +487,97 @@ fn a_barometer_s_offset_is_learned() {
     assert!(err < 3.0 * sigma + 0.01, "{err} m off, σ {sigma} m");
 }
 
+/// GIVEN the vehicle at rest on the gnss profile, with a yaw-rate gyro bias of 0.01 rad/s the
+/// filter starts without (its turn-on σ)
+/// THEN on the fix alone the yaw drifts away (at rest neither the fix nor the IMU tells the
+/// heading, nor so the yaw rate's bias); with PX4 SITL's magnetometer the bias is learned to
+/// 1 mrad/s and the attitude held within 50 mrad and 3 σ of the filter's own, every sample
+/// fused. Not finer: at rest the accelerometer's turn-on bias (σ 0.2 m/s²) leaves the tilt
+/// known to about 10 mrad, and through the field's 63° dip a tilt error reads as twice that
+/// of heading.
+#[test]
+fn a_magnetometer_holds_the_yaw_at_rest() {
+    let gnss = FixConfig::profile(FixProfile::Gnss);
+    let imu_cfg = ImuConfig {
+        gyro_turn_on_bias_rad_s: 0.01,
+        ..ImuConfig::PX4_SITL
+    };
+    let bias = Vector3::new(0.0, 0.0, 0.01);
+    let fly = |mag: Option<&MagConfig>| {
+        fly_with_aids(
+            at_rest,
+            30.0,
+            &imu_cfg,
+            &gnss,
+            Aids { baro: None, mag },
+            5,
+            |imu, cfg| {
+                imu.set_biases(bias, imu.accel_bias_m_s2());
+                cfg.initial_position_sigma_m = 0.01;
+            },
+        )
+    };
+    let attitude_error = |f: &Flight| {
+        (f.filter.estimate().nominal.attitude.inverse() * at_rest(30.0).attitude).angle()
+    };
+    let (alone, with) = (fly(None), fly(Some(&MagConfig::PX4_SITL)));
+    let (a, w) = (attitude_error(&alone), attitude_error(&with));
+    let e = with.filter.estimate();
+    let sigma = (6..9).map(|i| e.covariance[(i, i)]).sum::<f64>().sqrt();
+    let bias_error =
+        (with.filter.estimate().nominal.gyro_bias_rad_s - with.imu.gyro_bias_rad_s()).norm();
+    let c = with.filter.mag_counts();
+    println!(
+        "at rest on gnss: attitude error after 30 s {a:.3} rad on the fix alone, {w:.4} rad \
+         (σ {sigma:.4}) with the magnetometer; gyro bias error {bias_error:.1e} rad/s; {c:?}"
+    );
+    assert!(a > 0.1, "the yaw held without a heading: {a} rad");
+    assert!(w < 0.05 && w < 3.0 * sigma, "{w} rad, σ {sigma} rad");
+    assert!(bias_error < 1e-3, "{bias_error}");
+    assert_eq!(c.rejected + c.not_fused, 0, "{c:?}");
+}
+
+/// GIVEN the ten gnss flights of `consistent_on_gnss_with_its_correlated_error` with the
+/// barometer and the magnetometer
+/// THEN the filter stays consistent (ensemble NEES inside the 95 % χ² bounds) and refuses no
+/// sample.
+#[test]
+fn consistent_on_gnss_with_the_barometer_and_the_magnetometer() {
+    let gnss = FixConfig::profile(FixProfile::Gnss);
+    let runs = 10u64;
+    let aids = Aids {
+        baro: Some(&BaroConfig::PX4_SITL),
+        mag: Some(&MagConfig::PX4_SITL),
+    };
+    let flights: Vec<_> = (0..runs)
+        .map(|seed| {
+            fly_with_aids(
+                circling,
+                30.0,
+                &ImuConfig::PX4_SITL,
+                &gnss,
+                aids,
+                300 + seed,
+                |_, cfg| {
+                    cfg.initial_position_sigma_m = 0.01;
+                },
+            )
+        })
+        .collect();
+    for f in &flights {
+        let (b, m) = (f.filter.baro_counts(), f.filter.mag_counts());
+        assert_eq!(b.rejected + b.not_fused + m.rejected + m.not_fused, 0);
+        assert!(m.fused >= 1501 - 25, "{m:?}");
+        assert!(f.statuses.iter().all(|s| *s == FuseStatus::Fused));
+    }
+    assert_mean_nees_consistent(&flights, 4..30, "gnss + baro + mag");
+}
+
 /// GIVEN barometer samples the filter cannot fuse: not a number, measured before its start
-/// or after its newest IMU sample, or to a filter without a barometer
-/// THEN each is counted, none changes the estimate, and a good sample after them is fused.
+/// or after its newest IMU sample, or to a filter without a barometer; and magnetometer
+/// samples to a filter without one, or not a number
+/// THEN each is counted, none changes the estimate, and a good barometer sample after them
+/// is fused.
 #[test]
 fn bad_barometer_samples_are_refused() {
     let mocap = FixConfig::profile(FixProfile::Mocap);
@@ -505,7 +616,7 @@ fn bad_barometer_samples_are_refused() {
     let before = filter.estimate();
     assert_eq!(
         filter.baro_counts(),
-        BaroCounts {
+        AidCounts {
             fused: 0,
             rejected: 1,
             not_fused: 3
@@ -526,6 +637,33 @@ fn bad_barometer_samples_are_refused() {
     without.predict(&imu.sample(&at_rest(0.0), 1e-3));
     without.push_baro(&sample(0, 491.0));
     assert_eq!(without.baro_counts().not_fused, 1);
+    let field = Vector3::new(0.0, 0.2, -0.4);
+    without.push_mag(&MagSample {
+        time_ns: 0,
+        field_gauss: field,
+    });
+    assert_eq!(without.mag_counts().not_fused, 1);
+
+    // a magnetometer's sample that is not a number is refused, the filter unchanged
+    cfg.mag = Some(MagFilter {
+        field_world_gauss: field.into(),
+        noise_gauss: 4e-3,
+    });
+    let mut filter = Eskf::new(&cfg, G, start);
+    filter.predict(&imu.sample(&at_rest(0.0), 1e-3));
+    let mut twin = filter.clone();
+    filter.push_mag(&MagSample {
+        time_ns: 0,
+        field_gauss: Vector3::new(f64::NAN, 0.2, -0.4),
+    });
+    for k in 1..=600u64 {
+        let t = (k * IMU_PERIOD_NS) as f64 * 1e-9;
+        let s = imu.sample(&at_rest(t), 1e-3);
+        filter.predict(&s);
+        twin.predict(&s);
+    }
+    assert_eq!(filter.mag_counts().rejected, 1);
+    assert_eq!(filter.estimate(), twin.estimate());
 }
 
 /// GIVEN fixes 50 ms late in motion

@@ -89,6 +89,8 @@ pub fn estimator(seconds: f64) -> Result<Value> {
             imu_override: None,
             baro: true,
             baro_override: None,
+            mag: true,
+            mag_override: None,
         });
         let mut stage =
             EstimatorStage::new(&s).ok_or_else(|| anyhow!("the scenario has no [estimator]"))?;

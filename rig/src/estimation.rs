@@ -7,18 +7,20 @@
 //! seed = 7               # of the sensors' noise
 //! fix = "mocap"          # the position fix's profile: "mocap" or "gnss"
 //! baro = true            # the filter fuses the barometer (absent: true)
+//! mag = true             # and the magnetometer (absent: true)
 //! ```
 //!
 //! The sensors are the `sensors` library's: the PX4 SITL IMU sampled on every plant step, the
 //! position fix of the profile (`sensors::FixConfig::profile`, each number cited there), and
-//! PX4 SITL's barometer at its 50 Hz, at PX4 SITL's home altitude;
-//! `[estimator.fix_override]` replaces the profile's numbers, `[estimator.imu_override]` the
-//! IMU's and `[estimator.baro_override]` the barometer's. The filter assumes the sensors' own
+//! PX4 SITL's barometer at its 50 Hz, at PX4 SITL's home altitude, and its magnetometer in
+//! Zürich's field at the barometer's instants; `[estimator.fix_override]` replaces the profile's numbers,
+//! `[estimator.imu_override]` the IMU's, `[estimator.baro_override]` the barometer's and
+//! `[estimator.mag_override]` the magnetometer's. The filter assumes the sensors' own
 //! datasheet: its process noise is the IMU's, each fix and barometer sample is weighed by its
 //! own σ, which is the Kalman filter's optimal tuning for those sensors, not a free gain. What
 //! is left is stated by `estimator::EstimatorConfig::for_sensors`.
 
-use sensors::{BaroConfig, FixConfig, FixProfile, ImuConfig};
+use sensors::{BaroConfig, FixConfig, FixProfile, ImuConfig, MagConfig};
 use serde::{Deserialize, Serialize};
 
 use crate::error::ConfigError;
@@ -56,7 +58,22 @@ pub struct EstimatorSection {
     /// The barometer's numbers in place of PX4 SITL's.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub baro_override: Option<BaroConfig>,
+    /// Whether the filter fuses the magnetometer (calibrated: its hard-iron bias removed, as
+    /// PX4 applies its `CAL_MAG*` offsets), as PX4's EKF2 does by default (`EKF2_MAG_TYPE` =
+    /// 0, automatic); absent: true.
+    #[serde(default = "fused")]
+    pub mag: bool,
+    /// The magnetometer's numbers in place of PX4 SITL's.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub mag_override: Option<MagConfig>,
 }
+
+/// The magnetometer's samples per second the filter fuses \[Hz\]: the barometer's, at its
+/// instants. The sensor gives more (125 Hz on the bridge's `sim.mag_rate_hz`), but each sample
+/// fused carries the output predictor over the delayed horizon's buffer again, and fused with
+/// the barometer's one carry serves both: at 125 Hz the estimator's p99 per gnss sample was
+/// 14.7–16.5 µs, at 50 Hz 8.2–8.6 µs (`rig bench estimator`, rounds at the same speed).
+pub const MAG_RATE_HZ: u32 = BARO_RATE_HZ;
 
 /// The barometer's samples per second \[Hz\]: PX4 SITL's (its simulator's barometer, and the
 /// bridge's `sim.baro_rate_hz`).
@@ -89,11 +106,20 @@ impl EstimatorSection {
             .then(|| self.baro_override.unwrap_or(BaroConfig::PX4_SITL))
     }
 
+    /// The magnetometer the filter fuses, if it does.
+    pub fn mag_config(&self) -> Option<MagConfig> {
+        self.mag
+            .then(|| self.mag_override.unwrap_or(MagConfig::PX4_SITL))
+    }
+
     /// Checks the sensors' numbers.
     pub fn validate(&self) -> Result<(), ConfigError> {
         self.fix_config().validate("estimator.fix_override")?;
         if let Some(b) = &self.baro_override {
             b.validate("estimator.baro_override")?;
+        }
+        if let Some(m) = &self.mag_override {
+            m.validate("estimator.mag_override")?;
         }
         Ok(self.imu_config().validate("estimator.imu_override")?)
     }

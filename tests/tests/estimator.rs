@@ -2,7 +2,8 @@
 //! estimate of the `estimator` process (IMU and motion-capture fixes sampled from the plant's
 //! truth), lockstep stays byte-identical on repeat, the tuned pair tracks within a millimetre
 //! of its truth run, the estimate beats the fix (mocap and gnss) and knows its error, the
-//! barometer pins its height, and a killed estimator fails the run naming it.
+//! barometer pins its height and the magnetometer's samples are fused, and a killed estimator
+//! fails the run naming it.
 #![allow(clippy::unwrap_used)] // test helpers; a failed unwrap is a failed test
 
 use std::time::Duration;
@@ -140,6 +141,9 @@ fn on_gnss_the_estimate_beats_the_fix_and_knows_its_error() {
     // and the height it pins, against the same flight on the IMU and the fix alone
     assert!(num(&e, "/estimation/baro_samples/0") >= 990.0, "{est}");
     assert_eq!(num(&e, "/estimation/baro_samples/1"), 0.0, "{est}");
+    // and the magnetometer at the barometer's instants
+    assert!(num(&e, "/estimation/mag_samples/0") >= 990.0, "{est}");
+    assert_eq!(num(&e, "/estimation/mag_samples/1"), 0.0, "{est}");
     let text = with_estimator(&[
         ("run.duration_s", f(20.0)),
         ("estimator.fix", s("gnss")),
