@@ -581,14 +581,24 @@ impl Eskf {
             return false;
         };
         let k = pht * s_inv;
-        let (mut xn, mut pn) = (x, p - k * pht.transpose());
-        if !inject(&mut xn, &mut pn, &(k * residual)) {
+        let fused = self.commit_update(p - k * pht.transpose(), &(k * residual));
+        if fused {
+            self.mag_counts.fused += 1;
+        } else {
             self.mag_counts.rejected += 1;
+        }
+        fused
+    }
+
+    /// The delayed state corrected by `dx` with its updated covariance `p` (injected and
+    /// reset by [`inject`]); false, and the filter unchanged, if that is not finite.
+    fn commit_update(&mut self, mut p: MatN, dx: &SMatrix<f64, N, 1>) -> bool {
+        let mut x = self.delayed;
+        if !inject(&mut x, &mut p, dx) {
             return false;
         }
-        self.delayed = xn;
-        self.covariance = pn;
-        self.mag_counts.fused += 1;
+        self.delayed = x;
+        self.covariance = p;
         true
     }
 
@@ -625,15 +635,13 @@ impl Eskf {
         }
         let k = pht / s;
         let pn = *p - k * pht.transpose();
-        let (mut x, mut pn) = (self.delayed, pn);
-        if !inject(&mut x, &mut pn, &(k * residual)) {
+        let fused = self.commit_update(pn, &(k * residual));
+        if fused {
+            self.baro_counts.fused += 1;
+        } else {
             self.baro_counts.rejected += 1;
-            return false;
         }
-        self.delayed = x;
-        self.covariance = pn;
-        self.baro_counts.fused += 1;
-        true
+        fused
     }
 
     /// How many buffered samples are at or before `t_ns`.

@@ -201,6 +201,27 @@ fn chi2_mean_bounds(dof: f64, samples: usize) -> (f64, f64) {
     (q(-1.96) / samples as f64, q(1.96) / samples as f64)
 }
 
+/// Ten seeds (300 …) of 30 s circling on the gnss profile with `aids`, the filter started on
+/// its pad, known to 1 cm (as `EstimatorConfig::for_sensors` starts it).
+fn circling_on_gnss(aids: Aids) -> Vec<Flight> {
+    let gnss = FixConfig::profile(FixProfile::Gnss);
+    (0..10)
+        .map(|seed| {
+            fly_with_aids(
+                circling,
+                30.0,
+                &ImuConfig::PX4_SITL,
+                &gnss,
+                aids,
+                300 + seed,
+                |_, cfg| {
+                    cfg.initial_position_sigma_m = 0.01;
+                },
+            )
+        })
+        .collect()
+}
+
 /// Asserts that the NEES of position, velocity and attitude, averaged over `flights` and the
 /// seconds `times` (`nees[k]` is second k + 1), is inside the two-sided 95 % χ² bounds of an
 /// ensemble of that many runs: successive seconds of one run are correlated, so the bounds
@@ -359,21 +380,7 @@ fn consistent_over_ten_seeds() {
 #[test]
 fn consistent_on_gnss_with_its_correlated_error() {
     let gnss = FixConfig::profile(FixProfile::Gnss);
-    let runs = 10u64;
-    let flights: Vec<_> = (0..runs)
-        .map(|seed| {
-            fly(
-                circling,
-                30.0,
-                &ImuConfig::PX4_SITL,
-                &gnss,
-                300 + seed,
-                |_, cfg| {
-                    cfg.initial_position_sigma_m = 0.01;
-                },
-            )
-        })
-        .collect();
+    let flights = circling_on_gnss(Aids::default());
     for f in &flights {
         assert!(f.statuses.iter().all(|s| *s == FuseStatus::Fused));
     }
@@ -401,26 +408,8 @@ fn consistent_on_gnss_with_its_correlated_error() {
 /// vertical correlated error apart), the horizontal unchanged within 10 %.
 #[test]
 fn a_barometer_pins_the_height_on_gnss() {
-    let gnss = FixConfig::profile(FixProfile::Gnss);
-    let runs = 10u64;
     let times = 4..30; // seconds 5 … 30
-    let flights = |baro: Option<&BaroConfig>| -> Vec<Flight> {
-        (0..runs)
-            .map(|seed| {
-                fly_with_aids(
-                    circling,
-                    30.0,
-                    &ImuConfig::PX4_SITL,
-                    &gnss,
-                    Aids { baro, mag: None },
-                    300 + seed,
-                    |_, cfg| {
-                        cfg.initial_position_sigma_m = 0.01;
-                    },
-                )
-            })
-            .collect()
-    };
+    let flights = |baro: Option<&BaroConfig>| circling_on_gnss(Aids { baro, mag: None });
     let rmse = |flights: &[Flight]| {
         Vector3::from_fn(|axis, _| {
             rms(flights
@@ -543,27 +532,10 @@ fn a_magnetometer_holds_the_yaw_at_rest() {
 /// sample.
 #[test]
 fn consistent_on_gnss_with_the_barometer_and_the_magnetometer() {
-    let gnss = FixConfig::profile(FixProfile::Gnss);
-    let runs = 10u64;
-    let aids = Aids {
+    let flights = circling_on_gnss(Aids {
         baro: Some(&BaroConfig::PX4_SITL),
         mag: Some(&MagConfig::PX4_SITL),
-    };
-    let flights: Vec<_> = (0..runs)
-        .map(|seed| {
-            fly_with_aids(
-                circling,
-                30.0,
-                &ImuConfig::PX4_SITL,
-                &gnss,
-                aids,
-                300 + seed,
-                |_, cfg| {
-                    cfg.initial_position_sigma_m = 0.01;
-                },
-            )
-        })
-        .collect();
+    });
     for f in &flights {
         let (b, m) = (f.filter.baro_counts(), f.filter.mag_counts());
         assert_eq!(b.rejected + b.not_fused + m.rejected + m.not_fused, 0);
