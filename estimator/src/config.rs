@@ -44,8 +44,9 @@ pub struct EstimatorConfig {
 
 /// What the filter assumes of its magnetometer: the Earth's field at the site, known (as
 /// EKF2 takes it from the World Magnetic Model at its position), and the sensor calibrated
-/// (its hard-iron bias removed, as PX4 applies its `CAL_MAG*` offsets before EKF2), so that it
-/// measures `m̃ = Rᵀ m_w + n`.
+/// (its hard-iron bias taken off, as PX4 applies its `CAL_MAG*` offsets before EKF2) up to
+/// what the calibration leaves, a body bias the filter estimates (as EKF2's `mag_B`), so that
+/// it measures `m̃ = Rᵀ m_w + b_m + n`.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct MagFilter {
@@ -53,18 +54,23 @@ pub struct MagFilter {
     pub field_world_gauss: [f64; 3],
     /// σ of one sample per axis, gauss, (0, 1].
     pub noise_gauss: f64,
+    /// Initial σ per axis of the bias the calibration left, gauss, [0, 1].
+    pub bias_sigma_gauss: f64,
+    /// Random walk of that bias, gauss/s/√Hz, [0, 1].
+    pub bias_random_walk_gauss_s_sqrt_hz: f64,
 }
 
 impl MagFilter {
-    /// The filter's view of the magnetometer `mag` sampled at `rate_hz`: its field, and its
-    /// white noise per sample (`σ_m √f`) with, in quadrature, what its bias walks over
-    /// [`AID_DRIFT_HORIZON_S`] (`σ_bm √T`), which the filter does not estimate.
-    pub fn for_sensor(mag: &MagConfig, rate_hz: f64) -> Self {
-        let white = mag.noise_density_gauss_sqrt_hz * rate_hz.sqrt();
-        let walk = mag.bias_random_walk_gauss_s_sqrt_hz * AID_DRIFT_HORIZON_S.sqrt();
+    /// The filter's view of the magnetometer `mag` sampled at `rate_hz` and calibrated to
+    /// `calibration_error_gauss` (σ per axis): its field, its white noise per sample
+    /// (`σ_m √f`), and its bias, the calibration's error to start with, walking as the
+    /// sensor's does.
+    pub fn for_sensor(mag: &MagConfig, rate_hz: f64, calibration_error_gauss: f64) -> Self {
         Self {
             field_world_gauss: mag.field_world_gauss().into(),
-            noise_gauss: white.hypot(walk).max(1e-6),
+            noise_gauss: (mag.noise_density_gauss_sqrt_hz * rate_hz.sqrt()).max(1e-6),
+            bias_sigma_gauss: calibration_error_gauss,
+            bias_random_walk_gauss_s_sqrt_hz: mag.bias_random_walk_gauss_s_sqrt_hz,
         }
     }
 }
@@ -81,10 +87,9 @@ pub struct BaroFilter {
     pub offset_random_walk_m_sqrt_s: f64,
 }
 
-/// The horizon over which an aiding sensor's drift is allowed for, s: the barometer's offset
-/// walks at a density `d √T` that reaches, at 1 σ, the drift `d` has moved it after `T`; the
-/// magnetometer's noise covers what its bias walks over `T`.
-pub const AID_DRIFT_HORIZON_S: f64 = 60.0;
+/// The horizon over which the barometer's drift is allowed for, s: its offset walks at a
+/// density `d √T` that reaches, at 1 σ, the drift `d` has moved it after `T`.
+pub const BARO_DRIFT_HORIZON_S: f64 = 60.0;
 
 /// The offset's least random walk, m/√s: 4.5 mm at 1 σ over a 20 s flight, so that a filter
 /// fed a barometer that does not drift still takes a sample's news of its offset.
@@ -93,7 +98,7 @@ pub const BARO_MIN_WALK_M_SQRT_S: f64 = 1e-3;
 impl BaroFilter {
     /// The filter's view of the barometer `baro` at a site `site_altitude_m` above mean sea
     /// level: its pressure noise as altitude there, and an offset walk that allows for its
-    /// drift over [`AID_DRIFT_HORIZON_S`] (at least [`BARO_MIN_WALK_M_SQRT_S`]).
+    /// drift over [`BARO_DRIFT_HORIZON_S`] (at least [`BARO_MIN_WALK_M_SQRT_S`]).
     pub fn for_sensor(baro: &BaroConfig, site_altitude_m: f64) -> Self {
         let p0 = isa_pressure_pa(site_altitude_m);
         // metres per pascal at the site (the ISA's dh/dp, by a one-pascal difference)
@@ -102,7 +107,7 @@ impl BaroFilter {
             noise_m: (baro.noise_pa * m_per_pa).max(1e-4),
             offset_random_walk_m_sqrt_s: (baro.drift_pa_s.abs()
                 * m_per_pa
-                * AID_DRIFT_HORIZON_S.sqrt())
+                * BARO_DRIFT_HORIZON_S.sqrt())
             .max(BARO_MIN_WALK_M_SQRT_S),
         }
     }
@@ -206,6 +211,14 @@ impl EstimatorConfig {
         }
         if let Some(m) = &self.mag {
             c("mag.noise_gauss", m.noise_gauss, 0.0, 1.0, true)?;
+            c("mag.bias_sigma_gauss", m.bias_sigma_gauss, 0.0, 1.0, false)?;
+            c(
+                "mag.bias_random_walk_gauss_s_sqrt_hz",
+                m.bias_random_walk_gauss_s_sqrt_hz,
+                0.0,
+                1.0,
+                false,
+            )?;
             for v in m.field_world_gauss {
                 c("mag.field_world_gauss", v, -1.0, 1.0, false)?;
             }

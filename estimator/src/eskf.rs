@@ -1,11 +1,11 @@
 //! The error-state Kalman filter (Solà 2017; equation numbers are that report's).
 //!
 //! # State
-//! Nominal `x = (p, v, q, b_a, b_g, e_f, o_b)`: position and velocity in world ENU, attitude
-//! body FLU → world, the accelerometer and gyro biases in the body frame, the fix's correlated
-//! error in the world frame, and the barometer's offset. Error
-//! `δx = (δp, δv, δθ, δb_a, δb_g, δe_f, δo_b)` (19), the attitude error local:
-//! `q_true = q ⊗ Exp(δθ)`.
+//! Nominal `x = (p, v, q, b_a, b_g, e_f, o_b, b_m)`: position and velocity in world ENU,
+//! attitude body FLU → world, the accelerometer and gyro biases in the body frame, the fix's
+//! correlated error in the world frame, the barometer's offset, and the magnetometer's bias in
+//! the body frame. Error `δx = (δp, δv, δθ, δb_a, δb_g, δe_f, δo_b, δb_m)` (22), the attitude
+//! error local: `q_true = q ⊗ Exp(δθ)`.
 //!
 //! # Prediction (eq. 260, 269–271), on each IMU sample `(f̃, ω̃)` over `Δt`
 //! ```text
@@ -14,7 +14,8 @@
 //!   F: δp += δv Δt;  δv += −R [f̃ − b_a]ₓ δθ Δt − R δb_a Δt
 //!      δθ ← Exp((ω̃ − b_g) Δt)ᵀ δθ − δb_g Δt
 //!   e_f ← φ e_f,  φ = exp(−Δt / τ_f)     δe_f ← φ δe_f
-//!   Q = diag(0, σ_a² Δt, σ_g² Δt, σ_ba² Δt, σ_bg² Δt, σ_f² (1 − φ²), σ_o² Δt)   (Kalibr densities)
+//!   Q = diag(0, σ_a² Δt, σ_g² Δt, σ_ba² Δt, σ_bg² Δt, σ_f² (1 − φ²), σ_o² Δt, σ_bm² Δt)
+//!                                                                    (Kalibr densities)
 //! ```
 //!
 //! # The barometer
@@ -23,18 +24,22 @@
 //! walks at `σ_o` (`BaroFilter`). Nothing else tells the offset, so the first sample sets it,
 //! `o_b = h̃ − p_z`, with the covariance that relation implies (`δo_b = −δp_z − n`: the
 //! height's row negated, its variance plus the sample's), as PX4's EKF2 starts its baro bias
-//! from its height at the first sample; a reset of the filter to a fix starts it again. From
+//! from its height at the first sample; a reset of the filter to a fix starts it again, and so
+//! do 5 s of refused samples (`BARO_RESTART_AFTER_NS`: a reading that jumped). From
 //! then on the barometer pins the height between fixes, and against a GNSS height it tells the
 //! receiver's vertical correlated error apart. Without a barometer `o_b` and its covariance
 //! stay zero.
 //!
 //! # The magnetometer
-//! A calibrated magnetometer measures the known field `m_w` in the body frame,
-//! `m̃ = Rᵀ m_w + n`. With `R = R̂ Exp(δθ)`, `m̃ ≈ m̂ + [m̂]ₓ δθ` where `m̂ = R̂ᵀ m_w`: one 3-row
-//! update on the attitude (`H_θ = [m̂]ₓ`), which gives the filter its yaw where the motion does
-//! not (at rest, in a straight line), as EKF2's 3-axis fusion does. The field is not a state
-//! (EKF2 estimates it and a body bias; here both are known, the field from the site's model,
-//! the bias from calibration).
+//! A calibrated magnetometer measures the known field `m_w` in the body frame, plus what the
+//! calibration left of its bias, `m̃ = Rᵀ m_w + b_m + n`. With `R = R̂ Exp(δθ)`,
+//! `m̃ ≈ m̂ + [m̂_w]ₓ δθ + δb_m` where `m̂_w = R̂ᵀ m_w` and `m̂ = m̂_w + b̂_m`: one 3-row update on
+//! the attitude and the bias (`H_θ = [m̂_w]ₓ`, `H_bm = I`), which gives the filter its yaw
+//! where the motion does not (at rest, in a straight line), as EKF2's 3-axis fusion does. The
+//! bias starts at zero with the calibration's σ and walks as the sensor's (EKF2's `mag_B`).
+//! Where the motion tells the yaw (a turn, an acceleration against the fix) the bias is
+//! learned; at rest its part across the field stays one with the yaw, and the covariance says
+//! so. The field is not a state (EKF2 estimates it too; here it is the site's model).
 //!
 //! # The fix's correlated error
 //! A GNSS receiver's error is mostly a first-order Gauss–Markov process of σ_f over τ_f
@@ -76,7 +81,7 @@ use sensors::{BaroSample, FixSample, ImuSample, MagSample};
 use crate::config::{BaroFilter, EstimatorConfig, MagFilter};
 
 /// Size of the error state.
-const N: usize = 19;
+const N: usize = 22;
 type MatN = SMatrix<f64, N, N>;
 type MatNx3 = SMatrix<f64, N, 3>;
 
@@ -89,6 +94,8 @@ const BG: usize = 12;
 const EF: usize = 15;
 /// The barometer's offset (one row).
 const OB: usize = 18;
+/// The magnetometer's bias.
+const MB: usize = 19;
 /// The height's row.
 const Z: usize = P + 2;
 
@@ -110,6 +117,9 @@ pub struct Nominal {
     /// The barometer's offset: the pressure altitude it reads at the world's origin, m (zero
     /// without a barometer, or before its first sample).
     pub baro_offset_m: f64,
+    /// What the calibration left of the magnetometer's bias, body FLU, gauss (zero without a
+    /// magnetometer).
+    pub mag_bias_gauss: Vector3<f64>,
 }
 
 /// The estimate at one instant: the nominal state, its error covariance and the latest
@@ -120,7 +130,7 @@ pub struct Estimate {
     pub time_ns: u64,
     /// The state.
     pub nominal: Nominal,
-    /// Covariance of the error state `(δp, δv, δθ, δb_a, δb_g, δe_f, δo_b)` at the delayed
+    /// Covariance of the error state `(δp, δv, δθ, δb_a, δb_g, δe_f, δo_b, δb_m)` at the delayed
     /// horizon (module docs): up to `horizon_ms` older than the state.
     pub covariance: MatN,
     /// Body rate of the last sample less the gyro bias, rad/s.
@@ -182,7 +192,17 @@ pub struct AidCounts {
     /// Measured before the delayed horizon, after the newest IMU sample, or before the
     /// filter's start: not fused.
     pub not_fused: u64,
+    /// The barometer's offset set again by a sample (counted as fused too) after its samples
+    /// were refused for [`BARO_RESTART_AFTER_NS`]; zero for the magnetometer.
+    pub restarts: u64,
 }
+
+/// How long the barometer's samples may be refused before its offset is set again from the
+/// next one, ns: PX4 EKF2's `hgt_fusion_timeout_max` (5 s), after which EKF2 gives up a
+/// failing barometer beside another height source. Here the offset starts again against the
+/// height the filter has from the fix, as at the first sample, so that a barometer whose
+/// reading jumped (a pressure step, a bias that changed) is fused again from there.
+pub const BARO_RESTART_AFTER_NS: u64 = 5_000_000_000;
 
 /// Fixes refused in a row after which the filter resets to the next (PX4 EKF2 resets its
 /// position to GNSS after its fusion times out; here counted in fixes, so that a 200 Hz
@@ -224,6 +244,8 @@ pub struct Eskf {
     aids: VecDeque<Aid>,
     /// Whether the barometer's offset is set (by its first sample since the start or a reset).
     baro_started: bool,
+    /// Time of the first of the barometer's samples refused since its last fused one.
+    baro_refused_since_ns: Option<u64>,
     baro_counts: AidCounts,
     mag_counts: AidCounts,
 }
@@ -358,6 +380,11 @@ impl Model {
         if let Some(b) = &self.cfg.baro {
             p[(OB, OB)] += sq(b.offset_random_walk_m_sqrt_s) * dt_s;
         }
+        if let Some(m) = &self.cfg.mag {
+            for i in 0..3 {
+                p[(MB + i, MB + i)] += sq(m.bias_random_walk_gauss_s_sqrt_hz) * dt_s;
+            }
+        }
     }
 }
 
@@ -397,6 +424,7 @@ impl Eskf {
             diag[BA + i] = sq(cfg.imu.accel_turn_on_bias_m_s2).max(1e-12);
             diag[BG + i] = sq(cfg.imu.gyro_turn_on_bias_rad_s).max(1e-12);
             diag[EF + i] = sq(cfg.fix_correlated_sigma_m()[i]);
+            diag[MB + i] = sq(cfg.mag.map_or(0.0, |m| m.bias_sigma_gauss));
         }
         Self {
             model: Model {
@@ -415,6 +443,7 @@ impl Eskf {
             rejected_in_a_row: 0,
             aids: VecDeque::new(),
             baro_started: false,
+            baro_refused_since_ns: None,
             baro_counts: AidCounts::default(),
             mag_counts: AidCounts::default(),
         }
@@ -565,13 +594,14 @@ impl Eskf {
     /// One magnetometer sample fused into the delayed state (module docs); true if fused.
     fn fuse_mag(&mut self, m: &MagSample, cfg: &MagFilter) -> bool {
         let x = self.delayed;
-        let predicted = x.attitude.inverse() * Vector3::from(cfg.field_world_gauss);
-        let residual = m.field_gauss - predicted;
-        let h = skew(&predicted); // ∂m̃/∂δθ
+        let field_body = x.attitude.inverse() * Vector3::from(cfg.field_world_gauss);
+        let residual = m.field_gauss - field_body - x.mag_bias_gauss;
+        let h = skew(&field_body); // ∂m̃/∂δθ; ∂m̃/∂δb_m = I
         let p = &self.covariance;
-        // P Hᵀ: H is zero but for its attitude block
-        let pht: MatNx3 = p.fixed_columns::<3>(TH) * h.transpose();
+        // P Hᵀ: H is zero but for its attitude block and the bias's identity
+        let pht: MatNx3 = p.fixed_columns::<3>(TH) * h.transpose() + p.fixed_columns::<3>(MB);
         let s = h * pht.fixed_rows::<3>(TH)
+            + pht.fixed_rows::<3>(MB)
             + Matrix3::from_diagonal_element(cfg.noise_gauss * cfg.noise_gauss);
         let gate = self.model.cfg.innovation_gate_sigma;
         // written so that a NaN residual is refused too
@@ -603,13 +633,21 @@ impl Eskf {
     }
 
     /// One barometer sample fused into the delayed state (module docs): the first one sets
-    /// the offset, the others update the height and the offset; true if fused.
+    /// the offset, and so does the first after [`BARO_RESTART_AFTER_NS`] of refused ones; the
+    /// others update the height and the offset; true if fused.
     fn fuse_baro(&mut self, b: &BaroSample, cfg: &BaroFilter) -> bool {
         let r = cfg.noise_m * cfg.noise_m;
         let h = b.pressure_altitude_m;
         if !h.is_finite() {
             self.baro_counts.rejected += 1;
             return false;
+        }
+        let refused_long = self
+            .baro_refused_since_ns
+            .is_some_and(|t0| b.time_ns >= t0.saturating_add(BARO_RESTART_AFTER_NS));
+        if self.baro_started && refused_long {
+            self.baro_started = false;
+            self.baro_counts.restarts += 1;
         }
         let p = &mut self.covariance;
         if !self.baro_started {
@@ -620,6 +658,7 @@ impl Eskf {
             p.set_column(OB, &row.transpose());
             p[(OB, OB)] = p[(Z, Z)] + r;
             self.baro_started = true;
+            self.baro_refused_since_ns = None;
             self.baro_counts.fused += 1;
             return true;
         }
@@ -631,6 +670,7 @@ impl Eskf {
         // written so that a NaN is refused too
         if !(s > 0.0 && residual.abs() <= gate * s.sqrt()) {
             self.baro_counts.rejected += 1;
+            self.baro_refused_since_ns.get_or_insert(b.time_ns);
             return false;
         }
         let k = pht / s;
@@ -638,8 +678,10 @@ impl Eskf {
         let fused = self.commit_update(pn, &(k * residual));
         if fused {
             self.baro_counts.fused += 1;
+            self.baro_refused_since_ns = None;
         } else {
             self.baro_counts.rejected += 1;
+            self.baro_refused_since_ns.get_or_insert(b.time_ns);
         }
         fused
     }
@@ -756,6 +798,7 @@ impl Eskf {
         diag[OB] = 0.0;
         self.delayed.baro_offset_m = 0.0;
         self.baro_started = false;
+        self.baro_refused_since_ns = None;
         self.covariance = MatN::from_diagonal(&diag);
         self.carry_output();
         self.rejected_in_a_row = 0;
@@ -864,8 +907,9 @@ fn inject(x: &mut Nominal, p: &mut MatN, dx: &SMatrix<f64, N, 1>) -> bool {
         gyro_bias_rad_s: x.gyro_bias_rad_s + dx.fixed_rows::<3>(BG),
         fix_error_m: x.fix_error_m + dx.fixed_rows::<3>(EF),
         baro_offset_m: x.baro_offset_m + dx[OB],
+        mag_bias_gauss: x.mag_bias_gauss + dx.fixed_rows::<3>(MB),
     };
-    // reset (eq. 285–287): G = diag(I, I, I − [½ δθ]ₓ, I, I, I, 1), so G P Gᵀ changes the
+    // reset (eq. 285–287): G = diag(I, I, I − [½ δθ]ₓ, I, I, I, 1, I), so G P Gᵀ changes the
     // attitude's block row and column only
     let g = Matrix3::identity() - skew(&(0.5 * dth));
     let rows = g * p.fixed_rows::<3>(TH);
@@ -873,7 +917,11 @@ fn inject(x: &mut Nominal, p: &mut MatN, dx: &SMatrix<f64, N, 1>) -> bool {
     let cols = p.fixed_columns::<3>(TH) * g.transpose();
     p.fixed_columns_mut::<3>(TH).copy_from(&cols);
     *p = 0.5 * (*p + p.transpose());
-    finite(p) && finite(&x.position_m) && finite(&x.velocity_m_s) && x.baro_offset_m.is_finite()
+    finite(p)
+        && finite(&x.position_m)
+        && finite(&x.velocity_m_s)
+        && x.baro_offset_m.is_finite()
+        && finite(&x.mag_bias_gauss)
 }
 
 #[cfg(test)]
@@ -892,7 +940,11 @@ mod tests {
                     &sensors::BaroConfig::PX4_SITL,
                     sensors::baro::PX4_SITL_HOME_ALTITUDE_M,
                 )),
-                Some(MagFilter::for_sensor(&sensors::MagConfig::PX4_SITL, 50.0)),
+                Some(MagFilter::for_sensor(
+                    &sensors::MagConfig::PX4_SITL,
+                    50.0,
+                    0.01,
+                )),
             );
             if !correlated {
                 cfg.fix_correlated_sigma_m = [0.0, 0.0];
@@ -944,6 +996,10 @@ mod tests {
                 q[(EF + i, EF + i)] = sq(fix_sigma[i]) * (1.0 - phi * phi);
             }
             q[(OB, OB)] = sq(cfg.baro.map_or(0.0, |b| b.offset_random_walk_m_sqrt_s)) * dt;
+            let mag_walk = cfg.mag.map_or(0.0, |m| m.bias_random_walk_gauss_s_sqrt_hz);
+            for i in 0..3 {
+                q[(MB + i, MB + i)] = sq(mag_walk) * dt;
+            }
             let dense = f * p0 * f.transpose() + q;
             let err = (p - dense).abs().max();
             assert!(err < 1e-15, "correlated {correlated}: {err:e}");
@@ -960,6 +1016,7 @@ mod tests {
             gyro_bias_rad_s: Vector3::new(-0.001, 0.002, 0.003),
             fix_error_m: Vector3::zeros(),
             baro_offset_m: 0.0,
+            mag_bias_gauss: Vector3::zeros(),
         }
     }
 }

@@ -33,8 +33,9 @@ pub struct EstimatorStage {
     fix: PositionFix,
     /// The barometer and the time of its next sample, ns, if the filter fuses one.
     baro: Option<(Barometer, u64)>,
-    /// The magnetometer, its calibration (the hard-iron bias it reads, body FLU, gauss) and the
-    /// time of its next sample, ns, if the filter fuses one.
+    /// The magnetometer, its calibration (the hard-iron bias taken off its samples, body FLU,
+    /// gauss: the bias it reads, up to `mag_calibration_error_gauss`) and the time of its next
+    /// sample, ns, if the filter fuses one.
     mag: Option<(Magnetometer, Vector3<f64>, u64)>,
     filter: Eskf,
     /// Simulated time, velocity and body rates of the previous state.
@@ -61,8 +62,9 @@ pub struct Score {
     pub mean_nees: [f64; 3],
     /// Fixes fused, too old, from the future, rejected, and resets of the filter to a fix.
     pub fixes: [u64; 5],
-    /// Barometer samples fused, rejected, and not fused (before the horizon or the start).
-    pub baro_samples: [u64; 3],
+    /// Barometer samples fused, rejected, and not fused (before the horizon or the start),
+    /// and restarts of its offset after refused samples (`eskf::BARO_RESTART_AFTER_NS`).
+    pub baro_samples: [u64; 4],
     /// Magnetometer samples fused, rejected, and not fused.
     pub mag_samples: [u64; 3],
     #[serde(skip)]
@@ -131,16 +133,21 @@ impl EstimatorStage {
             gyro_bias_rad_s: Vector3::zeros(),
             fix_error_m: Vector3::zeros(),
             baro_offset_m: 0.0,
+            mag_bias_gauss: Vector3::zeros(),
         };
         let baro_filter = baro_cfg.map(|b| BaroFilter::for_sensor(&b, PX4_SITL_HOME_ALTITUDE_M));
         let baro = baro_cfg.map(|b| {
             let seed = Stream::Baro.seed(section.seed);
             (Barometer::new(&b, PX4_SITL_HOME_ALTITUDE_M, seed), 0)
         });
-        let mag_filter = mag_cfg.map(|m| MagFilter::for_sensor(&m, f64::from(MAG_RATE_HZ)));
+        let calibration_error = section.mag_calibration_error_gauss;
+        let mag_filter =
+            mag_cfg.map(|m| MagFilter::for_sensor(&m, f64::from(MAG_RATE_HZ), calibration_error));
         let mag = mag_cfg.map(|m| {
             let seed = Stream::Mag.seed(section.seed);
-            (Magnetometer::new(&m, seed), Vector3::from(m.bias_gauss), 0)
+            let calibration_seed = Stream::MagCalibration.seed(section.seed);
+            let calibration = sensors::mag::calibration(&m, calibration_error, calibration_seed);
+            (Magnetometer::new(&m, seed), calibration, 0)
         });
         let filter_cfg = EstimatorConfig::for_sensors(&imu_cfg, &fix_cfg, baro_filter, mag_filter);
         Some(Self {
@@ -237,7 +244,7 @@ impl EstimatorStage {
                 let period_ns = 1_000_000_000 / u64::from(BARO_RATE_HZ);
                 *next_ns = (t_ns / period_ns + 1) * period_ns;
             }
-            // the magnetometer on its own, calibrated: its hard-iron bias taken off
+            // the magnetometer on its own, calibrated: its hard-iron bias taken off, as calibrated
             if let Some((mag, calibration, next_ns)) = &mut self.mag
                 && t_ns >= *next_ns
             {
@@ -248,7 +255,7 @@ impl EstimatorStage {
                 *next_ns = (t_ns / period_ns + 1) * period_ns;
             }
             let c = self.filter.baro_counts();
-            self.score.baro_samples = [c.fused, c.rejected, c.not_fused];
+            self.score.baro_samples = [c.fused, c.rejected, c.not_fused, c.restarts];
             let c = self.filter.mag_counts();
             self.score.mag_samples = [c.fused, c.rejected, c.not_fused];
         } else {

@@ -108,11 +108,15 @@ fn fly(
 struct Aids<'a> {
     baro: Option<&'a BaroConfig>,
     mag: Option<&'a MagConfig>,
+    /// What the magnetometer's calibration leaves of its bias, σ per axis, gauss.
+    mag_calibration_error_gauss: f64,
+    /// What happens to each barometer sample at `t` seconds before the filter has it.
+    baro_edit: Option<fn(f64, &mut BaroSample)>,
 }
 
-/// [`fly`], and with `aids` a barometer at PX4 SITL's home at 50 Hz and a magnetometer
-/// (calibrated: no hard-iron bias) at 50 Hz, which the filter fuses as
-/// [`BaroFilter::for_sensor`] and [`MagFilter::for_sensor`] see them.
+/// [`fly`], and with `aids` a barometer at PX4 SITL's home at 50 Hz and a magnetometer at 50
+/// Hz, calibrated to `aids.mag_calibration_error_gauss` (the error drawn from the seed), which
+/// the filter fuses as [`BaroFilter::for_sensor`] and [`MagFilter::for_sensor`] see them.
 fn fly_with_aids(
     path: Path,
     seconds: f64,
@@ -127,14 +131,19 @@ fn fly_with_aids(
     let mut barometer = aids
         .baro
         .map(|b| Barometer::new(b, PX4_SITL_HOME_ALTITUDE_M, seed + 3000));
-    let mut magnetometer = aids.mag.map(|m| Magnetometer::new(m, seed + 4000));
+    let mut magnetometer = aids.mag.map(|m| {
+        let error = aids.mag_calibration_error_gauss;
+        let calibration = sensors::mag::calibration(m, error, seed + 5000);
+        (Magnetometer::new(m, seed + 4000), calibration)
+    });
     let mut cfg = filter_config(imu_cfg, fix_cfg);
     cfg.baro = aids
         .baro
         .map(|b| BaroFilter::for_sensor(b, PX4_SITL_HOME_ALTITUDE_M));
-    cfg.mag = aids
-        .mag
-        .map(|m| MagFilter::for_sensor(m, 1e9 / (MAG_EVERY * IMU_PERIOD_NS) as f64));
+    cfg.mag = aids.mag.map(|m| {
+        let rate_hz = 1e9 / (MAG_EVERY * IMU_PERIOD_NS) as f64;
+        MagFilter::for_sensor(m, rate_hz, aids.mag_calibration_error_gauss)
+    });
     edit(&mut imu, &mut cfg);
     cfg.validate("estimator").unwrap();
     let mut rng = Gaussian::new(seed + 2000);
@@ -150,6 +159,7 @@ fn fly_with_aids(
         gyro_bias_rad_s: Vector3::zeros(),
         fix_error_m: Vector3::zeros(),
         baro_offset_m: 0.0,
+        mag_bias_gauss: Vector3::zeros(),
     };
     let mut filter = Eskf::new(&cfg, G, initial);
     let steps = (seconds * 1e9 / IMU_PERIOD_NS as f64) as u64;
@@ -169,10 +179,16 @@ fn fly_with_aids(
             out.statuses.push(filter.fuse(&f));
         }
         if let Some(b) = barometer.as_mut().filter(|_| k % BARO_EVERY == 0) {
-            filter.push_baro(&b.sample(&truth));
+            let mut sample = b.sample(&truth);
+            if let Some(edit) = aids.baro_edit {
+                edit(t, &mut sample);
+            }
+            filter.push_baro(&sample);
         }
-        if let Some(m) = magnetometer.as_mut().filter(|_| k % MAG_EVERY == 0) {
-            filter.push_mag(&m.sample(&truth, (MAG_EVERY * IMU_PERIOD_NS) as f64 * 1e-9));
+        if let Some((m, calibration)) = magnetometer.as_mut().filter(|_| k % MAG_EVERY == 0) {
+            let mut sample = m.sample(&truth, (MAG_EVERY * IMU_PERIOD_NS) as f64 * 1e-9);
+            sample.field_gauss -= *calibration;
+            filter.push_mag(&sample);
         }
         if k > 0 && k % 1000 == 0 {
             // the filter's consistency at its delayed horizon, against the truth then
@@ -204,6 +220,11 @@ fn chi2_mean_bounds(dof: f64, samples: usize) -> (f64, f64) {
 /// Ten seeds (300 …) of 30 s circling on the gnss profile with `aids`, the filter started on
 /// its pad, known to 1 cm (as `EstimatorConfig::for_sensors` starts it).
 fn circling_on_gnss(aids: Aids) -> Vec<Flight> {
+    circling_on_gnss_with(aids, |_| {})
+}
+
+/// [`circling_on_gnss`], the filter's configuration then edited by `edit`.
+fn circling_on_gnss_with(aids: Aids, edit: impl Fn(&mut EstimatorConfig)) -> Vec<Flight> {
     let gnss = FixConfig::profile(FixProfile::Gnss);
     (0..10)
         .map(|seed| {
@@ -216,6 +237,7 @@ fn circling_on_gnss(aids: Aids) -> Vec<Flight> {
                 300 + seed,
                 |_, cfg| {
                     cfg.initial_position_sigma_m = 0.01;
+                    edit(cfg);
                 },
             )
         })
@@ -409,7 +431,12 @@ fn consistent_on_gnss_with_its_correlated_error() {
 #[test]
 fn a_barometer_pins_the_height_on_gnss() {
     let times = 4..30; // seconds 5 … 30
-    let flights = |baro: Option<&BaroConfig>| circling_on_gnss(Aids { baro, mag: None });
+    let flights = |baro: Option<&BaroConfig>| {
+        circling_on_gnss(Aids {
+            baro,
+            ..Aids::default()
+        })
+    };
     let rmse = |flights: &[Flight]| {
         Vector3::from_fn(|axis, _| {
             rms(flights
@@ -455,7 +482,7 @@ fn a_barometer_s_offset_is_learned() {
         &mocap,
         Aids {
             baro: Some(&biased),
-            mag: None,
+            ..Aids::default()
         },
         11,
         |_, _| {},
@@ -498,7 +525,10 @@ fn a_magnetometer_holds_the_yaw_at_rest() {
             30.0,
             &imu_cfg,
             &gnss,
-            Aids { baro: None, mag },
+            Aids {
+                mag,
+                ..Aids::default()
+            },
             5,
             |imu, cfg| {
                 imu.set_biases(bias, imu.accel_bias_m_s2());
@@ -535,6 +565,7 @@ fn consistent_on_gnss_with_the_barometer_and_the_magnetometer() {
     let flights = circling_on_gnss(Aids {
         baro: Some(&BaroConfig::PX4_SITL),
         mag: Some(&MagConfig::PX4_SITL),
+        ..Aids::default()
     });
     for f in &flights {
         let (b, m) = (f.filter.baro_counts(), f.filter.mag_counts());
@@ -543,6 +574,128 @@ fn consistent_on_gnss_with_the_barometer_and_the_magnetometer() {
         assert!(f.statuses.iter().all(|s| *s == FuseStatus::Fused));
     }
     assert_mean_nees_consistent(&flights, 4..30, "gnss + baro + mag");
+}
+
+/// GIVEN the ten gnss flights with the magnetometer calibrated to 10 mG (σ per axis: what
+/// a strict sphere fit leaves; the error is 5 % of the horizontal field, 47 mrad of heading)
+/// THEN a filter told the calibration's σ learns the error within 3 σ of its own, its σ a
+/// third of the calibration's or less after 30 s of turning, stays consistent (ensemble NEES
+/// inside the 95 % χ² bounds), and ends with its attitude better than half the error of a
+/// filter that takes the calibration for exact, whose attitude NEES is past the bounds.
+#[test]
+fn a_magnetometer_s_calibration_error_is_learned_in_flight() {
+    const ERROR_GAUSS: f64 = 0.01;
+    let aids = Aids {
+        mag: Some(&MagConfig::PX4_SITL),
+        mag_calibration_error_gauss: ERROR_GAUSS,
+        ..Aids::default()
+    };
+    let told = circling_on_gnss(aids);
+    let exact = circling_on_gnss_with(aids, |cfg| {
+        if let Some(m) = &mut cfg.mag {
+            m.bias_sigma_gauss = 0.0;
+        }
+    });
+    let attitude_error = |f: &Flight| {
+        let d = f.filter.delayed();
+        (d.nominal.attitude.inverse() * circling(d.time_ns as f64 * 1e-9).attitude).angle()
+    };
+    let mean = |fs: &[Flight]| fs.iter().map(attitude_error).sum::<f64>() / fs.len() as f64;
+    for (seed, f) in (300..).zip(&told) {
+        // the samples read the field less the error: the filter's bias is its negative
+        let error = sensors::mag::calibration(&MagConfig::PX4_SITL, ERROR_GAUSS, seed + 5000);
+        let e = f.filter.delayed();
+        for i in 0..3 {
+            let sigma = e.covariance[(19 + i, 19 + i)].sqrt(); // δb_m's rows
+            let off = e.nominal.mag_bias_gauss[i] + error[i];
+            assert!(
+                off.abs() < 3.0 * sigma,
+                "seed {seed}, axis {i}: {off:e} G, σ {sigma:e}"
+            );
+            assert!(
+                sigma < ERROR_GAUSS / 3.0,
+                "seed {seed}, axis {i}: σ {sigma:e} G"
+            );
+        }
+        assert_eq!(f.filter.mag_counts().rejected, 0);
+    }
+    let (a_told, a_exact) = (mean(&told), mean(&exact));
+    println!(
+        "gnss, the magnetometer calibrated to {ERROR_GAUSS} G: attitude error after 30 s \
+         {a_told:.4} rad told, {a_exact:.4} rad taken for exact"
+    );
+    assert_mean_nees_consistent(&told, 4..30, "gnss + mag, calibration error estimated");
+    assert!(a_told < 0.5 * a_exact, "{a_told} against {a_exact}");
+    let (_, hi) = chi2_mean_bounds(3.0, exact.len());
+    let attitude_nees = exact
+        .iter()
+        .flat_map(|f| f.nees[4..30].iter().map(|n| n[2]));
+    let n_exact = attitude_nees.sum::<f64>() / (26 * exact.len()) as f64;
+    println!("taken for exact: attitude NEES {n_exact:.2} (upper bound {hi:.2})");
+    assert!(n_exact > hi, "{n_exact}");
+}
+
+/// GIVEN the ten gnss flights with the barometer, whose reading jumps up by 20 m at 10 s (a
+/// pressure step of about 240 Pa: a door, a gust on the port, a bias that changed)
+/// THEN behind EKF2's 5 σ gate its samples are refused for 5 s (EKF2's
+/// `hgt_fusion_timeout_max`), then its offset is
+/// set again from the next one, once, 20 m higher to within 0.1 m, and every later sample is
+/// fused: the height's RMSE over the last ten seconds is under 0.6× that on the fix alone. Not
+/// that of a barometer that never jumped: the offset starts again from the height the fix
+/// gave after 5 s without the barometer, and keeps its error.
+#[test]
+fn a_barometer_that_jumped_is_fused_again_after_5_s() {
+    const JUMP_M: f64 = 20.0;
+    fn jump(t: f64, b: &mut BaroSample) {
+        if t >= 10.0 {
+            b.pressure_altitude_m += JUMP_M;
+            b.pressure_pa = isa_pressure_pa(b.pressure_altitude_m);
+        }
+    }
+    let baro = Aids {
+        baro: Some(&BaroConfig::PX4_SITL),
+        ..Aids::default()
+    };
+    // EKF2's 5 σ gate (`EstimatorConfig::for_sensors`'), where these tests fly without one
+    let gate = |cfg: &mut EstimatorConfig| cfg.innovation_gate_sigma = 5.0;
+    let steady = circling_on_gnss_with(baro, gate);
+    let jumped = circling_on_gnss_with(
+        Aids {
+            baro_edit: Some(jump),
+            ..baro
+        },
+        gate,
+    );
+    let height_rmse =
+        |fs: &[Flight]| rms(fs.iter().flat_map(|f| f.errors[20..].iter().map(|e| e.0.z)));
+    for (seed, (j, s)) in (300..).zip(jumped.iter().zip(&steady)) {
+        let c = j.filter.baro_counts();
+        let samples_in_5_s = (5e9 / (BARO_EVERY * IMU_PERIOD_NS) as f64) as u64;
+        assert_eq!(c.restarts, 1, "seed {seed}: {c:?}");
+        assert_eq!(c.rejected, samples_in_5_s, "seed {seed}: {c:?}");
+        assert_eq!(
+            c.fused + c.rejected,
+            s.filter.baro_counts().fused,
+            "seed {seed}: {c:?}"
+        );
+        let offsets = [j, s].map(|f| f.filter.delayed().nominal.baro_offset_m);
+        let moved = offsets[0] - offsets[1];
+        assert!(
+            (moved - JUMP_M).abs() < 0.1,
+            "seed {seed}: the offset moved {moved} m"
+        );
+    }
+    let alone = circling_on_gnss_with(Aids::default(), gate);
+    let (j, s, a) = (
+        height_rmse(&jumped),
+        height_rmse(&steady),
+        height_rmse(&alone),
+    );
+    println!(
+        "barometer jumped by {JUMP_M} m at 10 s: height RMSE over 21–30 s {j:.4} m, {s:.4} m \
+         without the jump, {a:.4} m on the fix alone"
+    );
+    assert!(j < 0.6 * a, "{j} m against {a} m on the fix alone");
 }
 
 /// GIVEN barometer samples the filter cannot fuse: not a number, measured before its start
@@ -566,6 +719,7 @@ fn bad_barometer_samples_are_refused() {
         gyro_bias_rad_s: Vector3::zeros(),
         fix_error_m: Vector3::zeros(),
         baro_offset_m: 0.0,
+        mag_bias_gauss: Vector3::zeros(),
     };
     let sample = |time_ns: u64, h: f64| BaroSample {
         time_ns,
@@ -591,7 +745,8 @@ fn bad_barometer_samples_are_refused() {
         AidCounts {
             fused: 0,
             rejected: 1,
-            not_fused: 3
+            not_fused: 3,
+            restarts: 0,
         }
     );
     assert_eq!(before.nominal.baro_offset_m, 0.0);
@@ -620,6 +775,8 @@ fn bad_barometer_samples_are_refused() {
     cfg.mag = Some(MagFilter {
         field_world_gauss: field.into(),
         noise_gauss: 4e-3,
+        bias_sigma_gauss: 0.0,
+        bias_random_walk_gauss_s_sqrt_hz: 0.0,
     });
     let mut filter = Eskf::new(&cfg, G, start);
     filter.predict(&imu.sample(&at_rest(0.0), 1e-3));
@@ -667,6 +824,7 @@ fn late_fixes_are_fused_at_their_time() {
                 gyro_bias_rad_s: Vector3::zeros(),
                 fix_error_m: Vector3::zeros(),
                 baro_offset_m: 0.0,
+                mag_bias_gauss: Vector3::zeros(),
             },
         );
         let mut err = Vec::new();
@@ -760,6 +918,7 @@ fn a_filter_that_refuses_every_fix_resets_to_them() {
             gyro_bias_rad_s: Vector3::zeros(),
             fix_error_m: Vector3::zeros(),
             baro_offset_m: 0.0,
+            mag_bias_gauss: Vector3::zeros(),
         }
     });
     let mut imu = Imu::new(&imu_cfg, G, 5);

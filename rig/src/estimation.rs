@@ -8,6 +8,7 @@
 //! fix = "mocap"          # the position fix's profile: "mocap" or "gnss"
 //! baro = true            # the filter fuses the barometer (absent: true)
 //! mag = true             # and the magnetometer (absent: true)
+//! mag_calibration_error_gauss = 0.005  # what its calibration leaves of its bias, σ (absent: 0)
 //! ```
 //!
 //! The sensors are the `sensors` library's: the PX4 SITL IMU sampled on every plant step, the
@@ -66,6 +67,14 @@ pub struct EstimatorSection {
     /// The magnetometer's numbers in place of PX4 SITL's.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub mag_override: Option<MagConfig>,
+    /// What the magnetometer's calibration leaves of its hard-iron bias, σ per axis, gauss,
+    /// [0, 1]; absent: 0 (the bias taken off exactly; PX4 SITL's magnetometer has none). The
+    /// stage calibrates with an error of this σ drawn from the seed, and the filter starts its
+    /// estimate of that error with it (as EKF2 estimates a body field bias; its
+    /// `initial_mag_uncertainty` is 0.05 G). ArduPilot accepts a calibration whose fit
+    /// leaves an RMS residual below 0.016 G (`COMPASS_CAL_FIT`).
+    #[serde(default)]
+    pub mag_calibration_error_gauss: f64,
 }
 
 /// The magnetometer's samples per second the filter fuses \[Hz\]: the barometer's, at its
@@ -121,6 +130,44 @@ impl EstimatorSection {
         if let Some(m) = &self.mag_override {
             m.validate("estimator.mag_override")?;
         }
+        sensors::check(
+            "estimator.mag_calibration_error_gauss",
+            self.mag_calibration_error_gauss,
+            0.0,
+            1.0,
+            false,
+        )?;
         Ok(self.imu_config().validate("estimator.imu_override")?)
+    }
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used)]
+mod tests {
+    use super::*;
+
+    fn section(extra: &str) -> EstimatorSection {
+        toml::from_str(&format!(
+            "kind = \"eskf\"\nseed = 1\nfix = \"gnss\"\n{extra}"
+        ))
+        .unwrap()
+    }
+
+    /// The magnetometer's calibration is exact unless stated; a stated error is checked, and
+    /// a negative or non-finite one is refused naming its key.
+    #[test]
+    fn the_magnetometer_calibration_error_is_exact_by_default_and_checked() {
+        let exact = section("");
+        assert_eq!(exact.mag_calibration_error_gauss, 0.0);
+        exact.validate().unwrap();
+        section("mag_calibration_error_gauss = 0.01")
+            .validate()
+            .unwrap();
+        for bad in ["-0.01", "nan", "2.0"] {
+            let e = section(&format!("mag_calibration_error_gauss = {bad}"))
+                .validate()
+                .unwrap_err();
+            assert_eq!(e.key, "estimator.mag_calibration_error_gauss", "{bad}");
+        }
     }
 }

@@ -52,6 +52,8 @@ pub enum Stream {
     Mag,
     /// The barometer.
     Baro,
+    /// The magnetometer's calibration (what it leaves of the hard-iron bias).
+    MagCalibration,
 }
 
 impl Stream {
@@ -63,6 +65,7 @@ impl Stream {
             Self::Fix => 0x5EED_F1C5,
             Self::Mag => 0x5EED_3A60,
             Self::Baro => 0x5EED_BA50,
+            Self::MagCalibration => 0x5EED_CA1B,
         }
     }
 }

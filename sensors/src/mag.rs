@@ -76,6 +76,14 @@ impl MagConfig {
     }
 }
 
+/// A calibration of the magnetometer `cfg`: the hard-iron bias it takes off the samples,
+/// gauss, body FLU. `error_sigma_gauss` is what the calibration leaves, σ per axis (a sphere
+/// fit's residual: ArduPilot accepts a fit whose RMS residual is below 16 mG, its
+/// `COMPASS_CAL_FIT` default); the error is drawn from `seed`, once. Zero σ: the bias itself.
+pub fn calibration(cfg: &MagConfig, error_sigma_gauss: f64, seed: u64) -> Vector3<f64> {
+    Vector3::from(cfg.bias_gauss) + Gaussian::new(seed).vector(Vector3::repeat(error_sigma_gauss))
+}
+
 /// One magnetometer sample.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct MagSample {

@@ -302,7 +302,7 @@ fn estimation(o: &mut String, e: &serde_json::Value) {
         o,
         "\nestimation (against the truth): RMSE position {:.4} m, velocity {:.4} m/s, \
          attitude {:.4} rad; mean NEES {:.1} / {:.1} / {:.1} (3 dof each); fixes fused {}, \
-         too old {}, early {}, rejected {}",
+         too old {}, early {}, rejected {}, resets to a fix {}",
         f("position_rmse_m"),
         f("velocity_rmse_m_s"),
         f("attitude_rmse_rad"),
@@ -313,7 +313,31 @@ fn estimation(o: &mut String, e: &serde_json::Value) {
         fixes(1),
         fixes(2),
         fixes(3),
+        fixes(4),
     );
+    // the aiding sensors, where the filter fused them (a run without has zeros, or, from
+    // before they were fused, no counts)
+    let aids = [
+        ("baro_samples", "barometer", true),
+        ("mag_samples", "magnetometer", false),
+    ];
+    for (key, name, has_offset) in aids {
+        let n = |i: usize| e[key][i].as_u64().unwrap_or(0);
+        if n(0) + n(1) == 0 {
+            continue;
+        }
+        let restarts = match has_offset {
+            true => format!(", its offset set again {}", n(3)),
+            false => String::new(),
+        };
+        let _ = writeln!(
+            o,
+            "  {name} samples fused {}, refused {}, not fused {}{restarts}",
+            n(0),
+            n(1),
+            n(2),
+        );
+    }
 }
 
 /// Each process's cycles, misses and latencies, and the paths through the loops.
@@ -494,6 +518,36 @@ mod tests {
         let e = format!("{:#}", read_misses(&path).unwrap_err());
         assert!(e.contains("line 2"), "{e}");
         std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn the_estimation_report_counts_the_fixes_and_the_aiding_sensors() {
+        let e = serde_json::json!({
+            "position_rmse_m": 0.1,
+            "velocity_rmse_m_s": 0.05,
+            "attitude_rmse_rad": 0.006,
+            "mean_nees": [2.4, 3.0, 3.0],
+            "fixes": [99, 0, 0, 2, 1],
+            "baro_samples": [990, 250, 1, 1],
+            "mag_samples": [995, 0, 0],
+        });
+        let mut o = String::new();
+        estimation(&mut o, &e);
+        assert!(o.contains("rejected 2, resets to a fix 1"), "{o}");
+        assert!(
+            o.contains(
+                "barometer samples fused 990, refused 250, not fused 1, its offset set again 1\n"
+            ),
+            "{o}"
+        );
+        assert!(
+            o.contains("magnetometer samples fused 995, refused 0, not fused 0\n"),
+            "{o}"
+        );
+        // a run without them (or from before they were fused) says nothing of them
+        let mut o = String::new();
+        estimation(&mut o, &serde_json::json!({ "fixes": [100, 0, 0, 0, 0] }));
+        assert!(!o.contains("samples fused"), "{o}");
     }
 
     #[test]

@@ -141,6 +141,11 @@ fn on_gnss_the_estimate_beats_the_fix_and_knows_its_error() {
     // and the height it pins, against the same flight on the IMU and the fix alone
     assert!(num(&e, "/estimation/baro_samples/0") >= 990.0, "{est}");
     assert_eq!(num(&e, "/estimation/baro_samples/1"), 0.0, "{est}");
+    assert_eq!(
+        num(&e, "/estimation/baro_samples/3"),
+        0.0,
+        "no restart: {est}"
+    );
     // and the magnetometer at the barometer's instants
     assert!(num(&e, "/estimation/mag_samples/0") >= 990.0, "{est}");
     assert_eq!(num(&e, "/estimation/mag_samples/1"), 0.0, "{est}");
@@ -157,6 +162,39 @@ fn on_gnss_the_estimate_beats_the_fix_and_knows_its_error() {
         with < 0.6 * without,
         "height estimate RMSE {with} m with the barometer, {without} m without"
     );
+}
+
+/// GIVEN the calm helix on gnss with the magnetometer's calibration off by 10 mG per axis (σ;
+/// `estimator.mag_calibration_error_gauss`), against the same flight calibrated exactly
+/// THEN the sensor reads the error (the estimate differs), and the filter, told the
+/// calibration's σ, estimates it: every sample fused, the attitude's RMSE under 20 mrad and
+/// its mean NEES under 20. Seeds 1–5 over 20 s gave 4.7–12 mrad and NEES 1.2–7.7 (calibrated
+/// exactly: 3.4–11 mrad, 1.3–7.6); a build whose filter took the calibration for exact,
+/// 38–73 mrad and NEES 417–5 666.
+#[test]
+fn a_magnetometer_calibration_error_is_estimated() {
+    let dir = scratch("estimator-mag-calibration");
+    let edits = |error: f64| {
+        with_estimator(&[
+            ("run.duration_s", f(20.0)),
+            ("estimator.fix", s("gnss")),
+            ("estimator.mag_calibration_error_gauss", f(error)),
+        ])
+    };
+    let (r, exact) = run_scenario(&dir, "exact", &edits(0.0), &[], WATCHDOG);
+    assert!(r.output.status.success(), "{}", r.stderr());
+    let (r, off) = run_scenario(&dir, "off", &edits(0.01), &[], WATCHDOG);
+    assert!(r.output.status.success(), "{}", r.stderr());
+    let e = summary(&off);
+    let est = &e["estimation"];
+    assert!(num(&e, "/estimation/mag_samples/0") >= 990.0, "{est}");
+    assert_eq!(num(&e, "/estimation/mag_samples/1"), 0.0, "{est}");
+    let nees = num(&e, "/estimation/mean_nees/2");
+    assert!(nees < 20.0, "attitude NEES {nees}: {est}");
+    let rmse = num(&e, "/estimation/attitude_rmse_rad");
+    assert!(rmse < 0.020, "attitude RMSE {rmse} rad: {est}");
+    let exact_rmse = num(&summary(&exact), "/estimation/attitude_rmse_rad");
+    assert_ne!(rmse, exact_rmse, "the calibration error changed nothing");
 }
 
 /// RMSE of the height the loops were given (`sensed_z_m`) against the truth after 5 s, m.
