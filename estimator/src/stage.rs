@@ -15,7 +15,7 @@ use std::path::Path;
 use nalgebra::{Quaternion, UnitQuaternion, Vector3};
 use serde::Serialize;
 
-use rig::config::{EstimatorSection, Scenario};
+use rig::config::{AidingSensor, EstimatorSection, Outage, Scenario};
 use rig::estimation::{BARO_RATE_HZ, MAG_RATE_HZ};
 use rig::msg::{Sensed, VehicleState, state_flags};
 use rig::stage::{Counts, Cycle, Stage};
@@ -38,6 +38,8 @@ pub struct EstimatorStage {
     /// sample, ns, if the filter fuses one.
     mag: Option<(Magnetometer, Vector3<f64>, u64)>,
     filter: Eskf,
+    /// The spans over which a sensor's samples are lost (`[[estimator.outages]]`).
+    outages: Vec<Outage>,
     /// Simulated time, velocity and body rates of the previous state.
     last: Option<(u64, Vector3<f64>, Vector3<f64>)>,
     counts: Counts,
@@ -67,6 +69,8 @@ pub struct Score {
     pub baro_samples: [u64; 4],
     /// Magnetometer samples fused, rejected, and not fused.
     pub mag_samples: [u64; 3],
+    /// Samples lost to `[[estimator.outages]]`: fixes, barometer, magnetometer.
+    pub lost_samples: [u64; 3],
     #[serde(skip)]
     sums: [f64; 6],
     #[serde(skip)]
@@ -156,6 +160,7 @@ impl EstimatorStage {
             baro,
             mag,
             filter: Eskf::new(&filter_cfg, g, start),
+            outages: section.outages.clone(),
             last: None,
             counts: Counts::default(),
             score: Score::default(),
@@ -228,8 +233,17 @@ impl EstimatorStage {
             if !self.filter.predict(&sample) && dt_s > 0.0 {
                 self.counts.non_finite += 1;
             }
+            // every sensor measures on its own grid whether or not an outage loses the
+            // sample (so that its noise is the same as without the outage)
+            let outages = &self.outages;
+            let mut lost = [0; 3]; // in AidingSensor's order
+            let mut delivered = |sensor: AidingSensor, t_ns: u64| {
+                let gone = Outage::loses(outages, sensor, t_ns);
+                lost[sensor as usize] += u64::from(gone);
+                !gone
+            };
             let fix: Option<FixSample> = self.fix.step(&truth);
-            if let Some(fix) = fix {
+            if let Some(fix) = fix.filter(|f| delivered(AidingSensor::Fix, f.measured_ns)) {
                 let status = self.filter.fuse(&fix);
                 self.score.fix(status);
                 if !matches!(status, FuseStatus::Fused) {
@@ -240,7 +254,10 @@ impl EstimatorStage {
             if let Some((baro, next_ns)) = &mut self.baro
                 && t_ns >= *next_ns
             {
-                self.filter.push_baro(&baro.sample(&truth));
+                let b = baro.sample(&truth);
+                if delivered(AidingSensor::Baro, b.time_ns) {
+                    self.filter.push_baro(&b);
+                }
                 let period_ns = 1_000_000_000 / u64::from(BARO_RATE_HZ);
                 *next_ns = (t_ns / period_ns + 1) * period_ns;
             }
@@ -251,8 +268,13 @@ impl EstimatorStage {
                 let period_ns = 1_000_000_000 / u64::from(MAG_RATE_HZ);
                 let mut m = mag.sample(&truth, period_ns as f64 * 1e-9);
                 m.field_gauss -= *calibration;
-                self.filter.push_mag(&m);
+                if delivered(AidingSensor::Mag, m.time_ns) {
+                    self.filter.push_mag(&m);
+                }
                 *next_ns = (t_ns / period_ns + 1) * period_ns;
+            }
+            for (total, n) in self.score.lost_samples.iter_mut().zip(lost) {
+                *total += n;
             }
             let c = self.filter.baro_counts();
             self.score.baro_samples = [c.fused, c.rejected, c.not_fused, c.restarts];

@@ -92,6 +92,7 @@ pub fn estimator(seconds: f64) -> Result<Value> {
             mag: true,
             mag_override: None,
             mag_calibration_error_gauss: 0.0,
+            outages: Vec::new(),
         });
         let mut stage =
             EstimatorStage::new(&s).ok_or_else(|| anyhow!("the scenario has no [estimator]"))?;

@@ -9,6 +9,11 @@
 //! baro = true            # the filter fuses the barometer (absent: true)
 //! mag = true             # and the magnetometer (absent: true)
 //! mag_calibration_error_gauss = 0.005  # what its calibration leaves of its bias, σ (absent: 0)
+//!
+//! [[estimator.outages]]  # a sensor's samples lost over a span of the run (absent: none)
+//! sensor = "fix"         # "fix", "baro" or "mag"
+//! from_s = 8.0           # simulated time, s
+//! to_s = 14.0
 //! ```
 //!
 //! The sensors are the `sensors` library's: the PX4 SITL IMU sampled on every plant step, the
@@ -37,7 +42,7 @@ pub enum EstimatorKind {
 }
 
 /// `[estimator]`
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct EstimatorSection {
     /// Truth or the filter.
@@ -75,6 +80,47 @@ pub struct EstimatorSection {
     /// leaves an RMS residual below 0.016 G (`COMPASS_CAL_FIT`).
     #[serde(default)]
     pub mag_calibration_error_gauss: f64,
+    /// Spans of the run over which a sensor's samples are lost (`[[estimator.outages]]`: a
+    /// GNSS receiver under a bridge, a barometer or magnetometer that stops reporting);
+    /// absent: none.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub outages: Vec<Outage>,
+}
+
+/// A sensor the estimator stage samples.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, schemars::JsonSchema)]
+#[serde(rename_all = "lowercase")]
+pub enum AidingSensor {
+    /// The position fix.
+    Fix,
+    /// The barometer.
+    Baro,
+    /// The magnetometer.
+    Mag,
+}
+
+/// `[[estimator.outages]]`: the samples of `sensor` measured in `[from_s, to_s)` of simulated
+/// time are lost. The sensor goes on measuring (its noise is the same as without the outage);
+/// what it measured then never reaches the filter, which flies on the others meanwhile.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct Outage {
+    /// Whose samples are lost.
+    pub sensor: AidingSensor,
+    /// Start of the outage, simulated time \[s\], [0, 10⁶].
+    pub from_s: f64,
+    /// End of the outage (not included), simulated time \[s\], (`from_s`, 10⁶].
+    pub to_s: f64,
+}
+
+impl Outage {
+    /// Whether a sample of `sensor` measured at `t_ns` is lost to an outage of `outages`.
+    pub fn loses(outages: &[Self], sensor: AidingSensor, t_ns: u64) -> bool {
+        let t_s = t_ns as f64 * 1e-9;
+        outages
+            .iter()
+            .any(|o| o.sensor == sensor && (o.from_s..o.to_s).contains(&t_s))
+    }
 }
 
 /// The magnetometer's samples per second the filter fuses \[Hz\]: the barometer's, at its
@@ -137,6 +183,18 @@ impl EstimatorSection {
             1.0,
             false,
         )?;
+        for (i, o) in self.outages.iter().enumerate() {
+            let key = |k: &str| format!("estimator.outages[{i}].{k}");
+            sensors::check(&key("from_s"), o.from_s, 0.0, 1e6, false)?;
+            sensors::check(&key("to_s"), o.to_s, 0.0, 1e6, false)?;
+            if o.to_s <= o.from_s {
+                return Err(ConfigError::new(
+                    &key("to_s"),
+                    o.to_s,
+                    &format!("after from_s ({})", o.from_s),
+                ));
+            }
+        }
         Ok(self.imu_config().validate("estimator.imu_override")?)
     }
 }
@@ -168,6 +226,35 @@ mod tests {
                 .validate()
                 .unwrap_err();
             assert_eq!(e.key, "estimator.mag_calibration_error_gauss", "{bad}");
+        }
+    }
+
+    /// An outage loses the samples of its sensor measured in `[from_s, to_s)`, and one that
+    /// ends before it starts, or at a time that is not a number, is refused naming its key.
+    #[test]
+    fn an_outage_loses_its_sensor_s_samples_in_its_span_and_is_checked() {
+        let s = section(
+            "[[outages]]\nsensor = \"fix\"\nfrom_s = 8.0\nto_s = 14.0\n\
+             [[outages]]\nsensor = \"baro\"\nfrom_s = 1.0\nto_s = 2.0\n",
+        );
+        s.validate().unwrap();
+        let lost = |sensor, t_s: f64| Outage::loses(&s.outages, sensor, (t_s * 1e9) as u64);
+        assert!(!lost(AidingSensor::Fix, 7.999));
+        assert!(lost(AidingSensor::Fix, 8.0));
+        assert!(lost(AidingSensor::Fix, 13.999));
+        assert!(!lost(AidingSensor::Fix, 14.0));
+        assert!(!lost(AidingSensor::Mag, 10.0));
+        assert!(lost(AidingSensor::Baro, 1.5) && !lost(AidingSensor::Fix, 1.5));
+        for (span, key) in [
+            ("from_s = 8.0\nto_s = 8.0", "to_s"),
+            ("from_s = 8.0\nto_s = 7.0", "to_s"),
+            ("from_s = nan\nto_s = 7.0", "from_s"),
+            ("from_s = -1.0\nto_s = 7.0", "from_s"),
+        ] {
+            let e = section(&format!("[[outages]]\nsensor = \"mag\"\n{span}\n"))
+                .validate()
+                .unwrap_err();
+            assert_eq!(e.key, format!("estimator.outages[0].{key}"), "{span}");
         }
     }
 }

@@ -338,6 +338,16 @@ fn estimation(o: &mut String, e: &serde_json::Value) {
             n(2),
         );
     }
+    let lost = |i: usize| e["lost_samples"][i].as_u64().unwrap_or(0);
+    if (0..3).any(|i| lost(i) > 0) {
+        let _ = writeln!(
+            o,
+            "  samples lost to outages: fixes {}, barometer {}, magnetometer {}",
+            lost(0),
+            lost(1),
+            lost(2),
+        );
+    }
 }
 
 /// Each process's cycles, misses and latencies, and the paths through the loops.
@@ -530,6 +540,7 @@ mod tests {
             "fixes": [99, 0, 0, 2, 1],
             "baro_samples": [990, 250, 1, 1],
             "mag_samples": [995, 0, 0],
+            "lost_samples": [30, 0, 0],
         });
         let mut o = String::new();
         estimation(&mut o, &e);
@@ -544,10 +555,14 @@ mod tests {
             o.contains("magnetometer samples fused 995, refused 0, not fused 0\n"),
             "{o}"
         );
+        assert!(
+            o.contains("samples lost to outages: fixes 30, barometer 0, magnetometer 0\n"),
+            "{o}"
+        );
         // a run without them (or from before they were fused) says nothing of them
         let mut o = String::new();
         estimation(&mut o, &serde_json::json!({ "fixes": [100, 0, 0, 0, 0] }));
-        assert!(!o.contains("samples fused"), "{o}");
+        assert!(!o.contains("samples"), "{o}");
     }
 
     #[test]

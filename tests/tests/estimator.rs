@@ -197,6 +197,71 @@ fn a_magnetometer_calibration_error_is_estimated() {
     assert_ne!(rmse, exact_rmse, "the calibration error changed nothing");
 }
 
+/// GIVEN the calm helix on gnss with the receiver's fixes lost from 8 s to 14 s
+/// (`[[estimator.outages]]`: under a bridge), against the same flight without the outage
+/// THEN the 30 fixes measured then are lost and counted, the others fused with no reset,
+/// the two runs are the same row for row until the first lost fix would have arrived, the
+/// horizontal σ the estimate reports grows through the outage (more than threefold) and
+/// shrinks once the fixes are back, and the filter stays consistent (position NEES under 6).
+#[test]
+fn a_gnss_outage_is_flown_through_on_the_imu_and_the_aiding_sensors() {
+    let dir = scratch("estimator-gnss-outage");
+    let text = |outages: Option<toml::Value>| {
+        with_estimator(&[
+            ("run.duration_s", f(20.0)),
+            ("estimator.fix", s("gnss")),
+            ("estimator.outages", outages),
+        ])
+    };
+    let outage: toml::Value = toml::from_str::<toml::Table>(
+        "outages = [{ sensor = \"fix\", from_s = 8.0, to_s = 14.0 }]",
+    )
+    .unwrap()["outages"]
+        .clone();
+    let (r, clear) = run_scenario(&dir, "clear", &text(None), &[], WATCHDOG);
+    assert!(r.output.status.success(), "{}", r.stderr());
+    let (r, out) = run_scenario(&dir, "outage", &text(Some(outage)), &[], WATCHDOG);
+    assert!(r.output.status.success(), "{}", r.stderr());
+    let e = summary(&out);
+    let est = &e["estimation"];
+    assert_eq!(num(&e, "/estimation/lost_samples/0"), 30.0, "{est}");
+    assert_eq!(num(&e, "/estimation/lost_samples/1"), 0.0, "{est}");
+    assert_eq!(num(&e, "/estimation/lost_samples/2"), 0.0, "{est}");
+    assert!(num(&e, "/estimation/fixes/0") >= 69.0, "{est}");
+    for i in 1..5 {
+        assert_eq!(num(&e, &format!("/estimation/fixes/{i}")), 0.0, "{est}");
+    }
+    let nees = num(&e, "/estimation/mean_nees/0");
+    assert!(nees < 6.0, "position NEES {nees}: {est}");
+    let rows = |run: &std::path::Path| std::fs::read_to_string(run.join("trajectory.csv")).unwrap();
+    let (a, b) = (rows(&clear), rows(&out));
+    // the fix measured at 8 s arrives 100 ms later: rows up to 8.1 s (header, then t = 0, 1 ms …)
+    let until = 8_100;
+    assert_eq!(
+        a.lines().take(until).collect::<Vec<_>>(),
+        b.lines().take(until).collect::<Vec<_>>()
+    );
+    assert_ne!(a.lines().nth(until + 100), b.lines().nth(until + 100));
+    let header: Vec<&str> = b.lines().next().unwrap().split(',').collect();
+    let col = header
+        .iter()
+        .position(|h| *h == "sensed_sigma_x_m")
+        .unwrap();
+    let sigma_at = |t_ms: usize| -> f64 {
+        b.lines()
+            .nth(t_ms + 1)
+            .unwrap()
+            .split(',')
+            .nth(col)
+            .unwrap()
+            .parse()
+            .unwrap()
+    };
+    let (before, end, after) = (sigma_at(8_000), sigma_at(14_000), sigma_at(19_000));
+    assert!(end > 3.0 * before, "σ_x {before} m at 8 s, {end} m at 14 s");
+    assert!(after < 0.6 * end, "σ_x {end} m at 14 s, {after} m at 19 s");
+}
+
 /// RMSE of the height the loops were given (`sensed_z_m`) against the truth after 5 s, m.
 fn height_rmse_after_5s(run: &std::path::Path) -> f64 {
     let text = std::fs::read_to_string(run.join("trajectory.csv")).unwrap();

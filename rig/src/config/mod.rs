@@ -14,7 +14,7 @@ use serde::{Deserialize, Serialize};
 pub use crate::atmosphere::{AirConfig, DragConfig, Gust, Turbulence};
 use crate::check::{bad, finite_in, positive};
 use crate::error::{ConfigError, Result, RigError};
-pub use crate::estimation::{EstimatorKind, EstimatorSection};
+pub use crate::estimation::{AidingSensor, EstimatorKind, EstimatorSection, Outage};
 use crate::msg::{AttitudeSetpoint, MotorCommand, ProcessKind, VehicleState};
 pub use crate::reference::ReferenceConfig;
 pub use crate::sensing::SensingConfig;
@@ -709,7 +709,7 @@ impl<O, I> Scenario<O, I> {
             air: self.air.clone(),
             drag: self.drag,
             sensing: self.sensing,
-            estimator: self.estimator,
+            estimator: self.estimator.clone(),
             failsafe: self.failsafe.clone(),
             bridge: self.bridge.clone(),
             supervision: self.supervision.clone(),
