@@ -261,7 +261,8 @@ impl EstimatorStage {
                 let period_ns = 1_000_000_000 / u64::from(BARO_RATE_HZ);
                 *next_ns = (t_ns / period_ns + 1) * period_ns;
             }
-            // the magnetometer on its own, calibrated: its hard-iron bias taken off, as calibrated
+            // the magnetometer on its own grid, its hard-iron bias taken off as calibrated (up
+            // to the calibration's error)
             if let Some((mag, calibration, next_ns)) = &mut self.mag
                 && t_ns >= *next_ns
             {
