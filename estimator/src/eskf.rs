@@ -669,8 +669,7 @@ impl Eskf {
         let gate = self.model.cfg.innovation_gate_sigma;
         // written so that a NaN is refused too
         if !(s > 0.0 && residual.abs() <= gate * s.sqrt()) {
-            self.baro_counts.rejected += 1;
-            self.baro_refused_since_ns.get_or_insert(b.time_ns);
+            self.refuse_baro(b.time_ns);
             return false;
         }
         let k = pht / s;
@@ -680,10 +679,16 @@ impl Eskf {
             self.baro_counts.fused += 1;
             self.baro_refused_since_ns = None;
         } else {
-            self.baro_counts.rejected += 1;
-            self.baro_refused_since_ns.get_or_insert(b.time_ns);
+            self.refuse_baro(b.time_ns);
         }
         fused
+    }
+
+    /// A barometer sample measured at `t_ns` refused: counted, and the time since which its
+    /// samples are refused started if it is not running.
+    fn refuse_baro(&mut self, t_ns: u64) {
+        self.baro_counts.rejected += 1;
+        self.baro_refused_since_ns.get_or_insert(t_ns);
     }
 
     /// How many buffered samples are at or before `t_ns`.
